@@ -1,0 +1,2 @@
+//! The pumpbench control-unit protocol (work in progress: see README.md).
+#![no_std]

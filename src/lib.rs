@@ -1,0 +1,3 @@
+//! pumpbench: model, links, simulated unit, signal chain and recorder for
+//! pneumatically actuated peristaltic PDMS micropumps.
+pub mod model;

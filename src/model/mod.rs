@@ -1,0 +1,1 @@
+//! The paper's physical model of the pump.
