@@ -1,3 +1,4 @@
 //! pumpbench: model, links, simulated unit, signal chain and recorder for
 //! pneumatically actuated peristaltic PDMS micropumps.
+pub mod cli;
 pub mod model;

@@ -1,1 +1,13 @@
 //! The paper's physical model of the pump.
+pub mod bessel;
+pub mod chebyshev;
+pub mod constants;
+pub mod modes;
+pub mod oscillator;
+pub mod pneumatics;
+pub mod quadrature;
+pub mod sequence;
+pub mod pump;
+pub mod membrane;
+pub mod sim;
+pub mod summary;

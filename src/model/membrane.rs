@@ -1,0 +1,369 @@
+//! One membrane: the modal expansion of the clamped Kelvin–Voigt plate driven by its
+//! line pressure (paper §"Membrane motion") and its volume flow (paper §"Volume flow rate").
+//!
+//! w(ξ, t) = Σ_n f_n(ξ) g_n(t) (paper eq. `expansion`) with, per mode,
+//!   g̈ + 2β_n ġ + ω0n² g = −(L_n/(ρh)) p(t)   (paper eq. `Cauchy_eq`),
+//!   β_n = η h² λ⁴/(24 R⁴ ρ) + γ/(2ρh), ω0n = √(D/(ρh)) (λ_n/R)², γ = R_hyd π R², D = Eh³/(12(1 − ν²)).
+//! Each mode advances with the exact exponential integrator of [`super::oscillator`]
+//! over steps of at most `max_step_s`, split at the line's breakpoints (switches, edge
+//! ends, and for valves the 0 Pa crossing where the clamp p ≤ 0 acts), so the quadratic
+//! hold of p(t) only ever sees a smooth pressure.
+//!
+//! Flow (sign: positive when the membrane moves down and pushes fluid out): points with
+//! w < −z0 lie on the channel bottom and get zero velocity; ξ0 solves w(ξ0) = −z0 (the
+//! contact region is taken to be the disc ξ < ξ0, which holds while the deflection is
+//! largest at the centre). Default (projected area): Q = −2πR² ∫_{ξ0}^1 ẇ ξ dξ, which is
+//! exactly the rate of the displaced volume V = −2πR² ∫₀¹ max(w, −z0) ξ dξ. Option
+//! `surface`: the paper's eq. `flowrate`, Q = −2πR ∫_{ξ0}^1 ẇ ξ √(R² + w_ξ²) dξ, whose
+//! volume is then the running trapezoid integral of Q.
+//!
+//! The hot loop (`advance_to`, `flow_m3_s`) does no allocation: all state lives in
+//! fixed arrays sized [`MAX_MODES`] and [`CHEB_LEN`].
+
+use super::chebyshev::{clenshaw, CHEB_LEN};
+use super::modes::{Mode, MAX_MODES};
+use super::oscillator::Propagator;
+use super::pneumatics::Line;
+use super::pump::{FlowArea, Material, Membrane, ModelOptions};
+use super::quadrature::GL8;
+use std::f64::consts::PI;
+
+/// Modal constants of one membrane.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ModeConstants {
+    /// β_n, s⁻¹.
+    pub beta_per_s: f64,
+    /// ω0n, rad/s.
+    pub omega0_rad_s: f64,
+    /// −L_n/(ρh), m²/kg: the forcing per pascal.
+    pub gain: f64,
+}
+
+/// Computes β_n, ω0n and the forcing gain for each mode.
+pub fn mode_constants(mb: &Membrane, mat: &Material, opt: &ModelOptions, modes: &[Mode]) -> Vec<ModeConstants> {
+    let (r, h) = (mb.radius_m, mb.thickness_m);
+    let nu2 = 1.0 - mat.poisson_ratio * mat.poisson_ratio;
+    let d = mat.youngs_modulus_pa * h.powi(3) / (12.0 * nu2);
+    let eta = if opt.viscous_poisson { mat.viscosity_pa_s / nu2 } else { mat.viscosity_pa_s };
+    let gamma = mb.r_hyd_pa_s_per_m3 * PI * r * r;
+    let rho_h = mat.density_kg_m3 * h;
+    modes
+        .iter()
+        .map(|m| {
+            let l4 = m.lambda.powi(4);
+            ModeConstants {
+                beta_per_s: eta * h * h * l4 / (24.0 * r.powi(4) * mat.density_kg_m3) + gamma / (2.0 * rho_h),
+                omega0_rad_s: (d / rho_h).sqrt() * (m.lambda / r).powi(2),
+                gain: -m.load_coefficient(opt.load) / rho_h,
+            }
+        })
+        .collect()
+}
+
+/// Everything observable about a membrane at one instant.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MembraneState {
+    /// Pressure acting on it (after the valve clamp), Pa.
+    pub pressure_pa: f64,
+    /// Line pressure before the clamp, Pa.
+    pub line_pressure_pa: f64,
+    /// Centre deflection w(0), m (negative = down).
+    pub w_center_m: f64,
+    /// Volume flow, m³/s (positive = pushed out).
+    pub q_m3_s: f64,
+    /// Displaced volume, m³ (its rate is `q_m3_s`).
+    pub volume_m3: f64,
+    /// Contact radius ξ0 (0 when not touching the channel bottom).
+    pub contact_xi: f64,
+}
+
+/// The streaming model of one membrane and its pneumatic line.
+#[derive(Debug, Clone)]
+pub struct MembraneModel {
+    radius_m: f64,
+    channel_height_m: f64,
+    clamp_positive: bool,
+    flow_area: FlowArea,
+    n: usize,
+    consts: [ModeConstants; MAX_MODES],
+    nominal: [Propagator; MAX_MODES],
+    nominal_step_s: f64,
+    g: [f64; MAX_MODES],
+    v: [f64; MAX_MODES],
+    center: [f64; MAX_MODES],
+    integral: [f64; MAX_MODES],
+    shape: [[f64; CHEB_LEN]; MAX_MODES],
+    slope: [[f64; CHEB_LEN]; MAX_MODES],
+    tail: [[f64; CHEB_LEN]; MAX_MODES],
+    cheb_len: usize,
+    line: Line,
+    t_s: f64,
+    p_now: f64,
+    contact_xi: f64,
+    /// Running ∫Q dt for the surface option (trapezoid over the internal steps).
+    surface_volume_m3: f64,
+    q_last: f64,
+}
+
+impl MembraneModel {
+    /// A membrane at rest at t = 0 with its line at 0 Pa.
+    ///
+    /// `clamp_positive`: replace positive pressure by 0 (valves, DESIGN §"Valves").
+    /// `max_step_s`: the internal step (the output step or less; at most 1 ms is advised).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        mb: &Membrane,
+        mat: &Material,
+        opt: &ModelOptions,
+        modes: &[Mode],
+        channel_height_m: f64,
+        a_per_s: f64,
+        p0_pa: f64,
+        clamp_positive: bool,
+        max_step_s: f64,
+    ) -> Self {
+        let n = opt.modes.min(modes.len()).min(MAX_MODES);
+        let list = mode_constants(mb, mat, opt, &modes[..n]);
+        let mut consts = [ModeConstants::default(); MAX_MODES];
+        let mut nominal = [Propagator::default(); MAX_MODES];
+        let mut center = [0.0; MAX_MODES];
+        let mut integral = [0.0; MAX_MODES];
+        let mut shape = [[0.0; CHEB_LEN]; MAX_MODES];
+        let mut slope = [[0.0; CHEB_LEN]; MAX_MODES];
+        let mut tail = [[0.0; CHEB_LEN]; MAX_MODES];
+        let mut cheb_len = 1;
+        for i in 0..n {
+            consts[i] = list[i];
+            nominal[i] = Propagator::new(list[i].beta_per_s, list[i].omega0_rad_s, list[i].gain, max_step_s);
+            center[i] = modes[i].center;
+            integral[i] = modes[i].integral;
+            shape[i] = modes[i].shape.coeffs;
+            slope[i] = modes[i].slope.coeffs;
+            tail[i] = modes[i].tail_integral.coeffs;
+            cheb_len = cheb_len.max(modes[i].shape.len).max(modes[i].slope.len).max(modes[i].tail_integral.len);
+        }
+        MembraneModel {
+            radius_m: mb.radius_m,
+            channel_height_m,
+            clamp_positive,
+            flow_area: opt.flow_area,
+            n,
+            consts,
+            nominal,
+            nominal_step_s: max_step_s,
+            g: [0.0; MAX_MODES],
+            v: [0.0; MAX_MODES],
+            center,
+            integral,
+            shape,
+            slope,
+            tail,
+            cheb_len,
+            line: Line::new(a_per_s, p0_pa),
+            t_s: 0.0,
+            p_now: 0.0,
+            contact_xi: 0.0,
+            surface_volume_m3: 0.0,
+            q_last: 0.0,
+        }
+    }
+
+    /// The modal constants in use.
+    pub fn constants(&self) -> &[ModeConstants] {
+        &self.consts[..self.n]
+    }
+
+    /// Current time, s.
+    pub fn time_s(&self) -> f64 {
+        self.t_s
+    }
+
+    /// Modal amplitudes g_n, m.
+    pub fn amplitudes(&self) -> &[f64] {
+        &self.g[..self.n]
+    }
+
+    /// The line, e.g. for its commanded state.
+    pub fn line(&self) -> &Line {
+        &self.line
+    }
+
+    fn applied(&self, p: f64) -> f64 {
+        if self.clamp_positive {
+            p.min(0.0)
+        } else {
+            p
+        }
+    }
+
+    /// Commands the line to +p0 (`high`) or −p0 now.
+    pub fn command(&mut self, high: bool) {
+        self.line.command(self.t_s, high);
+    }
+
+    /// Advances to `t_end_s` (no-op if not later than now).
+    pub fn advance_to(&mut self, t_end_s: f64) {
+        let h_nom = self.nominal_step_s;
+        while self.t_s < t_end_s {
+            let mut next = self.t_s + h_nom;
+            if next > t_end_s || t_end_s - next < 1e-9 * h_nom {
+                next = t_end_s;
+            }
+            if let Some(b) = self.line.next_breakpoint(self.t_s, self.clamp_positive) {
+                if b < next {
+                    next = b;
+                }
+            }
+            let h = next - self.t_s;
+            let pm = self.line.pressure_pa(self.t_s + 0.5 * h);
+            let p1 = self.line.pressure_pa(next);
+            let p = [self.p_now, self.applied(pm), self.applied(p1)];
+            let exact = (h - h_nom).abs() <= 1e-12 * h_nom;
+            for i in 0..self.n {
+                let prop = if exact {
+                    self.nominal[i]
+                } else {
+                    let c = self.consts[i];
+                    Propagator::new(c.beta_per_s, c.omega0_rad_s, c.gain, h)
+                };
+                let (g, v) = prop.step(self.g[i], self.v[i], p);
+                self.g[i] = g;
+                self.v[i] = v;
+            }
+            self.t_s = next;
+            self.p_now = p[2];
+            if self.flow_area == FlowArea::Surface {
+                let q = self.flow_m3_s();
+                self.surface_volume_m3 += 0.5 * h * (q + self.q_last);
+                self.q_last = q;
+            }
+        }
+    }
+
+    /// w(0), m.
+    pub fn w_center_m(&self) -> f64 {
+        (0..self.n).map(|i| self.g[i] * self.center[i]).sum()
+    }
+
+    fn combine(&self, weights: &[f64; MAX_MODES], table: &[[f64; CHEB_LEN]; MAX_MODES], out: &mut [f64; CHEB_LEN]) {
+        out[..self.cheb_len].fill(0.0);
+        for i in 0..self.n {
+            let wi = weights[i];
+            for (o, c) in out[..self.cheb_len].iter_mut().zip(table[i][..self.cheb_len].iter()) {
+                *o += wi * c;
+            }
+        }
+    }
+
+    /// Finds the contact radius ξ0 (0 if the centre is above the channel bottom).
+    fn update_contact(&mut self) -> f64 {
+        let z0 = self.channel_height_m;
+        if self.w_center_m() >= -z0 {
+            self.contact_xi = 0.0;
+            return 0.0;
+        }
+        let mut cw = [0.0; CHEB_LEN];
+        let mut cs = [0.0; CHEB_LEN];
+        let g = self.g;
+        self.combine(&g, &self.shape, &mut cw);
+        self.combine(&g, &self.slope, &mut cs);
+        let len = self.cheb_len;
+        // r(ξ) = w(ξ) + z0: r(0) < 0, r(1) = z0 > 0. Newton safeguarded by bisection.
+        let (mut lo, mut hi) = (0.0, 1.0);
+        let mut x = if self.contact_xi > 0.0 { self.contact_xi } else { 0.5 };
+        for _ in 0..60 {
+            let r = clenshaw(&cw[..len], x) + z0;
+            if r < 0.0 {
+                lo = x;
+            } else {
+                hi = x;
+            }
+            let d = clenshaw(&cs[..len], x);
+            let mut nx = x - r / d;
+            if !(nx > lo && nx < hi) {
+                nx = 0.5 * (lo + hi);
+            }
+            let done = (nx - x).abs() <= 1e-14 || hi - lo <= 1e-14;
+            x = nx;
+            if done {
+                break;
+            }
+        }
+        self.contact_xi = x;
+        x
+    }
+
+    /// Volume flow Q_m at the current time, m³/s (positive = pushed out of the membrane's
+    /// section of the channel).
+    pub fn flow_m3_s(&mut self) -> f64 {
+        let xi0 = self.update_contact();
+        let r = self.radius_m;
+        match self.flow_area {
+            FlowArea::Projected => {
+                let mut s = 0.0;
+                if xi0 == 0.0 {
+                    for i in 0..self.n {
+                        s += self.v[i] * self.integral[i];
+                    }
+                } else {
+                    for i in 0..self.n {
+                        s += self.v[i] * clenshaw(&self.tail[i][..self.cheb_len], xi0);
+                    }
+                }
+                -2.0 * PI * r * r * s
+            }
+            FlowArea::Surface => {
+                let mut cv = [0.0; CHEB_LEN];
+                let mut cs = [0.0; CHEB_LEN];
+                let (g, v) = (self.g, self.v);
+                self.combine(&v, &self.shape, &mut cv);
+                self.combine(&g, &self.slope, &mut cs);
+                let len = self.cheb_len;
+                let panels = 3;
+                let width = (1.0 - xi0) / panels as f64;
+                let mut s = 0.0;
+                for p in 0..panels {
+                    let a = xi0 + p as f64 * width;
+                    for (node, wt) in GL8 {
+                        let xi = a + 0.5 * width * (node + 1.0);
+                        let wdot = clenshaw(&cv[..len], xi);
+                        let wxi = clenshaw(&cs[..len], xi);
+                        s += wt * wdot * xi * (r * r + wxi * wxi).sqrt();
+                    }
+                }
+                -2.0 * PI * r * 0.5 * width * s
+            }
+        }
+    }
+
+    /// Displaced volume, m³: −2πR² ∫₀¹ max(w, −z0) ξ dξ (projected area), or the running
+    /// integral of Q (surface option).
+    pub fn volume_m3(&mut self) -> f64 {
+        if self.flow_area == FlowArea::Surface {
+            return self.surface_volume_m3;
+        }
+        let xi0 = self.update_contact();
+        let r = self.radius_m;
+        let mut s = 0.0;
+        for i in 0..self.n {
+            let t = if xi0 == 0.0 { self.integral[i] } else { clenshaw(&self.tail[i][..self.cheb_len], xi0) };
+            s += self.g[i] * t;
+        }
+        s -= self.channel_height_m * 0.5 * xi0 * xi0;
+        -2.0 * PI * r * r * s
+    }
+
+    /// Everything observable now.
+    pub fn state(&mut self) -> MembraneState {
+        let line_pressure_pa = self.line.pressure_pa(self.t_s);
+        let q = self.flow_m3_s();
+        MembraneState {
+            pressure_pa: self.applied(line_pressure_pa),
+            line_pressure_pa,
+            w_center_m: self.w_center_m(),
+            q_m3_s: q,
+            volume_m3: self.volume_m3(),
+            contact_xi: self.contact_xi,
+        }
+    }
+}
