@@ -16,7 +16,17 @@ use support::fd_plate::{simulate_extrapolated, PlateParams};
 
 fn chamber_model(pump: &Pump, opt: &ModelOptions, p0: f64, dt: f64) -> MembraneModel {
     let table = modes(opt.modes);
-    MembraneModel::new(&pump.membranes[C], &pump.material, opt, &table, pump.channel_height_m, pump.pneumatics.rate_per_s(), p0, false, dt)
+    MembraneModel::new(
+        &pump.membranes[C],
+        &pump.material,
+        opt,
+        &table,
+        pump.channel_height_m,
+        pump.pneumatics.rate_per_s(),
+        p0,
+        false,
+        dt,
+    )
 }
 
 fn flexural_rigidity(pump: &Pump, h: f64) -> f64 {
@@ -34,14 +44,20 @@ fn static_limit_centre_deflection_and_volume() {
     let v_exact = PI * mb.radius_m.powi(2) * w0_exact.abs() / 3.0;
     let mut errors = Vec::new();
     for n in [1, 2, 4, 8, 12] {
-        let opt = ModelOptions { modes: n, ..Default::default() };
+        let opt = ModelOptions {
+            modes: n,
+            ..Default::default()
+        };
         let mut m = chamber_model(&pump, &opt, p0, 1e-3);
         m.command(true);
         m.advance_to(2.0); // ≈ 60 slow time constants
         let s = m.state();
         let ew = (s.w_center_m - w0_exact) / w0_exact;
         let ev = (s.volume_m3 - v_exact) / v_exact;
-        eprintln!("modes {n:2}: w0 error {ew:+.3e}, volume error {ev:+.3e}, q {:.3e}", s.q_m3_s);
+        eprintln!(
+            "modes {n:2}: w0 error {ew:+.3e}, volume error {ev:+.3e}, q {:.3e}",
+            s.q_m3_s
+        );
         assert!(s.q_m3_s.abs() < 1e-12 * v_exact, "settled");
         errors.push((ew.abs(), ev.abs()));
     }
@@ -58,35 +74,60 @@ fn printed_load_coefficient_breaks_the_static_limit() {
     let mut pump = Pump::preset(Preset::I);
     pump.channel_height_m = 0.05;
     let mb = pump.membranes[C];
-    let v_exact = PI * mb.radius_m.powi(2) * 20e3 * mb.radius_m.powi(4) / (64.0 * flexural_rigidity(&pump, mb.thickness_m)) / 3.0;
-    let opt = ModelOptions { modes: 12, load: LoadCoefficient::Paper, ..Default::default() };
+    let v_exact = PI * mb.radius_m.powi(2) * 20e3 * mb.radius_m.powi(4)
+        / (64.0 * flexural_rigidity(&pump, mb.thickness_m))
+        / 3.0;
+    let opt = ModelOptions {
+        modes: 12,
+        load: LoadCoefficient::Paper,
+        ..Default::default()
+    };
     let mut m = chamber_model(&pump, &opt, 20e3, 1e-3);
     m.command(true);
     m.advance_to(2.0);
     let ratio = m.volume_m3() / v_exact;
     eprintln!("paper L_n: static volume / exact = {ratio:.4}");
-    assert!(ratio > 1.2, "the printed L_n inflates the static volume: {ratio}");
+    assert!(
+        ratio > 1.2,
+        "the printed L_n inflates the static volume: {ratio}"
+    );
 }
 
 /// Simpson-free check: trapezoid ∫Q dt on a fine grid equals the change of displaced volume.
 #[test]
 fn volume_is_conserved_including_contact() {
     let pump = Pump::preset(Preset::III);
-    let drive = Drive { p0_pa: 50e3, freq_hz: 5.0, sequence: Sequence::default() };
-    let settings = SimSettings { cycles: 1, settle_cycles: 0, dt_s: 1e-4 };
+    let drive = Drive {
+        p0_pa: 50e3,
+        freq_hz: 5.0,
+        sequence: Sequence::default(),
+    };
+    let settings = SimSettings {
+        cycles: 1,
+        settle_cycles: 0,
+        dt_s: 1e-4,
+    };
     let r = simulate(&pump, &drive, &ModelOptions::default(), &settings).unwrap();
-    assert!(r.samples.iter().any(|s| s.membranes[C].contact_xi > 0.3), "the chamber reaches the bottom");
+    assert!(
+        r.samples.iter().any(|s| s.membranes[C].contact_xi > 0.3),
+        "the chamber reaches the bottom"
+    );
     for m in 0..3 {
         let mut integral = 0.0;
         let mut swing: f64 = 0.0;
         for w in r.samples.windows(2) {
-            integral += 0.5 * (w[1].t_s - w[0].t_s) * (w[0].membranes[m].q_m3_s + w[1].membranes[m].q_m3_s);
+            integral +=
+                0.5 * (w[1].t_s - w[0].t_s) * (w[0].membranes[m].q_m3_s + w[1].membranes[m].q_m3_s);
             swing = swing.max(w[1].membranes[m].volume_m3.abs());
         }
-        let dv = r.samples.last().unwrap().membranes[m].volume_m3 - r.samples[0].membranes[m].volume_m3;
+        let dv =
+            r.samples.last().unwrap().membranes[m].volume_m3 - r.samples[0].membranes[m].volume_m3;
         // Trapezoid on a 0.1 ms grid: its error is small against the volume swing.
         eprintln!("membrane {m}: ∫Q dt = {integral:.6e}, ΔV = {dv:.6e}, swing {swing:.3e}");
-        assert!((integral - dv).abs() < 2e-4 * swing, "membrane {m}: {integral} vs {dv}");
+        assert!(
+            (integral - dv).abs() < 2e-4 * swing,
+            "membrane {m}: {integral} vs {dv}"
+        );
     }
 }
 
@@ -100,7 +141,10 @@ fn compare_with_fd(eta_pa_s: f64, modes_n: usize) -> (f64, f64) {
     // Pressure: up at 0, down at 0.15 s (cut short? no: edges are ≤ 92 ms), up again at 0.3 s.
     let switches = [(0.0, true), (0.15, false), (0.30, true)];
     let t_end = 0.45;
-    let opt = ModelOptions { modes: modes_n, ..Default::default() };
+    let opt = ModelOptions {
+        modes: modes_n,
+        ..Default::default()
+    };
     let mut m = chamber_model(&pump, &opt, p0, 1e-3);
     let mut modal = Vec::new();
     let mut k_sw = 0;
@@ -126,8 +170,18 @@ fn compare_with_fd(eta_pa_s: f64, modes_n: usize) -> (f64, f64) {
     };
     let mut breakpoints = vec![0.15, 0.30];
     for &(t, up) in &switches {
-        let zeta0 = if t == 0.0 { 0.5 } else if up { 0.0 } else { 1.0 };
-        let d = if up { edge_up_s(a, zeta0) } else { pumpbench::model::pneumatics::edge_dn_s(a, zeta0) };
+        let zeta0 = if t == 0.0 {
+            0.5
+        } else if up {
+            0.0
+        } else {
+            1.0
+        };
+        let d = if up {
+            edge_up_s(a, zeta0)
+        } else {
+            pumpbench::model::pneumatics::edge_dn_s(a, zeta0)
+        };
         breakpoints.push(t + d);
     }
     breakpoints.sort_by(f64::total_cmp);
@@ -162,13 +216,32 @@ fn modal_solution_agrees_with_an_independent_finite_difference_solver() {
     let (ev, eq) = compare_with_fd(0.0, 12);
     assert!(ev < 1e-4 && eq < 5e-4, "Hookean, 12 modes: {ev} {eq}");
     let (ev4, eq4) = compare_with_fd(32e3, 4);
-    assert!(ev4 < 1e-3 && eq4 < 1e-3, "η = 32 kPa·s, 4 modes: {ev4} {eq4}");
+    assert!(
+        ev4 < 1e-3 && eq4 < 1e-3,
+        "η = 32 kPa·s, 4 modes: {ev4} {eq4}"
+    );
 }
 
 fn q_av(pump: Preset, p0_kpa: f64, f: f64) -> f64 {
-    let drive = Drive { p0_pa: p0_kpa * 1e3, freq_hz: f, sequence: Sequence::default() };
-    let settings = SimSettings { cycles: 3, settle_cycles: 1, dt_s: 1e-3 };
-    simulate(&Pump::preset(pump), &drive, &ModelOptions::default(), &settings).unwrap().q_av_m3_s / M3_PER_UL
+    let drive = Drive {
+        p0_pa: p0_kpa * 1e3,
+        freq_hz: f,
+        sequence: Sequence::default(),
+    };
+    let settings = SimSettings {
+        cycles: 3,
+        settle_cycles: 1,
+        dt_s: 1e-3,
+    };
+    simulate(
+        &Pump::preset(pump),
+        &drive,
+        &ModelOptions::default(),
+        &settings,
+    )
+    .unwrap()
+    .q_av_m3_s
+        / M3_PER_UL
 }
 
 #[test]
@@ -184,33 +257,76 @@ fn pumps_i_and_ii_give_the_same_average_flow_at_low_frequency() {
 
 #[test]
 fn average_flow_is_proportional_to_p0_until_contact_then_sublinear() {
-    let (q5, q10, q25, q50) = (q_av(Preset::I, 5.0, 2.0), q_av(Preset::I, 10.0, 2.0), q_av(Preset::I, 25.0, 2.0), q_av(Preset::I, 50.0, 2.0));
-    eprintln!("Q_av(p0) pump I, 2 Hz: 5 kPa {q5:.5}, 10 kPa {q10:.5}, 25 kPa {q25:.5}, 50 kPa {q50:.5}");
-    assert!((q10 / q5 - 2.0).abs() < 1e-9, "linear below contact: {:.12}", q10 / q5);
-    assert!((q25 / q5 - 5.0).abs() < 1e-9, "still linear at 25 kPa (no contact): {}", q25 / q5);
-    assert!(q50 / q25 < 1.98, "contact makes it sub-linear: {}", q50 / q25);
+    let (q5, q10, q25, q50) = (
+        q_av(Preset::I, 5.0, 2.0),
+        q_av(Preset::I, 10.0, 2.0),
+        q_av(Preset::I, 25.0, 2.0),
+        q_av(Preset::I, 50.0, 2.0),
+    );
+    eprintln!(
+        "Q_av(p0) pump I, 2 Hz: 5 kPa {q5:.5}, 10 kPa {q10:.5}, 25 kPa {q25:.5}, 50 kPa {q50:.5}"
+    );
+    assert!(
+        (q10 / q5 - 2.0).abs() < 1e-9,
+        "linear below contact: {:.12}",
+        q10 / q5
+    );
+    assert!(
+        (q25 / q5 - 5.0).abs() < 1e-9,
+        "still linear at 25 kPa (no contact): {}",
+        q25 / q5
+    );
+    assert!(
+        q50 / q25 < 1.98,
+        "contact makes it sub-linear: {}",
+        q50 / q25
+    );
 }
 
 #[test]
 fn average_flow_is_proportional_to_f_while_steps_are_long() {
-    let (q1, q2, q4) = (q_av(Preset::III, 30.0, 1.0), q_av(Preset::III, 30.0, 2.0), q_av(Preset::III, 30.0, 4.0));
+    let (q1, q2, q4) = (
+        q_av(Preset::III, 30.0, 1.0),
+        q_av(Preset::III, 30.0, 2.0),
+        q_av(Preset::III, 30.0, 4.0),
+    );
     let q40 = q_av(Preset::III, 30.0, 40.0);
     eprintln!("Q_av(f) pump III, 30 kPa: 1 Hz {q1:.5}, 2 Hz {q2:.5}, 4 Hz {q4:.5}, 40 Hz {q40:.5}");
     assert!((q2 / q1 - 2.0).abs() < 2e-3, "{}", q2 / q1);
     assert!((q4 / q1 - 4.0).abs() < 2e-2, "{}", q4 / q1);
-    assert!(q40 / q1 < 0.6 * 40.0, "edges longer than a step: {}", q40 / q1);
+    assert!(
+        q40 / q1 < 0.6 * 40.0,
+        "edges longer than a step: {}",
+        q40 / q1
+    );
 }
 
 /// Full width at half maximum of the chamber's push peak (step 4) in the first evaluated cycle, s.
 fn chamber_peak_width(eta_pa_s: f64) -> f64 {
     let mut pump = Pump::preset(Preset::III);
     pump.material.viscosity_pa_s = eta_pa_s;
-    let drive = Drive { p0_pa: 30e3, freq_hz: 2.0, sequence: Sequence::default() };
-    let settings = SimSettings { cycles: 1, settle_cycles: 1, dt_s: 1e-4 };
+    let drive = Drive {
+        p0_pa: 30e3,
+        freq_hz: 2.0,
+        sequence: Sequence::default(),
+    };
+    let settings = SimSettings {
+        cycles: 1,
+        settle_cycles: 1,
+        dt_s: 1e-4,
+    };
     let r = simulate(&pump, &drive, &ModelOptions::default(), &settings).unwrap();
-    let q: Vec<(f64, f64)> = r.samples.iter().map(|s| (s.t_s, s.membranes[C].q_m3_s)).collect();
+    let q: Vec<(f64, f64)> = r
+        .samples
+        .iter()
+        .map(|s| (s.t_s, s.membranes[C].q_m3_s))
+        .collect();
     let peak = q.iter().map(|x| x.1).fold(f64::MIN, f64::max);
-    let above: Vec<f64> = q.iter().filter(|x| x.1 >= 0.5 * peak).map(|x| x.0).collect();
+    let above: Vec<f64> = q
+        .iter()
+        .filter(|x| x.1 >= 0.5 * peak)
+        .map(|x| x.0)
+        .collect();
     above.last().unwrap() - above.first().unwrap()
 }
 
@@ -220,7 +336,12 @@ fn hookean_peaks_are_as_narrow_as_the_pressure_edges_and_viscous_ones_wider() {
     let viscous = chamber_peak_width(32e3);
     let a = Pump::preset(Preset::III).pneumatics.rate_per_s();
     let edge = edge_up_s(a, 0.0);
-    eprintln!("chamber peak FWHM: η = 0 → {:.1} ms, η = 32 kPa·s → {:.1} ms; full rising edge {:.1} ms", hookean * 1e3, viscous * 1e3, edge * 1e3);
+    eprintln!(
+        "chamber peak FWHM: η = 0 → {:.1} ms, η = 32 kPa·s → {:.1} ms; full rising edge {:.1} ms",
+        hookean * 1e3,
+        viscous * 1e3,
+        edge * 1e3
+    );
     assert!(hookean < edge, "Hookean peak within the edge");
     assert!(viscous > 1.5 * hookean, "viscoelastic peak clearly wider");
 }
@@ -228,12 +349,52 @@ fn hookean_peaks_are_as_narrow_as_the_pressure_edges_and_viscous_ones_wider() {
 #[test]
 fn surface_option_differs_by_a_few_percent_and_viscous_poisson_lowers_q_av() {
     let pump = Pump::preset(Preset::III);
-    let drive = Drive { p0_pa: 50e3, freq_hz: 5.0, sequence: Sequence::default() };
-    let settings = SimSettings { cycles: 2, settle_cycles: 1, dt_s: 1e-3 };
-    let base = simulate(&pump, &drive, &ModelOptions::default(), &settings).unwrap().q_av_m3_s;
-    let surface = simulate(&pump, &drive, &ModelOptions { flow_area: FlowArea::Surface, ..Default::default() }, &settings).unwrap().q_av_m3_s;
-    let vp = simulate(&pump, &drive, &ModelOptions { viscous_poisson: true, ..Default::default() }, &settings).unwrap().q_av_m3_s;
-    let paper = simulate(&pump, &drive, &ModelOptions { load: LoadCoefficient::Paper, ..Default::default() }, &settings).unwrap().q_av_m3_s;
+    let drive = Drive {
+        p0_pa: 50e3,
+        freq_hz: 5.0,
+        sequence: Sequence::default(),
+    };
+    let settings = SimSettings {
+        cycles: 2,
+        settle_cycles: 1,
+        dt_s: 1e-3,
+    };
+    let base = simulate(&pump, &drive, &ModelOptions::default(), &settings)
+        .unwrap()
+        .q_av_m3_s;
+    let surface = simulate(
+        &pump,
+        &drive,
+        &ModelOptions {
+            flow_area: FlowArea::Surface,
+            ..Default::default()
+        },
+        &settings,
+    )
+    .unwrap()
+    .q_av_m3_s;
+    let vp = simulate(
+        &pump,
+        &drive,
+        &ModelOptions {
+            viscous_poisson: true,
+            ..Default::default()
+        },
+        &settings,
+    )
+    .unwrap()
+    .q_av_m3_s;
+    let paper = simulate(
+        &pump,
+        &drive,
+        &ModelOptions {
+            load: LoadCoefficient::Paper,
+            ..Default::default()
+        },
+        &settings,
+    )
+    .unwrap()
+    .q_av_m3_s;
     eprintln!(
         "pump III 50 kPa 5 Hz Q_av: default {:.4}, surface {:+.2} %, viscous Poisson {:+.2} %, paper L_n {:+.2} %",
         base / M3_PER_UL,

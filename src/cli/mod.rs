@@ -19,7 +19,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the paper's model for a pump, p0 and f (design-stage predictions).
-    Model(model::ModelArgs),
+    Model(Box<model::ModelArgs>),
     /// Fit the static Young modulus from (p, w0) measurements (paper §2).
     Young(young::YoungArgs),
 }
@@ -27,7 +27,7 @@ pub enum Command {
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Model(a) => model::run(a),
+        Command::Model(a) => model::run(*a),
         Command::Young(a) => young::run(a),
     }
 }

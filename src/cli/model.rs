@@ -115,12 +115,18 @@ pub fn build_config(a: &ModelArgs) -> Result<ModelConfig> {
     let mut sequence = Sequence::default();
     let (mut p0_pa, mut freq_hz) = (None, None);
     if let Some(path) = &a.config {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
-        let cfg = ConfigFile::parse(&text).with_context(|| format!("parsing config {}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        let cfg = ConfigFile::parse(&text)
+            .with_context(|| format!("parsing config {}", path.display()))?;
         if a.pump.is_some() && cfg.pump.is_some() {
-            bail!("both --pump and `pump` in {} name a preset; keep one", path.display());
+            bail!(
+                "both --pump and `pump` in {} name a preset; keep one",
+                path.display()
+            );
         }
-        cfg.apply(&mut pump, &mut sequence, &mut options).with_context(|| format!("in {}", path.display()))?;
+        cfg.apply(&mut pump, &mut sequence, &mut options)
+            .with_context(|| format!("in {}", path.display()))?;
         p0_pa = cfg.p0_kpa.map(|v| v * PA_PER_KPA);
         freq_hz = cfg.freq_hz;
     }
@@ -164,26 +170,46 @@ pub fn build_config(a: &ModelArgs) -> Result<ModelConfig> {
     }
     pump.validate()?;
     options.validate()?;
-    Ok(ModelConfig { pump, options, sequence, p0_pa, freq_hz })
+    Ok(ModelConfig {
+        pump,
+        options,
+        sequence,
+        p0_pa,
+        freq_hz,
+    })
 }
 
 /// Runs `pumpbench model`.
 pub fn run(a: ModelArgs) -> Result<()> {
     let cfg = build_config(&a)?;
-    let settings = SimSettings { cycles: a.cycles, settle_cycles: a.settle_cycles, dt_s: a.dt_ms * 1e-3 };
+    let settings = SimSettings {
+        cycles: a.cycles,
+        settle_cycles: a.settle_cycles,
+        dt_s: a.dt_ms * 1e-3,
+    };
     if let Some(spec) = &a.sweep {
         return run_sweep(&a, &cfg, &settings, spec);
     }
     if a.p0_kpa.len() > 1 || a.freq_hz.len() > 1 {
         bail!("--p0-kpa and --freq-hz take one value each unless --sweep is given");
     }
-    let p0_pa = a.p0_kpa.first().map(|v| v * PA_PER_KPA).or(cfg.p0_pa).unwrap_or(30e3);
+    let p0_pa = a
+        .p0_kpa
+        .first()
+        .map(|v| v * PA_PER_KPA)
+        .or(cfg.p0_pa)
+        .unwrap_or(30e3);
     let freq_hz = a.freq_hz.first().copied().or(cfg.freq_hz).unwrap_or(3.0);
-    let drive = Drive { p0_pa, freq_hz, sequence: cfg.sequence.clone() };
+    let drive = Drive {
+        p0_pa,
+        freq_hz,
+        sequence: cfg.sequence.clone(),
+    };
     let result = simulate(&cfg.pump, &drive, &cfg.options, &settings)?;
     let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
     if let Some(path) = &a.csv {
-        write_waveforms_csv(path, &result).with_context(|| format!("writing {}", path.display()))?;
+        write_waveforms_csv(path, &result)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &a.plot {
         plot_run(path, &summary, &result)?;
@@ -200,22 +226,53 @@ pub fn run(a: ModelArgs) -> Result<()> {
 
 fn print_summary(out: &mut impl Write, s: &ModelSummary) -> Result<()> {
     let st = &s.settings;
-    writeln!(out, "pump {} at p0 = {} kPa, f = {} Hz ({} modes, L_n {:?}, flow area {:?}{})", st.pump, st.p0_kpa, st.freq_hz, st.modes, st.ln, st.flow_area, if st.viscous_poisson { ", viscous Poisson factor" } else { "" })?;
+    writeln!(
+        out,
+        "pump {} at p0 = {} kPa, f = {} Hz ({} modes, L_n {:?}, flow area {:?}{})",
+        st.pump,
+        st.p0_kpa,
+        st.freq_hz,
+        st.modes,
+        st.ln,
+        st.flow_area,
+        if st.viscous_poisson {
+            ", viscous Poisson factor"
+        } else {
+            ""
+        }
+    )?;
     writeln!(out, "  pneumatics: A = {:.3} 1/s; edges from 0 Pa: up {:.2} ms, down {:.2} ms; full swing: up {:.2} ms, down {:.2} ms", s.a_per_s, s.edge_up_ms, s.edge_dn_ms, s.edge_up_full_ms, s.edge_dn_full_ms)?;
     let l: Vec<String> = s.lambdas.iter().map(|x| format!("{x:.6}")).collect();
     writeln!(out, "  eigenvalues λ: {}", l.join(", "))?;
-    writeln!(out, "  chamber relaxation time (mode 1): {:.2} ms", s.chamber_tau_ms)?;
-    writeln!(out, "  over {} steady cycles ({} settle):", st.cycles, st.settle_cycles)?;
+    writeln!(
+        out,
+        "  chamber relaxation time (mode 1): {:.2} ms",
+        s.chamber_tau_ms
+    )?;
+    writeln!(
+        out,
+        "  over {} steady cycles ({} settle):",
+        st.cycles, st.settle_cycles
+    )?;
     writeln!(out, "    Q_av (outlet)      {:10.4} µL/s", s.q_av_ul_s)?;
-    writeln!(out, "    Q_out peak / min   {:10.4} / {:.4} µL/s", s.q_out_peak_ul_s, s.q_out_min_ul_s)?;
+    writeln!(
+        out,
+        "    Q_out peak / min   {:10.4} / {:.4} µL/s",
+        s.q_out_peak_ul_s, s.q_out_min_ul_s
+    )?;
     writeln!(out, "    Q_in average       {:10.4} µL/s", s.q_in_av_ul_s)?;
     writeln!(out, "    chamber stroke     {:10.3} nL", s.stroke_nl)?;
-    writeln!(out, "    volumes: outlet {:.3} nL, inlet {:.3} nL, trapped {:.3} nL, unrouted {:.3} nL", s.volume_outlet_nl, s.volume_inlet_nl, s.volume_trapped_nl, s.volume_unrouted_nl)?;
+    writeln!(
+        out,
+        "    volumes: outlet {:.3} nL, inlet {:.3} nL, trapped {:.3} nL, unrouted {:.3} nL",
+        s.volume_outlet_nl, s.volume_inlet_nl, s.volume_trapped_nl, s.volume_unrouted_nl
+    )?;
     Ok(())
 }
 
 /// The CSV header of the waveform file (a public interface).
-pub const WAVEFORM_HEADER: &str = "t_s,p_v1_pa,p_c_pa,p_v2_pa,q_v1_ul_s,q_c_ul_s,q_v2_ul_s,q_in_ul_s,q_out_ul_s,q_trapped_ul_s";
+pub const WAVEFORM_HEADER: &str =
+    "t_s,p_v1_pa,p_c_pa,p_v2_pa,q_v1_ul_s,q_c_ul_s,q_v2_ul_s,q_in_ul_s,q_out_ul_s,q_trapped_ul_s";
 
 fn write_waveforms_csv(path: &Path, r: &SimResult) -> Result<()> {
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
@@ -243,61 +300,112 @@ fn write_waveforms_csv(path: &Path, r: &SimResult) -> Result<()> {
 
 fn plot_run(path: &Path, s: &ModelSummary, r: &SimResult) -> Result<()> {
     let t: Vec<f64> = r.samples.iter().map(|x| x.t_s).collect();
-    let p: Vec<Vec<f64>> = (0..3).map(|i| r.samples.iter().map(|x| x.membranes[i].pressure_pa / 1e3).collect()).collect();
+    let p: Vec<Vec<f64>> = (0..3)
+        .map(|i| {
+            r.samples
+                .iter()
+                .map(|x| x.membranes[i].pressure_pa / 1e3)
+                .collect()
+        })
+        .collect();
     let q_out: Vec<f64> = r.samples.iter().map(|x| x.q_out_m3_s / M3_PER_UL).collect();
     let q_in: Vec<f64> = r.samples.iter().map(|x| x.q_in_m3_s / M3_PER_UL).collect();
-    let q_c: Vec<f64> = r.samples.iter().map(|x| x.membranes[1].q_m3_s / M3_PER_UL).collect();
+    let q_c: Vec<f64> = r
+        .samples
+        .iter()
+        .map(|x| x.membranes[1].q_m3_s / M3_PER_UL)
+        .collect();
     let data = super::plot::PlotData {
         t_s: &t,
         pressures_kpa: [&p[0], &p[1], &p[2]],
         flows_ul_s: vec![("Q_out", &q_out), ("Q_in", &q_in), ("Q_chamber", &q_c)],
     };
-    let title = format!("pump {}: p0 = {} kPa, f = {} Hz, Q_av = {:.3} µL/s", s.settings.pump, s.settings.p0_kpa, s.settings.freq_hz, s.q_av_ul_s);
-    super::plot::write_plot(path, &title, &data).with_context(|| format!("writing plot {}", path.display()))
+    let title = format!(
+        "pump {}: p0 = {} kPa, f = {} Hz, Q_av = {:.3} µL/s",
+        s.settings.pump, s.settings.p0_kpa, s.settings.freq_hz, s.q_av_ul_s
+    );
+    super::plot::write_plot(path, &title, &data)
+        .with_context(|| format!("writing plot {}", path.display()))
 }
 
 /// Parses `name=START:STOP:STEP`.
 fn parse_sweep(spec: &str) -> Result<(String, Vec<f64>)> {
-    let (name, range) = spec.split_once('=').with_context(|| format!("--sweep `{spec}`: expected NAME=START:STOP:STEP"))?;
+    let (name, range) = spec
+        .split_once('=')
+        .with_context(|| format!("--sweep `{spec}`: expected NAME=START:STOP:STEP"))?;
     let parts: Vec<&str> = range.split(':').collect();
     if parts.len() != 3 {
         bail!("--sweep `{spec}`: expected NAME=START:STOP:STEP");
     }
-    let num = |s: &str| s.trim().parse::<f64>().with_context(|| format!("--sweep `{spec}`: `{s}` is not a number"));
+    let num = |s: &str| {
+        s.trim()
+            .parse::<f64>()
+            .with_context(|| format!("--sweep `{spec}`: `{s}` is not a number"))
+    };
     let (start, stop, step) = (num(parts[0])?, num(parts[1])?, num(parts[2])?);
-    if !(step > 0.0) || stop < start {
+    if step.is_nan() || step <= 0.0 || stop < start {
         bail!("--sweep `{spec}`: need STEP > 0 and STOP ≥ START");
     }
     let n = ((stop - start) / step + 1e-9).floor() as usize + 1;
     if n > 10_000 {
         bail!("--sweep `{spec}`: {n} points; allowed at most 10000");
     }
-    Ok((name.to_string(), (0..n).map(|i| start + i as f64 * step).collect()))
+    Ok((
+        name.to_string(),
+        (0..n).map(|i| start + i as f64 * step).collect(),
+    ))
 }
 
 fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &str) -> Result<()> {
     let (name, values) = parse_sweep(spec)?;
-    let p0_list: Vec<f64> = if a.p0_kpa.is_empty() { vec![cfg.p0_pa.map_or(30.0, |p| p / 1e3)] } else { a.p0_kpa.clone() };
-    let f_list: Vec<f64> = if a.freq_hz.is_empty() { vec![cfg.freq_hz.unwrap_or(3.0)] } else { a.freq_hz.clone() };
+    let p0_list: Vec<f64> = if a.p0_kpa.is_empty() {
+        vec![cfg.p0_pa.map_or(30.0, |p| p / 1e3)]
+    } else {
+        a.p0_kpa.clone()
+    };
+    let f_list: Vec<f64> = if a.freq_hz.is_empty() {
+        vec![cfg.freq_hz.unwrap_or(3.0)]
+    } else {
+        a.freq_hz.clone()
+    };
     let points: Vec<(f64, f64)> = match name.as_str() {
-        "freq-hz" => p0_list.iter().flat_map(|&p| values.iter().map(move |&f| (p, f))).collect(),
-        "p0-kpa" => f_list.iter().flat_map(|&f| values.iter().map(move |&p| (p, f))).collect(),
+        "freq-hz" => p0_list
+            .iter()
+            .flat_map(|&p| values.iter().map(move |&f| (p, f)))
+            .collect(),
+        "p0-kpa" => f_list
+            .iter()
+            .flat_map(|&f| values.iter().map(move |&p| (p, f)))
+            .collect(),
         other => bail!("--sweep `{other}`: allowed parameters are freq-hz and p0-kpa"),
     };
     let mut rows = Vec::with_capacity(points.len());
     for (i, &(p0_kpa, freq_hz)) in points.iter().enumerate() {
         eprint!("\rsweep point {}/{}", i + 1, points.len());
-        let drive = Drive { p0_pa: p0_kpa * PA_PER_KPA, freq_hz, sequence: cfg.sequence.clone() };
+        let drive = Drive {
+            p0_pa: p0_kpa * PA_PER_KPA,
+            freq_hz,
+            sequence: cfg.sequence.clone(),
+        };
         let r = simulate(&cfg.pump, &drive, &cfg.options, settings)?;
         let s = ModelSummary::new(&cfg.pump, &drive, &cfg.options, settings, &r);
         rows.push((p0_kpa, freq_hz, s));
     }
     eprintln!();
     if let Some(path) = &a.csv {
-        let mut w = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
-        writeln!(w, "p0_kpa,freq_hz,q_av_ul_s,q_out_peak_ul_s,q_out_min_ul_s,stroke_nl")?;
+        let mut w = std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        );
+        writeln!(
+            w,
+            "p0_kpa,freq_hz,q_av_ul_s,q_out_peak_ul_s,q_out_min_ul_s,stroke_nl"
+        )?;
         for (p, f, s) in &rows {
-            writeln!(w, "{p},{f},{:.6},{:.6},{:.6},{:.4}", s.q_av_ul_s, s.q_out_peak_ul_s, s.q_out_min_ul_s, s.stroke_nl)?;
+            writeln!(
+                w,
+                "{p},{f},{:.6},{:.6},{:.6},{:.4}",
+                s.q_av_ul_s, s.q_out_peak_ul_s, s.q_out_min_ul_s, s.stroke_nl
+            )?;
         }
         w.flush()?;
     }
@@ -308,9 +416,17 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
         writeln!(out)?;
     } else {
         writeln!(out, "pump {}: Q_av (µL/s)", cfg.pump.name)?;
-        writeln!(out, "{:>10} {:>10} {:>12} {:>14} {:>12}", "p0_kpa", "freq_hz", "q_av_ul_s", "q_out_peak_ul_s", "stroke_nl")?;
+        writeln!(
+            out,
+            "{:>10} {:>10} {:>12} {:>14} {:>12}",
+            "p0_kpa", "freq_hz", "q_av_ul_s", "q_out_peak_ul_s", "stroke_nl"
+        )?;
         for (p, f, s) in &rows {
-            writeln!(out, "{p:>10} {f:>10} {:>12.4} {:>14.4} {:>12.2}", s.q_av_ul_s, s.q_out_peak_ul_s, s.stroke_nl)?;
+            writeln!(
+                out,
+                "{p:>10} {f:>10} {:>12.4} {:>14.4} {:>12.2}",
+                s.q_av_ul_s, s.q_out_peak_ul_s, s.stroke_nl
+            )?;
         }
     }
     Ok(())
@@ -334,8 +450,21 @@ mod tests {
 
     #[test]
     fn arguments_parse() {
-        let cli = crate::cli::Cli::try_parse_from(["pumpbench", "model", "--pump", "III", "--p0-kpa", "30,50", "--ln", "paper"]).unwrap();
-        let crate::cli::Command::Model(a) = cli.command else { panic!("not model") };
+        let cli = crate::cli::Cli::try_parse_from([
+            "pumpbench",
+            "model",
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "30,50",
+            "--ln",
+            "paper",
+        ])
+        .unwrap();
+        let crate::cli::Command::Model(a) = cli.command else {
+            panic!("not model")
+        };
+        let a = *a;
         assert_eq!(a.p0_kpa, vec![30.0, 50.0]);
         assert_eq!(a.ln, Some(LoadCoefficient::Paper));
         assert!(crate::cli::Cli::try_parse_from(["pumpbench", "model", "--ln", "other"]).is_err());

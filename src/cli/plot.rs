@@ -29,7 +29,11 @@ pub struct PlotData<'a> {
 
 /// Names of the three pressure lines, in the order of [`PlotData::pressures_kpa`].
 const LINE_NAMES: [&str; 3] = ["V1", "C", "V2"];
-const LINE_COLORS: [RGBColor; 3] = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44)];
+const LINE_COLORS: [RGBColor; 3] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+];
 const FLOW_COLORS: [RGBColor; 6] = [
     RGBColor(0, 0, 0),
     RGBColor(255, 127, 14),
@@ -126,7 +130,9 @@ fn draw<DB: DrawingBackend>(
     title: &str,
     series: &PlotData,
 ) -> anyhow::Result<()> {
-    let err = |what: &'static str| move |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("cannot draw {what}: {e}");
+    let err = |what: &'static str| {
+        move |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("cannot draw {what}: {e}")
+    };
     root.fill(&WHITE).map_err(err("the background"))?;
     let body = root
         .titled(title, ("sans-serif", 30))
@@ -136,8 +142,18 @@ fn draw<DB: DrawingBackend>(
     let x_range = padded_range(series.t_s.iter());
     // Keep the time axis tight: no padding beyond the data unless it is a single instant.
     let x_range = match (
-        series.t_s.iter().copied().filter(|t| t.is_finite()).reduce(f64::min),
-        series.t_s.iter().copied().filter(|t| t.is_finite()).reduce(f64::max),
+        series
+            .t_s
+            .iter()
+            .copied()
+            .filter(|t| t.is_finite())
+            .reduce(f64::min),
+        series
+            .t_s
+            .iter()
+            .copied()
+            .filter(|t| t.is_finite())
+            .reduce(f64::max),
     ) {
         (Some(lo), Some(hi)) if hi > lo => lo..hi,
         _ => x_range,
@@ -145,15 +161,16 @@ fn draw<DB: DrawingBackend>(
 
     // Top: pressures.
     let p_range = padded_range(series.pressures_kpa.iter().flat_map(|s| s.iter()));
+    // The time axis is shared: its name is written under the bottom panel only.
     let mut chart = ChartBuilder::on(&top)
         .margin(12)
-        .x_label_area_size(40)
+        .margin_right(30)
+        .x_label_area_size(35)
         .y_label_area_size(80)
         .build_cartesian_2d(x_range.clone(), p_range)
         .map_err(err("the pressure panel"))?;
     chart
         .configure_mesh()
-        .x_desc("t (s)")
         .y_desc("p (kPa)")
         .label_style(("sans-serif", 18))
         .axis_desc_style(("sans-serif", 20))
@@ -171,7 +188,9 @@ fn draw<DB: DrawingBackend>(
             ))
             .map_err(err("a pressure curve"))?
             .label(format!("p_{name}"))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2))
+            });
     }
     chart
         .configure_series_labels()
@@ -186,6 +205,7 @@ fn draw<DB: DrawingBackend>(
     let q_range = padded_range(series.flows_ul_s.iter().flat_map(|(_, s)| s.iter()));
     let mut chart = ChartBuilder::on(&bottom)
         .margin(12)
+        .margin_right(30)
         .x_label_area_size(50)
         .y_label_area_size(80)
         .build_cartesian_2d(x_range, q_range)
@@ -207,7 +227,9 @@ fn draw<DB: DrawingBackend>(
             ))
             .map_err(err("a flow curve"))?
             .label(*name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2))
+            });
     }
     if !series.flows_ul_s.is_empty() {
         chart
@@ -239,7 +261,9 @@ mod tests {
         let t: Vec<f64> = (0..=1200).map(|i| f64::from(i) * 0.005).collect();
         let wave = |phase: f64| -> Vec<f64> {
             t.iter()
-                .map(|&t| 20.0 * (5.0 * (2.0 * std::f64::consts::PI * (f * t / 3.0 + phase)).sin()).tanh())
+                .map(|&t| {
+                    20.0 * (5.0 * (2.0 * std::f64::consts::PI * (f * t / 3.0 + phase)).sin()).tanh()
+                })
                 .collect()
         };
         let p = [wave(0.0), wave(1.0 / 3.0), wave(2.0 / 3.0)];

@@ -226,7 +226,8 @@ pub enum TableError {
     },
 }
 
-const ACCEPTED: &str = "one pressure column (p_kpa or p_pa) and one deflection column (w0_um, w0_mm or w0_m)";
+const ACCEPTED: &str =
+    "one pressure column (p_kpa or p_pa) and one deflection column (w0_um, w0_mm or w0_m)";
 
 /// Pressure column names and their factor to Pa.
 const P_COLUMNS: [(&str, f64); 2] = [("p_kpa", 1e3), ("p_pa", 1.0)];
@@ -345,8 +346,7 @@ pub fn run(args: YoungArgs) -> anyhow::Result<()> {
     let path = &args.table;
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read the table {}", path.display()))?;
-    let points =
-        parse_table(&text).with_context(|| format!("in the table {}", path.display()))?;
+    let points = parse_table(&text).with_context(|| format!("in the table {}", path.display()))?;
     let fit = fit_young(&points, r * 1e-3, h * 1e-6, nu)
         .with_context(|| format!("cannot fit the table {}", path.display()))?;
 

@@ -27,13 +27,18 @@ impl Cheb {
             let t = (core::f64::consts::PI * (j as f64 + 0.5) / n as f64).cos();
             *v = f(0.5 * (t + 1.0));
         }
+        // cos(π m/(2n)) for m = 0..4n: every angle of the transform, reduced exactly.
+        let mut cos_table = [0.0; 4 * CHEB_LEN];
+        for (m, c) in cos_table.iter_mut().enumerate() {
+            *c = (core::f64::consts::PI * m as f64 / (2 * n) as f64).cos();
+        }
         let mut coeffs = [0.0; CHEB_LEN];
         for (k, c) in coeffs.iter_mut().enumerate() {
             let mut s = 0.0;
             for (j, v) in values.iter().enumerate() {
                 // cos(πk(j + ½)/n) with the angle reduced exactly modulo 2π first.
                 let m = (k * (2 * j + 1)) % (4 * n);
-                s += v * (core::f64::consts::PI * m as f64 / (2 * n) as f64).cos();
+                s += v * cos_table[m];
             }
             *c = 2.0 * s / n as f64;
         }
@@ -69,8 +74,45 @@ pub fn clenshaw(coeffs: &[f64], xi: f64) -> f64 {
     coeffs.first().copied().unwrap_or(0.0) + t * b1 - b2
 }
 
+/// Value and ξ-derivative of Σ c_k T_k(2ξ − 1) in one pass: the value by Clenshaw on
+/// T_k, the derivative Σ k c_k U_{k−1}(t) by Clenshaw on U_k, interleaved (d/dξ = 2 d/dt).
+#[inline]
+pub fn clenshaw_with_derivative(coeffs: &[f64], xi: f64) -> (f64, f64) {
+    let t = 2.0 * xi - 1.0;
+    let t2 = 2.0 * t;
+    let (mut b1, mut b2) = (0.0, 0.0);
+    let (mut d1, mut d2) = (0.0, 0.0);
+    let n = coeffs.len();
+    for k in (1..n).rev() {
+        let b0 = coeffs[k] + t2 * b1 - b2;
+        b2 = b1;
+        b1 = b0;
+        // a_{k-1} = k c_k multiplies U_{k-1}.
+        let d0 = k as f64 * coeffs[k] + t2 * d1 - d2;
+        d2 = d1;
+        d1 = d0;
+    }
+    let value = coeffs.first().copied().unwrap_or(0.0) + t * b1 - b2;
+    // After the loop d1 = Σ_{k≥1} k c_k U_{k-1}(t) evaluated by the U recurrence (S = b_0).
+    (value, 2.0 * d1)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn derivative_pass_matches_finite_differences() {
+        let f = |x: f64| (5.0 * x).cos() * (2.0 * x).exp();
+        let c = Cheb::fit(f);
+        for i in 1..50 {
+            let x = i as f64 / 50.0;
+            let (v, d) = clenshaw_with_derivative(&c.coeffs[..c.len], x);
+            let e = 1e-6;
+            let fd = (f(x + e) - f(x - e)) / (2.0 * e);
+            assert!((v - f(x)).abs() < 1e-13);
+            assert!((d - fd).abs() < 1e-7 * fd.abs().max(1.0), "{d} vs {fd}");
+        }
+    }
+
     use super::*;
 
     #[test]

@@ -20,7 +20,7 @@
 //! The hot loop (`advance_to`, `flow_m3_s`) does no allocation: all state lives in
 //! fixed arrays sized [`MAX_MODES`] and [`CHEB_LEN`].
 
-use super::chebyshev::{clenshaw, CHEB_LEN};
+use super::chebyshev::{clenshaw, clenshaw_with_derivative, CHEB_LEN};
 use super::modes::{Mode, MAX_MODES};
 use super::oscillator::Propagator;
 use super::pneumatics::Line;
@@ -40,11 +40,20 @@ pub struct ModeConstants {
 }
 
 /// Computes β_n, ω0n and the forcing gain for each mode.
-pub fn mode_constants(mb: &Membrane, mat: &Material, opt: &ModelOptions, modes: &[Mode]) -> Vec<ModeConstants> {
+pub fn mode_constants(
+    mb: &Membrane,
+    mat: &Material,
+    opt: &ModelOptions,
+    modes: &[Mode],
+) -> Vec<ModeConstants> {
     let (r, h) = (mb.radius_m, mb.thickness_m);
     let nu2 = 1.0 - mat.poisson_ratio * mat.poisson_ratio;
     let d = mat.youngs_modulus_pa * h.powi(3) / (12.0 * nu2);
-    let eta = if opt.viscous_poisson { mat.viscosity_pa_s / nu2 } else { mat.viscosity_pa_s };
+    let eta = if opt.viscous_poisson {
+        mat.viscosity_pa_s / nu2
+    } else {
+        mat.viscosity_pa_s
+    };
     let gamma = mb.r_hyd_pa_s_per_m3 * PI * r * r;
     let rho_h = mat.density_kg_m3 * h;
     modes
@@ -52,7 +61,8 @@ pub fn mode_constants(mb: &Membrane, mat: &Material, opt: &ModelOptions, modes: 
         .map(|m| {
             let l4 = m.lambda.powi(4);
             ModeConstants {
-                beta_per_s: eta * h * h * l4 / (24.0 * r.powi(4) * mat.density_kg_m3) + gamma / (2.0 * rho_h),
+                beta_per_s: eta * h * h * l4 / (24.0 * r.powi(4) * mat.density_kg_m3)
+                    + gamma / (2.0 * rho_h),
                 omega0_rad_s: (d / rho_h).sqrt() * (m.lambda / r).powi(2),
                 gain: -m.load_coefficient(opt.load) / rho_h,
             }
@@ -100,6 +110,10 @@ pub struct MembraneModel {
     t_s: f64,
     p_now: f64,
     contact_xi: f64,
+    /// Whether `contact_xi` belongs to the current state.
+    contact_fresh: bool,
+    /// Line pressure (before the clamp) at `t_s`, Pa.
+    line_p_now: f64,
     /// Running ∫Q dt for the surface option (trapezoid over the internal steps).
     surface_volume_m3: f64,
     q_last: f64,
@@ -134,13 +148,21 @@ impl MembraneModel {
         let mut cheb_len = 1;
         for i in 0..n {
             consts[i] = list[i];
-            nominal[i] = Propagator::new(list[i].beta_per_s, list[i].omega0_rad_s, list[i].gain, max_step_s);
+            nominal[i] = Propagator::new(
+                list[i].beta_per_s,
+                list[i].omega0_rad_s,
+                list[i].gain,
+                max_step_s,
+            );
             center[i] = modes[i].center;
             integral[i] = modes[i].integral;
             shape[i] = modes[i].shape.coeffs;
             slope[i] = modes[i].slope.coeffs;
             tail[i] = modes[i].tail_integral.coeffs;
-            cheb_len = cheb_len.max(modes[i].shape.len).max(modes[i].slope.len).max(modes[i].tail_integral.len);
+            cheb_len = cheb_len
+                .max(modes[i].shape.len)
+                .max(modes[i].slope.len)
+                .max(modes[i].tail_integral.len);
         }
         MembraneModel {
             radius_m: mb.radius_m,
@@ -163,6 +185,8 @@ impl MembraneModel {
             t_s: 0.0,
             p_now: 0.0,
             contact_xi: 0.0,
+            contact_fresh: true,
+            line_p_now: 0.0,
             surface_volume_m3: 0.0,
             q_last: 0.0,
         }
@@ -218,7 +242,9 @@ impl MembraneModel {
             let pm = self.line.pressure_pa(self.t_s + 0.5 * h);
             let p1 = self.line.pressure_pa(next);
             let p = [self.p_now, self.applied(pm), self.applied(p1)];
-            let exact = (h - h_nom).abs() <= 1e-12 * h_nom;
+            // Steps that differ from the nominal one only by rounding of t (≤ 1e-9 h, i.e. ps)
+            // reuse its propagator.
+            let exact = (h - h_nom).abs() <= 1e-9 * h_nom;
             for i in 0..self.n {
                 let prop = if exact {
                     self.nominal[i]
@@ -232,6 +258,8 @@ impl MembraneModel {
             }
             self.t_s = next;
             self.p_now = p[2];
+            self.line_p_now = p1;
+            self.contact_fresh = false;
             if self.flow_area == FlowArea::Surface {
                 let q = self.flow_m3_s();
                 self.surface_volume_m3 += 0.5 * h * (q + self.q_last);
@@ -245,11 +273,19 @@ impl MembraneModel {
         (0..self.n).map(|i| self.g[i] * self.center[i]).sum()
     }
 
-    fn combine(&self, weights: &[f64; MAX_MODES], table: &[[f64; CHEB_LEN]; MAX_MODES], out: &mut [f64; CHEB_LEN]) {
+    fn combine(
+        &self,
+        weights: &[f64; MAX_MODES],
+        table: &[[f64; CHEB_LEN]; MAX_MODES],
+        out: &mut [f64; CHEB_LEN],
+    ) {
         out[..self.cheb_len].fill(0.0);
         for i in 0..self.n {
             let wi = weights[i];
-            for (o, c) in out[..self.cheb_len].iter_mut().zip(table[i][..self.cheb_len].iter()) {
+            for (o, c) in out[..self.cheb_len]
+                .iter_mut()
+                .zip(table[i][..self.cheb_len].iter())
+            {
                 *o += wi * c;
             }
         }
@@ -257,33 +293,44 @@ impl MembraneModel {
 
     /// Finds the contact radius ξ0 (0 if the centre is above the channel bottom).
     fn update_contact(&mut self) -> f64 {
+        if self.contact_fresh {
+            return self.contact_xi;
+        }
+        self.contact_fresh = true;
         let z0 = self.channel_height_m;
         if self.w_center_m() >= -z0 {
             self.contact_xi = 0.0;
             return 0.0;
         }
         let mut cw = [0.0; CHEB_LEN];
-        let mut cs = [0.0; CHEB_LEN];
         let g = self.g;
         self.combine(&g, &self.shape, &mut cw);
-        self.combine(&g, &self.slope, &mut cs);
         let len = self.cheb_len;
         // r(ξ) = w(ξ) + z0: r(0) < 0, r(1) = z0 > 0. Newton safeguarded by bisection.
         let (mut lo, mut hi) = (0.0, 1.0);
-        let mut x = if self.contact_xi > 0.0 { self.contact_xi } else { 0.5 };
+        let mut x = if self.contact_xi > 0.0 {
+            self.contact_xi
+        } else {
+            0.5
+        };
         for _ in 0..60 {
-            let r = clenshaw(&cw[..len], x) + z0;
+            let (w, d) = clenshaw_with_derivative(&cw[..len], x);
+            let r = w + z0;
+            // |r| at the rounding level of w: ξ0 is then known to ~1e-12.
+            if r.abs() <= 1e-12 * z0 {
+                break;
+            }
             if r < 0.0 {
                 lo = x;
             } else {
                 hi = x;
             }
-            let d = clenshaw(&cs[..len], x);
             let mut nx = x - r / d;
             if !(nx > lo && nx < hi) {
                 nx = 0.5 * (lo + hi);
             }
-            let done = (nx - x).abs() <= 1e-14 || hi - lo <= 1e-14;
+            let done = (nx - x).abs() <= 1e-13 || hi - lo <= 1e-13;
+
             x = nx;
             if done {
                 break;
@@ -293,6 +340,17 @@ impl MembraneModel {
         x
     }
 
+    /// Σ_n a_n ∫_{ξ0}^1 f_n ξ dξ.
+    fn tail_sum(&self, a: &[f64; MAX_MODES], xi0: f64) -> f64 {
+        if xi0 == 0.0 {
+            (0..self.n).map(|i| a[i] * self.integral[i]).sum()
+        } else {
+            let mut c = [0.0; CHEB_LEN];
+            self.combine(a, &self.tail, &mut c);
+            clenshaw(&c[..self.cheb_len], xi0)
+        }
+    }
+
     /// Volume flow Q_m at the current time, m³/s (positive = pushed out of the membrane's
     /// section of the channel).
     pub fn flow_m3_s(&mut self) -> f64 {
@@ -300,17 +358,8 @@ impl MembraneModel {
         let r = self.radius_m;
         match self.flow_area {
             FlowArea::Projected => {
-                let mut s = 0.0;
-                if xi0 == 0.0 {
-                    for i in 0..self.n {
-                        s += self.v[i] * self.integral[i];
-                    }
-                } else {
-                    for i in 0..self.n {
-                        s += self.v[i] * clenshaw(&self.tail[i][..self.cheb_len], xi0);
-                    }
-                }
-                -2.0 * PI * r * r * s
+                let v = self.v;
+                -2.0 * PI * r * r * self.tail_sum(&v, xi0)
             }
             FlowArea::Surface => {
                 let mut cv = [0.0; CHEB_LEN];
@@ -344,18 +393,14 @@ impl MembraneModel {
         }
         let xi0 = self.update_contact();
         let r = self.radius_m;
-        let mut s = 0.0;
-        for i in 0..self.n {
-            let t = if xi0 == 0.0 { self.integral[i] } else { clenshaw(&self.tail[i][..self.cheb_len], xi0) };
-            s += self.g[i] * t;
-        }
-        s -= self.channel_height_m * 0.5 * xi0 * xi0;
+        let g = self.g;
+        let s = self.tail_sum(&g, xi0) - self.channel_height_m * 0.5 * xi0 * xi0;
         -2.0 * PI * r * r * s
     }
 
     /// Everything observable now.
     pub fn state(&mut self) -> MembraneState {
-        let line_pressure_pa = self.line.pressure_pa(self.t_s);
+        let line_pressure_pa = self.line_p_now;
         let q = self.flow_m3_s();
         MembraneState {
             pressure_pa: self.applied(line_pressure_pa),

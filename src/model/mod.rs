@@ -2,12 +2,12 @@
 pub mod bessel;
 pub mod chebyshev;
 pub mod constants;
+pub mod membrane;
 pub mod modes;
 pub mod oscillator;
 pub mod pneumatics;
+pub mod pump;
 pub mod quadrature;
 pub mod sequence;
-pub mod pump;
-pub mod membrane;
 pub mod sim;
 pub mod summary;

@@ -54,7 +54,13 @@ pub fn eigenvalues(count: usize) -> Vec<f64> {
 }
 
 /// Safeguarded secant with bisection fallback on a sign-changing bracket [a, b].
-pub fn refine_root(f: impl Fn(f64) -> f64, mut a: f64, mut b: f64, mut fa: f64, mut fb: f64) -> f64 {
+pub fn refine_root(
+    f: impl Fn(f64) -> f64,
+    mut a: f64,
+    mut b: f64,
+    mut fa: f64,
+    mut fb: f64,
+) -> f64 {
     for _ in 0..200 {
         if (b - a).abs() <= 4.0 * f64::EPSILON * b.abs().max(a.abs()) {
             break;
@@ -64,7 +70,11 @@ pub fn refine_root(f: impl Fn(f64) -> f64, mut a: f64, mut b: f64, mut fa: f64, 
         // Accept the secant point only well inside the bracket.
         let lo = a.min(b) + 0.05 * (b - a).abs();
         let hi = a.max(b) - 0.05 * (b - a).abs();
-        let x = if secant.is_finite() && secant > lo && secant < hi { secant } else { mid };
+        let x = if secant.is_finite() && secant > lo && secant < hi {
+            secant
+        } else {
+            mid
+        };
         let fx = f(x);
         if fx == 0.0 {
             return x;
@@ -191,7 +201,9 @@ pub fn modes(count: usize) -> Vec<Mode> {
 mod tests {
     use super::*;
 
-    /// Roots of J0(λ)I1(λ) + I0(λ)J1(λ) = 0 computed with mpmath.findroot at 30 digits.
+    /// Roots of J0(λ)I1(λ) + I0(λ)J1(λ) = 0 computed with mpmath.findroot at 30 digits
+    /// (kept to 22 digits as printed; f64 rounds them).
+    #[allow(clippy::excessive_precision)]
     pub const LAMBDA_REF: [f64; 12] = [
         3.196220616582541093981,
         6.306437047688423715892,
@@ -232,7 +244,11 @@ mod tests {
     fn eigenvalues_match_high_precision_values() {
         let l = eigenvalues(12);
         for (n, (&got, &want)) in l.iter().zip(LAMBDA_REF.iter()).enumerate() {
-            assert!(((got - want) / want).abs() < 1e-13, "λ{} = {got} vs {want}", n + 1);
+            assert!(
+                ((got - want) / want).abs() < 1e-13,
+                "λ{} = {got} vs {want}",
+                n + 1
+            );
         }
     }
 
@@ -241,7 +257,10 @@ mod tests {
         for l in eigenvalues(12) {
             let scale = (j0(l) * i1(l)).abs() + (i0(l) * j1(l)).abs();
             let residual = j0(l) * i1(l) + i0(l) * j1(l);
-            assert!(residual.abs() <= 1e-12 * scale, "λ = {l}: residual {residual} scale {scale}");
+            assert!(
+                residual.abs() <= 1e-12 * scale,
+                "λ = {l}: residual {residual} scale {scale}"
+            );
         }
     }
 
@@ -257,7 +276,11 @@ mod tests {
             for (b, mb) in ms.iter().enumerate() {
                 let ip = integrate(|x| ma.shape_exact(x) * mb.shape_exact(x) * x);
                 if a == b {
-                    assert!(((ip - ma.norm) / ma.norm).abs() < 1e-10, "norm {a}: {ip} vs {}", ma.norm);
+                    assert!(
+                        ((ip - ma.norm) / ma.norm).abs() < 1e-10,
+                        "norm {a}: {ip} vs {}",
+                        ma.norm
+                    );
                 } else {
                     assert!(ip.abs() < 1e-11, "<f{a}, f{b}> = {ip}");
                 }
@@ -276,7 +299,8 @@ mod tests {
         }
         // Mode 1 is inflated by J0²/J1² ≈ 1.47 (DESIGN).
         let m = Mode::new(LAMBDA_REF[0]);
-        let ratio = m.load_coefficient(LoadCoefficient::Paper) / m.load_coefficient(LoadCoefficient::Projection);
+        let ratio = m.load_coefficient(LoadCoefficient::Paper)
+            / m.load_coefficient(LoadCoefficient::Projection);
         assert!((ratio - 1.4746).abs() < 5e-3, "ratio {ratio}");
     }
 
@@ -286,7 +310,10 @@ mod tests {
         let ms = modes(12);
         let err = |k: usize| {
             integrate(|x| {
-                let s: f64 = ms[..k].iter().map(|m| m.load_coefficient(LoadCoefficient::Projection) * m.shape_exact(x)).sum();
+                let s: f64 = ms[..k]
+                    .iter()
+                    .map(|m| m.load_coefficient(LoadCoefficient::Projection) * m.shape_exact(x))
+                    .sum();
                 (s - 1.0).powi(2) * x
             })
         };
@@ -300,11 +327,26 @@ mod tests {
             for i in 0..=300 {
                 let x = i as f64 / 300.0;
                 let s = 1.0 + m.c.abs() * i0(m.lambda * x);
-                assert!((m.shape.eval(x) - m.shape_exact(x)).abs() < 1e-13 * s, "f λ={} ξ={x}", m.lambda);
-                assert!((m.slope.eval(x) - m.slope_exact(x)).abs() < 1e-13 * s * m.lambda, "f' λ={}", m.lambda);
-                assert!((m.tail_integral.eval(x) - m.tail_integral_exact(x)).abs() < 1e-13 * s, "∫ λ={}", m.lambda);
+                assert!(
+                    (m.shape.eval(x) - m.shape_exact(x)).abs() < 1e-13 * s,
+                    "f λ={} ξ={x}",
+                    m.lambda
+                );
+                assert!(
+                    (m.slope.eval(x) - m.slope_exact(x)).abs() < 1e-13 * s * m.lambda,
+                    "f' λ={}",
+                    m.lambda
+                );
+                assert!(
+                    (m.tail_integral.eval(x) - m.tail_integral_exact(x)).abs() < 1e-13 * s,
+                    "∫ λ={}",
+                    m.lambda
+                );
             }
-            assert!(m.tail_integral_exact(0.0) == m.integral || (m.tail_integral_exact(0.0) - m.integral).abs() < 1e-15);
+            assert!(
+                m.tail_integral_exact(0.0) == m.integral
+                    || (m.tail_integral_exact(0.0) - m.integral).abs() < 1e-15
+            );
         }
     }
 }

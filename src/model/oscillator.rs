@@ -53,22 +53,18 @@ pub fn roots(beta: f64, omega0: f64) -> (C, C, Damping) {
 fn phis(z: C) -> [C; 5] {
     let mut out = [C::new(0.0, 0.0); 5];
     if z.norm() < 2.0 {
-        // Series: 40 terms bound the error by 2^40/40! ≈ 1e-36.
-        for (j, o) in out.iter_mut().enumerate() {
-            let mut fact = 1.0; // (m + j)!
-            for k in 1..=j {
-                fact *= k as f64;
-            }
-            let mut zm = C::new(1.0, 0.0);
-            let mut s = C::new(0.0, 0.0);
-            for m in 0..40 {
-                if m > 0 {
-                    fact *= (m + j) as f64;
-                    zm *= z;
-                }
-                s += zm / fact;
-            }
-            *o = s;
+        // φ4 by its series (24 terms bound the error by 2^24/28! ≈ 5e-23), then the stable
+        // downward recurrence φ_j = z φ_{j+1} + 1/j!.
+        let mut term = C::new(1.0 / 24.0, 0.0);
+        let mut s = term;
+        for m in 1..24 {
+            term = term * z / (m + 4) as f64;
+            s += term;
+        }
+        out[4] = s;
+        let inv_fact = [1.0, 1.0, 0.5, 1.0 / 6.0];
+        for j in (0..4).rev() {
+            out[j] = z * out[j + 1] + inv_fact[j];
         }
     } else {
         out[0] = z.exp();
@@ -97,7 +93,6 @@ fn kernel_functions(s: C, h: f64) -> ([C; 5], [C; 5]) {
     ];
     (f, d)
 }
-
 
 /// Divided differences [k, k′, M0, M1, M2] over (s1, s2) for step h.
 fn divided_differences(s1: C, s2: C, h: f64) -> [f64; 5] {
@@ -149,10 +144,18 @@ impl Propagator {
         let (s1, s2, _) = roots(beta, omega0);
         let [k, kp, m0, m1, m2] = divided_differences(s1, s2, h);
         // Lagrange basis on u = τ/h ∈ {0, ½, 1}: ℓ0 = 1 − 3u + 2u², ℓ1 = 4u − 4u², ℓ2 = −u + 2u².
-        let w = [m0 - 3.0 * m1 + 2.0 * m2, 4.0 * m1 - 4.0 * m2, -m1 + 2.0 * m2];
+        let w = [
+            m0 - 3.0 * m1 + 2.0 * m2,
+            4.0 * m1 - 4.0 * m2,
+            -m1 + 2.0 * m2,
+        ];
         // ∫ k′(h − τ) u^j dτ: N0 = k, N1 = M0/h, N2 = 2 M1/h.
         let (n0, n1, n2) = (k, m0 / h, 2.0 * m1 / h);
-        let v = [n0 - 3.0 * n1 + 2.0 * n2, 4.0 * n1 - 4.0 * n2, -n1 + 2.0 * n2];
+        let v = [
+            n0 - 3.0 * n1 + 2.0 * n2,
+            4.0 * n1 - 4.0 * n2,
+            -n1 + 2.0 * n2,
+        ];
         Propagator {
             a_gg: kp + 2.0 * beta * k,
             a_gv: k,
@@ -166,8 +169,10 @@ impl Propagator {
     /// Advances (g, v) by one step with the pressures at the start, middle and end.
     #[inline]
     pub fn step(&self, g: f64, v: f64, p: [f64; 3]) -> (f64, f64) {
-        let g1 = self.a_gg * g + self.a_gv * v + self.w[0] * p[0] + self.w[1] * p[1] + self.w[2] * p[2];
-        let v1 = self.a_vg * g + self.a_vv * v + self.v[0] * p[0] + self.v[1] * p[1] + self.v[2] * p[2];
+        let g1 =
+            self.a_gg * g + self.a_gv * v + self.w[0] * p[0] + self.w[1] * p[1] + self.w[2] * p[2];
+        let v1 =
+            self.a_vg * g + self.a_vv * v + self.v[0] * p[0] + self.v[1] * p[1] + self.v[2] * p[2];
         (g1, v1)
     }
 }
@@ -198,13 +203,26 @@ mod tests {
     fn exact_for_quadratic_forcing_in_all_regimes() {
         let forcing = |t: f64| 3.0 - 40.0 * t + 900.0 * t * t;
         // (β, ω0): over-, nearly critically (both sides), exactly critically, under-, undamped.
-        for &(beta, w0) in &[(300.0, 100.0), (100.0 + 1e-7, 100.0), (100.0, 100.0), (100.0 - 1e-7, 100.0), (20.0, 150.0), (0.0, 80.0)] {
+        for &(beta, w0) in &[
+            (300.0, 100.0),
+            (100.0 + 1e-7, 100.0),
+            (100.0, 100.0),
+            (100.0 - 1e-7, 100.0),
+            (20.0, 150.0),
+            (0.0, 80.0),
+        ] {
             for &h in &[1e-3, 2e-2, 0.1] {
                 let p = Propagator::new(beta, w0, 1.0, h);
                 let (g, v) = p.step(0.2, -1.5, [forcing(0.0), forcing(h / 2.0), forcing(h)]);
                 let (gr, vr) = rk4(beta, w0, forcing, 0.2, -1.5, h);
-                assert!((g - gr).abs() < 1e-9 * (1.0 + gr.abs()), "β={beta} ω0={w0} h={h}: g {g} vs {gr}");
-                assert!((v - vr).abs() < 1e-8 * (1.0 + vr.abs()), "β={beta} ω0={w0} h={h}: v {v} vs {vr}");
+                assert!(
+                    (g - gr).abs() < 1e-9 * (1.0 + gr.abs()),
+                    "β={beta} ω0={w0} h={h}: g {g} vs {gr}"
+                );
+                assert!(
+                    (v - vr).abs() < 1e-8 * (1.0 + vr.abs()),
+                    "β={beta} ω0={w0} h={h}: v {v} vs {vr}"
+                );
             }
         }
     }
@@ -214,7 +232,9 @@ mod tests {
         // The paper's chamber mode 1: β ≈ 1.8e7 s⁻¹, ω0 ≈ 3.2e4 s⁻¹.
         let (beta, w0) = (1.8e7, 3.2e4);
         let p = Propagator::new(beta, w0, 1.0, 1e-3);
-        for x in [p.a_gg, p.a_gv, p.a_vg, p.a_vv, p.w[0], p.w[1], p.w[2], p.v[0], p.v[1], p.v[2]] {
+        for x in [
+            p.a_gg, p.a_gv, p.a_vg, p.a_vv, p.w[0], p.w[1], p.w[2], p.v[0], p.v[1], p.v[2],
+        ] {
             assert!(x.is_finite());
         }
         // Constant unit forcing for many steps: g → 1/ω0².

@@ -93,9 +93,16 @@ impl Pump {
             Preset::II => (VALVE_RADIUS_SMALL_M, THICKNESS_THICK_M),
             Preset::III => (VALVE_RADIUS_LARGE_M, THICKNESS_THIN_M),
         };
-        let valve = Membrane { radius_m: valve_r, thickness_m: THICKNESS_THICK_M, r_hyd_pa_s_per_m3: R_HYD_VALVE_PA_S_PER_M3 };
-        let chamber =
-            Membrane { radius_m: CHAMBER_RADIUS_M, thickness_m: chamber_h, r_hyd_pa_s_per_m3: R_HYD_CHAMBER_PA_S_PER_M3 };
+        let valve = Membrane {
+            radius_m: valve_r,
+            thickness_m: THICKNESS_THICK_M,
+            r_hyd_pa_s_per_m3: R_HYD_VALVE_PA_S_PER_M3,
+        };
+        let chamber = Membrane {
+            radius_m: CHAMBER_RADIUS_M,
+            thickness_m: chamber_h,
+            r_hyd_pa_s_per_m3: R_HYD_CHAMBER_PA_S_PER_M3,
+        };
         Pump {
             name: p.name().to_string(),
             material: Material::default(),
@@ -132,7 +139,12 @@ pub struct ModelOptions {
 
 impl Default for ModelOptions {
     fn default() -> Self {
-        ModelOptions { modes: 4, load: LoadCoefficient::Projection, flow_area: FlowArea::Projected, viscous_poisson: false }
+        ModelOptions {
+            modes: 4,
+            load: LoadCoefficient::Projection,
+            flow_area: FlowArea::Projected,
+            viscous_poisson: false,
+        }
     }
 }
 
@@ -167,7 +179,15 @@ pub enum ParamError {
 }
 
 /// Checks lo < v ≤ hi (or lo ≤ v when `lo_inclusive`), reporting in the user's unit.
-fn check(field: &str, si: f64, per_unit: f64, lo: f64, lo_inclusive: bool, hi: f64, hi_inclusive: bool) -> Result<(), ParamError> {
+fn check(
+    field: &str,
+    si: f64,
+    per_unit: f64,
+    lo: f64,
+    lo_inclusive: bool,
+    hi: f64,
+    hi_inclusive: bool,
+) -> Result<(), ParamError> {
     let v = si / per_unit;
     let ok_lo = if lo_inclusive { v >= lo } else { v > lo };
     let ok_hi = if hi_inclusive { v <= hi } else { v < hi };
@@ -177,7 +197,11 @@ fn check(field: &str, si: f64, per_unit: f64, lo: f64, lo_inclusive: bool, hi: f
         Err(ParamError::OutOfRange {
             field: field.to_string(),
             value: v,
-            allowed: format!("{}{lo}, {hi}{}", if lo_inclusive { "[" } else { "(" }, if hi_inclusive { "]" } else { ")" }),
+            allowed: format!(
+                "{}{lo}, {hi}{}",
+                if lo_inclusive { "[" } else { "(" },
+                if hi_inclusive { "]" } else { ")" }
+            ),
         })
     }
 }
@@ -186,23 +210,138 @@ impl Pump {
     /// Validates every field (names and ranges as in the TOML file).
     pub fn validate(&self) -> Result<(), ParamError> {
         let m = &self.material;
-        check("material.youngs_modulus_kpa", m.youngs_modulus_pa, 1e3, 0.0, false, 1e6, true)?;
-        check("material.poisson_ratio", m.poisson_ratio, 1.0, 0.0, true, 0.5, false)?;
-        check("material.viscosity_kpa_s", m.viscosity_pa_s, 1e3, 0.0, true, 1e6, true)?;
-        check("material.density_kg_m3", m.density_kg_m3, 1.0, 0.0, false, 1e5, true)?;
-        for (name, mb) in ["valve1", "chamber", "valve2"].iter().zip(self.membranes.iter()) {
-            check(&format!("{name}.radius_mm"), mb.radius_m, 1e-3, 0.0, false, 100.0, true)?;
-            check(&format!("{name}.thickness_um"), mb.thickness_m, 1e-6, 0.0, false, mb.radius_m / 1e-6, true)?;
-            check(&format!("{name}.r_hyd_pa_s_per_mm3"), mb.r_hyd_pa_s_per_m3, 1e9, 0.0, true, 1e9, true)?;
+        check(
+            "material.youngs_modulus_kpa",
+            m.youngs_modulus_pa,
+            1e3,
+            0.0,
+            false,
+            1e6,
+            true,
+        )?;
+        check(
+            "material.poisson_ratio",
+            m.poisson_ratio,
+            1.0,
+            0.0,
+            true,
+            0.5,
+            false,
+        )?;
+        check(
+            "material.viscosity_kpa_s",
+            m.viscosity_pa_s,
+            1e3,
+            0.0,
+            true,
+            1e6,
+            true,
+        )?;
+        check(
+            "material.density_kg_m3",
+            m.density_kg_m3,
+            1.0,
+            0.0,
+            false,
+            1e5,
+            true,
+        )?;
+        for (name, mb) in ["valve1", "chamber", "valve2"]
+            .iter()
+            .zip(self.membranes.iter())
+        {
+            check(
+                &format!("{name}.radius_mm"),
+                mb.radius_m,
+                1e-3,
+                0.0,
+                false,
+                100.0,
+                true,
+            )?;
+            check(
+                &format!("{name}.thickness_um"),
+                mb.thickness_m,
+                1e-6,
+                0.0,
+                false,
+                mb.radius_m / 1e-6,
+                true,
+            )?;
+            check(
+                &format!("{name}.r_hyd_pa_s_per_mm3"),
+                mb.r_hyd_pa_s_per_m3,
+                1e9,
+                0.0,
+                true,
+                1e9,
+                true,
+            )?;
         }
-        check("channel.height_um", self.channel_height_m, 1e-6, 0.0, false, 1e5, true)?;
+        check(
+            "channel.height_um",
+            self.channel_height_m,
+            1e-6,
+            0.0,
+            false,
+            1e5,
+            true,
+        )?;
         let p = &self.pneumatics;
-        check("pneumatics.throttle_area_mm2", p.throttle_area_m2, 1e-6, 0.0, false, 1e4, true)?;
-        check("pneumatics.line_volume_mm3", p.line_volume_m3, 1e-9, 0.0, false, 1e9, true)?;
-        check("pneumatics.temperature_k", p.temperature_k, 1.0, 0.0, false, 1e4, true)?;
-        check("pneumatics.gas_constant_j_per_kg_k", p.gas_constant_j_per_kg_k, 1.0, 0.0, false, 1e5, true)?;
-        check("pneumatics.efflux_b", p.efflux_b, 1.0, 0.0, false, 1e3, true)?;
-        check("pneumatics.efflux_mu", p.efflux_mu, 1.0, 0.0, false, 1.0, true)?;
+        check(
+            "pneumatics.throttle_area_mm2",
+            p.throttle_area_m2,
+            1e-6,
+            0.0,
+            false,
+            1e4,
+            true,
+        )?;
+        check(
+            "pneumatics.line_volume_mm3",
+            p.line_volume_m3,
+            1e-9,
+            0.0,
+            false,
+            1e9,
+            true,
+        )?;
+        check(
+            "pneumatics.temperature_k",
+            p.temperature_k,
+            1.0,
+            0.0,
+            false,
+            1e4,
+            true,
+        )?;
+        check(
+            "pneumatics.gas_constant_j_per_kg_k",
+            p.gas_constant_j_per_kg_k,
+            1.0,
+            0.0,
+            false,
+            1e5,
+            true,
+        )?;
+        check(
+            "pneumatics.efflux_b",
+            p.efflux_b,
+            1.0,
+            0.0,
+            false,
+            1e3,
+            true,
+        )?;
+        check(
+            "pneumatics.efflux_mu",
+            p.efflux_mu,
+            1.0,
+            0.0,
+            false,
+            1.0,
+            true,
+        )?;
         Ok(())
     }
 }
@@ -219,7 +358,15 @@ impl Drive {
 impl ModelOptions {
     /// Validates the mode count.
     pub fn validate(&self) -> Result<(), ParamError> {
-        check("modes", self.modes as f64, 1.0, 1.0, true, MAX_MODES as f64, true)
+        check(
+            "modes",
+            self.modes as f64,
+            1.0,
+            1.0,
+            true,
+            MAX_MODES as f64,
+            true,
+        )
     }
 }
 
@@ -354,12 +501,21 @@ impl ConfigFile {
     }
 
     /// Applies the file to a pump (starting from its preset if `pump` is set), sequence and options.
-    pub fn apply(&self, pump: &mut Pump, sequence: &mut Sequence, options: &mut ModelOptions) -> Result<(), ParamError> {
+    pub fn apply(
+        &self,
+        pump: &mut Pump,
+        sequence: &mut Sequence,
+        options: &mut ModelOptions,
+    ) -> Result<(), ParamError> {
         if let Some(p) = self.pump {
             *pump = Pump::preset(p);
         }
         let m = &mut pump.material;
-        set(&mut m.youngs_modulus_pa, self.material.youngs_modulus_kpa, 1e3);
+        set(
+            &mut m.youngs_modulus_pa,
+            self.material.youngs_modulus_kpa,
+            1e3,
+        );
         set(&mut m.poisson_ratio, self.material.poisson_ratio, 1.0);
         set(&mut m.viscosity_pa_s, self.material.viscosity_kpa_s, 1e3);
         set(&mut m.density_kg_m3, self.material.density_kg_m3, 1.0);
@@ -368,10 +524,22 @@ impl ConfigFile {
         self.valve2.apply(&mut pump.membranes[2]);
         set(&mut pump.channel_height_m, self.channel.height_um, 1e-6);
         let pn = &mut pump.pneumatics;
-        set(&mut pn.throttle_area_m2, self.pneumatics.throttle_area_mm2, 1e-6);
-        set(&mut pn.line_volume_m3, self.pneumatics.line_volume_mm3, 1e-9);
+        set(
+            &mut pn.throttle_area_m2,
+            self.pneumatics.throttle_area_mm2,
+            1e-6,
+        );
+        set(
+            &mut pn.line_volume_m3,
+            self.pneumatics.line_volume_mm3,
+            1e-9,
+        );
         set(&mut pn.temperature_k, self.pneumatics.temperature_k, 1.0);
-        set(&mut pn.gas_constant_j_per_kg_k, self.pneumatics.gas_constant_j_per_kg_k, 1.0);
+        set(
+            &mut pn.gas_constant_j_per_kg_k,
+            self.pneumatics.gas_constant_j_per_kg_k,
+            1.0,
+        );
         set(&mut pn.efflux_b, self.pneumatics.efflux_b, 1.0);
         set(&mut pn.efflux_mu, self.pneumatics.efflux_mu, 1.0);
         if let Some(s) = &self.sequence {
@@ -396,9 +564,9 @@ impl ConfigFile {
     }
 
     fn has_geometry(&self) -> bool {
-        [&self.valve1, &self.chamber, &self.valve2]
-            .iter()
-            .any(|m| m.radius_mm.is_some() || m.thickness_um.is_some() || m.r_hyd_pa_s_per_mm3.is_some())
+        [&self.valve1, &self.chamber, &self.valve2].iter().any(|m| {
+            m.radius_mm.is_some() || m.thickness_um.is_some() || m.r_hyd_pa_s_per_mm3.is_some()
+        })
     }
 }
 
@@ -431,7 +599,11 @@ mod tests {
             steps = [[1, 0, 0], [0, 1, 1]]
         "#;
         let cfg = ConfigFile::parse(text).unwrap();
-        let (mut p, mut s, mut o) = (Pump::preset(Preset::I), Sequence::default(), ModelOptions::default());
+        let (mut p, mut s, mut o) = (
+            Pump::preset(Preset::I),
+            Sequence::default(),
+            ModelOptions::default(),
+        );
         cfg.apply(&mut p, &mut s, &mut o).unwrap();
         assert_eq!(p.material.youngs_modulus_pa, 900e3);
         assert_eq!(p.membranes[1].radius_m, 1.5e-3);
@@ -442,13 +614,31 @@ mod tests {
         let mut p = Pump::preset(Preset::I);
         bad.apply(&mut p, &mut s, &mut o).unwrap();
         let e = p.validate().unwrap_err().to_string();
-        assert_eq!(e, "chamber.radius_mm = -1 is out of range; allowed (0, 100]");
+        assert_eq!(
+            e,
+            "chamber.radius_mm = -1 is out of range; allowed (0, 100]"
+        );
 
         let mut p = Pump::preset(Preset::I);
         p.material.poisson_ratio = 0.5;
-        assert!(p.validate().unwrap_err().to_string().contains("material.poisson_ratio = 0.5"));
-        assert!(ConfigFile::parse("[chamber]\nradius = 1\n").is_err(), "unknown keys are refused");
-        let d = Drive { p0_pa: 30e3, freq_hz: 0.0, sequence: Sequence::default() };
-        assert!(d.validate().unwrap_err().to_string().starts_with("freq_hz = 0 is out of range"));
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("material.poisson_ratio = 0.5"));
+        assert!(
+            ConfigFile::parse("[chamber]\nradius = 1\n").is_err(),
+            "unknown keys are refused"
+        );
+        let d = Drive {
+            p0_pa: 30e3,
+            freq_hz: 0.0,
+            sequence: Sequence::default(),
+        };
+        assert!(d
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .starts_with("freq_hz = 0 is out of range"));
     }
 }

@@ -28,8 +28,15 @@ pub struct Sequence {
 impl Default for Sequence {
     /// The paper's 6-step algorithm (DESIGN): 1:(0,0,1) 2:(1,0,1) 3:(1,0,0) 4:(1,1,0) 5:(1,1,1) 6:(0,1,1).
     fn default() -> Self {
-        Sequence::from_bits(&[[0, 0, 1], [1, 0, 1], [1, 0, 0], [1, 1, 0], [1, 1, 1], [0, 1, 1]])
-            .expect("the default sequence is valid")
+        Sequence::from_bits(&[
+            [0, 0, 1],
+            [1, 0, 1],
+            [1, 0, 0],
+            [1, 1, 0],
+            [1, 1, 1],
+            [0, 1, 1],
+        ])
+        .expect("the default sequence is valid")
     }
 }
 

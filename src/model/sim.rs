@@ -37,7 +37,12 @@ pub struct PumpSample {
 
 impl PumpModel {
     /// A pump at rest, lines at 0 Pa, with internal steps of at most `max_step_s`.
-    pub fn new(pump: &Pump, options: &ModelOptions, p0_pa: f64, max_step_s: f64) -> Result<Self, ParamError> {
+    pub fn new(
+        pump: &Pump,
+        options: &ModelOptions,
+        p0_pa: f64,
+        max_step_s: f64,
+    ) -> Result<Self, ParamError> {
         pump.validate()?;
         options.validate()?;
         let table = modes(options.modes);
@@ -45,7 +50,13 @@ impl PumpModel {
     }
 
     /// As [`PumpModel::new`], with precomputed modes (at least `options.modes`).
-    pub fn with_modes(pump: &Pump, options: &ModelOptions, p0_pa: f64, max_step_s: f64, table: &[Mode]) -> Self {
+    pub fn with_modes(
+        pump: &Pump,
+        options: &ModelOptions,
+        p0_pa: f64,
+        max_step_s: f64,
+        table: &[Mode],
+    ) -> Self {
         let a = pump.pneumatics.rate_per_s();
         let mk = |i: usize| {
             MembraneModel::new(
@@ -60,7 +71,11 @@ impl PumpModel {
                 max_step_s,
             )
         };
-        PumpModel { membranes: [mk(0), mk(1), mk(2)], commanded: [false; 3], a_per_s: a }
+        PumpModel {
+            membranes: [mk(0), mk(1), mk(2)],
+            commanded: [false; 3],
+            a_per_s: a,
+        }
     }
 
     /// A (s⁻¹) of the lines.
@@ -95,14 +110,26 @@ impl PumpModel {
 
     /// Displaced volumes [V1, C, V2], m³.
     pub fn volumes_m3(&mut self) -> [f64; 3] {
-        [self.membranes[0].volume_m3(), self.membranes[1].volume_m3(), self.membranes[2].volume_m3()]
+        [
+            self.membranes[0].volume_m3(),
+            self.membranes[1].volume_m3(),
+            self.membranes[2].volume_m3(),
+        ]
     }
 
     /// The sample at the current time.
     pub fn sample(&mut self) -> PumpSample {
-        let states = [self.membranes[0].state(), self.membranes[1].state(), self.membranes[2].state()];
+        let states = [
+            self.membranes[0].state(),
+            self.membranes[1].state(),
+            self.membranes[2].state(),
+        ];
         let r = routes(self.commanded);
-        let mut s = PumpSample { t_s: self.membranes[0].time_s(), membranes: states, ..Default::default() };
+        let mut s = PumpSample {
+            t_s: self.membranes[0].time_s(),
+            membranes: states,
+            ..Default::default()
+        };
         for (st, route) in states.iter().zip(r.iter()) {
             match route {
                 Route::Outlet => s.q_out_m3_s += st.q_m3_s,
@@ -128,7 +155,11 @@ pub struct SimSettings {
 
 impl Default for SimSettings {
     fn default() -> Self {
-        SimSettings { cycles: 5, settle_cycles: 1, dt_s: 1e-3 }
+        SimSettings {
+            cycles: 5,
+            settle_cycles: 1,
+            dt_s: 1e-3,
+        }
     }
 }
 
@@ -166,10 +197,19 @@ pub struct SimResult {
 }
 
 /// Runs the warm-up, `settle_cycles` and `cycles` of the sequence and evaluates the last `cycles`.
-pub fn simulate(pump: &Pump, drive: &Drive, options: &ModelOptions, settings: &SimSettings) -> Result<SimResult, ParamError> {
+pub fn simulate(
+    pump: &Pump,
+    drive: &Drive,
+    options: &ModelOptions,
+    settings: &SimSettings,
+) -> Result<SimResult, ParamError> {
     drive.validate()?;
     if settings.cycles == 0 {
-        return Err(ParamError::OutOfRange { field: "cycles".into(), value: 0.0, allowed: "[1, 100000]".into() });
+        return Err(ParamError::OutOfRange {
+            field: "cycles".into(),
+            value: 0.0,
+            allowed: "[1, 100000]".into(),
+        });
     }
     if !(settings.dt_s > 0.0 && settings.dt_s <= 0.1) {
         return Err(ParamError::OutOfRange {

@@ -95,14 +95,33 @@ pub struct ModelSummary {
 
 impl ModelSummary {
     /// Builds the summary of a run.
-    pub fn new(pump: &Pump, drive: &Drive, options: &ModelOptions, settings: &SimSettings, r: &SimResult) -> Self {
-        let peak = r.samples.iter().map(|s| s.q_out_m3_s).fold(f64::NEG_INFINITY, f64::max);
-        let min = r.samples.iter().map(|s| s.q_out_m3_s).fold(f64::INFINITY, f64::min);
+    pub fn new(
+        pump: &Pump,
+        drive: &Drive,
+        options: &ModelOptions,
+        settings: &SimSettings,
+        r: &SimResult,
+    ) -> Self {
+        let peak = r
+            .samples
+            .iter()
+            .map(|s| s.q_out_m3_s)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let min = r
+            .samples
+            .iter()
+            .map(|s| s.q_out_m3_s)
+            .fold(f64::INFINITY, f64::min);
         let a = r.a_per_s;
         let dur = r.t_end_s - r.t_start_s;
         let tau = {
             let table = super::modes::modes(1);
-            let c = super::membrane::mode_constants(&pump.membranes[1], &pump.material, options, &table)[0];
+            let c = super::membrane::mode_constants(
+                &pump.membranes[1],
+                &pump.material,
+                options,
+                &table,
+            )[0];
             let (s1, _, _) = super::oscillator::roots(c.beta_per_s, c.omega0_rad_s);
             -1.0 / s1.re * 1e3
         };

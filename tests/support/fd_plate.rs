@@ -98,7 +98,8 @@ impl PlateParams {
     /// Flexural rigidity D = E h³ / (12 (1−ν²)).
     pub fn flexural_rigidity(&self) -> f64 {
         let h = self.thickness_m;
-        self.youngs_modulus_pa * h * h * h / (12.0 * (1.0 - self.poisson_ratio * self.poisson_ratio))
+        self.youngs_modulus_pa * h * h * h
+            / (12.0 * (1.0 - self.poisson_ratio * self.poisson_ratio))
     }
     /// Effective viscosity entering the bending-rate term.
     pub fn eta_eff(&self) -> f64 {
@@ -257,7 +258,13 @@ impl Grid {
             }
             e[j] = 0.0;
         }
-        Grid { n, dx, mass, quad, s: Penta { d0, d1, d2 } }
+        Grid {
+            n,
+            dx,
+            mass,
+            quad,
+            s: Penta { d0, d1, d2 },
+        }
     }
 }
 
@@ -297,7 +304,11 @@ fn bih_row(w: &[f64], i: usize, dx: f64) -> f64 {
         return 4.0 * (lap_at(w, 1, dx) - lap_at(w, 0, dx)) / (dx * dx);
     }
     let fi = i as f64;
-    let (um, u0, up) = (lap_at(w, ii - 1, dx), lap_at(w, ii, dx), lap_at(w, ii + 1, dx));
+    let (um, u0, up) = (
+        lap_at(w, ii - 1, dx),
+        lap_at(w, ii, dx),
+        lap_at(w, ii + 1, dx),
+    );
     ((fi + 0.5) * (up - u0) - (fi - 0.5) * (u0 - um)) / (fi * dx * dx)
 }
 
@@ -310,8 +321,13 @@ const GAMMA: f64 = 2.0 - std::f64::consts::SQRT_2;
 fn landing_times(breakpoints: &[f64], n_out: usize, dt_out: f64) -> Vec<(f64, Option<usize>)> {
     let t_last = n_out as f64 * dt_out;
     let tol = 1e-9 * dt_out;
-    let mut ev: Vec<(f64, Option<usize>)> = (1..=n_out).map(|k| (k as f64 * dt_out, Some(k))).collect();
-    let mut bps: Vec<f64> = breakpoints.iter().copied().filter(|b| b.is_finite() && *b > tol && *b < t_last - tol).collect();
+    let mut ev: Vec<(f64, Option<usize>)> =
+        (1..=n_out).map(|k| (k as f64 * dt_out, Some(k))).collect();
+    let mut bps: Vec<f64> = breakpoints
+        .iter()
+        .copied()
+        .filter(|b| b.is_finite() && *b > tol && *b < t_last - tol)
+        .collect();
     bps.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let mut last_bp = f64::NEG_INFINITY;
     for b in bps {
@@ -368,7 +384,12 @@ fn simulate_impl(
             vw += g.quad[i] * w[i];
             vq += g.quad[i] * v[i];
         }
-        FdSample { t_s: t, w_center_m: w[0], volume_m3: vol_fac * vw, q_m3_s: vol_fac * vq }
+        FdSample {
+            t_s: t,
+            w_center_m: w[0],
+            volume_m3: vol_fac * vw,
+            q_m3_s: vol_fac * vq,
+        }
     };
 
     let mut out = Vec::with_capacity(n_out + 1);
@@ -398,7 +419,11 @@ fn simulate_impl(
             let ldl = &cached.as_ref().unwrap().1;
             for j in 0..n_sub {
                 let t0 = t + j as f64 * dt;
-                let t1 = if j + 1 == n_sub { t_target } else { t + (j + 1) as f64 * dt };
+                let t1 = if j + 1 == n_sub {
+                    t_target
+                } else {
+                    t + (j + 1) as f64 * dt
+                };
                 let p0 = pressure_pa(t0);
                 let pg = pressure_pa(t0 + GAMMA * dt);
                 let p1 = pressure_pa(t1);
@@ -412,7 +437,9 @@ fn simulate_impl(
                 g.s.mul(&tmp, &mut sx);
                 for i in 0..n {
                     rw[i] = w[i] + theta * v[i];
-                    vg[i] = (m - theta * gam) * g.mass[i] * v[i] - theta * sx[i] - theta * (p0 + pg) * g.mass[i];
+                    vg[i] = (m - theta * gam) * g.mass[i] * v[i]
+                        - theta * sx[i]
+                        - theta * (p0 + pg) * g.mass[i];
                 }
                 ldl.solve(&mut vg);
                 for i in 0..n {
@@ -455,7 +482,16 @@ pub fn simulate(
     dt_max_s: f64,
     n_radial: usize,
 ) -> Vec<FdSample> {
-    simulate_impl(params, pressure_pa, breakpoints_s, t_end_s, dt_out_s, dt_max_s, n_radial, 1)
+    simulate_impl(
+        params,
+        pressure_pa,
+        breakpoints_s,
+        t_end_s,
+        dt_out_s,
+        dt_max_s,
+        n_radial,
+        1,
+    )
 }
 
 /// Same as [`simulate`], Richardson-extrapolated in space and time.
@@ -478,9 +514,36 @@ pub fn simulate_extrapolated(
     dt_max_s: f64,
     n_radial: usize,
 ) -> Vec<FdSample> {
-    let a = simulate_impl(params, pressure_pa, breakpoints_s, t_end_s, dt_out_s, dt_max_s, n_radial, 1);
-    let b = simulate_impl(params, pressure_pa, breakpoints_s, t_end_s, dt_out_s, dt_max_s, 2 * n_radial, 1);
-    let c = simulate_impl(params, pressure_pa, breakpoints_s, t_end_s, dt_out_s, dt_max_s, 2 * n_radial, 2);
+    let a = simulate_impl(
+        params,
+        pressure_pa,
+        breakpoints_s,
+        t_end_s,
+        dt_out_s,
+        dt_max_s,
+        n_radial,
+        1,
+    );
+    let b = simulate_impl(
+        params,
+        pressure_pa,
+        breakpoints_s,
+        t_end_s,
+        dt_out_s,
+        dt_max_s,
+        2 * n_radial,
+        1,
+    );
+    let c = simulate_impl(
+        params,
+        pressure_pa,
+        breakpoints_s,
+        t_end_s,
+        dt_out_s,
+        dt_max_s,
+        2 * n_radial,
+        2,
+    );
     let comb = |x: f64, y: f64, z: f64| z + (z - y) / 3.0 + (y - x) / 3.0;
     a.iter()
         .zip(&b)
@@ -507,7 +570,11 @@ mod tests {
             poisson_ratio: 0.499,
             viscosity_pa_s: eta,
             density_kg_m3: 965.0,
-            damping_pa_s_per_m: if with_gamma { 280e9 * std::f64::consts::PI * r * r } else { 0.0 },
+            damping_pa_s_per_m: if with_gamma {
+                280e9 * std::f64::consts::PI * r * r
+            } else {
+                0.0
+            },
             viscous_poisson: false,
         }
     }
@@ -529,10 +596,16 @@ mod tests {
         let mut ew = Vec::new();
         let mut ev = Vec::new();
         for nr in [16usize, 32, 64] {
-            let s = *simulate(&p, &pr, &[], t_end, dt_out, dt_max, nr).last().unwrap();
+            let s = *simulate(&p, &pr, &[], t_end, dt_out, dt_max, nr)
+                .last()
+                .unwrap();
             ew.push((s.w_center_m / w_ex - 1.0).abs());
             ev.push((s.volume_m3 / v_ex - 1.0).abs());
-            assert!(s.q_m3_s.abs() < 1e-9 * v_ex, "not at rest: q = {}", s.q_m3_s);
+            assert!(
+                s.q_m3_s.abs() < 1e-9 * v_ex,
+                "not at rest: q = {}",
+                s.q_m3_s
+            );
         }
         eprintln!("static rel errors N=16,32,64: w0 {ew:?}, V {ev:?}");
         for k in 0..2 {
@@ -541,10 +614,24 @@ mod tests {
             assert!((3.6..4.4).contains(&rw), "w0 ratio {rw} errs {ew:?}");
             assert!((3.6..4.4).contains(&rv), "V ratio {rv} errs {ev:?}");
         }
-        let s = *simulate_extrapolated(&p, &pr, &[], t_end, dt_out, dt_max, 32).last().unwrap();
-        eprintln!("static extrapolated (32/64): w0 {:.2e}, V {:.2e}", s.w_center_m / w_ex - 1.0, s.volume_m3 / v_ex - 1.0);
-        assert!((s.w_center_m / w_ex - 1.0).abs() < 1e-6, "extrap w0 {}", s.w_center_m / w_ex - 1.0);
-        assert!((s.volume_m3 / v_ex - 1.0).abs() < 1e-6, "extrap V {}", s.volume_m3 / v_ex - 1.0);
+        let s = *simulate_extrapolated(&p, &pr, &[], t_end, dt_out, dt_max, 32)
+            .last()
+            .unwrap();
+        eprintln!(
+            "static extrapolated (32/64): w0 {:.2e}, V {:.2e}",
+            s.w_center_m / w_ex - 1.0,
+            s.volume_m3 / v_ex - 1.0
+        );
+        assert!(
+            (s.w_center_m / w_ex - 1.0).abs() < 1e-6,
+            "extrap w0 {}",
+            s.w_center_m / w_ex - 1.0
+        );
+        assert!(
+            (s.volume_m3 / v_ex - 1.0).abs() < 1e-6,
+            "extrap V {}",
+            s.volume_m3 / v_ex - 1.0
+        );
     }
 
     #[test]
@@ -562,7 +649,10 @@ mod tests {
             let rel = (integral / dv - 1.0).abs();
             eprintln!("volume consistency eta={eta} gamma={with_gamma}: rel {rel:.2e}");
             assert!(dv > 0.0);
-            assert!(rel < 1e-6, "eta {eta} gamma {with_gamma}: ∫q dt vs ΔV rel err {rel}");
+            assert!(
+                rel < 1e-6,
+                "eta {eta} gamma {with_gamma}: ∫q dt vs ΔV rel err {rel}"
+            );
         }
     }
 
@@ -574,7 +664,9 @@ mod tests {
         for (eta, with_gamma) in [(32e3, true), (0.0, true), (32e3, false)] {
             let p = params(eta, with_gamma);
             let h = p.thickness_m;
-            let tau = (p.eta_eff() * h * h * h / 12.0 + p.damping_pa_s_per_m * p.radius_m.powi(4) / lam4) / p.flexural_rigidity();
+            let tau = (p.eta_eff() * h * h * h / 12.0
+                + p.damping_pa_s_per_m * p.radius_m.powi(4) / lam4)
+                / p.flexural_rigidity();
             let pr = |_t: f64| 10e3;
             let (t1, t2) = (3.0 * tau, 6.0 * tau);
             let dt_out = tau / 100.0;
@@ -584,7 +676,10 @@ mod tests {
             let rate = (q1 / q2).ln() / (t2 - t1);
             let rel = (rate * tau - 1.0).abs();
             eprintln!("relaxation eta={eta} gamma={with_gamma}: tau={tau:.4e} s, |rate·tau−1| = {rel:.2e}");
-            assert!(rel < 5e-3, "eta {eta} gamma {with_gamma}: rate·τ − 1 = {rel}");
+            assert!(
+                rel < 5e-3,
+                "eta {eta} gamma {with_gamma}: rate·τ − 1 = {rel}"
+            );
         }
     }
 }
