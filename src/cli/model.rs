@@ -403,7 +403,7 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
         for (p, f, s) in &rows {
             writeln!(
                 w,
-                "{p},{f},{:.6},{:.6},{:.6},{:.4}",
+                "{p},{f},{},{},{},{}",
                 s.q_av_ul_s, s.q_out_peak_ul_s, s.q_out_min_ul_s, s.stroke_nl
             )?;
         }
