@@ -1,0 +1,500 @@
+//! Serial framing: postcard payload + CRC-32, COBS-encoded, between two
+//! `0x00` delimiters.
+//!
+//! ```text
+//! wire frame = 0x00 | COBS( postcard(msg) | crc32_le(postcard(msg)) ) | 0x00
+//! ```
+//!
+//! The CRC is CRC-32/ISO-HDLC (the zlib/Ethernet CRC: polynomial 0x04C11DB7,
+//! reflected, init 0xFFFFFFFF, xorout 0xFFFFFFFF, check value 0xCBF43926 for
+//! `"123456789"`), computed over the postcard bytes and appended little-endian.
+//!
+//! Each frame starts *and* ends with a delimiter, so one lost delimiter never
+//! merges two frames; receivers ignore empty frames (consecutive `0x00`).
+//!
+//! [`FrameDecoder`] is a sans-IO streaming decoder with a fixed buffer.
+
+use core::marker::PhantomData;
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+/// Length of the CRC trailer inside a frame, bytes.
+pub const CRC_LEN: usize = 4;
+
+/// Largest postcard payload of any message, bytes. The largest message is a
+/// full [`crate::SampleBatch`] (≤ 504 bytes); the rest is headroom.
+pub const MAX_PAYLOAD_SIZE: usize = 512;
+
+/// Largest COBS-encoded body (payload + CRC after COBS), bytes, without the
+/// delimiters.
+pub const MAX_ENCODED_BODY_SIZE: usize = cobs::max_encoding_length(MAX_PAYLOAD_SIZE + CRC_LEN);
+
+/// Largest frame on the wire including both `0x00` delimiters: 521 bytes.
+pub const MAX_FRAME_SIZE: usize = MAX_ENCODED_BODY_SIZE + 2;
+
+/// Wire bytes a frame adds around a postcard payload of `payload_len` bytes:
+/// CRC, COBS overhead and both delimiters.
+pub const fn framing_overhead(payload_len: usize) -> usize {
+    cobs::max_encoding_overhead(payload_len + CRC_LEN) + CRC_LEN + 2
+}
+
+const CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+
+/// CRC-32/ISO-HDLC of `bytes`, as used in every serial frame.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    CRC32.checksum(bytes)
+}
+
+/// Why a message could not be framed.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum EncodeError {
+    /// postcard could not serialize the message into [`MAX_PAYLOAD_SIZE`]
+    /// bytes.
+    #[error("message does not serialize into {max} bytes: {source}")]
+    Payload {
+        /// The postcard error.
+        source: postcard::Error,
+        /// [`MAX_PAYLOAD_SIZE`].
+        max: usize,
+    },
+    /// The output buffer is shorter than the frame.
+    #[error("output buffer of {available} bytes is too small (frame needs up to {needed})")]
+    BufferTooSmall {
+        /// Bytes needed in the worst case.
+        needed: usize,
+        /// Bytes given.
+        available: usize,
+    },
+}
+
+/// Encodes `msg` as one complete wire frame (both delimiters included) into
+/// `out` and returns the used part. `out` of [`MAX_FRAME_SIZE`] bytes is
+/// always large enough for a message of this crate.
+pub fn encode_frame<'b, M: Serialize + ?Sized>(
+    msg: &M,
+    out: &'b mut [u8],
+) -> Result<&'b [u8], EncodeError> {
+    let mut body = [0u8; MAX_PAYLOAD_SIZE + CRC_LEN];
+    let payload_len = {
+        let (payload_buf, _) = body.split_at_mut(MAX_PAYLOAD_SIZE);
+        postcard::to_slice(msg, payload_buf)
+            .map_err(|source| EncodeError::Payload {
+                source,
+                max: MAX_PAYLOAD_SIZE,
+            })?
+            .len()
+    };
+    let crc = crc32(body.get(..payload_len).unwrap_or(&[]));
+    let body_len = payload_len + CRC_LEN;
+    if let Some(trailer) = body.get_mut(payload_len..body_len) {
+        trailer.copy_from_slice(&crc.to_le_bytes());
+    }
+    let needed = cobs::max_encoding_length(body_len) + 2;
+    let too_small = EncodeError::BufferTooSmall {
+        needed,
+        available: out.len(),
+    };
+    let Some(out) = out.get_mut(..needed) else {
+        return Err(too_small);
+    };
+    let (first, rest) = out.split_first_mut().ok_or(too_small.clone())?;
+    *first = 0;
+    let body_src = body.get(..body_len).unwrap_or(&[]);
+    let encoded_len = cobs::try_encode(body_src, rest).map_err(|_| too_small.clone())?;
+    let end = encoded_len + 2;
+    let closing = rest.get_mut(encoded_len).ok_or(too_small.clone())?;
+    *closing = 0;
+    out.get(..end).ok_or(too_small)
+}
+
+/// One encoded frame in a fixed buffer; handy when the frame must outlive
+/// the call (e.g. to queue it).
+#[derive(Clone)]
+pub struct FrameBuf {
+    buf: [u8; MAX_FRAME_SIZE],
+    len: usize,
+}
+
+impl FrameBuf {
+    /// Encodes `msg` into a new buffer.
+    pub fn encode<M: Serialize + ?Sized>(msg: &M) -> Result<Self, EncodeError> {
+        let mut buf = [0u8; MAX_FRAME_SIZE];
+        let len = encode_frame(msg, &mut buf)?.len();
+        Ok(FrameBuf { buf, len })
+    }
+
+    /// The wire bytes of the frame.
+    pub fn as_bytes(&self) -> &[u8] {
+        self.buf.get(..self.len).unwrap_or(&[])
+    }
+}
+
+impl core::fmt::Debug for FrameBuf {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("FrameBuf")
+            .field("bytes", &self.as_bytes())
+            .finish()
+    }
+}
+
+/// Why a received frame was dropped. Every error costs exactly the frame it
+/// was found in; the decoder is ready for the next frame.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum FrameError {
+    /// More than [`MAX_ENCODED_BODY_SIZE`] bytes arrived without a
+    /// delimiter; everything up to the next `0x00` was discarded.
+    #[error("frame longer than {max_bytes} bytes ({discarded_bytes} bytes discarded)")]
+    Oversize {
+        /// [`MAX_ENCODED_BODY_SIZE`].
+        max_bytes: usize,
+        /// Bytes thrown away, up to the next delimiter.
+        discarded_bytes: usize,
+    },
+    /// The bytes between two delimiters are not valid COBS.
+    #[error("invalid COBS encoding in a {len}-byte frame")]
+    Cobs {
+        /// Encoded length of the frame.
+        len: usize,
+    },
+    /// The decoded frame is too short to hold a payload and the CRC.
+    #[error("frame of {len} decoded bytes is too short")]
+    TooShort {
+        /// Decoded length.
+        len: usize,
+    },
+    /// The CRC trailer does not match the payload.
+    #[error("CRC mismatch: frame says {received:#010x}, payload gives {computed:#010x}")]
+    Crc {
+        /// The CRC found in the frame.
+        received: u32,
+        /// The CRC computed over the payload.
+        computed: u32,
+    },
+    /// The CRC matched but the payload is not a valid message.
+    #[error("payload is not a valid message: {source}")]
+    Decode {
+        /// The postcard error.
+        source: postcard::Error,
+    },
+    /// The payload holds a valid message followed by extra bytes.
+    #[error("{extra} bytes after the message in the payload")]
+    TrailingBytes {
+        /// Unused payload bytes.
+        extra: usize,
+    },
+}
+
+/// Counters kept by a [`FrameDecoder`] (wrapping `u32`s).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DecoderStats {
+    /// Frames decoded into a message.
+    pub frames_ok: u32,
+    /// Frames dropped for [`FrameError::Crc`].
+    pub crc_errors: u32,
+    /// Frames dropped for [`FrameError::Oversize`].
+    pub oversize_errors: u32,
+    /// Frames dropped for [`FrameError::Cobs`] or [`FrameError::TooShort`].
+    pub framing_errors: u32,
+    /// Frames dropped for [`FrameError::Decode`] or
+    /// [`FrameError::TrailingBytes`].
+    pub decode_errors: u32,
+}
+
+/// Decodes one frame's bytes *between* the delimiters (COBS body, no
+/// `0x00`) in place and deserializes the message.
+pub fn decode_body<M: DeserializeOwned>(body: &mut [u8]) -> Result<M, FrameError> {
+    let encoded_len = body.len();
+    let decoded_len =
+        cobs::decode_in_place(body).map_err(|_| FrameError::Cobs { len: encoded_len })?;
+    let decoded = body
+        .get(..decoded_len)
+        .ok_or(FrameError::Cobs { len: encoded_len })?;
+    if decoded_len <= CRC_LEN {
+        return Err(FrameError::TooShort { len: decoded_len });
+    }
+    let (payload, trailer) = decoded.split_at(decoded_len - CRC_LEN);
+    let mut crc_bytes = [0u8; CRC_LEN];
+    crc_bytes.copy_from_slice(trailer);
+    let received = u32::from_le_bytes(crc_bytes);
+    let computed = crc32(payload);
+    if received != computed {
+        return Err(FrameError::Crc { received, computed });
+    }
+    let (msg, rest) =
+        postcard::take_from_bytes::<M>(payload).map_err(|source| FrameError::Decode { source })?;
+    if !rest.is_empty() {
+        return Err(FrameError::TrailingBytes { extra: rest.len() });
+    }
+    Ok(msg)
+}
+
+/// Decodes a single complete wire frame (delimiters optional) held in a
+/// mutable buffer. For streams use [`FrameDecoder`].
+pub fn decode_frame<M: DeserializeOwned>(frame: &mut [u8]) -> Result<M, FrameError> {
+    let start = usize::from(frame.first() == Some(&0));
+    let end = match frame.last() {
+        Some(0) if frame.len() > start => frame.len() - 1,
+        _ => frame.len(),
+    };
+    let body = frame.get_mut(start..end).unwrap_or(&mut []);
+    decode_body(body)
+}
+
+/// The outcome of one [`FrameDecoder::feed`] call.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Feed<'a, M> {
+    /// All input was consumed; no frame ended in it.
+    Consumed,
+    /// A frame ended and decoded; `rest` is the input after its delimiter.
+    Message {
+        /// The decoded message.
+        msg: M,
+        /// Unread input.
+        rest: &'a [u8],
+    },
+    /// A frame ended but was dropped; `rest` is the input after its
+    /// delimiter.
+    Error {
+        /// Why it was dropped.
+        error: FrameError,
+        /// Unread input.
+        rest: &'a [u8],
+    },
+}
+
+/// Streaming, sans-IO frame decoder for messages of type `M` with a fixed
+/// buffer of [`MAX_ENCODED_BODY_SIZE`] bytes. Feed it any chunks of the byte
+/// stream; it resynchronises at every `0x00`.
+pub struct FrameDecoder<M> {
+    buf: [u8; MAX_ENCODED_BODY_SIZE],
+    len: usize,
+    discarded: usize,
+    stats: DecoderStats,
+    _msg: PhantomData<fn() -> M>,
+}
+
+/// Decoder for the unit side (receives [`crate::HostMsg`]).
+pub type HostMsgDecoder = FrameDecoder<crate::HostMsg>;
+/// Decoder for the host side (receives [`crate::UnitMsg`]).
+pub type UnitMsgDecoder = FrameDecoder<crate::UnitMsg>;
+
+impl<M> Default for FrameDecoder<M> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<M> core::fmt::Debug for FrameDecoder<M> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("FrameDecoder")
+            .field("buffered", &self.len)
+            .field("discarding", &self.discarded)
+            .field("stats", &self.stats)
+            .finish()
+    }
+}
+
+impl<M> FrameDecoder<M> {
+    /// A decoder with an empty buffer.
+    pub const fn new() -> Self {
+        FrameDecoder {
+            buf: [0; MAX_ENCODED_BODY_SIZE],
+            len: 0,
+            discarded: 0,
+            stats: DecoderStats {
+                frames_ok: 0,
+                crc_errors: 0,
+                oversize_errors: 0,
+                framing_errors: 0,
+                decode_errors: 0,
+            },
+            _msg: PhantomData,
+        }
+    }
+
+    /// Error counters since creation.
+    pub fn stats(&self) -> DecoderStats {
+        self.stats
+    }
+
+    /// Bytes of an unfinished frame currently buffered.
+    pub fn buffered_len(&self) -> usize {
+        self.len
+    }
+
+    /// Drops any partial frame (e.g. after the port was reopened).
+    pub fn reset(&mut self) {
+        self.len = 0;
+        self.discarded = 0;
+    }
+}
+
+impl<M: DeserializeOwned> FrameDecoder<M> {
+    /// Consumes `input` up to and including the first delimiter that ends a
+    /// non-empty frame, and reports that frame; call again with `rest`.
+    pub fn feed<'a>(&mut self, input: &'a [u8]) -> Feed<'a, M> {
+        let mut remaining = input;
+        while let Some((&byte, rest)) = remaining.split_first() {
+            remaining = rest;
+            if byte != 0 {
+                if self.discarded > 0 {
+                    self.discarded += 1;
+                } else if let Some(slot) = self.buf.get_mut(self.len) {
+                    *slot = byte;
+                    self.len += 1;
+                } else {
+                    self.discarded = self.len + 1;
+                    self.len = 0;
+                }
+                continue;
+            }
+            // Delimiter.
+            if self.discarded > 0 {
+                let discarded_bytes = self.discarded;
+                self.discarded = 0;
+                self.stats.oversize_errors = self.stats.oversize_errors.wrapping_add(1);
+                return Feed::Error {
+                    error: FrameError::Oversize {
+                        max_bytes: MAX_ENCODED_BODY_SIZE,
+                        discarded_bytes,
+                    },
+                    rest: remaining,
+                };
+            }
+            if self.len == 0 {
+                continue; // empty frame: leading delimiter or idle fill
+            }
+            let len = self.len;
+            self.len = 0;
+            let body = self.buf.get_mut(..len).unwrap_or(&mut []);
+            let result = decode_body::<M>(body);
+            let stats = &mut self.stats;
+            let counter = match &result {
+                Ok(_) => &mut stats.frames_ok,
+                Err(FrameError::Crc { .. }) => &mut stats.crc_errors,
+                Err(FrameError::Oversize { .. }) => &mut stats.oversize_errors,
+                Err(FrameError::Cobs { .. } | FrameError::TooShort { .. }) => {
+                    &mut stats.framing_errors
+                }
+                Err(FrameError::Decode { .. } | FrameError::TrailingBytes { .. }) => {
+                    &mut stats.decode_errors
+                }
+            };
+            *counter = counter.wrapping_add(1);
+            return match result {
+                Ok(msg) => Feed::Message {
+                    msg,
+                    rest: remaining,
+                },
+                Err(error) => Feed::Error {
+                    error,
+                    rest: remaining,
+                },
+            };
+        }
+        Feed::Consumed
+    }
+
+    /// Iterates over every frame that ends in `input`.
+    pub fn frames<'d, 'a>(&'d mut self, input: &'a [u8]) -> Frames<'d, 'a, M> {
+        Frames {
+            decoder: self,
+            input,
+        }
+    }
+}
+
+/// Iterator returned by [`FrameDecoder::frames`].
+#[derive(Debug)]
+pub struct Frames<'d, 'a, M> {
+    decoder: &'d mut FrameDecoder<M>,
+    input: &'a [u8],
+}
+
+impl<M: DeserializeOwned> Iterator for Frames<'_, '_, M> {
+    type Item = Result<M, FrameError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        match self.decoder.feed(self.input) {
+            Feed::Consumed => {
+                self.input = &[];
+                None
+            }
+            Feed::Message { msg, rest } => {
+                self.input = rest;
+                Some(Ok(msg))
+            }
+            Feed::Error { error, rest } => {
+                self.input = rest;
+                Some(Err(error))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::HostMsg;
+
+    #[test]
+    fn decode_frame_accepts_with_or_without_delimiters() {
+        let frame = FrameBuf::encode(&HostMsg::Vent).unwrap();
+        let bytes = frame.as_bytes();
+        assert_eq!(bytes.first(), Some(&0));
+        assert_eq!(bytes.last(), Some(&0));
+        for (a, b) in [(0, bytes.len()), (1, bytes.len() - 1), (1, bytes.len())] {
+            let mut copy = [0u8; MAX_FRAME_SIZE];
+            let part = &mut copy[..b - a];
+            part.copy_from_slice(&bytes[a..b]);
+            assert_eq!(decode_frame::<HostMsg>(part), Ok(HostMsg::Vent));
+        }
+    }
+
+    #[test]
+    fn short_and_empty_frames() {
+        assert_eq!(
+            decode_frame::<HostMsg>(&mut []),
+            Err(FrameError::Cobs { len: 0 })
+        );
+        // COBS of [1, 2] is [3, 1, 2]: too short for a CRC
+        assert_eq!(
+            decode_frame::<HostMsg>(&mut [3, 1, 2]),
+            Err(FrameError::TooShort { len: 2 })
+        );
+    }
+
+    #[test]
+    fn trailing_bytes_are_rejected() {
+        // payload Vent (06) + junk byte, with a valid CRC
+        let payload = [6u8, 0x55];
+        let mut body = [0u8; 6];
+        body[..2].copy_from_slice(&payload);
+        body[2..].copy_from_slice(&crc32(&payload).to_le_bytes());
+        let mut enc = [0u8; 16];
+        let n = cobs::encode(&body, &mut enc);
+        assert_eq!(
+            decode_frame::<HostMsg>(&mut enc[..n]),
+            Err(FrameError::TrailingBytes { extra: 1 })
+        );
+    }
+
+    #[test]
+    fn decoder_stats_count_each_kind() {
+        let mut d = HostMsgDecoder::new();
+        let frame = FrameBuf::encode(&HostMsg::Stop).unwrap();
+        let f = frame.as_bytes();
+        let mut stream = [0u8; 64];
+        stream[..f.len()].copy_from_slice(f);
+        stream[f.len()..2 * f.len()].copy_from_slice(f);
+        stream[f.len() + 2] ^= 0x01; // corrupt the second frame
+        let results: usize = d.frames(&stream[..2 * f.len()]).count();
+        assert_eq!(results, 2);
+        let s = d.stats();
+        assert_eq!(s.frames_ok, 1);
+        assert_eq!(s.crc_errors + s.framing_errors, 1);
+    }
+}
