@@ -1,4 +1,6 @@
 //! pumpbench: model, links, simulated unit, signal chain and recorder for
 //! pneumatically actuated peristaltic PDMS micropumps.
 pub mod cli;
+pub mod link;
 pub mod model;
+pub mod signal;
