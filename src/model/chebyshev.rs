@@ -74,6 +74,25 @@ pub fn clenshaw(coeffs: &[f64], xi: f64) -> f64 {
     coeffs.first().copied().unwrap_or(0.0) + t * b1 - b2
 }
 
+/// Two series (same length) at the same ξ, interleaved so their recurrences overlap.
+#[inline]
+pub fn clenshaw_pair(a: &[f64], b: &[f64], xi: f64) -> (f64, f64) {
+    let t = 2.0 * xi - 1.0;
+    let t2 = 2.0 * t;
+    let (mut a1, mut a2, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0);
+    for k in (1..a.len().min(b.len())).rev() {
+        let a0 = a[k] + t2 * a1 - a2;
+        a2 = a1;
+        a1 = a0;
+        let b0 = b[k] + t2 * b1 - b2;
+        b2 = b1;
+        b1 = b0;
+    }
+    let fa = a.first().copied().unwrap_or(0.0) + t * a1 - a2;
+    let fb = b.first().copied().unwrap_or(0.0) + t * b1 - b2;
+    (fa, fb)
+}
+
 /// Value and ξ-derivative of Σ c_k T_k(2ξ − 1) in one pass: the value by Clenshaw on
 /// T_k, the derivative Σ k c_k U_{k−1}(t) by Clenshaw on U_k, interleaved (d/dξ = 2 d/dt).
 #[inline]

@@ -20,7 +20,7 @@
 //! The hot loop (`advance_to`, `flow_m3_s`) does no allocation: all state lives in
 //! fixed arrays sized [`MAX_MODES`] and [`CHEB_LEN`].
 
-use super::chebyshev::{clenshaw, clenshaw_with_derivative, CHEB_LEN};
+use super::chebyshev::{clenshaw, clenshaw_pair, clenshaw_with_derivative, CHEB_LEN};
 use super::modes::{Mode, MAX_MODES};
 use super::oscillator::Propagator;
 use super::pneumatics::Line;
@@ -110,8 +110,13 @@ pub struct MembraneModel {
     t_s: f64,
     p_now: f64,
     contact_xi: f64,
-    /// Whether `contact_xi` belongs to the current state.
+    /// Whether `contact_xi` and the tail sums belong to the current state.
     contact_fresh: bool,
+    /// Σ v_n ∫_{ξ0}^1 f_n ξ dξ and Σ g_n ∫_{ξ0}^1 f_n ξ dξ at the current state.
+    tail_v: f64,
+    tail_g: f64,
+    /// The last two contact radii with their times, for the Newton start.
+    contact_history: [(f64, f64); 2],
     /// Line pressure (before the clamp) at `t_s`, Pa.
     line_p_now: f64,
     /// Running ∫Q dt for the surface option (trapezoid over the internal steps).
@@ -186,6 +191,9 @@ impl MembraneModel {
             p_now: 0.0,
             contact_xi: 0.0,
             contact_fresh: true,
+            tail_v: 0.0,
+            tail_g: 0.0,
+            contact_history: [(f64::NAN, 0.0); 2],
             line_p_now: 0.0,
             surface_volume_m3: 0.0,
             q_last: 0.0,
@@ -246,13 +254,12 @@ impl MembraneModel {
             // reuse its propagator.
             let exact = (h - h_nom).abs() <= 1e-9 * h_nom;
             for i in 0..self.n {
-                let prop = if exact {
-                    self.nominal[i]
+                let (g, v) = if exact {
+                    self.nominal[i].step(self.g[i], self.v[i], p)
                 } else {
-                    let c = self.consts[i];
-                    Propagator::new(c.beta_per_s, c.omega0_rad_s, c.gain, h)
+                    let c = &self.consts[i];
+                    Propagator::new(c.beta_per_s, c.omega0_rad_s, c.gain, h).step(self.g[i], self.v[i], p)
                 };
-                let (g, v) = prop.step(self.g[i], self.v[i], p);
                 self.g[i] = g;
                 self.v[i] = v;
             }
@@ -291,28 +298,52 @@ impl MembraneModel {
         }
     }
 
-    /// Finds the contact radius ξ0 (0 if the centre is above the channel bottom).
+    /// Finds the contact radius ξ0 (0 if the centre is above the channel bottom) and the
+    /// tail sums Σ v_n T_n(ξ0), Σ g_n T_n(ξ0) with T_n(ξ) = ∫_ξ¹ f_n s ds, once per state.
     fn update_contact(&mut self) -> f64 {
         if self.contact_fresh {
             return self.contact_xi;
         }
         self.contact_fresh = true;
         let z0 = self.channel_height_m;
+        let n = self.n;
         if self.w_center_m() >= -z0 {
             self.contact_xi = 0.0;
+            self.contact_history = [(f64::NAN, 0.0); 2];
+            self.tail_v = (0..n).map(|i| self.v[i] * self.integral[i]).sum();
+            self.tail_g = (0..n).map(|i| self.g[i] * self.integral[i]).sum();
             return 0.0;
         }
-        let mut cw = [0.0; CHEB_LEN];
-        let g = self.g;
-        self.combine(&g, &self.shape, &mut cw);
+        // One pass over the tables: w(ξ) and both tail series.
         let len = self.cheb_len;
-        // r(ξ) = w(ξ) + z0: r(0) < 0, r(1) = z0 > 0. Newton safeguarded by bisection.
-        let (mut lo, mut hi) = (0.0, 1.0);
-        let mut x = if self.contact_xi > 0.0 {
-            self.contact_xi
-        } else {
+        let mut cw = [0.0; CHEB_LEN];
+        let mut ctv = [0.0; CHEB_LEN];
+        let mut ctg = [0.0; CHEB_LEN];
+        for i in 0..n {
+            let (gi, vi) = (self.g[i], self.v[i]);
+            let (shape, tail) = (&self.shape[i][..len], &self.tail[i][..len]);
+            for (((w, tv), tg), (&s, &t)) in cw[..len]
+                .iter_mut()
+                .zip(ctv[..len].iter_mut())
+                .zip(ctg[..len].iter_mut())
+                .zip(shape.iter().zip(tail.iter()))
+            {
+                *w += gi * s;
+                *tv += vi * t;
+                *tg += gi * t;
+            }
+        }
+        // r(ξ) = w(ξ) + z0: r(0) < 0, r(1) = z0 > 0. Newton safeguarded by bisection,
+        // started from the last radius extrapolated linearly in time.
+        let [(x0, t0), (x1, t1)] = self.contact_history;
+        let mut x = if x1.is_nan() {
             0.5
+        } else if !x0.is_nan() && t1 > t0 {
+            (x1 + (x1 - x0) * (self.t_s - t1) / (t1 - t0)).clamp(1e-6, 1.0 - 1e-6)
+        } else {
+            x1
         };
+        let (mut lo, mut hi) = (0.0, 1.0);
         for _ in 0..60 {
             let (w, d) = clenshaw_with_derivative(&cw[..len], x);
             let r = w + z0;
@@ -325,30 +356,27 @@ impl MembraneModel {
             } else {
                 hi = x;
             }
-            let mut nx = x - r / d;
-            if !(nx > lo && nx < hi) {
-                nx = 0.5 * (lo + hi);
-            }
-            let done = (nx - x).abs() <= 1e-13 || hi - lo <= 1e-13;
-
-            x = nx;
-            if done {
-                break;
+            let newton = x - r / d;
+            if newton > lo && newton < hi {
+                // Quadratic convergence: after a step below 1e-7 the error is ~1e-13.
+                let small = (newton - x).abs() < 1e-7;
+                x = newton;
+                if small {
+                    break;
+                }
+            } else {
+                x = 0.5 * (lo + hi);
+                if hi - lo <= 1e-13 {
+                    break;
+                }
             }
         }
         self.contact_xi = x;
+        self.contact_history = [self.contact_history[1], (x, self.t_s)];
+        let (tv, tg) = clenshaw_pair(&ctv[..len], &ctg[..len], x);
+        self.tail_v = tv;
+        self.tail_g = tg;
         x
-    }
-
-    /// Σ_n a_n ∫_{ξ0}^1 f_n ξ dξ.
-    fn tail_sum(&self, a: &[f64; MAX_MODES], xi0: f64) -> f64 {
-        if xi0 == 0.0 {
-            (0..self.n).map(|i| a[i] * self.integral[i]).sum()
-        } else {
-            let mut c = [0.0; CHEB_LEN];
-            self.combine(a, &self.tail, &mut c);
-            clenshaw(&c[..self.cheb_len], xi0)
-        }
     }
 
     /// Volume flow Q_m at the current time, m³/s (positive = pushed out of the membrane's
@@ -357,10 +385,7 @@ impl MembraneModel {
         let xi0 = self.update_contact();
         let r = self.radius_m;
         match self.flow_area {
-            FlowArea::Projected => {
-                let v = self.v;
-                -2.0 * PI * r * r * self.tail_sum(&v, xi0)
-            }
+            FlowArea::Projected => -2.0 * PI * r * r * self.tail_v,
             FlowArea::Surface => {
                 let mut cv = [0.0; CHEB_LEN];
                 let mut cs = [0.0; CHEB_LEN];
@@ -393,8 +418,7 @@ impl MembraneModel {
         }
         let xi0 = self.update_contact();
         let r = self.radius_m;
-        let g = self.g;
-        let s = self.tail_sum(&g, xi0) - self.channel_height_m * 0.5 * xi0 * xi0;
+        let s = self.tail_g - self.channel_height_m * 0.5 * xi0 * xi0;
         -2.0 * PI * r * r * s
     }
 
