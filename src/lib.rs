@@ -1,6 +1,10 @@
 //! pumpbench: model, links, simulated unit, signal chain and recorder for
 //! pneumatically actuated peristaltic PDMS micropumps.
+pub mod balance;
 pub mod cli;
 pub mod link;
 pub mod model;
+pub mod record;
+pub mod service;
 pub mod signal;
+pub mod unit;

@@ -1,11 +1,12 @@
-//! The `pumpbench` binary. Exit codes: 0 success, 1 error (message on stderr), 2 usage error.
+//! The `pumpbench` binary. Exit codes: 0 success, 1 error (message on stderr), 2 usage
+//! error, 3 `run` completed but data was dropped.
 use clap::Parser;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
     let cli = pumpbench::cli::Cli::parse();
     match pumpbench::cli::run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => ExitCode::from(code),
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::from(1)

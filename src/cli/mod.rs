@@ -2,6 +2,7 @@
 
 pub mod model;
 pub mod plot;
+pub mod run;
 pub mod young;
 
 use clap::{Parser, Subcommand};
@@ -22,12 +23,15 @@ pub enum Command {
     Model(Box<model::ModelArgs>),
     /// Fit the static Young modulus from (p, w0) measurements (paper §2).
     Young(young::YoungArgs),
+    /// Drive a unit (real or --sim), acquire, calibrate, run the model live, record MCAP.
+    Run(Box<run::RunArgs>),
 }
 
-/// Runs the parsed command.
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+/// Runs the parsed command; returns the process exit code.
+pub fn run(cli: Cli) -> anyhow::Result<u8> {
     match cli.command {
-        Command::Model(a) => model::run(*a),
-        Command::Young(a) => young::run(a),
+        Command::Model(a) => model::run(*a).map(|()| 0),
+        Command::Young(a) => young::run(a).map(|()| 0),
+        Command::Run(a) => run::run(*a),
     }
 }

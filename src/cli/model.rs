@@ -11,9 +11,9 @@ use clap::Args;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Arguments of `pumpbench model`.
+/// Pump, drive and model parameters shared by `model` and `run`.
 #[derive(Debug, Args)]
-pub struct ModelArgs {
+pub struct PumpArgs {
     /// Pump preset (paper §2); a --config file may start from another.
     #[arg(long, value_enum)]
     pub pump: Option<Preset>,
@@ -23,15 +23,6 @@ pub struct ModelArgs {
     /// Step rate f, Hz: one step lasts 1/f, a cycle 6/f (a list with --sweep).
     #[arg(long, value_delimiter = ',')]
     pub freq_hz: Vec<f64>,
-    /// Steady cycles to evaluate.
-    #[arg(long, default_value_t = 5)]
-    pub cycles: usize,
-    /// Cycles run and discarded after the warm-up period.
-    #[arg(long, default_value_t = 1)]
-    pub settle_cycles: usize,
-    /// Output step, ms.
-    #[arg(long, default_value_t = 1.0)]
-    pub dt_ms: f64,
     /// Modes in the eigen-expansion (1..=12).
     #[arg(long)]
     pub modes: Option<usize>,
@@ -71,6 +62,23 @@ pub struct ModelArgs {
     /// Add 1/(1 − ν²) to the viscous term like D carries.
     #[arg(long)]
     pub viscous_poisson: bool,
+}
+
+/// Arguments of `pumpbench model`.
+#[derive(Debug, Args)]
+pub struct ModelArgs {
+    /// Pump, drive and model parameters.
+    #[command(flatten)]
+    pub p: PumpArgs,
+    /// Steady cycles to evaluate.
+    #[arg(long, default_value_t = 5)]
+    pub cycles: usize,
+    /// Cycles run and discarded after the warm-up period.
+    #[arg(long, default_value_t = 1)]
+    pub settle_cycles: usize,
+    /// Output step, ms.
+    #[arg(long, default_value_t = 1.0)]
+    pub dt_ms: f64,
     /// Print one JSON object instead of the summary.
     #[arg(long)]
     pub json: bool,
@@ -109,7 +117,7 @@ pub struct ModelConfig {
 }
 
 /// Preset → config file → command-line overrides, validated.
-pub fn build_config(a: &ModelArgs) -> Result<ModelConfig> {
+pub fn build_config(a: &PumpArgs) -> Result<ModelConfig> {
     let mut pump = Pump::preset(a.pump.unwrap_or(Preset::I));
     let mut options = ModelOptions::default();
     let mut sequence = Sequence::default();
@@ -181,7 +189,7 @@ pub fn build_config(a: &ModelArgs) -> Result<ModelConfig> {
 
 /// Runs `pumpbench model`.
 pub fn run(a: ModelArgs) -> Result<()> {
-    let cfg = build_config(&a)?;
+    let cfg = build_config(&a.p)?;
     let settings = SimSettings {
         cycles: a.cycles,
         settle_cycles: a.settle_cycles,
@@ -190,16 +198,16 @@ pub fn run(a: ModelArgs) -> Result<()> {
     if let Some(spec) = &a.sweep {
         return run_sweep(&a, &cfg, &settings, spec);
     }
-    if a.p0_kpa.len() > 1 || a.freq_hz.len() > 1 {
+    if a.p.p0_kpa.len() > 1 || a.p.freq_hz.len() > 1 {
         bail!("--p0-kpa and --freq-hz take one value each unless --sweep is given");
     }
-    let p0_pa = a
-        .p0_kpa
-        .first()
-        .map(|v| v * PA_PER_KPA)
-        .or(cfg.p0_pa)
-        .unwrap_or(30e3);
-    let freq_hz = a.freq_hz.first().copied().or(cfg.freq_hz).unwrap_or(3.0);
+    let p0_pa =
+        a.p.p0_kpa
+            .first()
+            .map(|v| v * PA_PER_KPA)
+            .or(cfg.p0_pa)
+            .unwrap_or(30e3);
+    let freq_hz = a.p.freq_hz.first().copied().or(cfg.freq_hz).unwrap_or(3.0);
     let drive = Drive {
         p0_pa,
         freq_hz,
@@ -358,15 +366,15 @@ fn parse_sweep(spec: &str) -> Result<(String, Vec<f64>)> {
 
 fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &str) -> Result<()> {
     let (name, values) = parse_sweep(spec)?;
-    let p0_list: Vec<f64> = if a.p0_kpa.is_empty() {
+    let p0_list: Vec<f64> = if a.p.p0_kpa.is_empty() {
         vec![cfg.p0_pa.map_or(30.0, |p| p / 1e3)]
     } else {
-        a.p0_kpa.clone()
+        a.p.p0_kpa.clone()
     };
-    let f_list: Vec<f64> = if a.freq_hz.is_empty() {
+    let f_list: Vec<f64> = if a.p.freq_hz.is_empty() {
         vec![cfg.freq_hz.unwrap_or(3.0)]
     } else {
-        a.freq_hz.clone()
+        a.p.freq_hz.clone()
     };
     let points: Vec<(f64, f64)> = match name.as_str() {
         "freq-hz" => p0_list
@@ -465,8 +473,8 @@ mod tests {
             panic!("not model")
         };
         let a = *a;
-        assert_eq!(a.p0_kpa, vec![30.0, 50.0]);
-        assert_eq!(a.ln, Some(LoadCoefficient::Paper));
+        assert_eq!(a.p.p0_kpa, vec![30.0, 50.0]);
+        assert_eq!(a.p.ln, Some(LoadCoefficient::Paper));
         assert!(crate::cli::Cli::try_parse_from(["pumpbench", "model", "--ln", "other"]).is_err());
     }
 }

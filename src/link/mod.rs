@@ -35,7 +35,10 @@ pub struct LinkError {
 impl LinkError {
     /// Builds an error.
     pub fn new(kind: LinkErrorKind, context: impl fmt::Display) -> Self {
-        LinkError { kind, context: context.to_string() }
+        LinkError {
+            kind,
+            context: context.to_string(),
+        }
     }
 }
 
@@ -68,3 +71,11 @@ pub trait MsgRx<M> {
     /// Counters so far.
     fn stats(&self) -> LinkStats;
 }
+
+pub mod can;
+pub mod memory;
+pub mod serial;
+pub mod stream;
+
+pub use memory::{memory_link, FaultStats, Faults, FaultyTx, HostEnd, UnitEnd};
+pub use stream::{split_stream, StreamRx, StreamTx};

@@ -258,7 +258,8 @@ impl MembraneModel {
                     self.nominal[i].step(self.g[i], self.v[i], p)
                 } else {
                     let c = &self.consts[i];
-                    Propagator::new(c.beta_per_s, c.omega0_rad_s, c.gain, h).step(self.g[i], self.v[i], p)
+                    Propagator::new(c.beta_per_s, c.omega0_rad_s, c.gain, h)
+                        .step(self.g[i], self.v[i], p)
                 };
                 self.g[i] = g;
                 self.v[i] = v;

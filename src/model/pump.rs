@@ -8,7 +8,7 @@ use super::sequence::{Sequence, SequenceError};
 use serde::{Deserialize, Serialize};
 
 /// PDMS properties (Kelvin–Voigt solid).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Material {
     /// Young modulus E, Pa.
     pub youngs_modulus_pa: f64,
@@ -32,7 +32,7 @@ impl Default for Material {
 }
 
 /// One membrane: a clamped circular plate over the channel.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Membrane {
     /// Radius R, m.
     pub radius_m: f64,
@@ -43,7 +43,7 @@ pub struct Membrane {
 }
 
 /// The whole pump.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Pump {
     /// Preset name or "custom".
     pub name: String,
@@ -125,7 +125,7 @@ pub enum FlowArea {
 }
 
 /// Numerical and modelling options.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ModelOptions {
     /// Modes in the expansion (paper: 4).
     pub modes: usize,
@@ -149,7 +149,7 @@ impl Default for ModelOptions {
 }
 
 /// How the unit drives the lines.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Drive {
     /// Supply pressure magnitude p0, Pa.
     pub p0_pa: f64,

@@ -38,12 +38,20 @@ pub struct PressureSensor {
 impl PressureSensor {
     /// A 40PC001B at supply voltage `supply_v` with the datasheet's offset and span.
     pub fn honeywell_40pc001b(supply_v: f64) -> Self {
-        PressureSensor { offset_v: 0.1 * supply_v, span_v: 0.8 * supply_v, full_scale_pa: PA_PER_PSI }
+        PressureSensor {
+            offset_v: 0.1 * supply_v,
+            span_v: 0.8 * supply_v,
+            full_scale_pa: PA_PER_PSI,
+        }
     }
 
     /// The assumed ±100 kPa line transducer: 2.5 V at 0, ±2 V over ±100 kPa (V_s = 5 V).
     pub fn line_transducer(supply_v: f64) -> Self {
-        PressureSensor { offset_v: 0.5 * supply_v, span_v: 0.4 * supply_v, full_scale_pa: 100e3 }
+        PressureSensor {
+            offset_v: 0.5 * supply_v,
+            span_v: 0.4 * supply_v,
+            full_scale_pa: 100e3,
+        }
     }
 
     /// Output voltage at gauge pressure `p_pa`.
@@ -68,7 +76,10 @@ pub struct Adc {
 
 impl Default for Adc {
     fn default() -> Self {
-        Adc { bits: 12, vref_v: 5.0 }
+        Adc {
+            bits: 12,
+            vref_v: 5.0,
+        }
     }
 }
 

@@ -1,0 +1,238 @@
+//! The thin async shell over a [`BalanceReader`]: any `AsyncRead + AsyncWrite` stream (a
+//! serial port, a pseudo-terminal, `tokio::io::duplex`), plus opening a serial port from
+//! a `PORT[@BAUD]` string.
+
+use super::error::BalanceError;
+use super::ohaus::{BalanceCounters, BalanceReader, OhausLine, OhausReading};
+use std::collections::VecDeque;
+use std::str::FromStr;
+use std::time::Duration;
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::time::Instant;
+
+/// OHAUS factory default baud rate (9600 8N1, no handshake).
+pub const DEFAULT_BAUD_RATE: u32 = 9600;
+
+/// Commands the host sends (each terminated by CR LF).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BalanceCommand {
+    /// `IP`: immediate print of the displayed weight, stable or not.
+    PrintOnce,
+    /// `CP`: continuous print.
+    ContinuousPrint,
+    /// `0P`: stop automatic printing.
+    StopPrinting,
+    /// `T`: tare.
+    Tare,
+}
+
+impl BalanceCommand {
+    /// The bytes on the wire.
+    pub fn as_bytes(self) -> &'static [u8] {
+        match self {
+            BalanceCommand::PrintOnce => b"IP\r\n",
+            BalanceCommand::ContinuousPrint => b"CP\r\n",
+            BalanceCommand::StopPrinting => b"0P\r\n",
+            BalanceCommand::Tare => b"T\r\n",
+        }
+    }
+}
+
+/// A reading with the host time it arrived (read through `tokio::time`, so paused-clock
+/// tests control it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimedReading {
+    /// When the line's terminator was read.
+    pub received_at: Instant,
+    /// The reading.
+    pub reading: OhausReading,
+}
+
+/// A balance on a byte stream.
+#[derive(Debug)]
+pub struct BalancePort<S> {
+    stream: S,
+    reader: BalanceReader,
+    queue: VecDeque<(Instant, OhausLine)>,
+    buf: Box<[u8; 512]>,
+}
+
+impl<S: AsyncRead + AsyncWrite + Unpin> BalancePort<S> {
+    /// Wraps a stream.
+    pub fn new(stream: S) -> Self {
+        BalancePort {
+            stream,
+            reader: BalanceReader::new(),
+            queue: VecDeque::new(),
+            buf: Box::new([0u8; 512]),
+        }
+    }
+
+    /// Sends a command.
+    pub async fn send(&mut self, command: BalanceCommand) -> Result<(), BalanceError> {
+        let io = |source| BalanceError::Io {
+            context: "sending a command",
+            source,
+        };
+        self.stream
+            .write_all(command.as_bytes())
+            .await
+            .map_err(io)?;
+        self.stream.flush().await.map_err(io)
+    }
+
+    /// The next parsed line (reading or `ES`); malformed lines are counted and skipped.
+    /// Cancel-safe: bytes already read stay buffered.
+    pub async fn next_line(&mut self) -> Result<(Instant, OhausLine), BalanceError> {
+        loop {
+            if let Some(line) = self.queue.pop_front() {
+                return Ok(line);
+            }
+            let n = match self.stream.read(&mut self.buf[..]).await {
+                Ok(0) => return Err(BalanceError::Disconnected),
+                Ok(n) => n,
+                Err(e) if e.raw_os_error() == Some(5) => return Err(BalanceError::Disconnected),
+                Err(source) => {
+                    return Err(BalanceError::Io {
+                        context: "reading",
+                        source,
+                    })
+                }
+            };
+            let now = Instant::now();
+            let bytes = &self.buf[..n];
+            self.queue
+                .extend(self.reader.feed(bytes).map(|line| (now, line)));
+        }
+    }
+
+    /// The next reading; an `ES` reply is [`BalanceError::ErrorReply`].
+    pub async fn next_reading(&mut self) -> Result<TimedReading, BalanceError> {
+        match self.next_line().await? {
+            (received_at, OhausLine::Reading(reading)) => Ok(TimedReading {
+                received_at,
+                reading,
+            }),
+            (_, OhausLine::ErrorReply) => Err(BalanceError::ErrorReply),
+        }
+    }
+
+    /// Sends `IP` and waits up to `timeout` for the reading.
+    pub async fn print_once(&mut self, timeout: Duration) -> Result<TimedReading, BalanceError> {
+        self.send(BalanceCommand::PrintOnce).await?;
+        tokio::time::timeout(timeout, self.next_reading())
+            .await
+            .map_err(|_| BalanceError::Timeout {
+                waited_ms: timeout.as_millis() as u64,
+            })?
+    }
+
+    /// Counters of the line reader.
+    pub fn counters(&self) -> BalanceCounters {
+        self.reader.counters()
+    }
+
+    /// The stream back.
+    pub fn into_inner(self) -> S {
+        self.stream
+    }
+}
+
+/// A serial port given as `PORT[@BAUD]`, e.g. `/dev/ttyUSB0` or `/dev/ttyUSB0@19200`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PortSpec {
+    /// Device path.
+    pub path: String,
+    /// Baud rate (default [`DEFAULT_BAUD_RATE`]).
+    pub baud_rate: u32,
+}
+
+impl FromStr for PortSpec {
+    type Err = BalanceError;
+
+    fn from_str(spec: &str) -> Result<Self, BalanceError> {
+        let bad = |reason| BalanceError::BadPortSpec {
+            spec: spec.to_owned(),
+            reason,
+        };
+        let (path, baud_rate) = match spec.rsplit_once('@') {
+            None => (spec, DEFAULT_BAUD_RATE),
+            Some((path, baud)) => {
+                let baud_rate: u32 = baud
+                    .parse()
+                    .map_err(|_| bad("the part after @ is not a baud rate"))?;
+                if baud_rate == 0 {
+                    return Err(bad("baud rate 0"));
+                }
+                (path, baud_rate)
+            }
+        };
+        if path.trim().is_empty() {
+            return Err(bad("empty port path"));
+        }
+        Ok(PortSpec {
+            path: path.to_owned(),
+            baud_rate,
+        })
+    }
+}
+
+/// Opens a serial port (8N1, no flow control) for a balance.
+pub fn open_serial(spec: &PortSpec) -> Result<tokio_serial::SerialStream, BalanceError> {
+    use tokio_serial::SerialPortBuilderExt;
+    tokio_serial::new(&spec.path, spec.baud_rate)
+        .open_native_async()
+        .map_err(|source| BalanceError::Serial {
+            path: spec.path.clone(),
+            baud_rate: spec.baud_rate,
+            source,
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn port_specs() {
+        let p: PortSpec = "/dev/ttyUSB0".parse().unwrap();
+        assert_eq!((p.path.as_str(), p.baud_rate), ("/dev/ttyUSB0", 9600));
+        let p: PortSpec = "/dev/ttyS1@19200".parse().unwrap();
+        assert_eq!((p.path.as_str(), p.baud_rate), ("/dev/ttyS1", 19200));
+        for bad in ["", "@9600", "/dev/x@", "/dev/x@fast", "/dev/x@0"] {
+            assert!(
+                matches!(
+                    bad.parse::<PortSpec>(),
+                    Err(BalanceError::BadPortSpec { .. })
+                ),
+                "{bad:?}"
+            );
+        }
+    }
+
+    #[tokio::test]
+    async fn reads_over_duplex_and_counts_malformed() {
+        let (host, mut dev) = tokio::io::duplex(256);
+        let mut port = BalancePort::new(host);
+        dev.write_all(b"junk\r\n   1.2345 g ?\r\nES\r\n")
+            .await
+            .unwrap();
+        let r = port.next_reading().await.unwrap();
+        assert_eq!(r.reading.mantissa, 12345);
+        assert!(!r.reading.stable);
+        assert!(matches!(
+            port.next_reading().await,
+            Err(BalanceError::ErrorReply)
+        ));
+        let c = port.counters();
+        assert_eq!(
+            (c.lines, c.malformed, c.unstable, c.error_replies),
+            (3, 1, 1, 1)
+        );
+        drop(dev);
+        assert!(matches!(
+            port.next_line().await,
+            Err(BalanceError::Disconnected)
+        ));
+    }
+}

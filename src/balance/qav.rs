@@ -1,0 +1,220 @@
+//! Q_av from the balance (DESIGN §"Sensors and calibration"): the least-squares slope of
+//! mass vs time over the steady part of the run, divided by the water density.
+//!
+//! ```text
+//!   slope = Σ(t−t̄)(m−m̄) / Σ(t−t̄)²,   s² = Σ r² / (n−2),   se(slope) = s / √Σ(t−t̄)²
+//!   Q_av = slope / ρ,                 se(Q_av) = se(slope) / ρ
+//! ```
+//!
+//! Two-pass sums over the stored points (no cancellation from large t or m offsets; the
+//! residuals are formed explicitly, so exact data give se ≈ 0).
+
+use super::error::BalanceError;
+
+/// Density of water at 20 °C, kg/m³ (DESIGN; the default of the setting).
+pub const WATER_DENSITY_20C_KG_M3: f64 = 998.2;
+/// Fewest points a fit accepts (n − 2 ≥ 1 degrees of freedom).
+pub const MIN_FIT_POINTS: usize = 3;
+
+/// Estimator settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct QavSettings {
+    /// Density of the pumped water, kg/m³.
+    pub water_density_kg_m3: f64,
+    /// Readings before this time (the caller's clock, s) are not fitted (not steady yet).
+    pub steady_from_s: f64,
+    /// Whether readings carrying the unstable mark `?` are fitted.
+    pub include_unstable: bool,
+}
+
+impl Default for QavSettings {
+    fn default() -> Self {
+        QavSettings {
+            water_density_kg_m3: WATER_DENSITY_20C_KG_M3,
+            steady_from_s: 0.0,
+            include_unstable: false,
+        }
+    }
+}
+
+/// The fit result.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct QavEstimate {
+    /// Average volume flow into the balance's reservoir, m³/s.
+    pub q_av_m3_s: f64,
+    /// Its standard error, m³/s.
+    pub q_av_stderr_m3_s: f64,
+    /// dm/dt, kg/s.
+    pub slope_kg_s: f64,
+    /// Standard error of the slope, kg/s.
+    pub slope_stderr_kg_s: f64,
+    /// Fitted mass at t = 0, kg.
+    pub intercept_kg: f64,
+    /// Residual standard deviation s, kg.
+    pub residual_sd_kg: f64,
+    /// Points fitted.
+    pub points: usize,
+    /// Time spanned by the fitted points, s.
+    pub span_s: f64,
+}
+
+/// Collects (t, m) readings and fits the slope on demand.
+#[derive(Debug, Clone, Default)]
+pub struct QavEstimator {
+    settings: QavSettings,
+    points: Vec<(f64, f64)>,
+    skipped_unsteady: u64,
+    skipped_unstable: u64,
+}
+
+impl QavEstimator {
+    /// An estimator; the density must be finite and positive.
+    pub fn new(settings: QavSettings) -> Result<Self, BalanceError> {
+        let rho = settings.water_density_kg_m3;
+        if !(rho.is_finite() && rho > 0.0) {
+            return Err(BalanceError::InvalidSetting {
+                name: "water_density_kg_m3",
+                value: rho,
+                allowed: "finite, > 0",
+            });
+        }
+        if settings.steady_from_s.is_nan() {
+            return Err(BalanceError::InvalidSetting {
+                name: "steady_from_s",
+                value: settings.steady_from_s,
+                allowed: "not NaN",
+            });
+        }
+        Ok(QavEstimator {
+            settings,
+            ..Default::default()
+        })
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &QavSettings {
+        &self.settings
+    }
+
+    /// Offers a reading at `t_s` of `mass_kg`; returns whether it was kept for the fit.
+    /// Non-finite values are refused.
+    pub fn push(&mut self, t_s: f64, mass_kg: f64, stable: bool) -> Result<bool, BalanceError> {
+        if !t_s.is_finite() {
+            return Err(BalanceError::NonFinite {
+                what: "t_s",
+                value: t_s,
+            });
+        }
+        if !mass_kg.is_finite() {
+            return Err(BalanceError::NonFinite {
+                what: "mass_kg",
+                value: mass_kg,
+            });
+        }
+        if t_s < self.settings.steady_from_s {
+            self.skipped_unsteady += 1;
+            return Ok(false);
+        }
+        if !stable && !self.settings.include_unstable {
+            self.skipped_unstable += 1;
+            return Ok(false);
+        }
+        self.points.push((t_s, mass_kg));
+        Ok(true)
+    }
+
+    /// Points kept so far.
+    pub fn points(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Readings dropped as before `steady_from_s`, and as unstable.
+    pub fn skipped(&self) -> (u64, u64) {
+        (self.skipped_unsteady, self.skipped_unstable)
+    }
+
+    /// Forgets every point.
+    pub fn clear(&mut self) {
+        self.points.clear();
+        self.skipped_unsteady = 0;
+        self.skipped_unstable = 0;
+    }
+
+    /// The least-squares fit; refuses fewer than [`MIN_FIT_POINTS`] points or points all
+    /// at one time.
+    pub fn estimate(&self) -> Result<QavEstimate, BalanceError> {
+        let n = self.points.len();
+        if n < MIN_FIT_POINTS {
+            return Err(BalanceError::TooFewPoints {
+                points: n,
+                min: MIN_FIT_POINTS,
+            });
+        }
+        let nf = n as f64;
+        let t_mean = self.points.iter().map(|p| p.0).sum::<f64>() / nf;
+        let m_mean = self.points.iter().map(|p| p.1).sum::<f64>() / nf;
+        let (mut sxx, mut sxy) = (0.0, 0.0);
+        let (mut t_min, mut t_max) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &(t, m) in &self.points {
+            let dt = t - t_mean;
+            sxx += dt * dt;
+            sxy += dt * (m - m_mean);
+            t_min = t_min.min(t);
+            t_max = t_max.max(t);
+        }
+        if !(sxx > 0.0) {
+            return Err(BalanceError::DegenerateTimes { points: n });
+        }
+        let slope = sxy / sxx;
+        let ssr: f64 = self
+            .points
+            .iter()
+            .map(|&(t, m)| {
+                let r = (m - m_mean) - slope * (t - t_mean);
+                r * r
+            })
+            .sum();
+        let s = (ssr / (nf - 2.0)).sqrt();
+        let se = s / sxx.sqrt();
+        let rho = self.settings.water_density_kg_m3;
+        Ok(QavEstimate {
+            q_av_m3_s: slope / rho,
+            q_av_stderr_m3_s: se / rho,
+            slope_kg_s: slope,
+            slope_stderr_kg_s: se,
+            intercept_kg: m_mean - slope * t_mean,
+            residual_sd_kg: s,
+            points: n,
+            span_s: t_max - t_min,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refuses_too_few_and_degenerate() {
+        let mut e = QavEstimator::new(QavSettings::default()).unwrap();
+        e.push(0.0, 1.0, true).unwrap();
+        e.push(1.0, 2.0, true).unwrap();
+        assert!(matches!(
+            e.estimate(),
+            Err(BalanceError::TooFewPoints { points: 2, min: 3 })
+        ));
+        let mut e = QavEstimator::new(QavSettings::default()).unwrap();
+        for _ in 0..3 {
+            e.push(1.0, 2.0, true).unwrap();
+        }
+        assert!(matches!(
+            e.estimate(),
+            Err(BalanceError::DegenerateTimes { points: 3 })
+        ));
+        assert!(QavEstimator::new(QavSettings {
+            water_density_kg_m3: 0.0,
+            ..Default::default()
+        })
+        .is_err());
+    }
+}

@@ -1,0 +1,471 @@
+//! `pumpbench run`: drive the sequence on a unit (real or simulated), acquire, calibrate,
+//! run the model live and record everything into one MCAP file.
+//!
+//! Exit codes: 0 completed, 1 error, 3 completed but data was dropped.
+
+use super::model::{build_config, PumpArgs};
+use crate::link::memory::memory_link;
+use crate::model::constants::{M3_PER_UL, WATER_DENSITY_20C_KG_M3};
+use crate::model::pump::{ConfigFile, Preset, Pump};
+use crate::model::sequence::{routes, Route, Sequence};
+use crate::model::sim::PumpModel;
+use crate::record::{Recorder, RecorderOptions, RunMetadata};
+use crate::service::core::{CoreConfig, HostCore, QavMode, Summary};
+use crate::service::session::{run_session, LiveState, MassReading, SessionConfig, SessionEnd};
+use crate::signal::calib::CalibratorSettings;
+use crate::signal::chain::SensorChainSettings;
+use crate::unit::{run_unit, SimUnit, UnitSettings};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use firmware_protocol::{ChannelMask, LineState, LineStates, UnitConfig, UnitMsg};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio_util::sync::CancellationToken;
+
+/// Arguments of `pumpbench run`.
+#[derive(Debug, Args)]
+#[command(group(clap::ArgGroup::new("link").required(true).args(["sim", "serial", "can"])))]
+pub struct RunArgs {
+    /// Use the built-in simulated unit (in memory).
+    #[arg(long)]
+    pub sim: bool,
+    /// Serial port of a real unit, `PORT[@BAUD]` (default 921600 baud).
+    #[arg(long)]
+    pub serial: Option<String>,
+    /// CAN interface of a real unit, `IFACE` or `slcan:PORT[@BAUD]`.
+    #[arg(long)]
+    pub can: Option<String>,
+    /// Run length after the warm-up edge, seconds (`30`, `30s`, `2min`); default: until Ctrl-C.
+    #[arg(long, value_parser = parse_duration)]
+    pub duration: Option<Duration>,
+    /// MCAP file to write (default: a timestamped name under ./recordings-out/).
+    #[arg(long)]
+    pub output: Option<PathBuf>,
+    /// Overwrite the output file if it exists.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Q_av measured by hand, µL/s (instead of the balance).
+    #[arg(long)]
+    pub q_av_ul_s: Option<f64>,
+    /// Sample rate of the unit's ADC, Hz.
+    #[arg(long, default_value_t = 1000)]
+    pub sample_rate_hz: u32,
+    /// Pressure limit the unit enforces, kPa.
+    #[arg(long, default_value_t = 80.0)]
+    pub pressure_limit_kpa: f64,
+    /// With --sim: a TOML file (as for --config) with the simulated pump's true parameters.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// With --sim: noise on every ADC input, V (RMS).
+    #[arg(long, default_value_t = 0.002)]
+    pub noise_v: f64,
+    /// With --sim: seed of the simulated unit's and balance's noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The k of Q = ΔP·Q_av/((1/(k·T))∫ΔP dt): the paper's open connection scheme has 2;
+    /// the simulated unit's sensors see the whole outlet flow, so --sim defaults to 1.
+    #[arg(long)]
+    pub mean_factor: Option<f64>,
+    /// No live status line.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Print a JSON summary at the end.
+    #[arg(long)]
+    pub json: bool,
+    /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
+    #[command(flatten)]
+    pub model: PumpArgs,
+}
+
+/// Parses `30`, `30s`, `1.5min`.
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let t = s.trim();
+    let (num, scale) = if let Some(x) = t.strip_suffix("min") {
+        (x, 60.0)
+    } else if let Some(x) = t.strip_suffix("ms") {
+        (x, 1e-3)
+    } else if let Some(x) = t.strip_suffix('s') {
+        (x, 1.0)
+    } else {
+        (t, 1.0)
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: expected seconds, e.g. 30, 30s or 2min"))?;
+    let secs = v * scale;
+    if !(secs > 0.0 && secs <= 7.0 * 86400.0) {
+        return Err(format!("`{s}`: allowed (0 s, 7 days]"));
+    }
+    Ok(Duration::from_secs_f64(secs))
+}
+
+fn default_output() -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from("recordings-out").join(format!("run-{secs}.mcap"))
+}
+
+/// Runs `pumpbench run`; returns the process exit code.
+pub fn run(a: RunArgs) -> Result<u8> {
+    if a.serial.is_some() || a.can.is_some() {
+        bail!("--serial and --can are not wired into `run` yet; use --sim (the links themselves are tested in tests/link_*)");
+    }
+    let cfg = build_config(&a.model)?;
+    if a.model.p0_kpa.len() > 1 || a.model.freq_hz.len() > 1 {
+        bail!("--p0-kpa and --freq-hz take one value each for `run`");
+    }
+    let p0_pa = a
+        .model
+        .p0_kpa
+        .first()
+        .map(|v| v * 1e3)
+        .or(cfg.p0_pa)
+        .unwrap_or(30e3);
+    let freq_hz = a
+        .model
+        .freq_hz
+        .first()
+        .copied()
+        .or(cfg.freq_hz)
+        .unwrap_or(3.0);
+    let drive = crate::model::pump::Drive {
+        p0_pa,
+        freq_hz,
+        sequence: cfg.sequence.clone(),
+    };
+    drive.validate()?;
+    if p0_pa > a.pressure_limit_kpa * 1e3 {
+        bail!(
+            "p0_kpa = {} is above --pressure-limit-kpa {}",
+            p0_pa / 1e3,
+            a.pressure_limit_kpa
+        );
+    }
+    // The simulated pump's truth: the nominal pump, then --truth, then the CLI overrides.
+    let mut truth: Pump = cfg.pump.clone();
+    if let Some(path) = &a.truth {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let file =
+            ConfigFile::parse(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let (mut seq, mut opt) = (Sequence::default(), cfg.options);
+        file.apply(&mut truth, &mut seq, &mut opt)
+            .with_context(|| format!("in {}", path.display()))?;
+        truth.validate()?;
+    }
+    // The host's nominal model: the CLI material overrides only describe the truth in --sim.
+    let nominal = {
+        let mut p = Pump::preset(a.model.pump.unwrap_or(Preset::I));
+        if let Some(path) = &a.model.config {
+            let text = std::fs::read_to_string(path)?;
+            let file = ConfigFile::parse(&text)?;
+            let (mut seq, mut opt) = (Sequence::default(), cfg.options);
+            file.apply(&mut p, &mut seq, &mut opt)?;
+        }
+        p
+    };
+    let step_us = (1e6 / freq_hz).round() as u32;
+    let mut seq = heapless::Vec::new();
+    for s in &drive.sequence.steps {
+        let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+        seq.push(LineStates {
+            v1: ls(s[0]),
+            c: ls(s[1]),
+            v2: ls(s[2]),
+        })
+        .map_err(|_| {
+            anyhow::anyhow!(
+                "sequence.steps: at most {} steps on the wire",
+                firmware_protocol::MAX_SEQUENCE_STEPS
+            )
+        })?;
+    }
+    let samples_per_batch: u16 = 40;
+    let unit_config = UnitConfig {
+        p0_pa: [p0_pa.round() as i32; 3],
+        pressure_limit_pa: (a.pressure_limit_kpa * 1e3).round() as i32,
+        sample_rate_hz: a.sample_rate_hz,
+        channel_mask: ChannelMask::ALL,
+        samples_per_batch,
+        sequence: seq,
+        step_period_us: step_us,
+        heartbeat_timeout_ms: 500,
+    };
+    let steps = drive.sequence.len();
+    let warm = drive.sequence.warm_up_states();
+    let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+    let warm_up = LineStates {
+        v1: ls(warm[0]),
+        c: ls(warm[1]),
+        v2: ls(warm[2]),
+    };
+    let cycle_s = steps as f64 / freq_hz;
+    let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
+    calib.first_steady_cycle = 1;
+    calib.mean_factor = a.mean_factor.unwrap_or(if a.sim { 1.0 } else { 2.0 });
+    if !(calib.mean_factor > 0.0 && calib.mean_factor <= 10.0) {
+        bail!(
+            "--mean-factor = {} is out of range; allowed (0, 10]",
+            calib.mean_factor
+        );
+    }
+    let core_cfg = CoreConfig {
+        pump: nominal.clone(),
+        options: cfg.options,
+        drive: drive.clone(),
+        chain: SensorChainSettings::default(),
+        channel_mask: ChannelMask::ALL.0,
+        calibrator: calib,
+        decimate: (a.sample_rate_hz / 100).max(1),
+        q_av: match a.q_av_ul_s {
+            Some(q) => QavMode::Given {
+                q_av_m3_s: q * M3_PER_UL,
+            },
+            None => QavMode::Balance {
+                water_density_kg_m3: WATER_DENSITY_20C_KG_M3,
+                steady_from_s: 2.0 * cycle_s,
+                min_readings: 5,
+            },
+        },
+    };
+    let mut core = HostCore::new(core_cfg.clone()).context("setting up the signal chain")?;
+    let output = a.output.clone().unwrap_or_else(default_output);
+    let mut meta = RunMetadata::default();
+    meta.run_config.insert(
+        "cli_args".into(),
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    meta.run_config
+        .insert("pump_nominal".into(), serde_json::to_string(&nominal)?);
+    meta.run_config
+        .insert("pump_truth".into(), serde_json::to_string(&truth)?);
+    meta.run_config
+        .insert("p0_kpa".into(), (p0_pa / 1e3).to_string());
+    meta.run_config
+        .insert("freq_hz".into(), freq_hz.to_string());
+    meta.run_config.insert(
+        "sequence".into(),
+        serde_json::to_string(&drive.sequence.to_bits())?,
+    );
+    meta.run_config
+        .insert("sample_rate_hz".into(), a.sample_rate_hz.to_string());
+    meta.run_config
+        .insert("samples_per_batch".into(), samples_per_batch.to_string());
+    meta.run_config
+        .insert("model_options".into(), serde_json::to_string(&cfg.options)?);
+    meta.run_config.insert("link".into(), "sim".into());
+    meta.calibration.insert(
+        "sensor_chain".into(),
+        serde_json::to_string(&SensorChainSettings::default())?,
+    );
+    meta.calibration
+        .insert("mean_factor".into(), calib.mean_factor.to_string());
+    meta.run_config
+        .insert("core_config".into(), serde_json::to_string(&core_cfg)?);
+    let ropts = RecorderOptions {
+        create_dirs: true,
+        overwrite: a.overwrite,
+        ..RecorderOptions::default()
+    };
+    let recorder = Recorder::create_with(&output, &meta, &ropts)
+        .with_context(|| format!("creating {}", output.display()))?;
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let live = Arc::new(LiveState::default());
+    let cancel = CancellationToken::new();
+    let (end, unit_end) = rt.block_on(async {
+        let c = cancel.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                c.cancel();
+            }
+        });
+        let (host, unit_side) = memory_link(1 << 20);
+        let mut us = UnitSettings::new(truth.clone());
+        us.options = cfg.options;
+        us.sensors.noise_v = a.noise_v;
+        us.seed = a.seed;
+        let unit = SimUnit::new(us).context("simulated unit")?;
+        let unit_cancel = cancel.child_token();
+        let (bal_tx, bal_rx) = tokio::sync::mpsc::channel(256);
+        let (tap_tx, tap_rx) = tokio::sync::mpsc::channel(256);
+        let session_cfg = SessionConfig {
+            unit_config,
+            warm_up,
+            steps,
+            duration: a.duration,
+            heartbeat: Duration::from_millis(100),
+            show_status: !a.quiet,
+            drive: true,
+        };
+        let balance = sim_balance(
+            truth.clone(),
+            cfg.options,
+            p0_pa,
+            tap_rx,
+            bal_tx,
+            live.clone(),
+            a.seed,
+            cancel.child_token(),
+        );
+        let unit_fut = async {
+            let r = run_unit(unit, unit_side.0, unit_side.1, unit_cancel.clone()).await;
+            r
+        };
+        let session = async {
+            let end = run_session(
+                session_cfg,
+                &mut core,
+                host.0,
+                host.1,
+                Some(bal_rx),
+                recorder.sender(),
+                live.clone(),
+                Some(tap_tx),
+                cancel.clone(),
+            )
+            .await;
+            unit_cancel.cancel();
+            end
+        };
+        let (end, unit_end, ()) = tokio::join!(session, unit_fut, balance);
+        anyhow::Ok((end, unit_end))
+    })?;
+    let mut summary: Summary = core.summary();
+    let rec_stats = recorder.stats();
+    let rec = recorder
+        .close()
+        .with_context(|| format!("finishing {}", output.display()))?;
+    summary.output = output.display().to_string();
+    summary.crc_errors = live.crc_errors.load(Ordering::Relaxed);
+    summary.dropped += rec_stats.total_dropped();
+    let _ = rec;
+    if let Err(e) = unit_end {
+        eprintln!("simulated unit: {e}");
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_summary(&summary);
+    }
+    match end {
+        SessionEnd::Completed | SessionEnd::Cancelled => {}
+        SessionEnd::LinkLost(e) => bail!(
+            "link lost: {e} (the recording {} is valid up to here)",
+            summary.output
+        ),
+        SessionEnd::UnitRefused(e) => bail!("{e}"),
+    }
+    Ok(if summary.dropped > 0 { 3 } else { 0 })
+}
+
+/// Prints the summary for a person.
+pub fn print_summary(s: &Summary) {
+    let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
+    println!("recording       {}", s.output);
+    println!(
+        "duration        {:.2} s, {} whole cycles, {} samples, {} dropped, {} CRC errors",
+        s.duration_s, s.cycles, s.samples, s.dropped, s.crc_errors
+    );
+    println!(
+        "Q_av balance    {} ± {} µL/s",
+        f(s.q_av_balance_ul_s),
+        f(s.q_av_balance_stderr_ul_s)
+    );
+    println!(
+        "Q_av measured   {} µL/s (calibrated Q(t) over whole steady cycles)",
+        f(s.q_av_measured_ul_s)
+    );
+    println!(
+        "Q_av model      {} µL/s (live model, nominal parameters)",
+        f(s.q_av_model_ul_s)
+    );
+    println!("RMS(Q − model)  {} µL/s", f(s.q_rms_diff_ul_s));
+}
+
+/// The simulated balance: the truth model driven by the unit's step events gives the outlet
+/// volume; the mass of water (plus 0.1 mg resolution and seeded noise) is read at 5 Hz.
+#[allow(clippy::too_many_arguments)]
+async fn sim_balance(
+    truth: Pump,
+    options: crate::model::pump::ModelOptions,
+    p0_pa: f64,
+    mut steps: tokio::sync::mpsc::Receiver<UnitMsg>,
+    out: tokio::sync::mpsc::Sender<MassReading>,
+    live: Arc<LiveState>,
+    seed: u64,
+    cancel: CancellationToken,
+) {
+    let Ok(mut model) = PumpModel::new(&truth, &options, p0_pa, 1e-3) else {
+        return;
+    };
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xba1a_4ce);
+    let noise =
+        Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
+    let mut origin: Option<u64> = None;
+    let mut last_v = [0.0; 3];
+    let mut states = [false; 3];
+    let mut volume = 0.0;
+    let mut t_model = 0.0;
+    let mut tick = tokio::time::interval(Duration::from_millis(200));
+    let tare_kg = 20e-3;
+    let account = |model: &mut PumpModel,
+                   t: f64,
+                   states: [bool; 3],
+                   last_v: &mut [f64; 3],
+                   volume: &mut f64| {
+        model.advance_to(t);
+        let v = model.volumes_m3();
+        let r = routes(states);
+        for m in 0..3 {
+            if r[m] == Route::Outlet {
+                *volume += v[m] - last_v[m];
+            }
+        }
+        *last_v = v;
+    };
+    loop {
+        tokio::select! {
+            biased;
+            () = cancel.cancelled() => break,
+            m = steps.recv() => {
+                let Some(UnitMsg::StepEvent { t_edge_us, lines, .. }) = m else { if m.is_none() { break } else { continue } };
+                let o = *origin.get_or_insert(t_edge_us.0);
+                let t = (t_edge_us.0.saturating_sub(o)) as f64 * 1e-6;
+                if t >= t_model {
+                    account(&mut model, t, states, &mut last_v, &mut volume);
+                    t_model = t;
+                }
+                for (s, l) in states.iter_mut().zip([lines.v1, lines.c, lines.v2]) {
+                    match l { LineState::High => *s = true, LineState::Low => *s = false, LineState::Vented => {} }
+                }
+                model.command(states);
+            }
+            _ = tick.tick() => {
+                let Some(o) = origin else { continue };
+                let now = live.unit_time_us.load(Ordering::Relaxed);
+                let t = (now.saturating_sub(o)) as f64 * 1e-6;
+                if t > t_model {
+                    account(&mut model, t, states, &mut last_v, &mut volume);
+                    t_model = t;
+                }
+                let mass = tare_kg + volume * WATER_DENSITY_20C_KG_M3 + noise.sample(&mut rng);
+                let mass = (mass / 1e-7).round() * 1e-7; // 0.1 mg resolution
+                let line = format!("{:>12.4} g", mass * 1e3);
+                if out.send(MassReading { t_s: t, mass_kg: mass, stable: true, raw_line: line }).await.is_err() {
+                    break;
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,504 @@
+//! The host's processing core, sans-IO: unit messages (and balance readings) in, records
+//! out. The live service and `replay` drive the same core, so a replay recomputes exactly
+//! what the run recorded.
+//!
+//! Time axis: `t_s` is unit time since the run's origin (the unit time of the first
+//! commanded edge, where the model's lines start at 0 Pa), in seconds.
+
+use crate::model::constants::M3_PER_UL;
+use crate::model::pump::{Drive, ModelOptions, Pump};
+use crate::model::sequence::routes;
+use crate::model::sim::PumpModel;
+use crate::record::topics::{
+    DeltaP, LinePressures, ModelQ, QMeasured, RawBatch, SignalVolts, UnitStep,
+};
+use crate::record::{Nanos, TopicMessage};
+use crate::signal::calib::{Calibrator, CalibratorSettings, RmsDiff};
+use crate::signal::chain::{ChannelLayout, SensorChain, SensorChainSettings};
+use crate::signal::error::SignalError;
+use firmware_protocol::{LineState, LineStates, SampleBatch, UnitMsg};
+use serde::{Deserialize, Serialize};
+
+/// Where the core's records go (the recorder, or a collector in tests and replay).
+pub trait Sink {
+    /// Records one message at `log_time` (unit time since the origin, ns).
+    fn put<M: TopicMessage>(&mut self, log_time: Nanos, msg: &M);
+}
+
+/// Everything the core needs to know about the run (stored in the recording's metadata
+/// as `run_config.core_config`, so `replay` rebuilds the same core).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CoreConfig {
+    /// The host's nominal pump (the live model's parameters).
+    pub pump: Pump,
+    /// Model options.
+    pub options: ModelOptions,
+    /// p0, f and the sequence.
+    pub drive: Drive,
+    /// Sensor transfer functions.
+    pub chain: SensorChainSettings,
+    /// Sampled channels, as a channel mask (bit c = ADC channel c).
+    pub channel_mask: u8,
+    /// Calibration settings.
+    pub calibrator: CalibratorSettings,
+    /// Record every n-th sample on the per-sample topics (the raw batches are full rate).
+    pub decimate: u32,
+    /// Where Q_av comes from.
+    pub q_av: QavMode,
+}
+
+/// Where Q_av comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum QavMode {
+    /// Given by hand, m³/s.
+    Given {
+        /// Q_av, m³/s.
+        q_av_m3_s: f64,
+    },
+    /// Least-squares slope of the balance's mass over the steady part ÷ water density.
+    Balance {
+        /// Water density, kg/m³.
+        water_density_kg_m3: f64,
+        /// Readings before this run time are not used, s.
+        steady_from_s: f64,
+        /// Readings needed before the first estimate.
+        min_readings: usize,
+    },
+}
+
+/// The run summary (the `--json` object of `run` and `replay`; names are a public interface).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// The MCAP file written (or replayed).
+    pub output: String,
+    /// Unit time from the first sample to the last, s.
+    pub duration_s: f64,
+    /// Whole cycles completed (after the warm-up).
+    pub cycles: u64,
+    /// Samples received (per channel).
+    pub samples: u64,
+    /// Samples lost (gaps in the batch sequence counter × batch size) plus records the
+    /// recorder had to drop.
+    pub dropped: u64,
+    /// Frames rejected for a bad CRC.
+    pub crc_errors: u64,
+    /// Q_av from the balance (or given), µL/s; null when unknown.
+    pub q_av_balance_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// Mean of Q(t) over the steady whole cycles, calibrated with the final Q_av, ÷ the
+    /// calibration's mean factor, µL/s: equals the balance's Q_av when the calibration is
+    /// consistent (same whole cycles in both).
+    pub q_av_measured_ul_s: Option<f64>,
+    /// The live model's average outlet flow over the same whole cycles, µL/s.
+    pub q_av_model_ul_s: Option<f64>,
+    /// RMS of measured − model Q over the steady cycles, µL/s.
+    pub q_rms_diff_ul_s: Option<f64>,
+}
+
+/// The processing core.
+pub struct HostCore {
+    cfg: CoreConfig,
+    chain: SensorChain,
+    calib: Calibrator,
+    model: PumpModel,
+    origin_us: Option<u64>,
+    first_sample_s: Option<f64>,
+    last_sample_s: f64,
+    samples: u64,
+    lost_samples: u64,
+    next_sequence: Option<u32>,
+    decimate_phase: u32,
+    /// Steady-cycle accumulation of measured Q and of the model's outlet volume.
+    q_sum: f64,
+    q_count: u64,
+    /// The open cycle's sums, committed at its end (only whole cycles count).
+    q_sum_open: f64,
+    q_count_open: u64,
+    dp_sum: f64,
+    dp_count: u64,
+    dp_sum_open: f64,
+    dp_count_open: u64,
+    rms: RmsDiff,
+    model_volume_m3: f64,
+    model_volume_open_m3: f64,
+    /// Start of the open cycle and total duration of the committed ones, s.
+    cycle_open_t_s: f64,
+    committed_s: f64,
+    model_volume_t1_s: f64,
+    last_model_volumes: [f64; 3],
+    current_states: [bool; 3],
+    cycles: u64,
+    cycle_open: Option<u32>,
+    q_av_stderr_m3_s: Option<f64>,
+    late_step_events: u64,
+    mass_points: Vec<(f64, f64)>,
+}
+
+fn high(s: LineState) -> Option<bool> {
+    match s {
+        LineState::High => Some(true),
+        LineState::Low => Some(false),
+        LineState::Vented => None,
+    }
+}
+
+impl HostCore {
+    /// A core for `cfg`.
+    pub fn new(cfg: CoreConfig) -> Result<Self, CoreError> {
+        let chain = SensorChain::new(cfg.chain, ChannelLayout::from_mask_bits(cfg.channel_mask)?)?;
+        let calib = Calibrator::new(cfg.calibrator)?;
+        let model = PumpModel::new(&cfg.pump, &cfg.options, cfg.drive.p0_pa, 1e-3)?;
+        Ok(HostCore {
+            chain,
+            calib,
+            model,
+            origin_us: None,
+            first_sample_s: None,
+            last_sample_s: 0.0,
+            samples: 0,
+            lost_samples: 0,
+            next_sequence: None,
+            decimate_phase: 0,
+            q_sum: 0.0,
+            q_count: 0,
+            q_sum_open: 0.0,
+            q_count_open: 0,
+            dp_sum: 0.0,
+            dp_count: 0,
+            dp_sum_open: 0.0,
+            dp_count_open: 0,
+            rms: RmsDiff::default(),
+            model_volume_m3: 0.0,
+            model_volume_open_m3: 0.0,
+            cycle_open_t_s: 0.0,
+            committed_s: 0.0,
+            model_volume_t1_s: 0.0,
+            last_model_volumes: [0.0; 3],
+            current_states: [false; 3],
+            cycles: 0,
+            cycle_open: None,
+            q_av_stderr_m3_s: None,
+            late_step_events: 0,
+            mass_points: Vec::new(),
+            cfg,
+        })
+        .and_then(|mut c: HostCore| {
+            if let QavMode::Given { q_av_m3_s } = c.cfg.q_av {
+                c.set_q_av(q_av_m3_s, None)?;
+            }
+            Ok(c)
+        })
+    }
+
+    /// Sets the run's origin (unit time of the first commanded edge), µs.
+    pub fn set_origin(&mut self, t_unit_us: u64) {
+        if self.origin_us.is_none() {
+            self.origin_us = Some(t_unit_us);
+        }
+    }
+
+    fn t_s(&self, t_unit_us: u64) -> f64 {
+        let o = self.origin_us.unwrap_or(0);
+        (t_unit_us as f64 - o as f64) * 1e-6
+    }
+
+    fn nanos(t_s: f64) -> Nanos {
+        Nanos::from_secs_f64(t_s.max(0.0))
+    }
+
+    /// Q_av known (from the balance or given), m³/s, with its standard error.
+    pub fn set_q_av(&mut self, q_av_m3_s: f64, stderr_m3_s: Option<f64>) -> Result<(), CoreError> {
+        self.calib.set_q_av_m3_s(q_av_m3_s)?;
+        self.q_av_stderr_m3_s = stderr_m3_s;
+        Ok(())
+    }
+
+    /// A balance reading at run time `t_s` (mass in kg): refits Q_av over the steady part.
+    pub fn on_balance(&mut self, t_s: f64, mass_kg: f64) -> Result<(), CoreError> {
+        if let QavMode::Balance {
+            water_density_kg_m3,
+            steady_from_s,
+            min_readings,
+        } = self.cfg.q_av
+        {
+            if t_s >= steady_from_s && mass_kg.is_finite() {
+                self.mass_points.push((t_s, mass_kg));
+                if self.mass_points.len() >= min_readings.max(3) {
+                    if let Some((slope, se)) = mass_slope(&self.mass_points) {
+                        if slope > 0.0 {
+                            self.set_q_av(
+                                slope / water_density_kg_m3,
+                                Some(se / water_density_kg_m3),
+                            )?;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Handles one message from the unit.
+    pub fn on_unit_msg(&mut self, msg: &UnitMsg, sink: &mut impl Sink) -> Result<(), CoreError> {
+        match msg {
+            UnitMsg::StepEvent {
+                step_index,
+                cycle_index,
+                t_edge_us,
+                lines,
+            } => self.on_step(*step_index, *cycle_index, t_edge_us.0, *lines, sink),
+            UnitMsg::SampleBatch(b) => self.on_batch(b, sink),
+            _ => Ok(()),
+        }
+    }
+
+    /// A step edge at unit time `t_edge_us`.
+    pub fn on_step(
+        &mut self,
+        step_index: u8,
+        cycle_index: u32,
+        t_edge_us: u64,
+        lines: LineStates,
+        sink: &mut impl Sink,
+    ) -> Result<(), CoreError> {
+        self.set_origin(t_edge_us);
+        let t = self.t_s(t_edge_us);
+        sink.put(
+            Self::nanos(t),
+            &UnitStep {
+                t_unit_us: t_edge_us,
+                step_index,
+                cycle_index,
+                lines: lines.into(),
+            },
+        );
+        if t < self.model_volume_t1_s - 1e-9 {
+            self.late_step_events += 1;
+        }
+        self.model.advance_to(t.max(self.model_volume_t1_s));
+        self.account_model_volume();
+        let states = [lines.v1, lines.c, lines.v2];
+        let mut cmd = self.model.commanded();
+        for (c, s) in cmd.iter_mut().zip(states) {
+            if let Some(h) = high(s) {
+                *c = h;
+            }
+        }
+        self.model.command(cmd);
+        self.current_states = cmd;
+        if step_index == 0 {
+            if let Some(open) = self.cycle_open {
+                self.cycles += 1;
+                if open >= self.cfg.calibrator.first_steady_cycle {
+                    self.q_sum += self.q_sum_open;
+                    self.q_count += self.q_count_open;
+                    self.dp_sum += self.dp_sum_open;
+                    self.dp_count += self.dp_count_open;
+                    self.model_volume_m3 += self.model_volume_open_m3;
+                    self.committed_s += t - self.cycle_open_t_s;
+                }
+            }
+            self.q_sum_open = 0.0;
+            self.q_count_open = 0;
+            self.dp_sum_open = 0.0;
+            self.dp_count_open = 0;
+            self.model_volume_open_m3 = 0.0;
+            self.cycle_open_t_s = t;
+            self.cycle_open = Some(cycle_index);
+            self.calib.cycle_start(cycle_index, t)?;
+        }
+        Ok(())
+    }
+
+    /// Adds the model's routed outlet volume since the last call (routing constant in between).
+    fn account_model_volume(&mut self) {
+        let v = self.model.volumes_m3();
+        let steady = self
+            .cycle_open
+            .is_some_and(|c| c >= self.cfg.calibrator.first_steady_cycle);
+        if steady {
+            let r = routes(self.current_states);
+            for m in 0..3 {
+                if r[m] == crate::model::sequence::Route::Outlet {
+                    self.model_volume_open_m3 += v[m] - self.last_model_volumes[m];
+                }
+            }
+        }
+        self.model_volume_t1_s = self.model.membranes()[0].time_s();
+        self.last_model_volumes = v;
+    }
+
+    /// A batch of samples.
+    pub fn on_batch(&mut self, b: &SampleBatch, sink: &mut impl Sink) -> Result<(), CoreError> {
+        let raw = RawBatch::from(b);
+        if let Some(next) = self.next_sequence {
+            let gap = b.sequence.wrapping_sub(next);
+            if gap != 0 && gap < u32::MAX / 2 {
+                let per = (b.counts.as_slice().len() / usize::from(b.channel_count.max(1))) as u64;
+                self.lost_samples += u64::from(gap) * per;
+            }
+        }
+        self.next_sequence = Some(b.sequence.wrapping_add(1));
+        let t_first = self.t_s(b.t_first_us.0);
+        sink.put(Self::nanos(t_first), &raw);
+        let adc = self.cfg.chain.adc;
+        let cc = usize::from(b.channel_count);
+        let steady_from = self.cfg.calibrator.first_steady_cycle;
+        for (i, item) in self.chain.convert_batch(b).enumerate() {
+            let (t_unit, p) = item?;
+            let t = self.t_s(t_unit.0);
+            self.samples += 1;
+            self.first_sample_s.get_or_insert(t);
+            self.last_sample_s = t;
+            let c = self.calib.push(t, p.dp_pa)?;
+            if t >= self.model_volume_t1_s {
+                self.model.advance_to(t);
+            }
+            let ms = self.model.sample();
+            let steady = self.cycle_open.is_some_and(|c| c >= steady_from);
+            if steady {
+                self.dp_sum_open += p.dp_pa;
+                self.dp_count_open += 1;
+            }
+            if let (Some(q), true) = (c.q_m3_s, steady) {
+                self.q_sum_open += q;
+                self.q_count_open += 1;
+                self.rms.push(q / M3_PER_UL, ms.q_out_m3_s / M3_PER_UL);
+            }
+            self.decimate_phase += 1;
+            if self.decimate_phase >= self.cfg.decimate.max(1) {
+                self.decimate_phase = 0;
+                let n = Self::nanos(t);
+                let counts = &b.counts.as_slice()[i * cc..(i + 1) * cc];
+                sink.put(
+                    n,
+                    &SignalVolts {
+                        t_s: t,
+                        volts: counts.iter().map(|&k| adc.volts_from_counts(k)).collect(),
+                    },
+                );
+                sink.put(
+                    n,
+                    &DeltaP {
+                        t_s: t,
+                        p_a_pa: p.p_a_pa,
+                        p_b_pa: p.p_b_pa,
+                        delta_p_pa: p.dp_pa,
+                    },
+                );
+                sink.put(
+                    n,
+                    &QMeasured {
+                        t_s: t,
+                        q_ul_s: c.q_m3_s.map_or(f64::NAN, |q| q / M3_PER_UL),
+                        calibrated: c.q_m3_s.is_some(),
+                    },
+                );
+                let m = &ms.membranes;
+                sink.put(
+                    n,
+                    &ModelQ {
+                        t_s: t,
+                        q_out_ul_s: ms.q_out_m3_s / M3_PER_UL,
+                        q_in_ul_s: ms.q_in_m3_s / M3_PER_UL,
+                        q_v1_ul_s: m[0].q_m3_s / M3_PER_UL,
+                        q_c_ul_s: m[1].q_m3_s / M3_PER_UL,
+                        q_v2_ul_s: m[2].q_m3_s / M3_PER_UL,
+                    },
+                );
+                sink.put(
+                    n,
+                    &LinePressures {
+                        t_s: t,
+                        measured_kpa: p.line_pa.map(|x| x.map_or(f64::NAN, |v| v / 1e3)),
+                        model_kpa: [
+                            m[0].line_pressure_pa / 1e3,
+                            m[1].line_pressure_pa / 1e3,
+                            m[2].line_pressure_pa / 1e3,
+                        ],
+                    },
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Samples received so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// Samples lost to sequence gaps.
+    pub fn lost_samples(&self) -> u64 {
+        self.lost_samples
+    }
+
+    /// Whole cycles completed.
+    pub fn cycles(&self) -> u64 {
+        self.cycles
+    }
+
+    /// Step events that arrived after samples past their edge.
+    pub fn late_step_events(&self) -> u64 {
+        self.late_step_events
+    }
+
+    /// The summary so far (the caller fills `output`, `crc_errors` and recorder drops).
+    pub fn summary(&self) -> Summary {
+        let k = self.cfg.calibrator.mean_factor;
+        let dur_model = Some(self.committed_s).filter(|d| *d > 0.0);
+        Summary {
+            output: String::new(),
+            duration_s: self
+                .first_sample_s
+                .map_or(0.0, |t0| self.last_sample_s - t0),
+            cycles: self.cycles,
+            samples: self.samples,
+            dropped: self.lost_samples,
+            crc_errors: 0,
+            q_av_balance_ul_s: self.calib.q_av_m3_s().map(|q| q / M3_PER_UL),
+            q_av_balance_stderr_ul_s: self.q_av_stderr_m3_s.map(|q| q / M3_PER_UL),
+            q_av_measured_ul_s: match (self.calib.scale_m3_s_per_pa(), self.dp_count) {
+                (Some(scale), n) if n > 0 => Some(scale * self.dp_sum / n as f64 / k / M3_PER_UL),
+                _ => None,
+            },
+            q_av_model_ul_s: dur_model.map(|d| self.model_volume_m3 / d / M3_PER_UL),
+            q_rms_diff_ul_s: self.rms.rms(),
+        }
+    }
+}
+
+/// Least-squares slope of mass vs time with its standard error (n − 2 dof), kg/s.
+pub fn mass_slope(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    let n = points.len();
+    if n < 3 {
+        return None;
+    }
+    let nf = n as f64;
+    let tm = points.iter().map(|p| p.0).sum::<f64>() / nf;
+    let mm = points.iter().map(|p| p.1).sum::<f64>() / nf;
+    let sxx: f64 = points.iter().map(|p| (p.0 - tm).powi(2)).sum();
+    if sxx <= 0.0 {
+        return None;
+    }
+    let sxy: f64 = points.iter().map(|p| (p.0 - tm) * (p.1 - mm)).sum();
+    let slope = sxy / sxx;
+    let ssr: f64 = points
+        .iter()
+        .map(|p| (p.1 - mm - slope * (p.0 - tm)).powi(2))
+        .sum();
+    Some((slope, (ssr / (nf - 2.0) / sxx).sqrt()))
+}
+
+/// A core that could not start or process.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CoreError {
+    /// Signal chain or calibration.
+    #[error(transparent)]
+    Signal(#[from] SignalError),
+    /// Model parameters.
+    #[error(transparent)]
+    Param(#[from] crate::model::pump::ParamError),
+}

@@ -1,0 +1,3 @@
+//! The bench service: the host's processing core and the async session around it.
+pub mod core;
+pub mod session;

@@ -1,0 +1,230 @@
+//! The thin async shell around [`SimUnit`]: time from `tokio::time`, messages from a
+//! link, link-level fault injection.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use firmware_protocol::{HostMsg, UnitMicros, UnitMsg};
+use tokio::sync::mpsc;
+use tokio::time::{sleep_until, Instant};
+use tokio_util::sync::CancellationToken;
+
+use super::settings::{Faults, Unplug};
+use super::sim::SimUnit;
+use crate::link::{self, FaultyTx, LinkError, LinkErrorKind, MsgRx, MsgTx, StreamTx};
+
+/// Messages buffered between the link reader and the unit.
+const RX_QUEUE_DEPTH: usize = 64;
+
+/// Why [`run_unit`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum UnitOutcome {
+    /// The cancellation token was triggered.
+    Cancelled,
+    /// The host hung up (the receiver or the sender reported `Disconnected`).
+    HostDisconnected,
+    /// [`Faults::unplug_at`] was reached (with [`Unplug::Silent`], returned once cancelled).
+    Unplugged,
+}
+
+/// Wraps a byte-stream sender so that it corrupts every `faults.corrupt_tx_every`th frame
+/// (one body byte flipped: the host counts a CRC or framing error). Only corruption is
+/// configured here; [`run_unit`] itself drops frames and adds latency.
+pub fn faulty_unit_tx<W>(tx: StreamTx<W, UnitMsg>, faults: &Faults) -> FaultyTx<W, UnitMsg> {
+    FaultyTx::new(
+        tx,
+        link::Faults {
+            drop_every: None,
+            corrupt_every: faults.corrupt_tx_every,
+            latency: Duration::ZERO,
+        },
+    )
+}
+
+/// The unit clock on the tokio clock: unit time `base` at `start`.
+#[derive(Debug, Clone, Copy)]
+struct Clock {
+    start: Instant,
+    base: u64,
+}
+
+impl Clock {
+    fn unit_now(&self) -> UnitMicros {
+        let us = u64::try_from(self.start.elapsed().as_micros()).unwrap_or(u64::MAX);
+        UnitMicros(self.base.saturating_add(us))
+    }
+
+    fn instant(&self, t: UnitMicros) -> Instant {
+        let us = t.0.saturating_sub(self.base);
+        self.start
+            .checked_add(Duration::from_micros(us))
+            .unwrap_or_else(far_future)
+    }
+}
+
+fn far_future() -> Instant {
+    Instant::now() + Duration::from_secs(365 * 24 * 3600)
+}
+
+/// What the reader forwards: a message with the receiver's dropped-frame total, or the
+/// receiver's error.
+type Received = Result<(HostMsg, u64), LinkError>;
+
+/// Runs the simulated unit on a link until `cancel` fires, the host hangs up or the
+/// unplug fault triggers.
+///
+/// Time is read only through `tokio::time` (the unit clock is `unit.now()` at the call plus
+/// the tokio time elapsed since), so tests run under `start_paused = true`. Received
+/// messages go to [`SimUnit::on_message`] at their arrival time (plus
+/// [`Faults::rx_latency`]); the unit is advanced every [`SimUnit::tick_hint_us`]; frames the
+/// receiver dropped are reported through [`SimUnit::on_frame_errors`]. Outgoing messages
+/// leave after [`Faults::tx_latency`], every [`Faults::drop_tx_every`]th is dropped.
+///
+/// Errors: a link error other than `Disconnected`.
+pub async fn run_unit(
+    mut unit: SimUnit,
+    mut tx: impl MsgTx<UnitMsg>,
+    mut rx: impl MsgRx<HostMsg>,
+    cancel: CancellationToken,
+) -> Result<UnitOutcome, LinkError> {
+    let (in_tx, mut in_rx) = mpsc::channel::<Received>(RX_QUEUE_DEPTH);
+    // The receiver runs in its own future so that no pending `recv` is ever dropped by the
+    // select loop (the trait does not promise cancel safety).
+    let reader = async move {
+        loop {
+            let received = rx.recv().await;
+            let stats = rx.stats();
+            let dropped = stats.crc_errors.saturating_add(stats.decode_errors);
+            let end = received.is_err();
+            if in_tx.send(received.map(|m| (m, dropped))).await.is_err() || end {
+                break;
+            }
+        }
+        std::future::pending::<()>().await;
+    };
+    let serve = serve(&mut unit, &mut tx, &mut in_rx, &cancel);
+    tokio::select! {
+        biased;
+        outcome = serve => outcome,
+        () = reader => Ok(UnitOutcome::Cancelled),
+    }
+}
+
+/// Sends one message unless the drop fault takes it. `Ok(false)` = cancelled meanwhile.
+async fn send_one(
+    tx: &mut impl MsgTx<UnitMsg>,
+    msg: &UnitMsg,
+    counter: &mut u64,
+    drop_every: Option<u64>,
+    cancel: &CancellationToken,
+) -> Result<bool, LinkError> {
+    *counter = counter.wrapping_add(1);
+    if matches!(drop_every, Some(k) if k > 0 && *counter % k == 0) {
+        return Ok(true);
+    }
+    tokio::select! {
+        biased;
+        () = cancel.cancelled() => Ok(false),
+        sent = tx.send(msg) => sent.map(|()| true),
+    }
+}
+
+/// Maps a link error: a hang-up is an outcome, the rest an error.
+fn link_outcome(e: LinkError) -> Result<UnitOutcome, LinkError> {
+    if e.kind == LinkErrorKind::Disconnected {
+        Ok(UnitOutcome::HostDisconnected)
+    } else {
+        Err(e)
+    }
+}
+
+async fn serve(
+    unit: &mut SimUnit,
+    tx: &mut impl MsgTx<UnitMsg>,
+    in_rx: &mut mpsc::Receiver<Received>,
+    cancel: &CancellationToken,
+) -> Result<UnitOutcome, LinkError> {
+    let faults = unit.faults().clone();
+    let clock = Clock {
+        start: Instant::now(),
+        base: unit.now().0,
+    };
+    let mut out: Vec<UnitMsg> = Vec::new();
+    let mut tx_queue: VecDeque<(Instant, UnitMsg)> = VecDeque::new();
+    let mut rx_queue: VecDeque<(Instant, HostMsg)> = VecDeque::new();
+    let mut sent_count = 0u64;
+    let mut dropped_seen = 0u64;
+    let mut next_tick = Instant::now() + Duration::from_micros(unit.tick_hint_us());
+    let unplug_at = faults.unplug_at.map(|t| clock.instant(t));
+    loop {
+        if unplug_at.is_some_and(|at| Instant::now() >= at) {
+            if faults.unplug == Unplug::Silent {
+                cancel.cancelled().await;
+            }
+            return Ok(UnitOutcome::Unplugged);
+        }
+        let far = far_future();
+        let rx_due = rx_queue.front().map_or(far, |(t, _)| *t);
+        let tx_due = tx_queue.front().map_or(far, |(t, _)| *t);
+        tokio::select! {
+            biased;
+            () = cancel.cancelled() => return Ok(UnitOutcome::Cancelled),
+            () = sleep_until(unplug_at.unwrap_or(far)), if unplug_at.is_some() => continue,
+            received = in_rx.recv() => match received {
+                None => return Ok(UnitOutcome::HostDisconnected),
+                Some(Err(e)) => return link_outcome(e),
+                Some(Ok((msg, dropped))) => {
+                    let now = clock.unit_now();
+                    if dropped > dropped_seen {
+                        let n = u32::try_from(dropped - dropped_seen).unwrap_or(u32::MAX);
+                        unit.on_frame_errors(now, n, &mut out);
+                        dropped_seen = dropped;
+                    }
+                    if faults.rx_latency.is_zero() {
+                        unit.on_message(now, &msg, &mut out);
+                    } else {
+                        rx_queue.push_back((Instant::now() + faults.rx_latency, msg));
+                    }
+                }
+            },
+            () = sleep_until(rx_due), if !rx_queue.is_empty() => {
+                if let Some((_, msg)) = rx_queue.pop_front() {
+                    unit.on_message(clock.unit_now(), &msg, &mut out);
+                }
+            }
+            () = sleep_until(tx_due), if !tx_queue.is_empty() => {
+                let now = Instant::now();
+                while tx_queue.front().is_some_and(|(t, _)| *t <= now) {
+                    let Some((_, msg)) = tx_queue.pop_front() else { break };
+                    match send_one(tx, &msg, &mut sent_count, faults.drop_tx_every, cancel).await {
+                        Ok(true) => {}
+                        Ok(false) => return Ok(UnitOutcome::Cancelled),
+                        Err(e) => return link_outcome(e),
+                    }
+                }
+            }
+            () = sleep_until(next_tick) => {
+                unit.advance(clock.unit_now(), &mut out);
+                let tick = Duration::from_micros(unit.tick_hint_us());
+                next_tick += tick;
+                let now = Instant::now();
+                if next_tick <= now {
+                    next_tick = now + tick;
+                }
+            }
+        }
+        if faults.tx_latency.is_zero() {
+            for msg in out.drain(..) {
+                match send_one(tx, &msg, &mut sent_count, faults.drop_tx_every, cancel).await {
+                    Ok(true) => {}
+                    Ok(false) => return Ok(UnitOutcome::Cancelled),
+                    Err(e) => return link_outcome(e),
+                }
+            }
+        } else {
+            let due = Instant::now() + faults.tx_latency;
+            tx_queue.extend(out.drain(..).map(|m| (due, m)));
+        }
+    }
+}

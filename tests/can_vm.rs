@@ -1,0 +1,250 @@
+//! SocketCAN tests on virtual CAN interfaces. Always compiled; skipped (with
+//! a note) unless `PUMPBENCH_VCAN` names an interface. They run in the CAN
+//! VM: `.ci/can-vm-tests.sh` (CANVM_IFACES="vcan0 vcan1", PUMPBENCH_VCAN=vcan0).
+//!
+//! Every socket sees every frame on an interface and libtest runs tests in
+//! parallel, so each test owns its identifiers (kernel filters) or its
+//! interface: frame tests use ids 0x7A0–0x7AF / 0x7B0 on `PUMPBENCH_VCAN`;
+//! the message test (protocol ids) alone uses `PUMPBENCH_VCAN2` (default
+//! `vcan1`), and takes that interface down and up again.
+//!
+//! `can-vm/run-in-vm.sh` passes only `RUST_*` and `CARGO_*` variables into
+//! the VM, so `CARGO_PUMPBENCH_VCAN` / `CARGO_PUMPBENCH_VCAN2` are accepted as
+//! the same settings (the CI script sets both spellings).
+
+use std::io::Write;
+use std::time::Duration;
+
+use firmware_protocol::can::{CanFrame, CanId};
+use firmware_protocol::{
+    ChannelMask, CommandKind, HostMsg, LineState, LineStates, SampleBatch, SampleCounts,
+    UnitConfig, UnitMicros, UnitMsg,
+};
+use pumpbench::link::can::{open_can, open_socketcan, CanFrameRx, CanFrameTx, CanSpec};
+use pumpbench::link::{LinkErrorKind, MsgRx, MsgTx};
+use tokio::time::timeout;
+
+const LIMIT: Duration = Duration::from_secs(20);
+
+/// `NAME`, else `CARGO_NAME` (the spelling that survives run-in-vm.sh).
+fn setting(name: &str) -> Option<String> {
+    [name.to_string(), format!("CARGO_{name}")]
+        .iter()
+        .filter_map(|k| std::env::var(k).ok())
+        .find(|v| !v.is_empty())
+}
+
+fn vcan() -> Option<String> {
+    match setting("PUMPBENCH_VCAN") {
+        Some(s) => Some(s),
+        None => {
+            // straight to stderr, past libtest's capture, so the note shows
+            let _ = writeln!(
+                std::io::stderr(),
+                "skipped: set PUMPBENCH_VCAN to a vcan interface (run .ci/can-vm-tests.sh, \
+                 which runs these tests in a VM with vcan0 and vcan1)"
+            );
+            None
+        }
+    }
+}
+
+fn vcan2() -> String {
+    setting("PUMPBENCH_VCAN2").unwrap_or_else(|| "vcan1".to_string())
+}
+
+fn frame(id: u16, data: &[u8]) -> CanFrame {
+    CanFrame::new(CanId::new(id).unwrap(), data).unwrap()
+}
+
+#[tokio::test]
+async fn frames_round_trip_in_order_and_filters_apply() {
+    let Some(iface) = vcan() else { return };
+    let (mut tx, _rx_own) = open_socketcan(&iface).unwrap();
+    let (_tx2, mut rx) = open_socketcan(&iface).unwrap();
+    rx.set_id_filter(&[0x7A0, 0x7A1, 0x7A2]).unwrap();
+    let n = 2000u32;
+    let sender = tokio::spawn(async move {
+        for i in 0..n {
+            let id = 0x7A0 + (i % 3) as u16;
+            tx.send_frame(&frame(0x7B0, &[0xEE])).await.unwrap(); // filtered out
+            let b = i.to_le_bytes();
+            tx.send_frame(&frame(id, &b[..(i % 5) as usize]))
+                .await
+                .unwrap();
+        }
+        tx
+    });
+    for i in 0..n {
+        let f = timeout(LIMIT, rx.recv_frame()).await.unwrap().unwrap();
+        let b = i.to_le_bytes();
+        assert_eq!(f, frame(0x7A0 + (i % 3) as u16, &b[..(i % 5) as usize]));
+    }
+    sender.await.unwrap();
+    let s = rx.rx_stats();
+    assert_eq!((s.frames, s.ignored, s.malformed), (u64::from(n), 0, 0));
+}
+
+#[tokio::test]
+async fn only_standard_data_frames_reach_the_link() {
+    let Some(iface) = vcan() else { return };
+    // a raw socketcan socket plays a foreign node using extended ids
+    use socketcan::{EmbeddedFrame, ExtendedId};
+    let foreign = socketcan::tokio::CanSocket::open(&iface).unwrap();
+    let (_tx, mut rx) = open_socketcan(&iface).unwrap();
+    rx.set_id_filter(&[0x7A8]).unwrap();
+    let ext = socketcan::CanFrame::new(ExtendedId::new(0x7A8).unwrap(), &[1, 2]).unwrap();
+    foreign.write_frame(ext).await.unwrap();
+    let std_frame =
+        socketcan::CanFrame::new(socketcan::StandardId::new(0x7A8).unwrap(), &[3]).unwrap();
+    foreign.write_frame(std_frame).await.unwrap();
+    // the extended frame with the same low bits never arrives: standard data frames only
+    let f = timeout(LIMIT, rx.recv_frame()).await.unwrap().unwrap();
+    assert_eq!(f, frame(0x7A8, &[3]));
+}
+
+fn configure() -> HostMsg {
+    use LineState::{High as H, Low as L};
+    let mut cfg = UnitConfig {
+        p0_pa: [20_000, 20_000, -20_000],
+        pressure_limit_pa: 40_000,
+        sample_rate_hz: 1000,
+        channel_mask: ChannelMask::ALL,
+        samples_per_batch: 48,
+        step_period_us: 50_000,
+        heartbeat_timeout_ms: 500,
+        ..UnitConfig::default()
+    };
+    for i in 0..16u8 {
+        let s = |b: u8| if (i >> b) & 1 == 1 { H } else { L };
+        cfg.sequence
+            .push(LineStates {
+                v1: s(0),
+                c: s(1),
+                v2: s(2),
+            })
+            .unwrap();
+    }
+    HostMsg::Configure(cfg)
+}
+
+fn batch(sequence: u32) -> UnitMsg {
+    let counts: Vec<u16> = (0..240u32)
+        .map(|i| ((i * 31 + sequence) & 0x0FFF) as u16)
+        .collect();
+    UnitMsg::SampleBatch(SampleBatch {
+        t_first_us: UnitMicros(1_000_000 + u64::from(sequence) * 48_000),
+        sample_period_us: 1000,
+        sequence,
+        channel_count: 5,
+        counts: SampleCounts::from_slice(&counts).unwrap(),
+    })
+}
+
+fn ip_link(iface: &str, state: &str) -> bool {
+    match std::process::Command::new("ip")
+        .args(["link", "set", iface, state])
+        .status()
+    {
+        Ok(s) => s.success(),
+        Err(e) => {
+            eprintln!("note: cannot run `ip link set {iface} {state}`: {e}");
+            false
+        }
+    }
+}
+
+#[tokio::test]
+async fn host_and_unit_exchange_messages_then_the_interface_goes_down() {
+    if vcan().is_none() {
+        return;
+    }
+    let iface = vcan2();
+    let spec: CanSpec = iface.parse().unwrap();
+    let (mut htx, mut hrx) = match open_can::<HostMsg, UnitMsg>(&spec).await {
+        Ok(link) => link,
+        Err(e) if e.kind == LinkErrorKind::Disconnected => {
+            eprintln!(
+                "skipped: second interface {iface} missing ({e}); set CANVM_IFACES=\"vcan0 vcan1\""
+            );
+            return;
+        }
+        Err(e) => panic!("{e}"),
+    };
+    let (mut utx, mut urx) = open_can::<UnitMsg, HostMsg>(&spec).await.unwrap();
+
+    // host → unit
+    let cmds = [
+        HostMsg::Hello {
+            protocol_version: firmware_protocol::PROTOCOL_VERSION,
+        },
+        configure(),
+        HostMsg::Start {
+            start: firmware_protocol::StartTime::At(UnitMicros(123_456_789)),
+        },
+        HostMsg::Heartbeat { counter: 7 },
+        HostMsg::Vent,
+    ];
+    for c in &cmds {
+        htx.send(c).await.unwrap();
+    }
+    for c in &cmds {
+        assert_eq!(&timeout(LIMIT, urx.recv()).await.unwrap().unwrap(), c);
+    }
+
+    // unit → host: 40 full batches (82 frames each) read concurrently
+    let n = 40u32;
+    let reader = tokio::spawn(async move {
+        let mut got = Vec::new();
+        for _ in 0..=n {
+            got.push(timeout(LIMIT, hrx.recv()).await.unwrap().unwrap());
+        }
+        (got, hrx)
+    });
+    for seq in 0..n {
+        utx.send(&batch(seq)).await.unwrap();
+    }
+    utx.send(&UnitMsg::Ack {
+        command: CommandKind::Vent,
+    })
+    .await
+    .unwrap();
+    let (got, mut hrx) = reader.await.unwrap();
+    for (seq, m) in got.iter().take(n as usize).enumerate() {
+        assert_eq!(m, &batch(seq as u32));
+    }
+    let s = hrx.stats();
+    assert_eq!(s.messages, u64::from(n) + 1);
+    assert_eq!(s.rx_units, u64::from(n) * 82 + 1);
+    assert_eq!(s.decode_errors, 0, "{s:?}");
+
+    // interface down: a pending recv and a send both say Disconnected
+    let pending = tokio::spawn(async move { (hrx.recv().await, hrx) });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    if !ip_link(&iface, "down") {
+        eprintln!("note: interface-down check skipped");
+        pending.abort();
+        return;
+    }
+    let (r, _hrx) = timeout(LIMIT, pending).await.expect("no hang").unwrap();
+    let e = r.unwrap_err();
+    assert_eq!(e.kind, LinkErrorKind::Disconnected, "{e}");
+    let e = timeout(LIMIT, htx.send(&HostMsg::Vent))
+        .await
+        .unwrap()
+        .unwrap_err();
+    assert_eq!(e.kind, LinkErrorKind::Disconnected, "{e}");
+    assert!(ip_link(&iface, "up"));
+}
+
+#[tokio::test]
+async fn a_missing_interface_is_an_error() {
+    if vcan().is_none() {
+        return;
+    }
+    let e = open_socketcan("nosuchcan7").unwrap_err();
+    assert_eq!(e.kind, LinkErrorKind::Disconnected, "{e}");
+    assert!(e.context.contains("nosuchcan7"), "{e}");
+    let spec: CanSpec = "nosuchcan7".parse().unwrap();
+    assert!(open_can::<HostMsg, UnitMsg>(&spec).await.is_err());
+}
