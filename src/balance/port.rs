@@ -132,6 +132,11 @@ impl<S: AsyncRead + AsyncWrite + Unpin> BalancePort<S> {
         self.reader.counters()
     }
 
+    /// The stream, e.g. to send a raw command.
+    pub fn get_mut(&mut self) -> &mut S {
+        &mut self.stream
+    }
+
     /// The stream back.
     pub fn into_inner(self) -> S {
         self.stream

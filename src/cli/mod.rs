@@ -2,6 +2,7 @@
 
 pub mod model;
 pub mod plot;
+pub mod replay;
 pub mod run;
 pub mod young;
 
@@ -25,6 +26,8 @@ pub enum Command {
     Young(young::YoungArgs),
     /// Drive a unit (real or --sim), acquire, calibrate, run the model live, record MCAP.
     Run(Box<run::RunArgs>),
+    /// Re-run the signal chain and the model over a recording.
+    Replay(replay::ReplayArgs),
 }
 
 /// Runs the parsed command; returns the process exit code.
@@ -33,5 +36,6 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Model(a) => model::run(*a).map(|()| 0),
         Command::Young(a) => young::run(a).map(|()| 0),
         Command::Run(a) => run::run(*a),
+        Command::Replay(a) => replay::run(a),
     }
 }

@@ -209,6 +209,8 @@ pub fn run(a: RunArgs) -> Result<u8> {
     let cycle_s = steps as f64 / freq_hz;
     let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
     calib.first_steady_cycle = 1;
+    // A gap of 50 sample periods or more abandons the cycles it falls in (a lost link).
+    calib.max_sample_gap_s = 50.0 / f64::from(a.sample_rate_hz.max(1));
     calib.mean_factor = a.mean_factor.unwrap_or(if a.sim { 1.0 } else { 2.0 });
     if !(calib.mean_factor > 0.0 && calib.mean_factor <= 10.0) {
         bail!(

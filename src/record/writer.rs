@@ -455,8 +455,11 @@ impl Recorder {
             .mcap_write_options()
             .create(BufWriter::with_capacity(64 * 1024, counting))
             .map_err(|e| fail(e, &shared))?;
-        let channel_ids = register_topics(&mut writer).map_err(|e| fail(e, &shared))?;
+        // Metadata first: mcap 0.26 writes a Metadata record straight to the file even while
+        // a chunk (holding the schemas and channels) is open, and the chunk's header,
+        // written later by seeking back, then overwrites it.
         write_initial_metadata(&mut writer, metadata).map_err(|e| fail(e, &shared))?;
+        let channel_ids = register_topics(&mut writer).map_err(|e| fail(e, &shared))?;
         writer.flush().map_err(|e| fail(e, &shared))?;
 
         let (tx, rx) = mpsc::sync_channel(options.queue_capacity_messages);
@@ -846,6 +849,8 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         name: String,
         entries: BTreeMap<String, String>,
     ) -> Result<(), mcap::McapError> {
+        // Close the open chunk first (see `write_initial_metadata`'s caller).
+        self.writer.flush()?;
         self.writer.write_metadata(&mcap::records::Metadata {
             name,
             metadata: entries,

@@ -24,6 +24,9 @@ const NOBUFS_RETRY: Duration = Duration::from_millis(1);
 /// off or has no other node acknowledging.
 const NOBUFS_MAX_RETRIES: u32 = 1000;
 
+/// How often a waiting receiver checks the socket for a pending error.
+pub const ERROR_POLL: Duration = Duration::from_millis(100);
+
 /// `CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK`: a filter mask that matches
 /// standard data frames of one identifier only.
 const STD_DATA_MASK: u32 = 0x8000_0000 | 0x4000_0000 | 0x7FF;
@@ -87,6 +90,25 @@ pub fn open_socketcan(iface: &str) -> Result<(SocketCanTx, SocketCanRx), LinkErr
 }
 
 impl SocketCanRx {
+    /// One raw frame, or the socket's pending error.
+    ///
+    /// The kernel reports "interface went down / was removed" by setting the
+    /// socket error (`sk_err`), which epoll signals as `EPOLLERR` only; tokio's
+    /// read readiness does not wake on that, so a plain `read_frame` would
+    /// wait forever. A non-blocking read every [`ERROR_POLL`] returns that
+    /// error (or a frame) instead.
+    async fn read_raw(&self) -> io::Result<socketcan::CanFrame> {
+        loop {
+            tokio::select! {
+                r = self.sock.read_frame() => return r,
+                () = tokio::time::sleep(ERROR_POLL) => match self.sock.try_read_frame() {
+                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => {}
+                    r => return r,
+                },
+            }
+        }
+    }
+
     /// Receives only standard data frames with these identifiers (kernel
     /// filter). An empty list receives nothing.
     pub fn set_id_filter(&self, ids: &[u16]) -> Result<(), LinkError> {
@@ -148,11 +170,12 @@ fn send_error(iface: &str, e: &io::Error) -> LinkError {
 }
 
 impl CanFrameRx for SocketCanRx {
+    /// Interface down (ENETDOWN) or removed (ENODEV) is
+    /// [`LinkErrorKind::Disconnected`], reported within [`ERROR_POLL`].
     async fn recv_frame(&mut self) -> Result<CanFrame, LinkError> {
         loop {
             let raw = self
-                .sock
-                .read_frame()
+                .read_raw()
                 .await
                 .map_err(|e| link_error_from_io(&format!("receiving on {}", self.iface), &e))?;
             match from_socketcan(&raw) {
