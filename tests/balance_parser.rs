@@ -19,7 +19,13 @@ fn mode() -> impl Strategy<Value = Option<WeighMode>> {
 }
 
 fn reading() -> impl Strategy<Value = OhausReading> {
-    (-999_999_999_999_999i64..=999_999_999_999_999, 0u8..=15, unit(), any::<bool>(), mode())
+    (
+        -999_999_999_999_999i64..=999_999_999_999_999,
+        0u8..=15,
+        unit(),
+        any::<bool>(),
+        mode(),
+    )
         .prop_map(|(mantissa, decimals, unit, stable, mode)| OhausReading {
             mantissa,
             decimals,
@@ -118,13 +124,22 @@ fn the_brief_s_examples() {
         ("-0.0012 g", -0.0012e-3, MassUnit::Gram, true),
         ("  250.1 mg\r\n", 250.1e-6, MassUnit::Milligram, true),
         ("  0.1250 kg ?\n", 0.125, MassUnit::Kilogram, false),
-        ("\t 3.25 oz \r", 3.25 * 0.028_349_523_125, MassUnit::Ounce, true),
+        (
+            "\t 3.25 oz \r",
+            3.25 * 0.028_349_523_125,
+            MassUnit::Ounce,
+            true,
+        ),
     ];
     for (line, kg, unit, stable) in cases {
         let Ok(OhausLine::Reading(r)) = parse_line(line.as_bytes()) else {
             panic!("{line:?}");
         };
-        assert!((r.mass_kg() - kg).abs() <= 1e-15 * kg.abs().max(1e-9), "{line:?}: {}", r.mass_kg());
+        assert!(
+            (r.mass_kg() - kg).abs() <= 1e-15 * kg.abs().max(1e-9),
+            "{line:?}: {}",
+            r.mass_kg()
+        );
         assert_eq!((r.unit, r.stable), (unit, stable), "{line:?}");
     }
     assert_eq!(parse_line(b"ES\r\n"), Ok(OhausLine::ErrorReply));

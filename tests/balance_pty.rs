@@ -2,9 +2,10 @@
 //! serves the master, the host opens the slave by its path like a serial port.
 
 use pumpbench::balance::{
-    open_serial, serve_simulated_balance, BalanceCommand, BalanceError, BalancePort, PortSpec,
-    SimBalanceSettings, SimulatedBalance,
+    serve_simulated_balance, BalanceCommand, BalanceError, BalancePort, SimBalanceSettings,
+    SimulatedBalance, DEFAULT_BAUD_RATE,
 };
+use pumpbench::link::serial::{open_port, SerialSpec};
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_serial::{SerialPort, SerialStream};
@@ -26,8 +27,10 @@ fn balance() -> SimulatedBalance {
 fn setup() -> (BalancePort<SerialStream>, mpsc::Sender<f64>, SerialStream) {
     let (master, slave) = SerialStream::pair().expect("pty pair");
     let path = slave.name().expect("slave has a path");
-    let spec: PortSpec = format!("{path}@9600").parse().unwrap();
-    let host = open_serial(&spec).expect("open the slave by path");
+    // PORT without @BAUD: the balance's 9600 Bd default applies.
+    let spec = SerialSpec::parse_with_default(&path, DEFAULT_BAUD_RATE).unwrap();
+    assert_eq!(spec.baud, 9600);
+    let host = open_port(&spec).expect("open the slave by path");
     let (volume_tx, volume_rx) = mpsc::channel(16);
     tokio::spawn(serve_simulated_balance(balance(), master, volume_rx));
     // Keep the pair's own slave handle open for the test's duration.
@@ -43,7 +46,10 @@ async fn continuous_print_over_a_pty() {
         if i == 3 {
             volume.send(2e-6).await.unwrap(); // 2 mL → 1.9964 g
         }
-        let r = tokio::time::timeout(WAIT, port.next_reading()).await.unwrap().unwrap();
+        let r = tokio::time::timeout(WAIT, port.next_reading())
+            .await
+            .unwrap()
+            .unwrap();
         readings.push(r);
     }
     let c = port.counters();
@@ -54,7 +60,10 @@ async fn continuous_print_over_a_pty() {
     assert!((last.mass_kg() - 1.9964e-3).abs() < 1e-10, "{last:?}");
     // Readings arrive about one print interval apart.
     let span = readings[9].received_at - readings[1].received_at;
-    assert!(span >= Duration::from_secs_f64(8.0 * PRINT_INTERVAL_S * 0.5), "{span:?}");
+    assert!(
+        span >= Duration::from_secs_f64(8.0 * PRINT_INTERVAL_S * 0.5),
+        "{span:?}"
+    );
     port.send(BalanceCommand::StopPrinting).await.unwrap();
 }
 
@@ -78,8 +87,12 @@ async fn unknown_command_gets_es() {
     let (_volume_tx, volume_rx) = mpsc::channel(1);
     tokio::spawn(serve_simulated_balance(balance(), master, volume_rx));
     let mut port = BalancePort::new(slave);
-    tokio::io::AsyncWriteExt::write_all(port_stream(&mut port), b"XX\r\n").await.unwrap();
-    let got = tokio::time::timeout(WAIT, port.next_reading()).await.unwrap();
+    tokio::io::AsyncWriteExt::write_all(port_stream(&mut port), b"XX\r\n")
+        .await
+        .unwrap();
+    let got = tokio::time::timeout(WAIT, port.next_reading())
+        .await
+        .unwrap();
     assert!(matches!(got, Err(BalanceError::ErrorReply)));
     assert_eq!(port.counters().error_replies, 1);
 }

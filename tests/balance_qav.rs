@@ -43,7 +43,10 @@ fn slope_and_stderr_match_theory() {
             SLOPE_KG_S
         );
         let ratio = e.slope_stderr_kg_s / theory_se;
-        assert!((0.8..1.2).contains(&ratio), "seed {seed}: stderr ratio {ratio}");
+        assert!(
+            (0.8..1.2).contains(&ratio),
+            "seed {seed}: stderr ratio {ratio}"
+        );
         assert!((e.q_av_m3_s - e.slope_kg_s / WATER_DENSITY_20C_KG_M3).abs() < 1e-30);
         assert!((e.q_av_stderr_m3_s - e.slope_stderr_kg_s / WATER_DENSITY_20C_KG_M3).abs() < 1e-30);
         assert!((e.residual_sd_kg / sigma_kg - 1.0).abs() < 0.2);
@@ -73,15 +76,22 @@ fn steady_start_and_unstable_setting() {
             est.push(t, m, !unstable).unwrap();
         }
     };
-    let settings = QavSettings { steady_from_s: 10.0, ..QavSettings::default() };
+    let settings = QavSettings {
+        steady_from_s: 10.0,
+        ..QavSettings::default()
+    };
     let mut excl = QavEstimator::new(settings).unwrap();
     data(&mut excl);
-    assert_eq!(excl.points(), 22); // t = 10..39 without every 4th
-    assert_eq!(excl.skipped(), (10, 8));
+    assert_eq!(excl.points(), 23); // t = 10..39 without 12, 16, …, 36
+    assert_eq!(excl.skipped(), (10, 7));
     let e = excl.estimate().unwrap();
     assert!(((e.slope_kg_s - SLOPE_KG_S) / SLOPE_KG_S).abs() < 1e-6);
 
-    let mut incl = QavEstimator::new(QavSettings { include_unstable: true, ..settings }).unwrap();
+    let mut incl = QavEstimator::new(QavSettings {
+        include_unstable: true,
+        ..settings
+    })
+    .unwrap();
     data(&mut incl);
     assert_eq!(incl.points(), 30);
     let e = incl.estimate().unwrap();
@@ -91,8 +101,14 @@ fn steady_start_and_unstable_setting() {
     few.push(0.0, 0.0, true).unwrap();
     few.push(1.0, 0.0, false).unwrap();
     few.push(2.0, 0.0, true).unwrap();
-    assert!(matches!(few.estimate(), Err(BalanceError::TooFewPoints { points: 2, min: 3 })));
-    assert!(matches!(few.push(f64::NAN, 0.0, true), Err(BalanceError::NonFinite { .. })));
+    assert!(matches!(
+        few.estimate(),
+        Err(BalanceError::TooFewPoints { points: 2, min: 3 })
+    ));
+    assert!(matches!(
+        few.push(f64::NAN, 0.0, true),
+        Err(BalanceError::NonFinite { .. })
+    ));
 }
 
 /// The simulated balance fed with a constant flow, printing continuously, read back
@@ -108,7 +124,11 @@ fn simulated_balance_end_to_end() {
     };
     let mut balance = SimulatedBalance::new(settings).unwrap();
     let mut reader = BalanceReader::new();
-    let mut est = QavEstimator::new(QavSettings { steady_from_s: 5.0, ..QavSettings::default() }).unwrap();
+    let mut est = QavEstimator::new(QavSettings {
+        steady_from_s: 5.0,
+        ..QavSettings::default()
+    })
+    .unwrap();
     let mut out = Vec::new();
     balance.on_bytes(b"T\r\nCP\r\n", &mut out);
     assert!(out.is_empty());
@@ -119,7 +139,9 @@ fn simulated_balance_end_to_end() {
         balance.advance(dt_s, &mut out);
         let t_s = step as f64 * dt_s;
         for line in reader.feed(&out) {
-            let OhausLine::Reading(r) = line else { panic!("ES") };
+            let OhausLine::Reading(r) = line else {
+                panic!("ES")
+            };
             est.push(t_s, r.mass_kg(), r.stable).unwrap();
         }
         out.clear();
@@ -136,5 +158,9 @@ fn simulated_balance_end_to_end() {
     );
     // Noise 0.1 mg plus 0.1 mg rounding (σ = 0.1/√12 mg): residual sd ≈ 0.104 mg.
     let expected_sd = (1e-7f64.powi(2) + 1e-7f64.powi(2) / 12.0).sqrt();
-    assert!((e.residual_sd_kg / expected_sd - 1.0).abs() < 0.2, "{}", e.residual_sd_kg);
+    assert!(
+        (e.residual_sd_kg / expected_sd - 1.0).abs() < 0.2,
+        "{}",
+        e.residual_sd_kg
+    );
 }

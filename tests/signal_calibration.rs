@@ -92,7 +92,11 @@ fn calibrated_mean_over_whole_cycles_is_exact() {
     // The last window ends at T0 + 6T = 7.2003 s; the samples reach 7.201 s.
     assert_eq!(stats.len(), cycles, "{stats:?}");
     assert!(!stats[0].steady && stats[1..].iter().all(|c| c.steady));
-    assert!((stats[0].mean_dp_pa - known_mean_pa()).abs() > 50.0, "{:?}", stats[0]);
+    assert!(
+        (stats[0].mean_dp_pa - known_mean_pa()).abs() > 50.0,
+        "{:?}",
+        stats[0]
+    );
     for c in &stats[1..] {
         assert!(
             (c.mean_dp_pa - known_mean_pa()).abs() <= EXACT_REL * known_mean_pa(),

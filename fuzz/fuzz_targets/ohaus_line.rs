@@ -17,7 +17,11 @@ use ohaus::{format_reading, parse_line, BalanceReader, OhausLine};
 fn check_line(line: &[u8]) {
     if let Ok(OhausLine::Reading(r)) = parse_line(line) {
         let text = format_reading(&r);
-        assert_eq!(parse_line(text.as_bytes()), Ok(OhausLine::Reading(r)), "{text:?}");
+        assert_eq!(
+            parse_line(text.as_bytes()),
+            Ok(OhausLine::Reading(r)),
+            "{text:?}"
+        );
         assert!(r.mass_kg().is_finite());
     }
 }

@@ -36,25 +36,6 @@ pub enum BalanceError {
         /// Points available.
         points: usize,
     },
-    /// A `PORT[@BAUD]` string that does not parse.
-    #[error("balance port {spec:?}: {reason}")]
-    BadPortSpec {
-        /// The string given.
-        spec: String,
-        /// What is wrong with it.
-        reason: &'static str,
-    },
-    /// The serial port could not be opened.
-    #[error("cannot open balance port {path} at {baud_rate} Bd")]
-    Serial {
-        /// Device path.
-        path: String,
-        /// Baud rate.
-        baud_rate: u32,
-        /// The underlying error.
-        #[source]
-        source: tokio_serial::Error,
-    },
     /// An I/O error on the balance link.
     #[error("balance I/O while {context}")]
     Io {

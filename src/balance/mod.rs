@@ -5,8 +5,8 @@
 //! - [`ohaus`]: print-line parser and formatter, and the sans-IO [`BalanceReader`]
 //!   (bytes in → readings out, with counters). Depends on `std` only (the fuzz target
 //!   includes it by path).
-//! - [`port`]: [`BalancePort`], the async shell over any `AsyncRead + AsyncWrite`, and
-//!   [`open_serial`] for a `PORT[@BAUD]` [`PortSpec`].
+//! - [`port`]: [`BalancePort`], the async shell over any `AsyncRead + AsyncWrite` (the
+//!   serial port itself is opened by `crate::link::serial`, at 9600 Bd by default).
 //! - [`sim`]: [`SimulatedBalance`], fed with volume increments, speaking `IP` / `CP`.
 //! - [`qav`]: [`QavEstimator`], the least-squares slope of mass vs time ÷ ρ_water.
 //!
@@ -23,6 +23,6 @@ pub use ohaus::{
     format_reading, parse_line, BalanceCounters, BalanceReader, MassUnit, OhausLine,
     OhausParseError, OhausReading, WeighMode,
 };
-pub use port::{open_serial, BalanceCommand, BalancePort, PortSpec, TimedReading};
+pub use port::{BalanceCommand, BalancePort, TimedReading, DEFAULT_BAUD_RATE};
 pub use qav::{QavEstimate, QavEstimator, QavSettings, WATER_DENSITY_20C_KG_M3};
 pub use sim::{serve_simulated_balance, SimBalanceSettings, SimulatedBalance};

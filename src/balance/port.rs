@@ -1,16 +1,21 @@
 //! The thin async shell over a [`BalanceReader`]: any `AsyncRead + AsyncWrite` stream (a
-//! serial port, a pseudo-terminal, `tokio::io::duplex`), plus opening a serial port from
-//! a `PORT[@BAUD]` string.
+//! serial port, a pseudo-terminal, `tokio::io::duplex`).
+//!
+//! Opening the RS-232 port is the link module's job (only `link/` knows tokio-serial):
+//! parse `PORT[@BAUD]` with
+//! `crate::link::serial::SerialSpec::parse_with_default(s, DEFAULT_BAUD_RATE)` and open it
+//! with `crate::link::serial::open_port` (8N1, no flow control, as OHAUS ships), then
+//! wrap the stream in a [`BalancePort`].
 
 use super::error::BalanceError;
 use super::ohaus::{BalanceCounters, BalanceReader, OhausLine, OhausReading};
 use std::collections::VecDeque;
-use std::str::FromStr;
 use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::time::Instant;
 
-/// OHAUS factory default baud rate (9600 8N1, no handshake).
+/// OHAUS factory default baud rate (9600 8N1, no handshake); pass it as the default of
+/// `SerialSpec::parse_with_default`.
 pub const DEFAULT_BAUD_RATE: u32 = 9600;
 
 /// Commands the host sends (each terminated by CR LF).
@@ -143,77 +148,9 @@ impl<S: AsyncRead + AsyncWrite + Unpin> BalancePort<S> {
     }
 }
 
-/// A serial port given as `PORT[@BAUD]`, e.g. `/dev/ttyUSB0` or `/dev/ttyUSB0@19200`.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct PortSpec {
-    /// Device path.
-    pub path: String,
-    /// Baud rate (default [`DEFAULT_BAUD_RATE`]).
-    pub baud_rate: u32,
-}
-
-impl FromStr for PortSpec {
-    type Err = BalanceError;
-
-    fn from_str(spec: &str) -> Result<Self, BalanceError> {
-        let bad = |reason| BalanceError::BadPortSpec {
-            spec: spec.to_owned(),
-            reason,
-        };
-        let (path, baud_rate) = match spec.rsplit_once('@') {
-            None => (spec, DEFAULT_BAUD_RATE),
-            Some((path, baud)) => {
-                let baud_rate: u32 = baud
-                    .parse()
-                    .map_err(|_| bad("the part after @ is not a baud rate"))?;
-                if baud_rate == 0 {
-                    return Err(bad("baud rate 0"));
-                }
-                (path, baud_rate)
-            }
-        };
-        if path.trim().is_empty() {
-            return Err(bad("empty port path"));
-        }
-        Ok(PortSpec {
-            path: path.to_owned(),
-            baud_rate,
-        })
-    }
-}
-
-/// Opens a serial port (8N1, no flow control) for a balance.
-pub fn open_serial(spec: &PortSpec) -> Result<tokio_serial::SerialStream, BalanceError> {
-    use tokio_serial::SerialPortBuilderExt;
-    tokio_serial::new(&spec.path, spec.baud_rate)
-        .open_native_async()
-        .map_err(|source| BalanceError::Serial {
-            path: spec.path.clone(),
-            baud_rate: spec.baud_rate,
-            source,
-        })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn port_specs() {
-        let p: PortSpec = "/dev/ttyUSB0".parse().unwrap();
-        assert_eq!((p.path.as_str(), p.baud_rate), ("/dev/ttyUSB0", 9600));
-        let p: PortSpec = "/dev/ttyS1@19200".parse().unwrap();
-        assert_eq!((p.path.as_str(), p.baud_rate), ("/dev/ttyS1", 19200));
-        for bad in ["", "@9600", "/dev/x@", "/dev/x@fast", "/dev/x@0"] {
-            assert!(
-                matches!(
-                    bad.parse::<PortSpec>(),
-                    Err(BalanceError::BadPortSpec { .. })
-                ),
-                "{bad:?}"
-            );
-        }
-    }
 
     #[tokio::test]
     async fn reads_over_duplex_and_counts_malformed() {

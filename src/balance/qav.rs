@@ -162,7 +162,7 @@ impl QavEstimator {
             t_min = t_min.min(t);
             t_max = t_max.max(t);
         }
-        if !(sxx > 0.0) {
+        if sxx.is_nan() || sxx <= 0.0 {
             return Err(BalanceError::DegenerateTimes { points: n });
         }
         let slope = sxy / sxx;

@@ -110,7 +110,7 @@ impl SimulatedBalance {
                 "finite, >= 0.001",
             ));
         }
-        if !(s.stability_band_kg >= 0.0) {
+        if s.stability_band_kg.is_nan() || s.stability_band_kg < 0.0 {
             return Err(bad("stability_band_kg", s.stability_band_kg, ">= 0"));
         }
         let noise = Normal::new(0.0, s.noise_sd_kg)
@@ -239,7 +239,7 @@ impl SimulatedBalance {
 
     /// Advances time by `dt_s`; in continuous mode prints every `print_interval_s`.
     pub fn advance(&mut self, dt_s: f64, out: &mut Vec<u8>) {
-        if !self.continuous || !(dt_s > 0.0) {
+        if !self.continuous || dt_s.is_nan() || dt_s <= 0.0 {
             return;
         }
         self.since_print_s += dt_s;

@@ -14,7 +14,7 @@ use crate::service::core::{CoreConfig, HostCore, QavMode, Summary};
 use crate::service::session::{run_session, LiveState, MassReading, SessionConfig, SessionEnd};
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::chain::SensorChainSettings;
-use crate::unit::{run_unit, SimUnit, UnitSettings};
+use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitSettings};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use firmware_protocol::{ChannelMask, LineState, LineStates, UnitConfig, UnitMsg};
@@ -70,6 +70,15 @@ pub struct RunArgs {
     /// the simulated unit's sensors see the whole outlet flow, so --sim defaults to 1.
     #[arg(long)]
     pub mean_factor: Option<f64>,
+    /// With --sim: the unit drops every N-th frame it sends (fault injection).
+    #[arg(long)]
+    pub sim_drop_every: Option<u64>,
+    /// With --sim: the unit corrupts every N-th frame it sends (fault injection).
+    #[arg(long)]
+    pub sim_corrupt_every: Option<u64>,
+    /// After the run, draw Q(t) measured vs model and the line pressures (.svg or .png).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     /// No live status line.
     #[arg(long)]
     pub quiet: bool,
@@ -297,6 +306,9 @@ pub fn run(a: RunArgs) -> Result<u8> {
         us.options = cfg.options;
         us.sensors.noise_v = a.noise_v;
         us.seed = a.seed;
+        us.faults.drop_tx_every = a.sim_drop_every;
+        us.faults.corrupt_tx_every = a.sim_corrupt_every;
+        let unit_tx = faulty_unit_tx(unit_side.0, &us.faults);
         let unit = SimUnit::new(us).context("simulated unit")?;
         let unit_cancel = cancel.child_token();
         let (bal_tx, bal_rx) = tokio::sync::mpsc::channel(256);
@@ -313,7 +325,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         let balance = sim_balance(
             truth.clone(),
             cfg.options,
-            p0_pa,
+            drive.clone(),
             tap_rx,
             bal_tx,
             live.clone(),
@@ -321,7 +333,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
             cancel.child_token(),
         );
         let unit_fut = async {
-            let r = run_unit(unit, unit_side.0, unit_side.1, unit_cancel.clone()).await;
+            let r = run_unit(unit, unit_tx, unit_side.1, unit_cancel.clone()).await;
             r
         };
         let session = async {
@@ -344,6 +356,17 @@ pub fn run(a: RunArgs) -> Result<u8> {
         anyhow::Ok((end, unit_end))
     })?;
     let mut summary: Summary = core.summary();
+    let crc_errors = live.crc_errors.load(Ordering::Relaxed);
+    let _ = recorder.sender().record_blocking(
+        crate::record::Nanos::from_secs_f64(summary.duration_s.max(0.0)),
+        &crate::record::topics::LinkStats {
+            t_s: summary.duration_s,
+            messages: 0,
+            crc_errors,
+            decode_errors: 0,
+            dropped: 0,
+        },
+    );
     let rec_stats = recorder.stats();
     let rec = recorder
         .close()
@@ -360,6 +383,12 @@ pub fn run(a: RunArgs) -> Result<u8> {
     } else {
         print_summary(&summary);
     }
+    if let Some(plot) = &a.plot {
+        plot_recording(&output, plot)?;
+        if !a.json {
+            println!("plot            {}", plot.display());
+        }
+    }
     match end {
         SessionEnd::Completed | SessionEnd::Cancelled => {}
         SessionEnd::LinkLost(e) => bail!(
@@ -369,6 +398,25 @@ pub fn run(a: RunArgs) -> Result<u8> {
         SessionEnd::UnitRefused(e) => bail!("{e}"),
     }
     Ok(if summary.dropped > 0 { 3 } else { 0 })
+}
+
+/// Draws Q(t) measured vs model (and the model's line pressures) from a recording.
+pub fn plot_recording(recording: &std::path::Path, plot: &std::path::Path) -> Result<()> {
+    let (_, q, model) = super::replay::replay_file(recording, None)?;
+    let t: Vec<f64> = q.iter().map(|x| x.t_s).collect();
+    let qm: Vec<f64> = q.iter().map(|x| if x.calibrated { x.q_ul_s } else { f64::NAN }).collect();
+    let qo: Vec<f64> = model.iter().map(|x| x.q_out_ul_s).collect();
+    let rec = crate::record::Recording::open(recording)?;
+    let lines: Vec<crate::record::topics::LinePressures> = rec.decode_topic()?.into_iter().map(|(_, m)| m).collect();
+    let p: Vec<Vec<f64>> = (0..3).map(|i| lines.iter().map(|l| l.measured_kpa[i]).collect()).collect();
+    let n = t.len().min(p[0].len()).min(qo.len());
+    let data = super::plot::PlotData {
+        t_s: &t[..n],
+        pressures_kpa: [&p[0][..n], &p[1][..n], &p[2][..n]],
+        flows_ul_s: vec![("Q measured", &qm[..n]), ("Q model (outlet)", &qo[..n])],
+    };
+    super::plot::write_plot(plot, &format!("{}: Q(t) measured vs model", recording.display()), &data)
+        .with_context(|| format!("writing {}", plot.display()))
 }
 
 /// Prints the summary for a person.
@@ -395,40 +443,36 @@ pub fn print_summary(s: &Summary) {
     println!("RMS(Q − model)  {} µL/s", f(s.q_rms_diff_ul_s));
 }
 
-/// The simulated balance: the truth model driven by the unit's step events gives the outlet
-/// volume; the mass of water (plus 0.1 mg resolution and seeded noise) is read at 5 Hz.
+/// The simulated balance: the true pump's model follows the unit's schedule (anchored by
+/// the first step event it sees, so lost frames do not change the truth) and gives the
+/// outlet volume; the mass of water (0.1 mg resolution, seeded noise) is read at 5 Hz.
 #[allow(clippy::too_many_arguments)]
 async fn sim_balance(
     truth: Pump,
     options: crate::model::pump::ModelOptions,
-    p0_pa: f64,
+    drive: crate::model::pump::Drive,
     mut steps: tokio::sync::mpsc::Receiver<UnitMsg>,
     out: tokio::sync::mpsc::Sender<MassReading>,
     live: Arc<LiveState>,
     seed: u64,
     cancel: CancellationToken,
 ) {
-    let Ok(mut model) = PumpModel::new(&truth, &options, p0_pa, 1e-3) else {
-        return;
-    };
+    let Ok(mut model) = PumpModel::new(&truth, &options, drive.p0_pa, 1e-3) else { return };
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xba1a_4ce);
-    let noise =
-        Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
-    let mut origin: Option<u64> = None;
+    let noise = Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
+    let n = drive.sequence.len() as u64;
+    let step_s = 1.0 / drive.freq_hz;
+    // (origin unit time µs, run time of table edge 0 s)
+    let mut anchor: Option<(u64, f64)> = None;
+    let mut next_edge: u64 = 0;
     let mut last_v = [0.0; 3];
-    let mut states = [false; 3];
     let mut volume = 0.0;
-    let mut t_model = 0.0;
     let mut tick = tokio::time::interval(Duration::from_millis(200));
     let tare_kg = 20e-3;
-    let account = |model: &mut PumpModel,
-                   t: f64,
-                   states: [bool; 3],
-                   last_v: &mut [f64; 3],
-                   volume: &mut f64| {
+    let advance = |model: &mut PumpModel, t: f64, last_v: &mut [f64; 3], volume: &mut f64| {
         model.advance_to(t);
         let v = model.volumes_m3();
-        let r = routes(states);
+        let r = routes(model.commanded());
         for m in 0..3 {
             if r[m] == Route::Outlet {
                 *volume += v[m] - last_v[m];
@@ -441,26 +485,31 @@ async fn sim_balance(
             biased;
             () = cancel.cancelled() => break,
             m = steps.recv() => {
-                let Some(UnitMsg::StepEvent { t_edge_us, lines, .. }) = m else { if m.is_none() { break } else { continue } };
-                let o = *origin.get_or_insert(t_edge_us.0);
-                let t = (t_edge_us.0.saturating_sub(o)) as f64 * 1e-6;
-                if t >= t_model {
-                    account(&mut model, t, states, &mut last_v, &mut volume);
-                    t_model = t;
+                let Some(UnitMsg::StepEvent { t_edge_us, step_index, cycle_index, .. }) = m else {
+                    if m.is_none() { break } else { continue }
+                };
+                if anchor.is_none() {
+                    let k = u64::from(cycle_index) * n + u64::from(step_index);
+                    let (origin, t0) = if u64::from(step_index) >= n {
+                        (t_edge_us.0, n as f64 * step_s)
+                    } else {
+                        let origin = t_edge_us.0.saturating_sub(((k + n) as f64 * step_s * 1e6) as u64);
+                        (origin, n as f64 * step_s)
+                    };
+                    anchor = Some((origin, t0));
+                    model.command(drive.sequence.warm_up_states());
                 }
-                for (s, l) in states.iter_mut().zip([lines.v1, lines.c, lines.v2]) {
-                    match l { LineState::High => *s = true, LineState::Low => *s = false, LineState::Vented => {} }
-                }
-                model.command(states);
             }
             _ = tick.tick() => {
-                let Some(o) = origin else { continue };
+                let Some((origin, t0)) = anchor else { continue };
                 let now = live.unit_time_us.load(Ordering::Relaxed);
-                let t = (now.saturating_sub(o)) as f64 * 1e-6;
-                if t > t_model {
-                    account(&mut model, t, states, &mut last_v, &mut volume);
-                    t_model = t;
+                let t = (now.saturating_sub(origin)) as f64 * 1e-6;
+                while t0 + next_edge as f64 * step_s <= t {
+                    advance(&mut model, t0 + next_edge as f64 * step_s, &mut last_v, &mut volume);
+                    model.command(drive.sequence.states(next_edge as usize));
+                    next_edge += 1;
                 }
+                advance(&mut model, t, &mut last_v, &mut volume);
                 let mass = tare_kg + volume * WATER_DENSITY_20C_KG_M3 + noise.sample(&mut rng);
                 let mass = (mass / 1e-7).round() * 1e-7; // 0.1 mg resolution
                 let line = format!("{:>12.4} g", mass * 1e3);

@@ -17,9 +17,9 @@ use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -174,6 +174,16 @@ struct Shared {
     dropped: [AtomicU64; Topic::COUNT],
     stopped: AtomicBool,
     first_error: Mutex<Option<Arc<mcap::McapError>>>,
+    /// Messages in the queue (incremented before a send, decremented after a receive).
+    queued: AtomicUsize,
+    /// Blocked senders are woken when `queued` falls to this (half the capacity), not
+    /// once per freed slot: one wake-up per half queue instead of a context-switch
+    /// ping-pong per message when the writer is the bottleneck.
+    low_water: usize,
+    /// Number of senders waiting on `space`.
+    waiters: AtomicUsize,
+    space_lock: Mutex<()>,
+    space: Condvar,
 }
 
 impl Shared {
@@ -194,6 +204,45 @@ impl Shared {
     fn count_drop(&self, topic: Topic) -> u64 {
         self.dropped[topic.index()].fetch_add(1, Ordering::Relaxed) + 1
     }
+
+    /// Called by the writer after each receive.
+    fn received(&self) {
+        let left = self.queued.fetch_sub(1, Ordering::AcqRel).saturating_sub(1);
+        if left <= self.low_water && self.waiters.load(Ordering::Acquire) > 0 {
+            self.wake_senders();
+        }
+    }
+
+    fn wake_senders(&self) {
+        let _guard = self.space_lock.lock();
+        self.space.notify_all();
+    }
+
+    /// Waits until the queue has drained to the low-water mark, the writer stopped, or
+    /// `deadline` passed.
+    fn wait_for_space(&self, deadline: Option<Instant>) {
+        self.waiters.fetch_add(1, Ordering::AcqRel);
+        if let Ok(mut guard) = self.space_lock.lock() {
+            while self.queued.load(Ordering::Acquire) > self.low_water
+                && !self.stopped.load(Ordering::Acquire)
+            {
+                // A bounded wait also covers a writer that exits without waking us.
+                let mut wait = Duration::from_millis(20);
+                if let Some(deadline) = deadline {
+                    let now = Instant::now();
+                    if now >= deadline {
+                        break;
+                    }
+                    wait = wait.min(deadline - now);
+                }
+                match self.space.wait_timeout(guard, wait) {
+                    Ok((g, _)) => guard = g,
+                    Err(_) => break,
+                }
+            }
+        }
+        self.waiters.fetch_sub(1, Ordering::AcqRel);
+    }
 }
 
 fn error_chain(e: &dyn std::error::Error) -> String {
@@ -205,6 +254,12 @@ fn error_chain(e: &dyn std::error::Error) -> String {
         cur = c.source();
     }
     s
+}
+
+enum Offer {
+    Queued,
+    Full(Command),
+    Stopped,
 }
 
 enum Command {
@@ -268,22 +323,19 @@ impl RecordSender {
         log_time: Nanos,
         json: Vec<u8>,
     ) -> Result<(), RecordError> {
-        if self.shared.stopped.load(Ordering::Acquire) {
-            return Err(self.stopped(topic));
-        }
         let cmd = Command::Message {
             topic,
             log_time,
             publish_time: log_time,
             data: json,
         };
-        match self.tx.try_send(cmd) {
-            Ok(()) => Ok(()),
-            Err(TrySendError::Full(_)) => Err(RecordError::QueueFull {
+        match self.offer(cmd) {
+            Offer::Queued => Ok(()),
+            Offer::Full(_) => Err(RecordError::QueueFull {
                 topic,
                 dropped_on_topic: self.shared.count_drop(topic),
             }),
-            Err(TrySendError::Disconnected(_)) => Err(self.stopped(topic)),
+            Offer::Stopped => Err(self.stopped(topic)),
         }
     }
 
@@ -295,17 +347,7 @@ impl RecordSender {
         log_time: Nanos,
         msg: &M,
     ) -> Result<(), RecordError> {
-        let data = encode(msg)?;
-        if self.shared.stopped.load(Ordering::Acquire) {
-            return Err(self.stopped(M::TOPIC));
-        }
-        let cmd = Command::Message {
-            topic: M::TOPIC,
-            log_time,
-            publish_time: log_time,
-            data,
-        };
-        self.tx.send(cmd).map_err(|_| self.stopped(M::TOPIC))
+        self.send_waiting(log_time, msg, None)
     }
 
     /// Queues `msg`, waiting at most `timeout` for queue space; on timeout the message is
@@ -316,34 +358,61 @@ impl RecordSender {
         msg: &M,
         timeout: Duration,
     ) -> Result<(), RecordError> {
-        let data = encode(msg)?;
-        let deadline = Instant::now() + timeout;
+        self.send_waiting(log_time, msg, Some(Instant::now() + timeout))
+            .map_err(|e| match e {
+                RecordError::Timeout { topic, .. } => RecordError::Timeout {
+                    topic,
+                    timeout_ms: u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX),
+                },
+                other => other,
+            })
+    }
+
+    fn send_waiting<M: TopicMessage>(
+        &self,
+        log_time: Nanos,
+        msg: &M,
+        deadline: Option<Instant>,
+    ) -> Result<(), RecordError> {
+        let topic = M::TOPIC;
         let mut cmd = Command::Message {
-            topic: M::TOPIC,
+            topic,
             log_time,
             publish_time: log_time,
-            data,
+            data: encode(msg)?,
         };
-        let mut pause = Duration::from_micros(50);
         loop {
-            if self.shared.stopped.load(Ordering::Acquire) {
-                return Err(self.stopped(M::TOPIC));
-            }
-            match self.tx.try_send(cmd) {
-                Ok(()) => return Ok(()),
-                Err(TrySendError::Disconnected(_)) => return Err(self.stopped(M::TOPIC)),
-                Err(TrySendError::Full(back)) => {
-                    let now = Instant::now();
-                    if now >= deadline {
-                        self.shared.count_drop(M::TOPIC);
+            match self.offer(cmd) {
+                Offer::Queued => return Ok(()),
+                Offer::Stopped => return Err(self.stopped(topic)),
+                Offer::Full(back) => {
+                    if deadline.is_some_and(|d| Instant::now() >= d) {
+                        self.shared.count_drop(topic);
                         return Err(RecordError::Timeout {
-                            topic: M::TOPIC,
-                            timeout_ms: u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX),
+                            topic,
+                            timeout_ms: 0,
                         });
                     }
                     cmd = back;
-                    std::thread::sleep(pause.min(deadline - now));
-                    pause = (pause * 2).min(Duration::from_millis(2));
+                    self.shared.wait_for_space(deadline);
+                }
+            }
+        }
+    }
+
+    /// One non-blocking attempt, keeping `queued` exact.
+    fn offer(&self, cmd: Command) -> Offer {
+        if self.shared.stopped.load(Ordering::Acquire) {
+            return Offer::Stopped;
+        }
+        self.shared.queued.fetch_add(1, Ordering::AcqRel);
+        match self.tx.try_send(cmd) {
+            Ok(()) => Offer::Queued,
+            Err(e) => {
+                self.shared.queued.fetch_sub(1, Ordering::AcqRel);
+                match e {
+                    TrySendError::Full(cmd) => Offer::Full(cmd),
+                    TrySendError::Disconnected(_) => Offer::Stopped,
                 }
             }
         }
@@ -441,7 +510,10 @@ impl Recorder {
         options: &RecorderOptions,
     ) -> Result<Recorder, RecordError> {
         options.validate()?;
-        let shared = Arc::new(Shared::default());
+        let shared = Arc::new(Shared {
+            low_water: options.queue_capacity_messages / 2,
+            ..Shared::default()
+        });
         let counting = CountingWriter {
             inner: sink,
             shared: shared.clone(),
@@ -733,6 +805,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
             }
         };
         shared.stopped.store(true, Ordering::Release);
+        shared.wake_senders();
         if let Err(err) = result {
             if let Ok(mut first) = shared.first_error.lock() {
                 first.get_or_insert(Arc::new(err));
@@ -741,6 +814,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         // Messages still queued (sent while we were finishing) are lost: count them.
         while let Ok(cmd) = rx.try_recv() {
             if let Command::Message { topic, .. } = cmd {
+                shared.received();
                 shared.count_drop(topic);
             }
         }
@@ -768,6 +842,9 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                     }
                 }
             };
+            if matches!(cmd, Command::Message { .. }) {
+                self.shared.received();
+            }
             match cmd {
                 Command::Close => {
                     self.shared.stopped.store(true, Ordering::Release);
@@ -779,7 +856,10 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                                 log_time,
                                 publish_time,
                                 data,
-                            }) => self.write(topic, log_time, publish_time, &data)?,
+                            }) => {
+                                self.shared.received();
+                                self.write(topic, log_time, publish_time, &data)?
+                            }
                             Ok(Command::Metadata { name, entries }) => {
                                 self.metadata(name, entries)?
                             }

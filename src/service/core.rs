@@ -133,6 +133,12 @@ pub struct HostCore {
     q_av_stderr_m3_s: Option<f64>,
     late_step_events: u64,
     mass_points: Vec<(f64, f64)>,
+    /// Run time of table edge 0 (re-anchored by every step event), s.
+    schedule_t0_s: Option<f64>,
+    /// Index of the next table edge to apply (cycle × steps + step).
+    next_edge: u64,
+    /// Edges applied from the schedule because their step event was lost.
+    inferred_edges: u64,
 }
 
 fn high(s: LineState) -> Option<bool> {
@@ -181,6 +187,9 @@ impl HostCore {
             q_av_stderr_m3_s: None,
             late_step_events: 0,
             mass_points: Vec::new(),
+            schedule_t0_s: None,
+            next_edge: 0,
+            inferred_edges: 0,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -253,7 +262,9 @@ impl HostCore {
         }
     }
 
-    /// A step edge at unit time `t_edge_us`.
+    /// A step event from the unit: the edge's unit time `t_edge_us`. Step events re-anchor
+    /// the schedule (edge k of the table at t0 + k/f); an edge whose event was lost is
+    /// applied from the schedule once it is two sample periods overdue (counted).
     pub fn on_step(
         &mut self,
         step_index: u8,
@@ -273,12 +284,52 @@ impl HostCore {
                 lines: lines.into(),
             },
         );
+        let n = self.cfg.drive.sequence.len() as u64;
+        let step_s = 1.0 / self.cfg.drive.freq_hz;
+        if usize::from(step_index) >= self.cfg.drive.sequence.len() {
+            // A commanded edge (the warm-up): the table starts one period later.
+            if self.schedule_t0_s.is_none() {
+                self.schedule_t0_s = Some(t + n as f64 * step_s);
+            }
+            self.apply_edge(t, [lines.v1, lines.c, lines.v2], None)?;
+            return Ok(());
+        }
+        let k = u64::from(cycle_index) * n + u64::from(step_index);
+        self.schedule_t0_s = Some(t - k as f64 * step_s);
+        if k < self.next_edge {
+            return Ok(()); // already applied from the schedule
+        }
+        self.fill_lost_edges(k)?;
+        self.apply_edge(t, [lines.v1, lines.c, lines.v2], Some((step_index, cycle_index)))?;
+        self.next_edge = k + 1;
+        Ok(())
+    }
+
+    /// Applies the scheduled edges before edge `k` whose events never came.
+    fn fill_lost_edges(&mut self, k: u64) -> Result<(), CoreError> {
+        let Some(t0) = self.schedule_t0_s else { return Ok(()) };
+        let n = self.cfg.drive.sequence.len() as u64;
+        let step_s = 1.0 / self.cfg.drive.freq_hz;
+        while self.next_edge < k {
+            let j = self.next_edge;
+            let st = self.cfg.drive.sequence.states(j as usize);
+            let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+            let t = t0 + j as f64 * step_s;
+            self.apply_edge(t, [ls(st[0]), ls(st[1]), ls(st[2])], Some(((j % n) as u8, (j / n) as u32)))?;
+            self.inferred_edges += 1;
+            self.next_edge += 1;
+        }
+        Ok(())
+    }
+
+    /// Commands the model's lines at run time `t` and, at a table step 0, starts a cycle.
+    fn apply_edge(&mut self, t: f64, states: [LineState; 3], table: Option<(u8, u32)>) -> Result<(), CoreError> {
         if t < self.model_volume_t1_s - 1e-9 {
             self.late_step_events += 1;
         }
-        self.model.advance_to(t.max(self.model_volume_t1_s));
+        let t = t.max(self.model_volume_t1_s);
+        self.model.advance_to(t);
         self.account_model_volume();
-        let states = [lines.v1, lines.c, lines.v2];
         let mut cmd = self.model.commanded();
         for (c, s) in cmd.iter_mut().zip(states) {
             if let Some(h) = high(s) {
@@ -287,7 +338,7 @@ impl HostCore {
         }
         self.model.command(cmd);
         self.current_states = cmd;
-        if step_index == 0 {
+        if let Some((0, cycle_index)) = table {
             if let Some(open) = self.cycle_open {
                 self.cycles += 1;
                 if open >= self.cfg.calibrator.first_steady_cycle {
@@ -345,9 +396,18 @@ impl HostCore {
         let adc = self.cfg.chain.adc;
         let cc = usize::from(b.channel_count);
         let steady_from = self.cfg.calibrator.first_steady_cycle;
-        for (i, item) in self.chain.convert_batch(b).enumerate() {
+        let chain = self.chain.clone(); // no heap: lets the loop update the core
+        for (i, item) in chain.convert_batch(b).enumerate() {
             let (t_unit, p) = item?;
             let t = self.t_s(t_unit.0);
+            // Edges whose event is two sample periods overdue come from the schedule.
+            if let Some(t0) = self.schedule_t0_s {
+                let dt = f64::from(b.sample_period_us) * 1e-6;
+                let due = t0 + self.next_edge as f64 / self.cfg.drive.freq_hz;
+                if due < t - 2.0 * dt {
+                    self.fill_lost_edges(self.next_edge + 1)?;
+                }
+            }
             self.samples += 1;
             self.first_sample_s.get_or_insert(t);
             self.last_sample_s = t;
@@ -437,6 +497,11 @@ impl HostCore {
     /// Whole cycles completed.
     pub fn cycles(&self) -> u64 {
         self.cycles
+    }
+
+    /// Edges applied from the schedule because their step event was lost.
+    pub fn inferred_edges(&self) -> u64 {
+        self.inferred_edges
     }
 
     /// Step events that arrived after samples past their edge.

@@ -404,7 +404,7 @@ impl Calibrator {
     fn scale(&self) -> Result<f64, Uncalibrated> {
         let q_av = self.q_av_m3_s.ok_or(Uncalibrated::NoQav)?;
         let mean_dp = self.mean_dp_pa().ok_or(Uncalibrated::NoWholeCycle)?;
-        if !(mean_dp.abs() > self.settings.min_abs_mean_dp_pa) {
+        if mean_dp.is_nan() || mean_dp.abs() <= self.settings.min_abs_mean_dp_pa {
             return Err(Uncalibrated::MeanDpTooSmall);
         }
         Ok(self.settings.mean_factor * q_av / mean_dp)

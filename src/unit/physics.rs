@@ -100,13 +100,13 @@ impl Physics {
     /// model at `t` (at rest, 0 Pa); if it is High or Low it is commanded again at `t`,
     /// i.e. it re-pressurises from 0 Pa to the new p0.
     pub fn reconfigure(&mut self, t: UnitMicros, p0_pa: [f64; 3], step_s: f64) {
-        for i in 0..3 {
+        for (i, &p0) in p0_pa.iter().enumerate() {
             let line = &self.lines[i];
-            if line.p0_pa == p0_pa[i] && line.step_s == step_s {
+            if line.p0_pa == p0 && line.step_s == step_s {
                 continue;
             }
             let state = line.state;
-            self.rebuild(i, t, p0_pa[i], step_s);
+            self.rebuild(i, t, p0, step_s);
             if let Some(high) = drive(state) {
                 self.lines[i].model.command(high);
                 self.lines[i].state = state;

@@ -1,0 +1,250 @@
+//! `pumpbench sim-unit`: the simulated control unit served on a pseudo-terminal or a CAN
+//! interface, so a host (this program's `run`, or any other) talks to it through the real
+//! link code.
+//!
+//! `--pty` creates a pseudo-terminal pair, prints the slave device path on stdout as the
+//! first line (diagnostics go to stderr) and serves the unit on the master until Ctrl-C.
+//! The unit keeps its own handle on the slave open, so hosts may close and reopen the path.
+//! `--can IFACE` serves on SocketCAN (`can0`, `vcan0`) or an slcan adapter
+//! (`slcan:PORT[@BAUD]`).
+
+use std::io::Write;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use firmware_protocol::{HostMsg, UnitMicros, UnitMsg};
+use tokio_serial::{SerialPort, SerialStream};
+use tokio_util::sync::CancellationToken;
+
+use crate::link::can::{open_can, CanSpec};
+use crate::link::split_stream;
+use crate::model::pump::{Preset, Pump};
+use crate::signal::sensor::CHANNELS;
+use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitOutcome, UnitSettings, Unplug};
+
+/// Arguments of `pumpbench sim-unit`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SimUnitArgs {
+    /// Serve on a new pseudo-terminal; its slave path is the first line on stdout.
+    #[arg(long, conflicts_with = "can", required_unless_present = "can")]
+    pub pty: bool,
+    /// Serve on a CAN interface: SocketCAN `IFACE` (e.g. `vcan0`) or `slcan:PORT[@BAUD]`.
+    #[arg(long, value_name = "IFACE")]
+    pub can: Option<String>,
+    /// The unit's true pump (paper's preset).
+    #[arg(long, value_enum, default_value = "I")]
+    pub pump: Preset,
+    /// Largest p0 the unit's regulators supply, kPa: a Configure asking for more is refused
+    /// (`PressureLimit`) whatever its own limit says.
+    #[arg(long = "max-p0-kpa", default_value_t = 100.0, value_name = "KPA")]
+    pub max_p0_kpa: f64,
+    /// Seed of the sensor noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Gaussian noise on every ADC channel, volts (standard deviation).
+    #[arg(long, default_value_t = 0.002, value_name = "V")]
+    pub noise_v: f64,
+    /// Flow resistance between the two membrane-pressure sensors, Pa·s/mm³.
+    #[arg(long, default_value_t = 150.0, value_name = "PA_S_PER_MM3")]
+    pub r_sense: f64,
+    /// Hydrostatic pressure at both sensors, Pa.
+    #[arg(long, default_value_t = 3000.0, value_name = "PA")]
+    pub offset_pa: f64,
+    /// Highest sample rate the unit offers, Hz.
+    #[arg(long, default_value_t = 20_000, value_name = "HZ")]
+    pub max_sample_rate_hz: u32,
+    /// Fault: drop every Nth outgoing message.
+    #[arg(long, value_name = "N")]
+    pub drop_every: Option<u64>,
+    /// Fault: corrupt every Nth outgoing frame (--pty only).
+    #[arg(long, value_name = "N")]
+    pub corrupt_every: Option<u64>,
+    /// Fault: outgoing messages leave this much later, ms.
+    #[arg(long, default_value_t = 0, value_name = "MS")]
+    pub latency_ms: u64,
+    /// Fault: the valve of this line (v1, c, v2) is stuck from power-on.
+    #[arg(long, value_name = "LINE", value_parser = parse_line)]
+    pub stuck: Vec<usize>,
+    /// Fault: add drift to a channel, `CH:V_PER_S` (channel 0–4), from power-on.
+    #[arg(long, value_name = "CH:V_PER_S", value_parser = parse_drift)]
+    pub drift: Vec<(usize, f64)>,
+    /// Fault: the unit goes silent this many seconds after start.
+    #[arg(long, value_name = "S")]
+    pub unplug_after_s: Option<f64>,
+}
+
+fn parse_line(s: &str) -> Result<usize, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "v1" | "0" => Ok(0),
+        "c" | "1" => Ok(1),
+        "v2" | "2" => Ok(2),
+        _ => Err(format!("{s:?} is not a line (v1, c or v2)")),
+    }
+}
+
+fn parse_drift(s: &str) -> Result<(usize, f64), String> {
+    let (ch, v) = s
+        .split_once(':')
+        .ok_or_else(|| format!("{s:?}: expected CH:V_PER_S"))?;
+    let ch: usize = ch
+        .trim()
+        .parse()
+        .map_err(|_| format!("{ch:?} is not a channel number"))?;
+    if ch >= CHANNELS {
+        return Err(format!("channel {ch} does not exist (0–4)"));
+    }
+    let v: f64 = v
+        .trim()
+        .parse()
+        .map_err(|_| format!("{v:?} is not a number"))?;
+    if !v.is_finite() {
+        return Err(format!("{v} V/s is not finite"));
+    }
+    Ok((ch, v))
+}
+
+impl SimUnitArgs {
+    /// The unit settings these arguments describe.
+    pub fn settings(&self) -> anyhow::Result<UnitSettings> {
+        let mut s = UnitSettings::new(Pump::preset(self.pump));
+        if !(self.max_p0_kpa.is_finite() && self.max_p0_kpa > 0.0 && self.max_p0_kpa <= 1e6) {
+            bail!("--max-p0-kpa {} must be in (0, 1e6]", self.max_p0_kpa);
+        }
+        s.hardware_max_pa = (self.max_p0_kpa * 1e3).round() as i32;
+        s.seed = self.seed;
+        s.sensors.noise_v = self.noise_v;
+        if !(self.r_sense.is_finite() && self.offset_pa.is_finite()) {
+            bail!("--r-sense and --offset-pa must be finite");
+        }
+        s.sensors.r_sense_pa_s_per_m3 = self.r_sense * 1e9;
+        s.sensors.offset_pa = self.offset_pa;
+        s.capabilities.max_sample_rate_hz = self.max_sample_rate_hz;
+        s.capabilities.has_can = self.can.is_some();
+        s.capabilities.has_serial = self.pty;
+        s.faults.drop_tx_every = self.drop_every;
+        s.faults.corrupt_tx_every = self.corrupt_every;
+        s.faults.tx_latency = Duration::from_millis(self.latency_ms);
+        for &line in &self.stuck {
+            s.faults.stuck_from[line] = Some(UnitMicros(0));
+        }
+        for &(ch, v) in &self.drift {
+            s.faults.drift_v_per_s[ch] = v;
+        }
+        if let Some(after) = self.unplug_after_s {
+            if !(after.is_finite() && after >= 0.0) {
+                bail!("--unplug-after-s {after} must be ≥ 0");
+            }
+            s.faults.unplug_at = Some(UnitMicros((after * 1e6).round() as u64));
+            s.faults.unplug = Unplug::Silent;
+        }
+        Ok(s)
+    }
+}
+
+/// Runs `pumpbench sim-unit` until Ctrl-C.
+pub fn run(a: SimUnitArgs) -> anyhow::Result<()> {
+    let settings = a.settings()?;
+    if a.can.is_some() && a.corrupt_every.is_some() {
+        bail!("--corrupt-every works on --pty only (CAN frames are checked by the controller)");
+    }
+    let unit = SimUnit::new(settings).context("building the simulated unit")?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")?;
+    runtime.block_on(serve(a, unit))
+}
+
+async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
+    let cancel = CancellationToken::new();
+    let on_ctrl_c = cancel.clone();
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            on_ctrl_c.cancel();
+        }
+    });
+    let outcome = if let Some(iface) = &a.can {
+        let spec: CanSpec = iface.parse().with_context(|| format!("--can {iface:?}"))?;
+        let (tx, rx) = open_can::<UnitMsg, HostMsg>(&spec)
+            .await
+            .with_context(|| format!("opening CAN {spec}"))?;
+        eprintln!("sim-unit: serving on CAN {spec}; Ctrl-C to stop");
+        run_unit(unit, tx, rx, cancel).await?
+    } else {
+        let (master, slave) = SerialStream::pair().context("creating a pseudo-terminal")?;
+        let path = slave
+            .name()
+            .context("the pseudo-terminal has no slave path")?;
+        let mut stdout = std::io::stdout();
+        writeln!(stdout, "{path}").and_then(|()| stdout.flush())?;
+        eprintln!("sim-unit: serving on {path}; Ctrl-C to stop");
+        let (tx, rx) = split_stream::<_, UnitMsg, HostMsg>(master);
+        let tx = faulty_unit_tx(tx, unit.faults());
+        let outcome = run_unit(unit, tx, rx, cancel).await?;
+        drop(slave);
+        outcome
+    };
+    match outcome {
+        UnitOutcome::Cancelled => eprintln!("sim-unit: stopped"),
+        UnitOutcome::HostDisconnected => eprintln!("sim-unit: the link closed"),
+        UnitOutcome::Unplugged => eprintln!("sim-unit: unplugged (fault injection)"),
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        args: SimUnitArgs,
+    }
+
+    fn parse(argv: &[&str]) -> Result<SimUnitArgs, clap::Error> {
+        Wrap::try_parse_from(std::iter::once("sim-unit").chain(argv.iter().copied()))
+            .map(|w| w.args)
+    }
+
+    #[test]
+    fn parses_and_builds_settings() {
+        let a = parse(&[
+            "--pty",
+            "--pump",
+            "II",
+            "--seed",
+            "7",
+            "--noise-v",
+            "0.001",
+            "--stuck",
+            "c",
+            "--drift",
+            "1:0.05",
+            "--drop-every",
+            "10",
+        ])
+        .unwrap();
+        let s = a.settings().unwrap();
+        assert_eq!(s.pump, Pump::preset(Preset::II));
+        assert_eq!(s.seed, 7);
+        assert_eq!(s.sensors.noise_v, 0.001);
+        assert_eq!(s.faults.stuck_from[1], Some(UnitMicros(0)));
+        assert_eq!(s.faults.drift_v_per_s[1], 0.05);
+        assert_eq!(s.faults.drop_tx_every, Some(10));
+        assert!(s.capabilities.has_serial && !s.capabilities.has_can);
+        assert!(SimUnit::new(s).is_ok());
+    }
+
+    #[test]
+    fn refuses_bad_arguments() {
+        assert!(parse(&[]).is_err(), "needs --pty or --can");
+        assert!(parse(&["--pty", "--can", "vcan0"]).is_err());
+        assert!(parse(&["--pty", "--stuck", "x"]).is_err());
+        assert!(parse(&["--pty", "--drift", "7:1"]).is_err());
+        assert!(parse(&["--pty", "--drift", "1"]).is_err());
+        let a = parse(&["--pty", "--noise-v=-1"]).unwrap();
+        assert!(SimUnit::new(a.settings().unwrap()).is_err());
+    }
+}
