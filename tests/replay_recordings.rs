@@ -33,7 +33,17 @@ fn truth_q_av_ul_s(path: &PathBuf) -> f64 {
         freq_hz: rc["freq_hz"].parse().unwrap(),
         sequence: Sequence::from_bits(&bits).unwrap(),
     };
-    let r = simulate(&truth, &drive, &options, &SimSettings { cycles: 5, settle_cycles: 1, dt_s: 1e-3 }).unwrap();
+    let r = simulate(
+        &truth,
+        &drive,
+        &options,
+        &SimSettings {
+            cycles: 5,
+            settle_cycles: 1,
+            dt_s: 1e-3,
+        },
+    )
+    .unwrap();
     r.q_av_m3_s / M3_PER_UL
 }
 
@@ -50,24 +60,48 @@ fn replay_reproduces_every_recording() {
         eprintln!("{}: {:?}", path.display(), report);
         assert!(s.cycles >= 5, "{}: {} cycles", path.display(), s.cycles);
         assert!(!q.is_empty() && q.len() == model.len());
-        assert!(!report.recomputed_max_abs_diff.contains_key("message_count_mismatch"), "{}", path.display());
+        assert!(
+            !report
+                .recomputed_max_abs_diff
+                .contains_key("message_count_mismatch"),
+            "{}",
+            path.display()
+        );
         for (k, v) in &report.recomputed_max_abs_diff {
             assert!(*v < 1e-9, "{}: {k} differs by {v}", path.display());
         }
-        assert!(report.compared.values().all(|&n| n > 100), "{:?}", report.compared);
+        assert!(
+            report.compared.values().all(|&n| n > 100),
+            "{:?}",
+            report.compared
+        );
         // The balance's Q_av against the true pump's, within 3 standard errors.
         let truth = truth_q_av_ul_s(&path);
-        let (qb, se) = (s.q_av_balance_ul_s.unwrap(), s.q_av_balance_stderr_ul_s.unwrap());
+        let (qb, se) = (
+            s.q_av_balance_ul_s.unwrap(),
+            s.q_av_balance_stderr_ul_s.unwrap(),
+        );
         eprintln!("  Q_av balance {qb:.4} ± {se:.4}, truth {truth:.4} µL/s");
-        assert!((qb - truth).abs() < 3.0 * se + 0.01 * truth, "{}: {qb} ± {se} vs {truth}", path.display());
+        assert!(
+            (qb - truth).abs() < 3.0 * se + 0.01 * truth,
+            "{}: {qb} ± {se} vs {truth}",
+            path.display()
+        );
         // Calibrated Q_av equals the balance's within its standard error.
-        assert!((s.q_av_measured_ul_s.unwrap() - qb).abs() < se, "{}", path.display());
+        assert!(
+            (s.q_av_measured_ul_s.unwrap() - qb).abs() < se,
+            "{}",
+            path.display()
+        );
     }
 }
 
 #[test]
 fn the_fault_recording_counts_its_losses() {
-    let path = recordings().into_iter().find(|p| p.to_string_lossy().contains("faults")).expect("a fault recording");
+    let path = recordings()
+        .into_iter()
+        .find(|p| p.to_string_lossy().contains("faults"))
+        .expect("a fault recording");
     let (report, _, _) = replay_file(&path, None).unwrap();
     assert!(report.summary.crc_errors > 0, "{:?}", report.summary);
     assert!(report.summary.dropped > 0, "{:?}", report.summary);

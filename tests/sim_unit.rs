@@ -1,13 +1,9 @@
 //! The simulated unit's task over real links: the in-memory link and a pseudo-terminal
 //! opened by path like a host would.
 //!
-//! The memory-link tests are written for `#[tokio::test]` (the task
-//! reads time only through `tokio::time`) and pass that way, but tokio's `test-util`
-//! feature is not enabled in this workspace yet, so they run in real time with short
-//! durations and tolerances that hold either way. To run them paused, change their
-//! `#[tokio::test]` to `#[tokio::test(start_paused = true)]` and run
-//! `cargo test --features tokio/test-util --test sim_unit` (or add the feature to tokio in
-//! `[dev-dependencies]`).
+//! The memory-link tests run under paused tokio time (`start_paused = true`: the task reads
+//! time only through `tokio::time`, so watchdog and schedule timing are exact and fast);
+//! the pseudo-terminal test runs in real time.
 
 use std::time::Duration;
 
@@ -138,7 +134,7 @@ fn check_run(msgs: &[UnitMsg], t0: u64, step_us: u64, min_edges: usize, min_batc
     }
 }
 
-#[tokio::test]
+#[tokio::test(start_paused = true)]
 async fn session_over_the_memory_link() {
     let ((mut htx, mut hrx), (utx, urx)) = memory_link(8192);
     let unit = SimUnit::new(UnitSettings::default()).unwrap();
@@ -195,7 +191,7 @@ async fn session_over_the_memory_link() {
     assert_eq!(task.await.unwrap().unwrap(), UnitOutcome::Cancelled);
 }
 
-#[tokio::test]
+#[tokio::test(start_paused = true)]
 async fn watchdog_fires_when_the_host_goes_silent() {
     let ((mut htx, mut hrx), (utx, urx)) = memory_link(8192);
     let unit = SimUnit::new(UnitSettings::default()).unwrap();
@@ -232,7 +228,7 @@ async fn watchdog_fires_when_the_host_goes_silent() {
     );
 }
 
-#[tokio::test]
+#[tokio::test(start_paused = true)]
 async fn link_faults_drop_corrupt_delay_and_unplug() {
     let ((mut htx, mut hrx), (utx, urx)) = memory_link(8192);
     let mut settings = UnitSettings::default();
@@ -305,7 +301,7 @@ async fn link_faults_drop_corrupt_delay_and_unplug() {
     );
 }
 
-#[tokio::test]
+#[tokio::test(start_paused = true)]
 async fn silent_unplug_keeps_the_link_open() {
     let ((mut htx, mut hrx), (utx, urx)) = memory_link(8192);
     let mut settings = UnitSettings::default();

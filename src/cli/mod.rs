@@ -4,6 +4,7 @@ pub mod model;
 pub mod plot;
 pub mod replay;
 pub mod run;
+pub mod sim_unit;
 pub mod young;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +29,8 @@ pub enum Command {
     Run(Box<run::RunArgs>),
     /// Re-run the signal chain and the model over a recording.
     Replay(replay::ReplayArgs),
+    /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
+    SimUnit(sim_unit::SimUnitArgs),
 }
 
 /// Runs the parsed command; returns the process exit code.
@@ -37,5 +40,6 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Young(a) => young::run(a).map(|()| 0),
         Command::Run(a) => run::run(*a),
         Command::Replay(a) => replay::run(a),
+        Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
     }
 }

@@ -2,8 +2,12 @@
 //! raw samples, step events and balance readings, reports the same summary as `run`, and
 //! checks the recomputed channels against the recorded ones.
 
-use crate::record::topics::{BalanceReading, DeltaP, LinkStats, ModelQ, QMeasured, RawBatch, UnitStep};
-use crate::record::{Nanos, Recorder, RecorderOptions, Recording, RunMetadata, Topic, TopicMessage};
+use crate::record::topics::{
+    BalanceReading, DeltaP, LinkStats, ModelQ, QMeasured, RawBatch, UnitStep,
+};
+use crate::record::{
+    Nanos, Recorder, RecorderOptions, Recording, RunMetadata, Topic, TopicMessage,
+};
 use crate::service::core::{CoreConfig, HostCore, Sink, Summary};
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -58,8 +62,12 @@ impl Sink for Collect {
             Topic::SignalQMeasured | Topic::ModelQ | Topic::SignalDeltaP => {
                 if let Ok(v) = serde_json::to_value(msg) {
                     match M::TOPIC {
-                        Topic::SignalQMeasured => self.q.extend(serde_json::from_value::<QMeasured>(v).ok()),
-                        Topic::ModelQ => self.model.extend(serde_json::from_value::<ModelQ>(v).ok()),
+                        Topic::SignalQMeasured => {
+                            self.q.extend(serde_json::from_value::<QMeasured>(v).ok())
+                        }
+                        Topic::ModelQ => {
+                            self.model.extend(serde_json::from_value::<ModelQ>(v).ok())
+                        }
                         _ => self.dp.extend(serde_json::from_value::<DeltaP>(v).ok()),
                     }
                 }
@@ -70,24 +78,50 @@ impl Sink for Collect {
 }
 
 /// Replays `path`; the recomputed channels go to `output` when given.
-pub fn replay_file(path: &Path, output: Option<&Path>) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
+pub fn replay_file(
+    path: &Path,
+    output: Option<&Path>,
+) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
     let rec = Recording::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let meta = rec.metadata().with_context(|| format!("reading metadata of {}", path.display()))?;
-    let run_config = meta.get("run_config").with_context(|| format!("{}: no run_config metadata", path.display()))?;
-    let core_json = run_config.get("core_config").with_context(|| format!("{}: run_config has no core_config", path.display()))?;
-    let cfg: CoreConfig = serde_json::from_str(core_json).with_context(|| format!("{}: bad core_config", path.display()))?;
+    let meta = rec
+        .metadata()
+        .with_context(|| format!("reading metadata of {}", path.display()))?;
+    let run_config = meta
+        .get("run_config")
+        .with_context(|| format!("{}: no run_config metadata", path.display()))?;
+    let core_json = run_config
+        .get("core_config")
+        .with_context(|| format!("{}: run_config has no core_config", path.display()))?;
+    let cfg: CoreConfig = serde_json::from_str(core_json)
+        .with_context(|| format!("{}: bad core_config", path.display()))?;
     let mut core = HostCore::new(cfg).context("rebuilding the signal chain")?;
     let out = match output {
         Some(o) => {
             let mut m = RunMetadata::default();
             m.run_config = run_config.clone();
-            m.run_config.insert("replayed_from".into(), path.display().to_string());
-            Some(Recorder::create_with(o, &m, &RecorderOptions { overwrite: true, create_dirs: true, ..RecorderOptions::default() })?)
+            m.run_config
+                .insert("replayed_from".into(), path.display().to_string());
+            Some(Recorder::create_with(
+                o,
+                &m,
+                &RecorderOptions {
+                    overwrite: true,
+                    create_dirs: true,
+                    ..RecorderOptions::default()
+                },
+            )?)
         }
         None => None,
     };
-    let mut sink = Collect { q: Vec::new(), model: Vec::new(), dp: Vec::new(), out: out.as_ref().map(|r| r.sender()) };
-    let messages = rec.messages().with_context(|| format!("reading {}", path.display()))?;
+    let mut sink = Collect {
+        q: Vec::new(),
+        model: Vec::new(),
+        dp: Vec::new(),
+        out: out.as_ref().map(|r| r.sender()),
+    };
+    let messages = rec
+        .messages()
+        .with_context(|| format!("reading {}", path.display()))?;
     let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
     let mut crc_errors = 0;
     let mut link_dropped = 0;
@@ -95,13 +129,31 @@ pub fn replay_file(path: &Path, output: Option<&Path>) -> Result<(ReplayReport, 
         match m.topic() {
             Some(Topic::UnitStep) => {
                 let s: UnitStep = m.decode(path)?;
-                let lines = s.lines.to_line_states().with_context(|| format!("{}: bad line code in /unit/step {}", path.display(), m.sequence))?;
+                let lines = s.lines.to_line_states().with_context(|| {
+                    format!(
+                        "{}: bad line code in /unit/step {}",
+                        path.display(),
+                        m.sequence
+                    )
+                })?;
                 core.on_step(s.step_index, s.cycle_index, s.t_unit_us, lines, &mut sink)?;
             }
             Some(Topic::UnitRawBatch) => {
                 let b: RawBatch = m.decode(path)?;
-                let counts = SampleCounts::from_slice(&b.counts).map_err(|_| anyhow::anyhow!("{}: raw batch {} holds too many counts", path.display(), m.sequence))?;
-                let batch = SampleBatch { t_first_us: UnitMicros(b.t0_us), sample_period_us: b.dt_us, sequence: b.sequence, channel_count: b.channel_count, counts };
+                let counts = SampleCounts::from_slice(&b.counts).map_err(|_| {
+                    anyhow::anyhow!(
+                        "{}: raw batch {} holds too many counts",
+                        path.display(),
+                        m.sequence
+                    )
+                })?;
+                let batch = SampleBatch {
+                    t_first_us: UnitMicros(b.t0_us),
+                    sample_period_us: b.dt_us,
+                    sequence: b.sequence,
+                    channel_count: b.channel_count,
+                    counts,
+                };
                 core.on_batch(&batch, &mut sink)?;
             }
             Some(Topic::BalanceReading) => {
@@ -141,21 +193,53 @@ pub fn replay_file(path: &Path, output: Option<&Path>) -> Result<(ReplayReport, 
         diff.insert(name.to_string(), m);
         n
     };
-    let nq = max("q_measured_ul_s", &mut sink.q.iter().zip(rec_q.iter()).map(|(a, b)| (a.q_ul_s, b.q_ul_s)));
-    let nm = max("q_model_out_ul_s", &mut sink.model.iter().zip(rec_model.iter()).map(|(a, b)| (a.q_out_ul_s, b.q_out_ul_s)));
-    let nd = max("delta_p_pa", &mut sink.dp.iter().zip(rec_dp.iter()).map(|(a, b)| (a.delta_p_pa, b.delta_p_pa)));
+    let nq = max(
+        "q_measured_ul_s",
+        &mut sink
+            .q
+            .iter()
+            .zip(rec_q.iter())
+            .map(|(a, b)| (a.q_ul_s, b.q_ul_s)),
+    );
+    let nm = max(
+        "q_model_out_ul_s",
+        &mut sink
+            .model
+            .iter()
+            .zip(rec_model.iter())
+            .map(|(a, b)| (a.q_out_ul_s, b.q_out_ul_s)),
+    );
+    let nd = max(
+        "delta_p_pa",
+        &mut sink
+            .dp
+            .iter()
+            .zip(rec_dp.iter())
+            .map(|(a, b)| (a.delta_p_pa, b.delta_p_pa)),
+    );
     compared.insert(Topic::SignalQMeasured.name().to_string(), nq);
     compared.insert(Topic::ModelQ.name().to_string(), nm);
     compared.insert(Topic::SignalDeltaP.name().to_string(), nd);
     if sink.q.len() != rec_q.len() || sink.model.len() != rec_model.len() {
-        diff.insert("message_count_mismatch".into(), (sink.q.len() as f64 - rec_q.len() as f64).abs());
+        diff.insert(
+            "message_count_mismatch".into(),
+            (sink.q.len() as f64 - rec_q.len() as f64).abs(),
+        );
     }
     let (q, model) = (std::mem::take(&mut sink.q), std::mem::take(&mut sink.model));
     drop(sink);
     if let Some(r) = out {
         r.close()?;
     }
-    Ok((ReplayReport { summary, recomputed_max_abs_diff: diff, compared }, q, model))
+    Ok((
+        ReplayReport {
+            summary,
+            recomputed_max_abs_diff: diff,
+            compared,
+        },
+        q,
+        model,
+    ))
 }
 
 /// Runs `pumpbench replay`.
@@ -165,10 +249,19 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
     }
     let (report, q, model) = replay_file(&a.file, a.output.as_deref())?;
     if let Some(path) = &a.csv {
-        let mut w = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
-        writeln!(w, "t_s,q_measured_ul_s,calibrated,q_model_out_ul_s,q_model_in_ul_s,q_model_c_ul_s")?;
+        let mut w = std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        );
+        writeln!(
+            w,
+            "t_s,q_measured_ul_s,calibrated,q_model_out_ul_s,q_model_in_ul_s,q_model_c_ul_s"
+        )?;
         for (a, b) in q.iter().zip(model.iter()) {
-            writeln!(w, "{},{},{},{},{},{}", a.t_s, a.q_ul_s, a.calibrated, b.q_out_ul_s, b.q_in_ul_s, b.q_c_ul_s)?;
+            writeln!(
+                w,
+                "{},{},{},{},{},{}",
+                a.t_s, a.q_ul_s, a.calibrated, b.q_out_ul_s, b.q_in_ul_s, b.q_c_ul_s
+            )?;
         }
         w.flush()?;
     }

@@ -404,19 +404,29 @@ pub fn run(a: RunArgs) -> Result<u8> {
 pub fn plot_recording(recording: &std::path::Path, plot: &std::path::Path) -> Result<()> {
     let (_, q, model) = super::replay::replay_file(recording, None)?;
     let t: Vec<f64> = q.iter().map(|x| x.t_s).collect();
-    let qm: Vec<f64> = q.iter().map(|x| if x.calibrated { x.q_ul_s } else { f64::NAN }).collect();
+    let qm: Vec<f64> = q
+        .iter()
+        .map(|x| if x.calibrated { x.q_ul_s } else { f64::NAN })
+        .collect();
     let qo: Vec<f64> = model.iter().map(|x| x.q_out_ul_s).collect();
     let rec = crate::record::Recording::open(recording)?;
-    let lines: Vec<crate::record::topics::LinePressures> = rec.decode_topic()?.into_iter().map(|(_, m)| m).collect();
-    let p: Vec<Vec<f64>> = (0..3).map(|i| lines.iter().map(|l| l.measured_kpa[i]).collect()).collect();
+    let lines: Vec<crate::record::topics::LinePressures> =
+        rec.decode_topic()?.into_iter().map(|(_, m)| m).collect();
+    let p: Vec<Vec<f64>> = (0..3)
+        .map(|i| lines.iter().map(|l| l.measured_kpa[i]).collect())
+        .collect();
     let n = t.len().min(p[0].len()).min(qo.len());
     let data = super::plot::PlotData {
         t_s: &t[..n],
         pressures_kpa: [&p[0][..n], &p[1][..n], &p[2][..n]],
         flows_ul_s: vec![("Q measured", &qm[..n]), ("Q model (outlet)", &qo[..n])],
     };
-    super::plot::write_plot(plot, &format!("{}: Q(t) measured vs model", recording.display()), &data)
-        .with_context(|| format!("writing {}", plot.display()))
+    super::plot::write_plot(
+        plot,
+        &format!("{}: Q(t) measured vs model", recording.display()),
+        &data,
+    )
+    .with_context(|| format!("writing {}", plot.display()))
 }
 
 /// Prints the summary for a person.
@@ -457,9 +467,12 @@ async fn sim_balance(
     seed: u64,
     cancel: CancellationToken,
 ) {
-    let Ok(mut model) = PumpModel::new(&truth, &options, drive.p0_pa, 1e-3) else { return };
+    let Ok(mut model) = PumpModel::new(&truth, &options, drive.p0_pa, 1e-3) else {
+        return;
+    };
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xba1a_4ce);
-    let noise = Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
+    let noise =
+        Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
     let n = drive.sequence.len() as u64;
     let step_s = 1.0 / drive.freq_hz;
     // (origin unit time µs, run time of table edge 0 s)

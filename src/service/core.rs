@@ -300,14 +300,20 @@ impl HostCore {
             return Ok(()); // already applied from the schedule
         }
         self.fill_lost_edges(k)?;
-        self.apply_edge(t, [lines.v1, lines.c, lines.v2], Some((step_index, cycle_index)))?;
+        self.apply_edge(
+            t,
+            [lines.v1, lines.c, lines.v2],
+            Some((step_index, cycle_index)),
+        )?;
         self.next_edge = k + 1;
         Ok(())
     }
 
     /// Applies the scheduled edges before edge `k` whose events never came.
     fn fill_lost_edges(&mut self, k: u64) -> Result<(), CoreError> {
-        let Some(t0) = self.schedule_t0_s else { return Ok(()) };
+        let Some(t0) = self.schedule_t0_s else {
+            return Ok(());
+        };
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
         while self.next_edge < k {
@@ -315,7 +321,11 @@ impl HostCore {
             let st = self.cfg.drive.sequence.states(j as usize);
             let ls = |b: bool| if b { LineState::High } else { LineState::Low };
             let t = t0 + j as f64 * step_s;
-            self.apply_edge(t, [ls(st[0]), ls(st[1]), ls(st[2])], Some(((j % n) as u8, (j / n) as u32)))?;
+            self.apply_edge(
+                t,
+                [ls(st[0]), ls(st[1]), ls(st[2])],
+                Some(((j % n) as u8, (j / n) as u32)),
+            )?;
             self.inferred_edges += 1;
             self.next_edge += 1;
         }
@@ -323,7 +333,12 @@ impl HostCore {
     }
 
     /// Commands the model's lines at run time `t` and, at a table step 0, starts a cycle.
-    fn apply_edge(&mut self, t: f64, states: [LineState; 3], table: Option<(u8, u32)>) -> Result<(), CoreError> {
+    fn apply_edge(
+        &mut self,
+        t: f64,
+        states: [LineState; 3],
+        table: Option<(u8, u32)>,
+    ) -> Result<(), CoreError> {
         if t < self.model_volume_t1_s - 1e-9 {
             self.late_step_events += 1;
         }

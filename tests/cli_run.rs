@@ -1,0 +1,174 @@
+//! `pumpbench run --sim` and `pumpbench replay` end to end through the real binary.
+
+use pumpbench::record::Recording;
+use std::path::PathBuf;
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("pumpbench-cli-run-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn sim_run_records_every_topic_and_replay_agrees() {
+    let out = temp("run.mcap");
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--pump",
+            "I",
+            "--p0-kpa",
+            "30",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "6",
+            "--quiet",
+            "--json",
+            "--output",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in [
+        "output",
+        "duration_s",
+        "cycles",
+        "samples",
+        "dropped",
+        "crc_errors",
+        "q_av_balance_ul_s",
+        "q_av_balance_stderr_ul_s",
+        "q_av_measured_ul_s",
+        "q_av_model_ul_s",
+    ] {
+        assert!(v.get(key).is_some(), "{key} missing: {v}");
+    }
+    assert_eq!(v["dropped"], 0);
+    let samples = v["samples"].as_u64().unwrap();
+    let duration = v["duration_s"].as_f64().unwrap();
+    // 1 kHz: one sample per ms over the sampled span (both ends).
+    assert!(
+        (samples as f64 - (duration * 1000.0 + 1.0)).abs() <= 1.0,
+        "{samples} samples over {duration} s"
+    );
+    let counts = Recording::open(&out).unwrap().counts().unwrap();
+    for topic in [
+        "/unit/raw_batch",
+        "/signal/volts",
+        "/signal/delta_p",
+        "/signal/q_measured",
+        "/model/q",
+        "/lines/pressure",
+        "/unit/step",
+        "/balance/reading",
+        "/link/stats",
+    ] {
+        assert!(
+            counts.get(topic).copied().unwrap_or(0) > 0,
+            "{topic}: {counts:?}"
+        );
+    }
+    assert_eq!(
+        counts["/unit/raw_batch"],
+        samples.div_ceil(40),
+        "40 samples per batch, the last one partial"
+    );
+    // Replay gives the same figures.
+    let r = bin().args(["replay", "--json"]).arg(&out).output().unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let w: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(w["samples"], v["samples"]);
+    assert_eq!(w["cycles"], v["cycles"]);
+    let rel = |a: &serde_json::Value, b: &serde_json::Value| {
+        (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() / b.as_f64().unwrap().abs()
+    };
+    assert!(rel(&w["q_av_balance_ul_s"], &v["q_av_balance_ul_s"]) < 1e-9);
+    assert!(rel(&w["q_av_model_ul_s"], &v["q_av_model_ul_s"]) < 1e-12);
+    for (k, d) in w["recomputed_max_abs_diff"].as_object().unwrap() {
+        assert!(d.as_f64().unwrap() < 1e-9, "{k}: {d}");
+    }
+}
+
+#[test]
+fn injected_faults_are_counted_and_exit_code_is_3() {
+    let out = temp("faults.mcap");
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--duration",
+            "4",
+            "--quiet",
+            "--json",
+            "--sim-drop-every",
+            "20",
+            "--output",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["dropped"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn bad_output_is_refused_before_the_run() {
+    // A parent that is a file cannot be created (even as root): a clear error, no run.
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--duration",
+            "2",
+            "--output",
+            "/dev/null/x/y.mcap",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("y.mcap"), "{err}");
+    let existing = temp("exists.mcap");
+    std::fs::write(&existing, b"x").unwrap();
+    let o = bin()
+        .args(["run", "--sim", "--duration", "2", "--output"])
+        .arg(&existing)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "an existing file is not overwritten without --overwrite"
+    );
+    let o = bin().args(["run", "--duration", "2"]).output().unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "one of --sim/--serial/--can is required"
+    );
+    let o = bin()
+        .args(["run", "--sim", "--duration", "0"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+}
