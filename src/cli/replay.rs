@@ -97,8 +97,10 @@ pub fn replay_file(
     let mut core = HostCore::new(cfg).context("rebuilding the signal chain")?;
     let out = match output {
         Some(o) => {
-            let mut m = RunMetadata::default();
-            m.run_config = run_config.clone();
+            let mut m = RunMetadata {
+                run_config: run_config.clone(),
+                ..RunMetadata::default()
+            };
             m.run_config
                 .insert("replayed_from".into(), path.display().to_string());
             Some(Recorder::create_with(

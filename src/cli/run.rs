@@ -367,6 +367,17 @@ pub fn run(a: RunArgs) -> Result<u8> {
             dropped: 0,
         },
     );
+    let _ = recorder.sender().record_blocking(
+        crate::record::Nanos::from_secs_f64(summary.duration_s.max(0.0)),
+        &crate::record::topics::RunSummary {
+            t_s: summary.duration_s,
+            duration_s: summary.duration_s,
+            cycles_completed: summary.cycles,
+            outcome: format!("{end:?}"),
+            q_av_measured_ul_s: summary.q_av_measured_ul_s,
+            q_av_model_ul_s: summary.q_av_model_ul_s,
+        },
+    );
     let rec_stats = recorder.stats();
     let rec = recorder
         .close()
@@ -470,7 +481,7 @@ async fn sim_balance(
     let Ok(mut model) = PumpModel::new(&truth, &options, drive.p0_pa, 1e-3) else {
         return;
     };
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xba1a_4ce);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0x0ba1_a4ce);
     let noise =
         Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
     let n = drive.sequence.len() as u64;
