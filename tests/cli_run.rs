@@ -172,3 +172,96 @@ fn bad_output_is_refused_before_the_run() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn run_over_a_pseudo_terminal_against_sim_unit() {
+    use std::io::{BufRead, BufReader};
+    let mut unit = bin()
+        .args(["sim-unit", "--pty", "--pump", "I"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(unit.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    let path = first.trim().to_string();
+    assert!(path.starts_with("/dev/"), "sim-unit printed {first:?}");
+    let out = temp("serial.mcap");
+    let o = bin()
+        .args([
+            "run",
+            "--serial",
+            &path,
+            "--pump",
+            "I",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "6",
+            "--q-av-ul-s",
+            "0.2",
+            "--mean-factor",
+            "1",
+            "--quiet",
+            "--json",
+            "--output",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let _ = unit.kill();
+    let _ = unit.wait();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["samples"].as_u64().unwrap() > 2000, "{v}");
+    assert_eq!(v["dropped"], 0);
+    assert_eq!(v["q_av_balance_ul_s"], 0.2);
+    // Calibrated with the given Q_av: the measured average equals it (sample mean vs the
+    // calibrator's trapezoid windows: 1e-3 relative).
+    assert!(
+        (v["q_av_measured_ul_s"].as_f64().unwrap() - 0.2).abs() < 2e-4,
+        "{v}"
+    );
+}
+
+#[test]
+fn a_configuration_the_link_cannot_carry_is_refused() {
+    let o = bin()
+        .args([
+            "run",
+            "--serial",
+            "/dev/null@9600",
+            "--sample-rate-hz",
+            "10000",
+            "--q-av-ul-s",
+            "0.5",
+            "--duration",
+            "1",
+            "--output",
+        ])
+        .arg(temp("never.mcap"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("B/s") && err.contains("9600 baud"), "{err}");
+    assert!(
+        !temp("never.mcap").exists(),
+        "refused before the recording is created"
+    );
+    let o = bin()
+        .args(["run", "--serial", "/dev/null", "--duration", "1"])
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--q-av-ul-s"),
+        "a real unit needs a Q_av source"
+    );
+}

@@ -190,16 +190,10 @@ async fn host_talks_to_a_fake_adapter() {
 
     // unplug: recv and send both report Disconnected, promptly
     drop(a.to_host);
-    let e = timeout(LIMIT, async {
-        loop {
-            match rx.recv().await {
-                Err(e) => return e,
-                Ok(m) => panic!("unexpected {m:?}"),
-            }
-        }
-    })
-    .await
-    .expect("no hang");
+    let e = timeout(LIMIT, rx.recv())
+        .await
+        .expect("no hang")
+        .expect_err("nothing more was sent");
     assert_eq!(e.kind, LinkErrorKind::Disconnected, "{e}");
     let e = timeout(LIMIT, tx.send(&HostMsg::Vent))
         .await

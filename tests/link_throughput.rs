@@ -45,7 +45,7 @@ async fn run(samples_per_channel: u32) -> (f64, f64, f64) {
         .expect("encode")
         .as_bytes()
         .len() as f64;
-    let writer = tokio::spawn(async move {
+    let mut writer = tokio::spawn(async move {
         let mut seq = 0u32;
         let t0 = Instant::now();
         while t0.elapsed() < RUN_TIME {
@@ -54,11 +54,11 @@ async fn run(samples_per_channel: u32) -> (f64, f64, f64) {
             }
             seq = seq.wrapping_add(1);
         }
-        seq
+        (seq, dtx)
     });
     let t0 = Instant::now();
     let mut received = 0u32;
-    let sent = loop {
+    let (sent, _dtx) = loop {
         tokio::select! {
             r = hrx.recv() => match r {
                 Ok(UnitMsg::SampleBatch(b)) => {
@@ -67,9 +67,7 @@ async fn run(samples_per_channel: u32) -> (f64, f64, f64) {
                 }
                 other => panic!("unexpected {other:?}"),
             },
-            _ = tokio::time::sleep(Duration::from_millis(1)), if writer.is_finished() => {
-                break writer.await.expect("writer");
-            }
+            done = &mut writer => break done.expect("writer"),
         }
     };
     // drain what is still in flight

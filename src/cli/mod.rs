@@ -2,6 +2,7 @@
 
 pub mod model;
 pub mod plot;
+pub mod ports;
 pub mod replay;
 pub mod run;
 pub mod sim_unit;
@@ -31,6 +32,8 @@ pub enum Command {
     Replay(replay::ReplayArgs),
     /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
     SimUnit(sim_unit::SimUnitArgs),
+    /// List serial ports (for --serial PORT[@BAUD] or --can slcan:PORT[@BAUD]).
+    Ports(ports::PortsArgs),
 }
 
 /// Runs the parsed command; returns the process exit code.
@@ -41,5 +44,6 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Run(a) => run::run(*a),
         Command::Replay(a) => replay::run(a),
         Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
+        Command::Ports(a) => ports::run(a).map(|()| 0),
     }
 }

@@ -4,7 +4,9 @@
 //! Exit codes: 0 completed, 1 error, 3 completed but data was dropped.
 
 use super::model::{build_config, PumpArgs};
+use crate::link::can::{open_can, CanSpec};
 use crate::link::memory::memory_link;
+use crate::link::serial::{open_serial, SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD};
 use crate::model::constants::{M3_PER_UL, WATER_DENSITY_20C_KG_M3};
 use crate::model::pump::{ConfigFile, Preset, Pump};
 use crate::model::sequence::{routes, Route, Sequence};
@@ -14,10 +16,11 @@ use crate::service::core::{CoreConfig, HostCore, QavMode, Summary};
 use crate::service::session::{run_session, LiveState, MassReading, SessionConfig, SessionEnd};
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::chain::SensorChainSettings;
+use crate::signal::sensor::CHANNELS;
 use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitSettings};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use firmware_protocol::{ChannelMask, LineState, LineStates, UnitConfig, UnitMsg};
+use firmware_protocol::{ChannelMask, HostMsg, LineState, LineStates, UnitConfig, UnitMsg};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use std::path::PathBuf;
@@ -76,6 +79,9 @@ pub struct RunArgs {
     /// With --sim: the unit corrupts every N-th frame it sends (fault injection).
     #[arg(long)]
     pub sim_corrupt_every: Option<u64>,
+    /// OHAUS balance on a serial port, `PORT[@BAUD]` (default 9600): Q_av from its readings.
+    #[arg(long)]
+    pub balance: Option<String>,
     /// After the run, draw Q(t) measured vs model and the line pressures (.svg or .png).
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -88,6 +94,94 @@ pub struct RunArgs {
     /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
     #[command(flatten)]
     pub model: PumpArgs,
+}
+
+/// The link `run` drives.
+#[derive(Debug, Clone)]
+enum Link {
+    Sim,
+    Serial(SerialSpec),
+    Can(CanSpec),
+}
+
+impl std::fmt::Display for Link {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Link::Sim => f.write_str("sim"),
+            Link::Serial(s) => write!(f, "serial:{s}"),
+            Link::Can(c) => write!(f, "can:{c}"),
+        }
+    }
+}
+
+/// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
+/// samples, leaving room for step events, status and heartbeats).
+fn check_capacity(link: &Link, channels: u8, rate_hz: u32, per_batch: u16) -> Result<()> {
+    use firmware_protocol::capacity::{
+        can_frames_per_s, can_link_frames_per_s, serial_bytes_per_s, serial_link_bytes_per_s,
+    };
+    match link {
+        Link::Sim => Ok(()),
+        Link::Serial(s) => {
+            let need = serial_bytes_per_s(channels, rate_hz, per_batch);
+            let have = u64::from(serial_link_bytes_per_s(s.baud));
+            if need * 5 > have * 4 {
+                bail!("{channels} channels at {rate_hz} Hz need {need} B/s on the wire; {} baud carries {have} B/s (at most 80 % usable): lower --sample-rate-hz or raise the baud rate", s.baud);
+            }
+            Ok(())
+        }
+        Link::Can(_) => {
+            let need = can_frames_per_s(channels, rate_hz, per_batch);
+            let have = u64::from(can_link_frames_per_s(1_000_000));
+            if need * 5 > have * 4 {
+                bail!("{channels} channels at {rate_hz} Hz need {need} CAN frames/s; classic CAN at 1 Mbit/s carries {have} (at most 80 % usable): lower --sample-rate-hz");
+            }
+            Ok(())
+        }
+    }
+}
+
+/// An OHAUS balance on a serial port: `CP`, then every reading with the run time of the
+/// latest sample (the unit's clock, anchored by the first step event).
+async fn ohaus_balance(
+    port: &str,
+    mut steps: tokio::sync::mpsc::Receiver<UnitMsg>,
+    out: tokio::sync::mpsc::Sender<MassReading>,
+    live: Arc<LiveState>,
+    cancel: CancellationToken,
+) -> Result<()> {
+    use crate::balance::{BalanceCommand, BalancePort};
+    let spec = SerialSpec::parse_with_default(port, 9600)
+        .map_err(|e| anyhow::anyhow!("--balance {port}: {e}"))?;
+    let stream = crate::link::serial::open_port(&spec)
+        .with_context(|| format!("opening the balance on {spec}"))?;
+    let mut bal = BalancePort::new(stream);
+    bal.send(BalanceCommand::ContinuousPrint)
+        .await
+        .context("sending CP to the balance")?;
+    let mut origin: Option<u64> = None;
+    loop {
+        tokio::select! {
+            biased;
+            () = cancel.cancelled() => break,
+            m = steps.recv() => {
+                if let Some(UnitMsg::StepEvent { t_edge_us, .. }) = m {
+                    origin.get_or_insert(t_edge_us.0);
+                }
+            }
+            r = bal.next_reading() => {
+                let r = r.context("reading the balance")?;
+                let Some(o) = origin else { continue };
+                let t = live.unit_time_us.load(Ordering::Relaxed).saturating_sub(o) as f64 * 1e-6;
+                let reading = MassReading { t_s: t, mass_kg: r.reading.mass_kg(), stable: r.reading.stable, raw_line: crate::balance::format_reading(&r.reading) };
+                if out.send(reading).await.is_err() {
+                    break;
+                }
+            }
+        }
+    }
+    let _ = bal.send(BalanceCommand::StopPrinting).await;
+    Ok(())
 }
 
 /// Parses `30`, `30s`, `1.5min`.
@@ -123,8 +217,23 @@ fn default_output() -> PathBuf {
 
 /// Runs `pumpbench run`; returns the process exit code.
 pub fn run(a: RunArgs) -> Result<u8> {
-    if a.serial.is_some() || a.can.is_some() {
-        bail!("--serial and --can are not wired into `run` yet; use --sim (the links themselves are tested in tests/link_*)");
+    let link = if a.sim {
+        Link::Sim
+    } else if let Some(s) = &a.serial {
+        Link::Serial(
+            SerialSpec::parse_with_default(s, SERIAL_DEFAULT_BAUD)
+                .map_err(|e| anyhow::anyhow!("--serial {s}: {e}"))?,
+        )
+    } else if let Some(c) = &a.can {
+        Link::Can(
+            c.parse::<CanSpec>()
+                .map_err(|e| anyhow::anyhow!("--can {c}: {e}"))?,
+        )
+    } else {
+        bail!("give one of --sim, --serial PORT[@BAUD], --can IFACE|slcan:PORT");
+    };
+    if !a.sim && a.q_av_ul_s.is_none() && a.balance.is_none() {
+        bail!("with a real unit give --q-av-ul-s (Q_av measured by hand) or --balance PORT (an OHAUS balance)");
     }
     let cfg = build_config(&a.model)?;
     if a.model.p0_kpa.len() > 1 || a.model.freq_hz.len() > 1 {
@@ -197,6 +306,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         })?;
     }
     let samples_per_batch: u16 = 40;
+    check_capacity(&link, CHANNELS as u8, a.sample_rate_hz, samples_per_batch)?;
     let unit_config = UnitConfig {
         p0_pa: [p0_pa.round() as i32; 3],
         pressure_limit_pa: (a.pressure_limit_kpa * 1e3).round() as i32,
@@ -235,6 +345,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         channel_mask: ChannelMask::ALL.0,
         calibrator: calib,
         decimate: (a.sample_rate_hz / 100).max(1),
+        model_step_s: (1.0 / f64::from(a.sample_rate_hz.max(1))).min(1e-3),
         q_av: match a.q_av_ul_s {
             Some(q) => QavMode::Given {
                 q_av_m3_s: q * M3_PER_UL,
@@ -271,7 +382,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         .insert("samples_per_batch".into(), samples_per_batch.to_string());
     meta.run_config
         .insert("model_options".into(), serde_json::to_string(&cfg.options)?);
-    meta.run_config.insert("link".into(), "sim".into());
+    meta.run_config.insert("link".into(), link.to_string());
     meta.calibration.insert(
         "sensor_chain".into(),
         serde_json::to_string(&SensorChainSettings::default())?,
@@ -294,6 +405,15 @@ pub fn run(a: RunArgs) -> Result<u8> {
         .build()?;
     let live = Arc::new(LiveState::default());
     let cancel = CancellationToken::new();
+    let session_cfg = SessionConfig {
+        unit_config,
+        warm_up,
+        steps,
+        duration: a.duration,
+        heartbeat: Duration::from_millis(100),
+        show_status: !a.quiet,
+        drive: true,
+    };
     let (end, unit_end) = rt.block_on(async {
         let c = cancel.clone();
         tokio::spawn(async move {
@@ -301,59 +421,105 @@ pub fn run(a: RunArgs) -> Result<u8> {
                 c.cancel();
             }
         });
-        let (host, unit_side) = memory_link(1 << 20);
-        let mut us = UnitSettings::new(truth.clone());
-        us.options = cfg.options;
-        us.sensors.noise_v = a.noise_v;
-        us.seed = a.seed;
-        us.faults.drop_tx_every = a.sim_drop_every;
-        us.faults.corrupt_tx_every = a.sim_corrupt_every;
-        let unit_tx = faulty_unit_tx(unit_side.0, &us.faults);
-        let unit = SimUnit::new(us).context("simulated unit")?;
-        let unit_cancel = cancel.child_token();
         let (bal_tx, bal_rx) = tokio::sync::mpsc::channel(256);
         let (tap_tx, tap_rx) = tokio::sync::mpsc::channel(256);
-        let session_cfg = SessionConfig {
-            unit_config,
-            warm_up,
-            steps,
-            duration: a.duration,
-            heartbeat: Duration::from_millis(100),
-            show_status: !a.quiet,
-            drive: true,
-        };
-        let balance = sim_balance(
-            truth.clone(),
-            cfg.options,
-            drive.clone(),
-            tap_rx,
-            bal_tx,
-            live.clone(),
-            a.seed,
-            cancel.child_token(),
-        );
-        let unit_fut = async {
-            let r = run_unit(unit, unit_tx, unit_side.1, unit_cancel.clone()).await;
-            r
+        let balance = async {
+            match (&link, &a.balance) {
+                (Link::Sim, _) => {
+                    sim_balance(
+                        truth.clone(),
+                        cfg.options,
+                        drive.clone(),
+                        tap_rx,
+                        bal_tx,
+                        live.clone(),
+                        a.seed,
+                        cancel.child_token(),
+                    )
+                    .await;
+                    Ok(())
+                }
+                (_, Some(port)) => {
+                    ohaus_balance(port, tap_rx, bal_tx, live.clone(), cancel.child_token()).await
+                }
+                (_, None) => Ok(()),
+            }
         };
         let session = async {
-            let end = run_session(
-                session_cfg,
-                &mut core,
-                host.0,
-                host.1,
-                Some(bal_rx),
-                recorder.sender(),
-                live.clone(),
-                Some(tap_tx),
-                cancel.clone(),
-            )
-            .await;
-            unit_cancel.cancel();
-            end
+            match &link {
+                Link::Sim => {
+                    let (host, unit_side) = memory_link(1 << 20);
+                    let mut us = UnitSettings::new(truth.clone());
+                    us.options = cfg.options;
+                    us.sensors.noise_v = a.noise_v;
+                    us.seed = a.seed;
+                    us.faults.drop_tx_every = a.sim_drop_every;
+                    us.faults.corrupt_tx_every = a.sim_corrupt_every;
+                    let unit_tx = faulty_unit_tx(unit_side.0, &us.faults);
+                    let unit = SimUnit::new(us).context("simulated unit")?;
+                    let unit_cancel = cancel.child_token();
+                    let unit_fut = run_unit(unit, unit_tx, unit_side.1, unit_cancel.clone());
+                    let session = async {
+                        let end = run_session(
+                            session_cfg,
+                            &mut core,
+                            host.0,
+                            host.1,
+                            Some(bal_rx),
+                            recorder.sender(),
+                            live.clone(),
+                            Some(tap_tx),
+                            cancel.clone(),
+                        )
+                        .await;
+                        unit_cancel.cancel();
+                        end
+                    };
+                    let (end, unit_end) = tokio::join!(session, unit_fut);
+                    anyhow::Ok((end, unit_end.map(|_| ()).map_err(|e| e.to_string())))
+                }
+                Link::Serial(spec) => {
+                    let (tx, rx) = open_serial::<HostMsg, UnitMsg>(spec)
+                        .with_context(|| format!("opening {spec}"))?;
+                    let end = run_session(
+                        session_cfg,
+                        &mut core,
+                        tx,
+                        rx,
+                        Some(bal_rx),
+                        recorder.sender(),
+                        live.clone(),
+                        Some(tap_tx),
+                        cancel.clone(),
+                    )
+                    .await;
+                    Ok((end, Ok(())))
+                }
+                Link::Can(spec) => {
+                    let (tx, rx) = open_can::<HostMsg, UnitMsg>(spec)
+                        .await
+                        .with_context(|| format!("opening {spec}"))?;
+                    let end = run_session(
+                        session_cfg,
+                        &mut core,
+                        tx,
+                        rx,
+                        Some(bal_rx),
+                        recorder.sender(),
+                        live.clone(),
+                        Some(tap_tx),
+                        cancel.clone(),
+                    )
+                    .await;
+                    Ok((end, Ok(())))
+                }
+            }
         };
-        let (end, unit_end, ()) = tokio::join!(session, unit_fut, balance);
-        anyhow::Ok((end, unit_end))
+        let (r, b) = tokio::join!(session, balance);
+        if let Err(e) = b {
+            eprintln!("balance: {e:#}");
+        }
+        r
     })?;
     let mut summary: Summary = core.summary();
     let crc_errors = live.crc_errors.load(Ordering::Relaxed);

@@ -45,6 +45,13 @@ pub struct CoreConfig {
     pub decimate: u32,
     /// Where Q_av comes from.
     pub q_av: QavMode,
+    /// Internal step of the live model, s (the sample period, at most 1 ms).
+    #[serde(default = "default_model_step_s")]
+    pub model_step_s: f64,
+}
+
+fn default_model_step_s() -> f64 {
+    1e-3
 }
 
 /// Where Q_av comes from.
@@ -154,7 +161,12 @@ impl HostCore {
     pub fn new(cfg: CoreConfig) -> Result<Self, CoreError> {
         let chain = SensorChain::new(cfg.chain, ChannelLayout::from_mask_bits(cfg.channel_mask)?)?;
         let calib = Calibrator::new(cfg.calibrator)?;
-        let model = PumpModel::new(&cfg.pump, &cfg.options, cfg.drive.p0_pa, 1e-3)?;
+        let model = PumpModel::new(
+            &cfg.pump,
+            &cfg.options,
+            cfg.drive.p0_pa,
+            cfg.model_step_s.clamp(1e-6, 1e-3),
+        )?;
         Ok(HostCore {
             chain,
             calib,
