@@ -248,3 +248,132 @@ async fn a_missing_interface_is_an_error() {
     let spec: CanSpec = "nosuchcan7".parse().unwrap();
     assert!(open_can::<HostMsg, UnitMsg>(&spec).await.is_err());
 }
+
+/// The simulated unit served over SocketCAN, a host on the same bus: hello, configure,
+/// start, sample batches and step events on the schedule, stop. On its own interface.
+#[tokio::test]
+async fn simulated_unit_serves_a_host_over_socketcan() {
+    use pumpbench::model::pump::{Preset, Pump};
+    use pumpbench::unit::{run_unit, SimUnit, UnitSettings};
+    use tokio_util::sync::CancellationToken;
+    if vcan().is_none() {
+        return;
+    }
+    let iface = setting("PUMPBENCH_VCAN3").unwrap_or_else(|| "vcan2".to_string());
+    let spec = CanSpec::SocketCan {
+        iface: iface.clone(),
+    };
+    let (utx, urx) = open_can::<UnitMsg, HostMsg>(&spec)
+        .await
+        .expect("unit side");
+    let (mut htx, mut hrx) = open_can::<HostMsg, UnitMsg>(&spec)
+        .await
+        .expect("host side");
+    let unit = SimUnit::new(UnitSettings::new(Pump::preset(Preset::I))).expect("unit");
+    let cancel = CancellationToken::new();
+    let task = tokio::spawn(run_unit(unit, utx, urx, cancel.clone()));
+    async fn next_msg(rx: &mut impl MsgRx<UnitMsg>, what: &str) -> UnitMsg {
+        timeout(LIMIT, rx.recv())
+            .await
+            .unwrap_or_else(|_| panic!("timeout waiting for {what}"))
+            .expect(what)
+    }
+    htx.send(&HostMsg::Hello {
+        protocol_version: firmware_protocol::PROTOCOL_VERSION,
+    })
+    .await
+    .unwrap();
+    assert!(matches!(
+        next_msg(&mut hrx, "hello reply").await,
+        UnitMsg::HelloReply { .. }
+    ));
+    let mut sequence = heapless::Vec::new();
+    for (v1, c, v2) in [
+        (0, 0, 1),
+        (1, 0, 1),
+        (1, 0, 0),
+        (1, 1, 0),
+        (1, 1, 1),
+        (0, 1, 1),
+    ] {
+        let s = |b: i32| {
+            if b == 1 {
+                LineState::High
+            } else {
+                LineState::Low
+            }
+        };
+        sequence
+            .push(LineStates {
+                v1: s(v1),
+                c: s(c),
+                v2: s(v2),
+            })
+            .unwrap();
+    }
+    let cfg = UnitConfig {
+        p0_pa: [30_000; 3],
+        pressure_limit_pa: 60_000,
+        sample_rate_hz: 500,
+        channel_mask: ChannelMask::ALL,
+        samples_per_batch: 20,
+        sequence,
+        step_period_us: 50_000,
+        heartbeat_timeout_ms: 2_000,
+    };
+    htx.send(&HostMsg::Configure(cfg)).await.unwrap();
+    loop {
+        match next_msg(&mut hrx, "configure ack").await {
+            UnitMsg::Ack {
+                command: CommandKind::Configure,
+            } => break,
+            UnitMsg::Nack { reason, .. } => panic!("configure refused: {reason:?}"),
+            _ => {}
+        }
+    }
+    htx.send(&HostMsg::Start {
+        start: firmware_protocol::StartTime::Now,
+    })
+    .await
+    .unwrap();
+    let (mut edges, mut batches) = (Vec::new(), Vec::new());
+    while edges.len() < 12 {
+        match next_msg(&mut hrx, "batches and step events").await {
+            UnitMsg::StepEvent {
+                t_edge_us,
+                step_index,
+                ..
+            } if usize::from(step_index) < 6 => edges.push(t_edge_us.0),
+            UnitMsg::SampleBatch(b) => batches.push(b),
+            UnitMsg::Fault { code, .. } => panic!("fault {code:?}"),
+            _ => {}
+        }
+        htx.send(&HostMsg::Heartbeat {
+            counter: edges.len() as u32,
+        })
+        .await
+        .unwrap();
+    }
+    htx.send(&HostMsg::Stop).await.unwrap();
+    cancel.cancel();
+    let _ = timeout(LIMIT, task).await;
+    for w in edges.windows(2) {
+        assert_eq!(
+            w[1] - w[0],
+            50_000,
+            "edges on the 50 ms schedule: {edges:?}"
+        );
+    }
+    assert!(batches.len() >= 10, "{} batches", batches.len());
+    for w in batches.windows(2) {
+        assert_eq!(w[1].sequence, w[0].sequence + 1, "no batch lost on the bus");
+        assert_eq!(
+            w[1].t_first_us.0 - w[0].t_first_us.0,
+            40_000,
+            "20 samples at 500 Hz"
+        );
+    }
+    assert!(batches
+        .iter()
+        .all(|b: &SampleBatch| b.channel_count == 5 && b.counts.as_slice().len() == 100));
+}
