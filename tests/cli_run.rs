@@ -265,3 +265,30 @@ fn a_configuration_the_link_cannot_carry_is_refused() {
         "a real unit needs a Q_av source"
     );
 }
+
+#[test]
+fn replay_refuses_bad_files_without_panicking() {
+    let garbage = temp("garbage.mcap");
+    std::fs::write(&garbage, b"\x89MCAP0\r\nnot really").unwrap();
+    let o = bin().args(["replay"]).arg(&garbage).output().unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("garbage.mcap"));
+    // A recording cut in the middle (as after a crash) is refused by the strict reader.
+    let src =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump1-30kpa-3hz.mcap");
+    let bytes = std::fs::read(src).unwrap();
+    let cut = temp("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let o = bin().args(["replay"]).arg(&cut).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let o = bin()
+        .args(["replay", "/nonexistent.mcap"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no such file"));
+}

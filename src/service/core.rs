@@ -159,6 +159,17 @@ fn high(s: LineState) -> Option<bool> {
 impl HostCore {
     /// A core for `cfg`.
     pub fn new(cfg: CoreConfig) -> Result<Self, CoreError> {
+        // The configuration may come from a file (replay): validate what the core relies on.
+        cfg.drive.validate()?;
+        let bits: Vec<[i64; 3]> = cfg
+            .drive
+            .sequence
+            .steps
+            .iter()
+            .map(|s| s.map(i64::from))
+            .collect();
+        crate::model::sequence::Sequence::from_bits(&bits)
+            .map_err(crate::model::pump::ParamError::from)?;
         let chain = SensorChain::new(cfg.chain, ChannelLayout::from_mask_bits(cfg.channel_mask)?)?;
         let calib = Calibrator::new(cfg.calibrator)?;
         let model = PumpModel::new(
