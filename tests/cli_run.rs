@@ -82,10 +82,25 @@ fn sim_run_records_every_topic_and_replay_agrees() {
             "{topic}: {counts:?}"
         );
     }
+    // Batches of the zero reading (lines vented, before the run) are logged at time 0.
+    let batches: Vec<(
+        pumpbench::record::Nanos,
+        pumpbench::record::topics::RawBatch,
+    )> = Recording::open(&out).unwrap().decode_topic().unwrap();
+    let run_batches = batches.iter().filter(|(t, _)| t.0 > 0).count() as u64;
     assert_eq!(
-        counts["/unit/raw_batch"],
+        run_batches,
         samples.div_ceil(40),
         "40 samples per batch, the last one partial"
+    );
+    let zero_samples: usize = batches
+        .iter()
+        .filter(|(t, _)| t.0 == 0)
+        .map(|(_, b)| b.counts.len() / 5)
+        .sum();
+    assert!(
+        (450..=560).contains(&zero_samples),
+        "0.5 s zero reading at 1 kHz: {zero_samples}"
     );
     // Replay gives the same figures.
     let r = bin().args(["replay", "--json"]).arg(&out).output().unwrap();

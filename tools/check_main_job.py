@@ -25,7 +25,8 @@ def main() -> int:
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         for _schema, channel, message in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            if channel.topic == "/unit/raw_batch":
+            # Batches of the zero reading before the run (lines vented) are logged at time 0.
+            if channel.topic == "/unit/raw_batch" and message.log_time > 0:
                 b = json.loads(message.data)
                 samples += len(b["counts"]) // b["channel_count"]
     rate = float(meta["run_config"]["sample_rate_hz"])

@@ -85,6 +85,9 @@ pub struct RunArgs {
     /// After the run, draw Q(t) measured vs model and the line pressures (.svg or .png).
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Zero reading before the run (lines vented), s; 0 keeps the configured offsets.
+    #[arg(long, default_value_t = 0.5)]
+    pub zero_s: f64,
     /// No live status line.
     #[arg(long)]
     pub quiet: bool,
@@ -165,8 +168,10 @@ async fn ohaus_balance(
             biased;
             () = cancel.cancelled() => break,
             m = steps.recv() => {
-                if let Some(UnitMsg::StepEvent { t_edge_us, .. }) = m {
-                    origin.get_or_insert(t_edge_us.0);
+                if let Some(UnitMsg::StepEvent { t_edge_us, lines, .. }) = m {
+                    if [lines.v1, lines.c, lines.v2].iter().any(|l| *l != LineState::Vented) {
+                        origin.get_or_insert(t_edge_us.0);
+                    }
                 }
             }
             r = bal.next_reading() => {
@@ -413,6 +418,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         heartbeat: Duration::from_millis(100),
         show_status: !a.quiet,
         drive: true,
+        zero: Duration::from_secs_f64(a.zero_s),
     };
     let (end, unit_end) = rt.block_on(async {
         let c = cancel.clone();
@@ -521,6 +527,11 @@ pub fn run(a: RunArgs) -> Result<u8> {
         }
         r
     })?;
+    if let Some(z) = core.zero_outcome() {
+        if !a.quiet {
+            eprintln!("zero reading: {z}");
+        }
+    }
     let mut summary: Summary = core.summary();
     let crc_errors = live.crc_errors.load(Ordering::Relaxed);
     let _ = recorder.sender().record_blocking(
@@ -675,10 +686,11 @@ async fn sim_balance(
             biased;
             () = cancel.cancelled() => break,
             m = steps.recv() => {
-                let Some(UnitMsg::StepEvent { t_edge_us, step_index, cycle_index, .. }) = m else {
+                let Some(UnitMsg::StepEvent { t_edge_us, step_index, cycle_index, lines }) = m else {
                     if m.is_none() { break } else { continue }
                 };
-                if anchor.is_none() {
+                let vented = [lines.v1, lines.c, lines.v2].iter().all(|l| *l == LineState::Vented);
+                if anchor.is_none() && !vented {
                     let k = u64::from(cycle_index) * n + u64::from(step_index);
                     let (origin, t0) = if u64::from(step_index) >= n {
                         (t_edge_us.0, n as f64 * step_s)

@@ -14,7 +14,9 @@ use crate::record::topics::{
 };
 use crate::record::{Nanos, TopicMessage};
 use crate::signal::calib::{Calibrator, CalibratorSettings, RmsDiff};
-use crate::signal::chain::{ChannelLayout, SensorChain, SensorChainSettings};
+use crate::signal::chain::{
+    ChannelLayout, SensorChain, SensorChainSettings, ZeroReading, ZeroSettings,
+};
 use crate::signal::error::SignalError;
 use firmware_protocol::{LineState, LineStates, SampleBatch, UnitMsg};
 use serde::{Deserialize, Serialize};
@@ -146,6 +148,12 @@ pub struct HostCore {
     next_edge: u64,
     /// Edges applied from the schedule because their step event was lost.
     inferred_edges: u64,
+    /// Samples before the warm-up edge (lines vented): the zero reading.
+    zero: ZeroReading,
+    /// Whether the run proper (the warm-up edge) has begun.
+    running: bool,
+    /// What the zero reading did, for the summary and metadata.
+    zero_outcome: Option<String>,
 }
 
 fn high(s: LineState) -> Option<bool> {
@@ -213,6 +221,12 @@ impl HostCore {
             schedule_t0_s: None,
             next_edge: 0,
             inferred_edges: 0,
+            zero: ZeroReading::new(
+                ChannelLayout::from_mask_bits(cfg.channel_mask)?,
+                &cfg.chain.adc,
+            ),
+            running: false,
+            zero_outcome: None,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -296,6 +310,27 @@ impl HostCore {
         lines: LineStates,
         sink: &mut impl Sink,
     ) -> Result<(), CoreError> {
+        let n_steps = self.cfg.drive.sequence.len();
+        let vented = [lines.v1, lines.c, lines.v2]
+            .iter()
+            .all(|l| *l == LineState::Vented);
+        if !self.running {
+            if usize::from(step_index) < n_steps && vented {
+                // An edge of the zero phase (vented table before the run): recorded only.
+                sink.put(
+                    Nanos(0),
+                    &UnitStep {
+                        t_unit_us: t_edge_us,
+                        step_index,
+                        cycle_index,
+                        lines: lines.into(),
+                    },
+                );
+                return Ok(());
+            }
+            self.running = true;
+            self.finish_zero();
+        }
         self.set_origin(t_edge_us);
         let t = self.t_s(t_edge_us);
         sink.put(
@@ -400,6 +435,25 @@ impl HostCore {
         Ok(())
     }
 
+    /// Applies the zero reading taken before the run, if there is one.
+    fn finish_zero(&mut self) {
+        if self.zero.samples() == 0 {
+            return;
+        }
+        let n = self.zero.samples();
+        self.zero_outcome = Some(
+            match self.chain.apply_zero(&self.zero, &ZeroSettings::default()) {
+                Ok(()) => format!("applied from {n} samples with the lines vented"),
+                Err(e) => format!("refused ({e}); datasheet offsets kept"),
+            },
+        );
+    }
+
+    /// What the zero reading did (None: no zero phase).
+    pub fn zero_outcome(&self) -> Option<&str> {
+        self.zero_outcome.as_deref()
+    }
+
     /// Adds the model's routed outlet volume since the last call (routing constant in between).
     fn account_model_volume(&mut self) {
         let v = self.model.volumes_m3();
@@ -421,6 +475,14 @@ impl HostCore {
     /// A batch of samples.
     pub fn on_batch(&mut self, b: &SampleBatch, sink: &mut impl Sink) -> Result<(), CoreError> {
         let raw = RawBatch::from(b);
+        if !self.running {
+            // The zero phase: lines vented, pump at rest.
+            sink.put(Nanos(0), &raw);
+            for counts in b.samples() {
+                self.zero.push(counts)?;
+            }
+            return Ok(());
+        }
         if let Some(next) = self.next_sequence {
             let gap = b.sequence.wrapping_sub(next);
             if gap != 0 && gap < u32::MAX / 2 {

@@ -63,6 +63,8 @@ pub struct SessionConfig {
     pub show_status: bool,
     /// Drive the sequence (false for a passive listener).
     pub drive: bool,
+    /// Length of the zero reading (lines vented, before the run); zero = none.
+    pub zero: Duration,
 }
 
 /// Shared live figures for the status line and the caller.
@@ -350,6 +352,39 @@ async fn sequence(
         cancel.cancelled().await;
         return Ok(SessionEnd::Cancelled);
     }
+    if !cfg.zero.is_zero() {
+        // Zero reading: a one-step table with every line vented, sampled for `zero`.
+        let mut zc = cfg.unit_config.clone();
+        zc.sequence.clear();
+        let _ = zc.sequence.push(all_lines(LineState::Vented));
+        zc.step_period_us = 100_000;
+        send(HostMsg::Configure(zc)).await?;
+        expect_reply(ctl, cancel, "Configure (zero reading)", |m| match m {
+            UnitMsg::Ack { .. } => Some(Ok(())),
+            UnitMsg::Nack { reason, .. } => Some(Err(format!(
+                "the unit refused the zero-reading configuration: {reason:?}"
+            ))),
+            _ => None,
+        })
+        .await?;
+        send(HostMsg::Start {
+            start: StartTime::Now,
+        })
+        .await?;
+        tokio::select! {
+            biased;
+            () = cancel.cancelled() => return Err(SessionEnd::Cancelled),
+            () = tokio::time::sleep(cfg.zero) => {}
+        }
+        send(HostMsg::Stop).await?;
+        expect_reply(ctl, cancel, "Stop (zero reading)", |m| match m {
+            UnitMsg::Ack {
+                command: firmware_protocol::CommandKind::Stop,
+            } => Some(Ok(())),
+            _ => None,
+        })
+        .await?;
+    }
     send(HostMsg::Configure(cfg.unit_config.clone())).await?;
     expect_reply(ctl, cancel, "Configure", |m| match m {
         UnitMsg::Ack { .. } => Some(Ok(())),
@@ -363,7 +398,11 @@ async fn sequence(
     send(HostMsg::SetLinesNow { lines: cfg.warm_up }).await?;
     let mut origin = None;
     expect_reply(ctl, cancel, "the warm-up edge", |m| match m {
-        UnitMsg::StepEvent { t_edge_us, .. } => {
+        UnitMsg::StepEvent {
+            t_edge_us,
+            step_index,
+            ..
+        } if usize::from(*step_index) >= cfg.steps => {
             origin = Some(t_edge_us.0);
             Some(Ok(()))
         }
