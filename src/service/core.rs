@@ -5,6 +5,7 @@
 //! Time axis: `t_s` is unit time since the run's origin (the unit time of the first
 //! commanded edge, where the model's lines start at 0 Pa), in seconds.
 
+use crate::balance::{QavEstimator, QavSettings};
 use crate::model::constants::M3_PER_UL;
 use crate::model::pump::{Drive, ModelOptions, Pump};
 use crate::model::sequence::routes;
@@ -141,7 +142,8 @@ pub struct HostCore {
     cycle_open: Option<u32>,
     q_av_stderr_m3_s: Option<f64>,
     late_step_events: u64,
-    mass_points: Vec<(f64, f64)>,
+    /// The balance fit (QavMode::Balance).
+    qav: Option<QavEstimator>,
     /// Run time of table edge 0 (re-anchored by every step event), s.
     schedule_t0_s: Option<f64>,
     /// Index of the next table edge to apply (cycle × steps + step).
@@ -217,7 +219,19 @@ impl HostCore {
             cycle_open: None,
             q_av_stderr_m3_s: None,
             late_step_events: 0,
-            mass_points: Vec::new(),
+            qav: match cfg.q_av {
+                QavMode::Balance {
+                    water_density_kg_m3,
+                    steady_from_s,
+                    ..
+                } => QavEstimator::new(QavSettings {
+                    water_density_kg_m3,
+                    steady_from_s,
+                    include_unstable: true,
+                })
+                .ok(),
+                QavMode::Given { .. } => None,
+            },
             schedule_t0_s: None,
             next_edge: 0,
             inferred_edges: 0,
@@ -262,23 +276,16 @@ impl HostCore {
 
     /// A balance reading at run time `t_s` (mass in kg): refits Q_av over the steady part.
     pub fn on_balance(&mut self, t_s: f64, mass_kg: f64) -> Result<(), CoreError> {
-        if let QavMode::Balance {
-            water_density_kg_m3,
-            steady_from_s,
-            min_readings,
-        } = self.cfg.q_av
-        {
-            if t_s >= steady_from_s && mass_kg.is_finite() {
-                self.mass_points.push((t_s, mass_kg));
-                if self.mass_points.len() >= min_readings.max(3) {
-                    if let Some((slope, se)) = mass_slope(&self.mass_points) {
-                        if slope > 0.0 {
-                            self.set_q_av(
-                                slope / water_density_kg_m3,
-                                Some(se / water_density_kg_m3),
-                            )?;
-                        }
-                    }
+        let QavMode::Balance { min_readings, .. } = self.cfg.q_av else {
+            return Ok(());
+        };
+        let Some(est) = self.qav.as_mut() else {
+            return Ok(());
+        };
+        if est.push(t_s, mass_kg, true).unwrap_or(false) && est.points() >= min_readings.max(3) {
+            if let Ok(e) = est.estimate() {
+                if e.q_av_m3_s > 0.0 {
+                    self.set_q_av(e.q_av_m3_s, Some(e.q_av_stderr_m3_s))?;
                 }
             }
         }
@@ -632,28 +639,6 @@ impl HostCore {
             q_rms_diff_ul_s: self.rms.rms(),
         }
     }
-}
-
-/// Least-squares slope of mass vs time with its standard error (n − 2 dof), kg/s.
-pub fn mass_slope(points: &[(f64, f64)]) -> Option<(f64, f64)> {
-    let n = points.len();
-    if n < 3 {
-        return None;
-    }
-    let nf = n as f64;
-    let tm = points.iter().map(|p| p.0).sum::<f64>() / nf;
-    let mm = points.iter().map(|p| p.1).sum::<f64>() / nf;
-    let sxx: f64 = points.iter().map(|p| (p.0 - tm).powi(2)).sum();
-    if sxx <= 0.0 {
-        return None;
-    }
-    let sxy: f64 = points.iter().map(|p| (p.0 - tm) * (p.1 - mm)).sum();
-    let slope = sxy / sxx;
-    let ssr: f64 = points
-        .iter()
-        .map(|p| (p.1 - mm - slope * (p.0 - tm)).powi(2))
-        .sum();
-    Some((slope, (ssr / (nf - 2.0) / sxx).sqrt()))
 }
 
 /// A core that could not start or process.
