@@ -556,13 +556,12 @@ pub fn run(a: RunArgs) -> Result<u8> {
         },
     );
     let rec_stats = recorder.stats();
-    let rec = recorder
+    recorder
         .close()
         .with_context(|| format!("finishing {}", output.display()))?;
     summary.output = output.display().to_string();
     summary.crc_errors = live.crc_errors.load(Ordering::Relaxed);
     summary.dropped += rec_stats.total_dropped();
-    let _ = rec;
     if let Err(e) = unit_end {
         eprintln!("simulated unit: {e}");
     }

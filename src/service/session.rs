@@ -12,7 +12,7 @@
 //! for a short while, then the futures end and the caller finishes the recording.
 
 use super::core::{HostCore, Sink, Summary};
-use crate::link::{LinkError, LinkErrorKind, MsgRx, MsgTx};
+use crate::link::{LinkErrorKind, MsgRx, MsgTx};
 use crate::record::topics::{BalanceReading, UnitFault, UnitStatus};
 use crate::record::{Nanos, RecordSender, TopicMessage};
 use firmware_protocol::{
@@ -436,9 +436,4 @@ async fn sequence(
 /// All three lines in one state.
 pub fn all_lines(s: LineState) -> LineStates {
     LineStates { v1: s, c: s, v2: s }
-}
-
-/// A link error as a session end.
-pub fn link_end(e: &LinkError) -> SessionEnd {
-    SessionEnd::LinkLost(e.to_string())
 }
