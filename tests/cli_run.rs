@@ -189,6 +189,57 @@ fn bad_output_is_refused_before_the_run() {
 }
 
 #[test]
+fn a_full_disk_stops_the_run_and_keeps_what_was_flushed() {
+    // A file-size limit (RLIMIT_FSIZE, `ulimit -f` in 512-byte blocks) plays the full
+    // disk: writes past 100 KiB fail with EFBIG (SIGXFSZ ignored, as a full disk raises
+    // none). The run must stop early with a clear error and leave a readable file.
+    let out = temp("full.mcap");
+    let _ = std::fs::remove_file(&out);
+    let script = format!(
+        "trap '' XFSZ; ulimit -f 200; exec \"$0\" run --sim --duration 60 --quiet --json --output '{}'",
+        out.display()
+    );
+    let o = Command::new("sh")
+        .args(["-c", &script, env!("CARGO_BIN_EXE_pumpbench")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("full.mcap failed after"), "{err}");
+    assert!(err.contains("File too large"), "the OS's reason: {err}");
+    assert!(err.contains("the run was stopped"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let run_s = v["duration_s"].as_f64().unwrap();
+    assert!(
+        run_s > 0.5 && run_s < 50.0,
+        "stopped at the failure, not after the 60 s: {v}"
+    );
+    assert_eq!(std::fs::metadata(&out).unwrap().len(), 200 * 512);
+    // Everything flushed is there: the streaming reader gets the samples up to the last
+    // whole chunk, and replay works on it.
+    let t = pumpbench::record::reader::read_tolerant(&out).unwrap();
+    assert!(!t.end.is_complete());
+    assert!(t.metadata.contains_key("run_config"));
+    let batches = t
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/unit/raw_batch")
+        .count();
+    assert!(batches > 20, "{batches} raw batches kept");
+    let o = bin().args(["replay", "--json"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (kept, seen) = (
+        r["samples"].as_u64().unwrap(),
+        v["samples"].as_u64().unwrap(),
+    );
+    assert!(
+        kept > 0 && kept <= seen,
+        "{kept} samples in the file of {seen} acquired"
+    );
+}
+
+#[test]
 fn run_over_a_pseudo_terminal_against_sim_unit() {
     use std::io::{BufRead, BufReader};
     let mut unit = bin()
@@ -293,12 +344,31 @@ fn replay_refuses_bad_files_without_panicking() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(String::from_utf8_lossy(&o.stderr).contains("garbage.mcap"));
-    // A recording cut in the middle (as after a crash) is refused by the strict reader.
+    // A recording cut in the middle (as after a crash) is replayed up to its last whole
+    // chunk, with a warning.
     let src =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump1-30kpa-3hz.mcap");
-    let bytes = std::fs::read(src).unwrap();
+    let bytes = std::fs::read(&src).unwrap();
     let cut = temp("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let o = bin().args(["replay", "--json"]).arg(&cut).output().unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is unfinished"));
+    let half: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = bin().args(["replay", "--json"]).arg(&src).output().unwrap();
+    let whole: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (h, w) = (
+        half["samples"].as_u64().unwrap(),
+        whole["samples"].as_u64().unwrap(),
+    );
+    assert!(h > w / 4 && h < w, "{h} samples of {w}");
+    // Cut inside the header (no metadata yet): refused.
+    std::fs::write(&cut, &bytes[..40]).unwrap();
     let o = bin().args(["replay"]).arg(&cut).output().unwrap();
     assert_eq!(o.status.code(), Some(1));
     let o = bin()

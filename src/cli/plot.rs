@@ -16,8 +16,8 @@ pub const PLOT_SIZE: (u32, u32) = (1200, 800);
 /// The extensions [`write_plot`] accepts.
 pub const PLOT_EXTENSIONS: [&str; 2] = ["svg", "png"];
 
-/// What [`write_plot`] draws. Every series has one value per entry of `t_s`; non-finite values
-/// are left out of the curves.
+/// What [`write_plot`] draws. Every series has one value per entry of `t_s`; a non-finite
+/// value breaks its curve (a gap in the data, or a flow not calibrated yet).
 pub struct PlotData<'a> {
     /// Time of each sample, in s.
     pub t_s: &'a [f64],
@@ -118,11 +118,24 @@ fn padded_range<'a>(values: impl Iterator<Item = &'a f64>) -> Range<f64> {
     lo - 0.05 * span..hi + 0.05 * span
 }
 
-fn points<'a>(t: &'a [f64], y: &'a [f64]) -> impl Iterator<Item = (f64, f64)> + 'a {
-    t.iter()
-        .zip(y)
-        .filter(|(t, y)| t.is_finite() && y.is_finite())
-        .map(|(&t, &y)| (t, y))
+/// The runs of consecutive finite points of a curve (each drawn as its own line).
+fn runs(t: &[f64], y: &[f64]) -> Vec<Vec<(f64, f64)>> {
+    let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut open = false;
+    for (&t, &y) in t.iter().zip(y) {
+        if t.is_finite() && y.is_finite() {
+            if !open {
+                out.push(Vec::new());
+                open = true;
+            }
+            if let Some(run) = out.last_mut() {
+                run.push((t, y));
+            }
+        } else {
+            open = false;
+        }
+    }
+    out
 }
 
 fn draw<DB: DrawingBackend>(
@@ -181,11 +194,13 @@ fn draw<DB: DrawingBackend>(
         .zip(series.pressures_kpa.iter())
         .zip(LINE_COLORS)
     {
+        for run in runs(series.t_s, s) {
+            chart
+                .draw_series(LineSeries::new(run, color.stroke_width(2)))
+                .map_err(err("a pressure curve"))?;
+        }
         chart
-            .draw_series(LineSeries::new(
-                points(series.t_s, s),
-                color.stroke_width(2),
-            ))
+            .draw_series(LineSeries::new(std::iter::empty(), color.stroke_width(2)))
             .map_err(err("a pressure curve"))?
             .label(format!("p_{name}"))
             .legend(move |(x, y)| {
@@ -220,11 +235,13 @@ fn draw<DB: DrawingBackend>(
         .map_err(err("the flow axes"))?;
     for (i, (name, s)) in series.flows_ul_s.iter().enumerate() {
         let color = FLOW_COLORS[i % FLOW_COLORS.len()];
+        for run in runs(series.t_s, s) {
+            chart
+                .draw_series(LineSeries::new(run, color.stroke_width(2)))
+                .map_err(err("a flow curve"))?;
+        }
         chart
-            .draw_series(LineSeries::new(
-                points(series.t_s, s),
-                color.stroke_width(2),
-            ))
+            .draw_series(LineSeries::new(std::iter::empty(), color.stroke_width(2)))
             .map_err(err("a flow curve"))?
             .label(*name)
             .legend(move |(x, y)| {
@@ -248,6 +265,22 @@ fn draw<DB: DrawingBackend>(
 mod tests {
     use super::*;
     use std::path::PathBuf;
+
+    #[test]
+    fn curves_break_at_non_finite_values() {
+        let t = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0];
+        let y = [1.0, 2.0, f64::NAN, 3.0, f64::INFINITY, 4.0];
+        let r = runs(&t, &y);
+        assert_eq!(
+            r,
+            vec![
+                vec![(0.0, 1.0), (1.0, 2.0)],
+                vec![(3.0, 3.0)],
+                vec![(5.0, 4.0)]
+            ]
+        );
+        assert!(runs(&t, &[f64::NAN; 6]).is_empty());
+    }
 
     struct Curves {
         t: Vec<f64>,

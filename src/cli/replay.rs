@@ -2,8 +2,9 @@
 //! raw samples, step events and balance readings, reports the same summary as `run`, and
 //! checks the recomputed channels against the recorded ones.
 
+use crate::record::reader::{read_tolerant, RecordedMessage, StreamEnd};
 use crate::record::topics::{
-    BalanceReading, DeltaP, LinkStats, ModelQ, QMeasured, RawBatch, UnitStep,
+    BalanceReading, DeltaP, LinkGap, LinkStats, ModelQ, QMeasured, RawBatch, UnitStep,
 };
 use crate::record::{
     Nanos, Recorder, RecorderOptions, Recording, RunMetadata, Topic, TopicMessage,
@@ -77,15 +78,40 @@ impl Sink for Collect {
     }
 }
 
+/// The metadata and messages of a recording. An unfinished file (the recorder was killed,
+/// or the disk filled up) is read up to its last whole chunk, with a warning on stderr.
+fn load(path: &Path) -> Result<(Metadata, Vec<RecordedMessage>)> {
+    let rec = Recording::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let whole = rec.metadata().and_then(|m| Ok((m, rec.messages()?)));
+    let err = match whole {
+        Ok(pair) => return Ok(pair),
+        Err(e) => e,
+    };
+    let partial = match read_tolerant(path) {
+        Ok(t) if !t.end.is_complete() && t.metadata.contains_key("run_config") => t,
+        _ => return Err(err).with_context(|| format!("reading {}", path.display())),
+    };
+    let at = match &partial.end {
+        StreamEnd::Truncated { bytes_read, error } => format!("after {bytes_read} bytes: {error}"),
+        StreamEnd::Io { bytes_read, error } => format!("after {bytes_read} bytes: {error}"),
+        StreamEnd::Complete => String::new(),
+    };
+    eprintln!(
+        "warning: {} is unfinished (it ends {at}); replaying the {} messages before that",
+        path.display(),
+        partial.messages.len()
+    );
+    Ok((partial.metadata, partial.messages))
+}
+
+type Metadata = BTreeMap<String, BTreeMap<String, String>>;
+
 /// Replays `path`; the recomputed channels go to `output` when given.
 pub fn replay_file(
     path: &Path,
     output: Option<&Path>,
 ) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
-    let rec = Recording::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let meta = rec
-        .metadata()
-        .with_context(|| format!("reading metadata of {}", path.display()))?;
+    let (meta, messages) = load(path)?;
     let run_config = meta
         .get("run_config")
         .with_context(|| format!("{}: no run_config metadata", path.display()))?;
@@ -121,9 +147,6 @@ pub fn replay_file(
         dp: Vec::new(),
         out: out.as_ref().map(|r| r.sender()),
     };
-    let messages = rec
-        .messages()
-        .with_context(|| format!("reading {}", path.display()))?;
     let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
     let mut crc_errors = 0;
     let mut link_dropped = 0;
@@ -157,6 +180,14 @@ pub fn replay_file(
                     counts,
                 };
                 core.on_batch(&batch, &mut sink)?;
+            }
+            Some(Topic::LinkGap) => {
+                let g: LinkGap = m.decode(path)?;
+                if g.event == LinkGap::LOST {
+                    core.on_link_lost(&g.reason, &mut sink)?;
+                } else if g.event == LinkGap::RESUMED {
+                    core.on_link_restored(g.wall_gap_s, g.attempts);
+                }
             }
             Some(Topic::BalanceReading) => {
                 let r: BalanceReading = m.decode(path)?;

@@ -13,7 +13,10 @@ use crate::model::sequence::{routes, Route, Sequence};
 use crate::model::sim::PumpModel;
 use crate::record::{Recorder, RecorderOptions, RunMetadata};
 use crate::service::core::{CoreConfig, HostCore, QavMode, Summary};
-use crate::service::session::{run_session, LiveState, MassReading, SessionConfig, SessionEnd};
+use crate::service::session::{
+    run_session, LiveState, MassReading, OnceLink, ReconnectPolicy, Reopen, SessionConfig,
+    SessionEnd,
+};
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::chain::SensorChainSettings;
 use crate::signal::sensor::CHANNELS;
@@ -88,6 +91,10 @@ pub struct RunArgs {
     /// Zero reading before the run (lines vented), s; 0 keeps the configured offsets.
     #[arg(long, default_value_t = 0.5)]
     pub zero_s: f64,
+    /// After losing a serial or CAN link, keep trying to reopen it (waits from 0.1 s
+    /// doubling to 2 s) for this long, s; 0 ends the run at the loss.
+    #[arg(long, default_value_t = 60.0)]
+    pub reconnect_timeout_s: f64,
     /// No live status line.
     #[arg(long)]
     pub quiet: bool,
@@ -145,7 +152,7 @@ fn check_capacity(link: &Link, channels: u8, rate_hz: u32, per_batch: u16) -> Re
 }
 
 /// An OHAUS balance on a serial port: `CP`, then every reading with the run time of the
-/// latest sample (the unit's clock, anchored by the first step event).
+/// latest sample (from the first non-vented step event on).
 async fn ohaus_balance(
     port: &str,
     mut steps: tokio::sync::mpsc::Receiver<UnitMsg>,
@@ -162,22 +169,23 @@ async fn ohaus_balance(
     bal.send(BalanceCommand::ContinuousPrint)
         .await
         .context("sending CP to the balance")?;
-    let mut origin: Option<u64> = None;
+    let mut started = false;
     loop {
         tokio::select! {
             biased;
             () = cancel.cancelled() => break,
             m = steps.recv() => {
-                if let Some(UnitMsg::StepEvent { t_edge_us, lines, .. }) = m {
+                if let Some(UnitMsg::StepEvent { lines, .. }) = m {
                     if [lines.v1, lines.c, lines.v2].iter().any(|l| *l != LineState::Vented) {
-                        origin.get_or_insert(t_edge_us.0);
+                        started = true;
                     }
                 }
             }
             r = bal.next_reading() => {
                 let r = r.context("reading the balance")?;
-                let Some(o) = origin else { continue };
-                let t = live.unit_time_us.load(Ordering::Relaxed).saturating_sub(o) as f64 * 1e-6;
+                if !started { continue };
+                // The run time of the latest sample (continuous across link gaps).
+                let t = live.run_time_s();
                 let reading = MassReading { t_s: t, mass_kg: r.reading.mass_kg(), stable: r.reading.stable, raw_line: crate::balance::format_reading(&r.reading) };
                 if out.send(reading).await.is_err() {
                     break;
@@ -336,6 +344,12 @@ pub fn run(a: RunArgs) -> Result<u8> {
     // A gap of 50 sample periods or more abandons the cycles it falls in (a lost link).
     calib.max_sample_gap_s = 50.0 / f64::from(a.sample_rate_hz.max(1));
     calib.mean_factor = a.mean_factor.unwrap_or(if a.sim { 1.0 } else { 2.0 });
+    if !(a.reconnect_timeout_s >= 0.0 && a.reconnect_timeout_s <= 86_400.0) {
+        bail!(
+            "--reconnect-timeout-s = {} is out of range; allowed [0, 86400]",
+            a.reconnect_timeout_s
+        );
+    }
     if !(calib.mean_factor > 0.0 && calib.mean_factor <= 10.0) {
         bail!(
             "--mean-factor = {} is out of range; allowed (0, 10]",
@@ -419,6 +433,14 @@ pub fn run(a: RunArgs) -> Result<u8> {
         show_status: !a.quiet,
         drive: true,
         zero: Duration::from_secs_f64(a.zero_s),
+        reconnect: if a.reconnect_timeout_s > 0.0 {
+            ReconnectPolicy {
+                give_up_after: Duration::from_secs_f64(a.reconnect_timeout_s),
+                ..ReconnectPolicy::default()
+            }
+        } else {
+            ReconnectPolicy::NEVER
+        },
     };
     let (end, unit_end) = rt.block_on(async {
         let c = cancel.clone();
@@ -469,8 +491,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
                         let end = run_session(
                             session_cfg,
                             &mut core,
-                            host.0,
-                            host.1,
+                            OnceLink::new(host.0, host.1),
                             Some(bal_rx),
                             recorder.sender(),
                             live.clone(),
@@ -485,13 +506,22 @@ pub fn run(a: RunArgs) -> Result<u8> {
                     anyhow::Ok((end, unit_end.map(|_| ()).map_err(|e| e.to_string())))
                 }
                 Link::Serial(spec) => {
-                    let (tx, rx) = open_serial::<HostMsg, UnitMsg>(spec)
+                    // Opened here first for a clear error; opened again after a loss.
+                    let first = open_serial::<HostMsg, UnitMsg>(spec)
                         .with_context(|| format!("opening {spec}"))?;
+                    let mut first = Some(first);
+                    let connector = Reopen(|| {
+                        let pair = match first.take() {
+                            Some(p) => Ok(p),
+                            None => open_serial::<HostMsg, UnitMsg>(spec)
+                                .map_err(|e| format!("opening {spec}: {e}")),
+                        };
+                        std::future::ready(pair)
+                    });
                     let end = run_session(
                         session_cfg,
                         &mut core,
-                        tx,
-                        rx,
+                        connector,
                         Some(bal_rx),
                         recorder.sender(),
                         live.clone(),
@@ -502,14 +532,25 @@ pub fn run(a: RunArgs) -> Result<u8> {
                     Ok((end, Ok(())))
                 }
                 Link::Can(spec) => {
-                    let (tx, rx) = open_can::<HostMsg, UnitMsg>(spec)
+                    let first = open_can::<HostMsg, UnitMsg>(spec)
                         .await
                         .with_context(|| format!("opening {spec}"))?;
+                    let mut first = Some(first);
+                    let connector = Reopen(|| {
+                        let first = first.take();
+                        async move {
+                            match first {
+                                Some(p) => Ok(p),
+                                None => open_can::<HostMsg, UnitMsg>(spec)
+                                    .await
+                                    .map_err(|e| format!("opening {spec}: {e}")),
+                            }
+                        }
+                    });
                     let end = run_session(
                         session_cfg,
                         &mut core,
-                        tx,
-                        rx,
+                        connector,
                         Some(bal_rx),
                         recorder.sender(),
                         live.clone(),
@@ -556,9 +597,27 @@ pub fn run(a: RunArgs) -> Result<u8> {
         },
     );
     let rec_stats = recorder.stats();
-    recorder
-        .close()
-        .with_context(|| format!("finishing {}", output.display()))?;
+    let closed = recorder.close();
+    if let (Err(e), SessionEnd::RecorderFailed(_)) = (&closed, &end) {
+        // The run was stopped for it: the summary so far, then the error.
+        summary.output = output.display().to_string();
+        summary.crc_errors = crc_errors;
+        if a.json {
+            println!("{}", serde_json::to_string(&summary)?);
+        } else {
+            print_summary(&summary);
+        }
+        let cause = rec_stats
+            .first_error
+            .clone()
+            .unwrap_or_else(|| e.to_string());
+        bail!(
+            "writing {} failed after {} bytes: {cause}; the run was stopped and the lines vented. What was flushed before the failure stays in the file (`pumpbench replay` reads an unfinished file up to its last whole chunk)",
+            output.display(),
+            rec_stats.bytes_written
+        );
+    }
+    closed.with_context(|| format!("finishing {}", output.display()))?;
     summary.output = output.display().to_string();
     summary.crc_errors = live.crc_errors.load(Ordering::Relaxed);
     summary.dropped += rec_stats.total_dropped();
@@ -583,8 +642,13 @@ pub fn run(a: RunArgs) -> Result<u8> {
             summary.output
         ),
         SessionEnd::UnitRefused(e) => bail!("{e}"),
+        SessionEnd::RecorderFailed(e) => bail!("writing {}: {e}", summary.output),
     }
-    Ok(if summary.dropped > 0 { 3 } else { 0 })
+    Ok(if summary.dropped > 0 || summary.gaps > 0 {
+        3
+    } else {
+        0
+    })
 }
 
 /// Draws Q(t) measured vs model (and the model's line pressures) from a recording.
@@ -603,10 +667,31 @@ pub fn plot_recording(recording: &std::path::Path, plot: &std::path::Path) -> Re
         .map(|i| lines.iter().map(|l| l.measured_kpa[i]).collect())
         .collect();
     let n = t.len().min(p[0].len()).min(qo.len());
+    // A gap in the data (a lost link) breaks every curve: a row of NaN between the points.
+    let mut cols: [Vec<f64>; 6] = Default::default();
+    let dt_min = t[..n]
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    for i in 0..n {
+        if i > 0 && t[i] - t[i - 1] > 10.0 * dt_min {
+            for c in &mut cols {
+                c.push(f64::NAN);
+            }
+        }
+        for (c, v) in cols
+            .iter_mut()
+            .zip([t[i], p[0][i], p[1][i], p[2][i], qm[i], qo[i]])
+        {
+            c.push(v);
+        }
+    }
+    let [t, p0, p1, p2, qm, qo] = &cols;
     let data = super::plot::PlotData {
-        t_s: &t[..n],
-        pressures_kpa: [&p[0][..n], &p[1][..n], &p[2][..n]],
-        flows_ul_s: vec![("Q measured", &qm[..n]), ("Q model (outlet)", &qo[..n])],
+        t_s: t,
+        pressures_kpa: [p0, p1, p2],
+        flows_ul_s: vec![("Q measured", qm), ("Q model (outlet)", qo)],
     };
     super::plot::write_plot(
         plot,
@@ -638,6 +723,12 @@ pub fn print_summary(s: &Summary) {
         f(s.q_av_model_ul_s)
     );
     println!("RMS(Q − model)  {} µL/s", f(s.q_rms_diff_ul_s));
+    if s.gaps > 0 {
+        println!(
+            "link gaps       {} ({:.2} s without data; the cycles they touch are left out)",
+            s.gaps, s.gap_s
+        );
+    }
 }
 
 /// The simulated balance: the true pump's model follows the unit's schedule (anchored by

@@ -71,6 +71,11 @@ pub struct SimUnitArgs {
     /// Fault: the unit goes silent this many seconds after start.
     #[arg(long, value_name = "S")]
     pub unplug_after_s: Option<f64>,
+    /// With --pty: also make a symbolic link at PATH to the slave device (an existing
+    /// symbolic link there is replaced), so that a host can reopen the same path after the
+    /// unit restarts; removed when the unit stops.
+    #[arg(long, value_name = "PATH", requires = "pty")]
+    pub link: Option<std::path::PathBuf>,
 }
 
 fn parse_line(s: &str) -> Result<usize, String> {
@@ -175,14 +180,23 @@ async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
         let path = slave
             .name()
             .context("the pseudo-terminal has no slave path")?;
+        if let Some(link) = &a.link {
+            make_link(link, &path)?;
+        }
         let mut stdout = std::io::stdout();
         writeln!(stdout, "{path}").and_then(|()| stdout.flush())?;
         eprintln!("sim-unit: serving on {path}; Ctrl-C to stop");
         let (tx, rx) = split_stream::<_, UnitMsg, HostMsg>(master);
         let tx = faulty_unit_tx(tx, unit.faults());
-        let outcome = run_unit(unit, tx, rx, cancel).await?;
+        let outcome = run_unit(unit, tx, rx, cancel).await;
+        if let Some(link) = &a.link {
+            // Only our own link: a newer unit may have replaced it.
+            if std::fs::read_link(link).is_ok_and(|t| t == std::path::Path::new(&path)) {
+                let _ = std::fs::remove_file(link);
+            }
+        }
         drop(slave);
-        outcome
+        outcome?
     };
     match outcome {
         UnitOutcome::Cancelled => eprintln!("sim-unit: stopped"),
@@ -190,6 +204,21 @@ async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
         UnitOutcome::Unplugged => eprintln!("sim-unit: unplugged (fault injection)"),
     }
     Ok(())
+}
+
+/// A symbolic link at `link` to `target`, replacing an existing symbolic link.
+fn make_link(link: &std::path::Path, target: &str) -> anyhow::Result<()> {
+    match std::fs::symlink_metadata(link) {
+        Ok(m) if m.file_type().is_symlink() => std::fs::remove_file(link)
+            .with_context(|| format!("--link {}: removing the old link", link.display()))?,
+        Ok(_) => bail!(
+            "--link {}: exists and is not a symbolic link; not replacing it",
+            link.display()
+        ),
+        Err(_) => {}
+    }
+    std::os::unix::fs::symlink(target, link)
+        .with_context(|| format!("--link {}: creating the link to {target}", link.display()))
 }
 
 #[cfg(test)]

@@ -53,11 +53,13 @@ pub enum Topic {
     LinkStats,
     /// `/run/summary`: the run's outcome, written once at the end ([`RunSummary`]).
     RunSummary,
+    /// `/link/gap`: the link was lost, or came back after a loss ([`LinkGap`]).
+    LinkGap,
 }
 
 impl Topic {
     /// Every topic, in channel-id order.
-    pub const ALL: [Topic; 12] = [
+    pub const ALL: [Topic; 13] = [
         Topic::UnitRawBatch,
         Topic::SignalVolts,
         Topic::SignalDeltaP,
@@ -70,6 +72,7 @@ impl Topic {
         Topic::UnitFault,
         Topic::LinkStats,
         Topic::RunSummary,
+        Topic::LinkGap,
     ];
 
     /// Number of topics.
@@ -90,6 +93,7 @@ impl Topic {
             Topic::UnitFault => "/unit/fault",
             Topic::LinkStats => "/link/stats",
             Topic::RunSummary => "/run/summary",
+            Topic::LinkGap => "/link/gap",
         }
     }
 
@@ -108,6 +112,7 @@ impl Topic {
             Topic::UnitFault => "pumpbench.UnitFault",
             Topic::LinkStats => "pumpbench.LinkStats",
             Topic::RunSummary => "pumpbench.RunSummary",
+            Topic::LinkGap => "pumpbench.LinkGap",
         }
     }
 
@@ -235,6 +240,19 @@ impl Topic {
                     ("outcome", string(), "How the run ended: completed, cancelled, fault, error."),
                     ("q_av_measured_ul_s", nullable_num(), "Average flow from the balance or given by hand, uL/s; null when unknown."),
                     ("q_av_model_ul_s", nullable_num(), "Average flow predicted by the model, uL/s; null when unknown."),
+                ],
+            ),
+            Topic::LinkGap => (
+                "A gap in the data: the link was lost (event \"lost\") or came back (event \"resumed\"). The cycles the gap touches are left out of every average.",
+                vec![
+                    ("t_s", num(), "Run time of the event, s (lost: the last sample before the loss; resumed: the restart edge)."),
+                    ("event", string(), "\"lost\" or \"resumed\"."),
+                    ("reason", string(), "Why the link was lost (empty for resumed)."),
+                    ("t_lost_s", num(), "Run time of the last sample before the loss, s."),
+                    ("gap_s", num(), "Run time from the last sample before the loss to the restart edge, s (0 for lost)."),
+                    ("wall_gap_s", num(), "Host wall-clock time from the loss to the reconnection, s (0 for lost)."),
+                    ("attempts", int(), "Connection attempts until the link came back (0 for lost)."),
+                    ("unit_clock_reset", boolean(), "The unit's clock restarted (a power-cycled unit): run time across the gap comes from the host's wall clock."),
                 ],
             ),
         };
@@ -640,6 +658,43 @@ impl TopicMessage for LinkStats {
     const TOPIC: Topic = Topic::LinkStats;
 }
 
+/// `/link/gap`: the link was lost, or came back after a loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkGap {
+    /// Run time of the event, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
+    /// `"lost"` or `"resumed"`.
+    pub event: String,
+    /// Why the link was lost (empty for resumed).
+    pub reason: String,
+    /// Run time of the last sample before the loss, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_lost_s: f64,
+    /// Run time from the last sample before the loss to the restart edge, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub gap_s: f64,
+    /// Host wall-clock time from the loss to the reconnection, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub wall_gap_s: f64,
+    /// Connection attempts until the link came back.
+    pub attempts: u32,
+    /// The unit's clock restarted across the gap.
+    pub unit_clock_reset: bool,
+}
+
+impl LinkGap {
+    /// The `event` of a loss.
+    pub const LOST: &'static str = "lost";
+    /// The `event` of a reconnection.
+    pub const RESUMED: &'static str = "resumed";
+}
+
+impl TopicMessage for LinkGap {
+    const TOPIC: Topic = Topic::LinkGap;
+}
+
 /// `/run/summary`: the outcome of the run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -794,6 +849,16 @@ mod tests {
             outcome: "completed".into(),
             q_av_measured_ul_s: Some(0.1),
             q_av_model_ul_s: None,
+        });
+        check_msg(LinkGap {
+            t_s: 4.5,
+            event: LinkGap::RESUMED.into(),
+            reason: String::new(),
+            t_lost_s: 2.0,
+            gap_s: 2.5,
+            wall_gap_s: 2.4,
+            attempts: 3,
+            unit_clock_reset: true,
         });
     }
 

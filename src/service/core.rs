@@ -11,7 +11,7 @@ use crate::model::pump::{Drive, ModelOptions, Pump};
 use crate::model::sequence::routes;
 use crate::model::sim::PumpModel;
 use crate::record::topics::{
-    DeltaP, LinePressures, ModelQ, QMeasured, RawBatch, SignalVolts, UnitStep,
+    DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SignalVolts, UnitStep,
 };
 use crate::record::{Nanos, TopicMessage};
 use crate::signal::calib::{Calibrator, CalibratorSettings, RmsDiff};
@@ -104,6 +104,12 @@ pub struct Summary {
     pub q_av_model_ul_s: Option<f64>,
     /// RMS of measured − model Q over the steady cycles, µL/s.
     pub q_rms_diff_ul_s: Option<f64>,
+    /// Link losses the run resumed from (each one a gap in the data, marked on `/link/gap`).
+    #[serde(default)]
+    pub gaps: u64,
+    /// Run time lost to those gaps, s.
+    #[serde(default)]
+    pub gap_s: f64,
 }
 
 /// The processing core.
@@ -156,6 +162,31 @@ pub struct HostCore {
     running: bool,
     /// What the zero reading did, for the summary and metadata.
     zero_outcome: Option<String>,
+    /// Unit time → run time: t = (u − origin)·1e-6 + `shift_s` (shifted when the unit's
+    /// clock restarts across a link gap).
+    shift_s: f64,
+    /// The link is down (or back but not restarted): samples are recorded raw only.
+    link_down: Option<LinkDown>,
+    /// The unit's table edges and cycles are counted from here (cycle × steps) in this
+    /// segment of the run (0 until the first link gap).
+    edge_base: u64,
+    cycle_base: u32,
+    /// The first cycle that counts as steady (raised after every gap).
+    steady_from_cycle: u32,
+    /// The gaps so far: (run time of the last sample before, run time of the restart), s.
+    gaps: Vec<(f64, f64)>,
+}
+
+/// How much later than the host's wall-clock gap the restart edge may come on a unit
+/// clock that ran on (the reconnection handshake and the warm-up command), s.
+const RESUME_SLACK_S: f64 = 5.0;
+
+/// The state while the link is down.
+#[derive(Debug, Clone, Default)]
+struct LinkDown {
+    t_lost_s: f64,
+    /// Set when the link is back: host wall time of the gap, s, and attempts.
+    restored: Option<(f64, u32)>,
 }
 
 fn high(s: LineState) -> Option<bool> {
@@ -241,6 +272,12 @@ impl HostCore {
             ),
             running: false,
             zero_outcome: None,
+            shift_s: 0.0,
+            link_down: None,
+            edge_base: 0,
+            cycle_base: 0,
+            steady_from_cycle: cfg.calibrator.first_steady_cycle,
+            gaps: Vec::new(),
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -260,7 +297,131 @@ impl HostCore {
 
     fn t_s(&self, t_unit_us: u64) -> f64 {
         let o = self.origin_us.unwrap_or(0);
-        (t_unit_us as f64 - o as f64) * 1e-6
+        (t_unit_us as f64 - o as f64) * 1e-6 + self.shift_s
+    }
+
+    /// Run time of the latest sample, s (the time axis the balance readings use).
+    pub fn run_time_s(&self) -> f64 {
+        self.last_sample_s
+    }
+
+    /// The link was lost. The open cycle is abandoned, samples are recorded raw only until the run
+    /// restarts with a warm-up edge after [`HostCore::on_link_restored`]. Recorded on
+    /// `/link/gap` (event "lost"); `replay` calls this again from that record.
+    pub fn on_link_lost(&mut self, reason: &str, sink: &mut impl Sink) -> Result<(), CoreError> {
+        if self.link_down.is_some() {
+            return Ok(());
+        }
+        let t = self.last_sample_s;
+        self.link_down = Some(LinkDown {
+            t_lost_s: t,
+            restored: None,
+        });
+        sink.put(
+            Self::nanos(t),
+            &LinkGap {
+                t_s: t,
+                event: LinkGap::LOST.into(),
+                reason: reason.to_string(),
+                t_lost_s: t,
+                gap_s: 0.0,
+                wall_gap_s: 0.0,
+                attempts: 0,
+                unit_clock_reset: false,
+            },
+        );
+        if !self.running {
+            return Ok(());
+        }
+        self.calib.abandon_open();
+        self.cycle_open = None;
+        self.discard_open_cycle();
+        if t >= self.model_volume_t1_s {
+            self.model.advance_to(t);
+        }
+        // The model keeps its lines as they were: whether the unit kept running its table or
+        // vented on its watchdog is unknown until the link is back; the warm-up period after
+        // the restart brings the model and the pump to the same state.
+        self.account_model_volume();
+        Ok(())
+    }
+
+    /// The link is back after `wall_gap_s` of host time and `attempts` connection
+    /// attempts; the next warm-up edge restarts the run.
+    pub fn on_link_restored(&mut self, wall_gap_s: f64, attempts: u32) {
+        if let Some(d) = self.link_down.as_mut() {
+            d.restored = Some((wall_gap_s.max(0.0), attempts));
+        }
+    }
+
+    /// The restart edge after a gap at unit time `t_edge_us`: the run-time axis (shifted if
+    /// the unit's clock restarted), the edge and cycle numbering and the steady bound.
+    fn resume(&mut self, t_edge_us: u64, sink: &mut impl Sink) -> f64 {
+        let down = self.link_down.take().unwrap_or_default();
+        let (wall_gap_s, attempts) = down.restored.unwrap_or((0.0, 0));
+        let t_cont = self.t_s(t_edge_us);
+        // The unit's clock ran on if the restart edge lies after the loss by no more than
+        // the host's wall-clock gap plus the handshake; otherwise it restarted (or jumped)
+        // and the host's wall clock bridges the gap.
+        let elapsed = t_cont - down.t_lost_s;
+        let reset = match down.restored {
+            Some((wall, _)) => !(elapsed > 0.0 && elapsed <= wall + RESUME_SLACK_S),
+            None => elapsed.is_nan() || elapsed <= 0.0,
+        };
+        if reset {
+            self.shift_s += down.t_lost_s + wall_gap_s.max(1e-3) - t_cont;
+        }
+        let t = self.t_s(t_edge_us);
+        let n = self.cfg.drive.sequence.len() as u64;
+        let step_s = 1.0 / self.cfg.drive.freq_hz;
+        // Numbering: past every cycle started before the gap.
+        self.cycle_base = u32::try_from(self.next_edge / n + 1).unwrap_or(u32::MAX);
+        self.edge_base = u64::from(self.cycle_base) * n;
+        self.next_edge = self.edge_base;
+        self.steady_from_cycle = self
+            .cycle_base
+            .saturating_add(self.cfg.calibrator.first_steady_cycle);
+        self.calib.set_steady_from_cycle(self.steady_from_cycle);
+        // The table restarts one period after the warm-up edge.
+        self.schedule_t0_s = Some(t + n as f64 * step_s - self.edge_base as f64 * step_s);
+        self.next_sequence = None;
+        self.gaps.push((down.t_lost_s, t));
+        sink.put(
+            Self::nanos(t),
+            &LinkGap {
+                t_s: t,
+                event: LinkGap::RESUMED.into(),
+                reason: String::new(),
+                t_lost_s: down.t_lost_s,
+                gap_s: t - down.t_lost_s,
+                wall_gap_s,
+                attempts,
+                unit_clock_reset: reset,
+            },
+        );
+        t
+    }
+
+    fn discard_open_cycle(&mut self) {
+        self.q_sum_open = 0.0;
+        self.q_count_open = 0;
+        self.dp_sum_open = 0.0;
+        self.dp_count_open = 0;
+        self.model_volume_open_m3 = 0.0;
+    }
+
+    /// Run time `t_s` with the gaps before it taken out (the pump stands still in a gap,
+    /// so the balance's mass is linear in this time).
+    fn pumping_time_s(&self, t_s: f64) -> f64 {
+        let mut out = t_s;
+        for &(lost, resumed) in &self.gaps {
+            if t_s >= resumed {
+                out -= resumed - lost;
+            } else if t_s > lost {
+                out -= t_s - lost;
+            }
+        }
+        out
     }
 
     fn nanos(t_s: f64) -> Nanos {
@@ -279,6 +440,7 @@ impl HostCore {
         let QavMode::Balance { min_readings, .. } = self.cfg.q_av else {
             return Ok(());
         };
+        let t_s = self.pumping_time_s(t_s);
         let Some(est) = self.qav.as_mut() else {
             return Ok(());
         };
@@ -338,6 +500,24 @@ impl HostCore {
             self.running = true;
             self.finish_zero();
         }
+        let n_table = self.cfg.drive.sequence.len();
+        if self.link_down.is_some() {
+            if usize::from(step_index) < n_table {
+                // A table edge before the restart edge: recorded only.
+                let t = self.last_sample_s;
+                sink.put(
+                    Self::nanos(t),
+                    &UnitStep {
+                        t_unit_us: t_edge_us,
+                        step_index,
+                        cycle_index,
+                        lines: lines.into(),
+                    },
+                );
+                return Ok(());
+            }
+            self.resume(t_edge_us, sink);
+        }
         self.set_origin(t_edge_us);
         let t = self.t_s(t_edge_us);
         sink.put(
@@ -359,7 +539,7 @@ impl HostCore {
             self.apply_edge(t, [lines.v1, lines.c, lines.v2], None)?;
             return Ok(());
         }
-        let k = u64::from(cycle_index) * n + u64::from(step_index);
+        let k = self.edge_base + u64::from(cycle_index) * n + u64::from(step_index);
         self.schedule_t0_s = Some(t - k as f64 * step_s);
         if k < self.next_edge {
             return Ok(()); // already applied from the schedule
@@ -368,7 +548,7 @@ impl HostCore {
         self.apply_edge(
             t,
             [lines.v1, lines.c, lines.v2],
-            Some((step_index, cycle_index)),
+            Some((step_index, self.cycle_base.saturating_add(cycle_index))),
         )?;
         self.next_edge = k + 1;
         Ok(())
@@ -421,7 +601,7 @@ impl HostCore {
         if let Some((0, cycle_index)) = table {
             if let Some(open) = self.cycle_open {
                 self.cycles += 1;
-                if open >= self.cfg.calibrator.first_steady_cycle {
+                if open >= self.steady_from_cycle {
                     self.q_sum += self.q_sum_open;
                     self.q_count += self.q_count_open;
                     self.dp_sum += self.dp_sum_open;
@@ -430,11 +610,7 @@ impl HostCore {
                     self.committed_s += t - self.cycle_open_t_s;
                 }
             }
-            self.q_sum_open = 0.0;
-            self.q_count_open = 0;
-            self.dp_sum_open = 0.0;
-            self.dp_count_open = 0;
-            self.model_volume_open_m3 = 0.0;
+            self.discard_open_cycle();
             self.cycle_open_t_s = t;
             self.cycle_open = Some(cycle_index);
             self.calib.cycle_start(cycle_index, t)?;
@@ -464,9 +640,7 @@ impl HostCore {
     /// Adds the model's routed outlet volume since the last call (routing constant in between).
     fn account_model_volume(&mut self) {
         let v = self.model.volumes_m3();
-        let steady = self
-            .cycle_open
-            .is_some_and(|c| c >= self.cfg.calibrator.first_steady_cycle);
+        let steady = self.cycle_open.is_some_and(|c| c >= self.steady_from_cycle);
         if steady {
             let r = routes(self.current_states);
             for m in 0..3 {
@@ -482,6 +656,11 @@ impl HostCore {
     /// A batch of samples.
     pub fn on_batch(&mut self, b: &SampleBatch, sink: &mut impl Sink) -> Result<(), CoreError> {
         let raw = RawBatch::from(b);
+        if self.link_down.is_some() {
+            // Between a loss and the restart edge: the unit's clock may have restarted.
+            sink.put(Self::nanos(self.last_sample_s), &raw);
+            return Ok(());
+        }
         if !self.running {
             // The zero phase: lines vented, pump at rest.
             sink.put(Nanos(0), &raw);
@@ -502,7 +681,7 @@ impl HostCore {
         sink.put(Self::nanos(t_first), &raw);
         let adc = self.cfg.chain.adc;
         let cc = usize::from(b.channel_count);
-        let steady_from = self.cfg.calibrator.first_steady_cycle;
+        let steady_from = self.steady_from_cycle;
         let chain = self.chain.clone(); // no heap: lets the loop update the core
         for (i, item) in chain.convert_batch(b).enumerate() {
             let (t_unit, p) = item?;
@@ -637,6 +816,8 @@ impl HostCore {
             },
             q_av_model_ul_s: dur_model.map(|d| self.model_volume_m3 / d / M3_PER_UL),
             q_rms_diff_ul_s: self.rms.rms(),
+            gaps: self.gaps.len() as u64,
+            gap_s: self.gaps.iter().fold(0.0, |sum, (a, b)| sum + (b - a)),
         }
     }
 }

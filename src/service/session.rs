@@ -65,6 +65,39 @@ pub struct SessionConfig {
     pub drive: bool,
     /// Length of the zero reading (lines vented, before the run); zero = none.
     pub zero: Duration,
+    /// What to do when the link is lost.
+    pub reconnect: ReconnectPolicy,
+}
+
+/// Reopening a lost link: waits of `first_wait`, doubling up to `max_wait`, until the link
+/// is back, `give_up_after` has passed, or the run's duration is over.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReconnectPolicy {
+    /// First wait after the loss.
+    pub first_wait: Duration,
+    /// Longest wait between attempts.
+    pub max_wait: Duration,
+    /// Give up (the session ends with `LinkLost`) after this long; zero = never reconnect.
+    pub give_up_after: Duration,
+}
+
+impl Default for ReconnectPolicy {
+    fn default() -> Self {
+        ReconnectPolicy {
+            first_wait: Duration::from_millis(100),
+            max_wait: Duration::from_secs(2),
+            give_up_after: Duration::from_secs(60),
+        }
+    }
+}
+
+impl ReconnectPolicy {
+    /// Never reconnect.
+    pub const NEVER: ReconnectPolicy = ReconnectPolicy {
+        first_wait: Duration::ZERO,
+        max_wait: Duration::ZERO,
+        give_up_after: Duration::ZERO,
+    };
 }
 
 /// Shared live figures for the status line and the caller.
@@ -80,6 +113,15 @@ pub struct LiveState {
     pub link_lost: AtomicBool,
     /// CRC errors so far.
     pub crc_errors: AtomicU64,
+    /// Run time of the latest sample, s, as `f64::to_bits` (the balance's time axis).
+    pub run_time_s: AtomicU64,
+}
+
+impl LiveState {
+    /// Run time of the latest sample, s.
+    pub fn run_time_s(&self) -> f64 {
+        f64::from_bits(self.run_time_s.load(Ordering::Relaxed))
+    }
 }
 
 /// How a session ended.
@@ -93,116 +135,156 @@ pub enum SessionEnd {
     LinkLost(String),
     /// The unit refused the configuration or did not answer.
     UnitRefused(String),
+    /// The recording could not be written (a full disk, a file-size limit): the run was
+    /// stopped and the lines vented; what was flushed before stays in the file.
+    RecorderFailed(String),
 }
 
-/// Runs a session over a link until the duration elapses, the link drops or `cancel`.
+/// Opens the link to the unit, and again after a loss.
+#[allow(async_fn_in_trait)]
+pub trait Connector {
+    /// The sending half.
+    type Tx: MsgTx<HostMsg>;
+    /// The receiving half.
+    type Rx: MsgRx<UnitMsg>;
+    /// Opens the link; the error says why it could not.
+    async fn connect(&mut self) -> Result<(Self::Tx, Self::Rx), String>;
+    /// Whether a lost link may be opened again (false for an in-memory link).
+    fn reconnects(&self) -> bool {
+        true
+    }
+}
+
+/// A link that exists once (an in-memory link): losing it ends the session.
+pub struct OnceLink<T, R>(Option<(T, R)>);
+
+impl<T, R> OnceLink<T, R> {
+    /// Wraps an open link.
+    pub fn new(tx: T, rx: R) -> Self {
+        OnceLink(Some((tx, rx)))
+    }
+}
+
+impl<T: MsgTx<HostMsg>, R: MsgRx<UnitMsg>> Connector for OnceLink<T, R> {
+    type Tx = T;
+    type Rx = R;
+    async fn connect(&mut self) -> Result<(T, R), String> {
+        self.0
+            .take()
+            .ok_or_else(|| "this link cannot be opened again".to_string())
+    }
+    fn reconnects(&self) -> bool {
+        false
+    }
+}
+
+/// A link opened by a function (a serial port or a CAN interface, opened again by path).
+pub struct Reopen<F>(pub F);
+
+impl<F, Fut, T, R> Connector for Reopen<F>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(T, R), String>>,
+    T: MsgTx<HostMsg>,
+    R: MsgRx<UnitMsg>,
+{
+    type Tx = T;
+    type Rx = R;
+    async fn connect(&mut self) -> Result<(T, R), String> {
+        (self.0)().await
+    }
+}
+
+/// What the link futures hand to the processor. Unit messages travel inline (the rare
+/// link events are small); boxing them would cost an allocation per message.
+#[allow(clippy::large_enum_variant)]
+enum Event {
+    Unit(UnitMsg),
+    Lost(String),
+    Restored { wall_gap_s: f64, attempts: u32 },
+}
+
+/// How one connection of the session ended.
+enum Segment {
+    Done(SessionEnd),
+    Lost(String),
+}
+
+/// What outlives one connection.
+#[derive(Debug, Default)]
+struct RunProgress {
+    /// The sequence was started (a loss after this is resumed from).
+    started: bool,
+    /// End of the run (host time), set when the sequence first starts.
+    deadline: Option<tokio::time::Instant>,
+    /// Since when the link is down, and the connection attempts so far.
+    down_since: Option<(tokio::time::Instant, u32)>,
+    /// CRC errors of earlier connections.
+    crc_base: u64,
+}
+
+fn set_link(live: &LiveState, text: String) {
+    *live.link.lock().unwrap_or_else(|p| p.into_inner()) = text;
+}
+
+/// Runs a session until the duration elapses, the link is lost for good or `cancel`.
+///
+/// A lost link (a port that hung up, an unplugged adapter) is opened again with back-off
+/// (`cfg.reconnect`) when the connector allows it and the run had started: the loss and
+/// the reconnection are marked on `/link/gap`, and the sequence restarts with a warm-up
+/// period on the old schedule's time axis.
 #[allow(clippy::too_many_arguments)]
-pub async fn run_session(
+pub async fn run_session<C: Connector>(
     cfg: SessionConfig,
     core: &mut HostCore,
-    mut tx: impl MsgTx<HostMsg>,
-    mut rx: impl MsgRx<UnitMsg>,
+    mut link: C,
     mut balance: Option<mpsc::Receiver<MassReading>>,
     recorder: RecordSender,
     live: Arc<LiveState>,
     step_tap: Option<mpsc::Sender<UnitMsg>>,
     cancel: CancellationToken,
 ) -> SessionEnd {
-    let (unit_tx, mut unit_rx) = mpsc::channel::<UnitMsg>(1024);
-    let (ctl_tx, mut ctl_rx) = mpsc::channel::<UnitMsg>(64);
-    let (cmd_tx, mut cmd_rx) = mpsc::channel::<HostMsg>(64);
-    let end = Arc::new(Mutex::new(None::<SessionEnd>));
+    let (ev_tx, mut ev_rx) = mpsc::channel::<Event>(1024);
     let stop_all = cancel.child_token();
+    // Ends the run like Ctrl-C when the recorder fails, with that as the outcome.
+    let abort = cancel.child_token();
+    let abort_reason: Mutex<Option<SessionEnd>> = Mutex::new(None);
 
-    // Link receiver: decoded messages to the processor, control ones to the sequencer too.
-    let rx_fut = {
+    let driver = {
         let live = live.clone();
-        let end = end.clone();
         let stop_all = stop_all.clone();
-        async move {
-            loop {
-                let got = tokio::select! {
-                    biased;
-                    () = stop_all.cancelled() => break,
-                    got = rx.recv() => got,
-                };
-                live.crc_errors
-                    .store(rx.stats().crc_errors, Ordering::Relaxed);
-                match got {
-                    Ok(msg) => {
-                        let control = matches!(
-                            msg,
-                            UnitMsg::HelloReply { .. }
-                                | UnitMsg::Ack { .. }
-                                | UnitMsg::Nack { .. }
-                                | UnitMsg::StepEvent { .. }
-                        );
-                        if control {
-                            let _ = ctl_tx.try_send(msg.clone());
-                        }
-                        if unit_tx.send(msg).await.is_err() {
-                            break;
-                        }
-                    }
-                    Err(e) => {
-                        *live.link.lock().unwrap_or_else(|p| p.into_inner()) = format!("lost: {e}");
-                        live.link_lost.store(true, Ordering::Relaxed);
-                        end.lock()
-                            .unwrap_or_else(|p| p.into_inner())
-                            .get_or_insert(SessionEnd::LinkLost(e.to_string()));
-                        stop_all.cancel();
-                        break;
-                    }
-                }
-            }
-        }
-    };
-
-    // Link sender with the heartbeat.
-    let tx_fut = {
-        let stop_all = stop_all.clone();
-        let heartbeat = cfg.heartbeat;
-        async move {
-            let mut tick = tokio::time::interval(heartbeat);
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-            let mut counter = 0u32;
-            loop {
-                let msg = tokio::select! {
-                    biased;
-                    m = cmd_rx.recv() => match m { Some(m) => m, None => break },
-                    () = stop_all.cancelled() => break,
-                    _ = tick.tick() => { counter = counter.wrapping_add(1); HostMsg::Heartbeat { counter } }
-                };
-                if let Err(e) = tx.send(&msg).await {
-                    if e.kind == LinkErrorKind::Disconnected {
-                        stop_all.cancel();
-                        break;
-                    }
-                }
-            }
-        }
-    };
-
-    // Sequencer: hello, configure, warm-up edge, start at an exact unit time, duration, stop, vent.
-    let seq_fut = {
-        let end = end.clone();
-        let stop_all = stop_all.clone();
-        let cancel = cancel.clone();
         let cfg = cfg.clone();
+        let abort = abort.clone();
         async move {
-            let result = sequence(&cfg, &cmd_tx, &mut ctl_rx, &cancel).await;
-            let outcome = match result {
-                Ok(o) => o,
-                Err(o) => o,
-            };
-            // Shutdown: stop, vent (best effort), drain briefly.
-            let _ = cmd_tx.send(HostMsg::Stop).await;
-            let _ = cmd_tx.send(HostMsg::Vent).await;
-            tokio::time::sleep(Duration::from_millis(300)).await;
-            end.lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .get_or_insert(outcome);
+            let end = drive_link(&cfg, &mut link, &ev_tx, &live, &abort).await;
+            drop(ev_tx);
             stop_all.cancel();
+            end
+        }
+    };
+
+    // Recorder watch: a write error (disk full) stops the run cleanly.
+    let watch_fut = {
+        let stop_all = stop_all.clone();
+        let recorder = recorder.clone();
+        let abort_reason = &abort_reason;
+        let abort = abort.clone();
+        async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(250));
+            loop {
+                tokio::select! {
+                    biased;
+                    () = stop_all.cancelled() => break,
+                    _ = tick.tick() => {}
+                }
+                if let Some(e) = recorder.stats().first_error {
+                    eprintln!("\nrecording failed: {e}; stopping the run");
+                    *abort_reason.lock().unwrap_or_else(|p| p.into_inner()) =
+                        Some(SessionEnd::RecorderFailed(e));
+                    abort.cancel();
+                    break;
+                }
+            }
         }
     };
 
@@ -216,27 +298,18 @@ pub async fn run_session(
             loop {
                 tokio::select! {
                     biased;
-                    m = unit_rx.recv() => {
-                        let Some(msg) = m else { break };
-                        match &msg {
-                            UnitMsg::Status { t_unit_us, state, heartbeat_counter, queued_commands } => {
-                                sink.put(Nanos::from_us(t_unit_us.0), &UnitStatus::new(0.0, t_unit_us.0, *state, *heartbeat_counter, *queued_commands));
+                    m = ev_rx.recv() => {
+                        let Some(ev) = m else { break };
+                        let result = match ev {
+                            Event::Unit(msg) => process_unit_msg(core, &msg, &mut sink, &live, step_tap.as_ref()),
+                            Event::Lost(reason) => core.on_link_lost(&reason, &mut sink),
+                            Event::Restored { wall_gap_s, attempts } => {
+                                core.on_link_restored(wall_gap_s, attempts);
+                                Ok(())
                             }
-                            UnitMsg::Fault { t_unit_us, code, detail } => {
-                                sink.put(Nanos::from_us(t_unit_us.0), &UnitFault::new(0.0, t_unit_us.0, *code, *detail));
-                            }
-                            UnitMsg::SampleBatch(b) => {
-                                live.unit_time_us.store(b.t_first_us.0, Ordering::Relaxed);
-                            }
-                            UnitMsg::StepEvent { .. } => {
-                                if let Some(tap) = &step_tap {
-                                    let _ = tap.try_send(msg.clone());
-                                }
-                            }
-                            _ => {}
-                        }
-                        if let Err(e) = core.on_unit_msg(&msg, &mut sink) {
-                            *live.link.lock().unwrap_or_else(|p| p.into_inner()) = format!("processing error: {e}");
+                        };
+                        if let Err(e) = result {
+                            set_link(&live, format!("processing error: {e}"));
                         }
                     }
                     r = async { match balance.as_mut() { Some(b) => b.recv().await, None => std::future::pending().await } } => {
@@ -244,8 +317,10 @@ pub async fn run_session(
                         sink.put(Nanos::from_secs_f64(r.t_s.max(0.0)), &BalanceReading { t_s: r.t_s, mass_g: r.mass_kg * 1e3, stable: r.stable, raw_line: r.raw_line.clone() });
                         let _ = core.on_balance(r.t_s, r.mass_kg);
                     }
-                    () = stop_all.cancelled(), if unit_rx.is_empty() => break,
+                    () = stop_all.cancelled(), if ev_rx.is_empty() => break,
                 }
+                live.run_time_s
+                    .store(core.run_time_s().to_bits(), Ordering::Relaxed);
                 *live.summary.lock().unwrap_or_else(|p| p.into_inner()) = core.summary();
             }
         }
@@ -276,7 +351,7 @@ pub async fn run_session(
                 let link = live.link.lock().unwrap_or_else(|p| p.into_inner()).clone();
                 let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
                 eprint!(
-                    "\r{:6.1} s | cycles {:4} | samples {:8} | Q_av balance {} ± {} µL/s, measured {}, model {} | lost {} | CRC errors {} | link {}   ",
+                    "\r{:6.1} s | cycles {:4} | samples {:8} | Q_av balance {} ± {} µL/s, measured {}, model {} | lost {} | CRC errors {} | gaps {} ({:.1} s) | link {}   ",
                     start.elapsed().as_secs_f64(),
                     s.cycles,
                     s.samples,
@@ -286,6 +361,8 @@ pub async fn run_session(
                     f(s.q_av_model_ul_s),
                     s.dropped,
                     live.crc_errors.load(Ordering::Relaxed),
+                    s.gaps,
+                    s.gap_s,
                     if link.is_empty() { "ok" } else { link.as_str() }
                 );
             }
@@ -293,10 +370,271 @@ pub async fn run_session(
         }
     };
 
-    tokio::join!(rx_fut, tx_fut, seq_fut, proc_fut, view_fut);
-    let outcome = end.lock().unwrap_or_else(|p| p.into_inner()).take();
-    outcome.unwrap_or(SessionEnd::Cancelled)
+    let (end, (), (), ()) = tokio::join!(driver, proc_fut, view_fut, watch_fut);
+    let aborted = abort_reason
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .take();
+    aborted.unwrap_or(end)
 }
+
+/// One unit message through the core (and the status/fault topics and the step tap).
+fn process_unit_msg(
+    core: &mut HostCore,
+    msg: &UnitMsg,
+    sink: &mut RecorderSink,
+    live: &LiveState,
+    step_tap: Option<&mpsc::Sender<UnitMsg>>,
+) -> Result<(), super::core::CoreError> {
+    match msg {
+        UnitMsg::Status {
+            t_unit_us,
+            state,
+            heartbeat_counter,
+            queued_commands,
+        } => {
+            sink.put(
+                Nanos::from_us(t_unit_us.0),
+                &UnitStatus::new(
+                    0.0,
+                    t_unit_us.0,
+                    *state,
+                    *heartbeat_counter,
+                    *queued_commands,
+                ),
+            );
+        }
+        UnitMsg::Fault {
+            t_unit_us,
+            code,
+            detail,
+        } => {
+            sink.put(
+                Nanos::from_us(t_unit_us.0),
+                &UnitFault::new(0.0, t_unit_us.0, *code, *detail),
+            );
+        }
+        UnitMsg::SampleBatch(b) => {
+            live.unit_time_us.store(b.t_first_us.0, Ordering::Relaxed);
+        }
+        UnitMsg::StepEvent { .. } => {
+            if let Some(tap) = step_tap {
+                let _ = tap.try_send(msg.clone());
+            }
+        }
+        _ => {}
+    }
+    core.on_unit_msg(msg, sink)
+}
+
+/// Connects, runs the sequence, and after a loss reconnects with back-off and resumes.
+async fn drive_link<C: Connector>(
+    cfg: &SessionConfig,
+    link: &mut C,
+    ev: &mpsc::Sender<Event>,
+    live: &LiveState,
+    cancel: &CancellationToken,
+) -> SessionEnd {
+    let (mut tx, mut rx) = match link.connect().await {
+        Ok(pair) => pair,
+        Err(e) => return SessionEnd::LinkLost(format!("opening the link: {e}")),
+    };
+    let mut run = RunProgress::default();
+    loop {
+        let lost = match segment(cfg, tx, rx, ev, live, &mut run, cancel).await {
+            Segment::Done(end) => return end,
+            Segment::Lost(reason) => reason,
+        };
+        live.link_lost.store(true, Ordering::Relaxed);
+        let policy = cfg.reconnect;
+        if !run.started || !link.reconnects() || policy.give_up_after.is_zero() {
+            set_link(live, format!("lost: {lost}"));
+            return SessionEnd::LinkLost(lost);
+        }
+        if run.down_since.is_none() {
+            run.down_since = Some((tokio::time::Instant::now(), 0));
+            let _ = ev.send(Event::Lost(lost.clone())).await;
+            {
+                eprintln!(
+                    "\nlink lost: {lost}; reconnecting (waits from {:.1} s doubling to {:.1} s, for up to {:.0} s)",
+                    policy.first_wait.as_secs_f64(),
+                    policy.max_wait.as_secs_f64(),
+                    policy.give_up_after.as_secs_f64()
+                );
+            }
+        }
+        let (since, mut attempts) = run.down_since.unwrap_or((tokio::time::Instant::now(), 0));
+        let mut wait = policy.first_wait;
+        let mut last_error = lost.clone();
+        let pair = loop {
+            let left = run
+                .deadline
+                .map(|d| d.saturating_duration_since(tokio::time::Instant::now()));
+            if left.is_some_and(|l| l.is_zero()) {
+                set_link(live, format!("lost: {lost}"));
+                return SessionEnd::LinkLost(format!(
+                    "{lost}; the run's duration ended before the link came back ({attempts} attempts, last: {last_error})"
+                ));
+            }
+            let nap = left.map_or(wait, |l| wait.min(l));
+            set_link(
+                live,
+                format!(
+                    "lost ({lost}); attempt {} in {:.1} s",
+                    attempts + 1,
+                    nap.as_secs_f64()
+                ),
+            );
+            tokio::select! {
+                biased;
+                () = cancel.cancelled() => return SessionEnd::Cancelled,
+                () = tokio::time::sleep(nap) => {}
+            }
+            if run
+                .deadline
+                .is_some_and(|d| tokio::time::Instant::now() >= d)
+            {
+                continue;
+            }
+            attempts += 1;
+            run.down_since = Some((since, attempts));
+            match link.connect().await {
+                Ok(pair) => break pair,
+                Err(e) => last_error = e,
+            }
+            if since.elapsed() >= policy.give_up_after {
+                set_link(live, format!("lost: {lost}"));
+                return SessionEnd::LinkLost(format!(
+                    "{lost}; not back within {:.0} s ({attempts} attempts, last: {last_error})",
+                    policy.give_up_after.as_secs_f64()
+                ));
+            }
+            wait = (wait * 2).min(policy.max_wait);
+        };
+        (tx, rx) = pair;
+        set_link(live, format!("reopened after {attempts} attempts"));
+        {
+            eprintln!(
+                "\nlink reopened after {:.1} s ({attempts} attempts); restarting the sequence",
+                since.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
+
+/// One connection: rx, tx with the heartbeat, and the sequencer, until the run ends or
+/// the link is lost.
+async fn segment<T: MsgTx<HostMsg>, R: MsgRx<UnitMsg>>(
+    cfg: &SessionConfig,
+    mut tx: T,
+    mut rx: R,
+    ev: &mpsc::Sender<Event>,
+    live: &LiveState,
+    run: &mut RunProgress,
+    cancel: &CancellationToken,
+) -> Segment {
+    let (ctl_tx, mut ctl_rx) = mpsc::channel::<UnitMsg>(64);
+    let (cmd_tx, mut cmd_rx) = mpsc::channel::<HostMsg>(64);
+    let seg = CancellationToken::new();
+    let lost: Mutex<Option<String>> = Mutex::new(None);
+    let note_lost = |e: String| {
+        lost.lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_or_insert(e);
+    };
+    let crc_base = run.crc_base;
+
+    // Link receiver: every message to the processor, control ones to the sequencer too.
+    let rx_fut = async {
+        let ctl_tx = ctl_tx;
+        loop {
+            let got = tokio::select! {
+                biased;
+                () = seg.cancelled() => break,
+                got = rx.recv() => got,
+            };
+            live.crc_errors
+                .store(crc_base + rx.stats().crc_errors, Ordering::Relaxed);
+            match got {
+                Ok(msg) => {
+                    let control = matches!(
+                        msg,
+                        UnitMsg::HelloReply { .. }
+                            | UnitMsg::Ack { .. }
+                            | UnitMsg::Nack { .. }
+                            | UnitMsg::StepEvent { .. }
+                    );
+                    if control {
+                        let _ = ctl_tx.try_send(msg.clone());
+                    }
+                    if ev.send(Event::Unit(msg)).await.is_err() {
+                        break;
+                    }
+                }
+                Err(e) => {
+                    note_lost(e.to_string());
+                    seg.cancel();
+                    break;
+                }
+            }
+        }
+        drop(ctl_tx);
+        crc_base + rx.stats().crc_errors
+    };
+
+    // Link sender with the heartbeat.
+    let tx_fut = async {
+        let mut tick = tokio::time::interval(cfg.heartbeat);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut counter = 0u32;
+        loop {
+            let msg = tokio::select! {
+                biased;
+                m = cmd_rx.recv() => match m { Some(m) => m, None => break },
+                () = seg.cancelled() => break,
+                _ = tick.tick() => { counter = counter.wrapping_add(1); HostMsg::Heartbeat { counter } }
+            };
+            if let Err(e) = tx.send(&msg).await {
+                if e.kind == LinkErrorKind::Disconnected {
+                    note_lost(e.to_string());
+                    seg.cancel();
+                    break;
+                }
+            }
+        }
+    };
+
+    // Sequencer; on a normal end: stop, vent (best effort), drain briefly.
+    let seq_fut = async {
+        let result = sequence(cfg, &cmd_tx, &mut ctl_rx, cancel, &seg, run, ev).await;
+        let reconnecting = run.down_since.is_some();
+        let lost_now = lost.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let out = match (lost_now, result) {
+            (Some(reason), _) | (None, Err(SessionEnd::LinkLost(reason))) => Segment::Lost(reason),
+            // A reopened port with no unit answering yet: keep trying.
+            (None, Err(SessionEnd::UnitRefused(reason)))
+                if reconnecting && reason.starts_with(NO_ANSWER) =>
+            {
+                Segment::Lost(reason)
+            }
+            (None, Ok(end) | Err(end)) => {
+                let _ = cmd_tx.send(HostMsg::Stop).await;
+                let _ = cmd_tx.send(HostMsg::Vent).await;
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                Segment::Done(end)
+            }
+        };
+        seg.cancel();
+        out
+    };
+
+    let (crc, (), out) = tokio::join!(rx_fut, tx_fut, seq_fut);
+    run.crc_base = crc;
+    out
+}
+
+/// How a missing answer is reported (and recognised while reconnecting).
+const NO_ANSWER: &str = "no answer to";
 
 async fn expect_reply(
     ctl: &mut mpsc::Receiver<UnitMsg>,
@@ -316,16 +654,21 @@ async fn expect_reply(
                     return r.map_err(SessionEnd::UnitRefused);
                 }
             }
-            () = &mut deadline => return Err(SessionEnd::UnitRefused(format!("no answer to {what} within 3 s"))),
+            () = &mut deadline => return Err(SessionEnd::UnitRefused(format!("{NO_ANSWER} {what} within 3 s"))),
         }
     }
 }
 
+/// Hello, (the zero reading on the first connection), Configure, the warm-up edge, Start at
+/// an exact unit time, then the rest of the run's duration.
 async fn sequence(
     cfg: &SessionConfig,
     cmd: &mpsc::Sender<HostMsg>,
     ctl: &mut mpsc::Receiver<UnitMsg>,
     cancel: &CancellationToken,
+    seg: &CancellationToken,
+    run: &mut RunProgress,
+    ev: &mpsc::Sender<Event>,
 ) -> Result<SessionEnd, SessionEnd> {
     let send = |m: HostMsg| async move {
         cmd.send(m)
@@ -349,10 +692,12 @@ async fn sequence(
     })
     .await?;
     if !cfg.drive {
-        cancel.cancelled().await;
-        return Ok(SessionEnd::Cancelled);
+        tokio::select! {
+            () = cancel.cancelled() => return Ok(SessionEnd::Cancelled),
+            () = seg.cancelled() => return Err(SessionEnd::LinkLost("link lost".into())),
+        }
     }
-    if !cfg.zero.is_zero() {
+    if !cfg.zero.is_zero() && !run.started {
         // Zero reading: a one-step table with every line vented, sampled for `zero`.
         let mut zc = cfg.unit_config.clone();
         zc.sequence.clear();
@@ -394,7 +739,17 @@ async fn sequence(
         _ => None,
     })
     .await?;
-    // Warm-up edge now; its unit time is the run's origin.
+    if let Some((since, attempts)) = run.down_since {
+        // Back after a loss: the core restarts its time axis at the coming warm-up edge.
+        let wall_gap_s = since.elapsed().as_secs_f64();
+        ev.send(Event::Restored {
+            wall_gap_s,
+            attempts,
+        })
+        .await
+        .map_err(|_| SessionEnd::LinkLost("processor stopped".into()))?;
+    }
+    // Warm-up edge now; its unit time is the run's origin (or the restart's).
     send(HostMsg::SetLinesNow { lines: cfg.warm_up }).await?;
     let mut origin = None;
     expect_reply(ctl, cancel, "the warm-up edge", |m| match m {
@@ -418,18 +773,22 @@ async fn sequence(
         start: StartTime::At(UnitMicros(origin + period_us)),
     })
     .await?;
-    match cfg.duration {
-        Some(d) => {
-            tokio::select! {
-                biased;
-                () = cancel.cancelled() => Ok(SessionEnd::Cancelled),
-                () = tokio::time::sleep(d) => Ok(SessionEnd::Completed),
+    run.started = true;
+    run.down_since = None;
+    if run.deadline.is_none() {
+        run.deadline = cfg.duration.map(|d| tokio::time::Instant::now() + d);
+    }
+    let deadline = run.deadline;
+    tokio::select! {
+        biased;
+        () = cancel.cancelled() => Ok(SessionEnd::Cancelled),
+        () = seg.cancelled() => Err(SessionEnd::LinkLost("link lost".into())),
+        () = async {
+            match deadline {
+                Some(d) => tokio::time::sleep_until(d).await,
+                None => std::future::pending().await,
             }
-        }
-        None => {
-            cancel.cancelled().await;
-            Ok(SessionEnd::Cancelled)
-        }
+        } => Ok(SessionEnd::Completed),
     }
 }
 

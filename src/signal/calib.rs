@@ -200,6 +200,8 @@ pub struct Calibrator {
     steady_mean_dp_sum_pa: f64,
     pending: VecDeque<CycleStats>,
     counters: CalibratorCounters,
+    /// Cycles with a lower index are not steady (raised after a link gap).
+    steady_from_cycle: u32,
 }
 
 impl Calibrator {
@@ -216,7 +218,24 @@ impl Calibrator {
             steady_mean_dp_sum_pa: 0.0,
             pending: VecDeque::with_capacity(MAX_PENDING_CYCLE_STATS),
             counters: CalibratorCounters::default(),
+            steady_from_cycle: settings.first_steady_cycle,
         })
+    }
+
+    /// Cycles before `cycle_index` do not count as steady (after a link gap the pump
+    /// restarts from rest, so its first cycle is a transient like the run's first).
+    /// Never lowers the bound.
+    pub fn set_steady_from_cycle(&mut self, cycle_index: u32) {
+        self.steady_from_cycle = self.steady_from_cycle.max(cycle_index);
+    }
+
+    /// Abandons every open cycle window (the link was lost: those cycles are incomplete).
+    pub fn abandon_open(&mut self) {
+        for w in &mut self.open {
+            if w.take().is_some() {
+                self.counters.cycles_abandoned += 1;
+            }
+        }
     }
 
     /// The settings.
@@ -361,7 +380,7 @@ impl Calibrator {
 
     fn complete(&mut self, w: Window) {
         let mean_dp_pa = w.integral_pa_s / self.settings.cycle_period_s;
-        let steady = w.cycle_index >= self.settings.first_steady_cycle;
+        let steady = w.cycle_index >= self.steady_from_cycle;
         if steady {
             self.steady_cycles += 1;
             self.steady_mean_dp_sum_pa += mean_dp_pa;

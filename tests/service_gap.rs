@@ -1,0 +1,275 @@
+//! A link gap through the host core, sans-IO: the simulated unit and the core on one test
+//! clock, the link cut for 3 s mid-run and the sequence restarted as the session does it
+//! (Hello, Configure, warm-up edge, Start one period later). Against the same run without
+//! the gap: the averages over whole steady cycles are unchanged, the gap is marked, and the
+//! run's time axis follows the unit's clock when it ran on, and the host's when it restarted.
+
+use firmware_protocol::{
+    ChannelMask, HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMicros, UnitMsg,
+    PROTOCOL_VERSION,
+};
+use pumpbench::model::constants::M3_PER_UL;
+use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
+use pumpbench::model::sequence::Sequence;
+use pumpbench::record::topics::{LinkGap, Topic};
+use pumpbench::record::{Nanos, TopicMessage};
+use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Sink, Summary};
+use pumpbench::signal::calib::CalibratorSettings;
+use pumpbench::signal::chain::SensorChainSettings;
+use pumpbench::unit::{SimUnit, UnitSettings};
+
+const P0_PA: f64 = 30e3;
+const FREQ_HZ: f64 = 5.0;
+const Q_AV_UL_S: f64 = 0.2;
+const TICK_US: u64 = 1_000;
+
+#[derive(Default)]
+struct Gaps(Vec<LinkGap>);
+
+impl Sink for Gaps {
+    fn put<M: TopicMessage>(&mut self, _t: Nanos, msg: &M) {
+        if M::TOPIC == Topic::LinkGap {
+            let v = serde_json::to_value(msg).unwrap();
+            self.0.push(serde_json::from_value(v).unwrap());
+        }
+    }
+}
+
+fn drive() -> Drive {
+    Drive {
+        p0_pa: P0_PA,
+        freq_hz: FREQ_HZ,
+        sequence: Sequence::default(),
+    }
+}
+
+fn core() -> HostCore {
+    let d = drive();
+    let mut calib = CalibratorSettings::from_sequence(d.sequence.len(), 1.0 / FREQ_HZ);
+    calib.first_steady_cycle = 1;
+    calib.max_sample_gap_s = 0.05;
+    calib.mean_factor = 1.0;
+    HostCore::new(CoreConfig {
+        pump: Pump::preset(Preset::I),
+        options: ModelOptions::default(),
+        drive: d,
+        chain: SensorChainSettings::default(),
+        channel_mask: ChannelMask::ALL.0,
+        calibrator: calib,
+        decimate: 10,
+        q_av: QavMode::Given {
+            q_av_m3_s: Q_AV_UL_S * M3_PER_UL,
+        },
+        model_step_s: 1e-3,
+    })
+    .unwrap()
+}
+
+fn unit_config() -> UnitConfig {
+    let d = drive();
+    let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+    let mut c = UnitConfig {
+        p0_pa: [P0_PA as i32; 3],
+        pressure_limit_pa: 80_000,
+        sample_rate_hz: 1_000,
+        channel_mask: ChannelMask::ALL,
+        samples_per_batch: 40,
+        sequence: Default::default(),
+        step_period_us: (1e6 / FREQ_HZ) as u32,
+        heartbeat_timeout_ms: 500,
+    };
+    for s in &d.sequence.steps {
+        c.sequence
+            .push(LineStates {
+                v1: ls(s[0]),
+                c: ls(s[1]),
+                v2: ls(s[2]),
+            })
+            .unwrap();
+    }
+    c
+}
+
+/// The unit and the core on one clock; messages pass while the link is up.
+struct Bench {
+    unit: SimUnit,
+    core: HostCore,
+    sink: Gaps,
+    /// Unit time now, µs.
+    now_us: u64,
+    link_up: bool,
+    heartbeat: u32,
+    last_step: Option<UnitMsg>,
+}
+
+impl Bench {
+    fn new() -> Self {
+        Bench {
+            unit: SimUnit::new(UnitSettings::new(Pump::preset(Preset::I))).unwrap(),
+            core: core(),
+            sink: Gaps::default(),
+            now_us: 0,
+            link_up: true,
+            heartbeat: 0,
+            last_step: None,
+        }
+    }
+
+    fn deliver(&mut self, out: Vec<UnitMsg>) {
+        if !self.link_up {
+            return;
+        }
+        for m in out {
+            if matches!(m, UnitMsg::StepEvent { .. }) {
+                self.last_step = Some(m.clone());
+            }
+            self.core.on_unit_msg(&m, &mut self.sink).unwrap();
+        }
+    }
+
+    fn send(&mut self, msg: HostMsg) {
+        let mut out = Vec::new();
+        self.unit
+            .on_message(UnitMicros(self.now_us), &msg, &mut out);
+        self.deliver(out);
+    }
+
+    /// Runs the clock for `dt_s`, with a heartbeat every 100 ms while the link is up.
+    fn run_for(&mut self, dt_s: f64) {
+        let end = self.now_us + (dt_s * 1e6) as u64;
+        while self.now_us < end {
+            self.now_us += TICK_US;
+            if self.link_up && self.now_us % 100_000 == 0 {
+                self.heartbeat += 1;
+                let hb = HostMsg::Heartbeat {
+                    counter: self.heartbeat,
+                };
+                self.send(hb);
+            }
+            let mut out = Vec::new();
+            self.unit.advance(UnitMicros(self.now_us), &mut out);
+            self.deliver(out);
+        }
+    }
+
+    /// Hello, Configure, the warm-up edge now, Start one period after it.
+    fn start_sequence(&mut self) {
+        self.send(HostMsg::Hello {
+            protocol_version: PROTOCOL_VERSION,
+        });
+        self.send(HostMsg::Configure(unit_config()));
+        let warm = drive().sequence.warm_up_states();
+        let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+        self.last_step = None;
+        self.send(HostMsg::SetLinesNow {
+            lines: LineStates {
+                v1: ls(warm[0]),
+                c: ls(warm[1]),
+                v2: ls(warm[2]),
+            },
+        });
+        self.run_for(0.002);
+        let Some(UnitMsg::StepEvent { t_edge_us, .. }) = self.last_step else {
+            panic!("no warm-up edge");
+        };
+        let period_us = (6.0 * 1e6 / FREQ_HZ) as u64;
+        self.send(HostMsg::Start {
+            start: StartTime::At(UnitMicros(t_edge_us.0 + period_us)),
+        });
+    }
+
+    fn summary(&self) -> Summary {
+        self.core.summary()
+    }
+}
+
+const RUN_S: f64 = 24.0;
+const LOST_AT_S: f64 = 7.1;
+const GAP_S: f64 = 3.0;
+
+fn reference() -> Summary {
+    let mut b = Bench::new();
+    b.start_sequence();
+    b.run_for(RUN_S);
+    b.summary()
+}
+
+/// The run with a gap; `restart_unit` replaces the unit by a fresh one (its clock from 0).
+fn with_gap(restart_unit: bool) -> (Summary, Vec<LinkGap>, f64, u64) {
+    let mut b = Bench::new();
+    b.start_sequence();
+    b.run_for(LOST_AT_S);
+    b.link_up = false;
+    b.core.on_link_lost("test: cut", &mut b.sink).unwrap();
+    b.run_for(GAP_S);
+    if restart_unit {
+        b.unit = SimUnit::new(UnitSettings::new(Pump::preset(Preset::I))).unwrap();
+        b.now_us = 0;
+    }
+    b.link_up = true;
+    b.core.on_link_restored(GAP_S, 2);
+    b.start_sequence();
+    b.run_for(RUN_S - LOST_AT_S - GAP_S);
+    let end_s = b.core.run_time_s();
+    let inferred = b.core.inferred_edges();
+    (b.summary(), b.sink.0, end_s, inferred)
+}
+
+#[test]
+fn a_gap_leaves_the_steady_averages_unchanged_and_is_marked() {
+    let r = reference();
+    assert_eq!(r.gaps, 0);
+    for reset in [false, true] {
+        let (s, gaps, end_s, inferred) = with_gap(reset);
+        assert_eq!(
+            inferred, 0,
+            "every edge after the restart is matched to its step event"
+        );
+        assert_eq!(s.gaps, 1, "reset {reset}: {s:?}");
+        assert_eq!(gaps.len(), 2, "{gaps:?}");
+        assert_eq!(gaps[0].event, LinkGap::LOST);
+        assert_eq!(gaps[0].reason, "test: cut");
+        let g = &gaps[1];
+        assert_eq!(g.event, LinkGap::RESUMED);
+        assert_eq!(g.unit_clock_reset, reset, "{g:?}");
+        assert_eq!(g.attempts, 2);
+        assert_eq!(g.wall_gap_s, GAP_S);
+        // The gap runs from the last sample before the cut (the last whole batch, 40 ms)
+        // to the restart edge.
+        assert!(
+            g.gap_s >= GAP_S - 1e-9 && g.gap_s < GAP_S + 0.045,
+            "gap {} s for a {GAP_S} s cut",
+            g.gap_s
+        );
+        assert_eq!(s.gap_s, g.gap_s);
+        // The run's time axis: continuous across the gap either way.
+        assert!(
+            (end_s - (RUN_S - 0.2)).abs() < 0.3,
+            "the run ends at {end_s} s"
+        );
+        // Fewer whole cycles, but the same averages over the steady ones.
+        // The cut loses its own 3 s, the cycle it falls in and the 1.2 s warm-up period.
+        assert!(
+            s.cycles + 4 <= r.cycles && s.cycles + 6 >= r.cycles,
+            "{} cycles with the gap vs {} without",
+            s.cycles,
+            r.cycles
+        );
+        let (qm, qr) = (s.q_av_model_ul_s.unwrap(), r.q_av_model_ul_s.unwrap());
+        assert!(
+            (qm / qr - 1.0).abs() < 2e-3,
+            "model Q_av {qm} with the gap vs {qr} without"
+        );
+        let q = s.q_av_measured_ul_s.unwrap();
+        assert!(
+            (q - Q_AV_UL_S).abs() < 2e-4,
+            "calibrated Q_av {q} vs the given {Q_AV_UL_S}"
+        );
+        let (rs, rr) = (s.q_rms_diff_ul_s.unwrap(), r.q_rms_diff_ul_s.unwrap());
+        assert!(
+            rs < 1.5 * rr + 0.01,
+            "RMS(measured − model) {rs} with the gap vs {rr} without: the restart is aligned"
+        );
+        assert_eq!(s.dropped, 0, "a gap is not counted as dropped samples");
+    }
+}
