@@ -27,8 +27,18 @@ fn temp_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// A child process killed when the test ends, also when it fails.
+struct Guard(Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// `sim-unit --pty --link link`, once it has printed its device path.
-fn start_unit(link: &Path) -> Child {
+fn start_unit(link: &Path) -> Guard {
     let mut unit = bin()
         .args(["sim-unit", "--pty", "--pump", "I", "--link"])
         .arg(link)
@@ -40,6 +50,7 @@ fn start_unit(link: &Path) -> Child {
     BufReader::new(unit.stdout.take().unwrap())
         .read_line(&mut first)
         .unwrap();
+    let unit = Guard(unit);
     assert!(
         first.trim().starts_with("/dev/"),
         "sim-unit printed {first:?}"
@@ -125,29 +136,29 @@ fn unplugged_unit_is_reconnected_and_the_gap_is_marked() {
     let link = dir.join("unit");
     let out = dir.join("run.mcap");
     let mut unit_a = start_unit(&link);
-    let mut run = run_args(&link, &out, "16").spawn().unwrap();
-    let stderr = collect_stderr(&mut run);
+    let mut run = Guard(run_args(&link, &out, "16").spawn().unwrap());
+    let stderr = collect_stderr(&mut run.0);
     wait_for("three cycles", &stderr, |t| cycles_shown(t) >= 3);
     // Unplug: the unit goes away with its pseudo-terminal, the device path with it (as a
     // USB adapter's node does).
-    unit_a.kill().unwrap();
-    unit_a.wait().unwrap();
+    unit_a.0.kill().unwrap();
+    unit_a.0.wait().unwrap();
     let _ = std::fs::remove_file(&link);
     wait_for("the loss to be reported", &stderr, |t| {
         t.contains("link lost")
     });
     std::thread::sleep(Duration::from_millis(1500));
-    let mut unit_b = start_unit(&link);
+    let unit_b = start_unit(&link);
     wait_for("the reconnection", &stderr, |t| t.contains("link reopened"));
     let mut stdout = String::new();
-    run.stdout
+    run.0
+        .stdout
         .take()
         .unwrap()
         .read_to_string(&mut stdout)
         .unwrap();
-    let status = run.wait().unwrap();
-    let _ = unit_b.kill();
-    let _ = unit_b.wait();
+    let status = run.0.wait().unwrap();
+    drop(unit_b);
     let err = stderr.lock().unwrap().clone();
     assert_eq!(
         status.code(),
@@ -185,8 +196,8 @@ fn unplugged_unit_is_reconnected_and_the_gap_is_marked() {
     assert_eq!(resumed.t_lost_s, lost.t_s);
     assert!((resumed.gap_s - gap_s).abs() < 1e-9);
     assert!(
-        resumed.gap_s >= resumed.wall_gap_s,
-        "the run-time gap includes the loss detection"
+        resumed.gap_s >= resumed.wall_gap_s - 1e-9,
+        "the run-time gap is at least the host's wall-clock gap: {resumed:?}"
     );
     let steps: Vec<(_, pumpbench::record::topics::UnitStep)> = rec.decode_topic().unwrap();
     assert!(
@@ -231,16 +242,18 @@ fn a_unit_that_stays_away_ends_the_run_with_a_valid_file() {
     let link = dir.join("unit");
     let out = dir.join("run.mcap");
     let mut unit = start_unit(&link);
-    let mut run = run_args(&link, &out, "60")
-        .args(["--reconnect-timeout-s", "2"])
-        .spawn()
-        .unwrap();
-    let stderr = collect_stderr(&mut run);
+    let mut run = Guard(
+        run_args(&link, &out, "60")
+            .args(["--reconnect-timeout-s", "2"])
+            .spawn()
+            .unwrap(),
+    );
+    let stderr = collect_stderr(&mut run.0);
     wait_for("two cycles", &stderr, |t| cycles_shown(t) >= 2);
-    unit.kill().unwrap();
-    unit.wait().unwrap();
+    unit.0.kill().unwrap();
+    unit.0.wait().unwrap();
     let _ = std::fs::remove_file(&link);
-    let status = run.wait().unwrap();
+    let status = run.0.wait().unwrap();
     let err = stderr.lock().unwrap().clone();
     assert_eq!(status.code(), Some(1), "{err}");
     assert!(err.contains("not back within 2 s"), "{err}");
