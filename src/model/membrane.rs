@@ -20,7 +20,9 @@
 //! The hot loop (`advance_to`, `flow_m3_s`) does no allocation: all state lives in
 //! fixed arrays sized [`MAX_MODES`] and [`CHEB_LEN`].
 
-use super::chebyshev::{clenshaw, clenshaw_pair, clenshaw_with_derivative, CHEB_LEN};
+use super::chebyshev::{
+    clenshaw, clenshaw_pair_t, clenshaw_t, clenshaw_with_derivative_t, u_of_xi, xi_of_u, CHEB_LEN,
+};
 use super::modes::{Mode, MAX_MODES};
 use super::oscillator::Propagator;
 use super::pneumatics::Line;
@@ -102,20 +104,25 @@ pub struct MembraneModel {
     v: [f64; MAX_MODES],
     center: [f64; MAX_MODES],
     integral: [f64; MAX_MODES],
+    /// f_n and ∫_ξ¹ f_n s ds as series in u = 2ξ² − 1 (`even_len` terms).
     shape: [[f64; CHEB_LEN]; MAX_MODES],
-    slope: [[f64; CHEB_LEN]; MAX_MODES],
     tail: [[f64; CHEB_LEN]; MAX_MODES],
-    cheb_len: usize,
+    even_len: usize,
+    /// f_n′ as series in 2ξ − 1 (`slope_len` terms; the surface option only).
+    slope: [[f64; CHEB_LEN]; MAX_MODES],
+    slope_len: usize,
     line: Line,
     t_s: f64,
     p_now: f64,
     contact_xi: f64,
+    /// The contact radius as u0 = 2ξ0² − 1 (−1: no contact).
+    contact_u: f64,
     /// Whether `contact_xi` and the tail sums belong to the current state.
     contact_fresh: bool,
     /// Σ v_n ∫_{ξ0}^1 f_n ξ dξ and Σ g_n ∫_{ξ0}^1 f_n ξ dξ at the current state.
     tail_v: f64,
     tail_g: f64,
-    /// The last two contact radii with their times, for the Newton start.
+    /// The last two contact radii (as u) with their times, for the Newton start.
     contact_history: [(f64, f64); 2],
     /// Line pressure (before the clamp) at `t_s`, Pa.
     line_p_now: f64,
@@ -150,7 +157,7 @@ impl MembraneModel {
         let mut shape = [[0.0; CHEB_LEN]; MAX_MODES];
         let mut slope = [[0.0; CHEB_LEN]; MAX_MODES];
         let mut tail = [[0.0; CHEB_LEN]; MAX_MODES];
-        let mut cheb_len = 1;
+        let (mut even_len, mut slope_len) = (1, 1);
         for i in 0..n {
             consts[i] = list[i];
             nominal[i] = Propagator::new(
@@ -164,10 +171,10 @@ impl MembraneModel {
             shape[i] = modes[i].shape.coeffs;
             slope[i] = modes[i].slope.coeffs;
             tail[i] = modes[i].tail_integral.coeffs;
-            cheb_len = cheb_len
+            even_len = even_len
                 .max(modes[i].shape.len)
-                .max(modes[i].slope.len)
                 .max(modes[i].tail_integral.len);
+            slope_len = slope_len.max(modes[i].slope.len);
         }
         MembraneModel {
             radius_m: mb.radius_m,
@@ -183,13 +190,15 @@ impl MembraneModel {
             center,
             integral,
             shape,
-            slope,
             tail,
-            cheb_len,
+            even_len,
+            slope,
+            slope_len,
             line: Line::new(a_per_s, p0_pa),
             t_s: 0.0,
             p_now: 0.0,
             contact_xi: 0.0,
+            contact_u: -1.0,
             contact_fresh: true,
             tail_v: 0.0,
             tail_g: 0.0,
@@ -285,15 +294,13 @@ impl MembraneModel {
         &self,
         weights: &[f64; MAX_MODES],
         table: &[[f64; CHEB_LEN]; MAX_MODES],
+        len: usize,
         out: &mut [f64; CHEB_LEN],
     ) {
-        out[..self.cheb_len].fill(0.0);
+        out[..len].fill(0.0);
         for i in 0..self.n {
             let wi = weights[i];
-            for (o, c) in out[..self.cheb_len]
-                .iter_mut()
-                .zip(table[i][..self.cheb_len].iter())
-            {
+            for (o, c) in out[..len].iter_mut().zip(table[i][..len].iter()) {
                 *o += wi * c;
             }
         }
@@ -310,13 +317,14 @@ impl MembraneModel {
         let n = self.n;
         if self.w_center_m() >= -z0 {
             self.contact_xi = 0.0;
+            self.contact_u = -1.0;
             self.contact_history = [(f64::NAN, 0.0); 2];
             self.tail_v = (0..n).map(|i| self.v[i] * self.integral[i]).sum();
             self.tail_g = (0..n).map(|i| self.g[i] * self.integral[i]).sum();
             return 0.0;
         }
-        // One pass over the tables: w(ξ) and both tail series.
-        let len = self.cheb_len;
+        // One pass over the tables: w and both tail series, in u = 2ξ² − 1.
+        let len = self.even_len;
         let mut cw = [0.0; CHEB_LEN];
         let mut ctv = [0.0; CHEB_LEN];
         let mut ctg = [0.0; CHEB_LEN];
@@ -334,19 +342,19 @@ impl MembraneModel {
                 *tg += gi * t;
             }
         }
-        // r(ξ) = w(ξ) + z0: r(0) < 0, r(1) = z0 > 0. Newton safeguarded by bisection,
-        // started from the last radius extrapolated linearly in time.
+        // r(u) = w(u) + z0: r(−1) < 0 (centre), r(1) = z0 > 0 (rim). Newton safeguarded by
+        // bisection, started from the last radius extrapolated linearly in time.
         let [(x0, t0), (x1, t1)] = self.contact_history;
         let mut x = if x1.is_nan() {
-            0.5
+            -0.5
         } else if !x0.is_nan() && t1 > t0 {
-            (x1 + (x1 - x0) * (self.t_s - t1) / (t1 - t0)).clamp(1e-6, 1.0 - 1e-6)
+            (x1 + (x1 - x0) * (self.t_s - t1) / (t1 - t0)).clamp(-1.0 + 1e-9, 1.0 - 1e-9)
         } else {
             x1
         };
-        let (mut lo, mut hi) = (0.0, 1.0);
+        let (mut lo, mut hi) = (-1.0, 1.0);
         for _ in 0..60 {
-            let (w, d) = clenshaw_with_derivative(&cw[..len], x);
+            let (w, d) = clenshaw_with_derivative_t(&cw[..len], x);
             let r = w + z0;
             // |r| at the rounding level of w: ξ0 is then known to ~1e-12.
             if r.abs() <= 1e-12 * z0 {
@@ -372,12 +380,13 @@ impl MembraneModel {
                 }
             }
         }
-        self.contact_xi = x;
+        self.contact_u = x;
+        self.contact_xi = xi_of_u(x);
         self.contact_history = [self.contact_history[1], (x, self.t_s)];
-        let (tv, tg) = clenshaw_pair(&ctv[..len], &ctg[..len], x);
+        let (tv, tg) = clenshaw_pair_t(&ctv[..len], &ctg[..len], x);
         self.tail_v = tv;
         self.tail_g = tg;
-        x
+        self.contact_xi
     }
 
     /// Volume flow Q_m at the current time, m³/s (positive = pushed out of the membrane's
@@ -391,9 +400,9 @@ impl MembraneModel {
                 let mut cv = [0.0; CHEB_LEN];
                 let mut cs = [0.0; CHEB_LEN];
                 let (g, v) = (self.g, self.v);
-                self.combine(&v, &self.shape, &mut cv);
-                self.combine(&g, &self.slope, &mut cs);
-                let len = self.cheb_len;
+                let (le, ls) = (self.even_len, self.slope_len);
+                self.combine(&v, &self.shape, le, &mut cv);
+                self.combine(&g, &self.slope, ls, &mut cs);
                 let panels = 3;
                 let width = (1.0 - xi0) / panels as f64;
                 let mut s = 0.0;
@@ -401,8 +410,8 @@ impl MembraneModel {
                     let a = xi0 + p as f64 * width;
                     for (node, wt) in GL8 {
                         let xi = a + 0.5 * width * (node + 1.0);
-                        let wdot = clenshaw(&cv[..len], xi);
-                        let wxi = clenshaw(&cs[..len], xi);
+                        let wdot = clenshaw_t(&cv[..le], u_of_xi(xi));
+                        let wxi = clenshaw(&cs[..ls], xi);
                         s += wt * wdot * xi * (r * r + wxi * wxi).sqrt();
                     }
                 }
@@ -417,9 +426,11 @@ impl MembraneModel {
         if self.flow_area == FlowArea::Surface {
             return self.surface_volume_m3;
         }
-        let xi0 = self.update_contact();
+        self.update_contact();
         let r = self.radius_m;
-        let s = self.tail_g - self.channel_height_m * 0.5 * xi0 * xi0;
+        // ξ0² = (u0 + 1)/2, exactly from u0 (0 without contact).
+        let xi0_sq = 0.5 * (self.contact_u + 1.0);
+        let s = self.tail_g - self.channel_height_m * 0.5 * xi0_sq;
         -2.0 * PI * r * r * s
     }
 

@@ -11,7 +11,7 @@
 //! - f_n′(ξ) = −λ [J1(λξ) + c I1(λξ)].
 
 use super::bessel::{i0, i1, j0, j1};
-use super::chebyshev::Cheb;
+use super::chebyshev::{Cheb, ChebEven};
 
 /// Most modes the model supports.
 pub const MAX_MODES: usize = 12;
@@ -120,12 +120,12 @@ pub struct Mode {
     pub norm: f64,
     /// f_n(0) = 1 − c_n.
     pub center: f64,
-    /// Chebyshev series of f_n(ξ).
-    pub shape: Cheb,
-    /// Chebyshev series of f_n′(ξ).
+    /// Chebyshev series of f_n(ξ) (even: in u = 2ξ² − 1).
+    pub shape: ChebEven,
+    /// Chebyshev series of f_n′(ξ) (odd: in 2ξ − 1).
     pub slope: Cheb,
-    /// Chebyshev series of ∫_ξ¹ f_n(s) s ds.
-    pub tail_integral: Cheb,
+    /// Chebyshev series of ∫_ξ¹ f_n(s) s ds (even: in u = 2ξ² − 1).
+    pub tail_integral: ChebEven,
 }
 
 impl Mode {
@@ -133,9 +133,9 @@ impl Mode {
     pub fn new(lambda: f64) -> Self {
         let c = j0(lambda) / i0(lambda);
         let integral = 2.0 * j1(lambda) / lambda;
-        let shape = Cheb::fit(|x| shape_exact(lambda, c, x));
+        let shape = ChebEven::fit(|x| shape_exact(lambda, c, x));
         let slope = Cheb::fit(|x| slope_exact(lambda, c, x));
-        let tail_integral = Cheb::fit(|x| tail_integral_exact(lambda, c, x));
+        let tail_integral = ChebEven::fit(|x| tail_integral_exact(lambda, c, x));
         Mode {
             lambda,
             c,
