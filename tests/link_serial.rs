@@ -103,6 +103,33 @@ async fn messages_round_trip_both_ways() {
 }
 
 #[tokio::test]
+async fn a_sustained_stream_arrives_complete_and_in_order() {
+    // About 1 MB, far more than the pty buffers: the unit side waits for the host
+    // (back-pressure) and no frame is lost, split or reordered.
+    const N: u32 = 2_000;
+    let ((_htx, mut hrx), (mut dtx, _drx), slave) = pty_link(921_600);
+    drop(slave);
+    let writer = tokio::spawn(async move {
+        for seq in 0..N {
+            dtx.send(&batch(seq)).await.unwrap();
+        }
+        dtx
+    });
+    for seq in 0..N {
+        assert_eq!(
+            timeout(LIMIT, hrx.recv()).await.unwrap().unwrap(),
+            batch(seq)
+        );
+    }
+    let _dtx = writer.await.unwrap();
+    let s = hrx.stats();
+    assert_eq!(
+        (s.messages, s.crc_errors, s.decode_errors),
+        (u64::from(N), 0, 0)
+    );
+}
+
+#[tokio::test]
 async fn any_baud_rate_opens() {
     for baud in [9_600, 115_200, 1_000_000, 3_000_000] {
         let ((mut htx, _hrx), (_dtx, mut drx), slave) = pty_link(baud);

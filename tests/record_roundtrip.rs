@@ -303,6 +303,35 @@ fn drop_without_close_finishes_the_file() {
 }
 
 #[test]
+fn record_blocking_waits_for_queue_space_and_drops_nothing() {
+    // Far more messages than a small queue holds, as fast as the caller can: the caller
+    // waits for the writer thread instead of dropping.
+    let path = scratch("blocking").join("run.mcap");
+    let options = RecorderOptions {
+        queue_capacity_messages: 4,
+        ..Default::default()
+    };
+    let rec = Recorder::create_with(&path, &RunMetadata::default(), &options).unwrap();
+    let n = 5_000u32;
+    for i in 0..n {
+        rec.record_blocking(Nanos::from_us(u64::from(i) * 48_000), &raw(i))
+            .unwrap();
+    }
+    let summary = rec.close().unwrap();
+    assert_eq!(summary.stats.total_dropped(), 0);
+    assert_eq!(summary.stats.messages(Topic::UnitRawBatch), u64::from(n));
+    let batches = Recording::open(&path)
+        .unwrap()
+        .decode_topic::<RawBatch>()
+        .unwrap();
+    assert_eq!(batches.len(), n as usize);
+    assert!(batches
+        .iter()
+        .enumerate()
+        .all(|(i, (_, b))| *b == raw(i as u32)));
+}
+
+#[test]
 fn an_overflowing_queue_counts_every_drop() {
     let path = scratch("overflow").join("run.mcap");
     let options = RecorderOptions {

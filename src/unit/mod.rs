@@ -34,4 +34,4 @@ mod tests;
 pub use physics::{Physics, PhysicsSample};
 pub use settings::{Faults, SensorSettings, UnitSettings, Unplug};
 pub use sim::{SimUnit, UnitError, EDGE_STEP_INDEX_COMMAND, FRAME_ERROR_REPORT_INTERVAL_US};
-pub use task::{faulty_unit_tx, run_unit, UnitOutcome};
+pub use task::{faulty_unit_tx, run_unit, run_unit_with_clock, UnitOutcome};

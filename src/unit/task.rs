@@ -83,10 +83,25 @@ type Received = Result<(HostMsg, u64), LinkError>;
 ///
 /// Errors: a link error other than `Disconnected`.
 pub async fn run_unit(
+    unit: SimUnit,
+    tx: impl MsgTx<UnitMsg>,
+    rx: impl MsgRx<HostMsg>,
+    cancel: CancellationToken,
+) -> Result<UnitOutcome, LinkError> {
+    run_unit_with_clock(unit, tx, rx, cancel, |_, _| {}).await
+}
+
+/// [`run_unit`] that first tells `on_clock(start, base)` where the unit clock sits on the
+/// tokio clock: it reads `base` at the tokio instant `start` and runs with the tokio clock,
+/// so unit time `t` is due at `start + (t − base)`. Called once, before anything is
+/// served. An instrumentation hook for benchmarks that compare unit time (step edges)
+/// with the wall clock; [`run_unit`] passes a no-op, so it costs nothing there.
+pub async fn run_unit_with_clock(
     mut unit: SimUnit,
     mut tx: impl MsgTx<UnitMsg>,
     mut rx: impl MsgRx<HostMsg>,
     cancel: CancellationToken,
+    on_clock: impl FnOnce(Instant, UnitMicros),
 ) -> Result<UnitOutcome, LinkError> {
     let (in_tx, mut in_rx) = mpsc::channel::<Received>(RX_QUEUE_DEPTH);
     // The receiver runs in its own future so that no pending `recv` is ever dropped by the
@@ -103,7 +118,7 @@ pub async fn run_unit(
         }
         std::future::pending::<()>().await;
     };
-    let serve = serve(&mut unit, &mut tx, &mut in_rx, &cancel);
+    let serve = serve(&mut unit, &mut tx, &mut in_rx, &cancel, on_clock);
     tokio::select! {
         biased;
         outcome = serve => outcome,
@@ -144,12 +159,14 @@ async fn serve(
     tx: &mut impl MsgTx<UnitMsg>,
     in_rx: &mut mpsc::Receiver<Received>,
     cancel: &CancellationToken,
+    on_clock: impl FnOnce(Instant, UnitMicros),
 ) -> Result<UnitOutcome, LinkError> {
     let faults = unit.faults().clone();
     let clock = Clock {
         start: Instant::now(),
         base: unit.now().0,
     };
+    on_clock(clock.start, UnitMicros(clock.base));
     let mut out: Vec<UnitMsg> = Vec::new();
     let mut tx_queue: VecDeque<(Instant, UnitMsg)> = VecDeque::new();
     let mut rx_queue: VecDeque<(Instant, HostMsg)> = VecDeque::new();
