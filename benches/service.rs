@@ -1296,8 +1296,8 @@ fn edges(quick: bool, dir: &Path) {
          warm-up edge); (b) the tokio time the unit handed the StepEvent to its link against \
          the scheduled time mapped to the tokio clock with the unit clock's start \
          (run_unit_with_clock); (c) the tokio time the host's link receiver returned it. \
-         The unit applies edges exactly on its own clock but emits the StepEvent at its next \
-         tick (one batch period, clamped to 1–10 ms), hence (b)."
+         The unit applies edges exactly on its own clock; its task wakes at every due edge, \
+         so (b) is tokio's 1 ms timer resolution plus scheduling."
     );
 }
 

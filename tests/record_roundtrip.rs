@@ -135,6 +135,29 @@ fn write_all_topics(rec: &Recorder) {
             },
         )
         .unwrap();
+        rec.record_blocking(
+            at,
+            &LinkGap {
+                t_s,
+                event: if i % 2 == 0 {
+                    LinkGap::LOST
+                } else {
+                    LinkGap::RESUMED
+                }
+                .into(),
+                reason: if i % 2 == 0 {
+                    "hang-up".into()
+                } else {
+                    String::new()
+                },
+                t_lost_s: t_s,
+                gap_s: 0.5 * x,
+                wall_gap_s: 0.4 * x,
+                attempts: i,
+                unit_clock_reset: i % 3 == 0,
+            },
+        )
+        .unwrap();
     }
 }
 
@@ -203,6 +226,9 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
     let steps = recording.decode_topic::<UnitStep>().unwrap();
     assert_eq!(steps[8].1.step_index, 2);
     assert_eq!(steps[8].1.lines.c_state, 1);
+    let gaps = recording.decode_topic::<LinkGap>().unwrap();
+    assert_eq!(gaps[5].1.attempts, 5);
+    assert_eq!(gaps[4].1.event, LinkGap::LOST);
     let faults = recording.decode_topic::<UnitFault>().unwrap();
     assert_eq!(faults[0].1.code, "AdcOverrun");
     // Every message of every topic decodes as its own type.
@@ -221,6 +247,7 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
             Topic::UnitFault => m.decode::<UnitFault>(&path).is_ok(),
             Topic::LinkStats => m.decode::<LinkStats>(&path).is_ok(),
             Topic::RunSummary => m.decode::<RunSummary>(&path).is_ok(),
+            Topic::LinkGap => m.decode::<LinkGap>(&path).is_ok(),
             _ => false,
         };
         assert!(ok, "{} #{} does not decode", m.topic, m.sequence);

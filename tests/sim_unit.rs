@@ -369,3 +369,47 @@ async fn session_over_a_pseudo_terminal() {
     assert_eq!(task.await.unwrap().unwrap(), UnitOutcome::Cancelled);
     drop(slave);
 }
+
+/// Step events leave when their edge is due, not at the next batch tick: with batches of
+/// 40 ms and an edge every 50 ms (edges between ticks), each event arrives at the edge's
+/// own time on the (paused, exact) tokio clock.
+#[tokio::test(start_paused = true)]
+async fn step_events_leave_at_their_edge_not_at_the_next_tick() {
+    let ((mut htx, mut hrx), (utx, urx)) = memory_link(1 << 16);
+    let unit = SimUnit::new(UnitSettings::default()).unwrap();
+    let cancel = CancellationToken::new();
+    let (clock_tx, clock_rx) = tokio::sync::oneshot::channel();
+    let task = tokio::spawn(pumpbench::unit::run_unit_with_clock(
+        unit,
+        utx,
+        urx,
+        cancel.clone(),
+        move |start, base| {
+            let _ = clock_tx.send((start, base));
+        },
+    ));
+    let (start, base) = clock_rx.await.unwrap();
+    let mut c = config(50_000, 0);
+    c.samples_per_batch = 40;
+    htx.send(&HostMsg::Configure(c)).await.unwrap();
+    htx.send(&HostMsg::Start {
+        start: StartTime::At(UnitMicros(base.0 + 7_000)),
+    })
+    .await
+    .unwrap();
+    let mut late = Vec::new();
+    while late.len() < 12 {
+        let m = timeout(LIMIT, hrx.recv()).await.unwrap().unwrap();
+        if let UnitMsg::StepEvent { t_edge_us, .. } = m {
+            let due = start + Duration::from_micros(t_edge_us.0 - base.0);
+            late.push(Instant::now().saturating_duration_since(due));
+        }
+    }
+    cancel.cancel();
+    let _ = task.await;
+    // The tokio clock's resolution is 1 ms; the batch tick would make them up to 40 ms late.
+    assert!(
+        late.iter().all(|d| *d <= Duration::from_millis(1)),
+        "step events this late after their edges: {late:?}"
+    );
+}

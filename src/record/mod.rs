@@ -30,8 +30,8 @@ pub use reader::{
     StreamingReader, TolerantRead,
 };
 pub use topics::{
-    BalanceReading, DeltaP, LineCodes, LinePressures, LinkStats, ModelQ, QMeasured, RawBatch,
-    RunSummary, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus, UnitStep,
+    BalanceReading, DeltaP, LineCodes, LinePressures, LinkGap, LinkStats, ModelQ, QMeasured,
+    RawBatch, RunSummary, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus, UnitStep,
     MESSAGE_ENCODING, SCHEMA_ENCODING,
 };
 pub use writer::{

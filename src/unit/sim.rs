@@ -311,6 +311,20 @@ impl SimUnit {
             .clamp(1_000, 10_000)
     }
 
+    /// Unit time of the next edge (of the running table or a queued scheduled command), so
+    /// that a driver can wake exactly then and report it without waiting for a tick.
+    pub fn next_edge_due(&self) -> Option<UnitMicros> {
+        let queued = self
+            .queue
+            .first()
+            .map(|(t, _)| t.saturating_add(u64::from(self.faults.edge_delay_us)));
+        [self.next_edge_time(), queued]
+            .into_iter()
+            .flatten()
+            .min()
+            .map(UnitMicros)
+    }
+
     /// Lets time pass up to `now`: applies due edges, takes samples, sends full batches,
     /// runs the watchdog and the over-pressure check, reports pending frame errors.
     pub fn advance(&mut self, now: UnitMicros, out: &mut impl Extend<UnitMsg>) {

@@ -77,7 +77,7 @@ type Received = Result<(HostMsg, u64), LinkError>;
 /// Time is read only through `tokio::time` (the unit clock is `unit.now()` at the call plus
 /// the tokio time elapsed since), so tests run under `start_paused = true`. Received
 /// messages go to [`SimUnit::on_message`] at their arrival time (plus
-/// [`Faults::rx_latency`]); the unit is advanced every [`SimUnit::tick_hint_us`]; frames the
+/// [`Faults::rx_latency`]); the unit is advanced every [`SimUnit::tick_hint_us`] and at every due edge; frames the
 /// receiver dropped are reported through [`SimUnit::on_frame_errors`]. Outgoing messages
 /// leave after [`Faults::tx_latency`], every [`Faults::drop_tx_every`]th is dropped.
 ///
@@ -184,6 +184,8 @@ async fn serve(
         let far = far_future();
         let rx_due = rx_queue.front().map_or(far, |(t, _)| *t);
         let tx_due = tx_queue.front().map_or(far, |(t, _)| *t);
+        // Wake at the next edge too, so its step event leaves then and not at the next tick.
+        let edge_due = unit.next_edge_due().map(|t| clock.instant(t));
         tokio::select! {
             biased;
             () = cancel.cancelled() => return Ok(UnitOutcome::Cancelled),
@@ -220,6 +222,9 @@ async fn serve(
                         Err(e) => return link_outcome(e),
                     }
                 }
+            }
+            () = sleep_until(edge_due.unwrap_or(far)), if edge_due.is_some() => {
+                unit.advance(clock.unit_now(), &mut out);
             }
             () = sleep_until(next_tick) => {
                 unit.advance(clock.unit_now(), &mut out);
