@@ -2,6 +2,7 @@
 //! pneumatically actuated peristaltic PDMS micropumps.
 pub mod balance;
 pub mod cli;
+pub mod fit;
 pub mod link;
 pub mod model;
 pub mod record;

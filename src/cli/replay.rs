@@ -10,6 +10,7 @@ use crate::record::{
     Nanos, Recorder, RecorderOptions, Recording, RunMetadata, Topic, TopicMessage,
 };
 use crate::service::core::{CoreConfig, HostCore, Sink, Summary};
+use crate::service::inputs::{feed, CoreInput};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
@@ -106,25 +107,117 @@ fn load(path: &Path) -> Result<(Metadata, Vec<RecordedMessage>)> {
 
 type Metadata = BTreeMap<String, BTreeMap<String, String>>;
 
-/// Replays `path`; the recomputed channels go to `output` when given.
-pub fn replay_file(
-    path: &Path,
-    output: Option<&Path>,
-) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
+/// A recording decoded once: the core's configuration, its inputs in file order, and the
+/// channels the run recorded (to compare with).
+pub struct CoreInputs {
+    /// `run_config` metadata.
+    pub run_config: BTreeMap<String, String>,
+    /// The core configuration the run used.
+    pub cfg: CoreConfig,
+    /// Inputs in file order.
+    pub inputs: Vec<CoreInput>,
+    /// Recorded `/signal/q_measured`, `/model/q`, `/signal/delta_p`.
+    pub recorded: (Vec<QMeasured>, Vec<ModelQ>, Vec<DeltaP>),
+    /// The last `/link/stats`: CRC errors and link drops.
+    pub crc_errors: u64,
+    /// Messages the link dropped.
+    pub link_dropped: u64,
+}
+
+/// Reads and decodes a recording (an unfinished one up to its last whole chunk).
+pub fn load_inputs(path: &Path) -> Result<CoreInputs> {
     let (meta, messages) = load(path)?;
     let run_config = meta
         .get("run_config")
-        .with_context(|| format!("{}: no run_config metadata", path.display()))?;
+        .with_context(|| format!("{}: no run_config metadata", path.display()))?
+        .clone();
     let core_json = run_config
         .get("core_config")
         .with_context(|| format!("{}: run_config has no core_config", path.display()))?;
     let cfg: CoreConfig = serde_json::from_str(core_json)
         .with_context(|| format!("{}: bad core_config", path.display()))?;
-    let mut core = HostCore::new(cfg).context("rebuilding the signal chain")?;
+    let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut crc_errors, mut link_dropped) = (0, 0);
+    let mut inputs = Vec::new();
+    for m in &messages {
+        match m.topic() {
+            Some(Topic::UnitStep) => {
+                let s: UnitStep = m.decode(path)?;
+                let lines = s.lines.to_line_states().with_context(|| {
+                    format!(
+                        "{}: bad line code in /unit/step {}",
+                        path.display(),
+                        m.sequence
+                    )
+                })?;
+                inputs.push(CoreInput::Step {
+                    step_index: s.step_index,
+                    cycle_index: s.cycle_index,
+                    t_unit_us: s.t_unit_us,
+                    lines,
+                });
+            }
+            Some(Topic::UnitRawBatch) => {
+                let b: RawBatch = m.decode(path)?;
+                let counts = SampleCounts::from_slice(&b.counts).map_err(|_| {
+                    anyhow::anyhow!(
+                        "{}: raw batch {} holds too many counts",
+                        path.display(),
+                        m.sequence
+                    )
+                })?;
+                inputs.push(CoreInput::Batch(Box::new(SampleBatch {
+                    t_first_us: UnitMicros(b.t0_us),
+                    sample_period_us: b.dt_us,
+                    sequence: b.sequence,
+                    channel_count: b.channel_count,
+                    counts,
+                })));
+            }
+            Some(Topic::LinkGap) => {
+                let g: LinkGap = m.decode(path)?;
+                if g.event == LinkGap::LOST {
+                    inputs.push(CoreInput::Lost(g.reason));
+                } else if g.event == LinkGap::RESUMED {
+                    inputs.push(CoreInput::Restored(g.wall_gap_s, g.attempts));
+                }
+            }
+            Some(Topic::BalanceReading) => {
+                let r: BalanceReading = m.decode(path)?;
+                inputs.push(CoreInput::Balance(r.t_s, r.mass_g * 1e-3));
+            }
+            Some(Topic::SignalQMeasured) => rec_q.push(m.decode::<QMeasured>(path)?),
+            Some(Topic::ModelQ) => rec_model.push(m.decode::<ModelQ>(path)?),
+            Some(Topic::SignalDeltaP) => rec_dp.push(m.decode::<DeltaP>(path)?),
+            Some(Topic::LinkStats) => {
+                let s: LinkStats = m.decode(path)?;
+                crc_errors = s.crc_errors;
+                link_dropped = s.dropped;
+            }
+            _ => {}
+        }
+    }
+    Ok(CoreInputs {
+        run_config,
+        cfg,
+        inputs,
+        recorded: (rec_q, rec_model, rec_dp),
+        crc_errors,
+        link_dropped,
+    })
+}
+
+/// Replays `path`; the recomputed channels go to `output` when given.
+pub fn replay_file(
+    path: &Path,
+    output: Option<&Path>,
+) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
+    let data = load_inputs(path)?;
+    let mut core = HostCore::new(data.cfg.clone()).context("rebuilding the signal chain")?;
     let out = match output {
         Some(o) => {
             let mut m = RunMetadata {
-                run_config: run_config.clone(),
+                run_config: data.run_config.clone(),
                 ..RunMetadata::default()
             };
             m.run_config
@@ -147,63 +240,9 @@ pub fn replay_file(
         dp: Vec::new(),
         out: out.as_ref().map(|r| r.sender()),
     };
-    let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
-    let mut crc_errors = 0;
-    let mut link_dropped = 0;
-    for m in &messages {
-        match m.topic() {
-            Some(Topic::UnitStep) => {
-                let s: UnitStep = m.decode(path)?;
-                let lines = s.lines.to_line_states().with_context(|| {
-                    format!(
-                        "{}: bad line code in /unit/step {}",
-                        path.display(),
-                        m.sequence
-                    )
-                })?;
-                core.on_step(s.step_index, s.cycle_index, s.t_unit_us, lines, &mut sink)?;
-            }
-            Some(Topic::UnitRawBatch) => {
-                let b: RawBatch = m.decode(path)?;
-                let counts = SampleCounts::from_slice(&b.counts).map_err(|_| {
-                    anyhow::anyhow!(
-                        "{}: raw batch {} holds too many counts",
-                        path.display(),
-                        m.sequence
-                    )
-                })?;
-                let batch = SampleBatch {
-                    t_first_us: UnitMicros(b.t0_us),
-                    sample_period_us: b.dt_us,
-                    sequence: b.sequence,
-                    channel_count: b.channel_count,
-                    counts,
-                };
-                core.on_batch(&batch, &mut sink)?;
-            }
-            Some(Topic::LinkGap) => {
-                let g: LinkGap = m.decode(path)?;
-                if g.event == LinkGap::LOST {
-                    core.on_link_lost(&g.reason, &mut sink)?;
-                } else if g.event == LinkGap::RESUMED {
-                    core.on_link_restored(g.wall_gap_s, g.attempts);
-                }
-            }
-            Some(Topic::BalanceReading) => {
-                let r: BalanceReading = m.decode(path)?;
-                core.on_balance(r.t_s, r.mass_g * 1e-3)?;
-            }
-            Some(Topic::SignalQMeasured) => rec_q.push(m.decode::<QMeasured>(path)?),
-            Some(Topic::ModelQ) => rec_model.push(m.decode::<ModelQ>(path)?),
-            Some(Topic::SignalDeltaP) => rec_dp.push(m.decode::<DeltaP>(path)?),
-            Some(Topic::LinkStats) => {
-                let s: LinkStats = m.decode(path)?;
-                crc_errors = s.crc_errors;
-                link_dropped = s.dropped;
-            }
-            _ => {}
-        }
-    }
+    feed(&mut core, &data.inputs, &mut sink)?;
+    let (rec_q, rec_model, rec_dp) = data.recorded;
+    let (crc_errors, link_dropped) = (data.crc_errors, data.link_dropped);
     let mut summary = core.summary();
     summary.output = path.display().to_string();
     summary.crc_errors = crc_errors;
