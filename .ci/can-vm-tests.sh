@@ -43,7 +43,7 @@ echo "== running $bin in the CAN VM ($harness)" >&2
 # copied into the initramfs. run-in-vm.sh passes only RUST_* and CARGO_* variables into
 # the guest, so the interface names also go in as CARGO_PUMPBENCH_VCAN[2] (the tests
 # accept both spellings).
-export CANVM_IFACES=${CANVM_IFACES:-"vcan0 vcan1 vcan2"}
+export CANVM_IFACES=${CANVM_IFACES:-"vcan0 vcan1 vcan2 vcan3"}
 export PUMPBENCH_VCAN=${PUMPBENCH_VCAN:-vcan0}
 export PUMPBENCH_VCAN2=${PUMPBENCH_VCAN2:-vcan1}
 export CARGO_PUMPBENCH_VCAN=$PUMPBENCH_VCAN CARGO_PUMPBENCH_VCAN2=$PUMPBENCH_VCAN2

@@ -377,3 +377,193 @@ async fn simulated_unit_serves_a_host_over_socketcan() {
         .iter()
         .all(|b: &SampleBatch| b.channel_count == 5 && b.counts.as_slice().len() == 100));
 }
+
+/// The whole host session over SocketCAN with a reconnecting connector, the interface taken
+/// down for a second mid-run and brought up again (an unplugged USB–CAN adapter): the
+/// session reopens the socket with back-off, restarts the sequence, and the core marks one
+/// gap. The simulated unit on the same bus reopens its socket the same way. On its own
+/// interface (`PUMPBENCH_VCAN4`, default `vcan3`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_resumes_after_the_interface_was_down() {
+    use pumpbench::model::constants::M3_PER_UL;
+    use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
+    use pumpbench::model::sequence::Sequence;
+    use pumpbench::record::{Recorder, RecorderOptions, RunMetadata};
+    use pumpbench::service::core::{CoreConfig, HostCore, QavMode};
+    use pumpbench::service::session::{
+        run_session, LiveState, ReconnectPolicy, Reopen, SessionConfig, SessionEnd,
+    };
+    use pumpbench::signal::calib::CalibratorSettings;
+    use pumpbench::signal::chain::SensorChainSettings;
+    use pumpbench::unit::{run_unit, SimUnit, UnitSettings};
+    use std::sync::Arc;
+    use tokio_util::sync::CancellationToken;
+    if vcan().is_none() {
+        return;
+    }
+    let iface = setting("PUMPBENCH_VCAN4").unwrap_or_else(|| "vcan3".to_string());
+    let spec = CanSpec::SocketCan {
+        iface: iface.clone(),
+    };
+    if let Err(e) = open_can::<HostMsg, UnitMsg>(&spec).await {
+        eprintln!("note: reconnect test skipped: {iface} missing ({e}); add it to CANVM_IFACES");
+        return;
+    }
+    // The unit: serves until its link fails, then reopens (every 100 ms) and serves again.
+    let cancel = CancellationToken::new();
+    let unit_loop = {
+        let spec = spec.clone();
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            let mut serves = 0u32;
+            while !cancel.is_cancelled() {
+                if let Ok((utx, urx)) = open_can::<UnitMsg, HostMsg>(&spec).await {
+                    serves += 1;
+                    let unit = SimUnit::new(UnitSettings::new(Pump::preset(Preset::I))).unwrap();
+                    let _ = run_unit(unit, utx, urx, cancel.clone()).await;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            serves
+        })
+    };
+    let drive = Drive {
+        p0_pa: 30e3,
+        freq_hz: 5.0,
+        sequence: Sequence::default(),
+    };
+    let mut calib = CalibratorSettings::from_sequence(6, 0.2);
+    calib.max_sample_gap_s = 0.05;
+    calib.mean_factor = 1.0;
+    let mut core = HostCore::new(CoreConfig {
+        pump: Pump::preset(Preset::I),
+        options: ModelOptions::default(),
+        drive: drive.clone(),
+        chain: SensorChainSettings::default(),
+        channel_mask: ChannelMask::ALL.0,
+        calibrator: calib,
+        decimate: 10,
+        q_av: QavMode::Given {
+            q_av_m3_s: 0.2 * M3_PER_UL,
+        },
+        model_step_s: 1e-3,
+    })
+    .unwrap();
+    let mut sequence = heapless::Vec::new();
+    let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+    for s in &drive.sequence.steps {
+        sequence
+            .push(LineStates {
+                v1: ls(s[0]),
+                c: ls(s[1]),
+                v2: ls(s[2]),
+            })
+            .unwrap();
+    }
+    let warm = drive.sequence.warm_up_states();
+    let cfg = SessionConfig {
+        unit_config: UnitConfig {
+            p0_pa: [30_000; 3],
+            pressure_limit_pa: 80_000,
+            sample_rate_hz: 500,
+            channel_mask: ChannelMask::ALL,
+            samples_per_batch: 20,
+            sequence,
+            step_period_us: 200_000,
+            heartbeat_timeout_ms: 500,
+        },
+        warm_up: LineStates {
+            v1: ls(warm[0]),
+            c: ls(warm[1]),
+            v2: ls(warm[2]),
+        },
+        steps: 6,
+        duration: Some(Duration::from_secs(14)),
+        heartbeat: Duration::from_millis(100),
+        show_status: false,
+        drive: true,
+        zero: Duration::ZERO,
+        reconnect: ReconnectPolicy::default(),
+    };
+    let path =
+        std::env::temp_dir().join(format!("pumpbench-can-resume-{}.mcap", std::process::id()));
+    let recorder = Recorder::create_with(
+        &path,
+        &RunMetadata::default(),
+        &RecorderOptions {
+            overwrite: true,
+            ..RecorderOptions::default()
+        },
+    )
+    .unwrap();
+    let opens = Arc::new(std::sync::atomic::AtomicU32::new(0));
+    let connector = {
+        let opens = opens.clone();
+        let spec = spec.clone();
+        Reopen(move || {
+            let spec = spec.clone();
+            let opens = opens.clone();
+            async move {
+                opens.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                open_can::<HostMsg, UnitMsg>(&spec)
+                    .await
+                    .map_err(|e| e.to_string())
+            }
+        })
+    };
+    // Take the interface down 3.5 s in, for 1 s.
+    let toggler = {
+        let iface = iface.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(3500)).await;
+            let down = ip_link(&iface, "down");
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            let up = ip_link(&iface, "up");
+            down && up
+        })
+    };
+    let live = Arc::new(LiveState::default());
+    let end = timeout(
+        Duration::from_secs(60),
+        run_session(
+            cfg,
+            &mut core,
+            connector,
+            None,
+            recorder.sender(),
+            live,
+            None,
+            cancel.clone(),
+        ),
+    )
+    .await
+    .expect("the session ends");
+    cancel.cancel();
+    let toggled = toggler.await.unwrap();
+    let serves = unit_loop.await.unwrap();
+    recorder.close().unwrap();
+    let s = core.summary();
+    let _ = std::fs::remove_file(&path);
+    eprintln!(
+        "resumed over {iface}: gaps {} ({:.2} s), cycles {}, samples {}, host opens {}, unit serves {serves}",
+        s.gaps,
+        s.gap_s,
+        s.cycles,
+        s.samples,
+        opens.load(std::sync::atomic::Ordering::Relaxed)
+    );
+    assert!(toggled, "ip link set {iface} down/up failed");
+    assert_eq!(end, SessionEnd::Completed, "{s:?}");
+    assert_eq!(s.gaps, 1, "{s:?}");
+    assert!(s.gap_s > 0.9 && s.gap_s < 10.0, "{s:?}");
+    assert!(
+        opens.load(std::sync::atomic::Ordering::Relaxed) >= 2,
+        "the host reopened its socket"
+    );
+    assert!(serves >= 2, "the unit reopened its socket");
+    assert!(s.cycles >= 3, "cycles on both sides of the gap: {s:?}");
+    assert!(
+        (s.q_av_measured_ul_s.unwrap() - 0.2).abs() < 2e-4,
+        "calibrated across the gap: {s:?}"
+    );
+}

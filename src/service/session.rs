@@ -219,6 +219,9 @@ struct RunProgress {
     deadline: Option<tokio::time::Instant>,
     /// Since when the link is down, and the connection attempts so far.
     down_since: Option<(tokio::time::Instant, u32)>,
+    /// The next wait between attempts (kept across attempts whose port opened but whose
+    /// unit did not answer; reset when the sequence restarts).
+    backoff: Option<Duration>,
     /// CRC errors of earlier connections.
     crc_base: u64,
 }
@@ -464,9 +467,16 @@ async fn drive_link<C: Connector>(
             }
         }
         let (since, mut attempts) = run.down_since.unwrap_or((tokio::time::Instant::now(), 0));
-        let mut wait = policy.first_wait;
+        let mut wait = run.backoff.unwrap_or(policy.first_wait);
         let mut last_error = lost.clone();
         let pair = loop {
+            if since.elapsed() >= policy.give_up_after {
+                set_link(live, format!("lost: {lost}"));
+                return SessionEnd::LinkLost(format!(
+                    "{lost}; not back within {:.0} s ({attempts} attempts, last: {last_error})",
+                    policy.give_up_after.as_secs_f64()
+                ));
+            }
             let left = run
                 .deadline
                 .map(|d| d.saturating_duration_since(tokio::time::Instant::now()));
@@ -498,18 +508,13 @@ async fn drive_link<C: Connector>(
             }
             attempts += 1;
             run.down_since = Some((since, attempts));
-            match link.connect().await {
+            let opened = link.connect().await;
+            wait = (wait * 2).min(policy.max_wait);
+            run.backoff = Some(wait);
+            match opened {
                 Ok(pair) => break pair,
                 Err(e) => last_error = e,
             }
-            if since.elapsed() >= policy.give_up_after {
-                set_link(live, format!("lost: {lost}"));
-                return SessionEnd::LinkLost(format!(
-                    "{lost}; not back within {:.0} s ({attempts} attempts, last: {last_error})",
-                    policy.give_up_after.as_secs_f64()
-                ));
-            }
-            wait = (wait * 2).min(policy.max_wait);
         };
         (tx, rx) = pair;
         set_link(live, format!("reopened after {attempts} attempts"));
@@ -775,6 +780,7 @@ async fn sequence(
     .await?;
     run.started = true;
     run.down_since = None;
+    run.backoff = None;
     if run.deadline.is_none() {
         run.deadline = cfg.duration.map(|d| tokio::time::Instant::now() + d);
     }
