@@ -305,9 +305,9 @@ impl HostCore {
         self.last_sample_s
     }
 
-    /// The link was lost. The open cycle is abandoned, samples are recorded raw only until the run
-    /// restarts with a warm-up edge after [`HostCore::on_link_restored`]. Recorded on
-    /// `/link/gap` (event "lost"); `replay` calls this again from that record.
+    /// The link was lost. The open cycle is abandoned; samples are recorded raw only until
+    /// the run restarts with a warm-up edge after [`HostCore::on_link_restored`]. Recorded
+    /// on `/link/gap` (event "lost"); `replay` calls this again from that record.
     pub fn on_link_lost(&mut self, reason: &str, sink: &mut impl Sink) -> Result<(), CoreError> {
         if self.link_down.is_some() {
             return Ok(());

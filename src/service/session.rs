@@ -457,14 +457,13 @@ async fn drive_link<C: Connector>(
         if run.down_since.is_none() {
             run.down_since = Some((tokio::time::Instant::now(), 0));
             let _ = ev.send(Event::Lost(lost.clone())).await;
-            {
-                eprintln!(
-                    "\nlink lost: {lost}; reconnecting (waits from {:.1} s doubling to {:.1} s, for up to {:.0} s)",
-                    policy.first_wait.as_secs_f64(),
-                    policy.max_wait.as_secs_f64(),
-                    policy.give_up_after.as_secs_f64()
-                );
-            }
+            // Always said, also with --quiet: the recording now has a gap.
+            eprintln!(
+                "\nlink lost: {lost}; reconnecting (waits from {:.1} s doubling to {:.1} s, for up to {:.0} s)",
+                policy.first_wait.as_secs_f64(),
+                policy.max_wait.as_secs_f64(),
+                policy.give_up_after.as_secs_f64()
+            );
         }
         let (since, mut attempts) = run.down_since.unwrap_or((tokio::time::Instant::now(), 0));
         let mut wait = run.backoff.unwrap_or(policy.first_wait);
@@ -518,12 +517,10 @@ async fn drive_link<C: Connector>(
         };
         (tx, rx) = pair;
         set_link(live, format!("reopened after {attempts} attempts"));
-        {
-            eprintln!(
-                "\nlink reopened after {:.1} s ({attempts} attempts); restarting the sequence",
-                since.elapsed().as_secs_f64()
-            );
-        }
+        eprintln!(
+            "\nlink reopened after {:.1} s ({attempts} attempts); restarting the sequence",
+            since.elapsed().as_secs_f64()
+        );
     }
 }
 
