@@ -35,8 +35,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use firmware_protocol::{
-    ChannelMask, FrameBuf, HostMsg, LineState, LineStates, SampleBatch, SampleCounts, StartTime,
-    UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
+    ChannelMask, FrameBuf, HostMsg, LineStates, SampleBatch, SampleCounts, StartTime, UnitConfig,
+    UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
 use pumpbench::link::memory::memory_link;
 use pumpbench::link::serial::{open_serial, SerialSpec};
@@ -49,6 +49,7 @@ use pumpbench::record::{
     TopicMessage,
 };
 use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Sink};
+use pumpbench::service::session::{line_states, unit_table};
 use pumpbench::signal::calib::CalibratorSettings;
 use pumpbench::signal::chain::SensorChainSettings;
 use pumpbench::unit::{faulty_unit_tx, run_unit_with_clock, SimUnit, UnitSettings};
@@ -777,15 +778,6 @@ impl EdgeSetup {
     }
 }
 
-fn line_states(bits: [bool; 3]) -> LineStates {
-    let s = |b: bool| if b { LineState::High } else { LineState::Low };
-    LineStates {
-        v1: s(bits[0]),
-        c: s(bits[1]),
-        v2: s(bits[2]),
-    }
-}
-
 /// What the bench's host does: `pumpbench run`'s sequence (Hello, Configure, the warm-up
 /// edge now, Start at the warm-up edge + one cycle, the duration, Stop, Vent, a 300 ms
 /// drain; heartbeats every 100 ms) without the zero reading, which happens before the run.
@@ -802,12 +794,7 @@ fn host_parts(setup: &EdgeSetup, recording: &Path) -> (HostPlan, HostCore, Recor
     let sequence = Sequence::default();
     let steps = sequence.len();
     let p0_pa = 30e3;
-    let mut table = heapless::Vec::new();
-    for k in 0..steps {
-        table
-            .push(line_states(sequence.states(k)))
-            .expect("6 steps fit");
-    }
+    let table = unit_table(&sequence).expect("6 steps fit");
     let unit_config = UnitConfig {
         p0_pa: [p0_pa as i32; 3],
         pressure_limit_pa: 80_000,

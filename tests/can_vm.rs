@@ -391,7 +391,8 @@ async fn a_session_resumes_after_the_interface_was_down() {
     use pumpbench::record::{Recorder, RecorderOptions, RunMetadata};
     use pumpbench::service::core::{CoreConfig, HostCore, QavMode};
     use pumpbench::service::session::{
-        run_session, LiveState, ReconnectPolicy, Reopen, SessionConfig, SessionEnd,
+        line_states, run_session, unit_table, LiveState, ReconnectPolicy, Reopen, SessionConfig,
+        SessionEnd,
     };
     use pumpbench::signal::calib::CalibratorSettings;
     use pumpbench::signal::chain::SensorChainSettings;
@@ -449,18 +450,6 @@ async fn a_session_resumes_after_the_interface_was_down() {
         model_step_s: 1e-3,
     })
     .unwrap();
-    let mut sequence = heapless::Vec::new();
-    let ls = |b: bool| if b { LineState::High } else { LineState::Low };
-    for s in &drive.sequence.steps {
-        sequence
-            .push(LineStates {
-                v1: ls(s[0]),
-                c: ls(s[1]),
-                v2: ls(s[2]),
-            })
-            .unwrap();
-    }
-    let warm = drive.sequence.warm_up_states();
     let cfg = SessionConfig {
         unit_config: UnitConfig {
             p0_pa: [30_000; 3],
@@ -468,15 +457,11 @@ async fn a_session_resumes_after_the_interface_was_down() {
             sample_rate_hz: 500,
             channel_mask: ChannelMask::ALL,
             samples_per_batch: 20,
-            sequence,
+            sequence: unit_table(&drive.sequence).unwrap(),
             step_period_us: 200_000,
             heartbeat_timeout_ms: 500,
         },
-        warm_up: LineStates {
-            v1: ls(warm[0]),
-            c: ls(warm[1]),
-            v2: ls(warm[2]),
-        },
+        warm_up: line_states(drive.sequence.warm_up_states()),
         steps: 6,
         duration: Some(Duration::from_secs(14)),
         heartbeat: Duration::from_millis(100),

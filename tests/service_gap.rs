@@ -5,8 +5,7 @@
 //! run's time axis follows the unit's clock when it ran on, and the host's when it restarted.
 
 use firmware_protocol::{
-    ChannelMask, HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMicros, UnitMsg,
-    PROTOCOL_VERSION,
+    ChannelMask, HostMsg, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
 use pumpbench::model::constants::M3_PER_UL;
 use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
@@ -14,6 +13,7 @@ use pumpbench::model::sequence::Sequence;
 use pumpbench::record::topics::{LinkGap, Topic};
 use pumpbench::record::{Nanos, TopicMessage};
 use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Sink, Summary};
+use pumpbench::service::session::{line_states, unit_table};
 use pumpbench::signal::calib::CalibratorSettings;
 use pumpbench::signal::chain::SensorChainSettings;
 use pumpbench::unit::{SimUnit, UnitSettings};
@@ -67,27 +67,16 @@ fn core() -> HostCore {
 
 fn unit_config() -> UnitConfig {
     let d = drive();
-    let ls = |b: bool| if b { LineState::High } else { LineState::Low };
-    let mut c = UnitConfig {
+    UnitConfig {
         p0_pa: [P0_PA as i32; 3],
         pressure_limit_pa: 80_000,
         sample_rate_hz: 1_000,
         channel_mask: ChannelMask::ALL,
         samples_per_batch: 40,
-        sequence: Default::default(),
+        sequence: unit_table(&d.sequence).unwrap(),
         step_period_us: (1e6 / FREQ_HZ) as u32,
         heartbeat_timeout_ms: 500,
-    };
-    for s in &d.sequence.steps {
-        c.sequence
-            .push(LineStates {
-                v1: ls(s[0]),
-                c: ls(s[1]),
-                v2: ls(s[2]),
-            })
-            .unwrap();
     }
-    c
 }
 
 /// The unit and the core on one clock; messages pass while the link is up.
@@ -158,15 +147,9 @@ impl Bench {
             protocol_version: PROTOCOL_VERSION,
         });
         self.send(HostMsg::Configure(unit_config()));
-        let warm = drive().sequence.warm_up_states();
-        let ls = |b: bool| if b { LineState::High } else { LineState::Low };
         self.last_step = None;
         self.send(HostMsg::SetLinesNow {
-            lines: LineStates {
-                v1: ls(warm[0]),
-                c: ls(warm[1]),
-                v2: ls(warm[2]),
-            },
+            lines: line_states(drive().sequence.warm_up_states()),
         });
         self.run_for(0.002);
         let Some(UnitMsg::StepEvent { t_edge_us, .. }) = self.last_step else {

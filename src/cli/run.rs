@@ -14,8 +14,8 @@ use crate::model::sim::PumpModel;
 use crate::record::{Recorder, RecorderOptions, RunMetadata};
 use crate::service::core::{CoreConfig, HostCore, QavMode, Summary};
 use crate::service::session::{
-    run_session, LiveState, MassReading, OnceLink, ReconnectPolicy, Reopen, SessionConfig,
-    SessionEnd,
+    line_states, run_session, unit_table, LiveState, MassReading, OnceLink, ReconnectPolicy,
+    Reopen, SessionConfig, SessionEnd,
 };
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::chain::SensorChainSettings;
@@ -23,7 +23,7 @@ use crate::signal::sensor::CHANNELS;
 use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitSettings};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use firmware_protocol::{ChannelMask, HostMsg, LineState, LineStates, UnitConfig, UnitMsg};
+use firmware_protocol::{ChannelMask, HostMsg, LineState, UnitConfig, UnitMsg};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use std::path::PathBuf;
@@ -303,21 +303,12 @@ pub fn run(a: RunArgs) -> Result<u8> {
         p
     };
     let step_us = (1e6 / freq_hz).round() as u32;
-    let mut seq = heapless::Vec::new();
-    for s in &drive.sequence.steps {
-        let ls = |b: bool| if b { LineState::High } else { LineState::Low };
-        seq.push(LineStates {
-            v1: ls(s[0]),
-            c: ls(s[1]),
-            v2: ls(s[2]),
-        })
-        .map_err(|_| {
-            anyhow::anyhow!(
-                "sequence.steps: at most {} steps on the wire",
-                firmware_protocol::MAX_SEQUENCE_STEPS
-            )
-        })?;
-    }
+    let seq = unit_table(&drive.sequence).map_err(|n| {
+        anyhow::anyhow!(
+            "sequence.steps: {n} steps; at most {} go on the wire",
+            firmware_protocol::MAX_SEQUENCE_STEPS
+        )
+    })?;
     let samples_per_batch: u16 = 40;
     check_capacity(&link, CHANNELS as u8, a.sample_rate_hz, samples_per_batch)?;
     let unit_config = UnitConfig {
@@ -331,13 +322,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         heartbeat_timeout_ms: 500,
     };
     let steps = drive.sequence.len();
-    let warm = drive.sequence.warm_up_states();
-    let ls = |b: bool| if b { LineState::High } else { LineState::Low };
-    let warm_up = LineStates {
-        v1: ls(warm[0]),
-        c: ls(warm[1]),
-        v2: ls(warm[2]),
-    };
+    let warm_up = line_states(drive.sequence.warm_up_states());
     let cycle_s = steps as f64 / freq_hz;
     let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
     calib.first_steady_cycle = 1;

@@ -156,7 +156,7 @@ pub struct FitReport {
     pub q_av_balance_ul_s: Option<f64>,
     /// Its standard error, µL/s.
     pub q_av_balance_stderr_ul_s: Option<f64>,
-    /// Replays of the recording used.
+    /// Objective evaluations (replays of the recording, plus trials outside the valid ranges).
     pub evaluations: usize,
     /// Whether the simplex met its tolerances.
     pub converged: bool,
@@ -233,9 +233,10 @@ pub fn fit(
         }
         pump
     };
-    let first = replay_with(cfg, &nominal, inputs)?;
-    let rms_nominal = first.q_rms_diff_ul_s.ok_or(FitError::NothingToFit)?;
-    let mut best = objective(&first, q_av_weight);
+    // The simplex starts at the nominal point (x = 0) and never drops its best vertex, so
+    // the first replay is the nominal one and the best replay seen is the fitted one.
+    let mut first: Option<Summary> = None;
+    let mut best: Option<(f64, Summary)> = None;
     let mut count = 0usize;
     let min = nelder_mead::minimize(
         |x| {
@@ -244,17 +245,26 @@ pub fn fit(
                 return Ok(f64::INFINITY);
             }
             let s = replay_with(cfg, &pump, inputs)?;
+            if first.is_none() {
+                if s.q_rms_diff_ul_s.is_none() {
+                    return Err(FitError::NothingToFit);
+                }
+                first = Some(s.clone());
+            }
             let v = objective(&s, q_av_weight);
             count += 1;
-            best = best.min(v);
-            progress(count, best);
+            if best.as_ref().is_none_or(|(b, _)| v < *b) {
+                best = Some((v, s));
+            }
+            progress(count, best.as_ref().map_or(v, |(b, _)| *b));
             Ok::<f64, FitError>(v)
         },
         &vec![0.0; params.len()],
         settings,
     )?;
-    let fitted_pump = pump_at(&min.x);
-    let last = replay_with(cfg, &fitted_pump, inputs)?;
+    let (Some(first), Some((_, last))) = (first, best) else {
+        return Err(FitError::NothingToFit);
+    };
     Ok(FitReport {
         params: params
             .iter()
@@ -267,13 +277,13 @@ pub fn fit(
                 truth: truth.map(|t| p.get(t) * p.display_per_si()),
             })
             .collect(),
-        rms_nominal_ul_s: rms_nominal,
-        rms_fitted_ul_s: last.q_rms_diff_ul_s.unwrap_or(min.f),
+        rms_nominal_ul_s: first.q_rms_diff_ul_s.unwrap_or(f64::NAN),
+        rms_fitted_ul_s: last.q_rms_diff_ul_s.unwrap_or(f64::NAN),
         q_av_model_nominal_ul_s: first.q_av_model_ul_s,
         q_av_model_fitted_ul_s: last.q_av_model_ul_s,
         q_av_balance_ul_s: last.q_av_balance_ul_s,
         q_av_balance_stderr_ul_s: last.q_av_balance_stderr_ul_s,
-        evaluations: min.evaluations + 2,
+        evaluations: min.evaluations,
         converged: min.converged,
     })
 }

@@ -18,7 +18,7 @@ use crate::record::{Nanos, RecordSender, TopicMessage};
 use firmware_protocol::{
     HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -109,8 +109,6 @@ pub struct LiveState {
     pub link: Mutex<String>,
     /// Latest unit time seen, µs.
     pub unit_time_us: AtomicU64,
-    /// Whether the unit reported a watchdog vent or the link dropped.
-    pub link_lost: AtomicBool,
     /// CRC errors so far.
     pub crc_errors: AtomicU64,
     /// Run time of the latest sample, s, as `f64::to_bits` (the balance's time axis).
@@ -448,7 +446,6 @@ async fn drive_link<C: Connector>(
             Segment::Done(end) => return end,
             Segment::Lost(reason) => reason,
         };
-        live.link_lost.store(true, Ordering::Relaxed);
         let policy = cfg.reconnect;
         if !run.started || !link.reconnects() || policy.give_up_after.is_zero() {
             set_link(live, format!("lost: {lost}"));
@@ -793,6 +790,28 @@ async fn sequence(
             }
         } => Ok(SessionEnd::Completed),
     }
+}
+
+/// The protocol's line states for one step of the model's sequence (true = +p0).
+pub fn line_states(bits: [bool; 3]) -> LineStates {
+    let s = |b: bool| if b { LineState::High } else { LineState::Low };
+    LineStates {
+        v1: s(bits[0]),
+        c: s(bits[1]),
+        v2: s(bits[2]),
+    }
+}
+
+/// The model's sequence as the unit's table; `Err(steps)` when it is longer than the wire
+/// carries ([`firmware_protocol::MAX_SEQUENCE_STEPS`]).
+pub fn unit_table(
+    seq: &crate::model::sequence::Sequence,
+) -> Result<heapless::Vec<LineStates, { firmware_protocol::MAX_SEQUENCE_STEPS }>, usize> {
+    let mut table = heapless::Vec::new();
+    for s in &seq.steps {
+        table.push(line_states(*s)).map_err(|_| seq.steps.len())?;
+    }
+    Ok(table)
 }
 
 /// All three lines in one state.
