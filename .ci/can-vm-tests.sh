@@ -51,7 +51,8 @@ export CANVM_SHARE=${CANVM_SHARE:-$root}
 
 log=$(mktemp) && trap 'rm -f "$log"' EXIT
 rc=0
-bash "$harness" "$bin" "$@" | tee "$log" || rc=${PIPESTATUS[0]}
+# The tests are #[ignore]d outside the VM (no vcan here): run them with --include-ignored.
+bash "$harness" "$bin" --include-ignored "$@" | tee "$log" || rc=${PIPESTATUS[0]}
 if [ "$rc" = 0 ] && grep -q 'skipped: ' "$log"; then
   echo "can-vm-tests: tests reported 'skipped' inside the VM: the vcan settings did not arrive" >&2
   rc=1

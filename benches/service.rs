@@ -35,8 +35,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use firmware_protocol::{
-    ChannelMask, FrameBuf, HostMsg, LineStates, SampleBatch, SampleCounts, StartTime, UnitConfig,
-    UnitMicros, UnitMsg, PROTOCOL_VERSION,
+    ChannelMask, FrameBuf, HostMsg, LineStates, SampleBatch, SampleCounts, UnitConfig, UnitMicros,
+    UnitMsg,
 };
 use pumpbench::link::memory::memory_link;
 use pumpbench::link::serial::{open_serial, SerialSpec};
@@ -48,12 +48,14 @@ use pumpbench::record::{
     Nanos, RawBatch, RecordSender, Recorder, RecorderOptions, Recording, RunMetadata, Topic,
     TopicMessage,
 };
-use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Sink};
-use pumpbench::service::session::{line_states, unit_table};
+use pumpbench::service::core::{CoreConfig, HostCore, QavMode};
+use pumpbench::service::events::EventBus;
+use pumpbench::service::recording::RecorderSubscriber;
+use pumpbench::service::sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd};
+use pumpbench::service::session::{line_states, run_session, unit_table, OnceLink, SessionConfig};
 use pumpbench::signal::calib::CalibratorSettings;
 use pumpbench::signal::chain::SensorChainSettings;
 use pumpbench::unit::{faulty_unit_tx, run_unit_with_clock, SimUnit, UnitSettings};
-use tokio::sync::mpsc;
 use tokio::time::Instant;
 use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
@@ -778,9 +780,10 @@ impl EdgeSetup {
     }
 }
 
-/// What the bench's host does: `pumpbench run`'s sequence (Hello, Configure, the warm-up
-/// edge now, Start at the warm-up edge + one cycle, the duration, Stop, Vent, a 300 ms
-/// drain; heartbeats every 100 ms) without the zero reading, which happens before the run.
+/// What the bench's host does: `pumpbench run`'s sequence (the session's own sequencer:
+/// Hello, Configure, the warm-up edge now, Start at the warm-up edge + one cycle, the
+/// duration, Stop, Vent, a 300 ms drain; heartbeats every 100 ms) without the zero
+/// reading, which happens before the run.
 struct HostPlan {
     unit_config: UnitConfig,
     warm_up: LineStates,
@@ -845,154 +848,59 @@ fn host_parts(setup: &EdgeSetup, recording: &Path) -> (HostPlan, HostCore, Recor
     (plan, core, recorder)
 }
 
-/// Records the core's output as the session does: never blocking, drops counted.
-struct RecorderSink(RecordSender);
-
-impl Sink for RecorderSink {
-    fn put<M: TopicMessage>(&mut self, log_time: Nanos, msg: &M) {
-        let _ = self.0.try_record(log_time, msg);
-    }
-}
-
-/// Waits up to 3 s for the control message `accept` takes.
-async fn expect_reply(
-    ctl: &mut mpsc::Receiver<UnitMsg>,
-    what: &str,
-    mut accept: impl FnMut(&UnitMsg) -> Option<Result<(), String>>,
-) -> Result<(), String> {
-    let deadline = tokio::time::sleep(Duration::from_secs(3));
-    tokio::pin!(deadline);
-    loop {
-        tokio::select! {
-            m = ctl.recv() => {
-                let m = m.ok_or_else(|| format!("link closed waiting for {what}"))?;
-                if let Some(r) = accept(&m) {
-                    return r;
-                }
-            }
-            () = &mut deadline => return Err(format!("no answer to {what} within 3 s")),
-        }
-    }
-}
-
-async fn host_sequence(
-    plan: &HostPlan,
-    cmd: &mpsc::Sender<HostMsg>,
-    ctl: &mut mpsc::Receiver<UnitMsg>,
-) -> Result<(), String> {
-    let send = |m: HostMsg| async move {
-        cmd.send(m)
-            .await
-            .map_err(|_| "the link sender stopped".to_string())
-    };
-    send(HostMsg::Hello {
-        protocol_version: PROTOCOL_VERSION,
-    })
-    .await?;
-    expect_reply(ctl, "Hello", |m| {
-        matches!(m, UnitMsg::HelloReply { .. }).then_some(Ok(()))
-    })
-    .await?;
-    send(HostMsg::Configure(plan.unit_config.clone())).await?;
-    expect_reply(ctl, "Configure", |m| match m {
-        UnitMsg::Ack { .. } => Some(Ok(())),
-        UnitMsg::Nack { reason, .. } => Some(Err(format!("Configure refused: {reason:?}"))),
-        _ => None,
-    })
-    .await?;
-    send(HostMsg::SetLinesNow {
-        lines: plan.warm_up,
-    })
-    .await?;
-    let mut origin = 0;
-    expect_reply(ctl, "the warm-up edge", |m| match m {
-        UnitMsg::StepEvent {
-            t_edge_us,
-            step_index,
-            ..
-        } if usize::from(*step_index) >= plan.steps => {
-            origin = t_edge_us.0;
-            Some(Ok(()))
-        }
-        UnitMsg::Nack { reason, .. } => Some(Err(format!("warm-up refused: {reason:?}"))),
-        _ => None,
-    })
-    .await?;
-    let cycle_us = u64::from(plan.unit_config.step_period_us) * plan.steps as u64;
-    send(HostMsg::Start {
-        start: StartTime::At(UnitMicros(origin + cycle_us)),
-    })
-    .await?;
-    tokio::time::sleep(plan.duration).await;
-    Ok(())
-}
-
-/// The bench's host on one link: a receiver feeding the real `HostCore` (signal chain,
-/// calibration, live model) and the recorder, a sender with the heartbeat, the sequencer;
-/// joined on one task like `run_session`'s futures.
-async fn host_session(
+/// The bench's host on one link: the session itself (`run_session`: the sans-IO
+/// sequencer, the real `HostCore` and the event bus into the recorder), with the zero
+/// reading left out (it happens before the run).
+async fn host_session<T, R>(
     plan: &HostPlan,
     core: &mut HostCore,
-    mut tx: impl MsgTx<HostMsg>,
-    mut rx: impl MsgRx<UnitMsg>,
+    tx: T,
+    rx: R,
     recorder: RecordSender,
-) -> Result<(), String> {
-    let (ctl_tx, mut ctl_rx) = mpsc::channel::<UnitMsg>(64);
-    let (cmd_tx, mut cmd_rx) = mpsc::channel::<HostMsg>(64);
-    let stop = CancellationToken::new();
-    let receiver = async {
-        let mut sink = RecorderSink(recorder);
-        loop {
-            let got = tokio::select! {
-                biased;
-                () = stop.cancelled() => return Ok(()),
-                got = rx.recv() => got,
-            };
-            let msg = got.map_err(|e| format!("link lost: {e}"))?;
-            let control = matches!(
-                msg,
-                UnitMsg::HelloReply { .. }
-                    | UnitMsg::Ack { .. }
-                    | UnitMsg::Nack { .. }
-                    | UnitMsg::StepEvent { .. }
-            );
-            if control {
-                let _ = ctl_tx.try_send(msg.clone());
-            }
-            core.on_unit_msg(&msg, &mut sink)
-                .map_err(|e| format!("host core: {e}"))?;
-        }
+) -> Result<(), String>
+where
+    T: MsgTx<HostMsg>,
+    R: MsgRx<UnitMsg> + 'static,
+{
+    let heartbeat = Duration::from_millis(100);
+    let cfg = SessionConfig {
+        seq: SequencerConfig {
+            watchdog: SequencerConfig::watchdog_for(&plan.unit_config, heartbeat),
+            unit_config: plan.unit_config.clone(),
+            warm_up: plan.warm_up,
+            steps: plan.steps,
+            duration: Some(plan.duration),
+            heartbeat,
+            drive: true,
+            zero: Duration::ZERO,
+            reconnect: ReconnectPolicy::NEVER,
+            reconnects: false,
+            reply_timeout: Duration::from_secs(3),
+            drain: Duration::from_millis(300),
+        },
+        stats_period: Duration::from_secs(1),
     };
-    let sender = async {
-        let mut tick = tokio::time::interval(Duration::from_millis(100));
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut counter = 0u32;
-        loop {
-            let msg = tokio::select! {
-                biased;
-                m = cmd_rx.recv() => match m { Some(m) => m, None => break },
-                _ = tick.tick() => {
-                    counter = counter.wrapping_add(1);
-                    HostMsg::Heartbeat { counter }
-                }
-            };
-            if tx.send(&msg).await.is_err() {
-                break;
-            }
-        }
-    };
-    let sequencer = async {
-        let cmd = cmd_tx;
-        let result = host_sequence(plan, &cmd, &mut ctl_rx).await;
-        let _ = cmd.send(HostMsg::Stop).await;
-        let _ = cmd.send(HostMsg::Vent).await;
-        drop(cmd);
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        stop.cancel();
-        result
-    };
-    let (received, (), sequenced) = tokio::join!(receiver, sender, sequencer);
-    sequenced.and(received)
+    let mut bus = EventBus::new(Nanos::now_unix().0, None);
+    bus.subscribe(Box::new(RecorderSubscriber::new(
+        recorder.clone(),
+        Default::default(),
+        false,
+    )));
+    let (end, _) = run_session(
+        cfg,
+        core,
+        OnceLink::new(tx, rx),
+        None,
+        &mut bus,
+        Some(recorder),
+        CancellationToken::new(),
+    )
+    .await;
+    bus.finish();
+    match end {
+        SessionEnd::Completed => Ok(()),
+        other => Err(other.to_string()),
+    }
 }
 
 /// The simulated unit as `run --sim` builds it (pump I, 2 mV noise).

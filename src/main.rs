@@ -1,5 +1,6 @@
 //! The `pumpbench` binary. Exit codes: 0 success, 1 error (message on stderr), 2 usage
-//! error, 3 `run` completed but data was dropped.
+//! error, 3 `run` completed but data was dropped or the link was lost and resumed, 130
+//! `run` interrupted by SIGINT, 143 by SIGTERM or SIGHUP (after finishing the file).
 use clap::Parser;
 use std::process::ExitCode;
 

@@ -58,6 +58,7 @@ fn frame(id: u16, data: &[u8]) -> CanFrame {
 }
 
 #[tokio::test]
+#[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn frames_round_trip_in_order_and_filters_apply() {
     let Some(iface) = vcan() else { return };
     let (mut tx, _rx_own) = open_socketcan(&iface).unwrap();
@@ -86,6 +87,7 @@ async fn frames_round_trip_in_order_and_filters_apply() {
 }
 
 #[tokio::test]
+#[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn only_standard_data_frames_reach_the_link() {
     let Some(iface) = vcan() else { return };
     // a raw socketcan socket plays a foreign node using extended ids
@@ -155,6 +157,7 @@ fn ip_link(iface: &str, state: &str) -> bool {
 }
 
 #[tokio::test]
+#[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn host_and_unit_exchange_messages_then_the_interface_goes_down() {
     if vcan().is_none() {
         return;
@@ -238,6 +241,7 @@ async fn host_and_unit_exchange_messages_then_the_interface_goes_down() {
 }
 
 #[tokio::test]
+#[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn a_missing_interface_is_an_error() {
     if vcan().is_none() {
         return;
@@ -252,6 +256,7 @@ async fn a_missing_interface_is_an_error() {
 /// The simulated unit served over SocketCAN, a host on the same bus: hello, configure,
 /// start, sample batches and step events on the schedule, stop. On its own interface.
 #[tokio::test]
+#[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn simulated_unit_serves_a_host_over_socketcan() {
     use pumpbench::model::pump::{Preset, Pump};
     use pumpbench::unit::{run_unit, SimUnit, UnitSettings};
@@ -384,15 +389,18 @@ async fn simulated_unit_serves_a_host_over_socketcan() {
 /// gap. The simulated unit on the same bus reopens its socket the same way. On its own
 /// interface (`PUMPBENCH_VCAN4`, default `vcan3`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn a_session_resumes_after_the_interface_was_down() {
     use pumpbench::model::constants::M3_PER_UL;
     use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
     use pumpbench::model::sequence::Sequence;
     use pumpbench::record::{Recorder, RecorderOptions, RunMetadata};
     use pumpbench::service::core::{CoreConfig, HostCore, QavMode};
+    use pumpbench::service::events::EventBus;
+    use pumpbench::service::recording::RecorderSubscriber;
+    use pumpbench::service::sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd};
     use pumpbench::service::session::{
-        line_states, run_session, unit_table, LiveState, ReconnectPolicy, Reopen, SessionConfig,
-        SessionEnd,
+        line_states, run_session, unit_table, Reopen, SessionConfig,
     };
     use pumpbench::signal::calib::CalibratorSettings;
     use pumpbench::signal::chain::SensorChainSettings;
@@ -450,25 +458,33 @@ async fn a_session_resumes_after_the_interface_was_down() {
         model_step_s: 1e-3,
     })
     .unwrap();
+    let unit_config = UnitConfig {
+        p0_pa: [30_000; 3],
+        pressure_limit_pa: 80_000,
+        sample_rate_hz: 500,
+        channel_mask: ChannelMask::ALL,
+        samples_per_batch: 20,
+        sequence: unit_table(&drive.sequence).unwrap(),
+        step_period_us: 200_000,
+        heartbeat_timeout_ms: 500,
+    };
+    let heartbeat = Duration::from_millis(100);
     let cfg = SessionConfig {
-        unit_config: UnitConfig {
-            p0_pa: [30_000; 3],
-            pressure_limit_pa: 80_000,
-            sample_rate_hz: 500,
-            channel_mask: ChannelMask::ALL,
-            samples_per_batch: 20,
-            sequence: unit_table(&drive.sequence).unwrap(),
-            step_period_us: 200_000,
-            heartbeat_timeout_ms: 500,
+        seq: SequencerConfig {
+            watchdog: SequencerConfig::watchdog_for(&unit_config, heartbeat),
+            unit_config,
+            warm_up: line_states(drive.sequence.warm_up_states()),
+            steps: 6,
+            duration: Some(Duration::from_secs(14)),
+            heartbeat,
+            drive: true,
+            zero: Duration::ZERO,
+            reconnect: ReconnectPolicy::default(),
+            reconnects: true,
+            reply_timeout: Duration::from_secs(3),
+            drain: Duration::from_millis(300),
         },
-        warm_up: line_states(drive.sequence.warm_up_states()),
-        steps: 6,
-        duration: Some(Duration::from_secs(14)),
-        heartbeat: Duration::from_millis(100),
-        show_status: false,
-        drive: true,
-        zero: Duration::ZERO,
-        reconnect: ReconnectPolicy::default(),
+        stats_period: Duration::from_secs(1),
     };
     let path =
         std::env::temp_dir().join(format!("pumpbench-can-resume-{}.mcap", std::process::id()));
@@ -507,22 +523,28 @@ async fn a_session_resumes_after_the_interface_was_down() {
             down && up
         })
     };
-    let live = Arc::new(LiveState::default());
-    let end = timeout(
+    let mut bus = EventBus::new(pumpbench::record::Nanos::now_unix().0, None);
+    bus.subscribe(Box::new(RecorderSubscriber::new(
+        recorder.sender(),
+        Default::default(),
+        false,
+    )));
+    let (end, _) = timeout(
         Duration::from_secs(60),
         run_session(
             cfg,
             &mut core,
             connector,
             None,
-            recorder.sender(),
-            live,
-            None,
+            &mut bus,
+            Some(recorder.sender()),
             cancel.clone(),
         ),
     )
     .await
     .expect("the session ends");
+    bus.finish();
+    drop(bus);
     cancel.cancel();
     let toggled = toggler.await.unwrap();
     let serves = unit_loop.await.unwrap();

@@ -95,9 +95,9 @@ fn wait_for(what: &str, text: &Mutex<String>, pred: impl Fn(&str) -> bool) {
     }
 }
 
-/// The largest `cycles N` the status line has shown.
+/// The largest `cyc N` the status line has shown.
 fn cycles_shown(text: &str) -> u64 {
-    text.split("cycles")
+    text.split("cyc ")
         .skip(1)
         .filter_map(|rest| rest.split('|').next()?.trim().parse().ok())
         .max()

@@ -21,6 +21,8 @@ fn sim_run_records_every_topic_and_replay_agrees() {
         .args([
             "run",
             "--sim",
+            "--sim-clock",
+            "virtual",
             "--pump",
             "I",
             "--p0-kpa",
@@ -82,12 +84,12 @@ fn sim_run_records_every_topic_and_replay_agrees() {
             "{topic}: {counts:?}"
         );
     }
-    // Batches of the zero reading (lines vented, before the run) are logged at time 0.
+    // Batches of the zero reading (lines vented, before the run) have negative run times.
     let batches: Vec<(
         pumpbench::record::Nanos,
         pumpbench::record::topics::RawBatch,
     )> = Recording::open(&out).unwrap().decode_topic().unwrap();
-    let run_batches = batches.iter().filter(|(t, _)| t.0 > 0).count() as u64;
+    let run_batches = batches.iter().filter(|(_, b)| b.t_s >= 0.0).count() as u64;
     assert_eq!(
         run_batches,
         samples.div_ceil(40),
@@ -95,7 +97,7 @@ fn sim_run_records_every_topic_and_replay_agrees() {
     );
     let zero_samples: usize = batches
         .iter()
-        .filter(|(t, _)| t.0 == 0)
+        .filter(|(_, b)| b.t_s < 0.0)
         .map(|(_, b)| b.counts.len() / 5)
         .sum();
     assert!(
@@ -131,6 +133,8 @@ fn injected_faults_are_counted_and_exit_code_is_3() {
             "--json",
             "--sim-drop-every",
             "20",
+            "--sim-clock",
+            "virtual",
             "--output",
         ])
         .arg(&out)

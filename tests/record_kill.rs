@@ -17,6 +17,7 @@ const SEND_EVERY_MS: u64 = 10;
 
 fn batch(i: u32) -> RawBatch {
     RawBatch {
+        t_s: (u64::from(i) * BATCH_US) as f64 * 1e-6,
         t0_us: u64::from(i) * BATCH_US,
         dt_us: 1000,
         sequence: i,

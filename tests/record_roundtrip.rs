@@ -52,7 +52,7 @@ fn write_all_topics(rec: &Recorder) {
             at,
             &QMeasured {
                 t_s,
-                q_ul_s: 0.1 * x,
+                q_ul_s: (i % 2 == 0).then_some(0.1 * x),
                 calibrated: i % 2 == 0,
             },
         )
@@ -73,7 +73,7 @@ fn write_all_topics(rec: &Recorder) {
             at,
             &LinePressures {
                 t_s,
-                measured_kpa: [x, f64::NAN, -x],
+                measured_kpa: (i % 3 != 1).then_some([x, 0.5 * x, -x]),
                 model_kpa: [x, 0.0, -x],
             },
         )
@@ -81,6 +81,7 @@ fn write_all_topics(rec: &Recorder) {
         rec.record_blocking(
             at,
             &UnitStep {
+                t_s,
                 t_unit_us: u64::from(i) * 1000,
                 step_index: (i % 6) as u8,
                 cycle_index: i / 6,
@@ -163,6 +164,7 @@ fn write_all_topics(rec: &Recorder) {
 
 fn raw(i: u32) -> RawBatch {
     RawBatch {
+        t_s: f64::from(i) * 0.048 - 0.5,
         t0_us: u64::from(i) * 48_000,
         dt_us: 1000,
         sequence: i,
@@ -218,8 +220,13 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
         (0..N).map(delta_p).collect::<Vec<_>>()
     );
     let lines = recording.decode_topic::<LinePressures>().unwrap();
-    assert!(lines.iter().all(|(_, l)| l.measured_kpa[1].is_nan()));
-    assert_eq!(lines[3].1.measured_kpa[0], 3.0);
+    assert!(lines
+        .iter()
+        .enumerate()
+        .all(|(i, (_, l))| l.measured_kpa.is_some() == (i % 3 != 1)));
+    assert_eq!(lines[3].1.measured_kpa.map(|m| m[0]), Some(3.0));
+    let qs = recording.decode_topic::<QMeasured>().unwrap();
+    assert!(qs.iter().all(|(_, q)| q.q_ul_s.is_some() == q.calibrated));
     let summaries = recording.decode_topic::<RunSummary>().unwrap();
     assert_eq!(summaries[7].1.cycles_completed, 7);
     assert_eq!(summaries[7].1.q_av_model_ul_s, None);

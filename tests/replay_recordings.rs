@@ -52,6 +52,31 @@ fn there_are_recordings() {
     assert!(recordings().len() >= 3, "{:?}", recordings());
 }
 
+/// A committed recording written by an older format version must be regenerated (the
+/// commands are in `recordings/README.md`).
+#[test]
+fn every_recording_is_of_the_current_format() {
+    for path in recordings() {
+        let meta = Recording::open(&path).unwrap().metadata().unwrap();
+        let format = meta
+            .get("versions")
+            .and_then(|v| v.get("recording_format"))
+            .map(String::as_str)
+            .unwrap_or("1 (no recording_format)");
+        assert_eq!(
+            format,
+            pumpbench::record::RECORDING_FORMAT.to_string(),
+            "{} was written by an older pumpbench: regenerate it (recordings/README.md)",
+            path.display()
+        );
+        assert!(
+            meta["run_config"].contains_key("start_time_utc"),
+            "{}",
+            path.display()
+        );
+    }
+}
+
 #[test]
 fn replay_reproduces_every_recording() {
     for path in recordings() {

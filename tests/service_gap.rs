@@ -10,9 +10,9 @@ use firmware_protocol::{
 use pumpbench::model::constants::M3_PER_UL;
 use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
 use pumpbench::model::sequence::Sequence;
-use pumpbench::record::topics::{LinkGap, Topic};
-use pumpbench::record::{Nanos, TopicMessage};
-use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Sink, Summary};
+use pumpbench::record::topics::LinkGap;
+use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Summary};
+use pumpbench::service::events::{At, EventSink, RunEvent};
 use pumpbench::service::session::{line_states, unit_table};
 use pumpbench::signal::calib::CalibratorSettings;
 use pumpbench::signal::chain::SensorChainSettings;
@@ -26,11 +26,10 @@ const TICK_US: u64 = 1_000;
 #[derive(Default)]
 struct Gaps(Vec<LinkGap>);
 
-impl Sink for Gaps {
-    fn put<M: TopicMessage>(&mut self, _t: Nanos, msg: &M) {
-        if M::TOPIC == Topic::LinkGap {
-            let v = serde_json::to_value(msg).unwrap();
-            self.0.push(serde_json::from_value(v).unwrap());
+impl EventSink for Gaps {
+    fn emit(&mut self, _at: At, ev: RunEvent) {
+        if let RunEvent::LinkGap(g) = ev {
+            self.0.push(g);
         }
     }
 }

@@ -59,7 +59,7 @@ pub fn run(a: FitArgs) -> Result<u8> {
             a.max_evaluations
         );
     }
-    let data = super::replay::load_inputs(&a.file)?;
+    let data = crate::service::inputs::load_inputs(&a.file)?;
     let truth: Option<Pump> = data
         .run_config
         .get("pump_truth")

@@ -7,6 +7,7 @@ pub mod ports;
 pub mod replay;
 pub mod run;
 pub mod sim_unit;
+pub mod status;
 pub mod young;
 
 use clap::{Parser, Subcommand};
@@ -15,6 +16,9 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "pumpbench", version, about)]
 pub struct Cli {
+    /// More diagnostics on stderr (-v: debug, -vv: trace); `RUST_LOG` overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
     /// The subcommand.
     #[command(subcommand)]
     pub command: Command,
@@ -39,8 +43,27 @@ pub enum Command {
     Ports(ports::PortsArgs),
 }
 
+/// Installs the diagnostics subscriber: warnings by default, `-v` debug, `-vv` trace;
+/// `RUST_LOG` (e.g. `RUST_LOG=pumpbench=debug`) overrides. The run's own log lines reach
+/// the terminal through its status line, so only what goes beyond them is shown here.
+pub fn init_tracing(verbose: u8) {
+    use tracing_subscriber::EnvFilter;
+    let default = match verbose {
+        0 => "off",
+        1 => "pumpbench=debug",
+        _ => "pumpbench=trace",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
 /// Runs the parsed command; returns the process exit code.
 pub fn run(cli: Cli) -> anyhow::Result<u8> {
+    init_tracing(cli.verbose);
     match cli.command {
         Command::Model(a) => model::run(*a).map(|()| 0),
         Command::Young(a) => young::run(a).map(|()| 0),

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, Args)]
 pub struct PumpArgs {
     /// Pump preset (paper §2); a --config file may start from another.
-    #[arg(long, value_enum)]
+    #[arg(long)]
     pub pump: Option<Preset>,
     /// Supply pressure p0, kPa (a comma-separated list with --sweep).
     #[arg(long, value_delimiter = ',')]
@@ -57,7 +57,7 @@ pub struct PumpArgs {
     #[arg(long, value_parser = parse_ln)]
     pub ln: Option<LoadCoefficient>,
     /// Flow integral: `projected` (default) or `surface` (paper's surface element).
-    #[arg(long, value_enum)]
+    #[arg(long)]
     pub flow_area: Option<FlowArea>,
     /// Add 1/(1 − ν²) to the viscous term like D carries.
     #[arg(long)]

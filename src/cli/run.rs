@@ -1,36 +1,47 @@
 //! `pumpbench run`: drive the sequence on a unit (real or simulated), acquire, calibrate,
 //! run the model live and record everything into one MCAP file.
 //!
-//! Exit codes: 0 completed, 1 error, 3 completed but data was dropped.
+//! Exit codes: 0 completed, 1 error, 3 completed but data was dropped or the link was
+//! lost and resumed, 130 interrupted by SIGINT, 143 by SIGTERM or SIGHUP (the file is
+//! finished first).
 
 use super::model::{build_config, PumpArgs};
-use crate::link::can::{open_can, CanSpec};
-use crate::link::memory::memory_link;
-use crate::link::serial::{open_serial, SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD};
+use super::status::StatusLine;
+use crate::link::can::CanSpec;
+use crate::link::serial::{SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD};
+use crate::link::LinkSpec;
 use crate::model::constants::{M3_PER_UL, WATER_DENSITY_20C_KG_M3};
 use crate::model::pump::{ConfigFile, Preset, Pump};
-use crate::model::sequence::{routes, Route, Sequence};
-use crate::model::sim::PumpModel;
-use crate::record::{Recorder, RecorderOptions, RunMetadata};
-use crate::service::core::{CoreConfig, HostCore, QavMode, Summary};
-use crate::service::session::{
-    line_states, run_session, unit_table, LiveState, MassReading, OnceLink, ReconnectPolicy,
-    Reopen, SessionConfig, SessionEnd,
-};
+use crate::model::sequence::Sequence;
+use crate::record::{RecorderOptions, RunMetadata};
+use crate::service::balances::SimBalance;
+use crate::service::core::{CoreConfig, QavMode, Summary};
+use crate::service::events::{Collected, Collector, RunEvent, Subscriber};
+use crate::service::plan::{execute, BalancePlan, ClockKind, RunPlan};
+use crate::service::recording::unix_ns_from_rfc3339;
+use crate::service::sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd};
+use crate::service::session::{line_states, unit_table};
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::chain::SensorChainSettings;
 use crate::signal::sensor::CHANNELS;
-use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitSettings};
+use crate::unit::UnitSettings;
 use anyhow::{bail, Context, Result};
-use clap::Args;
-use firmware_protocol::{ChannelMask, HostMsg, LineState, UnitConfig, UnitMsg};
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
+use clap::{Args, ValueEnum};
+use firmware_protocol::{ChannelMask, UnitConfig};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
-use std::sync::Arc;
 use std::time::Duration;
 use tokio_util::sync::CancellationToken;
+
+/// `--sim-clock`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum)]
+pub enum SimClock {
+    /// The wall clock.
+    #[default]
+    Real,
+    /// A virtual clock, as fast as the CPU allows (with --sim only).
+    Virtual,
+}
 
 /// Arguments of `pumpbench run`.
 #[derive(Debug, Args)]
@@ -101,38 +112,35 @@ pub struct RunArgs {
     /// Print a JSON summary at the end.
     #[arg(long)]
     pub json: bool,
+    /// With --sim: `real` (default) or `virtual` (the simulated unit, the balance and the
+    /// host on a virtual clock, as fast as the CPU allows; same --seed, same data).
+    #[arg(long, value_enum, default_value_t = SimClock::Real)]
+    pub sim_clock: SimClock,
+    /// The run's start on the wall clock (RFC 3339, e.g. 2026-12-15T09:30:00Z); only with
+    /// --sim-clock virtual (default: the real start).
+    #[arg(long)]
+    pub start_time: Option<String>,
+    /// Lab metadata recorded in run_config.meta, `KEY=VALUE` (repeatable: operator,
+    /// sample, chip, …).
+    #[arg(long = "meta", value_name = "KEY=VALUE")]
+    pub meta: Vec<String>,
+    /// A note recorded in run_config.note.
+    #[arg(long)]
+    pub note: Option<String>,
     /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
     #[command(flatten)]
     pub model: PumpArgs,
 }
 
-/// The link `run` drives.
-#[derive(Debug, Clone)]
-enum Link {
-    Sim,
-    Serial(SerialSpec),
-    Can(CanSpec),
-}
-
-impl std::fmt::Display for Link {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Link::Sim => f.write_str("sim"),
-            Link::Serial(s) => write!(f, "serial:{s}"),
-            Link::Can(c) => write!(f, "can:{c}"),
-        }
-    }
-}
-
 /// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
 /// samples, leaving room for step events, status and heartbeats).
-fn check_capacity(link: &Link, channels: u8, rate_hz: u32, per_batch: u16) -> Result<()> {
+fn check_capacity(link: &LinkSpec, channels: u8, rate_hz: u32, per_batch: u16) -> Result<()> {
     use firmware_protocol::capacity::{
         can_frames_per_s, can_link_frames_per_s, serial_bytes_per_s, serial_link_bytes_per_s,
     };
     match link {
-        Link::Sim => Ok(()),
-        Link::Serial(s) => {
+        LinkSpec::Memory => Ok(()),
+        LinkSpec::Serial(s) => {
             let need = serial_bytes_per_s(channels, rate_hz, per_batch);
             let have = u64::from(serial_link_bytes_per_s(s.baud));
             if need * 5 > have * 4 {
@@ -140,7 +148,7 @@ fn check_capacity(link: &Link, channels: u8, rate_hz: u32, per_batch: u16) -> Re
             }
             Ok(())
         }
-        Link::Can(_) => {
+        LinkSpec::Can(_) => {
             let need = can_frames_per_s(channels, rate_hz, per_batch);
             let have = u64::from(can_link_frames_per_s(1_000_000));
             if need * 5 > have * 4 {
@@ -149,52 +157,6 @@ fn check_capacity(link: &Link, channels: u8, rate_hz: u32, per_batch: u16) -> Re
             Ok(())
         }
     }
-}
-
-/// An OHAUS balance on a serial port: `CP`, then every reading with the run time of the
-/// latest sample (from the first non-vented step event on).
-async fn ohaus_balance(
-    port: &str,
-    mut steps: tokio::sync::mpsc::Receiver<UnitMsg>,
-    out: tokio::sync::mpsc::Sender<MassReading>,
-    live: Arc<LiveState>,
-    cancel: CancellationToken,
-) -> Result<()> {
-    use crate::balance::{BalanceCommand, BalancePort};
-    let spec = SerialSpec::parse_with_default(port, 9600)
-        .map_err(|e| anyhow::anyhow!("--balance {port}: {e}"))?;
-    let stream = crate::link::serial::open_port(&spec)
-        .with_context(|| format!("opening the balance on {spec}"))?;
-    let mut bal = BalancePort::new(stream);
-    bal.send(BalanceCommand::ContinuousPrint)
-        .await
-        .context("sending CP to the balance")?;
-    let mut started = false;
-    loop {
-        tokio::select! {
-            biased;
-            () = cancel.cancelled() => break,
-            m = steps.recv() => {
-                if let Some(UnitMsg::StepEvent { lines, .. }) = m {
-                    if [lines.v1, lines.c, lines.v2].iter().any(|l| *l != LineState::Vented) {
-                        started = true;
-                    }
-                }
-            }
-            r = bal.next_reading() => {
-                let r = r.context("reading the balance")?;
-                if !started { continue };
-                // The run time of the latest sample (continuous across link gaps).
-                let t = live.run_time_s();
-                let reading = MassReading { t_s: t, mass_kg: r.reading.mass_kg(), stable: r.reading.stable, raw_line: crate::balance::format_reading(&r.reading) };
-                if out.send(reading).await.is_err() {
-                    break;
-                }
-            }
-        }
-    }
-    let _ = bal.send(BalanceCommand::StopPrinting).await;
-    Ok(())
 }
 
 /// Parses `30`, `30s`, `1.5min`.
@@ -228,26 +190,68 @@ fn default_output() -> PathBuf {
     PathBuf::from("recordings-out").join(format!("run-{secs}.mcap"))
 }
 
-/// Runs `pumpbench run`; returns the process exit code.
-pub fn run(a: RunArgs) -> Result<u8> {
-    let link = if a.sim {
-        Link::Sim
+/// The link `--sim`, `--serial` or `--can` names.
+fn link_spec(a: &RunArgs) -> Result<LinkSpec> {
+    if a.sim {
+        Ok(LinkSpec::Memory)
     } else if let Some(s) = &a.serial {
-        Link::Serial(
+        Ok(LinkSpec::Serial(
             SerialSpec::parse_with_default(s, SERIAL_DEFAULT_BAUD)
                 .map_err(|e| anyhow::anyhow!("--serial {s}: {e}"))?,
-        )
+        ))
     } else if let Some(c) = &a.can {
-        Link::Can(
+        Ok(LinkSpec::Can(
             c.parse::<CanSpec>()
                 .map_err(|e| anyhow::anyhow!("--can {c}: {e}"))?,
-        )
+        ))
     } else {
         bail!("give one of --sim, --serial PORT[@BAUD], --can IFACE|slcan:PORT");
-    };
+    }
+}
+
+/// `--meta KEY=VALUE` pairs.
+fn parse_meta(items: &[String]) -> Result<BTreeMap<String, String>> {
+    let mut out = BTreeMap::new();
+    for item in items {
+        let Some((k, v)) = item.split_once('=') else {
+            bail!("--meta {item}: expected KEY=VALUE (e.g. --meta operator=ada)");
+        };
+        let k = k.trim();
+        if k.is_empty() || k.len() > 64 || v.len() > 4096 {
+            bail!("--meta {item}: the key must have 1 to 64 characters and the value at most 4096");
+        }
+        if out.insert(k.to_string(), v.to_string()).is_some() {
+            bail!("--meta {k}: given twice");
+        }
+    }
+    Ok(out)
+}
+
+/// Turns the flags into a validated plan (nothing is opened or written here).
+pub fn plan(a: &RunArgs) -> Result<RunPlan> {
+    let link = link_spec(a)?;
     if !a.sim && a.q_av_ul_s.is_none() && a.balance.is_none() {
         bail!("with a real unit give --q-av-ul-s (Q_av measured by hand) or --balance PORT (an OHAUS balance)");
     }
+    let clock = match a.sim_clock {
+        SimClock::Real => ClockKind::Real,
+        SimClock::Virtual if a.sim => ClockKind::Virtual,
+        SimClock::Virtual => {
+            bail!("--sim-clock virtual needs --sim (a real unit runs on the wall clock)")
+        }
+    };
+    let start_time_unix_ns = match &a.start_time {
+        None => None,
+        Some(_) if clock != ClockKind::Virtual => {
+            bail!("--start-time goes with --sim-clock virtual (a real run starts when it starts)")
+        }
+        Some(t) => Some(unix_ns_from_rfc3339(t).with_context(|| {
+            format!(
+                "--start-time {t}: expected an RFC 3339 time after 1970, e.g. 2026-12-15T09:30:00Z"
+            )
+        })?),
+    };
+    let meta = parse_meta(&a.meta)?;
     let cfg = build_config(&a.model)?;
     if a.model.p0_kpa.len() > 1 || a.model.freq_hz.len() > 1 {
         bail!("--p0-kpa and --freq-hz take one value each for `run`");
@@ -278,6 +282,9 @@ pub fn run(a: RunArgs) -> Result<u8> {
             p0_pa / 1e3,
             a.pressure_limit_kpa
         );
+    }
+    if !(a.zero_s >= 0.0 && a.zero_s <= 60.0) {
+        bail!("--zero-s = {} is out of range; allowed [0, 60]", a.zero_s);
     }
     // The simulated pump's truth: the nominal pump, then --truth, then the CLI overrides.
     let mut truth: Pump = cfg.pump.clone();
@@ -322,7 +329,6 @@ pub fn run(a: RunArgs) -> Result<u8> {
         heartbeat_timeout_ms: 500,
     };
     let steps = drive.sequence.len();
-    let warm_up = line_states(drive.sequence.warm_up_states());
     let cycle_s = steps as f64 / freq_hz;
     let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
     calib.first_steady_cycle = 1;
@@ -341,7 +347,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
             calib.mean_factor
         );
     }
-    let core_cfg = CoreConfig {
+    let core = CoreConfig {
         pump: nominal.clone(),
         options: cfg.options,
         drive: drive.clone(),
@@ -361,61 +367,54 @@ pub fn run(a: RunArgs) -> Result<u8> {
             },
         },
     };
-    let mut core = HostCore::new(core_cfg.clone()).context("setting up the signal chain")?;
     let output = a.output.clone().unwrap_or_else(default_output);
-    let mut meta = RunMetadata::default();
-    meta.run_config.insert(
+    let mut metadata = RunMetadata::default();
+    let rc = &mut metadata.run_config;
+    rc.insert(
         "cli_args".into(),
         std::env::args().collect::<Vec<_>>().join(" "),
     );
-    meta.run_config
-        .insert("pump_nominal".into(), serde_json::to_string(&nominal)?);
-    meta.run_config
-        .insert("pump_truth".into(), serde_json::to_string(&truth)?);
-    meta.run_config
-        .insert("p0_kpa".into(), (p0_pa / 1e3).to_string());
-    meta.run_config
-        .insert("freq_hz".into(), freq_hz.to_string());
-    meta.run_config.insert(
+    rc.insert("pump_nominal".into(), serde_json::to_string(&nominal)?);
+    rc.insert("pump_truth".into(), serde_json::to_string(&truth)?);
+    rc.insert("p0_kpa".into(), (p0_pa / 1e3).to_string());
+    rc.insert("freq_hz".into(), freq_hz.to_string());
+    rc.insert(
         "sequence".into(),
         serde_json::to_string(&drive.sequence.to_bits())?,
     );
-    meta.run_config
-        .insert("sample_rate_hz".into(), a.sample_rate_hz.to_string());
-    meta.run_config
-        .insert("samples_per_batch".into(), samples_per_batch.to_string());
-    meta.run_config
-        .insert("model_options".into(), serde_json::to_string(&cfg.options)?);
-    meta.run_config.insert("link".into(), link.to_string());
-    meta.calibration.insert(
+    rc.insert("sample_rate_hz".into(), a.sample_rate_hz.to_string());
+    rc.insert("samples_per_batch".into(), samples_per_batch.to_string());
+    rc.insert("model_options".into(), serde_json::to_string(&cfg.options)?);
+    rc.insert("link".into(), link.to_string());
+    rc.insert(
+        "clock".into(),
+        match clock {
+            ClockKind::Real => "real",
+            ClockKind::Virtual => "virtual",
+        }
+        .into(),
+    );
+    rc.insert("seed".into(), a.seed.to_string());
+    rc.insert("meta".into(), serde_json::to_string(&meta)?);
+    if let Some(n) = &a.note {
+        rc.insert("note".into(), n.clone());
+    }
+    rc.insert("core_config".into(), serde_json::to_string(&core)?);
+    metadata.calibration.insert(
         "sensor_chain".into(),
         serde_json::to_string(&SensorChainSettings::default())?,
     );
-    meta.calibration
+    metadata
+        .calibration
         .insert("mean_factor".into(), calib.mean_factor.to_string());
-    meta.run_config
-        .insert("core_config".into(), serde_json::to_string(&core_cfg)?);
-    let ropts = RecorderOptions {
-        create_dirs: true,
-        overwrite: a.overwrite,
-        ..RecorderOptions::default()
-    };
-    let recorder = Recorder::create_with(&output, &meta, &ropts)
-        .with_context(|| format!("creating {}", output.display()))?;
-
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
-    let live = Arc::new(LiveState::default());
-    let cancel = CancellationToken::new();
-    let session_cfg = SessionConfig {
+    let heartbeat = Duration::from_millis(100);
+    let seq_cfg = SequencerConfig {
+        watchdog: SequencerConfig::watchdog_for(&unit_config, heartbeat),
         unit_config,
-        warm_up,
+        warm_up: line_states(drive.sequence.warm_up_states()),
         steps,
         duration: a.duration,
-        heartbeat: Duration::from_millis(100),
-        show_status: !a.quiet,
+        heartbeat,
         drive: true,
         zero: Duration::from_secs_f64(a.zero_s),
         reconnect: if a.reconnect_timeout_s > 0.0 {
@@ -426,201 +425,141 @@ pub fn run(a: RunArgs) -> Result<u8> {
         } else {
             ReconnectPolicy::NEVER
         },
+        reconnects: !a.sim,
+        reply_timeout: Duration::from_secs(3),
+        drain: Duration::from_millis(300),
     };
-    let (end, unit_end) = rt.block_on(async {
-        let c = cancel.clone();
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                c.cancel();
+    let sim_unit = a.sim.then(|| {
+        let mut us = UnitSettings::new(truth.clone());
+        us.options = cfg.options;
+        us.sensors.noise_v = a.noise_v;
+        us.seed = a.seed;
+        us.faults.drop_tx_every = a.sim_drop_every;
+        us.faults.corrupt_tx_every = a.sim_corrupt_every;
+        us
+    });
+    let balance = match (&link, &a.balance) {
+        (LinkSpec::Memory, _) => BalancePlan::Sim(Box::new(SimBalance {
+            truth,
+            options: cfg.options,
+            drive,
+            seed: a.seed,
+            period: Duration::from_millis(200),
+        })),
+        (_, Some(port)) => BalancePlan::Ohaus(
+            SerialSpec::parse_with_default(port, 9600)
+                .map_err(|e| anyhow::anyhow!("--balance {port}: {e}"))?,
+        ),
+        (_, None) => BalancePlan::None,
+    };
+    let plan = RunPlan {
+        link,
+        sim_unit,
+        core,
+        seq: seq_cfg,
+        balance,
+        output,
+        recorder: RecorderOptions {
+            create_dirs: true,
+            overwrite: a.overwrite,
+            ..RecorderOptions::default()
+        },
+        metadata,
+        clock,
+        start_time_unix_ns,
+        stats_period: Duration::from_secs(1),
+    };
+    plan.validate()?;
+    Ok(plan)
+}
+
+/// The signal that stopped a run (its exit code is 128 + the number).
+fn listen_for_signals(cancel: CancellationToken) -> std::sync::Arc<std::sync::atomic::AtomicI32> {
+    use std::sync::atomic::{AtomicI32, Ordering};
+    let got = std::sync::Arc::new(AtomicI32::new(0));
+    let flag = got.clone();
+    // A small runtime of its own, so that the run's clock (real or virtual) is not involved.
+    std::thread::spawn(move || {
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_io()
+            .build()
+        else {
+            return;
+        };
+        rt.block_on(async move {
+            use tokio::signal::unix::{signal, SignalKind};
+            let (Ok(mut int), Ok(mut term), Ok(mut hup)) = (
+                signal(SignalKind::interrupt()),
+                signal(SignalKind::terminate()),
+                signal(SignalKind::hangup()),
+            ) else {
+                return;
+            };
+            loop {
+                let n = tokio::select! {
+                    _ = int.recv() => 2,
+                    _ = term.recv() => 15,
+                    _ = hup.recv() => 1,
+                };
+                if flag.swap(n, Ordering::SeqCst) != 0 {
+                    // A second signal during the stop: exit now, with the file as flushed.
+                    eprintln!("\nsecond signal: exiting at once; the recording is valid up to its last flushed chunk");
+                    std::process::exit(if n == 2 { 130 } else { 143 });
+                }
+                cancel.cancel();
             }
         });
-        let (bal_tx, bal_rx) = tokio::sync::mpsc::channel(256);
-        let (tap_tx, tap_rx) = tokio::sync::mpsc::channel(256);
-        let balance = async {
-            match (&link, &a.balance) {
-                (Link::Sim, _) => {
-                    sim_balance(
-                        truth.clone(),
-                        cfg.options,
-                        drive.clone(),
-                        tap_rx,
-                        bal_tx,
-                        live.clone(),
-                        a.seed,
-                        cancel.child_token(),
-                    )
-                    .await;
-                    Ok(())
-                }
-                (_, Some(port)) => {
-                    ohaus_balance(port, tap_rx, bal_tx, live.clone(), cancel.child_token()).await
-                }
-                (_, None) => Ok(()),
-            }
-        };
-        let session = async {
-            match &link {
-                Link::Sim => {
-                    let (host, unit_side) = memory_link(1 << 20);
-                    let mut us = UnitSettings::new(truth.clone());
-                    us.options = cfg.options;
-                    us.sensors.noise_v = a.noise_v;
-                    us.seed = a.seed;
-                    us.faults.drop_tx_every = a.sim_drop_every;
-                    us.faults.corrupt_tx_every = a.sim_corrupt_every;
-                    let unit_tx = faulty_unit_tx(unit_side.0, &us.faults);
-                    let unit = SimUnit::new(us).context("simulated unit")?;
-                    let unit_cancel = cancel.child_token();
-                    let unit_fut = run_unit(unit, unit_tx, unit_side.1, unit_cancel.clone());
-                    let session = async {
-                        let end = run_session(
-                            session_cfg,
-                            &mut core,
-                            OnceLink::new(host.0, host.1),
-                            Some(bal_rx),
-                            recorder.sender(),
-                            live.clone(),
-                            Some(tap_tx),
-                            cancel.clone(),
-                        )
-                        .await;
-                        unit_cancel.cancel();
-                        end
-                    };
-                    let (end, unit_end) = tokio::join!(session, unit_fut);
-                    anyhow::Ok((end, unit_end.map(|_| ()).map_err(|e| e.to_string())))
-                }
-                Link::Serial(spec) => {
-                    // Opened here first for a clear error; opened again after a loss.
-                    let first = open_serial::<HostMsg, UnitMsg>(spec)
-                        .with_context(|| format!("opening {spec}"))?;
-                    let mut first = Some(first);
-                    let connector = Reopen(|| {
-                        let pair = match first.take() {
-                            Some(p) => Ok(p),
-                            None => open_serial::<HostMsg, UnitMsg>(spec)
-                                .map_err(|e| format!("opening {spec}: {e}")),
-                        };
-                        std::future::ready(pair)
-                    });
-                    let end = run_session(
-                        session_cfg,
-                        &mut core,
-                        connector,
-                        Some(bal_rx),
-                        recorder.sender(),
-                        live.clone(),
-                        Some(tap_tx),
-                        cancel.clone(),
-                    )
-                    .await;
-                    Ok((end, Ok(())))
-                }
-                Link::Can(spec) => {
-                    let first = open_can::<HostMsg, UnitMsg>(spec)
-                        .await
-                        .with_context(|| format!("opening {spec}"))?;
-                    let mut first = Some(first);
-                    let connector = Reopen(|| {
-                        let first = first.take();
-                        async move {
-                            match first {
-                                Some(p) => Ok(p),
-                                None => open_can::<HostMsg, UnitMsg>(spec)
-                                    .await
-                                    .map_err(|e| format!("opening {spec}: {e}")),
-                            }
-                        }
-                    });
-                    let end = run_session(
-                        session_cfg,
-                        &mut core,
-                        connector,
-                        Some(bal_rx),
-                        recorder.sender(),
-                        live.clone(),
-                        Some(tap_tx),
-                        cancel.clone(),
-                    )
-                    .await;
-                    Ok((end, Ok(())))
-                }
-            }
-        };
-        let (r, b) = tokio::join!(session, balance);
-        if let Err(e) = b {
-            eprintln!("balance: {e:#}");
-        }
-        r
-    })?;
-    if let Some(z) = core.zero_outcome() {
-        if !a.quiet {
-            eprintln!("zero reading: {z}");
-        }
+    });
+    got
+}
+
+/// Runs `pumpbench run`; returns the process exit code.
+pub fn run(a: RunArgs) -> Result<u8> {
+    let plan = plan(&a)?;
+    let output = plan.output.clone();
+    let plot_events = Collected::default();
+    let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
+    if a.plot.is_some() {
+        subscribers.push(Box::new(Collector::new(plot_events.clone(), |e| {
+            matches!(
+                e,
+                RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::Lines(_)
+            )
+        })));
     }
-    let mut summary: Summary = core.summary();
-    let crc_errors = live.crc_errors.load(Ordering::Relaxed);
-    let _ = recorder.sender().record_blocking(
-        crate::record::Nanos::from_secs_f64(summary.duration_s.max(0.0)),
-        &crate::record::topics::LinkStats {
-            t_s: summary.duration_s,
-            messages: 0,
-            crc_errors,
-            decode_errors: 0,
-            dropped: 0,
-        },
-    );
-    let _ = recorder.sender().record_blocking(
-        crate::record::Nanos::from_secs_f64(summary.duration_s.max(0.0)),
-        &crate::record::topics::RunSummary {
-            t_s: summary.duration_s,
-            duration_s: summary.duration_s,
-            cycles_completed: summary.cycles,
-            outcome: format!("{end:?}"),
-            q_av_measured_ul_s: summary.q_av_measured_ul_s,
-            q_av_model_ul_s: summary.q_av_model_ul_s,
-        },
-    );
-    let rec_stats = recorder.stats();
-    let closed = recorder.close();
-    if let (Err(e), SessionEnd::RecorderFailed(_)) = (&closed, &end) {
+    let cancel = CancellationToken::new();
+    let signal = listen_for_signals(cancel.clone());
+    let report = execute(plan, subscribers, cancel)?;
+    let mut summary: Summary = report.summary;
+    if let Some(e) = &report.unit_error {
+        eprintln!("simulated unit: {e}");
+    }
+    if let (Err(e), SessionEnd::RecorderFailed(_)) = (&report.closed, &report.end) {
         // The run was stopped for it: the summary so far, then the error.
-        summary.output = output.display().to_string();
-        summary.crc_errors = crc_errors;
-        if a.json {
-            println!("{}", serde_json::to_string(&summary)?);
-        } else {
-            print_summary(&summary);
-        }
-        let cause = rec_stats
+        print_result(&summary, a.json)?;
+        let cause = report
+            .recorder_stats
             .first_error
             .clone()
             .unwrap_or_else(|| e.to_string());
         bail!(
             "writing {} failed after {} bytes: {cause}; the run was stopped and the lines vented. What was flushed before the failure stays in the file (`pumpbench replay` reads an unfinished file up to its last whole chunk)",
             output.display(),
-            rec_stats.bytes_written
+            report.recorder_stats.bytes_written
         );
     }
-    closed.with_context(|| format!("finishing {}", output.display()))?;
+    report
+        .closed
+        .with_context(|| format!("finishing {}", output.display()))?;
     summary.output = output.display().to_string();
-    summary.crc_errors = live.crc_errors.load(Ordering::Relaxed);
-    summary.dropped += rec_stats.total_dropped();
-    if let Err(e) = unit_end {
-        eprintln!("simulated unit: {e}");
-    }
-    if a.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
-        print_summary(&summary);
-    }
+    print_result(&summary, a.json)?;
     if let Some(plot) = &a.plot {
-        plot_recording(&output, plot)?;
+        plot_events_to(&plot_events.take(), &output, plot)?;
         if !a.json {
             println!("plot            {}", plot.display());
         }
     }
-    match end {
+    match report.end {
         SessionEnd::Completed | SessionEnd::Cancelled => {}
         SessionEnd::LinkLost(e) => bail!(
             "link lost: {e} (the recording {} is valid up to here)",
@@ -629,29 +568,101 @@ pub fn run(a: RunArgs) -> Result<u8> {
         SessionEnd::UnitRefused(e) => bail!("{e}"),
         SessionEnd::RecorderFailed(e) => bail!("writing {}: {e}", summary.output),
     }
-    Ok(if summary.dropped > 0 || summary.gaps > 0 {
-        3
-    } else {
-        0
+    let sig = signal.load(std::sync::atomic::Ordering::SeqCst);
+    Ok(match sig {
+        2 => 130,
+        n if n > 0 => 143,
+        _ if summary.dropped > 0 || summary.gaps > 0 => 3,
+        _ => 0,
     })
 }
 
-/// Draws Q(t) measured vs model (and the model's line pressures) from a recording.
+fn print_result(s: &Summary, json: bool) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if json {
+        writeln!(out, "{}", serde_json::to_string(s)?)?;
+    } else {
+        write_summary(&mut out, s)?;
+    }
+    out.flush().context("writing the summary to stdout")?;
+    Ok(())
+}
+
+/// Draws Q(t) measured vs model and the line pressures from the run's own events.
+fn plot_events_to(
+    events: &[(crate::record::Nanos, RunEvent)],
+    recording: &std::path::Path,
+    plot: &std::path::Path,
+) -> Result<()> {
+    let mut t = Vec::new();
+    let mut qm = Vec::new();
+    let mut qo = Vec::new();
+    let mut p: [Vec<f64>; 3] = Default::default();
+    for (_, e) in events {
+        match e {
+            RunEvent::QMeasured(q) => {
+                t.push(q.t_s);
+                qm.push(if q.calibrated {
+                    q.q_ul_s.unwrap_or(f64::NAN)
+                } else {
+                    f64::NAN
+                });
+            }
+            RunEvent::ModelQ(m) => qo.push(m.q_out_ul_s),
+            RunEvent::Lines(l) => {
+                for (i, c) in p.iter_mut().enumerate() {
+                    c.push(l.measured_kpa.map_or(l.model_kpa[i], |m| m[i]));
+                }
+            }
+            _ => {}
+        }
+    }
+    plot_series(recording, plot, &t, &p, &qm, &qo)
+}
+
+/// Draws Q(t) measured vs model (and the line pressures) from a recording.
 pub fn plot_recording(recording: &std::path::Path, plot: &std::path::Path) -> Result<()> {
     let (_, q, model) = super::replay::replay_file(recording, None)?;
     let t: Vec<f64> = q.iter().map(|x| x.t_s).collect();
     let qm: Vec<f64> = q
         .iter()
-        .map(|x| if x.calibrated { x.q_ul_s } else { f64::NAN })
+        .map(|x| {
+            if x.calibrated {
+                x.q_ul_s.unwrap_or(f64::NAN)
+            } else {
+                f64::NAN
+            }
+        })
         .collect();
     let qo: Vec<f64> = model.iter().map(|x| x.q_out_ul_s).collect();
     let rec = crate::record::Recording::open(recording)?;
     let lines: Vec<crate::record::topics::LinePressures> =
         rec.decode_topic()?.into_iter().map(|(_, m)| m).collect();
-    let p: Vec<Vec<f64>> = (0..3)
-        .map(|i| lines.iter().map(|l| l.measured_kpa[i]).collect())
-        .collect();
-    let n = t.len().min(p[0].len()).min(qo.len());
+    let p: [Vec<f64>; 3] = std::array::from_fn(|i| {
+        lines
+            .iter()
+            .map(|l| l.measured_kpa.map_or(l.model_kpa[i], |m| m[i]))
+            .collect()
+    });
+    plot_series(recording, plot, &t, &p, &qm, &qo)
+}
+
+fn plot_series(
+    recording: &std::path::Path,
+    plot: &std::path::Path,
+    t: &[f64],
+    p: &[Vec<f64>; 3],
+    qm: &[f64],
+    qo: &[f64],
+) -> Result<()> {
+    let n = t.len().min(p[0].len()).min(qo.len()).min(qm.len());
+    if n < 2 {
+        bail!(
+            "nothing to plot into {}: the run recorded fewer than 2 samples",
+            plot.display()
+        );
+    }
     // A gap in the data (a lost link) breaks every curve: a row of NaN between the points.
     let mut cols: [Vec<f64>; 6] = Default::default();
     let dt_min = t[..n]
@@ -688,112 +699,42 @@ pub fn plot_recording(recording: &std::path::Path, plot: &std::path::Path) -> Re
 
 /// Prints the summary for a person.
 pub fn print_summary(s: &Summary) {
+    let mut out = std::io::stdout().lock();
+    let _ = write_summary(&mut out, s);
+}
+
+/// Writes the summary for a person.
+pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result<()> {
     let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
-    println!("recording       {}", s.output);
-    println!(
+    writeln!(out, "recording       {}", s.output)?;
+    writeln!(
+        out,
         "duration        {:.2} s, {} whole cycles, {} samples, {} dropped, {} CRC errors",
         s.duration_s, s.cycles, s.samples, s.dropped, s.crc_errors
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "Q_av balance    {} ± {} µL/s",
         f(s.q_av_balance_ul_s),
         f(s.q_av_balance_stderr_ul_s)
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "Q_av measured   {} µL/s (calibrated Q(t) over whole steady cycles)",
         f(s.q_av_measured_ul_s)
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "Q_av model      {} µL/s (live model, nominal parameters)",
         f(s.q_av_model_ul_s)
-    );
-    println!("RMS(Q − model)  {} µL/s", f(s.q_rms_diff_ul_s));
+    )?;
+    writeln!(out, "RMS(Q − model)  {} µL/s", f(s.q_rms_diff_ul_s))?;
     if s.gaps > 0 {
-        println!(
+        writeln!(
+            out,
             "link gaps       {} ({:.2} s without data; the cycles they touch are left out)",
             s.gaps, s.gap_s
-        );
+        )?;
     }
-}
-
-/// The simulated balance: the true pump's model follows the unit's schedule (anchored by
-/// the first step event it sees, so lost frames do not change the truth) and gives the
-/// outlet volume; the mass of water (0.1 mg resolution, seeded noise) is read at 5 Hz.
-#[allow(clippy::too_many_arguments)]
-async fn sim_balance(
-    truth: Pump,
-    options: crate::model::pump::ModelOptions,
-    drive: crate::model::pump::Drive,
-    mut steps: tokio::sync::mpsc::Receiver<UnitMsg>,
-    out: tokio::sync::mpsc::Sender<MassReading>,
-    live: Arc<LiveState>,
-    seed: u64,
-    cancel: CancellationToken,
-) {
-    let Ok(mut model) = PumpModel::new(&truth, &options, drive.p0_pa, 1e-3) else {
-        return;
-    };
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0x0ba1_a4ce);
-    let noise =
-        Normal::new(0.0, 0.1e-6).unwrap_or_else(|_| Normal::new(0.0, 1e-12).expect("valid"));
-    let n = drive.sequence.len() as u64;
-    let step_s = 1.0 / drive.freq_hz;
-    // (origin unit time µs, run time of table edge 0 s)
-    let mut anchor: Option<(u64, f64)> = None;
-    let mut next_edge: u64 = 0;
-    let mut last_v = [0.0; 3];
-    let mut volume = 0.0;
-    let mut tick = tokio::time::interval(Duration::from_millis(200));
-    let tare_kg = 20e-3;
-    let advance = |model: &mut PumpModel, t: f64, last_v: &mut [f64; 3], volume: &mut f64| {
-        model.advance_to(t);
-        let v = model.volumes_m3();
-        let r = routes(model.commanded());
-        for m in 0..3 {
-            if r[m] == Route::Outlet {
-                *volume += v[m] - last_v[m];
-            }
-        }
-        *last_v = v;
-    };
-    loop {
-        tokio::select! {
-            biased;
-            () = cancel.cancelled() => break,
-            m = steps.recv() => {
-                let Some(UnitMsg::StepEvent { t_edge_us, step_index, cycle_index, lines }) = m else {
-                    if m.is_none() { break } else { continue }
-                };
-                let vented = [lines.v1, lines.c, lines.v2].iter().all(|l| *l == LineState::Vented);
-                if anchor.is_none() && !vented {
-                    let k = u64::from(cycle_index) * n + u64::from(step_index);
-                    let (origin, t0) = if u64::from(step_index) >= n {
-                        (t_edge_us.0, n as f64 * step_s)
-                    } else {
-                        let origin = t_edge_us.0.saturating_sub(((k + n) as f64 * step_s * 1e6) as u64);
-                        (origin, n as f64 * step_s)
-                    };
-                    anchor = Some((origin, t0));
-                    model.command(drive.sequence.warm_up_states());
-                }
-            }
-            _ = tick.tick() => {
-                let Some((origin, t0)) = anchor else { continue };
-                let now = live.unit_time_us.load(Ordering::Relaxed);
-                let t = (now.saturating_sub(origin)) as f64 * 1e-6;
-                while t0 + next_edge as f64 * step_s <= t {
-                    advance(&mut model, t0 + next_edge as f64 * step_s, &mut last_v, &mut volume);
-                    model.command(drive.sequence.states(next_edge as usize));
-                    next_edge += 1;
-                }
-                advance(&mut model, t, &mut last_v, &mut volume);
-                let mass = tare_kg + volume * WATER_DENSITY_20C_KG_M3 + noise.sample(&mut rng);
-                let mass = (mass / 1e-7).round() * 1e-7; // 0.1 mg resolution
-                let line = format!("{:>12.4} g", mass * 1e3);
-                if out.send(MassReading { t_s: t, mass_kg: mass, stable: true, raw_line: line }).await.is_err() {
-                    break;
-                }
-            }
-        }
-    }
+    Ok(())
 }

@@ -32,7 +32,7 @@ pub struct SimUnitArgs {
     #[arg(long, value_name = "IFACE")]
     pub can: Option<String>,
     /// The unit's true pump (paper's preset).
-    #[arg(long, value_enum, default_value = "I")]
+    #[arg(long, default_value = "I")]
     pub pump: Preset,
     /// Largest p0 the unit's regulators supply, kPa: a Configure asking for more is refused
     /// (`PressureLimit`) whatever its own limit says.

@@ -7,8 +7,8 @@
 pub mod nelder_mead;
 
 use crate::model::pump::{ParamError, Pump};
-use crate::record::{Nanos, TopicMessage};
-use crate::service::core::{CoreConfig, CoreError, HostCore, Sink, Summary};
+use crate::service::core::{CoreConfig, CoreError, HostCore, Summary};
+use crate::service::events::Discard;
 use crate::service::inputs::{feed, CoreInput};
 
 /// A parameter `fit` can vary.
@@ -160,12 +160,6 @@ pub struct FitReport {
     pub evaluations: usize,
     /// Whether the simplex met its tolerances.
     pub converged: bool,
-}
-
-struct Discard;
-
-impl Sink for Discard {
-    fn put<M: TopicMessage>(&mut self, _: Nanos, _: &M) {}
 }
 
 /// The fit's objective, (µL/s)²: RMS(Q − model)² + w·(Q_av model − Q_av balance)². The

@@ -72,10 +72,12 @@ pub trait MsgRx<M> {
     fn stats(&self) -> LinkStats;
 }
 
+pub mod any;
 pub mod can;
 pub mod memory;
 pub mod serial;
 pub mod stream;
 
+pub use any::{open_host_link, HostRx, HostTx, LinkSpec};
 pub use memory::{memory_link, FaultStats, Faults, FaultyTx, HostEnd, UnitEnd};
 pub use stream::{split_stream, StreamRx, StreamTx};

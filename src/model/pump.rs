@@ -58,20 +58,56 @@ pub struct Pump {
 }
 
 /// The paper's three pumps.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Preset {
     /// Valves and chamber 2.5 mm diameter, all 530 µm thick.
-    #[value(name = "I")]
     #[serde(rename = "I")]
     I,
     /// Valves 2.0 mm diameter, all 530 µm thick.
-    #[value(name = "II")]
     #[serde(rename = "II")]
     II,
     /// Valves 2.5 mm, chamber 440 µm thick, valves 530 µm.
-    #[value(name = "III")]
     #[serde(rename = "III")]
     III,
+}
+
+/// A name that is not one of the allowed values.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{given}` is not one of {allowed}")]
+pub struct UnknownName {
+    /// What was given.
+    pub given: String,
+    /// The allowed names.
+    pub allowed: &'static str,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "I" | "i" | "1" => Ok(Preset::I),
+            "II" | "ii" | "2" => Ok(Preset::II),
+            "III" | "iii" | "3" => Ok(Preset::III),
+            _ => Err(UnknownName {
+                given: s.to_string(),
+                allowed: "I, II, III",
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for FlowArea {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "projected" => Ok(FlowArea::Projected),
+            "surface" => Ok(FlowArea::Surface),
+            _ => Err(UnknownName {
+                given: s.to_string(),
+                allowed: "projected, surface",
+            }),
+        }
+    }
 }
 
 impl Preset {
@@ -114,7 +150,7 @@ impl Pump {
 }
 
 /// Flow integral: DESIGN's projected area (volume-conserving) or the paper's surface element.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FlowArea {
     /// Q_m = −2πR² ∫_{ξ0}^1 ẇ ξ dξ (default).

@@ -1,4 +1,4 @@
-//! The recorder: one MCAP file per run (DESIGN §"Recordings (MCAP)").
+//! The recorder: one MCAP file per run (README §"Recordings").
 //!
 //! ```text
 //!  link / signal / model / balance tasks
@@ -30,9 +30,9 @@ pub use reader::{
     StreamingReader, TolerantRead,
 };
 pub use topics::{
-    BalanceReading, DeltaP, LineCodes, LinePressures, LinkGap, LinkStats, ModelQ, QMeasured,
-    RawBatch, RunSummary, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus, UnitStep,
-    MESSAGE_ENCODING, SCHEMA_ENCODING,
+    BalanceReading, DeltaP, FoxgloveLog, FoxgloveTime, LineCodes, LinePressures, LinkGap,
+    LinkStats, ModelQ, QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage,
+    UnitFault, UnitStatus, UnitStep, MESSAGE_ENCODING, RECORDING_FORMAT, SCHEMA_ENCODING,
 };
 pub use writer::{
     versions_metadata, RecordSender, Recorder, RecorderOptions, RecorderStats, RecordingSummary,

@@ -55,6 +55,7 @@ impl Seek for FillingDisk {
 
 fn batch(i: u32) -> RawBatch {
     RawBatch {
+        t_s: 0.0,
         t0_us: u64::from(i) * 48_000,
         dt_us: 1000,
         sequence: i,

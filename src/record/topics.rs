@@ -7,11 +7,14 @@
 //! tests check that every serialized field appears in the schema with the
 //! right JSON type and vice versa.
 //!
-//! Conventions: `t_s` is host time in seconds since the start of the run
-//! (the same clock as the signal chain and the model); `t_unit_us` / `t0_us`
-//! are the control unit's own clock in microseconds. Line arrays are in the
-//! order `[V1, C, V2]`. Non-finite `f64` values are written as JSON `null`
-//! (serde_json's behaviour) and read back as NaN.
+//! Conventions (one time base): every message's MCAP log time is the run's start on
+//! the wall clock (Unix ns, `run_config.start_time_utc`) plus its run time; `t_s` is that
+//! run time in seconds since the origin (the unit time of the warm-up edge, where the
+//! model's lines start at 0 Pa), negative before it (the zero reading); `t_unit_us` /
+//! `t0_us` are the control unit's own clock in microseconds. Line arrays are in the
+//! order `[V1, C, V2]`. An absent value is omitted from the message (its field is not
+//! `required`), never written as `null`; no schema uses a type array, so Foxglove and
+//! Lichtblick parse every topic.
 
 use std::fmt;
 
@@ -55,11 +58,13 @@ pub enum Topic {
     RunSummary,
     /// `/link/gap`: the link was lost, or came back after a loss ([`LinkGap`]).
     LinkGap,
+    /// `/log`: every line the run prints, as `foxglove.Log` ([`FoxgloveLog`]).
+    Log,
 }
 
 impl Topic {
     /// Every topic, in channel-id order.
-    pub const ALL: [Topic; 13] = [
+    pub const ALL: [Topic; 14] = [
         Topic::UnitRawBatch,
         Topic::SignalVolts,
         Topic::SignalDeltaP,
@@ -73,6 +78,7 @@ impl Topic {
         Topic::LinkStats,
         Topic::RunSummary,
         Topic::LinkGap,
+        Topic::Log,
     ];
 
     /// Number of topics.
@@ -94,6 +100,7 @@ impl Topic {
             Topic::LinkStats => "/link/stats",
             Topic::RunSummary => "/run/summary",
             Topic::LinkGap => "/link/gap",
+            Topic::Log => "/log",
         }
     }
 
@@ -113,6 +120,7 @@ impl Topic {
             Topic::LinkStats => "pumpbench.LinkStats",
             Topic::RunSummary => "pumpbench.RunSummary",
             Topic::LinkGap => "pumpbench.LinkGap",
+            Topic::Log => "foxglove.Log",
         }
     }
 
@@ -132,6 +140,7 @@ impl Topic {
             Topic::UnitRawBatch => (
                 "Raw ADC counts at full rate, batched as sent by the unit.",
                 vec![
+                    ("t_s", num(), "Run time of the first sample, s."),
                     ("t0_us", int(), "Unit time of the first sample of the first channel, µs."),
                     ("dt_us", int(), "Time between consecutive samples of one channel, µs."),
                     ("sequence", int(), "Batch counter from the unit (+1 per batch, wrapping); a gap means lost batches."),
@@ -159,7 +168,7 @@ impl Topic {
                 "Measured flow from dP.",
                 vec![
                     ("t_s", num(), "Host time since run start, s."),
-                    ("q_ul_s", num(), "Flow, uL/s (mm^3/s)."),
+                    ("q_ul_s", optional(num()), "Flow, uL/s (mm^3/s); omitted until Q_av is known (calibrated false)."),
                     ("calibrated", boolean(), "True once scaled by a Q_av calibration; false while it is raw dP scaled by a provisional factor."),
                 ],
             ),
@@ -178,13 +187,14 @@ impl Topic {
                 "Pneumatic line pressures [V1, C, V2], measured and modelled.",
                 vec![
                     ("t_s", num(), "Host time since run start, s."),
-                    ("measured_kpa", fixed_array(num(), 3), "Measured gauge pressure per line [V1, C, V2], kPa; null where no sensor is fitted."),
+                    ("measured_kpa", optional(fixed_array(num(), 3)), "Measured gauge pressure per line [V1, C, V2], kPa; omitted where the line sensors are not fitted."),
                     ("model_kpa", fixed_array(num(), 3), "Modelled gauge pressure per line [V1, C, V2], kPa."),
                 ],
             ),
             Topic::UnitStep => (
                 "A step edge applied by the unit.",
                 vec![
+                    ("t_s", num(), "Run time of the edge, s."),
                     ("t_unit_us", int(), "Unit time at which the valve outputs changed, µs."),
                     ("step_index", int(), "Index into the sequence table (0-based)."),
                     ("cycle_index", int(), "Cycle number since start (0-based)."),
@@ -194,7 +204,7 @@ impl Topic {
             Topic::BalanceReading => (
                 "One balance reading.",
                 vec![
-                    ("t_s", num(), "Host time since run start at which the line was received, s."),
+                    ("t_s", num(), "Run time at which the line was received, s."),
                     ("mass_g", num(), "Mass, g."),
                     ("stable", boolean(), "The balance marked the reading stable."),
                     ("raw_line", string(), "The line as received (without line terminator)."),
@@ -203,7 +213,7 @@ impl Topic {
             Topic::UnitStatus => (
                 "Unit status, answering a heartbeat.",
                 vec![
-                    ("t_s", num(), "Host time since run start at reception, s."),
+                    ("t_s", num(), "Run time when the status was made (mapped from the unit's clock), s."),
                     ("t_unit_us", int(), "Unit time when the status was made, µs."),
                     ("state_code", int(), "Run state: 0 Unconfigured, 1 Idle, 2 Armed, 3 Running, 4 Vented."),
                     ("state", string(), "Run state name."),
@@ -214,7 +224,7 @@ impl Topic {
             Topic::UnitFault => (
                 "A fault reported by the unit.",
                 vec![
-                    ("t_s", num(), "Host time since run start at reception, s."),
+                    ("t_s", num(), "Run time of the fault (mapped from the unit's clock), s."),
                     ("t_unit_us", int(), "Unit time of the fault, µs."),
                     ("code_index", int(), "Fault code wire value (firmware-protocol FaultCode index)."),
                     ("code", string(), "Fault code name."),
@@ -222,24 +232,24 @@ impl Topic {
                 ],
             ),
             Topic::LinkStats => (
-                "Link counters since the link was opened (monotone).",
+                "Link counters since the run started (monotone, summed over reconnections), written every second and at the end.",
                 vec![
-                    ("t_s", num(), "Host time since run start, s."),
+                    ("t_s", num(), "Run time, s."),
                     ("messages", int(), "Messages decoded."),
                     ("crc_errors", int(), "Frames dropped for a bad checksum."),
                     ("decode_errors", int(), "Frames dropped for bad framing or content."),
-                    ("dropped", int(), "Messages dropped for lack of queue space."),
+                    ("dropped", int(), "Records the recorder dropped for lack of queue space."),
                 ],
             ),
             Topic::RunSummary => (
                 "The outcome of the run, written once at the end.",
                 vec![
-                    ("t_s", num(), "Host time since run start at the end, s."),
+                    ("t_s", num(), "Run time at the end (the last sample), s."),
                     ("duration_s", num(), "Duration of the sequence, s."),
                     ("cycles_completed", int(), "Whole pump cycles completed."),
-                    ("outcome", string(), "How the run ended: completed, cancelled, fault, error."),
-                    ("q_av_measured_ul_s", nullable_num(), "Average flow from the balance or given by hand, uL/s; null when unknown."),
-                    ("q_av_model_ul_s", nullable_num(), "Average flow predicted by the model, uL/s; null when unknown."),
+                    ("outcome", string(), "How the run ended: Completed, Cancelled, LinkLost, UnitRefused, RecorderFailed."),
+                    ("q_av_measured_ul_s", optional(num()), "Average flow from the balance or given by hand, uL/s; omitted when unknown."),
+                    ("q_av_model_ul_s", optional(num()), "Average flow predicted by the model, uL/s; omitted when unknown."),
                 ],
             ),
             Topic::LinkGap => (
@@ -255,6 +265,7 @@ impl Topic {
                     ("unit_clock_reset", boolean(), "The unit's clock restarted (a power-cycled unit): run time across the gap comes from the host's wall clock."),
                 ],
             ),
+            Topic::Log => return foxglove_log_schema(),
         };
         object_schema(self.schema_name(), description, &properties)
     }
@@ -277,9 +288,14 @@ type Prop = (&'static str, Value, &'static str);
 fn num() -> Value {
     json!({"type": "number"})
 }
-fn nullable_num() -> Value {
-    json!({"type": ["number", "null"]})
+/// Marks a property as optional: it is left out of `required` (the marker is removed).
+fn optional(mut schema: Value) -> Value {
+    if let Value::Object(map) = &mut schema {
+        map.insert(OPTIONAL.into(), Value::Bool(true));
+    }
+    schema
 }
+const OPTIONAL: &str = "x-optional";
 fn int() -> Value {
     json!({"type": "integer", "minimum": 0})
 }
@@ -310,19 +326,18 @@ fn lines_schema() -> Value {
 
 fn object_schema(title: &str, description: &str, props: &[Prop]) -> Value {
     let mut properties = serde_json::Map::new();
+    let mut required = Vec::new();
     for (name, schema, doc) in props {
         let mut schema = schema.clone();
         if let Value::Object(map) = &mut schema {
+            if map.remove(OPTIONAL).is_none() {
+                required.push(*name);
+            }
             map.entry("description")
                 .or_insert_with(|| Value::String((*doc).to_string()));
         }
         properties.insert((*name).to_string(), schema);
     }
-    let required: Vec<&str> = props
-        .iter()
-        .filter(|(_, s, _)| !is_nullable(s))
-        .map(|(n, _, _)| *n)
-        .collect();
     json!({
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
@@ -334,8 +349,42 @@ fn object_schema(title: &str, description: &str, props: &[Prop]) -> Value {
     })
 }
 
-fn is_nullable(schema: &Value) -> bool {
-    matches!(schema.get("type"), Some(Value::Array(types)) if types.iter().any(|t| t == "null"))
+/// Foxglove's `foxglove.Log` schema (JSON), as Foxglove and Lichtblick expect it for
+/// their log panels: `timestamp` {sec, nsec} on the wall clock, `level` 1 debug … 5 fatal.
+fn foxglove_log_schema() -> Value {
+    json!({
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "foxglove.Log",
+        "description": "A log message",
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "title": "time",
+                "description": "Timestamp of the log message (wall clock)",
+                "properties": {
+                    "sec": {"type": "integer", "minimum": 0},
+                    "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}
+                },
+                "required": ["sec", "nsec"]
+            },
+            "level": {
+                "title": "foxglove.LogLevel",
+                "description": "Log level: 0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal",
+                "type": "integer",
+                "enum": [0, 1, 2, 3, 4, 5]
+            },
+            "message": {"type": "string", "description": "Log message"},
+            "name": {"type": "string", "description": "Process or node name"},
+            "file": {"type": "string", "description": "Filename"},
+            "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"}
+        },
+        "required": ["timestamp", "level", "message", "name", "file", "line"]
+    })
+}
+
+fn nan() -> f64 {
+    f64::NAN
 }
 
 /// Deserializes an `f64` that may have been written as `null` (non-finite) into NaN.
@@ -354,9 +403,12 @@ fn arr3_f64_or_nan<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error
 }
 
 /// `/unit/raw_batch`: raw ADC counts at full rate, as batched by the unit.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawBatch {
+    /// Run time of the first sample, s (NaN in recordings of format 1).
+    #[serde(default = "nan", deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
     /// Unit time of the first sample of the first channel, µs.
     pub t0_us: u64,
     /// Time between consecutive samples of one channel, µs.
@@ -370,8 +422,10 @@ pub struct RawBatch {
 }
 
 impl From<&SampleBatch> for RawBatch {
+    /// The batch with `t_s` NaN: the caller maps the unit time to run time.
     fn from(batch: &SampleBatch) -> Self {
         RawBatch {
+            t_s: f64::NAN,
             t0_us: batch.t_first_us.as_us(),
             dt_us: batch.sample_period_us,
             sequence: batch.sequence,
@@ -430,9 +484,9 @@ pub struct QMeasured {
     /// Host time since run start, s.
     #[serde(deserialize_with = "f64_or_nan")]
     pub t_s: f64,
-    /// Flow, µL/s (mm³/s).
-    #[serde(deserialize_with = "f64_or_nan")]
-    pub q_ul_s: f64,
+    /// Flow, µL/s (mm³/s); `None` (omitted) until Q_av is known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_ul_s: Option<f64>,
     /// True once scaled by a Q_av calibration.
     pub calibrated: bool,
 }
@@ -476,9 +530,10 @@ pub struct LinePressures {
     /// Host time since run start, s.
     #[serde(deserialize_with = "f64_or_nan")]
     pub t_s: f64,
-    /// Measured gauge pressure per line, kPa; NaN (written as null) where no sensor is fitted.
-    #[serde(deserialize_with = "arr3_f64_or_nan")]
-    pub measured_kpa: [f64; 3],
+    /// Measured gauge pressure per line, kPa; `None` (omitted) where the line sensors
+    /// are not fitted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measured_kpa: Option<[f64; 3]>,
     /// Modelled gauge pressure per line, kPa.
     #[serde(deserialize_with = "arr3_f64_or_nan")]
     pub model_kpa: [f64; 3],
@@ -523,9 +578,12 @@ impl LineCodes {
 }
 
 /// `/unit/step`: a step edge applied by the unit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct UnitStep {
+    /// Run time of the edge, s (NaN in recordings of format 1).
+    #[serde(default = "nan", deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
     /// Unit time at which the valve outputs changed, µs.
     pub t_unit_us: u64,
     /// Index into the sequence table (0-based).
@@ -709,14 +767,69 @@ pub struct RunSummary {
     pub cycles_completed: u64,
     /// How the run ended: `completed`, `cancelled`, `fault`, `error`.
     pub outcome: String,
-    /// Average flow from the balance or given by hand, µL/s.
+    /// Average flow from the balance or given by hand, µL/s (omitted when unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_av_measured_ul_s: Option<f64>,
-    /// Average flow predicted by the model, µL/s.
+    /// Average flow predicted by the model, µL/s (omitted when unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_av_model_ul_s: Option<f64>,
 }
 
 impl TopicMessage for RunSummary {
     const TOPIC: Topic = Topic::RunSummary;
+}
+
+/// The recording format written by this version (in the `versions` metadata as
+/// `recording_format`). Raised whenever a topic's fields or the time base change;
+/// 2: one time base (wall-clock log times, run time `t_s` on every topic), `/log`,
+/// absent values omitted.
+pub const RECORDING_FORMAT: u32 = 2;
+
+/// A `foxglove.Log` time: seconds and nanoseconds since the Unix epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FoxgloveTime {
+    /// Whole seconds.
+    pub sec: u64,
+    /// Nanoseconds, 0 ..= 999,999,999.
+    pub nsec: u32,
+}
+
+impl FoxgloveTime {
+    /// From Unix nanoseconds.
+    pub fn from_unix_ns(ns: u64) -> Self {
+        FoxgloveTime {
+            sec: ns / 1_000_000_000,
+            nsec: (ns % 1_000_000_000) as u32,
+        }
+    }
+
+    /// As Unix nanoseconds (saturating).
+    pub fn unix_ns(self) -> u64 {
+        self.sec
+            .saturating_mul(1_000_000_000)
+            .saturating_add(u64::from(self.nsec))
+    }
+}
+
+/// `/log`: one line the run printed, in Foxglove's `foxglove.Log` form.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FoxgloveLog {
+    /// Wall-clock time of the line (= the message's log time).
+    pub timestamp: FoxgloveTime,
+    /// 1 debug, 2 info, 3 warning, 4 error, 5 fatal.
+    pub level: u8,
+    /// The line.
+    pub message: String,
+    /// Who said it (`pumpbench.session`, `pumpbench.core`, …).
+    pub name: String,
+    /// Source file (empty: not recorded).
+    pub file: String,
+    /// Source line (0: not recorded).
+    pub line: u32,
+}
+
+impl TopicMessage for FoxgloveLog {
+    const TOPIC: Topic = Topic::Log;
 }
 
 #[cfg(test)]
@@ -762,11 +875,6 @@ mod tests {
                     .ok_or_else(|| format!("{path}.{k}: not in schema"))?;
                 check(sub, v, &format!("{path}.{k}"))?;
             }
-            for k in props.keys() {
-                if !obj.contains_key(k) {
-                    return Err(format!("{path}.{k}: in schema, missing from message"));
-                }
-            }
             for r in schema["required"].as_array().into_iter().flatten() {
                 if !obj.contains_key(r.as_str().unwrap_or_default()) {
                     return Err(format!("{path}.{r}: required"));
@@ -787,6 +895,7 @@ mod tests {
     #[test]
     fn every_message_matches_its_schema_and_round_trips() {
         check_msg(RawBatch {
+            t_s: -0.25,
             t0_us: 1_000_000,
             dt_us: 1000,
             sequence: 7,
@@ -805,8 +914,13 @@ mod tests {
         });
         check_msg(QMeasured {
             t_s: 1.0,
-            q_ul_s: 0.25,
+            q_ul_s: Some(0.25),
             calibrated: true,
+        });
+        check_msg(QMeasured {
+            t_s: -1.0,
+            q_ul_s: None,
+            calibrated: false,
         });
         check_msg(ModelQ {
             t_s: 1.0,
@@ -818,10 +932,16 @@ mod tests {
         });
         check_msg(LinePressures {
             t_s: 2.0,
-            measured_kpa: [1.0, 2.0, 3.0],
+            measured_kpa: Some([1.0, 2.0, 3.0]),
+            model_kpa: [-1.0, 0.0, 1.0],
+        });
+        check_msg(LinePressures {
+            t_s: 2.0,
+            measured_kpa: None,
             model_kpa: [-1.0, 0.0, 1.0],
         });
         check_msg(UnitStep {
+            t_s: 0.0,
             t_unit_us: 5,
             step_index: 3,
             cycle_index: 9,
@@ -860,20 +980,51 @@ mod tests {
             attempts: 3,
             unit_clock_reset: true,
         });
+        check_msg(FoxgloveLog {
+            timestamp: FoxgloveTime::from_unix_ns(1_765_800_000_123_456_789),
+            level: 3,
+            message: "link lost".into(),
+            name: "pumpbench.session".into(),
+            file: String::new(),
+            line: 0,
+        });
     }
 
     #[test]
-    fn non_finite_values_read_back_as_nan() {
-        let msg = LinePressures {
+    fn no_schema_uses_a_type_array_or_null() {
+        fn walk(v: &Value, path: &str) {
+            match v {
+                Value::Object(m) => {
+                    if let Some(t) = m.get("type") {
+                        assert!(t.is_string(), "{path}: type {t} is not one string");
+                        assert_ne!(t, "null", "{path}");
+                    }
+                    assert!(!m.contains_key(OPTIONAL), "{path}: marker left in");
+                    for (k, sub) in m {
+                        walk(sub, &format!("{path}.{k}"));
+                    }
+                }
+                Value::Array(a) => a.iter().for_each(|x| walk(x, path)),
+                _ => {}
+            }
+        }
+        for t in Topic::ALL {
+            walk(&t.json_schema(), t.name());
+        }
+    }
+
+    #[test]
+    fn absent_values_are_omitted_and_old_nulls_read_as_nan() {
+        let msg = QMeasured {
             t_s: 1.0,
-            measured_kpa: [f64::NAN, 1.0, f64::INFINITY],
-            model_kpa: [0.0; 3],
+            q_ul_s: None,
+            calibrated: false,
         };
         let text = serde_json::to_string(&msg).unwrap();
-        assert!(text.contains("null"), "{text}");
-        let back: LinePressures = serde_json::from_str(&text).unwrap();
-        assert!(back.measured_kpa[0].is_nan() && back.measured_kpa[2].is_nan());
-        assert_eq!(back.measured_kpa[1], 1.0);
+        assert!(!text.contains("null") && !text.contains("q_ul_s"), "{text}");
+        let back: LinePressures =
+            serde_json::from_str(r#"{"t_s":1.0,"model_kpa":[null,1.0,2.0]}"#).unwrap();
+        assert!(back.model_kpa[0].is_nan() && back.measured_kpa.is_none());
     }
 
     #[test]

@@ -447,6 +447,13 @@ impl RecordSender {
         Ok(())
     }
 
+    /// Asks the writer to finish its chunk and flush it, without waiting (a recording on
+    /// the virtual clock flushes on run time, as a real one does on the wall clock).
+    pub fn request_flush(&self) {
+        let (done, _) = mpsc::sync_channel(1);
+        let _ = self.tx.send(Command::Flush { done });
+    }
+
     /// The counters so far.
     pub fn stats(&self) -> RecorderStats {
         self.shared.stats()
@@ -725,6 +732,10 @@ pub fn versions_metadata() -> BTreeMap<String, String> {
             firmware_protocol::PROTOCOL_VERSION.to_string(),
         ),
         ("mcap_rust".to_string(), mcap::VERSION.to_string()),
+        (
+            "recording_format".to_string(),
+            crate::record::topics::RECORDING_FORMAT.to_string(),
+        ),
     ])
 }
 
@@ -737,6 +748,10 @@ fn write_initial_metadata<W: Write + Seek>(
         (METADATA_VERSIONS, versions_metadata()),
         (METADATA_CALIBRATION, metadata.calibration.clone()),
     ] {
+        if entries.is_empty() && name != METADATA_VERSIONS {
+            // Written later (a run's configuration once its start time is known).
+            continue;
+        }
         writer.write_metadata(&mcap::records::Metadata {
             name: name.to_string(),
             metadata: entries,

@@ -11,9 +11,10 @@ use crate::model::pump::{Drive, ModelOptions, Pump};
 use crate::model::sequence::routes;
 use crate::model::sim::PumpModel;
 use crate::record::topics::{
-    DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SignalVolts, UnitStep,
+    DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SignalVolts, UnitFault,
+    UnitStatus, UnitStep,
 };
-use crate::record::{Nanos, TopicMessage};
+use crate::service::events::{At, EventSink, RunEvent};
 use crate::signal::calib::{Calibrator, CalibratorSettings, RmsDiff};
 use crate::signal::chain::{
     ChannelLayout, SensorChain, SensorChainSettings, ZeroReading, ZeroSettings,
@@ -21,12 +22,6 @@ use crate::signal::chain::{
 use crate::signal::error::SignalError;
 use firmware_protocol::{LineState, LineStates, SampleBatch, UnitMsg};
 use serde::{Deserialize, Serialize};
-
-/// Where the core's records go (the recorder, or a collector in tests and replay).
-pub trait Sink {
-    /// Records one message at `log_time` (unit time since the origin, ns).
-    fn put<M: TopicMessage>(&mut self, log_time: Nanos, msg: &M);
-}
 
 /// Everything the core needs to know about the run (stored in the recording's metadata
 /// as `run_config.core_config`, so `replay` rebuilds the same core).
@@ -308,7 +303,11 @@ impl HostCore {
     /// The link was lost. The open cycle is abandoned; samples are recorded raw only until
     /// the run restarts with a warm-up edge after [`HostCore::on_link_restored`]. Recorded
     /// on `/link/gap` (event "lost"); `replay` calls this again from that record.
-    pub fn on_link_lost(&mut self, reason: &str, sink: &mut impl Sink) -> Result<(), CoreError> {
+    pub fn on_link_lost(
+        &mut self,
+        reason: &str,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
         if self.link_down.is_some() {
             return Ok(());
         }
@@ -317,9 +316,9 @@ impl HostCore {
             t_lost_s: t,
             restored: None,
         });
-        sink.put(
-            Self::nanos(t),
-            &LinkGap {
+        sink.emit(
+            At::Run(t),
+            RunEvent::LinkGap(LinkGap {
                 t_s: t,
                 event: LinkGap::LOST.into(),
                 reason: reason.to_string(),
@@ -328,7 +327,7 @@ impl HostCore {
                 wall_gap_s: 0.0,
                 attempts: 0,
                 unit_clock_reset: false,
-            },
+            }),
         );
         if !self.running {
             return Ok(());
@@ -356,7 +355,7 @@ impl HostCore {
 
     /// The restart edge after a gap at unit time `t_edge_us`: the run-time axis (shifted if
     /// the unit's clock restarted), the edge and cycle numbering and the steady bound.
-    fn resume(&mut self, t_edge_us: u64, sink: &mut impl Sink) -> f64 {
+    fn resume(&mut self, t_edge_us: u64, sink: &mut impl EventSink) -> f64 {
         let down = self.link_down.take().unwrap_or_default();
         let (wall_gap_s, attempts) = down.restored.unwrap_or((0.0, 0));
         let t_cont = self.t_s(t_edge_us);
@@ -386,9 +385,9 @@ impl HostCore {
         self.schedule_t0_s = Some(t + n as f64 * step_s - self.edge_base as f64 * step_s);
         self.next_sequence = None;
         self.gaps.push((down.t_lost_s, t));
-        sink.put(
-            Self::nanos(t),
-            &LinkGap {
+        sink.emit(
+            At::Run(t),
+            RunEvent::LinkGap(LinkGap {
                 t_s: t,
                 event: LinkGap::RESUMED.into(),
                 reason: String::new(),
@@ -397,7 +396,7 @@ impl HostCore {
                 wall_gap_s,
                 attempts,
                 unit_clock_reset: reset,
-            },
+            }),
         );
         t
     }
@@ -422,10 +421,6 @@ impl HostCore {
             }
         }
         out
-    }
-
-    fn nanos(t_s: f64) -> Nanos {
-        Nanos::from_secs_f64(t_s.max(0.0))
     }
 
     /// Q_av known (from the balance or given), m³/s, with its standard error.
@@ -455,7 +450,11 @@ impl HostCore {
     }
 
     /// Handles one message from the unit.
-    pub fn on_unit_msg(&mut self, msg: &UnitMsg, sink: &mut impl Sink) -> Result<(), CoreError> {
+    pub fn on_unit_msg(
+        &mut self,
+        msg: &UnitMsg,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
         match msg {
             UnitMsg::StepEvent {
                 step_index,
@@ -464,8 +463,53 @@ impl HostCore {
                 lines,
             } => self.on_step(*step_index, *cycle_index, t_edge_us.0, *lines, sink),
             UnitMsg::SampleBatch(b) => self.on_batch(b, sink),
+            UnitMsg::Status {
+                t_unit_us,
+                state,
+                heartbeat_counter,
+                queued_commands,
+            } => {
+                let at = self.at_unit(t_unit_us.0);
+                let status = UnitStatus::new(
+                    f64::NAN,
+                    t_unit_us.0,
+                    *state,
+                    *heartbeat_counter,
+                    *queued_commands,
+                );
+                sink.emit(at, RunEvent::Status(status));
+                Ok(())
+            }
+            UnitMsg::Fault {
+                t_unit_us,
+                code,
+                detail,
+            } => {
+                let at = self.at_unit(t_unit_us.0);
+                let fault = UnitFault::new(f64::NAN, t_unit_us.0, *code, *detail);
+                sink.emit(at, RunEvent::Fault(fault));
+                Ok(())
+            }
             _ => Ok(()),
         }
+    }
+
+    /// The run time of unit time `t_unit_us` where the core knows it: before the origin the
+    /// unit time itself (the event bus maps it once the origin is known), while the link
+    /// is down the last sample's time (the unit's clock may have restarted).
+    pub fn at_unit(&self, t_unit_us: u64) -> At {
+        if self.origin_us.is_none() {
+            At::Unit(t_unit_us)
+        } else if self.link_down.is_some() {
+            At::Run(self.last_sample_s)
+        } else {
+            At::Run(self.t_s(t_unit_us))
+        }
+    }
+
+    /// Whether the run's origin is known.
+    pub fn has_origin(&self) -> bool {
+        self.origin_us.is_some()
     }
 
     /// A step event from the unit: the edge's unit time `t_edge_us`. Step events re-anchor
@@ -477,7 +521,7 @@ impl HostCore {
         cycle_index: u32,
         t_edge_us: u64,
         lines: LineStates,
-        sink: &mut impl Sink,
+        sink: &mut impl EventSink,
     ) -> Result<(), CoreError> {
         let n_steps = self.cfg.drive.sequence.len();
         let vented = [lines.v1, lines.c, lines.v2]
@@ -486,14 +530,15 @@ impl HostCore {
         if !self.running {
             if usize::from(step_index) < n_steps && vented {
                 // An edge of the zero phase (vented table before the run): recorded only.
-                sink.put(
-                    Nanos(0),
-                    &UnitStep {
+                sink.emit(
+                    At::Unit(t_edge_us),
+                    RunEvent::Step(UnitStep {
+                        t_s: f64::NAN,
                         t_unit_us: t_edge_us,
                         step_index,
                         cycle_index,
                         lines: lines.into(),
-                    },
+                    }),
                 );
                 return Ok(());
             }
@@ -505,29 +550,34 @@ impl HostCore {
             if usize::from(step_index) < n_table {
                 // A table edge before the restart edge: recorded only.
                 let t = self.last_sample_s;
-                sink.put(
-                    Self::nanos(t),
-                    &UnitStep {
+                sink.emit(
+                    At::Run(t),
+                    RunEvent::Step(UnitStep {
+                        t_s: t,
                         t_unit_us: t_edge_us,
                         step_index,
                         cycle_index,
                         lines: lines.into(),
-                    },
+                    }),
                 );
                 return Ok(());
             }
             self.resume(t_edge_us, sink);
         }
-        self.set_origin(t_edge_us);
+        if self.origin_us.is_none() {
+            self.set_origin(t_edge_us);
+            sink.origin(t_edge_us);
+        }
         let t = self.t_s(t_edge_us);
-        sink.put(
-            Self::nanos(t),
-            &UnitStep {
+        sink.emit(
+            At::Run(t),
+            RunEvent::Step(UnitStep {
+                t_s: t,
                 t_unit_us: t_edge_us,
                 step_index,
                 cycle_index,
                 lines: lines.into(),
-            },
+            }),
         );
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
@@ -654,16 +704,21 @@ impl HostCore {
     }
 
     /// A batch of samples.
-    pub fn on_batch(&mut self, b: &SampleBatch, sink: &mut impl Sink) -> Result<(), CoreError> {
-        let raw = RawBatch::from(b);
+    pub fn on_batch(
+        &mut self,
+        b: &SampleBatch,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        let mut raw = RawBatch::from(b);
         if self.link_down.is_some() {
             // Between a loss and the restart edge: the unit's clock may have restarted.
-            sink.put(Self::nanos(self.last_sample_s), &raw);
+            raw.t_s = self.last_sample_s;
+            sink.emit(At::Run(self.last_sample_s), RunEvent::RawBatch(raw));
             return Ok(());
         }
         if !self.running {
             // The zero phase: lines vented, pump at rest.
-            sink.put(Nanos(0), &raw);
+            sink.emit(At::Unit(b.t_first_us.0), RunEvent::RawBatch(raw));
             for counts in b.samples() {
                 self.zero.push(counts)?;
             }
@@ -678,7 +733,8 @@ impl HostCore {
         }
         self.next_sequence = Some(b.sequence.wrapping_add(1));
         let t_first = self.t_s(b.t_first_us.0);
-        sink.put(Self::nanos(t_first), &raw);
+        raw.t_s = t_first;
+        sink.emit(At::Run(t_first), RunEvent::RawBatch(raw));
         let adc = self.cfg.chain.adc;
         let cc = usize::from(b.channel_count);
         let steady_from = self.steady_from_cycle;
@@ -715,55 +771,59 @@ impl HostCore {
             self.decimate_phase += 1;
             if self.decimate_phase >= self.cfg.decimate.max(1) {
                 self.decimate_phase = 0;
-                let n = Self::nanos(t);
+                let n = At::Run(t);
                 let counts = &b.counts.as_slice()[i * cc..(i + 1) * cc];
-                sink.put(
+                sink.emit(
                     n,
-                    &SignalVolts {
+                    RunEvent::Volts(SignalVolts {
                         t_s: t,
                         volts: counts.iter().map(|&k| adc.volts_from_counts(k)).collect(),
-                    },
+                    }),
                 );
-                sink.put(
+                sink.emit(
                     n,
-                    &DeltaP {
+                    RunEvent::DeltaP(DeltaP {
                         t_s: t,
                         p_a_pa: p.p_a_pa,
                         p_b_pa: p.p_b_pa,
                         delta_p_pa: p.dp_pa,
-                    },
+                    }),
                 );
-                sink.put(
+                sink.emit(
                     n,
-                    &QMeasured {
+                    RunEvent::QMeasured(QMeasured {
                         t_s: t,
-                        q_ul_s: c.q_m3_s.map_or(f64::NAN, |q| q / M3_PER_UL),
+                        q_ul_s: c.q_m3_s.map(|q| q / M3_PER_UL),
                         calibrated: c.q_m3_s.is_some(),
-                    },
+                    }),
                 );
                 let m = &ms.membranes;
-                sink.put(
+                sink.emit(
                     n,
-                    &ModelQ {
+                    RunEvent::ModelQ(ModelQ {
                         t_s: t,
                         q_out_ul_s: ms.q_out_m3_s / M3_PER_UL,
                         q_in_ul_s: ms.q_in_m3_s / M3_PER_UL,
                         q_v1_ul_s: m[0].q_m3_s / M3_PER_UL,
                         q_c_ul_s: m[1].q_m3_s / M3_PER_UL,
                         q_v2_ul_s: m[2].q_m3_s / M3_PER_UL,
-                    },
+                    }),
                 );
-                sink.put(
+                let measured = match p.line_pa {
+                    [Some(a), Some(b), Some(c)] => Some([a / 1e3, b / 1e3, c / 1e3]),
+                    _ => None,
+                };
+                sink.emit(
                     n,
-                    &LinePressures {
+                    RunEvent::Lines(LinePressures {
                         t_s: t,
-                        measured_kpa: p.line_pa.map(|x| x.map_or(f64::NAN, |v| v / 1e3)),
+                        measured_kpa: measured,
                         model_kpa: [
                             m[0].line_pressure_pa / 1e3,
                             m[1].line_pressure_pa / 1e3,
                             m[2].line_pressure_pa / 1e3,
                         ],
-                    },
+                    }),
                 );
             }
         }

@@ -1,0 +1,361 @@
+//! A run as a validated plan, and its execution.
+//!
+//! The CLI turns flags and config files into a [`RunPlan`] (nothing is opened or written
+//! then); [`RunPlan::validate`] checks what spans several settings; [`execute`] opens the
+//! recording and the link, runs the session on the real or the virtual clock, and
+//! finishes the file. One link type ([`LinkSpec`]) covers the simulated unit, serial,
+//! SocketCAN and slcan, so the session is called once.
+
+use super::balances::{ohaus_balance, simulated_balance, BalanceTaskError, SimBalance};
+use super::core::{CoreConfig, HostCore, Summary};
+use super::events::{At, ChannelSubscriber, EventBus, EventSink, LogLevel, RunEvent, Subscriber};
+use super::recording::RecorderSubscriber;
+use super::sequencer::{SequencerConfig, SessionEnd};
+use super::session::{run_session, Connector, MassReading, SessionConfig};
+use crate::link::serial::SerialSpec;
+use crate::link::{memory_link, open_host_link, HostRx, HostTx, LinkSpec};
+use crate::record::topics::RunSummary;
+use crate::record::{
+    Nanos, RecordError, Recorder, RecorderOptions, RecorderStats, RecordingSummary, RunMetadata,
+};
+use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitSettings};
+use std::path::PathBuf;
+use std::time::Duration;
+use tokio_util::sync::CancellationToken;
+
+/// Which clock the run's tasks read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClockKind {
+    /// The wall clock: a real bench.
+    #[default]
+    Real,
+    /// A virtual clock that jumps to the next timer whenever every task waits (tokio's
+    /// paused time): the simulated unit, the balance and the host run as fast as the
+    /// CPU allows, reproducibly. Only with the simulated unit in memory.
+    Virtual,
+}
+
+/// Where Q_av's balance readings come from.
+#[derive(Debug, Clone)]
+pub enum BalancePlan {
+    /// None (Q_av given by hand).
+    None,
+    /// The simulated balance weighing the true pump.
+    Sim(Box<SimBalance>),
+    /// An OHAUS balance on a serial port.
+    Ohaus(SerialSpec),
+}
+
+/// A run, validated before anything is opened.
+#[derive(Debug, Clone)]
+pub struct RunPlan {
+    /// The link to the unit.
+    pub link: LinkSpec,
+    /// The simulated unit (with [`LinkSpec::Memory`]).
+    pub sim_unit: Option<UnitSettings>,
+    /// The host core.
+    pub core: CoreConfig,
+    /// The sequencer.
+    pub seq: SequencerConfig,
+    /// The balance.
+    pub balance: BalancePlan,
+    /// The recording.
+    pub output: PathBuf,
+    /// Recorder options.
+    pub recorder: RecorderOptions,
+    /// Metadata (`run_config` gets the start time when it is known).
+    pub metadata: RunMetadata,
+    /// Real or virtual clock.
+    pub clock: ClockKind,
+    /// The wall-clock start (the origin), Unix ns; None: the real start.
+    pub start_time_unix_ns: Option<u64>,
+    /// How often `/link/stats` and progress are emitted.
+    pub stats_period: Duration,
+}
+
+/// A plan that cannot run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PlanError {
+    /// Settings that contradict each other, or a value out of range.
+    #[error("{0}")]
+    Invalid(String),
+    /// The recording could not be created.
+    #[error("creating {path}: {source}")]
+    Recording {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: RecordError,
+    },
+    /// The core could not be built.
+    #[error("setting up the signal chain: {0}")]
+    Core(#[from] super::core::CoreError),
+    /// The runtime could not be built.
+    #[error("starting the runtime: {0}")]
+    Runtime(std::io::Error),
+    /// The simulated unit could not be built.
+    #[error("simulated unit: {0}")]
+    Unit(String),
+    /// The link could not be opened.
+    #[error("opening {spec}: {source}")]
+    Link {
+        /// The link.
+        spec: LinkSpec,
+        /// Why.
+        source: crate::link::LinkError,
+    },
+}
+
+impl RunPlan {
+    /// Checks what spans several settings.
+    pub fn validate(&self) -> Result<(), PlanError> {
+        if self.clock == ClockKind::Virtual && self.link != LinkSpec::Memory {
+            return Err(PlanError::Invalid(format!(
+                "--sim-clock virtual needs the simulated unit in memory (--sim), not {}",
+                self.link
+            )));
+        }
+        if (self.link == LinkSpec::Memory) != self.sim_unit.is_some() {
+            return Err(PlanError::Invalid(
+                "the simulated unit goes with the in-memory link".into(),
+            ));
+        }
+        self.core
+            .drive
+            .validate()
+            .map_err(|e| PlanError::Invalid(e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// What a run produced.
+#[derive(Debug)]
+pub struct RunReport {
+    /// How the session ended.
+    pub end: SessionEnd,
+    /// The core's summary (`output`, `crc_errors` and recorder drops filled in).
+    pub summary: Summary,
+    /// The recorder's counters at the end.
+    pub recorder_stats: RecorderStats,
+    /// Closing the file.
+    pub closed: Result<RecordingSummary, RecordError>,
+    /// What the zero reading did.
+    pub zero_outcome: Option<String>,
+    /// The simulated unit's error, if it failed.
+    pub unit_error: Option<String>,
+    /// The balance task's error, if it failed.
+    pub balance_error: Option<BalanceTaskError>,
+    /// Events the bus could not hold until the origin.
+    pub pending_dropped: u64,
+}
+
+/// The host link as a [`Connector`]: the in-memory link once, a serial or CAN link opened
+/// again by path after a loss.
+enum PlanConnector {
+    Once(Option<(HostTx, HostRx)>),
+    Reopen {
+        spec: LinkSpec,
+        first: Option<(HostTx, HostRx)>,
+    },
+}
+
+impl Connector for PlanConnector {
+    type Tx = HostTx;
+    type Rx = HostRx;
+    async fn connect(&mut self) -> Result<(HostTx, HostRx), String> {
+        match self {
+            PlanConnector::Once(pair) => pair
+                .take()
+                .ok_or_else(|| "this link cannot be opened again".to_string()),
+            PlanConnector::Reopen { spec, first } => match first.take() {
+                Some(p) => Ok(p),
+                None => open_host_link(spec)
+                    .await
+                    .map_err(|e| format!("opening {spec}: {e}")),
+            },
+        }
+    }
+    fn reconnects(&self) -> bool {
+        matches!(self, PlanConnector::Reopen { .. })
+    }
+}
+
+/// Runs the plan: the recording, the link, the balance and the session, on the plan's
+/// clock. `subscribers` (a status line, a test) get the run's events besides the
+/// recorder; `cancel` stops the run like a signal (Stop → Vent → finish the file).
+pub fn execute(
+    plan: RunPlan,
+    subscribers: Vec<Box<dyn Subscriber>>,
+    cancel: CancellationToken,
+) -> Result<RunReport, PlanError> {
+    plan.validate()?;
+    let mut core = HostCore::new(plan.core.clone())?;
+    let mut metadata = plan.metadata.clone();
+    let run_config = std::mem::take(&mut metadata.run_config);
+    let recorder =
+        Recorder::create_with(&plan.output, &metadata, &plan.recorder).map_err(|source| {
+            PlanError::Recording {
+                path: plan.output.clone(),
+                source,
+            }
+        })?;
+    let lossless = plan.clock == ClockKind::Virtual;
+    let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
+    bus.subscribe(Box::new(RecorderSubscriber::new(
+        recorder.sender(),
+        run_config,
+        lossless,
+    )));
+    for s in subscribers {
+        bus.subscribe(s);
+    }
+    let sim_balance_events = match &plan.balance {
+        BalancePlan::Sim(_) => {
+            let (sub, rx, _) = ChannelSubscriber::new(4096, |e| {
+                matches!(e, RunEvent::Step(_) | RunEvent::RawBatch(_))
+            });
+            bus.subscribe(Box::new(sub));
+            Some(rx)
+        }
+        _ => None,
+    };
+    let rt = match plan.clock {
+        ClockKind::Real => tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build(),
+        ClockKind::Virtual => tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .start_paused(true)
+            .build(),
+    }
+    .map_err(PlanError::Runtime)?;
+    let session_cfg = SessionConfig {
+        seq: plan.seq.clone(),
+        stats_period: plan.stats_period,
+    };
+    let ((end, link), unit_error, balance_error) = rt.block_on(async {
+        let (bal_tx, bal_rx) = tokio::sync::mpsc::channel::<MassReading>(256);
+        let bal_cancel = cancel.child_token();
+        let balance = {
+            let bal_cancel = bal_cancel.clone();
+            let plan_balance = plan.balance.clone();
+            async move {
+                match plan_balance {
+                    BalancePlan::None => {
+                        drop(bal_tx);
+                        Ok(())
+                    }
+                    BalancePlan::Sim(s) => {
+                        if let Some(rx) = sim_balance_events {
+                            simulated_balance(*s, rx, bal_tx, bal_cancel).await;
+                        }
+                        Ok(())
+                    }
+                    BalancePlan::Ohaus(spec) => ohaus_balance(spec, bal_tx, bal_cancel).await,
+                }
+            }
+        };
+        let unit_cancel = cancel.child_token();
+        let (connector, unit) = match (&plan.link, plan.sim_unit.clone()) {
+            (LinkSpec::Memory, Some(us)) => {
+                let (host, unit_side) = memory_link(1 << 20);
+                let unit_tx = faulty_unit_tx(unit_side.0, &us.faults);
+                let unit = SimUnit::new(us).map_err(|e| PlanError::Unit(e.to_string()))?;
+                let fut = run_unit(unit, unit_tx, unit_side.1, unit_cancel.clone());
+                (PlanConnector::Once(Some(HostTx::memory(host))), Some(fut))
+            }
+            (spec, _) => {
+                // Opened here first for a clear error; opened again after a loss.
+                let first = open_host_link(spec)
+                    .await
+                    .map_err(|source| PlanError::Link {
+                        spec: spec.clone(),
+                        source,
+                    })?;
+                (
+                    PlanConnector::Reopen {
+                        spec: spec.clone(),
+                        first: Some(first),
+                    },
+                    None,
+                )
+            }
+        };
+        let session = async {
+            let (end, link) = run_session(
+                session_cfg,
+                &mut core,
+                connector,
+                Some(bal_rx),
+                &mut bus,
+                Some(recorder.sender()),
+                cancel.clone(),
+            )
+            .await;
+            unit_cancel.cancel();
+            bal_cancel.cancel();
+            (end, link)
+        };
+        let unit = async {
+            match unit {
+                Some(f) => f.await.err().map(|e| e.to_string()),
+                None => None,
+            }
+        };
+        let (end, unit_error, balance_end) = tokio::join!(session, unit, balance);
+        Ok::<_, PlanError>((end, unit_error, balance_end.err()))
+    })?;
+    if let Some(e) = &balance_error {
+        bus.log(LogLevel::Warning, "pumpbench.balance", e.to_string());
+    }
+    let zero_outcome = core.zero_outcome().map(str::to_string);
+    if let Some(z) = &zero_outcome {
+        bus.log(
+            LogLevel::Info,
+            "pumpbench.core",
+            format!("zero reading: {z}"),
+        );
+    }
+    let mut summary = core.summary();
+    let t_end = core.run_time_s();
+    bus.emit(
+        At::Run(t_end),
+        RunEvent::Summary(RunSummary {
+            t_s: t_end,
+            duration_s: summary.duration_s,
+            cycles_completed: summary.cycles,
+            outcome: end.name().to_string(),
+            q_av_measured_ul_s: summary.q_av_measured_ul_s,
+            q_av_model_ul_s: summary.q_av_model_ul_s,
+        }),
+    );
+    bus.log(
+        match end {
+            SessionEnd::Completed => LogLevel::Info,
+            SessionEnd::Cancelled => LogLevel::Warning,
+            _ => LogLevel::Error,
+        },
+        "pumpbench.session",
+        format!("run ended: {end}"),
+    );
+    let pending_dropped = bus.pending_dropped();
+    bus.finish();
+    drop(bus);
+    let recorder_stats = recorder.stats();
+    let closed = recorder.close();
+    summary.output = plan.output.display().to_string();
+    summary.dropped += recorder_stats.total_dropped();
+    summary.crc_errors = link.crc_errors;
+    Ok(RunReport {
+        end,
+        summary,
+        recorder_stats,
+        closed,
+        zero_outcome,
+        unit_error,
+        balance_error,
+        pending_dropped,
+    })
+}

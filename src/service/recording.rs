@@ -1,0 +1,136 @@
+//! The recorder as a subscriber of the event stream: every recorded event becomes one
+//! message on its topic, at its log time (the run's start on the wall clock + run time);
+//! the run configuration is written once the start is known, with `start_time_utc`.
+
+use super::events::{RunEvent, RunStart, Subscriber};
+use crate::record::topics::{FoxgloveLog, FoxgloveTime, TopicMessage};
+use crate::record::{Nanos, RecordSender};
+use std::collections::BTreeMap;
+
+/// Writes the stream into a recording.
+pub struct RecorderSubscriber {
+    sender: RecordSender,
+    run_config: Option<BTreeMap<String, String>>,
+    /// Wait for queue space instead of dropping (replay, the virtual clock: nothing runs
+    /// in real time there, so waiting loses nothing); and flush a chunk every
+    /// [`FLUSH_EVERY_S`] of run time, as the writer does every 500 ms of wall-clock time
+    /// in a real run, so that a file cut short keeps what came before.
+    lossless: bool,
+    last_flush_s: f64,
+}
+
+/// Run time between chunk flushes of a lossless (virtual-clock or replayed) recording, s.
+pub const FLUSH_EVERY_S: f64 = 0.5;
+
+impl RecorderSubscriber {
+    /// A subscriber into `sender`; `run_config` is written (with the start time added)
+    /// when the run's start is known.
+    pub fn new(sender: RecordSender, run_config: BTreeMap<String, String>, lossless: bool) -> Self {
+        RecorderSubscriber {
+            sender,
+            run_config: Some(run_config),
+            lossless,
+            last_flush_s: f64::NEG_INFINITY,
+        }
+    }
+
+    fn put<M: TopicMessage>(&self, log_time: Nanos, msg: &M) {
+        // A full queue or a stopped writer is counted by the recorder (its stats and
+        // `recorder` metadata); a failed writer stops the run through its first error.
+        let _ = if self.lossless {
+            self.sender.record_blocking(log_time, msg)
+        } else {
+            self.sender.try_record(log_time, msg)
+        };
+    }
+}
+
+/// RFC 3339 text of a Unix time in ns (UTC).
+pub fn rfc3339_from_unix_ns(ns: u64) -> String {
+    time::OffsetDateTime::from_unix_timestamp_nanos(i128::from(ns))
+        .ok()
+        .and_then(|t| {
+            t.format(&time::format_description::well_known::Rfc3339)
+                .ok()
+        })
+        .unwrap_or_else(|| format!("{ns} ns after 1970-01-01T00:00:00Z"))
+}
+
+/// Parses an RFC 3339 time (`2026-12-15T09:30:00Z`, `2026-12-15T10:30:00+01:00`) into
+/// Unix ns; `None` if it is not one or lies before 1970.
+pub fn unix_ns_from_rfc3339(text: &str) -> Option<u64> {
+    let t =
+        time::OffsetDateTime::parse(text.trim(), &time::format_description::well_known::Rfc3339)
+            .ok()?;
+    u64::try_from(t.unix_timestamp_nanos()).ok()
+}
+
+impl Subscriber for RecorderSubscriber {
+    fn on_start(&mut self, start: RunStart) {
+        if let Some(mut cfg) = self.run_config.take() {
+            cfg.insert("start_time_utc".into(), rfc3339_from_unix_ns(start.unix_ns));
+            cfg.insert("start_time_unix_ns".into(), start.unix_ns.to_string());
+            let _ = self
+                .sender
+                .record_metadata(crate::record::METADATA_RUN_CONFIG, cfg);
+        }
+    }
+
+    fn on_event(&mut self, log_time: Nanos, ev: &RunEvent) {
+        if self.lossless {
+            let t = ev.t_s();
+            if t >= self.last_flush_s + FLUSH_EVERY_S {
+                if self.last_flush_s.is_finite() {
+                    self.sender.request_flush();
+                }
+                self.last_flush_s = t;
+            }
+        }
+        match ev {
+            RunEvent::RawBatch(m) => self.put(log_time, m),
+            RunEvent::Volts(m) => self.put(log_time, m),
+            RunEvent::DeltaP(m) => self.put(log_time, m),
+            RunEvent::QMeasured(m) => self.put(log_time, m),
+            RunEvent::ModelQ(m) => self.put(log_time, m),
+            RunEvent::Lines(m) => self.put(log_time, m),
+            RunEvent::Step(m) => self.put(log_time, m),
+            RunEvent::Balance(m) => self.put(log_time, m),
+            RunEvent::Status(m) => self.put(log_time, m),
+            RunEvent::Fault(m) => self.put(log_time, m),
+            RunEvent::LinkStats(m) => self.put(log_time, m),
+            RunEvent::LinkGap(m) => self.put(log_time, m),
+            RunEvent::Summary(m) => self.put(log_time, m),
+            RunEvent::Log(l) => self.put(
+                log_time,
+                &FoxgloveLog {
+                    timestamp: FoxgloveTime::from_unix_ns(log_time.0),
+                    level: l.level as u8,
+                    message: l.message.clone(),
+                    name: l.name.clone(),
+                    file: String::new(),
+                    line: 0,
+                },
+            ),
+            RunEvent::Phase(_) | RunEvent::Progress(_) => {}
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rfc3339_round_trips_with_offsets() {
+        let ns = 1_765_790_400_123_456_789;
+        let text = rfc3339_from_unix_ns(ns);
+        assert_eq!(text, "2025-12-15T09:20:00.123456789Z");
+        assert_eq!(unix_ns_from_rfc3339(&text), Some(ns));
+        assert_eq!(
+            unix_ns_from_rfc3339("2025-12-15T10:20:00.123456789+01:00"),
+            Some(ns)
+        );
+        assert_eq!(unix_ns_from_rfc3339("yesterday"), None);
+        assert_eq!(unix_ns_from_rfc3339("1960-01-01T00:00:00Z"), None);
+    }
+}
