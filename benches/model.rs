@@ -3,6 +3,7 @@
 //!
 //! Run with `cargo bench --bench model`. Prints medians over repeated runs; on a noisy
 //! shared machine compare the ratios printed in the same run, not absolute times.
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
 use pumpbench::model::sequence::Sequence;

@@ -24,6 +24,7 @@
 //! A pty ignores the baud rate: the pty runs use 2,000,000 baud, which `run`'s capacity
 //! check accepts for 10 kHz × 5 channels (921,600 does not). The box is shared and noisy:
 //! compare ratios measured in the same run rather than absolute times.
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use std::collections::BTreeMap;
 use std::fs::File;

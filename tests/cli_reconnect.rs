@@ -2,6 +2,7 @@
 //! unit killed (its pseudo-terminal closes) and started again on the same path. The host
 //! says so, keeps the file valid, reopens the port with back-off, marks the gap on
 //! `/link/gap` and carries on; `replay` reproduces the run across the gap.
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use pumpbench::record::topics::LinkGap;
 use pumpbench::record::Recording;

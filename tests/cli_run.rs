@@ -1,4 +1,5 @@
 //! `pumpbench run --sim` and `pumpbench replay` end to end through the real binary.
+#![allow(clippy::disallowed_methods)] // waits on the wall clock for a real-time run
 
 use pumpbench::record::Recording;
 use std::path::PathBuf;
@@ -200,7 +201,7 @@ fn a_full_disk_stops_the_run_and_keeps_what_was_flushed() {
     let out = temp("full.mcap");
     let _ = std::fs::remove_file(&out);
     let script = format!(
-        "trap '' XFSZ; ulimit -f 200; exec \"$0\" run --sim --duration 60 --quiet --json --output '{}'",
+        "trap '' XFSZ; ulimit -f 200; exec \"$0\" run --sim --sim-clock virtual --duration 60 --quiet --json --output '{}'",
         out.display()
     );
     let o = Command::new("sh")
@@ -380,4 +381,61 @@ fn replay_refuses_bad_files_without_panicking() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("no such file"));
+}
+
+/// SIGTERM and SIGINT stop a run the same way: Stop → Vent → the file finished (the strict
+/// reader opens it, `/run/summary` says Cancelled) → the summary; exit 143 and 130.
+#[test]
+fn signals_stop_the_run_and_finish_the_file() {
+    for (signal, code) in [("TERM", 143), ("INT", 130), ("HUP", 143)] {
+        let out = temp(&format!("signal-{signal}.mcap"));
+        let _ = std::fs::remove_file(&out);
+        let mut child = bin()
+            .args([
+                "run",
+                "--sim",
+                "--duration",
+                "60",
+                "--quiet",
+                "--json",
+                "--output",
+            ])
+            .arg(&out)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Wait until the run has reached its origin (run_config is written then).
+        let t0 = std::time::Instant::now();
+        loop {
+            let started = pumpbench::record::read_tolerant(&out)
+                .map(|r| r.metadata.contains_key("run_config"))
+                .unwrap_or(false);
+            if started {
+                break;
+            }
+            assert!(t0.elapsed().as_secs() < 60, "the run did not start");
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        // Past the warm-up period (one cycle, 2 s at the default 3 Hz): samples arrive.
+        std::thread::sleep(std::time::Duration::from_millis(2500));
+        let killed = Command::new("kill")
+            .args([format!("-{signal}"), child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(killed.success());
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "SIG{signal}: {err}");
+        assert!(err.contains("interrupted"), "{err}");
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert!(v["samples"].as_u64().unwrap() > 0, "{v}");
+        let rec = Recording::open(&out).expect("a finished file");
+        let summaries: Vec<(
+            pumpbench::record::Nanos,
+            pumpbench::record::topics::RunSummary,
+        )> = rec.decode_topic().unwrap();
+        assert_eq!(summaries.len(), 1);
+        assert_eq!(summaries[0].1.outcome, "Cancelled");
+    }
 }

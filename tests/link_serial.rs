@@ -1,6 +1,7 @@
 //! The serial link over real pseudo-terminals: the test plays the unit on
 //! the master side, the code under test opens the slave path like a real
 //! port (`/dev/pts/N@BAUD`).
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use std::time::Duration;
 

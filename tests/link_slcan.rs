@@ -1,6 +1,7 @@
 //! slcan over a pseudo-terminal: the test plays the USB-CAN adapter on the
 //! master side; the code under test opens the slave path via `--can
 //! slcan:PATH`. Plus property tests of the line parser.
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use std::time::Duration;
 

@@ -2,6 +2,7 @@
 //!
 //! The parent test runs this test executable again as a child, filtered to the
 //! ignored `record_kill_child` test, which records until it is killed.
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use std::path::PathBuf;
 use std::process::{Command, Stdio};

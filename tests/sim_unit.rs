@@ -4,6 +4,7 @@
 //! The memory-link tests run under paused tokio time (`start_paused = true`: the task reads
 //! time only through `tokio::time`, so watchdog and schedule timing are exact and fast);
 //! the pseudo-terminal test runs in real time.
+#![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
 use std::time::Duration;
 

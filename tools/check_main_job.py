@@ -25,10 +25,11 @@ def main() -> int:
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         for _schema, channel, message in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            # Batches of the zero reading before the run (lines vented) are logged at time 0.
-            if channel.topic == "/unit/raw_batch" and message.log_time > 0:
+            # Batches of the zero reading before the run (lines vented) have t_s < 0.
+            if channel.topic == "/unit/raw_batch":
                 b = json.loads(message.data)
-                samples += len(b["counts"]) // b["channel_count"]
+                if b["t_s"] >= 0:
+                    samples += len(b["counts"]) // b["channel_count"]
     rate = float(meta["run_config"]["sample_rate_hz"])
     results = []
 

@@ -1,4 +1,4 @@
-//! The OHAUS precision balance over RS-232 (DESIGN §"Sensors and calibration", paper
+//! The OHAUS precision balance over RS-232 (docs/MODEL.md §"Sensors and calibration", paper
 //! §"Experimental setup": the outlet reservoir stands on an OHAUS EX224) and Q_av from
 //! its readings.
 //!

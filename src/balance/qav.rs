@@ -1,4 +1,4 @@
-//! Q_av from the balance (DESIGN §"Sensors and calibration"): the least-squares slope of
+//! Q_av from the balance (docs/MODEL.md §"Sensors and calibration"): the least-squares slope of
 //! mass vs time over the steady part of the run, divided by the water density.
 //!
 //! ```text
@@ -11,7 +11,7 @@
 
 use super::error::BalanceError;
 
-/// Density of water at 20 °C, kg/m³ (DESIGN; the default of the setting).
+/// Density of water at 20 °C, kg/m³ (docs/MODEL.md §"Sensors and calibration"; the default of the setting).
 pub const WATER_DENSITY_20C_KG_M3: f64 = 998.2;
 /// Fewest points a fit accepts (n − 2 ≥ 1 degrees of freedom).
 pub const MIN_FIT_POINTS: usize = 3;

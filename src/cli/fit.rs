@@ -68,6 +68,7 @@ pub fn run(a: FitArgs) -> Result<u8> {
         max_evaluations: a.max_evaluations,
         ..nelder_mead::Settings::default()
     };
+    #[allow(clippy::disallowed_methods)] // reports the fit's wall time
     let started = std::time::Instant::now();
     let report = fit(
         &data.cfg,

@@ -318,10 +318,7 @@ mod tests {
     }
 
     fn temp_dir(tag: &str) -> PathBuf {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
+        let nanos = crate::record::Nanos::now_unix().0;
         let dir = std::env::temp_dir().join(format!(
             "pumpbench-plot-{tag}-{}-{nanos}",
             std::process::id()

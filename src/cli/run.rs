@@ -183,10 +183,7 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
 }
 
 fn default_output() -> PathBuf {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
+    let secs = crate::record::Nanos::now_unix().0 / 1_000_000_000;
     PathBuf::from("recordings-out").join(format!("run-{secs}.mcap"))
 }
 

@@ -1,8 +1,8 @@
 //! Physical constants and the paper's parameters, each with its source, in SI units.
 //!
 //! "Paper" is Gerasimenko et al., *Modelling and characterization of a pneumatically
-//! actuated peristaltic micropump* (`shared/paper/`); "DESIGN" is `shared/DESIGN.md`,
-//! which fixes the values the paper leaves open.
+//! actuated peristaltic micropump* (full reference in `docs/MODEL.md`); "MODEL" is
+//! `docs/MODEL.md`, which fixes the values the paper leaves open.
 
 /// Specific gas constant of dry air R_z, J/(kg·K). Paper §"Time-dependence of the applied pressure".
 pub const GAS_CONSTANT_AIR_J_PER_KG_K: f64 = 287.0;
@@ -23,7 +23,7 @@ pub const YOUNGS_MODULUS_PA: f64 = 760e3;
 pub const POISSON_RATIO: f64 = 0.499;
 /// PDMS Kelvin–Voigt viscosity η, Pa·s (paper §"Results", after Swallow 2002: 32 kPa·s).
 pub const VISCOSITY_PA_S: f64 = 32e3;
-/// PDMS density ρ, kg/m³. Not given by the paper; DESIGN fixes 965 kg/m³ (Sylgard 184).
+/// PDMS density ρ, kg/m³. Not given by the paper; docs/MODEL.md §"Parameters" fixes 965 kg/m³ (Sylgard 184).
 pub const DENSITY_KG_M3: f64 = 965.0;
 /// Channel height z0, m (paper §2: 100 µm for all pumps).
 pub const CHANNEL_HEIGHT_M: f64 = 100e-6;
@@ -43,7 +43,7 @@ pub const THICKNESS_THICK_M: f64 = 530e-6;
 /// Chamber membrane thickness of pump III, m (paper §2: 440 µm).
 pub const THICKNESS_THIN_M: f64 = 440e-6;
 
-/// Water density at 20 °C, kg/m³ (DESIGN §"Sensors and calibration").
+/// Water density at 20 °C, kg/m³ (docs/MODEL.md §"Sensors and calibration").
 pub const WATER_DENSITY_20C_KG_M3: f64 = 998.2;
 
 /// One pascal per kilopascal.

@@ -134,7 +134,7 @@ pub struct MembraneModel {
 impl MembraneModel {
     /// A membrane at rest at t = 0 with its line at 0 Pa.
     ///
-    /// `clamp_positive`: replace positive pressure by 0 (valves, DESIGN §"Valves").
+    /// `clamp_positive`: replace positive pressure by 0 (valves, docs/MODEL.md §"Valves").
     /// `max_step_s`: the internal step (the output step or less; at most 1 ms is advised).
     #[allow(clippy::too_many_arguments)]
     pub fn new(

@@ -20,7 +20,7 @@ pub const MAX_MODES: usize = 12;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum LoadCoefficient {
-    /// The projection ⟨1, f_n⟩/⟨f_n, f_n⟩ = 2 J1(λ)/(λ J0(λ)²) (DESIGN's consistent default).
+    /// The projection ⟨1, f_n⟩/⟨f_n, f_n⟩ = 2 J1(λ)/(λ J0(λ)²) (the consistent default, docs/MODEL.md §"Where the printed paper is inconsistent").
     #[default]
     Projection,
     /// The paper's printed L_n, which reduces to 2/(λ J1(λ)).
@@ -297,7 +297,7 @@ mod tests {
             let reduced = 2.0 / (m.lambda * j1(m.lambda));
             assert!(((printed - reduced) / reduced).abs() < 1e-10);
         }
-        // Mode 1 is inflated by J0²/J1² ≈ 1.47 (DESIGN).
+        // Mode 1 is inflated by J0²/J1² ≈ 1.47 (docs/MODEL.md §"Where the printed paper is inconsistent").
         let m = Mode::new(LAMBDA_REF[0]);
         let ratio = m.load_coefficient(LoadCoefficient::Paper)
             / m.load_coefficient(LoadCoefficient::Projection);

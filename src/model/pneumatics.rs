@@ -263,7 +263,11 @@ mod tests {
         // 287·√298·0.155·0.8·(0.28 mm²)/(2261 mm³), with mm²/mm³ = 1e3 m⁻¹.
         let expected = 287.0 * 298f64.sqrt() * 0.155 * 0.8 * 0.28 / 2261.0 * 1e3;
         assert!((a() - expected).abs() < 1e-12 * expected);
-        assert!((a() - 76.0).abs() < 0.2, "A ≈ 76 s⁻¹ (DESIGN), got {}", a());
+        assert!(
+            (a() - 76.0).abs() < 0.2,
+            "A ≈ 76 s⁻¹ (docs/MODEL.md §\"Pneumatics\"), got {}",
+            a()
+        );
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! Pump geometry and material: the presets I, II, III (paper §2, DESIGN §"Pumps") and
+//! Pump geometry and material: the presets I, II, III (paper §2, docs/MODEL.md §"Pumps") and
 //! custom values from a TOML file, validated with errors that name the field.
 
 use super::constants::*;
@@ -149,7 +149,7 @@ impl Pump {
     }
 }
 
-/// Flow integral: DESIGN's projected area (volume-conserving) or the paper's surface element.
+/// Flow integral (docs/MODEL.md §"Flow of one membrane"): the projected area (volume-conserving) or the paper's surface element.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FlowArea {

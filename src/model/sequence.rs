@@ -1,4 +1,4 @@
-//! The control unit's step sequence, as data (DESIGN §"Sequence").
+//! The control unit's step sequence, as data (docs/MODEL.md §"Sequence").
 //!
 //! Lines are (V1, C, V2) in channel order inlet – V1 – C – V2 – outlet. State 1 (`true`)
 //! is +p0 (valve closed, chamber pushed down), 0 is −p0 (valve open, chamber lifted).
@@ -26,7 +26,7 @@ pub struct Sequence {
 }
 
 impl Default for Sequence {
-    /// The paper's 6-step algorithm (DESIGN): 1:(0,0,1) 2:(1,0,1) 3:(1,0,0) 4:(1,1,0) 5:(1,1,1) 6:(0,1,1).
+    /// The paper's 6-step algorithm (docs/MODEL.md §"Sequence"): 1:(0,0,1) 2:(1,0,1) 3:(1,0,0) 4:(1,1,0) 5:(1,1,1) 6:(0,1,1).
     fn default() -> Self {
         Sequence::from_bits(&[
             [0, 0, 1],
@@ -109,7 +109,7 @@ impl Sequence {
     }
 }
 
-/// Where the fluid a membrane displaces goes (DESIGN §"Routing to the ports").
+/// Where the fluid a membrane displaces goes (docs/MODEL.md §"Routing to the ports").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Route {

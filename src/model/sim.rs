@@ -1,5 +1,5 @@
 //! The whole pump: three membranes on their lines, the step sequence, routing to the
-//! ports and the averages (DESIGN §"Sequence", §"Routing to the ports").
+//! ports and the averages (docs/MODEL.md §"Sequence", §"Routing to the ports").
 //!
 //! [`PumpModel`] is streaming (commands and `advance_to`, O(modes) work per step), so
 //! the same code runs live beside a real unit; [`simulate`] drives it through the

@@ -69,7 +69,9 @@ impl Nanos {
         Nanos(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
     }
 
-    /// Wall-clock time since the Unix epoch (0 if the clock is before it).
+    /// Wall-clock time since the Unix epoch (0 if the clock is before it): the one place
+    /// the wall clock is read (a run's start).
+    #[allow(clippy::disallowed_methods)]
     pub fn now_unix() -> Nanos {
         std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)

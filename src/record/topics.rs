@@ -1,5 +1,5 @@
 //! Every topic a pumpbench recording holds: its name, its message struct and
-//! the JSON Schema stored beside it (DESIGN §"Recordings (MCAP)").
+//! the JSON Schema stored beside it (docs/MODEL.md §"Recordings (MCAP)").
 //!
 //! Messages are JSON (`message_encoding = "json"`), each channel carries a
 //! `jsonschema` schema so that Foxglove-compatible viewers can plot every
@@ -156,7 +156,7 @@ impl Topic {
                 ],
             ),
             Topic::SignalDeltaP => (
-                "Membrane sensor pressures and their difference (DESIGN: dP = P_a - P_b).",
+                "Membrane sensor pressures and their difference (dP = P_a - P_b).",
                 vec![
                     ("t_s", num(), "Host time since run start, s."),
                     ("p_a_pa", num(), "Gauge pressure at sensor a (upstream), Pa."),

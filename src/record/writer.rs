@@ -220,6 +220,7 @@ impl Shared {
 
     /// Waits until the queue has drained to the low-water mark, the writer stopped, or
     /// `deadline` passed.
+    #[allow(clippy::disallowed_methods)] // the writer thread and its callers wait on the wall clock
     fn wait_for_space(&self, deadline: Option<Instant>) {
         self.waiters.fetch_add(1, Ordering::AcqRel);
         if let Ok(mut guard) = self.space_lock.lock() {
@@ -304,6 +305,7 @@ fn encode<M: TopicMessage>(msg: &M) -> Result<Vec<u8>, RecordError> {
     })
 }
 
+#[allow(clippy::disallowed_methods)] // a bounded wait on the wall clock (record_timeout)
 impl RecordSender {
     /// Queues `msg` without blocking. `log_time` is also used as publish time.
     ///
@@ -368,6 +370,7 @@ impl RecordSender {
             })
     }
 
+    #[allow(clippy::disallowed_methods)] // the writer thread and its callers wait on the wall clock
     fn send_waiting<M: TopicMessage>(
         &self,
         log_time: Nanos,
@@ -836,6 +839,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
     }
 
     /// Writes commands until Close or until every sender is gone.
+    #[allow(clippy::disallowed_methods)] // the writer thread and its callers wait on the wall clock
     fn serve(&mut self, rx: &Receiver<Command>) -> Result<(), mcap::McapError> {
         let mut dirty_since: Option<Instant> = None;
         loop {

@@ -279,7 +279,7 @@ pub async fn run_session<C: Connector>(
                 } => {
                     core.on_link_restored(wall_gap_s, attempts);
                     bus.log(
-                        LogLevel::Info,
+                        LogLevel::Warning,
                         "pumpbench.session",
                         format!("link reopened after {wall_gap_s:.1} s ({attempts} attempts); restarting the sequence"),
                     );

@@ -1,4 +1,4 @@
-//! Streaming flow calibration (paper §"Experimental setup", DESIGN §"Sensors and
+//! Streaming flow calibration (paper §"Experimental setup", docs/MODEL.md §"Sensors and
 //! calibration"):
 //!
 //! ```text
@@ -71,7 +71,7 @@ impl CalibratorSettings {
     }
 
     /// Defaults for a sequence of `steps` steps of `step_period_s` each (T = steps ·
-    /// step period; DESIGN: a cycle is 6/f for the default sequence).
+    /// step period; docs/MODEL.md §"Sequence": a cycle is 6/f for the default sequence).
     pub fn from_sequence(steps: usize, step_period_s: f64) -> Self {
         Self::new(steps as f64 * step_period_s)
     }

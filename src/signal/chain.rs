@@ -1,5 +1,5 @@
 //! ADC counts → volts → pascals for the two ΔP sensors and the line transducers
-//! (DESIGN §"Sensors and calibration"), and the zero reading that sets each sensor's
+//! (docs/MODEL.md §"Sensors and calibration"), and the zero reading that sets each sensor's
 //! offset.
 //!
 //! # Zero reading semantics
@@ -138,7 +138,7 @@ pub struct PressureSample {
     pub p_a_pa: f64,
     /// Sensor b, gauge Pa.
     pub p_b_pa: f64,
-    /// ΔP = P_a − P_b, Pa (DESIGN §"Sensors and calibration").
+    /// ΔP = P_a − P_b, Pa (docs/MODEL.md §"Sensors and calibration").
     pub dp_pa: f64,
     /// Line pressures V1, C, V2, gauge Pa; `None` where the channel is not sampled.
     pub line_pa: [Option<f64>; 3],

@@ -1,5 +1,5 @@
 //! The signal chain: ADC counts → volts → pressures → ΔP → calibrated Q(t)
-//! (DESIGN §"Sensors and calibration", §"Data flow"; paper §"Experimental setup").
+//! (docs/MODEL.md §"Sensors and calibration", §"Data flow"; paper §"Experimental setup").
 //!
 //! Sans-IO and synchronous: the service feeds samples and step events in, values come
 //! out. Nothing here allocates per sample.

@@ -2,7 +2,7 @@
 //! the forward direction, the signal chain the inverse).
 //!
 //! - Honeywell 40PC001B: 0–1 psi gauge (6894.757 Pa), ratiometric,
-//!   V_out = V_s (0.1 + 0.8 P/P_max) (DESIGN §"Sensors and calibration"); offset and span
+//!   V_out = V_s (0.1 + 0.8 P/P_max) (docs/MODEL.md §"Sensors and calibration"); offset and span
 //!   are per-sensor settings (from a zero reading or a calibration).
 //! - Line-pressure transducers (where the unit has them): assumed ratiometric ±100 kPa
 //!   gauge, V_out = V_s (0.5 + 0.4 p/p_fs), i.e. 0.5 V at −p_fs, 2.5 V at 0, 4.5 V at +p_fs

@@ -8,7 +8,7 @@ use firmware_protocol::{Capabilities, FirmwareVersion, UnitMicros, MAX_SEQUENCE_
 use crate::model::pump::{ModelOptions, Preset, Pump};
 use crate::signal::sensor::{Adc, PressureSensor, CHANNELS};
 
-/// The sensing chain of the unit (DESIGN §"Sensors and calibration").
+/// The sensing chain of the unit (docs/MODEL.md §"Sensors and calibration").
 ///
 /// Channel 0 (sensor a, upstream) reads P_a = P_b + R_sense·Q_out, channel 1 (sensor b)
 /// reads P_b = `offset_pa` (the hydrostatic offset), so ΔP = P_a − P_b = R_sense·Q_out.

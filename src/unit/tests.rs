@@ -15,7 +15,7 @@ const fn ls(v1: LineState, c: LineState, v2: LineState) -> LineStates {
     LineStates { v1, c, v2 }
 }
 
-/// DESIGN's default table (V1, C, V2): 001 101 100 110 111 011.
+/// The default table (docs/MODEL.md §"Sequence") (V1, C, V2): 001 101 100 110 111 011.
 const TABLE: [LineStates; 6] = [
     ls(Low, Low, High),
     ls(High, Low, High),
