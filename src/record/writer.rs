@@ -656,10 +656,10 @@ impl Recorder {
 
 impl Drop for Recorder {
     /// Finishes the file like [`Recorder::close`]. An error cannot be returned from
-    /// here, so it is printed to stderr (it is also in [`RecordSender::stats`]).
+    /// here, so it is logged (tracing, error level; it is also in [`RecordSender::stats`]).
     fn drop(&mut self) {
         if let Err(err) = self.shutdown() {
-            eprintln!("pumpbench recorder: {}", error_chain(&err));
+            tracing::error!(target: "pumpbench", "recorder: {}", error_chain(&err));
         }
     }
 }
