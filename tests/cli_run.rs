@@ -439,3 +439,37 @@ fn signals_stop_the_run_and_finish_the_file() {
         assert_eq!(summaries[0].1.outcome, "Cancelled");
     }
 }
+
+/// An output that is an input, or another output, is refused before anything is written.
+#[test]
+fn outputs_that_would_destroy_data_are_refused() {
+    let src =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump1-30kpa-3hz.mcap");
+    let copy = temp("keep.mcap");
+    std::fs::copy(&src, &copy).unwrap();
+    let before = std::fs::read(&copy).unwrap();
+    for flag in ["--output", "--csv"] {
+        let o = bin()
+            .args(["replay"])
+            .arg(&copy)
+            .arg(flag)
+            .arg(&copy)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(1), "{flag}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(flag) && err.contains("same file"), "{err}");
+    }
+    assert_eq!(std::fs::read(&copy).unwrap(), before, "the recording is intact");
+    let o = bin()
+        .args(["run", "--sim", "--duration", "1", "--output"])
+        .arg(&copy)
+        .arg("--overwrite")
+        .arg("--plot")
+        .arg(&copy)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--plot"));
+    assert_eq!(std::fs::read(&copy).unwrap(), before, "not truncated");
+}

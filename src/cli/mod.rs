@@ -2,6 +2,7 @@
 
 pub mod fit;
 pub mod model;
+pub mod paths;
 pub mod plot;
 pub mod ports;
 pub mod replay;

@@ -29,7 +29,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 
@@ -514,6 +514,10 @@ fn listen_for_signals(cancel: CancellationToken) -> std::sync::Arc<std::sync::at
 pub fn run(a: RunArgs) -> Result<u8> {
     let plan = plan(&a)?;
     let output = plan.output.clone();
+    super::paths::refuse_clashes(
+        &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
+        &[("--output", Some(output.as_path())), ("--plot", a.plot.as_deref())],
+    )?;
     let plot_events = Collected::default();
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
     if a.plot.is_some() {
