@@ -390,7 +390,7 @@ fn signals_stop_the_run_and_finish_the_file() {
     for (signal, code) in [("TERM", 143), ("INT", 130), ("HUP", 143)] {
         let out = temp(&format!("signal-{signal}.mcap"));
         let _ = std::fs::remove_file(&out);
-        let mut child = bin()
+        let child = bin()
             .args([
                 "run",
                 "--sim",
@@ -460,7 +460,11 @@ fn outputs_that_would_destroy_data_are_refused() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(flag) && err.contains("same file"), "{err}");
     }
-    assert_eq!(std::fs::read(&copy).unwrap(), before, "the recording is intact");
+    assert_eq!(
+        std::fs::read(&copy).unwrap(),
+        before,
+        "the recording is intact"
+    );
     let o = bin()
         .args(["run", "--sim", "--duration", "1", "--output"])
         .arg(&copy)

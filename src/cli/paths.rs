@@ -63,8 +63,8 @@ mod tests {
         let e = refuse_clashes(&[("FILE", &rec)], &[("--output", Some(&same))]).unwrap_err();
         assert!(e.to_string().contains("--output") && e.to_string().contains("FILE"));
         let png = dir.join("x.png");
-        let e = refuse_clashes(&[], &[("--output", Some(&png)), ("--plot", Some(&png))])
-            .unwrap_err();
+        let e =
+            refuse_clashes(&[], &[("--output", Some(&png)), ("--plot", Some(&png))]).unwrap_err();
         assert!(e.to_string().contains("--plot") && e.to_string().contains("--output"));
         refuse_clashes(
             &[("FILE", &rec)],

@@ -191,7 +191,10 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
     if !a.file.exists() {
         bail!("{}: no such file", a.file.display());
     }
-    let outputs = [("--output", a.output.as_deref()), ("--csv", a.csv.as_deref())];
+    let outputs = [
+        ("--output", a.output.as_deref()),
+        ("--csv", a.csv.as_deref()),
+    ];
     super::paths::refuse_clashes(&[("FILE", a.file.as_path())], &outputs)?;
     let (report, q, model) = replay_file(&a.file, a.output.as_deref())?;
     if let Some(path) = &a.csv {

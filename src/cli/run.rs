@@ -516,7 +516,10 @@ pub fn run(a: RunArgs) -> Result<u8> {
     let output = plan.output.clone();
     super::paths::refuse_clashes(
         &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
-        &[("--output", Some(output.as_path())), ("--plot", a.plot.as_deref())],
+        &[
+            ("--output", Some(output.as_path())),
+            ("--plot", a.plot.as_deref()),
+        ],
     )?;
     let plot_events = Collected::default();
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
