@@ -1,5 +1,6 @@
 //! pumpbench: model, links, simulated unit, signal chain and recorder for
 //! pneumatically actuated peristaltic PDMS micropumps.
+pub mod analysis;
 pub mod balance;
 pub mod cli;
 pub mod fit;

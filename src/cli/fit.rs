@@ -1,18 +1,25 @@
-//! `pumpbench fit FILE.mcap`: fits model parameters (E, η, the hydraulic resistances, the
-//! throttle area) to a recording's measured Q(t).
+//! `pumpbench fit FILE.mcap [FILE2.mcap …]`: fits model parameters (E, η, the hydraulic
+//! resistances, the throttle area) to recordings' measured Q(t), with standard errors and
+//! 95 % intervals; several recordings are fitted jointly, or each on its own (`--each`).
 
-use crate::fit::{fit, nelder_mead, FitParam, FitReport};
+use crate::analysis::output::write_text;
+use crate::fit::config::{pump_from_toml, pump_toml};
+use crate::fit::{
+    default_threads, fit_joint, fitted_pump, nelder_mead, Dataset, FitParam, FitReport,
+};
 use crate::model::pump::Pump;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `pumpbench fit`.
 #[derive(Debug, Args)]
 pub struct FitArgs {
-    /// The recording.
-    pub file: PathBuf,
+    /// Recordings (MCAP), or folders of them (every `*.mcap` inside). Several are fitted
+    /// jointly (one value of each parameter for all) unless --each.
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
     /// Parameters to fit, comma-separated: e_kpa, eta_kpa_s, r_hyd_chamber_pa_s_per_mm3,
     /// r_hyd_valve_pa_s_per_mm3, throttle_area_mm2.
     #[arg(long, value_delimiter = ',', default_value = "e_kpa,eta_kpa_s")]
@@ -21,10 +28,31 @@ pub struct FitArgs {
     /// Q_av balance)²; 0 fits the waveform alone.
     #[arg(long, default_value_t = 10.0)]
     pub q_av_weight: f64,
-    /// Most replays of the recording.
+    /// Most objective evaluations (each one replay of every recording).
     #[arg(long, default_value_t = 300)]
     pub max_evaluations: usize,
-    /// Print the report as JSON.
+    /// Fit every recording on its own (in parallel) instead of jointly.
+    #[arg(long)]
+    pub each: bool,
+    /// With --each: write the table of fitted parameters per recording here as CSV, and
+    /// beside it (same name, `.md`) as Markdown.
+    #[arg(long)]
+    pub table: Option<PathBuf>,
+    /// Write the fitted pump as a TOML configuration (for `--config`, `run --truth`,
+    /// `fit --config`). Not with --each.
+    #[arg(long)]
+    pub output: Option<PathBuf>,
+    /// Start from (and report as nominal) the pump in this TOML file instead of each
+    /// recording's live model.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Replace existing output files.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Threads for replays (default: the machine's cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print the report as JSON (--each: an array of reports).
     #[arg(long)]
     pub json: bool,
     /// No progress line.
@@ -32,11 +60,33 @@ pub struct FitArgs {
     pub quiet: bool,
 }
 
+/// Recordings named by `files` (folders expanded to their `*.mcap`, sorted).
+pub fn expand_recordings(files: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for f in files {
+        if f.is_dir() {
+            let mut inside: Vec<PathBuf> = std::fs::read_dir(f)
+                .with_context(|| format!("reading folder {}", f.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+                .collect();
+            inside.sort();
+            if inside.is_empty() {
+                bail!("{}: no *.mcap recordings in this folder", f.display());
+            }
+            out.extend(inside);
+        } else if f.exists() {
+            out.push(f.clone());
+        } else {
+            bail!("{}: no such file", f.display());
+        }
+    }
+    Ok(out)
+}
+
 /// Runs `pumpbench fit`.
 pub fn run(a: FitArgs) -> Result<u8> {
-    if !a.file.exists() {
-        bail!("{}: no such file", a.file.display());
-    }
+    let files = expand_recordings(&a.files)?;
     let mut params = Vec::new();
     for name in &a.params {
         let p = FitParam::parse(name).with_context(|| {
@@ -59,27 +109,103 @@ pub fn run(a: FitArgs) -> Result<u8> {
             a.max_evaluations
         );
     }
-    let data = super::replay::load_inputs(&a.file)?;
-    let truth: Option<Pump> = data
-        .run_config
-        .get("pump_truth")
-        .and_then(|t| serde_json::from_str(t).ok());
+    let threads = a.threads.unwrap_or_else(default_threads);
+    if !(1..=256).contains(&threads) {
+        bail!("--threads = {threads} is out of range; allowed [1, 256]");
+    }
+    if a.each && a.output.is_some() {
+        bail!("--output writes one fitted pump: not with --each (use --table)");
+    }
+    if a.table.is_some() && !a.each {
+        bail!("--table is the per-recording table of --each");
+    }
+    for out in [a.output.as_ref(), a.table.as_ref()].into_iter().flatten() {
+        if out.exists() && !a.overwrite {
+            bail!(
+                "{} already exists (give --overwrite to replace it)",
+                out.display()
+            );
+        }
+    }
+    let config_text = match &a.config {
+        Some(p) => Some(
+            std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let mut loaded = Vec::with_capacity(files.len());
+    for f in &files {
+        let mut data = super::replay::load_inputs(f)?;
+        if let Some(text) = &config_text {
+            data.cfg.pump = pump_from_toml(text, &data.cfg.pump).with_context(|| {
+                format!("--config {}", a.config.as_deref().unwrap_or(Path::new("")).display())
+            })?;
+        }
+        let truth: Option<Pump> = data
+            .run_config
+            .get("pump_truth")
+            .and_then(|t| serde_json::from_str(t).ok());
+        loaded.push((data, truth));
+    }
+    let datasets: Vec<Dataset<'_>> = files
+        .iter()
+        .zip(&loaded)
+        .map(|(f, (d, t))| Dataset {
+            label: f.display().to_string(),
+            cfg: &d.cfg,
+            inputs: &d.inputs,
+            truth: t.clone(),
+        })
+        .collect();
     let settings = nelder_mead::Settings {
         max_evaluations: a.max_evaluations,
         ..nelder_mead::Settings::default()
     };
     let started = std::time::Instant::now();
-    let report = fit(
-        &data.cfg,
-        &data.inputs,
+    if a.each {
+        let n = datasets.len();
+        let per = (threads / n.max(1)).max(1);
+        let results = crate::fit::parallel_map(n, threads.min(n), |i| {
+            crate::fit::fit_joint(
+                std::slice::from_ref(&datasets[i]),
+                &params,
+                a.q_av_weight,
+                &settings,
+                per,
+                |_, _| {},
+            )
+        });
+        let mut reports = Vec::with_capacity(n);
+        for (r, d) in results.into_iter().zip(&datasets) {
+            reports.push(r.with_context(|| format!("fitting {}", d.label))?);
+        }
+        if let Some(t) = &a.table {
+            let csv = table_csv(&reports);
+            write_text(t, &csv, a.overwrite)?;
+            write_text(&t.with_extension("md"), &table_markdown(&reports), a.overwrite)?;
+        }
+        if a.json {
+            println!("{}", serde_json::to_string(&reports)?);
+        } else {
+            print!("{}", table_markdown(&reports));
+            for r in &reports {
+                for w in &r.warnings {
+                    println!("warning: {}: {w}", r.recordings[0].file);
+                }
+            }
+        }
+        return Ok(0);
+    }
+    let report = fit_joint(
+        &datasets,
         &params,
-        truth.as_ref(),
         a.q_av_weight,
         &settings,
+        threads,
         |n, best| {
             if !a.quiet {
                 eprint!(
-                    "\rreplay {n:4} of at most {} | best objective {best:.6} (µL/s)² | {:.1} s   ",
+                    "\revaluation {n:4} of at most {} | best objective {best:.6} (µL/s)² | {:.1} s   ",
                     a.max_evaluations,
                     started.elapsed().as_secs_f64()
                 );
@@ -87,9 +213,40 @@ pub fn run(a: FitArgs) -> Result<u8> {
             }
         },
     )
-    .with_context(|| format!("fitting {}", a.file.display()))?;
+    .with_context(|| {
+        format!(
+            "fitting {}",
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    })?;
     if !a.quiet {
         eprintln!();
+    }
+    if let Some(out) = &a.output {
+        let pump = fitted_pump(&datasets[0].cfg.pump, &report);
+        let mut header = vec![format!(
+            "pumpbench {} fit of {}",
+            env!("CARGO_PKG_VERSION"),
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )];
+        for p in &report.params {
+            header.push(format!(
+                "{} = {} (95 % interval {})",
+                p.name,
+                p.fitted,
+                p.ci95
+                    .map_or("unknown".to_string(), |[l, h]| format!("[{l}, {h}]"))
+            ));
+        }
+        write_text(out, &pump_toml(&pump, &header), a.overwrite)?;
     }
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -99,39 +256,157 @@ pub fn run(a: FitArgs) -> Result<u8> {
     Ok(0)
 }
 
+fn opt(v: Option<f64>) -> String {
+    v.map_or(String::new(), |x| format!("{x}"))
+}
+
+/// The per-recording table as CSV: file, p0, f, cycles, then per parameter its fitted
+/// value, standard error and interval, then the RMS and Q_av columns.
+pub fn table_csv(reports: &[FitReport]) -> String {
+    let mut s = String::from("file,p0_kpa,freq_hz,cycles");
+    if let Some(r) = reports.first() {
+        for p in &r.params {
+            let n = p.name;
+            s += &format!(",{n},{n}_stderr,{n}_ci95_low,{n}_ci95_high,{n}_truth");
+        }
+    }
+    s += ",rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable\n";
+    for r in reports {
+        let Some(rec) = r.recordings.first() else {
+            continue;
+        };
+        let file = if rec.file.contains([',', '"']) {
+            format!("\"{}\"", rec.file.replace('"', "\"\""))
+        } else {
+            rec.file.clone()
+        };
+        s += &format!("{file},{},{},{}", rec.p0_kpa, rec.freq_hz, rec.cycles);
+        for p in &r.params {
+            s += &format!(
+                ",{},{},{},{},{}",
+                p.fitted,
+                opt(p.stderr),
+                opt(p.ci95.map(|c| c[0])),
+                opt(p.ci95.map(|c| c[1])),
+                opt(p.truth)
+            );
+        }
+        s += &format!(
+            ",{},{},{},{},{},{}\n",
+            opt(rec.rms_nominal_ul_s),
+            opt(rec.rms_fitted_ul_s),
+            opt(rec.q_av_balance_ul_s),
+            opt(rec.q_av_balance_stderr_ul_s),
+            opt(rec.q_av_model_fitted_ul_s),
+            r.identifiable
+        );
+    }
+    s
+}
+
+/// The per-recording table as Markdown.
+pub fn table_markdown(reports: &[FitReport]) -> String {
+    let mut s = String::from("| recording | p0 (kPa) | f (Hz) | cycles |");
+    let mut rule = String::from("|---|---:|---:|---:|");
+    if let Some(r) = reports.first() {
+        for p in &r.params {
+            s += &format!(" {} (95 % interval) |", p.name);
+            rule += "---|";
+        }
+    }
+    s += " RMS fitted (µL/s) | identifiable |\n";
+    rule += "---:|---|\n";
+    s += &rule;
+    for r in reports {
+        let Some(rec) = r.recordings.first() else {
+            continue;
+        };
+        let name = Path::new(&rec.file)
+            .file_name()
+            .map_or(rec.file.clone(), |n| n.to_string_lossy().into_owned());
+        s += &format!(
+            "| {name} | {:.1} | {:.2} | {} |",
+            rec.p0_kpa, rec.freq_hz, rec.cycles
+        );
+        for p in &r.params {
+            s += &match p.ci95 {
+                Some([l, h]) => format!(" {:.4} [{l:.4}, {h:.4}] |", p.fitted),
+                None => format!(" {:.4} [—] |", p.fitted),
+            };
+        }
+        s += &format!(
+            " {} | {} |\n",
+            rec.rms_fitted_ul_s.map_or("—".into(), |v| format!("{v:.4}")),
+            if r.identifiable { "yes" } else { "no" }
+        );
+    }
+    s
+}
+
 fn print_report(r: &FitReport) {
     let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
     println!(
-        "{:<28} {:>12} {:>12} {:>12}",
-        "parameter", "nominal", "fitted", "truth"
+        "{:<28} {:>12} {:>12} {:>10} {:>25} {:>12}",
+        "parameter", "nominal", "fitted", "stderr", "95 % interval", "truth"
     );
     for p in &r.params {
         println!(
-            "{:<28} {:>12.5} {:>12.5} {:>12}",
+            "{:<28} {:>12.5} {:>12.5} {:>10} {:>25} {:>12}",
             p.name,
             p.nominal,
             p.fitted,
+            p.stderr.map_or("—".to_string(), |s| format!("{s:.3}")),
+            p.ci95
+                .map_or("—".to_string(), |[l, h]| format!("[{l:.4}, {h:.4}]")),
             p.truth.map_or("—".to_string(), |t| format!("{t:.5}"))
         );
+    }
+    if r.params.len() > 1 {
+        println!("correlation:");
+        for (p, row) in r.params.iter().zip(&r.correlation) {
+            let cells: Vec<String> = row.iter().map(|v| format!("{v:>7.3}")).collect();
+            println!("  {:<28} {}", p.name, cells.join(" "));
+        }
     }
     println!(
         "RMS(Q − model)   {:.5} → {:.5} µL/s",
         r.rms_nominal_ul_s, r.rms_fitted_ul_s
     );
+    if r.recordings.len() == 1 {
+        println!(
+            "Q_av model       {} → {} µL/s (balance {} ± {} µL/s)",
+            f(r.q_av_model_nominal_ul_s),
+            f(r.q_av_model_fitted_ul_s),
+            f(r.q_av_balance_ul_s),
+            f(r.q_av_balance_stderr_ul_s)
+        );
+    } else {
+        for rec in &r.recordings {
+            println!(
+                "  {}: {} cycles, RMS {} → {} µL/s, Q_av model {} (balance {} ± {}) µL/s",
+                rec.file,
+                rec.cycles,
+                f(rec.rms_nominal_ul_s),
+                f(rec.rms_fitted_ul_s),
+                f(rec.q_av_model_fitted_ul_s),
+                f(rec.q_av_balance_ul_s),
+                f(rec.q_av_balance_stderr_ul_s)
+            );
+        }
+    }
     println!(
-        "Q_av model       {} → {} µL/s (balance {} ± {} µL/s)",
-        f(r.q_av_model_nominal_ul_s),
-        f(r.q_av_model_fitted_ul_s),
-        f(r.q_av_balance_ul_s),
-        f(r.q_av_balance_stderr_ul_s)
-    );
-    println!(
-        "{} replays, {}",
+        "{} evaluations ({} replays), {}; {} whole cycles; uncertainties: {}",
         r.evaluations,
+        r.replays,
         if r.converged {
             "converged"
         } else {
             "stopped at --max-evaluations (not converged)"
-        }
+        },
+        r.cycles,
+        r.uncertainty_method
     );
+    for w in &r.warnings {
+        println!("warning: {w}");
+    }
 }

@@ -1,5 +1,6 @@
 //! Command-line interface: one file per subcommand. Only this module knows clap and anyhow.
 
+pub mod export;
 pub mod fit;
 pub mod model;
 pub mod plot;
@@ -33,6 +34,8 @@ pub enum Command {
     Replay(replay::ReplayArgs),
     /// Fit model parameters (E, η, hydraulic resistances, throttle area) to a recording.
     Fit(fit::FitArgs),
+    /// Export recorded topics at full rate (CSV).
+    Export(export::ExportArgs),
     /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
     SimUnit(sim_unit::SimUnitArgs),
     /// List serial ports (for --serial PORT[@BAUD] or --can slcan:PORT[@BAUD]).
@@ -47,6 +50,7 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Run(a) => run::run(*a),
         Command::Replay(a) => replay::run(a),
         Command::Fit(a) => fit::run(a),
+        Command::Export(a) => export::run(a),
         Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
         Command::Ports(a) => ports::run(a).map(|()| 0),
     }

@@ -4,12 +4,14 @@
 //! Nelder–Mead over ln(parameter / nominal), so every parameter stays positive and steps
 //! are relative.
 
+pub mod config;
 pub mod nelder_mead;
+pub mod series;
+pub mod uncertainty;
 
 use crate::model::pump::{ParamError, Pump};
-use crate::record::{Nanos, TopicMessage};
-use crate::service::core::{CoreConfig, CoreError, HostCore, Sink, Summary};
-use crate::service::inputs::{feed, CoreInput};
+use crate::service::core::{CoreConfig, CoreError, Summary};
+use crate::service::inputs::CoreInput;
 
 /// A parameter `fit` can vary.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -110,6 +112,24 @@ pub enum FitError {
     /// The recording gives nothing to compare.
     #[error("the recording has no calibrated samples in steady whole cycles to fit against (Q_av unknown, or the run too short)")]
     NothingToFit,
+    /// No recording given.
+    #[error("no recording to fit")]
+    NoRecordings,
+    /// A fitted parameter's nominal value differs between recordings fitted jointly.
+    #[error("cannot fit {name} jointly: its nominal value is {first} in the first recording and {other} in {label}; fit recordings of the same nominal pump together (or give --config)")]
+    NominalsDiffer {
+        /// The parameter.
+        name: &'static str,
+        /// Its nominal value in the first recording.
+        first: f64,
+        /// … in the other one.
+        other: f64,
+        /// That recording.
+        label: String,
+    },
+    /// The compared samples changed between the Jacobian's replays.
+    #[error("{0}: the compared samples differ between nearby parameter values (calibration unstable); no standard errors")]
+    Unstable(String),
     /// The nominal configuration itself is invalid.
     #[error(transparent)]
     Param(#[from] ParamError),
@@ -137,6 +157,38 @@ pub struct FittedParam {
     pub fitted: f64,
     /// The simulated pump's true value when the recording has one (`--sim` runs).
     pub truth: Option<f64>,
+    /// Standard error of `fitted` (cycle-clustered sandwich, delta method), same unit;
+    /// null when the data do not determine it.
+    pub stderr: Option<f64>,
+    /// 95 % interval `[low, high]` (built in ln(value), Student's t over the cycles).
+    pub ci95: Option<[f64; 2]>,
+}
+
+/// One recording's part of a fit.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RecordingFit {
+    /// The recording (as given).
+    pub file: String,
+    /// Whole steady cycles compared.
+    pub cycles: usize,
+    /// Samples compared.
+    pub samples: usize,
+    /// RMS(measured − model Q) with the nominal parameters, µL/s.
+    pub rms_nominal_ul_s: Option<f64>,
+    /// … with the fitted ones, µL/s.
+    pub rms_fitted_ul_s: Option<f64>,
+    /// The model's Q_av with the nominal parameters, µL/s.
+    pub q_av_model_nominal_ul_s: Option<f64>,
+    /// … with the fitted ones, µL/s.
+    pub q_av_model_fitted_ul_s: Option<f64>,
+    /// Q_av of the balance (or given), µL/s.
+    pub q_av_balance_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// p0, kPa.
+    pub p0_kpa: f64,
+    /// Step rate f, Hz.
+    pub freq_hz: f64,
 }
 
 /// The outcome.
@@ -144,11 +196,12 @@ pub struct FittedParam {
 pub struct FitReport {
     /// The fitted parameters.
     pub params: Vec<FittedParam>,
-    /// RMS(measured − model Q) with the nominal parameters, µL/s.
+    /// RMS(measured − model Q) with the nominal parameters, µL/s (several recordings: the
+    /// root of the mean of their squares).
     pub rms_nominal_ul_s: f64,
     /// … with the fitted ones, µL/s.
     pub rms_fitted_ul_s: f64,
-    /// The model's Q_av with the nominal parameters, µL/s.
+    /// The model's Q_av with the nominal parameters, µL/s (one recording only).
     pub q_av_model_nominal_ul_s: Option<f64>,
     /// … with the fitted ones, µL/s.
     pub q_av_model_fitted_ul_s: Option<f64>,
@@ -156,16 +209,49 @@ pub struct FitReport {
     pub q_av_balance_ul_s: Option<f64>,
     /// Its standard error, µL/s.
     pub q_av_balance_stderr_ul_s: Option<f64>,
-    /// Objective evaluations (replays of the recording, plus trials outside the valid ranges).
+    /// Objective evaluations (each a replay of every recording, plus trials outside the
+    /// valid ranges).
     pub evaluations: usize,
     /// Whether the simplex met its tolerances.
     pub converged: bool,
+    /// Correlation matrix of the fitted parameters, in the order of `params` (null entries:
+    /// undetermined).
+    pub correlation: Vec<Vec<f64>>,
+    /// Whole steady cycles compared (all recordings): the blocks of the standard errors.
+    pub cycles: usize,
+    /// How `stderr` and `ci95` were computed.
+    pub uncertainty_method: &'static str,
+    /// Whether every parameter is determined by the data (no warning below).
+    pub identifiable: bool,
+    /// Identifiability warnings (empty when none).
+    pub warnings: Vec<String>,
+    /// Replays of the recordings in all (objective and Jacobian).
+    pub replays: usize,
+    /// Each recording's part.
+    pub recordings: Vec<RecordingFit>,
 }
 
-struct Discard;
+/// The method named in [`FitReport::uncertainty_method`].
+pub const UNCERTAINTY_METHOD: &str = "cycle-clustered sandwich (linearised whole-cycle bootstrap) in ln(parameter), balance standard error propagated, Student t over cycles - 1";
 
-impl Sink for Discard {
-    fn put<M: TopicMessage>(&mut self, _: Nanos, _: &M) {}
+/// A warning when a 95 % interval is wider than this fraction of the fitted value.
+pub const MAX_CI_WIDTH_FRACTION: f64 = 0.5;
+/// A warning when two parameters are correlated beyond this |ρ|.
+pub const MAX_ABS_CORRELATION: f64 = 0.95;
+/// Step of the central differences of the Jacobian, in ln(parameter).
+pub const JACOBIAN_STEP: f64 = 0.01;
+
+/// One recording to fit.
+#[derive(Debug, Clone)]
+pub struct Dataset<'a> {
+    /// A label for reports (the file name).
+    pub label: String,
+    /// The recording's core configuration (its `pump` is the nominal).
+    pub cfg: &'a CoreConfig,
+    /// Its decoded inputs.
+    pub inputs: &'a [CoreInput],
+    /// The simulated pump, if known.
+    pub truth: Option<Pump>,
 }
 
 /// The fit's objective, (µL/s)²: RMS(Q − model)² + w·(Q_av model − Q_av balance)². The
@@ -188,16 +274,49 @@ pub fn replay_with(
     pump: &Pump,
     inputs: &[CoreInput],
 ) -> Result<Summary, CoreError> {
-    let mut c = cfg.clone();
-    c.pump = pump.clone();
-    let mut core = HostCore::new(c)?;
-    feed(&mut core, inputs, &mut Discard)?;
-    Ok(core.summary())
+    series::replay_summary(cfg, pump, inputs)
+}
+
+/// Runs `job(i)` for i in 0..n on up to `threads` threads, results in order.
+pub fn parallel_map<T: Send>(n: usize, threads: usize, job: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let threads = threads.clamp(1, n.max(1));
+    if threads == 1 {
+        return (0..n).map(job).collect();
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut out: Vec<(usize, T)> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut mine = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if i >= n {
+                            break;
+                        }
+                        mine.push((i, job(i)));
+                    }
+                    mine
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    out.sort_by_key(|(i, _)| *i);
+    out.into_iter().map(|(_, t)| t).collect()
+}
+
+/// Threads for replays: the machine's cores.
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// Fits `params` of the recording's nominal pump (`cfg.pump`) to its measured Q(t).
 /// `truth`: the simulated pump, if known, for the report. `progress` is called after each
-/// replay with the evaluation count and the best RMS so far, µL/s.
+/// replay with the evaluation count and the best objective so far, (µL/s)².
 pub fn fit(
     cfg: &CoreConfig,
     inputs: &[CoreInput],
@@ -205,19 +324,46 @@ pub fn fit(
     truth: Option<&Pump>,
     q_av_weight: f64,
     settings: &nelder_mead::Settings,
+    progress: impl FnMut(usize, f64),
+) -> Result<FitReport, FitError> {
+    let d = Dataset {
+        label: String::new(),
+        cfg,
+        inputs,
+        truth: truth.cloned(),
+    };
+    fit_joint(&[d], params, q_av_weight, settings, 1, progress)
+}
+
+/// Fits `params`, shared by every recording (one E, one η, …), to all of `data` at once:
+/// the objective is the sum of each recording's [`objective`]; each recording keeps its own
+/// Q_av calibration (its balance scales its measured Q) as its nuisance parameter. Every
+/// fitted parameter must have the same nominal value in every recording. Replays run on up
+/// to `threads` threads.
+pub fn fit_joint(
+    data: &[Dataset<'_>],
+    params: &[FitParam],
+    q_av_weight: f64,
+    settings: &nelder_mead::Settings,
+    threads: usize,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<FitReport, FitError> {
     if params.is_empty() {
         return Err(FitError::NoParameters);
+    }
+    if data.is_empty() {
+        return Err(FitError::NoRecordings);
     }
     for (i, p) in params.iter().enumerate() {
         if params[..i].contains(p) {
             return Err(FitError::Duplicate(p.name()));
         }
     }
-    let nominal = cfg.pump.clone();
-    nominal.validate()?;
-    let base: Vec<f64> = params.iter().map(|p| p.get(&nominal)).collect();
+    for d in data {
+        d.cfg.pump.validate()?;
+    }
+    let nominal = &data[0].cfg.pump;
+    let base: Vec<f64> = params.iter().map(|p| p.get(nominal)).collect();
     for (p, v) in params.iter().zip(&base) {
         if !(*v > 0.0 && v.is_finite()) {
             return Err(FitError::NotPositive {
@@ -225,67 +371,245 @@ pub fn fit(
                 value: v * p.display_per_si(),
             });
         }
+        for d in &data[1..] {
+            let other = p.get(&d.cfg.pump);
+            if (other / v - 1.0).abs() > 1e-9 {
+                return Err(FitError::NominalsDiffer {
+                    name: p.name(),
+                    first: v * p.display_per_si(),
+                    other: other * p.display_per_si(),
+                    label: d.label.clone(),
+                });
+            }
+        }
     }
-    let pump_at = |x: &[f64]| {
-        let mut pump = nominal.clone();
+    let pump_at = |d: &Dataset<'_>, x: &[f64]| {
+        let mut pump = d.cfg.pump.clone();
         for ((p, b), xi) in params.iter().zip(&base).zip(x) {
             p.set(&mut pump, b * xi.exp());
         }
         pump
     };
+    let summaries = |x: &[f64]| -> Result<Option<Vec<Summary>>, FitError> {
+        let pumps: Vec<Pump> = data.iter().map(|d| pump_at(d, x)).collect();
+        if pumps.iter().any(|p| p.validate().is_err()) {
+            return Ok(None);
+        }
+        let out = parallel_map(data.len(), threads, |i| {
+            series::replay_summary(data[i].cfg, &pumps[i], data[i].inputs)
+        });
+        Ok(Some(out.into_iter().collect::<Result<Vec<_>, _>>()?))
+    };
     // The simplex starts at the nominal point (x = 0) and never drops its best vertex, so
     // the first replay is the nominal one and the best replay seen is the fitted one.
-    let mut first: Option<Summary> = None;
-    let mut best: Option<(f64, Summary)> = None;
+    let mut first: Option<Vec<Summary>> = None;
     let mut count = 0usize;
+    let mut replays = 0usize;
+    let mut best = f64::INFINITY;
     let min = nelder_mead::minimize(
         |x| {
-            let pump = pump_at(x);
-            if pump.validate().is_err() {
+            let Some(s) = summaries(x)? else {
                 return Ok(f64::INFINITY);
-            }
-            let s = replay_with(cfg, &pump, inputs)?;
+            };
+            replays += s.len();
             if first.is_none() {
-                if s.q_rms_diff_ul_s.is_none() {
+                if s.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
                     return Err(FitError::NothingToFit);
                 }
                 first = Some(s.clone());
             }
-            let v = objective(&s, q_av_weight);
+            let v: f64 = s.iter().map(|s| objective(s, q_av_weight)).sum();
             count += 1;
-            if best.as_ref().is_none_or(|(b, _)| v < *b) {
-                best = Some((v, s));
-            }
-            progress(count, best.as_ref().map_or(v, |(b, _)| *b));
+            best = best.min(v);
+            progress(count, best);
             Ok::<f64, FitError>(v)
         },
         &vec![0.0; params.len()],
         settings,
     )?;
-    let (Some(first), Some((_, last))) = (first, best) else {
+    let Some(first) = first else {
         return Err(FitError::NothingToFit);
     };
-    Ok(FitReport {
-        params: params
-            .iter()
-            .zip(&base)
-            .zip(&min.x)
-            .map(|((p, b), x)| FittedParam {
-                name: p.name(),
-                nominal: b * p.display_per_si(),
-                fitted: b * x.exp() * p.display_per_si(),
-                truth: truth.map(|t| p.get(t) * p.display_per_si()),
+    // The Jacobian: central differences around the fitted point, per recording.
+    let p = params.len();
+    let h = JACOBIAN_STEP;
+    let n_var = 2 * p + 1;
+    let jobs = parallel_map(data.len() * n_var, threads, |k| {
+        let (r, v) = (k / n_var, k % n_var);
+        let mut x = min.x.clone();
+        if v > 0 {
+            let j = (v - 1) / 2;
+            x[j] += if v % 2 == 1 { h } else { -h };
+        }
+        let pump = pump_at(&data[r], &x);
+        series::replay_series(data[r].cfg, &pump, data[r].inputs)
+    });
+    replays += jobs.len();
+    let jobs = jobs.into_iter().collect::<Result<Vec<_>, _>>()?;
+    let mut terms = Vec::with_capacity(data.len());
+    let mut recordings = Vec::with_capacity(data.len());
+    for (r, d) in data.iter().enumerate() {
+        let at = &jobs[r * n_var..(r + 1) * n_var];
+        let (s0, c) = &at[0];
+        let n = c.t_s.len();
+        let mut jac = vec![0.0; n * p];
+        let mut g = vec![0.0; p];
+        let mut have_q_av = true;
+        for j in 0..p {
+            let (sp, cp) = &at[1 + 2 * j];
+            let (sm, cm) = &at[2 + 2 * j];
+            if cp.t_s.len() != n || cm.t_s.len() != n {
+                return Err(FitError::Unstable(d.label.clone()));
+            }
+            for i in 0..n {
+                jac[i * p + j] = -(cp.q_model_ul_s[i] - cm.q_model_ul_s[i]) / (2.0 * h);
+            }
+            match (sp.q_av_model_ul_s, sm.q_av_model_ul_s) {
+                (Some(a), Some(b)) => g[j] = (a - b) / (2.0 * h),
+                _ => have_q_av = false,
+            }
+        }
+        let balance = match (s0.q_av_balance_ul_s, s0.q_av_model_ul_s) {
+            (Some(b), Some(_)) => Some((b, s0.q_av_balance_stderr_ul_s.unwrap_or(0.0))),
+            _ => None,
+        };
+        terms.push(uncertainty::Terms {
+            residual: (0..n)
+                .map(|i| c.q_measured_ul_s[i] - c.q_model_ul_s[i])
+                .collect(),
+            measured: c.q_measured_ul_s.clone(),
+            cycle: c.cycle.clone(),
+            jacobian: jac,
+            q_av_gradient: if have_q_av && balance.is_some() {
+                g
+            } else {
+                Vec::new()
+            },
+            q_av_weight,
+            balance,
+        });
+        let f0 = &first[r];
+        recordings.push(RecordingFit {
+            file: d.label.clone(),
+            cycles: c.cycles,
+            samples: n,
+            rms_nominal_ul_s: f0.q_rms_diff_ul_s,
+            rms_fitted_ul_s: s0.q_rms_diff_ul_s,
+            q_av_model_nominal_ul_s: f0.q_av_model_ul_s,
+            q_av_model_fitted_ul_s: s0.q_av_model_ul_s,
+            q_av_balance_ul_s: s0.q_av_balance_ul_s,
+            q_av_balance_stderr_ul_s: s0.q_av_balance_stderr_ul_s,
+            p0_kpa: d.cfg.drive.p0_pa * 1e-3,
+            freq_hz: d.cfg.drive.freq_hz,
+        });
+    }
+    let mut warnings = Vec::new();
+    let cov = match uncertainty::sandwich(&terms, p) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            warnings.push(format!("no standard errors: {e}"));
+            None
+        }
+    };
+    let truth = {
+        let t: Vec<Option<&Pump>> = data.iter().map(|d| d.truth.as_ref()).collect();
+        t[0].filter(|t0| {
+            params.iter().all(|p| {
+                t.iter()
+                    .all(|ti| ti.is_some_and(|ti| (p.get(ti) / p.get(t0) - 1.0).abs() < 1e-9))
             })
-            .collect(),
-        rms_nominal_ul_s: first.q_rms_diff_ul_s.unwrap_or(f64::NAN),
-        rms_fitted_ul_s: last.q_rms_diff_ul_s.unwrap_or(f64::NAN),
-        q_av_model_nominal_ul_s: first.q_av_model_ul_s,
-        q_av_model_fitted_ul_s: last.q_av_model_ul_s,
-        q_av_balance_ul_s: last.q_av_balance_ul_s,
-        q_av_balance_stderr_ul_s: last.q_av_balance_stderr_ul_s,
+        })
+    };
+    let se_x = cov.as_ref().map(|c| c.stderr());
+    let t95 = cov.as_ref().map_or(f64::NAN, |c| c.t95());
+    let fitted: Vec<FittedParam> = params
+        .iter()
+        .enumerate()
+        .map(|(j, p)| {
+            let v = base[j] * min.x[j].exp() * p.display_per_si();
+            let se = se_x.as_ref().map(|s| s[j]).filter(|s| s.is_finite());
+            FittedParam {
+                name: p.name(),
+                nominal: base[j] * p.display_per_si(),
+                fitted: v,
+                truth: truth.map(|t| p.get(t) * p.display_per_si()),
+                stderr: se.map(|s| v * s),
+                ci95: se.map(|s| [v * (-t95 * s).exp(), v * (t95 * s).exp()]),
+            }
+        })
+        .collect();
+    let correlation = cov
+        .as_ref()
+        .map_or_else(|| vec![vec![f64::NAN; p]; p], |c| c.correlation());
+    for q in &fitted {
+        match q.ci95 {
+            Some([lo, hi]) if (hi - lo) > MAX_CI_WIDTH_FRACTION * q.fitted => warnings.push(format!(
+                "{} is not determined by the data: its 95 % interval [{lo:.4}, {hi:.4}] is wider than {:.0} % of the fitted {:.4}",
+                q.name,
+                MAX_CI_WIDTH_FRACTION * 100.0,
+                q.fitted
+            )),
+            _ => {}
+        }
+    }
+    for a in 0..p {
+        for b in a + 1..p {
+            let r = correlation[a][b];
+            if r.abs() > MAX_ABS_CORRELATION {
+                warnings.push(format!(
+                    "{} and {} are correlated (ρ = {r:.3}): the data determine a combination of them, not each",
+                    params[a].name(),
+                    params[b].name()
+                ));
+            }
+        }
+    }
+    let cycles: usize = recordings.iter().map(|r| r.cycles).sum();
+    if cov.is_some() && cycles < 5 {
+        warnings.push(format!(
+            "only {cycles} whole steady cycles: the standard errors are rough"
+        ));
+    }
+    let pooled = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
+        let v: Vec<f64> = recordings.iter().map(|r| f(r).unwrap_or(f64::NAN)).collect();
+        (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+    };
+    let one = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
+        if recordings.len() == 1 {
+            f(&recordings[0])
+        } else {
+            None
+        }
+    };
+    Ok(FitReport {
+        rms_nominal_ul_s: pooled(&|r| r.rms_nominal_ul_s),
+        rms_fitted_ul_s: pooled(&|r| r.rms_fitted_ul_s),
+        q_av_model_nominal_ul_s: one(&|r| r.q_av_model_nominal_ul_s),
+        q_av_model_fitted_ul_s: one(&|r| r.q_av_model_fitted_ul_s),
+        q_av_balance_ul_s: one(&|r| r.q_av_balance_ul_s),
+        q_av_balance_stderr_ul_s: one(&|r| r.q_av_balance_stderr_ul_s),
         evaluations: min.evaluations,
         converged: min.converged,
+        params: fitted,
+        correlation,
+        cycles,
+        uncertainty_method: UNCERTAINTY_METHOD,
+        identifiable: warnings.is_empty(),
+        warnings,
+        replays,
+        recordings,
     })
+}
+
+/// The nominal pump with the report's fitted values.
+pub fn fitted_pump(nominal: &Pump, report: &FitReport) -> Pump {
+    let mut pump = nominal.clone();
+    for q in &report.params {
+        if let Some(p) = FitParam::parse(q.name) {
+            p.set(&mut pump, q.fitted / p.display_per_si());
+        }
+    }
+    pump
 }
 
 #[cfg(test)]

@@ -1,0 +1,166 @@
+//! The samples a fit compares: measured and model Q(t) at every calibrated sample of the
+//! steady whole cycles, grouped by cycle (the bootstrap's and the sandwich's blocks).
+//!
+//! This module holds the fit's only [`Sink`]: with `collect` off it drops everything (the
+//! objective replays need only the core's summary), with it on it keeps `/signal/q_measured`
+//! and `/model/q` by their `t_s` fields (never by the log time).
+
+use crate::model::pump::Pump;
+use crate::record::topics::{ModelQ, QMeasured};
+use crate::record::{Nanos, Topic, TopicMessage};
+use crate::service::core::{CoreConfig, CoreError, HostCore, Sink, Summary};
+use crate::service::inputs::{feed, CoreInput};
+
+/// The fit's sink: drops every record, or keeps the measured and model Q samples.
+#[derive(Debug, Default)]
+pub(crate) struct Collector {
+    collect: bool,
+    measured: Vec<QMeasured>,
+    model: Vec<ModelQ>,
+}
+
+impl Sink for Collector {
+    fn put<M: TopicMessage>(&mut self, _log_time: Nanos, msg: &M) {
+        if !self.collect || !matches!(M::TOPIC, Topic::SignalQMeasured | Topic::ModelQ) {
+            return;
+        }
+        // Generic messages: through serde (only in the few replays that collect).
+        let Ok(v) = serde_json::to_value(msg) else {
+            return;
+        };
+        if M::TOPIC == Topic::SignalQMeasured {
+            self.measured.extend(serde_json::from_value::<QMeasured>(v).ok());
+        } else {
+            self.model.extend(serde_json::from_value::<ModelQ>(v).ok());
+        }
+    }
+}
+
+/// Measured and model Q over the steady whole cycles of one replay.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Series {
+    /// Run time of each compared sample, s.
+    pub t_s: Vec<f64>,
+    /// Measured (calibrated) Q, µL/s.
+    pub q_measured_ul_s: Vec<f64>,
+    /// Model outlet Q, µL/s.
+    pub q_model_ul_s: Vec<f64>,
+    /// Cycle index of each sample (0 = first steady cycle), ascending.
+    pub cycle: Vec<usize>,
+    /// Number of cycles.
+    pub cycles: usize,
+}
+
+/// The objective replay: the core's summary only (no per-sample records are built).
+pub fn replay_summary(
+    cfg: &CoreConfig,
+    pump: &Pump,
+    inputs: &[CoreInput],
+) -> Result<Summary, CoreError> {
+    let mut c = cfg.clone();
+    c.pump = pump.clone();
+    // No per-sample topic is wanted: the core builds them every `decimate` samples.
+    c.decimate = u32::MAX;
+    let mut core = HostCore::new(c)?;
+    feed(&mut core, inputs, &mut Collector::default())?;
+    Ok(core.summary())
+}
+
+/// A replay that also returns the compared samples.
+pub fn replay_series(
+    cfg: &CoreConfig,
+    pump: &Pump,
+    inputs: &[CoreInput],
+) -> Result<(Summary, Series), CoreError> {
+    let mut c = cfg.clone();
+    c.pump = pump.clone();
+    c.decimate = 1;
+    let period_s = cycle_period_s(&c);
+    let first = c.calibrator.first_steady_cycle as f64;
+    let mut core = HostCore::new(c)?;
+    let mut sink = Collector {
+        collect: true,
+        ..Collector::default()
+    };
+    feed(&mut core, inputs, &mut sink)?;
+    let summary = core.summary();
+    Ok((
+        summary,
+        select(&sink.measured, &sink.model, period_s, first),
+    ))
+}
+
+/// One cycle, s: the sequence's steps at the step rate.
+pub fn cycle_period_s(cfg: &CoreConfig) -> f64 {
+    cfg.drive.sequence.len() as f64 / cfg.drive.freq_hz
+}
+
+/// The calibrated samples of the whole cycles from table cycle `first_steady` on. Run time 0
+/// is the warm-up edge; table cycle c spans [(c + 1)·T, (c + 2)·T).
+fn select(q: &[QMeasured], m: &[ModelQ], period_s: f64, first_steady: f64) -> Series {
+    let mut s = Series::default();
+    if !(period_s > 0.0) {
+        return s;
+    }
+    let last_t = q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max);
+    let mut index: Option<(i64, usize)> = None;
+    for (a, b) in q.iter().zip(m) {
+        if !a.calibrated || !a.q_ul_s.is_finite() || !b.q_out_ul_s.is_finite() {
+            continue;
+        }
+        let c = (a.t_s / period_s).floor() - 1.0;
+        if c < first_steady || (c + 2.0) * period_s > last_t {
+            continue;
+        }
+        let c = c as i64;
+        let k = match index {
+            Some((prev, k)) if prev == c => k,
+            Some((_, k)) => k + 1,
+            None => 0,
+        };
+        index = Some((c, k));
+        s.t_s.push(a.t_s);
+        s.q_measured_ul_s.push(a.q_ul_s);
+        s.q_model_ul_s.push(b.q_out_ul_s);
+        s.cycle.push(k);
+    }
+    s.cycles = index.map_or(0, |(_, k)| k + 1);
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_calibrated_samples_of_whole_steady_cycles_are_kept() {
+        let period = 1.0;
+        let mut q = Vec::new();
+        let mut m = Vec::new();
+        for i in 0..55 {
+            let t = i as f64 * 0.1;
+            q.push(QMeasured {
+                t_s: t,
+                q_ul_s: t,
+                calibrated: i != 31,
+            });
+            m.push(ModelQ {
+                t_s: t,
+                q_out_ul_s: 2.0 * t,
+                q_in_ul_s: 0.0,
+                q_v1_ul_s: 0.0,
+                q_c_ul_s: 0.0,
+                q_v2_ul_s: 0.0,
+            });
+        }
+        // Run time 0..5.4 s: table cycle 0 is [1, 2), steady from cycle 1: [2, 3), [3, 4);
+        // [4, 5) ends at 5 ≤ 5.4 so it is whole; [5, 6) is not.
+        let s = select(&q, &m, period, 1.0);
+        assert_eq!(s.cycles, 3);
+        assert_eq!(s.t_s.len(), 29, "sample 31 (t = 3.1) is uncalibrated");
+        assert!(s.t_s.iter().all(|t| (1.99..4.99).contains(t)));
+        assert_eq!(s.cycle.first(), Some(&0));
+        assert_eq!(s.cycle.last(), Some(&2));
+        assert_eq!(s.q_model_ul_s[0], 2.0 * s.q_measured_ul_s[0]);
+    }
+}
