@@ -110,3 +110,170 @@ fn bad_arguments_are_refused_with_the_allowed_values() {
         .unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("--q-av-weight"));
 }
+
+fn run_ok(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    let o = bin().args(args).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pumpbench-cli-fit-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn every_parameter_has_a_standard_error_an_interval_and_correlations() {
+    let v = fit("pump2-40kpa-4hz-truth-e900.mcap", &[]);
+    let params = v["params"].as_array().unwrap();
+    assert_eq!(params.len(), 2);
+    for p in params {
+        let (f, se) = (p["fitted"].as_f64().unwrap(), p["stderr"].as_f64().unwrap());
+        let ci = p["ci95"].as_array().unwrap();
+        let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+        assert!(se > 0.0 && lo < f && f < hi, "{p}");
+        // The interval is about ± t·se (t between 1.96 and 13): not a constant.
+        assert!(hi - lo > 2.0 * 1.9 * se * 0.8 && hi - lo < 2.0 * 13.0 * se * 1.2, "{p}");
+        let truth = p["truth"].as_f64().unwrap();
+        assert!(lo <= truth && truth <= hi, "truth {truth} outside [{lo}, {hi}]: {p}");
+    }
+    let c = v["correlation"].as_array().unwrap();
+    assert_eq!(c.len(), 2);
+    assert_eq!(c[0][0], 1.0);
+    assert_eq!(c[0][1], c[1][0]);
+    assert!(c[0][1].as_f64().unwrap().abs() < 1.0);
+    assert!(v["cycles"].as_u64().unwrap() >= 3, "{v}");
+    assert_eq!(v["recordings"].as_array().unwrap().len(), 1);
+    assert!(v["replays"].as_u64().unwrap() > v["evaluations"].as_u64().unwrap());
+    assert!(v["uncertainty_method"].as_str().unwrap().contains("cycle"));
+    assert_eq!(v["identifiable"], v["warnings"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn a_fit_of_too_little_data_warns_that_the_parameters_are_not_determined() {
+    let full = fit("pump3-50kpa-5hz.mcap", &[]);
+    let part = fit("pump3-50kpa-5hz.mcap", &["--first-fraction", "0.5"]);
+    assert_eq!(part["identifiable"], false, "{part}");
+    let w = part["warnings"].as_array().unwrap();
+    assert!(
+        w.iter().any(|w| w.as_str().unwrap().contains("not determined")),
+        "{part}"
+    );
+    let width = |v: &serde_json::Value| {
+        let ci = param(v, "e_kpa")["ci95"].as_array().unwrap().clone();
+        ci[1].as_f64().unwrap() - ci[0].as_f64().unwrap()
+    };
+    assert!(width(&part) > 2.0 * width(&full), "{part} vs {full}");
+    assert!(part["cycles"].as_u64() < full["cycles"].as_u64());
+    let o = bin()
+        .arg("fit")
+        .arg(recording("pump3-50kpa-5hz.mcap"))
+        .args(["--first-fraction", "0"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--first-fraction = 0 is out of range; allowed (0, 1]"));
+}
+
+#[test]
+fn recordings_are_fitted_jointly_with_one_value_per_parameter() {
+    let a = recording("pump3-50kpa-5hz.mcap");
+    let b = recording("pump1-30kpa-3hz.mcap");
+    let o = run_ok(&["fit".as_ref(), a.as_os_str(), b.as_os_str(), "--json".as_ref(), "--quiet".as_ref()]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let recs = v["recordings"].as_array().unwrap();
+    assert_eq!(recs.len(), 2);
+    assert_eq!(recs[0]["p0_kpa"], 50.0);
+    assert_eq!(recs[1]["freq_hz"], 3.0);
+    let cycles: u64 = recs.iter().map(|r| r["cycles"].as_u64().unwrap()).sum();
+    assert_eq!(v["cycles"].as_u64().unwrap(), cycles);
+    // Both simulate the nominal pump: the joint E is the nominal one within its interval,
+    // and the interval is narrower than that of the shorter recording alone.
+    let e = param(&v, "e_kpa");
+    assert_eq!(e["truth"], 760.0);
+    let ci = e["ci95"].as_array().unwrap();
+    assert!(ci[0].as_f64().unwrap() <= 760.0 && 760.0 <= ci[1].as_f64().unwrap(), "{v}");
+    let single = fit("pump1-30kpa-3hz.mcap", &[]);
+    assert!(
+        e["stderr"].as_f64().unwrap() < param(&single, "e_kpa")["stderr"].as_f64().unwrap(),
+        "{v} vs {single}"
+    );
+    // One value for all: the single-recording Q_av fields are null.
+    assert!(v["q_av_model_fitted_ul_s"].is_null());
+}
+
+#[test]
+fn each_recording_of_a_folder_gets_a_row_and_the_fitted_pump_is_a_config() {
+    let dir = scratch("each");
+    let table = dir.join("fits.csv");
+    let folder = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("recordings");
+    run_ok(&[
+        "fit".as_ref(),
+        folder.as_os_str(),
+        "--each".as_ref(),
+        "--quiet".as_ref(),
+        "--params".as_ref(),
+        "e_kpa".as_ref(),
+        "--table".as_ref(),
+        table.as_os_str(),
+    ]);
+    let csv = std::fs::read_to_string(&table).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "file,p0_kpa,freq_hz,cycles,e_kpa,e_kpa_stderr,e_kpa_ci95_low,e_kpa_ci95_high,e_kpa_truth,rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable"
+    );
+    let rows: Vec<&str> = lines.collect();
+    let n = std::fs::read_dir(&folder)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap"))
+        .count();
+    assert_eq!(rows.len(), n);
+    let e900 = rows.iter().find(|r| r.contains("truth-e900")).unwrap();
+    let cells: Vec<&str> = e900.split(',').collect();
+    assert_eq!(cells[8], "900");
+    let md = std::fs::read_to_string(table.with_extension("md")).unwrap();
+    assert!(md.starts_with("| recording |") && md.lines().count() == n + 2, "{md}");
+    // The table is not overwritten without --overwrite.
+    let o = bin()
+        .arg("fit")
+        .arg(&folder)
+        .args(["--each", "--quiet", "--table"])
+        .arg(&table)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--overwrite"));
+
+    // --output: the fitted pump as TOML; a fit started from it reports it as nominal.
+    let toml_path = dir.join("fitted.toml");
+    let rec = recording("pump2-40kpa-4hz-truth-e900.mcap");
+    let o = run_ok(&[
+        "fit".as_ref(),
+        rec.as_os_str(),
+        "--json".as_ref(),
+        "--quiet".as_ref(),
+        "--output".as_ref(),
+        toml_path.as_os_str(),
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let e_fit = param(&v, "e_kpa")["fitted"].as_f64().unwrap();
+    let text = std::fs::read_to_string(&toml_path).unwrap();
+    assert!(text.contains("youngs_modulus_kpa"), "{text}");
+    let o = run_ok(&[
+        "fit".as_ref(),
+        rec.as_os_str(),
+        "--json".as_ref(),
+        "--quiet".as_ref(),
+        "--config".as_ref(),
+        toml_path.as_os_str(),
+    ]);
+    let v2: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let nominal = param(&v2, "e_kpa")["nominal"].as_f64().unwrap();
+    assert!((nominal / e_fit - 1.0).abs() < 1e-9, "{nominal} vs {e_fit}");
+    // `model` accepts it too.
+    let o = run_ok(&["model".as_ref(), "--config".as_ref(), toml_path.as_os_str(), "--p0-kpa".as_ref(), "40".as_ref(), "--freq-hz".as_ref(), "4".as_ref(), "--json".as_ref()]);
+    assert!(!o.stdout.is_empty());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -46,6 +46,9 @@ pub struct FitArgs {
     /// recording's live model.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Fit only this first fraction of each recording (its inputs in file order), in (0, 1].
+    #[arg(long, default_value_t = 1.0)]
+    pub first_fraction: f64,
     /// Replace existing output files.
     #[arg(long)]
     pub overwrite: bool,
@@ -109,6 +112,12 @@ pub fn run(a: FitArgs) -> Result<u8> {
             a.max_evaluations
         );
     }
+    if !(a.first_fraction > 0.0 && a.first_fraction <= 1.0) {
+        bail!(
+            "--first-fraction = {} is out of range; allowed (0, 1]",
+            a.first_fraction
+        );
+    }
     let threads = a.threads.unwrap_or_else(default_threads);
     if !(1..=256).contains(&threads) {
         bail!("--threads = {threads} is out of range; allowed [1, 256]");
@@ -136,6 +145,10 @@ pub fn run(a: FitArgs) -> Result<u8> {
     let mut loaded = Vec::with_capacity(files.len());
     for f in &files {
         let mut data = super::replay::load_inputs(f)?;
+        if a.first_fraction < 1.0 {
+            let keep = (data.inputs.len() as f64 * a.first_fraction).ceil() as usize;
+            data.inputs.truncate(keep);
+        }
         if let Some(text) = &config_text {
             data.cfg.pump = pump_from_toml(text, &data.cfg.pump).with_context(|| {
                 format!("--config {}", a.config.as_deref().unwrap_or(Path::new("")).display())

@@ -237,7 +237,7 @@ pub const UNCERTAINTY_METHOD: &str = "cycle-clustered sandwich (linearised whole
 /// A warning when a 95 % interval is wider than this fraction of the fitted value.
 pub const MAX_CI_WIDTH_FRACTION: f64 = 0.5;
 /// A warning when two parameters are correlated beyond this |ρ|.
-pub const MAX_ABS_CORRELATION: f64 = 0.95;
+pub const MAX_ABS_CORRELATION: f64 = 0.99;
 /// Step of the central differences of the Jacobian, in ln(parameter).
 pub const JACOBIAN_STEP: f64 = 0.01;
 

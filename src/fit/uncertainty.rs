@@ -122,6 +122,7 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
         let a = 1.0 / n as f64;
         let n_cycles = t.cycle.last().map_or(0, |c| c + 1);
         let mut scores = vec![vec![0.0; p]; n_cycles];
+        let mut counts = vec![0usize; n_cycles];
         let mut u = vec![0.0; p];
         for i in 0..n {
             let row = &t.jacobian[i * p..(i + 1) * p];
@@ -129,6 +130,7 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
             if c >= n_cycles {
                 return Err(UncertaintyError::Shape("cycle index"));
             }
+            counts[c] += 1;
             for j in 0..p {
                 scores[c][j] += a * t.residual[i] * row[j];
                 for k in 0..p {
@@ -153,7 +155,12 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
             }
         }
         // Cycles holding no compared sample do not count.
-        let used: Vec<&Vec<f64>> = scores.iter().filter(|s| s.iter().any(|v| *v != 0.0)).collect();
+        let used: Vec<&Vec<f64>> = scores
+            .iter()
+            .zip(&counts)
+            .filter(|(_, n)| **n > 0)
+            .map(|(s, _)| s)
+            .collect();
         let c_r = used.len();
         cycles += c_r;
         if c_r >= 2 {
@@ -183,7 +190,10 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
         return Err(UncertaintyError::TooFewCycles(cycles));
     }
     let hi = invert(&h).ok_or(UncertaintyError::Singular)?;
-    let cov = mul(&mul(&hi, &meat), &hi);
+    let c = mul(&mul(&hi, &meat), &hi);
+    let cov = (0..p)
+        .map(|i| (0..p).map(|j| 0.5 * (c[i][j] + c[j][i])).collect())
+        .collect();
     Ok(Covariance {
         cov,
         cycles,
