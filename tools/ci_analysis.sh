@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# CI for the analysis commands (docs/ANALYSIS.md): export of every per-sample topic of the
+# committed recordings, checked against the Python example that loads the same recording
+# into pandas with the `mcap` package; fit with uncertainties on the recordings and jointly.
+# Called from .ci/run after the release build (it builds one if needed).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore mcap zstandard pandas
+cargo build --release -q
+bin=./target/release/pumpbench
+out=target/ci/analysis
+mkdir -p "$out"
+rec=recordings/pump3-30kpa-5hz-faults.mcap
+
+echo "== pumpbench export vs examples/load_recording.py (pandas)"
+for topic in /signal/q_measured /model/q /signal/delta_p /signal/volts /lines/pressure /unit/raw_batch /unit/step /balance/reading; do
+  csv="$out/$(echo "$topic" | tr / _).csv"
+  "$bin" export "$rec" --topic "$topic" --format csv --output "$csv" --overwrite
+  python3 examples/load_recording.py "$rec" --compare "$csv" --topic "$topic" | tail -n 1
+done
+"$bin" export "$rec" --topic /signal/q_measured --topic /model/q --output - | head -n 3
+
+echo "== fit with uncertainties: each recording, then all jointly"
+"$bin" fit recordings --each --quiet --table "$out/fits.csv" --overwrite
+"$bin" fit recordings/pump3-50kpa-5hz.mcap recordings/pump1-30kpa-3hz.mcap recordings/pump3-30kpa-5hz-faults.mcap \
+  --quiet --output "$out/fitted.toml" --overwrite
+"$bin" model --config "$out/fitted.toml" --p0-kpa 50 --freq-hz 5 > /dev/null
+echo "analysis checks: 3 passed, 0 failed"
