@@ -25,4 +25,4 @@ echo "== fit with uncertainties: each recording, then all jointly"
 "$bin" fit recordings/pump3-50kpa-5hz.mcap recordings/pump1-30kpa-3hz.mcap recordings/pump3-30kpa-5hz-faults.mcap \
   --quiet --output "$out/fitted.toml" --overwrite
 "$bin" model --config "$out/fitted.toml" --p0-kpa 50 --freq-hz 5 > /dev/null
-echo "analysis checks: 3 passed, 0 failed"
+echo "== analysis checks done"
