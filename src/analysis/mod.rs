@@ -2,4 +2,5 @@
 //! ([`output`]). Fits live in [`crate::fit`].
 
 pub mod export;
+pub mod figures;
 pub mod output;

@@ -6,7 +6,7 @@
 //! and `/model/q` by their `t_s` fields (never by the log time).
 
 use crate::model::pump::Pump;
-use crate::record::topics::{ModelQ, QMeasured};
+use crate::record::topics::{LinePressures, ModelQ, QMeasured};
 use crate::record::{Nanos, Topic, TopicMessage};
 use crate::service::core::{CoreConfig, CoreError, HostCore, Sink, Summary};
 use crate::service::inputs::{feed, CoreInput};
@@ -15,23 +15,41 @@ use crate::service::inputs::{feed, CoreInput};
 #[derive(Debug, Default)]
 pub(crate) struct Collector {
     collect: bool,
-    measured: Vec<QMeasured>,
-    model: Vec<ModelQ>,
+    lines_too: bool,
+    pub(crate) measured: Vec<QMeasured>,
+    pub(crate) model: Vec<ModelQ>,
+    pub(crate) lines: Vec<LinePressures>,
+}
+
+impl Collector {
+    /// A collecting sink (with the line pressures when `lines` is true).
+    pub(crate) fn collecting(lines: bool) -> Self {
+        Collector {
+            collect: true,
+            lines_too: lines,
+            ..Collector::default()
+        }
+    }
 }
 
 impl Sink for Collector {
     fn put<M: TopicMessage>(&mut self, _log_time: Nanos, msg: &M) {
-        if !self.collect || !matches!(M::TOPIC, Topic::SignalQMeasured | Topic::ModelQ) {
+        let wanted = match M::TOPIC {
+            Topic::SignalQMeasured | Topic::ModelQ => self.collect,
+            Topic::LinesPressure => self.lines_too,
+            _ => false,
+        };
+        if !wanted {
             return;
         }
         // Generic messages: through serde (only in the few replays that collect).
         let Ok(v) = serde_json::to_value(msg) else {
             return;
         };
-        if M::TOPIC == Topic::SignalQMeasured {
-            self.measured.extend(serde_json::from_value::<QMeasured>(v).ok());
-        } else {
-            self.model.extend(serde_json::from_value::<ModelQ>(v).ok());
+        match M::TOPIC {
+            Topic::SignalQMeasured => self.measured.extend(serde_json::from_value::<QMeasured>(v).ok()),
+            Topic::ModelQ => self.model.extend(serde_json::from_value::<ModelQ>(v).ok()),
+            _ => self.lines.extend(serde_json::from_value::<LinePressures>(v).ok()),
         }
     }
 }
@@ -78,10 +96,7 @@ pub fn replay_series(
     let period_s = cycle_period_s(&c);
     let first = c.calibrator.first_steady_cycle as f64;
     let mut core = HostCore::new(c)?;
-    let mut sink = Collector {
-        collect: true,
-        ..Collector::default()
-    };
+    let mut sink = Collector::collecting(false);
     feed(&mut core, inputs, &mut sink)?;
     let summary = core.summary();
     Ok((

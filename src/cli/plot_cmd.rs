@@ -1,0 +1,159 @@
+//! `pumpbench plot FILE.mcap --output F.png`: the measured cycle against the model's (mean
+//! ± SD of the steady cycles, the steps marked), the line pressures and the residual;
+//! `pumpbench plot --qav A.mcap B.mcap … --output F.svg`: Q_av against f and p0 from several
+//! recordings against the model's curves.
+
+use crate::analysis::figures::{draw_cycle, draw_qav, fold_cycle, QavCurve, QavPoint};
+use crate::fit::config::pump_from_toml;
+use crate::model::constants::M3_PER_UL;
+use crate::model::pump::{Drive, Pump};
+use crate::model::sim::{simulate, SimSettings};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+/// Arguments of `pumpbench plot`.
+#[derive(Debug, Args)]
+pub struct PlotArgs {
+    /// Recordings (one without --qav; folders are expanded to their *.mcap).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Draw Q_av against f and against p0 from the recordings instead of the cycle.
+    #[arg(long)]
+    pub qav: bool,
+    /// The image: `.png` or `.svg`.
+    #[arg(long)]
+    pub output: PathBuf,
+    /// A fitted pump (TOML, e.g. from `fit --output`): drawn beside the nominal model (with
+    /// --qav: the model curves of the recordings of the pump it names).
+    #[arg(long)]
+    pub fit: Option<PathBuf>,
+    /// Title (default: the recording and its p0 and f).
+    #[arg(long)]
+    pub title: Option<String>,
+    /// Replace an existing image.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+/// Runs `pumpbench plot`.
+pub fn run(a: PlotArgs) -> Result<u8> {
+    let files = super::fit::expand_recordings(&a.files)?;
+    let fit_text = match &a.fit {
+        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("--fit {}", p.display()))?),
+        None => None,
+    };
+    let fitted = |nominal: &Pump| -> Result<Option<Pump>> {
+        fit_text
+            .as_deref()
+            .map(|t| pump_from_toml(t, nominal))
+            .transpose()
+            .with_context(|| format!("--fit {}", a.fit.as_ref().map_or(String::new(), |p| p.display().to_string())))
+    };
+    if !a.qav {
+        if files.len() != 1 {
+            bail!("plot draws the cycle of one recording ({} given); --qav draws several", files.len());
+        }
+        let data = super::replay::load_inputs(&files[0])?;
+        let fp = fitted(&data.cfg.pump)?;
+        let folded = fold_cycle(&data.cfg, &data.inputs, fp.as_ref())
+            .with_context(|| format!("folding {}", files[0].display()))?;
+        let title = a.title.clone().unwrap_or_else(|| {
+            format!(
+                "{}: pump {}, p0 = {} kPa, f = {} Hz, one cycle T = {:.3} s",
+                files[0].file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned()),
+                data.cfg.pump.name,
+                data.cfg.drive.p0_pa * 1e-3,
+                data.cfg.drive.freq_hz,
+                folded.period_s
+            )
+        });
+        draw_cycle(&a.output, &title, &folded, a.overwrite)?;
+        eprintln!("{} cycles folded → {}", folded.cycles, a.output.display());
+        return Ok(0);
+    }
+    let mut points = Vec::new();
+    let mut groups_f: Vec<(String, f64, Pump, crate::service::core::CoreConfig)> = Vec::new();
+    let mut groups_p: Vec<(String, f64, Pump, crate::service::core::CoreConfig)> = Vec::new();
+    let mut f_all = Vec::new();
+    let mut p_all = Vec::new();
+    for f in &files {
+        let data = super::replay::load_inputs(f)?;
+        let s = crate::fit::series::replay_summary(&data.cfg, &data.cfg.pump, &data.inputs)
+            .with_context(|| format!("replaying {}", f.display()))?;
+        let Some(q) = s.q_av_balance_ul_s else {
+            eprintln!("warning: {}: no Q_av (no balance readings); left out", f.display());
+            continue;
+        };
+        // The fitted pump applies to the recordings of the pump it names; others are nominal.
+        let pump = fitted(&data.cfg.pump)?
+            .filter(|p| p.name == data.cfg.pump.name)
+            .unwrap_or_else(|| data.cfg.pump.clone());
+        let (p0, fr) = (data.cfg.drive.p0_pa * 1e-3, data.cfg.drive.freq_hz);
+        points.push(QavPoint {
+            pump: data.cfg.pump.name.clone(),
+            p0_kpa: p0,
+            freq_hz: fr,
+            q_av_ul_s: q,
+            stderr_ul_s: s.q_av_balance_stderr_ul_s.unwrap_or(0.0),
+        });
+        f_all.push(fr);
+        p_all.push(p0);
+        if !groups_f.iter().any(|g| g.0 == data.cfg.pump.name && (g.1 - p0).abs() < 1e-9) {
+            groups_f.push((data.cfg.pump.name.clone(), p0, pump.clone(), data.cfg.clone()));
+        }
+        if !groups_p.iter().any(|g| g.0 == data.cfg.pump.name && (g.1 - fr).abs() < 1e-9) {
+            groups_p.push((data.cfg.pump.name.clone(), fr, pump, data.cfg.clone()));
+        }
+    }
+    if points.is_empty() {
+        bail!("no recording has a Q_av to plot");
+    }
+    let grid = |v: &[f64]| {
+        let lo = v.iter().copied().fold(f64::INFINITY, f64::min) * 0.5;
+        let hi = v.iter().copied().fold(0.0, f64::max) * 1.5;
+        (0..=16).map(move |k| lo + (hi - lo) * k as f64 / 16.0).collect::<Vec<f64>>()
+    };
+    let which = if a.fit.is_some() { "fitted" } else { "nominal" };
+    let curve = |pump: &Pump, cfg: &crate::service::core::CoreConfig, p0_kpa: f64, f_hz: f64| {
+        let drive = Drive {
+            p0_pa: p0_kpa * 1e3,
+            freq_hz: f_hz,
+            sequence: cfg.drive.sequence.clone(),
+        };
+        simulate(pump, &drive, &cfg.options, &SimSettings { cycles: 3, settle_cycles: 2, dt_s: 1e-3 })
+            .map_or(f64::NAN, |r| r.q_av_m3_s / M3_PER_UL)
+    };
+    let by_f: Vec<QavCurve> = groups_f
+        .iter()
+        .map(|(name, p0, pump, cfg)| {
+            let x = grid(&f_all);
+            QavCurve {
+                pump: name.clone(),
+                tag: format!("p0 = {p0} kPa"),
+                q_av_ul_s: x.iter().map(|f| curve(pump, cfg, *p0, *f)).collect(),
+                x,
+            }
+        })
+        .collect();
+    let by_p0: Vec<QavCurve> = groups_p
+        .iter()
+        .map(|(name, fr, pump, cfg)| {
+            let x = grid(&p_all);
+            QavCurve {
+                pump: name.clone(),
+                tag: format!("f = {fr} Hz"),
+                q_av_ul_s: x.iter().map(|p| curve(pump, cfg, *p, *fr)).collect(),
+                x,
+            }
+        })
+        .collect();
+    let title = a
+        .title
+        .clone()
+        .unwrap_or_else(|| format!("Average flow rate Q_av: {} recordings against the model", points.len()));
+    let model_label = format!("model ({which})");
+    draw_qav(&a.output, &title, &points, &by_f, &by_p0, &model_label, a.overwrite)?;
+    eprintln!("{} recordings → {}", points.len(), a.output.display());
+    Ok(0)
+}
