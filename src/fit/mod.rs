@@ -7,6 +7,7 @@
 pub mod config;
 pub mod nelder_mead;
 pub mod series;
+pub mod simulated;
 pub mod uncertainty;
 
 use crate::model::pump::{ParamError, Pump};
