@@ -3,4 +3,5 @@
 
 pub mod export;
 pub mod figures;
+pub mod import;
 pub mod output;

@@ -46,6 +46,10 @@ pub struct FitArgs {
     /// recording's live model.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Standard error of a Q_av given by hand (recordings without a balance, e.g. imported
+    /// with --q-av-ul-s), µL/s; default: the value stored by `import --q-av-stderr-ul-s`.
+    #[arg(long)]
+    pub q_av_stderr_ul_s: Option<f64>,
     /// Fit only this first fraction of each recording (its inputs in file order), in (0, 1].
     #[arg(long, default_value_t = 1.0)]
     pub first_fraction: f64,
@@ -118,6 +122,11 @@ pub fn run(a: FitArgs) -> Result<u8> {
             a.first_fraction
         );
     }
+    if let Some(se) = a.q_av_stderr_ul_s {
+        if !(se > 0.0 && se <= 1e6) {
+            bail!("--q-av-stderr-ul-s = {se} is out of range; allowed (0, 1e6]");
+        }
+    }
     let threads = a.threads.unwrap_or_else(default_threads);
     if !(1..=256).contains(&threads) {
         bail!("--threads = {threads} is out of range; allowed [1, 256]");
@@ -168,6 +177,11 @@ pub fn run(a: FitArgs) -> Result<u8> {
             cfg: &d.cfg,
             inputs: &d.inputs,
             truth: t.clone(),
+            q_av_stderr_ul_s: a.q_av_stderr_ul_s.or_else(|| {
+                d.run_config
+                    .get("q_av_stderr_ul_s")
+                    .and_then(|v| v.parse().ok())
+            }),
         })
         .collect();
     let settings = nelder_mead::Settings {

@@ -2,6 +2,7 @@
 
 pub mod export;
 pub mod fit;
+pub mod import;
 pub mod model;
 pub mod plot;
 pub mod plot_cmd;
@@ -37,6 +38,8 @@ pub enum Command {
     Fit(fit::FitArgs),
     /// Export recorded topics at full rate (CSV).
     Export(export::ExportArgs),
+    /// Turn an oscilloscope capture (Tektronix CSV or plain CSV) into a recording.
+    Import(Box<import::ImportArgs>),
     /// Draw the measured cycle against the model's, or Q_av against f and p0 (--qav).
     Plot(plot_cmd::PlotArgs),
     /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
@@ -54,6 +57,7 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Replay(a) => replay::run(a),
         Command::Fit(a) => fit::run(a),
         Command::Export(a) => export::run(a),
+        Command::Import(a) => import::run(*a),
         Command::Plot(a) => plot_cmd::run(a),
         Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
         Command::Ports(a) => ports::run(a).map(|()| 0),

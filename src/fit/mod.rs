@@ -253,6 +253,8 @@ pub struct Dataset<'a> {
     pub inputs: &'a [CoreInput],
     /// The simulated pump, if known.
     pub truth: Option<Pump>,
+    /// Standard error of a Q_av given by hand (the recording has no balance), µL/s.
+    pub q_av_stderr_ul_s: Option<f64>,
 }
 
 /// The fit's objective, (µL/s)²: RMS(Q − model)² + w·(Q_av model − Q_av balance)². The
@@ -332,6 +334,7 @@ pub fn fit(
         cfg,
         inputs,
         truth: truth.cloned(),
+        q_av_stderr_ul_s: None,
     };
     fit_joint(&[d], params, q_av_weight, settings, 1, progress)
 }
@@ -448,6 +451,7 @@ pub fn fit_joint(
     replays += jobs.len();
     let jobs = jobs.into_iter().collect::<Result<Vec<_>, _>>()?;
     let mut terms = Vec::with_capacity(data.len());
+    let mut q_av_unknown_error = Vec::new();
     let mut recordings = Vec::with_capacity(data.len());
     for (r, d) in data.iter().enumerate() {
         let at = &jobs[r * n_var..(r + 1) * n_var];
@@ -470,10 +474,14 @@ pub fn fit_joint(
                 _ => have_q_av = false,
             }
         }
+        let q_av_se = s0.q_av_balance_stderr_ul_s.or(d.q_av_stderr_ul_s);
         let balance = match (s0.q_av_balance_ul_s, s0.q_av_model_ul_s) {
-            (Some(b), Some(_)) => Some((b, s0.q_av_balance_stderr_ul_s.unwrap_or(0.0))),
+            (Some(b), Some(_)) => Some((b, q_av_se.unwrap_or(0.0))),
             _ => None,
         };
+        if balance.is_some() && q_av_se.is_none() && q_av_weight > 0.0 {
+            q_av_unknown_error.push(d.label.clone());
+        }
         terms.push(uncertainty::Terms {
             residual: (0..n)
                 .map(|i| c.q_measured_ul_s[i] - c.q_model_ul_s[i])
@@ -499,12 +507,17 @@ pub fn fit_joint(
             q_av_model_nominal_ul_s: f0.q_av_model_ul_s,
             q_av_model_fitted_ul_s: s0.q_av_model_ul_s,
             q_av_balance_ul_s: s0.q_av_balance_ul_s,
-            q_av_balance_stderr_ul_s: s0.q_av_balance_stderr_ul_s,
+            q_av_balance_stderr_ul_s: q_av_se,
             p0_kpa: d.cfg.drive.p0_pa * 1e-3,
             freq_hz: d.cfg.drive.freq_hz,
         });
     }
     let mut warnings = Vec::new();
+    for label in &q_av_unknown_error {
+        warnings.push(format!(
+            "{label}: Q_av is given without a standard error, so its error is not in the intervals (give --q-av-stderr-ul-s)"
+        ));
+    }
     let cov = match uncertainty::sandwich(&terms, p) {
         Ok(c) => Some(c),
         Err(e) => {

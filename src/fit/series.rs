@@ -7,13 +7,15 @@
 
 use crate::model::pump::Pump;
 use crate::record::topics::{LinePressures, ModelQ, QMeasured};
-use crate::record::{Nanos, Topic, TopicMessage};
+use crate::record::{Nanos, RecordSender, Topic, TopicMessage};
 use crate::service::core::{CoreConfig, CoreError, HostCore, Sink, Summary};
 use crate::service::inputs::{feed, CoreInput};
 
 /// The fit's sink: drops every record, or keeps the measured and model Q samples.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub(crate) struct Collector {
+    /// Every record is also written here (blocking: nothing is dropped).
+    forward: Option<RecordSender>,
     collect: bool,
     lines_too: bool,
     pub(crate) measured: Vec<QMeasured>,
@@ -22,6 +24,14 @@ pub(crate) struct Collector {
 }
 
 impl Collector {
+    /// A sink that writes every record to `to` (and collects nothing).
+    pub(crate) fn forwarding(to: RecordSender) -> Self {
+        Collector {
+            forward: Some(to),
+            ..Collector::default()
+        }
+    }
+
     /// A collecting sink (with the line pressures when `lines` is true).
     pub(crate) fn collecting(lines: bool) -> Self {
         Collector {
@@ -33,7 +43,10 @@ impl Collector {
 }
 
 impl Sink for Collector {
-    fn put<M: TopicMessage>(&mut self, _log_time: Nanos, msg: &M) {
+    fn put<M: TopicMessage>(&mut self, log_time: Nanos, msg: &M) {
+        if let Some(f) = &self.forward {
+            let _ = f.record_blocking(log_time, msg);
+        }
         let wanted = match M::TOPIC {
             Topic::SignalQMeasured | Topic::ModelQ => self.collect,
             Topic::LinesPressure => self.lines_too,
