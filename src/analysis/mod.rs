@@ -5,3 +5,4 @@ pub mod export;
 pub mod figures;
 pub mod import;
 pub mod output;
+pub mod young;

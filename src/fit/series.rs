@@ -97,7 +97,8 @@ pub fn replay_summary(
     Ok(core.summary())
 }
 
-/// A replay that also returns the compared samples.
+/// A replay that also returns the compared samples (at the recorded per-sample rate, at
+/// most every 10th sample).
 pub fn replay_series(
     cfg: &CoreConfig,
     pump: &Pump,
@@ -105,7 +106,10 @@ pub fn replay_series(
 ) -> Result<(Summary, Series), CoreError> {
     let mut c = cfg.clone();
     c.pump = pump.clone();
-    c.decimate = 1;
+    // The recorded rate (every `decimate`-th sample, 100 Hz for `run`): the samples of a
+    // cycle are correlated over many periods, so the Jacobian and the cycle scores lose
+    // nothing by it, and the records the core builds cost 10× less than at full rate.
+    c.decimate = c.decimate.clamp(1, 10);
     let period_s = cycle_period_s(&c);
     let first = c.calibrator.first_steady_cycle as f64;
     let mut core = HostCore::new(c)?;
