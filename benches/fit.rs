@@ -60,8 +60,15 @@ fn main() {
 
     let long_s = if quick { 60.0 } else { 600.0 };
     let nominal = Pump::preset(Preset::III);
-    let sim = simulate_recording(&SimSpec::new(nominal.clone(), truth(), 40e3, 5.0, long_s, 1))
-        .expect("simulated recording");
+    let sim = simulate_recording(&SimSpec::new(
+        nominal.clone(),
+        truth(),
+        40e3,
+        5.0,
+        long_s,
+        1,
+    ))
+    .expect("simulated recording");
     let t = truth();
     let d = Dataset {
         label: format!("{long_s} s, pump III, 40 kPa, 5 Hz"),
@@ -77,18 +84,41 @@ fn main() {
         FitParam::ThrottleArea,
     ];
     report(&format!("4-parameter fit of {long_s} s"), long_s, || {
-        fit_joint(std::slice::from_ref(&d), &params4, 10.0, &settings, threads, |_, _| {})
-            .expect("fit")
+        fit_joint(
+            std::slice::from_ref(&d),
+            &params4,
+            10.0,
+            &settings,
+            threads,
+            |_, _| {},
+        )
+        .expect("fit")
     });
 
     let (n, each_s) = if quick { (4, 30.0) } else { (8, 120.0) };
-    let drives = [(30e3, 3.0), (40e3, 3.0), (50e3, 3.0), (30e3, 5.0), (40e3, 5.0), (50e3, 5.0), (40e3, 4.0), (40e3, 6.0)];
+    let drives = [
+        (30e3, 3.0),
+        (40e3, 3.0),
+        (50e3, 3.0),
+        (30e3, 5.0),
+        (40e3, 5.0),
+        (50e3, 5.0),
+        (40e3, 4.0),
+        (40e3, 6.0),
+    ];
     let sims: Vec<_> = drives[..n]
         .iter()
         .enumerate()
         .map(|(i, (p0, f))| {
-            simulate_recording(&SimSpec::new(nominal.clone(), truth(), *p0, *f, each_s, 10 + i as u64))
-                .expect("simulated recording")
+            simulate_recording(&SimSpec::new(
+                nominal.clone(),
+                truth(),
+                *p0,
+                *f,
+                each_s,
+                10 + i as u64,
+            ))
+            .expect("simulated recording")
         })
         .collect();
     let data: Vec<Dataset<'_>> = sims
@@ -106,8 +136,15 @@ fn main() {
         &format!("joint 2-parameter fit of {n} recordings of {each_s} s"),
         each_s,
         || {
-            fit_joint(&data, &[FitParam::YoungsModulus, FitParam::Viscosity], 10.0, &settings, threads, |_, _| {})
-                .expect("joint fit")
+            fit_joint(
+                &data,
+                &[FitParam::YoungsModulus, FitParam::Viscosity],
+                10.0,
+                &settings,
+                threads,
+                |_, _| {},
+            )
+            .expect("joint fit")
         },
     );
 }

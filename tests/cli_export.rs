@@ -18,7 +18,10 @@ fn export(topics: &[&str]) -> String {
     for t in topics {
         c.args(["--topic", t]);
     }
-    let o = c.args(["--format", "csv", "--output", "-"]).output().unwrap();
+    let o = c
+        .args(["--format", "csv", "--output", "-"])
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     String::from_utf8(o.stdout).unwrap()
 }
@@ -66,9 +69,7 @@ fn per_sample_topics_have_one_row_per_message_and_their_header() {
 #[test]
 fn raw_batches_become_one_row_per_sample_time() {
     let rec = pumpbench::record::Recording::open(recording()).unwrap();
-    let batches = rec
-        .decode_topic::<pumpbench::record::RawBatch>()
-        .unwrap();
+    let batches = rec.decode_topic::<pumpbench::record::RawBatch>().unwrap();
     let samples: usize = batches
         .iter()
         .map(|(_, b)| b.counts.len() / usize::from(b.channel_count))
@@ -86,7 +87,13 @@ fn raw_batches_become_one_row_per_sample_time() {
     let (_, b0) = &batches[0];
     assert_eq!(rows[0][0], b0.t0_us);
     assert_eq!(rows[1][0], b0.t0_us + u64::from(b0.dt_us));
-    assert_eq!(rows[1][2..], b0.counts[5..10].iter().map(|&c| u64::from(c)).collect::<Vec<_>>()[..]);
+    assert_eq!(
+        rows[1][2..],
+        b0.counts[5..10]
+            .iter()
+            .map(|&c| u64::from(c))
+            .collect::<Vec<_>>()[..]
+    );
 }
 
 #[test]
@@ -99,11 +106,10 @@ fn several_topics_share_one_file_with_a_topic_column() {
         Some("topic,t_s,q_ul_s,calibrated,q_out_ul_s,q_in_ul_s,q_v1_ul_s,q_c_ul_s,q_v2_ul_s")
     );
     let rows: Vec<&str> = lines.collect();
-    assert_eq!(
-        rows.len() as u64,
-        n["/signal/q_measured"] + n["/model/q"]
-    );
-    assert!(rows.iter().any(|r| r.starts_with("/model/q,") && r.split(',').nth(2) == Some("")));
+    assert_eq!(rows.len() as u64, n["/signal/q_measured"] + n["/model/q"]);
+    assert!(rows
+        .iter()
+        .any(|r| r.starts_with("/model/q,") && r.split(',').nth(2) == Some("")));
 }
 
 #[test]
@@ -116,7 +122,10 @@ fn unknown_topics_existing_files_and_missing_recordings_are_refused() {
         .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("/no/such") && err.contains("/signal/q_measured"), "{err}");
+    assert!(
+        err.contains("/no/such") && err.contains("/signal/q_measured"),
+        "{err}"
+    );
     let dir = std::env::temp_dir().join(format!("pumpbench-export-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("q.csv");
@@ -138,10 +147,19 @@ fn unknown_topics_existing_files_and_missing_recordings_are_refused() {
         .output()
         .unwrap();
     assert!(o.status.success());
-    assert!(std::fs::read_to_string(&out).unwrap().starts_with("t_s,q_ul_s,calibrated\n"));
+    assert!(std::fs::read_to_string(&out)
+        .unwrap()
+        .starts_with("t_s,q_ul_s,calibrated\n"));
     std::fs::remove_dir_all(&dir).unwrap();
     let o = bin()
-        .args(["export", "/nonexistent.mcap", "--topic", "/model/q", "--output", "-"])
+        .args([
+            "export",
+            "/nonexistent.mcap",
+            "--topic",
+            "/model/q",
+            "--output",
+            "-",
+        ])
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("no such file"));

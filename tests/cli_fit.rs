@@ -135,9 +135,15 @@ fn every_parameter_has_a_standard_error_an_interval_and_correlations() {
         let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
         assert!(se > 0.0 && lo < f && f < hi, "{p}");
         // The interval is about ± t·se (t between 1.96 and 13): not a constant.
-        assert!(hi - lo > 2.0 * 1.9 * se * 0.8 && hi - lo < 2.0 * 13.0 * se * 1.2, "{p}");
+        assert!(
+            hi - lo > 2.0 * 1.9 * se * 0.8 && hi - lo < 2.0 * 13.0 * se * 1.2,
+            "{p}"
+        );
         let truth = p["truth"].as_f64().unwrap();
-        assert!(lo <= truth && truth <= hi, "truth {truth} outside [{lo}, {hi}]: {p}");
+        assert!(
+            lo <= truth && truth <= hi,
+            "truth {truth} outside [{lo}, {hi}]: {p}"
+        );
     }
     let c = v["correlation"].as_array().unwrap();
     assert_eq!(c.len(), 2);
@@ -148,7 +154,10 @@ fn every_parameter_has_a_standard_error_an_interval_and_correlations() {
     assert_eq!(v["recordings"].as_array().unwrap().len(), 1);
     assert!(v["replays"].as_u64().unwrap() > v["evaluations"].as_u64().unwrap());
     assert!(v["uncertainty_method"].as_str().unwrap().contains("cycle"));
-    assert_eq!(v["identifiable"], v["warnings"].as_array().unwrap().is_empty());
+    assert_eq!(
+        v["identifiable"],
+        v["warnings"].as_array().unwrap().is_empty()
+    );
 }
 
 #[test]
@@ -158,7 +167,8 @@ fn a_fit_of_too_little_data_warns_that_the_parameters_are_not_determined() {
     assert_eq!(part["identifiable"], false, "{part}");
     let w = part["warnings"].as_array().unwrap();
     assert!(
-        w.iter().any(|w| w.as_str().unwrap().contains("not determined")),
+        w.iter()
+            .any(|w| w.as_str().unwrap().contains("not determined")),
         "{part}"
     );
     let width = |v: &serde_json::Value| {
@@ -173,14 +183,21 @@ fn a_fit_of_too_little_data_warns_that_the_parameters_are_not_determined() {
         .args(["--first-fraction", "0"])
         .output()
         .unwrap();
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--first-fraction = 0 is out of range; allowed (0, 1]"));
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("--first-fraction = 0 is out of range; allowed (0, 1]"));
 }
 
 #[test]
 fn recordings_are_fitted_jointly_with_one_value_per_parameter() {
     let a = recording("pump3-50kpa-5hz.mcap");
     let b = recording("pump1-30kpa-3hz.mcap");
-    let o = run_ok(&["fit".as_ref(), a.as_os_str(), b.as_os_str(), "--json".as_ref(), "--quiet".as_ref()]);
+    let o = run_ok(&[
+        "fit".as_ref(),
+        a.as_os_str(),
+        b.as_os_str(),
+        "--json".as_ref(),
+        "--quiet".as_ref(),
+    ]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let recs = v["recordings"].as_array().unwrap();
     assert_eq!(recs.len(), 2);
@@ -193,7 +210,10 @@ fn recordings_are_fitted_jointly_with_one_value_per_parameter() {
     let e = param(&v, "e_kpa");
     assert_eq!(e["truth"], 760.0);
     let ci = e["ci95"].as_array().unwrap();
-    assert!(ci[0].as_f64().unwrap() <= 760.0 && 760.0 <= ci[1].as_f64().unwrap(), "{v}");
+    assert!(
+        ci[0].as_f64().unwrap() <= 760.0 && 760.0 <= ci[1].as_f64().unwrap(),
+        "{v}"
+    );
     let single = fit("pump1-30kpa-3hz.mcap", &[]);
     assert!(
         e["stderr"].as_f64().unwrap() < param(&single, "e_kpa")["stderr"].as_f64().unwrap(),
@@ -227,14 +247,23 @@ fn each_recording_of_a_folder_gets_a_row_and_the_fitted_pump_is_a_config() {
     let rows: Vec<&str> = lines.collect();
     let n = std::fs::read_dir(&folder)
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap"))
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "mcap")
+        })
         .count();
     assert_eq!(rows.len(), n);
     let e900 = rows.iter().find(|r| r.contains("truth-e900")).unwrap();
     let cells: Vec<&str> = e900.split(',').collect();
     assert_eq!(cells[8], "900");
     let md = std::fs::read_to_string(table.with_extension("md")).unwrap();
-    assert!(md.starts_with("| recording |") && md.lines().count() == n + 2, "{md}");
+    assert!(
+        md.starts_with("| recording |") && md.lines().count() == n + 2,
+        "{md}"
+    );
     // The table is not overwritten without --overwrite.
     let o = bin()
         .arg("fit")
@@ -273,7 +302,16 @@ fn each_recording_of_a_folder_gets_a_row_and_the_fitted_pump_is_a_config() {
     let nominal = param(&v2, "e_kpa")["nominal"].as_f64().unwrap();
     assert!((nominal / e_fit - 1.0).abs() < 1e-9, "{nominal} vs {e_fit}");
     // `model` accepts it too.
-    let o = run_ok(&["model".as_ref(), "--config".as_ref(), toml_path.as_os_str(), "--p0-kpa".as_ref(), "40".as_ref(), "--freq-hz".as_ref(), "4".as_ref(), "--json".as_ref()]);
+    let o = run_ok(&[
+        "model".as_ref(),
+        "--config".as_ref(),
+        toml_path.as_os_str(),
+        "--p0-kpa".as_ref(),
+        "40".as_ref(),
+        "--freq-hz".as_ref(),
+        "4".as_ref(),
+        "--json".as_ref(),
+    ]);
     assert!(!o.stdout.is_empty());
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -32,12 +32,25 @@ struct Capture {
 fn capture() -> Capture {
     let mut truth = Pump::preset(Preset::III);
     truth.material.youngs_modulus_pa = 900e3;
-    let sim = simulate_recording(&SimSpec::new(Pump::preset(Preset::III), truth, P0_KPA * 1e3, F_HZ, 36.0, 11)).unwrap();
+    let sim = simulate_recording(&SimSpec::new(
+        Pump::preset(Preset::III),
+        truth,
+        P0_KPA * 1e3,
+        F_HZ,
+        36.0,
+        11,
+    ))
+    .unwrap();
     let adc = Adc::default();
     let mut table0 = None;
     let mut edges = Vec::new();
     for i in &sim.inputs {
-        if let CoreInput::Step { step_index: 0, t_unit_us, .. } = i {
+        if let CoreInput::Step {
+            step_index: 0,
+            t_unit_us,
+            ..
+        } = i
+        {
             table0.get_or_insert(*t_unit_us);
             edges.push(*t_unit_us);
         }
@@ -79,7 +92,14 @@ fn import(file: &Path, out: &Path, q: f64, extra: &[&str]) -> serde_json::Value 
     let o = bin()
         .arg("import")
         .arg(file)
-        .args(["--pump", "III", "--p0-kpa", &P0_KPA.to_string(), "--freq-hz", &F_HZ.to_string()])
+        .args([
+            "--pump",
+            "III",
+            "--p0-kpa",
+            &P0_KPA.to_string(),
+            "--freq-hz",
+            &F_HZ.to_string(),
+        ])
         .args(["--q-av-ul-s", &q.to_string(), "--json", "--output"])
         .arg(out)
         .args(extra)
@@ -108,10 +128,17 @@ fn a_tektronix_capture_is_imported_and_fit_recovers_its_truth() {
     let r = import(&csv, &out, c.q_av_ul_s, &["--q-av-stderr-ul-s", &se]);
     assert_eq!(r["phase_from"], "delta_p");
     assert_eq!(r["scope_model"], "MSO3024");
-    let (ph, se) = (r["phase_s"].as_f64().unwrap(), r["phase_stderr_s"].as_f64().unwrap());
+    let (ph, se) = (
+        r["phase_s"].as_f64().unwrap(),
+        r["phase_stderr_s"].as_f64().unwrap(),
+    );
     assert!(se > 0.0 && se < 0.01, "{r}");
     let err = phase_error(ph, c.phase_s);
-    assert!(err <= (3.0 * se).max(0.003), "phase {ph} ± {se} s, truth {} s: {r}", c.phase_s);
+    assert!(
+        err <= (3.0 * se).max(0.003),
+        "phase {ph} ± {se} s, truth {} s: {r}",
+        c.phase_s
+    );
     // With the C line: the same phase.
     let out_c = dir.join("imported-c.mcap");
     let rc = import(&csv, &out_c, c.q_av_ul_s, &["--line-c", "CH3"]);
@@ -119,19 +146,48 @@ fn a_tektronix_capture_is_imported_and_fit_recovers_its_truth() {
     let errc = phase_error(rc["phase_s"].as_f64().unwrap(), c.phase_s);
     assert!(errc <= 0.003, "{rc}");
     // fit recovers E = 900 kPa (nominal 760) within its interval.
-    let o = bin().arg("fit").arg(&out).args(["--params", "e_kpa,eta_kpa_s", "--json", "--quiet"]).output().unwrap();
+    let o = bin()
+        .arg("fit")
+        .arg(&out)
+        .args(["--params", "e_kpa,eta_kpa_s", "--json", "--quiet"])
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let e = v["params"].as_array().unwrap().iter().find(|p| p["name"] == "e_kpa").unwrap();
+    let e = v["params"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "e_kpa")
+        .unwrap();
     let (fitted, ci) = (e["fitted"].as_f64().unwrap(), e["ci95"].as_array().unwrap());
     assert!((fitted / 900.0 - 1.0).abs() < 0.05, "{v}");
-    assert!(ci[0].as_f64().unwrap() <= 900.0 && 900.0 <= ci[1].as_f64().unwrap(), "{v}");
+    assert!(
+        ci[0].as_f64().unwrap() <= 900.0 && 900.0 <= ci[1].as_f64().unwrap(),
+        "{v}"
+    );
     // With the Q_av's own error in the intervals, no warning about an unknown Q_av error.
-    assert!(!v["warnings"].to_string().contains("without a standard error"), "{v}");
+    assert!(
+        !v["warnings"]
+            .to_string()
+            .contains("without a standard error"),
+        "{v}"
+    );
     // replay and plot accept it.
-    let o = bin().arg("replay").arg(&out).arg("--json").output().unwrap();
+    let o = bin()
+        .arg("replay")
+        .arg(&out)
+        .arg("--json")
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = bin().arg("plot").arg(&out_c).arg("--output").arg(dir.join("cycle.svg")).output().unwrap();
+    let o = bin()
+        .arg("plot")
+        .arg(&out_c)
+        .arg("--output")
+        .arg(dir.join("cycle.svg"))
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -147,14 +203,32 @@ fn a_plain_csv_is_imported_and_bad_input_is_refused() {
     }
     std::fs::write(&csv, s).unwrap();
     let out = dir.join("plain.mcap");
-    let r = import(&csv, &out, c.q_av_ul_s, &["--sensor-a", "a_v", "--sensor-b", "b_v"]);
-    assert!(phase_error(r["phase_s"].as_f64().unwrap(), c.phase_s) < 0.005, "{r}");
+    let r = import(
+        &csv,
+        &out,
+        c.q_av_ul_s,
+        &["--sensor-a", "a_v", "--sensor-b", "b_v"],
+    );
+    assert!(
+        phase_error(r["phase_s"].as_f64().unwrap(), c.phase_s) < 0.005,
+        "{r}"
+    );
     assert!(r["cycles"].as_u64().unwrap() > 20, "{r}");
     // An existing output is kept; an unknown column is named with the file's columns.
     let o = bin()
         .arg("import")
         .arg(&csv)
-        .args(["--pump", "III", "--p0-kpa", "40", "--freq-hz", "5", "--q-av-ul-s", "0.4", "--output"])
+        .args([
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "40",
+            "--freq-hz",
+            "5",
+            "--q-av-ul-s",
+            "0.4",
+            "--output",
+        ])
         .arg(&out)
         .output()
         .unwrap();
@@ -162,16 +236,41 @@ fn a_plain_csv_is_imported_and_bad_input_is_refused() {
     let o = bin()
         .arg("import")
         .arg(&csv)
-        .args(["--pump", "III", "--p0-kpa", "40", "--freq-hz", "5", "--q-av-ul-s", "0.4", "--overwrite", "--output"])
+        .args([
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "40",
+            "--freq-hz",
+            "5",
+            "--q-av-ul-s",
+            "0.4",
+            "--overwrite",
+            "--output",
+        ])
         .arg(&out)
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--sensor-a \"CH1\"") && err.contains("a_v, b_v"), "{err}");
+    assert!(
+        err.contains("--sensor-a \"CH1\"") && err.contains("a_v, b_v"),
+        "{err}"
+    );
     let o = bin()
         .arg("import")
         .arg(&csv)
-        .args(["--pump", "III", "--p0-kpa", "400", "--freq-hz", "5", "--q-av-ul-s", "0.4", "--output", "x.mcap"])
+        .args([
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "400",
+            "--freq-hz",
+            "5",
+            "--q-av-ul-s",
+            "0.4",
+            "--output",
+            "x.mcap",
+        ])
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("--p0-kpa = 400 is out of range"));

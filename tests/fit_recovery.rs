@@ -30,8 +30,15 @@ fn truth(seed: u64) -> Pump {
 
 fn fit_seed(seed: u64, duration_s: f64) -> FitReport {
     let nominal = Pump::preset(Preset::III);
-    let sim = simulate_recording(&SimSpec::new(nominal, truth(seed), 40e3, 5.0, duration_s, seed))
-        .unwrap();
+    let sim = simulate_recording(&SimSpec::new(
+        nominal,
+        truth(seed),
+        40e3,
+        5.0,
+        duration_s,
+        seed,
+    ))
+    .unwrap();
     let t = truth(seed);
     fit(
         &sim.cfg,
@@ -68,7 +75,11 @@ fn perturbed_parameters_are_recovered_within_their_errors() {
         let r = fit_seed(seed, 30.0);
         let c = check(&r);
         for (p, (ok, _)) in r.params.iter().zip(&c) {
-            assert!(ok, "seed {seed}: {} fitted {} ± {:?} for a truth {:?}", p.name, p.fitted, p.stderr, p.truth);
+            assert!(
+                ok,
+                "seed {seed}: {} fitted {} ± {:?} for a truth {:?}",
+                p.name, p.fitted, p.stderr, p.truth
+            );
         }
         // Nominal ±25 %: the fit moved every parameter off its nominal value.
         for p in &r.params {
@@ -103,7 +114,16 @@ fn the_95_percent_intervals_cover_the_truth_in_at_least_90_percent_of_20_seeds()
             );
         }
     }
-    println!("coverage: {covered} of {n} intervals ({:.1} %), recovered {recovered} of {n}", 100.0 * covered as f64 / n as f64);
-    assert!(covered as f64 >= 0.9 * n as f64, "{covered} of {n} intervals cover the truth");
-    assert!(recovered as f64 >= 0.9 * n as f64, "{recovered} of {n} recovered");
+    println!(
+        "coverage: {covered} of {n} intervals ({:.1} %), recovered {recovered} of {n}",
+        100.0 * covered as f64 / n as f64
+    );
+    assert!(
+        covered as f64 >= 0.9 * n as f64,
+        "{covered} of {n} intervals cover the truth"
+    );
+    assert!(
+        recovered as f64 >= 0.9 * n as f64,
+        "{recovered} of {n} recovered"
+    );
 }

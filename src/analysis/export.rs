@@ -309,15 +309,15 @@ pub fn export_csv(
             Layout::Volts { channels } => {
                 cell(v.get("t_s"), &mut cells[maps[i][0]]);
                 for c in 0..*channels {
-                    cell(v.pointer(&format!("/volts/{c}")), &mut cells[maps[i][1 + c]]);
+                    cell(
+                        v.pointer(&format!("/volts/{c}")),
+                        &mut cells[maps[i][1 + c]],
+                    );
                 }
                 emit(&mut cells, out)?;
             }
             Layout::Raw { channels } => {
-                let cc = v
-                    .get("channel_count")
-                    .and_then(Value::as_u64)
-                    .unwrap_or(0) as usize;
+                let cc = v.get("channel_count").and_then(Value::as_u64).unwrap_or(0) as usize;
                 let (Some(t0), Some(dt), Some(counts)) = (
                     v.get("t0_us").and_then(Value::as_u64),
                     v.get("dt_us").and_then(Value::as_u64),

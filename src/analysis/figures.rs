@@ -321,30 +321,52 @@ struct Entry {
     marker: bool,
 }
 
-fn legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, title: &str, entries: &[Entry]) -> Result<(), String> {
+fn legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    entries: &[Entry],
+) -> Result<(), String> {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
-    area.draw(&Text::new(title.to_string(), (10, 10), ("sans-serif", 20).into_font().style(FontStyle::Bold)))
-        .map_err(e)?;
+    area.draw(&Text::new(
+        title.to_string(),
+        (10, 10),
+        ("sans-serif", 20).into_font().style(FontStyle::Bold),
+    ))
+    .map_err(e)?;
     for (i, en) in entries.iter().enumerate() {
         let y = 44 + 30 * i as i32;
         if en.band {
-            area.draw(&Rectangle::new([(10, y - 8), (50, y + 8)], en.color.mix(0.25).filled()))
-                .map_err(e)?;
+            area.draw(&Rectangle::new(
+                [(10, y - 8), (50, y + 8)],
+                en.color.mix(0.25).filled(),
+            ))
+            .map_err(e)?;
         }
         if en.marker {
-            area.draw(&Circle::new((30, y), 5, en.color.filled())).map_err(e)?;
+            area.draw(&Circle::new((30, y), 5, en.color.filled()))
+                .map_err(e)?;
         } else if en.dashed {
             for k in 0..4 {
                 let x0 = 10 + 10 * k;
-                area.draw(&PathElement::new(vec![(x0, y), (x0 + 6, y)], en.color.stroke_width(3)))
-                    .map_err(e)?;
+                area.draw(&PathElement::new(
+                    vec![(x0, y), (x0 + 6, y)],
+                    en.color.stroke_width(3),
+                ))
+                .map_err(e)?;
             }
         } else {
-            area.draw(&PathElement::new(vec![(10, y), (50, y)], en.color.stroke_width(3)))
-                .map_err(e)?;
-        }
-        area.draw(&Text::new(en.label.clone(), (60, y - 9), ("sans-serif", 18)))
+            area.draw(&PathElement::new(
+                vec![(10, y), (50, y)],
+                en.color.stroke_width(3),
+            ))
             .map_err(e)?;
+        }
+        area.draw(&Text::new(
+            en.label.clone(),
+            (60, y - 9),
+            ("sans-serif", 18),
+        ))
+        .map_err(e)?;
     }
     Ok(())
 }
@@ -415,13 +437,17 @@ fn draw_cycle_on<DB: DrawingBackend>(
         .chain(f.q_fitted.iter())
         .collect();
     let yq = range(
-        bands_q.iter().flat_map(|b| {
-            b.mean
-                .iter()
-                .zip(&b.std)
-                .flat_map(|(m, s)| [m + s.max(0.0), m - s.max(0.0), *m])
-                .collect::<Vec<_>>()
-        }).collect::<Vec<_>>().iter(),
+        bands_q
+            .iter()
+            .flat_map(|b| {
+                b.mean
+                    .iter()
+                    .zip(&b.std)
+                    .flat_map(|(m, s)| [m + s.max(0.0), m - s.max(0.0), *m])
+                    .collect::<Vec<_>>()
+            })
+            .collect::<Vec<_>>()
+            .iter(),
         false,
     );
     let step_s = f.period_s / f.steps.max(1) as f64;
@@ -430,11 +456,11 @@ fn draw_cycle_on<DB: DrawingBackend>(
     let nominal_c = RGBColor(110, 110, 110);
     let fitted_c = COLORS[1];
     let draw_panel = |area: &DrawingArea<DB, Shift>,
-                          y: Range<f64>,
-                          ydesc: &str,
-                          xdesc: &str,
-                          series: &[(&Band, RGBColor, bool, bool)],
-                          labels: bool|
+                      y: Range<f64>,
+                      ydesc: &str,
+                      xdesc: &str,
+                      series: &[(&Band, RGBColor, bool, bool)],
+                      labels: bool|
      -> Result<(), String> {
         let mut ch = ChartBuilder::on(area)
             .margin(10)
@@ -478,8 +504,11 @@ fn draw_cycle_on<DB: DrawingBackend>(
                     .collect();
                 if upper.len() > 1 {
                     let poly: Vec<(f64, f64)> = upper.into_iter().chain(lower).collect();
-                    ch.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.22).filled())))
-                        .map_err(e)?;
+                    ch.draw_series(std::iter::once(Polygon::new(
+                        poly,
+                        color.mix(0.22).filled(),
+                    )))
+                    .map_err(e)?;
                 }
             }
             for run in runs(&f.phase_s, &band.mean) {
@@ -516,9 +545,17 @@ fn draw_cycle_on<DB: DrawingBackend>(
         q_series.push((b, fitted_c, false, false));
     }
     draw_panel(&top, yq, "Q (µL/s)", "", &q_series, true)?;
-    let line_bands: Vec<&Band> = f.lines_measured.iter().chain(f.lines_model.iter()).collect();
+    let line_bands: Vec<&Band> = f
+        .lines_measured
+        .iter()
+        .chain(f.lines_model.iter())
+        .collect();
     let yl = range(
-        line_bands.iter().flat_map(|b| b.mean.iter()).collect::<Vec<_>>().into_iter(),
+        line_bands
+            .iter()
+            .flat_map(|b| b.mean.iter())
+            .collect::<Vec<_>>()
+            .into_iter(),
         false,
     );
     let mut l_series = Vec::new();
@@ -589,7 +626,11 @@ fn draw_cycle_on<DB: DrawingBackend>(
     entries.push(Entry {
         label: format!(
             "residual vs {} model, ± SD",
-            if f.q_fitted.is_some() { "fitted" } else { "nominal" }
+            if f.q_fitted.is_some() {
+                "fitted"
+            } else {
+                "nominal"
+            }
         ),
         color: fitted_c,
         dashed: false,
@@ -641,12 +682,17 @@ fn draw_qav_on<DB: DrawingBackend>(
         v.dedup();
         v
     };
-    let color_of = |pump: &str| COLORS[pumps.iter().position(|p| p == pump).unwrap_or(0) % COLORS.len()];
+    let color_of =
+        |pump: &str| COLORS[pumps.iter().position(|p| p == pump).unwrap_or(0) % COLORS.len()];
     let yq = range(
         points
             .iter()
             .flat_map(|p| [p.q_av_ul_s + p.stderr_ul_s, p.q_av_ul_s - p.stderr_ul_s])
-            .chain(by_f.iter().chain(by_p0).flat_map(|c| c.q_av_ul_s.iter().copied()))
+            .chain(
+                by_f.iter()
+                    .chain(by_p0)
+                    .flat_map(|c| c.q_av_ul_s.iter().copied()),
+            )
             .collect::<Vec<_>>()
             .iter(),
         true,
@@ -699,12 +745,19 @@ fn draw_qav_on<DB: DrawingBackend>(
             let c = color_of(&p.pump);
             let x = xv(p);
             ch.draw_series(std::iter::once(PathElement::new(
-                vec![(x, p.q_av_ul_s - p.stderr_ul_s), (x, p.q_av_ul_s + p.stderr_ul_s)],
+                vec![
+                    (x, p.q_av_ul_s - p.stderr_ul_s),
+                    (x, p.q_av_ul_s + p.stderr_ul_s),
+                ],
                 c.stroke_width(2),
             )))
             .map_err(e)?;
-            ch.draw_series(std::iter::once(Circle::new((x, p.q_av_ul_s), 6, c.filled())))
-                .map_err(e)?;
+            ch.draw_series(std::iter::once(Circle::new(
+                (x, p.q_av_ul_s),
+                6,
+                c.filled(),
+            )))
+            .map_err(e)?;
         }
     }
     let mut entries = Vec::new();

@@ -100,7 +100,9 @@ impl Capture {
 const TIME_NAMES: [&str; 4] = ["time", "t_s", "time_s", "t"];
 
 fn cells(line: &str) -> Vec<&str> {
-    line.split(',').map(|c| c.trim().trim_matches('"')).collect()
+    line.split(',')
+        .map(|c| c.trim().trim_matches('"'))
+        .collect()
 }
 
 /// Parses a Tektronix CSV (a `Key,Value` header block, then a `TIME,CH1,…` row and the
@@ -126,7 +128,8 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
                 message: "samples before a column-name row (TIME,CH1,… or t_s,…)".into(),
             });
         }
-        cap.header.push((c[0].to_string(), c.get(1).unwrap_or(&"").to_string()));
+        cap.header
+            .push((c[0].to_string(), c.get(1).unwrap_or(&"").to_string()));
     }
     let Some((row, names)) = names_row else {
         return Err(ImportError::Format {
@@ -292,7 +295,11 @@ fn best_lag(f: &[f64], m: &[f64], around: Option<(f64, usize)>) -> Option<f64> {
         .max_by(|a, b| a.1.total_cmp(&b.1))?;
     let (y0, y1, y2) = (c((best + n - 1) % n), c(best), c((best + 1) % n));
     let den = y0 - 2.0 * y1 + y2;
-    let d = if den < 0.0 { 0.5 * (y0 - y2) / den } else { 0.0 };
+    let d = if den < 0.0 {
+        0.5 * (y0 - y2) / den
+    } else {
+        0.0
+    };
     Some(best as f64 + d.clamp(-0.5, 0.5))
 }
 
@@ -441,7 +448,8 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         ));
         kk += 1;
     }
-    let mask = (1u8 << CH_SENSOR_A) | (1u8 << CH_SENSOR_B) | vc.as_ref().map_or(0, |_| 1u8 << CH_LINES[1]);
+    let mask =
+        (1u8 << CH_SENSOR_A) | (1u8 << CH_SENSOR_B) | vc.as_ref().map_or(0, |_| 1u8 << CH_LINES[1]);
     let channels = mask.count_ones() as u8;
     let adc = chain.adc;
     let mut batches: Vec<(f64, CoreInput)> = Vec::new();
@@ -473,7 +481,9 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         i += BATCH_SAMPLES;
     }
     if batches.is_empty() {
-        return Err(ImportError::TooShort("no whole batch after the first cycle start".into()));
+        return Err(ImportError::TooShort(
+            "no whole batch after the first cycle start".into(),
+        ));
     }
     let mut balance = Vec::new();
     let q_av = match &spec.q_av {
@@ -643,10 +653,19 @@ mod tests {
         let p = parse_capture(plain).unwrap();
         assert!(p.header.is_empty());
         assert_eq!(p.columns, ["a_v", "b_v"]);
-        let e = parse_capture("TIME,CH1\n0,1\n0,2\n").unwrap_err().to_string();
-        assert!(e.contains("line 3") && e.contains("does not increase"), "{e}");
+        let e = parse_capture("TIME,CH1\n0,1\n0,2\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("line 3") && e.contains("does not increase"),
+            "{e}"
+        );
         assert!(parse_capture("1,2\n").is_err());
-        assert!(parse_capture("TIME,CH1\n0,x\n1,2\n").unwrap().column("CH1").unwrap()[0].is_nan());
+        assert!(parse_capture("TIME,CH1\n0,x\n1,2\n")
+            .unwrap()
+            .column("CH1")
+            .unwrap()[0]
+            .is_nan());
     }
 
     #[test]

@@ -100,10 +100,11 @@ impl Drop for AtomicFile {
 /// Writes `text` to `target` atomically.
 pub fn write_text(target: &Path, text: &str, overwrite: bool) -> Result<(), OutputError> {
     let mut f = AtomicFile::create(target, overwrite)?;
-    f.write_all(text.as_bytes()).map_err(|source| OutputError::Io {
-        path: target.to_path_buf(),
-        source,
-    })?;
+    f.write_all(text.as_bytes())
+        .map_err(|source| OutputError::Io {
+            path: target.to_path_buf(),
+            source,
+        })?;
     f.commit()
 }
 
@@ -117,7 +118,10 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("a.txt");
         write_text(&p, "one", false).unwrap();
-        assert!(matches!(write_text(&p, "two", false), Err(OutputError::Exists(_))));
+        assert!(matches!(
+            write_text(&p, "two", false),
+            Err(OutputError::Exists(_))
+        ));
         assert_eq!(std::fs::read_to_string(&p).unwrap(), "one");
         write_text(&p, "two", true).unwrap();
         assert_eq!(std::fs::read_to_string(&p).unwrap(), "two");

@@ -10,7 +10,6 @@
 //! one deflection column (`w0_um`, `w0_mm` or `w0_m`); other columns are ignored. Lines whose
 //! first non-blank character is `#` and blank lines are skipped.
 
-
 /// Why a fit was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum YoungError {

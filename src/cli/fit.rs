@@ -146,9 +146,9 @@ pub fn run(a: FitArgs) -> Result<u8> {
         }
     }
     let config_text = match &a.config {
-        Some(p) => Some(
-            std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?,
-        ),
+        Some(p) => {
+            Some(std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?)
+        }
         None => None,
     };
     let mut loaded = Vec::with_capacity(files.len());
@@ -160,7 +160,10 @@ pub fn run(a: FitArgs) -> Result<u8> {
         }
         if let Some(text) = &config_text {
             data.cfg.pump = pump_from_toml(text, &data.cfg.pump).with_context(|| {
-                format!("--config {}", a.config.as_deref().unwrap_or(Path::new("")).display())
+                format!(
+                    "--config {}",
+                    a.config.as_deref().unwrap_or(Path::new("")).display()
+                )
             })?;
         }
         let truth: Option<Pump> = data
@@ -209,7 +212,11 @@ pub fn run(a: FitArgs) -> Result<u8> {
         if let Some(t) = &a.table {
             let csv = table_csv(&reports);
             write_text(t, &csv, a.overwrite)?;
-            write_text(&t.with_extension("md"), &table_markdown(&reports), a.overwrite)?;
+            write_text(
+                &t.with_extension("md"),
+                &table_markdown(&reports),
+                a.overwrite,
+            )?;
         }
         if a.json {
             println!("{}", serde_json::to_string(&reports)?);
@@ -363,7 +370,8 @@ pub fn table_markdown(reports: &[FitReport]) -> String {
         }
         s += &format!(
             " {} | {} |\n",
-            rec.rms_fitted_ul_s.map_or("—".into(), |v| format!("{v:.4}")),
+            rec.rms_fitted_ul_s
+                .map_or("—".into(), |v| format!("{v:.4}")),
             if r.identifiable { "yes" } else { "no" }
         );
     }

@@ -2,7 +2,9 @@
 //! --output OUT.mcap`: an oscilloscope capture (Tektronix MSO/DPO CSV, or plain CSV) as a
 //! recording for `replay`, `fit` and `plot`.
 
-use crate::analysis::import::{import, parse_balance_lines, parse_capture, write_recording, ImportSpec, QavSource};
+use crate::analysis::import::{
+    import, parse_balance_lines, parse_capture, write_recording, ImportSpec, QavSource,
+};
 use crate::model::constants::M3_PER_UL;
 use crate::model::pump::{Preset, Pump};
 use anyhow::{bail, Context, Result};
@@ -73,15 +75,25 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         bail!("--p0-kpa = {} is out of range; allowed (0, 100]", a.p0_kpa);
     }
     if !(a.freq_hz > 0.0 && a.freq_hz <= 100.0) {
-        bail!("--freq-hz = {} is out of range; allowed (0, 100]", a.freq_hz);
+        bail!(
+            "--freq-hz = {} is out of range; allowed (0, 100]",
+            a.freq_hz
+        );
     }
     if !(a.balance_interval_s > 0.0 && a.balance_interval_s <= 3600.0) {
-        bail!("--balance-interval-s = {} is out of range; allowed (0, 3600]", a.balance_interval_s);
+        bail!(
+            "--balance-interval-s = {} is out of range; allowed (0, 3600]",
+            a.balance_interval_s
+        );
     }
     if a.output.exists() && !a.overwrite {
-        bail!("{} already exists (give --overwrite to replace it)", a.output.display());
+        bail!(
+            "{} already exists (give --overwrite to replace it)",
+            a.output.display()
+        );
     }
-    let text = std::fs::read_to_string(&a.file).with_context(|| format!("reading {}", a.file.display()))?;
+    let text = std::fs::read_to_string(&a.file)
+        .with_context(|| format!("reading {}", a.file.display()))?;
     let cap = parse_capture(&text).with_context(|| format!("{}", a.file.display()))?;
     if let Some(u) = cap.header_value("Vertical Units") {
         if !u.eq_ignore_ascii_case("V") {
@@ -91,7 +103,8 @@ pub fn run(a: ImportArgs) -> Result<u8> {
     let mut pump = Pump::preset(a.pump);
     if let Some(p) = &a.config {
         let t = std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?;
-        pump = crate::fit::config::pump_from_toml(&t, &pump).with_context(|| format!("--config {}", p.display()))?;
+        pump = crate::fit::config::pump_from_toml(&t, &pump)
+            .with_context(|| format!("--config {}", p.display()))?;
     }
     let q_av = match (&a.q_av_ul_s, &a.balance) {
         (Some(q), None) => {
@@ -101,10 +114,19 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             QavSource::Given(q * M3_PER_UL)
         }
         (None, Some(f)) => {
-            let t = std::fs::read_to_string(f).with_context(|| format!("--balance {}", f.display()))?;
-            let r = parse_balance_lines(&t, a.balance_start_s.unwrap_or(cap.t_s[0]), a.balance_interval_s);
+            let t =
+                std::fs::read_to_string(f).with_context(|| format!("--balance {}", f.display()))?;
+            let r = parse_balance_lines(
+                &t,
+                a.balance_start_s.unwrap_or(cap.t_s[0]),
+                a.balance_interval_s,
+            );
             if r.len() < 5 {
-                bail!("--balance {}: {} readings; at least 5 are needed", f.display(), r.len());
+                bail!(
+                    "--balance {}: {} readings; at least 5 are needed",
+                    f.display(),
+                    r.len()
+                );
             }
             QavSource::Balance(r)
         }
@@ -122,10 +144,21 @@ pub fn run(a: ImportArgs) -> Result<u8> {
     let imp = import(&cap, &spec).with_context(|| format!("importing {}", a.file.display()))?;
     let mut rc = BTreeMap::new();
     rc.insert("imported_from".to_string(), a.file.display().to_string());
-    rc.insert("cli_args".to_string(), std::env::args().collect::<Vec<_>>().join(" "));
-    for key in ["Model", "Firmware Version", "Sample Interval", "Record Length"] {
+    rc.insert(
+        "cli_args".to_string(),
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    for key in [
+        "Model",
+        "Firmware Version",
+        "Sample Interval",
+        "Record Length",
+    ] {
         if let Some(v) = cap.header_value(key) {
-            rc.insert(format!("scope_{}", key.to_ascii_lowercase().replace(' ', "_")), v.to_string());
+            rc.insert(
+                format!("scope_{}", key.to_ascii_lowercase().replace(' ', "_")),
+                v.to_string(),
+            );
         }
     }
     if let Some(se) = a.q_av_stderr_ul_s {

@@ -40,7 +40,9 @@ pub struct PlotArgs {
 pub fn run(a: PlotArgs) -> Result<u8> {
     let files = super::fit::expand_recordings(&a.files)?;
     let fit_text = match &a.fit {
-        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("--fit {}", p.display()))?),
+        Some(p) => {
+            Some(std::fs::read_to_string(p).with_context(|| format!("--fit {}", p.display()))?)
+        }
         None => None,
     };
     let fitted = |nominal: &Pump| -> Result<Option<Pump>> {
@@ -48,11 +50,21 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             .as_deref()
             .map(|t| pump_from_toml(t, nominal))
             .transpose()
-            .with_context(|| format!("--fit {}", a.fit.as_ref().map_or(String::new(), |p| p.display().to_string())))
+            .with_context(|| {
+                format!(
+                    "--fit {}",
+                    a.fit
+                        .as_ref()
+                        .map_or(String::new(), |p| p.display().to_string())
+                )
+            })
     };
     if !a.qav {
         if files.len() != 1 {
-            bail!("plot draws the cycle of one recording ({} given); --qav draws several", files.len());
+            bail!(
+                "plot draws the cycle of one recording ({} given); --qav draws several",
+                files.len()
+            );
         }
         let data = super::replay::load_inputs(&files[0])?;
         let fp = fitted(&data.cfg.pump)?;
@@ -61,7 +73,9 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         let title = a.title.clone().unwrap_or_else(|| {
             format!(
                 "{}: pump {}, p0 = {} kPa, f = {} Hz, one cycle T = {:.3} s",
-                files[0].file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned()),
+                files[0]
+                    .file_name()
+                    .map_or(String::new(), |n| n.to_string_lossy().into_owned()),
                 data.cfg.pump.name,
                 data.cfg.drive.p0_pa * 1e-3,
                 data.cfg.drive.freq_hz,
@@ -82,7 +96,10 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         let s = crate::fit::series::replay_summary(&data.cfg, &data.cfg.pump, &data.inputs)
             .with_context(|| format!("replaying {}", f.display()))?;
         let Some(q) = s.q_av_balance_ul_s else {
-            eprintln!("warning: {}: no Q_av (no balance readings); left out", f.display());
+            eprintln!(
+                "warning: {}: no Q_av (no balance readings); left out",
+                f.display()
+            );
             continue;
         };
         // The fitted pump applies to the recordings of the pump it names; others are nominal.
@@ -99,10 +116,21 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         });
         f_all.push(fr);
         p_all.push(p0);
-        if !groups_f.iter().any(|g| g.0 == data.cfg.pump.name && (g.1 - p0).abs() < 1e-9) {
-            groups_f.push((data.cfg.pump.name.clone(), p0, pump.clone(), data.cfg.clone()));
+        if !groups_f
+            .iter()
+            .any(|g| g.0 == data.cfg.pump.name && (g.1 - p0).abs() < 1e-9)
+        {
+            groups_f.push((
+                data.cfg.pump.name.clone(),
+                p0,
+                pump.clone(),
+                data.cfg.clone(),
+            ));
         }
-        if !groups_p.iter().any(|g| g.0 == data.cfg.pump.name && (g.1 - fr).abs() < 1e-9) {
+        if !groups_p
+            .iter()
+            .any(|g| g.0 == data.cfg.pump.name && (g.1 - fr).abs() < 1e-9)
+        {
             groups_p.push((data.cfg.pump.name.clone(), fr, pump, data.cfg.clone()));
         }
     }
@@ -112,7 +140,9 @@ pub fn run(a: PlotArgs) -> Result<u8> {
     let grid = |v: &[f64]| {
         let lo = v.iter().copied().fold(f64::INFINITY, f64::min) * 0.5;
         let hi = v.iter().copied().fold(0.0, f64::max) * 1.5;
-        (0..=16).map(move |k| lo + (hi - lo) * k as f64 / 16.0).collect::<Vec<f64>>()
+        (0..=16)
+            .map(move |k| lo + (hi - lo) * k as f64 / 16.0)
+            .collect::<Vec<f64>>()
     };
     let which = if a.fit.is_some() { "fitted" } else { "nominal" };
     let curve = |pump: &Pump, cfg: &crate::service::core::CoreConfig, p0_kpa: f64, f_hz: f64| {
@@ -121,8 +151,17 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             freq_hz: f_hz,
             sequence: cfg.drive.sequence.clone(),
         };
-        simulate(pump, &drive, &cfg.options, &SimSettings { cycles: 3, settle_cycles: 2, dt_s: 1e-3 })
-            .map_or(f64::NAN, |r| r.q_av_m3_s / M3_PER_UL)
+        simulate(
+            pump,
+            &drive,
+            &cfg.options,
+            &SimSettings {
+                cycles: 3,
+                settle_cycles: 2,
+                dt_s: 1e-3,
+            },
+        )
+        .map_or(f64::NAN, |r| r.q_av_m3_s / M3_PER_UL)
     };
     let by_f: Vec<QavCurve> = groups_f
         .iter()
@@ -148,12 +187,22 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             }
         })
         .collect();
-    let title = a
-        .title
-        .clone()
-        .unwrap_or_else(|| format!("Average flow rate Q_av: {} recordings against the model", points.len()));
+    let title = a.title.clone().unwrap_or_else(|| {
+        format!(
+            "Average flow rate Q_av: {} recordings against the model",
+            points.len()
+        )
+    });
     let model_label = format!("model ({which})");
-    draw_qav(&a.output, &title, &points, &by_f, &by_p0, &model_label, a.overwrite)?;
+    draw_qav(
+        &a.output,
+        &title,
+        &points,
+        &by_f,
+        &by_p0,
+        &model_label,
+        a.overwrite,
+    )?;
     eprintln!("{} recordings → {}", points.len(), a.output.display());
     Ok(0)
 }

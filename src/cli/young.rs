@@ -1,9 +1,9 @@
 //! `pumpbench young`: the static Young modulus from a table of (p, w0) measurements (paper §2);
 //! the computation is [`crate::analysis::young`], this file reads the flags and prints.
 
+use crate::analysis::young::{fit_young, parse_table};
 use anyhow::{bail, Context};
 use serde::Serialize;
-use crate::analysis::young::{fit_young, parse_table};
 use std::path::PathBuf;
 
 /// Arguments of `pumpbench young`.
@@ -108,4 +108,3 @@ pub fn run(args: YoungArgs) -> anyhow::Result<()> {
     println!("  R = {r} mm, h = {h} µm, ν = {nu}");
     Ok(())
 }
-

@@ -33,7 +33,11 @@ pub fn pump_toml(pump: &Pump, header: &[String]) -> String {
     let _ = writeln!(s, "throttle_area_mm2 = {:?}", p.throttle_area_m2 * 1e6);
     let _ = writeln!(s, "line_volume_mm3 = {:?}", p.line_volume_m3 * 1e9);
     let _ = writeln!(s, "temperature_k = {:?}", p.temperature_k);
-    let _ = writeln!(s, "gas_constant_j_per_kg_k = {:?}", p.gas_constant_j_per_kg_k);
+    let _ = writeln!(
+        s,
+        "gas_constant_j_per_kg_k = {:?}",
+        p.gas_constant_j_per_kg_k
+    );
     let _ = writeln!(s, "efflux_b = {:?}", p.efflux_b);
     let _ = writeln!(s, "efflux_mu = {:?}", p.efflux_mu);
     s
@@ -75,9 +79,18 @@ mod tests {
         let back = pump_from_toml(&text, &Pump::preset(Preset::I)).unwrap();
         assert_eq!(back.name, "III");
         for (a, b) in [
-            (back.material.youngs_modulus_pa, p.material.youngs_modulus_pa),
-            (back.membranes[1].r_hyd_pa_s_per_m3, p.membranes[1].r_hyd_pa_s_per_m3),
-            (back.pneumatics.throttle_area_m2, p.pneumatics.throttle_area_m2),
+            (
+                back.material.youngs_modulus_pa,
+                p.material.youngs_modulus_pa,
+            ),
+            (
+                back.membranes[1].r_hyd_pa_s_per_m3,
+                p.membranes[1].r_hyd_pa_s_per_m3,
+            ),
+            (
+                back.pneumatics.throttle_area_m2,
+                p.pneumatics.throttle_area_m2,
+            ),
             (back.channel_height_m, p.channel_height_m),
         ] {
             assert!((a / b - 1.0).abs() < 1e-12, "{a} vs {b}");

@@ -585,7 +585,10 @@ pub fn fit_joint(
         ));
     }
     let pooled = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
-        let v: Vec<f64> = recordings.iter().map(|r| f(r).unwrap_or(f64::NAN)).collect();
+        let v: Vec<f64> = recordings
+            .iter()
+            .map(|r| f(r).unwrap_or(f64::NAN))
+            .collect();
         (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
     };
     let one = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {

@@ -60,9 +60,13 @@ impl Sink for Collector {
             return;
         };
         match M::TOPIC {
-            Topic::SignalQMeasured => self.measured.extend(serde_json::from_value::<QMeasured>(v).ok()),
+            Topic::SignalQMeasured => self
+                .measured
+                .extend(serde_json::from_value::<QMeasured>(v).ok()),
             Topic::ModelQ => self.model.extend(serde_json::from_value::<ModelQ>(v).ok()),
-            _ => self.lines.extend(serde_json::from_value::<LinePressures>(v).ok()),
+            _ => self
+                .lines
+                .extend(serde_json::from_value::<LinePressures>(v).ok()),
         }
     }
 }
@@ -134,7 +138,12 @@ fn select(q: &[QMeasured], m: &[ModelQ], period_s: f64, first_steady: f64) -> Se
     if !(period_s > 0.0) {
         return s;
     }
-    let last_t = q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max);
+    // The last record may lie up to one record spacing before the last sample.
+    let spacing = match q {
+        [a, b, ..] => (b.t_s - a.t_s).max(0.0),
+        _ => 0.0,
+    };
+    let last_t = q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max) + spacing;
     let mut index: Option<(i64, usize)> = None;
     for (a, b) in q.iter().zip(m) {
         if !a.calibrated || !a.q_ul_s.is_finite() || !b.q_out_ul_s.is_finite() {

@@ -15,7 +15,9 @@ use crate::service::session::{line_states, unit_table};
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::chain::SensorChainSettings;
 use crate::unit::{SimUnit, UnitSettings};
-use firmware_protocol::{ChannelMask, HostMsg, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION};
+use firmware_protocol::{
+    ChannelMask, HostMsg, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
+};
 
 /// What to simulate.
 #[derive(Debug, Clone)]
@@ -40,7 +42,14 @@ pub struct SimSpec {
 
 impl SimSpec {
     /// A spec with the defaults of `pumpbench run --sim` (1 kHz, 2 mV noise, 0.1 mg balance).
-    pub fn new(nominal: Pump, truth: Pump, p0_pa: f64, freq_hz: f64, duration_s: f64, seed: u64) -> Self {
+    pub fn new(
+        nominal: Pump,
+        truth: Pump,
+        p0_pa: f64,
+        freq_hz: f64,
+        duration_s: f64,
+        seed: u64,
+    ) -> Self {
         SimSpec {
             nominal,
             truth,
@@ -191,7 +200,11 @@ pub fn simulate_recording(spec: &SimSpec) -> Result<Simulated, SimError> {
         now_us += 1_000;
         if now_us % 100_000 == 0 {
             heartbeat += 1;
-            unit.on_message(UnitMicros(now_us), &HostMsg::Heartbeat { counter: heartbeat }, &mut out);
+            unit.on_message(
+                UnitMicros(now_us),
+                &HostMsg::Heartbeat { counter: heartbeat },
+                &mut out,
+            );
         }
         unit.advance(UnitMicros(now_us), &mut out);
         take(&mut out, &mut inputs, &mut warm);
@@ -221,7 +234,9 @@ pub fn simulate_recording(spec: &SimSpec) -> Result<Simulated, SimError> {
             }
         }
         if now_us > 3_600_000_000 {
-            return Err(SimError::Setup("the unit never sent its warm-up edge".into()));
+            return Err(SimError::Setup(
+                "the unit never sent its warm-up edge".into(),
+            ));
         }
     }
     Ok(Simulated {
