@@ -176,13 +176,13 @@ pub fn fold_cycle(
         qf.push(b, mf);
         res.push(b, q.q_ul_s - if fit.is_some() { mf } else { mn });
         if let Some(lp) = model_ref.lines.get(i) {
-            for k in 0..3 {
-                lmod[k].push(b, lp.model_kpa[k]);
+            for (acc, v) in lmod.iter_mut().zip(lp.model_kpa) {
+                acc.push(b, v);
             }
         }
         if let Some(lp) = nominal.lines.get(i) {
-            for k in 0..3 {
-                lm[k].push(b, lp.measured_kpa[k]);
+            for (acc, v) in lm.iter_mut().zip(lp.measured_kpa) {
+                acc.push(b, v);
             }
         }
     }

@@ -135,7 +135,7 @@ pub fn cycle_period_s(cfg: &CoreConfig) -> f64 {
 /// is the warm-up edge; table cycle c spans [(c + 1)·T, (c + 2)·T).
 fn select(q: &[QMeasured], m: &[ModelQ], period_s: f64, first_steady: f64) -> Series {
     let mut s = Series::default();
-    if !(period_s > 0.0) {
+    if period_s.is_nan() || period_s <= 0.0 {
         return s;
     }
     // The last record may lie up to one record spacing before the last sample.

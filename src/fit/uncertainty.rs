@@ -230,7 +230,7 @@ pub fn invert(m: &[Vec<f64>]) -> Option<Vec<Vec<f64>>> {
         .collect();
     for col in 0..n {
         let piv = (col..n).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
-        if !(a[piv][col].abs() > 1e-10) {
+        if a[piv][col].is_nan() || a[piv][col].abs() <= 1e-10 {
             return None;
         }
         a.swap(col, piv);
