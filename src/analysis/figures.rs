@@ -371,7 +371,8 @@ fn legend<DB: DrawingBackend>(
     Ok(())
 }
 
-fn runs(x: &[f64], y: &[f64]) -> Vec<Vec<(f64, f64)>> {
+/// The runs of consecutive finite points of a curve (each drawn as its own line).
+pub(crate) fn runs(x: &[f64], y: &[f64]) -> Vec<Vec<(f64, f64)>> {
     let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
     let mut open = false;
     for (&a, &b) in x.iter().zip(y) {

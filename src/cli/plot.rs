@@ -4,6 +4,7 @@
 //! Text is rendered with the system's fonts through fontconfig/FreeType (plotters' `ttf`
 //! feature), so a machine needs at least one font installed (Debian: `fonts-dejavu-core`).
 
+use crate::analysis::figures::runs;
 use anyhow::{anyhow, bail, Context};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -116,26 +117,6 @@ fn padded_range<'a>(values: impl Iterator<Item = &'a f64>) -> Range<f64> {
         return lo - pad..hi + pad;
     }
     lo - 0.05 * span..hi + 0.05 * span
-}
-
-/// The runs of consecutive finite points of a curve (each drawn as its own line).
-fn runs(t: &[f64], y: &[f64]) -> Vec<Vec<(f64, f64)>> {
-    let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
-    let mut open = false;
-    for (&t, &y) in t.iter().zip(y) {
-        if t.is_finite() && y.is_finite() {
-            if !open {
-                out.push(Vec::new());
-                open = true;
-            }
-            if let Some(run) = out.last_mut() {
-                run.push((t, y));
-            }
-        } else {
-            open = false;
-        }
-    }
-    out
 }
 
 fn draw<DB: DrawingBackend>(
