@@ -18,7 +18,8 @@ for topic in /signal/q_measured /model/q /signal/delta_p /signal/volts /lines/pr
   "$bin" export "$rec" --topic "$topic" --format csv --output "$csv" --overwrite
   python3 examples/load_recording.py "$rec" --compare "$csv" --topic "$topic" | tail -n 1
 done
-"$bin" export "$rec" --topic /signal/q_measured --topic /model/q --output - | head -n 3
+"$bin" export "$rec" --topic /signal/q_measured --topic /model/q --output - > "$out/two-topics.csv"
+head -n 3 "$out/two-topics.csv"
 
 echo "== fit with uncertainties: each recording, then all jointly"
 "$bin" fit recordings --each --quiet --table "$out/fits.csv" --overwrite

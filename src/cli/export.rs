@@ -1,7 +1,7 @@
 //! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
 //! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
 
-use crate::analysis::export::export_csv;
+use crate::analysis::export::{export_csv, ExportError};
 use crate::analysis::output::AtomicFile;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
@@ -49,8 +49,13 @@ pub fn run(a: ExportArgs) -> Result<u8> {
     let report = if a.output.as_os_str() == "-" {
         let stdout = std::io::stdout();
         let mut w = std::io::BufWriter::new(stdout.lock());
-        export_csv(&a.file, &a.topics, &mut w)
-            .with_context(|| format!("exporting {}", a.file.display()))?
+        match export_csv(&a.file, &a.topics, &mut w) {
+            // The reader closed the pipe (`| head`): not an error.
+            Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+                return Ok(0)
+            }
+            r => r.with_context(|| format!("exporting {}", a.file.display()))?,
+        }
     } else {
         let mut f = AtomicFile::create(&a.output, a.overwrite)?;
         let r = export_csv(&a.file, &a.topics, &mut f)
