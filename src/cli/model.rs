@@ -4,7 +4,7 @@ use crate::model::constants::{M3_PER_UL, PA_PER_KPA};
 use crate::model::modes::LoadCoefficient;
 use crate::model::pump::{ConfigFile, Drive, FlowArea, ModelOptions, Preset, Pump};
 use crate::model::sequence::Sequence;
-use crate::model::sim::{simulate, SimResult, SimSettings};
+use crate::model::sim::{simulate, simulate_streaming, PumpSample, SimResult, SimSettings};
 use crate::model::summary::ModelSummary;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -213,6 +213,45 @@ pub fn run(a: ModelArgs) -> Result<()> {
         freq_hz,
         sequence: cfg.sequence.clone(),
     };
+    if a.plot.is_none() {
+        // No plot: the waveforms stream (to --csv, if given) and are not kept, so memory
+        // does not grow with --cycles.
+        let mut csv = match &a.csv {
+            Some(path) => {
+                let mut w = std::io::BufWriter::new(
+                    std::fs::File::create(path)
+                        .with_context(|| format!("writing {}", path.display()))?,
+                );
+                writeln!(w, "{WAVEFORM_HEADER}")?;
+                Some((w, path))
+            }
+            None => None,
+        };
+        let mut failed: Option<std::io::Error> = None;
+        let result = simulate_streaming(&cfg.pump, &drive, &cfg.options, &settings, |s| {
+            if let (Some((w, _)), None) = (csv.as_mut(), failed.as_ref()) {
+                if let Err(e) = write_waveform_row(w, s) {
+                    failed = Some(e);
+                }
+            }
+        })?;
+        if let Some((mut w, path)) = csv {
+            if let Some(e) = failed {
+                return Err(e).with_context(|| format!("writing {}", path.display()));
+            }
+            w.flush()
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
+        let mut out = std::io::stdout().lock();
+        if a.json {
+            serde_json::to_writer(&mut out, &summary)?;
+            writeln!(out)?;
+        } else {
+            print_summary(&mut out, &summary)?;
+        }
+        return Ok(());
+    }
     let result = simulate(&cfg.pump, &drive, &cfg.options, &settings)?;
     let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
     if let Some(path) = &a.csv {
@@ -282,25 +321,29 @@ fn print_summary(out: &mut impl Write, s: &ModelSummary) -> Result<()> {
 pub const WAVEFORM_HEADER: &str =
     "t_s,p_v1_pa,p_c_pa,p_v2_pa,q_v1_ul_s,q_c_ul_s,q_v2_ul_s,q_in_ul_s,q_out_ul_s,q_trapped_ul_s";
 
+fn write_waveform_row(w: &mut impl Write, s: &PumpSample) -> std::io::Result<()> {
+    let m = &s.membranes;
+    writeln!(
+        w,
+        "{:.6},{:.3},{:.3},{:.3},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}",
+        s.t_s,
+        m[0].pressure_pa,
+        m[1].pressure_pa,
+        m[2].pressure_pa,
+        m[0].q_m3_s / M3_PER_UL,
+        m[1].q_m3_s / M3_PER_UL,
+        m[2].q_m3_s / M3_PER_UL,
+        s.q_in_m3_s / M3_PER_UL,
+        s.q_out_m3_s / M3_PER_UL,
+        s.q_trapped_m3_s / M3_PER_UL
+    )
+}
+
 fn write_waveforms_csv(path: &Path, r: &SimResult) -> Result<()> {
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
     writeln!(w, "{WAVEFORM_HEADER}")?;
     for s in &r.samples {
-        let m = &s.membranes;
-        writeln!(
-            w,
-            "{:.6},{:.3},{:.3},{:.3},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}",
-            s.t_s,
-            m[0].pressure_pa,
-            m[1].pressure_pa,
-            m[2].pressure_pa,
-            m[0].q_m3_s / M3_PER_UL,
-            m[1].q_m3_s / M3_PER_UL,
-            m[2].q_m3_s / M3_PER_UL,
-            s.q_in_m3_s / M3_PER_UL,
-            s.q_out_m3_s / M3_PER_UL,
-            s.q_trapped_m3_s / M3_PER_UL
-        )?;
+        write_waveform_row(&mut w, s)?;
     }
     w.flush()?;
     Ok(())

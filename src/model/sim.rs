@@ -194,6 +194,10 @@ pub struct SimResult {
     pub stroke_m3: f64,
     /// A of the lines, s⁻¹.
     pub a_per_s: f64,
+    /// Largest outlet flow over the output samples, m³/s.
+    pub q_out_peak_m3_s: f64,
+    /// Smallest outlet flow over the output samples, m³/s.
+    pub q_out_min_m3_s: f64,
 }
 
 /// Runs the warm-up, `settle_cycles` and `cycles` of the sequence and evaluates the last `cycles`.
@@ -202,6 +206,21 @@ pub fn simulate(
     drive: &Drive,
     options: &ModelOptions,
     settings: &SimSettings,
+) -> Result<SimResult, ParamError> {
+    let mut samples = Vec::new();
+    let mut r = simulate_streaming(pump, drive, options, settings, |s| samples.push(*s))?;
+    r.samples = samples;
+    Ok(r)
+}
+
+/// As [`simulate`], but each output sample goes to `on_sample` instead of being kept
+/// ([`SimResult::samples`] is empty): memory independent of the number of cycles.
+pub fn simulate_streaming(
+    pump: &Pump,
+    drive: &Drive,
+    options: &ModelOptions,
+    settings: &SimSettings,
+    mut on_sample: impl FnMut(&PumpSample),
 ) -> Result<SimResult, ParamError> {
     drive.validate()?;
     if settings.cycles == 0 {
@@ -231,18 +250,21 @@ pub fn simulate(
     model.command(drive.sequence.warm_up_states());
     let first_eval_step = settings.settle_cycles * n;
     let out_count = ((t_end - t_start) / settings.dt_s).round() as usize;
-    let mut samples = Vec::with_capacity(out_count + 1);
+    let mut q_peak = f64::NEG_INFINITY;
+    let mut q_min = f64::INFINITY;
     let mut volumes = RoutedVolumes::default();
     let mut next_out = 0usize; // output k at t_start + k dt
     let mut v_min = f64::INFINITY;
     let mut v_max = f64::NEG_INFINITY;
-    let mut emit = |model: &mut PumpModel, samples: &mut Vec<PumpSample>, t: f64| {
+    let mut emit = |model: &mut PumpModel, t: f64| {
         model.advance_to(t);
         let s = model.sample();
         let vc = s.membranes[C].volume_m3;
         v_min = v_min.min(vc);
         v_max = v_max.max(vc);
-        samples.push(s);
+        q_peak = q_peak.max(s.q_out_m3_s);
+        q_min = q_min.min(s.q_out_m3_s);
+        on_sample(&s);
     };
     for k in 0..total_steps {
         let t0 = step_time(k);
@@ -257,7 +279,7 @@ pub fn simulate(
                 if t > t1 + 1e-12 * t1 || (t >= t1 - 1e-12 * t1 && k + 1 < total_steps) {
                     break;
                 }
-                emit(&mut model, &mut samples, t.min(t_end));
+                emit(&mut model, t.min(t_end));
                 next_out += 1;
             }
         }
@@ -277,16 +299,18 @@ pub fn simulate(
         }
     }
     while next_out <= out_count {
-        emit(&mut model, &mut samples, t_end);
+        emit(&mut model, t_end);
         next_out += 1;
     }
     Ok(SimResult {
-        samples,
+        samples: Vec::new(),
         t_start_s: t_start,
         t_end_s: t_end,
         q_av_m3_s: volumes.outlet_m3 / (t_end - t_start),
         volumes,
         stroke_m3: v_max - v_min,
         a_per_s: model.a_per_s(),
+        q_out_peak_m3_s: q_peak,
+        q_out_min_m3_s: q_min,
     })
 }

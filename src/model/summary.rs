@@ -102,16 +102,7 @@ impl ModelSummary {
         settings: &SimSettings,
         r: &SimResult,
     ) -> Self {
-        let peak = r
-            .samples
-            .iter()
-            .map(|s| s.q_out_m3_s)
-            .fold(f64::NEG_INFINITY, f64::max);
-        let min = r
-            .samples
-            .iter()
-            .map(|s| s.q_out_m3_s)
-            .fold(f64::INFINITY, f64::min);
+        let (peak, min) = (r.q_out_peak_m3_s, r.q_out_min_m3_s);
         let a = r.a_per_s;
         let dur = r.t_end_s - r.t_start_s;
         let tau = {
