@@ -159,6 +159,18 @@ fn write_all_topics(rec: &Recorder) {
             },
         )
         .unwrap();
+        rec.record_blocking(
+            at,
+            &FoxgloveLog {
+                timestamp: FoxgloveTime::from_unix_ns(at.0),
+                level: 2,
+                message: format!("line {i}"),
+                name: "pumpbench.test".into(),
+                file: String::new(),
+                line: 0,
+            },
+        )
+        .unwrap();
     }
 }
 
@@ -255,6 +267,7 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
             Topic::LinkStats => m.decode::<LinkStats>(&path).is_ok(),
             Topic::RunSummary => m.decode::<RunSummary>(&path).is_ok(),
             Topic::LinkGap => m.decode::<LinkGap>(&path).is_ok(),
+            Topic::Log => m.decode::<FoxgloveLog>(&path).is_ok(),
             _ => false,
         };
         assert!(ok, "{} #{} does not decode", m.topic, m.sequence);

@@ -1,9 +1,12 @@
 //! Command-line interface: one file per subcommand. Only this module knows clap and anyhow.
 
+pub mod export;
 pub mod fit;
+pub mod import;
 pub mod model;
 pub mod paths;
 pub mod plot;
+pub mod plot_cmd;
 pub mod ports;
 pub mod replay;
 pub mod run;
@@ -38,6 +41,12 @@ pub enum Command {
     Replay(replay::ReplayArgs),
     /// Fit model parameters (E, η, hydraulic resistances, throttle area) to a recording.
     Fit(fit::FitArgs),
+    /// Export recorded topics at full rate (CSV).
+    Export(export::ExportArgs),
+    /// Turn an oscilloscope capture (Tektronix CSV or plain CSV) into a recording.
+    Import(Box<import::ImportArgs>),
+    /// Draw the measured cycle against the model's, or Q_av against f and p0 (--qav).
+    Plot(plot_cmd::PlotArgs),
     /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
     SimUnit(sim_unit::SimUnitArgs),
     /// List serial ports (for --serial PORT[@BAUD] or --can slcan:PORT[@BAUD]).
@@ -71,6 +80,9 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Run(a) => run::run(*a),
         Command::Replay(a) => replay::run(a),
         Command::Fit(a) => fit::run(a),
+        Command::Export(a) => export::run(a),
+        Command::Import(a) => import::run(*a),
+        Command::Plot(a) => plot_cmd::run(a),
         Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
         Command::Ports(a) => ports::run(a).map(|()| 0),
     }

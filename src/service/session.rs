@@ -390,16 +390,18 @@ fn balance_reading(core: &mut HostCore, bus: &mut EventBus, r: &MassReading) {
         At::Host(h) => bus.run_time_of_host(h),
         At::Unit(_) => return,
     };
+    let mass_g = r.mass_kg * 1e3;
     bus.emit(
         At::Run(t_s),
         RunEvent::Balance(BalanceReading {
             t_s,
-            mass_g: r.mass_kg * 1e3,
+            mass_g,
             stable: r.stable,
             raw_line: r.raw_line.clone(),
         }),
     );
-    if let Err(e) = core.on_balance(t_s, r.mass_kg) {
+    // The core takes the mass as recorded (g → kg), so a replay computes the same bits.
+    if let Err(e) = core.on_balance(t_s, mass_g * 1e-3) {
         bus.log(LogLevel::Warning, "pumpbench.balance", e.to_string());
     }
 }
