@@ -4,6 +4,7 @@ pub mod balance;
 pub mod cli;
 pub mod fit;
 pub mod link;
+pub mod live;
 pub mod model;
 pub mod record;
 pub mod service;

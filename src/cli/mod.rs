@@ -1,6 +1,7 @@
 //! Command-line interface: one file per subcommand. Only this module knows clap and anyhow.
 
 pub mod fit;
+pub mod live;
 pub mod model;
 pub mod plot;
 pub mod ports;

@@ -29,6 +29,9 @@ pub struct ReplayArgs {
     /// Export the recomputed decimated samples as CSV.
     #[arg(long)]
     pub csv: Option<PathBuf>,
+    /// Play the recording on the live page (`--live [ADDR]`; pause, speed, seek).
+    #[command(flatten)]
+    pub live: super::live::LiveArgs,
 }
 
 /// The replay's result.
@@ -190,6 +193,9 @@ pub fn replay_file(
 pub fn run(a: ReplayArgs) -> Result<u8> {
     if !a.file.exists() {
         bail!("{}: no such file", a.file.display());
+    }
+    if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
+        return super::live::replay_live(&a.file, &a.live);
     }
     let (report, q, model) = replay_file(&a.file, a.output.as_deref())?;
     if let Some(path) = &a.csv {

@@ -130,6 +130,9 @@ pub struct RunArgs {
     /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
     #[command(flatten)]
     pub model: PumpArgs,
+    /// The live view (`--live`, `--live-control`, `--foxglove`).
+    #[command(flatten)]
+    pub live: super::live::LiveArgs,
 }
 
 /// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
@@ -528,8 +531,17 @@ pub fn run(a: RunArgs) -> Result<u8> {
         })));
     }
     let cancel = CancellationToken::new();
+    let (live, live_subscribers) = super::live::start_for_run(
+        &a.live,
+        plan.core.drive.sequence.len(),
+        plan.core.drive.freq_hz,
+        &output.display().to_string(),
+        &cancel,
+    )?;
+    subscribers.extend(live_subscribers);
     let signal = listen_for_signals(cancel.clone());
     let report = execute(plan, subscribers, cancel)?;
+    live.finish();
     let mut summary: Summary = report.summary;
     if let Some(e) = &report.unit_error {
         eprintln!("simulated unit: {e}");

@@ -280,6 +280,12 @@ pub trait Subscriber: Send {
     fn on_event(&mut self, log_time: Nanos, ev: &RunEvent);
     /// The run is over (called once, after the last event).
     fn on_finish(&mut self) {}
+    /// An event this subscriber hands back to the bus (a note from a live view), asked
+    /// after each delivery; the bus gives it the time of the event just delivered and
+    /// delivers it to every subscriber.
+    fn poll_injected(&mut self) -> Option<RunEvent> {
+        None
+    }
 }
 
 /// Events held back until the origin is known (bounded: the zero reading at the highest
@@ -446,6 +452,17 @@ impl EventBus {
         let log_time = start.log_time(ev.t_s());
         for s in &mut self.subscribers {
             s.on_event(log_time, ev);
+        }
+        let injected: Vec<RunEvent> = self
+            .subscribers
+            .iter_mut()
+            .filter_map(|s| s.poll_injected())
+            .collect();
+        for mut e in injected {
+            e.set_t_s(ev.t_s());
+            for s in &mut self.subscribers {
+                s.on_event(log_time, &e);
+            }
         }
     }
 

@@ -45,6 +45,18 @@ impl RecorderSubscriber {
     }
 }
 
+/// A log line as `/log` records it (`foxglove.Log`), at its log time.
+pub fn foxglove_log(log_time: Nanos, l: &super::events::LogLine) -> FoxgloveLog {
+    FoxgloveLog {
+        timestamp: FoxgloveTime::from_unix_ns(log_time.0),
+        level: l.level as u8,
+        message: l.message.clone(),
+        name: l.name.clone(),
+        file: String::new(),
+        line: 0,
+    }
+}
+
 /// RFC 3339 text of a Unix time in ns (UTC).
 pub fn rfc3339_from_unix_ns(ns: u64) -> String {
     time::OffsetDateTime::from_unix_timestamp_nanos(i128::from(ns))
@@ -100,17 +112,7 @@ impl Subscriber for RecorderSubscriber {
             RunEvent::LinkStats(m) => self.put(log_time, m),
             RunEvent::LinkGap(m) => self.put(log_time, m),
             RunEvent::Summary(m) => self.put(log_time, m),
-            RunEvent::Log(l) => self.put(
-                log_time,
-                &FoxgloveLog {
-                    timestamp: FoxgloveTime::from_unix_ns(log_time.0),
-                    level: l.level as u8,
-                    message: l.message.clone(),
-                    name: l.name.clone(),
-                    file: String::new(),
-                    line: 0,
-                },
-            ),
+            RunEvent::Log(l) => self.put(log_time, &foxglove_log(log_time, l)),
             RunEvent::Phase(_) | RunEvent::Progress(_) => {}
         }
     }
