@@ -14,7 +14,7 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::VecDeque;
 
-/// Bins of one folded cycle.
+/// Bins of one folded cycle at the most (fewer when the rate gives fewer rows a cycle).
 pub const CYCLE_BINS: usize = 120;
 /// Steady cycles the mean ± spread is taken over.
 pub const CYCLES_KEPT: usize = 10;
@@ -44,6 +44,12 @@ impl ViewSettings {
     /// Rows the window holds at most.
     pub fn capacity(&self) -> usize {
         (self.rate_hz * self.window_s).ceil().max(1.0) as usize + 1
+    }
+
+    /// Bins of a folded cycle: one a row, from 12 to [`CYCLE_BINS`].
+    pub fn cycle_bins(&self) -> usize {
+        let rows = self.rate_hz * self.steps.max(1) as f64 / self.freq_hz.max(1e-9);
+        (rows.floor() as usize).clamp(12, CYCLE_BINS)
     }
 }
 
@@ -104,12 +110,12 @@ struct Fold {
 }
 
 impl Fold {
-    fn new(start_s: f64, cycle: u32) -> Self {
+    fn new(start_s: f64, cycle: u32, bins: usize) -> Self {
         Fold {
             start_s,
             cycle,
-            qm: vec![f64::NAN; CYCLE_BINS],
-            qo: vec![f64::NAN; CYCLE_BINS],
+            qm: vec![f64::NAN; bins],
+            qo: vec![f64::NAN; bins],
             clean: true,
         }
     }
@@ -247,12 +253,17 @@ impl LiveState {
         if !(0.0..1.0).contains(&phase) {
             return;
         }
-        let bin = ((phase * CYCLE_BINS as f64) as usize).min(CYCLE_BINS - 1);
+        let n = f.qm.len();
+        let bin = ((phase * n as f64) as usize).min(n - 1);
         f.qm[bin] = r.qm;
         f.qo[bin] = r.qo;
     }
 
     fn on_edge(&mut self, e: Edge) {
+        // The zero reading's edges (before the origin) are not the sequence's.
+        if e.t < 0.0 {
+            return;
+        }
         if let Some(r) = self.open.take() {
             self.close(r);
         }
@@ -263,15 +274,17 @@ impl LiveState {
         if self.fresh_edges.len() < 1024 {
             self.fresh_edges.push(e);
         }
+        // Only the sequence's own edges fold (not the warm-up's).
         if e.step != 0 {
             return;
         }
-        let done = self.fold.replace(Fold::new(e.t, e.cycle));
+        let bins = self.cfg.cycle_bins();
+        let done = self.fold.replace(Fold::new(e.t, e.cycle, bins));
         if let Some(f) = done {
             // Steady: not the first cycle, untouched by a gap, whole (a new edge 0 exactly
             // one period later) and mostly filled.
             let whole = (e.t - f.start_s - self.cycle_s()).abs() < 0.25 / self.cfg.freq_hz;
-            if f.clean && f.cycle >= 1 && whole && f.filled() * 2 >= CYCLE_BINS {
+            if f.clean && f.cycle >= 1 && whole && f.filled() * 2 >= bins {
                 if self.steady.len() >= CYCLES_KEPT {
                     self.steady.pop_front();
                 }
@@ -283,20 +296,21 @@ impl LiveState {
 
     fn make_overlay(&self) -> Value {
         let period = self.cycle_s();
-        let mut phase = Vec::with_capacity(CYCLE_BINS);
+        let bins = self.cfg.cycle_bins();
+        let mut phase = Vec::with_capacity(bins);
         let (mut mean, mut sd, mut model) = (Vec::new(), Vec::new(), Vec::new());
-        for b in 0..CYCLE_BINS {
-            phase.push((b as f64 + 0.5) / CYCLE_BINS as f64 * period);
+        for b in 0..bins {
+            phase.push((b as f64 + 0.5) / bins as f64 * period);
             let vals: Vec<f64> = self
                 .steady
                 .iter()
-                .map(|f| f.qm[b])
+                .filter_map(|f| f.qm.get(b).copied())
                 .filter(|v| v.is_finite())
                 .collect();
             let mods: Vec<f64> = self
                 .steady
                 .iter()
-                .map(|f| f.qo[b])
+                .filter_map(|f| f.qo.get(b).copied())
                 .filter(|v| v.is_finite())
                 .collect();
             let (m, s) = mean_sd(&vals);
@@ -624,7 +638,7 @@ mod tests {
         assert_eq!(o["cycles"], json!(4));
         let mean = o["qm_mean"].as_array().unwrap();
         let sd = o["qm_sd"].as_array().unwrap();
-        assert_eq!(mean.len(), CYCLE_BINS);
+        assert_eq!(mean.len(), settings().cycle_bins());
         let finite: Vec<f64> = sd.iter().filter_map(Value::as_f64).collect();
         assert!(!finite.is_empty());
         assert!(finite.iter().all(|s| *s < 0.02), "{finite:?}");
