@@ -1,0 +1,159 @@
+// Drives headless Chromium over the DevTools protocol against a `pumpbench run --sim --live`
+// page: checks through the DOM that the plots received data and the figures changed, that
+// a control request without the token is refused and one with it works, measures the
+// page's latency and render time, and saves a screenshot.
+//
+// node --experimental-websocket tools/live_cdp.mjs --cdp-port P --url URL --token T \
+//      --screenshot docs/live.png [--report report.json] [--settle-s 12]
+// Needs Node 20.10+ (the WebSocket global) and nothing from npm.
+import { writeFileSync } from "node:fs";
+
+const args = Object.fromEntries(
+  process.argv.slice(2).reduce((acc, a, i, all) => (a.startsWith("--") ? [...acc, [a.slice(2), all[i + 1]]] : acc), []),
+);
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+const results = [];
+function check(name, ok, detail = "") {
+  results.push({ name, ok: !!ok, detail });
+  console.log(`${ok ? "ok  " : "FAIL"} ${name}${detail ? ` — ${detail}` : ""}`);
+}
+
+async function target(port) {
+  for (let i = 0; i < 50; i++) {
+    try {
+      const list = await (await fetch(`http://127.0.0.1:${port}/json/list`)).json();
+      const page = list.find((t) => t.type === "page");
+      if (page) return page.webSocketDebuggerUrl;
+    } catch (e) { /* not up yet */ }
+    await sleep(200);
+  }
+  throw new Error("no page target on the DevTools port");
+}
+
+async function main() {
+  const ws = new WebSocket(await target(args["cdp-port"]));
+  await new Promise((ok, err) => { ws.onopen = ok; ws.onerror = err; });
+  let id = 0;
+  const waiting = new Map();
+  ws.onmessage = (ev) => {
+    const m = JSON.parse(ev.data);
+    if (m.id && waiting.has(m.id)) { waiting.get(m.id)(m); waiting.delete(m.id); }
+  };
+  const send = (method, params = {}) => new Promise((resolve, reject) => {
+    const n = ++id;
+    waiting.set(n, (m) => (m.error ? reject(new Error(`${method}: ${m.error.message}`)) : resolve(m.result)));
+    ws.send(JSON.stringify({ id: n, method, params }));
+  });
+  const evaluate = async (expr) => {
+    const r = await send("Runtime.evaluate", { expression: expr, awaitPromise: true, returnByValue: true });
+    if (r.exceptionDetails) throw new Error(`${expr}: ${r.exceptionDetails.text}`);
+    return r.result.value;
+  };
+  const dom = () => evaluate(`(() => {
+    const d = Object.assign({}, document.body.dataset);
+    d.plotTime = Number(document.getElementById("plot-time").dataset.points);
+    d.plotLines = Number(document.getElementById("plot-lines").dataset.points);
+    d.plotCycle = Number(document.getElementById("plot-cycle").dataset.points);
+    d.samplesText = document.getElementById("f-samples").textContent;
+    d.qavText = document.getElementById("f-qav-balance").textContent;
+    d.logText = document.getElementById("log").textContent;
+    d.canvases = document.querySelectorAll("canvas").length;
+    return d;
+  })()`);
+  const waitFor = async (what, pred, seconds = 40) => {
+    let d;
+    for (let i = 0; i < seconds * 4; i++) {
+      d = await dom();
+      if (pred(d)) return d;
+      await sleep(250);
+    }
+    check(what, false, JSON.stringify(d).slice(0, 400));
+    return d;
+  };
+
+  await send("Page.enable");
+  await send("Runtime.enable");
+  await send("Performance.enable");
+  await send("Emulation.setDeviceMetricsOverride", { width: 1400, height: 1000, deviceScaleFactor: 1, mobile: false });
+  await send("Page.navigate", { url: args.url });
+
+  let d = await waitFor("the page connects", (d) => d.connected === "true", 30);
+  check("the page connects over the WebSocket", d.connected === "true");
+  check("uPlot drew its canvases", d.canvases >= 3, `${d.canvases} canvases`);
+  d = await waitFor("data arrive", (d) => d.plotTime > 20 && Number(d.statusUpdates) >= 2, 40);
+  check("ΔP / Q plot received data", d.plotTime > 20, `data-points=${d.plotTime}`);
+  check("line-pressure plot received data", d.plotLines > 20, `data-points=${d.plotLines}`);
+  const first = d;
+  await sleep(2500);
+  d = await dom();
+  check("the figures changed", d.samplesText !== first.samplesText && Number(d.statusUpdates) > Number(first.statusUpdates),
+    `samples ${first.samplesText} → ${d.samplesText}`);
+  check("the plots moved", Number(d.points) > Number(first.points), `rows ${first.points} → ${d.points}`);
+  d = await waitFor("a cycle overlay", (d) => d.plotCycle > 0 && Number(d.cyclesOverlay) >= 1, 40);
+  check("cycle plot: mean ± spread of steady cycles", d.plotCycle > 0, `bins=${d.plotCycle}, cycles=${d.cyclesOverlay}`);
+  check("the log shows the run's lines", /running/.test(d.logText));
+
+  const noToken = await evaluate(`fetch("/api/control", {method: "POST", headers: {"content-type": "application/json"},
+    body: JSON.stringify({action: "stop"})}).then((r) => r.status)`);
+  check("a control request without the token is refused", noToken === 401, `HTTP ${noToken}`);
+  const wrong = await evaluate(`fetch("/api/control", {method: "POST", headers: {"content-type": "application/json",
+    "x-pumpbench-token": "00000000000000000000000000000000"}, body: JSON.stringify({action: "stop"})}).then((r) => r.status)`);
+  check("a control request with a wrong token is refused", wrong === 401, `HTTP ${wrong}`);
+  await evaluate(`(() => {
+    document.getElementById("token").value = ${JSON.stringify(args.token)};
+    document.getElementById("note").value = "checked in headless Chromium";
+    document.getElementById("btn-note").click();
+    return true;
+  })()`);
+  d = await waitFor("the note comes back", (d) => /checked in headless Chromium/.test(d.logText), 20);
+  check("a note with the token reaches the run's /log", /checked in headless Chromium/.test(d.logText),
+    `HTTP ${d.controlLastStatus}`);
+
+  // Let the figures settle for the measurements and the screenshot.
+  const settle = Number(args["settle-s"] ?? 12);
+  const m0 = await send("Performance.getMetrics");
+  await sleep(settle * 1000);
+  const m1 = await send("Performance.getMetrics");
+  d = await dom();
+  const metric = (m, name) => (m.metrics.find((x) => x.name === name) || { value: NaN }).value;
+  const busy = ["TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration"]
+    .map((k) => [k, (metric(m1, k) - metric(m0, k)) / settle]);
+  const frameMs = await evaluate(`new Promise((done) => {
+    const t = []; let last = performance.now();
+    function f(now) { t.push(now - last); last = now; if (t.length < 120) requestAnimationFrame(f); else done(t); }
+    requestAnimationFrame(f);
+  })`);
+  frameMs.sort((a, b) => a - b);
+  const q = (a, p) => a[Math.min(a.length - 1, Math.floor(p * a.length))];
+  const report = {
+    latency_ms: { p50: Number(d.latencyP50Ms), p99: Number(d.latencyP99Ms), samples: Number(d.latencySamples) },
+    render_ms: { p50: Number(d.renderP50Ms), p99: Number(d.renderP99Ms), renders: Number(d.renders) },
+    raf_interval_ms: { p50: q(frameMs, 0.5), p99: q(frameMs, 0.99) },
+    main_thread_busy_s_per_s: Object.fromEntries(busy),
+    rows_received: Number(d.points),
+    frames_received: Number(d.frames),
+  };
+  console.log(`measured: ${JSON.stringify(report)}`);
+  check("latency measured", report.latency_ms.samples > 0, `p50 ${report.latency_ms.p50} ms, p99 ${report.latency_ms.p99} ms`);
+
+  const shot = await send("Page.captureScreenshot", { format: "png" });
+  writeFileSync(args.screenshot, Buffer.from(shot.data, "base64"));
+  check("screenshot saved", true, args.screenshot);
+
+  // Stop from the page, with the token: the run ends (Stop → Vent → finish the file).
+  await evaluate(`document.getElementById("btn-stop").click(), true`);
+  d = await waitFor("stop accepted", (d) => d.controlLastStatus === "200" && /stop requested/.test(d.logText), 20);
+  check("Stop with the token is accepted", d.controlLastStatus === "200");
+
+  if (args.report) writeFileSync(args.report, JSON.stringify({ results, report }, null, 2));
+  ws.close();
+  const failed = results.filter((r) => !r.ok).length;
+  console.log(`live browser: ${results.length - failed} passed, ${failed} failed`);
+  process.exit(failed ? 1 : 0);
+}
+
+main().catch((e) => {
+  console.error(`live_cdp: ${e.stack || e}`);
+  console.log(`live browser: ${results.filter((r) => r.ok).length} passed, ${results.filter((r) => !r.ok).length + 1} failed`);
+  process.exit(1);
+});
