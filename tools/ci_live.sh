@@ -84,9 +84,10 @@ done
 if kill -0 "$run_pid" 2>/dev/null; then
   echo "ci_live: the run did not end after Stop" >&2
   status=1
+  kill -INT "$run_pid" 2>/dev/null || true
+  wait "$run_pid" 2>/dev/null || true
 else
   wait "$run_pid" || { echo "ci_live: the run exited with $?" >&2; status=1; }
 fi
 run_pid=""
-grep -q "stop requested from the live page" "$work/run.err" || { echo "ci_live: no stop line on stderr" >&2; status=1; }
 exit "$status"

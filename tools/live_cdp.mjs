@@ -50,6 +50,7 @@ async function main() {
     return r.result.value;
   };
   const dom = () => evaluate(`(() => {
+    if (!document.body || !document.getElementById("plot-time")) return { loading: true };
     const d = Object.assign({}, document.body.dataset);
     d.plotTime = Number(document.getElementById("plot-time").dataset.points);
     d.plotLines = Number(document.getElementById("plot-lines").dataset.points);
