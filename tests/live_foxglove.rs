@@ -124,3 +124,29 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
         assert!(got.get(t).copied().unwrap_or(0) > 0, "{t}: none arrived; got {got:?}");
     }
 }
+
+#[test]
+fn the_layout_file_plots_fields_that_the_topics_have() {
+    use pumpbench::record::topics::Topic;
+    let text = std::fs::read_to_string("docs/foxglove-layout.json").unwrap();
+    let layout: Value = serde_json::from_str(&text).unwrap();
+    let panels = layout["configById"].as_object().unwrap();
+    assert!(panels.keys().any(|k| k.starts_with("RosOut!")), "a log panel");
+    let mut plotted = BTreeSet::new();
+    for (id, cfg) in panels {
+        for p in cfg["paths"].as_array().into_iter().flatten() {
+            let path = p["value"].as_str().unwrap();
+            let (topic, field) = path.split_once('.').unwrap();
+            let field = field.split('[').next().unwrap();
+            let t = Topic::from_name(topic).unwrap_or_else(|| panic!("{id}: no topic {topic}"));
+            assert!(
+                t.json_schema()["properties"].get(field).is_some(),
+                "{id}: {topic} has no field {field}"
+            );
+            plotted.insert(topic.to_string());
+        }
+    }
+    for t in ["/signal/q_measured", "/model/q", "/signal/delta_p", "/lines/pressure"] {
+        assert!(plotted.contains(t), "{t} is plotted");
+    }
+}
