@@ -21,7 +21,15 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
     std::fs::create_dir_all(&dir).unwrap();
     let rec = dir.join("fox.mcap");
     let mut child = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-        .args(["run", "--sim", "--quiet", "--duration", "8", "--overwrite", "--output"])
+        .args([
+            "run",
+            "--sim",
+            "--quiet",
+            "--duration",
+            "8",
+            "--overwrite",
+            "--output",
+        ])
         .arg(&rec)
         .args(["--foxglove", "127.0.0.1:0"])
         .stdout(Stdio::null())
@@ -43,7 +51,11 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
 
     // Without the subprotocol: refused.
     let plain = tokio_tungstenite::connect_async(format!("ws://{addr}/")).await;
-    assert!(plain.is_err(), "a client without {} must be refused", "foxglove.websocket.v1");
+    assert!(
+        plain.is_err(),
+        "a client without {} must be refused",
+        "foxglove.websocket.v1"
+    );
 
     let mut req = format!("ws://{addr}/").into_client_request().unwrap();
     req.headers_mut().insert(
@@ -61,7 +73,9 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
     let mut text = Vec::new();
     while text.len() < 2 {
         match tokio::time::timeout(PATIENCE, ws.next()).await.unwrap() {
-            Some(Ok(Message::Text(t))) => text.push(serde_json::from_str::<Value>(t.as_str()).unwrap()),
+            Some(Ok(Message::Text(t))) => {
+                text.push(serde_json::from_str::<Value>(t.as_str()).unwrap())
+            }
             other => panic!("expected serverInfo and advertise, got {other:?}"),
         }
     }
@@ -81,18 +95,28 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
         subs.push(json!({"id": sub, "channelId": c["id"]}));
     }
     let topics: BTreeSet<&str> = by_sub.values().map(String::as_str).collect();
-    for t in ["/signal/q_measured", "/model/q", "/signal/delta_p", "/lines/pressure", "/log"] {
+    for t in [
+        "/signal/q_measured",
+        "/model/q",
+        "/signal/delta_p",
+        "/lines/pressure",
+        "/log",
+    ] {
         assert!(topics.contains(t), "{t} advertised");
     }
     ws.send(Message::Text(
-        json!({"op": "subscribe", "subscriptions": subs}).to_string().into(),
+        json!({"op": "subscribe", "subscriptions": subs})
+            .to_string()
+            .into(),
     ))
     .await
     .unwrap();
     // Garbage from a client is ignored, not fatal.
-    ws.send(Message::Text("{\"op\":\"subscribe\",\"subscriptions\":7}".into()))
-        .await
-        .unwrap();
+    ws.send(Message::Text(
+        "{\"op\":\"subscribe\",\"subscriptions\":7}".into(),
+    ))
+    .await
+    .unwrap();
 
     let mut got: BTreeMap<String, u64> = BTreeMap::new();
     while let Ok(Some(m)) = tokio::time::timeout(PATIENCE, ws.next()).await {
@@ -121,7 +145,10 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
     }
     assert!(recorded.len() >= 10, "{recorded:?}");
     for t in &recorded {
-        assert!(got.get(t).copied().unwrap_or(0) > 0, "{t}: none arrived; got {got:?}");
+        assert!(
+            got.get(t).copied().unwrap_or(0) > 0,
+            "{t}: none arrived; got {got:?}"
+        );
     }
 }
 
@@ -131,7 +158,10 @@ fn the_layout_file_plots_fields_that_the_topics_have() {
     let text = std::fs::read_to_string("docs/foxglove-layout.json").unwrap();
     let layout: Value = serde_json::from_str(&text).unwrap();
     let panels = layout["configById"].as_object().unwrap();
-    assert!(panels.keys().any(|k| k.starts_with("RosOut!")), "a log panel");
+    assert!(
+        panels.keys().any(|k| k.starts_with("RosOut!")),
+        "a log panel"
+    );
     let mut plotted = BTreeSet::new();
     for (id, cfg) in panels {
         for p in cfg["paths"].as_array().into_iter().flatten() {
@@ -146,7 +176,12 @@ fn the_layout_file_plots_fields_that_the_topics_have() {
             plotted.insert(topic.to_string());
         }
     }
-    for t in ["/signal/q_measured", "/model/q", "/signal/delta_p", "/lines/pressure"] {
+    for t in [
+        "/signal/q_measured",
+        "/model/q",
+        "/signal/delta_p",
+        "/lines/pressure",
+    ] {
         assert!(plotted.contains(t), "{t} is plotted");
     }
 }

@@ -96,7 +96,13 @@ fn host_of(url: &str) -> String {
 }
 
 /// One HTTP/1.1 request by hand; returns the status and the body.
-fn http(host: &str, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
+fn http(
+    host: &str,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> (u16, String) {
     let mut s = TcpStream::connect(host).expect("connect");
     s.set_read_timeout(Some(PATIENCE)).unwrap();
     let mut req = format!(
@@ -121,7 +127,8 @@ fn http(host: &str, method: &str, path: &str, headers: &[(&str, &str)], body: &s
     (code, body)
 }
 
-type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 async fn ws_connect(host: &str) -> Ws {
     let (ws, _) = tokio::time::timeout(
@@ -163,8 +170,17 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
     let rec = out_path("control.mcap");
     let rec_s = rec.display().to_string();
     let mut p = Proc::spawn(&[
-        "run", "--sim", "--quiet", "--duration", "60", "--output", &rec_s, "--overwrite",
-        "--live", "127.0.0.1:0", "--live-control",
+        "run",
+        "--sim",
+        "--quiet",
+        "--duration",
+        "60",
+        "--output",
+        &rec_s,
+        "--overwrite",
+        "--live",
+        "127.0.0.1:0",
+        "--live-control",
     ]);
     let url = p.wait_for("live view:");
     let token = p.wait_for("live control token:");
@@ -177,7 +193,10 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
     let (code, js) = http(&host, "GET", "/assets/uPlot.iife.min.js", &[], "");
     assert_eq!(code, 200);
     assert!(js.len() > 10_000);
-    assert_eq!(http(&host, "GET", "/assets/uPlot.LICENSE.txt", &[], "").0, 200);
+    assert_eq!(
+        http(&host, "GET", "/assets/uPlot.LICENSE.txt", &[], "").0,
+        200
+    );
 
     // A viewer: a snapshot first, then points and figures that change.
     let mut ws = ws_connect(&host).await;
@@ -204,7 +223,10 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
             _ => {}
         }
     }
-    assert!(samples.windows(2).any(|w| w[1] > w[0]), "samples grow: {samples:?}");
+    assert!(
+        samples.windows(2).any(|w| w[1] > w[0]),
+        "samples grow: {samples:?}"
+    );
 
     // A viewer that connects late gets the last window, the figures and the log.
     let mut late = ws_connect(&host).await;
@@ -223,12 +245,25 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
     let wrong = [("x-pumpbench-token", "0123456789abcdef0123456789abcdef")];
     assert_eq!(http(&host, "POST", "/api/control", &wrong, note).0, 401);
     let good = [("x-pumpbench-token", token.as_str())];
-    assert_eq!(http(&host, "POST", "/api/control", &good, "{not json").0, 400);
     assert_eq!(
-        http(&host, "POST", "/api/control", &good, r#"{"action":"explode"}"#).0,
+        http(&host, "POST", "/api/control", &good, "{not json").0,
         400
     );
-    assert_eq!(http(&host, "POST", "/api/replay", &good, r#"{"action":"pause"}"#).0, 403);
+    assert_eq!(
+        http(
+            &host,
+            "POST",
+            "/api/control",
+            &good,
+            r#"{"action":"explode"}"#
+        )
+        .0,
+        400
+    );
+    assert_eq!(
+        http(&host, "POST", "/api/replay", &good, r#"{"action":"pause"}"#).0,
+        403
+    );
     // With the token: a note, which comes back on the stream as a log line.
     let (code, body) = http(&host, "POST", "/api/control", &good, note);
     assert_eq!(code, 200, "{body}");
@@ -266,15 +301,25 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
         log.iter().any(|m| m == "note: fresh PDMS, second fill"),
         "{log:?}"
     );
-    assert!(log.iter().any(|m| m.contains("stop requested from the live page")));
+    assert!(log
+        .iter()
+        .any(|m| m.contains("stop requested from the live page")));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn without_live_control_the_page_is_read_only() {
     let rec = out_path("readonly.mcap");
     let mut p = Proc::spawn(&[
-        "run", "--sim", "--quiet", "--duration", "3", "--output",
-        &rec.display().to_string(), "--overwrite", "--live", "127.0.0.1:0",
+        "run",
+        "--sim",
+        "--quiet",
+        "--duration",
+        "3",
+        "--output",
+        &rec.display().to_string(),
+        "--overwrite",
+        "--live",
+        "127.0.0.1:0",
     ]);
     let host = host_of(&p.wait_for("live view:"));
     let mut ws = ws_connect(&host).await;
@@ -298,11 +343,20 @@ async fn without_live_control_the_page_is_read_only() {
 #[test]
 fn bad_live_flags_are_refused_with_the_flag_and_the_range() {
     let cases: [(&[&str], &str); 5] = [
-        (&["--live", "--live-rate-hz", "0"], "--live-rate-hz = 0 is out of range; allowed [1, 100]"),
+        (
+            &["--live", "--live-rate-hz", "0"],
+            "--live-rate-hz = 0 is out of range; allowed [1, 100]",
+        ),
         (&["--live", "--live-window-s", "1e9"], "--live-window-s"),
-        (&["--live", "localhost"], "--live localhost: expected IP:PORT"),
+        (
+            &["--live", "localhost"],
+            "--live localhost: expected IP:PORT",
+        ),
         (&["--live-control"], "--live-control goes with --live"),
-        (&["--foxglove", "1.2.3"], "--foxglove 1.2.3: expected IP:PORT"),
+        (
+            &["--foxglove", "1.2.3"],
+            "--foxglove 1.2.3: expected IP:PORT",
+        ),
     ];
     for (extra, want) in cases {
         let mut args = vec!["run", "--sim", "--duration", "1", "--quiet"];
@@ -319,7 +373,12 @@ fn bad_live_flags_are_refused_with_the_flag_and_the_range() {
         assert!(err.contains(want), "{args:?}: {err}");
     }
     let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-        .args(["replay", "recordings/pump3-50kpa-5hz.mcap", "--live", "--live-control"])
+        .args([
+            "replay",
+            "recordings/pump3-50kpa-5hz.mcap",
+            "--live",
+            "--live-control",
+        ])
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("--live-control is for `run`"));
@@ -328,7 +387,10 @@ fn bad_live_flags_are_refused_with_the_flag_and_the_range() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replay_live_plays_a_committed_recording_with_pause_speed_and_seek() {
     let mut p = Proc::spawn(&[
-        "replay", "recordings/pump3-50kpa-5hz.mcap", "--live", "127.0.0.1:0",
+        "replay",
+        "recordings/pump3-50kpa-5hz.mcap",
+        "--live",
+        "127.0.0.1:0",
     ]);
     let host = host_of(&p.wait_for("live view:"));
     let mut ws = ws_connect(&host).await;
@@ -350,7 +412,10 @@ async fn replay_live_plays_a_committed_recording_with_pause_speed_and_seek() {
     assert_eq!(post(r#"{"action":"speed","value":4}"#), 200);
     // Seek: a fresh snapshot whose window ends at the new time.
     let target = (end * 0.5).floor();
-    assert_eq!(post(&format!(r#"{{"action":"seek","value":{target}}}"#)), 200);
+    assert_eq!(
+        post(&format!(r#"{{"action":"seek","value":{target}}}"#)),
+        200
+    );
     let snap = loop {
         let f = next_json(&mut ws).await.unwrap();
         if f["type"] == "snapshot" {
@@ -365,7 +430,10 @@ async fn replay_live_plays_a_committed_recording_with_pause_speed_and_seek() {
         .collect();
     assert!(!t.is_empty());
     let last = t.iter().copied().fold(f64::MIN, f64::max);
-    assert!(last <= target + 1e-9 && last > target - 1.0, "{last} vs {target}");
+    assert!(
+        last <= target + 1e-9 && last > target - 1.0,
+        "{last} vs {target}"
+    );
     // It plays on from there, then pauses.
     let mut moved = false;
     while !moved {

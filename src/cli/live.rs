@@ -191,7 +191,13 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
         },
         1.0,
         stop,
-        |s| eprintln!("live view: {} (replaying {}; Ctrl-C ends)", s.url(), file.display()),
+        |s| {
+            eprintln!(
+                "live view: {} (replaying {}; Ctrl-C ends)",
+                s.url(),
+                file.display()
+            )
+        },
     )
     .context("--live")?;
     Ok(0)

@@ -354,7 +354,13 @@ mod tests {
         );
         assert_eq!(subs.get(&7), Some(&4));
         assert!(!subs.contains_key(&8), "no such channel");
-        for junk in ["", "{", "[]", r#"{"op":"subscribe","subscriptions":"x"}"#, "\u{0}"] {
+        for junk in [
+            "",
+            "{",
+            "[]",
+            r#"{"op":"subscribe","subscriptions":"x"}"#,
+            "\u{0}",
+        ] {
             on_client_text(junk, &mut subs);
         }
         on_client_text(r#"{"op":"unsubscribe","subscriptionIds":[7]}"#, &mut subs);

@@ -8,13 +8,13 @@
 //! clock: `speed` times real time, held while paused; a seek clears the state and
 //! replays the window before the new time at once.
 
-use super::server::{LiveOptions, LiveServer, LiveStats, ReplayCmd};
+use super::server::{LiveOptions, LiveServer, LiveStats, ReplayCmd, StartError};
 use super::{unix_ms_now, wanted};
-use crate::service::core::HostCore;
+use crate::service::core::{CoreError, HostCore};
 use crate::service::events::{
     At, Collected, Collector, EventBus, EventSink, Phase, Progress, RunEvent,
 };
-use crate::service::inputs::{feed, load_inputs, CoreInputs};
+use crate::service::inputs::{feed, load_inputs, CoreInputs, LoadError};
 use serde_json::json;
 use std::sync::Arc;
 use std::time::Duration;
@@ -22,6 +22,21 @@ use tokio_util::sync::CancellationToken;
 
 /// How often the player moves its clock.
 pub const PLAYER_TICK: Duration = Duration::from_millis(50);
+
+/// Why a recording cannot be played.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PlayError {
+    /// The recording could not be read.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// The core refused its configuration or an input.
+    #[error(transparent)]
+    Core(#[from] CoreError),
+    /// The server did not start.
+    #[error(transparent)]
+    Start(#[from] StartError),
+}
 
 /// The events a recording's replay produces, in time order, and the run's length.
 #[derive(Debug, Clone)]
@@ -34,7 +49,7 @@ pub struct Timeline {
 
 /// Replays `data` through the core into a timeline (with a progress snapshot every
 /// second of run time).
-pub fn timeline(data: &CoreInputs) -> anyhow::Result<Timeline> {
+pub fn timeline(data: &CoreInputs) -> Result<Timeline, CoreError> {
     let mut core = HostCore::new(data.cfg.clone())?;
     let got = Collected::default();
     let start = (data.start_unix_ns > 0).then_some(data.start_unix_ns);
@@ -107,7 +122,7 @@ pub fn serve_replay(
     speed: f64,
     stop: CancellationToken,
     on_ready: impl FnOnce(&LiveServer),
-) -> anyhow::Result<Arc<LiveStats>> {
+) -> Result<Arc<LiveStats>, PlayError> {
     let data = load_inputs(path)?;
     if let Some(w) = &data.warning {
         eprintln!("warning: {w}");
@@ -128,7 +143,8 @@ pub fn serve_replay(
     server.spawn(play(shared, tl, rx, speed));
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
-        .build()?;
+        .build()
+        .map_err(StartError::Runtime)?;
     rt.block_on(stop.cancelled());
     server.finish();
     Ok(stats)

@@ -184,7 +184,11 @@ pub(crate) fn bind(addr: SocketAddr) -> Result<(std::net::TcpListener, SocketAdd
 }
 
 /// Serves `app` on `listener` until `shutdown`, on the current runtime.
-pub(crate) async fn serve(listener: std::net::TcpListener, app: Router, shutdown: CancellationToken) {
+pub(crate) async fn serve(
+    listener: std::net::TcpListener,
+    app: Router,
+    shutdown: CancellationToken,
+) {
     match tokio::net::TcpListener::from_std(listener) {
         Ok(l) => {
             if let Err(e) = axum::serve(l, app)
@@ -507,9 +511,7 @@ async fn api_replay(State(sh): State<Arc<Shared>>, body: axum::body::Bytes) -> R
             )
         }
         ("seek", Some(t)) => ReplayCmd::Seek(t),
-        ("seek", None) => {
-            return refuse(&sh, StatusCode::BAD_REQUEST, "seek: a run time in s")
-        }
+        ("seek", None) => return refuse(&sh, StatusCode::BAD_REQUEST, "seek: a run time in s"),
         _ => {
             return refuse(
                 &sh,

@@ -501,7 +501,16 @@ fn rows_json<'a>(rows: impl Iterator<Item = &'a Row>, edges: &[Edge], snapshot: 
     let mut c: [Vec<f64>; 11] = Default::default();
     for r in rows {
         let vals = [
-            r.t, r.dp, r.qm, r.qo, r.pm[0], r.pm[1], r.pm[2], r.pmod[0], r.pmod[1], r.pmod[2],
+            r.t,
+            r.dp,
+            r.qm,
+            r.qo,
+            r.pm[0],
+            r.pm[1],
+            r.pm[2],
+            r.pmod[0],
+            r.pmod[1],
+            r.pmod[2],
             r.arrived_ms,
         ];
         for (col, v) in c.iter_mut().zip(vals) {

@@ -665,6 +665,50 @@ mod tests {
         assert_eq!(ev[0].1.t_s(), 1.0);
     }
 
+    /// Hands back one note, once.
+    struct Noter(Option<&'static str>);
+
+    impl Subscriber for Noter {
+        fn on_event(&mut self, _log_time: Nanos, _ev: &RunEvent) {}
+        fn poll_injected(&mut self) -> Option<RunEvent> {
+            self.0.take().map(|m| {
+                RunEvent::Log(LogLine {
+                    t_s: f64::NAN,
+                    level: LogLevel::Info,
+                    message: m.into(),
+                    name: "test".into(),
+                })
+            })
+        }
+    }
+
+    #[test]
+    fn an_injected_event_reaches_every_subscriber_at_the_current_time() {
+        let got = Collected::default();
+        let mut bus = EventBus::new(0, Some(0));
+        bus.subscribe(Box::new(Collector::new(got.clone(), |_| true)));
+        bus.subscribe(Box::new(Noter(Some("a note"))));
+        bus.origin(0);
+        log_at(&mut bus, 2.5, "first");
+        log_at(&mut bus, 3.0, "second");
+        let ev: Vec<(f64, String)> = got
+            .take()
+            .into_iter()
+            .map(|(_, e)| match e {
+                RunEvent::Log(l) => (l.t_s, l.message),
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(
+            ev,
+            vec![
+                (2.5, "first".to_string()),
+                (2.5, "a note".to_string()),
+                (3.0, "second".to_string())
+            ]
+        );
+    }
+
     #[test]
     fn a_full_channel_counts_drops_and_does_not_block() {
         let (sub, mut rx, dropped) = ChannelSubscriber::new(2, not_raw);
