@@ -167,21 +167,7 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
     let addr = parse_addr("--live", text)?;
     let view = view_settings(a, 6, 1.0)?;
     let stop = CancellationToken::new();
-    {
-        let stop = stop.clone();
-        std::thread::spawn(move || {
-            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            else {
-                return;
-            };
-            rt.block_on(async {
-                let _ = tokio::signal::ctrl_c().await;
-            });
-            stop.cancel();
-        });
-    }
+    let _signal = super::run::listen_for_signals(stop.clone());
     crate::live::player::serve_replay(
         file,
         LiveOptions {

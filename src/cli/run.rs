@@ -477,7 +477,9 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
 }
 
 /// The signal that stopped a run (its exit code is 128 + the number).
-fn listen_for_signals(cancel: CancellationToken) -> std::sync::Arc<std::sync::atomic::AtomicI32> {
+pub(super) fn listen_for_signals(
+    cancel: CancellationToken,
+) -> std::sync::Arc<std::sync::atomic::AtomicI32> {
     use std::sync::atomic::{AtomicI32, Ordering};
     let got = std::sync::Arc::new(AtomicI32::new(0));
     let flag = got.clone();

@@ -61,37 +61,16 @@ pub fn timeline(data: &CoreInputs) -> Result<Timeline, CoreError> {
         let t = core.run_time_s();
         if t.is_finite() && t >= next_progress && bus.start().is_some() {
             next_progress = t.floor() + 1.0;
-            let mut summary = core.summary();
-            summary.crc_errors = data.crc_errors;
-            bus.emit(
-                At::Run(t),
-                RunEvent::Progress(Box::new(Progress {
-                    t_s: t,
-                    phase: if t < 0.0 {
-                        Phase::ZeroReading
-                    } else {
-                        Phase::Running
-                    },
-                    duration_s: None,
-                    link_open: true,
-                    summary,
-                })),
-            );
+            let phase = if t < 0.0 {
+                Phase::ZeroReading
+            } else {
+                Phase::Running
+            };
+            bus.emit(At::Run(t), progress(&core, data, t, phase));
         }
     }
     let t_end = core.run_time_s();
-    let mut summary = core.summary();
-    summary.crc_errors = data.crc_errors;
-    bus.emit(
-        At::Run(t_end),
-        RunEvent::Progress(Box::new(Progress {
-            t_s: t_end,
-            phase: Phase::Done,
-            duration_s: None,
-            link_open: false,
-            summary,
-        })),
-    );
+    bus.emit(At::Run(t_end), progress(&core, data, t_end, Phase::Done));
     bus.finish();
     drop(bus);
     let mut events: Vec<RunEvent> = got.take().into_iter().map(|(_, e)| e).collect();
@@ -102,6 +81,19 @@ pub fn timeline(data: &CoreInputs) -> Result<Timeline, CoreError> {
         events.last().map_or(0.0, RunEvent::t_s),
     );
     Ok(Timeline { events, span_s })
+}
+
+/// A progress snapshot at run time `t_s`, as a live run's session emits every second.
+fn progress(core: &HostCore, data: &CoreInputs, t_s: f64, phase: Phase) -> RunEvent {
+    let mut summary = core.summary();
+    summary.crc_errors = data.crc_errors;
+    RunEvent::Progress(Box::new(Progress {
+        t_s,
+        phase,
+        duration_s: None,
+        link_open: phase != Phase::Done,
+        summary,
+    }))
 }
 
 /// The player's position.

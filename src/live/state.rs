@@ -294,6 +294,15 @@ impl LiveState {
         }
     }
 
+    /// The finite values of bin `b` over the steady cycles, of the column `col` picks.
+    fn bin_values(&self, b: usize, col: fn(&Fold) -> &Vec<f64>) -> Vec<f64> {
+        self.steady
+            .iter()
+            .filter_map(|f| col(f).get(b).copied())
+            .filter(|v| v.is_finite())
+            .collect()
+    }
+
     fn make_overlay(&self) -> Value {
         let period = self.cycle_s();
         let bins = self.cfg.cycle_bins();
@@ -301,22 +310,10 @@ impl LiveState {
         let (mut mean, mut sd, mut model) = (Vec::new(), Vec::new(), Vec::new());
         for b in 0..bins {
             phase.push((b as f64 + 0.5) / bins as f64 * period);
-            let vals: Vec<f64> = self
-                .steady
-                .iter()
-                .filter_map(|f| f.qm.get(b).copied())
-                .filter(|v| v.is_finite())
-                .collect();
-            let mods: Vec<f64> = self
-                .steady
-                .iter()
-                .filter_map(|f| f.qo.get(b).copied())
-                .filter(|v| v.is_finite())
-                .collect();
-            let (m, s) = mean_sd(&vals);
+            let (m, s) = mean_sd(&self.bin_values(b, |f| &f.qm));
             mean.push(m);
             sd.push(s);
-            model.push(mean_sd(&mods).0);
+            model.push(mean_sd(&self.bin_values(b, |f| &f.qo)).0);
         }
         json!({
             "type": "cycle",
