@@ -162,7 +162,7 @@ pub struct LiveServer {
 #[non_exhaustive]
 pub enum StartError {
     /// The address could not be bound.
-    #[error("cannot listen on {addr}: {source}")]
+    #[error("cannot listen on {addr}")]
     Bind {
         /// The address.
         addr: SocketAddr,
