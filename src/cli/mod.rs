@@ -3,6 +3,7 @@
 pub mod export;
 pub mod fit;
 pub mod import;
+pub mod live;
 pub mod model;
 pub mod paths;
 pub mod plot;

@@ -29,6 +29,9 @@ pub struct ReplayArgs {
     /// Export the recomputed decimated samples as CSV.
     #[arg(long)]
     pub csv: Option<PathBuf>,
+    /// Play the recording on the live page (`--live [ADDR]`; pause, speed, seek).
+    #[command(flatten)]
+    pub live: super::live::LiveArgs,
 }
 
 /// The replay's result.
@@ -196,6 +199,9 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         ("--csv", a.csv.as_deref()),
     ];
     super::paths::refuse_clashes(&[("FILE", a.file.as_path())], &outputs)?;
+    if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
+        return super::live::replay_live(&a.file, &a.live);
+    }
     let (report, q, model) = replay_file(&a.file, a.output.as_deref())?;
     if let Some(path) = &a.csv {
         let mut w = std::io::BufWriter::new(

@@ -280,6 +280,12 @@ pub trait Subscriber: Send {
     fn on_event(&mut self, log_time: Nanos, ev: &RunEvent);
     /// The run is over (called once, after the last event).
     fn on_finish(&mut self) {}
+    /// An event this subscriber hands back to the bus (a note from a live view), asked
+    /// after each delivery; the bus gives it the time of the event just delivered and
+    /// delivers it to every subscriber.
+    fn poll_injected(&mut self) -> Option<RunEvent> {
+        None
+    }
 }
 
 /// Events held back until the origin is known (bounded: the zero reading at the highest
@@ -446,6 +452,17 @@ impl EventBus {
         let log_time = start.log_time(ev.t_s());
         for s in &mut self.subscribers {
             s.on_event(log_time, ev);
+        }
+        let injected: Vec<RunEvent> = self
+            .subscribers
+            .iter_mut()
+            .filter_map(|s| s.poll_injected())
+            .collect();
+        for mut e in injected {
+            e.set_t_s(ev.t_s());
+            for s in &mut self.subscribers {
+                s.on_event(log_time, &e);
+            }
         }
     }
 
@@ -646,6 +663,50 @@ mod tests {
         let ev = got.take();
         assert_eq!(ev.len(), 1);
         assert_eq!(ev[0].1.t_s(), 1.0);
+    }
+
+    /// Hands back one note, once.
+    struct Noter(Option<&'static str>);
+
+    impl Subscriber for Noter {
+        fn on_event(&mut self, _log_time: Nanos, _ev: &RunEvent) {}
+        fn poll_injected(&mut self) -> Option<RunEvent> {
+            self.0.take().map(|m| {
+                RunEvent::Log(LogLine {
+                    t_s: f64::NAN,
+                    level: LogLevel::Info,
+                    message: m.into(),
+                    name: "test".into(),
+                })
+            })
+        }
+    }
+
+    #[test]
+    fn an_injected_event_reaches_every_subscriber_at_the_current_time() {
+        let got = Collected::default();
+        let mut bus = EventBus::new(0, Some(0));
+        bus.subscribe(Box::new(Collector::new(got.clone(), |_| true)));
+        bus.subscribe(Box::new(Noter(Some("a note"))));
+        bus.origin(0);
+        log_at(&mut bus, 2.5, "first");
+        log_at(&mut bus, 3.0, "second");
+        let ev: Vec<(f64, String)> = got
+            .take()
+            .into_iter()
+            .map(|(_, e)| match e {
+                RunEvent::Log(l) => (l.t_s, l.message),
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(
+            ev,
+            vec![
+                (2.5, "first".to_string()),
+                (2.5, "a note".to_string()),
+                (3.0, "second".to_string())
+            ]
+        );
     }
 
     #[test]
