@@ -2,10 +2,10 @@
 //! raw samples, step events and balance readings, reports the same summary as `run`, and
 //! checks the recomputed channels against the recorded ones.
 
-use crate::record::topics::{DeltaP, ModelQ, QMeasured, RunSummary};
+use crate::record::topics::{DeltaP, ModelQ, QMeasured};
 use crate::record::{Recorder, RecorderOptions, RunMetadata, Topic};
 use crate::service::core::{HostCore, Summary};
-use crate::service::events::{At, Collected, Collector, EventBus, EventSink, RunEvent};
+use crate::service::events::{Collected, Collector, EventBus, RunEvent};
 use crate::service::inputs::{feed, load_inputs};
 use crate::service::recording::RecorderSubscriber;
 use anyhow::{bail, Context, Result};
@@ -95,19 +95,7 @@ pub fn replay_file(
     feed(&mut core, &data.inputs, &mut bus)?;
     let (rec_q, rec_model, rec_dp) = data.recorded;
     let (crc_errors, link_dropped) = (data.crc_errors, data.link_dropped);
-    let mut summary = core.summary();
-    let t_end = core.run_time_s();
-    bus.emit(
-        At::Run(t_end),
-        RunEvent::Summary(RunSummary {
-            t_s: t_end,
-            duration_s: summary.duration_s,
-            cycles_completed: summary.cycles,
-            outcome: "Replayed".into(),
-            q_av_measured_ul_s: summary.q_av_measured_ul_s,
-            q_av_model_ul_s: summary.q_av_model_ul_s,
-        }),
-    );
+    let mut summary = core.emit_summary("Replayed", &mut bus);
     bus.finish();
     drop(bus);
     summary.output = path.display().to_string();

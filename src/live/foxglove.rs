@@ -13,7 +13,6 @@ use super::server::{bind, serve, StartError, BROADCAST_FRAMES};
 use crate::record::topics::{Topic, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::record::Nanos;
 use crate::service::events::{RunEvent, Subscriber};
-use crate::service::recording::foxglove_log;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::StatusCode;
@@ -65,25 +64,7 @@ pub fn advertise() -> Value {
 
 /// An event's topic and JSON payload, as the recording holds it (None: not recorded).
 pub fn encode(log_time: Nanos, ev: &RunEvent) -> Option<(Topic, Vec<u8>)> {
-    let topic = ev.topic()?;
-    let payload = match ev {
-        RunEvent::RawBatch(m) => serde_json::to_vec(m),
-        RunEvent::Volts(m) => serde_json::to_vec(m),
-        RunEvent::DeltaP(m) => serde_json::to_vec(m),
-        RunEvent::QMeasured(m) => serde_json::to_vec(m),
-        RunEvent::ModelQ(m) => serde_json::to_vec(m),
-        RunEvent::Lines(m) => serde_json::to_vec(m),
-        RunEvent::Step(m) => serde_json::to_vec(m),
-        RunEvent::Balance(m) => serde_json::to_vec(m),
-        RunEvent::Status(m) => serde_json::to_vec(m),
-        RunEvent::Fault(m) => serde_json::to_vec(m),
-        RunEvent::LinkStats(m) => serde_json::to_vec(m),
-        RunEvent::LinkGap(m) => serde_json::to_vec(m),
-        RunEvent::Summary(m) => serde_json::to_vec(m),
-        RunEvent::Log(l) => serde_json::to_vec(&foxglove_log(log_time, l)),
-        _ => return None,
-    };
-    payload.ok().map(|p| (topic, p))
+    ev.encode_json(log_time)
 }
 
 /// A message data frame.

@@ -377,12 +377,33 @@ impl RecordSender {
         msg: &M,
         deadline: Option<Instant>,
     ) -> Result<(), RecordError> {
-        let topic = M::TOPIC;
+        self.send_waiting_json(M::TOPIC, log_time, encode(msg)?, deadline)
+    }
+
+    /// Like [`Self::record_blocking`] for a message already encoded as JSON matching the
+    /// topic's schema.
+    pub fn record_json_blocking(
+        &self,
+        topic: Topic,
+        log_time: Nanos,
+        json: Vec<u8>,
+    ) -> Result<(), RecordError> {
+        self.send_waiting_json(topic, log_time, json, None)
+    }
+
+    #[allow(clippy::disallowed_methods)] // the writer thread and its callers wait on the wall clock
+    fn send_waiting_json(
+        &self,
+        topic: Topic,
+        log_time: Nanos,
+        data: Vec<u8>,
+        deadline: Option<Instant>,
+    ) -> Result<(), RecordError> {
         let mut cmd = Command::Message {
             topic,
             log_time,
             publish_time: log_time,
-            data: encode(msg)?,
+            data,
         };
         loop {
             match self.offer(cmd) {

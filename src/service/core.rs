@@ -855,6 +855,25 @@ impl HostCore {
         self.late_step_events
     }
 
+    /// Emits `/run/summary` at the run time of the last sample, with `outcome`; returns the
+    /// summary it was made from.
+    pub fn emit_summary(&self, outcome: &str, sink: &mut impl EventSink) -> Summary {
+        let summary = self.summary();
+        let t_end = self.run_time_s();
+        sink.emit(
+            At::Run(t_end),
+            RunEvent::Summary(crate::record::topics::RunSummary {
+                t_s: t_end,
+                duration_s: summary.duration_s,
+                cycles_completed: summary.cycles,
+                outcome: outcome.to_string(),
+                q_av_measured_ul_s: summary.q_av_measured_ul_s,
+                q_av_model_ul_s: summary.q_av_model_ul_s,
+            }),
+        );
+        summary
+    }
+
     /// The summary so far (the caller fills `output`, `crc_errors` and recorder drops).
     pub fn summary(&self) -> Summary {
         let k = self.cfg.calibrator.mean_factor;

@@ -40,6 +40,20 @@ pub enum At {
     Host(f64),
 }
 
+impl LogLine {
+    /// The line as `foxglove.Log`, stamped `log_time` (its wall-clock time).
+    pub fn to_foxglove(&self, log_time: Nanos) -> crate::record::topics::FoxgloveLog {
+        crate::record::topics::FoxgloveLog {
+            timestamp: crate::record::topics::FoxgloveTime::from_unix_ns(log_time.0),
+            level: self.level as u8,
+            message: self.message.clone(),
+            name: self.name.clone(),
+            file: String::new(),
+            line: 0,
+        }
+    }
+}
+
 /// Severity of a log line (the `foxglove.Log` levels).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum LogLevel {
@@ -221,6 +235,30 @@ impl RunEvent {
             RunEvent::Summary(_) => Topic::RunSummary,
             RunEvent::Phase(_) | RunEvent::Progress(_) => return None,
         })
+    }
+
+    /// The topic and the JSON payload the recording holds for this event at `log_time`
+    /// (`None`: not recorded). A `/log` line becomes a `foxglove.Log` stamped `log_time`.
+    pub fn encode_json(&self, log_time: Nanos) -> Option<(Topic, Vec<u8>)> {
+        let topic = self.topic()?;
+        let payload = match self {
+            RunEvent::RawBatch(m) => serde_json::to_vec(m),
+            RunEvent::Volts(m) => serde_json::to_vec(m),
+            RunEvent::DeltaP(m) => serde_json::to_vec(m),
+            RunEvent::QMeasured(m) => serde_json::to_vec(m),
+            RunEvent::ModelQ(m) => serde_json::to_vec(m),
+            RunEvent::Lines(m) => serde_json::to_vec(m),
+            RunEvent::Step(m) => serde_json::to_vec(m),
+            RunEvent::Balance(m) => serde_json::to_vec(m),
+            RunEvent::Status(m) => serde_json::to_vec(m),
+            RunEvent::Fault(m) => serde_json::to_vec(m),
+            RunEvent::LinkStats(m) => serde_json::to_vec(m),
+            RunEvent::LinkGap(m) => serde_json::to_vec(m),
+            RunEvent::Summary(m) => serde_json::to_vec(m),
+            RunEvent::Log(l) => serde_json::to_vec(&l.to_foxglove(log_time)),
+            RunEvent::Phase(_) | RunEvent::Progress(_) => return None,
+        };
+        payload.ok().map(|p| (topic, p))
     }
 
     /// The event's run time, s.

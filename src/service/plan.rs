@@ -8,13 +8,12 @@
 
 use super::balances::{ohaus_balance, simulated_balance, BalanceTaskError, SimBalance};
 use super::core::{CoreConfig, HostCore, Summary};
-use super::events::{At, ChannelSubscriber, EventBus, EventSink, LogLevel, RunEvent, Subscriber};
+use super::events::{ChannelSubscriber, EventBus, LogLevel, RunEvent, Subscriber};
 use super::recording::RecorderSubscriber;
 use super::sequencer::{SequencerConfig, SessionEnd};
 use super::session::{run_session, Connector, MassReading, SessionConfig};
 use crate::link::serial::SerialSpec;
 use crate::link::{memory_link, open_host_link, HostRx, HostTx, LinkSpec};
-use crate::record::topics::RunSummary;
 use crate::record::{
     Nanos, RecordError, Recorder, RecorderOptions, RecorderStats, RecordingSummary, RunMetadata,
 };
@@ -318,19 +317,7 @@ pub fn execute(
             format!("zero reading: {z}"),
         );
     }
-    let mut summary = core.summary();
-    let t_end = core.run_time_s();
-    bus.emit(
-        At::Run(t_end),
-        RunEvent::Summary(RunSummary {
-            t_s: t_end,
-            duration_s: summary.duration_s,
-            cycles_completed: summary.cycles,
-            outcome: end.name().to_string(),
-            q_av_measured_ul_s: summary.q_av_measured_ul_s,
-            q_av_model_ul_s: summary.q_av_model_ul_s,
-        }),
-    );
+    let mut summary = core.emit_summary(end.name(), &mut bus);
     bus.log(
         match end {
             SessionEnd::Completed => LogLevel::Info,

@@ -3,7 +3,6 @@
 //! the run configuration is written once the start is known, with `start_time_utc`.
 
 use super::events::{RunEvent, RunStart, Subscriber};
-use crate::record::topics::{FoxgloveLog, FoxgloveTime, TopicMessage};
 use crate::record::{Nanos, RecordSender};
 use std::collections::BTreeMap;
 
@@ -32,28 +31,6 @@ impl RecorderSubscriber {
             lossless,
             last_flush_s: f64::NEG_INFINITY,
         }
-    }
-
-    fn put<M: TopicMessage>(&self, log_time: Nanos, msg: &M) {
-        // A full queue or a stopped writer is counted by the recorder (its stats and
-        // `recorder` metadata); a failed writer stops the run through its first error.
-        let _ = if self.lossless {
-            self.sender.record_blocking(log_time, msg)
-        } else {
-            self.sender.try_record(log_time, msg)
-        };
-    }
-}
-
-/// A log line as `/log` records it (`foxglove.Log`), at its log time.
-pub fn foxglove_log(log_time: Nanos, l: &super::events::LogLine) -> FoxgloveLog {
-    FoxgloveLog {
-        timestamp: FoxgloveTime::from_unix_ns(log_time.0),
-        level: l.level as u8,
-        message: l.message.clone(),
-        name: l.name.clone(),
-        file: String::new(),
-        line: 0,
     }
 }
 
@@ -98,23 +75,16 @@ impl Subscriber for RecorderSubscriber {
                 self.last_flush_s = t;
             }
         }
-        match ev {
-            RunEvent::RawBatch(m) => self.put(log_time, m),
-            RunEvent::Volts(m) => self.put(log_time, m),
-            RunEvent::DeltaP(m) => self.put(log_time, m),
-            RunEvent::QMeasured(m) => self.put(log_time, m),
-            RunEvent::ModelQ(m) => self.put(log_time, m),
-            RunEvent::Lines(m) => self.put(log_time, m),
-            RunEvent::Step(m) => self.put(log_time, m),
-            RunEvent::Balance(m) => self.put(log_time, m),
-            RunEvent::Status(m) => self.put(log_time, m),
-            RunEvent::Fault(m) => self.put(log_time, m),
-            RunEvent::LinkStats(m) => self.put(log_time, m),
-            RunEvent::LinkGap(m) => self.put(log_time, m),
-            RunEvent::Summary(m) => self.put(log_time, m),
-            RunEvent::Log(l) => self.put(log_time, &foxglove_log(log_time, l)),
-            RunEvent::Phase(_) | RunEvent::Progress(_) => {}
-        }
+        let Some((topic, json)) = ev.encode_json(log_time) else {
+            return;
+        };
+        // A full queue or a stopped writer is counted by the recorder (its stats and
+        // `recorder` metadata); a failed writer stops the run through its first error.
+        let _ = if self.lossless {
+            self.sender.record_json_blocking(topic, log_time, json)
+        } else {
+            self.sender.try_record_json(topic, log_time, json)
+        };
     }
 }
 
