@@ -207,47 +207,47 @@ fn replay_output_reproduces_every_topic() {
 
 #[test]
 fn start_time_and_clock_flags_are_checked() {
-    let o = bin()
-        .args(["run", "--sim", "--start-time", START, "--duration", "1"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--sim-clock virtual"));
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--start-time",
-            "yesterday",
-            "--duration",
-            "1",
-        ])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("RFC 3339"));
-    let o = bin()
-        .args([
-            "run",
-            "--serial",
-            "/dev/null",
-            "--q-av-ul-s",
-            "0.2",
-            "--sim-clock",
-            "virtual",
-        ])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("needs --sim"));
-    let o = bin()
-        .args(["run", "--sim", "--meta", "operator", "--duration", "1"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("KEY=VALUE"));
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &["run", "--sim", "--start-time", START, "--duration", "1"],
+            "--sim-clock virtual",
+        ),
+        (
+            &[
+                "run",
+                "--sim",
+                "--sim-clock",
+                "virtual",
+                "--start-time",
+                "yesterday",
+                "--duration",
+                "1",
+            ],
+            "RFC 3339",
+        ),
+        (
+            &[
+                "run",
+                "--serial",
+                "/dev/null",
+                "--q-av-ul-s",
+                "0.2",
+                "--sim-clock",
+                "virtual",
+            ],
+            "needs --sim",
+        ),
+        (
+            &["run", "--sim", "--meta", "operator", "--duration", "1"],
+            "KEY=VALUE",
+        ),
+    ];
+    for (args, says) in cases {
+        let o = bin().args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
 }
 
 /// clap and anyhow belong to the binary's edge: `src/cli` and `src/main.rs`.

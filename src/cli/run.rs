@@ -639,33 +639,6 @@ fn plot_events_to(
     plot_series(recording, plot, &t, &p, &qm, &qo)
 }
 
-/// Draws Q(t) measured vs model (and the line pressures) from a recording.
-pub fn plot_recording(recording: &std::path::Path, plot: &std::path::Path) -> Result<()> {
-    let (_, q, model) = super::replay::replay_file(recording, None)?;
-    let t: Vec<f64> = q.iter().map(|x| x.t_s).collect();
-    let qm: Vec<f64> = q
-        .iter()
-        .map(|x| {
-            if x.calibrated {
-                x.q_ul_s.unwrap_or(f64::NAN)
-            } else {
-                f64::NAN
-            }
-        })
-        .collect();
-    let qo: Vec<f64> = model.iter().map(|x| x.q_out_ul_s).collect();
-    let rec = crate::record::Recording::open(recording)?;
-    let lines: Vec<crate::record::topics::LinePressures> =
-        rec.decode_topic()?.into_iter().map(|(_, m)| m).collect();
-    let p: [Vec<f64>; 3] = std::array::from_fn(|i| {
-        lines
-            .iter()
-            .map(|l| l.measured_kpa.map_or(l.model_kpa[i], |m| m[i]))
-            .collect()
-    });
-    plot_series(recording, plot, &t, &p, &qm, &qo)
-}
-
 fn plot_series(
     recording: &std::path::Path,
     plot: &std::path::Path,

@@ -413,11 +413,6 @@ impl EventBus {
         }
     }
 
-    /// Run time now (host clock).
-    pub fn run_time_now(&self) -> f64 {
-        self.run_time_of_host(self.host_now_s)
-    }
-
     /// Events that could not be held until the origin (counted, never silent).
     pub fn pending_dropped(&self) -> u64 {
         self.pending_dropped

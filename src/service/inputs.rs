@@ -33,9 +33,6 @@ pub enum CoreInput {
     Balance(f64, f64),
     /// A recorded balance reading (`/balance/reading`): re-emitted and into the Q_av fit.
     Reading(BalanceReading),
-    /// A unit message the core maps to run time and re-emits (`/unit/status`,
-    /// `/unit/fault`).
-    Unit(Box<firmware_protocol::UnitMsg>),
     /// A recorded event passed through unchanged (`/log`, `/link/stats`).
     Passthrough(Box<RunEvent>),
     /// The link was lost (`/link/gap`, event "lost").
@@ -64,7 +61,6 @@ pub fn feed(
                 sink.emit(At::Run(r.t_s), RunEvent::Balance(r.clone()));
                 core.on_balance(r.t_s, r.mass_g * 1e-3)?;
             }
-            CoreInput::Unit(msg) => core.on_unit_msg(msg, sink)?,
             CoreInput::Passthrough(ev) => sink.emit(At::Run(ev.t_s()), (**ev).clone()),
             CoreInput::Lost(reason) => core.on_link_lost(reason, sink)?,
             CoreInput::Restored(wall_gap_s, attempts) => {

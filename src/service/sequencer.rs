@@ -295,11 +295,6 @@ impl Sequencer {
         }
     }
 
-    /// Whether the link should be open now.
-    pub fn is_connected(&self) -> bool {
-        self.connected
-    }
-
     /// Whether the sequence has started.
     pub fn started(&self) -> bool {
         self.started
