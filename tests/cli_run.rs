@@ -129,7 +129,7 @@ fn injected_faults_are_counted_and_exit_code_is_3() {
             "run",
             "--sim",
             "--duration",
-            "4",
+            "6",
             "--quiet",
             "--json",
             "--sim-drop-every",
@@ -159,7 +159,7 @@ fn bad_output_is_refused_before_the_run() {
             "run",
             "--sim",
             "--duration",
-            "2",
+            "6",
             "--output",
             "/dev/null/x/y.mcap",
         ])
@@ -171,7 +171,7 @@ fn bad_output_is_refused_before_the_run() {
     let existing = temp("exists.mcap");
     std::fs::write(&existing, b"x").unwrap();
     let o = bin()
-        .args(["run", "--sim", "--duration", "2", "--output"])
+        .args(["run", "--sim", "--duration", "6", "--output"])
         .arg(&existing)
         .output()
         .unwrap();
@@ -313,8 +313,10 @@ fn a_configuration_the_link_cannot_carry_is_refused() {
             "10000",
             "--q-av-ul-s",
             "0.5",
+            "--mean-factor",
+            "2",
             "--duration",
-            "1",
+            "6",
             "--output",
         ])
         .arg(temp("never.mcap"))
@@ -328,7 +330,7 @@ fn a_configuration_the_link_cannot_carry_is_refused() {
         "refused before the recording is created"
     );
     let o = bin()
-        .args(["run", "--serial", "/dev/null", "--duration", "1"])
+        .args(["run", "--serial", "/dev/null", "--duration", "6"])
         .output()
         .unwrap();
     assert!(
@@ -466,7 +468,7 @@ fn outputs_that_would_destroy_data_are_refused() {
         "the recording is intact"
     );
     let o = bin()
-        .args(["run", "--sim", "--duration", "1", "--output"])
+        .args(["run", "--sim", "--duration", "6", "--output"])
         .arg(&copy)
         .arg("--overwrite")
         .arg("--plot")

@@ -313,6 +313,8 @@ async fn without_live_control_the_page_is_read_only() {
         "run",
         "--sim",
         "--quiet",
+        "--freq-hz",
+        "10",
         "--duration",
         "3",
         "--output",
@@ -359,7 +361,7 @@ fn bad_live_flags_are_refused_with_the_flag_and_the_range() {
         ),
     ];
     for (extra, want) in cases {
-        let mut args = vec!["run", "--sim", "--duration", "1", "--quiet"];
+        let mut args = vec!["run", "--sim", "--duration", "6", "--quiet"];
         args.extend_from_slice(extra);
         let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
             .args(&args)

@@ -235,7 +235,7 @@ fn start_time_and_clock_flags_are_checked() {
                 "--sim-clock",
                 "virtual",
             ],
-            "needs --sim",
+            "--sim-clock goes with --sim",
         ),
         (
             &["run", "--sim", "--meta", "operator", "--duration", "1"],

@@ -220,12 +220,12 @@ pub fn run(a: FitArgs) -> Result<u8> {
             )?;
         }
         if a.json {
-            println!("{}", serde_json::to_string(&reports)?);
+            outln!("{}", serde_json::to_string(&reports)?);
         } else {
-            print!("{}", table_markdown(&reports));
+            out!("{}", table_markdown(&reports));
             for r in &reports {
                 for w in &r.warnings {
-                    println!("warning: {}: {w}", r.recordings[0].file);
+                    outln!("warning: {}: {w}", r.recordings[0].file);
                 }
             }
         }
@@ -284,9 +284,9 @@ pub fn run(a: FitArgs) -> Result<u8> {
         write_text(out, &pump_toml(&pump, &header), a.overwrite)?;
     }
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        outln!("{}", serde_json::to_string(&report)?);
     } else {
-        print_report(&report);
+        print_report(&report)?;
     }
     Ok(0)
 }
@@ -379,14 +379,19 @@ pub fn table_markdown(reports: &[FitReport]) -> String {
     s
 }
 
-fn print_report(r: &FitReport) {
+fn print_report(r: &FitReport) -> Result<()> {
     let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
-    println!(
+    outln!(
         "{:<28} {:>12} {:>12} {:>10} {:>25} {:>12}",
-        "parameter", "nominal", "fitted", "stderr", "95 % interval", "truth"
+        "parameter",
+        "nominal",
+        "fitted",
+        "stderr",
+        "95 % interval",
+        "truth"
     );
     for p in &r.params {
-        println!(
+        outln!(
             "{:<28} {:>12.5} {:>12.5} {:>10} {:>25} {:>12}",
             p.name,
             p.nominal,
@@ -398,18 +403,19 @@ fn print_report(r: &FitReport) {
         );
     }
     if r.params.len() > 1 {
-        println!("correlation:");
+        outln!("correlation:");
         for (p, row) in r.params.iter().zip(&r.correlation) {
             let cells: Vec<String> = row.iter().map(|v| format!("{v:>7.3}")).collect();
-            println!("  {:<28} {}", p.name, cells.join(" "));
+            outln!("  {:<28} {}", p.name, cells.join(" "));
         }
     }
-    println!(
+    outln!(
         "RMS(Q − model)   {:.5} → {:.5} µL/s",
-        r.rms_nominal_ul_s, r.rms_fitted_ul_s
+        r.rms_nominal_ul_s,
+        r.rms_fitted_ul_s
     );
     if r.recordings.len() == 1 {
-        println!(
+        outln!(
             "Q_av model       {} → {} µL/s (balance {} ± {} µL/s)",
             f(r.q_av_model_nominal_ul_s),
             f(r.q_av_model_fitted_ul_s),
@@ -418,7 +424,7 @@ fn print_report(r: &FitReport) {
         );
     } else {
         for rec in &r.recordings {
-            println!(
+            outln!(
                 "  {}: {} cycles, RMS {} → {} µL/s, Q_av model {} (balance {} ± {}) µL/s",
                 rec.file,
                 rec.cycles,
@@ -430,7 +436,7 @@ fn print_report(r: &FitReport) {
             );
         }
     }
-    println!(
+    outln!(
         "{} evaluations ({} replays), {}; {} whole cycles; uncertainties: {}",
         r.evaluations,
         r.replays,
@@ -443,6 +449,7 @@ fn print_report(r: &FitReport) {
         r.uncertainty_method
     );
     for w in &r.warnings {
-        println!("warning: {w}");
+        outln!("warning: {w}");
     }
+    Ok(())
 }

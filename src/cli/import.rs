@@ -184,9 +184,9 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         "q_rms_diff_ul_s": summary.q_rms_diff_ul_s,
     });
     if a.json {
-        println!("{report}");
+        outln!("{report}");
     } else {
-        println!(
+        outln!(
             "{} → {}: {} cycles; step 1 at t = {:.5} ± {:.5} s on the capture's axis (from {}, {} cycles)",
             a.file.display(),
             a.output.display(),

@@ -1,5 +1,27 @@
 //! Command-line interface: one file per subcommand. Only this module knows clap and anyhow.
 
+/// `println!` that returns an error instead of panicking when standard output cannot be
+/// written (a full disk, `> /dev/full`, a closed pipe).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+            .map_err(|e| anyhow::anyhow!("writing to standard output: {e}"))?;
+    }};
+}
+
+/// `print!` that returns an error instead of panicking (see `outln!`).
+#[allow(unused_macros)]
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let mut o = std::io::stdout().lock();
+        write!(o, $($arg)*)
+            .and_then(|()| o.flush())
+            .map_err(|e| anyhow::anyhow!("writing to standard output: {e}"))?;
+    }};
+}
+
 pub mod export;
 pub mod fit;
 pub mod import;

@@ -213,6 +213,8 @@ pub fn run(a: ModelArgs) -> Result<()> {
         freq_hz,
         sequence: cfg.sequence.clone(),
     };
+    // Ranges and budgets before any file is created.
+    settings.validate(&drive, a.plot.as_ref().map(|_| 1.0))?;
     if a.plot.is_none() {
         // No plot: the waveforms stream (to --csv, if given) and are not kept, so memory
         // does not grow with --cycles.
@@ -246,9 +248,9 @@ pub fn run(a: ModelArgs) -> Result<()> {
         let mut out = std::io::stdout().lock();
         if a.json {
             serde_json::to_writer(&mut out, &summary)?;
-            writeln!(out)?;
+            writeln!(out).context("writing to standard output")?;
         } else {
-            print_summary(&mut out, &summary)?;
+            print_summary(&mut out, &summary).context("writing to standard output")?;
         }
         return Ok(());
     }
@@ -264,9 +266,9 @@ pub fn run(a: ModelArgs) -> Result<()> {
     let mut out = std::io::stdout().lock();
     if a.json {
         serde_json::to_writer(&mut out, &summary)?;
-        writeln!(out)?;
+        writeln!(out).context("writing to standard output")?;
     } else {
-        print_summary(&mut out, &summary)?;
+        print_summary(&mut out, &summary).context("writing to standard output")?;
     }
     Ok(())
 }
@@ -409,6 +411,18 @@ fn parse_sweep(spec: &str) -> Result<(String, Vec<f64>)> {
 
 fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &str) -> Result<()> {
     let (name, values) = parse_sweep(spec)?;
+    if a.plot.is_some() {
+        bail!("--plot draws one run's waveforms and does not go with --sweep; write the sweep with --csv FILE (or --json) instead");
+    }
+    match name.as_str() {
+        "p0-kpa" if !a.p.p0_kpa.is_empty() => {
+            bail!("--sweep p0-kpa=… and --p0-kpa both set p0; keep one")
+        }
+        "freq-hz" if !a.p.freq_hz.is_empty() => {
+            bail!("--sweep freq-hz=… and --freq-hz both set f; keep one")
+        }
+        _ => {}
+    }
     let p0_list: Vec<f64> = if a.p.p0_kpa.is_empty() {
         vec![cfg.p0_pa.map_or(30.0, |p| p / 1e3)]
     } else {
@@ -430,6 +444,20 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
             .collect(),
         other => bail!("--sweep `{other}`: allowed parameters are freq-hz and p0-kpa"),
     };
+    if points.len() > 10_000 {
+        bail!("--sweep: {} points; at most 10000", points.len());
+    }
+    // Every point is checked before the first one is computed.
+    for &(p0_kpa, freq_hz) in &points {
+        let drive = Drive {
+            p0_pa: p0_kpa * PA_PER_KPA,
+            freq_hz,
+            sequence: cfg.sequence.clone(),
+        };
+        settings
+            .validate(&drive, None)
+            .with_context(|| format!("--sweep point p0 = {p0_kpa} kPa, f = {freq_hz} Hz"))?;
+    }
     let mut rows = Vec::with_capacity(points.len());
     for (i, &(p0_kpa, freq_hz)) in points.iter().enumerate() {
         eprint!("\rsweep point {}/{}", i + 1, points.len());
@@ -438,7 +466,7 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
             freq_hz,
             sequence: cfg.sequence.clone(),
         };
-        let r = simulate(&cfg.pump, &drive, &cfg.options, settings)?;
+        let r = simulate_streaming(&cfg.pump, &drive, &cfg.options, settings, |_| {})?;
         let s = ModelSummary::new(&cfg.pump, &drive, &cfg.options, settings, &r);
         rows.push((p0_kpa, freq_hz, s));
     }

@@ -25,7 +25,7 @@ Without hardware, `--sim` runs against the simulated unit.";
 pub fn run(a: PortsArgs) -> anyhow::Result<()> {
     let ports = list_ports().context("listing serial ports")?;
     if a.json {
-        println!(
+        outln!(
             "{}",
             serde_json::to_string_pretty(&ports).context("encoding the port list")?
         );
@@ -35,11 +35,11 @@ pub fn run(a: PortsArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     if ports.is_empty() {
-        println!("{NONE_FOUND}");
+        outln!("{NONE_FOUND}");
         return Ok(());
     }
     for p in &ports {
-        println!("{}", describe(p));
+        outln!("{}", describe(p));
     }
     Ok(())
 }

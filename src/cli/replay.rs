@@ -29,6 +29,9 @@ pub struct ReplayArgs {
     /// Export the recomputed decimated samples as CSV.
     #[arg(long)]
     pub csv: Option<PathBuf>,
+    /// Replace --output or --csv if it exists.
+    #[arg(long)]
+    pub overwrite: bool,
     /// Play the recording on the live page (`--live [ADDR]`; pause, speed, seek).
     #[command(flatten)]
     pub live: super::live::LiveArgs,
@@ -66,7 +69,15 @@ pub fn replay_file(
         eprintln!("warning: {w}");
     }
     let mut core = HostCore::new(data.cfg.clone()).context("rebuilding the signal chain")?;
-    let out = match output {
+    // The new recording is written under a temporary name beside it and renamed into
+    // place once complete (the caller has applied the --overwrite rule).
+    let temp = output.map(|o| {
+        let name = o
+            .file_name()
+            .map_or_else(|| "output".into(), |n| n.to_string_lossy().into_owned());
+        o.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+    });
+    let out = match &temp {
         Some(o) => Some(Recorder::create_with(
             o,
             &RunMetadata::default(),
@@ -163,8 +174,13 @@ pub fn replay_file(
     }
     let (q, model) = (std::mem::take(&mut sink.q), std::mem::take(&mut sink.model));
     drop(sink);
-    if let Some(r) = out {
-        r.close()?;
+    if let (Some(r), Some(temp), Some(target)) = (out, &temp, output) {
+        let closed = r.close();
+        if let Err(e) = closed {
+            let _ = std::fs::remove_file(temp);
+            return Err(e).with_context(|| format!("writing {}", target.display()));
+        }
+        std::fs::rename(temp, target).with_context(|| format!("writing {}", target.display()))?;
     }
     Ok((
         ReplayReport {
@@ -187,14 +203,20 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         ("--csv", a.csv.as_deref()),
     ];
     super::paths::refuse_clashes(&[("FILE", a.file.as_path())], &outputs)?;
+    for (flag, path) in outputs {
+        if let Some(p) = path.filter(|p| p.exists() && !a.overwrite) {
+            bail!(
+                "{flag} {} already exists (give --overwrite to replace it)",
+                p.display()
+            );
+        }
+    }
     if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
         return super::live::replay_live(&a.file, &a.live);
     }
     let (report, q, model) = replay_file(&a.file, a.output.as_deref())?;
     if let Some(path) = &a.csv {
-        let mut w = std::io::BufWriter::new(
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
-        );
+        let mut w = crate::analysis::output::AtomicFile::create(path, a.overwrite)?;
         writeln!(
             w,
             "t_s,q_measured_ul_s,calibrated,q_model_out_ul_s,q_model_in_ul_s,q_model_c_ul_s"
@@ -211,14 +233,14 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
                 b.q_c_ul_s
             )?;
         }
-        w.flush()?;
+        w.commit()?;
     }
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        outln!("{}", serde_json::to_string(&report)?);
     } else {
-        super::run::print_summary(&report.summary);
+        super::run::print_summary(&report.summary)?;
         for (k, v) in &report.recomputed_max_abs_diff {
-            println!("recomputed vs recorded, max |Δ| {k}: {v:.3e}");
+            outln!("recomputed vs recorded, max |Δ| {k}: {v:.3e}");
         }
     }
     Ok(0)

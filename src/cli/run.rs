@@ -1,8 +1,9 @@
 //! `pumpbench run`: drive the sequence on a unit (real or simulated), acquire, calibrate,
 //! run the model live and record everything into one MCAP file.
 //!
-//! Exit codes: 0 completed, 1 error, 3 completed but data was dropped or the link was
-//! lost and resumed, 130 interrupted by SIGINT, 143 by SIGTERM or SIGHUP (the file is
+//! Exit codes: 0 completed, 1 error (nothing run, or the run failed), 2 bad command line,
+//! 3 completed but incomplete (data dropped, the link lost and resumed, or no Q_av from
+//! the --balance), 130 interrupted by SIGINT, 143 by SIGTERM or SIGHUP (the file is
 //! finished first).
 
 use super::model::{build_config, PumpArgs};
@@ -66,26 +67,26 @@ pub struct RunArgs {
     #[arg(long)]
     pub overwrite: bool,
     /// Q_av measured by hand, µL/s (instead of the balance).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub q_av_ul_s: Option<f64>,
     /// Sample rate of the unit's ADC, Hz.
     #[arg(long, default_value_t = 1000)]
     pub sample_rate_hz: u32,
     /// Pressure limit the unit enforces, kPa.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = 80.0, allow_negative_numbers = true)]
     pub pressure_limit_kpa: f64,
     /// With --sim: a TOML file (as for --config) with the simulated pump's true parameters.
     #[arg(long)]
     pub truth: Option<PathBuf>,
-    /// With --sim: noise on every ADC input, V (RMS).
-    #[arg(long, default_value_t = 0.002)]
-    pub noise_v: f64,
-    /// With --sim: seed of the simulated unit's and balance's noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    /// With --sim: noise on every ADC input, V (RMS) [default: 0.002].
+    #[arg(long, allow_negative_numbers = true)]
+    pub noise_v: Option<f64>,
+    /// With --sim: seed of the simulated unit's and balance's noise [default: 1].
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// The k of Q = ΔP·Q_av/((1/(k·T))∫ΔP dt): the paper's open connection scheme has 2;
     /// the simulated unit's sensors see the whole outlet flow, so --sim defaults to 1.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub mean_factor: Option<f64>,
     /// With --sim: the unit drops every N-th frame it sends (fault injection).
     #[arg(long)]
@@ -100,11 +101,11 @@ pub struct RunArgs {
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// Zero reading before the run (lines vented), s; 0 keeps the configured offsets.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub zero_s: f64,
     /// After losing a serial or CAN link, keep trying to reopen it (waits from 0.1 s
     /// doubling to 2 s) for this long, s; 0 ends the run at the loss.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, allow_negative_numbers = true)]
     pub reconnect_timeout_s: f64,
     /// No live status line.
     #[arg(long)]
@@ -160,6 +161,31 @@ fn check_capacity(link: &LinkSpec, channels: u8, rate_hz: u32, per_batch: u16) -
             Ok(())
         }
     }
+}
+
+/// `--truth` describes the simulated pump only: keys for the drive or the model options
+/// would be ignored there, so they are refused.
+fn refuse_non_pump_keys(file: &ConfigFile, path: &Path) -> Result<()> {
+    let m = &file.model;
+    let found = [
+        ("p0_kpa", file.p0_kpa.is_some()),
+        ("freq_hz", file.freq_hz.is_some()),
+        ("[sequence]", file.sequence.is_some()),
+        (
+            "[model]",
+            m.modes.is_some()
+                || m.ln.is_some()
+                || m.flow_area.is_some()
+                || m.viscous_poisson.is_some(),
+        ),
+    ];
+    if let Some((key, _)) = found.iter().find(|(_, f)| *f) {
+        bail!(
+            "--truth {}: `{key}` does not describe the pump (the truth file takes `pump` and the [material], [valve1], [chamber], [valve2], [channel] and [pneumatics] tables); give it with --config or the flags",
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 /// Parses `30`, `30s`, `1.5min`.
@@ -227,12 +253,127 @@ fn parse_meta(items: &[String]) -> Result<BTreeMap<String, String>> {
     Ok(out)
 }
 
+/// Flags that do not apply to the link, or contradict each other: refused, naming both.
+fn refuse_conflicts(a: &RunArgs) -> Result<()> {
+    let link = if a.sim {
+        "--sim"
+    } else if a.serial.is_some() {
+        "--serial"
+    } else {
+        "--can"
+    };
+    if !a.sim {
+        let m = &a.model;
+        let sim_only: [(&str, bool); 15] = [
+            ("--truth", a.truth.is_some()),
+            ("--noise-v", a.noise_v.is_some()),
+            ("--seed", a.seed.is_some()),
+            ("--sim-drop-every", a.sim_drop_every.is_some()),
+            ("--sim-corrupt-every", a.sim_corrupt_every.is_some()),
+            ("--e-kpa", m.e_kpa.is_some()),
+            ("--eta-kpa-s", m.eta_kpa_s.is_some()),
+            ("--nu", m.nu.is_some()),
+            ("--rho-kg-m3", m.rho_kg_m3.is_some()),
+            (
+                "--r-hyd-chamber-pa-s-per-mm3",
+                m.r_hyd_chamber_pa_s_per_mm3.is_some(),
+            ),
+            (
+                "--r-hyd-valve-pa-s-per-mm3",
+                m.r_hyd_valve_pa_s_per_mm3.is_some(),
+            ),
+            ("--throttle-area-mm2", m.throttle_area_mm2.is_some()),
+            ("--channel-height-um", m.channel_height_um.is_some()),
+            ("--sim-clock", a.sim_clock != SimClock::Real),
+            ("--start-time", a.start_time.is_some()),
+        ];
+        if let Some((flag, _)) = sim_only.iter().find(|(_, given)| *given) {
+            let why = match *flag {
+                "--truth" | "--e-kpa" | "--eta-kpa-s" | "--nu" | "--rho-kg-m3"
+                | "--r-hyd-chamber-pa-s-per-mm3" | "--r-hyd-valve-pa-s-per-mm3"
+                | "--throttle-area-mm2" | "--channel-height-um" => {
+                    "it describes the simulated pump's truth, which a real unit's pump does not take; give the host's nominal pump with --pump or --config FILE"
+                }
+                "--sim-clock" => "a real unit runs on the wall clock",
+                "--start-time" => "a real run starts when it starts",
+                _ => "it configures the simulated unit",
+            };
+            bail!("{flag} goes with --sim, not with {link}: {why}");
+        }
+        if a.q_av_ul_s.is_none() && a.balance.is_none() {
+            bail!("with a real unit give --q-av-ul-s (Q_av measured by hand) or --balance PORT (an OHAUS balance)");
+        }
+        if a.mean_factor.is_none() {
+            bail!("with {link} give --mean-factor K, the k of the calibration Q = k·ΔP·Q_av/∫ΔP: 2 for the paper's open connection scheme, 1 when the sensors see the whole outlet flow (as `pumpbench sim-unit`'s do); the host cannot tell which from the unit");
+        }
+    }
+    if a.sim && a.balance.is_some() {
+        bail!("--balance does not go with --sim: the simulated unit comes with a simulated balance (give --q-av-ul-s to replace it)");
+    }
+    if a.balance.is_some() && a.q_av_ul_s.is_some() {
+        bail!("--balance and --q-av-ul-s both give Q_av; keep one");
+    }
+    if let Some(q) = a.q_av_ul_s {
+        if !(q > 0.0 && q <= 1000.0) {
+            bail!("--q-av-ul-s = {q} is out of range; allowed (0, 1000] µL/s");
+        }
+    }
+    if let Some(v) = a.noise_v {
+        if !(0.0..=1.0).contains(&v) {
+            bail!("--noise-v = {v} is out of range; allowed [0, 1] V");
+        }
+    }
+    for (flag, n) in [
+        ("--sim-drop-every", a.sim_drop_every),
+        ("--sim-corrupt-every", a.sim_corrupt_every),
+    ] {
+        if n == Some(0) {
+            bail!("{flag} = 0 is out of range; allowed [1, 2^64)");
+        }
+    }
+    if !(a.pressure_limit_kpa > 0.0 && a.pressure_limit_kpa <= 1000.0) {
+        bail!(
+            "--pressure-limit-kpa = {} is out of range; allowed (0, 1000]",
+            a.pressure_limit_kpa
+        );
+    }
+    if !(1..=100_000).contains(&a.sample_rate_hz) {
+        bail!(
+            "--sample-rate-hz = {} is out of range; allowed [1, 100000]",
+            a.sample_rate_hz
+        );
+    }
+    Ok(())
+}
+
+/// A run must be able to measure: steps of a few samples, and (with --duration) the
+/// warm-up plus two whole cycles.
+fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
+    const MIN_SAMPLES_PER_STEP: f64 = 5.0;
+    let per_step = f64::from(a.sample_rate_hz) / freq_hz;
+    if per_step < MIN_SAMPLES_PER_STEP {
+        bail!(
+            "--freq-hz {freq_hz} at --sample-rate-hz {}: {per_step:.2} samples per step; at least {MIN_SAMPLES_PER_STEP} are needed to see a step (lower --freq-hz or raise --sample-rate-hz)",
+            a.sample_rate_hz
+        );
+    }
+    if let Some(d) = a.duration {
+        let cycle_s = steps as f64 / freq_hz;
+        let min_s = 3.0 * cycle_s;
+        if d.as_secs_f64() < min_s - 1e-9 {
+            bail!(
+                "--duration {} s is shorter than the warm-up cycle plus two whole cycles ({min_s} s at {freq_hz} Hz with {steps} steps): nothing steady could be measured",
+                d.as_secs_f64()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Turns the flags into a validated plan (nothing is opened or written here).
 pub fn plan(a: &RunArgs) -> Result<RunPlan> {
+    refuse_conflicts(a)?;
     let link = link_spec(a)?;
-    if !a.sim && a.q_av_ul_s.is_none() && a.balance.is_none() {
-        bail!("with a real unit give --q-av-ul-s (Q_av measured by hand) or --balance PORT (an OHAUS balance)");
-    }
     let clock = match a.sim_clock {
         SimClock::Real => ClockKind::Real,
         SimClock::Virtual if a.sim => ClockKind::Virtual,
@@ -276,6 +417,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         sequence: cfg.sequence.clone(),
     };
     drive.validate()?;
+    refuse_unmeasurable(a, freq_hz, drive.sequence.len())?;
     if p0_pa > a.pressure_limit_kpa * 1e3 {
         bail!(
             "p0_kpa = {} is above --pressure-limit-kpa {}",
@@ -293,6 +435,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let file =
             ConfigFile::parse(&text).with_context(|| format!("parsing {}", path.display()))?;
+        refuse_non_pump_keys(&file, path)?;
         let (mut seq, mut opt) = (Sequence::default(), cfg.options);
         file.apply(&mut truth, &mut seq, &mut opt)
             .with_context(|| format!("in {}", path.display()))?;
@@ -334,7 +477,9 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     calib.first_steady_cycle = 1;
     // A gap of 50 sample periods or more abandons the cycles it falls in (a lost link).
     calib.max_sample_gap_s = 50.0 / f64::from(a.sample_rate_hz.max(1));
-    calib.mean_factor = a.mean_factor.unwrap_or(if a.sim { 1.0 } else { 2.0 });
+    // A real link needs --mean-factor (refuse_conflicts); the simulated unit's sensors
+    // see the whole outlet flow.
+    calib.mean_factor = a.mean_factor.unwrap_or(1.0);
     if !(a.reconnect_timeout_s >= 0.0 && a.reconnect_timeout_s <= 86_400.0) {
         bail!(
             "--reconnect-timeout-s = {} is out of range; allowed [0, 86400]",
@@ -394,7 +539,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         }
         .into(),
     );
-    rc.insert("seed".into(), a.seed.to_string());
+    rc.insert("seed".into(), a.seed.unwrap_or(1).to_string());
     rc.insert("meta".into(), serde_json::to_string(&meta)?);
     if let Some(n) = &a.note {
         rc.insert("note".into(), n.clone());
@@ -432,8 +577,8 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     let sim_unit = a.sim.then(|| {
         let mut us = UnitSettings::new(truth.clone());
         us.options = cfg.options;
-        us.sensors.noise_v = a.noise_v;
-        us.seed = a.seed;
+        us.sensors.noise_v = a.noise_v.unwrap_or(0.002);
+        us.seed = a.seed.unwrap_or(1);
         us.faults.drop_tx_every = a.sim_drop_every;
         us.faults.corrupt_tx_every = a.sim_corrupt_every;
         us
@@ -443,7 +588,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             truth,
             options: cfg.options,
             drive,
-            seed: a.seed,
+            seed: a.seed.unwrap_or(1),
             period: Duration::from_millis(200),
         })),
         (_, Some(port)) => BalancePlan::Ohaus(
@@ -574,7 +719,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
     if let Some(plot) = &a.plot {
         plot_events_to(&plot_events.take(), &output, plot)?;
         if !a.json {
-            println!("plot            {}", plot.display());
+            outln!("plot            {}", plot.display());
         }
     }
     match report.end {
@@ -591,6 +736,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         2 => 130,
         n if n > 0 => 143,
         _ if summary.dropped > 0 || summary.gaps > 0 => 3,
+        _ if a.balance.is_some() && summary.q_av_balance_ul_s.is_none() => 3,
         _ => 0,
     })
 }
@@ -599,9 +745,9 @@ fn print_result(s: &Summary, json: bool) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     if json {
-        writeln!(out, "{}", serde_json::to_string(s)?)?;
+        writeln!(out, "{}", serde_json::to_string(s)?).context("writing to standard output")?;
     } else {
-        write_summary(&mut out, s)?;
+        write_summary(&mut out, s).context("writing to standard output")?;
     }
     out.flush().context("writing the summary to stdout")?;
     Ok(())
@@ -689,9 +835,9 @@ fn plot_series(
 }
 
 /// Prints the summary for a person.
-pub fn print_summary(s: &Summary) {
+pub fn print_summary(s: &Summary) -> Result<()> {
     let mut out = std::io::stdout().lock();
-    let _ = write_summary(&mut out, s);
+    write_summary(&mut out, s).context("writing to standard output")
 }
 
 /// Writes the summary for a person.
@@ -726,6 +872,9 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
             "link gaps       {} ({:.2} s without data; the cycles they touch are left out)",
             s.gaps, s.gap_s
         )?;
+    }
+    if let Some(note) = &s.q_av_note {
+        writeln!(out, "note            {note}")?;
     }
     Ok(())
 }

@@ -85,26 +85,28 @@ pub fn run(args: YoungArgs) -> anyhow::Result<()> {
         poisson_ratio: nu,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        outln!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
-    println!(
+    outln!(
         "Young modulus (static, paper §2): E = {:.1} ± {:.1} kPa",
-        out.youngs_modulus_kpa, out.youngs_modulus_stderr_kpa
+        out.youngs_modulus_kpa,
+        out.youngs_modulus_stderr_kpa
     );
-    println!("  points: {}   R²: {:.5}", out.points, out.r_squared);
-    println!(
+    outln!("  points: {}   R²: {:.5}", out.points, out.r_squared);
+    outln!(
         "  slope w0/p (through the origin): {:.4} ± {:.4} µm/kPa",
-        out.slope_um_per_kpa, out.slope_stderr_um_per_kpa
+        out.slope_um_per_kpa,
+        out.slope_stderr_um_per_kpa
     );
     match fit.with_intercept {
-        Some(c) => println!(
+        Some(c) => outln!(
             "  check, fit with intercept: slope {:.4} µm/kPa, intercept {:.3} µm",
             c.slope_m_per_pa * UM_PER_KPA,
             c.intercept_m * 1e6
         ),
-        None => println!("  check, fit with intercept: not possible (all pressures equal)"),
+        None => outln!("  check, fit with intercept: not possible (all pressures equal)"),
     }
-    println!("  R = {r} mm, h = {h} µm, ν = {nu}");
+    outln!("  R = {r} mm, h = {h} µm, ν = {nu}");
     Ok(())
 }

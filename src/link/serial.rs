@@ -95,6 +95,14 @@ impl SerialSpec {
                     _ => return Err(bad()),
                 }
             }
+            // `@` and a non-digit: a path with `@` in it if such a file exists, else a
+            // mistyped baud rate.
+            Some((_, baud)) if !std::path::Path::new(s).exists() => {
+                return Err(SpecError::BadBaud {
+                    spec: s.to_string(),
+                    baud: baud.to_string(),
+                })
+            }
             _ => (s, default_baud),
         };
         if path.is_empty() {
@@ -237,11 +245,18 @@ mod tests {
         );
         assert_eq!(spec("COM3@921_600").unwrap().baud, 921_600);
         assert_eq!(spec("COM3@3000000").unwrap().baud, 3_000_000);
-        // '@' followed by a non-digit belongs to the path
-        assert_eq!(
-            spec("/dev/serial/by-id/usb@x").unwrap().path,
-            "/dev/serial/by-id/usb@x"
-        );
+        // '@' followed by a non-digit belongs to the path when that file exists...
+        let dir = std::env::temp_dir().join(format!("pumpbench-spec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let odd = dir.join("usb@x");
+        std::fs::write(&odd, b"").unwrap();
+        let odd = odd.to_str().unwrap();
+        assert_eq!(spec(odd).unwrap().path, odd);
+        // ...and is a mistyped baud rate when it does not
+        assert!(matches!(
+            spec("/dev/serial/by-id/none@abc"),
+            Err(SpecError::BadBaud { .. })
+        ));
         assert_eq!(spec("a@1@9600").unwrap().path, "a@1");
     }
 

@@ -212,6 +212,18 @@ pub enum ParamError {
     /// A bad sequence.
     #[error(transparent)]
     Sequence(#[from] SequenceError),
+    /// A run longer than the stated budget.
+    #[error("{what} = {value:.3e}; at most {limit:.0e} ({hint})")]
+    Budget {
+        /// What is counted, with its unit.
+        what: String,
+        /// How many the settings ask for.
+        value: f64,
+        /// The budget.
+        limit: f64,
+        /// Which settings to change.
+        hint: String,
+    },
 }
 
 /// Checks lo < v ≤ hi (or lo ≤ v when `lo_inclusive`), reporting in the user's unit.

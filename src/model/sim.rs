@@ -153,6 +153,67 @@ pub struct SimSettings {
     pub dt_s: f64,
 }
 
+/// The most model steps (of at most 1 ms) one simulation may take: about a minute of CPU
+/// in a release build (100,000 cycles at 3 Hz fit).
+pub const MAX_MODEL_STEPS: f64 = 2.5e8;
+
+/// The most output samples a simulation that keeps its waveforms may produce (each
+/// sample is ~120 bytes: 10 M samples are ~1.2 GB).
+pub const MAX_KEPT_SAMPLES: f64 = 1e7;
+
+impl SimSettings {
+    /// Checks the settings with `drive` against their ranges and the budgets
+    /// ([`MAX_MODEL_STEPS`]; with `kept`, the samples to keep against
+    /// [`MAX_KEPT_SAMPLES`]), before anything is computed or allocated.
+    pub fn validate(&self, drive: &Drive, kept: Option<f64>) -> Result<(), ParamError> {
+        drive.validate()?;
+        let out_of_range = |field: &str, value: f64, allowed: &str| ParamError::OutOfRange {
+            field: field.into(),
+            value,
+            allowed: allowed.into(),
+        };
+        if !(1..=100_000).contains(&self.cycles) {
+            return Err(out_of_range("cycles", self.cycles as f64, "[1, 100000]"));
+        }
+        if self.settle_cycles > 100_000 {
+            return Err(out_of_range(
+                "settle_cycles",
+                self.settle_cycles as f64,
+                "[0, 100000]",
+            ));
+        }
+        if !(self.dt_s >= 1e-6 && self.dt_s <= 0.1) {
+            return Err(out_of_range("dt_ms", self.dt_s * 1e3, "[0.001, 100]"));
+        }
+        let n = drive.sequence.len() as f64;
+        let cycles = (1 + self.settle_cycles + self.cycles) as f64;
+        let pump_time_s = cycles * n / drive.freq_hz;
+        let step_s = self.dt_s / (self.dt_s / 1e-3).ceil();
+        let steps = pump_time_s / step_s;
+        if steps.is_nan() || steps > MAX_MODEL_STEPS {
+            return Err(ParamError::Budget {
+                what: format!(
+                    "model steps ({pump_time_s:.3e} s of pump time in steps of {:.3} ms)",
+                    step_s * 1e3
+                ),
+                value: steps,
+                limit: MAX_MODEL_STEPS,
+                hint: "lower --cycles or --settle-cycles, or raise --freq-hz or --dt-ms".into(),
+            });
+        }
+        let samples = self.cycles as f64 * n / drive.freq_hz / self.dt_s * kept.unwrap_or(0.0);
+        if samples.is_nan() || samples > MAX_KEPT_SAMPLES {
+            return Err(ParamError::Budget {
+                what: "waveform samples kept for the plot".into(),
+                value: samples,
+                limit: MAX_KEPT_SAMPLES,
+                hint: "lower --cycles, raise --dt-ms, or drop --plot (--csv streams)".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
 impl Default for SimSettings {
     fn default() -> Self {
         SimSettings {
@@ -207,6 +268,7 @@ pub fn simulate(
     options: &ModelOptions,
     settings: &SimSettings,
 ) -> Result<SimResult, ParamError> {
+    settings.validate(drive, Some(1.0))?;
     let mut samples = Vec::new();
     let mut r = simulate_streaming(pump, drive, options, settings, |s| samples.push(*s))?;
     r.samples = samples;
@@ -222,21 +284,7 @@ pub fn simulate_streaming(
     settings: &SimSettings,
     mut on_sample: impl FnMut(&PumpSample),
 ) -> Result<SimResult, ParamError> {
-    drive.validate()?;
-    if settings.cycles == 0 {
-        return Err(ParamError::OutOfRange {
-            field: "cycles".into(),
-            value: 0.0,
-            allowed: "[1, 100000]".into(),
-        });
-    }
-    if !(settings.dt_s > 0.0 && settings.dt_s <= 0.1) {
-        return Err(ParamError::OutOfRange {
-            field: "dt_ms".into(),
-            value: settings.dt_s * 1e3,
-            allowed: "(0, 100]".into(),
-        });
-    }
+    settings.validate(drive, None)?;
     let max_step = settings.dt_s / (settings.dt_s / 1e-3).ceil();
     let mut model = PumpModel::new(pump, options, drive.p0_pa, max_step)?;
     let n = drive.sequence.len();

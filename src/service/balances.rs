@@ -1,8 +1,8 @@
 //! The balance tasks that feed a session with [`MassReading`]s: an OHAUS balance on a
 //! serial port, or the simulated balance that weighs the true pump's outflow.
 
-use super::events::{At, RunEvent};
-use super::session::MassReading;
+use super::events::{At, LogLevel, RunEvent};
+use super::session::{BalanceFeed, MassReading};
 use crate::balance::{BalanceCommand, BalancePort};
 use crate::link::serial::SerialSpec;
 use crate::model::constants::WATER_DENSITY_20C_KG_M3;
@@ -39,47 +39,142 @@ pub enum BalanceTaskError {
     },
 }
 
+/// How long a balance may stay without a reading before the run is told (OHAUS balances
+/// print several times a second in continuous mode).
+pub const BALANCE_SILENCE: Duration = Duration::from_secs(5);
+
 /// An OHAUS balance on a serial port: `CP`, then every reading stamped with its arrival
 /// on the host clock (the session maps it to run time). Ends with `cancel` or when the
-/// session stops listening.
+/// session stops listening. A balance that stays silent or sends only garbage for
+/// [`BALANCE_SILENCE`], answers `ES`, or whose port fails is reported at once through
+/// `out` ([`BalanceFeed::Note`]); the run goes on (uncalibrated if no reading comes).
 pub async fn ohaus_balance(
     spec: SerialSpec,
-    out: mpsc::Sender<MassReading>,
+    out: mpsc::Sender<BalanceFeed>,
     cancel: CancellationToken,
 ) -> Result<(), BalanceTaskError> {
     let port = spec.to_string();
-    let stream =
-        crate::link::serial::open_port(&spec).map_err(|source| BalanceTaskError::Open {
-            port: port.clone(),
-            source,
-        })?;
-    let mut bal = BalancePort::new(stream);
+    let warn = |text: String| BalanceFeed::Note {
+        level: LogLevel::Warning,
+        text,
+    };
+    let stream = match crate::link::serial::open_port(&spec) {
+        Ok(s) => s,
+        Err(source) => {
+            let e = BalanceTaskError::Open { port, source };
+            let _ = out
+                .send(warn(format!("{e}; the run goes on without the balance")))
+                .await;
+            return Err(e);
+        }
+    };
+    ohaus_balance_on(BalancePort::new(stream), &port, out, cancel).await
+}
+
+/// [`ohaus_balance`] on an opened stream (a serial port, a pseudo-terminal, memory);
+/// `port` names it in the notes.
+pub async fn ohaus_balance_on<S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin>(
+    mut bal: BalancePort<S>,
+    port: &str,
+    out: mpsc::Sender<BalanceFeed>,
+    cancel: CancellationToken,
+) -> Result<(), BalanceTaskError> {
+    let warn = |text: String| BalanceFeed::Note {
+        level: LogLevel::Warning,
+        text,
+    };
+    let result = ohaus_loop(&mut bal, port, &out, &cancel).await;
+    if let Err(e) = &result {
+        let _ = out
+            .send(warn(format!("{e}; the run goes on without the balance")))
+            .await;
+    }
+    // Best effort, bounded: a port nobody reads must not hold the run.
+    let _ = tokio::time::timeout(
+        Duration::from_millis(200),
+        bal.send(BalanceCommand::StopPrinting),
+    )
+    .await;
+    result
+}
+
+async fn ohaus_loop<S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin>(
+    bal: &mut BalancePort<S>,
+    port: &str,
+    out: &mpsc::Sender<BalanceFeed>,
+    cancel: &CancellationToken,
+) -> Result<(), BalanceTaskError> {
     let io = |source| BalanceTaskError::Io {
-        port: port.clone(),
+        port: port.to_string(),
         source,
     };
-    bal.send(BalanceCommand::ContinuousPrint)
-        .await
-        .map_err(io)?;
+    tokio::select! {
+        biased;
+        () = cancel.cancelled() => return Ok(()),
+        r = tokio::time::timeout(BALANCE_SILENCE, bal.send(BalanceCommand::ContinuousPrint)) => match r {
+            Ok(r) => r.map_err(io)?,
+            Err(_) => return Err(io(crate::balance::BalanceError::Timeout {
+                waited_ms: BALANCE_SILENCE.as_millis() as u64,
+            })),
+        },
+    }
     let t0 = tokio::time::Instant::now();
+    let mut silent = false;
     loop {
         let r = tokio::select! {
             biased;
-            () = cancel.cancelled() => break,
-            r = bal.next_reading() => r.map_err(io)?,
+            () = cancel.cancelled() => return Ok(()),
+            r = tokio::time::timeout(BALANCE_SILENCE, bal.next_reading()) => r,
         };
-        let reading = MassReading {
-            at: At::Host(t0.elapsed().as_secs_f64()),
-            mass_kg: r.reading.mass_kg(),
-            stable: r.reading.stable,
-            raw_line: crate::balance::format_reading(&r.reading),
+        let note = match r {
+            Ok(Ok(r)) => {
+                if silent {
+                    silent = false;
+                    let back = BalanceFeed::Note {
+                        level: LogLevel::Info,
+                        text: format!("the balance on {port} sends readings again"),
+                    };
+                    if out.send(back).await.is_err() {
+                        return Ok(());
+                    }
+                }
+                let reading = MassReading {
+                    at: At::Host(t0.elapsed().as_secs_f64()),
+                    mass_kg: r.reading.mass_kg(),
+                    stable: r.reading.stable,
+                    raw_line: crate::balance::format_reading(&r.reading),
+                };
+                if out.send(BalanceFeed::Reading(reading)).await.is_err() {
+                    return Ok(());
+                }
+                continue;
+            }
+            Ok(Err(crate::balance::BalanceError::ErrorReply)) => {
+                format!(
+                    "the balance on {port} answered ES (error): it did not take the print command"
+                )
+            }
+            Ok(Err(e)) => return Err(io(e)),
+            Err(_) if silent => continue,
+            Err(_) => {
+                silent = true;
+                let c = bal.counters();
+                format!(
+                    "no reading from the balance on {port} for {} s ({} lines received, {} malformed): check the cable, its baud rate (OHAUS default 9600 8N1) and that it prints; Q(t) stays uncalibrated until readings come",
+                    BALANCE_SILENCE.as_secs(),
+                    c.lines,
+                    c.malformed
+                )
+            }
         };
-        if out.send(reading).await.is_err() {
-            break;
+        let note = BalanceFeed::Note {
+            level: LogLevel::Warning,
+            text: note,
+        };
+        if out.send(note).await.is_err() {
+            return Ok(());
         }
     }
-    let _ = bal.send(BalanceCommand::StopPrinting).await;
-    Ok(())
 }
 
 /// The simulated balance's settings.
@@ -105,7 +200,7 @@ pub struct SimBalance {
 pub async fn simulated_balance(
     s: SimBalance,
     mut events: mpsc::Receiver<(Nanos, RunEvent)>,
-    out: mpsc::Sender<MassReading>,
+    out: mpsc::Sender<BalanceFeed>,
     cancel: CancellationToken,
 ) {
     let Ok(mut model) = PumpModel::new(&s.truth, &s.options, s.drive.p0_pa, 1e-3) else {
@@ -177,10 +272,138 @@ pub async fn simulated_balance(
                 let mass = (mass / 1e-7).round() * 1e-7; // 0.1 mg resolution
                 let line = format!("{:>12.4} g", mass * 1e3);
                 let reading = MassReading { at: At::Run(origin + t), mass_kg: mass, stable: true, raw_line: line };
-                if out.send(reading).await.is_err() {
+                if out.send(BalanceFeed::Reading(reading)).await.is_err() {
                     break;
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::AsyncWriteExt;
+
+    /// Runs the OHAUS task on one end of a memory pipe for `run` of virtual time while
+    /// `device` plays the balance; returns the notes and readings it handed on, and how
+    /// the task ended once cancelled.
+    async fn drive<F, Fut>(run: Duration, device: F) -> (Vec<BalanceFeed>, bool)
+    where
+        F: FnOnce(tokio::io::DuplexStream) -> Fut,
+        Fut: std::future::Future<Output = ()> + Send + 'static,
+    {
+        let (host, dev) = tokio::io::duplex(4096);
+        let (tx, mut rx) = mpsc::channel(64);
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(ohaus_balance_on(
+            BalancePort::new(host),
+            "test-port",
+            tx,
+            cancel.clone(),
+        ));
+        let dev_task = tokio::spawn(device(dev));
+        tokio::time::sleep(run).await;
+        cancel.cancel();
+        let ended_ok = task.await.expect("task").is_ok();
+        dev_task.abort();
+        let mut got = Vec::new();
+        while let Ok(m) = rx.try_recv() {
+            got.push(m);
+        }
+        (got, ended_ok)
+    }
+
+    fn warnings(feed: &[BalanceFeed]) -> Vec<&str> {
+        feed.iter()
+            .filter_map(|f| match f {
+                BalanceFeed::Note {
+                    level: LogLevel::Warning,
+                    text,
+                } => Some(text.as_str()),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_silent_balance_is_reported_once_and_the_task_ends_with_the_run() {
+        let (feed, ok) = drive(Duration::from_secs(12), |dev| async move {
+            // Holds the port open and never answers.
+            let _dev = dev;
+            std::future::pending::<()>().await;
+        })
+        .await;
+        assert!(ok);
+        let w = warnings(&feed);
+        assert_eq!(w.len(), 1, "{feed:?}");
+        assert!(w[0].contains("no reading from the balance on test-port for 5 s"));
+        assert!(w[0].contains("0 lines received"));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn garbage_is_counted_then_readings_resume() {
+        let (feed, ok) = drive(Duration::from_secs(14), |mut dev| async move {
+            for _ in 0..40 {
+                let _ = dev.write_all(b"\x01\xfe#garbage!\r\n").await;
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            loop {
+                let _ = dev.write_all(b"     20.0001 g  \r\n").await;
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        })
+        .await;
+        assert!(ok);
+        let w = warnings(&feed);
+        assert_eq!(w.len(), 1, "{feed:?}");
+        assert!(w[0].contains("malformed"), "{}", w[0]);
+        assert!(!w[0].contains(" 0 malformed"), "{}", w[0]);
+        let back = feed.iter().position(|f| {
+            matches!(f, BalanceFeed::Note { level: LogLevel::Info, text } if text.contains("again"))
+        });
+        let first_reading = feed
+            .iter()
+            .position(|f| matches!(f, BalanceFeed::Reading(_)));
+        assert!(back.is_some() && first_reading > back, "{feed:?}");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn an_error_reply_is_reported_and_reading_goes_on() {
+        let (feed, ok) = drive(Duration::from_secs(2), |mut dev| async move {
+            let _ = dev.write_all(b"ES\r\n").await;
+            loop {
+                let _ = dev.write_all(b"     20.0001 g  \r\n").await;
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        })
+        .await;
+        assert!(ok);
+        assert!(warnings(&feed)[0].contains("answered ES"));
+        let readings = feed
+            .iter()
+            .filter(|f| matches!(f, BalanceFeed::Reading(_)))
+            .count();
+        assert!(readings >= 5, "{feed:?}");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_lost_port_is_reported_and_ends_the_task_with_the_error() {
+        let (host, dev) = tokio::io::duplex(64);
+        let (tx, mut rx) = mpsc::channel(8);
+        drop(dev);
+        let r = ohaus_balance_on(
+            BalancePort::new(host),
+            "test-port",
+            tx,
+            CancellationToken::new(),
+        )
+        .await;
+        assert!(r.is_err());
+        let Some(BalanceFeed::Note { level, text }) = rx.recv().await else {
+            panic!("no note")
+        };
+        assert_eq!(level, LogLevel::Warning);
+        assert!(text.contains("goes on without the balance"), "{text}");
     }
 }

@@ -105,6 +105,9 @@ pub struct Summary {
     /// Run time lost to those gaps, s.
     #[serde(default)]
     pub gap_s: f64,
+    /// Why Q_av (and so the calibrated Q(t)) is unknown; absent when it is known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_note: Option<String>,
 }
 
 /// The processing core.
@@ -142,6 +145,10 @@ pub struct HostCore {
     cycles: u64,
     cycle_open: Option<u32>,
     q_av_stderr_m3_s: Option<f64>,
+    /// The first problem a balance task reported (silence, garbage, a lost port).
+    balance_problem: Option<String>,
+    /// Balance readings offered, in all.
+    balance_readings: u64,
     late_step_events: u64,
     /// The balance fit (QavMode::Balance).
     qav: Option<QavEstimator>,
@@ -244,6 +251,8 @@ impl HostCore {
             cycles: 0,
             cycle_open: None,
             q_av_stderr_m3_s: None,
+            balance_problem: None,
+            balance_readings: 0,
             late_step_events: 0,
             qav: match cfg.q_av {
                 QavMode::Balance {
@@ -435,6 +444,7 @@ impl HostCore {
         let QavMode::Balance { min_readings, .. } = self.cfg.q_av else {
             return Ok(());
         };
+        self.balance_readings += 1;
         let t_s = self.pumping_time_s(t_s);
         let Some(est) = self.qav.as_mut() else {
             return Ok(());
@@ -447,6 +457,45 @@ impl HostCore {
             }
         }
         Ok(())
+    }
+
+    /// A balance task reported a problem: kept (the first one) for the summary's
+    /// `q_av_note` if Q_av stays unknown.
+    pub fn note_balance_problem(&mut self, text: &str) {
+        if self.balance_problem.is_none() {
+            self.balance_problem = Some(text.to_string());
+        }
+    }
+
+    /// Why Q_av is unknown (None when it is known or given).
+    fn q_av_note(&self) -> Option<String> {
+        if self.calib.q_av_m3_s().is_some() || self.samples == 0 {
+            return None;
+        }
+        let QavMode::Balance {
+            steady_from_s,
+            min_readings,
+            ..
+        } = self.cfg.q_av
+        else {
+            return None;
+        };
+        let why = match (&self.qav, self.balance_readings) {
+            (_, 0) => "no reading from the balance".to_string(),
+            (Some(est), n) => {
+                let (unsteady, _) = est.skipped();
+                format!(
+                    "{n} balance readings, {} in the steady part (from {steady_from_s:.1} s of pumping); at least {} are needed",
+                    est.points(),
+                    min_readings.max(3),
+                ) + &if unsteady > 0 { format!(", {unsteady} before it") } else { String::new() }
+            }
+            (None, n) => format!("{n} balance readings, no fit"),
+        };
+        Some(match &self.balance_problem {
+            Some(p) => format!("Q(t) is not calibrated: {why}; {p}"),
+            None => format!("Q(t) is not calibrated: {why}"),
+        })
     }
 
     /// Handles one message from the unit.
@@ -897,6 +946,7 @@ impl HostCore {
             q_rms_diff_ul_s: self.rms.rms(),
             gaps: self.gaps.len() as u64,
             gap_s: self.gaps.iter().fold(0.0, |sum, (a, b)| sum + (b - a)),
+            q_av_note: self.q_av_note(),
         }
     }
 }

@@ -11,7 +11,7 @@ use super::core::{CoreConfig, HostCore, Summary};
 use super::events::{ChannelSubscriber, EventBus, LogLevel, RunEvent, Subscriber};
 use super::recording::RecorderSubscriber;
 use super::sequencer::{SequencerConfig, SessionEnd};
-use super::session::{run_session, Connector, MassReading, SessionConfig};
+use super::session::{run_session, BalanceFeed, Connector, SessionConfig};
 use crate::link::serial::SerialSpec;
 use crate::link::{memory_link, open_host_link, HostRx, HostTx, LinkSpec};
 use crate::record::{
@@ -80,7 +80,7 @@ pub enum PlanError {
     #[error("{0}")]
     Invalid(String),
     /// The recording could not be created.
-    #[error("creating {path}: {source}")]
+    #[error("creating {path}")]
     Recording {
         /// The file.
         path: PathBuf,
@@ -97,7 +97,7 @@ pub enum PlanError {
     #[error("simulated unit: {0}")]
     Unit(String),
     /// The link could not be opened.
-    #[error("opening {spec}: {source}")]
+    #[error("opening {spec}")]
     Link {
         /// The link.
         spec: LinkSpec,
@@ -125,6 +125,40 @@ impl RunPlan {
             .validate()
             .map_err(|e| PlanError::Invalid(e.to_string()))?;
         Ok(())
+    }
+}
+
+/// A temporary name beside `target` (same folder, so a rename is atomic).
+fn temp_beside(target: &std::path::Path) -> PathBuf {
+    let name = target
+        .file_name()
+        .map_or_else(|| "recording".into(), |n| n.to_string_lossy().into_owned());
+    target.with_file_name(format!(".{name}.{}.partial", std::process::id()))
+}
+
+/// Renames the recording from its temporary name into place at the warm-up edge.
+struct PlaceAtOrigin {
+    temp: PathBuf,
+    target: PathBuf,
+    placed: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Subscriber for PlaceAtOrigin {
+    fn on_event(&mut self, _log_time: Nanos, ev: &RunEvent) {
+        // The warm-up edge (the first step with a line not vented): the unit took the
+        // run's configuration and pumps.
+        let RunEvent::Step(st) = ev else { return };
+        let vented = firmware_protocol::LineState::Vented.code();
+        if self.placed.load(std::sync::atomic::Ordering::SeqCst)
+            || [st.lines.v1_state, st.lines.c_state, st.lines.v2_state]
+                .iter()
+                .all(|c| *c == vented)
+        {
+            return;
+        }
+        if std::fs::rename(&self.temp, &self.target).is_ok() {
+            self.placed.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
     }
 }
 
@@ -192,13 +226,32 @@ pub fn execute(
     let mut core = HostCore::new(plan.core.clone())?;
     let mut metadata = plan.metadata.clone();
     let run_config = std::mem::take(&mut metadata.run_config);
-    let recorder =
-        Recorder::create_with(&plan.output, &metadata, &plan.recorder).map_err(|source| {
-            PlanError::Recording {
+    // Until the run has its origin (the unit accepted the configuration and the warm-up
+    // edge is out), the recording is written under a temporary name beside the target,
+    // so that a run the unit refuses leaves an existing file as it was; it is renamed
+    // into place at the origin (the open file is not disturbed).
+    if plan.output.is_dir() || (plan.output.exists() && !plan.recorder.overwrite) {
+        return Err(PlanError::Recording {
+            path: plan.output.clone(),
+            source: RecordError::AlreadyExists {
                 path: plan.output.clone(),
-                source,
-            }
-        })?;
+            },
+        });
+    }
+    let temp = temp_beside(&plan.output);
+    let recorder = Recorder::create_with(
+        &temp,
+        &metadata,
+        &RecorderOptions {
+            overwrite: true,
+            ..plan.recorder.clone()
+        },
+    )
+    .map_err(|source| PlanError::Recording {
+        path: plan.output.clone(),
+        source,
+    })?;
+    let placed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let lossless = plan.clock == ClockKind::Virtual;
     let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
     bus.subscribe(Box::new(RecorderSubscriber::new(
@@ -206,6 +259,11 @@ pub fn execute(
         run_config,
         lossless,
     )));
+    bus.subscribe(Box::new(PlaceAtOrigin {
+        temp: temp.clone(),
+        target: plan.output.clone(),
+        placed: placed.clone(),
+    }));
     for s in subscribers {
         bus.subscribe(s);
     }
@@ -235,7 +293,7 @@ pub fn execute(
         stats_period: plan.stats_period,
     };
     let ((end, link), unit_error, balance_error) = rt.block_on(async {
-        let (bal_tx, bal_rx) = tokio::sync::mpsc::channel::<MassReading>(256);
+        let (bal_tx, bal_rx) = tokio::sync::mpsc::channel::<BalanceFeed>(256);
         let bal_cancel = cancel.child_token();
         let balance = {
             let bal_cancel = bal_cancel.clone();
@@ -318,6 +376,9 @@ pub fn execute(
         );
     }
     let mut summary = core.emit_summary(end.name(), &mut bus);
+    if let Some(note) = &summary.q_av_note {
+        bus.log(LogLevel::Warning, "pumpbench.core", note.clone());
+    }
     bus.log(
         match end {
             SessionEnd::Completed => LogLevel::Info,
@@ -331,7 +392,18 @@ pub fn execute(
     bus.finish();
     drop(bus);
     let recorder_stats = recorder.stats();
-    let closed = recorder.close();
+    let mut closed = recorder.close();
+    if !placed.load(std::sync::atomic::Ordering::SeqCst) {
+        if matches!(end, SessionEnd::UnitRefused(_)) || core.summary().samples == 0 {
+            // The unit never pumped: an existing file stays as it was.
+            let _ = std::fs::remove_file(&temp);
+        } else if let Err(source) = std::fs::rename(&temp, &plan.output) {
+            closed = Err(RecordError::Open {
+                path: plan.output.clone(),
+                source,
+            });
+        }
+    }
     summary.output = plan.output.display().to_string();
     summary.dropped += recorder_stats.total_dropped();
     summary.crc_errors = link.crc_errors;

@@ -45,6 +45,22 @@ pub struct MassReading {
     pub raw_line: String,
 }
 
+/// What a balance task hands to the session: a reading, or a problem with the balance
+/// (silence, garbage, an error reply, a lost port) that goes onto `/log` and the status
+/// line at once, and into the summary's `q_av_note` when Q_av stays unknown.
+#[derive(Debug, Clone)]
+pub enum BalanceFeed {
+    /// A reading.
+    Reading(MassReading),
+    /// A problem (warning) or its end (info), in words.
+    Note {
+        /// Warning for a problem, Info when readings resume.
+        level: LogLevel,
+        /// What happened.
+        text: String,
+    },
+}
+
 /// Session settings.
 #[derive(Debug, Clone)]
 pub struct SessionConfig {
@@ -183,7 +199,7 @@ enum Woke {
     Cancel,
     Msg(Option<Result<UnitMsg, LinkError>>),
     Timeout,
-    Balance(Option<MassReading>),
+    Balance(Option<BalanceFeed>),
     Tick,
 }
 
@@ -204,7 +220,7 @@ pub async fn run_session<C: Connector>(
     cfg: SessionConfig,
     core: &mut HostCore,
     mut link: C,
-    mut balance: Option<mpsc::Receiver<MassReading>>,
+    mut balance: Option<mpsc::Receiver<BalanceFeed>>,
     bus: &mut EventBus,
     recorder: Option<RecordSender>,
     cancel: CancellationToken,
@@ -339,7 +355,13 @@ pub async fn run_session<C: Connector>(
                 seq.handle_link_lost(t, "the link's receiver stopped");
             }
             Woke::Timeout => seq.handle_timeout(t),
-            Woke::Balance(Some(r)) => balance_reading(core, bus, &r),
+            Woke::Balance(Some(BalanceFeed::Reading(r))) => balance_reading(core, bus, &r),
+            Woke::Balance(Some(BalanceFeed::Note { level, text })) => {
+                if level >= LogLevel::Warning {
+                    core.note_balance_problem(&text);
+                }
+                bus.log(level, "pumpbench.balance", text);
+            }
             Woke::Balance(None) => balance = None,
             Woke::Tick => {
                 emit_stats(bus, &totals, conn.as_ref(), recorder.as_ref());

@@ -1,0 +1,517 @@
+//! Bad input answered as a user meets it (issue "every bad input, signal and silent device
+//! answered"): each case gives its exit code and a message naming the flag, before
+//! anything is opened or written; results written to a full standard output are an
+//! error, not a panic; outputs never destroy data.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir =
+        std::env::temp_dir().join(format!("pumpbench-hardening-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn recording() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump1-30kpa-3hz.mcap")
+}
+
+/// Runs `args` in `dir`; returns (exit code, stderr).
+fn run_in(dir: &Path, args: &[&str]) -> (Option<i32>, String) {
+    let o = bin()
+        .args(args)
+        .current_dir(dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn conflicting_inapplicable_and_out_of_range_flags_are_refused_naming_them() {
+    let dir = temp_dir("flags");
+    std::fs::write(
+        dir.join("truth-drive.toml"),
+        "p0_kpa = 30\n[material]\nyoungs_modulus_kpa = 800\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("truth.toml"),
+        "[material]\nyoungs_modulus_kpa = 800\n",
+    )
+    .unwrap();
+    let real = [
+        "run",
+        "--serial",
+        "/dev/null",
+        "--q-av-ul-s",
+        "0.1",
+        "--mean-factor",
+        "2",
+    ];
+    let with_real = |extra: &[&'static str]| -> Vec<&'static str> {
+        real.iter().chain(extra).copied().collect()
+    };
+    // (arguments, exit code, what stderr must say)
+    let cases: Vec<(Vec<&str>, i32, &[&str])> = vec![
+        (
+            vec!["run", "--sim", "--zero-s=-1"],
+            1,
+            &["--zero-s", "[0, 60]"],
+        ),
+        (vec!["run", "--sim", "--zero-s", "-1"], 1, &["--zero-s"]),
+        (
+            vec!["run", "--sim", "--q-av-ul-s", "0"],
+            1,
+            &["--q-av-ul-s", "(0, 1000]"],
+        ),
+        (
+            vec!["run", "--sim", "--q-av-ul-s", "-1"],
+            1,
+            &["--q-av-ul-s", "(0, 1000]"],
+        ),
+        (
+            vec!["run", "--sim", "--duration", "2"],
+            1,
+            &["--duration", "warm-up", "6 s"],
+        ),
+        (
+            vec![
+                "run",
+                "--sim",
+                "--freq-hz",
+                "1000",
+                "--sample-rate-hz",
+                "1000",
+            ],
+            1,
+            &["samples per step", "--sample-rate-hz"],
+        ),
+        (
+            vec!["run", "--sim", "--sample-rate-hz", "0"],
+            1,
+            &["--sample-rate-hz", "[1, 100000]"],
+        ),
+        (vec!["run", "--sim", "--noise-v", "-1"], 1, &["--noise-v"]),
+        (
+            vec!["run", "--sim", "--balance", "/dev/null"],
+            1,
+            &["--balance", "--sim"],
+        ),
+        (
+            vec!["run", "--sim", "--truth", "truth-drive.toml"],
+            1,
+            &["--truth", "p0_kpa", "does not describe the pump"],
+        ),
+        (
+            vec!["run", "--serial", "/dev/null", "--q-av-ul-s", "0.1"],
+            1,
+            &["--mean-factor", "open connection"],
+        ),
+        (
+            vec!["run", "--serial", "/dev/null"],
+            1,
+            &["--q-av-ul-s", "--balance"],
+        ),
+        (
+            with_real(&["--truth", "truth.toml"]),
+            1,
+            &["--truth goes with --sim, not with --serial"],
+        ),
+        (
+            with_real(&["--e-kpa", "800"]),
+            1,
+            &["--e-kpa goes with --sim"],
+        ),
+        (
+            with_real(&["--noise-v", "0.01"]),
+            1,
+            &["--noise-v goes with --sim"],
+        ),
+        (
+            with_real(&["--sim-drop-every", "3"]),
+            1,
+            &["--sim-drop-every goes with --sim"],
+        ),
+        (with_real(&["--seed", "3"]), 1, &["--seed goes with --sim"]),
+        (
+            with_real(&["--balance", "/dev/null"]),
+            1,
+            &["--balance and --q-av-ul-s"],
+        ),
+        (
+            vec![
+                "run",
+                "--serial",
+                "/dev/null@abc",
+                "--q-av-ul-s",
+                "0.1",
+                "--mean-factor",
+                "2",
+            ],
+            1,
+            &["--serial", "bad baud rate"],
+        ),
+        (
+            vec!["model", "--cycles", "1000000"],
+            1,
+            &["cycles = 1000000", "[1, 100000]"],
+        ),
+        (
+            vec!["model", "--freq-hz", "1e-9"],
+            1,
+            &["model steps", "--freq-hz"],
+        ),
+        (
+            vec!["model", "--dt-ms", "1e-6"],
+            1,
+            &["dt_ms", "[0.001, 100]"],
+        ),
+        (
+            vec!["model", "--settle-cycles", "4000000000"],
+            1,
+            &["settle_cycles", "[0, 100000]"],
+        ),
+        (
+            vec!["model", "--sweep", "p0-kpa=10:20:5", "--p0-kpa", "30"],
+            1,
+            &["--sweep p0-kpa", "--p0-kpa", "keep one"],
+        ),
+        (
+            vec!["model", "--sweep", "p0-kpa=10:20:5", "--plot", "x.png"],
+            1,
+            &["--plot", "--sweep"],
+        ),
+    ];
+    for (args, code, says) in &cases {
+        let (got, err) = run_in(&dir, args);
+        assert_eq!(got, Some(*code), "{args:?}: {err}");
+        for s in *says {
+            assert!(err.contains(s), "{args:?}: {err:?} lacks {s:?}");
+        }
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+    // Nothing was written by any of them.
+    let mut left: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["truth-drive.toml", "truth.toml"]);
+}
+
+#[test]
+fn replay_outputs_follow_the_overwrite_rule_and_are_written_whole() {
+    let dir = temp_dir("replay-out");
+    let existing = dir.join("existing.mcap");
+    std::fs::write(&existing, b"keep me").unwrap();
+    let rec = recording();
+    for flag in ["--output", "--csv"] {
+        let (code, err) = run_in(
+            &dir,
+            &["replay", rec.to_str().unwrap(), flag, "existing.mcap"],
+        );
+        assert_eq!(code, Some(1), "{err}");
+        assert!(err.contains(flag) && err.contains("--overwrite"), "{err}");
+        assert_eq!(std::fs::read(&existing).unwrap(), b"keep me");
+    }
+    let (code, err) = run_in(
+        &dir,
+        &[
+            "replay",
+            rec.to_str().unwrap(),
+            "--output",
+            "existing.mcap",
+            "--csv",
+            "q.csv",
+            "--overwrite",
+        ],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    let replaced = std::fs::read(&existing).unwrap();
+    assert!(replaced.starts_with(b"\x89MCAP0\r\n"), "a whole MCAP file");
+    assert!(std::fs::read_to_string(dir.join("q.csv"))
+        .unwrap()
+        .starts_with("t_s,q_measured_ul_s"));
+    // No temporary file is left beside them.
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.starts_with('.')), "{names:?}");
+}
+
+#[test]
+fn a_run_the_unit_refuses_leaves_an_existing_recording_as_it_was() {
+    let dir = temp_dir("refused");
+    let keep = dir.join("keep.mcap");
+    std::fs::write(&keep, b"an earlier recording").unwrap();
+    // The simulated unit's hardware limit is 100 kPa: it refuses 120 kPa.
+    let (code, err) = run_in(
+        &dir,
+        &[
+            "run",
+            "--sim",
+            "--quiet",
+            "--p0-kpa",
+            "120",
+            "--pressure-limit-kpa",
+            "150",
+            "--output",
+            "keep.mcap",
+            "--overwrite",
+        ],
+    );
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("refused"), "{err}");
+    assert_eq!(std::fs::read(&keep).unwrap(), b"an earlier recording");
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["keep.mcap"], "no temporary file is left");
+}
+
+/// Every subcommand that prints results, with standard output on `/dev/full`: exit code
+/// 1 and a message, never a panic (exit code 101).
+#[test]
+fn results_to_a_full_stdout_are_an_error_not_a_panic() {
+    if !Path::new("/dev/full").exists() {
+        eprintln!("SKIPPED: no /dev/full on this system");
+        return;
+    }
+    let dir = temp_dir("full");
+    std::fs::write(
+        dir.join("young.csv"),
+        "p_kpa,w0_um\n5,40\n10,80\n15,118\n20,155\n",
+    )
+    .unwrap();
+    let rec = recording();
+    let rec = rec.to_str().unwrap();
+    let cases: [&[&str]; 8] = [
+        &[
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--duration",
+            "6",
+            "--quiet",
+            "--output",
+            "run.mcap",
+        ],
+        &["replay", rec],
+        &["replay", rec, "--json"],
+        &["fit", rec, "--params", "e_kpa", "--max-evaluations", "10"],
+        &[
+            "young",
+            "--table",
+            "young.csv",
+            "--radius-mm",
+            "1.25",
+            "--thickness-um",
+            "530",
+        ],
+        &["ports"],
+        &["model", "--json"],
+        &[
+            "export",
+            rec,
+            "--topic",
+            "/signal/delta_p",
+            "--format",
+            "csv",
+            "--output",
+            "-",
+        ],
+    ];
+    for args in cases {
+        let full = std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/full")
+            .unwrap();
+        let o = bin()
+            .args(args)
+            .current_dir(&dir)
+            .stdout(full)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert!(err.contains("No space left on device"), "{args:?}: {err}");
+    }
+}
+
+/// The pseudo-terminal tests run one at a time (a freed pty number may be reused).
+static PTY: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// A child process killed when the test ends, also when it fails.
+struct Guard(std::process::Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `sim-unit --pty` with `extra` flags, once it has printed its device path.
+fn start_unit(extra: &[&str]) -> (Guard, String) {
+    use std::io::{BufRead, BufReader};
+    let mut unit = bin()
+        .args(["sim-unit", "--pty", "--pump", "I"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(unit.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    let path = first.trim().to_string();
+    assert!(path.starts_with("/dev/"), "sim-unit printed {first:?}");
+    (Guard(unit), path)
+}
+
+/// Waits for `child` to end, at most `limit` (a hang fails the test instead of holding
+/// the suite); returns (exit code, stdout, stderr).
+fn finish(
+    mut child: std::process::Child,
+    limit: std::time::Duration,
+) -> (Option<i32>, String, String) {
+    use std::io::Read;
+    let mut waited = std::time::Duration::ZERO;
+    let step = std::time::Duration::from_millis(100);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if waited >= limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("the run did not end within {limit:?}");
+        }
+        std::thread::sleep(step);
+        waited += step;
+    };
+    let (mut out, mut err) = (String::new(), String::new());
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    (status.code(), out, err)
+}
+
+/// A unit that goes silent with its port still open: the host's watchdog calls the link
+/// lost, the run ends with exit code 1 and a valid file instead of "link ok" to the end.
+#[test]
+fn a_silent_unit_is_a_lost_link() {
+    let _one = PTY.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = temp_dir("silent-unit");
+    let (_unit, path) = start_unit(&["--unplug-after-s", "3"]);
+    let child = bin()
+        .args([
+            "run",
+            "--serial",
+            &path,
+            "--q-av-ul-s",
+            "0.15",
+            "--mean-factor",
+            "1",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "15",
+            "--reconnect-timeout-s",
+            "0",
+            "--json",
+            "--output",
+            "silent.mcap",
+        ])
+        .current_dir(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (code, out, err) = finish(child, std::time::Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("no frame from the unit"), "{err}");
+    assert!(err.contains("link lost"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("the summary");
+    let d = v["duration_s"].as_f64().unwrap();
+    assert!(d > 0.5 && d < 4.0, "data until the unit fell silent: {v}");
+    // The file is complete (its summary section readable).
+    pumpbench::record::Recording::open(dir.join("silent.mcap")).expect("a finished file");
+}
+
+/// A balance that never prints: reported while the run goes on, the run ends on time,
+/// uncalibrated, and says why (exit code 3).
+#[test]
+fn a_silent_balance_is_reported_and_the_run_ends_uncalibrated() {
+    let _one = PTY.lock().unwrap_or_else(|p| p.into_inner());
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let _enter = rt.enter();
+    // The balance's side of a pty pair, held open and silent.
+    let (_balance, slave) = tokio_serial::SerialStream::pair().expect("pty pair");
+    let balance_path = tokio_serial::SerialPort::name(&slave).expect("slave path");
+    let dir = temp_dir("silent-balance");
+    let (_unit, path) = start_unit(&[]);
+    let child = bin()
+        .args([
+            "run",
+            "--serial",
+            &path,
+            "--balance",
+            &balance_path,
+            "--mean-factor",
+            "1",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "7",
+            "--json",
+            "--output",
+            "b.mcap",
+        ])
+        .current_dir(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (code, out, err) = finish(child, std::time::Duration::from_secs(60));
+    assert_eq!(code, Some(3), "{err}");
+    assert!(
+        err.contains("no reading from the balance") && err.contains("for 5 s"),
+        "{err}"
+    );
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("the summary");
+    assert!(v["q_av_balance_ul_s"].is_null(), "{v}");
+    let note = v["q_av_note"].as_str().unwrap_or_default();
+    assert!(note.contains("no reading from the balance"), "{v}");
+    assert!(
+        v["samples"].as_u64().unwrap() > 5000,
+        "the run went on: {v}"
+    );
+}
