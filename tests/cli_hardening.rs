@@ -515,3 +515,102 @@ fn a_silent_balance_is_reported_and_the_run_ends_uncalibrated() {
         "the run went on: {v}"
     );
 }
+
+/// Every subcommand that writes files follows one rule: an output on an input is refused
+/// naming both, an existing output needs --overwrite, and nothing is touched before.
+#[test]
+fn every_writer_refuses_to_destroy_an_input_or_an_existing_file() {
+    let dir = temp_dir("writers");
+    std::fs::copy(recording(), dir.join("rec.mcap")).unwrap();
+    std::fs::write(dir.join("old.csv"), b"keep").unwrap();
+    std::fs::write(dir.join("cap.csv"), b"TIME,CH1,CH2\n0,1,1\n").unwrap();
+    let before = std::fs::read(dir.join("rec.mcap")).unwrap();
+    let cases: [(&[&str], &[&str]); 9] = [
+        (
+            &[
+                "export",
+                "rec.mcap",
+                "--topic",
+                "/signal/delta_p",
+                "--output",
+                "rec.mcap",
+            ],
+            &["--output", "FILE", "same file"],
+        ),
+        (
+            &[
+                "export",
+                "rec.mcap",
+                "--topic",
+                "/signal/delta_p",
+                "--output",
+                "old.csv",
+            ],
+            &["old.csv", "--overwrite"],
+        ),
+        (
+            &["plot", "rec.mcap", "--output", "rec.mcap"],
+            &["--output", "same file"],
+        ),
+        (
+            &["fit", "rec.mcap", "--each", "--table", "rec.mcap"],
+            &["--table", "same file"],
+        ),
+        (
+            &["fit", "rec.mcap", "--output", "old.csv"],
+            &["old.csv", "--overwrite"],
+        ),
+        (
+            &[
+                "import",
+                "cap.csv",
+                "--pump",
+                "I",
+                "--p0-kpa",
+                "30",
+                "--freq-hz",
+                "3",
+                "--q-av-ul-s",
+                "0.15",
+                "--output",
+                "cap.csv",
+            ],
+            &["--output", "same file"],
+        ),
+        (
+            &["model", "--csv", "old.csv"],
+            &["--csv", "old.csv", "--overwrite"],
+        ),
+        (
+            &["model", "--csv", "w.csv", "--plot", "w.csv"],
+            &["--plot", "--csv", "same file"],
+        ),
+        (
+            &[
+                "run",
+                "--sim",
+                "--duration",
+                "6",
+                "--output",
+                "new.mcap",
+                "--plot",
+                "old.csv",
+            ],
+            &["--plot", "--overwrite"],
+        ),
+    ];
+    for (args, says) in cases {
+        let (code, err) = run_in(&dir, args);
+        assert_eq!(code, Some(1), "{args:?}: {err}");
+        for s in says {
+            assert!(err.contains(s), "{args:?}: {err:?} lacks {s:?}");
+        }
+    }
+    assert_eq!(std::fs::read(dir.join("rec.mcap")).unwrap(), before);
+    assert_eq!(std::fs::read(dir.join("old.csv")).unwrap(), b"keep");
+    assert_eq!(
+        std::fs::read(dir.join("cap.csv")).unwrap(),
+        b"TIME,CH1,CH2\n0,1,1\n"
+    );
+    assert!(!dir.join("new.mcap").exists() && !dir.join("w.csv").exists());
+}

@@ -556,11 +556,44 @@ pub fn write_recording(
         .get("start_time_unix_ns")
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| Nanos::now_unix().0);
+    if path.exists() && !overwrite {
+        return Err(RecordError::AlreadyExists {
+            path: path.to_path_buf(),
+        }
+        .into());
+    }
+    // Written under a temporary name beside the target and renamed when complete.
+    let name = path
+        .file_name()
+        .map_or_else(|| "recording".into(), |n| n.to_string_lossy().into_owned());
+    let temp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    let result = write_recording_to(&temp, imp, run_config, start);
+    match result {
+        Ok(summary) => {
+            std::fs::rename(&temp, path).map_err(|source| RecordError::Open {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            Ok(summary)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&temp);
+            Err(e)
+        }
+    }
+}
+
+fn write_recording_to(
+    path: &Path,
+    imp: &Imported,
+    run_config: BTreeMap<String, String>,
+    start: u64,
+) -> Result<crate::service::core::Summary, ImportError> {
     let rec = Recorder::create_with(
         path,
         &RunMetadata::default(),
         &RecorderOptions {
-            overwrite,
+            overwrite: true,
             ..RecorderOptions::default()
         },
     )?;

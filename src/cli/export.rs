@@ -45,6 +45,12 @@ pub fn run(a: ExportArgs) -> Result<u8> {
             bail!("--topic {t} is given twice");
         }
     }
+    if a.output.as_os_str() != "-" {
+        super::paths::refuse_clashes(
+            &[("FILE", a.file.as_path())],
+            &[("--output", Some(a.output.as_path()))],
+        )?;
+    }
     let Format::Csv = a.format;
     let report = if a.output.as_os_str() == "-" {
         let stdout = std::io::stdout();

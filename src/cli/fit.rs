@@ -137,6 +137,20 @@ pub fn run(a: FitArgs) -> Result<u8> {
     if a.table.is_some() && !a.each {
         bail!("--table is the per-recording table of --each");
     }
+    {
+        let mut inputs: Vec<(&str, &std::path::Path)> =
+            a.files.iter().map(|f| ("FILES", f.as_path())).collect();
+        if let Some(c) = &a.config {
+            inputs.push(("--config", c.as_path()));
+        }
+        super::paths::refuse_clashes(
+            &inputs,
+            &[
+                ("--output", a.output.as_deref()),
+                ("--table", a.table.as_deref()),
+            ],
+        )?;
+    }
     for out in [a.output.as_ref(), a.table.as_ref()].into_iter().flatten() {
         if out.exists() && !a.overwrite {
             bail!(

@@ -86,6 +86,16 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             a.balance_interval_s
         );
     }
+    {
+        let mut inputs = vec![("FILE", a.file.as_path())];
+        if let Some(b) = &a.balance {
+            inputs.push(("--balance", b.as_path()));
+        }
+        if let Some(c) = &a.config {
+            inputs.push(("--config", c.as_path()));
+        }
+        super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+    }
     if a.output.exists() && !a.overwrite {
         bail!(
             "{} already exists (give --overwrite to replace it)",

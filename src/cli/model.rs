@@ -91,6 +91,9 @@ pub struct ModelArgs {
     /// Sweep one parameter: `freq-hz=START:STOP:STEP` or `p0-kpa=START:STOP:STEP`.
     #[arg(long)]
     pub sweep: Option<String>,
+    /// Replace an existing --csv or --plot file.
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 fn parse_ln(s: &str) -> Result<LoadCoefficient, String> {
@@ -189,6 +192,21 @@ pub fn build_config(a: &PumpArgs) -> Result<ModelConfig> {
 
 /// Runs `pumpbench model`.
 pub fn run(a: ModelArgs) -> Result<()> {
+    let outputs = [("--csv", a.csv.as_deref()), ("--plot", a.plot.as_deref())];
+    let inputs: Vec<(&str, &Path)> =
+        a.p.config
+            .iter()
+            .map(|c| ("--config", c.as_path()))
+            .collect();
+    super::paths::refuse_clashes(&inputs, &outputs)?;
+    for (flag, path) in outputs {
+        if let Some(p) = path.filter(|p| p.exists() && !a.overwrite) {
+            bail!(
+                "{flag} {} already exists (give --overwrite to replace it)",
+                p.display()
+            );
+        }
+    }
     let cfg = build_config(&a.p)?;
     let settings = SimSettings {
         cycles: a.cycles,
@@ -220,10 +238,7 @@ pub fn run(a: ModelArgs) -> Result<()> {
         // does not grow with --cycles.
         let mut csv = match &a.csv {
             Some(path) => {
-                let mut w = std::io::BufWriter::new(
-                    std::fs::File::create(path)
-                        .with_context(|| format!("writing {}", path.display()))?,
-                );
+                let mut w = crate::analysis::output::AtomicFile::create(path, true)?;
                 writeln!(w, "{WAVEFORM_HEADER}")?;
                 Some((w, path))
             }
@@ -237,11 +252,11 @@ pub fn run(a: ModelArgs) -> Result<()> {
                 }
             }
         })?;
-        if let Some((mut w, path)) = csv {
+        if let Some((w, path)) = csv {
             if let Some(e) = failed {
                 return Err(e).with_context(|| format!("writing {}", path.display()));
             }
-            w.flush()
+            w.commit()
                 .with_context(|| format!("writing {}", path.display()))?;
         }
         let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
@@ -342,12 +357,12 @@ fn write_waveform_row(w: &mut impl Write, s: &PumpSample) -> std::io::Result<()>
 }
 
 fn write_waveforms_csv(path: &Path, r: &SimResult) -> Result<()> {
-    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let mut w = crate::analysis::output::AtomicFile::create(path, true)?;
     writeln!(w, "{WAVEFORM_HEADER}")?;
     for s in &r.samples {
         write_waveform_row(&mut w, s)?;
     }
-    w.flush()?;
+    w.commit()?;
     Ok(())
 }
 
@@ -472,9 +487,7 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
     }
     eprintln!();
     if let Some(path) = &a.csv {
-        let mut w = std::io::BufWriter::new(
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
-        );
+        let mut w = crate::analysis::output::AtomicFile::create(path, true)?;
         writeln!(
             w,
             "p0_kpa,freq_hz,q_av_ul_s,q_out_peak_ul_s,q_out_min_ul_s,stroke_nl"
@@ -486,7 +499,7 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
                 s.q_av_ul_s, s.q_out_peak_ul_s, s.q_out_min_ul_s, s.stroke_nl
             )?;
         }
-        w.flush()?;
+        w.commit()?;
     }
     let mut out = std::io::stdout().lock();
     if a.json {

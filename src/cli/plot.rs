@@ -44,8 +44,34 @@ const FLOW_COLORS: [RGBColor; 6] = [
     RGBColor(227, 119, 194),
 ];
 
-/// Writes a two-panel plot of `series` to `path` (`.svg` or `.png`, by extension).
+/// Writes a two-panel plot of `series` to `path` (`.svg` or `.png`, by extension), under a
+/// temporary name in the same folder renamed into place when complete.
 pub fn write_plot(path: &Path, title: &str, series: &PlotData) -> anyhow::Result<()> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .filter(|e| PLOT_EXTENSIONS.contains(&e.as_str()));
+    let Some(ext) = ext else {
+        // The error names the allowed extensions.
+        return write_plot_at(path, title, series);
+    };
+    let stem = path
+        .file_stem()
+        .map_or_else(|| "plot".into(), |n| n.to_string_lossy().into_owned());
+    let temp = path.with_file_name(format!(".{stem}.{}.tmp.{ext}", std::process::id()));
+    match write_plot_at(&temp, title, series) {
+        Ok(()) => {
+            std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&temp);
+            Err(e).with_context(|| format!("cannot write {}", path.display()))
+        }
+    }
+}
+
+fn write_plot_at(path: &Path, title: &str, series: &PlotData) -> anyhow::Result<()> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())

@@ -38,6 +38,14 @@ pub struct PlotArgs {
 
 /// Runs `pumpbench plot`.
 pub fn run(a: PlotArgs) -> Result<u8> {
+    {
+        let mut inputs: Vec<(&str, &std::path::Path)> =
+            a.files.iter().map(|f| ("FILES", f.as_path())).collect();
+        if let Some(f) = &a.fit {
+            inputs.push(("--fit", f.as_path()));
+        }
+        super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+    }
     let files = super::fit::expand_recordings(&a.files)?;
     let fit_text = match &a.fit {
         Some(p) => {

@@ -671,6 +671,12 @@ pub fn run(a: RunArgs) -> Result<u8> {
             ("--plot", a.plot.as_deref()),
         ],
     )?;
+    if let Some(p) = a.plot.as_deref().filter(|p| p.exists() && !a.overwrite) {
+        bail!(
+            "--plot {} already exists (give --overwrite to replace it)",
+            p.display()
+        );
+    }
     let plot_events = Collected::default();
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
     if a.plot.is_some() {
