@@ -614,3 +614,54 @@ fn every_writer_refuses_to_destroy_an_input_or_an_existing_file() {
     );
     assert!(!dir.join("new.mcap").exists() && !dir.join("w.csv").exists());
 }
+
+/// Ctrl-C during the zero reading: the run stops cleanly (exit 130, not "link lost"),
+/// and the recording it names exists and is finished.
+#[test]
+fn an_interrupt_during_the_zero_reading_stops_cleanly() {
+    use std::io::{BufRead, BufReader};
+    let dir = temp_dir("zero-int");
+    let mut child = bin()
+        .args([
+            "run",
+            "--sim",
+            "--zero-s",
+            "30",
+            "--duration",
+            "10",
+            "--json",
+            "--output",
+            "z.mcap",
+        ])
+        .current_dir(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        if err.read_line(&mut line).unwrap() == 0 {
+            panic!("the run ended before its zero reading: {seen}");
+        }
+        seen.push_str(&line);
+        if line.starts_with("zero reading") {
+            break;
+        }
+    }
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut err, &mut rest).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "{seen}{rest}");
+    assert!(!rest.contains("link lost"), "{rest}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the summary");
+    assert_eq!(v["cycles"], 0);
+    pumpbench::record::Recording::open(dir.join("z.mcap")).expect("a finished file");
+}

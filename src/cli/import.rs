@@ -102,6 +102,17 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             a.output.display()
         );
     }
+    // The capture is read whole: its size is checked against that memory budget first.
+    const MAX_CAPTURE_BYTES: u64 = 2 << 30;
+    let size = std::fs::metadata(&a.file)
+        .with_context(|| format!("reading {}", a.file.display()))?
+        .len();
+    if size > MAX_CAPTURE_BYTES {
+        bail!(
+            "{} is {size} bytes; import reads a capture whole, at most {MAX_CAPTURE_BYTES} bytes (2 GiB): split the capture",
+            a.file.display()
+        );
+    }
     let text = std::fs::read_to_string(&a.file)
         .with_context(|| format!("reading {}", a.file.display()))?;
     let cap = parse_capture(&text).with_context(|| format!("{}", a.file.display()))?;

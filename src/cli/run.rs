@@ -626,22 +626,28 @@ pub(super) fn listen_for_signals(
     let got = std::sync::Arc::new(AtomicI32::new(0));
     let flag = got.clone();
     // A small runtime of its own, so that the run's clock (real or virtual) is not involved.
+    // The handlers are installed before this returns, so that a signal at any later
+    // moment stops the run cleanly.
+    use tokio::signal::unix::{signal, SignalKind};
+    let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .build()
+    else {
+        return got;
+    };
+    let handlers = {
+        let _in = rt.enter();
+        (
+            signal(SignalKind::interrupt()),
+            signal(SignalKind::terminate()),
+            signal(SignalKind::hangup()),
+        )
+    };
+    let (Ok(mut int), Ok(mut term), Ok(mut hup)) = handlers else {
+        return got;
+    };
     std::thread::spawn(move || {
-        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_io()
-            .build()
-        else {
-            return;
-        };
         rt.block_on(async move {
-            use tokio::signal::unix::{signal, SignalKind};
-            let (Ok(mut int), Ok(mut term), Ok(mut hup)) = (
-                signal(SignalKind::interrupt()),
-                signal(SignalKind::terminate()),
-                signal(SignalKind::hangup()),
-            ) else {
-                return;
-            };
             loop {
                 let n = tokio::select! {
                     _ = int.recv() => 2,

@@ -56,6 +56,9 @@ impl StatusLine {
 }
 
 impl Subscriber for StatusLine {
+    fn early(&self) -> bool {
+        true
+    }
     fn on_event(&mut self, _log_time: Nanos, ev: &RunEvent) {
         match ev {
             RunEvent::Progress(p) => self.offer(Line::Progress(p.clone())),

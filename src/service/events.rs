@@ -324,6 +324,13 @@ pub trait Subscriber: Send {
     fn poll_injected(&mut self) -> Option<RunEvent> {
         None
     }
+    /// Whether this subscriber takes the events before the origin as they happen (a
+    /// terminal status line: the zero reading may last a minute), with provisional times
+    /// (run time counted from the session's start, log time from the wall clock now),
+    /// instead of held and timed at the origin. Such a subscriber is not given them again.
+    fn early(&self) -> bool {
+        false
+    }
 }
 
 /// Events held back until the origin is known (bounded: the zero reading at the highest
@@ -477,23 +484,30 @@ impl EventBus {
         for (at, mut ev) in std::mem::take(&mut self.pending) {
             let t = self.resolve(at);
             ev.set_t_s(t);
-            self.deliver(start, &ev);
+            self.deliver_to(start, &ev, |s| !s.early());
         }
     }
 
     fn deliver(&mut self, start: RunStart, ev: &RunEvent) {
+        self.deliver_to(start, ev, |_| true);
+    }
+
+    /// Delivers `ev` to the subscribers `to` selects (and what they inject, to all of
+    /// those).
+    fn deliver_to(&mut self, start: RunStart, ev: &RunEvent, to: fn(&dyn Subscriber) -> bool) {
         let log_time = start.log_time(ev.t_s());
-        for s in &mut self.subscribers {
+        for s in self.subscribers.iter_mut().filter(|s| to(s.as_ref())) {
             s.on_event(log_time, ev);
         }
         let injected: Vec<RunEvent> = self
             .subscribers
             .iter_mut()
+            .filter(|s| to(s.as_ref()))
             .filter_map(|s| s.poll_injected())
             .collect();
         for mut e in injected {
             e.set_t_s(ev.t_s());
-            for s in &mut self.subscribers {
+            for s in self.subscribers.iter_mut().filter(|s| to(s.as_ref())) {
                 s.on_event(log_time, &e);
             }
         }
@@ -525,6 +539,25 @@ impl EventSink for EventBus {
                 self.deliver(start, &ev);
             }
             None => {
+                if self.subscribers.iter().any(|s| s.early()) {
+                    let mut early = ev.clone();
+                    early.set_t_s(self.resolve(at));
+                    let provisional = RunStart {
+                        unix_ns: self.wall_at_host0_ns,
+                    }
+                    .log_time(self.host_now_s)
+                    .0;
+                    let start = RunStart {
+                        unix_ns: provisional,
+                    };
+                    // log_time = provisional + t_s: keep it at "now".
+                    let start = RunStart {
+                        unix_ns: start
+                            .unix_ns
+                            .saturating_sub((early.t_s().max(0.0) * 1e9) as u64),
+                    };
+                    self.deliver_to(start, &early, |s| s.early());
+                }
                 if self.pending.len() >= MAX_PENDING {
                     if let Some(i) = self
                         .pending
@@ -638,6 +671,51 @@ mod tests {
     fn log_at(bus: &mut EventBus, host_s: f64, text: &str) {
         bus.set_host_now(host_s);
         bus.log(LogLevel::Info, "test", text);
+    }
+
+    /// A subscriber that wants the events before the origin as they happen.
+    struct Early(Collected);
+
+    impl Subscriber for Early {
+        fn early(&self) -> bool {
+            true
+        }
+        fn on_event(&mut self, log_time: Nanos, ev: &RunEvent) {
+            self.0 .0.lock().unwrap().push((log_time, ev.clone()));
+        }
+    }
+
+    #[test]
+    fn an_early_subscriber_sees_the_events_before_the_origin_at_once_and_once() {
+        let (early, held) = (Collected::default(), Collected::default());
+        let wall0 = 1_700_000_000_000_000_000;
+        let mut bus = EventBus::new(wall0, None);
+        bus.subscribe(Box::new(Early(early.clone())));
+        bus.subscribe(Box::new(Collector::new(held.clone(), |_| true)));
+        log_at(&mut bus, 0.5, "zero reading");
+        let now = early.take();
+        assert_eq!(now.len(), 1, "delivered at once");
+        assert_eq!(
+            now[0].0,
+            Nanos(wall0 + 500_000_000),
+            "log time: the wall clock now"
+        );
+        assert!(held.take().is_empty(), "the others wait for the origin");
+        bus.set_host_now(2.0);
+        bus.origin(10_000_000);
+        log_at(&mut bus, 3.0, "running");
+        let later: Vec<String> = early
+            .take()
+            .into_iter()
+            .filter_map(|(_, e)| match e {
+                RunEvent::Log(l) => Some(l.message),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(later, ["running"], "not given the held events again");
+        let all = held.take();
+        assert_eq!(all.len(), 2);
+        assert!((all[0].1.t_s() + 1.5).abs() < 1e-9, "timed at the origin");
     }
 
     #[test]

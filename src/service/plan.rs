@@ -394,8 +394,8 @@ pub fn execute(
     let recorder_stats = recorder.stats();
     let mut closed = recorder.close();
     if !placed.load(std::sync::atomic::Ordering::SeqCst) {
-        if matches!(end, SessionEnd::UnitRefused(_)) || core.summary().samples == 0 {
-            // The unit never pumped: an existing file stays as it was.
+        if matches!(end, SessionEnd::UnitRefused(_)) {
+            // The unit did not take the run: an existing file stays as it was.
             let _ = std::fs::remove_file(&temp);
         } else if let Err(source) = std::fs::rename(&temp, &plan.output) {
             closed = Err(RecordError::Open {
