@@ -665,3 +665,61 @@ fn an_interrupt_during_the_zero_reading_stops_cleanly() {
     assert_eq!(v["cycles"], 0);
     pumpbench::record::Recording::open(dir.join("z.mcap")).expect("a finished file");
 }
+
+/// The host believes the unit: a unit reporting another ADC resolution is refused before
+/// anything is measured, and a unit that vents itself mid-run ends the run like a lost
+/// link instead of "Completed".
+#[test]
+fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
+    let _one = PTY.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = temp_dir("unit-says");
+    let run = |path: &str, out: &str| {
+        bin()
+            .args([
+                "run",
+                "--serial",
+                path,
+                "--q-av-ul-s",
+                "0.15",
+                "--mean-factor",
+                "1",
+                "--freq-hz",
+                "5",
+                "--duration",
+                "12",
+                "--reconnect-timeout-s",
+                "0",
+                "--json",
+                "--output",
+                out,
+            ])
+            .current_dir(&dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    {
+        let (_unit, path) = start_unit(&["--adc-bits", "16"]);
+        let (code, _, err) = finish(run(&path, "a16.mcap"), std::time::Duration::from_secs(60));
+        assert_eq!(code, Some(1), "{err}");
+        assert!(
+            err.contains("16-bit ADC counts") && err.contains("12-bit"),
+            "{err}"
+        );
+        assert!(!dir.join("a16.mcap").exists(), "nothing recorded from it");
+    }
+    let (_unit, path) = start_unit(&["--self-vent-after-s", "4"]);
+    let (code, out, err) = finish(run(&path, "vent.mcap"), std::time::Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("vented its lines by itself"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("the summary");
+    assert!(v["duration_s"].as_f64().unwrap() < 6.0, "{v}");
+    let rec = pumpbench::record::Recording::open(dir.join("vent.mcap")).expect("a finished file");
+    let meta = rec.metadata().unwrap();
+    assert!(
+        !meta["run_config"].contains_key("pump_truth"),
+        "a real unit's pump has no known truth"
+    );
+    assert!(meta["run_config"].contains_key("pump_nominal"));
+}

@@ -520,7 +520,10 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         std::env::args().collect::<Vec<_>>().join(" "),
     );
     rc.insert("pump_nominal".into(), serde_json::to_string(&nominal)?);
-    rc.insert("pump_truth".into(), serde_json::to_string(&truth)?);
+    if a.sim {
+        // Only the simulated pump's truth is known; a real unit's recording has none.
+        rc.insert("pump_truth".into(), serde_json::to_string(&truth)?);
+    }
     rc.insert("p0_kpa".into(), (p0_pa / 1e3).to_string());
     rc.insert("freq_hz".into(), freq_hz.to_string());
     rc.insert(

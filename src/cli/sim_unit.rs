@@ -68,6 +68,14 @@ pub struct SimUnitArgs {
     /// Fault: add drift to a channel, `CH:V_PER_S` (channel 0–4), from power-on.
     #[arg(long, value_name = "CH:V_PER_S", value_parser = parse_drift)]
     pub drift: Vec<(usize, f64)>,
+    /// The unit's ADC resolution, bits (8–16; it reports it in HelloReply and its counts
+    /// use it).
+    #[arg(long, default_value_t = 12, value_name = "BITS")]
+    pub adc_bits: u8,
+    /// Fault: this many seconds after start the unit stops heeding heartbeats, so its
+    /// watchdog vents the lines mid-run (the link stays up).
+    #[arg(long, value_name = "S")]
+    pub self_vent_after_s: Option<f64>,
     /// Fault: the unit goes silent this many seconds after start.
     #[arg(long, value_name = "S")]
     pub unplug_after_s: Option<f64>,
@@ -124,6 +132,14 @@ impl SimUnitArgs {
         s.sensors.r_sense_pa_s_per_m3 = self.r_sense * 1e9;
         s.sensors.offset_pa = self.offset_pa;
         s.capabilities.max_sample_rate_hz = self.max_sample_rate_hz;
+        if !(8..=16).contains(&self.adc_bits) {
+            bail!(
+                "--adc-bits = {} is out of range; allowed [8, 16]",
+                self.adc_bits
+            );
+        }
+        s.capabilities.adc_bits = self.adc_bits;
+        s.sensors.adc.bits = u32::from(self.adc_bits);
         s.capabilities.has_can = self.can.is_some();
         s.capabilities.has_serial = self.pty;
         s.faults.drop_tx_every = self.drop_every;
@@ -134,6 +150,12 @@ impl SimUnitArgs {
         }
         for &(ch, v) in &self.drift {
             s.faults.drift_v_per_s[ch] = v;
+        }
+        if let Some(after) = self.self_vent_after_s {
+            if !(after.is_finite() && after >= 0.0) {
+                bail!("--self-vent-after-s {after} must be ≥ 0");
+            }
+            s.faults.heartbeat_deaf_from = Some(UnitMicros((after * 1e6).round() as u64));
         }
         if let Some(after) = self.unplug_after_s {
             if !(after.is_finite() && after >= 0.0) {

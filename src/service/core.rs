@@ -459,6 +459,11 @@ impl HostCore {
         Ok(())
     }
 
+    /// The resolution the signal chain reads counts with, bits.
+    pub fn adc_bits(&self) -> u32 {
+        self.cfg.chain.adc.bits
+    }
+
     /// A balance task reported a problem: kept (the first one) for the summary's
     /// `q_av_note` if Q_av stays unknown.
     pub fn note_balance_problem(&mut self, text: &str) {

@@ -129,6 +129,12 @@ pub enum Refusal {
         /// Ours.
         host: u16,
     },
+    /// The unit's reported capabilities do not fit the run (ADC resolution, channels,
+    /// rate, table length): the host will not misread its data.
+    Capabilities {
+        /// What does not fit, in words.
+        reason: String,
+    },
 }
 
 impl fmt::Display for Refusal {
@@ -145,6 +151,7 @@ impl fmt::Display for Refusal {
             Refusal::ProtocolVersion { unit, host } => {
                 write!(f, "the unit speaks protocol {unit}, the host {host}")
             }
+            Refusal::Capabilities { reason } => write!(f, "the unit cannot run this: {reason}"),
         }
     }
 }
@@ -374,6 +381,28 @@ impl Sequencer {
             return;
         }
         self.last_rx = now;
+        // A unit that vents its lines by itself while the sequence runs (its watchdog
+        // fired, or it reports Vented) no longer pumps: handled like a lost link.
+        if matches!(self.state, State::Running) {
+            let vented = match msg {
+                UnitMsg::Fault {
+                    code: firmware_protocol::FaultCode::WatchdogVent,
+                    ..
+                } => Some("its watchdog fired (Fault WatchdogVent)"),
+                UnitMsg::Status {
+                    state: firmware_protocol::RunState::Vented,
+                    ..
+                } => Some("its status says Vented"),
+                _ => None,
+            };
+            if let Some(why) = vented {
+                self.drop_link(
+                    now,
+                    format!("the unit vented its lines by itself: {why}; it no longer pumps"),
+                );
+                return;
+            }
+        }
         match (&self.state, msg) {
             (
                 State::Hello { .. },
@@ -502,16 +531,13 @@ impl Sequencer {
             && now >= self.last_rx + self.cfg.watchdog
         {
             let silent = now.saturating_sub(self.last_rx).as_secs_f64();
-            self.commands.push_back(Command::Disconnect);
-            self.lost_reason = format!(
-                "no frame from the unit for {silent:.1} s (the watchdog allows {:.1} s)",
-                self.cfg.watchdog.as_secs_f64()
+            self.drop_link(
+                now,
+                format!(
+                    "no frame from the unit for {silent:.1} s (the watchdog allows {:.1} s)",
+                    self.cfg.watchdog.as_secs_f64()
+                ),
             );
-            let reason = self.lost_reason.clone();
-            self.connected = false;
-            self.next_heartbeat = None;
-            self.state = State::Connecting;
-            self.lost(now, reason);
             return;
         }
         match self.state.clone() {
@@ -651,6 +677,24 @@ impl Sequencer {
             self.last_error = r.to_string();
             self.schedule_attempt(now);
         } else {
+            self.refused(now, r);
+        }
+    }
+
+    /// The host gives up on a connection that is still open (a silent or self-vented
+    /// unit): closed, and the reconnect path takes over.
+    fn drop_link(&mut self, now: Duration, reason: String) {
+        self.commands.push_back(Command::Disconnect);
+        self.lost_reason = reason.clone();
+        self.connected = false;
+        self.next_heartbeat = None;
+        self.state = State::Connecting;
+        self.lost(now, reason);
+    }
+
+    /// The shell found the unit unfit (its capabilities): refused like a Nack.
+    pub fn refuse(&mut self, now: Duration, r: Refusal) {
+        if !matches!(self.state, State::Done(_) | State::Stopping { .. }) {
             self.refused(now, r);
         }
     }

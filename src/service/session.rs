@@ -233,6 +233,7 @@ pub async fn run_session<C: Connector>(
         phase: Phase::Connecting,
         duration_s: seq_cfg.duration.map(|d| d.as_secs_f64()),
     };
+    let wanted = seq_cfg.unit_config.clone();
     let mut seq = Sequencer::new(seq_cfg);
     let mut conn: Option<Conn<C::Tx>> = None;
     let mut totals = Totals::default();
@@ -330,6 +331,11 @@ pub async fn run_session<C: Connector>(
                 if let UnitMsg::SampleBatch(b) = &msg {
                     bus.observe_unit(b.t_first_us.0);
                 }
+                if let UnitMsg::HelloReply { capabilities, .. } = &msg {
+                    if let Some(reason) = unfit(capabilities, &wanted, core.adc_bits()) {
+                        seq.refuse(t, super::sequencer::Refusal::Capabilities { reason });
+                    }
+                }
                 if let Err(e) = core.on_unit_msg(&msg, bus) {
                     bus.log(
                         LogLevel::Error,
@@ -403,6 +409,44 @@ fn msg_name(m: &HostMsg) -> &'static str {
         HostMsg::Vent => "Vent",
         HostMsg::Heartbeat { .. } => "Heartbeat",
     }
+}
+
+/// What in the unit's reported capabilities does not fit the run, if anything: the host
+/// reads counts with its own ADC resolution, and asks for channels, a rate and a table.
+pub fn unfit(
+    caps: &firmware_protocol::Capabilities,
+    wanted: &firmware_protocol::UnitConfig,
+    host_adc_bits: u32,
+) -> Option<String> {
+    if u32::from(caps.adc_bits) != host_adc_bits {
+        return Some(format!(
+            "it reports {}-bit ADC counts and the host's signal chain reads {host_adc_bits}-bit counts (V = counts · V_ref / (2^bits − 1)); its volts would be misread",
+            caps.adc_bits
+        ));
+    }
+    let highest = 8 - wanted.channel_mask.0.leading_zeros() as u8;
+    if caps.channel_count < highest {
+        return Some(format!(
+            "it has {} ADC channels and the run samples channel {} (mask {:#07b})",
+            caps.channel_count,
+            highest.saturating_sub(1),
+            wanted.channel_mask.0
+        ));
+    }
+    if wanted.sample_rate_hz > caps.max_sample_rate_hz {
+        return Some(format!(
+            "it samples at most {} Hz and the run asks {} Hz (--sample-rate-hz)",
+            caps.max_sample_rate_hz, wanted.sample_rate_hz
+        ));
+    }
+    if wanted.sequence.len() > usize::from(caps.max_sequence_steps) {
+        return Some(format!(
+            "it takes at most {} sequence steps and the run has {}",
+            caps.max_sequence_steps,
+            wanted.sequence.len()
+        ));
+    }
+    None
 }
 
 /// A balance reading: recorded, and into the core's Q_av fit.

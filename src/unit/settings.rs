@@ -89,6 +89,10 @@ pub struct Faults {
     pub rx_latency: Duration,
     /// From this unit time on, the link is unplugged (see [`Unplug`]).
     pub unplug_at: Option<UnitMicros>,
+    /// From this unit time on, received heartbeats no longer re-arm the watchdog, which
+    /// then vents the lines by itself (`Fault{WatchdogVent}`, state Vented) while the
+    /// link stays up: a unit that stops pumping mid-run.
+    pub heartbeat_deaf_from: Option<UnitMicros>,
     /// How the unplugged link behaves.
     pub unplug: Unplug,
 }

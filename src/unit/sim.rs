@@ -547,6 +547,13 @@ impl SimUnit {
     // ----- time -----------------------------------------------------------------------
 
     fn rearm_watchdog(&mut self) {
+        if self
+            .faults
+            .heartbeat_deaf_from
+            .is_some_and(|t| self.now >= t.0)
+        {
+            return;
+        }
         self.watchdog_at = self.active.as_ref().and_then(|a| {
             let timeout_ms = a.config.heartbeat_timeout_ms;
             (timeout_ms > 0).then(|| {
