@@ -716,6 +716,41 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
     let v: serde_json::Value = serde_json::from_str(out.trim()).expect("the summary");
     assert!(v["duration_s"].as_f64().unwrap() < 6.0, "{v}");
     let rec = pumpbench::record::Recording::open(dir.join("vent.mcap")).expect("a finished file");
+    drop(_unit);
+    // With reconnection allowed (the default), the run marks a gap, restarts the sequence
+    // on the same link and completes: exit code 3.
+    let (_unit2, path) = start_unit(&["--self-vent-after-s", "3"]);
+    let child = bin()
+        .args([
+            "run",
+            "--serial",
+            &path,
+            "--q-av-ul-s",
+            "0.15",
+            "--mean-factor",
+            "1",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "8",
+            "--json",
+            "--output",
+            "restart.mcap",
+        ])
+        .current_dir(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (code, out, err) = finish(child, std::time::Duration::from_secs(60));
+    assert_eq!(code, Some(3), "{err}");
+    assert!(
+        err.contains("restarting the sequence on the same link"),
+        "{err}"
+    );
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("the summary");
+    assert_eq!(v["gaps"], 1, "{v}");
+    assert!(v["cycles"].as_u64().unwrap() >= 3, "it pumped again: {v}");
     let meta = rec.metadata().unwrap();
     assert!(
         !meta["run_config"].contains_key("pump_truth"),

@@ -243,6 +243,9 @@ enum State {
     Done(SessionEnd),
 }
 
+/// How often a unit may vent itself in one run before the host gives up on it.
+pub const MAX_SELF_VENTS: u32 = 3;
+
 /// The sequencer.
 #[derive(Debug)]
 pub struct Sequencer {
@@ -261,6 +264,8 @@ pub struct Sequencer {
     run_deadline: Option<Duration>,
     /// Since when the link is down, and the connection attempts so far.
     down_since: Option<(Duration, u32)>,
+    /// Times the unit vented its lines by itself in this run.
+    self_vents: u32,
     /// The next wait between attempts (kept across attempts whose port opened but whose
     /// unit did not answer; reset when the sequence restarts).
     backoff: Option<Duration>,
@@ -285,6 +290,7 @@ impl Sequencer {
             started: false,
             run_deadline: None,
             down_since: None,
+            self_vents: 0,
             backoff: None,
             last_error: String::new(),
             lost_reason: String::new(),
@@ -396,10 +402,7 @@ impl Sequencer {
                 _ => None,
             };
             if let Some(why) = vented {
-                self.drop_link(
-                    now,
-                    format!("the unit vented its lines by itself: {why}; it no longer pumps"),
-                );
+                self.vented_by_unit(now, format!("the unit vented its lines by itself: {why}"));
                 return;
             }
         }
@@ -681,6 +684,33 @@ impl Sequencer {
         }
     }
 
+    /// The unit stopped pumping on its own while the link stays up: a gap like a lost
+    /// link's, then the sequence is restarted on the same link (Hello, Configure, warm-up,
+    /// Start), at most [`MAX_SELF_VENTS`] times a run. With `--reconnect-timeout-s 0`, or
+    /// before the run proper, the run ends instead.
+    fn vented_by_unit(&mut self, now: Duration, reason: String) {
+        self.self_vents += 1;
+        if !self.started || self.cfg.reconnect.give_up_after.is_zero() {
+            self.drop_link(now, format!("{reason}; it no longer pumps"));
+            return;
+        }
+        if self.self_vents > MAX_SELF_VENTS {
+            let text = format!("{reason}, {} times in this run; giving up", self.self_vents);
+            self.log(LogLevel::Error, format!("link lost: {text}"));
+            self.stop(now, SessionEnd::LinkLost(text));
+            return;
+        }
+        self.down_since = Some((now, 0));
+        self.lost_reason = reason.clone();
+        self.events.push_back(SeqEvent::LinkLost(reason.clone()));
+        self.log(
+            LogLevel::Warning,
+            format!("{reason}; restarting the sequence on the same link"),
+        );
+        self.state = State::Connecting;
+        self.handle_connected(now);
+    }
+
     /// The host gives up on a connection that is still open (a silent or self-vented
     /// unit): closed, and the reconnect path takes over.
     fn drop_link(&mut self, now: Duration, reason: String) {
@@ -905,6 +935,58 @@ mod tests {
         );
         assert!(s.started());
         s
+    }
+
+    #[test]
+    fn a_unit_that_vents_itself_is_restarted_on_the_same_link_then_given_up() {
+        let mut s = running();
+        let vent = UnitMsg::Fault {
+            t_unit_us: UnitMicros(6_000_000),
+            code: firmware_protocol::FaultCode::WatchdogVent,
+            detail: 0,
+        };
+        let mut t = 1100;
+        for round in 1..=MAX_SELF_VENTS {
+            s.handle_unit_msg(ms(t), &vent);
+            let c = sent(&mut s);
+            assert!(
+                matches!(c[..], [Command::Send(HostMsg::Hello { .. })]),
+                "round {round}: restarted in place, no Disconnect: {c:?}"
+            );
+            let ev: Vec<SeqEvent> = std::iter::from_fn(|| s.poll_event()).collect();
+            assert!(
+                ev.iter()
+                    .any(|e| matches!(e, SeqEvent::LinkLost(r) if r.contains("vented its lines"))),
+                "{ev:?}"
+            );
+            // The restart: Hello → Configure → warm-up edge → Start.
+            s.handle_unit_msg(ms(t + 10), &hello_reply());
+            assert!(matches!(
+                sent(&mut s)[..],
+                [Command::Send(HostMsg::Configure(_))]
+            ));
+            s.handle_unit_msg(ms(t + 20), &ack(CommandKind::Configure));
+            assert!(matches!(
+                sent(&mut s)[..],
+                [Command::Send(HostMsg::SetLinesNow { .. })]
+            ));
+            s.handle_unit_msg(ms(t + 30), &edge(7_000_000 + u64::from(round), 6));
+            let c = sent(&mut s);
+            assert!(
+                matches!(c[..], [Command::Send(HostMsg::Start { .. })]),
+                "{c:?}"
+            );
+            t += 200;
+        }
+        s.handle_unit_msg(ms(t), &vent);
+        let c = sent(&mut s);
+        assert!(c.contains(&Command::Send(HostMsg::Stop)), "given up: {c:?}");
+        s.handle_timeout(ms(t + 5_000));
+        assert!(
+            matches!(s.outcome(), Some(SessionEnd::LinkLost(r)) if r.contains("times in this run")),
+            "{:?}",
+            s.outcome()
+        );
     }
 
     #[test]
