@@ -1,8 +1,10 @@
-//! Fitting the model's parameters to a recording: the host core is replayed over the
-//! recorded inputs with trial parameters, and the RMS of measured − model Q(t) over the
-//! steady whole cycles (the same samples `run` reports as `q_rms_diff_ul_s`) is minimised by
-//! Nelder–Mead over ln(parameter / nominal), so every parameter stays positive and steps
-//! are relative.
+//! Fitting the model's parameters to a recording: the RMS of measured − model Q(t) over the
+//! steady whole cycles (the same samples `run` reports as `q_rms_diff_ul_s`), as a replay of
+//! the host core with trial parameters would compute it, is minimised by Nelder–Mead over
+//! ln(parameter / nominal), so every parameter stays positive and steps are relative. The
+//! host core is replayed once per recording, recording what it does with its model; each
+//! evaluation then runs only the model of the trial pump over that trace
+//! ([`series::Prepared`], [`crate::service::trace`]).
 
 pub mod config;
 pub mod nelder_mead;
@@ -226,7 +228,9 @@ pub struct FitReport {
     pub identifiable: bool,
     /// Identifiability warnings (empty when none).
     pub warnings: Vec<String>,
-    /// Replays of the recordings in all (objective and Jacobian).
+    /// Passes over the recordings in all: one replay of the host core per recording (which
+    /// records the model's part, `series::Prepared`) plus the model's runs over it for the
+    /// objective and the Jacobian.
     pub replays: usize,
     /// Each recording's part.
     pub recordings: Vec<RecordingFit>,
@@ -394,21 +398,32 @@ pub fn fit_joint(
         }
         pump
     };
+    // Each recording replayed once through the host core, recording its model's part; every
+    // evaluation below runs only the model over that trace (`series::Prepared`).
+    let prepared = parallel_map(data.len(), threads, |i| {
+        series::prepare(data[i].cfg, data[i].inputs)
+    })
+    .into_iter()
+    .collect::<Result<Vec<_>, _>>()?;
+    let mut replays = data.len();
+    // Threads: across the recordings first, the rest to each run's membranes.
+    let split = |jobs: usize| {
+        let outer = threads.clamp(1, jobs.max(1));
+        (outer, (threads / outer).max(1))
+    };
     let summaries = |x: &[f64]| -> Result<Option<Vec<Summary>>, FitError> {
         let pumps: Vec<Pump> = data.iter().map(|d| pump_at(d, x)).collect();
         if pumps.iter().any(|p| p.validate().is_err()) {
             return Ok(None);
         }
-        let out = parallel_map(data.len(), threads, |i| {
-            series::replay_summary(data[i].cfg, &pumps[i], data[i].inputs)
-        });
+        let (outer, inner) = split(data.len());
+        let out = parallel_map(data.len(), outer, |i| prepared[i].summary(&pumps[i], inner));
         Ok(Some(out.into_iter().collect::<Result<Vec<_>, _>>()?))
     };
     // The simplex starts at the nominal point (x = 0) and never drops its best vertex, so
-    // the first replay is the nominal one and the best replay seen is the fitted one.
+    // the first evaluation is the nominal one and the best evaluation seen is the fitted one.
     let mut first: Option<Vec<Summary>> = None;
     let mut count = 0usize;
-    let mut replays = 0usize;
     let mut best = f64::INFINITY;
     let min = nelder_mead::minimize(
         |x| {
@@ -438,7 +453,8 @@ pub fn fit_joint(
     let p = params.len();
     let h = JACOBIAN_STEP;
     let n_var = 2 * p + 1;
-    let jobs = parallel_map(data.len() * n_var, threads, |k| {
+    let (outer, inner) = split(data.len() * n_var);
+    let jobs = parallel_map(data.len() * n_var, outer, |k| {
         let (r, v) = (k / n_var, k % n_var);
         let mut x = min.x.clone();
         if v > 0 {
@@ -446,7 +462,7 @@ pub fn fit_joint(
             x[j] += if v % 2 == 1 { h } else { -h };
         }
         let pump = pump_at(&data[r], &x);
-        series::replay_series(data[r].cfg, &pump, data[r].inputs)
+        prepared[r].series(&pump, inner)
     });
     replays += jobs.len();
     let jobs = jobs.into_iter().collect::<Result<Vec<_>, _>>()?;

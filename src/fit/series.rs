@@ -4,12 +4,18 @@
 //! This module holds the fit's only [`EventSink`]: with `collect` off it drops everything (the
 //! objective replays need only the core's summary), with it on it keeps `/signal/q_measured`
 //! and `/model/q` by their `t_s` fields (never by the log time).
+//!
+//! Two ways to the same numbers: [`replay_summary`] and [`replay_series`] replay the whole
+//! host core with the trial pump; [`Prepared`] replays it once, recording what the core does
+//! with its model ([`ModelTrace`]), and then runs only the model for each trial pump (the
+//! fit's path; `tests/fit_fast_path.rs` checks that both agree).
 
 use crate::model::pump::Pump;
 use crate::record::topics::{LinePressures, ModelQ, QMeasured};
 use crate::service::core::{CoreConfig, CoreError, HostCore, Summary};
 use crate::service::events::{At, EventSink, RunEvent};
 use crate::service::inputs::{feed, CoreInput};
+use crate::service::trace::ModelTrace;
 
 /// The fit's sink: drops every event, or keeps the measured and model Q samples.
 #[derive(Default)]
@@ -87,15 +93,82 @@ pub fn replay_series(
     // nothing by it, and the records the core builds cost 10× less than at full rate.
     c.decimate = c.decimate.clamp(1, 10);
     let period_s = cycle_period_s(&c);
-    let first = c.calibrator.first_steady_cycle as f64;
+    let first = f64::from(c.calibrator.first_steady_cycle);
     let mut core = HostCore::new(c)?;
     let mut sink = Collector::collecting(false);
     feed(&mut core, inputs, &mut sink)?;
     let summary = core.summary();
-    Ok((
+    let model: Vec<f64> = sink.model.iter().map(|m| m.q_out_ul_s).collect();
+    Ok((summary, select(&sink.measured, &model, period_s, first)))
+}
+
+/// A recording prepared for the fit: the host core replayed once with the nominal pump,
+/// recording its model's part; each evaluation then runs only the model of the trial pump
+/// over the trace (no signal chain, no calibration, the outlet flow only where it is
+/// compared or recorded).
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    trace: ModelTrace,
+    /// The nominal replay's summary: everything in it but the model's fields is the same
+    /// for every pump.
+    summary: Summary,
+    period_s: f64,
+    first_steady: f64,
+}
+
+/// Replays `inputs` once through a core built from `cfg` (its nominal pump), recording the
+/// model trace, at the records' rate of [`replay_series`].
+pub fn prepare(cfg: &CoreConfig, inputs: &[CoreInput]) -> Result<Prepared, CoreError> {
+    let mut c = cfg.clone();
+    c.decimate = c.decimate.clamp(1, 10);
+    let period_s = cycle_period_s(&c);
+    let first_steady = f64::from(c.calibrator.first_steady_cycle);
+    let (options, p0_pa) = (c.options, c.drive.p0_pa);
+    let mut core = HostCore::new(c)?;
+    core.record_model_trace();
+    feed(&mut core, inputs, &mut Collector::default())?;
+    let summary = core.summary();
+    let trace = core
+        .take_model_trace()
+        .unwrap_or_else(|| ModelTrace::new(options, p0_pa, 1e-3));
+    Ok(Prepared {
+        trace,
         summary,
-        select(&sink.measured, &sink.model, period_s, first),
-    ))
+        period_s,
+        first_steady,
+    })
+}
+
+impl Prepared {
+    /// As [`replay_summary`] with `pump`, from the trace (its membranes on up to
+    /// `threads` threads).
+    pub fn summary(&self, pump: &Pump, threads: usize) -> Result<Summary, CoreError> {
+        let r = self.trace.run(pump, false, threads)?;
+        let mut s = self.summary.clone();
+        s.q_rms_diff_ul_s = r.q_rms_diff_ul_s;
+        s.q_av_model_ul_s = r.q_av_model_ul_s;
+        Ok(s)
+    }
+
+    /// As [`replay_series`] with `pump`, from the trace.
+    pub fn series(&self, pump: &Pump, threads: usize) -> Result<(Summary, Series), CoreError> {
+        let r = self.trace.run(pump, true, threads)?;
+        let mut s = self.summary.clone();
+        s.q_rms_diff_ul_s = r.q_rms_diff_ul_s;
+        s.q_av_model_ul_s = r.q_av_model_ul_s;
+        let series = select(
+            self.trace.records(),
+            &r.record_q_ul_s,
+            self.period_s,
+            self.first_steady,
+        );
+        Ok((s, series))
+    }
+
+    /// The model operations each evaluation runs (about two per sample).
+    pub fn trace_len(&self) -> usize {
+        self.trace.len()
+    }
 }
 
 /// One cycle, s: the sequence's steps at the step rate.
@@ -105,7 +178,7 @@ pub fn cycle_period_s(cfg: &CoreConfig) -> f64 {
 
 /// The calibrated samples of the whole cycles from table cycle `first_steady` on. Run time 0
 /// is the warm-up edge; table cycle c spans [(c + 1)·T, (c + 2)·T).
-fn select(q: &[QMeasured], m: &[ModelQ], period_s: f64, first_steady: f64) -> Series {
+fn select(q: &[QMeasured], m: &[f64], period_s: f64, first_steady: f64) -> Series {
     let mut s = Series::default();
     if period_s.is_nan() || period_s <= 0.0 {
         return s;
@@ -121,7 +194,7 @@ fn select(q: &[QMeasured], m: &[ModelQ], period_s: f64, first_steady: f64) -> Se
         let Some(q_ul_s) = a.q_ul_s.filter(|v| v.is_finite()) else {
             continue;
         };
-        if !a.calibrated || !b.q_out_ul_s.is_finite() {
+        if !a.calibrated || !b.is_finite() {
             continue;
         }
         let c = (a.t_s / period_s).floor() - 1.0;
@@ -137,7 +210,7 @@ fn select(q: &[QMeasured], m: &[ModelQ], period_s: f64, first_steady: f64) -> Se
         index = Some((c, k));
         s.t_s.push(a.t_s);
         s.q_measured_ul_s.push(q_ul_s);
-        s.q_model_ul_s.push(b.q_out_ul_s);
+        s.q_model_ul_s.push(*b);
         s.cycle.push(k);
     }
     s.cycles = index.map_or(0, |(_, k)| k + 1);
@@ -171,6 +244,7 @@ mod tests {
         }
         // Run time 0..5.4 s: table cycle 0 is [1, 2), steady from cycle 1: [2, 3), [3, 4);
         // [4, 5) ends at 5 ≤ 5.4 so it is whole; [5, 6) is not.
+        let m: Vec<f64> = m.iter().map(|x| x.q_out_ul_s).collect();
         let s = select(&q, &m, period, 1.0);
         assert_eq!(s.cycles, 3);
         assert_eq!(s.t_s.len(), 29, "sample 31 (t = 3.1) is uncalibrated");

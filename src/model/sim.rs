@@ -88,6 +88,12 @@ impl PumpModel {
         &self.membranes
     }
 
+    /// The membranes [V1, C, V2], taken apart (each runs on its own: they share nothing
+    /// but the routing, which is applied to their outputs).
+    pub fn into_membranes(self) -> [MembraneModel; 3] {
+        self.membranes
+    }
+
     /// Commands all three lines at the current time (true = +p0).
     pub fn command(&mut self, states: [bool; 3]) {
         for (m, &s) in self.membranes.iter_mut().zip(states.iter()) {

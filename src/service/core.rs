@@ -15,6 +15,7 @@ use crate::record::topics::{
     UnitStatus, UnitStep,
 };
 use crate::service::events::{At, EventSink, RunEvent};
+use crate::service::trace::{ModelOp, ModelTrace};
 use crate::signal::calib::{Calibrator, CalibratorSettings, RmsDiff};
 use crate::signal::chain::{
     ChannelLayout, SensorChain, SensorChainSettings, ZeroReading, ZeroSettings,
@@ -170,6 +171,8 @@ pub struct HostCore {
     steady_from_cycle: u32,
     /// The gaps so far: (run time of the last sample before, run time of the restart), s.
     gaps: Vec<(f64, f64)>,
+    /// What the core does with its model, when asked for (the fit's fast path).
+    trace: Option<ModelTrace>,
 }
 
 /// How much later than the host's wall-clock gap the restart edge may come on a unit
@@ -273,6 +276,7 @@ impl HostCore {
             cycle_base: 0,
             steady_from_cycle: cfg.calibrator.first_steady_cycle,
             gaps: Vec::new(),
+            trace: None,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -281,6 +285,37 @@ impl HostCore {
             }
             Ok(c)
         })
+    }
+
+    /// From now on, records everything the core does with its live model, for
+    /// [`HostCore::take_model_trace`] (call it before the first input). The core's own
+    /// results are unchanged.
+    pub fn record_model_trace(&mut self) {
+        self.trace = Some(ModelTrace::new(
+            self.cfg.options,
+            self.cfg.drive.p0_pa,
+            self.cfg.model_step_s.clamp(1e-6, 1e-3),
+        ));
+    }
+
+    /// The model trace recorded since [`HostCore::record_model_trace`] (None: not asked
+    /// for), to be re-run with other parameters ([`ModelTrace::run`]).
+    pub fn take_model_trace(&mut self) -> Option<ModelTrace> {
+        let mut t = self.trace.take()?;
+        t.committed_s = self.committed_s;
+        Some(t)
+    }
+
+    fn trace(&mut self, op: ModelOp) {
+        if let Some(t) = self.trace.as_mut() {
+            t.ops.push(op);
+        }
+    }
+
+    /// The live model advanced to run time `t_s` (recorded in the trace).
+    fn advance_model(&mut self, t_s: f64) {
+        self.model.advance_to(t_s);
+        self.trace(ModelOp::Advance(t_s));
     }
 
     /// Sets the run's origin (unit time of the first commanded edge), µs.
@@ -336,7 +371,7 @@ impl HostCore {
         self.cycle_open = None;
         self.discard_open_cycle();
         if t >= self.model_volume_t1_s {
-            self.model.advance_to(t);
+            self.advance_model(t);
         }
         // The model keeps its lines as they were: whether the unit kept running its table or
         // vented on its watchdog is unknown until the link is back; the warm-up period after
@@ -402,6 +437,7 @@ impl HostCore {
     }
 
     fn discard_open_cycle(&mut self) {
+        self.trace(ModelOp::Discard);
         self.q_sum_open = 0.0;
         self.q_count_open = 0;
         self.dp_sum_open = 0.0;
@@ -638,7 +674,7 @@ impl HostCore {
             self.late_step_events += 1;
         }
         let t = t.max(self.model_volume_t1_s);
-        self.model.advance_to(t);
+        self.advance_model(t);
         self.account_model_volume();
         let mut cmd = self.model.commanded();
         for (c, s) in cmd.iter_mut().zip(states) {
@@ -647,6 +683,7 @@ impl HostCore {
             }
         }
         self.model.command(cmd);
+        self.trace(ModelOp::Command(cmd));
         self.current_states = cmd;
         if let Some((0, cycle_index)) = table {
             if let Some(open) = self.cycle_open {
@@ -658,6 +695,7 @@ impl HostCore {
                     self.dp_count += self.dp_count_open;
                     self.model_volume_m3 += self.model_volume_open_m3;
                     self.committed_s += t - self.cycle_open_t_s;
+                    self.trace(ModelOp::Commit);
                 }
             }
             self.discard_open_cycle();
@@ -691,14 +729,17 @@ impl HostCore {
     fn account_model_volume(&mut self) {
         let v = self.model.volumes_m3();
         let steady = self.cycle_open.is_some_and(|c| c >= self.steady_from_cycle);
+        let mut counted = [false; 3];
         if steady {
             let r = routes(self.current_states);
             for m in 0..3 {
                 if r[m] == crate::model::sequence::Route::Outlet {
+                    counted[m] = true;
                     self.model_volume_open_m3 += v[m] - self.last_model_volumes[m];
                 }
             }
         }
+        self.trace(ModelOp::Account(counted));
         self.model_volume_t1_s = self.model.membranes()[0].time_s();
         self.last_model_volumes = v;
     }
@@ -755,7 +796,7 @@ impl HostCore {
             self.last_sample_s = t;
             let c = self.calib.push(t, p.dp_pa)?;
             if t >= self.model_volume_t1_s {
-                self.model.advance_to(t);
+                self.advance_model(t);
             }
             let ms = self.model.sample();
             let steady = self.cycle_open.is_some_and(|c| c >= steady_from);
@@ -763,13 +804,35 @@ impl HostCore {
                 self.dp_sum_open += p.dp_pa;
                 self.dp_count_open += 1;
             }
+            let mut compared = None;
             if let (Some(q), true) = (c.q_m3_s, steady) {
                 self.q_sum_open += q;
                 self.q_count_open += 1;
-                self.rms.push(q / M3_PER_UL, ms.q_out_m3_s / M3_PER_UL);
+                let q_ul_s = q / M3_PER_UL;
+                compared = Some(q_ul_s);
+                self.rms.push(q_ul_s, ms.q_out_m3_s / M3_PER_UL);
             }
             self.decimate_phase += 1;
-            if self.decimate_phase >= self.cfg.decimate.max(1) {
+            let record = self.decimate_phase >= self.cfg.decimate.max(1);
+            if let Some(tr) = self.trace.as_mut() {
+                if record || compared.is_some() {
+                    let r = routes(self.model.commanded());
+                    tr.ops.push(ModelOp::Sample {
+                        outlet: r.map(|x| x == crate::model::sequence::Route::Outlet),
+                        record,
+                        compared: compared.is_some(),
+                        measured_ul_s: compared.unwrap_or(0.0),
+                    });
+                }
+                if record {
+                    tr.records.push(QMeasured {
+                        t_s: t,
+                        q_ul_s: c.q_m3_s.map(|q| q / M3_PER_UL),
+                        calibrated: c.q_m3_s.is_some(),
+                    });
+                }
+            }
+            if record {
                 self.decimate_phase = 0;
                 let n = At::Run(t);
                 let counts = &b.counts.as_slice()[i * cc..(i + 1) * cc];
