@@ -21,7 +21,7 @@
 //! fixed arrays sized [`MAX_MODES`] and [`CHEB_LEN`].
 
 use super::chebyshev::{
-    clenshaw, clenshaw_pair_t, clenshaw_t, clenshaw_with_derivative_t, u_of_xi, xi_of_u, CHEB_LEN,
+    clenshaw, clenshaw_t, clenshaw_with_derivative_t, u_of_xi, xi_of_u, CHEB_LEN,
 };
 use super::modes::{Mode, MAX_MODES};
 use super::oscillator::Propagator;
@@ -122,6 +122,9 @@ pub struct MembraneModel {
     /// Σ v_n ∫_{ξ0}^1 f_n ξ dξ and Σ g_n ∫_{ξ0}^1 f_n ξ dξ at the current state.
     tail_v: f64,
     tail_g: f64,
+    /// Whether `tail_g` belongs to the current state (the flow needs only `tail_v`, so a
+    /// contact solve leaves `tail_g` to the first volume read).
+    tail_g_fresh: bool,
     /// The last two contact radii (as u) with their times, for the Newton start.
     contact_history: [(f64, f64); 2],
     /// Line pressure (before the clamp) at `t_s`, Pa.
@@ -202,6 +205,7 @@ impl MembraneModel {
             contact_fresh: true,
             tail_v: 0.0,
             tail_g: 0.0,
+            tail_g_fresh: true,
             contact_history: [(f64::NAN, 0.0); 2],
             line_p_now: 0.0,
             surface_volume_m3: 0.0,
@@ -321,25 +325,24 @@ impl MembraneModel {
             self.contact_history = [(f64::NAN, 0.0); 2];
             self.tail_v = (0..n).map(|i| self.v[i] * self.integral[i]).sum();
             self.tail_g = (0..n).map(|i| self.g[i] * self.integral[i]).sum();
+            self.tail_g_fresh = true;
             return 0.0;
         }
-        // One pass over the tables: w and both tail series, in u = 2ξ² − 1.
+        // One pass over the tables: w and the velocity's tail series, in u = 2ξ² − 1 (the
+        // deflection's tail series waits for a volume read: `tail_g`).
         let len = self.even_len;
         let mut cw = [0.0; CHEB_LEN];
         let mut ctv = [0.0; CHEB_LEN];
-        let mut ctg = [0.0; CHEB_LEN];
         for i in 0..n {
             let (gi, vi) = (self.g[i], self.v[i]);
             let (shape, tail) = (&self.shape[i][..len], &self.tail[i][..len]);
-            for (((w, tv), tg), (&s, &t)) in cw[..len]
+            for ((w, tv), (&s, &t)) in cw[..len]
                 .iter_mut()
                 .zip(ctv[..len].iter_mut())
-                .zip(ctg[..len].iter_mut())
                 .zip(shape.iter().zip(tail.iter()))
             {
                 *w += gi * s;
                 *tv += vi * t;
-                *tg += gi * t;
             }
         }
         // r(u) = w(u) + z0: r(−1) < 0 (centre), r(1) = z0 > 0 (rim). Newton safeguarded by
@@ -383,10 +386,27 @@ impl MembraneModel {
         self.contact_u = x;
         self.contact_xi = xi_of_u(x);
         self.contact_history = [self.contact_history[1], (x, self.t_s)];
-        let (tv, tg) = clenshaw_pair_t(&ctv[..len], &ctg[..len], x);
-        self.tail_v = tv;
-        self.tail_g = tg;
+        self.tail_v = clenshaw_t(&ctv[..len], x);
+        self.tail_g_fresh = false;
         self.contact_xi
+    }
+
+    /// Σ g_n ∫_{ξ0}^1 f_n ξ dξ at the current state (after [`Self::update_contact`]).
+    fn tail_g(&mut self) -> f64 {
+        self.update_contact();
+        if !self.tail_g_fresh {
+            let len = self.even_len;
+            let mut ctg = [0.0; CHEB_LEN];
+            for i in 0..self.n {
+                let gi = self.g[i];
+                for (tg, &t) in ctg[..len].iter_mut().zip(self.tail[i][..len].iter()) {
+                    *tg += gi * t;
+                }
+            }
+            self.tail_g = clenshaw_t(&ctg[..len], self.contact_u);
+            self.tail_g_fresh = true;
+        }
+        self.tail_g
     }
 
     /// Volume flow Q_m at the current time, m³/s (positive = pushed out of the membrane's
@@ -426,11 +446,11 @@ impl MembraneModel {
         if self.flow_area == FlowArea::Surface {
             return self.surface_volume_m3;
         }
-        self.update_contact();
+        let tail_g = self.tail_g();
         let r = self.radius_m;
         // ξ0² = (u0 + 1)/2, exactly from u0 (0 without contact).
         let xi0_sq = 0.5 * (self.contact_u + 1.0);
-        let s = self.tail_g - self.channel_height_m * 0.5 * xi0_sq;
+        let s = tail_g - self.channel_height_m * 0.5 * xi0_sq;
         -2.0 * PI * r * r * s
     }
 

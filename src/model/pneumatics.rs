@@ -140,6 +140,9 @@ pub struct Line {
     u_guess: f64,
     /// Commanded state: Some(true) = +p0, Some(false) = −p0, None = never commanded.
     commanded: Option<bool>,
+    /// The current edge's breakpoints ([`Line::next_breakpoint`]): its end and its
+    /// crossing of 0 Pa (∞: none), fixed from the switch on.
+    breaks: [f64; 2],
 }
 
 impl Line {
@@ -153,6 +156,7 @@ impl Line {
             phase: Phase::Hold,
             u_guess: 0.0,
             commanded: None,
+            breaks: [f64::INFINITY; 2],
         }
     }
 
@@ -219,12 +223,11 @@ impl Line {
         } else {
             Phase::Falling { u0 }
         };
+        self.breaks = self.edge_breakpoints();
     }
 
-    /// Times after `after_s` where p(t) has a kink or a jump in a derivative that the
-    /// integrator must land on: the end of the current edge and, when `gauge_zero` is
-    /// set, the crossing of 0 Pa (where a valve's clamp to p ≤ 0 acts).
-    pub fn next_breakpoint(&self, after_s: f64, gauge_zero: bool) -> Option<f64> {
+    /// The end of the current edge and its crossing of 0 Pa (∞ where there is none).
+    fn edge_breakpoints(&self) -> [f64; 2] {
         let k = 7.0 / self.a_per_s;
         let u_half = u_from_zeta(0.5);
         let mut cands = [f64::INFINITY; 2];
@@ -232,17 +235,34 @@ impl Line {
             Phase::Hold => {}
             Phase::Rising { f0, .. } => {
                 cands[0] = self.t0_s + k * f0;
-                if gauge_zero && self.zeta0 < 0.5 {
+                if self.zeta0 < 0.5 {
                     cands[1] = self.t0_s + k * (f0 - f_up(u_half));
                 }
             }
             Phase::Falling { u0 } => {
                 cands[0] = self.t0_s + k * (1.0 - u0);
-                if gauge_zero && self.zeta0 > 0.5 {
+                if self.zeta0 > 0.5 {
                     cands[1] = self.t0_s + k * (u_half - u0);
                 }
             }
         }
+        cands
+    }
+
+    /// Times after `after_s` where p(t) has a kink or a jump in a derivative that the
+    /// integrator must land on: the end of the current edge and, when `gauge_zero` is
+    /// set, the crossing of 0 Pa (where a valve's clamp to p ≤ 0 acts).
+    pub fn next_breakpoint(&self, after_s: f64, gauge_zero: bool) -> Option<f64> {
+        // Both are fixed at the switch (`edge_breakpoints`); the crossing counts only for
+        // `gauge_zero`.
+        let cands = [
+            self.breaks[0],
+            if gauge_zero {
+                self.breaks[1]
+            } else {
+                f64::INFINITY
+            },
+        ];
         cands
             .into_iter()
             .filter(|&t| t > after_s && t.is_finite())

@@ -303,6 +303,7 @@ impl HostCore {
     pub fn take_model_trace(&mut self) -> Option<ModelTrace> {
         let mut t = self.trace.take()?;
         t.committed_s = self.committed_s;
+        t.finish();
         Some(t)
     }
 

@@ -74,6 +74,11 @@ pub struct ModelTrace {
     pub(crate) options: ModelOptions,
     pub(crate) p0_pa: f64,
     pub(crate) max_step_s: f64,
+    /// Per membrane, without and with the records: the flows it gives (None: it is not
+    /// needed at all), counted by [`ModelTrace::finish`].
+    flows: [[Option<usize>; 3]; 2],
+    /// Volume reads.
+    accounts: usize,
 }
 
 /// What a run of the trace gives: the model's side of the core's summary.
@@ -106,6 +111,50 @@ impl ModelTrace {
             options,
             p0_pa,
             max_step_s,
+            flows: [[None; 3]; 2],
+            accounts: 0,
+        }
+    }
+
+    /// Counts, once, what each run needs: which membranes and how many of their flows.
+    pub(crate) fn finish(&mut self) {
+        let mut flows = [[0usize; 3]; 2];
+        let mut needed = [[false; 3]; 2];
+        self.accounts = 0;
+        for op in &self.ops {
+            match *op {
+                ModelOp::Account(mask) => {
+                    self.accounts += 1;
+                    for r in 0..2 {
+                        for m in 0..3 {
+                            needed[r][m] |= mask[m];
+                        }
+                    }
+                }
+                ModelOp::Sample {
+                    outlet,
+                    record,
+                    compared,
+                    ..
+                } => {
+                    for r in 0..2 {
+                        if compared || (record && r == 1) {
+                            for m in 0..3 {
+                                if outlet[m] {
+                                    flows[r][m] += 1;
+                                    needed[r][m] = true;
+                                }
+                            }
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        for r in 0..2 {
+            for m in 0..3 {
+                self.flows[r][m] = needed[r][m].then_some(flows[r][m]);
+            }
         }
     }
 
@@ -124,39 +173,12 @@ impl ModelTrace {
         self.ops.is_empty()
     }
 
-    /// Whether membrane `m` contributes anything: routed to the outlet at some compared or
-    /// recorded sample or accounting. The others need not run at all.
-    fn needed(&self, m: usize, records: bool) -> bool {
-        self.ops.iter().any(|op| match *op {
-            ModelOp::Account(mask) => mask[m],
-            ModelOp::Sample {
-                outlet,
-                record,
-                compared,
-                ..
-            } => outlet[m] && (compared || (record && records)),
-            _ => false,
-        })
-    }
-
     /// Runs membrane `m` of a fresh model through the trace.
     fn run_membrane(&self, mut mb: MembraneModel, m: usize, records: bool) -> MembraneOut {
-        let (mut flows, mut accounts) = (0usize, 0usize);
-        for op in &self.ops {
-            match *op {
-                ModelOp::Account(_) => accounts += 1,
-                ModelOp::Sample {
-                    outlet,
-                    record,
-                    compared,
-                    ..
-                } if outlet[m] && (compared || (record && records)) => flows += 1,
-                _ => {}
-            }
-        }
+        let flows = self.flows[usize::from(records)][m].unwrap_or(0);
         let mut out = MembraneOut {
             flows_m3_s: Vec::with_capacity(flows),
-            volumes_m3: Vec::with_capacity(accounts),
+            volumes_m3: Vec::with_capacity(self.accounts),
         };
         // The hot loop: no allocation (both vectors have their final capacity).
         for op in &self.ops {
@@ -186,7 +208,9 @@ impl ModelTrace {
     pub fn run(&self, pump: &Pump, records: bool, threads: usize) -> Result<TraceRun, ParamError> {
         let model = PumpModel::new(pump, &self.options, self.p0_pa, self.max_step_s)?;
         let membranes = model.into_membranes();
-        let needed: Vec<usize> = (0..3).filter(|&m| self.needed(m, records)).collect();
+        let needed: Vec<usize> = (0..3)
+            .filter(|&m| self.flows[usize::from(records)][m].is_some())
+            .collect();
         let mut outs: [MembraneOut; 3] = Default::default();
         let threads = threads.clamp(1, needed.len().max(1));
         if threads == 1 {
