@@ -61,7 +61,10 @@ fn agree(what: &str, cfg: &CoreConfig, inputs: &[CoreInput]) -> Vec<f64> {
         let full = replay_summary(cfg, &pump, inputs).unwrap();
         let fast = prepared.summary(&pump, 1).unwrap();
         let fast2 = prepared.summary(&pump, 3).unwrap();
-        assert_eq!(fast, fast2, "{what} {f:?}: the thread count changed the result");
+        assert_eq!(
+            fast, fast2,
+            "{what} {f:?}: the thread count changed the result"
+        );
         let (a, b) = (objective(&full, 10.0), objective(&fast, 10.0));
         assert!(a.is_finite() && a > 0.0, "{what} {f:?}: objective {a}");
         assert!(

@@ -125,9 +125,9 @@ impl ModelTrace {
             match *op {
                 ModelOp::Account(mask) => {
                     self.accounts += 1;
-                    for r in 0..2 {
-                        for m in 0..3 {
-                            needed[r][m] |= mask[m];
+                    for need in &mut needed {
+                        for (n, counted) in need.iter_mut().zip(mask) {
+                            *n |= counted;
                         }
                     }
                 }
@@ -278,7 +278,11 @@ impl ModelTrace {
                     let mut q = 0.0f64;
                     for m in 0..3 {
                         if outlet[m] {
-                            q += outs[m].flows_m3_s.get(flow_at[m]).copied().unwrap_or(f64::NAN);
+                            q += outs[m]
+                                .flows_m3_s
+                                .get(flow_at[m])
+                                .copied()
+                                .unwrap_or(f64::NAN);
                             flow_at[m] += 1;
                         }
                     }
