@@ -56,6 +56,7 @@ pub fn write_plot(path: &Path, title: &str, series: &PlotData) -> anyhow::Result
         // The error names the allowed extensions.
         return write_plot_at(path, title, series);
     };
+    check(series)?;
     let stem = path
         .file_stem()
         .map_or_else(|| "plot".into(), |n| n.to_string_lossy().into_owned());
@@ -66,7 +67,7 @@ pub fn write_plot(path: &Path, title: &str, series: &PlotData) -> anyhow::Result
         }
         Err(e) => {
             let _ = std::fs::remove_file(&temp);
-            Err(e).with_context(|| format!("cannot write {}", path.display()))
+            Err(e)
         }
     }
 }
