@@ -406,3 +406,25 @@ fn surface_option_differs_by_a_few_percent_and_viscous_poisson_lowers_q_av() {
     assert!(vp < base && vp > 0.95 * base);
     assert!(paper > 1.05 * base);
 }
+
+/// Hours into a run the nominal step's propagator is still reused: t + h rounds by more
+/// than 1e-9 h after 512 s at h = 0.1 ms (10 kHz), and recomputing the propagator at every
+/// step made a 10 kHz run five times as costly after its first 8.5 minutes (issue 13).
+#[test]
+fn nominal_propagator_is_reused_late_in_a_long_run() {
+    let pump = Pump::preset(Preset::I);
+    let mut m = chamber_model(&pump, &ModelOptions::default(), 30e3, 1e-4);
+    m.command(true);
+    // The edge's breakpoints come early; afterwards only whole nominal steps.
+    m.advance_to(1.0);
+    let early = m.fresh_propagators();
+    // 600 s of 0.1 ms steps, advanced as the host core does (one call per sample).
+    let mut t = 1.0;
+    for k in 1..=6_000_000u64 {
+        t = 1.0 + k as f64 * 1e-4;
+        m.advance_to(t);
+    }
+    assert!((m.time_s() - t).abs() < 1e-9);
+    let late = m.fresh_propagators() - early;
+    assert!(late < 1_000, "{late} mode steps recomputed their propagator");
+}

@@ -108,8 +108,16 @@ def main() -> int:
         outside = [t for _, t in unit_times if not lo <= t <= hi]
         check("status and faults inside the run's time range", not outside,
               f"{len(unit_times)} in [{lo:.2f}, {hi:.2f}] s, {len(outside)} outside")
-    check("negative run times before the origin (zero reading)", not t_batch or min(t_batch) < 0,
-          f"first raw batch at {min(t_batch) if t_batch else 'none'} s")
+    part = int(meta.get("split", {}).get("index", "0"))
+    if part == 0:
+        check("negative run times before the origin (zero reading)", not t_batch or min(t_batch) < 0,
+              f"first raw batch at {min(t_batch) if t_batch else 'none'} s")
+    else:
+        # A later part of a split recording begins at a cycle start, after the origin.
+        t0 = float(meta["split"].get("t_start_s", "nan"))
+        check("a later part of a split recording starts at its split record's t_start_s",
+              not t_batch or min(t_batch) >= t0 - 1.0,
+              f"part {part}: first raw batch at {min(t_batch) if t_batch else 'none'} s, t_start_s {t0}")
 
     if len(sys.argv) > 2:
         _, other = read(sys.argv[2])

@@ -6,8 +6,10 @@
 //!   Q_av = slope / ρ,                 se(Q_av) = se(slope) / ρ
 //! ```
 //!
-//! Two-pass sums over the stored points (no cancellation from large t or m offsets; the
-//! residuals are formed explicitly, so exact data give se ≈ 0).
+//! Running sums, in constant memory however long the run (a day of 5 Hz readings is
+//! 432,000 points): Welford's updates of the means and of the centred sums Σ(t−t̄)²,
+//! Σ(t−t̄)(m−m̄), Σ(m−m̄)² (no cancellation from large t or m offsets), and
+//! Σ r² = Σ(m−m̄)² − slope·Σ(t−t̄)(m−m̄), clamped at 0, so exact data give se ≈ 0.
 
 use super::error::BalanceError;
 
@@ -58,11 +60,44 @@ pub struct QavEstimate {
     pub span_s: f64,
 }
 
-/// Collects (t, m) readings and fits the slope on demand.
+/// Welford's running means and centred sums of (t, m).
+#[derive(Debug, Clone, Copy, Default)]
+struct RunningSums {
+    n: usize,
+    t_mean: f64,
+    m_mean: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+    t_min: f64,
+    t_max: f64,
+}
+
+impl RunningSums {
+    fn push(&mut self, t: f64, m: f64) {
+        if self.n == 0 {
+            self.t_min = t;
+            self.t_max = t;
+        }
+        self.n += 1;
+        let nf = self.n as f64;
+        let dt = t - self.t_mean;
+        let dm = m - self.m_mean;
+        self.t_mean += dt / nf;
+        self.m_mean += dm / nf;
+        self.sxx += dt * (t - self.t_mean);
+        self.sxy += dt * (m - self.m_mean);
+        self.syy += dm * (m - self.m_mean);
+        self.t_min = self.t_min.min(t);
+        self.t_max = self.t_max.max(t);
+    }
+}
+
+/// Collects (t, m) readings into running sums and fits the slope on demand.
 #[derive(Debug, Clone, Default)]
 pub struct QavEstimator {
     settings: QavSettings,
-    points: Vec<(f64, f64)>,
+    sums: RunningSums,
     skipped_unsteady: u64,
     skipped_unstable: u64,
 }
@@ -119,13 +154,13 @@ impl QavEstimator {
             self.skipped_unstable += 1;
             return Ok(false);
         }
-        self.points.push((t_s, mass_kg));
+        self.sums.push(t_s, mass_kg);
         Ok(true)
     }
 
     /// Points kept so far.
     pub fn points(&self) -> usize {
-        self.points.len()
+        self.sums.n
     }
 
     /// Readings dropped as before `steady_from_s`, and as unstable.
@@ -135,7 +170,7 @@ impl QavEstimator {
 
     /// Forgets every point.
     pub fn clear(&mut self) {
-        self.points.clear();
+        self.sums = RunningSums::default();
         self.skipped_unsteady = 0;
         self.skipped_unstable = 0;
     }
@@ -143,7 +178,16 @@ impl QavEstimator {
     /// The least-squares fit; refuses fewer than [`MIN_FIT_POINTS`] points or points all
     /// at one time.
     pub fn estimate(&self) -> Result<QavEstimate, BalanceError> {
-        let n = self.points.len();
+        let RunningSums {
+            n,
+            t_mean,
+            m_mean,
+            sxx,
+            sxy,
+            syy,
+            t_min,
+            t_max,
+        } = self.sums;
         if n < MIN_FIT_POINTS {
             return Err(BalanceError::TooFewPoints {
                 points: n,
@@ -151,29 +195,11 @@ impl QavEstimator {
             });
         }
         let nf = n as f64;
-        let t_mean = self.points.iter().map(|p| p.0).sum::<f64>() / nf;
-        let m_mean = self.points.iter().map(|p| p.1).sum::<f64>() / nf;
-        let (mut sxx, mut sxy) = (0.0, 0.0);
-        let (mut t_min, mut t_max) = (f64::INFINITY, f64::NEG_INFINITY);
-        for &(t, m) in &self.points {
-            let dt = t - t_mean;
-            sxx += dt * dt;
-            sxy += dt * (m - m_mean);
-            t_min = t_min.min(t);
-            t_max = t_max.max(t);
-        }
-        if sxx.is_nan() || sxx <= 0.0 {
+        if sxx.is_nan() || sxx <= 0.0 || t_max <= t_min {
             return Err(BalanceError::DegenerateTimes { points: n });
         }
         let slope = sxy / sxx;
-        let ssr: f64 = self
-            .points
-            .iter()
-            .map(|&(t, m)| {
-                let r = (m - m_mean) - slope * (t - t_mean);
-                r * r
-            })
-            .sum();
+        let ssr = (syy - slope * sxy).max(0.0);
         let s = (ssr / (nf - 2.0)).sqrt();
         let se = s / sxx.sqrt();
         let rho = self.settings.water_density_kg_m3;
@@ -193,6 +219,39 @@ impl QavEstimator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The running sums against the two-pass formulas over a day of 5 Hz readings with
+    /// large offsets in t and m (a long run's balance: 24 h, 300 g in the beaker).
+    #[test]
+    fn running_sums_match_two_pass_over_a_day() {
+        let mut e = QavEstimator::new(QavSettings::default()).unwrap();
+        let mut pts = Vec::new();
+        let mut x = 12345u64;
+        for i in 0..432_000u64 {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let noise = ((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2e-7;
+            let t = 1e5 + i as f64 * 0.2;
+            let m = 0.3 + 6e-10 * t + noise;
+            e.push(t, m, true).unwrap();
+            pts.push((t, m));
+        }
+        let n = pts.len() as f64;
+        let tm = pts.iter().map(|p| p.0).sum::<f64>() / n;
+        let mm = pts.iter().map(|p| p.1).sum::<f64>() / n;
+        let sxx: f64 = pts.iter().map(|p| (p.0 - tm).powi(2)).sum();
+        let sxy: f64 = pts.iter().map(|p| (p.0 - tm) * (p.1 - mm)).sum();
+        let slope = sxy / sxx;
+        let ssr: f64 = pts
+            .iter()
+            .map(|p| ((p.1 - mm) - slope * (p.0 - tm)).powi(2))
+            .sum();
+        let se = (ssr / (n - 2.0)).sqrt() / sxx.sqrt();
+        let got = e.estimate().unwrap();
+        assert_eq!(got.points, 432_000);
+        assert!((got.slope_kg_s / slope - 1.0).abs() < 1e-9, "{got:?} vs {slope}");
+        assert!((got.slope_stderr_kg_s / se - 1.0).abs() < 1e-6, "{got:?} vs {se}");
+        assert!((got.span_s - 86_399.8).abs() < 1e-6);
+    }
 
     #[test]
     fn refuses_too_few_and_degenerate() {

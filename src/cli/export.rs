@@ -1,7 +1,7 @@
 //! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
 //! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
 
-use crate::analysis::export::{export_csv, ExportError};
+use crate::analysis::export::{export_csv, ExportError, ExportReport};
 use crate::analysis::output::AtomicFile;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
@@ -17,8 +17,10 @@ pub enum Format {
 /// Arguments of `pumpbench export`.
 #[derive(Debug, Args)]
 pub struct ExportArgs {
-    /// The recording.
-    pub file: PathBuf,
+    /// The recording: one file, or the parts of a split recording (or a folder holding
+    /// them), exported as one run: one header, the parts' rows in order.
+    #[arg(required = true, value_name = "FILE")]
+    pub files: Vec<PathBuf>,
     /// Topic to export (repeat for several: a `topic` column comes first), e.g.
     /// /signal/q_measured, /model/q, /signal/delta_p, /signal/volts, /lines/pressure,
     /// /unit/raw_batch, /unit/step, /balance/reading.
@@ -37,9 +39,18 @@ pub struct ExportArgs {
 
 /// Runs `pumpbench export`.
 pub fn run(a: ExportArgs) -> Result<u8> {
-    if !a.file.exists() {
-        bail!("{}: no such file", a.file.display());
-    }
+    let files = super::fit::expand_recordings(&a.files)?;
+    let runs = crate::service::inputs::group_runs(&files);
+    let [parts] = runs.as_slice() else {
+        bail!(
+            "{} runs given ({}): export takes one run, a file or the parts of one split recording",
+            runs.len(),
+            runs.iter()
+                .map(|r| r[0].display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    };
     for (i, t) in a.topics.iter().enumerate() {
         if a.topics[..i].contains(t) {
             bail!("--topic {t} is given twice");
@@ -49,24 +60,24 @@ pub fn run(a: ExportArgs) -> Result<u8> {
     let report = if a.output.as_os_str() == "-" {
         let stdout = std::io::stdout();
         let mut w = std::io::BufWriter::new(stdout.lock());
-        match export_csv(&a.file, &a.topics, &mut w) {
+        match export_parts(parts, &a.topics, &mut w) {
             // The reader closed the pipe (`| head`): not an error.
             Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
                 return Ok(0)
             }
-            r => r.with_context(|| format!("exporting {}", a.file.display()))?,
+            r => r.with_context(|| format!("exporting {}", parts[0].display()))?,
         }
     } else {
         let mut f = AtomicFile::create(&a.output, a.overwrite)?;
-        let r = export_csv(&a.file, &a.topics, &mut f)
-            .with_context(|| format!("exporting {}", a.file.display()))?;
+        let r = export_parts(parts, &a.topics, &mut f)
+            .with_context(|| format!("exporting {}", parts[0].display()))?;
         f.commit()?;
         r
     };
     if let Some(t) = &report.truncated {
         eprintln!(
             "warning: {} is unfinished (it ends {t}); exported the rows before that",
-            a.file.display()
+            parts[parts.len() - 1].display()
         );
     }
     if report.undecodable > 0 {
@@ -79,4 +90,52 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         eprintln!("{} rows → {}", report.rows, a.output.display());
     }
     Ok(0)
+}
+
+/// Exports the parts of one run in order: the first part's header, then every part's rows
+/// (each part has the same topics, hence the same header).
+fn export_parts(
+    parts: &[PathBuf],
+    topics: &[String],
+    out: &mut impl std::io::Write,
+) -> Result<ExportReport, ExportError> {
+    let mut total = ExportReport::default();
+    for (k, p) in parts.iter().enumerate() {
+        let r = if k == 0 {
+            export_csv(p, topics, out)
+        } else {
+            export_csv(p, topics, &mut SkipFirstLine { inner: out, done: false })
+        }?;
+        total.rows += r.rows;
+        for (t, n) in r.messages {
+            *total.messages.entry(t).or_default() += n;
+        }
+        total.undecodable += r.undecodable;
+        if r.truncated.is_some() {
+            total.truncated = r.truncated;
+        }
+    }
+    Ok(total)
+}
+
+/// Drops everything up to and including the first newline (a later part's header).
+struct SkipFirstLine<'a, W: std::io::Write> {
+    inner: &'a mut W,
+    done: bool,
+}
+
+impl<W: std::io::Write> std::io::Write for SkipFirstLine<'_, W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.done {
+            return self.inner.write(buf);
+        }
+        if let Some(i) = buf.iter().position(|&b| b == b'\n') {
+            self.done = true;
+            self.inner.write_all(&buf[i + 1..])?;
+        }
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
 }

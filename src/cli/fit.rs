@@ -151,9 +151,12 @@ pub fn run(a: FitArgs) -> Result<u8> {
         }
         None => None,
     };
-    let mut loaded = Vec::with_capacity(files.len());
-    for f in &files {
-        let mut data = crate::service::inputs::load_inputs(f)?;
+    // The parts of a split recording are one run (one dataset, named after part 0).
+    let runs = crate::service::inputs::group_runs(&files);
+    let files: Vec<PathBuf> = runs.iter().map(|r| r[0].clone()).collect();
+    let mut loaded = Vec::with_capacity(runs.len());
+    for run in &runs {
+        let mut data = crate::service::inputs::load_inputs_set(run)?;
         if a.first_fraction < 1.0 {
             let keep = (data.inputs.len() as f64 * a.first_fraction).ceil() as usize;
             data.inputs.truncate(keep);

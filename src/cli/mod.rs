@@ -11,6 +11,7 @@ pub mod plot_cmd;
 pub mod ports;
 pub mod replay;
 pub mod run;
+pub mod run_long;
 pub mod sim_unit;
 pub mod status;
 pub mod young;

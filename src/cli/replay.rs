@@ -6,7 +6,7 @@ use crate::record::topics::{DeltaP, ModelQ, QMeasured};
 use crate::record::{Recorder, RecorderOptions, RunMetadata, Topic};
 use crate::service::core::{HostCore, Summary};
 use crate::service::events::{Collected, Collector, EventBus, RunEvent};
-use crate::service::inputs::{feed, load_inputs};
+use crate::service::inputs::{feed, load_inputs_set};
 use crate::service::recording::RecorderSubscriber;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -18,8 +18,10 @@ use std::path::{Path, PathBuf};
 /// Arguments of `pumpbench replay`.
 #[derive(Debug, Args)]
 pub struct ReplayArgs {
-    /// The recording.
-    pub file: PathBuf,
+    /// The recording: one file, the parts of a split recording (`run-0000.mcap
+    /// run-0001.mcap …`, in any order) or a folder holding them, replayed as one run.
+    #[arg(required = true, value_name = "FILE")]
+    pub files: Vec<PathBuf>,
     /// Print the summary as JSON (the same object as `run --json`, plus the comparison).
     #[arg(long)]
     pub json: bool,
@@ -61,7 +63,16 @@ pub fn replay_file(
     path: &Path,
     output: Option<&Path>,
 ) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
-    let data = load_inputs(path)?;
+    replay_files(&[path.to_path_buf()], output)
+}
+
+/// Replays one run recorded in `paths` (one file, or the parts of a split recording) as
+/// [`replay_file`] does one file.
+pub fn replay_files(
+    paths: &[PathBuf],
+    output: Option<&Path>,
+) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
+    let data = load_inputs_set(paths)?;
     if let Some(w) = &data.warning {
         eprintln!("warning: {w}");
     }
@@ -82,7 +93,14 @@ pub fn replay_file(
     let mut bus = EventBus::new(data.start_unix_ns, Some(start.unwrap_or(0)));
     if let Some(r) = &out {
         let mut rc = data.run_config.clone();
-        rc.insert("replayed_from".into(), path.display().to_string());
+        rc.insert(
+            "replayed_from".into(),
+            paths
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(" "),
+        );
         bus.subscribe(Box::new(RecorderSubscriber::new(r.sender(), rc, true)));
     }
     let got = Collected::default();
@@ -98,7 +116,9 @@ pub fn replay_file(
     let mut summary = core.emit_summary("Replayed", &mut bus);
     bus.finish();
     drop(bus);
-    summary.output = path.display().to_string();
+    summary.output = paths
+        .first()
+        .map_or(String::new(), |p| p.display().to_string());
     summary.crc_errors = crc_errors;
     summary.dropped += link_dropped;
     let mut sink = Collect::default();
@@ -179,18 +199,31 @@ pub fn replay_file(
 
 /// Runs `pumpbench replay`.
 pub fn run(a: ReplayArgs) -> Result<u8> {
-    if !a.file.exists() {
-        bail!("{}: no such file", a.file.display());
-    }
+    let files = super::fit::expand_recordings(&a.files)?;
+    let runs = crate::service::inputs::group_runs(&files);
+    let [files] = runs.as_slice() else {
+        bail!(
+            "{} runs given ({}): replay takes one run, a file or the parts of one split recording",
+            runs.len(),
+            runs.iter()
+                .map(|r| r[0].display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    };
     let outputs = [
         ("--output", a.output.as_deref()),
         ("--csv", a.csv.as_deref()),
     ];
-    super::paths::refuse_clashes(&[("FILE", a.file.as_path())], &outputs)?;
+    let inputs: Vec<(&str, &Path)> = files.iter().map(|f| ("FILE", f.as_path())).collect();
+    super::paths::refuse_clashes(&inputs, &outputs)?;
     if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
-        return super::live::replay_live(&a.file, &a.live);
+        let [file] = files.as_slice() else {
+            bail!("--live and --foxglove replay one file; {} were given", files.len());
+        };
+        return super::live::replay_live(file, &a.live);
     }
-    let (report, q, model) = replay_file(&a.file, a.output.as_deref())?;
+    let (report, q, model) = replay_files(files, a.output.as_deref())?;
     if let Some(path) = &a.csv {
         let mut w = std::io::BufWriter::new(
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,

@@ -133,6 +133,9 @@ pub struct RunArgs {
     /// The live view (`--live`, `--live-control`, `--foxglove`).
     #[command(flatten)]
     pub live: super::live::LiveArgs,
+    /// Long runs: split recordings and the disk-space check.
+    #[command(flatten)]
+    pub long: super::run_long::LongRunArgs,
 }
 
 /// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
@@ -468,6 +471,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         clock,
         start_time_unix_ns,
         stats_period: Duration::from_secs(1),
+        split: a.long.split_policy(),
     };
     plan.validate()?;
     Ok(plan)
@@ -518,7 +522,7 @@ pub(super) fn listen_for_signals(
 /// Runs `pumpbench run`; returns the process exit code.
 pub fn run(a: RunArgs) -> Result<u8> {
     let plan = plan(&a)?;
-    let output = plan.output.clone();
+    let output = plan.first_file();
     super::paths::refuse_clashes(
         &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
         &[
@@ -529,12 +533,17 @@ pub fn run(a: RunArgs) -> Result<u8> {
     let plot_events = Collected::default();
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
     if a.plot.is_some() {
-        subscribers.push(Box::new(Collector::new(plot_events.clone(), |e| {
-            matches!(
-                e,
-                RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::Lines(_)
-            )
-        })));
+        // The last PLOT_WINDOW_S of the run at least (bounded memory on a day-long run).
+        subscribers.push(Box::new(Collector::latest(
+            plot_events.clone(),
+            |e| {
+                matches!(
+                    e,
+                    RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::Lines(_)
+                )
+            },
+            3 * PLOT_ROWS_PER_S * PLOT_WINDOW_S,
+        )));
     }
     let cancel = CancellationToken::new();
     let (live, live_subscribers) = super::live::start_for_run(
@@ -594,6 +603,11 @@ pub fn run(a: RunArgs) -> Result<u8> {
         _ => 0,
     })
 }
+
+/// `run --plot` draws at least the run's last this many seconds (all of a shorter run).
+const PLOT_WINDOW_S: usize = 600;
+/// Rows per second on the decimated topics the plot draws (sample rate / decimation).
+const PLOT_ROWS_PER_S: usize = 100;
 
 fn print_result(s: &Summary, json: bool) -> Result<()> {
     use std::io::Write;

@@ -129,6 +129,8 @@ pub struct MembraneModel {
     /// Running ∫Q dt for the surface option (trapezoid over the internal steps).
     surface_volume_m3: f64,
     q_last: f64,
+    /// Steps that needed a propagator of their own (a breakpoint, the end of a call).
+    fresh_propagators: u64,
 }
 
 impl MembraneModel {
@@ -206,6 +208,7 @@ impl MembraneModel {
             line_p_now: 0.0,
             surface_volume_m3: 0.0,
             q_last: 0.0,
+            fresh_propagators: 0,
         }
     }
 
@@ -242,12 +245,21 @@ impl MembraneModel {
         self.line.command(self.t_s, high);
     }
 
+    /// Mode steps that needed a propagator of their own, so far (a line breakpoint or the
+    /// end of a call falls inside a nominal step; the cost of a step is then ~10×).
+    pub fn fresh_propagators(&self) -> u64 {
+        self.fresh_propagators
+    }
+
     /// Advances to `t_end_s` (no-op if not later than now).
     pub fn advance_to(&mut self, t_end_s: f64) {
         let h_nom = self.nominal_step_s;
+        // Differences below this are rounding of t, not time: 1e-9 h (ps), or 2 ulp of t,
+        // which grows with t (2.3e-13 s at 512 s, 3.9e-11 s after a day).
+        let tol = 1e-9 * h_nom + 2.0 * f64::EPSILON * t_end_s.abs();
         while self.t_s < t_end_s {
             let mut next = self.t_s + h_nom;
-            if next > t_end_s || t_end_s - next < 1e-9 * h_nom {
+            if next > t_end_s || t_end_s - next < tol {
                 next = t_end_s;
             }
             if let Some(b) = self.line.next_breakpoint(self.t_s, self.clamp_positive) {
@@ -259,14 +271,16 @@ impl MembraneModel {
             let pm = self.line.pressure_pa(self.t_s + 0.5 * h);
             let p1 = self.line.pressure_pa(next);
             let p = [self.p_now, self.applied(pm), self.applied(p1)];
-            // Steps that differ from the nominal one only by rounding of t (≤ 1e-9 h, i.e. ps)
-            // reuse its propagator.
-            let exact = (h - h_nom).abs() <= 1e-9 * h_nom;
+            // Steps that differ from the nominal one only by rounding of t reuse its
+            // propagator. With 1e-9 h alone, a 10 kHz run recomputed it at nearly every
+            // step after 512 s of run time and its CPU cost grew fivefold (issue 13).
+            let exact = (h - h_nom).abs() <= tol;
             for i in 0..self.n {
                 let (g, v) = if exact {
                     self.nominal[i].step(self.g[i], self.v[i], p)
                 } else {
                     let c = &self.consts[i];
+                    self.fresh_propagators += 1;
                     Propagator::new(c.beta_per_s, c.omega0_rad_s, c.gain, h)
                         .step(self.g[i], self.v[i], p)
                 };

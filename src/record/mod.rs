@@ -47,6 +47,10 @@ pub const METADATA_VERSIONS: &str = "versions";
 pub const METADATA_CALIBRATION: &str = "calibration";
 /// Name of the recorder's own counters metadata record (written on close).
 pub const METADATA_RECORDER: &str = "recorder";
+/// Metadata record of a split recording's part: `index` (0, 1, …), `first_file` (the
+/// name of part 0), `split_every_s` / `split_size_mb` (the policy), `t_start_s` (run
+/// time at which the part begins: a cycle start; absent for part 0).
+pub const METADATA_SPLIT: &str = "split";
 
 /// An MCAP timestamp: nanoseconds (log and publish time of a message).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]

@@ -12,6 +12,11 @@
 //! so a crash of the process loses at most that much. Chunks are assembled in
 //! memory and written whole, so a killed recording ends in at most one
 //! partial record, which [`super::reader::StreamingReader`] stops at.
+//!
+//! A split ([`RecordSender::split`]) finishes the file and continues in a new one at that
+//! point of the queue, so nothing is lost or written twice at the seam: the new file gets
+//! every metadata record written so far again (the same `run_config`, hence the same time
+//! base), its own `split` record and a `recorder` record with its own counters.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -26,7 +31,8 @@ use std::time::{Duration, Instant};
 use super::error::RecordError;
 use super::topics::{Topic, TopicMessage, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{
-    Nanos, METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_VERSIONS,
+    Nanos, METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT,
+    METADATA_VERSIONS,
 };
 
 /// How the recorder is set up. `Default` gives the values documented per field.
@@ -277,6 +283,11 @@ enum Command {
     Flush {
         done: SyncSender<()>,
     },
+    /// Finish the file and continue in `path`, with `split` as its `split` record.
+    Split {
+        path: PathBuf,
+        split: BTreeMap<String, String>,
+    },
     Close,
 }
 
@@ -483,6 +494,21 @@ impl RecordSender {
         self.shared.stats()
     }
 
+    /// Finishes the current file after everything queued before this call and continues
+    /// in a new file at `path` (created like the first: same overwrite and directory
+    /// options), without waiting. The new file repeats every metadata record written so
+    /// far and gets `split` as its [`super::METADATA_SPLIT`] record. A recorder on a sink
+    /// other than a file cannot split: the writer then fails with that error.
+    pub fn split(
+        &self,
+        path: PathBuf,
+        split: BTreeMap<String, String>,
+    ) -> Result<(), RecordError> {
+        self.tx
+            .send(Command::Split { path, split })
+            .map_err(|_| self.stopped(Topic::RunSummary))
+    }
+
     /// The file being written.
     pub fn path(&self) -> &Path {
         &self.path
@@ -529,16 +555,29 @@ impl Recorder {
         options.validate()?;
         let path = path.as_ref().to_path_buf();
         let file = open_file(&path, options)?;
-        Recorder::start(path, file, metadata, options)
+        let opts = options.clone();
+        let reopen: Reopen<File> = Box::new(move |p: &Path| open_file(p, &opts));
+        Recorder::start_with(path, file, metadata, options, Some(reopen))
     }
 
     /// Starts a recorder on any seekable sink (tests use failing sinks). `path` is only
     /// used in messages.
+    #[cfg(test)]
     pub(crate) fn start<W: Write + Seek + Send + 'static>(
         path: PathBuf,
         sink: W,
         metadata: &RunMetadata,
         options: &RecorderOptions,
+    ) -> Result<Recorder, RecordError> {
+        Recorder::start_with(path, sink, metadata, options, None)
+    }
+
+    fn start_with<W: Write + Seek + Send + 'static>(
+        path: PathBuf,
+        sink: W,
+        metadata: &RunMetadata,
+        options: &RecorderOptions,
+        reopen: Option<Reopen<W>>,
     ) -> Result<Recorder, RecordError> {
         options.validate()?;
         let shared = Arc::new(Shared {
@@ -569,6 +608,16 @@ impl Recorder {
         let path: Arc<Path> = Arc::from(path.as_path());
         let thread_shared = shared.clone();
         let flush_interval = options.flush_interval;
+        let write_options = options.clone();
+        let repeated: Vec<(String, BTreeMap<String, String>)> = [
+            (METADATA_RUN_CONFIG, metadata.run_config.clone()),
+            (METADATA_VERSIONS, versions_metadata()),
+            (METADATA_CALIBRATION, metadata.calibration.clone()),
+        ]
+        .into_iter()
+        .filter(|(name, e)| !e.is_empty() || *name == METADATA_VERSIONS)
+        .map(|(n, e)| (n.to_string(), e))
+        .collect();
         let thread = std::thread::Builder::new()
             .name("pumpbench-recorder".into())
             .spawn(move || {
@@ -578,6 +627,11 @@ impl Recorder {
                     sequences: [0; Topic::COUNT],
                     shared: thread_shared,
                     flush_interval,
+                    reopen,
+                    write_options,
+                    repeated,
+                    file_base: [0; Topic::COUNT],
+                    file_base_dropped: [0; Topic::COUNT],
                 };
                 state.run(rx);
             })
@@ -824,12 +878,26 @@ impl<W: Write + Seek + Send + 'static> SyncAll for W {
     }
 }
 
+/// Opens the next file of a split recording.
+type Reopen<W> = Box<dyn FnMut(&Path) -> Result<W, RecordError> + Send>;
+
+type McapWriter<W> = mcap::Writer<BufWriter<CountingWriter<W>>>;
+
 struct WriterThread<W: Write + Seek + Send + 'static> {
-    writer: mcap::Writer<BufWriter<CountingWriter<W>>>,
+    writer: McapWriter<W>,
     channel_ids: [u16; Topic::COUNT],
+    /// Per-channel sequence numbers, continued across a split (unique over the set).
     sequences: [u32; Topic::COUNT],
     shared: Arc<Shared>,
     flush_interval: Duration,
+    /// Opens the next file of a split (None: the sink is not a file).
+    reopen: Option<Reopen<W>>,
+    write_options: RecorderOptions,
+    /// Every metadata record written so far but `recorder`, repeated in the next file.
+    repeated: Vec<(String, BTreeMap<String, String>)>,
+    /// Messages written and dropped per topic before the current file began.
+    file_base: [u64; Topic::COUNT],
+    file_base_dropped: [u64; Topic::COUNT],
 }
 
 impl<W: Write + Seek + Send + 'static> WriterThread<W> {
@@ -906,6 +974,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                             Ok(Command::Flush { done }) => {
                                 let _ = done.send(());
                             }
+                            Ok(Command::Split { path, split }) => self.split(&path, split)?,
                             Ok(Command::Close) => {}
                             Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
                         }
@@ -929,6 +998,11 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                     self.flush()?;
                     dirty_since = None;
                     let _ = done.send(());
+                    continue;
+                }
+                Command::Split { path, split } => {
+                    self.split(&path, split)?;
+                    dirty_since = None;
                     continue;
                 }
             }
@@ -972,9 +1046,61 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         // Close the open chunk first (see `write_initial_metadata`'s caller).
         self.writer.flush()?;
         self.writer.write_metadata(&mcap::records::Metadata {
-            name,
-            metadata: entries,
-        })
+            name: name.clone(),
+            metadata: entries.clone(),
+        })?;
+        if name != METADATA_RECORDER {
+            match self.repeated.iter_mut().find(|(n, _)| *n == name) {
+                Some(slot) => slot.1 = entries,
+                None => self.repeated.push((name, entries)),
+            }
+        }
+        Ok(())
+    }
+
+    /// Finishes this file and continues in `path` (see [`RecordSender::split`]).
+    fn split(
+        &mut self,
+        path: &Path,
+        split: BTreeMap<String, String>,
+    ) -> Result<(), mcap::McapError> {
+        let Some(reopen) = self.reopen.as_mut() else {
+            return Err(mcap::McapError::Io(io::Error::other(
+                "this recorder writes to a sink that is not a file: it cannot split",
+            )));
+        };
+        let file = reopen(path).map_err(|e| mcap::McapError::Io(io::Error::other(e)))?;
+        let mut next = self
+            .write_options
+            .mcap_write_options()
+            .create(BufWriter::with_capacity(
+                64 * 1024,
+                CountingWriter {
+                    inner: file,
+                    shared: self.shared.clone(),
+                },
+            ))?;
+        match self.repeated.iter_mut().find(|(n, _)| n == METADATA_SPLIT) {
+            Some(slot) => slot.1 = split,
+            None => self.repeated.push((METADATA_SPLIT.to_string(), split)),
+        }
+        for (name, entries) in &self.repeated {
+            next.write_metadata(&mcap::records::Metadata {
+                name: name.clone(),
+                metadata: entries.clone(),
+            })?;
+        }
+        self.channel_ids = register_topics(&mut next)?;
+        next.flush()?;
+        let done = std::mem::replace(&mut self.writer, next);
+        let stats = self.shared.stats();
+        finish_file(
+            done,
+            recorder_entries(&stats, &self.file_base, &self.file_base_dropped),
+        )?;
+        self.file_base = stats.messages_per_topic;
+        self.file_base_dropped = stats.dropped_per_topic;
+        Ok(())
     }
 
     fn flush(&mut self) -> Result<(), mcap::McapError> {
@@ -984,28 +1110,50 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
     }
 
     /// Writes the `"recorder"` record, the summary and footer, and syncs the file.
-    fn finish(mut self) -> Result<(), mcap::McapError> {
+    fn finish(self) -> Result<(), mcap::McapError> {
         let stats = self.shared.stats();
-        let mut entries = BTreeMap::new();
-        for topic in Topic::ALL {
-            entries.insert(
-                format!("messages{}", topic.name()),
-                stats.messages(topic).to_string(),
-            );
-            entries.insert(
-                format!("dropped{}", topic.name()),
-                stats.dropped(topic).to_string(),
-            );
-        }
-        entries.insert("dropped_total".into(), stats.total_dropped().to_string());
-        self.metadata(METADATA_RECORDER.to_string(), entries)?;
-        self.writer.finish()?;
-        let mut counting = self
-            .writer
-            .into_inner()
-            .into_inner()
-            .map_err(|e| mcap::McapError::Io(e.into_error()))?;
-        counting.inner.sync_all_data()?;
-        Ok(())
+        let entries = recorder_entries(&stats, &self.file_base, &self.file_base_dropped);
+        finish_file(self.writer, entries)
     }
+}
+
+/// The `"recorder"` record of one file: its own counters (those since `base`).
+fn recorder_entries(
+    stats: &RecorderStats,
+    base: &[u64; Topic::COUNT],
+    base_dropped: &[u64; Topic::COUNT],
+) -> BTreeMap<String, String> {
+    let mut entries = BTreeMap::new();
+    let mut dropped_total = 0;
+    for topic in Topic::ALL {
+        let i = topic.index();
+        let dropped = stats.dropped(topic).saturating_sub(base_dropped[i]);
+        dropped_total += dropped;
+        entries.insert(
+            format!("messages{}", topic.name()),
+            stats.messages(topic).saturating_sub(base[i]).to_string(),
+        );
+        entries.insert(format!("dropped{}", topic.name()), dropped.to_string());
+    }
+    entries.insert("dropped_total".into(), dropped_total.to_string());
+    entries
+}
+
+/// Writes `writer`'s `"recorder"` record (`entries`), summary and footer, and syncs its file.
+fn finish_file<W: Write + Seek + Send + 'static>(
+    mut writer: McapWriter<W>,
+    entries: BTreeMap<String, String>,
+) -> Result<(), mcap::McapError> {
+    writer.flush()?;
+    writer.write_metadata(&mcap::records::Metadata {
+        name: METADATA_RECORDER.to_string(),
+        metadata: entries,
+    })?;
+    writer.finish()?;
+    let mut counting = writer
+        .into_inner()
+        .into_inner()
+        .map_err(|e| mcap::McapError::Io(e.into_error()))?;
+    counting.inner.sync_all_data()?;
+    Ok(())
 }

@@ -610,23 +610,43 @@ impl Collected {
 pub struct Collector {
     into: Collected,
     filter: fn(&RunEvent) -> bool,
+    /// Keep at least the latest this many events, at most twice as many (None: all).
+    keep_latest: Option<usize>,
 }
 
 impl Collector {
-    /// A collector into `into`.
+    /// A collector into `into`, keeping every event (tests: a run of bounded length).
     pub fn new(into: Collected, filter: fn(&RunEvent) -> bool) -> Self {
-        Collector { into, filter }
+        Collector {
+            into,
+            filter,
+            keep_latest: None,
+        }
+    }
+
+    /// A collector that keeps only the latest events, in bounded memory whatever the run's
+    /// length: at least `keep` and at most 2 × `keep` (the oldest half is dropped at once,
+    /// so each event is moved at most once).
+    pub fn latest(into: Collected, filter: fn(&RunEvent) -> bool, keep: usize) -> Self {
+        Collector {
+            into,
+            filter,
+            keep_latest: Some(keep.max(1)),
+        }
     }
 }
 
 impl Subscriber for Collector {
     fn on_event(&mut self, log_time: Nanos, ev: &RunEvent) {
         if (self.filter)(ev) {
-            self.into
-                .0
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .push((log_time, ev.clone()));
+            let mut v = self.into.0.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(keep) = self.keep_latest {
+                if v.len() >= 2 * keep {
+                    let cut = v.len() - keep;
+                    v.drain(..cut);
+                }
+            }
+            v.push((log_time, ev.clone()));
         }
     }
 }

@@ -8,10 +8,10 @@ use crate::record::topics::{
     BalanceReading, DeltaP, FoxgloveLog, LinkGap, LinkStats, ModelQ, QMeasured, RawBatch, Topic,
     UnitStep,
 };
-use crate::record::{Recording, METADATA_RUN_CONFIG};
+use crate::record::{Recording, METADATA_RUN_CONFIG, METADATA_SPLIT};
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// One input of the host core, decoded from a recording.
 #[derive(Debug, Clone)]
@@ -94,6 +94,14 @@ pub enum LoadError {
         /// Why.
         source: serde_json::Error,
     },
+    /// Files given as one run that are not the parts of one split recording.
+    #[error("{path}: {reason}")]
+    NotOneRun {
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
     /// A message holds a value the core cannot take.
     #[error("{path}: {topic} message {sequence}: {reason}")]
     BadMessage {
@@ -133,7 +141,8 @@ pub struct CoreInputs {
     pub warning: Option<String>,
 }
 
-type Metadata = BTreeMap<String, BTreeMap<String, String>>;
+/// Metadata records by name.
+pub type Metadata = BTreeMap<String, BTreeMap<String, String>>;
 
 /// The metadata and messages of a recording. An unfinished file (the recorder was killed,
 /// or the disk filled up) is read up to its last whole chunk, with a warning.
@@ -163,8 +172,120 @@ fn load(path: &Path) -> Result<(Metadata, Vec<RecordedMessage>, Option<String>),
 
 /// Reads and decodes a recording (an unfinished one up to its last whole chunk).
 pub fn load_inputs(path: &Path) -> Result<CoreInputs, LoadError> {
+    load_inputs_set(&[path.to_path_buf()])
+}
+
+/// The index of a split recording's part (`split` metadata), None for a plain file.
+fn part_index(meta: &Metadata) -> Option<u32> {
+    meta.get(METADATA_SPLIT)?.get("index")?.parse().ok()
+}
+
+/// The metadata and messages of one run recorded in `paths`: one file, or every part of
+/// a split recording (in any order: they are put in the order of their `split` index,
+/// which must run 0, 1, … without a gap, all with the same start time). The messages are
+/// concatenated; the metadata are part 0's.
+pub fn load_set(
+    paths: &[PathBuf],
+) -> Result<(Metadata, Vec<RecordedMessage>, Option<String>), LoadError> {
+    let Some(first) = paths.first() else {
+        return Err(LoadError::NotOneRun {
+            path: String::new(),
+            reason: "no recording given".into(),
+        });
+    };
+    if paths.len() == 1 {
+        return load(first);
+    }
+    let mut parts = Vec::with_capacity(paths.len());
+    for p in paths {
+        let (meta, msgs, warning) = load(p)?;
+        let index = part_index(&meta).ok_or_else(|| LoadError::NotOneRun {
+            path: p.display().to_string(),
+            reason: format!(
+                "not a part of a split recording (no `{METADATA_SPLIT}` metadata); give one plain recording, or every part of one split run"
+            ),
+        })?;
+        parts.push((index, p, meta, msgs, warning));
+    }
+    parts.sort_by_key(|p| p.0);
+    let start = |m: &Metadata| {
+        m.get(METADATA_RUN_CONFIG)
+            .and_then(|rc| rc.get("start_time_unix_ns"))
+            .cloned()
+    };
+    let start0 = start(&parts[0].2);
+    for (k, (index, p, meta, _, _)) in parts.iter().enumerate() {
+        if *index as usize != k {
+            return Err(LoadError::NotOneRun {
+                path: p.display().to_string(),
+                reason: format!(
+                    "is part {index} of its split recording; part {k} is missing (the parts given: {})",
+                    parts.iter().map(|p| p.0.to_string()).collect::<Vec<_>>().join(", ")
+                ),
+            });
+        }
+        if start(meta) != start0 {
+            return Err(LoadError::NotOneRun {
+                path: p.display().to_string(),
+                reason: format!(
+                    "starts at {:?} (run_config.start_time_unix_ns), part 0 at {start0:?}: not the same run",
+                    start(meta)
+                ),
+            });
+        }
+    }
+    let mut warnings = Vec::new();
+    let mut messages = Vec::new();
+    let mut meta0 = None;
+    for (_, _, meta, msgs, warning) in parts {
+        meta0.get_or_insert(meta);
+        messages.extend(msgs);
+        warnings.extend(warning);
+    }
+    let warning = (!warnings.is_empty()).then(|| warnings.join("; "));
+    Ok((meta0.unwrap_or_default(), messages, warning))
+}
+
+/// Groups recordings into runs: the parts of one split recording (same `split.first_file`
+/// and start time) form one run, in the order of their part index; every other file is a
+/// run of its own. Runs keep the order of their first file in `paths`. A file whose
+/// metadata cannot be read is a run of its own (loading it reports why).
+pub fn group_runs(paths: &[PathBuf]) -> Vec<Vec<PathBuf>> {
+    let mut runs: Vec<(Option<(String, String)>, Vec<(u32, PathBuf)>)> = Vec::new();
+    for p in paths {
+        let meta = Recording::open(p).and_then(|r| r.metadata()).ok();
+        let key = meta.as_ref().and_then(|m| {
+            let split = m.get(METADATA_SPLIT)?;
+            let index: u32 = split.get("index")?.parse().ok()?;
+            let start = m
+                .get(METADATA_RUN_CONFIG)
+                .and_then(|rc| rc.get("start_time_unix_ns"))
+                .cloned()
+                .unwrap_or_default();
+            Some(((split.get("first_file").cloned().unwrap_or_default(), start), index))
+        });
+        match key {
+            Some((k, index)) => match runs.iter_mut().find(|r| r.0.as_ref() == Some(&k)) {
+                Some(run) => run.1.push((index, p.clone())),
+                None => runs.push((Some(k), vec![(index, p.clone())])),
+            },
+            None => runs.push((None, vec![(0, p.clone())])),
+        }
+    }
+    runs.into_iter()
+        .map(|(_, mut parts)| {
+            parts.sort_by_key(|p| p.0);
+            parts.into_iter().map(|p| p.1).collect()
+        })
+        .collect()
+}
+
+/// Reads and decodes one run from `paths` (one file, or the parts of a split recording;
+/// see [`load_set`]).
+pub fn load_inputs_set(paths: &[PathBuf]) -> Result<CoreInputs, LoadError> {
+    let (meta, messages, warning) = load_set(paths)?;
+    let path: &Path = paths.first().map_or(Path::new(""), |p| p.as_path());
     let name = || path.display().to_string();
-    let (meta, messages, warning) = load(path)?;
     let run_config = meta
         .get(METADATA_RUN_CONFIG)
         .ok_or_else(|| LoadError::Missing {

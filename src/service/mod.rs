@@ -8,3 +8,4 @@ pub mod plan;
 pub mod recording;
 pub mod sequencer;
 pub mod session;
+pub mod split;

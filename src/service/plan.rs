@@ -11,6 +11,7 @@ use super::core::{CoreConfig, HostCore, Summary};
 use super::events::{ChannelSubscriber, EventBus, LogLevel, RunEvent, Subscriber};
 use super::recording::RecorderSubscriber;
 use super::sequencer::{SequencerConfig, SessionEnd};
+use super::split::{part_path, SplitPolicy};
 use super::session::{run_session, Connector, MassReading, SessionConfig};
 use crate::link::serial::SerialSpec;
 use crate::link::{memory_link, open_host_link, HostRx, HostTx, LinkSpec};
@@ -70,6 +71,9 @@ pub struct RunPlan {
     pub start_time_unix_ns: Option<u64>,
     /// How often `/link/stats` and progress are emitted.
     pub stats_period: Duration,
+    /// Split recordings (`--split-every`, `--split-size`): then `output` names the set and
+    /// the parts are `STEM-0000.mcap`, … ([`super::split::part_path`]).
+    pub split: SplitPolicy,
 }
 
 /// A plan that cannot run.
@@ -107,6 +111,15 @@ pub enum PlanError {
 }
 
 impl RunPlan {
+    /// The file the recording starts in: `output`, or part 0 of a split recording.
+    pub fn first_file(&self) -> PathBuf {
+        if self.split.is_active() {
+            part_path(&self.output, 0)
+        } else {
+            self.output.clone()
+        }
+    }
+
     /// Checks what spans several settings.
     pub fn validate(&self) -> Result<(), PlanError> {
         if self.clock == ClockKind::Virtual && self.link != LinkSpec::Memory {
@@ -192,20 +205,20 @@ pub fn execute(
     let mut core = HostCore::new(plan.core.clone())?;
     let mut metadata = plan.metadata.clone();
     let run_config = std::mem::take(&mut metadata.run_config);
+    let first_file = plan.first_file();
     let recorder =
-        Recorder::create_with(&plan.output, &metadata, &plan.recorder).map_err(|source| {
+        Recorder::create_with(&first_file, &metadata, &plan.recorder).map_err(|source| {
             PlanError::Recording {
-                path: plan.output.clone(),
+                path: first_file.clone(),
                 source,
             }
         })?;
     let lossless = plan.clock == ClockKind::Virtual;
     let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
-    bus.subscribe(Box::new(RecorderSubscriber::new(
-        recorder.sender(),
-        run_config,
-        lossless,
-    )));
+    bus.subscribe(Box::new(
+        RecorderSubscriber::new(recorder.sender(), run_config, lossless)
+            .with_split(plan.split, &plan.output),
+    ));
     for s in subscribers {
         bus.subscribe(s);
     }
@@ -332,7 +345,7 @@ pub fn execute(
     drop(bus);
     let recorder_stats = recorder.stats();
     let closed = recorder.close();
-    summary.output = plan.output.display().to_string();
+    summary.output = first_file.display().to_string();
     summary.dropped += recorder_stats.total_dropped();
     summary.crc_errors = link.crc_errors;
     Ok(RunReport {

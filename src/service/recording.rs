@@ -3,7 +3,8 @@
 //! the run configuration is written once the start is known, with `start_time_utc`.
 
 use super::events::{RunEvent, RunStart, Subscriber};
-use crate::record::{Nanos, RecordSender};
+use super::split::{part_path, SplitPolicy, Splitter};
+use crate::record::{Nanos, RecordSender, METADATA_SPLIT};
 use std::collections::BTreeMap;
 
 /// Writes the stream into a recording.
@@ -16,6 +17,8 @@ pub struct RecorderSubscriber {
     /// in a real run, so that a file cut short keeps what came before.
     lossless: bool,
     last_flush_s: f64,
+    /// Split recordings (None: one file).
+    splitter: Option<Splitter>,
 }
 
 /// Run time between chunk flushes of a lossless (virtual-clock or replayed) recording, s.
@@ -30,7 +33,52 @@ impl RecorderSubscriber {
             run_config: Some(run_config),
             lossless,
             last_flush_s: f64::NEG_INFINITY,
+            splitter: None,
         }
+    }
+
+    /// Splits the recording by `policy` at cycle starts; `output` is `--output` as given
+    /// (the recorder writes part 0, [`part_path`]`(output, 0)`). Writes part 0's `split`
+    /// record.
+    pub fn with_split(mut self, policy: SplitPolicy, output: &std::path::Path) -> Self {
+        if policy.is_active() {
+            let first = part_path(output, 0);
+            let _ = self
+                .sender
+                .record_metadata(METADATA_SPLIT, policy.record(0, &first, None));
+            self.splitter = Some(Splitter {
+                policy,
+                output: output.to_path_buf(),
+                index: 0,
+                part_start_s: 0.0,
+                part_start_bytes: 0,
+            });
+        }
+        self
+    }
+
+    /// At a cycle start (a table step 0 of the run proper), starts the next part if due.
+    fn maybe_split(&mut self, ev: &RunEvent) {
+        let Some(sp) = self.splitter.as_mut() else {
+            return;
+        };
+        let RunEvent::Step(step) = ev else { return };
+        if step.step_index != 0 || !(step.t_s > 0.0) {
+            return;
+        }
+        let bytes = self.sender.stats().bytes_written;
+        if !sp.due(step.t_s, bytes) {
+            return;
+        }
+        sp.index += 1;
+        sp.part_start_s = step.t_s;
+        sp.part_start_bytes = bytes;
+        let path = part_path(&sp.output, sp.index);
+        let record = sp
+            .policy
+            .record(sp.index, &part_path(&sp.output, 0), Some(step.t_s));
+        // A failure to open the next part stops the writer: the run ends as on a full disk.
+        let _ = self.sender.split(path, record);
     }
 }
 
@@ -66,6 +114,7 @@ impl Subscriber for RecorderSubscriber {
     }
 
     fn on_event(&mut self, log_time: Nanos, ev: &RunEvent) {
+        self.maybe_split(ev);
         if self.lossless {
             let t = ev.t_s();
             if t >= self.last_flush_s + FLUSH_EVERY_S {

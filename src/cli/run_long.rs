@@ -1,0 +1,62 @@
+//! `run`'s flags for long runs: split recordings (`--split-every`, `--split-size`).
+
+use crate::service::split::SplitPolicy;
+use clap::Args;
+use std::time::Duration;
+
+/// Split recordings.
+#[derive(Debug, Clone, Args, Default)]
+pub struct LongRunArgs {
+    /// Start a new MCAP file at the first cycle start once the current one spans this much
+    /// run time (`10min`, `3600`; [10 s, 7 days]): parts STEM-0000.mcap, STEM-0001.mcap, …
+    /// after --output STEM.mcap, each complete on its own.
+    #[arg(long, value_name = "DURATION", value_parser = parse_split_every)]
+    pub split_every: Option<Duration>,
+    /// Start a new MCAP file at the first cycle start once the current one holds this many
+    /// MB (10^6 bytes; [1, 1000000]).
+    #[arg(long, value_name = "MB", value_parser = parse_split_size)]
+    pub split_size: Option<f64>,
+}
+
+impl LongRunArgs {
+    /// The split policy the flags ask for.
+    pub fn split_policy(&self) -> SplitPolicy {
+        SplitPolicy {
+            every_s: self.split_every.map(|d| d.as_secs_f64()),
+            size_bytes: self.split_size.map(|mb| (mb * 1e6).round() as u64),
+        }
+    }
+}
+
+fn parse_split_every(s: &str) -> Result<Duration, String> {
+    let d = super::run::parse_duration(s)?;
+    if d < Duration::from_secs(10) {
+        return Err(format!("`{s}`: allowed [10 s, 7 days]"));
+    }
+    Ok(d)
+}
+
+fn parse_split_size(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: expected MB, e.g. 500"))?;
+    if !(1.0..=1e6).contains(&v) {
+        return Err(format!("`{s}`: allowed [1, 1000000] MB"));
+    }
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_are_enforced() {
+        assert!(parse_split_every("5").is_err());
+        assert_eq!(parse_split_every("10min").unwrap(), Duration::from_secs(600));
+        assert!(parse_split_size("0.5").is_err());
+        assert!(parse_split_size("NaN").is_err());
+        assert_eq!(parse_split_size("250").unwrap(), 250.0);
+    }
+}

@@ -1,0 +1,211 @@
+//! `run --split-every` / `--split-size` end to end (issue 13): a split virtual-clock run's
+//! parts, concatenated, hold exactly the unsplit run's messages on every topic; each part
+//! is complete on its own (its metadata repeated, the same time base); `replay` and
+//! `export` take the parts as one run.
+
+use pumpbench::record::{Recording, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("pumpbench-cli-split-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn run(out: &Path, extra: &[&str]) -> serde_json::Value {
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--seed",
+            "3",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "45",
+            "--start-time",
+            "2026-12-15T09:30:00Z",
+            "--quiet",
+            "--json",
+            "--overwrite",
+            "--output",
+        ])
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// Every message of `files`, in file order: topic → (sequence, log time, payload).
+fn messages(files: &[PathBuf]) -> BTreeMap<String, Vec<(u32, u64, Vec<u8>)>> {
+    let mut out: BTreeMap<String, Vec<(u32, u64, Vec<u8>)>> = BTreeMap::new();
+    for f in files {
+        for m in Recording::open(f).unwrap().messages().unwrap() {
+            out.entry(m.topic.clone())
+                .or_default()
+                .push((m.sequence, m.log_time.0, m.data));
+        }
+    }
+    out
+}
+
+fn parts(out: &Path) -> Vec<PathBuf> {
+    let dir = out.parent().unwrap();
+    let stem = out.file_stem().unwrap().to_string_lossy().into_owned();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with(&format!("{stem}-"))
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn split_parts_concatenate_to_the_unsplit_run() {
+    let whole = temp("whole.mcap");
+    let split = temp("split.mcap");
+    let a = run(&whole, &[]);
+    let b = run(&split, &["--split-every", "10"]);
+    let files = parts(&split);
+    // 45 s split every 10 s at cycle starts (every 1.2 s at 5 Hz): five parts.
+    assert_eq!(files.len(), 5, "{files:?}");
+    assert!(files[0].ends_with("split-0000.mcap"));
+    assert!(!split.exists(), "the set's name itself is not written");
+    assert_eq!(a["samples"], b["samples"]);
+    assert_eq!(b["output"], files[0].display().to_string());
+
+    let (ma, mb) = (messages(&[whole.clone()]), messages(&files));
+    assert_eq!(
+        ma.keys().collect::<Vec<_>>(),
+        mb.keys().collect::<Vec<_>>()
+    );
+    for (topic, want) in &ma {
+        let got = &mb[topic];
+        assert_eq!(got.len(), want.len(), "{topic}: message count");
+        assert!(got == want, "{topic}: the parts differ from the unsplit run");
+    }
+    assert!(ma["/unit/raw_batch"].len() > 1000);
+
+    // Each part on its own: the metadata repeated (the same time base), its index, its
+    // own counters; a later part begins at a cycle start (a /unit/step with step 0).
+    let whole_meta = Recording::open(&whole).unwrap().metadata().unwrap();
+    let mut counted = 0u64;
+    for (k, f) in files.iter().enumerate() {
+        let rec = Recording::open(f).unwrap();
+        let meta = rec.metadata().unwrap();
+        assert_eq!(
+            meta[METADATA_RUN_CONFIG]["start_time_unix_ns"],
+            whole_meta[METADATA_RUN_CONFIG]["start_time_unix_ns"]
+        );
+        assert_eq!(meta["versions"], whole_meta["versions"]);
+        assert_eq!(meta[METADATA_SPLIT]["index"], k.to_string());
+        assert_eq!(meta[METADATA_SPLIT]["first_file"], "split-0000.mcap");
+        counted += meta[METADATA_RECORDER]["messages/unit/raw_batch"]
+            .parse::<u64>()
+            .unwrap();
+        if k > 0 {
+            let first = rec.messages().unwrap();
+            let step = first.iter().find(|m| m.topic == "/unit/step").unwrap();
+            let v: serde_json::Value = serde_json::from_slice(&step.data).unwrap();
+            assert_eq!(v["step_index"], 0, "part {k} starts at a cycle start");
+            let t: f64 = meta[METADATA_SPLIT]["t_start_s"].parse().unwrap();
+            assert_eq!(v["t_s"].as_f64().unwrap(), t);
+        }
+    }
+    assert_eq!(counted, ma["/unit/raw_batch"].len() as u64);
+
+    // replay takes the parts (in any order) as one run, and recomputes the same summary.
+    let mut shuffled = files.clone();
+    shuffled.reverse();
+    let o = bin().arg("replay").args(&shuffled).arg("--json").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = bin().arg("replay").arg(&whole).arg("--json").output().unwrap();
+    let w: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in ["samples", "cycles", "q_av_balance_ul_s", "q_av_measured_ul_s", "q_av_model_ul_s"] {
+        assert_eq!(r[k], w[k], "{k}");
+    }
+    // A part missing in the middle is refused, naming it.
+    let o = bin()
+        .arg("replay")
+        .args([&files[0], &files[2]])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("part 1 is missing"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+
+    // export: the parts give the unsplit run's CSV, byte for byte.
+    let csv = |inputs: &[PathBuf], name: &str| {
+        let out = temp(name);
+        let o = bin()
+            .arg("export")
+            .args(inputs)
+            .args(["--topic", "/signal/delta_p", "--topic", "/unit/step", "--overwrite", "--output"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read(&out).unwrap()
+    };
+    assert!(csv(&files, "split.csv") == csv(&[whole.clone()], "whole.csv"));
+
+    for f in files.iter().chain([&whole]) {
+        let _ = std::fs::remove_file(f);
+    }
+}
+
+#[test]
+fn split_by_size() {
+    let split = temp("bysize.mcap");
+    run(&split, &["--split-size", "1", "--sample-rate-hz", "5000"]);
+    let files = parts(&split);
+    assert!(files.len() >= 2, "{files:?}");
+    for f in &files[..files.len() - 1] {
+        let len = std::fs::metadata(f).unwrap().len();
+        // Split at the first cycle start after 1 MB: a cycle is far less than 1 MB.
+        assert!((1_000_000..1_400_000).contains(&len), "{}: {len} bytes", f.display());
+    }
+    for f in &files {
+        let _ = std::fs::remove_file(f);
+    }
+}
+
+#[test]
+fn split_flags_out_of_range_are_refused() {
+    for (flag, value, want) in [
+        ("--split-every", "5", "[10 s, 7 days]"),
+        ("--split-size", "0", "[1, 1000000] MB"),
+    ] {
+        let o = bin()
+            .args(["run", "--sim", "--duration", "5", flag, value])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(flag) && err.contains(want), "{err}");
+    }
+}
