@@ -42,11 +42,7 @@ fn run(out: &Path, extra: &[&str]) -> serde_json::Value {
         .args(extra)
         .output()
         .unwrap();
-    assert!(
-        o.status.success(),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
@@ -95,14 +91,14 @@ fn split_parts_concatenate_to_the_unsplit_run() {
     assert_eq!(b["output"], files[0].display().to_string());
 
     let (ma, mb) = (messages(&[whole.clone()]), messages(&files));
-    assert_eq!(
-        ma.keys().collect::<Vec<_>>(),
-        mb.keys().collect::<Vec<_>>()
-    );
+    assert_eq!(ma.keys().collect::<Vec<_>>(), mb.keys().collect::<Vec<_>>());
     for (topic, want) in &ma {
         let got = &mb[topic];
         assert_eq!(got.len(), want.len(), "{topic}: message count");
-        assert!(got == want, "{topic}: the parts differ from the unsplit run");
+        assert!(
+            got == want,
+            "{topic}: the parts differ from the unsplit run"
+        );
     }
     assert!(ma["/unit/raw_batch"].len() > 1000);
 
@@ -137,12 +133,28 @@ fn split_parts_concatenate_to_the_unsplit_run() {
     // replay takes the parts (in any order) as one run, and recomputes the same summary.
     let mut shuffled = files.clone();
     shuffled.reverse();
-    let o = bin().arg("replay").args(&shuffled).arg("--json").output().unwrap();
+    let o = bin()
+        .arg("replay")
+        .args(&shuffled)
+        .arg("--json")
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let o = bin().arg("replay").arg(&whole).arg("--json").output().unwrap();
+    let o = bin()
+        .arg("replay")
+        .arg(&whole)
+        .arg("--json")
+        .output()
+        .unwrap();
     let w: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    for k in ["samples", "cycles", "q_av_balance_ul_s", "q_av_measured_ul_s", "q_av_model_ul_s"] {
+    for k in [
+        "samples",
+        "cycles",
+        "q_av_balance_ul_s",
+        "q_av_measured_ul_s",
+        "q_av_model_ul_s",
+    ] {
         assert_eq!(r[k], w[k], "{k}");
     }
     // A part missing in the middle is refused, naming it.
@@ -164,7 +176,14 @@ fn split_parts_concatenate_to_the_unsplit_run() {
         let o = bin()
             .arg("export")
             .args(inputs)
-            .args(["--topic", "/signal/delta_p", "--topic", "/unit/step", "--overwrite", "--output"])
+            .args([
+                "--topic",
+                "/signal/delta_p",
+                "--topic",
+                "/unit/step",
+                "--overwrite",
+                "--output",
+            ])
             .arg(&out)
             .output()
             .unwrap();
@@ -187,7 +206,11 @@ fn split_by_size() {
     for f in &files[..files.len() - 1] {
         let len = std::fs::metadata(f).unwrap().len();
         // Split at the first cycle start after 1 MB: a cycle is far less than 1 MB.
-        assert!((1_000_000..1_400_000).contains(&len), "{}: {len} bytes", f.display());
+        assert!(
+            (1_000_000..1_400_000).contains(&len),
+            "{}: {len} bytes",
+            f.display()
+        );
     }
     for f in &files {
         let _ = std::fs::remove_file(f);

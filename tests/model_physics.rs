@@ -426,5 +426,8 @@ fn nominal_propagator_is_reused_late_in_a_long_run() {
     }
     assert!((m.time_s() - t).abs() < 1e-9);
     let late = m.fresh_propagators() - early;
-    assert!(late < 1_000, "{late} mode steps recomputed their propagator");
+    assert!(
+        late < 1_000,
+        "{late} mode steps recomputed their propagator"
+    );
 }

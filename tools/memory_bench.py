@@ -116,6 +116,7 @@ def main():
     ap.add_argument("--dir", default=None, help="where the recordings go (default: a temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the recordings")
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    ap.add_argument("--series", default=None, help="write `bench_s rss_kb` of every sample to this file")
     ap.add_argument("extra", nargs="*", help="more `run` flags after --, e.g. -- --split-every 10min")
     args = ap.parse_args()
     if args.duration < 120:
@@ -128,6 +129,10 @@ def main():
         if not samples:
             print("no RSS sample was taken (the run ended too fast)", file=sys.stderr)
             sys.exit(2)
+        if args.series:
+            with open(args.series if args.repeat == 1 else f"{args.series}.{n}", "w") as f:
+                for b, r in samples:
+                    f.write(f"{args.duration * b / max(final, 1):.1f} {r}\n")
         # The last sample of the run proper: before the summary and footer are written.
         start, t_start = at(samples, final, args.duration, 60.0)
         mid, t_mid = at(samples, final, args.duration, args.duration / 2)

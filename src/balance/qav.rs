@@ -228,7 +228,9 @@ mod tests {
         let mut pts = Vec::new();
         let mut x = 12345u64;
         for i in 0..432_000u64 {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let noise = ((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2e-7;
             let t = 1e5 + i as f64 * 0.2;
             let m = 0.3 + 6e-10 * t + noise;
@@ -248,8 +250,14 @@ mod tests {
         let se = (ssr / (n - 2.0)).sqrt() / sxx.sqrt();
         let got = e.estimate().unwrap();
         assert_eq!(got.points, 432_000);
-        assert!((got.slope_kg_s / slope - 1.0).abs() < 1e-9, "{got:?} vs {slope}");
-        assert!((got.slope_stderr_kg_s / se - 1.0).abs() < 1e-6, "{got:?} vs {se}");
+        assert!(
+            (got.slope_kg_s / slope - 1.0).abs() < 1e-9,
+            "{got:?} vs {slope}"
+        );
+        assert!(
+            (got.slope_stderr_kg_s / se - 1.0).abs() < 1e-6,
+            "{got:?} vs {se}"
+        );
         assert!((got.span_s - 86_399.8).abs() < 1e-6);
     }
 

@@ -104,7 +104,14 @@ fn export_parts(
         let r = if k == 0 {
             export_csv(p, topics, out)
         } else {
-            export_csv(p, topics, &mut SkipFirstLine { inner: out, done: false })
+            export_csv(
+                p,
+                topics,
+                &mut SkipFirstLine {
+                    inner: out,
+                    done: false,
+                },
+            )
         }?;
         total.rows += r.rows;
         for (t, n) in r.messages {

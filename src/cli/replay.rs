@@ -219,7 +219,10 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
     super::paths::refuse_clashes(&inputs, &outputs)?;
     if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
         let [file] = files.as_slice() else {
-            bail!("--live and --foxglove replay one file; {} were given", files.len());
+            bail!(
+                "--live and --foxglove replay one file; {} were given",
+                files.len()
+            );
         };
         return super::live::replay_live(file, &a.live);
     }

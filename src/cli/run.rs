@@ -472,6 +472,11 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         start_time_unix_ns,
         stats_period: Duration::from_secs(1),
         split: a.long.split_policy(),
+        disk: Some(
+            a.long
+                .disk_plan(ChannelMask::ALL.0.count_ones(), a.sample_rate_hz),
+        ),
+        duration_s: a.duration.map(|d| d.as_secs_f64()),
     };
     plan.validate()?;
     Ok(plan)

@@ -1,5 +1,7 @@
-//! `run`'s flags for long runs: split recordings (`--split-every`, `--split-size`).
+//! `run`'s flags for long runs: split recordings (`--split-every`, `--split-size`) and the
+//! disk-space margin (`--disk-margin-mb`).
 
+use crate::service::disk::{estimate_bytes_per_s, DiskPlan, FreeSpaceSource};
 use crate::service::split::SplitPolicy;
 use clap::Args;
 use std::time::Duration;
@@ -16,9 +18,22 @@ pub struct LongRunArgs {
     /// MB (10^6 bytes; [1, 1000000]).
     #[arg(long, value_name = "MB", value_parser = parse_split_size)]
     pub split_size: Option<f64>,
+    /// Warn (before the run and on /log during it) when less than this much free space,
+    /// MB, is or would be left where the recording goes ([0, 10000000]).
+    #[arg(long, value_name = "MB", default_value_t = 1000.0, value_parser = parse_margin)]
+    pub disk_margin_mb: f64,
 }
 
 impl LongRunArgs {
+    /// The disk-space check for `channels` channels at `sample_rate_hz`.
+    pub fn disk_plan(&self, channels: u32, sample_rate_hz: u32) -> DiskPlan {
+        DiskPlan {
+            bytes_per_s: estimate_bytes_per_s(channels, sample_rate_hz),
+            margin_bytes: (self.disk_margin_mb * 1e6).round() as u64,
+            source: FreeSpaceSource::System,
+        }
+    }
+
     /// The split policy the flags ask for.
     pub fn split_policy(&self) -> SplitPolicy {
         SplitPolicy {
@@ -47,6 +62,17 @@ fn parse_split_size(s: &str) -> Result<f64, String> {
     Ok(v)
 }
 
+fn parse_margin(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: expected MB, e.g. 1000"))?;
+    if !(0.0..=1e7).contains(&v) {
+        return Err(format!("`{s}`: allowed [0, 10000000] MB"));
+    }
+    Ok(v)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -54,7 +80,10 @@ mod tests {
     #[test]
     fn ranges_are_enforced() {
         assert!(parse_split_every("5").is_err());
-        assert_eq!(parse_split_every("10min").unwrap(), Duration::from_secs(600));
+        assert_eq!(
+            parse_split_every("10min").unwrap(),
+            Duration::from_secs(600)
+        );
         assert!(parse_split_size("0.5").is_err());
         assert!(parse_split_size("NaN").is_err());
         assert_eq!(parse_split_size("250").unwrap(), 250.0);

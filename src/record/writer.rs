@@ -499,11 +499,7 @@ impl RecordSender {
     /// options), without waiting. The new file repeats every metadata record written so
     /// far and gets `split` as its [`super::METADATA_SPLIT`] record. A recorder on a sink
     /// other than a file cannot split: the writer then fails with that error.
-    pub fn split(
-        &self,
-        path: PathBuf,
-        split: BTreeMap<String, String>,
-    ) -> Result<(), RecordError> {
+    pub fn split(&self, path: PathBuf, split: BTreeMap<String, String>) -> Result<(), RecordError> {
         self.tx
             .send(Command::Split { path, split })
             .map_err(|_| self.stopped(Topic::RunSummary))

@@ -262,7 +262,10 @@ pub fn group_runs(paths: &[PathBuf]) -> Vec<Vec<PathBuf>> {
                 .and_then(|rc| rc.get("start_time_unix_ns"))
                 .cloned()
                 .unwrap_or_default();
-            Some(((split.get("first_file").cloned().unwrap_or_default(), start), index))
+            Some((
+                (split.get("first_file").cloned().unwrap_or_default(), start),
+                index,
+            ))
         });
         match key {
             Some((k, index)) => match runs.iter_mut().find(|r| r.0.as_ref() == Some(&k)) {

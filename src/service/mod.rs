@@ -2,6 +2,7 @@
 //! stream and the async session around them; a run as a validated plan.
 pub mod balances;
 pub mod core;
+pub mod disk;
 pub mod events;
 pub mod inputs;
 pub mod plan;

@@ -8,11 +8,12 @@
 
 use super::balances::{ohaus_balance, simulated_balance, BalanceTaskError, SimBalance};
 use super::core::{CoreConfig, HostCore, Summary};
+use super::disk::{check_before_run, recording_dir, DiskError, DiskPlan, DiskWatch};
 use super::events::{ChannelSubscriber, EventBus, LogLevel, RunEvent, Subscriber};
 use super::recording::RecorderSubscriber;
 use super::sequencer::{SequencerConfig, SessionEnd};
-use super::split::{part_path, SplitPolicy};
 use super::session::{run_session, Connector, MassReading, SessionConfig};
+use super::split::{part_path, SplitPolicy};
 use crate::link::serial::SerialSpec;
 use crate::link::{memory_link, open_host_link, HostRx, HostTx, LinkSpec};
 use crate::record::{
@@ -74,6 +75,10 @@ pub struct RunPlan {
     /// Split recordings (`--split-every`, `--split-size`): then `output` names the set and
     /// the parts are `STEM-0000.mcap`, … ([`super::split::part_path`]).
     pub split: SplitPolicy,
+    /// The disk-space check before and during the run (None: no check).
+    pub disk: Option<DiskPlan>,
+    /// The run's duration, for the disk-space check (None: until cancelled).
+    pub duration_s: Option<f64>,
 }
 
 /// A plan that cannot run.
@@ -91,6 +96,9 @@ pub enum PlanError {
         /// Why.
         source: RecordError,
     },
+    /// The disk cannot hold the run, or its free space cannot be read.
+    #[error(transparent)]
+    Disk(#[from] DiskError),
     /// The core could not be built.
     #[error("setting up the signal chain: {0}")]
     Core(#[from] super::core::CoreError),
@@ -206,6 +214,11 @@ pub fn execute(
     let mut metadata = plan.metadata.clone();
     let run_config = std::mem::take(&mut metadata.run_config);
     let first_file = plan.first_file();
+    let dir = recording_dir(&first_file);
+    let disk_warning = match &plan.disk {
+        Some(d) => check_before_run(d, &dir, plan.duration_s)?,
+        None => None,
+    };
     let recorder =
         Recorder::create_with(&first_file, &metadata, &plan.recorder).map_err(|source| {
             PlanError::Recording {
@@ -219,8 +232,19 @@ pub fn execute(
         RecorderSubscriber::new(recorder.sender(), run_config, lossless)
             .with_split(plan.split, &plan.output),
     ));
+    if let Some(d) = &plan.disk {
+        let sender = recorder.sender();
+        bus.subscribe(Box::new(DiskWatch::new(
+            d.clone(),
+            dir.clone(),
+            Box::new(move || sender.stats().bytes_written),
+        )));
+    }
     for s in subscribers {
         bus.subscribe(s);
+    }
+    if let Some(w) = disk_warning {
+        bus.log(LogLevel::Warning, "pumpbench.disk", w);
     }
     let sim_balance_events = match &plan.balance {
         BalancePlan::Sim(_) => {

@@ -28,7 +28,12 @@ impl SplitPolicy {
     }
 
     /// The `split` metadata record of part `index` (starting at run time `t_start_s`).
-    pub fn record(&self, index: u32, first_file: &Path, t_start_s: Option<f64>) -> BTreeMap<String, String> {
+    pub fn record(
+        &self,
+        index: u32,
+        first_file: &Path,
+        t_start_s: Option<f64>,
+    ) -> BTreeMap<String, String> {
         let mut m = BTreeMap::new();
         m.insert("index".into(), index.to_string());
         m.insert(
@@ -107,7 +112,10 @@ mod tests {
             part_path(Path::new("/tmp/x/run.mcap"), 3),
             PathBuf::from("/tmp/x/run-0003.mcap")
         );
-        assert_eq!(part_path(Path::new("day"), 0), PathBuf::from("day-0000.mcap"));
+        assert_eq!(
+            part_path(Path::new("day"), 0),
+            PathBuf::from("day-0000.mcap")
+        );
     }
 
     #[test]
