@@ -90,7 +90,7 @@ fn split_parts_concatenate_to_the_unsplit_run() {
     assert_eq!(a["samples"], b["samples"]);
     assert_eq!(b["output"], files[0].display().to_string());
 
-    let (ma, mb) = (messages(&[whole.clone()]), messages(&files));
+    let (ma, mb) = (messages(std::slice::from_ref(&whole)), messages(&files));
     assert_eq!(ma.keys().collect::<Vec<_>>(), mb.keys().collect::<Vec<_>>());
     for (topic, want) in &ma {
         let got = &mb[topic];
@@ -190,7 +190,7 @@ fn split_parts_concatenate_to_the_unsplit_run() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         std::fs::read(&out).unwrap()
     };
-    assert!(csv(&files, "split.csv") == csv(&[whole.clone()], "whole.csv"));
+    assert!(csv(&files, "split.csv") == csv(std::slice::from_ref(&whole), "whole.csv"));
 
     for f in files.iter().chain([&whole]) {
         let _ = std::fs::remove_file(f);

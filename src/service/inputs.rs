@@ -251,7 +251,9 @@ pub fn load_set(
 /// run of its own. Runs keep the order of their first file in `paths`. A file whose
 /// metadata cannot be read is a run of its own (loading it reports why).
 pub fn group_runs(paths: &[PathBuf]) -> Vec<Vec<PathBuf>> {
-    let mut runs: Vec<(Option<(String, String)>, Vec<(u32, PathBuf)>)> = Vec::new();
+    // (first file, start time) of a split set, or None; the parts with their index.
+    type Run = (Option<(String, String)>, Vec<(u32, PathBuf)>);
+    let mut runs: Vec<Run> = Vec::new();
     for p in paths {
         let meta = Recording::open(p).and_then(|r| r.metadata()).ok();
         let key = meta.as_ref().and_then(|m| {

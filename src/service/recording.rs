@@ -63,7 +63,8 @@ impl RecorderSubscriber {
             return;
         };
         let RunEvent::Step(step) = ev else { return };
-        if step.step_index != 0 || !(step.t_s > 0.0) {
+        // Run time is NaN for the zero reading's edges.
+        if step.step_index != 0 || step.t_s.is_nan() || step.t_s <= 0.0 {
             return;
         }
         let bytes = self.sender.stats().bytes_written;
