@@ -90,7 +90,8 @@ def one_run(args, workdir, n):
     if not args.keep:
         stem, _ = os.path.splitext(output)
         for p in set(glob.glob(glob.escape(stem) + "-*.mcap") + [output]):
-            os.remove(p)
+            if os.path.exists(p):
+                os.remove(p)
     return summary, samples, final, cpu_s
 
 
@@ -112,15 +113,17 @@ def main():
     ap.add_argument("--repeat", type=int, default=1, help="runs; medians are reported")
     ap.add_argument("--interval-s", type=float, default=0.05, help="RSS sampling period, wall s")
     ap.add_argument("--max-growth-mb-per-h", type=float, default=None,
-                    help="fail (exit 1) when RSS grows faster than this after the first minute")
+                    help="fail (exit 1) when RSS grows faster than this after --start-s")
+    ap.add_argument("--start-s", type=float, default=60.0,
+                    help="bench time of the 'start' figure, s (default 60: after the first minute)")
     ap.add_argument("--dir", default=None, help="where the recordings go (default: a temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the recordings")
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     ap.add_argument("--series", default=None, help="write `bench_s rss_kb` of every sample to this file")
     ap.add_argument("extra", nargs="*", help="more `run` flags after --, e.g. -- --split-every 10min")
     args = ap.parse_args()
-    if args.duration < 120:
-        ap.error("--duration must be at least 120 s (the first minute is excluded)")
+    if args.duration < 2 * args.start_s or args.start_s < 0:
+        ap.error("--duration must be at least twice --start-s (the start is excluded)")
     workdir = args.dir or tempfile.mkdtemp(prefix="pumpbench-membench-")
     os.makedirs(workdir, exist_ok=True)
     runs = []
@@ -134,10 +137,21 @@ def main():
                 for b, r in samples:
                     f.write(f"{args.duration * b / max(final, 1):.1f} {r}\n")
         # The last sample of the run proper: before the summary and footer are written.
-        start, t_start = at(samples, final, args.duration, 60.0)
+        start, t_start = at(samples, final, args.duration, args.start_s)
         mid, t_mid = at(samples, final, args.duration, args.duration / 2)
         end, t_end = at(samples, final, args.duration, args.duration * 0.995)
         span_h = max(t_end - t_start, 1e-9) / 3600.0
+        # Least-squares slope of RSS over bench time after the first minute (less sensitive
+        # to one step of the allocator than end - start).
+        pts = [(args.duration * b / max(final, 1), r / 1024.0) for b, r in samples]
+        pts = [p for p in pts if t_start <= p[0] <= t_end]
+        if len(pts) >= 3:
+            mt = sum(p[0] for p in pts) / len(pts)
+            mr = sum(p[1] for p in pts) / len(pts)
+            sxx = sum((p[0] - mt) ** 2 for p in pts)
+            slope = sum((p[0] - mt) * (p[1] - mr) for p in pts) / sxx * 3600.0 if sxx > 0 else 0.0
+        else:
+            slope = float("nan")
         expected = round(summary["duration_s"] * args.sample_rate_hz) + 1
         runs.append({
             "rss_start_mb": start / 1024.0,
@@ -145,6 +159,7 @@ def main():
             "rss_end_mb": end / 1024.0,
             "rss_peak_mb": max(r for _, r in samples) / 1024.0,
             "growth_mb_per_h": (end - start) / 1024.0 / span_h,
+            "slope_mb_per_h": slope,
             "cpu_s": cpu_s,
             "cpu_s_per_simulated_h": cpu_s / (args.duration / 3600.0),
             "samples": summary["samples"],
@@ -167,9 +182,10 @@ def main():
     else:
         print(f"bench time {args.duration:.0f} s at {args.sample_rate_hz} Hz x 5 channels, "
               f"{len(runs)} run(s), medians; flags: {' '.join(args.extra) or '(none)'}")
-        print(f"RSS start (1 min) {med['rss_start_mb']:.2f} MB, middle {med['rss_middle_mb']:.2f} MB, "
+        print(f"RSS start ({args.start_s:.0f} s) {med['rss_start_mb']:.2f} MB, middle {med['rss_middle_mb']:.2f} MB, "
               f"end {med['rss_end_mb']:.2f} MB, peak {med['rss_peak_mb']:.2f} MB")
-        print(f"growth after the first minute {med['growth_mb_per_h']:.3f} MB per hour of bench time")
+        print(f"growth after {args.start_s:.0f} s {med['growth_mb_per_h']:.3f} MB per hour of bench time "
+              f"(end - start; least-squares slope {med['slope_mb_per_h']:.3f} MB/h)")
         print(f"CPU {med['cpu_s']:.1f} s = {med['cpu_s_per_simulated_h']:.1f} s per simulated hour")
         print(f"samples {med['samples']:.0f} (expected {med['expected_samples']:.0f}), dropped {med['dropped']:.0f}, "
               f"{med['bytes'] / 1e6:.0f} MB recorded")

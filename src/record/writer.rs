@@ -618,7 +618,7 @@ impl Recorder {
             .name("pumpbench-recorder".into())
             .spawn(move || {
                 let state = WriterThread {
-                    writer,
+                    writer: Some(writer),
                     channel_ids,
                     sequences: [0; Topic::COUNT],
                     shared: thread_shared,
@@ -880,7 +880,8 @@ type Reopen<W> = Box<dyn FnMut(&Path) -> Result<W, RecordError> + Send>;
 type McapWriter<W> = mcap::Writer<BufWriter<CountingWriter<W>>>;
 
 struct WriterThread<W: Write + Seek + Send + 'static> {
-    writer: McapWriter<W>,
+    /// None only after a split failed half-way (the writer thread then stops with it).
+    writer: Option<McapWriter<W>>,
     channel_ids: [u16; Topic::COUNT],
     /// Per-channel sequence numbers, continued across a split (unique over the set).
     sequences: [u32; Topic::COUNT],
@@ -1021,9 +1022,10 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         let i = topic.index();
         let sequence = self.sequences[i];
         self.sequences[i] = sequence.wrapping_add(1);
-        self.writer.write_to_known_channel(
+        let channel_id = self.channel_ids[i];
+        self.mcap()?.write_to_known_channel(
             &mcap::records::MessageHeader {
-                channel_id: self.channel_ids[i],
+                channel_id,
                 sequence,
                 log_time: log_time.0,
                 publish_time: publish_time.0,
@@ -1040,8 +1042,8 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         entries: BTreeMap<String, String>,
     ) -> Result<(), mcap::McapError> {
         // Close the open chunk first (see `write_initial_metadata`'s caller).
-        self.writer.flush()?;
-        self.writer.write_metadata(&mcap::records::Metadata {
+        self.mcap()?.flush()?;
+        self.mcap()?.write_metadata(&mcap::records::Metadata {
             name: name.clone(),
             metadata: entries.clone(),
         })?;
@@ -1066,6 +1068,15 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
             )));
         };
         let file = reopen(path).map_err(|e| mcap::McapError::Io(io::Error::other(e)))?;
+        // Finish this file first, so that its chunk buffer and compressor are freed before
+        // the next file's are allocated (the heap does not grow at each split).
+        let stats = self.shared.stats();
+        if let Some(done) = self.writer.take() {
+            finish_file(
+                done,
+                recorder_entries(&stats, &self.file_base, &self.file_base_dropped),
+            )?;
+        }
         let mut next = self
             .write_options
             .mcap_write_options()
@@ -1088,19 +1099,22 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         }
         self.channel_ids = register_topics(&mut next)?;
         next.flush()?;
-        let done = std::mem::replace(&mut self.writer, next);
-        let stats = self.shared.stats();
-        finish_file(
-            done,
-            recorder_entries(&stats, &self.file_base, &self.file_base_dropped),
-        )?;
+        self.writer = Some(next);
         self.file_base = stats.messages_per_topic;
         self.file_base_dropped = stats.dropped_per_topic;
         Ok(())
     }
 
+    fn mcap(&mut self) -> Result<&mut McapWriter<W>, mcap::McapError> {
+        self.writer.as_mut().ok_or_else(|| {
+            mcap::McapError::Io(io::Error::other(
+                "the recording was not continued after a failed split",
+            ))
+        })
+    }
+
     fn flush(&mut self) -> Result<(), mcap::McapError> {
-        self.writer.flush()?;
+        self.mcap()?.flush()?;
         self.shared.flushes.fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
@@ -1109,7 +1123,10 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
     fn finish(self) -> Result<(), mcap::McapError> {
         let stats = self.shared.stats();
         let entries = recorder_entries(&stats, &self.file_base, &self.file_base_dropped);
-        finish_file(self.writer, entries)
+        match self.writer {
+            Some(w) => finish_file(w, entries),
+            None => Ok(()),
+        }
     }
 }
 

@@ -201,6 +201,9 @@ impl Connector for PlanConnector {
     }
 }
 
+/// The recorder's queue on the virtual clock, messages.
+const LOSSLESS_QUEUE_MESSAGES: usize = 1024;
+
 /// Runs the plan: the recording, the link, the balance and the session, on the plan's
 /// clock. `subscribers` (a status line, a test) get the run's events besides the
 /// recorder; `cancel` stops the run like a signal (Stop → Vent → finish the file).
@@ -219,14 +222,22 @@ pub fn execute(
         Some(d) => check_before_run(d, &dir, plan.duration_s)?,
         None => None,
     };
+    let lossless = plan.clock == ClockKind::Virtual;
+    let mut recorder_options = plan.recorder.clone();
+    if lossless {
+        // Nothing waits in real time: senders wait for space, so the queue needs no room for
+        // bursts (a full 8192-message queue of 10 kHz batches holds ~8 MB).
+        recorder_options.queue_capacity_messages = recorder_options
+            .queue_capacity_messages
+            .min(LOSSLESS_QUEUE_MESSAGES);
+    }
     let recorder =
-        Recorder::create_with(&first_file, &metadata, &plan.recorder).map_err(|source| {
+        Recorder::create_with(&first_file, &metadata, &recorder_options).map_err(|source| {
             PlanError::Recording {
                 path: first_file.clone(),
                 source,
             }
         })?;
-    let lossless = plan.clock == ClockKind::Virtual;
     let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
     bus.subscribe(Box::new(
         RecorderSubscriber::new(recorder.sender(), run_config, lossless)
