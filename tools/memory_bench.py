@@ -139,7 +139,7 @@ def main():
         # The last sample of the run proper: before the summary and footer are written.
         start, t_start = at(samples, final, args.duration, args.start_s)
         mid, t_mid = at(samples, final, args.duration, args.duration / 2)
-        end, t_end = at(samples, final, args.duration, args.duration * 0.995)
+        end, t_end = at(samples, final, args.duration, args.duration * 0.98)
         span_h = max(t_end - t_start, 1e-9) / 3600.0
         # Least-squares slope of RSS over bench time after the first minute (less sensitive
         # to one step of the allocator than end - start).
