@@ -210,7 +210,8 @@ impl DiskWatch {
             self.warned_at = None;
             return;
         }
-        if self.warned_at.is_some_and(|w| free > w / 2) {
+        // Again only once it has halved (and once at 0).
+        if self.warned_at.is_some_and(|w| free > w / 2 || free == w) {
             return;
         }
         self.warned_at = Some(free);
