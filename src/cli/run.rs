@@ -134,6 +134,9 @@ pub struct RunArgs {
     /// The live view (`--live`, `--live-control`, `--foxglove`).
     #[command(flatten)]
     pub live: super::live::LiveArgs,
+    /// Long runs: split recordings and the disk-space check.
+    #[command(flatten)]
+    pub long: super::run_long::LongRunArgs,
 }
 
 /// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
@@ -616,6 +619,12 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         clock,
         start_time_unix_ns,
         stats_period: Duration::from_secs(1),
+        split: a.long.split_policy(),
+        disk: Some(
+            a.long
+                .disk_plan(ChannelMask::ALL.0.count_ones(), a.sample_rate_hz),
+        ),
+        duration_s: a.duration.map(|d| d.as_secs_f64()),
     };
     plan.validate()?;
     Ok(plan)
@@ -672,7 +681,7 @@ pub(super) fn listen_for_signals(
 /// Runs `pumpbench run`; returns the process exit code.
 pub fn run(a: RunArgs) -> Result<u8> {
     let plan = plan(&a)?;
-    let output = plan.output.clone();
+    let output = plan.first_file();
     super::paths::refuse_clashes(
         &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
         &[
@@ -689,12 +698,17 @@ pub fn run(a: RunArgs) -> Result<u8> {
     let plot_events = Collected::default();
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
     if a.plot.is_some() {
-        subscribers.push(Box::new(Collector::new(plot_events.clone(), |e| {
-            matches!(
-                e,
-                RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::Lines(_)
-            )
-        })));
+        // The last PLOT_WINDOW_S of the run at least (bounded memory on a day-long run).
+        subscribers.push(Box::new(Collector::latest(
+            plot_events.clone(),
+            |e| {
+                matches!(
+                    e,
+                    RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::Lines(_)
+                )
+            },
+            3 * PLOT_ROWS_PER_S * PLOT_WINDOW_S,
+        )));
     }
     let cancel = CancellationToken::new();
     let (live, live_subscribers) = super::live::start_for_run(
@@ -755,6 +769,11 @@ pub fn run(a: RunArgs) -> Result<u8> {
         _ => 0,
     })
 }
+
+/// `run --plot` draws at least the run's last this many seconds (all of a shorter run).
+const PLOT_WINDOW_S: usize = 600;
+/// Rows per second on the decimated topics the plot draws (sample rate / decimation).
+const PLOT_ROWS_PER_S: usize = 100;
 
 fn print_result(s: &Summary, json: bool) -> Result<()> {
     use std::io::Write;

@@ -12,6 +12,11 @@
 //! so a crash of the process loses at most that much. Chunks are assembled in
 //! memory and written whole, so a killed recording ends in at most one
 //! partial record, which [`super::reader::StreamingReader`] stops at.
+//!
+//! A split ([`RecordSender::split`]) finishes the file and continues in a new one at that
+//! point of the queue, so nothing is lost or written twice at the seam: the new file gets
+//! every metadata record written so far again (the same `run_config`, hence the same time
+//! base), its own `split` record and a `recorder` record with its own counters.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -26,7 +31,8 @@ use std::time::{Duration, Instant};
 use super::error::RecordError;
 use super::topics::{Topic, TopicMessage, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{
-    Nanos, METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_VERSIONS,
+    Nanos, METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT,
+    METADATA_VERSIONS,
 };
 
 /// How the recorder is set up. `Default` gives the values documented per field.
@@ -277,6 +283,11 @@ enum Command {
     Flush {
         done: SyncSender<()>,
     },
+    /// Finish the file and continue in `path`, with `split` as its `split` record.
+    Split {
+        path: PathBuf,
+        split: BTreeMap<String, String>,
+    },
     Close,
 }
 
@@ -483,6 +494,17 @@ impl RecordSender {
         self.shared.stats()
     }
 
+    /// Finishes the current file after everything queued before this call and continues
+    /// in a new file at `path` (created like the first: same overwrite and directory
+    /// options), without waiting. The new file repeats every metadata record written so
+    /// far and gets `split` as its [`super::METADATA_SPLIT`] record. A recorder on a sink
+    /// other than a file cannot split: the writer then fails with that error.
+    pub fn split(&self, path: PathBuf, split: BTreeMap<String, String>) -> Result<(), RecordError> {
+        self.tx
+            .send(Command::Split { path, split })
+            .map_err(|_| self.stopped(Topic::RunSummary))
+    }
+
     /// The file being written.
     pub fn path(&self) -> &Path {
         &self.path
@@ -529,16 +551,29 @@ impl Recorder {
         options.validate()?;
         let path = path.as_ref().to_path_buf();
         let file = open_file(&path, options)?;
-        Recorder::start(path, file, metadata, options)
+        let opts = options.clone();
+        let reopen: Reopen<File> = Box::new(move |p: &Path| open_file(p, &opts));
+        Recorder::start_with(path, file, metadata, options, Some(reopen))
     }
 
     /// Starts a recorder on any seekable sink (tests use failing sinks). `path` is only
     /// used in messages.
+    #[cfg(test)]
     pub(crate) fn start<W: Write + Seek + Send + 'static>(
         path: PathBuf,
         sink: W,
         metadata: &RunMetadata,
         options: &RecorderOptions,
+    ) -> Result<Recorder, RecordError> {
+        Recorder::start_with(path, sink, metadata, options, None)
+    }
+
+    fn start_with<W: Write + Seek + Send + 'static>(
+        path: PathBuf,
+        sink: W,
+        metadata: &RunMetadata,
+        options: &RecorderOptions,
+        reopen: Option<Reopen<W>>,
     ) -> Result<Recorder, RecordError> {
         options.validate()?;
         let shared = Arc::new(Shared {
@@ -569,15 +604,30 @@ impl Recorder {
         let path: Arc<Path> = Arc::from(path.as_path());
         let thread_shared = shared.clone();
         let flush_interval = options.flush_interval;
+        let write_options = options.clone();
+        let repeated: Vec<(String, BTreeMap<String, String>)> = [
+            (METADATA_RUN_CONFIG, metadata.run_config.clone()),
+            (METADATA_VERSIONS, versions_metadata()),
+            (METADATA_CALIBRATION, metadata.calibration.clone()),
+        ]
+        .into_iter()
+        .filter(|(name, e)| !e.is_empty() || *name == METADATA_VERSIONS)
+        .map(|(n, e)| (n.to_string(), e))
+        .collect();
         let thread = std::thread::Builder::new()
             .name("pumpbench-recorder".into())
             .spawn(move || {
                 let state = WriterThread {
-                    writer,
+                    writer: Some(writer),
                     channel_ids,
                     sequences: [0; Topic::COUNT],
                     shared: thread_shared,
                     flush_interval,
+                    reopen,
+                    write_options,
+                    repeated,
+                    file_base: [0; Topic::COUNT],
+                    file_base_dropped: [0; Topic::COUNT],
                 };
                 state.run(rx);
             })
@@ -824,12 +874,27 @@ impl<W: Write + Seek + Send + 'static> SyncAll for W {
     }
 }
 
+/// Opens the next file of a split recording.
+type Reopen<W> = Box<dyn FnMut(&Path) -> Result<W, RecordError> + Send>;
+
+type McapWriter<W> = mcap::Writer<BufWriter<CountingWriter<W>>>;
+
 struct WriterThread<W: Write + Seek + Send + 'static> {
-    writer: mcap::Writer<BufWriter<CountingWriter<W>>>,
+    /// None only after a split failed half-way (the writer thread then stops with it).
+    writer: Option<McapWriter<W>>,
     channel_ids: [u16; Topic::COUNT],
+    /// Per-channel sequence numbers, continued across a split (unique over the set).
     sequences: [u32; Topic::COUNT],
     shared: Arc<Shared>,
     flush_interval: Duration,
+    /// Opens the next file of a split (None: the sink is not a file).
+    reopen: Option<Reopen<W>>,
+    write_options: RecorderOptions,
+    /// Every metadata record written so far but `recorder`, repeated in the next file.
+    repeated: Vec<(String, BTreeMap<String, String>)>,
+    /// Messages written and dropped per topic before the current file began.
+    file_base: [u64; Topic::COUNT],
+    file_base_dropped: [u64; Topic::COUNT],
 }
 
 impl<W: Write + Seek + Send + 'static> WriterThread<W> {
@@ -906,6 +971,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                             Ok(Command::Flush { done }) => {
                                 let _ = done.send(());
                             }
+                            Ok(Command::Split { path, split }) => self.split(&path, split)?,
                             Ok(Command::Close) => {}
                             Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
                         }
@@ -931,6 +997,11 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                     let _ = done.send(());
                     continue;
                 }
+                Command::Split { path, split } => {
+                    self.split(&path, split)?;
+                    dirty_since = None;
+                    continue;
+                }
             }
             if let Some(since) = dirty_since {
                 if since.elapsed() >= self.flush_interval {
@@ -951,9 +1022,10 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         let i = topic.index();
         let sequence = self.sequences[i];
         self.sequences[i] = sequence.wrapping_add(1);
-        self.writer.write_to_known_channel(
+        let channel_id = self.channel_ids[i];
+        self.mcap()?.write_to_known_channel(
             &mcap::records::MessageHeader {
-                channel_id: self.channel_ids[i],
+                channel_id,
                 sequence,
                 log_time: log_time.0,
                 publish_time: publish_time.0,
@@ -970,42 +1042,131 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         entries: BTreeMap<String, String>,
     ) -> Result<(), mcap::McapError> {
         // Close the open chunk first (see `write_initial_metadata`'s caller).
-        self.writer.flush()?;
-        self.writer.write_metadata(&mcap::records::Metadata {
-            name,
-            metadata: entries,
+        self.mcap()?.flush()?;
+        self.mcap()?.write_metadata(&mcap::records::Metadata {
+            name: name.clone(),
+            metadata: entries.clone(),
+        })?;
+        if name != METADATA_RECORDER {
+            match self.repeated.iter_mut().find(|(n, _)| *n == name) {
+                Some(slot) => slot.1 = entries,
+                None => self.repeated.push((name, entries)),
+            }
+        }
+        Ok(())
+    }
+
+    /// Finishes this file and continues in `path` (see [`RecordSender::split`]).
+    fn split(
+        &mut self,
+        path: &Path,
+        split: BTreeMap<String, String>,
+    ) -> Result<(), mcap::McapError> {
+        let Some(reopen) = self.reopen.as_mut() else {
+            return Err(mcap::McapError::Io(io::Error::other(
+                "this recorder writes to a sink that is not a file: it cannot split",
+            )));
+        };
+        let file = reopen(path).map_err(|e| mcap::McapError::Io(io::Error::other(e)))?;
+        // Finish this file first, so that its chunk buffer and compressor are freed before
+        // the next file's are allocated (the heap does not grow at each split).
+        let stats = self.shared.stats();
+        if let Some(done) = self.writer.take() {
+            finish_file(
+                done,
+                recorder_entries(&stats, &self.file_base, &self.file_base_dropped),
+            )?;
+        }
+        let mut next = self
+            .write_options
+            .mcap_write_options()
+            .create(BufWriter::with_capacity(
+                64 * 1024,
+                CountingWriter {
+                    inner: file,
+                    shared: self.shared.clone(),
+                },
+            ))?;
+        match self.repeated.iter_mut().find(|(n, _)| n == METADATA_SPLIT) {
+            Some(slot) => slot.1 = split,
+            None => self.repeated.push((METADATA_SPLIT.to_string(), split)),
+        }
+        for (name, entries) in &self.repeated {
+            next.write_metadata(&mcap::records::Metadata {
+                name: name.clone(),
+                metadata: entries.clone(),
+            })?;
+        }
+        self.channel_ids = register_topics(&mut next)?;
+        next.flush()?;
+        self.writer = Some(next);
+        self.file_base = stats.messages_per_topic;
+        self.file_base_dropped = stats.dropped_per_topic;
+        Ok(())
+    }
+
+    fn mcap(&mut self) -> Result<&mut McapWriter<W>, mcap::McapError> {
+        self.writer.as_mut().ok_or_else(|| {
+            mcap::McapError::Io(io::Error::other(
+                "the recording was not continued after a failed split",
+            ))
         })
     }
 
     fn flush(&mut self) -> Result<(), mcap::McapError> {
-        self.writer.flush()?;
+        self.mcap()?.flush()?;
         self.shared.flushes.fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
 
     /// Writes the `"recorder"` record, the summary and footer, and syncs the file.
-    fn finish(mut self) -> Result<(), mcap::McapError> {
+    fn finish(self) -> Result<(), mcap::McapError> {
         let stats = self.shared.stats();
-        let mut entries = BTreeMap::new();
-        for topic in Topic::ALL {
-            entries.insert(
-                format!("messages{}", topic.name()),
-                stats.messages(topic).to_string(),
-            );
-            entries.insert(
-                format!("dropped{}", topic.name()),
-                stats.dropped(topic).to_string(),
-            );
+        let entries = recorder_entries(&stats, &self.file_base, &self.file_base_dropped);
+        match self.writer {
+            Some(w) => finish_file(w, entries),
+            None => Ok(()),
         }
-        entries.insert("dropped_total".into(), stats.total_dropped().to_string());
-        self.metadata(METADATA_RECORDER.to_string(), entries)?;
-        self.writer.finish()?;
-        let mut counting = self
-            .writer
-            .into_inner()
-            .into_inner()
-            .map_err(|e| mcap::McapError::Io(e.into_error()))?;
-        counting.inner.sync_all_data()?;
-        Ok(())
     }
+}
+
+/// The `"recorder"` record of one file: its own counters (those since `base`).
+fn recorder_entries(
+    stats: &RecorderStats,
+    base: &[u64; Topic::COUNT],
+    base_dropped: &[u64; Topic::COUNT],
+) -> BTreeMap<String, String> {
+    let mut entries = BTreeMap::new();
+    let mut dropped_total = 0;
+    for topic in Topic::ALL {
+        let i = topic.index();
+        let dropped = stats.dropped(topic).saturating_sub(base_dropped[i]);
+        dropped_total += dropped;
+        entries.insert(
+            format!("messages{}", topic.name()),
+            stats.messages(topic).saturating_sub(base[i]).to_string(),
+        );
+        entries.insert(format!("dropped{}", topic.name()), dropped.to_string());
+    }
+    entries.insert("dropped_total".into(), dropped_total.to_string());
+    entries
+}
+
+/// Writes `writer`'s `"recorder"` record (`entries`), summary and footer, and syncs its file.
+fn finish_file<W: Write + Seek + Send + 'static>(
+    mut writer: McapWriter<W>,
+    entries: BTreeMap<String, String>,
+) -> Result<(), mcap::McapError> {
+    writer.flush()?;
+    writer.write_metadata(&mcap::records::Metadata {
+        name: METADATA_RECORDER.to_string(),
+        metadata: entries,
+    })?;
+    writer.finish()?;
+    let mut counting = writer
+        .into_inner()
+        .into_inner()
+        .map_err(|e| mcap::McapError::Io(e.into_error()))?;
+    counting.inner.sync_all_data()?;
+    Ok(())
 }

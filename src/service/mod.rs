@@ -2,10 +2,12 @@
 //! stream and the async session around them; a run as a validated plan.
 pub mod balances;
 pub mod core;
+pub mod disk;
 pub mod events;
 pub mod inputs;
 pub mod plan;
 pub mod recording;
 pub mod sequencer;
 pub mod session;
+pub mod split;
 pub mod trace;

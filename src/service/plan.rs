@@ -8,10 +8,12 @@
 
 use super::balances::{ohaus_balance, simulated_balance, BalanceTaskError, SimBalance};
 use super::core::{CoreConfig, HostCore, Summary};
+use super::disk::{check_before_run, recording_dir, DiskError, DiskPlan, DiskWatch};
 use super::events::{ChannelSubscriber, EventBus, LogLevel, RunEvent, Subscriber};
 use super::recording::RecorderSubscriber;
 use super::sequencer::{SequencerConfig, SessionEnd};
 use super::session::{run_session, BalanceFeed, Connector, SessionConfig};
+use super::split::{part_path, SplitPolicy};
 use crate::link::serial::SerialSpec;
 use crate::link::{memory_link, open_host_link, HostRx, HostTx, LinkSpec};
 use crate::record::{
@@ -70,6 +72,13 @@ pub struct RunPlan {
     pub start_time_unix_ns: Option<u64>,
     /// How often `/link/stats` and progress are emitted.
     pub stats_period: Duration,
+    /// Split recordings (`--split-every`, `--split-size`): then `output` names the set and
+    /// the parts are `STEM-0000.mcap`, … ([`super::split::part_path`]).
+    pub split: SplitPolicy,
+    /// The disk-space check before and during the run (None: no check).
+    pub disk: Option<DiskPlan>,
+    /// The run's duration, for the disk-space check (None: until cancelled).
+    pub duration_s: Option<f64>,
 }
 
 /// A plan that cannot run.
@@ -87,6 +96,9 @@ pub enum PlanError {
         /// Why.
         source: RecordError,
     },
+    /// The disk cannot hold the run, or its free space cannot be read.
+    #[error(transparent)]
+    Disk(#[from] DiskError),
     /// The core could not be built.
     #[error("setting up the signal chain: {0}")]
     Core(#[from] super::core::CoreError),
@@ -107,6 +119,15 @@ pub enum PlanError {
 }
 
 impl RunPlan {
+    /// The file the recording starts in: `output`, or part 0 of a split recording.
+    pub fn first_file(&self) -> PathBuf {
+        if self.split.is_active() {
+            part_path(&self.output, 0)
+        } else {
+            self.output.clone()
+        }
+    }
+
     /// Checks what spans several settings.
     pub fn validate(&self) -> Result<(), PlanError> {
         if self.clock == ClockKind::Virtual && self.link != LinkSpec::Memory {
@@ -214,6 +235,9 @@ impl Connector for PlanConnector {
     }
 }
 
+/// The recorder's queue on the virtual clock, messages.
+const LOSSLESS_QUEUE_MESSAGES: usize = 1024;
+
 /// Runs the plan: the recording, the link, the balance and the session, on the plan's
 /// clock. `subscribers` (a status line, a test) get the run's events besides the
 /// recorder; `cancel` stops the run like a signal (Stop → Vent → finish the file).
@@ -226,46 +250,70 @@ pub fn execute(
     let mut core = HostCore::new(plan.core.clone())?;
     let mut metadata = plan.metadata.clone();
     let run_config = std::mem::take(&mut metadata.run_config);
-    // Until the run has its origin (the unit accepted the configuration and the warm-up
-    // edge is out), the recording is written under a temporary name beside the target,
-    // so that a run the unit refuses leaves an existing file as it was; it is renamed
-    // into place at the origin (the open file is not disturbed).
-    if plan.output.is_dir() || (plan.output.exists() && !plan.recorder.overwrite) {
+    let first_file = plan.first_file();
+    let dir = recording_dir(&first_file);
+    let disk_warning = match &plan.disk {
+        Some(d) => check_before_run(d, &dir, plan.duration_s)?,
+        None => None,
+    };
+    // Until the run has its warm-up edge (the unit took the configuration and pumps), the
+    // recording is written under a temporary name beside the target, so that a run the
+    // unit refuses leaves an existing file as it was; it is renamed into place at that
+    // edge (the open file is not disturbed).
+    if first_file.is_dir() || (first_file.exists() && !plan.recorder.overwrite) {
         return Err(PlanError::Recording {
-            path: plan.output.clone(),
+            path: first_file.clone(),
             source: RecordError::AlreadyExists {
-                path: plan.output.clone(),
+                path: first_file.clone(),
             },
         });
     }
-    let temp = temp_beside(&plan.output);
+    let lossless = plan.clock == ClockKind::Virtual;
+    let mut recorder_options = plan.recorder.clone();
+    if lossless {
+        // Nothing waits in real time: senders wait for space, so the queue needs no room for
+        // bursts (a full 8192-message queue of 10 kHz batches holds ~8 MB).
+        recorder_options.queue_capacity_messages = recorder_options
+            .queue_capacity_messages
+            .min(LOSSLESS_QUEUE_MESSAGES);
+    }
+    let temp = temp_beside(&first_file);
     let recorder = Recorder::create_with(
         &temp,
         &metadata,
         &RecorderOptions {
             overwrite: true,
-            ..plan.recorder.clone()
+            ..recorder_options
         },
     )
     .map_err(|source| PlanError::Recording {
-        path: plan.output.clone(),
+        path: first_file.clone(),
         source,
     })?;
     let placed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let lossless = plan.clock == ClockKind::Virtual;
     let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
-    bus.subscribe(Box::new(RecorderSubscriber::new(
-        recorder.sender(),
-        run_config,
-        lossless,
-    )));
+    bus.subscribe(Box::new(
+        RecorderSubscriber::new(recorder.sender(), run_config, lossless)
+            .with_split(plan.split, &plan.output),
+    ));
     bus.subscribe(Box::new(PlaceAtOrigin {
         temp: temp.clone(),
-        target: plan.output.clone(),
+        target: first_file.clone(),
         placed: placed.clone(),
     }));
+    if let Some(d) = &plan.disk {
+        let sender = recorder.sender();
+        bus.subscribe(Box::new(DiskWatch::new(
+            d.clone(),
+            dir.clone(),
+            Box::new(move || sender.stats().bytes_written),
+        )));
+    }
     for s in subscribers {
         bus.subscribe(s);
+    }
+    if let Some(w) = disk_warning {
+        bus.log(LogLevel::Warning, "pumpbench.disk", w);
     }
     let sim_balance_events = match &plan.balance {
         BalancePlan::Sim(_) => {
@@ -397,14 +445,14 @@ pub fn execute(
         if matches!(end, SessionEnd::UnitRefused(_)) {
             // The unit did not take the run: an existing file stays as it was.
             let _ = std::fs::remove_file(&temp);
-        } else if let Err(source) = std::fs::rename(&temp, &plan.output) {
+        } else if let Err(source) = std::fs::rename(&temp, &first_file) {
             closed = Err(RecordError::Open {
-                path: plan.output.clone(),
+                path: first_file.clone(),
                 source,
             });
         }
     }
-    summary.output = plan.output.display().to_string();
+    summary.output = first_file.display().to_string();
     summary.dropped += recorder_stats.total_dropped();
     summary.crc_errors = link.crc_errors;
     Ok(RunReport {
