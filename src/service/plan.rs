@@ -340,7 +340,9 @@ pub fn execute(
         seq: plan.seq.clone(),
         stats_period: plan.stats_period,
     };
-    let ((end, link), unit_error, balance_error) = rt.block_on(async {
+    // Boxed: the session's state lives on the heap, not on the caller's stack (a test
+    // thread has 2 MiB).
+    let ((end, link), unit_error, balance_error) = rt.block_on(Box::pin(async {
         let (bal_tx, bal_rx) = tokio::sync::mpsc::channel::<BalanceFeed>(256);
         let bal_cancel = cancel.child_token();
         let balance = {
@@ -389,7 +391,7 @@ pub fn execute(
             }
         };
         let session = async {
-            let (end, link) = run_session(
+            let (end, link) = Box::pin(run_session(
                 session_cfg,
                 &mut core,
                 connector,
@@ -397,7 +399,7 @@ pub fn execute(
                 &mut bus,
                 Some(recorder.sender()),
                 cancel.clone(),
-            )
+            ))
             .await;
             unit_cancel.cancel();
             bal_cancel.cancel();
@@ -411,7 +413,7 @@ pub fn execute(
         };
         let (end, unit_error, balance_end) = tokio::join!(session, unit, balance);
         Ok::<_, PlanError>((end, unit_error, balance_end.err()))
-    })?;
+    }))?;
     if let Some(e) = &balance_error {
         bus.log(LogLevel::Warning, "pumpbench.balance", e.to_string());
     }
