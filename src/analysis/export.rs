@@ -8,7 +8,8 @@
 //! the MCAP log time. With several topics, the first column is `topic` and the others are
 //! the union of the topics' columns (empty where a topic has no such column).
 
-use crate::record::reader::{StreamEnd, StreamingReader};
+use crate::record::reader::RecordedMessage;
+use crate::record::salvage::{read_bounded, Item, ReadLimits, Walker};
 use crate::record::{ReadError, Topic};
 use serde_json::Value;
 use std::io::Write;
@@ -154,6 +155,8 @@ pub struct ExportReport {
     pub truncated: Option<String>,
     /// Messages that were not valid JSON objects (skipped).
     pub undecodable: u64,
+    /// What was wrong with the file (None: intact): chunks skipped, run time lost.
+    pub damage: Option<crate::service::inputs::DamageReport>,
 }
 
 /// Why an export failed.
@@ -209,30 +212,32 @@ pub fn export_csv(
     // Pass 1: the first message of every topic.
     let mut layouts: Vec<Option<Layout>> = vec![None; topics.len()];
     let mut seen_topics = std::collections::BTreeSet::new();
-    {
-        let mut r = StreamingReader::open(path)?;
-        for m in r.by_ref() {
-            seen_topics.insert(m.topic.clone());
-            if let Some(i) = topics.iter().position(|t| *t == m.topic) {
-                if layouts[i].is_none() {
-                    if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
-                        layouts[i] = Some(layout_from(&m.topic, &v));
-                    }
+    let limits = ReadLimits::default();
+    let bytes = read_bounded(path, &limits)?;
+    let limit_err = |source| ReadError::Limit {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut first = Walker::new(&bytes, limits);
+    while let Some(item) = first.next_item().map_err(limit_err)? {
+        let Item::Message(raw) = item else { continue };
+        let Some(topic) = first.topic_of(raw.channel_id) else {
+            continue;
+        };
+        seen_topics.insert(topic.to_string());
+        if let Some(i) = topics.iter().position(|t| t == topic) {
+            if layouts[i].is_none() {
+                if let Ok(v) = serde_json::from_slice::<Value>(&raw.data) {
+                    layouts[i] = Some(layout_from(topic, &v));
                 }
             }
-            if layouts.iter().all(Option::is_some) {
-                break;
-            }
         }
-        if let Some(StreamEnd::Io { error, .. }) = r.end() {
-            return Err(ExportError::Write(std::io::Error::new(
-                error.kind(),
-                error.to_string(),
-            )));
+        if layouts.iter().all(Option::is_some) {
+            break;
         }
-        for c in r.channels() {
-            seen_topics.insert(c.topic);
-        }
+    }
+    for c in first.channels() {
+        seen_topics.insert(c.topic);
     }
     for (i, t) in topics.iter().enumerate() {
         if layouts[i].is_none() && !seen_topics.contains(t) {
@@ -271,9 +276,31 @@ pub fn export_csv(
     line.push('\n');
     out.write_all(line.as_bytes())?;
     let mut report = ExportReport::default();
-    let mut r = StreamingReader::open(path)?;
+    let mut walk = Walker::new(&bytes, limits);
+    let mut metadata = std::collections::BTreeMap::new();
     let mut cells: Vec<String> = vec![String::new(); header.len()];
-    for m in r.by_ref() {
+    while let Some(item) = walk.next_item().map_err(limit_err)? {
+        let raw = match item {
+            Item::Message(raw) => raw,
+            Item::Metadata(name, map) => {
+                metadata.insert(name, map);
+                continue;
+            }
+        };
+        let Some(topic) = walk
+            .topic_of(raw.channel_id)
+            .or_else(|| first.topic_of(raw.channel_id))
+            .map(str::to_string)
+        else {
+            continue;
+        };
+        let m = RecordedMessage {
+            topic,
+            sequence: raw.sequence,
+            log_time: crate::record::Nanos(raw.log_time),
+            publish_time: crate::record::Nanos(raw.publish_time),
+            data: raw.data,
+        };
         let Some(i) = topics.iter().position(|t| *t == m.topic) else {
             continue;
         };
@@ -340,14 +367,17 @@ pub fn export_csv(
             }
         }
     }
-    match r.end() {
-        Some(StreamEnd::Truncated { bytes_read, error }) => {
-            report.truncated = Some(format!("after {bytes_read} bytes: {error}"));
-        }
-        Some(StreamEnd::Io { bytes_read, error }) => {
-            report.truncated = Some(format!("after {bytes_read} bytes: {error}"));
-        }
-        _ => {}
+    let damage = walk.finish();
+    if !damage.is_intact() {
+        let start = metadata
+            .get(crate::record::METADATA_RUN_CONFIG)
+            .and_then(|rc| rc.get("start_time_unix_ns"))
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0u64);
+        report.truncated = damage.truncated.clone();
+        report.damage = Some(crate::service::inputs::DamageReport::from_damage(
+            &damage, start,
+        ));
     }
     out.flush()?;
     Ok(report)

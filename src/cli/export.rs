@@ -63,10 +63,11 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         f.commit()?;
         r
     };
-    if let Some(t) = &report.truncated {
+    if let Some(d) = &report.damage {
+        let kept: u64 = report.messages.values().sum();
         eprintln!(
-            "warning: {} is unfinished (it ends {t}); exported the rows before that",
-            a.file.display()
+            "warning: {}",
+            d.warning(&a.file.display().to_string(), kept as usize)
         );
     }
     if report.undecodable > 0 {

@@ -154,6 +154,9 @@ pub fn run(a: FitArgs) -> Result<u8> {
     let mut loaded = Vec::with_capacity(files.len());
     for f in &files {
         let mut data = crate::service::inputs::load_inputs(f)?;
+        if let Some(w) = &data.warning {
+            eprintln!("warning: {w}");
+        }
         if a.first_fraction < 1.0 {
             let keep = (data.inputs.len() as f64 * a.first_fraction).ceil() as usize;
             data.inputs.truncate(keep);

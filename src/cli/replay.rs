@@ -44,6 +44,13 @@ pub struct ReplayReport {
     pub recomputed_max_abs_diff: BTreeMap<String, f64>,
     /// Messages compared per topic.
     pub compared: BTreeMap<String, u64>,
+    /// What was wrong with the file (null when intact): chunks and messages skipped, the
+    /// run-time ranges lost.
+    pub damage: Option<crate::service::inputs::DamageReport>,
+    /// Timestamp jumps in the recording, bridged as gaps (also counted in `gaps`).
+    pub time_jumps: u64,
+    /// Batches and step events the core refused (values out of range), logged.
+    pub refused_inputs: u64,
 }
 
 /// The recomputed signals.
@@ -96,6 +103,13 @@ pub fn replay_file(
     let (rec_q, rec_model, rec_dp) = data.recorded;
     let (crc_errors, link_dropped) = (data.crc_errors, data.link_dropped);
     let mut summary = core.emit_summary("Replayed", &mut bus);
+    let (time_jumps, refused_inputs) = (core.time_jumps(), core.refused_inputs());
+    if time_jumps > 0 || refused_inputs > 0 {
+        eprintln!(
+            "warning: {}: {time_jumps} timestamp jumps marked as gaps, {refused_inputs} inputs refused (see /log)",
+            path.display()
+        );
+    }
     bus.finish();
     drop(bus);
     summary.output = path.display().to_string();
@@ -171,6 +185,9 @@ pub fn replay_file(
             summary,
             recomputed_max_abs_diff: diff,
             compared,
+            damage: data.damage,
+            time_jumps,
+            refused_inputs,
         },
         q,
         model,

@@ -147,6 +147,14 @@ pub enum ReadError {
         #[source]
         source: mcap::McapError,
     },
+    /// Reading the file would exceed the read's memory budget.
+    #[error("recording {}: {source}", path.display())]
+    Limit {
+        /// The file.
+        path: PathBuf,
+        /// Which limit.
+        source: super::salvage::LimitError,
+    },
     /// The file has no summary section (it was not finished; use the streaming reader).
     #[error("recording {} has no summary section (not finished?)", path.display())]
     NoSummary {

@@ -12,6 +12,8 @@
 //! - [`writer`]: [`Recorder`], [`RecordSender`], options, metadata and counters.
 //! - [`reader`]: [`Recording`] (finished files) and [`StreamingReader`]
 //!   (tolerates a truncated file, e.g. after SIGKILL).
+//! - [`salvage`]: reads a damaged file: every intact chunk, the lost time ranges, a
+//!   memory budget ([`salvage::ReadLimits`]).
 //!
 //! Metadata records: `"run_config"` and `"calibration"` (from the caller),
 //! `"versions"` (pumpbench, protocol and mcap versions) and `"recorder"`
@@ -19,6 +21,7 @@
 
 pub mod error;
 pub mod reader;
+pub mod salvage;
 pub mod topics;
 pub mod writer;
 

@@ -170,11 +170,87 @@ pub struct HostCore {
     steady_from_cycle: u32,
     /// The gaps so far: (run time of the last sample before, run time of the restart), s.
     gaps: Vec<(f64, f64)>,
+    /// Unit time of the last sample taken in the run proper, µs, and the last batch's
+    /// sample period and length, µs (the reference for timestamp jumps).
+    last_unit_us: Option<u64>,
+    last_dt_us: u64,
+    last_batch_len_us: u64,
+    /// Timestamp jumps bridged as gaps.
+    time_jumps: u64,
+    /// Batches and step events refused (out of range, or beyond what the model may step).
+    refused_inputs: u64,
 }
 
 /// How much later than the host's wall-clock gap the restart edge may come on a unit
 /// clock that ran on (the reconnection handshake and the warm-up command), s.
 const RESUME_SLACK_S: f64 = 5.0;
+
+/// A batch whose first sample lies more than this many batch lengths beyond the time its
+/// predecessor and the sequence counter imply (or at or before the previous sample) is a
+/// timestamp jump: a gap on `/link/gap` (`unit_clock_reset`), bridged on the run-time axis.
+pub const MAX_JUMP_BATCHES: u64 = 4;
+/// Longest sample period taken, µs (the unit's slowest rate, 1 Hz); a batch with a longer
+/// or a zero period is refused (counted as lost samples, logged).
+pub const MAX_SAMPLE_PERIOD_US: u32 = 1_000_000;
+/// Most live-model steps one sample period may take (`run` and `import` give at most 1000).
+pub const MAX_MODEL_STEPS_PER_SAMPLE: f64 = 1024.0;
+/// Most live-model steps one input may advance the model by; an input that would take
+/// more (a timestamp far ahead, a gap on a clock that ran on) is bridged as a gap instead.
+pub const MAX_MODEL_ADVANCE_STEPS: f64 = 1e7;
+/// How a `/link/gap` that marks a timestamp jump starts its `reason` (`replay` recomputes
+/// these gaps rather than replaying them as link losses).
+pub const TIME_JUMP_REASON: &str = "timestamp jump";
+/// Largest `calibrator.history_len` taken from a configuration (16 MiB of history).
+pub const MAX_HISTORY_LEN: usize = 1 << 20;
+/// Largest `decimate` taken from a configuration.
+pub const MAX_DECIMATE: u32 = 1_000_000;
+
+/// What [`HostCore::new`] checks a configuration from a file against (a limit error names
+/// the field and the limit).
+fn check_limits(cfg: &CoreConfig) -> Result<(), CoreError> {
+    let limit = |field: &'static str, value: String, allowed: String| {
+        Err(CoreError::Limit {
+            field,
+            value,
+            allowed,
+        })
+    };
+    let h = cfg.calibrator.history_len;
+    if !(2..=MAX_HISTORY_LEN).contains(&h) {
+        return limit(
+            "core_config.calibrator.history_len",
+            h.to_string(),
+            format!("2 ..= {MAX_HISTORY_LEN}"),
+        );
+    }
+    let m = cfg.model_step_s;
+    if !(m.is_finite() && (1e-6..=1e-3).contains(&m)) {
+        return limit(
+            "core_config.model_step_s",
+            m.to_string(),
+            "1e-6 ..= 1e-3 s".into(),
+        );
+    }
+    if cfg.decimate > MAX_DECIMATE {
+        return limit(
+            "core_config.decimate",
+            cfg.decimate.to_string(),
+            format!("0 ..= {MAX_DECIMATE}"),
+        );
+    }
+    let period_s = cfg.drive.sequence.len() as f64 / cfg.drive.freq_hz;
+    if period_s / m > MAX_MODEL_ADVANCE_STEPS {
+        return limit(
+            "core_config.drive.freq_hz",
+            cfg.drive.freq_hz.to_string(),
+            format!(
+                "a cycle of at most {MAX_MODEL_ADVANCE_STEPS} model steps (>= {} Hz at this model step)",
+                cfg.drive.sequence.len() as f64 / (MAX_MODEL_ADVANCE_STEPS * m)
+            ),
+        );
+    }
+    Ok(())
+}
 
 /// The state while the link is down.
 #[derive(Debug, Clone, Default)]
@@ -197,6 +273,7 @@ impl HostCore {
     pub fn new(cfg: CoreConfig) -> Result<Self, CoreError> {
         // The configuration may come from a file (replay): validate what the core relies on.
         cfg.drive.validate()?;
+        check_limits(&cfg)?;
         let bits: Vec<[i64; 3]> = cfg
             .drive
             .sequence
@@ -208,12 +285,7 @@ impl HostCore {
             .map_err(crate::model::pump::ParamError::from)?;
         let chain = SensorChain::new(cfg.chain, ChannelLayout::from_mask_bits(cfg.channel_mask)?)?;
         let calib = Calibrator::new(cfg.calibrator)?;
-        let model = PumpModel::new(
-            &cfg.pump,
-            &cfg.options,
-            cfg.drive.p0_pa,
-            cfg.model_step_s.clamp(1e-6, 1e-3),
-        )?;
+        let model = PumpModel::new(&cfg.pump, &cfg.options, cfg.drive.p0_pa, cfg.model_step_s)?;
         Ok(HostCore {
             chain,
             calib,
@@ -273,6 +345,11 @@ impl HostCore {
             cycle_base: 0,
             steady_from_cycle: cfg.calibrator.first_steady_cycle,
             gaps: Vec::new(),
+            last_unit_us: None,
+            last_dt_us: 0,
+            last_batch_len_us: 0,
+            time_jumps: 0,
+            refused_inputs: 0,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -363,13 +440,17 @@ impl HostCore {
         // the host's wall-clock gap plus the handshake; otherwise it restarted (or jumped)
         // and the host's wall clock bridges the gap.
         let elapsed = t_cont - down.t_lost_s;
-        let reset = match down.restored {
-            Some((wall, _)) => !(elapsed > 0.0 && elapsed <= wall + RESUME_SLACK_S),
-            None => elapsed.is_nan() || elapsed <= 0.0,
-        };
+        // A gap longer than the model may be stepped over at once is bridged too.
+        let max_s = self.max_advance_s();
+        let reset = elapsed > max_s
+            || match down.restored {
+                Some((wall, _)) => !(elapsed > 0.0 && elapsed <= wall + RESUME_SLACK_S),
+                None => elapsed.is_nan() || elapsed <= 0.0,
+            };
         if reset {
-            self.shift_s += down.t_lost_s + wall_gap_s.max(1e-3) - t_cont;
+            self.shift_s += down.t_lost_s + wall_gap_s.clamp(1e-3, max_s) - t_cont;
         }
+        self.last_unit_us = None;
         let t = self.t_s(t_edge_us);
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
@@ -399,6 +480,158 @@ impl HostCore {
             }),
         );
         t
+    }
+
+    /// The longest stretch of run time the live model is stepped over at once, s.
+    fn max_advance_s(&self) -> f64 {
+        MAX_MODEL_ADVANCE_STEPS * self.cfg.model_step_s
+    }
+
+    /// Why batch `b` cannot be taken (its numbers are out of range), if so.
+    fn refuse_batch(&self, b: &SampleBatch) -> Option<String> {
+        let n = b.samples_per_channel() as u64;
+        let dt = b.sample_period_us;
+        if dt == 0 && n > 1 {
+            return Some("sample_period_us is 0".into());
+        }
+        if dt > MAX_SAMPLE_PERIOD_US {
+            return Some(format!(
+                "sample_period_us = {dt} exceeds the limit of {MAX_SAMPLE_PERIOD_US}"
+            ));
+        }
+        let steps = f64::from(dt) * 1e-6 / self.cfg.model_step_s;
+        if steps > MAX_MODEL_STEPS_PER_SAMPLE {
+            return Some(format!(
+                "sample_period_us = {dt} is {steps:.0} model steps, more than {MAX_MODEL_STEPS_PER_SAMPLE}"
+            ));
+        }
+        if b.t_first_us
+            .0
+            .checked_add(n.saturating_sub(1) * u64::from(dt))
+            .is_none()
+        {
+            return Some(format!(
+                "t_first_us = {} overflows over the batch",
+                b.t_first_us.0
+            ));
+        }
+        None
+    }
+
+    /// An input refused: counted and said on `/log`.
+    fn refuse(&mut self, what: String, sink: &mut impl EventSink) {
+        self.refused_inputs += 1;
+        let t = self.last_sample_s;
+        sink.emit(
+            At::Run(t),
+            RunEvent::Log(crate::service::events::LogLine {
+                t_s: t,
+                level: crate::service::events::LogLevel::Warning,
+                message: what,
+                name: "pumpbench.core".into(),
+            }),
+        );
+    }
+
+    /// Whether batch `b` (of the run proper, link up) jumps in time: `Some(bridge_s)`, the
+    /// run time to put between the last sample and its first.
+    fn jump_of(&self, b: &SampleBatch) -> Option<f64> {
+        let t_first = b.t_first_us.0;
+        let n = b.samples_per_channel() as u64;
+        let dt = u64::from(b.sample_period_us);
+        let advance_s = self.t_s(t_first) - self.model_volume_t1_s;
+        let too_far = advance_s > self.max_advance_s();
+        let Some(last) = self.last_unit_us else {
+            // The first batch of a segment: only what the model may be stepped over.
+            return too_far.then_some(dt as f64 * 1e-6);
+        };
+        let lost_batches = match self.next_sequence {
+            Some(next) => {
+                let gap = b.sequence.wrapping_sub(next);
+                if gap < u32::MAX / 2 {
+                    u64::from(gap)
+                } else {
+                    0
+                }
+            }
+            None => 0,
+        };
+        let expected = last
+            .saturating_add(self.last_dt_us)
+            .saturating_add(lost_batches.saturating_mul(self.last_batch_len_us));
+        let tolerance =
+            MAX_JUMP_BATCHES.saturating_mul(self.last_batch_len_us.max(n * dt).max(dt).max(1));
+        let backwards = t_first <= last;
+        let ahead = t_first > expected.saturating_add(tolerance);
+        let implied_s = (expected - last) as f64 * 1e-6;
+        (backwards || ahead || too_far).then_some(implied_s.min(self.max_advance_s()))
+    }
+
+    /// A timestamp jump before batch `b`: marked as a gap on `/link/gap` (lost at the last
+    /// sample, resumed `bridge_s` later with `unit_clock_reset`), the run-time axis bridged
+    /// so that the model is stepped over `bridge_s` only; the open cycle is abandoned.
+    fn time_jump(&mut self, b: &SampleBatch, bridge_s: f64, sink: &mut impl EventSink) {
+        let t_lost = self.last_sample_s;
+        let t_new = t_lost + bridge_s.max(1e-6);
+        self.shift_s += t_new - self.t_s(b.t_first_us.0);
+        let reason = match self.last_unit_us {
+            Some(last) => format!(
+                "{TIME_JUMP_REASON}: /unit/raw_batch sequence {} starts at unit time {} µs after a sample at {} µs",
+                b.sequence, b.t_first_us.0, last
+            ),
+            None => format!(
+                "{TIME_JUMP_REASON}: /unit/raw_batch sequence {} starts at unit time {} µs, {:.3} s past the model",
+                b.sequence,
+                b.t_first_us.0,
+                t_lost - self.model_volume_t1_s
+            ),
+        };
+        self.time_jumps += 1;
+        self.gaps.push((t_lost, t_new));
+        let gap = |event: &str, t_s: f64, reason: String| LinkGap {
+            t_s,
+            event: event.into(),
+            reason,
+            t_lost_s: t_lost,
+            gap_s: if event == LinkGap::LOST {
+                0.0
+            } else {
+                t_new - t_lost
+            },
+            wall_gap_s: 0.0,
+            attempts: 0,
+            unit_clock_reset: event != LinkGap::LOST,
+        };
+        sink.emit(
+            At::Run(t_lost),
+            RunEvent::LinkGap(gap(LinkGap::LOST, t_lost, reason.clone())),
+        );
+        sink.emit(
+            At::Run(t_new),
+            RunEvent::LinkGap(gap(LinkGap::RESUMED, t_new, reason.clone())),
+        );
+        sink.emit(
+            At::Run(t_lost),
+            RunEvent::Log(crate::service::events::LogLine {
+                t_s: t_lost,
+                level: crate::service::events::LogLevel::Warning,
+                message: format!("{reason}; marked as a gap of {:.6} s", t_new - t_lost),
+                name: "pumpbench.core".into(),
+            }),
+        );
+        self.calib.abandon_open();
+        self.cycle_open = None;
+        self.discard_open_cycle();
+    }
+
+    /// Timestamp jumps bridged as gaps.
+    pub fn time_jumps(&self) -> u64 {
+        self.time_jumps
+    }
+
+    /// Batches and step events refused (out of range).
+    pub fn refused_inputs(&self) -> u64 {
+        self.refused_inputs
     }
 
     fn discard_open_cycle(&mut self) {
@@ -569,6 +802,16 @@ impl HostCore {
             sink.origin(t_edge_us);
         }
         let t = self.t_s(t_edge_us);
+        let ahead_s = t - self.model_volume_t1_s;
+        if !(ahead_s <= self.max_advance_s()) {
+            self.refuse(
+                format!(
+                    "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs refused: {ahead_s:.3} s past the model, more than {MAX_MODEL_ADVANCE_STEPS} model steps"
+                ),
+                sink,
+            );
+            return Ok(());
+        }
         sink.emit(
             At::Run(t),
             RunEvent::Step(UnitStep {
@@ -593,6 +836,22 @@ impl HostCore {
         self.schedule_t0_s = Some(t - k as f64 * step_s);
         if k < self.next_edge {
             return Ok(()); // already applied from the schedule
+        }
+        // Edges to fill: at most those its time allows (f per second since the model's
+        // time) and two cycles; a cycle counter that jumps further restarts the numbering.
+        let max_fill = (ahead_s.max(0.0) * self.cfg.drive.freq_hz).ceil() as u64 + 2 * n;
+        if k - self.next_edge > max_fill {
+            self.refuse(
+                format!(
+                    "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs: {} edges after the last one, more than its time allows ({max_fill}); the open cycle is abandoned and the numbering taken from it",
+                    k - self.next_edge
+                ),
+                sink,
+            );
+            self.calib.abandon_open();
+            self.cycle_open = None;
+            self.discard_open_cycle();
+            self.next_edge = k;
         }
         self.fill_lost_edges(k)?;
         self.apply_edge(
@@ -724,12 +983,39 @@ impl HostCore {
             }
             return Ok(());
         }
+        let n_samples = b.samples_per_channel() as u64;
+        if let Some(why) = self.refuse_batch(b) {
+            raw.t_s = self.last_sample_s;
+            sink.emit(At::Run(self.last_sample_s), RunEvent::RawBatch(raw));
+            self.lost_samples = self.lost_samples.saturating_add(n_samples);
+            self.refuse(
+                format!(
+                    "/unit/raw_batch sequence {} at unit time {} µs refused: {why}",
+                    b.sequence, b.t_first_us.0
+                ),
+                sink,
+            );
+            return Ok(());
+        }
+        if n_samples > 0 {
+            if let Some(bridge_s) = self.jump_of(b) {
+                self.time_jump(b, bridge_s, sink);
+            }
+        }
         if let Some(next) = self.next_sequence {
             let gap = b.sequence.wrapping_sub(next);
             if gap != 0 && gap < u32::MAX / 2 {
                 let per = (b.counts.as_slice().len() / usize::from(b.channel_count.max(1))) as u64;
-                self.lost_samples += u64::from(gap) * per;
+                self.lost_samples = self
+                    .lost_samples
+                    .saturating_add(u64::from(gap).saturating_mul(per));
             }
+        }
+        if n_samples > 0 {
+            let dt = u64::from(b.sample_period_us);
+            self.last_unit_us = Some(b.t_first_us.0 + (n_samples - 1) * dt);
+            self.last_dt_us = dt;
+            self.last_batch_len_us = n_samples * dt;
         }
         self.next_sequence = Some(b.sequence.wrapping_add(1));
         let t_first = self.t_s(b.t_first_us.0);
@@ -911,4 +1197,22 @@ pub enum CoreError {
     /// Model parameters.
     #[error(transparent)]
     Param(#[from] crate::model::pump::ParamError),
+    /// A configuration value beyond what the core takes (its memory and work budget).
+    #[error("{field} = {value} is out of range; allowed {allowed}")]
+    Limit {
+        /// The field, as in the recording's `run_config.core_config`.
+        field: &'static str,
+        /// Its value.
+        value: String,
+        /// The allowed range.
+        allowed: String,
+    },
+    /// An input the core could not process, named.
+    #[error("{input}: {source}")]
+    At {
+        /// Which input (topic, sequence or index, unit time).
+        input: String,
+        /// Why.
+        source: Box<CoreError>,
+    },
 }

@@ -1,15 +1,16 @@
 //! A recording's inputs to the host core, decoded once: `replay` feeds them to one core,
 //! `fit` to one core per trial parameter set.
 
-use super::core::{CoreConfig, CoreError, HostCore};
+use super::core::{CoreConfig, CoreError, HostCore, MAX_SAMPLE_PERIOD_US, TIME_JUMP_REASON};
 use super::events::{At, EventSink, LogLevel, LogLine, RunEvent};
-use crate::record::reader::{read_tolerant, RecordedMessage, StreamEnd};
+use crate::record::reader::RecordedMessage;
+use crate::record::salvage::{salvage_bytes, salvage_file, ReadLimits, Salvaged};
 use crate::record::topics::{
-    BalanceReading, DeltaP, FoxgloveLog, LinkGap, LinkStats, ModelQ, QMeasured, RawBatch, Topic,
-    UnitStep,
+    BalanceReading, DeltaP, FoxgloveLog, LinkGap, ModelQ, QMeasured, RawBatch, Topic, UnitStep,
 };
-use crate::record::{Recording, METADATA_RUN_CONFIG};
+use crate::record::METADATA_RUN_CONFIG;
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
+use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -41,32 +42,65 @@ pub enum CoreInput {
     Restored(f64, u32),
 }
 
-/// Feeds decoded inputs to a core, in order.
+/// Feeds decoded inputs to a core, in order. An input the core cannot process is an error
+/// that names it (its kind, its unit or run time and its place in the inputs).
 pub fn feed(
     core: &mut HostCore,
     inputs: &[CoreInput],
     sink: &mut impl EventSink,
 ) -> Result<(), CoreError> {
-    for input in inputs {
-        match input {
-            CoreInput::Step {
-                step_index,
-                cycle_index,
-                t_unit_us,
-                lines,
-            } => core.on_step(*step_index, *cycle_index, *t_unit_us, *lines, sink)?,
-            CoreInput::Batch(b) => core.on_batch(b, sink)?,
-            CoreInput::Balance(t_s, mass_kg) => core.on_balance(*t_s, *mass_kg)?,
-            CoreInput::Reading(r) => {
-                sink.emit(At::Run(r.t_s), RunEvent::Balance(r.clone()));
-                core.on_balance(r.t_s, r.mass_g * 1e-3)?;
-            }
-            CoreInput::Passthrough(ev) => sink.emit(At::Run(ev.t_s()), (**ev).clone()),
-            CoreInput::Lost(reason) => core.on_link_lost(reason, sink)?,
-            CoreInput::Restored(wall_gap_s, attempts) => {
-                core.on_link_restored(*wall_gap_s, *attempts)
-            }
+    for (i, input) in inputs.iter().enumerate() {
+        feed_one(core, input, sink).map_err(|e| CoreError::At {
+            input: describe(i, input),
+            source: Box::new(e),
+        })?;
+    }
+    Ok(())
+}
+
+fn describe(i: usize, input: &CoreInput) -> String {
+    match input {
+        CoreInput::Step {
+            step_index,
+            cycle_index,
+            t_unit_us,
+            ..
+        } => format!(
+            "input {i} (/unit/step cycle {cycle_index} step {step_index} at unit time {t_unit_us} µs)"
+        ),
+        CoreInput::Batch(b) => format!(
+            "input {i} (/unit/raw_batch sequence {} at unit time {} µs)",
+            b.sequence, b.t_first_us.0
+        ),
+        CoreInput::Balance(t, _) => format!("input {i} (balance reading at {t} s)"),
+        CoreInput::Reading(r) => format!("input {i} (/balance/reading at {} s)", r.t_s),
+        CoreInput::Passthrough(ev) => format!("input {i} (recorded event at {} s)", ev.t_s()),
+        CoreInput::Lost(_) => format!("input {i} (/link/gap lost)"),
+        CoreInput::Restored(..) => format!("input {i} (/link/gap resumed)"),
+    }
+}
+
+fn feed_one(
+    core: &mut HostCore,
+    input: &CoreInput,
+    sink: &mut impl EventSink,
+) -> Result<(), CoreError> {
+    match input {
+        CoreInput::Step {
+            step_index,
+            cycle_index,
+            t_unit_us,
+            lines,
+        } => core.on_step(*step_index, *cycle_index, *t_unit_us, *lines, sink)?,
+        CoreInput::Batch(b) => core.on_batch(b, sink)?,
+        CoreInput::Balance(t_s, mass_kg) => core.on_balance(*t_s, *mass_kg)?,
+        CoreInput::Reading(r) => {
+            sink.emit(At::Run(r.t_s), RunEvent::Balance(r.clone()));
+            core.on_balance(r.t_s, r.mass_g * 1e-3)?;
         }
+        CoreInput::Passthrough(ev) => sink.emit(At::Run(ev.t_s()), (**ev).clone()),
+        CoreInput::Lost(reason) => core.on_link_lost(reason, sink)?,
+        CoreInput::Restored(wall_gap_s, attempts) => core.on_link_restored(*wall_gap_s, *attempts),
     }
     Ok(())
 }
@@ -94,6 +128,16 @@ pub enum LoadError {
         /// Why.
         source: serde_json::Error,
     },
+    /// More inputs than the memory budget allows.
+    #[error("{path}: {what} exceeds the limit of {limit}")]
+    Limit {
+        /// The file.
+        path: String,
+        /// What was counted.
+        what: &'static str,
+        /// The limit.
+        limit: u64,
+    },
     /// A message holds a value the core cannot take.
     #[error("{path}: {topic} message {sequence}: {reason}")]
     BadMessage {
@@ -106,6 +150,113 @@ pub enum LoadError {
         /// What is wrong.
         reason: &'static str,
     },
+}
+
+/// Most sample batches decoded from one recording (about 2 GiB decoded; 44 hours at
+/// 1 kHz in batches of 40).
+pub const MAX_BATCHES: u64 = 4 << 20;
+/// Largest unit time taken from a recording, µs (2^53: exact as a double; 285 years).
+pub const MAX_UNIT_TIME_US: u64 = 1 << 53;
+
+/// A lost stretch of a damaged recording, in seconds of run time.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LostSpan {
+    /// From (null: from the start).
+    pub from_s: Option<f64>,
+    /// To (null: to the end).
+    pub to_s: Option<f64>,
+    /// Chunks skipped in it.
+    pub chunks: u64,
+    /// Messages skipped in it (from the file's message indexes, where they survive).
+    pub messages: u64,
+}
+
+/// What was wrong with a recording and what was left out (`replay --json`: `damage`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct DamageReport {
+    /// The file stops early (an unfinished recording): where and why.
+    pub unfinished: Option<String>,
+    /// Chunks skipped (failed to decompress, CRC mismatch, did not parse).
+    pub chunks_skipped: u64,
+    /// Messages skipped with those chunks, or on a channel the file does not define.
+    pub messages_skipped: u64,
+    /// Messages that did not decode or held values out of range (left out).
+    pub messages_refused: u64,
+    /// Bytes of the file skipped.
+    pub bytes_skipped: u64,
+    /// The run-time ranges lost.
+    pub lost: Vec<LostSpan>,
+    /// The first problems met.
+    pub problems: Vec<String>,
+}
+
+impl DamageReport {
+    /// The report of `d`, with log times mapped to run time by the run's start.
+    pub fn from_damage(d: &crate::record::salvage::Damage, start_unix_ns: u64) -> Self {
+        let s = |n: crate::record::Nanos| (n.0 as f64 - start_unix_ns as f64) * 1e-9;
+        DamageReport {
+            unfinished: d.truncated.clone(),
+            chunks_skipped: d.chunks_skipped,
+            messages_skipped: d.messages_skipped,
+            messages_refused: 0,
+            bytes_skipped: d.bytes_skipped,
+            lost: d
+                .lost
+                .iter()
+                .map(|l| LostSpan {
+                    from_s: l.from.map(s),
+                    to_s: l.to.map(s),
+                    chunks: l.chunks,
+                    messages: l.messages,
+                })
+                .collect(),
+            problems: d.problems.clone(),
+        }
+    }
+
+    /// The ranges as text: `12.400–12.900 s`, `from 30.000 s to the end`.
+    pub fn ranges_text(&self) -> String {
+        let one = |l: &LostSpan| match (l.from_s, l.to_s) {
+            (Some(a), Some(b)) => format!("{a:.3}–{b:.3} s"),
+            (Some(a), None) => format!("from {a:.3} s to the end"),
+            (None, Some(b)) => format!("from the start to {b:.3} s"),
+            (None, None) => "all of it".to_string(),
+        };
+        self.lost.iter().map(one).collect::<Vec<_>>().join(", ")
+    }
+
+    /// The warning to print for `file`, with `kept` messages used.
+    pub fn warning(&self, file: &str, kept: usize) -> String {
+        let mut parts = Vec::new();
+        if self.chunks_skipped > 0 || self.bytes_skipped > 0 {
+            parts.push(format!(
+                "{} chunks ({} messages, {} bytes) could not be read and were skipped",
+                self.chunks_skipped, self.messages_skipped, self.bytes_skipped
+            ));
+        } else if self.messages_skipped > 0 {
+            parts.push(format!("{} messages were skipped", self.messages_skipped));
+        }
+        if self.messages_refused > 0 {
+            parts.push(format!(
+                "{} messages did not decode or were out of range and were left out",
+                self.messages_refused
+            ));
+        }
+        if !self.lost.is_empty() {
+            parts.push(format!("run time lost: {}", self.ranges_text()));
+        }
+        if let Some(p) = self.problems.first() {
+            parts.push(format!("first problem: {p}"));
+        }
+        let what = match &self.unfinished {
+            Some(at) => format!("{file} is unfinished (it ends {at})"),
+            None => format!("{file} is damaged"),
+        };
+        format!(
+            "{what}; {}; using the {kept} messages that were intact",
+            parts.join("; ")
+        )
+    }
 }
 
 /// Recorded channels to compare a replay with: `/signal/q_measured`, `/model/q`,
@@ -129,42 +280,41 @@ pub struct CoreInputs {
     pub link_dropped: u64,
     /// The run's start on the wall clock, Unix ns (0 for a format-1 file).
     pub start_unix_ns: u64,
-    /// Said when the file was unfinished (read up to its last whole chunk).
+    /// Said when the file was unfinished or damaged (what was skipped, the time lost).
     pub warning: Option<String>,
+    /// What was wrong with the file (None: intact).
+    pub damage: Option<DamageReport>,
 }
 
-type Metadata = BTreeMap<String, BTreeMap<String, String>>;
-
-/// The metadata and messages of a recording. An unfinished file (the recorder was killed,
-/// or the disk filled up) is read up to its last whole chunk, with a warning.
-fn load(path: &Path) -> Result<(Metadata, Vec<RecordedMessage>, Option<String>), LoadError> {
-    let rec = Recording::open(path)?;
-    let whole = rec.metadata().and_then(|m| Ok((m, rec.messages()?)));
-    let err = match whole {
-        Ok((m, msgs)) => return Ok((m, msgs, None)),
-        Err(e) => e,
-    };
-    let partial = match read_tolerant(path) {
-        Ok(t) if !t.end.is_complete() && t.metadata.contains_key(METADATA_RUN_CONFIG) => t,
-        _ => return Err(err.into()),
-    };
-    let at = match &partial.end {
-        StreamEnd::Truncated { bytes_read, error } => format!("after {bytes_read} bytes: {error}"),
-        StreamEnd::Io { bytes_read, error } => format!("after {bytes_read} bytes: {error}"),
-        StreamEnd::Complete => String::new(),
-    };
-    let warning = format!(
-        "{} is unfinished (it ends {at}); replaying the {} messages before that",
-        path.display(),
-        partial.messages.len()
-    );
-    Ok((partial.metadata, partial.messages, Some(warning)))
-}
-
-/// Reads and decodes a recording (an unfinished one up to its last whole chunk).
+/// Reads and decodes a recording: every intact chunk of a damaged or unfinished one (with
+/// a warning saying what was lost), within the default [`ReadLimits`].
 pub fn load_inputs(path: &Path) -> Result<CoreInputs, LoadError> {
+    let salvaged = salvage_file(path, &ReadLimits::default())?;
+    inputs_from(path, salvaged)
+}
+
+/// As [`load_inputs`], from a recording in memory (`name` for the messages).
+pub fn load_inputs_from_bytes(
+    bytes: &[u8],
+    name: &Path,
+    limits: &ReadLimits,
+) -> Result<CoreInputs, LoadError> {
+    let salvaged =
+        salvage_bytes(bytes, limits).map_err(|source| crate::record::ReadError::Limit {
+            path: name.to_path_buf(),
+            source,
+        })?;
+    inputs_from(name, salvaged)
+}
+
+fn inputs_from(path: &Path, salvaged: Salvaged) -> Result<CoreInputs, LoadError> {
     let name = || path.display().to_string();
-    let (meta, messages, warning) = load(path)?;
+    let Salvaged {
+        messages,
+        metadata: meta,
+        damage,
+        ..
+    } = salvaged;
     let run_config = meta
         .get(METADATA_RUN_CONFIG)
         .ok_or_else(|| LoadError::Missing {
@@ -190,78 +340,56 @@ pub fn load_inputs(path: &Path) -> Result<CoreInputs, LoadError> {
     let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
     let (mut crc_errors, mut link_dropped) = (0, 0);
     let mut inputs = Vec::new();
-    let bad = |topic: Topic, sequence: u32, reason: &'static str| LoadError::BadMessage {
-        path: name(),
-        topic: topic.name(),
-        sequence,
-        reason,
-    };
+    let mut refused = 0u64;
+    let mut problems: Vec<String> = Vec::new();
+    let mut batches = 0u64;
+    let channels = crate::signal::chain::ChannelLayout::from_mask_bits(cfg.channel_mask)
+        .map(|l| l.channel_count())
+        .unwrap_or(0);
     for m in &messages {
         let Some(topic) = m.topic() else { continue };
-        match topic {
-            Topic::UnitStep => {
-                let s: UnitStep = m.decode(path)?;
-                let lines = s
-                    .lines
-                    .to_line_states()
-                    .ok_or_else(|| bad(topic, m.sequence, "a line code is not 0, 1 or 2"))?;
-                inputs.push(CoreInput::Step {
-                    step_index: s.step_index,
-                    cycle_index: s.cycle_index,
-                    t_unit_us: s.t_unit_us,
-                    lines,
-                });
+        match decode_input(m, topic, path, start_unix_ns, channels) {
+            Ok(Decoded::Input(i)) => {
+                if matches!(i, CoreInput::Batch(_)) {
+                    batches += 1;
+                    if batches > MAX_BATCHES {
+                        return Err(LoadError::Limit {
+                            path: name(),
+                            what: "the number of /unit/raw_batch messages",
+                            limit: MAX_BATCHES,
+                        });
+                    }
+                }
+                if let CoreInput::Passthrough(ev) = &i {
+                    if let RunEvent::LinkStats(s) = &**ev {
+                        crc_errors = s.crc_errors;
+                        link_dropped = s.dropped;
+                    }
+                }
+                inputs.push(i);
             }
-            Topic::UnitRawBatch => {
-                let b: RawBatch = m.decode(path)?;
-                let counts = SampleCounts::from_slice(&b.counts)
-                    .map_err(|_| bad(topic, m.sequence, "more counts than a batch holds"))?;
-                inputs.push(CoreInput::Batch(Box::new(SampleBatch {
-                    t_first_us: UnitMicros(b.t0_us),
-                    sample_period_us: b.dt_us,
-                    sequence: b.sequence,
-                    channel_count: b.channel_count,
-                    counts,
-                })));
-            }
-            Topic::LinkGap => {
-                let g: LinkGap = m.decode(path)?;
-                if g.event == LinkGap::LOST {
-                    inputs.push(CoreInput::Lost(g.reason));
-                } else if g.event == LinkGap::RESUMED {
-                    inputs.push(CoreInput::Restored(g.wall_gap_s, g.attempts));
+            Ok(Decoded::Q(q)) => rec_q.push(q),
+            Ok(Decoded::Model(q)) => rec_model.push(q),
+            Ok(Decoded::DeltaP(d)) => rec_dp.push(d),
+            Ok(Decoded::Nothing) => {}
+            Err(why) => {
+                refused += 1;
+                if problems.len() < 4 {
+                    let t = (m.log_time.0 as f64 - start_unix_ns as f64) * 1e-9;
+                    problems.push(format!(
+                        "{} message {} at {t:.3} s: {why}",
+                        m.topic, m.sequence
+                    ));
                 }
             }
-            Topic::BalanceReading => inputs.push(CoreInput::Reading(m.decode(path)?)),
-            Topic::SignalQMeasured => rec_q.push(m.decode::<QMeasured>(path)?),
-            Topic::ModelQ => rec_model.push(m.decode::<ModelQ>(path)?),
-            Topic::SignalDeltaP => rec_dp.push(m.decode::<DeltaP>(path)?),
-            Topic::LinkStats => {
-                let s: LinkStats = m.decode(path)?;
-                crc_errors = s.crc_errors;
-                link_dropped = s.dropped;
-                inputs.push(CoreInput::Passthrough(Box::new(RunEvent::LinkStats(s))));
-            }
-            Topic::UnitStatus => inputs.push(CoreInput::Passthrough(Box::new(RunEvent::Status(
-                m.decode(path)?,
-            )))),
-            Topic::UnitFault => inputs.push(CoreInput::Passthrough(Box::new(RunEvent::Fault(
-                m.decode(path)?,
-            )))),
-            Topic::Log => {
-                let l: FoxgloveLog = m.decode(path)?;
-                let t_s = (l.timestamp.unix_ns() as f64 - start_unix_ns as f64) * 1e-9;
-                inputs.push(CoreInput::Passthrough(Box::new(RunEvent::Log(LogLine {
-                    t_s,
-                    level: LogLevel::from_foxglove(l.level),
-                    message: l.message,
-                    name: l.name,
-                }))));
-            }
-            // Recomputed by the replay.
-            Topic::LinesPressure | Topic::SignalVolts | Topic::RunSummary => {}
         }
     }
+    let mut report = DamageReport::from_damage(&damage, start_unix_ns);
+    report.messages_refused = refused;
+    report.problems.extend(problems);
+    let intact = damage.is_intact() && refused == 0;
+    let warning = (!intact).then(|| report.warning(&name(), messages.len()));
+    let damage = (!intact).then_some(report);
     Ok(CoreInputs {
         run_config,
         cfg,
@@ -271,5 +399,146 @@ pub fn load_inputs(path: &Path) -> Result<CoreInputs, LoadError> {
         link_dropped,
         start_unix_ns,
         warning,
+        damage,
     })
+}
+
+/// One message, decoded and range-checked.
+enum Decoded {
+    Input(CoreInput),
+    Q(QMeasured),
+    Model(ModelQ),
+    DeltaP(DeltaP),
+    Nothing,
+}
+
+fn decode_input(
+    m: &RecordedMessage,
+    topic: Topic,
+    path: &Path,
+    start_unix_ns: u64,
+    channels: usize,
+) -> Result<Decoded, String> {
+    fn dec<M: crate::record::TopicMessage>(m: &RecordedMessage, path: &Path) -> Result<M, String> {
+        m.decode(path).map_err(|e| match e {
+            crate::record::ReadError::Decode { source, .. } => format!("does not decode: {source}"),
+            other => other.to_string(),
+        })
+    }
+    let finite = |what: &str, v: f64| {
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(format!("{what} = {v} is not finite"))
+        }
+    };
+    let input = match topic {
+        Topic::UnitStep => {
+            let s: UnitStep = dec(m, path)?;
+            let lines = s
+                .lines
+                .to_line_states()
+                .ok_or("a line code is not 0, 1 or 2")?;
+            if s.t_unit_us > MAX_UNIT_TIME_US {
+                return Err(format!(
+                    "t_unit_us = {} exceeds the limit of {MAX_UNIT_TIME_US}",
+                    s.t_unit_us
+                ));
+            }
+            CoreInput::Step {
+                step_index: s.step_index,
+                cycle_index: s.cycle_index,
+                t_unit_us: s.t_unit_us,
+                lines,
+            }
+        }
+        Topic::UnitRawBatch => {
+            let b: RawBatch = dec(m, path)?;
+            let cc = usize::from(b.channel_count);
+            if cc != channels {
+                return Err(format!(
+                    "channel_count = {cc}; the recording's channel mask has {channels}"
+                ));
+            }
+            if b.counts.len() % cc != 0 {
+                return Err(format!(
+                    "{} counts are not a whole number of samples of {cc} channels",
+                    b.counts.len()
+                ));
+            }
+            let counts = SampleCounts::from_slice(&b.counts).map_err(|_| {
+                format!(
+                    "{} counts exceed the limit of {}",
+                    b.counts.len(),
+                    firmware_protocol::MAX_BATCH_COUNTS
+                )
+            })?;
+            if b.dt_us == 0 || b.dt_us > MAX_SAMPLE_PERIOD_US {
+                return Err(format!(
+                    "dt_us = {} is out of range; allowed 1 ..= {MAX_SAMPLE_PERIOD_US}",
+                    b.dt_us
+                ));
+            }
+            let span = (b.counts.len() / cc) as u64 * u64::from(b.dt_us);
+            if b.t0_us.saturating_add(span) > MAX_UNIT_TIME_US {
+                return Err(format!(
+                    "t0_us = {} exceeds the limit of {MAX_UNIT_TIME_US}",
+                    b.t0_us
+                ));
+            }
+            CoreInput::Batch(Box::new(SampleBatch {
+                t_first_us: UnitMicros(b.t0_us),
+                sample_period_us: b.dt_us,
+                sequence: b.sequence,
+                channel_count: b.channel_count,
+                counts,
+            }))
+        }
+        Topic::LinkGap => {
+            let g: LinkGap = dec(m, path)?;
+            if g.reason.starts_with(TIME_JUMP_REASON) {
+                // A timestamp jump the run's core marked: the replay's core marks it again.
+                return Ok(Decoded::Nothing);
+            }
+            if g.event == LinkGap::LOST {
+                CoreInput::Lost(g.reason)
+            } else if g.event == LinkGap::RESUMED {
+                let wall = if g.wall_gap_s.is_finite() && g.wall_gap_s >= 0.0 {
+                    g.wall_gap_s
+                } else {
+                    return Err(format!("wall_gap_s = {} is out of range", g.wall_gap_s));
+                };
+                CoreInput::Restored(wall, g.attempts)
+            } else {
+                return Ok(Decoded::Nothing);
+            }
+        }
+        Topic::BalanceReading => {
+            let r: BalanceReading = dec(m, path)?;
+            finite("t_s", r.t_s)?;
+            finite("mass_g", r.mass_g)?;
+            CoreInput::Reading(r)
+        }
+        Topic::SignalQMeasured => return Ok(Decoded::Q(dec(m, path)?)),
+        Topic::ModelQ => return Ok(Decoded::Model(dec(m, path)?)),
+        Topic::SignalDeltaP => return Ok(Decoded::DeltaP(dec(m, path)?)),
+        Topic::LinkStats => CoreInput::Passthrough(Box::new(RunEvent::LinkStats(dec(m, path)?))),
+        Topic::UnitStatus => CoreInput::Passthrough(Box::new(RunEvent::Status(dec(m, path)?))),
+        Topic::UnitFault => CoreInput::Passthrough(Box::new(RunEvent::Fault(dec(m, path)?))),
+        Topic::Log => {
+            let l: FoxgloveLog = dec(m, path)?;
+            let t_s = (l.timestamp.unix_ns() as f64 - start_unix_ns as f64) * 1e-9;
+            CoreInput::Passthrough(Box::new(RunEvent::Log(LogLine {
+                t_s,
+                level: LogLevel::from_foxglove(l.level),
+                message: l.message,
+                name: l.name,
+            })))
+        }
+        // Recomputed by the replay.
+        Topic::LinesPressure | Topic::SignalVolts | Topic::RunSummary => {
+            return Ok(Decoded::Nothing)
+        }
+    };
+    Ok(Decoded::Input(input))
 }
