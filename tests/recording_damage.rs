@@ -53,8 +53,14 @@ fn a_corrupt_middle_chunk_is_skipped_and_the_rest_replayed() {
     let (a, b) = chunk_times(&bytes, at);
     let s = |ns: u64| (ns as f64 - start as f64) * 1e-9;
     assert_eq!(damage.lost.len(), 1, "{damage:?}");
-    assert!((damage.lost[0].from_s.unwrap() - s(a)).abs() < 1e-6, "{damage:?}");
-    assert!((damage.lost[0].to_s.unwrap() - s(b)).abs() < 1e-6, "{damage:?}");
+    assert!(
+        (damage.lost[0].from_s.unwrap() - s(a)).abs() < 1e-6,
+        "{damage:?}"
+    );
+    assert!(
+        (damage.lost[0].to_s.unwrap() - s(b)).abs() < 1e-6,
+        "{damage:?}"
+    );
     // Everything but that chunk: the samples after it too.
     let lost_samples = ((s(b) - s(a)) * 1000.0).ceil() as u64 + 200;
     assert!(
@@ -70,7 +76,11 @@ fn a_corrupt_middle_chunk_is_skipped_and_the_rest_replayed() {
 #[test]
 fn replay_warns_and_reports_the_lost_range_in_its_json() {
     let (path, _) = with_corrupt_middle_chunk("middle-cli.mcap");
-    let o = bin().args(["replay", "--json"]).arg(&path).output().unwrap();
+    let o = bin()
+        .args(["replay", "--json"])
+        .arg(&path)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(0), "{stderr}");
     assert!(stderr.contains("is damaged"), "{stderr}");
@@ -106,7 +116,11 @@ fn without_the_footer_a_damaged_chunk_length_is_resynchronised() {
     let whole = salvage_file(committed(SOURCE), &ReadLimits::default()).unwrap();
     let got = salvage_bytes(&bytes, &ReadLimits::default()).unwrap();
     assert!(!got.damage.used_index);
-    assert!(got.damage.lost.iter().any(|l| l.to.is_some()), "{:?}", got.damage);
+    assert!(
+        got.damage.lost.iter().any(|l| l.to.is_some()),
+        "{:?}",
+        got.damage
+    );
     // Every chunk after the damaged one is read.
     let after = whole
         .messages
@@ -223,9 +237,12 @@ fn with_core_config(name: &str, edit: impl Fn(&mut serde_json::Value)) -> std::p
     path
 }
 
+/// An edit of the core configuration.
+type Edit = fn(&mut serde_json::Value);
+
 #[test]
 fn a_hostile_size_in_the_metadata_is_refused_with_its_name_and_limit() {
-    let cases: [(&str, fn(&mut serde_json::Value), &str, &str); 3] = [
+    let cases: [(&str, Edit, &str, &str); 3] = [
         (
             "history.mcap",
             |c| c["calibrator"]["history_len"] = serde_json::json!(1u64 << 50),
@@ -239,10 +256,10 @@ fn a_hostile_size_in_the_metadata_is_refused_with_its_name_and_limit() {
             "1e-6",
         ),
         (
-            "decimate.mcap",
-            |c| c["decimate"] = serde_json::json!(u32::MAX),
-            "core_config.decimate",
-            "1000000",
+            "freq.mcap",
+            |c| c["drive"]["freq_hz"] = serde_json::json!(1e-6),
+            "core_config.drive.freq_hz",
+            "10000000",
         ),
     ];
     for (name, edit, field, limit) in cases {
@@ -278,7 +295,9 @@ fn a_hostile_batch_is_left_out_and_named() {
     let d = got.damage.expect("reported");
     assert_eq!(d.messages_refused, 1, "{d:?}");
     assert!(
-        d.problems.iter().any(|p| p.contains("dt_us") && p.contains("1000000")),
+        d.problems
+            .iter()
+            .any(|p| p.contains("dt_us") && p.contains("1000000")),
         "{d:?}"
     );
 }

@@ -202,9 +202,6 @@ pub const MAX_MODEL_ADVANCE_STEPS: f64 = 1e7;
 pub const TIME_JUMP_REASON: &str = "timestamp jump";
 /// Largest `calibrator.history_len` taken from a configuration (16 MiB of history).
 pub const MAX_HISTORY_LEN: usize = 1 << 20;
-/// Largest `decimate` taken from a configuration.
-pub const MAX_DECIMATE: u32 = 1_000_000;
-
 /// What [`HostCore::new`] checks a configuration from a file against (a limit error names
 /// the field and the limit).
 fn check_limits(cfg: &CoreConfig) -> Result<(), CoreError> {
@@ -229,13 +226,6 @@ fn check_limits(cfg: &CoreConfig) -> Result<(), CoreError> {
             "core_config.model_step_s",
             m.to_string(),
             "1e-6 ..= 1e-3 s".into(),
-        );
-    }
-    if cfg.decimate > MAX_DECIMATE {
-        return limit(
-            "core_config.decimate",
-            cfg.decimate.to_string(),
-            format!("0 ..= {MAX_DECIMATE}"),
         );
     }
     let period_s = cfg.drive.sequence.len() as f64 / cfg.drive.freq_hz;
@@ -803,7 +793,7 @@ impl HostCore {
         }
         let t = self.t_s(t_edge_us);
         let ahead_s = t - self.model_volume_t1_s;
-        if !(ahead_s <= self.max_advance_s()) {
+        if ahead_s.is_nan() || ahead_s > self.max_advance_s() {
             self.refuse(
                 format!(
                     "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs refused: {ahead_s:.3} s past the model, more than {MAX_MODEL_ADVANCE_STEPS} model steps"

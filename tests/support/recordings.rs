@@ -72,8 +72,8 @@ pub fn rewrite(
     let rec = Recording::open(src).unwrap();
     let mut metadata = rec.metadata().unwrap();
     meta(&mut metadata);
-    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap()))
-        .unwrap();
+    let mut w =
+        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
     let mut ids = BTreeMap::new();
     for c in rec.channels().unwrap() {
         let schema = w
