@@ -17,7 +17,7 @@ use pumpbench::fit::simulated::sim_core_config;
 use pumpbench::model::pump::{Drive, Preset, Pump};
 use pumpbench::model::sequence::Sequence;
 use pumpbench::record::salvage::{salvage_bytes, ReadLimits};
-use pumpbench::service::core::HostCore;
+use pumpbench::service::core::{HostCore, ModelBudget};
 use pumpbench::service::events::Discard;
 use pumpbench::service::inputs::{feed, load_inputs_from_bytes};
 
@@ -144,7 +144,11 @@ fn build(input: &[u8]) -> Vec<u8> {
         };
         let (topic, payload) = match op % 8 {
             0..=2 => {
-                seq = if b.u8() < 250 { seq.wrapping_add(1) } else { b.u32() };
+                seq = if b.u8() < 250 {
+                    seq.wrapping_add(1)
+                } else {
+                    b.u32()
+                };
                 let cc = if b.u8() < 240 { 3 } else { b.u8() % 8 };
                 let counts: Vec<u16> = (0..samples * u64::from(cc))
                     .map(|i| 2000 + (i as u16 % 7) * 40)
@@ -157,7 +161,11 @@ fn build(input: &[u8]) -> Vec<u8> {
             }
             3 => {
                 let step = b.u8() % 8;
-                let cycle = if b.u8() < 240 { u32::from(b.u8() % 8) } else { b.u32() };
+                let cycle = if b.u8() < 240 {
+                    u32::from(b.u8() % 8)
+                } else {
+                    b.u32()
+                };
                 let code = |x: u8| x % 3;
                 (
                     1,
@@ -216,6 +224,11 @@ fn run(bytes: &[u8]) {
     let Ok(mut core) = HostCore::new(data.cfg.clone()) else {
         return;
     };
+    // A small work budget, as for the reader: a hostile time span meets it quickly.
+    core.set_model_budget(ModelBudget {
+        base_steps: 2e5,
+        steps_per_sample: 64.0,
+    });
     let _ = feed(&mut core, &data.inputs, &mut Discard);
     let _ = core.summary();
 }

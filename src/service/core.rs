@@ -179,6 +179,11 @@ pub struct HostCore {
     time_jumps: u64,
     /// Batches and step events refused (out of range, or beyond what the model may step).
     refused_inputs: u64,
+    /// Run time of the last commanded edge (warm-up or restart), s.
+    anchor_s: f64,
+    /// Model steps taken, and the budget.
+    model_steps: f64,
+    budget: ModelBudget,
 }
 
 /// How much later than the host's wall-clock gap the restart edge may come on a unit
@@ -196,7 +201,26 @@ pub const MAX_SAMPLE_PERIOD_US: u32 = 1_000_000;
 pub const MAX_MODEL_STEPS_PER_SAMPLE: f64 = 1024.0;
 /// Most live-model steps one input may advance the model by; an input that would take
 /// more (a timestamp far ahead, a gap on a clock that ran on) is bridged as a gap instead.
-pub const MAX_MODEL_ADVANCE_STEPS: f64 = 1e7;
+pub const MAX_MODEL_ADVANCE_STEPS: f64 = 2e6;
+/// The live model's work budget: the core never steps the model more than
+/// `base_steps + steps_per_sample × samples` times in all (an error names the limit).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelBudget {
+    /// Steps allowed whatever the samples (gaps, the first period), default 2·10⁷.
+    pub base_steps: f64,
+    /// Steps allowed per sample taken, default [`MAX_MODEL_STEPS_PER_SAMPLE`].
+    pub steps_per_sample: f64,
+}
+
+impl Default for ModelBudget {
+    fn default() -> Self {
+        ModelBudget {
+            base_steps: 2e7,
+            steps_per_sample: MAX_MODEL_STEPS_PER_SAMPLE,
+        }
+    }
+}
+
 /// How a `/link/gap` that marks a timestamp jump starts its `reason` (`replay` recomputes
 /// these gaps rather than replaying them as link losses).
 pub const TIME_JUMP_REASON: &str = "timestamp jump";
@@ -340,6 +364,9 @@ impl HostCore {
             last_batch_len_us: 0,
             time_jumps: 0,
             refused_inputs: 0,
+            anchor_s: 0.0,
+            model_steps: 0.0,
+            budget: ModelBudget::default(),
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -403,7 +430,7 @@ impl HostCore {
         self.cycle_open = None;
         self.discard_open_cycle();
         if t >= self.model_volume_t1_s {
-            self.model.advance_to(t);
+            self.advance_model(t)?;
         }
         // The model keeps its lines as they were: whether the unit kept running its table or
         // vented on its watchdog is unknown until the link is back; the warm-up period after
@@ -470,6 +497,37 @@ impl HostCore {
             }),
         );
         t
+    }
+
+    /// Sets the live model's work budget (the default suits any real recording).
+    pub fn set_model_budget(&mut self, budget: ModelBudget) {
+        self.budget = budget;
+    }
+
+    /// Model steps taken so far.
+    pub fn model_steps(&self) -> f64 {
+        self.model_steps
+    }
+
+    /// Steps the live model to run time `t`, within the budget.
+    fn advance_model(&mut self, t: f64) -> Result<(), CoreError> {
+        let from = self.model.membranes()[0].time_s();
+        if t > from {
+            self.model_steps += (t - from) / self.cfg.model_step_s;
+            let limit = self.budget.base_steps + self.budget.steps_per_sample * self.samples as f64;
+            if self.model_steps > limit {
+                return Err(CoreError::Limit {
+                    field: "live model steps",
+                    value: format!("{:.0}", self.model_steps),
+                    allowed: format!(
+                        "at most {:.0} (base {:.0} + {:.0} per sample; the recording's times imply more model time than its samples cover)",
+                        limit, self.budget.base_steps, self.budget.steps_per_sample
+                    ),
+                });
+            }
+            self.model.advance_to(t);
+        }
+        Ok(())
     }
 
     /// The longest stretch of run time the live model is stepped over at once, s.
@@ -793,6 +851,22 @@ impl HostCore {
         }
         let t = self.t_s(t_edge_us);
         let ahead_s = t - self.model_volume_t1_s;
+        // A table edge may lead the data (the last sample, or the warm-up / restart edge)
+        // by one period and a few batches, no more: the model never runs ahead of the data.
+        let n_f = self.cfg.drive.sequence.len() as f64 / self.cfg.drive.freq_hz;
+        let lead_s = t - self.last_sample_s.max(self.anchor_s);
+        let max_lead_s = n_f
+            + 1.0 / self.cfg.drive.freq_hz
+            + (MAX_JUMP_BATCHES * self.last_batch_len_us) as f64 * 1e-6;
+        if usize::from(step_index) < self.cfg.drive.sequence.len() && lead_s > max_lead_s {
+            self.refuse(
+                format!(
+                    "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs refused: {lead_s:.3} s ahead of the data, more than {max_lead_s:.3} s"
+                ),
+                sink,
+            );
+            return Ok(());
+        }
         if ahead_s.is_nan() || ahead_s > self.max_advance_s() {
             self.refuse(
                 format!(
@@ -815,6 +889,7 @@ impl HostCore {
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
         if usize::from(step_index) >= self.cfg.drive.sequence.len() {
+            self.anchor_s = self.anchor_s.max(t);
             // A commanded edge (the warm-up): the table starts one period later.
             if self.schedule_t0_s.is_none() {
                 self.schedule_t0_s = Some(t + n as f64 * step_s);
@@ -887,7 +962,7 @@ impl HostCore {
             self.late_step_events += 1;
         }
         let t = t.max(self.model_volume_t1_s);
-        self.model.advance_to(t);
+        self.advance_model(t)?;
         self.account_model_volume();
         let mut cmd = self.model.commanded();
         for (c, s) in cmd.iter_mut().zip(states) {
@@ -1031,7 +1106,7 @@ impl HostCore {
             self.last_sample_s = t;
             let c = self.calib.push(t, p.dp_pa)?;
             if t >= self.model_volume_t1_s {
-                self.model.advance_to(t);
+                self.advance_model(t)?;
             }
             let ms = self.model.sample();
             let steady = self.cycle_open.is_some_and(|c| c >= steady_from);

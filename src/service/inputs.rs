@@ -455,7 +455,7 @@ fn decode_input(
         Topic::UnitRawBatch => {
             let b: RawBatch = dec(m, path)?;
             let cc = usize::from(b.channel_count);
-            if cc != channels {
+            if cc == 0 || cc != channels {
                 return Err(format!(
                     "channel_count = {cc}; the recording's channel mask has {channels}"
                 ));
