@@ -259,7 +259,7 @@ fn a_hostile_size_in_the_metadata_is_refused_with_its_name_and_limit() {
             "freq.mcap",
             |c| c["drive"]["freq_hz"] = serde_json::json!(1e-6),
             "core_config.drive.freq_hz",
-            "10000000",
+            "2000000",
         ),
     ];
     for (name, edit, field, limit) in cases {
