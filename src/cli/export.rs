@@ -79,10 +79,11 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         f.commit()?;
         r
     };
-    if let Some(t) = &report.truncated {
+    if let Some(d) = &report.damage {
+        let kept: u64 = report.messages.values().sum();
         eprintln!(
-            "warning: {} is unfinished (it ends {t}); exported the rows before that",
-            parts[parts.len() - 1].display()
+            "warning: {}",
+            d.warning(&parts[parts.len() - 1].display().to_string(), kept as usize)
         );
     }
     if report.undecodable > 0 {
