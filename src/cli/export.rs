@@ -127,6 +127,9 @@ fn export_parts(
         if r.truncated.is_some() {
             total.truncated = r.truncated;
         }
+        if total.damage.is_none() {
+            total.damage = r.damage;
+        }
     }
     Ok(total)
 }
