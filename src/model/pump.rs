@@ -213,7 +213,7 @@ pub enum ParamError {
     #[error(transparent)]
     Sequence(#[from] SequenceError),
     /// A run longer than the stated budget.
-    #[error("{what} = {value:.3e}; at most {limit:.0e} ({hint})")]
+    #[error("{what} = {value:.3e}; at most {limit:.2e} ({hint})")]
     Budget {
         /// What is counted, with its unit.
         what: String,
