@@ -384,6 +384,17 @@ fn start_unit(extra: &[&str]) -> (Guard, String) {
     (Guard(unit), path)
 }
 
+/// Starts `args` in `dir` with stdout and stderr piped.
+fn spawn_in(dir: &Path, args: &[&str]) -> std::process::Child {
+    bin()
+        .args(args)
+        .current_dir(dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
 /// Waits for `child` to end, at most `limit` (a hang fails the test instead of holding
 /// the suite); returns (exit code, stdout, stderr).
 fn finish(
@@ -428,8 +439,9 @@ fn a_silent_unit_is_a_lost_link() {
     let _one = PTY.lock().unwrap_or_else(|p| p.into_inner());
     let dir = temp_dir("silent-unit");
     let (_unit, path) = start_unit(&["--unplug-after-s", "3"]);
-    let child = bin()
-        .args([
+    let child = spawn_in(
+        &dir,
+        &[
             "run",
             "--serial",
             &path,
@@ -446,12 +458,8 @@ fn a_silent_unit_is_a_lost_link() {
             "--json",
             "--output",
             "silent.mcap",
-        ])
-        .current_dir(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    );
     let (code, out, err) = finish(child, std::time::Duration::from_secs(60));
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("no frame from the unit"), "{err}");
@@ -478,8 +486,9 @@ fn a_silent_balance_is_reported_and_the_run_ends_uncalibrated() {
     let balance_path = tokio_serial::SerialPort::name(&slave).expect("slave path");
     let dir = temp_dir("silent-balance");
     let (_unit, path) = start_unit(&[]);
-    let child = bin()
-        .args([
+    let child = spawn_in(
+        &dir,
+        &[
             "run",
             "--serial",
             &path,
@@ -494,12 +503,8 @@ fn a_silent_balance_is_reported_and_the_run_ends_uncalibrated() {
             "--json",
             "--output",
             "b.mcap",
-        ])
-        .current_dir(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    );
     let (code, out, err) = finish(child, std::time::Duration::from_secs(60));
     assert_eq!(code, Some(3), "{err}");
     assert!(
@@ -621,8 +626,9 @@ fn every_writer_refuses_to_destroy_an_input_or_an_existing_file() {
 fn an_interrupt_during_the_zero_reading_stops_cleanly() {
     use std::io::{BufRead, BufReader};
     let dir = temp_dir("zero-int");
-    let mut child = bin()
-        .args([
+    let mut child = spawn_in(
+        &dir,
+        &[
             "run",
             "--sim",
             "--zero-s",
@@ -632,12 +638,8 @@ fn an_interrupt_during_the_zero_reading_stops_cleanly() {
             "--json",
             "--output",
             "z.mcap",
-        ])
-        .current_dir(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    );
     let mut err = BufReader::new(child.stderr.take().unwrap());
     let mut seen = String::new();
     loop {
@@ -674,8 +676,9 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
     let _one = PTY.lock().unwrap_or_else(|p| p.into_inner());
     let dir = temp_dir("unit-says");
     let run = |path: &str, out: &str| {
-        bin()
-            .args([
+        spawn_in(
+            &dir,
+            &[
                 "run",
                 "--serial",
                 path,
@@ -692,12 +695,8 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
                 "--json",
                 "--output",
                 out,
-            ])
-            .current_dir(&dir)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap()
+            ],
+        )
     };
     {
         let (_unit, path) = start_unit(&["--adc-bits", "16"]);
@@ -720,8 +719,9 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
     // With reconnection allowed (the default), the run marks a gap, restarts the sequence
     // on the same link and completes: exit code 3.
     let (_unit2, path) = start_unit(&["--self-vent-after-s", "3"]);
-    let child = bin()
-        .args([
+    let child = spawn_in(
+        &dir,
+        &[
             "run",
             "--serial",
             &path,
@@ -736,12 +736,8 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
             "--json",
             "--output",
             "restart.mcap",
-        ])
-        .current_dir(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    );
     let (code, out, err) = finish(child, std::time::Duration::from_secs(60));
     assert_eq!(code, Some(3), "{err}");
     assert!(

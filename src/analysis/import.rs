@@ -563,10 +563,7 @@ pub fn write_recording(
         .into());
     }
     // Written under a temporary name beside the target and renamed when complete.
-    let name = path
-        .file_name()
-        .map_or_else(|| "recording".into(), |n| n.to_string_lossy().into_owned());
-    let temp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    let temp = super::output::temp_beside(path, "tmp");
     let result = write_recording_to(&temp, imp, run_config, start);
     match result {
         Ok(summary) => {

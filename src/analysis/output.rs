@@ -23,6 +23,15 @@ pub enum OutputError {
     },
 }
 
+/// A temporary name beside `target` in the same folder (so a rename into place is
+/// atomic): `.NAME.PID.SUFFIX`.
+pub fn temp_beside(target: &Path, suffix: &str) -> PathBuf {
+    let name = target
+        .file_name()
+        .map_or_else(|| "output".into(), |n| n.to_string_lossy().into_owned());
+    target.with_file_name(format!(".{name}.{}.{suffix}", std::process::id()))
+}
+
 /// A file being written under a temporary name; [`AtomicFile::commit`] renames it into place,
 /// dropping it uncommitted removes it.
 #[derive(Debug)]
@@ -38,10 +47,7 @@ impl AtomicFile {
         if !overwrite && target.exists() {
             return Err(OutputError::Exists(target.to_path_buf()));
         }
-        let name = target
-            .file_name()
-            .map_or_else(|| "output".into(), |n| n.to_string_lossy().into_owned());
-        let temp = target.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+        let temp = temp_beside(target, "tmp");
         let file = File::create(&temp).map_err(|source| OutputError::Io {
             path: temp.clone(),
             source,

@@ -57,10 +57,9 @@ pub fn write_plot(path: &Path, title: &str, series: &PlotData) -> anyhow::Result
         return write_plot_at(path, title, series);
     };
     check(series)?;
-    let stem = path
-        .file_stem()
-        .map_or_else(|| "plot".into(), |n| n.to_string_lossy().into_owned());
-    let temp = path.with_file_name(format!(".{stem}.{}.tmp.{ext}", std::process::id()));
+    // The extension stays last: it chooses the image format.
+    let temp =
+        crate::analysis::output::temp_beside(&path.with_extension(""), &format!("tmp.{ext}"));
     match write_plot_at(&temp, title, series) {
         Ok(()) => {
             std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))

@@ -89,12 +89,7 @@ pub fn replay_files(
     let mut core = HostCore::new(data.cfg.clone()).context("rebuilding the signal chain")?;
     // The new recording is written under a temporary name beside it and renamed into
     // place once complete (the caller has applied the --overwrite rule).
-    let temp = output.map(|o| {
-        let name = o
-            .file_name()
-            .map_or_else(|| "output".into(), |n| n.to_string_lossy().into_owned());
-        o.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
-    });
+    let temp = output.map(|o| crate::analysis::output::temp_beside(o, "tmp"));
     let out = match &temp {
         Some(o) => Some(Recorder::create_with(
             o,

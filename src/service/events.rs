@@ -540,21 +540,17 @@ impl EventSink for EventBus {
             }
             None => {
                 if self.subscribers.iter().any(|s| s.early()) {
+                    // Provisional times: run time from the session's start, log time the
+                    // wall clock now (the start that puts t_s at host time now).
                     let mut early = ev.clone();
                     early.set_t_s(self.resolve(at));
-                    let provisional = RunStart {
+                    let now = RunStart {
                         unix_ns: self.wall_at_host0_ns,
                     }
                     .log_time(self.host_now_s)
                     .0;
                     let start = RunStart {
-                        unix_ns: provisional,
-                    };
-                    // log_time = provisional + t_s: keep it at "now".
-                    let start = RunStart {
-                        unix_ns: start
-                            .unix_ns
-                            .saturating_sub((early.t_s().max(0.0) * 1e9) as u64),
+                        unix_ns: now.saturating_sub((early.t_s().max(0.0) * 1e9) as u64),
                     };
                     self.deliver_to(start, &early, |s| s.early());
                 }

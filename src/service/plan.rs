@@ -149,14 +149,6 @@ impl RunPlan {
     }
 }
 
-/// A temporary name beside `target` (same folder, so a rename is atomic).
-fn temp_beside(target: &std::path::Path) -> PathBuf {
-    let name = target
-        .file_name()
-        .map_or_else(|| "recording".into(), |n| n.to_string_lossy().into_owned());
-    target.with_file_name(format!(".{name}.{}.partial", std::process::id()))
-}
-
 /// Renames the recording from its temporary name into place at the warm-up edge.
 struct PlaceAtOrigin {
     temp: PathBuf,
@@ -277,7 +269,7 @@ pub fn execute(
             .queue_capacity_messages
             .min(LOSSLESS_QUEUE_MESSAGES);
     }
-    let temp = temp_beside(&first_file);
+    let temp = crate::analysis::output::temp_beside(&first_file, "partial");
     let recorder = Recorder::create_with(
         &temp,
         &metadata,
