@@ -181,6 +181,7 @@ fn the_layout_file_plots_fields_that_the_topics_have() {
         "/model/q",
         "/signal/delta_p",
         "/lines/pressure",
+        "/cycle/qav",
     ] {
         assert!(plotted.contains(t), "{t} is plotted");
     }

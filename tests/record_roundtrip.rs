@@ -161,6 +161,21 @@ fn write_all_topics(rec: &Recorder) {
         .unwrap();
         rec.record_blocking(
             at,
+            &CycleQav {
+                t_s,
+                cycle_index: i,
+                t_start_s: t_s - 1.2,
+                t_end_s: t_s,
+                samples: 1200,
+                q_av_measured_ul_s: (i % 2 == 0).then_some(0.3 + 0.001 * x),
+                q_av_balance_ul_s: Some(0.3),
+                q_av_model_ul_s: 0.29,
+                residual_ul_s: (i % 2 == 0).then_some(0.01 + 0.001 * x),
+            },
+        )
+        .unwrap();
+        rec.record_blocking(
+            at,
             &FoxgloveLog {
                 timestamp: FoxgloveTime::from_unix_ns(at.0),
                 level: 2,
@@ -268,6 +283,7 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
             Topic::RunSummary => m.decode::<RunSummary>(&path).is_ok(),
             Topic::LinkGap => m.decode::<LinkGap>(&path).is_ok(),
             Topic::Log => m.decode::<FoxgloveLog>(&path).is_ok(),
+            Topic::CycleQav => m.decode::<CycleQav>(&path).is_ok(),
             _ => false,
         };
         assert!(ok, "{} #{} does not decode", m.topic, m.sequence);

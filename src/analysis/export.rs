@@ -61,6 +61,18 @@ fn known_columns(topic: &str) -> Option<Vec<(&'static str, &'static str)>> {
             ("stable", "/stable"),
             ("raw_line", "/raw_line"),
         ],
+        // Optional fields have their columns even where the first records omit them.
+        Topic::CycleQav => vec![
+            ("t_s", "/t_s"),
+            ("cycle_index", "/cycle_index"),
+            ("t_start_s", "/t_start_s"),
+            ("t_end_s", "/t_end_s"),
+            ("samples", "/samples"),
+            ("q_av_measured_ul_s", "/q_av_measured_ul_s"),
+            ("q_av_balance_ul_s", "/q_av_balance_ul_s"),
+            ("q_av_model_ul_s", "/q_av_model_ul_s"),
+            ("residual_ul_s", "/residual_ul_s"),
+        ],
         _ => return None,
     })
 }

@@ -33,7 +33,7 @@ pub use reader::{
     StreamingReader, TolerantRead,
 };
 pub use topics::{
-    BalanceReading, DeltaP, FoxgloveLog, FoxgloveTime, LineCodes, LinePressures, LinkGap,
+    BalanceReading, CycleQav, DeltaP, FoxgloveLog, FoxgloveTime, LineCodes, LinePressures, LinkGap,
     LinkStats, ModelQ, QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage,
     UnitFault, UnitStatus, UnitStep, MESSAGE_ENCODING, RECORDING_FORMAT, SCHEMA_ENCODING,
 };

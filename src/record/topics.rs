@@ -60,11 +60,14 @@ pub enum Topic {
     LinkGap,
     /// `/log`: every line the run prints, as `foxglove.Log` ([`FoxgloveLog`]).
     Log,
+    /// `/cycle/qav`: Q_av over each completed steady cycle, measured and modelled
+    /// ([`CycleQav`]).
+    CycleQav,
 }
 
 impl Topic {
     /// Every topic, in channel-id order.
-    pub const ALL: [Topic; 14] = [
+    pub const ALL: [Topic; 15] = [
         Topic::UnitRawBatch,
         Topic::SignalVolts,
         Topic::SignalDeltaP,
@@ -79,6 +82,7 @@ impl Topic {
         Topic::RunSummary,
         Topic::LinkGap,
         Topic::Log,
+        Topic::CycleQav,
     ];
 
     /// Number of topics.
@@ -101,6 +105,7 @@ impl Topic {
             Topic::RunSummary => "/run/summary",
             Topic::LinkGap => "/link/gap",
             Topic::Log => "/log",
+            Topic::CycleQav => "/cycle/qav",
         }
     }
 
@@ -121,6 +126,7 @@ impl Topic {
             Topic::RunSummary => "pumpbench.RunSummary",
             Topic::LinkGap => "pumpbench.LinkGap",
             Topic::Log => "foxglove.Log",
+            Topic::CycleQav => "pumpbench.CycleQav",
         }
     }
 
@@ -263,6 +269,20 @@ impl Topic {
                     ("wall_gap_s", num(), "Host wall-clock time from the loss to the reconnection, s (0 for lost)."),
                     ("attempts", int(), "Connection attempts until the link came back (0 for lost)."),
                     ("unit_clock_reset", boolean(), "The unit's clock restarted (a power-cycled unit): run time across the gap comes from the host's wall clock."),
+                ],
+            ),
+            Topic::CycleQav => (
+                "Q_av over one completed steady cycle (written at its end): measured from dP, the balance's so far and the model's. Cycles before the steady ones, cycles cut by a gap and cycles without samples are not written.",
+                vec![
+                    ("t_s", num(), "Run time of the cycle's end (the next cycle's start), s."),
+                    ("cycle_index", int(), "The cycle's index (as on /unit/step; counted on past a gap)."),
+                    ("t_start_s", num(), "Run time of the cycle's start, s."),
+                    ("t_end_s", num(), "Run time of the cycle's end, s."),
+                    ("samples", int(), "Samples in the cycle."),
+                    ("q_av_measured_ul_s", optional(num()), "Mean of the calibrated Q(t) over the cycle / the calibration's mean factor, uL/s; omitted while Q(t) is uncalibrated."),
+                    ("q_av_balance_ul_s", optional(num()), "The balance's Q_av so far (the running slope; or the Q_av given by hand), uL/s; omitted while unknown."),
+                    ("q_av_model_ul_s", num(), "The live model's outlet volume over the cycle / its duration, uL/s."),
+                    ("residual_ul_s", optional(num()), "q_av_measured_ul_s - q_av_model_ul_s, uL/s; omitted with q_av_measured_ul_s."),
                 ],
             ),
             Topic::Log => return foxglove_log_schema(),
@@ -779,6 +799,43 @@ impl TopicMessage for RunSummary {
     const TOPIC: Topic = Topic::RunSummary;
 }
 
+/// `/cycle/qav`: Q_av over one completed steady cycle, measured and modelled (for drift
+/// over hours: `plot --trend`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CycleQav {
+    /// Run time of the cycle's end, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
+    /// The cycle's index.
+    pub cycle_index: u32,
+    /// Run time of the cycle's start, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_start_s: f64,
+    /// Run time of the cycle's end, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_end_s: f64,
+    /// Samples in the cycle.
+    pub samples: u64,
+    /// Mean calibrated Q(t) over the cycle ÷ the mean factor, µL/s (omitted while
+    /// uncalibrated).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_measured_ul_s: Option<f64>,
+    /// The balance's Q_av so far (or the one given), µL/s (omitted while unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_balance_ul_s: Option<f64>,
+    /// The model's outlet volume over the cycle ÷ its duration, µL/s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub q_av_model_ul_s: f64,
+    /// Measured − model, µL/s (omitted with the measured one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_ul_s: Option<f64>,
+}
+
+impl TopicMessage for CycleQav {
+    const TOPIC: Topic = Topic::CycleQav;
+}
+
 /// The recording format written by this version (in the `versions` metadata as
 /// `recording_format`). Raised whenever a topic's fields or the time base change;
 /// 2: one time base (wall-clock log times, run time `t_s` on every topic), `/log`,
@@ -979,6 +1036,28 @@ mod tests {
             wall_gap_s: 2.4,
             attempts: 3,
             unit_clock_reset: true,
+        });
+        check_msg(CycleQav {
+            t_s: 7.2,
+            cycle_index: 4,
+            t_start_s: 6.0,
+            t_end_s: 7.2,
+            samples: 1200,
+            q_av_measured_ul_s: Some(0.31),
+            q_av_balance_ul_s: Some(0.3),
+            q_av_model_ul_s: 0.29,
+            residual_ul_s: Some(0.02),
+        });
+        check_msg(CycleQav {
+            t_s: 2.4,
+            cycle_index: 1,
+            t_start_s: 1.2,
+            t_end_s: 2.4,
+            samples: 1200,
+            q_av_measured_ul_s: None,
+            q_av_balance_ul_s: None,
+            q_av_model_ul_s: 0.29,
+            residual_ul_s: None,
         });
         check_msg(FoxgloveLog {
             timestamp: FoxgloveTime::from_unix_ns(1_765_800_000_123_456_789),

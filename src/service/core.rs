@@ -981,7 +981,7 @@ impl HostCore {
             if self.schedule_t0_s.is_none() {
                 self.schedule_t0_s = Some(t + n as f64 * step_s);
             }
-            self.apply_edge(t, [lines.v1, lines.c, lines.v2], None)?;
+            self.apply_edge(t, [lines.v1, lines.c, lines.v2], None, sink)?;
             return Ok(());
         }
         let k = self.edge_base + u64::from(cycle_index) * n + u64::from(step_index);
@@ -1005,18 +1005,19 @@ impl HostCore {
             self.discard_open_cycle();
             self.next_edge = k;
         }
-        self.fill_lost_edges(k)?;
+        self.fill_lost_edges(k, sink)?;
         self.apply_edge(
             t,
             [lines.v1, lines.c, lines.v2],
             Some((step_index, self.cycle_base.saturating_add(cycle_index))),
+            sink,
         )?;
         self.next_edge = k + 1;
         Ok(())
     }
 
     /// Applies the scheduled edges before edge `k` whose events never came.
-    fn fill_lost_edges(&mut self, k: u64) -> Result<(), CoreError> {
+    fn fill_lost_edges(&mut self, k: u64, sink: &mut impl EventSink) -> Result<(), CoreError> {
         let Some(t0) = self.schedule_t0_s else {
             return Ok(());
         };
@@ -1031,6 +1032,7 @@ impl HostCore {
                 t,
                 [ls(st[0]), ls(st[1]), ls(st[2])],
                 Some(((j % n) as u8, (j / n) as u32)),
+                sink,
             )?;
             self.inferred_edges += 1;
             self.next_edge += 1;
@@ -1044,6 +1046,7 @@ impl HostCore {
         t: f64,
         states: [LineState; 3],
         table: Option<(u8, u32)>,
+        sink: &mut impl EventSink,
     ) -> Result<(), CoreError> {
         if t < self.model_volume_t1_s - 1e-9 {
             self.late_step_events += 1;
@@ -1071,6 +1074,7 @@ impl HostCore {
                     self.model_volume_m3 += self.model_volume_open_m3;
                     self.committed_s += t - self.cycle_open_t_s;
                     self.trace(ModelOp::Commit);
+                    self.emit_cycle_qav(open, t, sink);
                 }
             }
             self.discard_open_cycle();
@@ -1079,6 +1083,38 @@ impl HostCore {
             self.calib.cycle_start(cycle_index, t)?;
         }
         Ok(())
+    }
+
+    /// `/cycle/qav` for the steady cycle `cycle_index` that ends at run time `t_end_s`
+    /// (called at its close, before its sums are cleared): Q_av measured over the cycle
+    /// (the calibrated Q(t)'s mean ÷ the mean factor, as the summary's; omitted unless
+    /// every sample of the cycle is calibrated), the balance's so far, the model's and the
+    /// residual. A cycle without samples is not written; a cycle cut by a gap never closes.
+    fn emit_cycle_qav(&self, cycle_index: u32, t_end_s: f64, sink: &mut impl EventSink) {
+        let n = self.dp_count_open;
+        let duration_s = t_end_s - self.cycle_open_t_s;
+        if n == 0 || duration_s.is_nan() || duration_s <= 0.0 {
+            return;
+        }
+        let k = self.cfg.calibrator.mean_factor;
+        let measured = (self.q_count_open == n)
+            .then(|| self.q_sum_open / n as f64 / k / M3_PER_UL)
+            .filter(|q| q.is_finite());
+        let model = self.model_volume_open_m3 / duration_s / M3_PER_UL;
+        sink.emit(
+            At::Run(t_end_s),
+            RunEvent::CycleQav(crate::record::topics::CycleQav {
+                t_s: t_end_s,
+                cycle_index,
+                t_start_s: self.cycle_open_t_s,
+                t_end_s,
+                samples: n,
+                q_av_measured_ul_s: measured,
+                q_av_balance_ul_s: self.calib.q_av_m3_s().map(|q| q / M3_PER_UL),
+                q_av_model_ul_s: model,
+                residual_ul_s: measured.map(|m| m - model),
+            }),
+        );
     }
 
     /// Applies the zero reading taken before the run, if there is one.
@@ -1190,7 +1226,7 @@ impl HostCore {
                 let dt = f64::from(b.sample_period_us) * 1e-6;
                 let due = t0 + self.next_edge as f64 / self.cfg.drive.freq_hz;
                 if due < t - 2.0 * dt {
-                    self.fill_lost_edges(self.next_edge + 1)?;
+                    self.fill_lost_edges(self.next_edge + 1, sink)?;
                 }
             }
             self.samples += 1;

@@ -21,8 +21,8 @@
 //! ([`ChannelSubscriber`]), so a slow subscriber never stalls acquisition.
 
 use crate::record::topics::{
-    BalanceReading, DeltaP, LinePressures, LinkGap, LinkStats, ModelQ, QMeasured, RawBatch,
-    RunSummary, SignalVolts, Topic, UnitFault, UnitStatus, UnitStep,
+    BalanceReading, CycleQav, DeltaP, LinePressures, LinkGap, LinkStats, ModelQ, QMeasured,
+    RawBatch, RunSummary, SignalVolts, Topic, UnitFault, UnitStatus, UnitStep,
 };
 use crate::record::Nanos;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -185,6 +185,8 @@ pub enum RunEvent {
     Log(LogLine),
     /// `/run/summary`.
     Summary(RunSummary),
+    /// `/cycle/qav`.
+    CycleQav(CycleQav),
     /// A phase change (not recorded).
     Phase(PhaseChange),
     /// A progress snapshot (not recorded).
@@ -209,6 +211,7 @@ macro_rules! each_variant {
             RunEvent::LinkGap($m) => $body,
             RunEvent::Log($m) => $body,
             RunEvent::Summary($m) => $body,
+            RunEvent::CycleQav($m) => $body,
             RunEvent::Phase($m) => $body,
             RunEvent::Progress($m) => $body,
         }
@@ -233,6 +236,7 @@ impl RunEvent {
             RunEvent::LinkGap(_) => Topic::LinkGap,
             RunEvent::Log(_) => Topic::Log,
             RunEvent::Summary(_) => Topic::RunSummary,
+            RunEvent::CycleQav(_) => Topic::CycleQav,
             RunEvent::Phase(_) | RunEvent::Progress(_) => return None,
         })
     }
@@ -255,6 +259,7 @@ impl RunEvent {
             RunEvent::LinkStats(m) => serde_json::to_vec(m),
             RunEvent::LinkGap(m) => serde_json::to_vec(m),
             RunEvent::Summary(m) => serde_json::to_vec(m),
+            RunEvent::CycleQav(m) => serde_json::to_vec(m),
             RunEvent::Log(l) => serde_json::to_vec(&l.to_foxglove(log_time)),
             RunEvent::Phase(_) | RunEvent::Progress(_) => return None,
         };

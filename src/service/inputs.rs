@@ -175,7 +175,8 @@ pub struct LostSpan {
     pub to_s: Option<f64>,
     /// Chunks skipped in it.
     pub chunks: u64,
-    /// Messages skipped in it (from the file's message indexes, where they survive).
+    /// Messages skipped in it (from the file's message indexes, where they survive; 0 in a
+    /// recording without message indexes, which pumpbench no longer writes).
     pub messages: u64,
 }
 
@@ -236,7 +237,14 @@ impl DamageReport {
     /// The warning to print for `file`, with `kept` messages used.
     pub fn warning(&self, file: &str, kept: usize) -> String {
         let mut parts = Vec::new();
-        if self.chunks_skipped > 0 || self.bytes_skipped > 0 {
+        if (self.chunks_skipped > 0 || self.bytes_skipped > 0) && self.messages_skipped == 0 {
+            // No message index counted them (recordings write none since the chunk-index
+            // change of docs/BENCHMARKS.md §"Runs that last a day").
+            parts.push(format!(
+                "{} chunks ({} bytes) could not be read and were skipped",
+                self.chunks_skipped, self.bytes_skipped
+            ));
+        } else if self.chunks_skipped > 0 || self.bytes_skipped > 0 {
             parts.push(format!(
                 "{} chunks ({} messages, {} bytes) could not be read and were skipped",
                 self.chunks_skipped, self.messages_skipped, self.bytes_skipped
@@ -449,7 +457,9 @@ fn inputs_from(path: &Path, salvaged: Salvaged) -> Result<CoreInputs, LoadError>
     inputs_from_parts(path, salvaged.metadata, salvaged.messages, salvaged.damage)
 }
 
-fn inputs_from_parts(
+/// Decodes one run's metadata and messages (from [`load_set`]) into the core's inputs;
+/// `path` names the run in messages.
+pub fn inputs_from_parts(
     path: &Path,
     meta: Metadata,
     messages: Vec<RecordedMessage>,
@@ -678,7 +688,7 @@ fn decode_input(
             })))
         }
         // Recomputed by the replay.
-        Topic::LinesPressure | Topic::SignalVolts | Topic::RunSummary => {
+        Topic::LinesPressure | Topic::SignalVolts | Topic::RunSummary | Topic::CycleQav => {
             return Ok(Decoded::Nothing)
         }
     };
