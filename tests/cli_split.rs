@@ -101,6 +101,45 @@ fn split_parts_concatenate_to_the_unsplit_run() {
         );
     }
     assert!(ma["/unit/raw_batch"].len() > 1000);
+    // The per-cycle topic across the seams: each steady cycle once, in order, none lost (a
+    // cycle's record is written at its end, the next part's first cycle start).
+    let cycles: Vec<serde_json::Value> = mb["/cycle/qav"]
+        .iter()
+        .map(|m| serde_json::from_slice(&m.2).unwrap())
+        .collect();
+    // 45 s at 5 Hz: 37 whole cycles, the first of them not steady.
+    assert_eq!(cycles.len() as u64, a["cycles"].as_u64().unwrap() - 1);
+    for w in cycles.windows(2) {
+        assert_eq!(
+            w[1]["cycle_index"].as_u64(),
+            w[0]["cycle_index"].as_u64().map(|i| i + 1),
+            "{} then {}",
+            w[0],
+            w[1]
+        );
+    }
+    let mut at_seams = 0;
+    for f in &files[1..] {
+        let meta = Recording::open(f).unwrap().metadata().unwrap();
+        let t: f64 = meta[METADATA_SPLIT]["t_start_s"].parse().unwrap();
+        let here = messages(std::slice::from_ref(f));
+        let ends: Vec<f64> = here["/cycle/qav"]
+            .iter()
+            .map(|m| {
+                serde_json::from_slice::<serde_json::Value>(&m.2).unwrap()["t_end_s"]
+                    .as_f64()
+                    .unwrap()
+            })
+            .collect();
+        // The cycle that ends at the seam is in the part that begins there.
+        at_seams += ends.iter().filter(|e| (**e - t).abs() < 1e-9).count();
+        assert!(
+            ends.iter().all(|e| *e >= t - 1e-9),
+            "{}: {ends:?}",
+            f.display()
+        );
+    }
+    assert_eq!(at_seams, files.len() - 1, "one cycle ends at each seam");
 
     // Each part on its own: the metadata repeated (the same time base), its index, its
     // own counters; a later part begins at a cycle start (a /unit/step with step 0).
@@ -157,6 +196,32 @@ fn split_parts_concatenate_to_the_unsplit_run() {
     ] {
         assert_eq!(r[k], w[k], "{k}");
     }
+    // plot --trend takes the parts as one run; a set and another file are two runs.
+    let png = temp("trend.png");
+    let o = bin()
+        .args(["plot", "--trend"])
+        .args(&shuffled)
+        .args(["--overwrite", "--output"])
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains(&format!("{} cycles", cycles.len())),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = bin()
+        .args(["plot", "--trend"])
+        .args(&files)
+        .arg(&whole)
+        .args(["--overwrite", "--output"])
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("2 given"));
+    let _ = std::fs::remove_file(&png);
     // A part missing in the middle is refused, naming it.
     let o = bin()
         .arg("replay")

@@ -4,7 +4,9 @@
 //!   cycles (mean ± one standard deviation across cycles), the steps marked and labelled,
 //!   the line pressures and the residual;
 //! - [`draw_qav`]: Q_av against f and against p0 from several recordings (balance ± its
-//!   standard error) against the model's curves.
+//!   standard error) against the model's curves;
+//! - [`draw_trend`]: Q_av per cycle, measured and modelled, and the balance's rolling slope
+//!   against run time, the residual below ([`crate::analysis::trend`]).
 //!
 //! PNG or SVG by the file's extension; legends sit in a column right of the panels, outside
 //! the data. Files are written under a temporary name and renamed into place.
@@ -264,6 +266,21 @@ fn range<'a>(values: impl Iterator<Item = &'a f64>, include_zero: bool) -> Range
     }
     let span = (hi - lo).max(1e-9 * hi.abs().max(1.0));
     lo - 0.06 * span..hi + 0.06 * span
+}
+
+/// As [`range`], but from the 1st to the 99th percentile of `values` widened by half their
+/// spread (at least 50 values; fewer: all of them), so that a start-up transient (the
+/// balance's first estimates) does not flatten the rest; what lies beyond is clipped.
+fn robust_range(values: &[f64], include_zero: bool) -> Range<f64> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.len() < 50 {
+        return range(v.iter(), include_zero);
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    let (lo, hi) = (at(0.01), at(0.99));
+    let pad = 0.5 * (hi - lo);
+    range([lo - pad, hi + pad].iter(), include_zero)
 }
 
 /// Where to write: `path` checked, and a temporary name beside it with the same extension.
@@ -800,6 +817,197 @@ pub fn draw_qav(
         overwrite,
         |a| draw_qav_on(a, title, points, by_f, by_p0, model_label),
         |a| draw_qav_on(a, title, points, by_f, by_p0, model_label),
+    )
+}
+
+/// The trend figure's data: the per-cycle points, the balance's rolling slope and the
+/// residual's least-squares line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrendFigure {
+    /// Per-cycle points (run time s; NaN rows break the curves).
+    pub cycles: Vec<crate::analysis::trend::CyclePoint>,
+    /// The balance's rolling slope: (run time s, µL/s).
+    pub balance_slope: Vec<(f64, f64)>,
+    /// Its trailing window, s.
+    pub window_s: f64,
+    /// The residual's least-squares slope, µL/s per s (None: not determined).
+    pub residual_slope_ul_s_per_s: Option<f64>,
+    /// The residual line's value at `residual_mean_t_s`, µL/s.
+    pub residual_mean_ul_s: f64,
+    /// The mean run time of the residuals, s.
+    pub residual_mean_t_s: f64,
+}
+
+fn draw_trend_on<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    f: &TrendFigure,
+) -> Result<(), String> {
+    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
+    root.fill(&WHITE).map_err(e)?;
+    let body = root.titled(title, ("sans-serif", 28)).map_err(e)?;
+    let (w, _) = body.dim_in_pixel();
+    let (plots, side) = body.split_horizontally(w - 360);
+    let h = plots.dim_in_pixel().1;
+    let (top, bottom) = plots.split_vertically(h * 60 / 100);
+    let times: Vec<f64> = f
+        .cycles
+        .iter()
+        .map(|c| c.t_s)
+        .chain(f.balance_slope.iter().map(|p| p.0))
+        .filter(|t| t.is_finite())
+        .collect();
+    let t_max = times.iter().copied().fold(0.0, f64::max);
+    let (unit, per) = crate::analysis::trend::time_unit(t_max);
+    let x = range(
+        times.iter().map(|t| t / per).collect::<Vec<_>>().iter(),
+        true,
+    );
+    let xs = |t: f64| t / per;
+    let measured_c = COLORS[0];
+    let model_c = RGBColor(110, 110, 110);
+    let running_c = COLORS[2];
+    let slope_c = COLORS[3];
+    let residual_c = COLORS[1];
+    let col = |g: fn(&crate::analysis::trend::CyclePoint) -> f64| -> (Vec<f64>, Vec<f64>) {
+        (
+            f.cycles.iter().map(|c| xs(c.t_s)).collect(),
+            f.cycles.iter().map(g).collect(),
+        )
+    };
+    let q_values: Vec<f64> = f
+        .cycles
+        .iter()
+        .flat_map(|c| [c.measured_ul_s, c.model_ul_s, c.balance_ul_s])
+        .chain(f.balance_slope.iter().map(|p| p.1))
+        .collect();
+    let yq = robust_range(&q_values, false);
+    let mut ch = ChartBuilder::on(&top)
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(90)
+        .build_cartesian_2d(x.clone(), yq)
+        .map_err(e)?;
+    ch.configure_mesh()
+        .y_desc("Q_av (µL/s)")
+        .label_style(("sans-serif", 16))
+        .axis_desc_style(("sans-serif", 18))
+        .draw()
+        .map_err(e)?;
+    let (cx, cq) = col(|c| c.measured_ul_s);
+    for run in runs(&cx, &cq) {
+        ch.draw_series(LineSeries::new(run, measured_c.stroke_width(2)))
+            .map_err(e)?;
+    }
+    let bx: Vec<f64> = f.balance_slope.iter().map(|p| xs(p.0)).collect();
+    let by: Vec<f64> = f.balance_slope.iter().map(|p| p.1).collect();
+    for run in runs(&bx, &by) {
+        ch.draw_series(LineSeries::new(run, slope_c.stroke_width(2)))
+            .map_err(e)?;
+    }
+    let (_, cb) = col(|c| c.balance_ul_s);
+    for run in runs(&cx, &cb) {
+        ch.draw_series(LineSeries::new(run, running_c.stroke_width(2)))
+            .map_err(e)?;
+    }
+    let (_, cm) = col(|c| c.model_ul_s);
+    for run in runs(&cx, &cm) {
+        for piece in dashed(&run, 6.max(run.len() / 60)) {
+            ch.draw_series(LineSeries::new(piece, model_c.stroke_width(3)))
+                .map_err(e)?;
+        }
+    }
+    let (_, cr) = col(|c| c.residual_ul_s);
+    let mut yr_values = cr.clone();
+    if let Some(s) = f.residual_slope_ul_s_per_s {
+        for t in [x.start * per, x.end * per] {
+            yr_values.push(f.residual_mean_ul_s + s * (t - f.residual_mean_t_s));
+        }
+    }
+    let yr = robust_range(&yr_values, true);
+    let mut ch = ChartBuilder::on(&bottom)
+        .margin(10)
+        .x_label_area_size(50)
+        .y_label_area_size(90)
+        .build_cartesian_2d(x.clone(), yr)
+        .map_err(e)?;
+    ch.configure_mesh()
+        .y_desc("residual (µL/s)")
+        .x_desc(format!("run time ({unit})"))
+        .label_style(("sans-serif", 16))
+        .axis_desc_style(("sans-serif", 18))
+        .draw()
+        .map_err(e)?;
+    ch.draw_series(std::iter::once(PathElement::new(
+        vec![(x.start, 0.0), (x.end, 0.0)],
+        RGBColor(0, 0, 0).mix(0.4).stroke_width(1),
+    )))
+    .map_err(e)?;
+    for run in runs(&cx, &cr) {
+        ch.draw_series(LineSeries::new(run, residual_c.stroke_width(2)))
+            .map_err(e)?;
+    }
+    if let Some(s) = f.residual_slope_ul_s_per_s {
+        let line: Vec<(f64, f64)> = (0..=160)
+            .map(|k| {
+                let xv = x.start + (x.end - x.start) * f64::from(k) / 160.0;
+                (
+                    xv,
+                    f.residual_mean_ul_s + s * (xv * per - f.residual_mean_t_s),
+                )
+            })
+            .collect();
+        for piece in dashed(&line, 4) {
+            ch.draw_series(LineSeries::new(piece, RGBColor(0, 0, 0).stroke_width(2)))
+                .map_err(e)?;
+        }
+    }
+    let line = |label: String, color: RGBColor, dashed: bool| Entry {
+        label,
+        color,
+        dashed,
+        band: false,
+        marker: false,
+    };
+    let mut entries = vec![
+        line("Q_av measured (per cycle, ΔP)".into(), measured_c, false),
+        line("Q_av model (per cycle)".into(), model_c, true),
+        line("Q_av balance, fit so far".into(), running_c, false),
+        line(
+            format!("balance slope, last {:.0} s", f.window_s),
+            slope_c,
+            false,
+        ),
+        line("residual measured − model".into(), residual_c, false),
+    ];
+    if let Some(s) = f.residual_slope_ul_s_per_s {
+        entries.push(line(
+            format!("residual trend {:+.2e} µL/s per h", s * 3600.0),
+            RGBColor(0, 0, 0),
+            true,
+        ));
+    }
+    legend(&side, "Legend", &entries)
+}
+
+/// Draws the trend figure (Q_av per cycle, measured and modelled, the balance's rolling
+/// slope; the residual below) to `path` (`.png` or `.svg`).
+pub fn draw_trend(
+    path: &Path,
+    title: &str,
+    f: &TrendFigure,
+    overwrite: bool,
+) -> Result<(), FigureError> {
+    if f.cycles.is_empty() && f.balance_slope.is_empty() {
+        return Err(FigureError::Empty(
+            "no completed steady cycle and no balance slope",
+        ));
+    }
+    render(
+        path,
+        overwrite,
+        |a| draw_trend_on(a, title, f),
+        |a| draw_trend_on(a, title, f),
     )
 }
 

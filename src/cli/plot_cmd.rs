@@ -1,7 +1,10 @@
 //! `pumpbench plot FILE.mcap --output F.png`: the measured cycle against the model's (mean
 //! ± SD of the steady cycles, the steps marked), the line pressures and the residual;
 //! `pumpbench plot --qav A.mcap B.mcap … --output F.svg`: Q_av against f and p0 from several
-//! recordings against the model's curves.
+//! recordings against the model's curves;
+//! `pumpbench plot --trend FILES… --output F.png`: Q_av per cycle, measured and modelled,
+//! against run time, the residual and the balance's rolling slope (one run: a file, the
+//! parts of a split recording or their folder).
 
 use crate::analysis::figures::{draw_cycle, draw_qav, fold_cycle, QavCurve, QavPoint};
 use crate::fit::config::pump_from_toml;
@@ -15,12 +18,21 @@ use std::path::PathBuf;
 /// Arguments of `pumpbench plot`.
 #[derive(Debug, Args)]
 pub struct PlotArgs {
-    /// Recordings (one without --qav; folders are expanded to their *.mcap).
+    /// Recordings (one without --qav; folders are expanded to their *.mcap; with --trend
+    /// one run: a file or the parts of a split recording).
     #[arg(required = true)]
     pub files: Vec<PathBuf>,
     /// Draw Q_av against f and against p0 from the recordings instead of the cycle.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "trend")]
     pub qav: bool,
+    /// Draw Q_av per cycle (`/cycle/qav`: measured and modelled) against run time, the
+    /// residual, and the balance's rolling slope, of one run (a file, or the parts of a
+    /// split recording, or their folder).
+    #[arg(long, conflicts_with = "fit")]
+    pub trend: bool,
+    /// With --trend: the trailing window of the balance's rolling slope, s ([1, 86400]).
+    #[arg(long, value_name = "S", default_value_t = crate::analysis::trend::DEFAULT_WINDOW_S, requires = "trend")]
+    pub window_s: f64,
     /// The image: `.png` or `.svg`.
     #[arg(long)]
     pub output: PathBuf,
@@ -47,6 +59,9 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
     let files = super::fit::expand_recordings(&a.files)?;
+    if a.trend {
+        return trend(&a, &files);
+    }
     let fit_text = match &a.fit {
         Some(p) => {
             Some(std::fs::read_to_string(p).with_context(|| format!("--fit {}", p.display()))?)
@@ -212,5 +227,118 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         a.overwrite,
     )?;
     eprintln!("{} recordings → {}", points.len(), a.output.display());
+    Ok(0)
+}
+
+/// `plot --trend`: one run's per-cycle Q_av against run time.
+fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
+    use crate::analysis::trend::{
+        cycle_points, from_messages, least_squares, replay_cycles, rolling_balance_ul_s,
+    };
+    if !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
+        bail!(
+            "--window-s {} is out of range; allowed [1, 86400] s",
+            a.window_s
+        );
+    }
+    let runs = crate::service::inputs::group_runs(files);
+    let [run] = runs.as_slice() else {
+        bail!(
+            "plot --trend draws one run ({} given: {}): a file, or the parts of one split recording",
+            runs.len(),
+            runs.iter()
+                .map(|r| r[0].display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    };
+    let first = run
+        .first()
+        .map_or(std::path::Path::new(""), |p| p.as_path());
+    let (meta, messages, damage) = crate::service::inputs::load_set(run)?;
+    let (mut data, refused) = from_messages(&messages);
+    if refused > 0 {
+        eprintln!(
+            "warning: {}: {refused} /cycle/qav, /balance/reading or /link/gap messages did not decode and were left out",
+            first.display()
+        );
+    }
+    let cfg: Option<crate::service::core::CoreConfig> = meta
+        .get(crate::record::METADATA_RUN_CONFIG)
+        .and_then(|rc| rc.get("core_config"))
+        .and_then(|c| serde_json::from_str(c).ok());
+    if data.cycles.is_empty() {
+        // A recording made before /cycle/qav: recompute it as replay would.
+        let inputs = crate::service::inputs::inputs_from_parts(first, meta, messages, damage)?;
+        if let Some(w) = &inputs.warning {
+            eprintln!("warning: {w}");
+        }
+        data.cycles = replay_cycles(&inputs.cfg, &inputs.inputs)
+            .with_context(|| format!("replaying {}", first.display()))?;
+        data.recomputed = true;
+    } else if !damage.is_intact() {
+        eprintln!(
+            "warning: {} is damaged or unfinished; plotting what was intact",
+            first.display()
+        );
+    }
+    let density = match cfg.as_ref().map(|c| c.q_av) {
+        Some(crate::service::core::QavMode::Balance {
+            water_density_kg_m3,
+            ..
+        }) => water_density_kg_m3,
+        _ => crate::model::constants::WATER_DENSITY_20C_KG_M3,
+    };
+    let slope = rolling_balance_ul_s(&data.balance, &data.gaps, a.window_s, density);
+    let residuals: Vec<(f64, f64)> = data
+        .cycles
+        .iter()
+        .filter_map(|c| {
+            c.residual_ul_s
+                .map(|r| (0.5 * (c.t_start_s + c.t_end_s), r))
+        })
+        .collect();
+    let line = least_squares(&residuals);
+    let fig = crate::analysis::figures::TrendFigure {
+        cycles: cycle_points(&data.cycles),
+        balance_slope: slope,
+        window_s: a.window_s,
+        residual_slope_ul_s_per_s: line.map(|l| l.0),
+        residual_mean_ul_s: line.map_or(0.0, |l| l.1),
+        residual_mean_t_s: line.map_or(0.0, |l| l.2),
+    };
+    let span_s = data.cycles.last().map_or(0.0, |c| c.t_end_s);
+    let (unit, per) = crate::analysis::trend::time_unit(span_s);
+    let title = a.title.clone().unwrap_or_else(|| {
+        let name = first
+            .file_name()
+            .map_or(String::new(), |n| n.to_string_lossy().into_owned());
+        match &cfg {
+            Some(c) => format!(
+                "{name}: Q_av per cycle over {:.1} {unit}, pump {}, p0 = {} kPa, f = {} Hz",
+                span_s / per,
+                c.pump.name,
+                c.drive.p0_pa * 1e-3,
+                c.drive.freq_hz
+            ),
+            None => format!("{name}: Q_av per cycle over {:.1} {unit}", span_s / per),
+        }
+    });
+    crate::analysis::figures::draw_trend(&a.output, &title, &fig, a.overwrite)?;
+    eprintln!(
+        "{} cycles{}, residual trend {} → {}",
+        data.cycles.len(),
+        if data.recomputed {
+            " (recomputed: the recording has no /cycle/qav)"
+        } else {
+            ""
+        },
+        fig.residual_slope_ul_s_per_s
+            .map_or("undetermined".to_string(), |s| format!(
+                "{:+.3e} µL/s per h",
+                s * 3600.0
+            )),
+        a.output.display()
+    );
     Ok(0)
 }

@@ -38,6 +38,9 @@ pub struct SimSpec {
     pub balance_noise_kg: f64,
     /// Seed of the unit's and the balance's noise.
     pub seed: u64,
+    /// Drift on each ADC channel's voltage from power-on, V/s (the unit's
+    /// `Faults::drift_v_per_s`; zero by default).
+    pub drift_v_per_s: [f64; crate::signal::sensor::CHANNELS],
 }
 
 impl SimSpec {
@@ -59,6 +62,7 @@ impl SimSpec {
             noise_v: 2e-3,
             balance_noise_kg: 1e-7,
             seed,
+            drift_v_per_s: [0.0; crate::signal::sensor::CHANNELS],
         }
     }
 }
@@ -133,6 +137,7 @@ pub fn simulate_recording(spec: &SimSpec) -> Result<Simulated, SimError> {
     let mut us = UnitSettings::new(spec.truth.clone());
     us.sensors.noise_v = spec.noise_v;
     us.seed = spec.seed;
+    us.faults.drift_v_per_s = spec.drift_v_per_s;
     let mut unit = SimUnit::new(us).map_err(|e| SimError::Setup(e.to_string()))?;
     let mut balance = SimulatedBalance::new(SimBalanceSettings {
         noise_sd_kg: spec.balance_noise_kg,
