@@ -57,7 +57,7 @@ pub struct RunArgs {
     /// CAN interface of a real unit, `IFACE` or `slcan:PORT[@BAUD]`.
     #[arg(long)]
     pub can: Option<String>,
-    /// Run length after the warm-up edge, seconds (`30`, `30s`, `2min`); default: until Ctrl-C.
+    /// Run length after the warm-up edge, seconds (`30`, `30s`, `2min`, `24h`); default: until Ctrl-C.
     #[arg(long, value_parser = parse_duration)]
     pub duration: Option<Duration>,
     /// MCAP file to write (default: a timestamped name under ./recordings-out/).
@@ -191,11 +191,13 @@ fn refuse_non_pump_keys(file: &ConfigFile, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Parses `30`, `30s`, `1.5min`.
+/// Parses `30`, `30s`, `1.5min`, `500ms`, `24h`.
 pub fn parse_duration(s: &str) -> Result<Duration, String> {
     let t = s.trim();
     let (num, scale) = if let Some(x) = t.strip_suffix("min") {
         (x, 60.0)
+    } else if let Some(x) = t.strip_suffix('h') {
+        (x, 3600.0)
     } else if let Some(x) = t.strip_suffix("ms") {
         (x, 1e-3)
     } else if let Some(x) = t.strip_suffix('s') {
@@ -206,7 +208,7 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
     let v: f64 = num
         .trim()
         .parse()
-        .map_err(|_| format!("`{s}`: expected seconds, e.g. 30, 30s or 2min"))?;
+        .map_err(|_| format!("`{s}`: expected seconds, e.g. 30, 30s, 2min or 1.5h"))?;
     let secs = v * scale;
     if !(secs > 0.0 && secs <= 7.0 * 86400.0) {
         return Err(format!("`{s}`: allowed (0 s, 7 days]"));

@@ -10,7 +10,7 @@ use std::time::Duration;
 #[derive(Debug, Clone, Args, Default)]
 pub struct LongRunArgs {
     /// Start a new MCAP file at the first cycle start once the current one spans this much
-    /// run time (`10min`, `3600`; [10 s, 7 days]): parts STEM-0000.mcap, STEM-0001.mcap, …
+    /// run time (`10min`, `1h`, `3600`; [10 s, 7 days]): parts STEM-0000.mcap, STEM-0001.mcap, …
     /// after --output STEM.mcap, each complete on its own.
     #[arg(long, value_name = "DURATION", value_parser = parse_split_every)]
     pub split_every: Option<Duration>,
@@ -87,5 +87,21 @@ mod tests {
         assert!(parse_split_size("0.5").is_err());
         assert!(parse_split_size("NaN").is_err());
         assert_eq!(parse_split_size("250").unwrap(), 250.0);
+    }
+
+    #[test]
+    fn durations_take_an_hour_suffix_and_keep_the_other_forms() {
+        let d = crate::cli::run::parse_duration;
+        assert_eq!(d("24h").unwrap(), Duration::from_secs(86_400));
+        assert_eq!(d("1.5h").unwrap(), Duration::from_secs(5_400));
+        assert_eq!(d(" 2 h ").unwrap(), Duration::from_secs(7_200));
+        assert_eq!(d("30").unwrap(), Duration::from_secs(30));
+        assert_eq!(d("30s").unwrap(), Duration::from_secs(30));
+        assert_eq!(d("2min").unwrap(), Duration::from_secs(120));
+        assert_eq!(d("500ms").unwrap(), Duration::from_millis(500));
+        assert!(d("169h").is_err(), "beyond 7 days");
+        assert!(d("0h").is_err() && d("h").is_err() && d("1hh").is_err());
+        assert_eq!(parse_split_every("1h").unwrap(), Duration::from_secs(3600));
+        assert!(parse_split_every("0.001h").is_err(), "below 10 s");
     }
 }
