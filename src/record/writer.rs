@@ -71,10 +71,19 @@ impl Default for RecorderOptions {
 
 impl RecorderOptions {
     /// The MCAP writer options the recorder uses (zstd chunks, chunks buffered in memory
-    /// so the file never holds a placeholder chunk header). Public so that benchmarks can
-    /// compare against the bare `mcap` writer with identical settings.
+    /// so the file never holds a placeholder chunk header, no message index records).
+    /// Public so that benchmarks can compare against the bare `mcap` writer with identical
+    /// settings.
+    ///
+    /// Message indexes are left out: the `mcap` writer keeps one chunk index per chunk in
+    /// memory until the summary is written, and with message indexes each holds a map of
+    /// the chunk's channels to their index offsets, about half of its size; a chunk closes
+    /// every `flush_interval`, so that was most of a one-file run's memory growth
+    /// (docs/BENCHMARKS.md §"Runs that last a day"). Readers find every message through
+    /// the chunk indexes, which are kept.
     pub fn mcap_write_options(&self) -> mcap::WriteOptions {
         mcap::WriteOptions::new()
+            .emit_message_indexes(false)
             .compression(Some(mcap::Compression::Zstd))
             .compression_level(self.zstd_level)
             .compression_threads(self.zstd_threads)
