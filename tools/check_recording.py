@@ -38,7 +38,7 @@ RECORDING_FORMAT = "2"
 JAN_2020_NS = 1_577_836_800 * 10**9
 DATA_TOPICS = ["/unit/raw_batch", "/signal/volts", "/signal/delta_p", "/signal/q_measured",
                "/model/q", "/lines/pressure", "/unit/step", "/balance/reading",
-               "/unit/status", "/link/gap"]
+               "/unit/status", "/link/gap", "/cycle/qav"]
 
 
 def read(path):
