@@ -10,7 +10,7 @@ use firmware_protocol::{
 use pumpbench::model::constants::M3_PER_UL;
 use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
 use pumpbench::model::sequence::Sequence;
-use pumpbench::record::topics::LinkGap;
+use pumpbench::record::topics::{CycleQav, LinkGap};
 use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Summary};
 use pumpbench::service::events::{At, EventSink, RunEvent};
 use pumpbench::service::session::{line_states, unit_table};
@@ -23,13 +23,16 @@ const FREQ_HZ: f64 = 5.0;
 const Q_AV_UL_S: f64 = 0.2;
 const TICK_US: u64 = 1_000;
 
+/// The `/link/gap` and `/cycle/qav` records.
 #[derive(Default)]
-struct Gaps(Vec<LinkGap>);
+struct Gaps(Vec<LinkGap>, Vec<CycleQav>);
 
 impl EventSink for Gaps {
     fn emit(&mut self, _at: At, ev: RunEvent) {
-        if let RunEvent::LinkGap(g) = ev {
-            self.0.push(g);
+        match ev {
+            RunEvent::LinkGap(g) => self.0.push(g),
+            RunEvent::CycleQav(c) => self.1.push(c),
+            _ => {}
         }
     }
 }
@@ -178,6 +181,14 @@ fn reference() -> Summary {
 
 /// The run with a gap; `restart_unit` replaces the unit by a fresh one (its clock from 0).
 fn with_gap(restart_unit: bool) -> (Summary, Vec<LinkGap>, f64, u64) {
+    let b = bench_with_gap(restart_unit);
+    let end_s = b.core.run_time_s();
+    let inferred = b.core.inferred_edges();
+    (b.summary(), b.sink.0, end_s, inferred)
+}
+
+/// The bench after the run with a gap.
+fn bench_with_gap(restart_unit: bool) -> Bench {
     let mut b = Bench::new();
     b.start_sequence();
     b.run_for(LOST_AT_S);
@@ -192,9 +203,53 @@ fn with_gap(restart_unit: bool) -> (Summary, Vec<LinkGap>, f64, u64) {
     b.core.on_link_restored(GAP_S, 2);
     b.start_sequence();
     b.run_for(RUN_S - LOST_AT_S - GAP_S);
-    let end_s = b.core.run_time_s();
-    let inferred = b.core.inferred_edges();
-    (b.summary(), b.sink.0, end_s, inferred)
+    b
+}
+
+#[test]
+fn no_per_cycle_record_is_cut_by_the_gap_and_the_restart_cycle_is_not_steady() {
+    for reset in [false, true] {
+        let b = bench_with_gap(reset);
+        let (gaps, cycles) = (&b.sink.0, &b.sink.1);
+        let (lost, resumed) = (gaps[1].t_lost_s, gaps[1].t_s);
+        assert!(!cycles.is_empty());
+        for c in cycles {
+            assert!(
+                c.t_end_s <= lost || c.t_start_s >= resumed,
+                "reset {reset}: {c:?} overlaps the gap {lost}..{resumed}"
+            );
+            assert_eq!(c.q_av_measured_ul_s.is_some(), c.residual_ul_s.is_some());
+        }
+        // Q_av given by hand: calibrated from the first steady cycle the calibrator has
+        // averaged on, in each segment.
+        let uncalibrated: Vec<u32> = cycles
+            .iter()
+            .filter(|c| c.q_av_measured_ul_s.is_none())
+            .map(|c| c.cycle_index)
+            .collect();
+        assert!(uncalibrated.len() <= 2, "reset {reset}: {uncalibrated:?}");
+        let before = cycles.iter().filter(|c| c.t_end_s <= lost).count();
+        let after: Vec<&CycleQav> = cycles.iter().filter(|c| c.t_start_s >= resumed).collect();
+        assert!(
+            before >= 3 && after.len() >= 5,
+            "{before} / {}",
+            after.len()
+        );
+        // The first cycle after the restart (one period after the restart edge) is not
+        // steady: the first record starts a period later.
+        let period_s = 6.0 / FREQ_HZ;
+        assert!(
+            after[0].t_start_s > resumed + 1.5 * period_s,
+            "reset {reset}: first record after the gap {:?}, restart at {resumed}",
+            after[0]
+        );
+        // Every cycle written is counted in the summary's averages: the same cycles.
+        let s = b.summary();
+        let mean_model =
+            cycles.iter().map(|c| c.q_av_model_ul_s).sum::<f64>() / cycles.len() as f64;
+        let q = s.q_av_model_ul_s.unwrap();
+        assert!((mean_model - q).abs() < 1e-3 * q, "{mean_model} vs {q}");
+    }
 }
 
 #[test]
