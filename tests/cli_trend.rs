@@ -200,6 +200,42 @@ fn the_per_cycle_topic_agrees_with_the_summary_and_is_plotted() {
     }
 }
 
+#[test]
+fn a_recording_without_the_topic_is_replayed_for_the_trend() {
+    // Committed before /cycle/qav existed (recordings/README.md).
+    let rec = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump3-50kpa-5hz.mcap");
+    assert!(
+        cycles_of(&rec).is_empty(),
+        "the committed recording predates the topic"
+    );
+    let out = temp("old.svg");
+    let o = bin()
+        .args(["plot", "--trend"])
+        .arg(&rec)
+        .args(["--overwrite", "--output"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("(recomputed"), "{err}");
+    // As many cycles as a replay writes.
+    let replayed = temp("old-replayed.mcap");
+    ok(&bin()
+        .arg("replay")
+        .arg(&rec)
+        .args(["--overwrite", "--output"])
+        .arg(&replayed)
+        .output()
+        .unwrap());
+    let n = cycles_of(&replayed).len();
+    assert!(n >= 5, "{n}");
+    assert!(err.contains(&format!("{n} cycles")), "{err}");
+    for f in [out, replayed] {
+        let _ = std::fs::remove_file(f);
+    }
+}
+
 /// The residual's least-squares slope (µL/s per s) of a simulated recording with a drift
 /// of `drift_v_per_s` on sensor A (ADC channel 0).
 fn residual_slope(drift_v_per_s: f64) -> f64 {

@@ -67,6 +67,67 @@ pub fn from_messages(messages: &[RecordedMessage]) -> (TrendData, u64) {
     (out, refused)
 }
 
+/// What [`read_run`] found in a run's files.
+#[derive(Debug, Clone, Default)]
+pub struct TrendRead {
+    /// The per-cycle records, balance readings and gaps.
+    pub data: TrendData,
+    /// Part 0's `run_config` metadata.
+    pub run_config: Option<std::collections::BTreeMap<String, String>>,
+    /// Messages on those topics that did not decode or held values that are not finite.
+    pub refused: u64,
+    /// Whether a file was damaged or unfinished (what was intact is used).
+    pub damaged: bool,
+}
+
+/// Reads the `/cycle/qav`, `/balance/reading` and `/link/gap` messages of one run's files
+/// (one file, or the parts of a split recording in order), one file at a time and keeping
+/// only those topics, so a day-long split run needs the memory of one part; every intact
+/// chunk of a damaged or unfinished file is used.
+pub fn read_run(paths: &[std::path::PathBuf]) -> Result<TrendRead, crate::record::ReadError> {
+    use crate::record::salvage::{read_bounded, Item, ReadLimits, Walker};
+    let limits = ReadLimits::default();
+    let mut kept = Vec::new();
+    let mut out = TrendRead::default();
+    for (k, path) in paths.iter().enumerate() {
+        let bytes = read_bounded(path, &limits)?;
+        let mut walk = Walker::new(&bytes, limits);
+        loop {
+            let item = walk
+                .next_item()
+                .map_err(|source| crate::record::ReadError::Limit {
+                    path: path.clone(),
+                    source,
+                })?;
+            match item {
+                None => break,
+                Some(Item::Metadata(name, map)) => {
+                    if k == 0 && name == crate::record::METADATA_RUN_CONFIG {
+                        out.run_config = Some(map);
+                    }
+                }
+                Some(Item::Message(raw)) => {
+                    let wanted = matches!(
+                        walk.topic_of(raw.channel_id)
+                            .and_then(crate::record::topics::Topic::from_name),
+                        Some(Topic::CycleQav | Topic::BalanceReading | Topic::LinkGap)
+                    );
+                    if wanted {
+                        if let Some(m) = walk.resolve(raw) {
+                            kept.push(m);
+                        }
+                    }
+                }
+            }
+        }
+        out.damaged |= !walk.finish().is_intact();
+    }
+    let (data, refused) = from_messages(&kept);
+    out.data = data;
+    out.refused = refused;
+    Ok(out)
+}
+
 /// Keeps the `/cycle/qav` records a core emits.
 #[derive(Debug, Default)]
 struct CycleSink(Vec<CycleQav>);

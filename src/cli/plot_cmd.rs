@@ -233,7 +233,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
 /// `plot --trend`: one run's per-cycle Q_av against run time.
 fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
     use crate::analysis::trend::{
-        cycle_points, from_messages, least_squares, replay_cycles, rolling_balance_ul_s,
+        cycle_points, least_squares, read_run, replay_cycles, rolling_balance_ul_s,
     };
     if !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
         bail!(
@@ -255,28 +255,30 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
     let first = run
         .first()
         .map_or(std::path::Path::new(""), |p| p.as_path());
-    let (meta, messages, damage) = crate::service::inputs::load_set(run)?;
-    let (mut data, refused) = from_messages(&messages);
-    if refused > 0 {
+    let read = read_run(run)?;
+    let mut data = read.data;
+    if read.refused > 0 {
         eprintln!(
-            "warning: {}: {refused} /cycle/qav, /balance/reading or /link/gap messages did not decode and were left out",
-            first.display()
+            "warning: {}: {} /cycle/qav, /balance/reading or /link/gap messages did not decode and were left out",
+            first.display(),
+            read.refused
         );
     }
-    let cfg: Option<crate::service::core::CoreConfig> = meta
-        .get(crate::record::METADATA_RUN_CONFIG)
+    let cfg: Option<crate::service::core::CoreConfig> = read
+        .run_config
+        .as_ref()
         .and_then(|rc| rc.get("core_config"))
         .and_then(|c| serde_json::from_str(c).ok());
     if data.cycles.is_empty() {
         // A recording made before /cycle/qav: recompute it as replay would.
-        let inputs = crate::service::inputs::inputs_from_parts(first, meta, messages, damage)?;
+        let inputs = crate::service::inputs::load_inputs_set(run)?;
         if let Some(w) = &inputs.warning {
             eprintln!("warning: {w}");
         }
         data.cycles = replay_cycles(&inputs.cfg, &inputs.inputs)
             .with_context(|| format!("replaying {}", first.display()))?;
         data.recomputed = true;
-    } else if !damage.is_intact() {
+    } else if read.damaged {
         eprintln!(
             "warning: {} is damaged or unfinished; plotting what was intact",
             first.display()

@@ -457,9 +457,7 @@ fn inputs_from(path: &Path, salvaged: Salvaged) -> Result<CoreInputs, LoadError>
     inputs_from_parts(path, salvaged.metadata, salvaged.messages, salvaged.damage)
 }
 
-/// Decodes one run's metadata and messages (from [`load_set`]) into the core's inputs;
-/// `path` names the run in messages.
-pub fn inputs_from_parts(
+fn inputs_from_parts(
     path: &Path,
     meta: Metadata,
     messages: Vec<RecordedMessage>,
