@@ -754,3 +754,55 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
     );
     assert!(meta["run_config"].contains_key("pump_nominal"));
 }
+
+/// The ADC's resolution and full scale are the host's settings (`--adc-bits`,
+/// `--adc-vref-v`): with the simulated unit given the same, the counts are read right
+/// (the calibrated flow agrees with the model's), and both are recorded with the run.
+#[test]
+fn the_adc_resolution_and_full_scale_are_set_and_recorded() {
+    let dir = temp_dir("adc");
+    let out = bin()
+        .args([
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--adc-bits",
+            "16",
+            "--adc-vref-v",
+            "3.3",
+            "--duration",
+            "8",
+            "--json",
+            "--output",
+            "adc16.mcap",
+        ])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the summary");
+    let (m, q) = (
+        v["q_av_measured_ul_s"].as_f64().unwrap(),
+        v["q_av_model_ul_s"].as_f64().unwrap(),
+    );
+    assert!(
+        (m / q - 1.0).abs() < 0.1,
+        "measured {m} vs model {q} µL/s: {v}"
+    );
+    let rec = pumpbench::record::Recording::open(dir.join("adc16.mcap")).unwrap();
+    let meta = rec.metadata().unwrap();
+    let chain: serde_json::Value =
+        serde_json::from_str(&meta["calibration"]["sensor_chain"]).unwrap();
+    assert_eq!(chain["adc"]["bits"], 16, "{chain}");
+    assert_eq!(chain["adc"]["vref_v"], 3.3, "{chain}");
+    let core: serde_json::Value = serde_json::from_str(&meta["run_config"]["core_config"]).unwrap();
+    assert_eq!(core["chain"]["adc"], chain["adc"]);
+    for bad in [["--adc-bits", "17"], ["--adc-vref-v", "0"]] {
+        let (code, err) = run_in(&dir, &["run", "--sim", "--duration", "6", bad[0], bad[1]]);
+        assert_eq!(code, Some(1), "{err}");
+        assert!(err.contains(bad[0]) && err.contains("allowed"), "{err}");
+    }
+}

@@ -121,6 +121,9 @@ fn write_all_topics(rec: &Recorder) {
                 crc_errors: 1,
                 decode_errors: 2,
                 dropped: 3,
+                framing_errors: 1,
+                garbage_units: 9,
+                rx_units: u64::from(i) * 1000,
             },
         )
         .unwrap();

@@ -5,8 +5,9 @@
 //! run's time axis follows the unit's clock when it ran on, and the host's when it restarted.
 
 use firmware_protocol::{
-    ChannelMask, HostMsg, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
+    ChannelMask, HostMsg, RunState, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
+use pumpbench::balance::WATER_DENSITY_20C_KG_M3;
 use pumpbench::model::constants::M3_PER_UL;
 use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
 use pumpbench::model::sequence::Sequence;
@@ -43,6 +44,12 @@ fn drive() -> Drive {
 }
 
 fn core() -> HostCore {
+    core_with(QavMode::Given {
+        q_av_m3_s: Q_AV_UL_S * M3_PER_UL,
+    })
+}
+
+fn core_with(q_av: QavMode) -> HostCore {
     let d = drive();
     let mut calib = CalibratorSettings::from_sequence(d.sequence.len(), 1.0 / FREQ_HZ);
     calib.first_steady_cycle = 1;
@@ -56,9 +63,7 @@ fn core() -> HostCore {
         channel_mask: ChannelMask::ALL.0,
         calibrator: calib,
         decimate: 10,
-        q_av: QavMode::Given {
-            q_av_m3_s: Q_AV_UL_S * M3_PER_UL,
-        },
+        q_av,
         model_step_s: 1e-3,
     })
     .unwrap()
@@ -88,6 +93,16 @@ struct Bench {
     link_up: bool,
     heartbeat: u32,
     last_step: Option<UnitMsg>,
+    /// Unit time window in which every message but Status is lost (lost output), µs.
+    mute: Option<(u64, u64)>,
+    /// Time the unit spent running its table, s (what a balance sees pumped).
+    running_s: f64,
+    /// Balance readings every 200 ms: every `unstable_every`-th one is marked unstable
+    /// and 5 mg off.
+    balance: Option<u64>,
+    readings: u64,
+    /// Unit time of the first warm-up edge (the run's origin), µs.
+    origin_us: Option<u64>,
 }
 
 impl Bench {
@@ -100,7 +115,24 @@ impl Bench {
             link_up: true,
             heartbeat: 0,
             last_step: None,
+            mute: None,
+            running_s: 0.0,
+            balance: None,
+            readings: 0,
+            origin_us: None,
         }
+    }
+
+    /// A bench whose core fits Q_av from a balance reading every 200 ms.
+    fn with_balance(unstable_every: u64) -> Self {
+        let mut b = Bench::new();
+        b.core = core_with(QavMode::Balance {
+            water_density_kg_m3: WATER_DENSITY_20C_KG_M3,
+            steady_from_s: 2.0 * 6.0 / FREQ_HZ,
+            min_readings: 5,
+        });
+        b.balance = Some(unstable_every);
+        b
     }
 
     fn deliver(&mut self, out: Vec<UnitMsg>) {
@@ -108,8 +140,15 @@ impl Bench {
             return;
         }
         for m in out {
-            if matches!(m, UnitMsg::StepEvent { .. }) {
+            let muted = self
+                .mute
+                .is_some_and(|(a, b)| (a..b).contains(&self.now_us));
+            if muted && !matches!(m, UnitMsg::Status { .. }) {
+                continue;
+            }
+            if let UnitMsg::StepEvent { t_edge_us, .. } = &m {
                 self.last_step = Some(m.clone());
+                self.origin_us.get_or_insert(t_edge_us.0);
             }
             self.core.on_unit_msg(&m, &mut self.sink).unwrap();
         }
@@ -137,7 +176,29 @@ impl Bench {
             let mut out = Vec::new();
             self.unit.advance(UnitMicros(self.now_us), &mut out);
             self.deliver(out);
+            if self.unit.state() == RunState::Running {
+                self.running_s += TICK_US as f64 * 1e-6;
+            }
+            self.read_balance();
         }
+    }
+
+    /// The balance (it reads on, whatever the link): the mass of what the pump pumped at
+    /// Q_AV_UL_S while the unit ran its table, stamped on the host clock (here the unit's).
+    fn read_balance(&mut self) {
+        let (Some(every), Some(origin)) = (self.balance, self.origin_us) else {
+            return;
+        };
+        if self.now_us % 200_000 != 0 {
+            return;
+        }
+        self.readings += 1;
+        let unstable = every > 0 && self.readings % every == 0;
+        let mass_kg = 20e-3
+            + WATER_DENSITY_20C_KG_M3 * Q_AV_UL_S * M3_PER_UL * self.running_s
+            + if unstable { 5e-6 } else { 0.0 };
+        let t_s = (self.now_us - origin) as f64 * 1e-6;
+        self.core.on_balance(t_s, mass_kg, !unstable).unwrap();
     }
 
     /// Hello, Configure, the warm-up edge now, Start one period after it.
@@ -179,6 +240,14 @@ fn reference() -> Summary {
 /// The run with a gap; `restart_unit` replaces the unit by a fresh one (its clock from 0).
 fn with_gap(restart_unit: bool) -> (Summary, Vec<LinkGap>, f64, u64) {
     let mut b = Bench::new();
+    gap_run(&mut b, restart_unit);
+    let end_s = b.core.run_time_s();
+    let inferred = b.core.inferred_edges();
+    (b.summary(), b.sink.0, end_s, inferred)
+}
+
+/// Runs `b` through the sequence with the cut of `with_gap`.
+fn gap_run(b: &mut Bench, restart_unit: bool) {
     b.start_sequence();
     b.run_for(LOST_AT_S);
     b.link_up = false;
@@ -192,9 +261,6 @@ fn with_gap(restart_unit: bool) -> (Summary, Vec<LinkGap>, f64, u64) {
     b.core.on_link_restored(GAP_S, 2);
     b.start_sequence();
     b.run_for(RUN_S - LOST_AT_S - GAP_S);
-    let end_s = b.core.run_time_s();
-    let inferred = b.core.inferred_edges();
-    (b.summary(), b.sink.0, end_s, inferred)
 }
 
 #[test]
@@ -254,4 +320,53 @@ fn a_gap_leaves_the_steady_averages_unchanged_and_is_marked() {
         );
         assert_eq!(s.dropped, 0, "a gap is not counted as dropped samples");
     }
+}
+
+/// The balance's Q_av across a gap: the readings taken while the link is down and during
+/// the restart's warm-up (no pumping) are left out, and the mass step of the gap (the unit
+/// pumps on until its watchdog vents) gets its own intercept. Unstable readings (`?`,
+/// 5 mg off here) are left out of the fit.
+#[test]
+fn the_balance_q_av_holds_across_a_gap_and_ignores_unstable_readings() {
+    for (unstable_every, gap) in [(0, false), (0, true), (4, false), (4, true)] {
+        let mut b = Bench::with_balance(unstable_every);
+        if gap {
+            gap_run(&mut b, false);
+        } else {
+            b.start_sequence();
+            b.run_for(RUN_S);
+        }
+        let s = b.summary();
+        let q = s.q_av_balance_ul_s.expect("Q_av from the balance");
+        let se = s.q_av_balance_stderr_ul_s.unwrap();
+        assert!(
+            (q / Q_AV_UL_S - 1.0).abs() < 2e-3,
+            "unstable every {unstable_every}, gap {gap}: Q_av {q} ± {se} µL/s vs {Q_AV_UL_S} pumped"
+        );
+    }
+}
+
+/// A whole steady cycle whose output (samples and step events) is lost, the link up
+/// (Status still answers): left out of the averages, not counted as a cycle of no flow.
+#[test]
+fn a_cycle_without_samples_is_left_out_of_the_averages() {
+    let r = reference();
+    let mut b = Bench::new();
+    b.start_sequence();
+    let t0 = b.origin_us.expect("warm-up edge") + 1_200_000;
+    // Cycle 6 and a bit either side: 1.5 s of output lost.
+    b.mute = Some((t0 + 6 * 1_200_000 - 150_000, t0 + 7 * 1_200_000 + 150_000));
+    b.run_for(RUN_S);
+    let s = b.summary();
+    assert!(s.dropped > 1000, "{} samples lost", s.dropped);
+    let (qm, qr) = (s.q_av_model_ul_s.unwrap(), r.q_av_model_ul_s.unwrap());
+    assert!(
+        (qm / qr - 1.0).abs() < 2e-3,
+        "model Q_av {qm} with a lost cycle vs {qr} without"
+    );
+    let q = s.q_av_measured_ul_s.unwrap();
+    assert!(
+        (q - Q_AV_UL_S).abs() < 2e-3,
+        "calibrated Q_av {q} vs the given {Q_AV_UL_S}"
+    );
 }

@@ -201,6 +201,9 @@ pub struct DecoderStats {
     /// Frames dropped for [`FrameError::Decode`] or
     /// [`FrameError::TrailingBytes`].
     pub decode_errors: u32,
+    /// Bytes (between the delimiters, as received) of every dropped frame: garbage on
+    /// the line and the remains of damaged frames (wrapping).
+    pub dropped_bytes: u32,
 }
 
 /// Decodes one frame's bytes *between* the delimiters (COBS body, no
@@ -310,6 +313,7 @@ impl<M> FrameDecoder<M> {
                 oversize_errors: 0,
                 framing_errors: 0,
                 decode_errors: 0,
+                dropped_bytes: 0,
             },
             _msg: PhantomData,
         }
@@ -356,6 +360,8 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
                 let discarded_bytes = self.discarded;
                 self.discarded = 0;
                 self.stats.oversize_errors = self.stats.oversize_errors.wrapping_add(1);
+                let n = u32::try_from(discarded_bytes).unwrap_or(u32::MAX);
+                self.stats.dropped_bytes = self.stats.dropped_bytes.wrapping_add(n);
                 return Feed::Error {
                     error: FrameError::Oversize {
                         max_bytes: MAX_ENCODED_BODY_SIZE,
@@ -384,6 +390,10 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
                 }
             };
             *counter = counter.wrapping_add(1);
+            if result.is_err() {
+                let n = u32::try_from(len).unwrap_or(u32::MAX);
+                stats.dropped_bytes = stats.dropped_bytes.wrapping_add(n);
+            }
             return match result {
                 Ok(msg) => Feed::Message {
                     msg,

@@ -463,6 +463,8 @@ pub struct BalanceCounters {
 #[derive(Debug, Clone, Default)]
 pub struct BalanceReader {
     buf: Vec<u8>,
+    /// The latest line returned, as received (terminator stripped).
+    last_line: Vec<u8>,
     overlong: bool,
     counters: BalanceCounters,
     last_error: Option<OhausParseError>,
@@ -497,6 +499,12 @@ impl BalanceReader {
         self.last_error
     }
 
+    /// The latest line parsed (a reading, `ES`, or a malformed one), as the balance sent
+    /// it without its terminator; bytes that are not UTF-8 are replaced.
+    pub fn last_line(&self) -> String {
+        String::from_utf8_lossy(&self.last_line).into_owned()
+    }
+
     /// Bytes of the current unfinished line.
     pub fn pending_len(&self) -> usize {
         self.buf.len()
@@ -519,6 +527,7 @@ impl BalanceReader {
         }
         self.counters.lines += 1;
         let parsed = parse_line(&self.buf);
+        std::mem::swap(&mut self.last_line, &mut self.buf);
         self.buf.clear();
         match parsed {
             Ok(line) => {
@@ -547,6 +556,14 @@ impl BalanceReader {
 pub struct Feed<'r, 'b> {
     reader: &'r mut BalanceReader,
     rest: &'b [u8],
+}
+
+impl Feed<'_, '_> {
+    /// The next line with its text as received (terminator stripped).
+    pub fn next_with_raw(&mut self) -> Option<(OhausLine, String)> {
+        let line = self.next()?;
+        Some((line, self.reader.last_line()))
+    }
 }
 
 impl Iterator for Feed<'_, '_> {

@@ -45,12 +45,14 @@ impl BalanceCommand {
 
 /// A reading with the host time it arrived (read through `tokio::time`, so paused-clock
 /// tests control it).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct TimedReading {
     /// When the line's terminator was read.
     pub received_at: Instant,
     /// The reading.
     pub reading: OhausReading,
+    /// The line as the balance sent it (terminator stripped).
+    pub raw_line: String,
 }
 
 /// A balance on a byte stream.
@@ -58,7 +60,7 @@ pub struct TimedReading {
 pub struct BalancePort<S> {
     stream: S,
     reader: BalanceReader,
-    queue: VecDeque<(Instant, OhausLine)>,
+    queue: VecDeque<(Instant, OhausLine, String)>,
     buf: Box<[u8; 512]>,
 }
 
@@ -88,7 +90,7 @@ impl<S: AsyncRead + AsyncWrite + Unpin> BalancePort<S> {
 
     /// The next parsed line (reading or `ES`); malformed lines are counted and skipped.
     /// Cancel-safe: bytes already read stay buffered.
-    pub async fn next_line(&mut self) -> Result<(Instant, OhausLine), BalanceError> {
+    pub async fn next_line(&mut self) -> Result<(Instant, OhausLine, String), BalanceError> {
         loop {
             if let Some(line) = self.queue.pop_front() {
                 return Ok(line);
@@ -106,19 +108,22 @@ impl<S: AsyncRead + AsyncWrite + Unpin> BalancePort<S> {
             };
             let now = Instant::now();
             let bytes = &self.buf[..n];
-            self.queue
-                .extend(self.reader.feed(bytes).map(|line| (now, line)));
+            let mut feed = self.reader.feed(bytes);
+            while let Some((line, raw)) = feed.next_with_raw() {
+                self.queue.push_back((now, line, raw));
+            }
         }
     }
 
     /// The next reading; an `ES` reply is [`BalanceError::ErrorReply`].
     pub async fn next_reading(&mut self) -> Result<TimedReading, BalanceError> {
         match self.next_line().await? {
-            (received_at, OhausLine::Reading(reading)) => Ok(TimedReading {
+            (received_at, OhausLine::Reading(reading), raw_line) => Ok(TimedReading {
                 received_at,
                 reading,
+                raw_line,
             }),
-            (_, OhausLine::ErrorReply) => Err(BalanceError::ErrorReply),
+            (_, OhausLine::ErrorReply, _) => Err(BalanceError::ErrorReply),
         }
     }
 

@@ -72,6 +72,24 @@ pub struct RunArgs {
     /// Sample rate of the unit's ADC, Hz.
     #[arg(long, default_value_t = 1000)]
     pub sample_rate_hz: u32,
+    /// Resolution of the unit's ADC counts, bits (8–16): the unit must report the same in
+    /// its HelloReply, or the run is refused. With --sim, the simulated unit's ADC too.
+    #[arg(
+        long,
+        default_value_t = 12,
+        value_name = "BITS",
+        allow_negative_numbers = true
+    )]
+    pub adc_bits: i64,
+    /// Full scale of the unit's ADC, V (V = counts · V_ref / (2^bits − 1)); the supply of
+    /// the ratiometric sensors. Not on the wire: recorded with the run.
+    #[arg(
+        long,
+        default_value_t = 5.0,
+        value_name = "V",
+        allow_negative_numbers = true
+    )]
+    pub adc_vref_v: f64,
     /// Pressure limit the unit enforces, kPa.
     #[arg(long, default_value_t = 80.0, allow_negative_numbers = true)]
     pub pressure_limit_kpa: f64,
@@ -257,6 +275,19 @@ fn parse_meta(items: &[String]) -> Result<BTreeMap<String, String>> {
 }
 
 /// Flags that do not apply to the link, or contradict each other: refused, naming both.
+/// The host's signal chain for an ADC of `bits` and full scale `vref_v`: the two 40PC001B
+/// and the line transducers ratiometric at that supply (firmware-protocol/README.md,
+/// "ADC transfer").
+fn sensor_chain(bits: u32, vref_v: f64) -> SensorChainSettings {
+    use crate::signal::sensor::{Adc, PressureSensor};
+    SensorChainSettings {
+        adc: Adc { bits, vref_v },
+        sensor_a: PressureSensor::honeywell_40pc001b(vref_v),
+        sensor_b: PressureSensor::honeywell_40pc001b(vref_v),
+        lines: [PressureSensor::line_transducer(vref_v); 3],
+    }
+}
+
 fn refuse_conflicts(a: &RunArgs) -> Result<()> {
     let link = if a.sim {
         "--sim"
@@ -495,11 +526,24 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             calib.mean_factor
         );
     }
+    if !(8..=16).contains(&a.adc_bits) {
+        bail!(
+            "--adc-bits = {} is out of range; allowed [8, 16]",
+            a.adc_bits
+        );
+    }
+    if !(a.adc_vref_v > 0.0 && a.adc_vref_v <= 50.0) {
+        bail!(
+            "--adc-vref-v = {} is out of range; allowed (0, 50] V",
+            a.adc_vref_v
+        );
+    }
+    let chain = sensor_chain(a.adc_bits as u32, a.adc_vref_v);
     let core = CoreConfig {
         pump: nominal.clone(),
         options: cfg.options,
         drive: drive.clone(),
-        chain: SensorChainSettings::default(),
+        chain,
         channel_mask: ChannelMask::ALL.0,
         calibrator: calib,
         decimate: (a.sample_rate_hz / 100).max(1),
@@ -551,10 +595,9 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         rc.insert("note".into(), n.clone());
     }
     rc.insert("core_config".into(), serde_json::to_string(&core)?);
-    metadata.calibration.insert(
-        "sensor_chain".into(),
-        serde_json::to_string(&SensorChainSettings::default())?,
-    );
+    metadata
+        .calibration
+        .insert("sensor_chain".into(), serde_json::to_string(&chain)?);
     metadata
         .calibration
         .insert("mean_factor".into(), calib.mean_factor.to_string());
@@ -587,6 +630,8 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         us.seed = a.seed.unwrap_or(1);
         us.faults.drop_tx_every = a.sim_drop_every;
         us.faults.corrupt_tx_every = a.sim_corrupt_every;
+        us.capabilities.adc_bits = a.adc_bits as u8;
+        us.sensors.adc = chain.adc;
         us
     });
     let balance = match (&link, &a.balance) {

@@ -232,6 +232,8 @@ impl<F: CanFrameRx, M: CanDecode> MsgRx<M> for CanMsgRx<F, M> {
             messages: self.messages,
             crc_errors: 0,
             decode_errors: self.reassembly_errors + fs.malformed,
+            framing_errors: self.reassembly_errors,
+            garbage_units: fs.malformed,
             rx_units: fs.frames,
         }
     }

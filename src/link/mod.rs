@@ -51,6 +51,12 @@ pub struct LinkStats {
     pub crc_errors: u64,
     /// Frames that could not be decoded for another reason (oversize, malformed, lost CAN frame).
     pub decode_errors: u64,
+    /// Of `decode_errors`, frames dropped for their framing: invalid COBS, too short,
+    /// oversize (serial), out-of-order or lost parts (CAN).
+    pub framing_errors: u64,
+    /// Bytes of dropped serial frames (garbage on the line, damaged frames); CAN: frames
+    /// of dropped messages.
+    pub garbage_units: u64,
     /// Bytes (or CAN frames) received.
     pub rx_units: u64,
 }

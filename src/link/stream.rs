@@ -144,6 +144,8 @@ pub struct StreamRx<R, M> {
     end: usize,
     stats: LinkStats,
     last_error: Option<FrameError>,
+    /// The decoder's `dropped_bytes` already counted.
+    garbage_seen: u32,
 }
 
 impl<R, M> fmt::Debug for StreamRx<R, M> {
@@ -167,6 +169,7 @@ impl<R, M> StreamRx<R, M> {
             end: 0,
             stats: LinkStats::default(),
             last_error: None,
+            garbage_seen: 0,
         }
     }
 
@@ -201,9 +204,20 @@ impl<R, M> StreamRx<R, M> {
     fn count_error(&mut self, error: FrameError) {
         match error {
             FrameError::Crc { .. } => self.stats.crc_errors += 1,
+            FrameError::Cobs { .. } | FrameError::TooShort { .. } | FrameError::Oversize { .. } => {
+                self.stats.decode_errors += 1;
+                self.stats.framing_errors += 1;
+            }
             _ => self.stats.decode_errors += 1,
         }
         self.last_error = Some(error);
+    }
+
+    /// Takes the decoder's dropped-byte count (it wraps at 2³²) into the 64-bit counter.
+    fn sync_garbage(&mut self) {
+        let now = self.decoder.stats().dropped_bytes;
+        self.stats.garbage_units += u64::from(now.wrapping_sub(self.garbage_seen));
+        self.garbage_seen = now;
     }
 }
 
@@ -225,7 +239,10 @@ impl<R, M: DeserializeOwned> StreamRx<R, M> {
                     self.stats.messages += 1;
                     return Some(msg);
                 }
-                Some(Err(error)) => self.count_error(error),
+                Some(Err(error)) => {
+                    self.count_error(error);
+                    self.sync_garbage();
+                }
             }
         }
         self.start = 0;
@@ -297,6 +314,37 @@ mod tests {
         assert_eq!(s.messages, 2);
         assert_eq!(s.crc_errors + s.decode_errors, 2, "{s:?}");
         drop(writer.await.unwrap());
+    }
+
+    /// Every byte is accounted for: good frames, framing errors and the bytes they held.
+    #[tokio::test]
+    async fn garbage_between_frames_is_counted_byte_by_byte() {
+        let (a, b) = tokio::io::duplex(4096);
+        let (mut tx, _rx_a) = split_stream::<_, HostMsg, UnitMsg>(a);
+        let (_tx_b, mut rx) = split_stream::<_, UnitMsg, HostMsg>(b);
+        let good = encode_frame_buf(&HostMsg::Heartbeat { counter: 1 }).unwrap();
+        let mut oversize = vec![0x55u8; 700];
+        oversize.push(0);
+        let garbage: [&[u8]; 3] = [b"hello", &[0x02, 0x07, 0x09], &oversize];
+        let mut wire = Vec::new();
+        for g in garbage {
+            wire.extend_from_slice(good.as_bytes());
+            wire.extend_from_slice(g);
+            wire.push(0);
+        }
+        wire.extend_from_slice(good.as_bytes());
+        let total = wire.len() as u64;
+        tx.send_raw(&wire).await.unwrap();
+        for _ in 0..4 {
+            assert_eq!(rx.recv().await.unwrap(), HostMsg::Heartbeat { counter: 1 });
+        }
+        let s = rx.stats();
+        assert_eq!(s.messages, 4, "{s:?}");
+        // "hello" (invalid COBS), 02 07 09 (too short), 700 bytes (oversize).
+        assert_eq!(s.framing_errors, 3, "{s:?}");
+        assert_eq!(s.decode_errors, 3, "{s:?}");
+        assert_eq!(s.garbage_units, 5 + 3 + 700, "{s:?}");
+        assert_eq!(s.rx_units, total, "{s:?}");
     }
 
     #[tokio::test]

@@ -239,6 +239,9 @@ impl Topic {
                     ("crc_errors", int(), "Frames dropped for a bad checksum."),
                     ("decode_errors", int(), "Frames dropped for bad framing or content."),
                     ("dropped", int(), "Records the recorder dropped for lack of queue space."),
+                    ("framing_errors", int(), "Of decode_errors, frames dropped for their framing: invalid COBS, too short, oversize (serial); out-of-order or lost parts (CAN)."),
+                    ("garbage_units", int(), "Serial: bytes of dropped frames (garbage between frames, damaged frames). CAN: malformed adapter input."),
+                    ("rx_units", int(), "Serial: bytes received. CAN: frames received."),
                 ],
             ),
             Topic::RunSummary => (
@@ -710,6 +713,16 @@ pub struct LinkStats {
     pub decode_errors: u64,
     /// Messages dropped for lack of queue space (count).
     pub dropped: u64,
+    /// Of `decode_errors`, frames dropped for their framing (count; 0 in recordings made
+    /// before it was recorded).
+    #[serde(default)]
+    pub framing_errors: u64,
+    /// Serial: bytes of dropped frames; CAN: malformed adapter input (count).
+    #[serde(default)]
+    pub garbage_units: u64,
+    /// Serial: bytes received; CAN: frames received (count).
+    #[serde(default)]
+    pub rx_units: u64,
 }
 
 impl TopicMessage for LinkStats {
@@ -961,6 +974,9 @@ mod tests {
             crc_errors: 1,
             decode_errors: 2,
             dropped: 3,
+            framing_errors: 1,
+            garbage_units: 17,
+            rx_units: 4096,
         });
         check_msg(RunSummary {
             t_s: 60.0,

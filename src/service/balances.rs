@@ -140,9 +140,10 @@ async fn ohaus_loop<S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin>(
                 }
                 let reading = MassReading {
                     at: At::Host(t0.elapsed().as_secs_f64()),
+                    received: Some(r.received_at),
                     mass_kg: r.reading.mass_kg(),
                     stable: r.reading.stable,
-                    raw_line: crate::balance::format_reading(&r.reading),
+                    raw_line: r.raw_line,
                 };
                 if out.send(BalanceFeed::Reading(reading)).await.is_err() {
                     return Ok(());
@@ -271,7 +272,7 @@ pub async fn simulated_balance(
                 let mass = tare_kg + volume * WATER_DENSITY_20C_KG_M3 + noise.sample(&mut rng);
                 let mass = (mass / 1e-7).round() * 1e-7; // 0.1 mg resolution
                 let line = format!("{:>12.4} g", mass * 1e3);
-                let reading = MassReading { at: At::Run(origin + t), mass_kg: mass, stable: true, raw_line: line };
+                let reading = MassReading { at: At::Run(origin + t), received: None, mass_kg: mass, stable: true, raw_line: line };
                 if out.send(BalanceFeed::Reading(reading)).await.is_err() {
                     break;
                 }
@@ -348,13 +349,38 @@ mod tests {
                 let _ = dev.write_all(b"\x01\xfe#garbage!\r\n").await;
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
-            loop {
-                let _ = dev.write_all(b"     20.0001 g  \r\n").await;
+            for i in 0u32.. {
+                // Every third reading unstable, as an OHAUS marks it.
+                let line = if i % 3 == 2 {
+                    "     20.0003 g ?\r\n"
+                } else {
+                    "     20.0001 g  \r\n"
+                };
+                let _ = dev.write_all(line.as_bytes()).await;
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
         })
         .await;
         assert!(ok);
+        // Each reading keeps the line as the balance sent it, stability mark included.
+        let readings: Vec<&MassReading> = feed
+            .iter()
+            .filter_map(|f| match f {
+                BalanceFeed::Reading(r) => Some(r),
+                _ => None,
+            })
+            .collect();
+        assert!(readings.len() > 10, "{feed:?}");
+        for r in &readings {
+            let want = if r.stable {
+                "     20.0001 g  "
+            } else {
+                "     20.0003 g ?"
+            };
+            assert_eq!(r.raw_line, want, "{r:?}");
+            assert!(r.received.is_some(), "stamped on arrival");
+        }
+        assert!(readings.iter().any(|r| !r.stable));
         let w = warnings(&feed);
         assert_eq!(w.len(), 1, "{feed:?}");
         assert!(w[0].contains("malformed"), "{}", w[0]);
@@ -372,13 +398,38 @@ mod tests {
     async fn an_error_reply_is_reported_and_reading_goes_on() {
         let (feed, ok) = drive(Duration::from_secs(2), |mut dev| async move {
             let _ = dev.write_all(b"ES\r\n").await;
-            loop {
-                let _ = dev.write_all(b"     20.0001 g  \r\n").await;
+            for i in 0u32.. {
+                // Every third reading unstable, as an OHAUS marks it.
+                let line = if i % 3 == 2 {
+                    "     20.0003 g ?\r\n"
+                } else {
+                    "     20.0001 g  \r\n"
+                };
+                let _ = dev.write_all(line.as_bytes()).await;
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
         })
         .await;
         assert!(ok);
+        // Each reading keeps the line as the balance sent it, stability mark included.
+        let readings: Vec<&MassReading> = feed
+            .iter()
+            .filter_map(|f| match f {
+                BalanceFeed::Reading(r) => Some(r),
+                _ => None,
+            })
+            .collect();
+        assert!(readings.len() > 10, "{feed:?}");
+        for r in &readings {
+            let want = if r.stable {
+                "     20.0001 g  "
+            } else {
+                "     20.0003 g ?"
+            };
+            assert_eq!(r.raw_line, want, "{r:?}");
+            assert!(r.received.is_some(), "stamped on arrival");
+        }
+        assert!(readings.iter().any(|r| !r.stable));
         assert!(warnings(&feed)[0].contains("answered ES"));
         let readings = feed
             .iter()

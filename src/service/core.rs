@@ -150,6 +150,13 @@ pub struct HostCore {
     balance_problem: Option<String>,
     /// Balance readings offered, in all.
     balance_readings: u64,
+    /// Balance readings left out of the fit as taken in a gap or a restart's warm-up.
+    balance_in_gaps: u64,
+    /// `lost_samples` when the open cycle began (a cycle that lost samples is not averaged).
+    lost_at_cycle_open: u64,
+    /// Run time from which the pump runs its table again after the latest restart, s
+    /// (the end of the restart's warm-up period; −∞ before any gap).
+    pumping_from_s: f64,
     late_step_events: u64,
     /// The balance fit (QavMode::Balance).
     qav: Option<QavEstimator>,
@@ -342,6 +349,9 @@ impl HostCore {
             q_av_stderr_m3_s: None,
             balance_problem: None,
             balance_readings: 0,
+            balance_in_gaps: 0,
+            lost_at_cycle_open: 0,
+            pumping_from_s: f64::NEG_INFINITY,
             late_step_events: 0,
             qav: match cfg.q_av {
                 QavMode::Balance {
@@ -351,7 +361,7 @@ impl HostCore {
                 } => QavEstimator::new(QavSettings {
                     water_density_kg_m3,
                     steady_from_s,
-                    include_unstable: true,
+                    include_unstable: false,
                 })
                 .ok(),
                 QavMode::Given { .. } => None,
@@ -450,6 +460,9 @@ impl HostCore {
             t_lost_s: t,
             restored: None,
         });
+        if let Some(est) = self.qav.as_mut() {
+            est.new_segment();
+        }
         sink.emit(
             At::Run(t),
             RunEvent::LinkGap(LinkGap {
@@ -523,6 +536,8 @@ impl HostCore {
         self.schedule_t0_s = Some(t + n as f64 * step_s - self.edge_base as f64 * step_s);
         self.next_sequence = None;
         self.gaps.push((down.t_lost_s, t));
+        // The warm-up period after the restart edge pumps nothing (the balance's time).
+        self.pumping_from_s = t + n as f64 * step_s;
         sink.emit(
             At::Run(t),
             RunEvent::LinkGap(LinkGap {
@@ -677,6 +692,9 @@ impl HostCore {
         };
         self.time_jumps += 1;
         self.gaps.push((t_lost, t_new));
+        if let Some(est) = self.qav.as_mut() {
+            est.new_segment();
+        }
         let gap = |event: &str, t_s: f64, reason: String| LinkGap {
             t_s,
             event: event.into(),
@@ -753,17 +771,30 @@ impl HostCore {
         Ok(())
     }
 
-    /// A balance reading at run time `t_s` (mass in kg): refits Q_av over the steady part.
-    pub fn on_balance(&mut self, t_s: f64, mass_kg: f64) -> Result<(), CoreError> {
+    /// A balance reading at run time `t_s` (mass in kg, `stable` as the balance marked it):
+    /// refits Q_av over the steady part.
+    ///
+    /// Left out of the fit (the reading stays in the recording): readings the balance
+    /// marked unstable, and readings taken while the pump does not run its table — while
+    /// the link is down, and in the warm-up period after a restart. Each gap starts a new
+    /// segment of the fit ([`QavEstimator::new_segment`]: one slope, an intercept per
+    /// segment), since the pump may run on for part of a gap (until the unit's watchdog
+    /// vents) and the mass steps by an unknown amount.
+    pub fn on_balance(&mut self, t_s: f64, mass_kg: f64, stable: bool) -> Result<(), CoreError> {
         let QavMode::Balance { min_readings, .. } = self.cfg.q_av else {
             return Ok(());
         };
         self.balance_readings += 1;
+        if self.link_down.is_some() || t_s < self.pumping_from_s {
+            self.balance_in_gaps += 1;
+            return Ok(());
+        }
         let t_s = self.pumping_time_s(t_s);
         let Some(est) = self.qav.as_mut() else {
             return Ok(());
         };
-        if est.push(t_s, mass_kg, true).unwrap_or(false) && est.points() >= min_readings.max(3) {
+        let min = min_readings.max(3) + est.segments().saturating_sub(1);
+        if est.push(t_s, mass_kg, stable).unwrap_or(false) && est.points() >= min {
             if let Ok(e) = est.estimate() {
                 if e.q_av_m3_s > 0.0 {
                     self.set_q_av(e.q_av_m3_s, Some(e.q_av_stderr_m3_s))?;
@@ -802,12 +833,22 @@ impl HostCore {
         let why = match (&self.qav, self.balance_readings) {
             (_, 0) => "no reading from the balance".to_string(),
             (Some(est), n) => {
-                let (unsteady, _) = est.skipped();
-                format!(
+                let (unsteady, unstable) = est.skipped();
+                let mut why = format!(
                     "{n} balance readings, {} in the steady part (from {steady_from_s:.1} s of pumping); at least {} are needed",
                     est.points(),
-                    min_readings.max(3),
-                ) + &if unsteady > 0 { format!(", {unsteady} before it") } else { String::new() }
+                    min_readings.max(3) + est.segments().saturating_sub(1),
+                );
+                for (count, what) in [
+                    (unsteady, "before it"),
+                    (unstable, "marked unstable"),
+                    (self.balance_in_gaps, "in link gaps or restart warm-ups"),
+                ] {
+                    if count > 0 {
+                        why += &format!(", {count} {what}");
+                    }
+                }
+                why
             }
             (None, n) => format!("{n} balance readings, no fit"),
         };
@@ -1063,7 +1104,10 @@ impl HostCore {
         if let Some((0, cycle_index)) = table {
             if let Some(open) = self.cycle_open {
                 self.cycles += 1;
-                if open >= self.steady_from_cycle {
+                // A cycle with lost samples (a whole cycle of lost output has none) is left
+                // out of every average, as the calibration leaves it out of the scale.
+                let whole = self.dp_count_open > 0 && self.lost_samples == self.lost_at_cycle_open;
+                if open >= self.steady_from_cycle && whole {
                     self.q_sum += self.q_sum_open;
                     self.q_count += self.q_count_open;
                     self.dp_sum += self.dp_sum_open;
@@ -1075,6 +1119,7 @@ impl HostCore {
             }
             self.discard_open_cycle();
             self.cycle_open_t_s = t;
+            self.lost_at_cycle_open = self.lost_samples;
             self.cycle_open = Some(cycle_index);
             self.calib.cycle_start(cycle_index, t)?;
         }
@@ -1185,12 +1230,17 @@ impl HostCore {
         for (i, item) in chain.convert_batch(b).enumerate() {
             let (t_unit, p) = item?;
             let t = self.t_s(t_unit.0);
-            // Edges whose event is two sample periods overdue come from the schedule.
+            // Edges whose event is two sample periods overdue come from the schedule: every
+            // one of them, at its own time, before the model is stepped to this sample (a
+            // stretch of lost output must not leave the model in one state throughout).
             if let Some(t0) = self.schedule_t0_s {
                 let dt = f64::from(b.sample_period_us) * 1e-6;
-                let due = t0 + self.next_edge as f64 / self.cfg.drive.freq_hz;
-                if due < t - 2.0 * dt {
-                    self.fill_lost_edges(self.next_edge + 1)?;
+                let step_s = 1.0 / self.cfg.drive.freq_hz;
+                let overdue = (t - 2.0 * dt - t0) / step_s;
+                if overdue > self.next_edge as f64 {
+                    // Edges j with t0 + j·step < t − 2·dt, i.e. j < overdue.
+                    let k = overdue.ceil().min(u64::MAX as f64) as u64;
+                    self.fill_lost_edges(k)?;
                 }
             }
             self.samples += 1;

@@ -748,6 +748,9 @@ mod tests {
                 crc_errors: 0,
                 decode_errors: 0,
                 dropped: 0,
+                framing_errors: 0,
+                garbage_units: 0,
+                rx_units: 0,
             }),
         );
         assert!(got.take().is_empty(), "held until the origin");

@@ -93,10 +93,10 @@ fn feed_one(
             lines,
         } => core.on_step(*step_index, *cycle_index, *t_unit_us, *lines, sink)?,
         CoreInput::Batch(b) => core.on_batch(b, sink)?,
-        CoreInput::Balance(t_s, mass_kg) => core.on_balance(*t_s, *mass_kg)?,
+        CoreInput::Balance(t_s, mass_kg) => core.on_balance(*t_s, *mass_kg, true)?,
         CoreInput::Reading(r) => {
             sink.emit(At::Run(r.t_s), RunEvent::Balance(r.clone()));
-            core.on_balance(r.t_s, r.mass_g * 1e-3)?;
+            core.on_balance(r.t_s, r.mass_g * 1e-3, r.stable)?;
         }
         CoreInput::Passthrough(ev) => sink.emit(At::Run(ev.t_s()), (**ev).clone()),
         CoreInput::Lost(reason) => core.on_link_lost(reason, sink)?,

@@ -395,6 +395,10 @@ impl Sequencer {
                     code: firmware_protocol::FaultCode::WatchdogVent,
                     ..
                 } => Some("its watchdog fired (Fault WatchdogVent)"),
+                UnitMsg::Fault {
+                    code: firmware_protocol::FaultCode::OverPressure,
+                    ..
+                } => Some("a line pressure exceeded its limit (Fault OverPressure)"),
                 UnitMsg::Status {
                     state: firmware_protocol::RunState::Vented,
                     ..
@@ -986,6 +990,41 @@ mod tests {
             matches!(s.outcome(), Some(SessionEnd::LinkLost(r)) if r.contains("times in this run")),
             "{:?}",
             s.outcome()
+        );
+    }
+
+    #[test]
+    fn an_over_pressure_vent_restarts_and_other_faults_do_not() {
+        let fault = |code| UnitMsg::Fault {
+            t_unit_us: UnitMicros(6_000_000),
+            code,
+            detail: 1,
+        };
+        let mut s = running();
+        for code in [
+            firmware_protocol::FaultCode::ScheduleMissed,
+            firmware_protocol::FaultCode::AdcOverrun,
+            firmware_protocol::FaultCode::FrameError,
+        ] {
+            s.handle_unit_msg(ms(1100), &fault(code));
+            assert!(sent(&mut s).is_empty(), "{code:?} vents nothing");
+            let ev: Vec<SeqEvent> = std::iter::from_fn(|| s.poll_event()).collect();
+            assert!(
+                !ev.iter().any(|e| matches!(e, SeqEvent::LinkLost(_))),
+                "{code:?}: {ev:?}"
+            );
+        }
+        s.handle_unit_msg(ms(1200), &fault(firmware_protocol::FaultCode::OverPressure));
+        let c = sent(&mut s);
+        assert!(
+            matches!(c[..], [Command::Send(HostMsg::Hello { .. })]),
+            "restarted: {c:?}"
+        );
+        let ev: Vec<SeqEvent> = std::iter::from_fn(|| s.poll_event()).collect();
+        assert!(
+            ev.iter()
+                .any(|e| matches!(e, SeqEvent::LinkLost(r) if r.contains("OverPressure"))),
+            "{ev:?}"
         );
     }
 

@@ -34,9 +34,13 @@ pub use super::sequencer::{all_lines, ReconnectPolicy};
 /// A balance reading handed to the session.
 #[derive(Debug, Clone)]
 pub struct MassReading {
-    /// When it was taken: host time for a real balance (arrival on the host clock), run
-    /// time for the simulated one.
+    /// When it was taken: run time for the simulated balance; ignored when `received` is
+    /// given.
     pub at: At,
+    /// When its line arrived on the host (a real balance): the session maps this instant
+    /// to run time on its own clock, so the stamp does not depend on when the balance task
+    /// started or when the session got round to the reading.
+    pub received: Option<Instant>,
     /// Mass, kg.
     pub mass_kg: f64,
     /// The balance's stability mark.
@@ -187,6 +191,8 @@ impl Totals {
             messages: self.closed.messages + o.messages,
             crc_errors: self.closed.crc_errors + o.crc_errors,
             decode_errors: self.closed.decode_errors + o.decode_errors,
+            framing_errors: self.closed.framing_errors + o.framing_errors,
+            garbage_units: self.closed.garbage_units + o.garbage_units,
             rx_units: self.closed.rx_units + o.rx_units,
         }
     }
@@ -361,7 +367,7 @@ pub async fn run_session<C: Connector>(
                 seq.handle_link_lost(t, "the link's receiver stopped");
             }
             Woke::Timeout => seq.handle_timeout(t),
-            Woke::Balance(Some(BalanceFeed::Reading(r))) => balance_reading(core, bus, &r),
+            Woke::Balance(Some(BalanceFeed::Reading(r))) => balance_reading(core, bus, &r, t0),
             Woke::Balance(Some(BalanceFeed::Note { level, text })) => {
                 if level >= LogLevel::Warning {
                     core.note_balance_problem(&text);
@@ -450,8 +456,12 @@ pub fn unfit(
 }
 
 /// A balance reading: recorded, and into the core's Q_av fit.
-fn balance_reading(core: &mut HostCore, bus: &mut EventBus, r: &MassReading) {
-    let t_s = match r.at {
+fn balance_reading(core: &mut HostCore, bus: &mut EventBus, r: &MassReading, t0: Instant) {
+    let at = match r.received {
+        Some(i) => At::Host(i.saturating_duration_since(t0).as_secs_f64()),
+        None => r.at,
+    };
+    let t_s = match at {
         At::Run(t) => t,
         At::Host(h) => bus.run_time_of_host(h),
         At::Unit(_) => return,
@@ -467,7 +477,7 @@ fn balance_reading(core: &mut HostCore, bus: &mut EventBus, r: &MassReading) {
         }),
     );
     // The core takes the mass as recorded (g → kg), so a replay computes the same bits.
-    if let Err(e) = core.on_balance(t_s, mass_g * 1e-3) {
+    if let Err(e) = core.on_balance(t_s, mass_g * 1e-3, r.stable) {
         bus.log(LogLevel::Warning, "pumpbench.balance", e.to_string());
     }
 }
@@ -488,6 +498,9 @@ fn emit_stats<T>(
             crc_errors: s.crc_errors,
             decode_errors: s.decode_errors,
             dropped: recorder.map_or(0, |r| r.stats().total_dropped()),
+            framing_errors: s.framing_errors,
+            garbage_units: s.garbage_units,
+            rx_units: s.rx_units,
         }),
     );
 }
