@@ -3,6 +3,7 @@
 pub mod analysis;
 pub mod balance;
 pub mod cli;
+pub mod conformance;
 pub mod fit;
 pub mod link;
 pub mod live;

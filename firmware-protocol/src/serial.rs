@@ -273,6 +273,8 @@ pub struct FrameDecoder<M> {
     len: usize,
     discarded: usize,
     stats: DecoderStats,
+    /// First payload byte of the last frame that passed its CRC but did not deserialize.
+    rejected_first_byte: Option<u8>,
     _msg: PhantomData<fn() -> M>,
 }
 
@@ -311,6 +313,7 @@ impl<M> FrameDecoder<M> {
                 framing_errors: 0,
                 decode_errors: 0,
             },
+            rejected_first_byte: None,
             _msg: PhantomData,
         }
     }
@@ -318,6 +321,14 @@ impl<M> FrameDecoder<M> {
     /// Error counters since creation.
     pub fn stats(&self) -> DecoderStats {
         self.stats
+    }
+
+    /// The first payload byte (the message tag) of the most recent frame that ended
+    /// with [`FrameError::Decode`]: it passed its CRC but is not a valid message. `None`
+    /// when the most recent frame ended otherwise. A unit reports a tag it does not know
+    /// with `Fault{UnknownCommand, detail = this byte}` (README, "Serial framing").
+    pub fn rejected_first_byte(&self) -> Option<u8> {
+        self.rejected_first_byte
     }
 
     /// Bytes of an unfinished frame currently buffered.
@@ -371,6 +382,11 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
             self.len = 0;
             let body = self.buf.get_mut(..len).unwrap_or(&mut []);
             let result = decode_body::<M>(body);
+            // Decoded in place: the payload starts the buffer.
+            self.rejected_first_byte = match &result {
+                Err(FrameError::Decode { .. }) => self.buf.first().copied(),
+                _ => None,
+            };
             let stats = &mut self.stats;
             let counter = match &result {
                 Ok(_) => &mut stats.frames_ok,

@@ -269,3 +269,27 @@ fn memory_footprint() {
     assert!(decoder < 600);
     assert!(frames < 1100);
 }
+
+#[test]
+fn rejected_first_byte_names_the_tag_of_an_undecodable_frame() {
+    // Tag 8 is no HostMsg; the CRC is right, so the frame fails in postcard.
+    let payload = [8u8];
+    let crc = firmware_protocol::serial::crc32(&payload).to_le_bytes();
+    let body = [payload[0], crc[0], crc[1], crc[2], crc[3]];
+    assert!(!body.contains(&0), "pick a payload whose CRC has no zero byte");
+    let mut frame = vec![0u8, 6];
+    frame.extend_from_slice(&body);
+    frame.push(0);
+    let mut decoder = HostMsgDecoder::new();
+    assert!(matches!(
+        decoder.feed(&frame),
+        Feed::Error {
+            error: FrameError::Decode { .. },
+            ..
+        }
+    ));
+    assert_eq!(decoder.rejected_first_byte(), Some(8));
+    let good = FrameBuf::encode(&HostMsg::Vent).unwrap();
+    assert!(matches!(decoder.feed(good.as_bytes()), Feed::Message { .. }));
+    assert_eq!(decoder.rejected_first_byte(), None);
+}

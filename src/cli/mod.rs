@@ -22,6 +22,7 @@ macro_rules! out {
     }};
 }
 
+pub mod conformance;
 pub mod export;
 pub mod fit;
 pub mod import;
@@ -73,6 +74,8 @@ pub enum Command {
     Plot(plot_cmd::PlotArgs),
     /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
     SimUnit(sim_unit::SimUnitArgs),
+    /// Check a control unit against the protocol spec (firmware-protocol/README.md).
+    Conformance(conformance::ConformanceArgs),
     /// List serial ports (for --serial PORT[@BAUD] or --can slcan:PORT[@BAUD]).
     Ports(ports::PortsArgs),
 }
@@ -108,6 +111,7 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::Import(a) => import::run(*a),
         Command::Plot(a) => plot_cmd::run(a),
         Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
+        Command::Conformance(a) => conformance::run(a),
         Command::Ports(a) => ports::run(a).map(|()| 0),
     }
 }

@@ -223,12 +223,20 @@ fn default_output() -> PathBuf {
 fn link_spec(a: &RunArgs) -> Result<LinkSpec> {
     if a.sim {
         Ok(LinkSpec::Memory)
-    } else if let Some(s) = &a.serial {
+    } else {
+        real_link_spec(a.serial.as_deref(), a.can.as_deref())
+    }
+}
+
+/// The real unit's link named by `--serial PORT[@BAUD]` or `--can IFACE|slcan:PORT[@BAUD]`
+/// (shared by `run` and `conformance`).
+pub(crate) fn real_link_spec(serial: Option<&str>, can: Option<&str>) -> Result<LinkSpec> {
+    if let Some(s) = serial {
         Ok(LinkSpec::Serial(
             SerialSpec::parse_with_default(s, SERIAL_DEFAULT_BAUD)
                 .map_err(|e| anyhow::anyhow!("--serial {s}: {e}"))?,
         ))
-    } else if let Some(c) = &a.can {
+    } else if let Some(c) = can {
         Ok(LinkSpec::Can(
             c.parse::<CanSpec>()
                 .map_err(|e| anyhow::anyhow!("--can {c}: {e}"))?,

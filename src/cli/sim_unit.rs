@@ -17,10 +17,9 @@ use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
 
 use crate::link::can::{open_can, CanSpec};
-use crate::link::split_stream;
 use crate::model::pump::{Preset, Pump};
 use crate::signal::sensor::CHANNELS;
-use crate::unit::{faulty_unit_tx, run_unit, SimUnit, UnitOutcome, UnitSettings, Unplug};
+use crate::unit::{run_unit, serve_stream, Deviation, SimUnit, UnitOutcome, UnitSettings, Unplug};
 
 /// Arguments of `pumpbench sim-unit`.
 #[derive(Debug, Clone, clap::Args)]
@@ -79,6 +78,11 @@ pub struct SimUnitArgs {
     /// Fault: the unit goes silent this many seconds after start.
     #[arg(long, value_name = "S")]
     pub unplug_after_s: Option<f64>,
+    /// Deliberately break one rule of the protocol (repeatable), to see `pumpbench
+    /// conformance` catch it: ignores-watchdog, acks-start-unconfigured, wrong-config-nack,
+    /// late-edges, batch-gap, accepts-bad-crc (--pty only), wrong-version.
+    #[arg(long, value_name = "NAME")]
+    pub deviate: Vec<Deviation>,
     /// With --pty: also make a symbolic link at PATH to the slave device (an existing
     /// symbolic link there is replaced), so that a host can reopen the same path after the
     /// unit restarts; removed when the unit stops.
@@ -164,6 +168,7 @@ impl SimUnitArgs {
             s.faults.unplug_at = Some(UnitMicros((after * 1e6).round() as u64));
             s.faults.unplug = Unplug::Silent;
         }
+        s.faults.deviations = self.deviate.clone();
         Ok(s)
     }
 }
@@ -174,6 +179,9 @@ pub fn run(a: SimUnitArgs) -> anyhow::Result<()> {
     if a.can.is_some() && a.corrupt_every.is_some() {
         bail!("--corrupt-every works on --pty only (CAN frames are checked by the controller)");
     }
+    if a.can.is_some() && a.deviate.contains(&Deviation::AcceptsBadCrc) {
+        bail!("--deviate accepts-bad-crc works on --pty only (CAN frames are checked by the controller)");
+    }
     let unit = SimUnit::new(settings).context("building the simulated unit")?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -183,6 +191,13 @@ pub fn run(a: SimUnitArgs) -> anyhow::Result<()> {
 }
 
 async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
+    if !a.deviate.is_empty() {
+        let names: Vec<&str> = a.deviate.iter().map(|d| d.name()).collect();
+        eprintln!(
+            "sim-unit: deliberately deviating from the spec: {}",
+            names.join(", ")
+        );
+    }
     let cancel = CancellationToken::new();
     let on_ctrl_c = cancel.clone();
     tokio::spawn(async move {
@@ -208,9 +223,7 @@ async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
         let mut stdout = std::io::stdout();
         writeln!(stdout, "{path}").and_then(|()| stdout.flush())?;
         eprintln!("sim-unit: serving on {path}; Ctrl-C to stop");
-        let (tx, rx) = split_stream::<_, UnitMsg, HostMsg>(master);
-        let tx = faulty_unit_tx(tx, unit.faults());
-        let outcome = run_unit(unit, tx, rx, cancel).await;
+        let outcome = serve_stream(unit, master, cancel).await;
         if let Some(link) = &a.link {
             // Only our own link: a newer unit may have replaced it.
             if std::fs::read_link(link).is_ok_and(|t| t == std::path::Path::new(&path)) {
@@ -286,6 +299,27 @@ mod tests {
         assert_eq!(s.faults.drop_tx_every, Some(10));
         assert!(s.capabilities.has_serial && !s.capabilities.has_can);
         assert!(SimUnit::new(s).is_ok());
+    }
+
+    #[test]
+    fn parses_deviations() {
+        let a = parse(&[
+            "--pty",
+            "--deviate",
+            "late-edges",
+            "--deviate",
+            "wrong-version",
+        ])
+        .unwrap();
+        let s = a.settings().unwrap();
+        assert_eq!(
+            s.faults.deviations,
+            [Deviation::LateEdges, Deviation::WrongVersion]
+        );
+        assert!(parse(&["--pty", "--deviate", "late"]).is_err());
+        for d in Deviation::ALL {
+            assert_eq!(d.name().parse::<Deviation>(), Ok(d));
+        }
     }
 
     #[test]

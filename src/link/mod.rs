@@ -70,11 +70,19 @@ pub trait MsgRx<M> {
     async fn recv(&mut self) -> Result<M, LinkError>;
     /// Counters so far.
     fn stats(&self) -> LinkStats;
+    /// Takes the first payload bytes (message tags) of the frames dropped since the last
+    /// call because they passed the CRC but did not decode, so that a unit can report the
+    /// unknown ones (`Fault{UnknownCommand}`, firmware-protocol README, "Serial framing").
+    /// Links that cannot tell return nothing.
+    fn take_rejected_tags(&mut self) -> Vec<u8> {
+        Vec::new()
+    }
 }
 
 pub mod any;
 pub mod can;
 pub mod memory;
+pub mod raw;
 pub mod serial;
 pub mod stream;
 

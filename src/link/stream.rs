@@ -22,6 +22,10 @@ use super::{LinkError, LinkErrorKind, LinkStats, MsgRx, MsgTx};
 /// Bytes read from the stream in one `read` call.
 pub const READ_CHUNK_BYTES: usize = 4096;
 
+/// Rejected tags a [`StreamRx`] keeps between two `take_rejected_tags` calls; more are
+/// still counted as decode errors.
+const MAX_REJECTED_TAGS: usize = 64;
+
 /// Maps an I/O error to a [`LinkError`]: errors that mean "the other end is
 /// gone" (EIO from a hung-up tty, broken pipe, reset, EOF inside a write,
 /// ENXIO/ENODEV from an unplugged device) become
@@ -144,6 +148,8 @@ pub struct StreamRx<R, M> {
     end: usize,
     stats: LinkStats,
     last_error: Option<FrameError>,
+    /// First payload bytes of frames that passed the CRC but did not decode (bounded).
+    rejected_tags: Vec<u8>,
 }
 
 impl<R, M> fmt::Debug for StreamRx<R, M> {
@@ -167,6 +173,7 @@ impl<R, M> StreamRx<R, M> {
             end: 0,
             stats: LinkStats::default(),
             last_error: None,
+            rejected_tags: Vec::new(),
         }
     }
 
@@ -199,6 +206,12 @@ impl<R, M> StreamRx<R, M> {
     }
 
     fn count_error(&mut self, error: FrameError) {
+        if let (FrameError::Decode { .. }, Some(tag)) = (&error, self.decoder.rejected_first_byte())
+        {
+            if self.rejected_tags.len() < MAX_REJECTED_TAGS {
+                self.rejected_tags.push(tag);
+            }
+        }
         match error {
             FrameError::Crc { .. } => self.stats.crc_errors += 1,
             _ => self.stats.decode_errors += 1,
@@ -260,6 +273,10 @@ impl<R: AsyncRead + Unpin, M: DeserializeOwned> MsgRx<M> for StreamRx<R, M> {
 
     fn stats(&self) -> LinkStats {
         self.stats
+    }
+
+    fn take_rejected_tags(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.rejected_tags)
     }
 }
 

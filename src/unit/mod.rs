@@ -32,6 +32,6 @@ mod task;
 mod tests;
 
 pub use physics::{Physics, PhysicsSample};
-pub use settings::{Faults, SensorSettings, UnitSettings, Unplug};
+pub use settings::{Deviation, Faults, SensorSettings, UnitSettings, UnknownDeviation, Unplug};
 pub use sim::{SimUnit, UnitError, EDGE_STEP_INDEX_COMMAND, FRAME_ERROR_REPORT_INTERVAL_US};
-pub use task::{faulty_unit_tx, run_unit, run_unit_with_clock, UnitOutcome};
+pub use task::{faulty_unit_tx, run_unit, run_unit_with_clock, serve_stream, UnitOutcome};

@@ -95,6 +95,88 @@ pub struct Faults {
     pub heartbeat_deaf_from: Option<UnitMicros>,
     /// How the unplugged link behaves.
     pub unplug: Unplug,
+    /// Deliberate breaches of the protocol (a broken firmware for the conformance suite).
+    pub deviations: Vec<Deviation>,
+}
+
+impl Faults {
+    /// True when `d` is injected.
+    pub fn deviates(&self, d: Deviation) -> bool {
+        self.deviations.contains(&d)
+    }
+}
+
+/// A deliberate breach of firmware-protocol/README.md, so that `pumpbench conformance`
+/// can be shown to catch it (`sim-unit --deviate NAME`). Each one breaks one rule; the
+/// unit otherwise behaves as the reference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Deviation {
+    /// The watchdog never fires ("Behaviour and timing", Watchdog).
+    IgnoresWatchdog,
+    /// `Start` while unconfigured is acknowledged (and does nothing) instead of
+    /// `Nack{Start, NotConfigured}`.
+    AcksStartUnconfigured,
+    /// A Configure with |p0| above its limit is refused with `InvalidConfig` instead of
+    /// `PressureLimit`.
+    WrongConfigNack,
+    /// Every sequence edge is applied one step period late, without `Fault{ScheduleMissed}`.
+    LateEdges,
+    /// The batch counter skips one value after batch 2 (a gap without lost samples or
+    /// `Fault{AdcOverrun}`).
+    BatchGap,
+    /// Frames whose only fault is a bad CRC are accepted (serial only; applied by the
+    /// link wrapper of `sim-unit`, [`crate::unit::serve_stream`]).
+    AcceptsBadCrc,
+    /// HelloReply carries protocol version 2 instead of 1.
+    WrongVersion,
+}
+
+impl Deviation {
+    /// Every deviation, in the order of [`Deviation::name`]s in the help text.
+    pub const ALL: [Deviation; 7] = [
+        Deviation::IgnoresWatchdog,
+        Deviation::AcksStartUnconfigured,
+        Deviation::WrongConfigNack,
+        Deviation::LateEdges,
+        Deviation::BatchGap,
+        Deviation::AcceptsBadCrc,
+        Deviation::WrongVersion,
+    ];
+
+    /// The command-line name (`--deviate NAME`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Deviation::IgnoresWatchdog => "ignores-watchdog",
+            Deviation::AcksStartUnconfigured => "acks-start-unconfigured",
+            Deviation::WrongConfigNack => "wrong-config-nack",
+            Deviation::LateEdges => "late-edges",
+            Deviation::BatchGap => "batch-gap",
+            Deviation::AcceptsBadCrc => "accepts-bad-crc",
+            Deviation::WrongVersion => "wrong-version",
+        }
+    }
+}
+
+impl std::fmt::Display for Deviation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An unknown deviation name.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown deviation {0:?} (one of: {names})", names = Deviation::ALL.map(Deviation::name).join(", "))]
+pub struct UnknownDeviation(pub String);
+
+impl std::str::FromStr for Deviation {
+    type Err = UnknownDeviation;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Deviation::ALL
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| UnknownDeviation(s.to_string()))
+    }
 }
 
 /// Everything a [`super::SimUnit`] is built from.

@@ -10,7 +10,7 @@ use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64;
 
 use super::physics::{Physics, PhysicsSample};
-use super::settings::{Faults, SensorSettings, UnitSettings};
+use super::settings::{Deviation, Faults, SensorSettings, UnitSettings};
 use crate::model::pump::ParamError;
 use crate::signal::sensor::{CHANNELS, CH_LINES, CH_SENSOR_A, CH_SENSOR_B};
 
@@ -112,6 +112,10 @@ enum Event {
 ///   sample, noise and drift included) against the counts of ±`pressure_limit_pa`, so a
 ///   line sitting exactly at p0 = limit does not trip on quantisation alone.
 /// - No unprompted Status: Status only answers Heartbeat (its counter is the echo).
+/// - Frames the link dropped and unknown commands are reported when the next decoded
+///   message arrives, before its answer ([`super::run_unit`]).
+///
+/// [`Faults::deviations`] break these rules on purpose (for the conformance suite).
 #[derive(Debug, Clone)]
 pub struct SimUnit {
     capabilities: Capabilities,
@@ -342,10 +346,15 @@ impl SimUnit {
         match msg {
             HostMsg::Hello { protocol_version } => {
                 if *protocol_version == PROTOCOL_VERSION {
+                    let reply_version = if self.faults.deviates(Deviation::WrongVersion) {
+                        PROTOCOL_VERSION.wrapping_add(1)
+                    } else {
+                        PROTOCOL_VERSION
+                    };
                     emit(
                         out,
                         UnitMsg::HelloReply {
-                            protocol_version: PROTOCOL_VERSION,
+                            protocol_version: reply_version,
                             firmware_version: self.firmware_version,
                             capabilities: self.capabilities,
                         },
@@ -356,6 +365,11 @@ impl SimUnit {
             }
             HostMsg::Configure(config) => match self.configure(config) {
                 Ok(()) => ack(out, CommandKind::Configure),
+                Err(NackReason::PressureLimit)
+                    if self.faults.deviates(Deviation::WrongConfigNack) =>
+                {
+                    nack(out, CommandKind::Configure, NackReason::InvalidConfig)
+                }
                 Err(reason) => nack(out, CommandKind::Configure, reason),
             },
             HostMsg::ScheduleLines { at_us, lines } => match self.schedule(*at_us, *lines) {
@@ -369,6 +383,12 @@ impl SimUnit {
                     ack(out, CommandKind::SetLinesNow);
                     self.apply_lines(now, *lines, None, out);
                 }
+            }
+            HostMsg::Start { .. }
+                if self.active.is_none()
+                    && self.faults.deviates(Deviation::AcksStartUnconfigured) =>
+            {
+                ack(out, CommandKind::Start);
             }
             HostMsg::Start { start } => match self.start(*start) {
                 Ok(()) => {
@@ -547,6 +567,10 @@ impl SimUnit {
     // ----- time -----------------------------------------------------------------------
 
     fn rearm_watchdog(&mut self) {
+        if self.faults.deviates(Deviation::IgnoresWatchdog) {
+            self.watchdog_at = None;
+            return;
+        }
         if self
             .faults
             .heartbeat_deaf_from
@@ -568,10 +592,16 @@ impl SimUnit {
         let run = self.run.as_ref()?;
         let active = self.active.as_ref()?;
         let step = u64::from(active.config.step_period_us);
+        let late = if self.faults.deviates(Deviation::LateEdges) {
+            step
+        } else {
+            0
+        };
         run.next_edge
             .checked_mul(step)?
             .checked_add(run.t0)?
-            .checked_add(u64::from(self.faults.edge_delay_us))
+            .checked_add(u64::from(self.faults.edge_delay_us))?
+            .checked_add(late)
     }
 
     fn next_sample_time(&self) -> Option<u64> {
@@ -746,7 +776,8 @@ impl SimUnit {
                 counts,
             }),
         );
-        run.batch_sequence = run.batch_sequence.wrapping_add(1);
+        let skip = self.faults.deviates(Deviation::BatchGap) && run.batch_sequence == 2;
+        run.batch_sequence = run.batch_sequence.wrapping_add(if skip { 2 } else { 1 });
     }
 
     // ----- lines ----------------------------------------------------------------------

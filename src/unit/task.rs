@@ -9,7 +9,7 @@ use tokio::sync::mpsc;
 use tokio::time::{sleep_until, Instant};
 use tokio_util::sync::CancellationToken;
 
-use super::settings::{Faults, Unplug};
+use super::settings::{Deviation, Faults, Unplug};
 use super::sim::SimUnit;
 use crate::link::{self, FaultyTx, LinkError, LinkErrorKind, MsgRx, MsgTx, StreamTx};
 
@@ -67,9 +67,15 @@ fn far_future() -> Instant {
     Instant::now() + Duration::from_secs(365 * 24 * 3600)
 }
 
-/// What the reader forwards: a message with the receiver's dropped-frame total, or the
-/// receiver's error.
-type Received = Result<(HostMsg, u64), LinkError>;
+/// What the reader forwards: a message with the receiver's dropped-frame total (frames
+/// with an unknown tag excluded) and the tags of the unknown commands that came before it,
+/// or the receiver's error.
+type Received = Result<(HostMsg, u64, Vec<u8>), LinkError>;
+
+/// A first payload byte that is no `HostMsg` tag (tags are `0..8`, firmware-protocol README).
+fn is_unknown_tag(tag: u8) -> bool {
+    usize::from(tag) >= firmware_protocol::CommandKind::ALL.len()
+}
 
 /// Runs the simulated unit on a link until `cancel` fires, the host hangs up or the
 /// unplug fault triggers.
@@ -107,12 +113,24 @@ pub async fn run_unit_with_clock(
     // The receiver runs in its own future so that no pending `recv` is ever dropped by the
     // select loop (the trait does not promise cancel safety).
     let reader = async move {
+        let mut unknown_total = 0u64;
         loop {
             let received = rx.recv().await;
             let stats = rx.stats();
-            let dropped = stats.crc_errors.saturating_add(stats.decode_errors);
+            let mut unknown = rx.take_rejected_tags();
+            unknown.retain(|&t| is_unknown_tag(t));
+            unknown_total = unknown_total.saturating_add(unknown.len() as u64);
+            let dropped = stats
+                .crc_errors
+                .saturating_add(stats.decode_errors)
+                .saturating_sub(unknown_total);
             let end = received.is_err();
-            if in_tx.send(received.map(|m| (m, dropped))).await.is_err() || end {
+            if in_tx
+                .send(received.map(|m| (m, dropped, unknown)))
+                .await
+                .is_err()
+                || end
+            {
                 break;
             }
         }
@@ -193,12 +211,15 @@ async fn serve(
             received = in_rx.recv() => match received {
                 None => return Ok(UnitOutcome::HostDisconnected),
                 Some(Err(e)) => return link_outcome(e),
-                Some(Ok((msg, dropped))) => {
+                Some(Ok((msg, dropped, unknown))) => {
                     let now = clock.unit_now();
                     if dropped > dropped_seen {
                         let n = u32::try_from(dropped - dropped_seen).unwrap_or(u32::MAX);
                         unit.on_frame_errors(now, n, &mut out);
                         dropped_seen = dropped;
+                    }
+                    for tag in unknown {
+                        unit.on_unknown_command(now, tag, &mut out);
                     }
                     if faults.rx_latency.is_zero() {
                         unit.on_message(now, &msg, &mut out);
@@ -248,5 +269,85 @@ async fn serve(
             let due = Instant::now() + faults.tx_latency;
             tx_queue.extend(out.drain(..).map(|m| (due, m)));
         }
+    }
+}
+
+/// Serves `unit` on a byte stream (a pseudo-terminal master, one end of a
+/// `tokio::io::duplex` pipe) with the serial framing, as `pumpbench sim-unit --pty` does:
+/// [`faulty_unit_tx`] on the sending side, and with [`Deviation::AcceptsBadCrc`] a reader
+/// that repairs the CRC of every frame that would decode with it.
+///
+/// Errors: as [`run_unit`], and a read error of the stream under the CRC repair.
+pub async fn serve_stream<S>(
+    unit: SimUnit,
+    stream: S,
+    cancel: CancellationToken,
+) -> Result<UnitOutcome, LinkError>
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite,
+{
+    let faults = unit.faults().clone();
+    let (reader, writer) = tokio::io::split(stream);
+    let tx = faulty_unit_tx(link::StreamTx::new(writer), &faults);
+    if !faults.deviates(Deviation::AcceptsBadCrc) {
+        return run_unit(unit, tx, link::StreamRx::new(reader), cancel).await;
+    }
+    let (repaired_w, repaired_r) = tokio::io::duplex(4 * firmware_protocol::MAX_FRAME_SIZE);
+    let rx = link::StreamRx::new(repaired_r);
+    tokio::select! {
+        outcome = run_unit(unit, tx, rx, cancel) => outcome,
+        end = repair_crc(reader, repaired_w) => match end {
+            Ok(()) => Ok(UnitOutcome::HostDisconnected),
+            Err(e) => link_outcome(e),
+        },
+    }
+}
+
+/// Copies frames from `r` to `w`, re-framing with the correct CRC every frame that then
+/// decodes as a `HostMsg` (the others are copied unchanged, so the unit counts them).
+/// Returns at the end of `r`.
+async fn repair_crc(
+    mut r: impl tokio::io::AsyncRead + Unpin,
+    mut w: impl tokio::io::AsyncWrite + Unpin,
+) -> Result<(), LinkError> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut body: Vec<u8> = Vec::new();
+    let mut buf = [0u8; 1024];
+    loop {
+        let n = r
+            .read(&mut buf)
+            .await
+            .map_err(|e| link::stream::link_error_from_io("reading (CRC repair)", &e))?;
+        if n == 0 {
+            return Ok(());
+        }
+        let mut out = Vec::new();
+        for &byte in buf.get(..n).unwrap_or(&[]) {
+            if byte != 0 {
+                if body.len() <= firmware_protocol::MAX_FRAME_SIZE {
+                    body.push(byte);
+                }
+                continue;
+            }
+            if body.is_empty() {
+                out.push(0);
+                continue;
+            }
+            let repaired = link::raw::with_crc_fixed(&body).filter(|frame| {
+                let mut copy = frame.clone();
+                firmware_protocol::decode_frame::<HostMsg>(&mut copy).is_ok()
+            });
+            match repaired {
+                Some(frame) => out.extend_from_slice(&frame),
+                None => {
+                    out.extend_from_slice(&body);
+                    out.push(0);
+                }
+            }
+            body.clear();
+        }
+        w.write_all(&out)
+            .await
+            .map_err(|e| link::stream::link_error_from_io("writing (CRC repair)", &e))?;
     }
 }
