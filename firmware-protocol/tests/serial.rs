@@ -276,7 +276,10 @@ fn rejected_first_byte_names_the_tag_of_an_undecodable_frame() {
     let payload = [8u8];
     let crc = firmware_protocol::serial::crc32(&payload).to_le_bytes();
     let body = [payload[0], crc[0], crc[1], crc[2], crc[3]];
-    assert!(!body.contains(&0), "pick a payload whose CRC has no zero byte");
+    assert!(
+        !body.contains(&0),
+        "pick a payload whose CRC has no zero byte"
+    );
     let mut frame = vec![0u8, 6];
     frame.extend_from_slice(&body);
     frame.push(0);
@@ -290,6 +293,9 @@ fn rejected_first_byte_names_the_tag_of_an_undecodable_frame() {
     ));
     assert_eq!(decoder.rejected_first_byte(), Some(8));
     let good = FrameBuf::encode(&HostMsg::Vent).unwrap();
-    assert!(matches!(decoder.feed(good.as_bytes()), Feed::Message { .. }));
+    assert!(matches!(
+        decoder.feed(good.as_bytes()),
+        Feed::Message { .. }
+    ));
     assert_eq!(decoder.rejected_first_byte(), None);
 }
