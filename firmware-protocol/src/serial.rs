@@ -201,6 +201,9 @@ pub struct DecoderStats {
     /// Frames dropped for [`FrameError::Decode`] or
     /// [`FrameError::TrailingBytes`].
     pub decode_errors: u32,
+    /// Bytes (between the delimiters, as received) of every dropped frame: garbage on
+    /// the line and the remains of damaged frames (wrapping).
+    pub dropped_bytes: u32,
 }
 
 /// Decodes one frame's bytes *between* the delimiters (COBS body, no
@@ -273,6 +276,8 @@ pub struct FrameDecoder<M> {
     len: usize,
     discarded: usize,
     stats: DecoderStats,
+    /// First payload byte of the last frame that passed its CRC but did not deserialize.
+    rejected_first_byte: Option<u8>,
     _msg: PhantomData<fn() -> M>,
 }
 
@@ -310,7 +315,9 @@ impl<M> FrameDecoder<M> {
                 oversize_errors: 0,
                 framing_errors: 0,
                 decode_errors: 0,
+                dropped_bytes: 0,
             },
+            rejected_first_byte: None,
             _msg: PhantomData,
         }
     }
@@ -318,6 +325,14 @@ impl<M> FrameDecoder<M> {
     /// Error counters since creation.
     pub fn stats(&self) -> DecoderStats {
         self.stats
+    }
+
+    /// The first payload byte (the message tag) of the most recent frame that ended
+    /// with [`FrameError::Decode`]: it passed its CRC but is not a valid message. `None`
+    /// when the most recent frame ended otherwise. A unit reports a tag it does not know
+    /// with `Fault{UnknownCommand, detail = this byte}` (README, "Serial framing").
+    pub fn rejected_first_byte(&self) -> Option<u8> {
+        self.rejected_first_byte
     }
 
     /// Bytes of an unfinished frame currently buffered.
@@ -356,6 +371,8 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
                 let discarded_bytes = self.discarded;
                 self.discarded = 0;
                 self.stats.oversize_errors = self.stats.oversize_errors.wrapping_add(1);
+                let n = u32::try_from(discarded_bytes).unwrap_or(u32::MAX);
+                self.stats.dropped_bytes = self.stats.dropped_bytes.wrapping_add(n);
                 return Feed::Error {
                     error: FrameError::Oversize {
                         max_bytes: MAX_ENCODED_BODY_SIZE,
@@ -371,6 +388,11 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
             self.len = 0;
             let body = self.buf.get_mut(..len).unwrap_or(&mut []);
             let result = decode_body::<M>(body);
+            // Decoded in place: the payload starts the buffer.
+            self.rejected_first_byte = match &result {
+                Err(FrameError::Decode { .. }) => self.buf.first().copied(),
+                _ => None,
+            };
             let stats = &mut self.stats;
             let counter = match &result {
                 Ok(_) => &mut stats.frames_ok,
@@ -384,6 +406,10 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
                 }
             };
             *counter = counter.wrapping_add(1);
+            if result.is_err() {
+                let n = u32::try_from(len).unwrap_or(u32::MAX);
+                stats.dropped_bytes = stats.dropped_bytes.wrapping_add(n);
+            }
             return match result {
                 Ok(msg) => Feed::Message {
                     msg,

@@ -51,6 +51,12 @@ pub struct LinkStats {
     pub crc_errors: u64,
     /// Frames that could not be decoded for another reason (oversize, malformed, lost CAN frame).
     pub decode_errors: u64,
+    /// Of `decode_errors`, frames dropped for their framing: invalid COBS, too short,
+    /// oversize (serial), out-of-order or lost parts (CAN).
+    pub framing_errors: u64,
+    /// Bytes of dropped serial frames (garbage on the line, damaged frames); CAN: frames
+    /// of dropped messages.
+    pub garbage_units: u64,
     /// Bytes (or CAN frames) received.
     pub rx_units: u64,
 }
@@ -70,11 +76,19 @@ pub trait MsgRx<M> {
     async fn recv(&mut self) -> Result<M, LinkError>;
     /// Counters so far.
     fn stats(&self) -> LinkStats;
+    /// Takes the first payload bytes (message tags) of the frames dropped since the last
+    /// call because they passed the CRC but did not decode, so that a unit can report the
+    /// unknown ones (`Fault{UnknownCommand}`, firmware-protocol README, "Serial framing").
+    /// Links that cannot tell return nothing.
+    fn take_rejected_tags(&mut self) -> Vec<u8> {
+        Vec::new()
+    }
 }
 
 pub mod any;
 pub mod can;
 pub mod memory;
+pub mod raw;
 pub mod serial;
 pub mod stream;
 
