@@ -5,15 +5,18 @@
 //!
 //! Run with `cargo bench --bench fit` (`-- --quick`: 1 minute and 4 × 30 s; `-- --threads N`:
 //! N threads instead of the machine's cores; `-- --only long` or `-- --only joint`: one of
-//! the two fits). Prints wall time, the process's CPU time over the fit (user + system,
-//! from /proc/self/stat: the figure that does not depend on what else the machine runs),
-//! objective evaluations and passes over the recordings (one replay of the host core per
-//! recording, then one model run over its trace per evaluation and Jacobian column), passes
-//! per second and real-time factor.
+//! the two fits; `-- --method lm`, `nelder-mead` or `both`, the default: the solver, both
+//! alternating in the same session; `-- --runs N`: N runs of each, default 3). Prints, per
+//! run, wall time, the process's CPU time over the fit (user + system, from /proc/self/stat:
+//! the figure that depends least on what else the machine runs), objective evaluations and
+//! passes over the recordings (one replay of the host core per recording, then one model run
+//! over its trace per evaluation and Jacobian column), passes per second and real-time
+//! factor; then the medians per method and the ratio Nelder–Mead ÷ Levenberg–Marquardt of
+//! the medians.
 #![allow(clippy::disallowed_methods)] // measures wall time
 
 use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::fit::{default_threads, fit_joint, nelder_mead, series, Dataset, FitParam};
+use pumpbench::fit::{default_threads, fit_joint, series, Dataset, FitParam, Method, Settings};
 use pumpbench::model::pump::{Preset, Pump};
 use std::time::Instant;
 
@@ -44,13 +47,17 @@ fn cpu_s() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-fn report(name: &str, recorded_s: f64, f: impl FnOnce() -> pumpbench::fit::FitReport) {
+/// One run's figures: wall s, CPU s, evaluations, passes.
+type Figures = (f64, f64, usize, usize);
+
+fn report(name: &str, recorded_s: f64, f: impl FnOnce() -> pumpbench::fit::FitReport) -> Figures {
     let (t0, c0) = (Instant::now(), cpu_s());
     let r = f();
     let wall = t0.elapsed().as_secs_f64();
     let cpu = cpu_s() - c0;
     println!(
-        "{name}: {wall:.2} s wall, {cpu:.2} s CPU, {} evaluations, {} passes ({} replays of the core, {} model runs; {:.1} passes/s, {:.0}× real time over all passes), converged {}, {} cycles",
+        "{name} [{}]: {wall:.2} s wall, {cpu:.2} s CPU, {} evaluations, {} passes ({} replays of the core, {} model runs; {:.1} passes/s, {:.0}× real time over all passes), converged {}, {} cycles",
+        r.method,
         r.evaluations,
         r.replays,
         r.recordings.len(),
@@ -74,6 +81,83 @@ fn report(name: &str, recorded_s: f64, f: impl FnOnce() -> pumpbench::fit::FitRe
     for w in &r.warnings {
         println!("  warning: {w}");
     }
+    (wall, cpu, r.evaluations, r.replays)
+}
+
+/// The 1-minute load average (NaN where /proc is not there).
+fn load_average() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(f64::NAN)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// Runs `fit(method)` `runs` times for each method, alternating, then prints the medians
+/// and the ratio of the medians (Nelder–Mead ÷ Levenberg–Marquardt).
+fn compare(what: &str, methods: &[Method], runs: usize, mut fit: impl FnMut(Method) -> Figures) {
+    let mut got: Vec<Vec<Figures>> = vec![Vec::new(); methods.len()];
+    for run in 0..runs {
+        for (i, m) in methods.iter().enumerate() {
+            println!(
+                "run {} of {runs}, load average {:.1}",
+                run + 1,
+                load_average()
+            );
+            got[i].push(fit(*m));
+        }
+    }
+    let med: Vec<(f64, f64, f64, f64)> = got
+        .iter()
+        .map(|g| {
+            (
+                median(g.iter().map(|f| f.0).collect()),
+                median(g.iter().map(|f| f.1).collect()),
+                median(g.iter().map(|f| f.2 as f64).collect()),
+                median(g.iter().map(|f| f.3 as f64).collect()),
+            )
+        })
+        .collect();
+    for (m, (w, c, e, p)) in methods.iter().zip(&med) {
+        let range = |k: usize| {
+            let v: Vec<f64> = got[methods.iter().position(|x| x == m).unwrap_or(0)]
+                .iter()
+                .map(|f| if k == 0 { f.0 } else { f.1 })
+                .collect();
+            (
+                v.iter().copied().fold(f64::INFINITY, f64::min),
+                v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            )
+        };
+        let (w0, w1) = range(0);
+        let (c0, c1) = range(1);
+        println!(
+            "{what} [{}], median of {runs}: {w:.2} s wall [{w0:.2}–{w1:.2}], {c:.2} s CPU [{c0:.2}–{c1:.2}], {e:.0} evaluations, {p:.0} passes",
+            m.name()
+        );
+    }
+    if let (Some(lm), Some(nm)) = (
+        methods
+            .iter()
+            .position(|m| *m == Method::LevenbergMarquardt),
+        methods.iter().position(|m| *m == Method::NelderMead),
+    ) {
+        println!(
+            "{what}: nelder-mead ÷ levenberg-marquardt, ratio of the medians: {:.1}× wall, {:.1}× CPU, {:.1}× evaluations, {:.1}× passes",
+            med[nm].0 / med[lm].0,
+            med[nm].1 / med[lm].1,
+            med[nm].2 / med[lm].2,
+            med[nm].3 / med[lm].3
+        );
+    }
 }
 
 fn main() {
@@ -90,21 +174,31 @@ fn main() {
         .unwrap_or_else(default_threads);
     let only = value("--only");
     let run = |which: &str| only.as_deref().is_none_or(|o| o == which);
-    let settings = nelder_mead::Settings {
-        max_evaluations: 600,
-        ..nelder_mead::Settings::default()
+    let methods: Vec<Method> = match value("--method").as_deref() {
+        Some("lm" | "levenberg-marquardt") => vec![Method::LevenbergMarquardt],
+        Some("nelder-mead" | "nm") => vec![Method::NelderMead],
+        _ => vec![Method::LevenbergMarquardt, Method::NelderMead],
     };
-    println!("threads: {threads}");
+    let runs = value("--runs")
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3usize)
+        .max(1);
+    println!("threads: {threads}, runs: {runs}");
 
     if run("long") {
-        long_fit(quick, threads, &settings);
+        long_fit(quick, threads, &methods, runs);
     }
     if run("joint") {
-        joint_fit(quick, threads, &settings);
+        joint_fit(quick, threads, &methods, runs);
     }
 }
 
-fn long_fit(quick: bool, threads: usize, settings: &nelder_mead::Settings) {
+/// The bench's settings for `method`: 600 evaluations at most.
+fn settings(method: Method) -> Settings {
+    Settings::new(method, 600)
+}
+
+fn long_fit(quick: bool, threads: usize, methods: &[Method], runs: usize) {
     let long_s = if quick { 60.0 } else { 600.0 };
     let nominal = Pump::preset(Preset::III);
     let sim = simulate_recording(&SimSpec::new(
@@ -130,16 +224,19 @@ fn long_fit(quick: bool, threads: usize, settings: &nelder_mead::Settings) {
         FitParam::RHydChamber,
         FitParam::ThrottleArea,
     ];
-    report(&format!("4-parameter fit of {long_s} s"), long_s, || {
-        fit_joint(
-            std::slice::from_ref(&d),
-            &params4,
-            10.0,
-            settings,
-            threads,
-            |_, _| {},
-        )
-        .expect("fit")
+    let what = format!("4-parameter fit of {long_s} s");
+    compare(&what, methods, runs, |m| {
+        report(&what, long_s, || {
+            fit_joint(
+                std::slice::from_ref(&d),
+                &params4,
+                10.0,
+                &settings(m),
+                threads,
+                |_, _| {},
+            )
+            .expect("fit")
+        })
     });
     evaluation_cost(&sim.cfg, &sim.inputs, threads);
 }
@@ -191,7 +288,7 @@ fn evaluation_cost(
     );
 }
 
-fn joint_fit(quick: bool, threads: usize, settings: &nelder_mead::Settings) {
+fn joint_fit(quick: bool, threads: usize, methods: &[Method], runs: usize) {
     let nominal = Pump::preset(Preset::III);
     let t = truth();
     let (n, each_s) = if quick { (4, 30.0) } else { (8, 120.0) };
@@ -231,19 +328,18 @@ fn joint_fit(quick: bool, threads: usize, settings: &nelder_mead::Settings) {
             q_av_stderr_ul_s: None,
         })
         .collect();
-    report(
-        &format!("joint 2-parameter fit of {n} recordings of {each_s} s"),
-        each_s,
-        || {
+    let what = format!("joint 2-parameter fit of {n} recordings of {each_s} s");
+    compare(&what, methods, runs, |m| {
+        report(&what, each_s, || {
             fit_joint(
                 &data,
                 &[FitParam::YoungsModulus, FitParam::Viscosity],
                 10.0,
-                settings,
+                &settings(m),
                 threads,
                 |_, _| {},
             )
             .expect("joint fit")
-        },
-    );
+        })
+    });
 }

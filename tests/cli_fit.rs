@@ -315,3 +315,72 @@ fn each_recording_of_a_folder_gets_a_row_and_the_fitted_pump_is_a_config() {
     assert!(!o.stdout.is_empty());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The objective of a report: RMS² + w·(Q_av model − Q_av balance)², w = 10 (the default).
+fn objective_of(v: &serde_json::Value) -> f64 {
+    let rms = v["rms_fitted_ul_s"].as_f64().unwrap();
+    let dq =
+        v["q_av_model_fitted_ul_s"].as_f64().unwrap() - v["q_av_balance_ul_s"].as_f64().unwrap();
+    rms * rms + 10.0 * dq * dq
+}
+
+#[test]
+fn levenberg_marquardt_finds_the_simplexs_minimum_in_fewer_evaluations() {
+    // The default solver against `--method nelder-mead` (the method before): the same
+    // minimum, within the simplex's own tolerance (its vertices within 1e-4 in ln(value),
+    // its values within 1e-6 relative) and well within a standard error, in fewer
+    // evaluations.
+    for name in [
+        "pump2-40kpa-4hz-truth-e900.mcap",
+        "pump3-30kpa-5hz-faults.mcap",
+    ] {
+        let lm = fit(name, &[]);
+        let nm = fit(name, &["--method", "nelder-mead"]);
+        assert_eq!(lm["method"], "levenberg-marquardt", "{lm}");
+        assert_eq!(nm["method"], "nelder-mead", "{nm}");
+        assert_eq!(lm["converged"], true, "{lm}");
+        assert_eq!(nm["converged"], true, "{nm}");
+        let (f_lm, f_nm) = (objective_of(&lm), objective_of(&nm));
+        assert!(
+            f_lm <= f_nm * (1.0 + 1e-6),
+            "{name}: objective {f_lm} by Levenberg–Marquardt, {f_nm} by the simplex"
+        );
+        for (a, b) in lm["params"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(nm["params"].as_array().unwrap())
+        {
+            let (x, y) = (a["fitted"].as_f64().unwrap(), b["fitted"].as_f64().unwrap());
+            let se = a["stderr"].as_f64().unwrap();
+            assert!(
+                (x / y).ln().abs() <= 2e-3 && (x - y).abs() <= 0.1 * se,
+                "{name} {}: {x} by Levenberg–Marquardt, {y} by the simplex (se {se})",
+                a["name"]
+            );
+            // The same point gives the same standard error (the same Jacobian code).
+            let se_nm = b["stderr"].as_f64().unwrap();
+            assert!(
+                (se / se_nm - 1.0).abs() < 0.02,
+                "{name}: se {se} vs {se_nm}"
+            );
+        }
+        let (e_lm, e_nm) = (
+            lm["evaluations"].as_u64().unwrap(),
+            nm["evaluations"].as_u64().unwrap(),
+        );
+        assert!(e_lm < e_nm, "{name}: {e_lm} evaluations vs {e_nm}");
+    }
+    let o = bin()
+        .arg("fit")
+        .arg(recording("pump3-50kpa-5hz.mcap"))
+        .args(["--method", "newton"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("levenberg-marquardt") && err.contains("nelder-mead"),
+        "{err}"
+    );
+}

@@ -65,6 +65,18 @@ fn agree(what: &str, cfg: &CoreConfig, inputs: &[CoreInput]) -> Vec<f64> {
             fast, fast2,
             "{what} {f:?}: the thread count changed the result"
         );
+        // The least-squares solver's residual vector: the same summary, independent of the
+        // threads, and its mean square is the full replay's RMS².
+        let (rs, res) = prepared.residuals(&pump, 1).unwrap();
+        assert_eq!(rs, fast, "{what} {f:?}: residuals' summary");
+        assert_eq!(res, prepared.residuals(&pump, 3).unwrap().1, "{what} {f:?}");
+        let rms = full.q_rms_diff_ul_s.unwrap();
+        let from_res = (res.iter().map(|e| e * e).sum::<f64>() / res.len() as f64).sqrt();
+        assert!(
+            (from_res - rms).abs() <= TOLERANCE * rms,
+            "{what} {f:?}: RMS {rms} by the full replay, {from_res} from {} residuals",
+            res.len()
+        );
         let (a, b) = (objective(&full, 10.0), objective(&fast, 10.0));
         assert!(a.is_finite() && a > 0.0, "{what} {f:?}: objective {a}");
         assert!(

@@ -6,7 +6,7 @@
 //! tools/ci_analysis.sh with --ignored).
 
 use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::fit::{fit, nelder_mead, FitParam, FitReport};
+use pumpbench::fit::{fit, FitParam, FitReport, Method, Settings};
 use pumpbench::model::pump::{Preset, Pump};
 use rand::{Rng, SeedableRng};
 
@@ -29,6 +29,10 @@ fn truth(seed: u64) -> Pump {
 }
 
 fn fit_seed(seed: u64, duration_s: f64) -> FitReport {
+    fit_seed_with(seed, duration_s, &Settings::new(Method::default(), 600))
+}
+
+fn fit_seed_with(seed: u64, duration_s: f64, settings: &Settings) -> FitReport {
     let nominal = Pump::preset(Preset::III);
     let sim = simulate_recording(&SimSpec::new(
         nominal,
@@ -46,10 +50,7 @@ fn fit_seed(seed: u64, duration_s: f64) -> FitReport {
         &PARAMS,
         Some(&t),
         10.0,
-        &nelder_mead::Settings {
-            max_evaluations: 600,
-            ..nelder_mead::Settings::default()
-        },
+        settings,
         |_, _| {},
     )
     .unwrap()
@@ -86,6 +87,65 @@ fn perturbed_parameters_are_recovered_within_their_errors() {
             assert!((p.fitted / p.nominal - 1.0).abs() > 0.1, "{p:?}");
         }
         assert!(r.converged, "{r:?}");
+    }
+}
+
+/// ln(a/b) of every fitted parameter.
+fn ln_ratios(a: &FitReport, b: &FitReport) -> Vec<f64> {
+    a.params
+        .iter()
+        .zip(&b.params)
+        .map(|(p, q)| (p.fitted / q.fitted).ln())
+        .collect()
+}
+
+fn objective_of(r: &FitReport) -> f64 {
+    let dq = r.q_av_model_fitted_ul_s.unwrap() - r.q_av_balance_ul_s.unwrap();
+    r.rms_fitted_ul_s.powi(2) + 10.0 * dq * dq
+}
+
+#[test]
+fn levenberg_marquardt_and_the_simplex_reach_the_same_minimum() {
+    // Three parameters, each 25 % off nominal: the least-squares solver and the simplex
+    // (the method before it) end at the same point within the simplex's tolerance (1e-4 in
+    // ln(value), 1e-6 relative in the objective), and Levenberg–Marquardt's objective is
+    // not higher.
+    let lm = fit_seed(3, 30.0);
+    let nm = fit_seed_with(3, 30.0, &Settings::new(Method::NelderMead, 600));
+    assert_eq!(lm.method, "levenberg-marquardt");
+    assert_eq!(nm.method, "nelder-mead");
+    assert!(lm.converged && nm.converged, "{lm:?} {nm:?}");
+    for (d, p) in ln_ratios(&lm, &nm).iter().zip(&lm.params) {
+        let se = p.stderr.unwrap() / p.fitted;
+        assert!(
+            d.abs() <= 1e-3 && d.abs() <= 0.1 * se,
+            "{}: ln ratio {d} (relative se {se})",
+            p.name
+        );
+    }
+    assert!(objective_of(&lm) <= objective_of(&nm) * (1.0 + 1e-6));
+    assert!(
+        lm.evaluations * 3 < nm.evaluations,
+        "{} vs {} evaluations",
+        lm.evaluations,
+        nm.evaluations
+    );
+}
+
+#[test]
+fn the_simplex_takes_over_when_levenberg_marquardt_does_not_converge() {
+    // Levenberg–Marquardt given 6 evaluations (the start, one Jacobian, two trial steps at
+    // most) stops unconverged; the simplex goes on from its best point with the rest of the
+    // budget, to the same minimum.
+    let mut s = Settings::new(Method::LevenbergMarquardt, 600);
+    s.levenberg_marquardt.max_evaluations = 6;
+    let fallback = fit_seed_with(4, 30.0, &s);
+    let lm = fit_seed(4, 30.0);
+    assert_eq!(fallback.method, "levenberg-marquardt, then nelder-mead");
+    assert!(fallback.converged, "{fallback:?}");
+    assert!(fallback.evaluations > lm.evaluations);
+    for d in ln_ratios(&fallback, &lm) {
+        assert!(d.abs() <= 1e-3, "{d}");
     }
 }
 

@@ -4,9 +4,7 @@
 
 use crate::analysis::output::write_text;
 use crate::fit::config::{pump_from_toml, pump_toml};
-use crate::fit::{
-    default_threads, fit_joint, fitted_pump, nelder_mead, Dataset, FitParam, FitReport,
-};
+use crate::fit::{default_threads, fit_joint, fitted_pump, Dataset, FitParam, FitReport, Method};
 use crate::model::pump::Pump;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -28,9 +26,15 @@ pub struct FitArgs {
     /// Q_av balance)²; 0 fits the waveform alone.
     #[arg(long, default_value_t = 10.0)]
     pub q_av_weight: f64,
-    /// Most objective evaluations (each one replay of every recording).
+    /// Most objective evaluations (each one replay of every recording; a Jacobian column
+    /// counts as one).
     #[arg(long, default_value_t = 300)]
     pub max_evaluations: usize,
+    /// The solver: levenberg-marquardt (alias lm; least squares on the residuals, a few
+    /// iterations, falling back to the simplex if it does not converge) or nelder-mead (the
+    /// simplex alone, the method before).
+    #[arg(long, value_enum, default_value_t = MethodArg::LevenbergMarquardt)]
+    pub method: MethodArg,
     /// Fit every recording on its own (in parallel) instead of jointly.
     #[arg(long)]
     pub each: bool,
@@ -65,6 +69,26 @@ pub struct FitArgs {
     /// No progress line.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// `--method`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// Levenberg–Marquardt, with the simplex as its fallback.
+    #[value(name = "levenberg-marquardt", alias = "lm")]
+    LevenbergMarquardt,
+    /// The Nelder–Mead simplex.
+    #[value(name = "nelder-mead")]
+    NelderMead,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Method {
+        match m {
+            MethodArg::LevenbergMarquardt => Method::LevenbergMarquardt,
+            MethodArg::NelderMead => Method::NelderMead,
+        }
+    }
 }
 
 /// Recordings named by `files` (folders expanded to their `*.mcap`, sorted).
@@ -207,10 +231,7 @@ pub fn run(a: FitArgs) -> Result<u8> {
             }),
         })
         .collect();
-    let settings = nelder_mead::Settings {
-        max_evaluations: a.max_evaluations,
-        ..nelder_mead::Settings::default()
-    };
+    let settings = crate::fit::Settings::new(a.method.into(), a.max_evaluations);
     #[allow(clippy::disallowed_methods)] // reports the fit's wall time
     let started = std::time::Instant::now();
     if a.each {
@@ -457,9 +478,10 @@ fn print_report(r: &FitReport) -> Result<()> {
         }
     }
     outln!(
-        "{} evaluations ({} replays), {}; {} whole cycles; uncertainties: {}",
+        "{} evaluations ({} replays, {}), {}; {} whole cycles; uncertainties: {}",
         r.evaluations,
         r.replays,
+        r.method,
         if r.converged {
             "converged"
         } else {

@@ -1,12 +1,22 @@
 //! Fitting the model's parameters to a recording: the RMS of measured − model Q(t) over the
 //! steady whole cycles (the same samples `run` reports as `q_rms_diff_ul_s`), as a replay of
-//! the host core with trial parameters would compute it, is minimised by Nelder–Mead over
-//! ln(parameter / nominal), so every parameter stays positive and steps are relative. The
-//! host core is replayed once per recording, recording what it does with its model; each
-//! evaluation then runs only the model of the trial pump over that trace
-//! ([`series::Prepared`], [`crate::service::trace`]).
+//! the host core with trial parameters would compute it, plus the weighted Q_av mismatch
+//! ([`objective`]), is minimised over x = ln(parameter / nominal), so every parameter stays
+//! positive and steps are relative. The host core is replayed once per recording, recording
+//! what it does with its model; each evaluation then runs only the model of the trial pump
+//! over that trace ([`series::Prepared`], [`crate::service::trace`]).
+//!
+//! The solver ([`Method`]): by default Levenberg–Marquardt on the residual vector whose
+//! squares sum to the objective ([`levenberg_marquardt`]; each evaluation gives all the
+//! residuals, so a Gauss–Newton step converges in a few iterations of p + 1 evaluations, the
+//! Jacobian's p columns in parallel), started from the nominal pump; when it does not
+//! converge, the Nelder–Mead simplex ([`nelder_mead`], the method before it) goes on from
+//! its best point with the rest of the budget. `Method::NelderMead` is the simplex alone.
+//! The standard errors come from their own central-difference Jacobian at the fitted point
+//! ([`uncertainty`], below in [`fit_joint`]).
 
 pub mod config;
+pub mod levenberg_marquardt;
 pub mod nelder_mead;
 pub mod series;
 pub mod simulated;
@@ -215,8 +225,12 @@ pub struct FitReport {
     /// Objective evaluations (each a replay of every recording, plus trials outside the
     /// valid ranges).
     pub evaluations: usize,
-    /// Whether the simplex met its tolerances.
+    /// Whether the solver met its tolerances.
     pub converged: bool,
+    /// The solver that gave the fitted point: `levenberg-marquardt`, `nelder-mead`, or
+    /// `levenberg-marquardt, then nelder-mead` (the simplex's fallback when
+    /// Levenberg–Marquardt did not converge).
+    pub method: &'static str,
     /// Correlation matrix of the fitted parameters, in the order of `params` (null entries:
     /// undetermined).
     pub correlation: Vec<Vec<f64>>,
@@ -321,6 +335,158 @@ pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// Which solver minimises the objective.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Levenberg–Marquardt on the residual vector ([`levenberg_marquardt`]), with the
+    /// simplex as its fallback: the default, a few iterations of p + 1 evaluations.
+    #[default]
+    LevenbergMarquardt,
+    /// The Nelder–Mead simplex on the objective's value ([`nelder_mead`]): the method before
+    /// Levenberg–Marquardt, about 50·p evaluations.
+    NelderMead,
+}
+
+impl Method {
+    /// The name on the command line and in the report's `method`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Method::LevenbergMarquardt => "levenberg-marquardt",
+            Method::NelderMead => "nelder-mead",
+        }
+    }
+}
+
+/// How a fit minimises its objective.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// The solver.
+    pub method: Method,
+    /// Most objective evaluations in all (each runs the model over every recording once;
+    /// a Jacobian column counts as one). Levenberg–Marquardt stops at the lesser of this
+    /// and its own `max_evaluations`; the simplex gets what is left (its own
+    /// `max_evaluations` is not used).
+    pub max_evaluations: usize,
+    /// Levenberg–Marquardt's tolerance and steps.
+    pub levenberg_marquardt: levenberg_marquardt::Settings,
+    /// The simplex's tolerances.
+    pub nelder_mead: nelder_mead::Settings,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            method: Method::default(),
+            max_evaluations: 300,
+            levenberg_marquardt: levenberg_marquardt::Settings::default(),
+            nelder_mead: nelder_mead::Settings::default(),
+        }
+    }
+}
+
+impl Settings {
+    /// The defaults with `method` and at most `max_evaluations`.
+    pub fn new(method: Method, max_evaluations: usize) -> Self {
+        Settings {
+            method,
+            max_evaluations,
+            ..Settings::default()
+        }
+    }
+}
+
+/// What the solvers' evaluations add up to.
+struct Tally {
+    /// The first evaluation's summaries (the nominal point).
+    first: Option<Vec<Summary>>,
+    /// Evaluations inside the valid ranges.
+    count: usize,
+    /// The least objective so far.
+    best: f64,
+    /// Model runs over the recordings' traces.
+    replays: usize,
+}
+
+/// A solver's result.
+struct Minimum {
+    x: Vec<f64>,
+    evaluations: usize,
+    converged: bool,
+}
+
+/// The residual vector of the objective at each of `points` (None: a trial pump outside the
+/// valid ranges): per recording, measured − model Q at its N compared samples ÷ √N, then
+/// √w·(Q_av,model − Q_av,balance) (0 without a Q_av). Its squares sum to the sum of the
+/// recordings' [`objective`]s. The points' runs (points × recordings) share the threads,
+/// the rest going to each run's membranes.
+fn residual_batch(
+    points: &[Vec<f64>],
+    prepared: &[series::Prepared],
+    pump_for: &(dyn Fn(usize, &[f64]) -> Pump + Sync),
+    q_av_weight: f64,
+    threads: usize,
+    tally: &mut Tally,
+    progress: &mut dyn FnMut(usize, f64),
+) -> Result<Vec<Option<Vec<f64>>>, FitError> {
+    let n_rec = prepared.len();
+    let pumps: Vec<Option<Vec<Pump>>> = points
+        .iter()
+        .map(|x| {
+            let ps: Vec<Pump> = (0..n_rec).map(|r| pump_for(r, x)).collect();
+            ps.iter().all(|p| p.validate().is_ok()).then_some(ps)
+        })
+        .collect();
+    let jobs: Vec<(usize, usize, &Pump)> = pumps
+        .iter()
+        .enumerate()
+        .filter_map(|(k, ps)| ps.as_ref().map(|ps| (k, ps)))
+        .flat_map(|(k, ps)| ps.iter().enumerate().map(move |(r, p)| (k, r, p)))
+        .collect();
+    let outer = threads.clamp(1, jobs.len().max(1));
+    let inner = (threads / outer).max(1);
+    let runs = parallel_map(jobs.len(), outer, |i| {
+        let (_, r, pump) = jobs[i];
+        prepared[r].residuals(pump, inner)
+    });
+    tally.replays += runs.len();
+    let mut runs = runs.into_iter();
+    let mut out = Vec::with_capacity(points.len());
+    for ps in &pumps {
+        if ps.is_none() {
+            out.push(None);
+            continue;
+        }
+        let mut summaries = Vec::with_capacity(n_rec);
+        let mut v = Vec::new();
+        for _ in 0..n_rec {
+            let Some(run) = runs.next() else {
+                return Err(FitError::NothingToFit);
+            };
+            let (s, e) = run?;
+            let scale = 1.0 / (e.len().max(1) as f64).sqrt();
+            v.extend(e.iter().map(|e| e * scale));
+            let dq = match (s.q_av_model_ul_s, s.q_av_balance_ul_s) {
+                (Some(m), Some(b)) => m - b,
+                _ => 0.0,
+            };
+            v.push(q_av_weight.sqrt() * dq);
+            summaries.push(s);
+        }
+        if tally.first.is_none() {
+            if summaries.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
+                return Err(FitError::NothingToFit);
+            }
+            tally.first = Some(summaries.clone());
+        }
+        let f: f64 = summaries.iter().map(|s| objective(s, q_av_weight)).sum();
+        tally.count += 1;
+        tally.best = tally.best.min(f);
+        progress(tally.count, tally.best);
+        out.push(f.is_finite().then_some(v));
+    }
+    Ok(out)
+}
+
 /// Fits `params` of the recording's nominal pump (`cfg.pump`) to its measured Q(t).
 /// `truth`: the simulated pump, if known, for the report. `progress` is called after each
 /// replay with the evaluation count and the best objective so far, (µL/s)².
@@ -330,7 +496,7 @@ pub fn fit(
     params: &[FitParam],
     truth: Option<&Pump>,
     q_av_weight: f64,
-    settings: &nelder_mead::Settings,
+    settings: &Settings,
     progress: impl FnMut(usize, f64),
 ) -> Result<FitReport, FitError> {
     let d = Dataset {
@@ -352,7 +518,7 @@ pub fn fit_joint(
     data: &[Dataset<'_>],
     params: &[FitParam],
     q_av_weight: f64,
-    settings: &nelder_mead::Settings,
+    settings: &Settings,
     threads: usize,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<FitReport, FitError> {
@@ -420,36 +586,103 @@ pub fn fit_joint(
         let out = parallel_map(data.len(), outer, |i| prepared[i].summary(&pumps[i], inner));
         Ok(Some(out.into_iter().collect::<Result<Vec<_>, _>>()?))
     };
-    // The simplex starts at the nominal point (x = 0) and never drops its best vertex, so
-    // the first evaluation is the nominal one and the best evaluation seen is the fitted one.
-    let mut first: Option<Vec<Summary>> = None;
-    let mut count = 0usize;
-    let mut best = f64::INFINITY;
-    let min = nelder_mead::minimize(
-        |x| {
-            let Some(s) = summaries(x)? else {
-                return Ok(f64::INFINITY);
+    let pump_for = |r: usize, x: &[f64]| pump_at(&data[r], x);
+    // Both solvers start at the nominal point (x = 0), so the first evaluation is the
+    // nominal one (`first`).
+    let mut tally = Tally {
+        first: None,
+        count: 0,
+        best: f64::INFINITY,
+        replays: 0,
+    };
+    let start = vec![0.0; params.len()];
+    let mut method = settings.method.name();
+    let mut min = match settings.method {
+        Method::LevenbergMarquardt => {
+            let lm_settings = levenberg_marquardt::Settings {
+                max_evaluations: settings
+                    .max_evaluations
+                    .min(settings.levenberg_marquardt.max_evaluations),
+                ..settings.levenberg_marquardt
             };
-            replays += s.len();
-            if first.is_none() {
-                if s.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
-                    return Err(FitError::NothingToFit);
-                }
-                first = Some(s.clone());
+            let lm = levenberg_marquardt::minimize(
+                |points: &[Vec<f64>]| {
+                    residual_batch(
+                        points,
+                        &prepared,
+                        &pump_for,
+                        q_av_weight,
+                        threads,
+                        &mut tally,
+                        &mut progress,
+                    )
+                },
+                &start,
+                &lm_settings,
+            )?;
+            Minimum {
+                converged: lm.converged(),
+                x: lm.x,
+                evaluations: lm.evaluations,
             }
-            let v: f64 = s.iter().map(|s| objective(s, q_av_weight)).sum();
-            count += 1;
-            best = best.min(v);
-            progress(count, best);
-            Ok::<f64, FitError>(v)
+        }
+        Method::NelderMead => Minimum {
+            x: start.clone(),
+            evaluations: 0,
+            converged: false,
         },
-        &vec![0.0; params.len()],
-        settings,
-    )?;
+    };
+    // The simplex: the method asked for, or the fallback when Levenberg–Marquardt did not
+    // converge (from its best point, with the rest of the budget).
+    let remaining = settings.max_evaluations.saturating_sub(min.evaluations);
+    if !min.converged && remaining > params.len() + 1 {
+        if settings.method == Method::LevenbergMarquardt {
+            method = "levenberg-marquardt, then nelder-mead";
+        }
+        let nm_settings = nelder_mead::Settings {
+            max_evaluations: remaining,
+            ..settings.nelder_mead
+        };
+        let nm = nelder_mead::minimize(
+            |x| {
+                let Some(s) = summaries(x)? else {
+                    return Ok(f64::INFINITY);
+                };
+                tally.replays += s.len();
+                if tally.first.is_none() {
+                    if s.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
+                        return Err(FitError::NothingToFit);
+                    }
+                    tally.first = Some(s.clone());
+                }
+                let v: f64 = s.iter().map(|s| objective(s, q_av_weight)).sum();
+                tally.count += 1;
+                tally.best = tally.best.min(v);
+                progress(tally.count, tally.best);
+                Ok::<f64, FitError>(v)
+            },
+            &min.x,
+            &nm_settings,
+        )?;
+        min = Minimum {
+            x: nm.x,
+            evaluations: min.evaluations + nm.evaluations,
+            converged: nm.converged,
+        };
+    }
+    let Tally {
+        first, replays: r, ..
+    } = tally;
+    replays += r;
     let Some(first) = first else {
         return Err(FitError::NothingToFit);
     };
-    // The Jacobian: central differences around the fitted point, per recording.
+    // The Jacobian: central differences around the fitted point, per recording. Not the
+    // solver's: Levenberg–Marquardt's last Jacobian is a forward difference (first-order)
+    // taken at the point before its last step, over every compared sample, while the
+    // sandwich wants ∂e/∂x at the fitted point at the records' samples, to second order, the
+    // same whichever solver found the point (2p + 1 runs: 9 of the 31 of the 4-parameter
+    // bench fit, docs/ANALYSIS.md §"Speed").
     let p = params.len();
     let h = JACOBIAN_STEP;
     let n_var = 2 * p + 1;
@@ -623,6 +856,7 @@ pub fn fit_joint(
         q_av_balance_stderr_ul_s: one(&|r| r.q_av_balance_stderr_ul_s),
         evaluations: min.evaluations,
         converged: min.converged,
+        method,
         params: fitted,
         correlation,
         cycles,

@@ -150,6 +150,17 @@ impl Prepared {
         Ok(s)
     }
 
+    /// As [`Prepared::summary`], and measured − model Q at every compared sample, µL/s, in
+    /// the core's order (the samples of the summary's `q_rms_diff_ul_s`, at the full rate):
+    /// the residual vector of the least-squares fit. It costs what the summary costs.
+    pub fn residuals(&self, pump: &Pump, threads: usize) -> Result<(Summary, Vec<f64>), CoreError> {
+        let r = self.trace.run_with(pump, false, true, threads)?;
+        let mut s = self.summary.clone();
+        s.q_rms_diff_ul_s = r.q_rms_diff_ul_s;
+        s.q_av_model_ul_s = r.q_av_model_ul_s;
+        Ok((s, r.residual_ul_s))
+    }
+
     /// As [`replay_series`] with `pump`, from the trace.
     pub fn series(&self, pump: &Pump, threads: usize) -> Result<(Summary, Series), CoreError> {
         let r = self.trace.run(pump, true, threads)?;

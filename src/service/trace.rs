@@ -79,6 +79,8 @@ pub struct ModelTrace {
     flows: [[Option<usize>; 3]; 2],
     /// Volume reads.
     accounts: usize,
+    /// Compared samples (the length of [`TraceRun::residual_ul_s`]).
+    compared: usize,
 }
 
 /// What a run of the trace gives: the model's side of the core's summary.
@@ -92,6 +94,10 @@ pub struct TraceRun {
     pub q_av_model_ul_s: Option<f64>,
     /// The model's outlet Q at each record, µL/s (empty unless asked for).
     pub record_q_ul_s: Vec<f64>,
+    /// Measured − model Q at each compared sample, in the core's order, µL/s (empty unless
+    /// asked for): the residual vector whose mean square is `q_rms_diff_ul_s`², for the
+    /// fit's least-squares solver (`fit::levenberg_marquardt`).
+    pub residual_ul_s: Vec<f64>,
 }
 
 /// One membrane's outputs: its flow at each sample it is routed to the outlet at, and its
@@ -113,6 +119,7 @@ impl ModelTrace {
             max_step_s,
             flows: [[None; 3]; 2],
             accounts: 0,
+            compared: 0,
         }
     }
 
@@ -121,6 +128,7 @@ impl ModelTrace {
         let mut flows = [[0usize; 3]; 2];
         let mut needed = [[false; 3]; 2];
         self.accounts = 0;
+        self.compared = 0;
         for op in &self.ops {
             match *op {
                 ModelOp::Account(mask) => {
@@ -137,6 +145,7 @@ impl ModelTrace {
                     compared,
                     ..
                 } => {
+                    self.compared += usize::from(compared);
                     for r in 0..2 {
                         if compared || (record && r == 1) {
                             for m in 0..3 {
@@ -206,6 +215,19 @@ impl ModelTrace {
     /// then the core's accounting in the core's order. With `records`, also the model's Q
     /// at every record.
     pub fn run(&self, pump: &Pump, records: bool, threads: usize) -> Result<TraceRun, ParamError> {
+        self.run_with(pump, records, false, threads)
+    }
+
+    /// As [`ModelTrace::run`], and with `residuals` also measured − model Q at every
+    /// compared sample ([`TraceRun::residual_ul_s`]). The residuals cost no model work: the
+    /// compared samples' flows are evaluated for the RMS anyway.
+    pub fn run_with(
+        &self,
+        pump: &Pump,
+        records: bool,
+        residuals: bool,
+        threads: usize,
+    ) -> Result<TraceRun, ParamError> {
         let model = PumpModel::new(pump, &self.options, self.p0_pa, self.max_step_s)?;
         let membranes = model.into_membranes();
         let needed: Vec<usize> = (0..3)
@@ -235,18 +257,19 @@ impl ModelTrace {
                 outs[m] = o;
             }
         }
-        Ok(self.combine(&outs, records))
+        Ok(self.combine(&outs, records, residuals))
     }
 
     /// The core's accounting over the membranes' outputs (`HostCore::account_model_volume`,
     /// the cycle commits and the RMS in `on_batch`, in the same order of operations).
-    fn combine(&self, outs: &[MembraneOut; 3], records: bool) -> TraceRun {
+    fn combine(&self, outs: &[MembraneOut; 3], records: bool, residuals: bool) -> TraceRun {
         let mut flow_at = [0usize; 3];
         let mut volume_at = 0usize;
         let mut last = [0.0f64; 3];
         let (mut open_m3, mut total_m3) = (0.0f64, 0.0f64);
         let mut rms = RmsDiff::default();
         let mut record_q = Vec::with_capacity(if records { self.records.len() } else { 0 });
+        let mut residual = Vec::with_capacity(if residuals { self.compared } else { 0 });
         for op in &self.ops {
             match *op {
                 ModelOp::Account(mask) => {
@@ -288,6 +311,9 @@ impl ModelTrace {
                     }
                     if compared {
                         rms.push(measured_ul_s, q / M3_PER_UL);
+                        if residuals {
+                            residual.push(measured_ul_s - q / M3_PER_UL);
+                        }
                     }
                     if record && records {
                         record_q.push(q / M3_PER_UL);
@@ -302,6 +328,7 @@ impl ModelTrace {
                 .filter(|d| *d > 0.0)
                 .map(|d| total_m3 / d / M3_PER_UL),
             record_q_ul_s: record_q,
+            residual_ul_s: residual,
         }
     }
 }
