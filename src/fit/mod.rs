@@ -635,7 +635,8 @@ pub fn fit_joint(
     // The simplex: the method asked for, or the fallback when Levenberg–Marquardt did not
     // converge (from its best point, with the rest of the budget).
     let remaining = settings.max_evaluations.saturating_sub(min.evaluations);
-    if !min.converged && remaining > params.len() + 1 {
+    let fallback = !min.converged && remaining > params.len() + 1;
+    if settings.method == Method::NelderMead || fallback {
         if settings.method == Method::LevenbergMarquardt {
             method = "levenberg-marquardt, then nelder-mead";
         }
