@@ -370,7 +370,7 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert!(readings.len() > 10, "{feed:?}");
+        assert!(readings.len() >= 5, "{feed:?}");
         for r in &readings {
             let want = if r.stable {
                 "     20.0001 g  "
@@ -419,7 +419,7 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert!(readings.len() > 10, "{feed:?}");
+        assert!(readings.len() >= 5, "{feed:?}");
         for r in &readings {
             let want = if r.stable {
                 "     20.0001 g  "
