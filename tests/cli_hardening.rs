@@ -753,6 +753,17 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
         "a real unit's pump has no known truth"
     );
     assert!(meta["run_config"].contains_key("pump_nominal"));
+    // A serial run's /link/stats count every message and byte, periodically.
+    let stats = rec
+        .decode_topic::<pumpbench::record::topics::LinkStats>()
+        .unwrap();
+    assert!(stats.len() >= 3, "{} /link/stats records", stats.len());
+    let last = stats.last().unwrap().1;
+    assert!(
+        last.messages > 100 && last.rx_units > 20 * last.messages,
+        "{last:?}"
+    );
+    assert!(stats.windows(2).all(|w| w[1].1.messages >= w[0].1.messages));
 }
 
 /// The ADC's resolution and full scale are the host's settings (`--adc-bits`,

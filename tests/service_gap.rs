@@ -101,7 +101,7 @@ struct Bench {
     /// Time the unit spent running its table, s (what a balance sees pumped).
     running_s: f64,
     /// Balance readings every 200 ms: every `unstable_every`-th one is marked unstable
-    /// and 5 mg off.
+    /// and off by a growing amount.
     balance: Option<u64>,
     readings: u64,
     /// Unit time of the first warm-up edge (the run's origin), µs.
@@ -197,10 +197,11 @@ impl Bench {
         }
         self.readings += 1;
         let unstable = every > 0 && self.readings % every == 0;
+        let t_s = (self.now_us - origin) as f64 * 1e-6;
+        // An unsettled reading, further off the later it comes (0.5 mg per 10 s).
         let mass_kg = 20e-3
             + WATER_DENSITY_20C_KG_M3 * Q_AV_UL_S * M3_PER_UL * self.running_s
-            + if unstable { 5e-6 } else { 0.0 };
-        let t_s = (self.now_us - origin) as f64 * 1e-6;
+            + if unstable { 0.5e-6 * t_s / 10.0 } else { 0.0 };
         self.core.on_balance(t_s, mass_kg, !unstable).unwrap();
     }
 
@@ -380,7 +381,7 @@ fn a_gap_leaves_the_steady_averages_unchanged_and_is_marked() {
 /// The balance's Q_av across a gap: the readings taken while the link is down and during
 /// the restart's warm-up (no pumping) are left out, and the mass step of the gap (the unit
 /// pumps on until its watchdog vents) gets its own intercept. Unstable readings (`?`,
-/// 5 mg off here) are left out of the fit.
+/// off by 0.05 mg/s here) are left out of the fit.
 #[test]
 fn the_balance_q_av_holds_across_a_gap_and_ignores_unstable_readings() {
     for (unstable_every, gap) in [(0, false), (0, true), (4, false), (4, true)] {
