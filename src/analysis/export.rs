@@ -1,4 +1,5 @@
-//! Export of recorded topics to CSV, streaming (one message in memory at a time), at the
+//! Export of recorded topics to CSV, row by row (the file is held in memory, up to the
+//! reader's 2 GiB limit; the rows are decoded and written one message at a time), at the
 //! recorded rate: one row per message, except `/unit/raw_batch`, which becomes one row per
 //! sample time with a column per channel.
 //!
