@@ -315,6 +315,43 @@ mod tests {
         (got, ended_ok)
     }
 
+    /// The device side: a reading every 200 ms, every third one marked unstable (`?`), as
+    /// an OHAUS prints them.
+    async fn print_readings(dev: &mut tokio::io::DuplexStream) {
+        for i in 0u32.. {
+            let line = if i % 3 == 2 {
+                "     20.0003 g ?\r\n"
+            } else {
+                "     20.0001 g  \r\n"
+            };
+            let _ = dev.write_all(line.as_bytes()).await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    /// At least 5 readings of [`print_readings`], each keeping the line as the balance sent
+    /// it (stability mark included) and stamped on arrival, unstable ones among them.
+    fn check_raw_lines(feed: &[BalanceFeed]) {
+        let readings: Vec<&MassReading> = feed
+            .iter()
+            .filter_map(|f| match f {
+                BalanceFeed::Reading(r) => Some(r),
+                _ => None,
+            })
+            .collect();
+        assert!(readings.len() >= 5, "{feed:?}");
+        for r in &readings {
+            let want = if r.stable {
+                "     20.0001 g  "
+            } else {
+                "     20.0003 g ?"
+            };
+            assert_eq!(r.raw_line, want, "{r:?}");
+            assert!(r.received.is_some(), "stamped on arrival");
+        }
+        assert!(readings.iter().any(|r| !r.stable));
+    }
+
     fn warnings(feed: &[BalanceFeed]) -> Vec<&str> {
         feed.iter()
             .filter_map(|f| match f {
@@ -349,38 +386,11 @@ mod tests {
                 let _ = dev.write_all(b"\x01\xfe#garbage!\r\n").await;
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
-            for i in 0u32.. {
-                // Every third reading unstable, as an OHAUS marks it.
-                let line = if i % 3 == 2 {
-                    "     20.0003 g ?\r\n"
-                } else {
-                    "     20.0001 g  \r\n"
-                };
-                let _ = dev.write_all(line.as_bytes()).await;
-                tokio::time::sleep(Duration::from_millis(200)).await;
-            }
+            print_readings(&mut dev).await;
         })
         .await;
         assert!(ok);
-        // Each reading keeps the line as the balance sent it, stability mark included.
-        let readings: Vec<&MassReading> = feed
-            .iter()
-            .filter_map(|f| match f {
-                BalanceFeed::Reading(r) => Some(r),
-                _ => None,
-            })
-            .collect();
-        assert!(readings.len() >= 5, "{feed:?}");
-        for r in &readings {
-            let want = if r.stable {
-                "     20.0001 g  "
-            } else {
-                "     20.0003 g ?"
-            };
-            assert_eq!(r.raw_line, want, "{r:?}");
-            assert!(r.received.is_some(), "stamped on arrival");
-        }
-        assert!(readings.iter().any(|r| !r.stable));
+        check_raw_lines(&feed);
         let w = warnings(&feed);
         assert_eq!(w.len(), 1, "{feed:?}");
         assert!(w[0].contains("malformed"), "{}", w[0]);
@@ -398,44 +408,12 @@ mod tests {
     async fn an_error_reply_is_reported_and_reading_goes_on() {
         let (feed, ok) = drive(Duration::from_secs(2), |mut dev| async move {
             let _ = dev.write_all(b"ES\r\n").await;
-            for i in 0u32.. {
-                // Every third reading unstable, as an OHAUS marks it.
-                let line = if i % 3 == 2 {
-                    "     20.0003 g ?\r\n"
-                } else {
-                    "     20.0001 g  \r\n"
-                };
-                let _ = dev.write_all(line.as_bytes()).await;
-                tokio::time::sleep(Duration::from_millis(200)).await;
-            }
+            print_readings(&mut dev).await;
         })
         .await;
         assert!(ok);
-        // Each reading keeps the line as the balance sent it, stability mark included.
-        let readings: Vec<&MassReading> = feed
-            .iter()
-            .filter_map(|f| match f {
-                BalanceFeed::Reading(r) => Some(r),
-                _ => None,
-            })
-            .collect();
-        assert!(readings.len() >= 5, "{feed:?}");
-        for r in &readings {
-            let want = if r.stable {
-                "     20.0001 g  "
-            } else {
-                "     20.0003 g ?"
-            };
-            assert_eq!(r.raw_line, want, "{r:?}");
-            assert!(r.received.is_some(), "stamped on arrival");
-        }
-        assert!(readings.iter().any(|r| !r.stable));
+        check_raw_lines(&feed);
         assert!(warnings(&feed)[0].contains("answered ES"));
-        let readings = feed
-            .iter()
-            .filter(|f| matches!(f, BalanceFeed::Reading(_)))
-            .count();
-        assert!(readings >= 5, "{feed:?}");
     }
 
     #[tokio::test(start_paused = true)]
