@@ -27,7 +27,8 @@ fi
 harness=$(cd "$(dirname "$harness")" && pwd)/$(basename "$harness")
 
 echo "== building tests/can_vm.rs" >&2
-json=$(cargo test --test can_vm --no-run --message-format=json-render-diagnostics)
+# --workspace: the same features as the README's `cargo test --workspace`, so nothing is rebuilt.
+json=$(cargo test --workspace --test can_vm --no-run --message-format=json-render-diagnostics)
 bin=$(printf '%s\n' "$json" |
   grep -E '"reason":"compiler-artifact"' |
   grep -E '"profile":\{[^}]*"test":true' |

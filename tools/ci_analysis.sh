@@ -2,12 +2,16 @@
 # CI for the analysis commands (docs/ANALYSIS.md): export of every per-sample topic of the
 # committed recordings, checked against the Python example that loads the same recording
 # into pandas with the `mcap` package; fit with uncertainties on the recordings and jointly.
-# Called from .ci/run after the release build (it builds one if needed).
+# Called from .ci/run with $PUMPBENCH, the binary `cargo test --workspace` built (test profile,
+# opt-level 2); without it, builds and uses the release binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore mcap zstandard pandas
-cargo build --release -q
-bin=./target/release/pumpbench
+bin="${PUMPBENCH:-}"
+if [ -z "$bin" ]; then
+  cargo build --release -q
+  bin=./target/release/pumpbench
+fi
 out=target/ci/analysis
 mkdir -p "$out"
 rec=recordings/pump3-30kpa-5hz-faults.mcap
@@ -27,9 +31,9 @@ echo "== fit with uncertainties: each recording, then all jointly"
   --quiet --output "$out/fitted.toml" --overwrite
 "$bin" model --config "$out/fitted.toml" --p0-kpa 50 --freq-hz 5 > /dev/null
 echo "== import of a Tektronix capture written from the model, then fit (tests/cli_import.rs)"
-cargo test -q --test cli_import
+cargo test -q --workspace --test cli_import
 
 echo "== coverage of the 95 % intervals over 20 seeds (slow, ignored in the normal suite)"
-cargo test -q --test fit_recovery -- --ignored --nocapture | grep -E "coverage|test result"
+cargo test -q --workspace --test fit_recovery -- --ignored --nocapture | grep -E "coverage|test result"
 
 echo "== analysis checks done"

@@ -20,6 +20,7 @@
 //! (messages and drops per topic, written on close).
 
 pub mod error;
+mod mcap_file;
 pub mod reader;
 pub mod salvage;
 pub mod topics;

@@ -29,6 +29,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::error::RecordError;
+use super::mcap_file::{IndexSpill, McapFile};
 use super::topics::{Topic, TopicMessage, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{
     Nanos, METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT,
@@ -70,17 +71,11 @@ impl Default for RecorderOptions {
 }
 
 impl RecorderOptions {
-    /// The MCAP writer options the recorder uses (zstd chunks, chunks buffered in memory
-    /// so the file never holds a placeholder chunk header, no message index records).
-    /// Public so that benchmarks can compare against the bare `mcap` writer with identical
-    /// settings.
-    ///
-    /// Message indexes are left out: the `mcap` writer keeps one chunk index per chunk in
-    /// memory until the summary is written, and with message indexes each holds a map of
-    /// the chunk's channels to their index offsets, about half of its size; a chunk closes
-    /// every `flush_interval`, so that was most of a one-file run's memory growth
-    /// (docs/BENCHMARKS.md §"Runs that last a day"). Readers find every message through
-    /// the chunk indexes, which are kept.
+    /// `mcap::WriteOptions` equivalent to the files the recorder writes (zstd chunks
+    /// buffered in memory, so the file never holds a placeholder chunk header; no message
+    /// index records). The recorder has its own writer ([`super::mcap_file`]) whose memory
+    /// does not grow with the file; this is for benchmarks that compare it against the bare
+    /// `mcap` writer with identical settings.
     pub fn mcap_write_options(&self) -> mcap::WriteOptions {
         mcap::WriteOptions::new()
             .emit_message_indexes(false)
@@ -562,7 +557,8 @@ impl Recorder {
         let file = open_file(&path, options)?;
         let opts = options.clone();
         let reopen: Reopen<File> = Box::new(move |p: &Path| open_file(p, &opts));
-        Recorder::start_with(path, file, metadata, options, Some(reopen))
+        let spill = IndexSpill::beside(&path);
+        Recorder::start_with(path, file, metadata, options, Some(reopen), spill)
     }
 
     /// Starts a recorder on any seekable sink (tests use failing sinks). `path` is only
@@ -574,7 +570,14 @@ impl Recorder {
         metadata: &RunMetadata,
         options: &RecorderOptions,
     ) -> Result<Recorder, RecordError> {
-        Recorder::start_with(path, sink, metadata, options, None)
+        Recorder::start_with(
+            path,
+            sink,
+            metadata,
+            options,
+            None,
+            IndexSpill::Memory(Vec::new()),
+        )
     }
 
     fn start_with<W: Write + Seek + Send + 'static>(
@@ -583,6 +586,7 @@ impl Recorder {
         metadata: &RunMetadata,
         options: &RecorderOptions,
         reopen: Option<Reopen<W>>,
+        spill: IndexSpill,
     ) -> Result<Recorder, RecordError> {
         options.validate()?;
         let shared = Arc::new(Shared {
@@ -598,13 +602,7 @@ impl Recorder {
             bytes_written: shared.bytes_written.load(Ordering::Relaxed),
             source: Arc::new(source),
         };
-        let mut writer = options
-            .mcap_write_options()
-            .create(BufWriter::with_capacity(64 * 1024, counting))
-            .map_err(|e| fail(e, &shared))?;
-        // Metadata first: mcap 0.26 writes a Metadata record straight to the file even while
-        // a chunk (holding the schemas and channels) is open, and the chunk's header,
-        // written later by seeking back, then overwrites it.
+        let mut writer = new_mcap_file(counting, options, spill).map_err(|e| fail(e, &shared))?;
         write_initial_metadata(&mut writer, metadata).map_err(|e| fail(e, &shared))?;
         let channel_ids = register_topics(&mut writer).map_err(|e| fail(e, &shared))?;
         writer.flush().map_err(|e| fail(e, &shared))?;
@@ -789,16 +787,15 @@ fn open_file(path: &Path, options: &RecorderOptions) -> Result<File, RecordError
     })
 }
 
-fn register_topics<W: Write + Seek>(
-    writer: &mut mcap::Writer<W>,
+fn register_topics<W: Write>(
+    writer: &mut McapFile<W>,
 ) -> Result<[u16; Topic::COUNT], mcap::McapError> {
     let mut ids = [0u16; Topic::COUNT];
     for topic in Topic::ALL {
         // A Value always serializes.
         let schema = serde_json::to_vec(&topic.json_schema()).unwrap_or_default();
         let schema_id = writer.add_schema(topic.schema_name(), SCHEMA_ENCODING, &schema)?;
-        ids[topic.index()] =
-            writer.add_channel(schema_id, topic.name(), MESSAGE_ENCODING, &BTreeMap::new())?;
+        ids[topic.index()] = writer.add_channel(schema_id, topic.name(), MESSAGE_ENCODING)?;
     }
     Ok(ids)
 }
@@ -822,8 +819,8 @@ pub fn versions_metadata() -> BTreeMap<String, String> {
     ])
 }
 
-fn write_initial_metadata<W: Write + Seek>(
-    writer: &mut mcap::Writer<W>,
+fn write_initial_metadata<W: Write>(
+    writer: &mut McapFile<W>,
     metadata: &RunMetadata,
 ) -> Result<(), mcap::McapError> {
     for (name, entries) in [
@@ -835,10 +832,7 @@ fn write_initial_metadata<W: Write + Seek>(
             // Written later (a run's configuration once its start time is known).
             continue;
         }
-        writer.write_metadata(&mcap::records::Metadata {
-            name: name.to_string(),
-            metadata: entries,
-        })?;
+        writer.write_metadata(name, &entries)?;
     }
     Ok(())
 }
@@ -886,7 +880,28 @@ impl<W: Write + Seek + Send + 'static> SyncAll for W {
 /// Opens the next file of a split recording.
 type Reopen<W> = Box<dyn FnMut(&Path) -> Result<W, RecordError> + Send>;
 
-type McapWriter<W> = mcap::Writer<BufWriter<CountingWriter<W>>>;
+/// How long the writer thread sleeps when the queue runs dry in a burst of messages, before
+/// it blocks (see `WriterThread::serve`): at most this much is added to a message's way to the
+/// file, against the `flush_interval` of 500 ms.
+const BATCH_WAIT: Duration = Duration::from_millis(2);
+
+type McapWriter<W> = McapFile<BufWriter<CountingWriter<W>>>;
+
+/// Starts an MCAP file on `counting` with the recorder's options.
+fn new_mcap_file<W: Write>(
+    counting: CountingWriter<W>,
+    options: &RecorderOptions,
+    spill: IndexSpill,
+) -> Result<McapWriter<W>, mcap::McapError> {
+    McapFile::new(
+        BufWriter::with_capacity(64 * 1024, counting),
+        concat!("pumpbench/", env!("CARGO_PKG_VERSION")),
+        options.chunk_size_bytes,
+        options.zstd_level,
+        options.zstd_threads,
+        spill,
+    )
+}
 
 struct WriterThread<W: Write + Seek + Send + 'static> {
     /// None only after a split failed half-way (the writer thread then stops with it).
@@ -937,13 +952,38 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
     #[allow(clippy::disallowed_methods)] // the writer thread and its callers wait on the wall clock
     fn serve(&mut self, rx: &Receiver<Command>) -> Result<(), mcap::McapError> {
         let mut dirty_since: Option<Instant> = None;
+        // Whether a message arrived since the thread last slept or blocked.
+        let mut busy = false;
         loop {
-            let cmd = match dirty_since {
-                None => match rx.recv() {
+            // In a burst, take what is queued; when the queue runs dry, sleep BATCH_WAIT
+            // once before blocking. A receiver blocked in `recv` is woken by a futex call
+            // in every sender's `try_send`; that ping-pong was a fifth of a run's CPU.
+            let queued = match rx.try_recv() {
+                Ok(cmd) => Some(cmd),
+                Err(TryRecvError::Disconnected) => return Ok(()),
+                Err(TryRecvError::Empty) if busy => {
+                    busy = false;
+                    let left = dirty_since.map_or(BATCH_WAIT, |since| {
+                        self.flush_interval.saturating_sub(since.elapsed())
+                    });
+                    std::thread::sleep(left.min(BATCH_WAIT));
+                    if let Some(since) = dirty_since {
+                        if since.elapsed() >= self.flush_interval {
+                            self.flush()?;
+                            dirty_since = None;
+                        }
+                    }
+                    continue;
+                }
+                Err(TryRecvError::Empty) => None,
+            };
+            let cmd = match (queued, dirty_since) {
+                (Some(cmd), _) => cmd,
+                (None, None) => match rx.recv() {
                     Ok(cmd) => cmd,
                     Err(_) => return Ok(()),
                 },
-                Some(since) => {
+                (None, Some(since)) => {
                     let left = self.flush_interval.saturating_sub(since.elapsed());
                     match rx.recv_timeout(left) {
                         Ok(cmd) => cmd,
@@ -958,6 +998,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
             };
             if matches!(cmd, Command::Message { .. }) {
                 self.shared.received();
+                busy = true;
             }
             match cmd {
                 Command::Close => {
@@ -1032,15 +1073,8 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         let sequence = self.sequences[i];
         self.sequences[i] = sequence.wrapping_add(1);
         let channel_id = self.channel_ids[i];
-        self.mcap()?.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id,
-                sequence,
-                log_time: log_time.0,
-                publish_time: publish_time.0,
-            },
-            data,
-        )?;
+        self.mcap()?
+            .write_message(channel_id, sequence, log_time.0, publish_time.0, data)?;
         self.shared.written[i].fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
@@ -1050,12 +1084,8 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         name: String,
         entries: BTreeMap<String, String>,
     ) -> Result<(), mcap::McapError> {
-        // Close the open chunk first (see `write_initial_metadata`'s caller).
-        self.mcap()?.flush()?;
-        self.mcap()?.write_metadata(&mcap::records::Metadata {
-            name: name.clone(),
-            metadata: entries.clone(),
-        })?;
+        // Closes the open chunk first.
+        self.mcap()?.write_metadata(&name, &entries)?;
         if name != METADATA_RECORDER {
             match self.repeated.iter_mut().find(|(n, _)| *n == name) {
                 Some(slot) => slot.1 = entries,
@@ -1086,25 +1116,20 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                 recorder_entries(&stats, &self.file_base, &self.file_base_dropped),
             )?;
         }
-        let mut next = self
-            .write_options
-            .mcap_write_options()
-            .create(BufWriter::with_capacity(
-                64 * 1024,
-                CountingWriter {
-                    inner: file,
-                    shared: self.shared.clone(),
-                },
-            ))?;
+        let mut next = new_mcap_file(
+            CountingWriter {
+                inner: file,
+                shared: self.shared.clone(),
+            },
+            &self.write_options,
+            IndexSpill::beside(path),
+        )?;
         match self.repeated.iter_mut().find(|(n, _)| n == METADATA_SPLIT) {
             Some(slot) => slot.1 = split,
             None => self.repeated.push((METADATA_SPLIT.to_string(), split)),
         }
         for (name, entries) in &self.repeated {
-            next.write_metadata(&mcap::records::Metadata {
-                name: name.clone(),
-                metadata: entries.clone(),
-            })?;
+            next.write_metadata(name, entries)?;
         }
         self.channel_ids = register_topics(&mut next)?;
         next.flush()?;
@@ -1167,13 +1192,9 @@ fn finish_file<W: Write + Seek + Send + 'static>(
     entries: BTreeMap<String, String>,
 ) -> Result<(), mcap::McapError> {
     writer.flush()?;
-    writer.write_metadata(&mcap::records::Metadata {
-        name: METADATA_RECORDER.to_string(),
-        metadata: entries,
-    })?;
-    writer.finish()?;
+    writer.write_metadata(METADATA_RECORDER, &entries)?;
     let mut counting = writer
-        .into_inner()
+        .finish()?
         .into_inner()
         .map_err(|e| mcap::McapError::Io(e.into_error()))?;
     counting.inner.sync_all_data()?;
