@@ -124,7 +124,7 @@ fn args_with(out: &std::path::Path, extra: &[&str]) -> RunArgs {
 }
 
 #[test]
-fn a_file_longer_than_replay_reads_is_warned_about_with_the_split_that_fits() {
+fn a_file_longer_than_replay_and_fit_read_is_warned_about_with_the_split_that_fits() {
     use pumpbench::service::plan::{readable_span_s, readable_span_warning};
     let out = temp("long.mcap");
     // 10 kHz × 5 channels: about 0.36 MB/s of JSON payload, so the reader's 2 GiB of

@@ -242,7 +242,7 @@ const PAYLOAD_BYTES_PER_S_FIXED: f64 = 61_000.0;
 const PAYLOAD_MARGIN: f64 = 1.1;
 
 /// The longest run time one recording of `plan` can span and still be read whole by
-/// `replay`, `fit` and `export`, s: the least of what their per-file limits allow
+/// `replay` and `fit`, s: the least of what their per-file limits allow
 /// ([`super::inputs::MAX_BATCHES`] raw batches; the reader's file size, message payloads
 /// and message count, [`crate::record::salvage::DEFAULT_READ_LIMITS`]) at the plan's
 /// sample rate, channels, batch size, decimation and estimated recording rate. At 10 kHz ×
@@ -267,8 +267,8 @@ pub fn readable_span_s(plan: &RunPlan) -> f64 {
     span
 }
 
-/// A warning when one file of `plan` would span more run time than `replay`, `fit` and
-/// `export` read from one recording ([`readable_span_s`]), naming the `--split-every`
+/// A warning when one file of `plan` would span more run time than `replay` and `fit`
+/// read from one recording ([`readable_span_s`]), naming the `--split-every`
 /// that keeps each file within it. None for a run without a duration or a split limit.
 pub fn readable_span_warning(plan: &RunPlan) -> Option<String> {
     let by_size = match (plan.split.size_bytes, &plan.disk) {
@@ -297,7 +297,7 @@ pub fn readable_span_warning(plan: &RunPlan) -> Option<String> {
     let limits = crate::record::salvage::DEFAULT_READ_LIMITS;
     let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
     Some(format!(
-        "one file of this run would span {:.1} h, but replay, fit and export read at most about {:.1} h of one recording at {} Hz (per file: {:.0} GiB of messages, {} messages, {} raw batches, {:.0} GiB of file): record with --split-every {split} or less so that each file can be analysed",
+        "one file of this run would span {:.1} h, but replay and fit read at most about {:.1} h of one recording at {} Hz (per file: {:.0} GiB of messages, {} messages, {} raw batches, {:.0} GiB of file): record with --split-every {split} or less so that each file can be analysed",
         hours(file_span_s),
         hours(max_s),
         plan.seq.unit_config.sample_rate_hz,
