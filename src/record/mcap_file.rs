@@ -173,6 +173,20 @@ impl<W: Write> Tracked<W> {
         self.crc.update(bytes);
         Ok(())
     }
+
+    /// An opcode and a record length (the body follows).
+    fn prefix(&mut self, opcode: u8, body_len: u64) -> io::Result<()> {
+        let mut prefix = [0u8; RECORD_PREFIX_BYTES as usize];
+        prefix[0] = opcode;
+        prefix[1..].copy_from_slice(&body_len.to_le_bytes());
+        self.put(&prefix)
+    }
+
+    /// A whole record.
+    fn record(&mut self, opcode: u8, body: &[u8]) -> io::Result<()> {
+        self.prefix(opcode, body.len() as u64)?;
+        self.put(body)
+    }
 }
 
 struct SchemaEntry {
@@ -247,15 +261,6 @@ fn channel_body(c: &ChannelEntry) -> Vec<u8> {
     body
 }
 
-/// A whole record (prefix and body) as bytes.
-fn record_bytes(opcode: u8, body: &[u8]) -> Vec<u8> {
-    let mut v = Vec::with_capacity(RECORD_PREFIX_BYTES as usize + body.len());
-    v.push(opcode);
-    v.extend_from_slice(&(body.len() as u64).to_le_bytes());
-    v.extend_from_slice(body);
-    v
-}
-
 impl<W: Write> McapFile<W> {
     /// Writes the magic and the Header record. `zstd_level` 0 is zstd's default;
     /// `zstd_threads` 0 compresses on the calling thread.
@@ -314,11 +319,7 @@ impl<W: Write> McapFile<W> {
 
     /// Writes one record outside any chunk.
     fn record(&mut self, opcode: u8, body: &[u8]) -> io::Result<()> {
-        let mut prefix = [0u8; RECORD_PREFIX_BYTES as usize];
-        prefix[0] = opcode;
-        prefix[1..].copy_from_slice(&(body.len() as u64).to_le_bytes());
-        self.out.put(&prefix)?;
-        self.out.put(body)
+        self.out.record(opcode, body)
     }
 
     /// Writes a Schema record (ids from 1; 0 means "no schema" in MCAP) and returns its id.
@@ -455,10 +456,7 @@ impl<W: Write> McapFile<W> {
         header.extend_from_slice(&(self.compressed.len() as u64).to_le_bytes());
         let body_len = header.len() as u64 + self.compressed.len() as u64;
         let offset = self.out.position;
-        let mut prefix = [0u8; RECORD_PREFIX_BYTES as usize];
-        prefix[0] = op::CHUNK;
-        prefix[1..].copy_from_slice(&body_len.to_le_bytes());
-        self.out.put(&prefix)?;
+        self.out.prefix(op::CHUNK, body_len)?;
         self.out.put(&header)?;
         let compressed = std::mem::take(&mut self.compressed);
         let written = self.out.put(&compressed);
@@ -497,8 +495,7 @@ impl<W: Write> McapFile<W> {
         } = self;
         let result: io::Result<()> = (|| {
             let data_crc = out.crc.clone().finalize();
-            let mut tmp = record_bytes(op::DATA_END, &data_crc.to_le_bytes());
-            out.put(&tmp)?;
+            out.record(op::DATA_END, &data_crc.to_le_bytes())?;
             // The summary section: its CRC starts here.
             out.crc = crc32fast::Hasher::new();
             let summary_start = out.position;
@@ -512,15 +509,13 @@ impl<W: Write> McapFile<W> {
 
             let start = out.position;
             for s in &schemas {
-                tmp = record_bytes(op::SCHEMA, &schema_body(s));
-                out.put(&tmp)?;
+                out.record(op::SCHEMA, &schema_body(s))?;
             }
             group(&mut out, op::SCHEMA, start, &mut groups);
 
             let start = out.position;
             for c in &channels {
-                tmp = record_bytes(op::CHANNEL, &channel_body(c));
-                out.put(&tmp)?;
+                out.record(op::CHANNEL, &channel_body(c))?;
             }
             group(&mut out, op::CHANNEL, start, &mut groups);
 
@@ -540,8 +535,7 @@ impl<W: Write> McapFile<W> {
                 body.extend_from_slice(&id.to_le_bytes());
                 body.extend_from_slice(&n.to_le_bytes());
             }
-            tmp = record_bytes(op::STATISTICS, &body);
-            out.put(&tmp)?;
+            out.record(op::STATISTICS, &body)?;
             group(&mut out, op::STATISTICS, start, &mut groups);
 
             let start = out.position;
@@ -557,7 +551,7 @@ impl<W: Write> McapFile<W> {
                 put_str(&mut body, ZSTD);
                 body.extend_from_slice(&e.compressed_size.to_le_bytes());
                 body.extend_from_slice(&e.uncompressed_size.to_le_bytes());
-                out.put(&record_bytes(op::CHUNK_INDEX, &body))
+                out.record(op::CHUNK_INDEX, &body)
             })?;
             group(&mut out, op::CHUNK_INDEX, start, &mut groups);
 
@@ -567,8 +561,7 @@ impl<W: Write> McapFile<W> {
                 body.extend_from_slice(&offset.to_le_bytes());
                 body.extend_from_slice(&length.to_le_bytes());
                 put_str(&mut body, name);
-                tmp = record_bytes(op::METADATA_INDEX, &body);
-                out.put(&tmp)?;
+                out.record(op::METADATA_INDEX, &body)?;
             }
             group(&mut out, op::METADATA_INDEX, start, &mut groups);
 
@@ -578,16 +571,14 @@ impl<W: Write> McapFile<W> {
                 body.push(*opcode);
                 body.extend_from_slice(&start.to_le_bytes());
                 body.extend_from_slice(&length.to_le_bytes());
-                tmp = record_bytes(op::SUMMARY_OFFSET, &body);
-                out.put(&tmp)?;
+                out.record(op::SUMMARY_OFFSET, &body)?;
             }
 
             // The footer's CRC covers the summary section and the footer up to itself.
-            let mut footer = Vec::with_capacity(29);
-            footer.push(op::FOOTER);
-            footer.extend_from_slice(&20u64.to_le_bytes());
+            let mut footer = Vec::with_capacity(16);
             footer.extend_from_slice(&summary_start.to_le_bytes());
             footer.extend_from_slice(&summary_offset_start.to_le_bytes());
+            out.prefix(op::FOOTER, 20)?;
             out.put(&footer)?;
             let summary_crc = out.crc.clone().finalize();
             out.put(&summary_crc.to_le_bytes())?;

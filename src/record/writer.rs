@@ -967,12 +967,7 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                         self.flush_interval.saturating_sub(since.elapsed())
                     });
                     std::thread::sleep(left.min(BATCH_WAIT));
-                    if let Some(since) = dirty_since {
-                        if since.elapsed() >= self.flush_interval {
-                            self.flush()?;
-                            dirty_since = None;
-                        }
-                    }
+                    self.flush_if_due(&mut dirty_since)?;
                     continue;
                 }
                 Err(TryRecvError::Empty) => None,
@@ -1053,13 +1048,18 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
                     continue;
                 }
             }
-            if let Some(since) = dirty_since {
-                if since.elapsed() >= self.flush_interval {
-                    self.flush()?;
-                    dirty_since = None;
-                }
-            }
+            self.flush_if_due(&mut dirty_since)?;
         }
+    }
+
+    /// Flushes once the oldest unflushed write (`dirty_since`) is `flush_interval` old.
+    #[allow(clippy::disallowed_methods)] // the writer thread waits on the wall clock
+    fn flush_if_due(&mut self, dirty_since: &mut Option<Instant>) -> Result<(), mcap::McapError> {
+        if dirty_since.is_some_and(|since| since.elapsed() >= self.flush_interval) {
+            self.flush()?;
+            *dirty_since = None;
+        }
+        Ok(())
     }
 
     fn write(
