@@ -15,9 +15,17 @@
 //! the medians.
 #![allow(clippy::disallowed_methods)] // measures wall time
 
-use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::fit::{default_threads, fit_joint, series, Dataset, FitParam, Method, Settings};
-use pumpbench::model::pump::{Preset, Pump};
+use pumpbench_analysis::fit::default_threads;
+use pumpbench_analysis::fit::fit_joint;
+use pumpbench_analysis::fit::series;
+use pumpbench_analysis::fit::simulated::simulate_recording;
+use pumpbench_analysis::fit::simulated::SimSpec;
+use pumpbench_analysis::fit::Dataset;
+use pumpbench_analysis::fit::FitParam;
+use pumpbench_analysis::fit::Method;
+use pumpbench_analysis::fit::Settings;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
 use std::time::Instant;
 
 fn truth() -> Pump {
@@ -50,7 +58,11 @@ fn cpu_s() -> f64 {
 /// One run's figures: wall s, CPU s, evaluations, passes.
 type Figures = (f64, f64, usize, usize);
 
-fn report(name: &str, recorded_s: f64, f: impl FnOnce() -> pumpbench::fit::FitReport) -> Figures {
+fn report(
+    name: &str,
+    recorded_s: f64,
+    f: impl FnOnce() -> pumpbench_analysis::fit::FitReport,
+) -> Figures {
     let (t0, c0) = (Instant::now(), cpu_s());
     let r = f();
     let wall = t0.elapsed().as_secs_f64();
@@ -245,8 +257,8 @@ fn long_fit(quick: bool, threads: usize, methods: &[Method], runs: usize) {
 /// the host core (the path before the trace) and by the trace: median wall time and mean CPU
 /// time of 5, the same-session baseline of the fit's speed-up.
 fn evaluation_cost(
-    cfg: &pumpbench::service::core::CoreConfig,
-    inputs: &[pumpbench::service::inputs::CoreInput],
+    cfg: &pumpbench_host_core::core::CoreConfig,
+    inputs: &[pumpbench_record::inputs::CoreInput],
     threads: usize,
 ) {
     let pump = truth();

@@ -39,24 +39,48 @@ use firmware_protocol::{
     ChannelMask, FrameBuf, HostMsg, LineStates, SampleBatch, SampleCounts, UnitConfig, UnitMicros,
     UnitMsg,
 };
-use pumpbench::link::memory::memory_link;
-use pumpbench::link::serial::{open_serial, SerialSpec};
-use pumpbench::link::{split_stream, LinkError, LinkStats, MsgRx, MsgTx};
-use pumpbench::model::constants::M3_PER_UL;
-use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
-use pumpbench::model::sequence::Sequence;
-use pumpbench::record::{
-    Nanos, RawBatch, RecordSender, Recorder, RecorderOptions, Recording, RunMetadata, Topic,
-    TopicMessage,
-};
-use pumpbench::service::core::{CoreConfig, HostCore, QavMode};
-use pumpbench::service::events::EventBus;
-use pumpbench::service::recording::RecorderSubscriber;
-use pumpbench::service::sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd};
-use pumpbench::service::session::{line_states, run_session, unit_table, OnceLink, SessionConfig};
-use pumpbench::signal::calib::CalibratorSettings;
-use pumpbench::signal::chain::SensorChainSettings;
-use pumpbench::unit::{faulty_unit_tx, run_unit_with_clock, SimUnit, UnitSettings};
+use pumpbench_host_core::core::CoreConfig;
+use pumpbench_host_core::core::HostCore;
+use pumpbench_host_core::core::QavMode;
+use pumpbench_host_core::events::EventBus;
+use pumpbench_host_core::sequencer::ReconnectPolicy;
+use pumpbench_host_core::sequencer::SequencerConfig;
+use pumpbench_host_core::sequencer::SessionEnd;
+use pumpbench_host_core::signal::calib::CalibratorSettings;
+use pumpbench_host_core::signal::chain::SensorChainSettings;
+use pumpbench_host_core::table::line_states;
+use pumpbench_host_core::table::unit_table;
+use pumpbench_host_core::Nanos;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_record::recording::RecorderSubscriber;
+use pumpbench_record::RawBatch;
+use pumpbench_record::RecordSender;
+use pumpbench_record::Recorder;
+use pumpbench_record::RecorderOptions;
+use pumpbench_record::Recording;
+use pumpbench_record::RunMetadata;
+use pumpbench_record::Topic;
+use pumpbench_record::TopicMessage;
+use pumpbench_runtime::link::memory::memory_link;
+use pumpbench_runtime::link::serial::open_serial;
+use pumpbench_runtime::link::serial::SerialSpec;
+use pumpbench_runtime::link::split_stream;
+use pumpbench_runtime::link::LinkError;
+use pumpbench_runtime::link::LinkStats;
+use pumpbench_runtime::link::MsgRx;
+use pumpbench_runtime::link::MsgTx;
+use pumpbench_runtime::session::run_session;
+use pumpbench_runtime::session::OnceLink;
+use pumpbench_runtime::session::SessionConfig;
+use pumpbench_runtime::unit_task::faulty_unit_tx;
+use pumpbench_runtime::unit_task::run_unit_with_clock;
+use pumpbench_unit::SimUnit;
+use pumpbench_unit::UnitSettings;
 use tokio::time::Instant;
 use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;

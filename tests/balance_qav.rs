@@ -1,10 +1,14 @@
 //! Q_av from mass vs time: slope and standard error against theory, exact data, the
 //! unstable-reading setting, and the simulated balance end to end (sans-IO).
 
-use pumpbench::balance::{
-    BalanceError, BalanceReader, OhausLine, QavEstimator, QavSettings, SimBalanceSettings,
-    SimulatedBalance, WATER_DENSITY_20C_KG_M3,
-};
+use pumpbench_bench::balance::BalanceError;
+use pumpbench_bench::balance::BalanceReader;
+use pumpbench_bench::balance::OhausLine;
+use pumpbench_bench::balance::SimBalanceSettings;
+use pumpbench_bench::balance::SimulatedBalance;
+use pumpbench_bench::balance::WATER_DENSITY_20C_KG_M3;
+use pumpbench_host_core::qav::QavEstimator;
+use pumpbench_host_core::qav::QavSettings;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64;

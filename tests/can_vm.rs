@@ -20,8 +20,14 @@ use firmware_protocol::{
     ChannelMask, CommandKind, HostMsg, LineState, LineStates, SampleBatch, SampleCounts,
     UnitConfig, UnitMicros, UnitMsg,
 };
-use pumpbench::link::can::{open_can, open_socketcan, CanFrameRx, CanFrameTx, CanSpec};
-use pumpbench::link::{LinkErrorKind, MsgRx, MsgTx};
+use pumpbench_runtime::link::can::open_can;
+use pumpbench_runtime::link::can::open_socketcan;
+use pumpbench_runtime::link::can::CanFrameRx;
+use pumpbench_runtime::link::can::CanFrameTx;
+use pumpbench_runtime::link::can::CanSpec;
+use pumpbench_runtime::link::LinkErrorKind;
+use pumpbench_runtime::link::MsgRx;
+use pumpbench_runtime::link::MsgTx;
 use tokio::time::timeout;
 
 const LIMIT: Duration = Duration::from_secs(20);
@@ -258,8 +264,11 @@ async fn a_missing_interface_is_an_error() {
 #[tokio::test]
 #[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn simulated_unit_serves_a_host_over_socketcan() {
-    use pumpbench::model::pump::{Preset, Pump};
-    use pumpbench::unit::{run_unit, SimUnit, UnitSettings};
+    use pumpbench_model::pump::Preset;
+    use pumpbench_model::pump::Pump;
+    use pumpbench_runtime::unit_task::run_unit;
+    use pumpbench_unit::SimUnit;
+    use pumpbench_unit::UnitSettings;
     use tokio_util::sync::CancellationToken;
     if vcan().is_none() {
         return;
@@ -391,20 +400,33 @@ async fn simulated_unit_serves_a_host_over_socketcan() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn a_session_resumes_after_the_interface_was_down() {
-    use pumpbench::model::constants::M3_PER_UL;
-    use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
-    use pumpbench::model::sequence::Sequence;
-    use pumpbench::record::{Recorder, RecorderOptions, RunMetadata};
-    use pumpbench::service::core::{CoreConfig, HostCore, QavMode};
-    use pumpbench::service::events::EventBus;
-    use pumpbench::service::recording::RecorderSubscriber;
-    use pumpbench::service::sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd};
-    use pumpbench::service::session::{
-        line_states, run_session, unit_table, Reopen, SessionConfig,
-    };
-    use pumpbench::signal::calib::CalibratorSettings;
-    use pumpbench::signal::chain::SensorChainSettings;
-    use pumpbench::unit::{run_unit, SimUnit, UnitSettings};
+    use pumpbench_host_core::core::CoreConfig;
+    use pumpbench_host_core::core::HostCore;
+    use pumpbench_host_core::core::QavMode;
+    use pumpbench_host_core::events::EventBus;
+    use pumpbench_host_core::sequencer::ReconnectPolicy;
+    use pumpbench_host_core::sequencer::SequencerConfig;
+    use pumpbench_host_core::sequencer::SessionEnd;
+    use pumpbench_host_core::signal::calib::CalibratorSettings;
+    use pumpbench_host_core::signal::chain::SensorChainSettings;
+    use pumpbench_host_core::table::line_states;
+    use pumpbench_host_core::table::unit_table;
+    use pumpbench_model::constants::M3_PER_UL;
+    use pumpbench_model::pump::Drive;
+    use pumpbench_model::pump::ModelOptions;
+    use pumpbench_model::pump::Preset;
+    use pumpbench_model::pump::Pump;
+    use pumpbench_model::sequence::Sequence;
+    use pumpbench_record::recording::RecorderSubscriber;
+    use pumpbench_record::Recorder;
+    use pumpbench_record::RecorderOptions;
+    use pumpbench_record::RunMetadata;
+    use pumpbench_runtime::session::run_session;
+    use pumpbench_runtime::session::Reopen;
+    use pumpbench_runtime::session::SessionConfig;
+    use pumpbench_runtime::unit_task::run_unit;
+    use pumpbench_unit::SimUnit;
+    use pumpbench_unit::UnitSettings;
     use std::sync::Arc;
     use tokio_util::sync::CancellationToken;
     if vcan().is_none() {
@@ -523,7 +545,7 @@ async fn a_session_resumes_after_the_interface_was_down() {
             down && up
         })
     };
-    let mut bus = EventBus::new(pumpbench::record::Nanos::now_unix().0, None);
+    let mut bus = EventBus::new(pumpbench_host_core::Nanos::now_unix().0, None);
     bus.subscribe(Box::new(RecorderSubscriber::new(
         recorder.sender(),
         Default::default(),

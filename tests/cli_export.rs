@@ -27,7 +27,7 @@ fn export(topics: &[&str]) -> String {
 }
 
 fn counts() -> std::collections::BTreeMap<String, u64> {
-    pumpbench::record::Recording::open(recording())
+    pumpbench_record::Recording::open(recording())
         .unwrap()
         .counts()
         .unwrap()
@@ -68,8 +68,8 @@ fn per_sample_topics_have_one_row_per_message_and_their_header() {
 
 #[test]
 fn raw_batches_become_one_row_per_sample_time() {
-    let rec = pumpbench::record::Recording::open(recording()).unwrap();
-    let batches = rec.decode_topic::<pumpbench::record::RawBatch>().unwrap();
+    let rec = pumpbench_record::Recording::open(recording()).unwrap();
+    let batches = rec.decode_topic::<pumpbench_record::RawBatch>().unwrap();
     let samples: usize = batches
         .iter()
         .map(|(_, b)| b.counts.len() / usize::from(b.channel_count))

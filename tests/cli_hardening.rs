@@ -468,7 +468,7 @@ fn a_silent_unit_is_a_lost_link() {
     let d = v["duration_s"].as_f64().unwrap();
     assert!(d > 0.5 && d < 4.0, "data until the unit fell silent: {v}");
     // The file is complete (its summary section readable).
-    pumpbench::record::Recording::open(dir.join("silent.mcap")).expect("a finished file");
+    pumpbench_record::Recording::open(dir.join("silent.mcap")).expect("a finished file");
 }
 
 /// A balance that never prints: reported while the run goes on, the run ends on time,
@@ -665,7 +665,7 @@ fn an_interrupt_during_the_zero_reading_stops_cleanly() {
     assert!(!rest.contains("link lost"), "{rest}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the summary");
     assert_eq!(v["cycles"], 0);
-    pumpbench::record::Recording::open(dir.join("z.mcap")).expect("a finished file");
+    pumpbench_record::Recording::open(dir.join("z.mcap")).expect("a finished file");
 }
 
 /// The host believes the unit: a unit reporting another ADC resolution is refused before
@@ -714,7 +714,7 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
     assert!(err.contains("vented its lines by itself"), "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).expect("the summary");
     assert!(v["duration_s"].as_f64().unwrap() < 6.0, "{v}");
-    let rec = pumpbench::record::Recording::open(dir.join("vent.mcap")).expect("a finished file");
+    let rec = pumpbench_record::Recording::open(dir.join("vent.mcap")).expect("a finished file");
     drop(_unit);
     // With reconnection allowed (the default), the run marks a gap, restarts the sequence
     // on the same link and completes: exit code 3.
@@ -755,7 +755,7 @@ fn a_unit_the_host_cannot_read_or_that_vents_itself_is_not_believed_to_pump() {
     assert!(meta["run_config"].contains_key("pump_nominal"));
     // A serial run's /link/stats count every message and byte, periodically.
     let stats = rec
-        .decode_topic::<pumpbench::record::topics::LinkStats>()
+        .decode_topic::<pumpbench_host_core::topics::LinkStats>()
         .unwrap();
     assert!(stats.len() >= 3, "{} /link/stats records", stats.len());
     let last = stats.last().unwrap().1;
@@ -803,7 +803,7 @@ fn the_adc_resolution_and_full_scale_are_set_and_recorded() {
         (m / q - 1.0).abs() < 0.1,
         "measured {m} vs model {q} µL/s: {v}"
     );
-    let rec = pumpbench::record::Recording::open(dir.join("adc16.mcap")).unwrap();
+    let rec = pumpbench_record::Recording::open(dir.join("adc16.mcap")).unwrap();
     let meta = rec.metadata().unwrap();
     let chain: serde_json::Value =
         serde_json::from_str(&meta["calibration"]["sensor_chain"]).unwrap();

@@ -2,11 +2,13 @@
 //! Tektronix MSO/DPO CSV layout (and as plain CSV): the step phase is found from the data
 //! (ΔP, or the C line pressure), and `fit` on the imported recording recovers the truth.
 
-use pumpbench::analysis::import::tektronix_csv;
-use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::model::pump::{Preset, Pump};
-use pumpbench::service::inputs::CoreInput;
-use pumpbench::signal::sensor::Adc;
+use pumpbench_analysis::fit::simulated::simulate_recording;
+use pumpbench_analysis::fit::simulated::SimSpec;
+use pumpbench_analysis::import::tektronix_csv;
+use pumpbench_bench::sensor::Adc;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_record::inputs::CoreInput;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -4,8 +4,8 @@
 //! `/link/gap` and carries on; `replay` reproduces the run across the gap.
 #![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
-use pumpbench::record::topics::LinkGap;
-use pumpbench::record::Recording;
+use pumpbench_host_core::topics::LinkGap;
+use pumpbench_record::Recording;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -200,14 +200,14 @@ fn unplugged_unit_is_reconnected_and_the_gap_is_marked() {
         resumed.gap_s >= resumed.wall_gap_s - 1e-9,
         "the run-time gap is at least the host's wall-clock gap: {resumed:?}"
     );
-    let steps: Vec<(_, pumpbench::record::topics::UnitStep)> = rec.decode_topic().unwrap();
+    let steps: Vec<(_, pumpbench_host_core::topics::UnitStep)> = rec.decode_topic().unwrap();
     assert!(
         steps
             .iter()
             .any(|(t, _)| t.as_secs_f64() > resumed.t_s + 1.0),
         "edges after the gap"
     );
-    let q: Vec<(_, pumpbench::record::topics::QMeasured)> = rec.decode_topic().unwrap();
+    let q: Vec<(_, pumpbench_host_core::topics::QMeasured)> = rec.decode_topic().unwrap();
     let after = q.iter().filter(|(_, m)| m.t_s > resumed.t_s).count();
     assert!(after > 100, "{after} calibrated samples after the gap");
     assert!(
@@ -263,6 +263,6 @@ fn a_unit_that_stays_away_ends_the_run_with_a_valid_file() {
     let gaps: Vec<(_, LinkGap)> = rec.decode_topic().unwrap();
     assert_eq!(gaps.len(), 1, "{gaps:?}");
     assert_eq!(gaps[0].1.event, LinkGap::LOST);
-    let batches: Vec<(_, pumpbench::record::topics::RawBatch)> = rec.decode_topic().unwrap();
+    let batches: Vec<(_, pumpbench_host_core::topics::RawBatch)> = rec.decode_topic().unwrap();
     assert!(batches.len() > 20, "the samples before the loss are kept");
 }

@@ -1,7 +1,7 @@
 //! `pumpbench run --sim` and `pumpbench replay` end to end through the real binary.
 #![allow(clippy::disallowed_methods)] // waits on the wall clock for a real-time run
 
-use pumpbench::record::Recording;
+use pumpbench_record::Recording;
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -87,8 +87,8 @@ fn sim_run_records_every_topic_and_replay_agrees() {
     }
     // Batches of the zero reading (lines vented, before the run) have negative run times.
     let batches: Vec<(
-        pumpbench::record::Nanos,
-        pumpbench::record::topics::RawBatch,
+        pumpbench_host_core::Nanos,
+        pumpbench_host_core::topics::RawBatch,
     )> = Recording::open(&out).unwrap().decode_topic().unwrap();
     let run_batches = batches.iter().filter(|(_, b)| b.t_s >= 0.0).count() as u64;
     assert_eq!(
@@ -222,7 +222,7 @@ fn a_full_disk_stops_the_run_and_keeps_what_was_flushed() {
     assert_eq!(std::fs::metadata(&out).unwrap().len(), 200 * 512);
     // Everything flushed is there: the streaming reader gets the samples up to the last
     // whole chunk, and replay works on it.
-    let t = pumpbench::record::reader::read_tolerant(&out).unwrap();
+    let t = pumpbench_record::reader::read_tolerant(&out).unwrap();
     assert!(!t.end.is_complete());
     assert!(t.metadata.contains_key("run_config"));
     let batches = t
@@ -410,7 +410,7 @@ fn signals_stop_the_run_and_finish_the_file() {
         // Wait until the run has reached its origin (run_config is written then).
         let t0 = std::time::Instant::now();
         loop {
-            let started = pumpbench::record::read_tolerant(&out)
+            let started = pumpbench_record::read_tolerant(&out)
                 .map(|r| r.metadata.contains_key("run_config"))
                 .unwrap_or(false);
             if started {
@@ -434,8 +434,8 @@ fn signals_stop_the_run_and_finish_the_file() {
         assert!(v["samples"].as_u64().unwrap() > 0, "{v}");
         let rec = Recording::open(&out).expect("a finished file");
         let summaries: Vec<(
-            pumpbench::record::Nanos,
-            pumpbench::record::topics::RunSummary,
+            pumpbench_host_core::Nanos,
+            pumpbench_host_core::topics::RunSummary,
         )> = rec.decode_topic().unwrap();
         assert_eq!(summaries.len(), 1);
         assert_eq!(summaries[0].1.outcome, "Cancelled");

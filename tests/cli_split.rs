@@ -3,7 +3,10 @@
 //! is complete on its own (its metadata repeated, the same time base); `replay` and
 //! `export` take the parts as one run.
 
-use pumpbench::record::{Recording, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT};
+use pumpbench_record::Recording;
+use pumpbench_record::METADATA_RECORDER;
+use pumpbench_record::METADATA_RUN_CONFIG;
+use pumpbench_record::METADATA_SPLIT;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;

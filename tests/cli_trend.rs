@@ -2,10 +2,14 @@
 //! virtual-clock run agrees with the run's summary, `replay` recomputes it, `plot --trend`
 //! draws it (PNG and SVG), and a sensor drift shows as a slope of the residual.
 
-use pumpbench::analysis::trend::{replay_cycles, residual_slope_ul_s_per_s};
-use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::model::pump::{Preset, Pump};
-use pumpbench::record::{CycleQav, Recording};
+use pumpbench_analysis::fit::simulated::simulate_recording;
+use pumpbench_analysis::fit::simulated::SimSpec;
+use pumpbench_analysis::trend::replay_cycles;
+use pumpbench_analysis::trend::residual_slope_ul_s_per_s;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_record::CycleQav;
+use pumpbench_record::Recording;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -7,7 +7,7 @@ const BIN: &str = env!("CARGO_BIN_EXE_pumpbench");
 
 /// A fresh directory under the system temp dir, unique to this test and process.
 fn temp_dir(tag: &str) -> PathBuf {
-    let nanos = pumpbench::record::Nanos::now_unix().0;
+    let nanos = pumpbench_host_core::Nanos::now_unix().0;
     let dir = std::env::temp_dir().join(format!(
         "pumpbench-cli-young-{tag}-{}-{nanos}",
         std::process::id()

@@ -9,8 +9,16 @@ use firmware_protocol::{
     Capabilities, CommandKind, FirmwareVersion, FrameBuf, HostMsg, SampleBatch, SampleCounts,
     UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench::link::serial::{open_serial, SerialRx, SerialSpec, SerialTx};
-use pumpbench::link::{split_stream, LinkErrorKind, MsgRx, MsgTx, StreamRx, StreamTx};
+use pumpbench_runtime::link::serial::open_serial;
+use pumpbench_runtime::link::serial::SerialRx;
+use pumpbench_runtime::link::serial::SerialSpec;
+use pumpbench_runtime::link::serial::SerialTx;
+use pumpbench_runtime::link::split_stream;
+use pumpbench_runtime::link::LinkErrorKind;
+use pumpbench_runtime::link::MsgRx;
+use pumpbench_runtime::link::MsgTx;
+use pumpbench_runtime::link::StreamRx;
+use pumpbench_runtime::link::StreamTx;
 use tokio::io::{AsyncWriteExt, ReadHalf, WriteHalf};
 use tokio::time::timeout;
 use tokio_serial::{SerialPort, SerialStream};
@@ -146,7 +154,8 @@ async fn any_baud_rate_opens() {
     let path = slave.name().unwrap();
     drop(slave);
     let port =
-        pumpbench::link::serial::open_port(&format!("{path}@57600").parse().unwrap()).unwrap();
+        pumpbench_runtime::link::serial::open_port(&format!("{path}@57600").parse().unwrap())
+            .unwrap();
     assert_eq!(port.baud_rate().unwrap(), 57_600);
 }
 

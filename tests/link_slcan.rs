@@ -11,9 +11,15 @@ use firmware_protocol::{
     UnitMsg,
 };
 use proptest::prelude::*;
-use pumpbench::link::can::slcan::{encode_line, parse_line, SlcanEvent, SlcanParser};
-use pumpbench::link::can::{open_can, CanSpec};
-use pumpbench::link::{LinkErrorKind, MsgRx, MsgTx};
+use pumpbench_runtime::link::can::open_can;
+use pumpbench_runtime::link::can::slcan::encode_line;
+use pumpbench_runtime::link::can::slcan::parse_line;
+use pumpbench_runtime::link::can::slcan::SlcanEvent;
+use pumpbench_runtime::link::can::slcan::SlcanParser;
+use pumpbench_runtime::link::can::CanSpec;
+use pumpbench_runtime::link::LinkErrorKind;
+use pumpbench_runtime::link::MsgRx;
+use pumpbench_runtime::link::MsgTx;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio::time::timeout;

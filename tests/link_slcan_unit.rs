@@ -6,14 +6,26 @@ use firmware_protocol::can::CanFrame;
 use firmware_protocol::{
     ChannelMask, CommandKind, HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMsg,
 };
-use pumpbench::link::can::slcan::{encode_line, SlcanEvent, SlcanRx};
-use pumpbench::link::can::{
-    open_can, CanFrameRx, CanFrameTx, CanMsgRx, CanMsgTx, CanRxStats, CanSpec,
-};
-use pumpbench::link::serial::SerialSpec;
-use pumpbench::link::{LinkError, LinkErrorKind, MsgRx, MsgTx};
-use pumpbench::model::pump::{Preset, Pump};
-use pumpbench::unit::{run_unit, SimUnit, UnitSettings};
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_runtime::link::can::open_can;
+use pumpbench_runtime::link::can::slcan::encode_line;
+use pumpbench_runtime::link::can::slcan::SlcanEvent;
+use pumpbench_runtime::link::can::slcan::SlcanRx;
+use pumpbench_runtime::link::can::CanFrameRx;
+use pumpbench_runtime::link::can::CanFrameTx;
+use pumpbench_runtime::link::can::CanMsgRx;
+use pumpbench_runtime::link::can::CanMsgTx;
+use pumpbench_runtime::link::can::CanRxStats;
+use pumpbench_runtime::link::can::CanSpec;
+use pumpbench_runtime::link::serial::SerialSpec;
+use pumpbench_runtime::link::LinkError;
+use pumpbench_runtime::link::LinkErrorKind;
+use pumpbench_runtime::link::MsgRx;
+use pumpbench_runtime::link::MsgTx;
+use pumpbench_runtime::unit_task::run_unit;
+use pumpbench_unit::SimUnit;
+use pumpbench_unit::UnitSettings;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::io::{AsyncWriteExt, ReadHalf, WriteHalf};

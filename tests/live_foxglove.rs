@@ -138,7 +138,7 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
     assert!(child.wait().unwrap().success());
 
     // Every topic the recording holds arrived over the WebSocket too.
-    let r = pumpbench::record::Recording::open(&rec).unwrap();
+    let r = pumpbench_record::Recording::open(&rec).unwrap();
     let mut recorded = BTreeSet::new();
     for m in r.messages().unwrap() {
         recorded.insert(m.topic);
@@ -154,7 +154,7 @@ async fn foxglove_clients_negotiate_get_the_channels_and_messages_on_every_topic
 
 #[test]
 fn the_layout_file_plots_fields_that_the_topics_have() {
-    use pumpbench::record::topics::Topic;
+    use pumpbench_host_core::topics::Topic;
     let text = std::fs::read_to_string("docs/foxglove-layout.json").unwrap();
     let layout: Value = serde_json::from_str(&text).unwrap();
     let panels = layout["configById"].as_object().unwrap();

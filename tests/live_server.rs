@@ -290,9 +290,9 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
     assert_eq!(code, Some(0), "{err:?}");
 
     // The note and the stop are in the recording's /log.
-    let r = pumpbench::record::Recording::open(&rec).unwrap();
+    let r = pumpbench_record::Recording::open(&rec).unwrap();
     let log: Vec<String> = r
-        .decode_topic::<pumpbench::record::topics::FoxgloveLog>()
+        .decode_topic::<pumpbench_host_core::topics::FoxgloveLog>()
         .unwrap()
         .into_iter()
         .map(|(_, l)| l.message)

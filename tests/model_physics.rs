@@ -4,13 +4,21 @@ mod support {
     pub mod fd_plate;
 }
 
-use pumpbench::model::constants::M3_PER_UL;
-use pumpbench::model::membrane::MembraneModel;
-use pumpbench::model::modes::{modes, LoadCoefficient};
-use pumpbench::model::pneumatics::{edge_up_s, Line};
-use pumpbench::model::pump::{Drive, FlowArea, ModelOptions, Preset, Pump};
-use pumpbench::model::sequence::{Sequence, C};
-use pumpbench::model::sim::{simulate, SimSettings};
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::membrane::MembraneModel;
+use pumpbench_model::modes::modes;
+use pumpbench_model::modes::LoadCoefficient;
+use pumpbench_model::pneumatics::edge_up_s;
+use pumpbench_model::pneumatics::Line;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::FlowArea;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_model::sequence::C;
+use pumpbench_model::sim::simulate;
+use pumpbench_model::sim::SimSettings;
 use std::f64::consts::PI;
 use support::fd_plate::{simulate_extrapolated, PlateParams};
 
@@ -180,7 +188,7 @@ fn compare_with_fd(eta_pa_s: f64, modes_n: usize) -> (f64, f64) {
         let d = if up {
             edge_up_s(a, zeta0)
         } else {
-            pumpbench::model::pneumatics::edge_dn_s(a, zeta0)
+            pumpbench_model::pneumatics::edge_dn_s(a, zeta0)
         };
         breakpoints.push(t + d);
     }

@@ -1,9 +1,14 @@
 //! The streaming simulation (what `model --json` and `--csv` use without `--plot`) gives
 //! the same samples and summary as the stored one, without keeping the samples.
 
-use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
-use pumpbench::model::sequence::Sequence;
-use pumpbench::model::sim::{simulate, simulate_streaming, SimSettings};
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_model::sim::simulate;
+use pumpbench_model::sim::simulate_streaming;
+use pumpbench_model::sim::SimSettings;
 
 #[test]
 fn streamed_samples_and_figures_equal_the_stored_ones() {

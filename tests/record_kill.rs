@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use pumpbench::record::*;
+use pumpbench_record::*;
 
 const PATH_ENV: &str = "PUMPBENCH_RECORD_KILL_PATH";
 /// Batch period of the child, µs (48 samples at 1 kHz).

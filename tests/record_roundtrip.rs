@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use firmware_protocol::{FaultCode, LineState, LineStates, RunState};
-use pumpbench::record::*;
+use pumpbench_record::*;
 
 fn scratch(name: &str) -> PathBuf {
     let dir =
@@ -287,7 +287,6 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
             Topic::LinkGap => m.decode::<LinkGap>(&path).is_ok(),
             Topic::Log => m.decode::<FoxgloveLog>(&path).is_ok(),
             Topic::CycleQav => m.decode::<CycleQav>(&path).is_ok(),
-            _ => false,
         };
         assert!(ok, "{} #{} does not decode", m.topic, m.sequence);
     }

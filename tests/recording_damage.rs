@@ -8,9 +8,11 @@ mod support {
 }
 
 use proptest::prelude::*;
-use pumpbench::cli::replay::replay_file;
-use pumpbench::record::salvage::{salvage_bytes, salvage_file, ReadLimits};
-use pumpbench::record::Recording;
+use pumpbench_analysis::replay::replay_file;
+use pumpbench_record::salvage::salvage_bytes;
+use pumpbench_record::salvage::salvage_file;
+use pumpbench_record::salvage::ReadLimits;
+use pumpbench_record::Recording;
 use std::collections::BTreeSet;
 use std::process::Command;
 use support::recordings::{
@@ -199,7 +201,7 @@ fn a_timestamp_jump_ahead_is_a_gap_and_the_replay_finishes() {
     // The gap is on /link/gap of the replay's output, with the reason.
     let out = scratch("jump-out.mcap");
     replay_file(&path, Some(&out)).unwrap();
-    let gaps: Vec<pumpbench::record::LinkGap> = Recording::open(&out)
+    let gaps: Vec<pumpbench_record::LinkGap> = Recording::open(&out)
         .unwrap()
         .decode_topic()
         .unwrap()

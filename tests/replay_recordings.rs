@@ -2,12 +2,15 @@
 //! recorded ones, and the balance's Q_av must match the simulated pump's true Q_av
 //! within the noise.
 
-use pumpbench::cli::replay::replay_file;
-use pumpbench::model::constants::M3_PER_UL;
-use pumpbench::model::pump::{Drive, ModelOptions, Pump};
-use pumpbench::model::sequence::Sequence;
-use pumpbench::model::sim::{simulate, SimSettings};
-use pumpbench::record::Recording;
+use pumpbench_analysis::replay::replay_file;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_model::sim::simulate;
+use pumpbench_model::sim::SimSettings;
+use pumpbench_record::Recording;
 use std::path::PathBuf;
 
 fn recordings() -> Vec<PathBuf> {
@@ -65,7 +68,7 @@ fn every_recording_is_of_the_current_format() {
             .unwrap_or("1 (no recording_format)");
         assert_eq!(
             format,
-            pumpbench::record::RECORDING_FORMAT.to_string(),
+            pumpbench_record::RECORDING_FORMAT.to_string(),
             "{} was written by an older pumpbench: regenerate it (recordings/README.md)",
             path.display()
         );

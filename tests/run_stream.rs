@@ -2,8 +2,10 @@
 //! recording's time base, reproducible payloads, `replay --output` reproducing every
 //! topic, lab metadata; and the layout rule that clap lives only in the CLI.
 
-use pumpbench::record::topics::FoxgloveLog;
-use pumpbench::record::{RecordedMessage, Recording, RECORDING_FORMAT};
+use pumpbench_host_core::topics::FoxgloveLog;
+use pumpbench_record::RecordedMessage;
+use pumpbench_record::Recording;
+use pumpbench_record::RECORDING_FORMAT;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -7,17 +7,28 @@
 use firmware_protocol::{
     ChannelMask, HostMsg, RunState, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench::balance::WATER_DENSITY_20C_KG_M3;
-use pumpbench::model::constants::M3_PER_UL;
-use pumpbench::model::pump::{Drive, ModelOptions, Preset, Pump};
-use pumpbench::model::sequence::Sequence;
-use pumpbench::record::topics::{CycleQav, LinkGap};
-use pumpbench::service::core::{CoreConfig, HostCore, QavMode, Summary};
-use pumpbench::service::events::{At, EventSink, RunEvent};
-use pumpbench::service::session::{line_states, unit_table};
-use pumpbench::signal::calib::CalibratorSettings;
-use pumpbench::signal::chain::SensorChainSettings;
-use pumpbench::unit::{SimUnit, UnitSettings};
+use pumpbench_bench::balance::WATER_DENSITY_20C_KG_M3;
+use pumpbench_host_core::core::CoreConfig;
+use pumpbench_host_core::core::HostCore;
+use pumpbench_host_core::core::QavMode;
+use pumpbench_host_core::core::Summary;
+use pumpbench_host_core::events::At;
+use pumpbench_host_core::events::EventSink;
+use pumpbench_host_core::events::RunEvent;
+use pumpbench_host_core::signal::calib::CalibratorSettings;
+use pumpbench_host_core::signal::chain::SensorChainSettings;
+use pumpbench_host_core::table::line_states;
+use pumpbench_host_core::table::unit_table;
+use pumpbench_host_core::topics::CycleQav;
+use pumpbench_host_core::topics::LinkGap;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_unit::SimUnit;
+use pumpbench_unit::UnitSettings;
 
 const P0_PA: f64 = 30e3;
 const FREQ_HZ: f64 = 5.0;

@@ -12,8 +12,17 @@ use firmware_protocol::{
     ChannelMask, CommandKind, FaultCode, HostMsg, LineState, LineStates, RunState, SampleBatch,
     StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench::link::{memory_link, split_stream, LinkErrorKind, MsgRx, MsgTx};
-use pumpbench::unit::{faulty_unit_tx, run_unit, SimUnit, UnitOutcome, UnitSettings, Unplug};
+use pumpbench_runtime::link::memory_link;
+use pumpbench_runtime::link::split_stream;
+use pumpbench_runtime::link::LinkErrorKind;
+use pumpbench_runtime::link::MsgRx;
+use pumpbench_runtime::link::MsgTx;
+use pumpbench_runtime::unit_task::faulty_unit_tx;
+use pumpbench_runtime::unit_task::run_unit;
+use pumpbench_runtime::unit_task::UnitOutcome;
+use pumpbench_unit::SimUnit;
+use pumpbench_unit::UnitSettings;
+use pumpbench_unit::Unplug;
 use tokio::time::{timeout, Instant};
 use tokio_util::sync::CancellationToken;
 
@@ -380,7 +389,7 @@ async fn step_events_leave_at_their_edge_not_at_the_next_tick() {
     let unit = SimUnit::new(UnitSettings::default()).unwrap();
     let cancel = CancellationToken::new();
     let (clock_tx, clock_rx) = tokio::sync::oneshot::channel();
-    let task = tokio::spawn(pumpbench::unit::run_unit_with_clock(
+    let task = tokio::spawn(pumpbench_runtime::unit_task::run_unit_with_clock(
         unit,
         utx,
         urx,

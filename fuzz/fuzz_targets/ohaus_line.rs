@@ -8,7 +8,7 @@
 #![no_main]
 
 #[allow(dead_code)]
-#[path = "../../src/balance/ohaus.rs"]
+#[path = "../../crates/bench/src/balance/ohaus.rs"]
 mod ohaus;
 
 use libfuzzer_sys::fuzz_target;

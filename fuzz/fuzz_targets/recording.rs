@@ -13,13 +13,18 @@ use std::sync::OnceLock;
 use libfuzzer_sys::fuzz_target;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{WriteOptions, Writer};
-use pumpbench::fit::simulated::sim_core_config;
-use pumpbench::model::pump::{Drive, Preset, Pump};
-use pumpbench::model::sequence::Sequence;
-use pumpbench::record::salvage::{salvage_bytes, ReadLimits};
-use pumpbench::service::core::{HostCore, ModelBudget};
-use pumpbench::service::events::Discard;
-use pumpbench::service::inputs::{feed, load_inputs_from_bytes};
+use pumpbench_analysis::fit::simulated::sim_core_config;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_record::salvage::salvage_bytes;
+use pumpbench_record::salvage::ReadLimits;
+use pumpbench_host_core::core::HostCore;
+use pumpbench_host_core::core::ModelBudget;
+use pumpbench_host_core::events::Discard;
+use pumpbench_record::inputs::feed;
+use pumpbench_record::inputs::load_inputs_from_bytes;
 
 /// A small budget, so that a hostile size is caught quickly.
 const LIMITS: ReadLimits = ReadLimits {

@@ -1,12 +1,13 @@
-//! `pumpbench conformance`: runs the conformance suite ([`crate::conformance`]) against a
+//! `pumpbench conformance`: runs the conformance suite ([`pumpbench_conformance`]) against a
 //! unit on a serial port or CAN and prints a pass/fail table (or JSON).
 //!
 //! Exit codes: 0 every check passed, 1 a check failed or the link failed, 2 usage error.
 
 use anyhow::Context;
 
-use crate::conformance::{run_suite, SPEC_SILENT_RULES};
-use crate::link::open_host_link;
+use pumpbench_conformance::run_suite;
+use pumpbench_conformance::SPEC_SILENT_RULES;
+use pumpbench_runtime::link::open_host_link;
 
 /// Arguments of `pumpbench conformance`.
 #[derive(Debug, Clone, clap::Args)]
@@ -29,7 +30,7 @@ pub struct ConformanceArgs {
 
 /// Runs the suite; the exit code is 0 when every check passed, 1 when one failed.
 pub fn run(a: ConformanceArgs) -> anyhow::Result<u8> {
-    let spec = match super::run::real_link_spec(a.serial.as_deref(), a.can.as_deref()) {
+    let spec = match crate::cli::run::real_link_spec(a.serial.as_deref(), a.can.as_deref()) {
         Ok(spec) => spec,
         Err(e) => {
             eprintln!("error: {e:#}");

@@ -1,10 +1,12 @@
 //! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
 //! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
 
-use crate::analysis::export::{export_csv, ExportError, ExportReport};
-use crate::analysis::output::AtomicFile;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
+use pumpbench_analysis::export::export_csv;
+use pumpbench_analysis::export::ExportError;
+use pumpbench_analysis::export::ExportReport;
+use pumpbench_record::output::AtomicFile;
 use std::path::PathBuf;
 
 /// Output formats.
@@ -39,8 +41,8 @@ pub struct ExportArgs {
 
 /// Runs `pumpbench export`.
 pub fn run(a: ExportArgs) -> Result<u8> {
-    let files = super::fit::expand_recordings(&a.files)?;
-    let runs = crate::service::inputs::group_runs(&files);
+    let files = crate::cli::fit::expand_recordings(&a.files)?;
+    let runs = pumpbench_record::inputs::group_runs(&files);
     let [parts] = runs.as_slice() else {
         bail!(
             "{} runs given ({}): export takes one run, a file or the parts of one split recording",
@@ -59,7 +61,7 @@ pub fn run(a: ExportArgs) -> Result<u8> {
     if a.output.as_os_str() != "-" {
         let inputs: Vec<(&str, &std::path::Path)> =
             files.iter().map(|f| ("FILE", f.as_path())).collect();
-        super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+        crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
     let Format::Csv = a.format;
     let report = if a.output.as_os_str() == "-" {

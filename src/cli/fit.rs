@@ -2,12 +2,19 @@
 //! resistances, the throttle area) to recordings' measured Q(t), with standard errors and
 //! 95 % intervals; several recordings are fitted jointly, or each on its own (`--each`).
 
-use crate::analysis::output::write_text;
-use crate::fit::config::{pump_from_toml, pump_toml};
-use crate::fit::{default_threads, fit_joint, fitted_pump, Dataset, FitParam, FitReport, Method};
-use crate::model::pump::Pump;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_analysis::fit::config::pump_from_toml;
+use pumpbench_analysis::fit::config::pump_toml;
+use pumpbench_analysis::fit::default_threads;
+use pumpbench_analysis::fit::fit_joint;
+use pumpbench_analysis::fit::fitted_pump;
+use pumpbench_analysis::fit::Dataset;
+use pumpbench_analysis::fit::FitParam;
+use pumpbench_analysis::fit::FitReport;
+use pumpbench_analysis::fit::Method;
+use pumpbench_model::pump::Pump;
+use pumpbench_record::output::write_text;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -167,7 +174,7 @@ pub fn run(a: FitArgs) -> Result<u8> {
         if let Some(c) = &a.config {
             inputs.push(("--config", c.as_path()));
         }
-        super::paths::refuse_clashes(
+        crate::cli::paths::refuse_clashes(
             &inputs,
             &[
                 ("--output", a.output.as_deref()),
@@ -190,11 +197,11 @@ pub fn run(a: FitArgs) -> Result<u8> {
         None => None,
     };
     // The parts of a split recording are one run (one dataset, named after part 0).
-    let runs = crate::service::inputs::group_runs(&files);
+    let runs = pumpbench_record::inputs::group_runs(&files);
     let files: Vec<PathBuf> = runs.iter().map(|r| r[0].clone()).collect();
     let mut loaded = Vec::with_capacity(runs.len());
     for run in &runs {
-        let mut data = crate::service::inputs::load_inputs_set(run)?;
+        let mut data = pumpbench_record::inputs::load_inputs_set(run)?;
         if let Some(w) = &data.warning {
             eprintln!("warning: {w}");
         }
@@ -231,14 +238,14 @@ pub fn run(a: FitArgs) -> Result<u8> {
             }),
         })
         .collect();
-    let settings = crate::fit::Settings::new(a.method.into(), a.max_evaluations);
+    let settings = pumpbench_analysis::fit::Settings::new(a.method.into(), a.max_evaluations);
     #[allow(clippy::disallowed_methods)] // reports the fit's wall time
     let started = std::time::Instant::now();
     if a.each {
         let n = datasets.len();
         let per = (threads / n.max(1)).max(1);
-        let results = crate::fit::parallel_map(n, threads.min(n), |i| {
-            crate::fit::fit_joint(
+        let results = pumpbench_analysis::fit::parallel_map(n, threads.min(n), |i| {
+            pumpbench_analysis::fit::fit_joint(
                 std::slice::from_ref(&datasets[i]),
                 &params,
                 a.q_av_weight,

@@ -2,13 +2,17 @@
 //! --output OUT.mcap`: an oscilloscope capture (Tektronix MSO/DPO CSV, or plain CSV) as a
 //! recording for `replay`, `fit` and `plot`.
 
-use crate::analysis::import::{
-    import, parse_balance_lines, parse_capture, write_recording, ImportSpec, QavSource,
-};
-use crate::model::constants::M3_PER_UL;
-use crate::model::pump::{Preset, Pump};
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_analysis::import::import;
+use pumpbench_analysis::import::parse_balance_lines;
+use pumpbench_analysis::import::parse_capture;
+use pumpbench_analysis::import::write_recording;
+use pumpbench_analysis::import::ImportSpec;
+use pumpbench_analysis::import::QavSource;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -94,7 +98,7 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         if let Some(c) = &a.config {
             inputs.push(("--config", c.as_path()));
         }
-        super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+        crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
     if a.output.exists() && !a.overwrite {
         bail!(
@@ -124,7 +128,7 @@ pub fn run(a: ImportArgs) -> Result<u8> {
     let mut pump = Pump::preset(a.pump);
     if let Some(p) = &a.config {
         let t = std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?;
-        pump = crate::fit::config::pump_from_toml(&t, &pump)
+        pump = pumpbench_analysis::fit::config::pump_from_toml(&t, &pump)
             .with_context(|| format!("--config {}", p.display()))?;
     }
     let q_av = match (&a.q_av_ul_s, &a.balance) {

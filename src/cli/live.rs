@@ -1,12 +1,17 @@
 //! The live view's flags (`--live`, `--live-control`, `--live-rate-hz`, `--live-window-s`,
 //! `--foxglove`) for `run` and `replay`, and starting its servers.
 
-use crate::live::foxglove::{FoxgloveServer, FoxgloveSubscriber};
-use crate::live::server::Control;
-use crate::live::{new_token, LiveOptions, LiveServer, NoteInbox, ViewSettings};
-use crate::service::events::Subscriber;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_host_core::events::Subscriber;
+use pumpbench_runtime::live::foxglove::FoxgloveServer;
+use pumpbench_runtime::live::foxglove::FoxgloveSubscriber;
+use pumpbench_runtime::live::new_token;
+use pumpbench_runtime::live::server::Control;
+use pumpbench_runtime::live::LiveOptions;
+use pumpbench_runtime::live::LiveServer;
+use pumpbench_runtime::live::NoteInbox;
+use pumpbench_runtime::live::ViewSettings;
 use std::net::SocketAddr;
 use tokio_util::sync::CancellationToken;
 
@@ -167,8 +172,8 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
     let addr = parse_addr("--live", text)?;
     let view = view_settings(a, 6, 1.0)?;
     let stop = CancellationToken::new();
-    let _signal = super::run::listen_for_signals(stop.clone());
-    crate::live::player::serve_replay(
+    let _signal = crate::cli::run::listen_for_signals(stop.clone());
+    pumpbench_runtime::live::player::serve_replay(
         file,
         LiveOptions {
             addr,

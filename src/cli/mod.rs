@@ -23,6 +23,8 @@ macro_rules! out {
 }
 
 pub mod conformance;
+#[cfg(test)]
+mod disk_space_tests;
 pub mod export;
 pub mod fit;
 pub mod import;

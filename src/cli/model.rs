@@ -1,13 +1,23 @@
 //! `pumpbench model`: the paper's model at the design stage.
 
-use crate::model::constants::{M3_PER_UL, PA_PER_KPA};
-use crate::model::modes::LoadCoefficient;
-use crate::model::pump::{ConfigFile, Drive, FlowArea, ModelOptions, Preset, Pump};
-use crate::model::sequence::Sequence;
-use crate::model::sim::{simulate, simulate_streaming, PumpSample, SimResult, SimSettings};
-use crate::model::summary::ModelSummary;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::constants::PA_PER_KPA;
+use pumpbench_model::modes::LoadCoefficient;
+use pumpbench_model::pump::ConfigFile;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::FlowArea;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_model::sim::simulate;
+use pumpbench_model::sim::simulate_streaming;
+use pumpbench_model::sim::PumpSample;
+use pumpbench_model::sim::SimResult;
+use pumpbench_model::sim::SimSettings;
+use pumpbench_model::summary::ModelSummary;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -198,7 +208,7 @@ pub fn run(a: ModelArgs) -> Result<()> {
             .iter()
             .map(|c| ("--config", c.as_path()))
             .collect();
-    super::paths::refuse_clashes(&inputs, &outputs)?;
+    crate::cli::paths::refuse_clashes(&inputs, &outputs)?;
     for (flag, path) in outputs {
         if let Some(p) = path.filter(|p| p.exists() && !a.overwrite) {
             bail!(
@@ -238,7 +248,7 @@ pub fn run(a: ModelArgs) -> Result<()> {
         // does not grow with --cycles.
         let mut csv = match &a.csv {
             Some(path) => {
-                let mut w = crate::analysis::output::AtomicFile::create(path, true)?;
+                let mut w = pumpbench_record::output::AtomicFile::create(path, true)?;
                 writeln!(w, "{WAVEFORM_HEADER}")?;
                 Some((w, path))
             }
@@ -357,7 +367,7 @@ fn write_waveform_row(w: &mut impl Write, s: &PumpSample) -> std::io::Result<()>
 }
 
 fn write_waveforms_csv(path: &Path, r: &SimResult) -> Result<()> {
-    let mut w = crate::analysis::output::AtomicFile::create(path, true)?;
+    let mut w = pumpbench_record::output::AtomicFile::create(path, true)?;
     writeln!(w, "{WAVEFORM_HEADER}")?;
     for s in &r.samples {
         write_waveform_row(&mut w, s)?;
@@ -383,7 +393,7 @@ fn plot_run(path: &Path, s: &ModelSummary, r: &SimResult) -> Result<()> {
         .iter()
         .map(|x| x.membranes[1].q_m3_s / M3_PER_UL)
         .collect();
-    let data = super::plot::PlotData {
+    let data = crate::cli::plot::PlotData {
         t_s: &t,
         pressures_kpa: [&p[0], &p[1], &p[2]],
         flows_ul_s: vec![("Q_out", &q_out), ("Q_in", &q_in), ("Q_chamber", &q_c)],
@@ -392,7 +402,7 @@ fn plot_run(path: &Path, s: &ModelSummary, r: &SimResult) -> Result<()> {
         "pump {}: p0 = {} kPa, f = {} Hz, Q_av = {:.3} µL/s",
         s.settings.pump, s.settings.p0_kpa, s.settings.freq_hz, s.q_av_ul_s
     );
-    super::plot::write_plot(path, &title, &data)
+    crate::cli::plot::write_plot(path, &title, &data)
         .with_context(|| format!("writing plot {}", path.display()))
 }
 
@@ -487,7 +497,7 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
     }
     eprintln!();
     if let Some(path) = &a.csv {
-        let mut w = crate::analysis::output::AtomicFile::create(path, true)?;
+        let mut w = pumpbench_record::output::AtomicFile::create(path, true)?;
         writeln!(
             w,
             "p0_kpa,freq_hz,q_av_ul_s,q_out_peak_ul_s,q_out_min_ul_s,stroke_nl"

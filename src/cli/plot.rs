@@ -4,10 +4,10 @@
 //! Text is rendered with the system's fonts through fontconfig/FreeType (plotters' `ttf`
 //! feature), so a machine needs at least one font installed (Debian: `fonts-dejavu-core`).
 
-use crate::analysis::figures::runs;
 use anyhow::{anyhow, bail, Context};
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use pumpbench_analysis::figures::runs;
 use std::ops::Range;
 use std::path::Path;
 
@@ -59,7 +59,7 @@ pub fn write_plot(path: &Path, title: &str, series: &PlotData) -> anyhow::Result
     check(series)?;
     // The extension stays last: it chooses the image format.
     let temp =
-        crate::analysis::output::temp_beside(&path.with_extension(""), &format!("tmp.{ext}"));
+        pumpbench_record::output::temp_beside(&path.with_extension(""), &format!("tmp.{ext}"));
     match write_plot_at(&temp, title, series) {
         Ok(()) => {
             std::fs::rename(&temp, path).with_context(|| format!("cannot write {}", path.display()))
@@ -325,7 +325,7 @@ mod tests {
     }
 
     fn temp_dir(tag: &str) -> PathBuf {
-        let nanos = crate::record::Nanos::now_unix().0;
+        let nanos = pumpbench_host_core::Nanos::now_unix().0;
         let dir = std::env::temp_dir().join(format!(
             "pumpbench-plot-{tag}-{}-{nanos}",
             std::process::id()

@@ -6,13 +6,19 @@
 //! against run time, the residual and the balance's rolling slope (one run: a file, the
 //! parts of a split recording or their folder).
 
-use crate::analysis::figures::{draw_cycle, draw_qav, fold_cycle, QavCurve, QavPoint};
-use crate::fit::config::pump_from_toml;
-use crate::model::constants::M3_PER_UL;
-use crate::model::pump::{Drive, Pump};
-use crate::model::sim::{simulate, SimSettings};
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_analysis::figures::draw_cycle;
+use pumpbench_analysis::figures::draw_qav;
+use pumpbench_analysis::figures::fold_cycle;
+use pumpbench_analysis::figures::QavCurve;
+use pumpbench_analysis::figures::QavPoint;
+use pumpbench_analysis::fit::config::pump_from_toml;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sim::simulate;
+use pumpbench_model::sim::SimSettings;
 use std::path::PathBuf;
 
 /// Arguments of `pumpbench plot`.
@@ -31,7 +37,7 @@ pub struct PlotArgs {
     #[arg(long, conflicts_with = "fit")]
     pub trend: bool,
     /// With --trend: the trailing window of the balance's rolling slope, s ([1, 86400]).
-    #[arg(long, value_name = "S", default_value_t = crate::analysis::trend::DEFAULT_WINDOW_S, requires = "trend")]
+    #[arg(long, value_name = "S", default_value_t = pumpbench_analysis::trend::DEFAULT_WINDOW_S, requires = "trend")]
     pub window_s: f64,
     /// The image: `.png` or `.svg`.
     #[arg(long)]
@@ -56,9 +62,9 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         if let Some(f) = &a.fit {
             inputs.push(("--fit", f.as_path()));
         }
-        super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+        crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
-    let files = super::fit::expand_recordings(&a.files)?;
+    let files = crate::cli::fit::expand_recordings(&a.files)?;
     if a.trend {
         return trend(&a, &files);
     }
@@ -89,7 +95,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
                 files.len()
             );
         }
-        let data = crate::service::inputs::load_inputs(&files[0])?;
+        let data = pumpbench_record::inputs::load_inputs(&files[0])?;
         let fp = fitted(&data.cfg.pump)?;
         let folded = fold_cycle(&data.cfg, &data.inputs, fp.as_ref())
             .with_context(|| format!("folding {}", files[0].display()))?;
@@ -110,14 +116,18 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         return Ok(0);
     }
     let mut points = Vec::new();
-    let mut groups_f: Vec<(String, f64, Pump, crate::service::core::CoreConfig)> = Vec::new();
-    let mut groups_p: Vec<(String, f64, Pump, crate::service::core::CoreConfig)> = Vec::new();
+    let mut groups_f: Vec<(String, f64, Pump, pumpbench_host_core::core::CoreConfig)> = Vec::new();
+    let mut groups_p: Vec<(String, f64, Pump, pumpbench_host_core::core::CoreConfig)> = Vec::new();
     let mut f_all = Vec::new();
     let mut p_all = Vec::new();
     for f in &files {
-        let data = crate::service::inputs::load_inputs(f)?;
-        let s = crate::fit::series::replay_summary(&data.cfg, &data.cfg.pump, &data.inputs)
-            .with_context(|| format!("replaying {}", f.display()))?;
+        let data = pumpbench_record::inputs::load_inputs(f)?;
+        let s = pumpbench_analysis::fit::series::replay_summary(
+            &data.cfg,
+            &data.cfg.pump,
+            &data.inputs,
+        )
+        .with_context(|| format!("replaying {}", f.display()))?;
         let Some(q) = s.q_av_balance_ul_s else {
             eprintln!(
                 "warning: {}: no Q_av (no balance readings); left out",
@@ -168,24 +178,25 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             .collect::<Vec<f64>>()
     };
     let which = if a.fit.is_some() { "fitted" } else { "nominal" };
-    let curve = |pump: &Pump, cfg: &crate::service::core::CoreConfig, p0_kpa: f64, f_hz: f64| {
-        let drive = Drive {
-            p0_pa: p0_kpa * 1e3,
-            freq_hz: f_hz,
-            sequence: cfg.drive.sequence.clone(),
+    let curve =
+        |pump: &Pump, cfg: &pumpbench_host_core::core::CoreConfig, p0_kpa: f64, f_hz: f64| {
+            let drive = Drive {
+                p0_pa: p0_kpa * 1e3,
+                freq_hz: f_hz,
+                sequence: cfg.drive.sequence.clone(),
+            };
+            simulate(
+                pump,
+                &drive,
+                &cfg.options,
+                &SimSettings {
+                    cycles: 3,
+                    settle_cycles: 2,
+                    dt_s: 1e-3,
+                },
+            )
+            .map_or(f64::NAN, |r| r.q_av_m3_s / M3_PER_UL)
         };
-        simulate(
-            pump,
-            &drive,
-            &cfg.options,
-            &SimSettings {
-                cycles: 3,
-                settle_cycles: 2,
-                dt_s: 1e-3,
-            },
-        )
-        .map_or(f64::NAN, |r| r.q_av_m3_s / M3_PER_UL)
-    };
     let by_f: Vec<QavCurve> = groups_f
         .iter()
         .map(|(name, p0, pump, cfg)| {
@@ -232,16 +243,18 @@ pub fn run(a: PlotArgs) -> Result<u8> {
 
 /// `plot --trend`: one run's per-cycle Q_av against run time.
 fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
-    use crate::analysis::trend::{
-        cycle_points, least_squares, read_run, replay_cycles, rolling_balance_ul_s,
-    };
+    use pumpbench_analysis::trend::cycle_points;
+    use pumpbench_analysis::trend::least_squares;
+    use pumpbench_analysis::trend::read_run;
+    use pumpbench_analysis::trend::replay_cycles;
+    use pumpbench_analysis::trend::rolling_balance_ul_s;
     if !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
         bail!(
             "--window-s {} is out of range; allowed [1, 86400] s",
             a.window_s
         );
     }
-    let runs = crate::service::inputs::group_runs(files);
+    let runs = pumpbench_record::inputs::group_runs(files);
     let [run] = runs.as_slice() else {
         bail!(
             "plot --trend draws one run ({} given: {}): a file, or the parts of one split recording",
@@ -264,14 +277,14 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
             read.refused
         );
     }
-    let cfg: Option<crate::service::core::CoreConfig> = read
+    let cfg: Option<pumpbench_host_core::core::CoreConfig> = read
         .run_config
         .as_ref()
         .and_then(|rc| rc.get("core_config"))
         .and_then(|c| serde_json::from_str(c).ok());
     if data.cycles.is_empty() {
         // A recording made before /cycle/qav: recompute it as replay would.
-        let inputs = crate::service::inputs::load_inputs_set(run)?;
+        let inputs = pumpbench_record::inputs::load_inputs_set(run)?;
         if let Some(w) = &inputs.warning {
             eprintln!("warning: {w}");
         }
@@ -285,11 +298,11 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
         );
     }
     let density = match cfg.as_ref().map(|c| c.q_av) {
-        Some(crate::service::core::QavMode::Balance {
+        Some(pumpbench_host_core::core::QavMode::Balance {
             water_density_kg_m3,
             ..
         }) => water_density_kg_m3,
-        _ => crate::model::constants::WATER_DENSITY_20C_KG_M3,
+        _ => pumpbench_model::constants::WATER_DENSITY_20C_KG_M3,
     };
     let slope = rolling_balance_ul_s(&data.balance, &data.gaps, a.window_s, density);
     let residuals: Vec<(f64, f64)> = data
@@ -301,7 +314,7 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
         })
         .collect();
     let line = least_squares(&residuals);
-    let fig = crate::analysis::figures::TrendFigure {
+    let fig = pumpbench_analysis::figures::TrendFigure {
         cycles: cycle_points(&data.cycles),
         balance_slope: slope,
         window_s: a.window_s,
@@ -310,7 +323,7 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
         residual_mean_t_s: line.map_or(0.0, |l| l.2),
     };
     let span_s = data.cycles.last().map_or(0.0, |c| c.t_end_s);
-    let (unit, per) = crate::analysis::trend::time_unit(span_s);
+    let (unit, per) = pumpbench_analysis::trend::time_unit(span_s);
     let title = a.title.clone().unwrap_or_else(|| {
         let name = first
             .file_name()
@@ -326,7 +339,7 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
             None => format!("{name}: Q_av per cycle over {:.1} {unit}", span_s / per),
         }
     });
-    crate::analysis::figures::draw_trend(&a.output, &title, &fig, a.overwrite)?;
+    pumpbench_analysis::figures::draw_trend(&a.output, &title, &fig, a.overwrite)?;
     eprintln!(
         "{} cycles{}, residual trend {} → {}",
         data.cycles.len(),

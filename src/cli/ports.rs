@@ -7,7 +7,8 @@
 
 use anyhow::Context;
 
-use crate::link::serial::{list_ports, PortInfo};
+use pumpbench_runtime::link::serial::list_ports;
+use pumpbench_runtime::link::serial::PortInfo;
 
 /// Arguments of `pumpbench ports`.
 #[derive(Debug, clap::Args)]

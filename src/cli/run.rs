@@ -6,29 +6,46 @@
 //! the --balance), 130 interrupted by SIGINT, 143 by SIGTERM or SIGHUP (the file is
 //! finished first).
 
-use super::model::{build_config, PumpArgs};
-use super::status::StatusLine;
-use crate::link::can::CanSpec;
-use crate::link::serial::{SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD};
-use crate::link::LinkSpec;
-use crate::model::constants::{M3_PER_UL, WATER_DENSITY_20C_KG_M3};
-use crate::model::pump::{ConfigFile, Preset, Pump};
-use crate::model::sequence::Sequence;
-use crate::record::{RecorderOptions, RunMetadata};
-use crate::service::balances::SimBalance;
-use crate::service::core::{CoreConfig, QavMode, Summary};
-use crate::service::events::{Collected, Collector, RunEvent, Subscriber};
-use crate::service::plan::{execute, BalancePlan, ClockKind, RunPlan};
-use crate::service::recording::unix_ns_from_rfc3339;
-use crate::service::sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd};
-use crate::service::session::{line_states, unit_table};
-use crate::signal::calib::CalibratorSettings;
-use crate::signal::chain::SensorChainSettings;
-use crate::signal::sensor::CHANNELS;
-use crate::unit::UnitSettings;
+use crate::cli::model::build_config;
+use crate::cli::model::PumpArgs;
+use crate::cli::status::StatusLine;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
+use pumpbench_bench::sensor::CHANNELS;
+use pumpbench_host_core::core::CoreConfig;
+use pumpbench_host_core::core::QavMode;
+use pumpbench_host_core::core::Summary;
+use pumpbench_host_core::events::Collected;
+use pumpbench_host_core::events::Collector;
+use pumpbench_host_core::events::RunEvent;
+use pumpbench_host_core::events::Subscriber;
+use pumpbench_host_core::sequencer::ReconnectPolicy;
+use pumpbench_host_core::sequencer::SequencerConfig;
+use pumpbench_host_core::sequencer::SessionEnd;
+use pumpbench_host_core::signal::calib::CalibratorSettings;
+use pumpbench_host_core::signal::chain::SensorChainSettings;
+use pumpbench_host_core::table::line_states;
+use pumpbench_host_core::table::unit_table;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::constants::WATER_DENSITY_20C_KG_M3;
+use pumpbench_model::pump::ConfigFile;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::Sequence;
+use pumpbench_record::recording::unix_ns_from_rfc3339;
+use pumpbench_record::RecorderOptions;
+use pumpbench_record::RunMetadata;
+use pumpbench_runtime::balances::SimBalance;
+use pumpbench_runtime::link::can::CanSpec;
+use pumpbench_runtime::link::serial::SerialSpec;
+use pumpbench_runtime::link::serial::DEFAULT_BAUD as SERIAL_DEFAULT_BAUD;
+use pumpbench_runtime::link::LinkSpec;
+use pumpbench_runtime::plan::execute;
+use pumpbench_runtime::plan::BalancePlan;
+use pumpbench_runtime::plan::ClockKind;
+use pumpbench_runtime::plan::RunPlan;
+use pumpbench_unit::UnitSettings;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -151,10 +168,10 @@ pub struct RunArgs {
     pub model: PumpArgs,
     /// The live view (`--live`, `--live-control`, `--foxglove`).
     #[command(flatten)]
-    pub live: super::live::LiveArgs,
+    pub live: crate::cli::live::LiveArgs,
     /// Long runs: split recordings and the disk-space check.
     #[command(flatten)]
-    pub long: super::run_long::LongRunArgs,
+    pub long: crate::cli::run_long::LongRunArgs,
 }
 
 /// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
@@ -235,7 +252,7 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
 }
 
 fn default_output() -> PathBuf {
-    let secs = crate::record::Nanos::now_unix().0 / 1_000_000_000;
+    let secs = pumpbench_host_core::Nanos::now_unix().0 / 1_000_000_000;
     PathBuf::from("recordings-out").join(format!("run-{secs}.mcap"))
 }
 
@@ -289,7 +306,8 @@ fn parse_meta(items: &[String]) -> Result<BTreeMap<String, String>> {
 /// and the line transducers ratiometric at that supply (firmware-protocol/README.md,
 /// "ADC transfer").
 fn sensor_chain(bits: u32, vref_v: f64) -> SensorChainSettings {
-    use crate::signal::sensor::{Adc, PressureSensor};
+    use pumpbench_bench::sensor::Adc;
+    use pumpbench_bench::sensor::PressureSensor;
     SensorChainSettings {
         adc: Adc { bits, vref_v },
         sensor_a: PressureSensor::honeywell_40pc001b(vref_v),
@@ -455,7 +473,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         .copied()
         .or(cfg.freq_hz)
         .unwrap_or(3.0);
-    let drive = crate::model::pump::Drive {
+    let drive = pumpbench_model::pump::Drive {
         p0_pa,
         freq_hz,
         sequence: cfg.sequence.clone(),
@@ -737,7 +755,7 @@ pub(super) fn listen_for_signals(
 pub fn run(a: RunArgs) -> Result<u8> {
     let plan = plan(&a)?;
     let output = plan.first_file();
-    super::paths::refuse_clashes(
+    crate::cli::paths::refuse_clashes(
         &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
         &[
             ("--output", Some(output.as_path())),
@@ -766,7 +784,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
         )));
     }
     let cancel = CancellationToken::new();
-    let (live, live_subscribers) = super::live::start_for_run(
+    let (live, live_subscribers) = crate::cli::live::start_for_run(
         &a.live,
         plan.core.drive.sequence.len(),
         plan.core.drive.freq_hz,
@@ -844,7 +862,7 @@ fn print_result(s: &Summary, json: bool) -> Result<()> {
 
 /// Draws Q(t) measured vs model and the line pressures from the run's own events.
 fn plot_events_to(
-    events: &[(crate::record::Nanos, RunEvent)],
+    events: &[(pumpbench_host_core::Nanos, RunEvent)],
     recording: &std::path::Path,
     plot: &std::path::Path,
 ) -> Result<()> {
@@ -910,12 +928,12 @@ fn plot_series(
         }
     }
     let [t, p0, p1, p2, qm, qo] = &cols;
-    let data = super::plot::PlotData {
+    let data = crate::cli::plot::PlotData {
         t_s: t,
         pressures_kpa: [p0, p1, p2],
         flows_ul_s: vec![("Q measured", qm), ("Q model (outlet)", qo)],
     };
-    super::plot::write_plot(
+    crate::cli::plot::write_plot(
         plot,
         &format!("{}: Q(t) measured vs model", recording.display()),
         &data,

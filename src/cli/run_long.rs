@@ -1,9 +1,11 @@
 //! `run`'s flags for long runs: split recordings (`--split-every`, `--split-size`) and the
 //! disk-space margin (`--disk-margin-mb`).
 
-use crate::service::disk::{estimate_bytes_per_s, DiskPlan, FreeSpaceSource};
-use crate::service::split::SplitPolicy;
 use clap::Args;
+use pumpbench_record::split::SplitPolicy;
+use pumpbench_runtime::disk::estimate_bytes_per_s;
+use pumpbench_runtime::disk::DiskPlan;
+use pumpbench_runtime::disk::FreeSpaceSource;
 use std::time::Duration;
 
 /// Split recordings.
@@ -44,7 +46,7 @@ impl LongRunArgs {
 }
 
 fn parse_split_every(s: &str) -> Result<Duration, String> {
-    let d = super::run::parse_duration(s)?;
+    let d = crate::cli::run::parse_duration(s)?;
     if d < Duration::from_secs(10) {
         return Err(format!("`{s}`: allowed [10 s, 7 days]"));
     }

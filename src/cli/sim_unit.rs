@@ -16,10 +16,18 @@ use firmware_protocol::{HostMsg, UnitMicros, UnitMsg};
 use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
 
-use crate::link::can::{open_can, CanSpec};
-use crate::model::pump::{Preset, Pump};
-use crate::signal::sensor::CHANNELS;
-use crate::unit::{run_unit, serve_stream, Deviation, SimUnit, UnitOutcome, UnitSettings, Unplug};
+use pumpbench_bench::sensor::CHANNELS;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_runtime::link::can::open_can;
+use pumpbench_runtime::link::can::CanSpec;
+use pumpbench_runtime::unit_task::run_unit;
+use pumpbench_runtime::unit_task::serve_stream;
+use pumpbench_runtime::unit_task::UnitOutcome;
+use pumpbench_unit::Deviation;
+use pumpbench_unit::SimUnit;
+use pumpbench_unit::UnitSettings;
+use pumpbench_unit::Unplug;
 
 /// Arguments of `pumpbench sim-unit`.
 #[derive(Debug, Clone, clap::Args)]

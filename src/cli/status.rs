@@ -7,8 +7,12 @@
 //! 5 s instead. Log lines at warning and above are always printed; info lines unless
 //! `--quiet`, which also hides the status line.
 
-use crate::record::Nanos;
-use crate::service::events::{LogLevel, Phase, Progress, RunEvent, Subscriber};
+use pumpbench_host_core::events::LogLevel;
+use pumpbench_host_core::events::Phase;
+use pumpbench_host_core::events::Progress;
+use pumpbench_host_core::events::RunEvent;
+use pumpbench_host_core::events::Subscriber;
+use pumpbench_host_core::Nanos;
 use std::io::{IsTerminal, Write};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 
@@ -165,7 +169,7 @@ fn write_lines(rx: &Receiver<Line>, quiet: bool, tty: bool) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::service::core::Summary;
+    use pumpbench_host_core::core::Summary;
 
     #[test]
     fn the_status_line_fits_80_columns_in_every_phase() {

@@ -1,8 +1,9 @@
 //! `pumpbench young`: the static Young modulus from a table of (p, w0) measurements (paper §2);
-//! the computation is [`crate::analysis::young`], this file reads the flags and prints.
+//! the computation is [`pumpbench_analysis::young`], this file reads the flags and prints.
 
-use crate::analysis::young::{fit_young, parse_table};
 use anyhow::{bail, Context};
+use pumpbench_analysis::young::fit_young;
+use pumpbench_analysis::young::parse_table;
 use serde::Serialize;
 use std::path::PathBuf;
 

@@ -1,7 +1,7 @@
 //! Building damaged and hostile recordings in a test: the chunks of a file, and a copy
 //! of a recording with its metadata and messages edited.
 
-use pumpbench::record::Recording;
+use pumpbench_record::Recording;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -1,0 +1,430 @@
+//! Export of recorded topics to CSV, row by row (the file is held in memory, up to the
+//! reader's 2 GiB limit; the rows are decoded and written one message at a time), at the
+//! recorded rate: one row per message, except `/unit/raw_batch`, which becomes one row per
+//! sample time with a column per channel.
+//!
+//! Messages are read as generic JSON, so absent fields (e.g. `q_ul_s` of an uncalibrated
+//! sample) give empty cells and topics this version does not know are exported by
+//! flattening their fields. Times are the messages' own `t_s` / `t_unit_us` fields, never
+//! the MCAP log time. With several topics, the first column is `topic` and the others are
+//! the union of the topics' columns (empty where a topic has no such column).
+
+use pumpbench_record::reader::RecordedMessage;
+use pumpbench_record::salvage::read_bounded;
+use pumpbench_record::salvage::Item;
+use pumpbench_record::salvage::ReadLimits;
+use pumpbench_record::salvage::Walker;
+use pumpbench_record::ReadError;
+use pumpbench_record::Topic;
+use serde_json::Value;
+use std::io::Write;
+use std::path::Path;
+
+/// The columns of a known topic: (CSV header, JSON pointer into the message).
+fn known_columns(topic: &str) -> Option<Vec<(&'static str, &'static str)>> {
+    let t = Topic::from_name(topic)?;
+    Some(match t {
+        Topic::SignalDeltaP => vec![
+            ("t_s", "/t_s"),
+            ("p_a_pa", "/p_a_pa"),
+            ("p_b_pa", "/p_b_pa"),
+            ("delta_p_pa", "/delta_p_pa"),
+        ],
+        Topic::SignalQMeasured => vec![
+            ("t_s", "/t_s"),
+            ("q_ul_s", "/q_ul_s"),
+            ("calibrated", "/calibrated"),
+        ],
+        Topic::ModelQ => vec![
+            ("t_s", "/t_s"),
+            ("q_out_ul_s", "/q_out_ul_s"),
+            ("q_in_ul_s", "/q_in_ul_s"),
+            ("q_v1_ul_s", "/q_v1_ul_s"),
+            ("q_c_ul_s", "/q_c_ul_s"),
+            ("q_v2_ul_s", "/q_v2_ul_s"),
+        ],
+        Topic::LinesPressure => vec![
+            ("t_s", "/t_s"),
+            ("measured_v1_kpa", "/measured_kpa/0"),
+            ("measured_c_kpa", "/measured_kpa/1"),
+            ("measured_v2_kpa", "/measured_kpa/2"),
+            ("model_v1_kpa", "/model_kpa/0"),
+            ("model_c_kpa", "/model_kpa/1"),
+            ("model_v2_kpa", "/model_kpa/2"),
+        ],
+        Topic::UnitStep => vec![
+            ("t_unit_us", "/t_unit_us"),
+            ("step_index", "/step_index"),
+            ("cycle_index", "/cycle_index"),
+            ("v1_state", "/lines/v1_state"),
+            ("c_state", "/lines/c_state"),
+            ("v2_state", "/lines/v2_state"),
+        ],
+        Topic::BalanceReading => vec![
+            ("t_s", "/t_s"),
+            ("mass_g", "/mass_g"),
+            ("stable", "/stable"),
+            ("raw_line", "/raw_line"),
+        ],
+        // Optional fields have their columns even where the first records omit them.
+        Topic::CycleQav => vec![
+            ("t_s", "/t_s"),
+            ("cycle_index", "/cycle_index"),
+            ("t_start_s", "/t_start_s"),
+            ("t_end_s", "/t_end_s"),
+            ("samples", "/samples"),
+            ("q_av_measured_ul_s", "/q_av_measured_ul_s"),
+            ("q_av_balance_ul_s", "/q_av_balance_ul_s"),
+            ("q_av_model_ul_s", "/q_av_model_ul_s"),
+            ("residual_ul_s", "/residual_ul_s"),
+        ],
+        _ => return None,
+    })
+}
+
+/// How one topic becomes columns.
+#[derive(Debug, Clone, PartialEq)]
+enum Layout {
+    /// One row per message: (header, JSON pointer).
+    Fields(Vec<(String, String)>),
+    /// `/unit/raw_batch`: t_unit_us, sequence, ch0_counts … per sample.
+    Raw { channels: usize },
+    /// `/signal/volts`: t_s, ch0_v … (one per enabled channel).
+    Volts { channels: usize },
+}
+
+impl Layout {
+    fn headers(&self) -> Vec<String> {
+        match self {
+            Layout::Fields(f) => f.iter().map(|(h, _)| h.clone()).collect(),
+            Layout::Raw { channels } => ["t_unit_us".to_string(), "sequence".to_string()]
+                .into_iter()
+                .chain((0..*channels).map(|c| format!("ch{c}_counts")))
+                .collect(),
+            Layout::Volts { channels } => std::iter::once("t_s".to_string())
+                .chain((0..*channels).map(|c| format!("ch{c}_v")))
+                .collect(),
+        }
+    }
+}
+
+/// Flattens an unknown message into (header, pointer) pairs: nested keys joined by `_`,
+/// array elements suffixed with their index.
+fn flatten(prefix: &str, pointer: &str, v: &Value, out: &mut Vec<(String, String)>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                let name = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}_{k}")
+                };
+                flatten(&name, &format!("{pointer}/{k}"), x, out);
+            }
+        }
+        Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                flatten(&format!("{prefix}_{i}"), &format!("{pointer}/{i}"), x, out);
+            }
+        }
+        _ => out.push((prefix.to_string(), pointer.to_string())),
+    }
+}
+
+fn layout_from(topic: &str, first: &Value) -> Layout {
+    match topic {
+        "/unit/raw_batch" => Layout::Raw {
+            channels: first
+                .get("channel_count")
+                .and_then(Value::as_u64)
+                .unwrap_or(0) as usize,
+        },
+        "/signal/volts" => Layout::Volts {
+            channels: first
+                .get("volts")
+                .and_then(Value::as_array)
+                .map_or(0, Vec::len),
+        },
+        _ => match known_columns(topic) {
+            Some(c) => Layout::Fields(
+                c.into_iter()
+                    .map(|(h, p)| (h.to_string(), p.to_string()))
+                    .collect(),
+            ),
+            None => {
+                let mut out = Vec::new();
+                flatten("", "", first, &mut out);
+                Layout::Fields(out)
+            }
+        },
+    }
+}
+
+/// What an export did.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct ExportReport {
+    /// Rows written (after the header).
+    pub rows: u64,
+    /// Messages read per exported topic.
+    pub messages: std::collections::BTreeMap<String, u64>,
+    /// The file was unfinished: it ended here (bytes read, error); rows up to there were
+    /// written.
+    pub truncated: Option<String>,
+    /// Messages that were not valid JSON objects (skipped).
+    pub undecodable: u64,
+    /// What was wrong with the file (None: intact): chunks skipped, run time lost.
+    pub damage: Option<pumpbench_record::inputs::DamageReport>,
+}
+
+/// Why an export failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ExportError {
+    /// The recording could not be opened.
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// None of the topics is in the recording.
+    #[error("topic {topic} is not in the recording; it has: {}", have.join(", "))]
+    NoSuchTopic {
+        /// The topic asked for.
+        topic: String,
+        /// The recording's topics.
+        have: Vec<String>,
+    },
+    /// Writing the output failed.
+    #[error("writing the CSV: {0}")]
+    Write(#[from] std::io::Error),
+}
+
+fn cell(v: Option<&Value>, out: &mut String) {
+    match v {
+        None | Some(Value::Null) => {}
+        Some(Value::Bool(b)) => out.push_str(if *b { "true" } else { "false" }),
+        Some(Value::Number(n)) => out.push_str(&n.to_string()),
+        Some(Value::String(s)) => {
+            if s.contains([',', '"', '\n', '\r']) {
+                out.push('"');
+                out.push_str(&s.replace('"', "\"\""));
+                out.push('"');
+            } else {
+                out.push_str(s);
+            }
+        }
+        Some(other) => {
+            let s = other.to_string();
+            out.push('"');
+            out.push_str(&s.replace('"', "\"\""));
+            out.push('"');
+        }
+    }
+}
+
+/// Streams `topics` of the recording at `path` to `out` as CSV. Two passes over the file:
+/// the first (which stops as soon as every topic has been seen) fixes the columns.
+pub fn export_csv(
+    path: &Path,
+    topics: &[String],
+    out: &mut impl Write,
+) -> Result<ExportReport, ExportError> {
+    // Pass 1: the first message of every topic.
+    let mut layouts: Vec<Option<Layout>> = vec![None; topics.len()];
+    let mut seen_topics = std::collections::BTreeSet::new();
+    let limits = ReadLimits::default();
+    let bytes = read_bounded(path, &limits)?;
+    let limit_err = |source| ReadError::Limit {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut first = Walker::new(&bytes, limits);
+    while let Some(item) = first.next_item().map_err(limit_err)? {
+        let Item::Message(raw) = item else { continue };
+        let Some(topic) = first.topic_of(raw.channel_id) else {
+            continue;
+        };
+        seen_topics.insert(topic.to_string());
+        if let Some(i) = topics.iter().position(|t| t == topic) {
+            if layouts[i].is_none() {
+                if let Ok(v) = serde_json::from_slice::<Value>(&raw.data) {
+                    layouts[i] = Some(layout_from(topic, &v));
+                }
+            }
+        }
+        if layouts.iter().all(Option::is_some) {
+            break;
+        }
+    }
+    for c in first.channels() {
+        seen_topics.insert(c.topic);
+    }
+    for (i, t) in topics.iter().enumerate() {
+        if layouts[i].is_none() && !seen_topics.contains(t) {
+            return Err(ExportError::NoSuchTopic {
+                topic: t.clone(),
+                have: seen_topics.into_iter().collect(),
+            });
+        }
+    }
+    // A topic with a channel but no message: its known columns (or none).
+    let layouts: Vec<Layout> = layouts
+        .into_iter()
+        .zip(topics)
+        .map(|(l, t)| l.unwrap_or_else(|| layout_from(t, &Value::Null)))
+        .collect();
+    let multi = topics.len() > 1;
+    // The union of headers, in topic order; each topic's columns mapped into it.
+    let mut header: Vec<String> = Vec::new();
+    let mut maps: Vec<Vec<usize>> = Vec::new();
+    for l in &layouts {
+        let mut m = Vec::new();
+        for h in l.headers() {
+            let at = header.iter().position(|x| *x == h).unwrap_or_else(|| {
+                header.push(h.clone());
+                header.len() - 1
+            });
+            m.push(at);
+        }
+        maps.push(m);
+    }
+    let mut line = String::new();
+    if multi {
+        line.push_str("topic,");
+    }
+    line.push_str(&header.join(","));
+    line.push('\n');
+    out.write_all(line.as_bytes())?;
+    let mut report = ExportReport::default();
+    let mut walk = Walker::new(&bytes, limits);
+    let mut metadata = std::collections::BTreeMap::new();
+    let mut cells: Vec<String> = vec![String::new(); header.len()];
+    while let Some(item) = walk.next_item().map_err(limit_err)? {
+        let raw = match item {
+            Item::Message(raw) => raw,
+            Item::Metadata(name, map) => {
+                metadata.insert(name, map);
+                continue;
+            }
+        };
+        let Some(topic) = walk
+            .topic_of(raw.channel_id)
+            .or_else(|| first.topic_of(raw.channel_id))
+            .map(str::to_string)
+        else {
+            continue;
+        };
+        let m = RecordedMessage {
+            topic,
+            sequence: raw.sequence,
+            log_time: pumpbench_host_core::Nanos(raw.log_time),
+            publish_time: pumpbench_host_core::Nanos(raw.publish_time),
+            data: raw.data,
+        };
+        let Some(i) = topics.iter().position(|t| *t == m.topic) else {
+            continue;
+        };
+        *report.messages.entry(m.topic.clone()).or_default() += 1;
+        let Ok(v) = serde_json::from_slice::<Value>(&m.data) else {
+            report.undecodable += 1;
+            continue;
+        };
+        let mut emit = |cells: &mut Vec<String>, out: &mut dyn Write| -> std::io::Result<()> {
+            line.clear();
+            if multi {
+                line.push_str(&m.topic);
+                line.push(',');
+            }
+            for (k, c) in cells.iter_mut().enumerate() {
+                if k > 0 {
+                    line.push(',');
+                }
+                line.push_str(c);
+                c.clear();
+            }
+            line.push('\n');
+            report.rows += 1;
+            out.write_all(line.as_bytes())
+        };
+        match &layouts[i] {
+            Layout::Fields(f) => {
+                for ((_, p), &col) in f.iter().zip(&maps[i]) {
+                    cell(v.pointer(p), &mut cells[col]);
+                }
+                emit(&mut cells, out)?;
+            }
+            Layout::Volts { channels } => {
+                cell(v.get("t_s"), &mut cells[maps[i][0]]);
+                for c in 0..*channels {
+                    cell(
+                        v.pointer(&format!("/volts/{c}")),
+                        &mut cells[maps[i][1 + c]],
+                    );
+                }
+                emit(&mut cells, out)?;
+            }
+            Layout::Raw { channels } => {
+                let cc = v.get("channel_count").and_then(Value::as_u64).unwrap_or(0) as usize;
+                let (Some(t0), Some(dt), Some(counts)) = (
+                    v.get("t0_us").and_then(Value::as_u64),
+                    v.get("dt_us").and_then(Value::as_u64),
+                    v.get("counts").and_then(Value::as_array),
+                ) else {
+                    report.undecodable += 1;
+                    continue;
+                };
+                if cc == 0 {
+                    continue;
+                }
+                for (k, sample) in counts.chunks(cc).enumerate() {
+                    cells[maps[i][0]].push_str(&(t0 + k as u64 * dt).to_string());
+                    cell(v.get("sequence"), &mut cells[maps[i][1]]);
+                    for c in 0..(*channels).min(sample.len()) {
+                        cell(Some(&sample[c]), &mut cells[maps[i][2 + c]]);
+                    }
+                    emit(&mut cells, out)?;
+                }
+            }
+        }
+    }
+    let damage = walk.finish();
+    if !damage.is_intact() {
+        let start = metadata
+            .get(pumpbench_record::METADATA_RUN_CONFIG)
+            .and_then(|rc| rc.get("start_time_unix_ns"))
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0u64);
+        report.truncated = damage.truncated.clone();
+        report.damage = Some(pumpbench_record::inputs::DamageReport::from_damage(
+            &damage, start,
+        ));
+    }
+    out.flush()?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn unknown_messages_are_flattened_with_their_paths() {
+        let v = json!({"t_s": 1.0, "a": {"b_kpa": 2}, "arr": [1, 2]});
+        let mut out = Vec::new();
+        flatten("", "", &v, &mut out);
+        let names: Vec<&str> = out.iter().map(|(h, _)| h.as_str()).collect();
+        assert_eq!(names, ["a_b_kpa", "arr_0", "arr_1", "t_s"]);
+        assert_eq!(v.pointer(&out[2].1), Some(&json!(2)));
+    }
+
+    #[test]
+    fn cells_quote_what_csv_needs_and_leave_absent_values_empty() {
+        let mut s = String::new();
+        cell(Some(&json!("a,\"b\"")), &mut s);
+        assert_eq!(s, "\"a,\"\"b\"\"\"");
+        s.clear();
+        cell(None, &mut s);
+        cell(Some(&Value::Null), &mut s);
+        assert_eq!(s, "");
+        cell(Some(&json!(true)), &mut s);
+        assert_eq!(s, "true");
+    }
+}

@@ -1,0 +1,910 @@
+//! Fitting the model's parameters to a recording: the RMS of measured − model Q(t) over the
+//! steady whole cycles (the same samples `run` reports as `q_rms_diff_ul_s`), as a replay of
+//! the host core with trial parameters would compute it, plus the weighted Q_av mismatch
+//! ([`objective`]), is minimised over x = ln(parameter / nominal), so every parameter stays
+//! positive and steps are relative. The host core is replayed once per recording, recording
+//! what it does with its model; each evaluation then runs only the model of the trial pump
+//! over that trace ([`series::Prepared`], [`pumpbench_host_core::trace`]).
+//!
+//! The solver ([`Method`]): by default Levenberg–Marquardt on the residual vector whose
+//! squares sum to the objective ([`levenberg_marquardt`]; each evaluation gives all the
+//! residuals, so a Gauss–Newton step converges in a few iterations of p + 1 evaluations, the
+//! Jacobian's p columns in parallel), started from the nominal pump; when it does not
+//! converge, the Nelder–Mead simplex ([`nelder_mead`], the method before it) goes on from
+//! its best point with the rest of the budget. `Method::NelderMead` is the simplex alone.
+//! The standard errors come from their own central-difference Jacobian at the fitted point
+//! ([`uncertainty`], below in [`fit_joint`]).
+
+pub mod config;
+pub mod levenberg_marquardt;
+pub mod nelder_mead;
+pub mod series;
+pub mod simulated;
+pub mod uncertainty;
+
+use pumpbench_host_core::core::CoreConfig;
+use pumpbench_host_core::core::CoreError;
+use pumpbench_host_core::core::Summary;
+use pumpbench_model::pump::ParamError;
+use pumpbench_model::pump::Pump;
+use pumpbench_record::inputs::CoreInput;
+
+/// A parameter `fit` can vary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FitParam {
+    /// Young modulus E of the membranes.
+    YoungsModulus,
+    /// Viscosity η (Kelvin–Voigt).
+    Viscosity,
+    /// Hydraulic resistance of the chamber's channel section.
+    RHydChamber,
+    /// Hydraulic resistance of both valves' channel sections.
+    RHydValve,
+    /// Throttle area S̃ of the pneumatic lines.
+    ThrottleArea,
+}
+
+impl FitParam {
+    /// Every parameter, in the order of `--params` help.
+    pub const ALL: [FitParam; 5] = [
+        FitParam::YoungsModulus,
+        FitParam::Viscosity,
+        FitParam::RHydChamber,
+        FitParam::RHydValve,
+        FitParam::ThrottleArea,
+    ];
+
+    /// The name on the command line and in JSON.
+    pub const fn name(self) -> &'static str {
+        match self {
+            FitParam::YoungsModulus => "e_kpa",
+            FitParam::Viscosity => "eta_kpa_s",
+            FitParam::RHydChamber => "r_hyd_chamber_pa_s_per_mm3",
+            FitParam::RHydValve => "r_hyd_valve_pa_s_per_mm3",
+            FitParam::ThrottleArea => "throttle_area_mm2",
+        }
+    }
+
+    /// The parameter named `name` (as [`FitParam::name`], or with dashes as in the
+    /// `model` flags: `e-kpa`).
+    pub fn parse(name: &str) -> Option<FitParam> {
+        let n = name.trim().replace('-', "_");
+        FitParam::ALL.into_iter().find(|p| p.name() == n)
+    }
+
+    /// Factor from SI to the unit in the name.
+    pub const fn display_per_si(self) -> f64 {
+        match self {
+            FitParam::YoungsModulus | FitParam::Viscosity => 1e-3,
+            FitParam::RHydChamber | FitParam::RHydValve => 1e-9,
+            FitParam::ThrottleArea => 1e6,
+        }
+    }
+
+    /// The value in `pump`, SI.
+    pub fn get(self, pump: &Pump) -> f64 {
+        match self {
+            FitParam::YoungsModulus => pump.material.youngs_modulus_pa,
+            FitParam::Viscosity => pump.material.viscosity_pa_s,
+            FitParam::RHydChamber => pump.membranes[1].r_hyd_pa_s_per_m3,
+            FitParam::RHydValve => pump.membranes[0].r_hyd_pa_s_per_m3,
+            FitParam::ThrottleArea => pump.pneumatics.throttle_area_m2,
+        }
+    }
+
+    /// Sets the value in `pump`, SI.
+    pub fn set(self, pump: &mut Pump, v: f64) {
+        match self {
+            FitParam::YoungsModulus => pump.material.youngs_modulus_pa = v,
+            FitParam::Viscosity => pump.material.viscosity_pa_s = v,
+            FitParam::RHydChamber => pump.membranes[1].r_hyd_pa_s_per_m3 = v,
+            FitParam::RHydValve => {
+                pump.membranes[0].r_hyd_pa_s_per_m3 = v;
+                pump.membranes[2].r_hyd_pa_s_per_m3 = v;
+            }
+            FitParam::ThrottleArea => pump.pneumatics.throttle_area_m2 = v,
+        }
+    }
+}
+
+/// Why a fit could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum FitError {
+    /// No parameter to vary.
+    #[error("no parameter to fit; give one or more of {}", names())]
+    NoParameters,
+    /// A parameter given twice.
+    #[error("parameter {0} is given twice")]
+    Duplicate(&'static str),
+    /// A nominal value that cannot be varied relatively.
+    #[error("cannot fit {name}: its nominal value {value} is not positive (the fit varies ln(value/nominal))")]
+    NotPositive {
+        /// The parameter.
+        name: &'static str,
+        /// Its nominal value in its unit.
+        value: f64,
+    },
+    /// The recording gives nothing to compare.
+    #[error("the recording has no calibrated samples in steady whole cycles to fit against (Q_av unknown, or the run too short)")]
+    NothingToFit,
+    /// No recording given.
+    #[error("no recording to fit")]
+    NoRecordings,
+    /// A fitted parameter's nominal value differs between recordings fitted jointly.
+    #[error("cannot fit {name} jointly: its nominal value is {first} in the first recording and {other} in {label}; fit recordings of the same nominal pump together (or give --config)")]
+    NominalsDiffer {
+        /// The parameter.
+        name: &'static str,
+        /// Its nominal value in the first recording.
+        first: f64,
+        /// … in the other one.
+        other: f64,
+        /// That recording.
+        label: String,
+    },
+    /// The compared samples changed between the Jacobian's replays.
+    #[error("{0}: the compared samples differ between nearby parameter values (calibration unstable); no standard errors")]
+    Unstable(String),
+    /// The nominal configuration itself is invalid.
+    #[error(transparent)]
+    Param(#[from] ParamError),
+    /// The core failed on the recording's inputs.
+    #[error(transparent)]
+    Core(#[from] CoreError),
+}
+
+fn names() -> String {
+    FitParam::ALL
+        .iter()
+        .map(|p| p.name())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// One fitted parameter.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FittedParam {
+    /// Its name (with the unit of the values).
+    pub name: &'static str,
+    /// The nominal value (the recording's live model).
+    pub nominal: f64,
+    /// The fitted value.
+    pub fitted: f64,
+    /// The simulated pump's true value when the recording has one (`--sim` runs).
+    pub truth: Option<f64>,
+    /// Standard error of `fitted` (cycle-clustered sandwich, delta method), same unit;
+    /// null when the data do not determine it.
+    pub stderr: Option<f64>,
+    /// 95 % interval `[low, high]` (built in ln(value), Student's t over the cycles).
+    pub ci95: Option<[f64; 2]>,
+}
+
+/// One recording's part of a fit.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RecordingFit {
+    /// The recording (as given).
+    pub file: String,
+    /// Whole steady cycles compared.
+    pub cycles: usize,
+    /// Samples compared.
+    pub samples: usize,
+    /// RMS(measured − model Q) with the nominal parameters, µL/s.
+    pub rms_nominal_ul_s: Option<f64>,
+    /// … with the fitted ones, µL/s.
+    pub rms_fitted_ul_s: Option<f64>,
+    /// The model's Q_av with the nominal parameters, µL/s.
+    pub q_av_model_nominal_ul_s: Option<f64>,
+    /// … with the fitted ones, µL/s.
+    pub q_av_model_fitted_ul_s: Option<f64>,
+    /// Q_av of the balance (or given), µL/s.
+    pub q_av_balance_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// p0, kPa.
+    pub p0_kpa: f64,
+    /// Step rate f, Hz.
+    pub freq_hz: f64,
+}
+
+/// The outcome.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FitReport {
+    /// The fitted parameters.
+    pub params: Vec<FittedParam>,
+    /// RMS(measured − model Q) with the nominal parameters, µL/s (several recordings: the
+    /// root of the mean of their squares).
+    pub rms_nominal_ul_s: f64,
+    /// … with the fitted ones, µL/s.
+    pub rms_fitted_ul_s: f64,
+    /// The model's Q_av with the nominal parameters, µL/s (one recording only).
+    pub q_av_model_nominal_ul_s: Option<f64>,
+    /// … with the fitted ones, µL/s.
+    pub q_av_model_fitted_ul_s: Option<f64>,
+    /// Q_av of the balance (or given), µL/s, with its standard error.
+    pub q_av_balance_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// Objective evaluations (each a replay of every recording, plus trials outside the
+    /// valid ranges).
+    pub evaluations: usize,
+    /// Whether the solver met its tolerances.
+    pub converged: bool,
+    /// The solver that gave the fitted point: `levenberg-marquardt`, `nelder-mead`, or
+    /// `levenberg-marquardt, then nelder-mead` (the simplex's fallback when
+    /// Levenberg–Marquardt did not converge).
+    pub method: &'static str,
+    /// Correlation matrix of the fitted parameters, in the order of `params` (null entries:
+    /// undetermined).
+    pub correlation: Vec<Vec<f64>>,
+    /// Whole steady cycles compared (all recordings): the blocks of the standard errors.
+    pub cycles: usize,
+    /// How `stderr` and `ci95` were computed.
+    pub uncertainty_method: &'static str,
+    /// Whether every parameter is determined by the data (no warning below).
+    pub identifiable: bool,
+    /// Identifiability warnings (empty when none).
+    pub warnings: Vec<String>,
+    /// Passes over the recordings in all: one replay of the host core per recording (which
+    /// records the model's part, `series::Prepared`) plus the model's runs over it for the
+    /// objective and the Jacobian.
+    pub replays: usize,
+    /// Each recording's part.
+    pub recordings: Vec<RecordingFit>,
+}
+
+/// The method named in [`FitReport::uncertainty_method`].
+pub const UNCERTAINTY_METHOD: &str = "cycle-clustered sandwich (linearised whole-cycle bootstrap) in ln(parameter), balance standard error propagated, Student t over cycles - 1";
+
+/// A warning when a 95 % interval is wider than this fraction of the fitted value.
+pub const MAX_CI_WIDTH_FRACTION: f64 = 0.5;
+/// A warning when two parameters are correlated beyond this |ρ|.
+pub const MAX_ABS_CORRELATION: f64 = 0.99;
+/// Step of the central differences of the Jacobian, in ln(parameter).
+pub const JACOBIAN_STEP: f64 = 0.01;
+
+/// One recording to fit.
+#[derive(Debug, Clone)]
+pub struct Dataset<'a> {
+    /// A label for reports (the file name).
+    pub label: String,
+    /// The recording's core configuration (its `pump` is the nominal).
+    pub cfg: &'a CoreConfig,
+    /// Its decoded inputs.
+    pub inputs: &'a [CoreInput],
+    /// The simulated pump, if known.
+    pub truth: Option<Pump>,
+    /// Standard error of a Q_av given by hand (the recording has no balance), µL/s.
+    pub q_av_stderr_ul_s: Option<f64>,
+}
+
+/// The fit's objective, (µL/s)²: RMS(Q − model)² + w·(Q_av model − Q_av balance)². The
+/// waveform carries the time constants (η, the throttle, R_hyd), the balance the absolute
+/// scale (E): a waveform-only fit lets small shape differences pull the scale.
+pub fn objective(s: &Summary, q_av_weight: f64) -> f64 {
+    let Some(rms) = s.q_rms_diff_ul_s else {
+        return f64::INFINITY;
+    };
+    let dq = match (s.q_av_model_ul_s, s.q_av_balance_ul_s) {
+        (Some(m), Some(b)) => m - b,
+        _ => 0.0,
+    };
+    rms * rms + q_av_weight * dq * dq
+}
+
+/// Replays `inputs` through a core built from `cfg` with `pump` as its model.
+pub fn replay_with(
+    cfg: &CoreConfig,
+    pump: &Pump,
+    inputs: &[CoreInput],
+) -> Result<Summary, CoreError> {
+    series::replay_summary(cfg, pump, inputs)
+}
+
+/// Runs `job(i)` for i in 0..n on up to `threads` threads, results in order.
+pub fn parallel_map<T: Send>(n: usize, threads: usize, job: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let threads = threads.clamp(1, n.max(1));
+    if threads == 1 {
+        return (0..n).map(job).collect();
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut out: Vec<(usize, T)> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut mine = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if i >= n {
+                            break;
+                        }
+                        mine.push((i, job(i)));
+                    }
+                    mine
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    out.sort_by_key(|(i, _)| *i);
+    out.into_iter().map(|(_, t)| t).collect()
+}
+
+/// Threads for replays: the machine's cores.
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Which solver minimises the objective.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Levenberg–Marquardt on the residual vector ([`levenberg_marquardt`]), with the
+    /// simplex as its fallback: the default, a few iterations of p + 1 evaluations.
+    #[default]
+    LevenbergMarquardt,
+    /// The Nelder–Mead simplex on the objective's value ([`nelder_mead`]): the method before
+    /// Levenberg–Marquardt, about 50·p evaluations.
+    NelderMead,
+}
+
+impl Method {
+    /// The name on the command line and in the report's `method`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Method::LevenbergMarquardt => "levenberg-marquardt",
+            Method::NelderMead => "nelder-mead",
+        }
+    }
+}
+
+/// How a fit minimises its objective.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// The solver.
+    pub method: Method,
+    /// Most objective evaluations in all (each runs the model over every recording once;
+    /// a Jacobian column counts as one). Levenberg–Marquardt stops at the lesser of this
+    /// and its own `max_evaluations`; the simplex gets what is left (its own
+    /// `max_evaluations` is not used).
+    pub max_evaluations: usize,
+    /// Levenberg–Marquardt's tolerance and steps.
+    pub levenberg_marquardt: levenberg_marquardt::Settings,
+    /// The simplex's tolerances.
+    pub nelder_mead: nelder_mead::Settings,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            method: Method::default(),
+            max_evaluations: 300,
+            levenberg_marquardt: levenberg_marquardt::Settings::default(),
+            nelder_mead: nelder_mead::Settings::default(),
+        }
+    }
+}
+
+impl Settings {
+    /// The defaults with `method` and at most `max_evaluations`.
+    pub fn new(method: Method, max_evaluations: usize) -> Self {
+        Settings {
+            method,
+            max_evaluations,
+            ..Settings::default()
+        }
+    }
+}
+
+/// What the solvers' evaluations add up to.
+struct Tally {
+    /// The first evaluation's summaries (the nominal point).
+    first: Option<Vec<Summary>>,
+    /// Evaluations inside the valid ranges.
+    count: usize,
+    /// The least objective so far.
+    best: f64,
+    /// Model runs over the recordings' traces.
+    replays: usize,
+}
+
+/// A solver's result.
+struct Minimum {
+    x: Vec<f64>,
+    evaluations: usize,
+    converged: bool,
+}
+
+/// The residual vector of the objective at each of `points` (None: a trial pump outside the
+/// valid ranges): per recording, measured − model Q at its N compared samples ÷ √N, then
+/// √w·(Q_av,model − Q_av,balance) (0 without a Q_av). Its squares sum to the sum of the
+/// recordings' [`objective`]s. The points' runs (points × recordings) share the threads,
+/// the rest going to each run's membranes.
+fn residual_batch(
+    points: &[Vec<f64>],
+    prepared: &[series::Prepared],
+    pump_for: &(dyn Fn(usize, &[f64]) -> Pump + Sync),
+    q_av_weight: f64,
+    threads: usize,
+    tally: &mut Tally,
+    progress: &mut dyn FnMut(usize, f64),
+) -> Result<Vec<Option<Vec<f64>>>, FitError> {
+    let n_rec = prepared.len();
+    let pumps: Vec<Option<Vec<Pump>>> = points
+        .iter()
+        .map(|x| {
+            let ps: Vec<Pump> = (0..n_rec).map(|r| pump_for(r, x)).collect();
+            ps.iter().all(|p| p.validate().is_ok()).then_some(ps)
+        })
+        .collect();
+    let jobs: Vec<(usize, usize, &Pump)> = pumps
+        .iter()
+        .enumerate()
+        .filter_map(|(k, ps)| ps.as_ref().map(|ps| (k, ps)))
+        .flat_map(|(k, ps)| ps.iter().enumerate().map(move |(r, p)| (k, r, p)))
+        .collect();
+    let outer = threads.clamp(1, jobs.len().max(1));
+    let inner = (threads / outer).max(1);
+    let runs = parallel_map(jobs.len(), outer, |i| {
+        let (_, r, pump) = jobs[i];
+        prepared[r].residuals(pump, inner)
+    });
+    tally.replays += runs.len();
+    let mut runs = runs.into_iter();
+    let mut out = Vec::with_capacity(points.len());
+    for ps in &pumps {
+        if ps.is_none() {
+            out.push(None);
+            continue;
+        }
+        let mut summaries = Vec::with_capacity(n_rec);
+        let mut v = Vec::new();
+        for _ in 0..n_rec {
+            let Some(run) = runs.next() else {
+                return Err(FitError::NothingToFit);
+            };
+            let (s, e) = run?;
+            let scale = 1.0 / (e.len().max(1) as f64).sqrt();
+            v.extend(e.iter().map(|e| e * scale));
+            let dq = match (s.q_av_model_ul_s, s.q_av_balance_ul_s) {
+                (Some(m), Some(b)) => m - b,
+                _ => 0.0,
+            };
+            v.push(q_av_weight.sqrt() * dq);
+            summaries.push(s);
+        }
+        if tally.first.is_none() {
+            if summaries.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
+                return Err(FitError::NothingToFit);
+            }
+            tally.first = Some(summaries.clone());
+        }
+        let f: f64 = summaries.iter().map(|s| objective(s, q_av_weight)).sum();
+        tally.count += 1;
+        tally.best = tally.best.min(f);
+        progress(tally.count, tally.best);
+        out.push(f.is_finite().then_some(v));
+    }
+    Ok(out)
+}
+
+/// Fits `params` of the recording's nominal pump (`cfg.pump`) to its measured Q(t).
+/// `truth`: the simulated pump, if known, for the report. `progress` is called after each
+/// replay with the evaluation count and the best objective so far, (µL/s)².
+pub fn fit(
+    cfg: &CoreConfig,
+    inputs: &[CoreInput],
+    params: &[FitParam],
+    truth: Option<&Pump>,
+    q_av_weight: f64,
+    settings: &Settings,
+    progress: impl FnMut(usize, f64),
+) -> Result<FitReport, FitError> {
+    let d = Dataset {
+        label: String::new(),
+        cfg,
+        inputs,
+        truth: truth.cloned(),
+        q_av_stderr_ul_s: None,
+    };
+    fit_joint(&[d], params, q_av_weight, settings, 1, progress)
+}
+
+/// Fits `params`, shared by every recording (one E, one η, …), to all of `data` at once:
+/// the objective is the sum of each recording's [`objective`]; each recording keeps its own
+/// Q_av calibration (its balance scales its measured Q) as its nuisance parameter. Every
+/// fitted parameter must have the same nominal value in every recording. Replays run on up
+/// to `threads` threads.
+pub fn fit_joint(
+    data: &[Dataset<'_>],
+    params: &[FitParam],
+    q_av_weight: f64,
+    settings: &Settings,
+    threads: usize,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<FitReport, FitError> {
+    if params.is_empty() {
+        return Err(FitError::NoParameters);
+    }
+    if data.is_empty() {
+        return Err(FitError::NoRecordings);
+    }
+    for (i, p) in params.iter().enumerate() {
+        if params[..i].contains(p) {
+            return Err(FitError::Duplicate(p.name()));
+        }
+    }
+    for d in data {
+        d.cfg.pump.validate()?;
+    }
+    let nominal = &data[0].cfg.pump;
+    let base: Vec<f64> = params.iter().map(|p| p.get(nominal)).collect();
+    for (p, v) in params.iter().zip(&base) {
+        if !(*v > 0.0 && v.is_finite()) {
+            return Err(FitError::NotPositive {
+                name: p.name(),
+                value: v * p.display_per_si(),
+            });
+        }
+        for d in &data[1..] {
+            let other = p.get(&d.cfg.pump);
+            if (other / v - 1.0).abs() > 1e-9 {
+                return Err(FitError::NominalsDiffer {
+                    name: p.name(),
+                    first: v * p.display_per_si(),
+                    other: other * p.display_per_si(),
+                    label: d.label.clone(),
+                });
+            }
+        }
+    }
+    let pump_at = |d: &Dataset<'_>, x: &[f64]| {
+        let mut pump = d.cfg.pump.clone();
+        for ((p, b), xi) in params.iter().zip(&base).zip(x) {
+            p.set(&mut pump, b * xi.exp());
+        }
+        pump
+    };
+    // Each recording replayed once through the host core, recording its model's part; every
+    // evaluation below runs only the model over that trace (`series::Prepared`).
+    let prepared = parallel_map(data.len(), threads, |i| {
+        series::prepare(data[i].cfg, data[i].inputs)
+    })
+    .into_iter()
+    .collect::<Result<Vec<_>, _>>()?;
+    let mut replays = data.len();
+    // Threads: across the recordings first, the rest to each run's membranes.
+    let split = |jobs: usize| {
+        let outer = threads.clamp(1, jobs.max(1));
+        (outer, (threads / outer).max(1))
+    };
+    let summaries = |x: &[f64]| -> Result<Option<Vec<Summary>>, FitError> {
+        let pumps: Vec<Pump> = data.iter().map(|d| pump_at(d, x)).collect();
+        if pumps.iter().any(|p| p.validate().is_err()) {
+            return Ok(None);
+        }
+        let (outer, inner) = split(data.len());
+        let out = parallel_map(data.len(), outer, |i| prepared[i].summary(&pumps[i], inner));
+        Ok(Some(out.into_iter().collect::<Result<Vec<_>, _>>()?))
+    };
+    let pump_for = |r: usize, x: &[f64]| pump_at(&data[r], x);
+    // Both solvers start at the nominal point (x = 0), so the first evaluation is the
+    // nominal one (`first`).
+    let mut tally = Tally {
+        first: None,
+        count: 0,
+        best: f64::INFINITY,
+        replays: 0,
+    };
+    let start = vec![0.0; params.len()];
+    let mut method = settings.method.name();
+    let mut min = match settings.method {
+        Method::LevenbergMarquardt => {
+            let lm_settings = levenberg_marquardt::Settings {
+                max_evaluations: settings
+                    .max_evaluations
+                    .min(settings.levenberg_marquardt.max_evaluations),
+                ..settings.levenberg_marquardt
+            };
+            let lm = levenberg_marquardt::minimize(
+                |points: &[Vec<f64>]| {
+                    residual_batch(
+                        points,
+                        &prepared,
+                        &pump_for,
+                        q_av_weight,
+                        threads,
+                        &mut tally,
+                        &mut progress,
+                    )
+                },
+                &start,
+                &lm_settings,
+            )?;
+            Minimum {
+                converged: lm.converged(),
+                x: lm.x,
+                evaluations: lm.evaluations,
+            }
+        }
+        Method::NelderMead => Minimum {
+            x: start.clone(),
+            evaluations: 0,
+            converged: false,
+        },
+    };
+    // The simplex: the method asked for, or the fallback when Levenberg–Marquardt did not
+    // converge (from its best point, with the rest of the budget).
+    let remaining = settings.max_evaluations.saturating_sub(min.evaluations);
+    let fallback = !min.converged && remaining > params.len() + 1;
+    if settings.method == Method::NelderMead || fallback {
+        if settings.method == Method::LevenbergMarquardt {
+            method = "levenberg-marquardt, then nelder-mead";
+        }
+        let nm_settings = nelder_mead::Settings {
+            max_evaluations: remaining,
+            ..settings.nelder_mead
+        };
+        let nm = nelder_mead::minimize(
+            |x| {
+                let Some(s) = summaries(x)? else {
+                    return Ok(f64::INFINITY);
+                };
+                tally.replays += s.len();
+                if tally.first.is_none() {
+                    if s.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
+                        return Err(FitError::NothingToFit);
+                    }
+                    tally.first = Some(s.clone());
+                }
+                let v: f64 = s.iter().map(|s| objective(s, q_av_weight)).sum();
+                tally.count += 1;
+                tally.best = tally.best.min(v);
+                progress(tally.count, tally.best);
+                Ok::<f64, FitError>(v)
+            },
+            &min.x,
+            &nm_settings,
+        )?;
+        min = Minimum {
+            x: nm.x,
+            evaluations: min.evaluations + nm.evaluations,
+            converged: nm.converged,
+        };
+    }
+    let Tally {
+        first, replays: r, ..
+    } = tally;
+    replays += r;
+    let Some(first) = first else {
+        return Err(FitError::NothingToFit);
+    };
+    // The Jacobian: central differences around the fitted point, per recording. Not the
+    // solver's: Levenberg–Marquardt's last Jacobian is a forward difference (first-order)
+    // taken at the point before its last step, over every compared sample, while the
+    // sandwich wants ∂e/∂x at the fitted point at the records' samples, to second order, the
+    // same whichever solver found the point (2p + 1 runs: 9 of the 31 of the 4-parameter
+    // bench fit, docs/ANALYSIS.md §"Speed").
+    let p = params.len();
+    let h = JACOBIAN_STEP;
+    let n_var = 2 * p + 1;
+    let (outer, inner) = split(data.len() * n_var);
+    let jobs = parallel_map(data.len() * n_var, outer, |k| {
+        let (r, v) = (k / n_var, k % n_var);
+        let mut x = min.x.clone();
+        if v > 0 {
+            let j = (v - 1) / 2;
+            x[j] += if v % 2 == 1 { h } else { -h };
+        }
+        let pump = pump_at(&data[r], &x);
+        prepared[r].series(&pump, inner)
+    });
+    replays += jobs.len();
+    let jobs = jobs.into_iter().collect::<Result<Vec<_>, _>>()?;
+    let mut terms = Vec::with_capacity(data.len());
+    let mut q_av_unknown_error = Vec::new();
+    let mut recordings = Vec::with_capacity(data.len());
+    for (r, d) in data.iter().enumerate() {
+        let at = &jobs[r * n_var..(r + 1) * n_var];
+        let (s0, c) = &at[0];
+        let n = c.t_s.len();
+        let mut jac = vec![0.0; n * p];
+        let mut g = vec![0.0; p];
+        let mut have_q_av = true;
+        for j in 0..p {
+            let (sp, cp) = &at[1 + 2 * j];
+            let (sm, cm) = &at[2 + 2 * j];
+            if cp.t_s.len() != n || cm.t_s.len() != n {
+                return Err(FitError::Unstable(d.label.clone()));
+            }
+            for i in 0..n {
+                jac[i * p + j] = -(cp.q_model_ul_s[i] - cm.q_model_ul_s[i]) / (2.0 * h);
+            }
+            match (sp.q_av_model_ul_s, sm.q_av_model_ul_s) {
+                (Some(a), Some(b)) => g[j] = (a - b) / (2.0 * h),
+                _ => have_q_av = false,
+            }
+        }
+        let q_av_se = s0.q_av_balance_stderr_ul_s.or(d.q_av_stderr_ul_s);
+        let balance = match (s0.q_av_balance_ul_s, s0.q_av_model_ul_s) {
+            (Some(b), Some(_)) => Some((b, q_av_se.unwrap_or(0.0))),
+            _ => None,
+        };
+        if balance.is_some() && q_av_se.is_none() && q_av_weight > 0.0 {
+            q_av_unknown_error.push(d.label.clone());
+        }
+        terms.push(uncertainty::Terms {
+            residual: (0..n)
+                .map(|i| c.q_measured_ul_s[i] - c.q_model_ul_s[i])
+                .collect(),
+            measured: c.q_measured_ul_s.clone(),
+            cycle: c.cycle.clone(),
+            jacobian: jac,
+            q_av_gradient: if have_q_av && balance.is_some() {
+                g
+            } else {
+                Vec::new()
+            },
+            q_av_weight,
+            balance,
+        });
+        let f0 = &first[r];
+        recordings.push(RecordingFit {
+            file: d.label.clone(),
+            cycles: c.cycles,
+            samples: n,
+            rms_nominal_ul_s: f0.q_rms_diff_ul_s,
+            rms_fitted_ul_s: s0.q_rms_diff_ul_s,
+            q_av_model_nominal_ul_s: f0.q_av_model_ul_s,
+            q_av_model_fitted_ul_s: s0.q_av_model_ul_s,
+            q_av_balance_ul_s: s0.q_av_balance_ul_s,
+            q_av_balance_stderr_ul_s: q_av_se,
+            p0_kpa: d.cfg.drive.p0_pa * 1e-3,
+            freq_hz: d.cfg.drive.freq_hz,
+        });
+    }
+    let mut warnings = Vec::new();
+    for label in &q_av_unknown_error {
+        warnings.push(format!(
+            "{label}: Q_av is given without a standard error, so its error is not in the intervals (give --q-av-stderr-ul-s)"
+        ));
+    }
+    let cov = match uncertainty::sandwich(&terms, p) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            warnings.push(format!("no standard errors: {e}"));
+            None
+        }
+    };
+    let truth = {
+        let t: Vec<Option<&Pump>> = data.iter().map(|d| d.truth.as_ref()).collect();
+        t[0].filter(|t0| {
+            params.iter().all(|p| {
+                t.iter()
+                    .all(|ti| ti.is_some_and(|ti| (p.get(ti) / p.get(t0) - 1.0).abs() < 1e-9))
+            })
+        })
+    };
+    let se_x = cov.as_ref().map(|c| c.stderr());
+    let t95 = cov.as_ref().map_or(f64::NAN, |c| c.t95());
+    let fitted: Vec<FittedParam> = params
+        .iter()
+        .enumerate()
+        .map(|(j, p)| {
+            let v = base[j] * min.x[j].exp() * p.display_per_si();
+            let se = se_x.as_ref().map(|s| s[j]).filter(|s| s.is_finite());
+            FittedParam {
+                name: p.name(),
+                nominal: base[j] * p.display_per_si(),
+                fitted: v,
+                truth: truth.map(|t| p.get(t) * p.display_per_si()),
+                stderr: se.map(|s| v * s),
+                ci95: se.map(|s| [v * (-t95 * s).exp(), v * (t95 * s).exp()]),
+            }
+        })
+        .collect();
+    let correlation = cov
+        .as_ref()
+        .map_or_else(|| vec![vec![f64::NAN; p]; p], |c| c.correlation());
+    for q in &fitted {
+        match q.ci95 {
+            Some([lo, hi]) if (hi - lo) > MAX_CI_WIDTH_FRACTION * q.fitted => warnings.push(format!(
+                "{} is not determined by the data: its 95 % interval [{lo:.4}, {hi:.4}] is wider than {:.0} % of the fitted {:.4}",
+                q.name,
+                MAX_CI_WIDTH_FRACTION * 100.0,
+                q.fitted
+            )),
+            _ => {}
+        }
+    }
+    for a in 0..p {
+        for b in a + 1..p {
+            let r = correlation[a][b];
+            if r.abs() > MAX_ABS_CORRELATION {
+                warnings.push(format!(
+                    "{} and {} are correlated (ρ = {r:.3}): the data determine a combination of them, not each",
+                    params[a].name(),
+                    params[b].name()
+                ));
+            }
+        }
+    }
+    let cycles: usize = recordings.iter().map(|r| r.cycles).sum();
+    if cov.is_some() && cycles < 5 {
+        warnings.push(format!(
+            "only {cycles} whole steady cycles: the standard errors are rough"
+        ));
+    }
+    let pooled = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
+        let v: Vec<f64> = recordings
+            .iter()
+            .map(|r| f(r).unwrap_or(f64::NAN))
+            .collect();
+        (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+    };
+    let one = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
+        if recordings.len() == 1 {
+            f(&recordings[0])
+        } else {
+            None
+        }
+    };
+    Ok(FitReport {
+        rms_nominal_ul_s: pooled(&|r| r.rms_nominal_ul_s),
+        rms_fitted_ul_s: pooled(&|r| r.rms_fitted_ul_s),
+        q_av_model_nominal_ul_s: one(&|r| r.q_av_model_nominal_ul_s),
+        q_av_model_fitted_ul_s: one(&|r| r.q_av_model_fitted_ul_s),
+        q_av_balance_ul_s: one(&|r| r.q_av_balance_ul_s),
+        q_av_balance_stderr_ul_s: one(&|r| r.q_av_balance_stderr_ul_s),
+        evaluations: min.evaluations,
+        converged: min.converged,
+        method,
+        params: fitted,
+        correlation,
+        cycles,
+        uncertainty_method: UNCERTAINTY_METHOD,
+        identifiable: warnings.is_empty(),
+        warnings,
+        replays,
+        recordings,
+    })
+}
+
+/// The nominal pump with the report's fitted values.
+pub fn fitted_pump(nominal: &Pump, report: &FitReport) -> Pump {
+    let mut pump = nominal.clone();
+    for q in &report.params {
+        if let Some(p) = FitParam::parse(q.name) {
+            p.set(&mut pump, q.fitted / p.display_per_si());
+        }
+    }
+    pump
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pumpbench_model::pump::Preset;
+
+    #[test]
+    fn parameters_round_trip_through_the_pump_and_their_names() {
+        let mut pump = Pump::preset(Preset::III);
+        for (i, p) in FitParam::ALL.into_iter().enumerate() {
+            assert_eq!(FitParam::parse(p.name()), Some(p));
+            let v = p.get(&pump) * (1.0 + 0.1 * (i + 1) as f64);
+            p.set(&mut pump, v);
+            assert_eq!(p.get(&pump), v);
+        }
+        assert_eq!(
+            pump.membranes[0].r_hyd_pa_s_per_m3,
+            pump.membranes[2].r_hyd_pa_s_per_m3
+        );
+        assert_eq!(FitParam::parse("E"), None);
+        assert_eq!(FitParam::parse("eta-kpa-s"), Some(FitParam::Viscosity));
+        assert!(
+            (FitParam::YoungsModulus.get(&Pump::preset(Preset::I)) * 1e-3 - 760.0).abs() < 1e-9
+        );
+    }
+}

@@ -1,0 +1,15 @@
+//! Analysis of recordings: fits of the model's parameters ([`fit`]), replay-and-compare
+//! ([`replay`]), import of scope captures ([`import`]), export of any topic to CSV
+//! ([`export`]), the drift over hours ([`trend`]), the static Young modulus ([`young`]) and
+//! the figures ([`figures`]).
+//!
+//! Synchronous library code over files: it may not depend on tokio, the runtime, the
+//! conformance suite or the CLI (its `Cargo.toml` has none of them).
+
+pub mod export;
+pub mod figures;
+pub mod fit;
+pub mod import;
+pub mod replay;
+pub mod trend;
+pub mod young;

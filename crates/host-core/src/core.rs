@@ -1,0 +1,1500 @@
+//! The host's processing core, sans-IO: unit messages (and balance readings) in, records
+//! out. The live service and `replay` drive the same core, so a replay recomputes exactly
+//! what the run recorded.
+//!
+//! Time axis: `t_s` is unit time since the run's origin (the unit time of the first
+//! commanded edge, where the model's lines start at 0 Pa), in seconds.
+
+use crate::events::At;
+use crate::events::EventSink;
+use crate::events::RunEvent;
+use crate::qav::QavEstimator;
+use crate::qav::QavSettings;
+use crate::signal::calib::Calibrator;
+use crate::signal::calib::CalibratorSettings;
+use crate::signal::calib::RmsDiff;
+use crate::signal::chain::ChannelLayout;
+use crate::signal::chain::SensorChain;
+use crate::signal::chain::SensorChainSettings;
+use crate::signal::chain::ZeroReading;
+use crate::signal::chain::ZeroSettings;
+use crate::signal::error::SignalError;
+use crate::topics::DeltaP;
+use crate::topics::LinePressures;
+use crate::topics::LinkGap;
+use crate::topics::ModelQ;
+use crate::topics::QMeasured;
+use crate::topics::RawBatch;
+use crate::topics::SignalVolts;
+use crate::topics::UnitFault;
+use crate::topics::UnitStatus;
+use crate::topics::UnitStep;
+use crate::trace::ModelOp;
+use crate::trace::ModelTrace;
+use firmware_protocol::{LineState, LineStates, SampleBatch, UnitMsg};
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Drive;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sequence::routes;
+use pumpbench_model::sim::PumpModel;
+use serde::{Deserialize, Serialize};
+
+/// Everything the core needs to know about the run (stored in the recording's metadata
+/// as `run_config.core_config`, so `replay` rebuilds the same core).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CoreConfig {
+    /// The host's nominal pump (the live model's parameters).
+    pub pump: Pump,
+    /// Model options.
+    pub options: ModelOptions,
+    /// p0, f and the sequence.
+    pub drive: Drive,
+    /// Sensor transfer functions.
+    pub chain: SensorChainSettings,
+    /// Sampled channels, as a channel mask (bit c = ADC channel c).
+    pub channel_mask: u8,
+    /// Calibration settings.
+    pub calibrator: CalibratorSettings,
+    /// Record every n-th sample on the per-sample topics (the raw batches are full rate).
+    pub decimate: u32,
+    /// Where Q_av comes from.
+    pub q_av: QavMode,
+    /// Internal step of the live model, s (the sample period, at most 1 ms).
+    #[serde(default = "default_model_step_s")]
+    pub model_step_s: f64,
+}
+
+fn default_model_step_s() -> f64 {
+    1e-3
+}
+
+/// Where Q_av comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum QavMode {
+    /// Given by hand, m³/s.
+    Given {
+        /// Q_av, m³/s.
+        q_av_m3_s: f64,
+    },
+    /// Least-squares slope of the balance's mass over the steady part ÷ water density.
+    Balance {
+        /// Water density, kg/m³.
+        water_density_kg_m3: f64,
+        /// Readings before this run time are not used, s.
+        steady_from_s: f64,
+        /// Readings needed before the first estimate.
+        min_readings: usize,
+    },
+}
+
+/// The run summary (the `--json` object of `run` and `replay`; names are a public interface).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// The MCAP file written (or replayed).
+    pub output: String,
+    /// Unit time from the first sample to the last, s.
+    pub duration_s: f64,
+    /// Whole cycles completed (after the warm-up).
+    pub cycles: u64,
+    /// Samples received (per channel).
+    pub samples: u64,
+    /// Samples lost (gaps in the batch sequence counter × batch size) plus records the
+    /// recorder had to drop.
+    pub dropped: u64,
+    /// Frames rejected for a bad CRC.
+    pub crc_errors: u64,
+    /// Q_av from the balance (or given), µL/s; null when unknown.
+    pub q_av_balance_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// Mean of Q(t) over the steady whole cycles, calibrated with the final Q_av, ÷ the
+    /// calibration's mean factor, µL/s: equals the balance's Q_av when the calibration is
+    /// consistent (same whole cycles in both).
+    pub q_av_measured_ul_s: Option<f64>,
+    /// The live model's average outlet flow over the same whole cycles, µL/s.
+    pub q_av_model_ul_s: Option<f64>,
+    /// RMS of measured − model Q over the steady cycles, µL/s.
+    pub q_rms_diff_ul_s: Option<f64>,
+    /// Link losses the run resumed from (each one a gap in the data, marked on `/link/gap`).
+    #[serde(default)]
+    pub gaps: u64,
+    /// Run time lost to those gaps, s.
+    #[serde(default)]
+    pub gap_s: f64,
+    /// Why Q_av (and so the calibrated Q(t)) is unknown; absent when it is known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_note: Option<String>,
+}
+
+/// The processing core.
+pub struct HostCore {
+    cfg: CoreConfig,
+    chain: SensorChain,
+    calib: Calibrator,
+    model: PumpModel,
+    origin_us: Option<u64>,
+    first_sample_s: Option<f64>,
+    last_sample_s: f64,
+    samples: u64,
+    lost_samples: u64,
+    next_sequence: Option<u32>,
+    decimate_phase: u32,
+    /// Steady-cycle accumulation of measured Q and of the model's outlet volume.
+    q_sum: f64,
+    q_count: u64,
+    /// The open cycle's sums, committed at its end (only whole cycles count).
+    q_sum_open: f64,
+    q_count_open: u64,
+    dp_sum: f64,
+    dp_count: u64,
+    dp_sum_open: f64,
+    dp_count_open: u64,
+    rms: RmsDiff,
+    model_volume_m3: f64,
+    model_volume_open_m3: f64,
+    /// Start of the open cycle and total duration of the committed ones, s.
+    cycle_open_t_s: f64,
+    committed_s: f64,
+    model_volume_t1_s: f64,
+    last_model_volumes: [f64; 3],
+    current_states: [bool; 3],
+    cycles: u64,
+    cycle_open: Option<u32>,
+    q_av_stderr_m3_s: Option<f64>,
+    /// The first problem a balance task reported (silence, garbage, a lost port).
+    balance_problem: Option<String>,
+    /// Balance readings offered, in all.
+    balance_readings: u64,
+    /// Balance readings left out of the fit as taken in a gap or a restart's warm-up.
+    balance_in_gaps: u64,
+    /// `lost_samples` when the open cycle began (a cycle that lost samples is not averaged).
+    lost_at_cycle_open: u64,
+    /// Run time from which the pump runs its table again after the latest restart, s
+    /// (the end of the restart's warm-up period; −∞ before any gap).
+    pumping_from_s: f64,
+    late_step_events: u64,
+    /// The balance fit (QavMode::Balance).
+    qav: Option<QavEstimator>,
+    /// Run time of table edge 0 (re-anchored by every step event), s.
+    schedule_t0_s: Option<f64>,
+    /// Index of the next table edge to apply (cycle × steps + step).
+    next_edge: u64,
+    /// Edges applied from the schedule because their step event was lost.
+    inferred_edges: u64,
+    /// Samples before the warm-up edge (lines vented): the zero reading.
+    zero: ZeroReading,
+    /// Whether the run proper (the warm-up edge) has begun.
+    running: bool,
+    /// What the zero reading did, for the summary and metadata.
+    zero_outcome: Option<String>,
+    /// Unit time → run time: t = (u − origin)·1e-6 + `shift_s` (shifted when the unit's
+    /// clock restarts across a link gap).
+    shift_s: f64,
+    /// The link is down (or back but not restarted): samples are recorded raw only.
+    link_down: Option<LinkDown>,
+    /// The unit's table edges and cycles are counted from here (cycle × steps) in this
+    /// segment of the run (0 until the first link gap).
+    edge_base: u64,
+    cycle_base: u32,
+    /// The first cycle that counts as steady (raised after every gap).
+    steady_from_cycle: u32,
+    /// The gaps so far: (run time of the last sample before, run time of the restart), s.
+    gaps: Vec<(f64, f64)>,
+    /// What the core does with its model, when asked for (the fit's fast path).
+    trace: Option<ModelTrace>,
+    /// Unit time of the last sample taken in the run proper, µs, and the last batch's
+    /// sample period and length, µs (the reference for timestamp jumps).
+    last_unit_us: Option<u64>,
+    last_dt_us: u64,
+    last_batch_len_us: u64,
+    /// Timestamp jumps bridged as gaps.
+    time_jumps: u64,
+    /// Batches and step events refused (out of range, or beyond what the model may step).
+    refused_inputs: u64,
+    /// Run time of the last commanded edge (warm-up or restart), s.
+    anchor_s: f64,
+    /// Model steps taken, and the budget.
+    model_steps: f64,
+    budget: ModelBudget,
+}
+
+/// How much later than the host's wall-clock gap the restart edge may come on a unit
+/// clock that ran on (the reconnection handshake and the warm-up command), s.
+const RESUME_SLACK_S: f64 = 5.0;
+
+/// A batch whose first sample lies more than this many batch lengths beyond the time its
+/// predecessor and the sequence counter imply (or at or before the previous sample) is a
+/// timestamp jump: a gap on `/link/gap` (`unit_clock_reset`), bridged on the run-time axis.
+pub const MAX_JUMP_BATCHES: u64 = 4;
+/// Longest sample period taken, µs (the unit's slowest rate, 1 Hz); a batch with a longer
+/// or a zero period is refused (counted as lost samples, logged).
+pub const MAX_SAMPLE_PERIOD_US: u32 = 1_000_000;
+/// Most live-model steps one sample period may take (`run` and `import` give at most 1000).
+pub const MAX_MODEL_STEPS_PER_SAMPLE: f64 = 1024.0;
+/// Most live-model steps one input may advance the model by; an input that would take
+/// more (a timestamp far ahead, a gap on a clock that ran on) is bridged as a gap instead.
+pub const MAX_MODEL_ADVANCE_STEPS: f64 = 2e6;
+/// The live model's work budget: the core never steps the model more than
+/// `base_steps + steps_per_sample × samples` times in all (an error names the limit).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelBudget {
+    /// Steps allowed whatever the samples (gaps, the first period), default 2·10⁷.
+    pub base_steps: f64,
+    /// Steps allowed per sample taken, default [`MAX_MODEL_STEPS_PER_SAMPLE`].
+    pub steps_per_sample: f64,
+}
+
+impl Default for ModelBudget {
+    fn default() -> Self {
+        ModelBudget {
+            base_steps: 2e7,
+            steps_per_sample: MAX_MODEL_STEPS_PER_SAMPLE,
+        }
+    }
+}
+
+/// How a `/link/gap` that marks a timestamp jump starts its `reason` (`replay` recomputes
+/// these gaps rather than replaying them as link losses).
+pub const TIME_JUMP_REASON: &str = "timestamp jump";
+/// Largest `calibrator.history_len` taken from a configuration (16 MiB of history).
+pub const MAX_HISTORY_LEN: usize = 1 << 20;
+/// What [`HostCore::new`] checks a configuration from a file against (a limit error names
+/// the field and the limit).
+fn check_limits(cfg: &CoreConfig) -> Result<(), CoreError> {
+    let limit = |field: &'static str, value: String, allowed: String| {
+        Err(CoreError::Limit {
+            field,
+            value,
+            allowed,
+        })
+    };
+    let h = cfg.calibrator.history_len;
+    if !(2..=MAX_HISTORY_LEN).contains(&h) {
+        return limit(
+            "core_config.calibrator.history_len",
+            h.to_string(),
+            format!("2 ..= {MAX_HISTORY_LEN}"),
+        );
+    }
+    let m = cfg.model_step_s;
+    if !(m.is_finite() && (1e-6..=1e-3).contains(&m)) {
+        return limit(
+            "core_config.model_step_s",
+            m.to_string(),
+            "1e-6 ..= 1e-3 s".into(),
+        );
+    }
+    let period_s = cfg.drive.sequence.len() as f64 / cfg.drive.freq_hz;
+    if period_s / m > MAX_MODEL_ADVANCE_STEPS {
+        return limit(
+            "core_config.drive.freq_hz",
+            cfg.drive.freq_hz.to_string(),
+            format!(
+                "a cycle of at most {MAX_MODEL_ADVANCE_STEPS} model steps (>= {} Hz at this model step)",
+                cfg.drive.sequence.len() as f64 / (MAX_MODEL_ADVANCE_STEPS * m)
+            ),
+        );
+    }
+    Ok(())
+}
+
+/// The state while the link is down.
+#[derive(Debug, Clone, Default)]
+struct LinkDown {
+    t_lost_s: f64,
+    /// Set when the link is back: host wall time of the gap, s, and attempts.
+    restored: Option<(f64, u32)>,
+}
+
+fn high(s: LineState) -> Option<bool> {
+    match s {
+        LineState::High => Some(true),
+        LineState::Low => Some(false),
+        LineState::Vented => None,
+    }
+}
+
+impl HostCore {
+    /// A core for `cfg`.
+    pub fn new(cfg: CoreConfig) -> Result<Self, CoreError> {
+        // The configuration may come from a file (replay): validate what the core relies on.
+        cfg.drive.validate()?;
+        check_limits(&cfg)?;
+        let bits: Vec<[i64; 3]> = cfg
+            .drive
+            .sequence
+            .steps
+            .iter()
+            .map(|s| s.map(i64::from))
+            .collect();
+        pumpbench_model::sequence::Sequence::from_bits(&bits)
+            .map_err(pumpbench_model::pump::ParamError::from)?;
+        let chain = SensorChain::new(cfg.chain, ChannelLayout::from_mask_bits(cfg.channel_mask)?)?;
+        let calib = Calibrator::new(cfg.calibrator)?;
+        let model = PumpModel::new(&cfg.pump, &cfg.options, cfg.drive.p0_pa, cfg.model_step_s)?;
+        Ok(HostCore {
+            chain,
+            calib,
+            model,
+            origin_us: None,
+            first_sample_s: None,
+            last_sample_s: 0.0,
+            samples: 0,
+            lost_samples: 0,
+            next_sequence: None,
+            decimate_phase: 0,
+            q_sum: 0.0,
+            q_count: 0,
+            q_sum_open: 0.0,
+            q_count_open: 0,
+            dp_sum: 0.0,
+            dp_count: 0,
+            dp_sum_open: 0.0,
+            dp_count_open: 0,
+            rms: RmsDiff::default(),
+            model_volume_m3: 0.0,
+            model_volume_open_m3: 0.0,
+            cycle_open_t_s: 0.0,
+            committed_s: 0.0,
+            model_volume_t1_s: 0.0,
+            last_model_volumes: [0.0; 3],
+            current_states: [false; 3],
+            cycles: 0,
+            cycle_open: None,
+            q_av_stderr_m3_s: None,
+            balance_problem: None,
+            balance_readings: 0,
+            balance_in_gaps: 0,
+            lost_at_cycle_open: 0,
+            pumping_from_s: f64::NEG_INFINITY,
+            late_step_events: 0,
+            qav: match cfg.q_av {
+                QavMode::Balance {
+                    water_density_kg_m3,
+                    steady_from_s,
+                    ..
+                } => QavEstimator::new(QavSettings {
+                    water_density_kg_m3,
+                    steady_from_s,
+                    include_unstable: false,
+                })
+                .ok(),
+                QavMode::Given { .. } => None,
+            },
+            schedule_t0_s: None,
+            next_edge: 0,
+            inferred_edges: 0,
+            zero: ZeroReading::new(
+                ChannelLayout::from_mask_bits(cfg.channel_mask)?,
+                &cfg.chain.adc,
+            ),
+            running: false,
+            zero_outcome: None,
+            shift_s: 0.0,
+            link_down: None,
+            edge_base: 0,
+            cycle_base: 0,
+            steady_from_cycle: cfg.calibrator.first_steady_cycle,
+            gaps: Vec::new(),
+            trace: None,
+            last_unit_us: None,
+            last_dt_us: 0,
+            last_batch_len_us: 0,
+            time_jumps: 0,
+            refused_inputs: 0,
+            anchor_s: 0.0,
+            model_steps: 0.0,
+            budget: ModelBudget::default(),
+            cfg,
+        })
+        .and_then(|mut c: HostCore| {
+            if let QavMode::Given { q_av_m3_s } = c.cfg.q_av {
+                c.set_q_av(q_av_m3_s, None)?;
+            }
+            Ok(c)
+        })
+    }
+
+    /// From now on, records everything the core does with its live model, for
+    /// [`HostCore::take_model_trace`] (call it before the first input). The core's own
+    /// results are unchanged.
+    pub fn record_model_trace(&mut self) {
+        self.trace = Some(ModelTrace::new(
+            self.cfg.options,
+            self.cfg.drive.p0_pa,
+            self.cfg.model_step_s.clamp(1e-6, 1e-3),
+        ));
+    }
+
+    /// The model trace recorded since [`HostCore::record_model_trace`] (None: not asked
+    /// for), to be re-run with other parameters ([`ModelTrace::run`]).
+    pub fn take_model_trace(&mut self) -> Option<ModelTrace> {
+        let mut t = self.trace.take()?;
+        t.committed_s = self.committed_s;
+        t.finish();
+        Some(t)
+    }
+
+    fn trace(&mut self, op: ModelOp) {
+        if let Some(t) = self.trace.as_mut() {
+            t.ops.push(op);
+        }
+    }
+
+    /// The live model advanced to run time `t_s` (recorded in the trace).
+    /// Sets the run's origin (unit time of the first commanded edge), µs.
+    pub fn set_origin(&mut self, t_unit_us: u64) {
+        if self.origin_us.is_none() {
+            self.origin_us = Some(t_unit_us);
+        }
+    }
+
+    fn t_s(&self, t_unit_us: u64) -> f64 {
+        let o = self.origin_us.unwrap_or(0);
+        (t_unit_us as f64 - o as f64) * 1e-6 + self.shift_s
+    }
+
+    /// Run time of the latest sample, s (the time axis the balance readings use).
+    pub fn run_time_s(&self) -> f64 {
+        self.last_sample_s
+    }
+
+    /// The link was lost. The open cycle is abandoned; samples are recorded raw only until
+    /// the run restarts with a warm-up edge after [`HostCore::on_link_restored`]. Recorded
+    /// on `/link/gap` (event "lost"); `replay` calls this again from that record.
+    pub fn on_link_lost(
+        &mut self,
+        reason: &str,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        if self.link_down.is_some() {
+            return Ok(());
+        }
+        let t = self.last_sample_s;
+        self.link_down = Some(LinkDown {
+            t_lost_s: t,
+            restored: None,
+        });
+        if let Some(est) = self.qav.as_mut() {
+            est.new_segment();
+        }
+        sink.emit(
+            At::Run(t),
+            RunEvent::LinkGap(LinkGap {
+                t_s: t,
+                event: LinkGap::LOST.into(),
+                reason: reason.to_string(),
+                t_lost_s: t,
+                gap_s: 0.0,
+                wall_gap_s: 0.0,
+                attempts: 0,
+                unit_clock_reset: false,
+            }),
+        );
+        if !self.running {
+            return Ok(());
+        }
+        self.calib.abandon_open();
+        self.cycle_open = None;
+        self.discard_open_cycle();
+        if t >= self.model_volume_t1_s {
+            self.advance_model(t)?;
+        }
+        // The model keeps its lines as they were: whether the unit kept running its table or
+        // vented on its watchdog is unknown until the link is back; the warm-up period after
+        // the restart brings the model and the pump to the same state.
+        self.account_model_volume();
+        Ok(())
+    }
+
+    /// The link is back after `wall_gap_s` of host time and `attempts` connection
+    /// attempts; the next warm-up edge restarts the run.
+    pub fn on_link_restored(&mut self, wall_gap_s: f64, attempts: u32) {
+        if let Some(d) = self.link_down.as_mut() {
+            d.restored = Some((wall_gap_s.max(0.0), attempts));
+        }
+    }
+
+    /// The restart edge after a gap at unit time `t_edge_us`: the run-time axis (shifted if
+    /// the unit's clock restarted), the edge and cycle numbering and the steady bound.
+    fn resume(&mut self, t_edge_us: u64, sink: &mut impl EventSink) -> f64 {
+        let down = self.link_down.take().unwrap_or_default();
+        let (wall_gap_s, attempts) = down.restored.unwrap_or((0.0, 0));
+        let t_cont = self.t_s(t_edge_us);
+        // The unit's clock ran on if the restart edge lies after the loss by no more than
+        // the host's wall-clock gap plus the handshake; otherwise it restarted (or jumped)
+        // and the host's wall clock bridges the gap.
+        let elapsed = t_cont - down.t_lost_s;
+        // A gap longer than the model may be stepped over at once is bridged too.
+        let max_s = self.max_advance_s();
+        let reset = elapsed > max_s
+            || match down.restored {
+                Some((wall, _)) => !(elapsed > 0.0 && elapsed <= wall + RESUME_SLACK_S),
+                None => elapsed.is_nan() || elapsed <= 0.0,
+            };
+        if reset {
+            self.shift_s += down.t_lost_s + wall_gap_s.clamp(1e-3, max_s) - t_cont;
+        }
+        self.last_unit_us = None;
+        let t = self.t_s(t_edge_us);
+        let n = self.cfg.drive.sequence.len() as u64;
+        let step_s = 1.0 / self.cfg.drive.freq_hz;
+        // Numbering: past every cycle started before the gap.
+        self.cycle_base = u32::try_from(self.next_edge / n + 1).unwrap_or(u32::MAX);
+        self.edge_base = u64::from(self.cycle_base) * n;
+        self.next_edge = self.edge_base;
+        self.steady_from_cycle = self
+            .cycle_base
+            .saturating_add(self.cfg.calibrator.first_steady_cycle);
+        self.calib.set_steady_from_cycle(self.steady_from_cycle);
+        // The table restarts one period after the warm-up edge.
+        self.schedule_t0_s = Some(t + n as f64 * step_s - self.edge_base as f64 * step_s);
+        self.next_sequence = None;
+        self.gaps.push((down.t_lost_s, t));
+        // The warm-up period after the restart edge pumps nothing (the balance's time).
+        self.pumping_from_s = t + n as f64 * step_s;
+        sink.emit(
+            At::Run(t),
+            RunEvent::LinkGap(LinkGap {
+                t_s: t,
+                event: LinkGap::RESUMED.into(),
+                reason: String::new(),
+                t_lost_s: down.t_lost_s,
+                gap_s: t - down.t_lost_s,
+                wall_gap_s,
+                attempts,
+                unit_clock_reset: reset,
+            }),
+        );
+        t
+    }
+
+    /// Sets the live model's work budget (the default suits any real recording).
+    pub fn set_model_budget(&mut self, budget: ModelBudget) {
+        self.budget = budget;
+    }
+
+    /// Model steps taken so far.
+    pub fn model_steps(&self) -> f64 {
+        self.model_steps
+    }
+
+    /// Steps the live model to run time `t`, within the budget.
+    fn advance_model(&mut self, t: f64) -> Result<(), CoreError> {
+        let from = self.model.membranes()[0].time_s();
+        if t > from {
+            self.model_steps += (t - from) / self.cfg.model_step_s;
+            let limit = self.budget.base_steps + self.budget.steps_per_sample * self.samples as f64;
+            if self.model_steps > limit {
+                return Err(CoreError::Limit {
+                    field: "live model steps",
+                    value: format!("{:.0}", self.model_steps),
+                    allowed: format!(
+                        "at most {:.0} (base {:.0} + {:.0} per sample; the recording's times imply more model time than its samples cover)",
+                        limit, self.budget.base_steps, self.budget.steps_per_sample
+                    ),
+                });
+            }
+            self.model.advance_to(t);
+        }
+        self.trace(ModelOp::Advance(t));
+        Ok(())
+    }
+
+    /// The longest stretch of run time the live model is stepped over at once, s.
+    fn max_advance_s(&self) -> f64 {
+        MAX_MODEL_ADVANCE_STEPS * self.cfg.model_step_s
+    }
+
+    /// Why batch `b` cannot be taken (its numbers are out of range), if so.
+    fn refuse_batch(&self, b: &SampleBatch) -> Option<String> {
+        let n = b.samples_per_channel() as u64;
+        let dt = b.sample_period_us;
+        if dt == 0 && n > 1 {
+            return Some("sample_period_us is 0".into());
+        }
+        if dt > MAX_SAMPLE_PERIOD_US {
+            return Some(format!(
+                "sample_period_us = {dt} exceeds the limit of {MAX_SAMPLE_PERIOD_US}"
+            ));
+        }
+        let steps = f64::from(dt) * 1e-6 / self.cfg.model_step_s;
+        if steps > MAX_MODEL_STEPS_PER_SAMPLE {
+            return Some(format!(
+                "sample_period_us = {dt} is {steps:.0} model steps, more than {MAX_MODEL_STEPS_PER_SAMPLE}"
+            ));
+        }
+        if b.t_first_us
+            .0
+            .checked_add(n.saturating_sub(1) * u64::from(dt))
+            .is_none()
+        {
+            return Some(format!(
+                "t_first_us = {} overflows over the batch",
+                b.t_first_us.0
+            ));
+        }
+        None
+    }
+
+    /// An input refused: counted and said on `/log`.
+    fn refuse(&mut self, what: String, sink: &mut impl EventSink) {
+        self.refused_inputs += 1;
+        let t = self.last_sample_s;
+        sink.emit(
+            At::Run(t),
+            RunEvent::Log(crate::events::LogLine {
+                t_s: t,
+                level: crate::events::LogLevel::Warning,
+                message: what,
+                name: "pumpbench.core".into(),
+            }),
+        );
+    }
+
+    /// Whether batch `b` (of the run proper, link up) jumps in time: `Some(bridge_s)`, the
+    /// run time to put between the last sample and its first.
+    fn jump_of(&self, b: &SampleBatch) -> Option<f64> {
+        let t_first = b.t_first_us.0;
+        let n = b.samples_per_channel() as u64;
+        let dt = u64::from(b.sample_period_us);
+        let advance_s = self.t_s(t_first) - self.model_volume_t1_s;
+        let too_far = advance_s > self.max_advance_s();
+        let Some(last) = self.last_unit_us else {
+            // The first batch of a segment: only what the model may be stepped over.
+            return too_far.then_some(dt as f64 * 1e-6);
+        };
+        let lost_batches = match self.next_sequence {
+            Some(next) => {
+                let gap = b.sequence.wrapping_sub(next);
+                if gap < u32::MAX / 2 {
+                    u64::from(gap)
+                } else {
+                    0
+                }
+            }
+            None => 0,
+        };
+        let expected = last
+            .saturating_add(self.last_dt_us)
+            .saturating_add(lost_batches.saturating_mul(self.last_batch_len_us));
+        let tolerance =
+            MAX_JUMP_BATCHES.saturating_mul(self.last_batch_len_us.max(n * dt).max(dt).max(1));
+        let backwards = t_first <= last;
+        let ahead = t_first > expected.saturating_add(tolerance);
+        let implied_s = (expected - last) as f64 * 1e-6;
+        (backwards || ahead || too_far).then_some(implied_s.min(self.max_advance_s()))
+    }
+
+    /// A timestamp jump before batch `b`: marked as a gap on `/link/gap` (lost at the last
+    /// sample, resumed `bridge_s` later with `unit_clock_reset`), the run-time axis bridged
+    /// so that the model is stepped over `bridge_s` only; the open cycle is abandoned.
+    fn time_jump(&mut self, b: &SampleBatch, bridge_s: f64, sink: &mut impl EventSink) {
+        let t_lost = self.last_sample_s;
+        let t_new = t_lost + bridge_s.max(1e-6);
+        self.shift_s += t_new - self.t_s(b.t_first_us.0);
+        let reason = match self.last_unit_us {
+            Some(last) => format!(
+                "{TIME_JUMP_REASON}: /unit/raw_batch sequence {} starts at unit time {} µs after a sample at {} µs",
+                b.sequence, b.t_first_us.0, last
+            ),
+            None => format!(
+                "{TIME_JUMP_REASON}: /unit/raw_batch sequence {} starts at unit time {} µs, {:.3} s past the model",
+                b.sequence,
+                b.t_first_us.0,
+                t_lost - self.model_volume_t1_s
+            ),
+        };
+        self.time_jumps += 1;
+        self.gaps.push((t_lost, t_new));
+        if let Some(est) = self.qav.as_mut() {
+            est.new_segment();
+        }
+        let gap = |event: &str, t_s: f64, reason: String| LinkGap {
+            t_s,
+            event: event.into(),
+            reason,
+            t_lost_s: t_lost,
+            gap_s: if event == LinkGap::LOST {
+                0.0
+            } else {
+                t_new - t_lost
+            },
+            wall_gap_s: 0.0,
+            attempts: 0,
+            unit_clock_reset: event != LinkGap::LOST,
+        };
+        sink.emit(
+            At::Run(t_lost),
+            RunEvent::LinkGap(gap(LinkGap::LOST, t_lost, reason.clone())),
+        );
+        sink.emit(
+            At::Run(t_new),
+            RunEvent::LinkGap(gap(LinkGap::RESUMED, t_new, reason.clone())),
+        );
+        sink.emit(
+            At::Run(t_lost),
+            RunEvent::Log(crate::events::LogLine {
+                t_s: t_lost,
+                level: crate::events::LogLevel::Warning,
+                message: format!("{reason}; marked as a gap of {:.6} s", t_new - t_lost),
+                name: "pumpbench.core".into(),
+            }),
+        );
+        self.calib.abandon_open();
+        self.cycle_open = None;
+        self.discard_open_cycle();
+    }
+
+    /// Timestamp jumps bridged as gaps.
+    pub fn time_jumps(&self) -> u64 {
+        self.time_jumps
+    }
+
+    /// Batches and step events refused (out of range).
+    pub fn refused_inputs(&self) -> u64 {
+        self.refused_inputs
+    }
+
+    fn discard_open_cycle(&mut self) {
+        self.trace(ModelOp::Discard);
+        self.q_sum_open = 0.0;
+        self.q_count_open = 0;
+        self.dp_sum_open = 0.0;
+        self.dp_count_open = 0;
+        self.model_volume_open_m3 = 0.0;
+    }
+
+    /// Run time `t_s` with the gaps before it taken out (the pump stands still in a gap,
+    /// so the balance's mass is linear in this time).
+    fn pumping_time_s(&self, t_s: f64) -> f64 {
+        let mut out = t_s;
+        for &(lost, resumed) in &self.gaps {
+            if t_s >= resumed {
+                out -= resumed - lost;
+            } else if t_s > lost {
+                out -= t_s - lost;
+            }
+        }
+        out
+    }
+
+    /// Q_av known (from the balance or given), m³/s, with its standard error.
+    pub fn set_q_av(&mut self, q_av_m3_s: f64, stderr_m3_s: Option<f64>) -> Result<(), CoreError> {
+        self.calib.set_q_av_m3_s(q_av_m3_s)?;
+        self.q_av_stderr_m3_s = stderr_m3_s;
+        Ok(())
+    }
+
+    /// A balance reading at run time `t_s` (mass in kg, `stable` as the balance marked it):
+    /// refits Q_av over the steady part.
+    ///
+    /// Left out of the fit (the reading stays in the recording): readings the balance
+    /// marked unstable, and readings taken while the pump does not run its table — while
+    /// the link is down, and in the warm-up period after a restart. Each gap starts a new
+    /// segment of the fit ([`QavEstimator::new_segment`]: one slope, an intercept per
+    /// segment), since the pump may run on for part of a gap (until the unit's watchdog
+    /// vents) and the mass steps by an unknown amount.
+    pub fn on_balance(&mut self, t_s: f64, mass_kg: f64, stable: bool) -> Result<(), CoreError> {
+        let QavMode::Balance { min_readings, .. } = self.cfg.q_av else {
+            return Ok(());
+        };
+        self.balance_readings += 1;
+        if self.link_down.is_some() || t_s < self.pumping_from_s {
+            self.balance_in_gaps += 1;
+            return Ok(());
+        }
+        let t_s = self.pumping_time_s(t_s);
+        let Some(est) = self.qav.as_mut() else {
+            return Ok(());
+        };
+        let min = min_readings.max(3) + est.segments().saturating_sub(1);
+        if est.push(t_s, mass_kg, stable).unwrap_or(false) && est.points() >= min {
+            if let Ok(e) = est.estimate() {
+                if e.q_av_m3_s > 0.0 {
+                    self.set_q_av(e.q_av_m3_s, Some(e.q_av_stderr_m3_s))?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The resolution the signal chain reads counts with, bits.
+    pub fn adc_bits(&self) -> u32 {
+        self.cfg.chain.adc.bits
+    }
+
+    /// A balance task reported a problem: kept (the first one) for the summary's
+    /// `q_av_note` if Q_av stays unknown.
+    pub fn note_balance_problem(&mut self, text: &str) {
+        if self.balance_problem.is_none() {
+            self.balance_problem = Some(text.to_string());
+        }
+    }
+
+    /// Why Q_av is unknown (None when it is known or given).
+    fn q_av_note(&self) -> Option<String> {
+        if self.calib.q_av_m3_s().is_some() || self.samples == 0 {
+            return None;
+        }
+        let QavMode::Balance {
+            steady_from_s,
+            min_readings,
+            ..
+        } = self.cfg.q_av
+        else {
+            return None;
+        };
+        let why = match (&self.qav, self.balance_readings) {
+            (_, 0) => "no reading from the balance".to_string(),
+            (Some(est), n) => {
+                let (unsteady, unstable) = est.skipped();
+                let mut why = format!(
+                    "{n} balance readings, {} in the steady part (from {steady_from_s:.1} s of pumping); at least {} are needed",
+                    est.points(),
+                    min_readings.max(3) + est.segments().saturating_sub(1),
+                );
+                for (count, what) in [
+                    (unsteady, "before it"),
+                    (unstable, "marked unstable"),
+                    (self.balance_in_gaps, "in link gaps or restart warm-ups"),
+                ] {
+                    if count > 0 {
+                        why += &format!(", {count} {what}");
+                    }
+                }
+                why
+            }
+            (None, n) => format!("{n} balance readings, no fit"),
+        };
+        Some(match &self.balance_problem {
+            Some(p) => format!("Q(t) is not calibrated: {why}; {p}"),
+            None => format!("Q(t) is not calibrated: {why}"),
+        })
+    }
+
+    /// Handles one message from the unit.
+    pub fn on_unit_msg(
+        &mut self,
+        msg: &UnitMsg,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        match msg {
+            UnitMsg::StepEvent {
+                step_index,
+                cycle_index,
+                t_edge_us,
+                lines,
+            } => self.on_step(*step_index, *cycle_index, t_edge_us.0, *lines, sink),
+            UnitMsg::SampleBatch(b) => self.on_batch(b, sink),
+            UnitMsg::Status {
+                t_unit_us,
+                state,
+                heartbeat_counter,
+                queued_commands,
+            } => {
+                let at = self.at_unit(t_unit_us.0);
+                let status = UnitStatus::new(
+                    f64::NAN,
+                    t_unit_us.0,
+                    *state,
+                    *heartbeat_counter,
+                    *queued_commands,
+                );
+                sink.emit(at, RunEvent::Status(status));
+                Ok(())
+            }
+            UnitMsg::Fault {
+                t_unit_us,
+                code,
+                detail,
+            } => {
+                let at = self.at_unit(t_unit_us.0);
+                let fault = UnitFault::new(f64::NAN, t_unit_us.0, *code, *detail);
+                sink.emit(at, RunEvent::Fault(fault));
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// The run time of unit time `t_unit_us` where the core knows it: before the origin the
+    /// unit time itself (the event bus maps it once the origin is known), while the link
+    /// is down the last sample's time (the unit's clock may have restarted).
+    pub fn at_unit(&self, t_unit_us: u64) -> At {
+        if self.origin_us.is_none() {
+            At::Unit(t_unit_us)
+        } else if self.link_down.is_some() {
+            At::Run(self.last_sample_s)
+        } else {
+            At::Run(self.t_s(t_unit_us))
+        }
+    }
+
+    /// Whether the run's origin is known.
+    pub fn has_origin(&self) -> bool {
+        self.origin_us.is_some()
+    }
+
+    /// A step event from the unit: the edge's unit time `t_edge_us`. Step events re-anchor
+    /// the schedule (edge k of the table at t0 + k/f); an edge whose event was lost is
+    /// applied from the schedule once it is two sample periods overdue (counted).
+    pub fn on_step(
+        &mut self,
+        step_index: u8,
+        cycle_index: u32,
+        t_edge_us: u64,
+        lines: LineStates,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        let n_steps = self.cfg.drive.sequence.len();
+        let vented = [lines.v1, lines.c, lines.v2]
+            .iter()
+            .all(|l| *l == LineState::Vented);
+        if !self.running {
+            if usize::from(step_index) < n_steps && vented {
+                // An edge of the zero phase (vented table before the run): recorded only.
+                sink.emit(
+                    At::Unit(t_edge_us),
+                    RunEvent::Step(UnitStep {
+                        t_s: f64::NAN,
+                        t_unit_us: t_edge_us,
+                        step_index,
+                        cycle_index,
+                        lines: lines.into(),
+                    }),
+                );
+                return Ok(());
+            }
+            self.running = true;
+            self.finish_zero();
+        }
+        let n_table = self.cfg.drive.sequence.len();
+        if self.link_down.is_some() {
+            if usize::from(step_index) < n_table {
+                // A table edge before the restart edge: recorded only.
+                let t = self.last_sample_s;
+                sink.emit(
+                    At::Run(t),
+                    RunEvent::Step(UnitStep {
+                        t_s: t,
+                        t_unit_us: t_edge_us,
+                        step_index,
+                        cycle_index,
+                        lines: lines.into(),
+                    }),
+                );
+                return Ok(());
+            }
+            self.resume(t_edge_us, sink);
+        }
+        if self.origin_us.is_none() {
+            self.set_origin(t_edge_us);
+            sink.origin(t_edge_us);
+        }
+        let t = self.t_s(t_edge_us);
+        let ahead_s = t - self.model_volume_t1_s;
+        // A table edge may lead the data (the last sample, or the warm-up / restart edge)
+        // by one period and a few batches, no more: the model never runs ahead of the data.
+        let n_f = self.cfg.drive.sequence.len() as f64 / self.cfg.drive.freq_hz;
+        let lead_s = t - self.last_sample_s.max(self.anchor_s);
+        let max_lead_s = n_f
+            + 1.0 / self.cfg.drive.freq_hz
+            + (MAX_JUMP_BATCHES * self.last_batch_len_us) as f64 * 1e-6;
+        if usize::from(step_index) < self.cfg.drive.sequence.len() && lead_s > max_lead_s {
+            self.refuse(
+                format!(
+                    "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs refused: {lead_s:.3} s ahead of the data, more than {max_lead_s:.3} s"
+                ),
+                sink,
+            );
+            return Ok(());
+        }
+        if ahead_s.is_nan() || ahead_s > self.max_advance_s() {
+            self.refuse(
+                format!(
+                    "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs refused: {ahead_s:.3} s past the model, more than {MAX_MODEL_ADVANCE_STEPS} model steps"
+                ),
+                sink,
+            );
+            return Ok(());
+        }
+        sink.emit(
+            At::Run(t),
+            RunEvent::Step(UnitStep {
+                t_s: t,
+                t_unit_us: t_edge_us,
+                step_index,
+                cycle_index,
+                lines: lines.into(),
+            }),
+        );
+        let n = self.cfg.drive.sequence.len() as u64;
+        let step_s = 1.0 / self.cfg.drive.freq_hz;
+        if usize::from(step_index) >= self.cfg.drive.sequence.len() {
+            self.anchor_s = self.anchor_s.max(t);
+            // A commanded edge (the warm-up): the table starts one period later.
+            if self.schedule_t0_s.is_none() {
+                self.schedule_t0_s = Some(t + n as f64 * step_s);
+            }
+            self.apply_edge(t, [lines.v1, lines.c, lines.v2], None, sink)?;
+            return Ok(());
+        }
+        let k = self.edge_base + u64::from(cycle_index) * n + u64::from(step_index);
+        self.schedule_t0_s = Some(t - k as f64 * step_s);
+        if k < self.next_edge {
+            return Ok(()); // already applied from the schedule
+        }
+        // Edges to fill: at most those its time allows (f per second since the model's
+        // time) and two cycles; a cycle counter that jumps further restarts the numbering.
+        let max_fill = (ahead_s.max(0.0) * self.cfg.drive.freq_hz).ceil() as u64 + 2 * n;
+        if k - self.next_edge > max_fill {
+            self.refuse(
+                format!(
+                    "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs: {} edges after the last one, more than its time allows ({max_fill}); the open cycle is abandoned and the numbering taken from it",
+                    k - self.next_edge
+                ),
+                sink,
+            );
+            self.calib.abandon_open();
+            self.cycle_open = None;
+            self.discard_open_cycle();
+            self.next_edge = k;
+        }
+        self.fill_lost_edges(k, sink)?;
+        self.apply_edge(
+            t,
+            [lines.v1, lines.c, lines.v2],
+            Some((step_index, self.cycle_base.saturating_add(cycle_index))),
+            sink,
+        )?;
+        self.next_edge = k + 1;
+        Ok(())
+    }
+
+    /// Applies the scheduled edges before edge `k` whose events never came.
+    fn fill_lost_edges(&mut self, k: u64, sink: &mut impl EventSink) -> Result<(), CoreError> {
+        let Some(t0) = self.schedule_t0_s else {
+            return Ok(());
+        };
+        let n = self.cfg.drive.sequence.len() as u64;
+        let step_s = 1.0 / self.cfg.drive.freq_hz;
+        while self.next_edge < k {
+            let j = self.next_edge;
+            let st = self.cfg.drive.sequence.states(j as usize);
+            let ls = |b: bool| if b { LineState::High } else { LineState::Low };
+            let t = t0 + j as f64 * step_s;
+            self.apply_edge(
+                t,
+                [ls(st[0]), ls(st[1]), ls(st[2])],
+                Some(((j % n) as u8, (j / n) as u32)),
+                sink,
+            )?;
+            self.inferred_edges += 1;
+            self.next_edge += 1;
+        }
+        Ok(())
+    }
+
+    /// Commands the model's lines at run time `t` and, at a table step 0, starts a cycle.
+    fn apply_edge(
+        &mut self,
+        t: f64,
+        states: [LineState; 3],
+        table: Option<(u8, u32)>,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        if t < self.model_volume_t1_s - 1e-9 {
+            self.late_step_events += 1;
+        }
+        let t = t.max(self.model_volume_t1_s);
+        self.advance_model(t)?;
+        self.account_model_volume();
+        let mut cmd = self.model.commanded();
+        for (c, s) in cmd.iter_mut().zip(states) {
+            if let Some(h) = high(s) {
+                *c = h;
+            }
+        }
+        self.model.command(cmd);
+        self.trace(ModelOp::Command(cmd));
+        self.current_states = cmd;
+        if let Some((0, cycle_index)) = table {
+            if let Some(open) = self.cycle_open {
+                self.cycles += 1;
+                // A cycle with lost samples (a whole cycle of lost output has none) is left
+                // out of every average, as the calibration leaves it out of the scale.
+                let whole = self.dp_count_open > 0 && self.lost_samples == self.lost_at_cycle_open;
+                if open >= self.steady_from_cycle && whole {
+                    self.q_sum += self.q_sum_open;
+                    self.q_count += self.q_count_open;
+                    self.dp_sum += self.dp_sum_open;
+                    self.dp_count += self.dp_count_open;
+                    self.model_volume_m3 += self.model_volume_open_m3;
+                    self.committed_s += t - self.cycle_open_t_s;
+                    self.trace(ModelOp::Commit);
+                    self.emit_cycle_qav(open, t, sink);
+                }
+            }
+            self.discard_open_cycle();
+            self.cycle_open_t_s = t;
+            self.lost_at_cycle_open = self.lost_samples;
+            self.cycle_open = Some(cycle_index);
+            self.calib.cycle_start(cycle_index, t)?;
+        }
+        Ok(())
+    }
+
+    /// `/cycle/qav` for the steady cycle `cycle_index` that ends at run time `t_end_s`
+    /// (called at its close, before its sums are cleared): Q_av measured over the cycle
+    /// (the calibrated Q(t)'s mean ÷ the mean factor, as the summary's; omitted unless
+    /// every sample of the cycle is calibrated), the balance's so far, the model's and the
+    /// residual. A cycle without samples is not written; a cycle cut by a gap never closes.
+    fn emit_cycle_qav(&self, cycle_index: u32, t_end_s: f64, sink: &mut impl EventSink) {
+        let n = self.dp_count_open;
+        let duration_s = t_end_s - self.cycle_open_t_s;
+        if n == 0 || duration_s.is_nan() || duration_s <= 0.0 {
+            return;
+        }
+        let k = self.cfg.calibrator.mean_factor;
+        let measured = (self.q_count_open == n)
+            .then(|| self.q_sum_open / n as f64 / k / M3_PER_UL)
+            .filter(|q| q.is_finite());
+        let model = self.model_volume_open_m3 / duration_s / M3_PER_UL;
+        sink.emit(
+            At::Run(t_end_s),
+            RunEvent::CycleQav(crate::topics::CycleQav {
+                t_s: t_end_s,
+                cycle_index,
+                t_start_s: self.cycle_open_t_s,
+                t_end_s,
+                samples: n,
+                q_av_measured_ul_s: measured,
+                q_av_balance_ul_s: self.calib.q_av_m3_s().map(|q| q / M3_PER_UL),
+                q_av_model_ul_s: model,
+                residual_ul_s: measured.map(|m| m - model),
+            }),
+        );
+    }
+
+    /// Applies the zero reading taken before the run, if there is one.
+    fn finish_zero(&mut self) {
+        if self.zero.samples() == 0 {
+            return;
+        }
+        let n = self.zero.samples();
+        self.zero_outcome = Some(
+            match self.chain.apply_zero(&self.zero, &ZeroSettings::default()) {
+                Ok(()) => format!("applied from {n} samples with the lines vented"),
+                Err(e) => format!("refused ({e}); datasheet offsets kept"),
+            },
+        );
+    }
+
+    /// What the zero reading did (None: no zero phase).
+    pub fn zero_outcome(&self) -> Option<&str> {
+        self.zero_outcome.as_deref()
+    }
+
+    /// Adds the model's routed outlet volume since the last call (routing constant in between).
+    fn account_model_volume(&mut self) {
+        let v = self.model.volumes_m3();
+        let steady = self.cycle_open.is_some_and(|c| c >= self.steady_from_cycle);
+        let mut counted = [false; 3];
+        if steady {
+            let r = routes(self.current_states);
+            for m in 0..3 {
+                if r[m] == pumpbench_model::sequence::Route::Outlet {
+                    counted[m] = true;
+                    self.model_volume_open_m3 += v[m] - self.last_model_volumes[m];
+                }
+            }
+        }
+        self.trace(ModelOp::Account(counted));
+        self.model_volume_t1_s = self.model.membranes()[0].time_s();
+        self.last_model_volumes = v;
+    }
+
+    /// A batch of samples.
+    pub fn on_batch(
+        &mut self,
+        b: &SampleBatch,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        let mut raw = RawBatch::from(b);
+        if self.link_down.is_some() {
+            // Between a loss and the restart edge: the unit's clock may have restarted.
+            raw.t_s = self.last_sample_s;
+            sink.emit(At::Run(self.last_sample_s), RunEvent::RawBatch(raw));
+            return Ok(());
+        }
+        if !self.running {
+            // The zero phase: lines vented, pump at rest.
+            sink.emit(At::Unit(b.t_first_us.0), RunEvent::RawBatch(raw));
+            for counts in b.samples() {
+                self.zero.push(counts)?;
+            }
+            return Ok(());
+        }
+        let n_samples = b.samples_per_channel() as u64;
+        if let Some(why) = self.refuse_batch(b) {
+            raw.t_s = self.last_sample_s;
+            sink.emit(At::Run(self.last_sample_s), RunEvent::RawBatch(raw));
+            self.lost_samples = self.lost_samples.saturating_add(n_samples);
+            self.refuse(
+                format!(
+                    "/unit/raw_batch sequence {} at unit time {} µs refused: {why}",
+                    b.sequence, b.t_first_us.0
+                ),
+                sink,
+            );
+            return Ok(());
+        }
+        if n_samples > 0 {
+            if let Some(bridge_s) = self.jump_of(b) {
+                self.time_jump(b, bridge_s, sink);
+            }
+        }
+        if let Some(next) = self.next_sequence {
+            let gap = b.sequence.wrapping_sub(next);
+            if gap != 0 && gap < u32::MAX / 2 {
+                let per = (b.counts.as_slice().len() / usize::from(b.channel_count.max(1))) as u64;
+                self.lost_samples = self
+                    .lost_samples
+                    .saturating_add(u64::from(gap).saturating_mul(per));
+            }
+        }
+        if n_samples > 0 {
+            let dt = u64::from(b.sample_period_us);
+            self.last_unit_us = Some(b.t_first_us.0 + (n_samples - 1) * dt);
+            self.last_dt_us = dt;
+            self.last_batch_len_us = n_samples * dt;
+        }
+        self.next_sequence = Some(b.sequence.wrapping_add(1));
+        let t_first = self.t_s(b.t_first_us.0);
+        raw.t_s = t_first;
+        sink.emit(At::Run(t_first), RunEvent::RawBatch(raw));
+        let adc = self.cfg.chain.adc;
+        let cc = usize::from(b.channel_count);
+        let steady_from = self.steady_from_cycle;
+        let chain = self.chain.clone(); // no heap: lets the loop update the core
+        for (i, item) in chain.convert_batch(b).enumerate() {
+            let (t_unit, p) = item?;
+            let t = self.t_s(t_unit.0);
+            // Edges whose event is two sample periods overdue come from the schedule: every
+            // one of them, at its own time, before the model is stepped to this sample (a
+            // stretch of lost output must not leave the model in one state throughout).
+            if let Some(t0) = self.schedule_t0_s {
+                let dt = f64::from(b.sample_period_us) * 1e-6;
+                let step_s = 1.0 / self.cfg.drive.freq_hz;
+                let overdue = (t - 2.0 * dt - t0) / step_s;
+                if overdue > self.next_edge as f64 {
+                    // Edges j with t0 + j·step < t − 2·dt, i.e. j < overdue.
+                    let k = overdue.ceil().min(u64::MAX as f64) as u64;
+                    self.fill_lost_edges(k, sink)?;
+                }
+            }
+            self.samples += 1;
+            self.first_sample_s.get_or_insert(t);
+            self.last_sample_s = t;
+            let c = self.calib.push(t, p.dp_pa)?;
+            if t >= self.model_volume_t1_s {
+                self.advance_model(t)?;
+            }
+            let ms = self.model.sample();
+            let steady = self.cycle_open.is_some_and(|c| c >= steady_from);
+            if steady {
+                self.dp_sum_open += p.dp_pa;
+                self.dp_count_open += 1;
+            }
+            let mut compared = None;
+            if let (Some(q), true) = (c.q_m3_s, steady) {
+                self.q_sum_open += q;
+                self.q_count_open += 1;
+                let q_ul_s = q / M3_PER_UL;
+                compared = Some(q_ul_s);
+                self.rms.push(q_ul_s, ms.q_out_m3_s / M3_PER_UL);
+            }
+            self.decimate_phase += 1;
+            let record = self.decimate_phase >= self.cfg.decimate.max(1);
+            if let Some(tr) = self.trace.as_mut() {
+                if record || compared.is_some() {
+                    let r = routes(self.model.commanded());
+                    tr.ops.push(ModelOp::Sample {
+                        outlet: r.map(|x| x == pumpbench_model::sequence::Route::Outlet),
+                        record,
+                        compared: compared.is_some(),
+                        measured_ul_s: compared.unwrap_or(0.0),
+                    });
+                }
+                if record {
+                    tr.records.push(QMeasured {
+                        t_s: t,
+                        q_ul_s: c.q_m3_s.map(|q| q / M3_PER_UL),
+                        calibrated: c.q_m3_s.is_some(),
+                    });
+                }
+            }
+            if record {
+                self.decimate_phase = 0;
+                let n = At::Run(t);
+                let counts = &b.counts.as_slice()[i * cc..(i + 1) * cc];
+                sink.emit(
+                    n,
+                    RunEvent::Volts(SignalVolts {
+                        t_s: t,
+                        volts: counts.iter().map(|&k| adc.volts_from_counts(k)).collect(),
+                    }),
+                );
+                sink.emit(
+                    n,
+                    RunEvent::DeltaP(DeltaP {
+                        t_s: t,
+                        p_a_pa: p.p_a_pa,
+                        p_b_pa: p.p_b_pa,
+                        delta_p_pa: p.dp_pa,
+                    }),
+                );
+                sink.emit(
+                    n,
+                    RunEvent::QMeasured(QMeasured {
+                        t_s: t,
+                        q_ul_s: c.q_m3_s.map(|q| q / M3_PER_UL),
+                        calibrated: c.q_m3_s.is_some(),
+                    }),
+                );
+                let m = &ms.membranes;
+                sink.emit(
+                    n,
+                    RunEvent::ModelQ(ModelQ {
+                        t_s: t,
+                        q_out_ul_s: ms.q_out_m3_s / M3_PER_UL,
+                        q_in_ul_s: ms.q_in_m3_s / M3_PER_UL,
+                        q_v1_ul_s: m[0].q_m3_s / M3_PER_UL,
+                        q_c_ul_s: m[1].q_m3_s / M3_PER_UL,
+                        q_v2_ul_s: m[2].q_m3_s / M3_PER_UL,
+                    }),
+                );
+                let measured = match p.line_pa {
+                    [Some(a), Some(b), Some(c)] => Some([a / 1e3, b / 1e3, c / 1e3]),
+                    _ => None,
+                };
+                sink.emit(
+                    n,
+                    RunEvent::Lines(LinePressures {
+                        t_s: t,
+                        measured_kpa: measured,
+                        model_kpa: [
+                            m[0].line_pressure_pa / 1e3,
+                            m[1].line_pressure_pa / 1e3,
+                            m[2].line_pressure_pa / 1e3,
+                        ],
+                    }),
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Samples received so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// Samples lost to sequence gaps.
+    pub fn lost_samples(&self) -> u64 {
+        self.lost_samples
+    }
+
+    /// Whole cycles completed.
+    pub fn cycles(&self) -> u64 {
+        self.cycles
+    }
+
+    /// Edges applied from the schedule because their step event was lost.
+    pub fn inferred_edges(&self) -> u64 {
+        self.inferred_edges
+    }
+
+    /// Step events that arrived after samples past their edge.
+    pub fn late_step_events(&self) -> u64 {
+        self.late_step_events
+    }
+
+    /// Emits `/run/summary` at the run time of the last sample, with `outcome`; returns the
+    /// summary it was made from.
+    pub fn emit_summary(&self, outcome: &str, sink: &mut impl EventSink) -> Summary {
+        let summary = self.summary();
+        let t_end = self.run_time_s();
+        sink.emit(
+            At::Run(t_end),
+            RunEvent::Summary(crate::topics::RunSummary {
+                t_s: t_end,
+                duration_s: summary.duration_s,
+                cycles_completed: summary.cycles,
+                outcome: outcome.to_string(),
+                q_av_measured_ul_s: summary.q_av_measured_ul_s,
+                q_av_model_ul_s: summary.q_av_model_ul_s,
+            }),
+        );
+        summary
+    }
+
+    /// The summary so far (the caller fills `output`, `crc_errors` and recorder drops).
+    pub fn summary(&self) -> Summary {
+        let k = self.cfg.calibrator.mean_factor;
+        let dur_model = Some(self.committed_s).filter(|d| *d > 0.0);
+        Summary {
+            output: String::new(),
+            duration_s: self
+                .first_sample_s
+                .map_or(0.0, |t0| self.last_sample_s - t0),
+            cycles: self.cycles,
+            samples: self.samples,
+            dropped: self.lost_samples,
+            crc_errors: 0,
+            q_av_balance_ul_s: self.calib.q_av_m3_s().map(|q| q / M3_PER_UL),
+            q_av_balance_stderr_ul_s: self.q_av_stderr_m3_s.map(|q| q / M3_PER_UL),
+            q_av_measured_ul_s: match (self.calib.scale_m3_s_per_pa(), self.dp_count) {
+                (Some(scale), n) if n > 0 => Some(scale * self.dp_sum / n as f64 / k / M3_PER_UL),
+                _ => None,
+            },
+            q_av_model_ul_s: dur_model.map(|d| self.model_volume_m3 / d / M3_PER_UL),
+            q_rms_diff_ul_s: self.rms.rms(),
+            gaps: self.gaps.len() as u64,
+            gap_s: self.gaps.iter().fold(0.0, |sum, (a, b)| sum + (b - a)),
+            q_av_note: self.q_av_note(),
+        }
+    }
+}
+
+/// A core that could not start or process.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CoreError {
+    /// Signal chain or calibration.
+    #[error(transparent)]
+    Signal(#[from] SignalError),
+    /// Model parameters.
+    #[error(transparent)]
+    Param(#[from] pumpbench_model::pump::ParamError),
+    /// A configuration value beyond what the core takes (its memory and work budget).
+    #[error("{field} = {value} is out of range; allowed {allowed}")]
+    Limit {
+        /// The field, as in the recording's `run_config.core_config`.
+        field: &'static str,
+        /// Its value.
+        value: String,
+        /// The allowed range.
+        allowed: String,
+    },
+    /// An input the core could not process, named.
+    #[error("{input}: {source}")]
+    At {
+        /// Which input (topic, sequence or index, unit time).
+        input: String,
+        /// Why.
+        source: Box<CoreError>,
+    },
+}

@@ -1,0 +1,336 @@
+//! The live model's part of a replay, recorded once and re-run with other parameters: the
+//! fit's fast path.
+//!
+//! In a replay only the live model depends on the pump's parameters: the signal chain, the
+//! calibration, the step edges (events or the schedule), the gaps and restarts, which
+//! samples fall in steady whole cycles and which are calibrated all follow from the
+//! recording alone. [`HostCore::record_model_trace`](crate::core::HostCore::record_model_trace)
+//! makes the core write down, in order, everything it does with its model — each
+//! `advance_to`, each command, each outlet-volume accounting with the routes that count,
+//! each cycle committed or discarded, and each sample whose model Q is compared (with the
+//! measured Q) or recorded — and [`ModelTrace::run`] does the same with a fresh model of
+//! another pump. The measured side, the edges, the gaps and the warm-up are therefore
+//! handled exactly as the core handles them, because the core made every decision.
+//!
+//! What it saves: the signal chain and the calibration at every sample, the model's full
+//! state (all three membranes' flow, volume and deflection) at every sample, and every
+//! membrane that is never routed to the outlet (V1 in the default sequence). Only the
+//! model's outlet flow is evaluated, and only at the compared and recorded samples. The
+//! three membranes are independent (each on its own line), so they run one per thread and
+//! are combined afterwards in the core's order: the result does not depend on the thread
+//! count.
+//!
+//! What differs from the core: the core solves every membrane's contact radius at every
+//! sample, the trace only where a flow or volume is needed. The contact Newton iteration
+//! starts from the last radii it solved for, so it converges from other starting points:
+//! the results agree to the iteration's tolerance (relative 1e-12 in the radius), not to
+//! the last bit (`tests/fit_fast_path.rs` checks 1e-9 relative on the objective).
+
+use crate::signal::calib::RmsDiff;
+use crate::topics::QMeasured;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::membrane::MembraneModel;
+use pumpbench_model::pump::ModelOptions;
+use pumpbench_model::pump::ParamError;
+use pumpbench_model::pump::Pump;
+use pumpbench_model::sim::PumpModel;
+
+/// One thing the core did with its live model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum ModelOp {
+    /// `advance_to(t)`, run time in s.
+    Advance(f64),
+    /// All three lines commanded (true = +p0).
+    Command([bool; 3]),
+    /// The displaced volumes read; the change since the last read of the membranes set
+    /// here (routed to the outlet in a steady cycle) added to the open cycle's volume.
+    Account([bool; 3]),
+    /// The open cycle's volume committed to the total (a whole steady cycle ended).
+    Commit,
+    /// The open cycle's volume dropped.
+    Discard,
+    /// The model's outlet Q now (the sum of the flows of the membranes set in `outlet`):
+    /// if `compared`, compared with `measured_ul_s` in the RMS, and, if `record`, kept as
+    /// the next record.
+    Sample {
+        /// The membranes routed to the outlet.
+        outlet: [bool; 3],
+        /// Whether the sample is a record (every `decimate`-th sample).
+        record: bool,
+        /// Whether the sample is in the RMS.
+        compared: bool,
+        /// The measured Q it is compared with, µL/s.
+        measured_ul_s: f64,
+    },
+}
+
+/// The core's model operations over a replay, with what the evaluation needs to rebuild
+/// the model and the summary's model fields.
+#[derive(Debug, Clone)]
+pub struct ModelTrace {
+    pub(crate) ops: Vec<ModelOp>,
+    /// The measured side of each record (in the order of the `record` samples).
+    pub(crate) records: Vec<QMeasured>,
+    /// Duration of the committed steady cycles, s (the divisor of the model's Q_av).
+    pub(crate) committed_s: f64,
+    pub(crate) options: ModelOptions,
+    pub(crate) p0_pa: f64,
+    pub(crate) max_step_s: f64,
+    /// Per membrane, without and with the records: the flows it gives (None: it is not
+    /// needed at all), counted by [`ModelTrace::finish`].
+    flows: [[Option<usize>; 3]; 2],
+    /// Volume reads.
+    accounts: usize,
+    /// Compared samples (the length of [`TraceRun::residual_ul_s`]).
+    compared: usize,
+}
+
+/// What a run of the trace gives: the model's side of the core's summary.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TraceRun {
+    /// RMS of measured − model Q over the compared samples, µL/s (as
+    /// [`Summary::q_rms_diff_ul_s`](crate::core::Summary::q_rms_diff_ul_s)).
+    pub q_rms_diff_ul_s: Option<f64>,
+    /// The model's average outlet flow over the committed steady cycles, µL/s (as
+    /// [`Summary::q_av_model_ul_s`](crate::core::Summary::q_av_model_ul_s)).
+    pub q_av_model_ul_s: Option<f64>,
+    /// The model's outlet Q at each record, µL/s (empty unless asked for).
+    pub record_q_ul_s: Vec<f64>,
+    /// Measured − model Q at each compared sample, in the core's order, µL/s (empty unless
+    /// asked for): the residual vector whose mean square is `q_rms_diff_ul_s`², for the
+    /// fit's least-squares solver (`fit::levenberg_marquardt`).
+    pub residual_ul_s: Vec<f64>,
+}
+
+/// One membrane's outputs: its flow at each sample it is routed to the outlet at, and its
+/// displaced volume at each accounting.
+#[derive(Debug, Default)]
+struct MembraneOut {
+    flows_m3_s: Vec<f64>,
+    volumes_m3: Vec<f64>,
+}
+
+impl ModelTrace {
+    pub fn new(options: ModelOptions, p0_pa: f64, max_step_s: f64) -> Self {
+        ModelTrace {
+            ops: Vec::new(),
+            records: Vec::new(),
+            committed_s: 0.0,
+            options,
+            p0_pa,
+            max_step_s,
+            flows: [[None; 3]; 2],
+            accounts: 0,
+            compared: 0,
+        }
+    }
+
+    /// Counts, once, what each run needs: which membranes and how many of their flows.
+    pub(crate) fn finish(&mut self) {
+        let mut flows = [[0usize; 3]; 2];
+        let mut needed = [[false; 3]; 2];
+        self.accounts = 0;
+        self.compared = 0;
+        for op in &self.ops {
+            match *op {
+                ModelOp::Account(mask) => {
+                    self.accounts += 1;
+                    for need in &mut needed {
+                        for (n, counted) in need.iter_mut().zip(mask) {
+                            *n |= counted;
+                        }
+                    }
+                }
+                ModelOp::Sample {
+                    outlet,
+                    record,
+                    compared,
+                    ..
+                } => {
+                    self.compared += usize::from(compared);
+                    for r in 0..2 {
+                        if compared || (record && r == 1) {
+                            for m in 0..3 {
+                                if outlet[m] {
+                                    flows[r][m] += 1;
+                                    needed[r][m] = true;
+                                }
+                            }
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        for r in 0..2 {
+            for m in 0..3 {
+                self.flows[r][m] = needed[r][m].then_some(flows[r][m]);
+            }
+        }
+    }
+
+    /// The records' measured side (`/signal/q_measured` at the recorded rate).
+    pub fn records(&self) -> &[QMeasured] {
+        &self.records
+    }
+
+    /// Operations recorded.
+    pub fn len(&self) -> usize {
+        self.ops.len()
+    }
+
+    /// True when the core never touched its model.
+    pub fn is_empty(&self) -> bool {
+        self.ops.is_empty()
+    }
+
+    /// Runs membrane `m` of a fresh model through the trace.
+    fn run_membrane(&self, mut mb: MembraneModel, m: usize, records: bool) -> MembraneOut {
+        let flows = self.flows[usize::from(records)][m].unwrap_or(0);
+        let mut out = MembraneOut {
+            flows_m3_s: Vec::with_capacity(flows),
+            volumes_m3: Vec::with_capacity(self.accounts),
+        };
+        // The hot loop: no allocation (both vectors have their final capacity).
+        for op in &self.ops {
+            match *op {
+                ModelOp::Advance(t) => mb.advance_to(t),
+                ModelOp::Command(c) => mb.command(c[m]),
+                ModelOp::Account(_) => out.volumes_m3.push(mb.volume_m3()),
+                ModelOp::Sample {
+                    outlet,
+                    record,
+                    compared,
+                    ..
+                } => {
+                    if outlet[m] && (compared || (record && records)) {
+                        out.flows_m3_s.push(mb.flow_m3_s());
+                    }
+                }
+                ModelOp::Commit | ModelOp::Discard => {}
+            }
+        }
+        out
+    }
+
+    /// Runs the trace with the model of `pump`: the membranes on up to `threads` threads,
+    /// then the core's accounting in the core's order. With `records`, also the model's Q
+    /// at every record.
+    pub fn run(&self, pump: &Pump, records: bool, threads: usize) -> Result<TraceRun, ParamError> {
+        self.run_with(pump, records, false, threads)
+    }
+
+    /// As [`ModelTrace::run`], and with `residuals` also measured − model Q at every
+    /// compared sample ([`TraceRun::residual_ul_s`]). The residuals cost no model work: the
+    /// compared samples' flows are evaluated for the RMS anyway.
+    pub fn run_with(
+        &self,
+        pump: &Pump,
+        records: bool,
+        residuals: bool,
+        threads: usize,
+    ) -> Result<TraceRun, ParamError> {
+        let model = PumpModel::new(pump, &self.options, self.p0_pa, self.max_step_s)?;
+        let membranes = model.into_membranes();
+        let needed: Vec<usize> = (0..3)
+            .filter(|&m| self.flows[usize::from(records)][m].is_some())
+            .collect();
+        let mut outs: [MembraneOut; 3] = Default::default();
+        let threads = threads.clamp(1, needed.len().max(1));
+        if threads == 1 {
+            for &m in &needed {
+                outs[m] = self.run_membrane(membranes[m].clone(), m, records);
+            }
+        } else {
+            let done: Vec<(usize, MembraneOut)> = std::thread::scope(|s| {
+                let handles: Vec<_> = needed
+                    .iter()
+                    .map(|&m| {
+                        let mb = membranes[m].clone();
+                        s.spawn(move || (m, self.run_membrane(mb, m, records)))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                    .collect()
+            });
+            for (m, o) in done {
+                outs[m] = o;
+            }
+        }
+        Ok(self.combine(&outs, records, residuals))
+    }
+
+    /// The core's accounting over the membranes' outputs (`HostCore::account_model_volume`,
+    /// the cycle commits and the RMS in `on_batch`, in the same order of operations).
+    fn combine(&self, outs: &[MembraneOut; 3], records: bool, residuals: bool) -> TraceRun {
+        let mut flow_at = [0usize; 3];
+        let mut volume_at = 0usize;
+        let mut last = [0.0f64; 3];
+        let (mut open_m3, mut total_m3) = (0.0f64, 0.0f64);
+        let mut rms = RmsDiff::default();
+        let mut record_q = Vec::with_capacity(if records { self.records.len() } else { 0 });
+        let mut residual = Vec::with_capacity(if residuals { self.compared } else { 0 });
+        for op in &self.ops {
+            match *op {
+                ModelOp::Account(mask) => {
+                    let mut v = [0.0f64; 3];
+                    for (m, vm) in v.iter_mut().enumerate() {
+                        if let Some(x) = outs[m].volumes_m3.get(volume_at) {
+                            *vm = *x;
+                        }
+                    }
+                    volume_at += 1;
+                    for m in 0..3 {
+                        if mask[m] {
+                            open_m3 += v[m] - last[m];
+                        }
+                    }
+                    last = v;
+                }
+                ModelOp::Commit => total_m3 += open_m3,
+                ModelOp::Discard => open_m3 = 0.0,
+                ModelOp::Sample {
+                    outlet,
+                    record,
+                    compared,
+                    measured_ul_s,
+                } => {
+                    if !(compared || (record && records)) {
+                        continue;
+                    }
+                    let mut q = 0.0f64;
+                    for m in 0..3 {
+                        if outlet[m] {
+                            q += outs[m]
+                                .flows_m3_s
+                                .get(flow_at[m])
+                                .copied()
+                                .unwrap_or(f64::NAN);
+                            flow_at[m] += 1;
+                        }
+                    }
+                    if compared {
+                        rms.push(measured_ul_s, q / M3_PER_UL);
+                        if residuals {
+                            residual.push(measured_ul_s - q / M3_PER_UL);
+                        }
+                    }
+                    if record && records {
+                        record_q.push(q / M3_PER_UL);
+                    }
+                }
+                ModelOp::Advance(_) | ModelOp::Command(_) => {}
+            }
+        }
+        TraceRun {
+            q_rms_diff_ul_s: rms.rms(),
+            q_av_model_ul_s: Some(self.committed_s)
+                .filter(|d| *d > 0.0)
+                .map(|d| total_m3 / d / M3_PER_UL),
+            record_q_ul_s: record_q,
+            residual_ul_s: residual,
+        }
+    }
+}

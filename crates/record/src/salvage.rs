@@ -1,0 +1,928 @@
+//! Reading a possibly damaged recording: every intact chunk is used, whatever fails to
+//! decompress or parse is skipped, and what was lost is reported.
+//!
+//! ```text
+//!  file bytes ──▶ footer + summary intact? ── yes ──▶ chunk indexes: where every chunk starts
+//!      │                                                 (a chunk whose length field is damaged
+//!      ▼                                                  is still found)
+//!  linear walk over the records ──▶ chunk: decompressed (bounded), CRC-checked, its records
+//!      │ a record that does not parse                     parsed by hand (no length read from
+//!      ▼                                                  the file allocates before it is checked)
+//!  resynchronise: the next known chunk offset, or a byte scan for the next record that
+//!  validates (a chunk whose CRC matches and decompresses, a metadata record that parses)
+//! ```
+//!
+//! Nothing here trusts a length or a count from the file: every one is checked against
+//! the bytes that are there and against [`ReadLimits`] before it is used. The lost time
+//! ranges are given as MCAP log times (the caller maps them to run time).
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::Path;
+
+use mcap::records::op;
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+
+use crate::error::ReadError;
+use crate::reader::ChannelInfo;
+use crate::reader::RecordedMessage;
+use pumpbench_host_core::Nanos;
+
+/// The MCAP magic at both ends of a file.
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+/// Opcode (1) + record length (8).
+const RECORD_HEADER: usize = 9;
+/// Footer record: opcode, length, summary_start, summary_offset_start, summary_crc.
+const FOOTER_RECORD: usize = RECORD_HEADER + 20;
+
+/// The memory (and work) budget of one read. Every size read from a file is checked
+/// against it before it is used; exceeding a total is an error naming the limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReadLimits {
+    /// Largest file read (it is read into memory whole), bytes.
+    pub max_file_bytes: u64,
+    /// Largest record: a chunk, compressed or decompressed, or any record in it, bytes.
+    pub max_record_bytes: usize,
+    /// Sum of the decompressed sizes of every chunk tried (including those tried while
+    /// resynchronising), bytes.
+    pub max_decompressed_bytes: u64,
+    /// Sum of the payloads of the messages kept, bytes.
+    pub max_message_bytes: u64,
+    /// Messages kept.
+    pub max_messages: u64,
+}
+
+/// The default budget: files up to 2 GiB, chunks up to 256 MiB, 8 GiB decompressed in
+/// all, 2 GiB of message payloads, 16 Mi messages.
+pub const DEFAULT_READ_LIMITS: ReadLimits = ReadLimits {
+    max_file_bytes: 2 << 30,
+    max_record_bytes: crate::reader::STREAM_RECORD_LIMIT_BYTES,
+    max_decompressed_bytes: 8 << 30,
+    max_message_bytes: 2 << 30,
+    max_messages: 16 << 20,
+};
+
+impl Default for ReadLimits {
+    fn default() -> Self {
+        DEFAULT_READ_LIMITS
+    }
+}
+
+/// A span of the file that could not be used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LostRange {
+    /// Log time from which data is missing: the lost chunks' first message time from the
+    /// chunk index, else the last message read before the damage; `None`: from the start.
+    pub from: Option<Nanos>,
+    /// Log time up to which data is missing (the first message read after it); `None`:
+    /// to the end of the file.
+    pub to: Option<Nanos>,
+    /// Chunks skipped in it.
+    pub chunks: u64,
+    /// Messages skipped in it, as counted by the file's message indexes where they survive.
+    pub messages: u64,
+    /// Bytes of the file skipped.
+    pub bytes: u64,
+}
+
+/// What a read found wrong with the file.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Damage {
+    /// The summary section's chunk indexes were used.
+    pub used_index: bool,
+    /// The file has its footer and end magic (it was finished).
+    pub finished: bool,
+    /// Chunks skipped (failed to decompress, CRC mismatch, records that do not parse).
+    pub chunks_skipped: u64,
+    /// Messages skipped: those of skipped chunks (from message indexes), and messages on
+    /// a channel the file never defines.
+    pub messages_skipped: u64,
+    /// Bytes of the file skipped.
+    pub bytes_skipped: u64,
+    /// The time ranges lost, in file order.
+    pub lost: Vec<LostRange>,
+    /// Where the file stops early (bytes read and why), for an unfinished file.
+    pub truncated: Option<String>,
+    /// The first few problems met, for the warning.
+    pub problems: Vec<String>,
+}
+
+impl Damage {
+    /// True when nothing was skipped and the file was finished.
+    pub fn is_intact(&self) -> bool {
+        self.finished
+            && self.chunks_skipped == 0
+            && self.messages_skipped == 0
+            && self.bytes_skipped == 0
+            && self.lost.is_empty()
+            && self.truncated.is_none()
+    }
+
+    /// True when data was skipped before the file's end (not merely an unfinished tail).
+    pub fn has_losses(&self) -> bool {
+        !self.lost.is_empty() || self.messages_skipped > 0
+    }
+
+    fn problem(&mut self, p: String) {
+        if self.problems.len() < 8 {
+            self.problems.push(p);
+        }
+    }
+}
+
+/// Everything a salvaging read found.
+#[derive(Debug, Clone)]
+pub struct Salvaged {
+    /// Messages in file order.
+    pub messages: Vec<RecordedMessage>,
+    /// Metadata records by name (a later record replaces an earlier one).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Channels, sorted by topic.
+    pub channels: Vec<ChannelInfo>,
+    /// What was wrong.
+    pub damage: Damage,
+}
+
+/// A read that cannot go on: a total of the budget is exceeded.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{what} exceeds the limit of {limit} (the read's memory budget)")]
+pub struct LimitError {
+    /// What was counted.
+    pub what: &'static str,
+    /// The limit.
+    pub limit: u64,
+}
+
+/// Reads `path`, salvaging what is intact (see the module docs).
+pub fn salvage_file(path: impl AsRef<Path>, limits: &ReadLimits) -> Result<Salvaged, ReadError> {
+    let path = path.as_ref();
+    let bytes = read_bounded(path, limits)?;
+    salvage_bytes(&bytes, limits).map_err(|source| ReadError::Limit {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Reads a file whole, refusing one larger than `limits.max_file_bytes`.
+pub fn read_bounded(path: &Path, limits: &ReadLimits) -> Result<Vec<u8>, ReadError> {
+    let io = |source| ReadError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let len = std::fs::metadata(path).map_err(io)?.len();
+    if len > limits.max_file_bytes {
+        return Err(ReadError::Limit {
+            path: path.to_path_buf(),
+            source: LimitError {
+                what: "the file's size",
+                limit: limits.max_file_bytes,
+            },
+        });
+    }
+    std::fs::read(path).map_err(io)
+}
+
+/// Salvages a recording held in memory.
+pub fn salvage_bytes(bytes: &[u8], limits: &ReadLimits) -> Result<Salvaged, LimitError> {
+    let mut walker = Walker::new(bytes, *limits);
+    let mut raw = Vec::new();
+    let mut metadata = BTreeMap::new();
+    while let Some(item) = walker.next_item()? {
+        match item {
+            Item::Metadata(name, map) => {
+                metadata.insert(name, map);
+            }
+            Item::Message(m) => raw.push(m),
+        }
+    }
+    let mut messages = Vec::with_capacity(raw.len());
+    let mut unknown = 0;
+    for m in raw {
+        match walker.resolve(m) {
+            Some(m) => messages.push(m),
+            None => unknown += 1,
+        }
+    }
+    let channels = walker.channels();
+    let mut damage = walker.finish();
+    if unknown > 0 {
+        damage.messages_skipped += unknown;
+        damage.problem(format!(
+            "{unknown} messages on a channel the file does not define"
+        ));
+    }
+    Ok(Salvaged {
+        messages,
+        metadata,
+        channels,
+        damage,
+    })
+}
+
+/// A message as found, before its channel is resolved.
+#[derive(Debug, Clone)]
+pub struct RawMessage {
+    /// The channel id.
+    pub channel_id: u16,
+    /// Sequence number.
+    pub sequence: u32,
+    /// Log time, ns.
+    pub log_time: u64,
+    /// Publish time, ns.
+    pub publish_time: u64,
+    /// Payload.
+    pub data: Vec<u8>,
+}
+
+/// What the walk yields, in file order.
+#[derive(Debug, Clone)]
+pub enum Item {
+    /// A metadata record.
+    Metadata(String, BTreeMap<String, String>),
+    /// A message (resolve it with [`Walker::resolve`]).
+    Message(RawMessage),
+}
+
+/// A chunk as the summary's chunk index describes it.
+#[derive(Debug, Clone, Copy)]
+struct IndexedChunk {
+    length: u64,
+    start: u64,
+    end: u64,
+}
+
+/// The walk over a file's records (see the module docs); yields items lazily, one chunk
+/// decompressed at a time.
+pub struct Walker<'a> {
+    bytes: &'a [u8],
+    limits: ReadLimits,
+    pos: usize,
+    /// Where the data section ends when the summary is known (the walk stops there).
+    data_end: Option<usize>,
+    known: BTreeMap<usize, IndexedChunk>,
+    pending: VecDeque<Item>,
+    /// A chunk decoded while resynchronising: (offset, its items).
+    prefetched: Option<(usize, Vec<Item>)>,
+    schemas: HashMap<u16, (String, String, Vec<u8>)>,
+    channels: HashMap<u16, (String, String, u16)>,
+    decompressed: u64,
+    message_bytes: u64,
+    messages: u64,
+    resync_work: u64,
+    damage: Damage,
+    open_loss: Option<OpenLoss>,
+    last_good: Option<u64>,
+    /// Message indexes that follow a skipped chunk count its messages.
+    after_lost_chunk: bool,
+    done: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct OpenLoss {
+    range: LostRange,
+    /// Every lost piece was a chunk the index knows: its times are exact.
+    exact: Option<(u64, u64)>,
+    all_indexed: bool,
+}
+
+/// A little-endian cursor that checks every length against what is there.
+struct Cur<'a> {
+    b: &'a [u8],
+}
+
+impl<'a> Cur<'a> {
+    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        if n > self.b.len() {
+            return None;
+        }
+        let (a, rest) = self.b.split_at(n);
+        self.b = rest;
+        Some(a)
+    }
+    fn u16(&mut self) -> Option<u16> {
+        Some(u16::from_le_bytes(self.take(2)?.try_into().ok()?))
+    }
+    fn u32(&mut self) -> Option<u32> {
+        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
+    }
+    fn u64(&mut self) -> Option<u64> {
+        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
+    }
+    fn string(&mut self) -> Option<String> {
+        let n = usize::try_from(self.u32()?).ok()?;
+        String::from_utf8(self.take(n)?.to_vec()).ok()
+    }
+    fn bytes32(&mut self) -> Option<&'a [u8]> {
+        let n = usize::try_from(self.u32()?).ok()?;
+        self.take(n)
+    }
+    fn string_map(&mut self) -> Option<BTreeMap<String, String>> {
+        let mut inner = Cur { b: self.bytes32()? };
+        let mut out = BTreeMap::new();
+        while !inner.b.is_empty() {
+            let k = inner.string()?;
+            let v = inner.string()?;
+            if out.insert(k, v).is_some() {
+                return None;
+            }
+        }
+        Some(out)
+    }
+}
+
+fn record_at(bytes: &[u8], pos: usize, end: usize) -> Option<(u8, usize)> {
+    let h = bytes.get(pos..pos.checked_add(RECORD_HEADER)?)?;
+    let opcode = h[0];
+    let len = u64::from_le_bytes(h[1..9].try_into().ok()?);
+    let avail = end.checked_sub(pos + RECORD_HEADER)?;
+    let len = usize::try_from(len).ok().filter(|l| *l <= avail)?;
+    (0x01..=0x0F).contains(&opcode).then_some((opcode, len))
+}
+
+enum Inner {
+    Schema(u16, String, String, Vec<u8>),
+    Channel(u16, String, String, u16),
+    Message(RawMessage),
+    Other,
+}
+
+fn parse_schema(data: &[u8]) -> Option<Inner> {
+    let mut c = Cur { b: data };
+    let id = c.u16()?;
+    let name = c.string()?;
+    let encoding = c.string()?;
+    let body = c.bytes32()?;
+    Some(Inner::Schema(id, name, encoding, body.to_vec()))
+}
+
+fn parse_channel(data: &[u8]) -> Option<Inner> {
+    let mut c = Cur { b: data };
+    let id = c.u16()?;
+    let schema_id = c.u16()?;
+    let topic = c.string()?;
+    let encoding = c.string()?;
+    let _meta = c.string_map()?;
+    Some(Inner::Channel(id, topic, encoding, schema_id))
+}
+
+fn parse_message(data: &[u8]) -> Option<Inner> {
+    let mut c = Cur { b: data };
+    Some(Inner::Message(RawMessage {
+        channel_id: c.u16()?,
+        sequence: c.u32()?,
+        log_time: c.u64()?,
+        publish_time: c.u64()?,
+        data: c.b.to_vec(),
+    }))
+}
+
+fn parse_metadata(data: &[u8]) -> Option<(String, BTreeMap<String, String>)> {
+    let mut c = Cur { b: data };
+    let name = c.string()?;
+    let map = c.string_map()?;
+    c.b.is_empty().then_some((name, map))
+}
+
+/// Messages listed by a message index record.
+fn message_index_entries(data: &[u8]) -> Option<u64> {
+    let mut c = Cur { b: data };
+    let _channel = c.u16()?;
+    let n = c.u32()?;
+    (n % 16 == 0 && c.b.len() == n as usize).then_some(u64::from(n / 16))
+}
+
+fn parse_chunk_index(data: &[u8]) -> Option<(usize, IndexedChunk)> {
+    let mut c = Cur { b: data };
+    let start = c.u64()?;
+    let end = c.u64()?;
+    let offset = usize::try_from(c.u64()?).ok()?;
+    let length = c.u64()?;
+    Some((offset, IndexedChunk { length, start, end }))
+}
+
+/// The summary's chunk indexes and channels, when the footer and summary are intact.
+struct SummaryInfo {
+    data_end: usize,
+    chunks: BTreeMap<usize, IndexedChunk>,
+    inner: Vec<Inner>,
+}
+
+fn read_summary(bytes: &[u8]) -> Option<SummaryInfo> {
+    let len = bytes.len();
+    if len < MAGIC.len() * 2 + FOOTER_RECORD || &bytes[len - MAGIC.len()..] != MAGIC {
+        return None;
+    }
+    let footer_pos = len - MAGIC.len() - FOOTER_RECORD;
+    let (opcode, flen) = record_at(bytes, footer_pos, len - MAGIC.len())?;
+    if opcode != op::FOOTER || flen != 20 {
+        return None;
+    }
+    let mut c = Cur {
+        b: &bytes[footer_pos + RECORD_HEADER..],
+    };
+    let summary_start = usize::try_from(c.u64()?).ok()?;
+    if summary_start < MAGIC.len() || summary_start > footer_pos {
+        return None;
+    }
+    let mut out = SummaryInfo {
+        data_end: summary_start,
+        chunks: BTreeMap::new(),
+        inner: Vec::new(),
+    };
+    let mut pos = summary_start;
+    while pos < footer_pos {
+        let (opcode, rlen) = record_at(bytes, pos, footer_pos)?;
+        let data = &bytes[pos + RECORD_HEADER..pos + RECORD_HEADER + rlen];
+        match opcode {
+            op::SCHEMA => out.inner.push(parse_schema(data)?),
+            op::CHANNEL => out.inner.push(parse_channel(data)?),
+            op::CHUNK_INDEX => {
+                let (offset, chunk) = parse_chunk_index(data)?;
+                out.chunks.insert(offset, chunk);
+            }
+            _ => {}
+        }
+        pos += RECORD_HEADER + rlen;
+    }
+    Some(out)
+}
+
+impl<'a> Walker<'a> {
+    /// A walk over `bytes`.
+    pub fn new(bytes: &'a [u8], limits: ReadLimits) -> Self {
+        let mut w = Walker {
+            bytes,
+            limits,
+            pos: MAGIC.len(),
+            data_end: None,
+            known: BTreeMap::new(),
+            pending: VecDeque::new(),
+            prefetched: None,
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            decompressed: 0,
+            message_bytes: 0,
+            messages: 0,
+            resync_work: 0,
+            damage: Damage::default(),
+            open_loss: None,
+            last_good: None,
+            after_lost_chunk: false,
+            done: false,
+        };
+        if let Some(s) = read_summary(bytes) {
+            w.damage.used_index = true;
+            w.data_end = Some(s.data_end);
+            w.known = s.chunks;
+            for i in s.inner {
+                w.define(i);
+            }
+        }
+        if bytes.get(..MAGIC.len()) != Some(MAGIC.as_slice()) {
+            w.damage
+                .problem("the file does not start with the MCAP magic".into());
+            w.resync_from(0);
+            let q = w.pos;
+            if q > 0 {
+                w.lose(q as u64, false, None);
+            }
+        }
+        w
+    }
+
+    fn end(&self) -> usize {
+        self.data_end.unwrap_or(self.bytes.len())
+    }
+
+    fn define(&mut self, i: Inner) {
+        match i {
+            Inner::Schema(id, name, enc, data) => {
+                self.schemas.insert(id, (name, enc, data));
+            }
+            Inner::Channel(id, topic, enc, schema) => {
+                self.channels.insert(id, (topic, enc, schema));
+            }
+            Inner::Message(_) | Inner::Other => {}
+        }
+    }
+
+    /// Resolves a message's channel (`None`: a channel the file has not defined).
+    pub fn resolve(&self, m: RawMessage) -> Option<RecordedMessage> {
+        let (topic, _, _) = self.channels.get(&m.channel_id)?;
+        Some(RecordedMessage {
+            topic: topic.clone(),
+            sequence: m.sequence,
+            log_time: Nanos(m.log_time),
+            publish_time: Nanos(m.publish_time),
+            data: m.data,
+        })
+    }
+
+    /// The topic of channel `id`, if defined so far.
+    pub fn topic_of(&self, id: u16) -> Option<&str> {
+        self.channels.get(&id).map(|(t, _, _)| t.as_str())
+    }
+
+    /// The channels defined so far, sorted by topic.
+    pub fn channels(&self) -> Vec<ChannelInfo> {
+        let mut out: Vec<ChannelInfo> = self
+            .channels
+            .values()
+            .map(|(topic, enc, schema_id)| {
+                let (schema_name, schema_encoding, schema_data) =
+                    self.schemas.get(schema_id).cloned().unwrap_or_default();
+                ChannelInfo {
+                    topic: topic.clone(),
+                    message_encoding: enc.clone(),
+                    schema_name,
+                    schema_encoding,
+                    schema_data,
+                }
+            })
+            .collect();
+        out.sort_by(|a, b| a.topic.cmp(&b.topic));
+        out
+    }
+
+    /// Ends the walk: what was wrong.
+    pub fn finish(mut self) -> Damage {
+        self.close_loss(None);
+        self.damage
+    }
+
+    /// The damage found so far (complete once the walk has ended).
+    pub fn damage(&self) -> &Damage {
+        &self.damage
+    }
+
+    /// Marks `bytes` of the file as lost (`chunk`: they held a chunk; `indexed`: the
+    /// summary's index entry for it).
+    fn lose(&mut self, bytes: u64, chunk: bool, indexed: Option<IndexedChunk>) {
+        let last_good = self.last_good;
+        let l = self.open_loss.get_or_insert(OpenLoss {
+            range: LostRange {
+                from: last_good.map(Nanos),
+                to: None,
+                chunks: 0,
+                messages: 0,
+                bytes: 0,
+            },
+            exact: None,
+            all_indexed: true,
+        });
+        l.range.bytes += bytes;
+        l.range.chunks += u64::from(chunk);
+        match indexed {
+            Some(c) => {
+                let (a, b) = l.exact.unwrap_or((c.start, c.end));
+                l.exact = Some((a.min(c.start), b.max(c.end)));
+            }
+            None => l.all_indexed = false,
+        }
+        self.damage.bytes_skipped += bytes;
+    }
+
+    fn close_loss(&mut self, next_good: Option<u64>) {
+        let Some(mut l) = self.open_loss.take() else {
+            return;
+        };
+        if let (true, Some((a, b))) = (l.all_indexed, l.exact) {
+            l.range.from = Some(Nanos(a));
+            l.range.to = Some(Nanos(b));
+        } else {
+            l.range.to = next_good.map(Nanos);
+        }
+        self.damage.lost.push(l.range);
+    }
+
+    /// Decodes the chunk record at `pos` (length `len`): its schemas, channels and messages.
+    fn decode_chunk(
+        &mut self,
+        pos: usize,
+        len: usize,
+    ) -> Result<Result<Vec<Item>, String>, LimitError> {
+        let data = &self.bytes[pos + RECORD_HEADER..pos + RECORD_HEADER + len];
+        // The header's uncompressed size, checked before anything is decompressed.
+        let mut c = Cur { b: data };
+        let (Some(_), Some(_), Some(uncompressed)) = (c.u64(), c.u64(), c.u64()) else {
+            return Ok(Err("chunk header too short".into()));
+        };
+        if uncompressed > self.limits.max_record_bytes as u64 {
+            return Ok(Err(format!(
+                "chunk uncompressed_size {uncompressed} exceeds the limit of {} bytes",
+                self.limits.max_record_bytes
+            )));
+        }
+        self.decompressed = self.decompressed.saturating_add(uncompressed);
+        if self.decompressed > self.limits.max_decompressed_bytes {
+            return Err(LimitError {
+                what: "the chunks' decompressed size in all",
+                limit: self.limits.max_decompressed_bytes,
+            });
+        }
+        let record = &self.bytes[pos..pos + RECORD_HEADER + len];
+        let options = LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true)
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(self.limits.max_record_bytes);
+        let mut reader = LinearReader::new_with_options(options);
+        let mut fed = 0;
+        let mut out = Vec::new();
+        let mut inner = Vec::new();
+        loop {
+            match reader.next_event() {
+                None => break,
+                Some(Err(e)) => return Ok(Err(e.to_string())),
+                Some(Ok(LinearReadEvent::ReadRequest(n))) => {
+                    let n = n.min(record.len() - fed);
+                    reader.insert(n).copy_from_slice(&record[fed..fed + n]);
+                    reader.notify_read(n);
+                    fed += n;
+                }
+                Some(Ok(LinearReadEvent::Record { opcode, data })) => {
+                    let parsed = match opcode {
+                        op::SCHEMA => parse_schema(data),
+                        op::CHANNEL => parse_channel(data),
+                        op::MESSAGE => parse_message(data),
+                        _ => Some(Inner::Other),
+                    };
+                    match parsed {
+                        Some(i) => inner.push(i),
+                        None => {
+                            return Ok(Err(format!(
+                                "a record (opcode {opcode:#04x}) does not parse"
+                            )))
+                        }
+                    }
+                }
+            }
+        }
+        for i in inner {
+            match i {
+                Inner::Message(m) => out.push(Item::Message(m)),
+                other => self.define(other),
+            }
+        }
+        Ok(Ok(out))
+    }
+
+    /// Scans from `from` for the next record that validates; sets `pos` there (or to the
+    /// end when there is none).
+    fn resync_from(&mut self, from: usize) {
+        let end = self.end();
+        let budget = (self.bytes.len() as u64)
+            .saturating_mul(16)
+            .saturating_add(1 << 20);
+        let mut p = from;
+        while p + RECORD_HEADER <= end {
+            if self.resync_work > budget {
+                self.damage
+                    .problem("gave up resynchronising (work budget spent)".into());
+                break;
+            }
+            self.resync_work += 1;
+            if let Some((opcode, len)) = record_at(self.bytes, p, end) {
+                let data = &self.bytes[p + RECORD_HEADER..p + RECORD_HEADER + len];
+                let next_ok = |q: usize| q == end || record_at(self.bytes, q, end).is_some();
+                let ok = match opcode {
+                    op::CHUNK => {
+                        self.resync_work += len as u64;
+                        match self.decode_chunk(p, len) {
+                            Ok(Ok(items)) => {
+                                self.prefetched = Some((p, items));
+                                true
+                            }
+                            Ok(Err(_)) => false,
+                            Err(_) => {
+                                // The decompression budget is spent: stop here; the walk
+                                // reports it when it meets this chunk.
+                                true
+                            }
+                        }
+                    }
+                    op::METADATA => {
+                        self.resync_work += len as u64;
+                        parse_metadata(data).is_some() && next_ok(p + RECORD_HEADER + len)
+                    }
+                    op::SCHEMA | op::CHANNEL => {
+                        self.resync_work += len as u64;
+                        let parsed = if opcode == op::SCHEMA {
+                            parse_schema(data)
+                        } else {
+                            parse_channel(data)
+                        };
+                        parsed.is_some() && next_ok(p + RECORD_HEADER + len)
+                    }
+                    op::DATA_END => len == 4 && next_ok(p + RECORD_HEADER + len),
+                    op::FOOTER => len == 20 && p + FOOTER_RECORD + MAGIC.len() == self.bytes.len(),
+                    _ => false,
+                };
+                if ok {
+                    self.pos = p;
+                    return;
+                }
+            }
+            p += 1;
+        }
+        self.pos = end;
+    }
+
+    /// Skips a damaged record at `pos` whose stated length `len` may be wrong: to where
+    /// the index or the length says the next record is, if one is there, else
+    /// resynchronises.
+    fn skip_damaged(&mut self, pos: usize, len: Option<usize>, chunk: bool) {
+        let end = self.end();
+        let indexed = self.known.get(&pos).copied();
+        let is_record = |q: usize| q == end || record_at(self.bytes, q, end).is_some();
+        let by_index = indexed
+            .and_then(|c| usize::try_from(c.length).ok())
+            .and_then(|l| pos.checked_add(l))
+            .filter(|q| *q > pos && *q <= end && is_record(*q));
+        let by_len = len
+            .map(|l| pos + RECORD_HEADER + l)
+            .filter(|q| is_record(*q));
+        match by_index.or(by_len) {
+            Some(q) => {
+                self.pos = q;
+            }
+            None => self.resync_from(pos + 1),
+        }
+        let q = self.pos;
+        if chunk {
+            self.damage.chunks_skipped += 1;
+        }
+        self.lose((q - pos) as u64, chunk, indexed);
+    }
+
+    fn commit_chunk(&mut self, items: Vec<Item>) -> Result<(), LimitError> {
+        let mut first = None;
+        let mut last = None;
+        for it in &items {
+            if let Item::Message(m) = it {
+                self.messages += 1;
+                self.message_bytes = self.message_bytes.saturating_add(m.data.len() as u64);
+                first.get_or_insert(m.log_time);
+                last = Some(last.map_or(m.log_time, |l: u64| l.max(m.log_time)));
+            }
+        }
+        if self.messages > self.limits.max_messages {
+            return Err(LimitError {
+                what: "the number of messages",
+                limit: self.limits.max_messages,
+            });
+        }
+        if self.message_bytes > self.limits.max_message_bytes {
+            return Err(LimitError {
+                what: "the messages' payload in all",
+                limit: self.limits.max_message_bytes,
+            });
+        }
+        if let Some(f) = first {
+            self.close_loss(Some(f));
+            self.last_good = last;
+        }
+        self.pending.extend(items);
+        Ok(())
+    }
+
+    /// The next item, `None` at the end of the walk.
+    pub fn next_item(&mut self) -> Result<Option<Item>, LimitError> {
+        loop {
+            if let Some(it) = self.pending.pop_front() {
+                return Ok(Some(it));
+            }
+            if self.done {
+                return Ok(None);
+            }
+            self.step()?;
+        }
+    }
+
+    /// One record of the walk.
+    fn step(&mut self) -> Result<(), LimitError> {
+        let end = self.end();
+        let pos = self.pos;
+        if pos >= end {
+            self.done = true;
+            if self.data_end.is_some() {
+                self.damage.finished = true;
+            } else if !self.damage.finished && self.damage.truncated.is_none() {
+                self.damage.truncated =
+                    Some(format!("after {} bytes: no footer", self.bytes.len()));
+            }
+            return Ok(());
+        }
+        let Some((opcode, len)) = record_at(self.bytes, pos, end) else {
+            // A header that does not fit: the file stops here, or this record is damaged.
+            let stated = self
+                .bytes
+                .get(pos + 1..pos + RECORD_HEADER)
+                .and_then(|h| h.try_into().ok())
+                .map(u64::from_le_bytes);
+            let problem = match stated {
+                Some(l) => format!("the record at byte {pos} (length {l}) runs past the end"),
+                None => format!(
+                    "the file stops at byte {} inside a record header",
+                    self.bytes.len()
+                ),
+            };
+            let indexed = self.known.contains_key(&pos);
+            self.skip_damaged(pos, None, indexed);
+            if self.pos >= end && self.data_end.is_none() {
+                // Nothing valid after it: an unfinished file.
+                self.damage.truncated = Some(format!("after {pos} bytes: {problem}"));
+                self.done = true;
+            } else {
+                self.damage.problem(problem);
+            }
+            return Ok(());
+        };
+        let data = &self.bytes[pos + RECORD_HEADER..pos + RECORD_HEADER + len];
+        let next = pos + RECORD_HEADER + len;
+        match opcode {
+            op::CHUNK => {
+                self.after_lost_chunk = false;
+                let decoded = match self.prefetched.take() {
+                    Some((p, items)) if p == pos => Ok(items),
+                    _ => self.decode_chunk(pos, len)?,
+                };
+                match decoded {
+                    Ok(items) => {
+                        self.pos = next;
+                        self.commit_chunk(items)?;
+                    }
+                    Err(why) => {
+                        self.damage.problem(format!("chunk at byte {pos}: {why}"));
+                        self.after_lost_chunk = true;
+                        self.skip_damaged(pos, Some(len), true);
+                    }
+                }
+            }
+            op::MESSAGE_INDEX => {
+                if self.after_lost_chunk {
+                    if let Some(n) = message_index_entries(data) {
+                        self.damage.messages_skipped += n;
+                        if let Some(l) = self.open_loss.as_mut() {
+                            l.range.messages += n;
+                        }
+                    }
+                }
+                self.pos = next;
+            }
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => {
+                let parsed = match opcode {
+                    op::SCHEMA => parse_schema(data),
+                    op::CHANNEL => parse_channel(data),
+                    _ => parse_message(data),
+                };
+                match parsed {
+                    Some(Inner::Message(m)) => {
+                        self.pos = next;
+                        self.commit_chunk(vec![Item::Message(m)])?;
+                    }
+                    Some(i) => {
+                        self.define(i);
+                        self.pos = next;
+                    }
+                    None => {
+                        self.damage.problem(format!(
+                            "the record at byte {pos} (opcode {opcode:#04x}) does not parse"
+                        ));
+                        self.skip_damaged(pos, None, false);
+                    }
+                }
+            }
+            op::METADATA => match parse_metadata(data) {
+                Some((name, map)) => {
+                    self.pending.push_back(Item::Metadata(name, map));
+                    self.pos = next;
+                }
+                None => {
+                    self.damage
+                        .problem(format!("the metadata record at byte {pos} does not parse"));
+                    self.skip_damaged(pos, None, false);
+                }
+            },
+            op::FOOTER => {
+                if len == 20
+                    && next + MAGIC.len() == self.bytes.len()
+                    && &self.bytes[next..] == MAGIC
+                {
+                    self.damage.finished = true;
+                } else {
+                    self.damage.truncated = Some(format!("after {next} bytes: no end magic"));
+                }
+                self.done = true;
+            }
+            op::DATA_END => {
+                self.pos = next;
+                if self.data_end.is_some() {
+                    self.damage.finished = true;
+                    self.done = true;
+                }
+            }
+            _ => self.pos = next,
+        }
+        Ok(())
+    }
+}
