@@ -46,14 +46,11 @@ use pumpbench_host_core::events::EventBus;
 use pumpbench_host_core::sequencer::ReconnectPolicy;
 use pumpbench_host_core::sequencer::SequencerConfig;
 use pumpbench_host_core::sequencer::SessionEnd;
-use pumpbench_host_core::signal::calib::CalibratorSettings;
-use pumpbench_host_core::signal::chain::SensorChainSettings;
 use pumpbench_host_core::table::line_states;
 use pumpbench_host_core::table::unit_table;
 use pumpbench_host_core::Nanos;
 use pumpbench_model::constants::M3_PER_UL;
 use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
 use pumpbench_model::pump::Preset;
 use pumpbench_model::pump::Pump;
 use pumpbench_model::sequence::Sequence;
@@ -842,27 +839,18 @@ fn host_parts(setup: &EdgeSetup, recording: &Path) -> (HostPlan, HostCore, Recor
             (setup.edges as u64 + 2 * steps as u64 + 10) * setup.step_us(),
         ),
     };
-    let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / setup.step_rate_hz());
-    calib.first_steady_cycle = 1;
-    calib.max_sample_gap_s = 50.0 / f64::from(setup.sample_rate_hz);
-    calib.mean_factor = 1.0;
-    let core = HostCore::new(CoreConfig {
-        pump: Pump::preset(Preset::I),
-        options: ModelOptions::default(),
-        drive: Drive {
+    let core = HostCore::new(CoreConfig::new(
+        Pump::preset(Preset::I),
+        Drive {
             p0_pa,
             freq_hz: setup.step_rate_hz(),
             sequence,
         },
-        chain: SensorChainSettings::default(),
-        channel_mask: ChannelMask::ALL.0,
-        calibrator: calib,
-        decimate: (setup.sample_rate_hz / 100).max(1),
-        model_step_s: (1.0 / f64::from(setup.sample_rate_hz)).min(1e-3),
-        q_av: QavMode::Given {
+        setup.sample_rate_hz,
+        QavMode::Given {
             q_av_m3_s: 0.15 * M3_PER_UL,
         },
-    })
+    ))
     .expect("host core");
     let options = RecorderOptions {
         overwrite: true,

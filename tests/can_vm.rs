@@ -408,12 +408,12 @@ async fn a_session_resumes_after_the_interface_was_down() {
     use pumpbench_host_core::sequencer::SequencerConfig;
     use pumpbench_host_core::sequencer::SessionEnd;
     use pumpbench_host_core::signal::calib::CalibratorSettings;
-    use pumpbench_host_core::signal::chain::SensorChainSettings;
+
     use pumpbench_host_core::table::line_states;
     use pumpbench_host_core::table::unit_table;
     use pumpbench_model::constants::M3_PER_UL;
     use pumpbench_model::pump::Drive;
-    use pumpbench_model::pump::ModelOptions;
+
     use pumpbench_model::pump::Preset;
     use pumpbench_model::pump::Pump;
     use pumpbench_model::sequence::Sequence;
@@ -463,23 +463,20 @@ async fn a_session_resumes_after_the_interface_was_down() {
         freq_hz: 5.0,
         sequence: Sequence::default(),
     };
-    let mut calib = CalibratorSettings::from_sequence(6, 0.2);
-    calib.max_sample_gap_s = 0.05;
-    calib.mean_factor = 1.0;
-    let mut core = HostCore::new(CoreConfig {
-        pump: Pump::preset(Preset::I),
-        options: ModelOptions::default(),
-        drive: drive.clone(),
-        chain: SensorChainSettings::default(),
-        channel_mask: ChannelMask::ALL.0,
-        calibrator: calib,
-        decimate: 10,
-        q_av: QavMode::Given {
+    // 500 Hz, but the calibrator, the decimation and the model's step as at 1 kHz, from
+    // the first cycle on.
+    let mut cfg = CoreConfig::new(
+        Pump::preset(Preset::I),
+        drive.clone(),
+        1000,
+        QavMode::Given {
             q_av_m3_s: 0.2 * M3_PER_UL,
         },
-        model_step_s: 1e-3,
-    })
-    .unwrap();
+    );
+    cfg.calibrator = CalibratorSettings::from_sequence(6, 0.2);
+    cfg.calibrator.max_sample_gap_s = 0.05;
+    cfg.calibrator.mean_factor = 1.0;
+    let mut core = HostCore::new(cfg).unwrap();
     let unit_config = UnitConfig {
         p0_pa: [30_000; 3],
         pressure_limit_pa: 80_000,

@@ -15,15 +15,12 @@ use pumpbench_host_core::core::Summary;
 use pumpbench_host_core::events::At;
 use pumpbench_host_core::events::EventSink;
 use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::signal::calib::CalibratorSettings;
-use pumpbench_host_core::signal::chain::SensorChainSettings;
 use pumpbench_host_core::table::line_states;
 use pumpbench_host_core::table::unit_table;
 use pumpbench_host_core::topics::CycleQav;
 use pumpbench_host_core::topics::LinkGap;
 use pumpbench_model::constants::M3_PER_UL;
 use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
 use pumpbench_model::pump::Preset;
 use pumpbench_model::pump::Pump;
 use pumpbench_model::sequence::Sequence;
@@ -64,22 +61,12 @@ fn core() -> HostCore {
 }
 
 fn core_with(q_av: QavMode) -> HostCore {
-    let d = drive();
-    let mut calib = CalibratorSettings::from_sequence(d.sequence.len(), 1.0 / FREQ_HZ);
-    calib.first_steady_cycle = 1;
-    calib.max_sample_gap_s = 0.05;
-    calib.mean_factor = 1.0;
-    HostCore::new(CoreConfig {
-        pump: Pump::preset(Preset::I),
-        options: ModelOptions::default(),
-        drive: d,
-        chain: SensorChainSettings::default(),
-        channel_mask: ChannelMask::ALL.0,
-        calibrator: calib,
-        decimate: 10,
+    HostCore::new(CoreConfig::new(
+        Pump::preset(Preset::I),
+        drive(),
+        1000,
         q_av,
-        model_step_s: 1e-3,
-    })
+    ))
     .unwrap()
 }
 

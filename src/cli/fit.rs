@@ -123,6 +123,10 @@ pub fn expand_recordings(files: &[PathBuf]) -> Result<Vec<PathBuf>> {
 }
 
 /// Runs `pumpbench fit`.
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 pub fn run(a: FitArgs) -> Result<u8> {
     let files = expand_recordings(&a.files)?;
     let mut params = Vec::new();

@@ -28,7 +28,6 @@ use pumpbench_host_core::signal::chain::SensorChainSettings;
 use pumpbench_host_core::table::line_states;
 use pumpbench_host_core::table::unit_table;
 use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::constants::WATER_DENSITY_20C_KG_M3;
 use pumpbench_model::pump::ConfigFile;
 use pumpbench_model::pump::Preset;
 use pumpbench_model::pump::Pump;
@@ -433,6 +432,10 @@ fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
 }
 
 /// Turns the flags into a validated plan (nothing is opened or written here).
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     refuse_conflicts(a)?;
     let link = link_spec(a)?;
@@ -567,26 +570,16 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         );
     }
     let chain = sensor_chain(a.adc_bits as u32, a.adc_vref_v);
-    let core = CoreConfig {
-        pump: nominal.clone(),
-        options: cfg.options,
-        drive: drive.clone(),
-        chain,
-        channel_mask: ChannelMask::ALL.0,
-        calibrator: calib,
-        decimate: (a.sample_rate_hz / 100).max(1),
-        model_step_s: (1.0 / f64::from(a.sample_rate_hz.max(1))).min(1e-3),
-        q_av: match a.q_av_ul_s {
-            Some(q) => QavMode::Given {
-                q_av_m3_s: q * M3_PER_UL,
-            },
-            None => QavMode::Balance {
-                water_density_kg_m3: WATER_DENSITY_20C_KG_M3,
-                steady_from_s: 2.0 * cycle_s,
-                min_readings: 5,
-            },
+    let q_av = match a.q_av_ul_s {
+        Some(q) => QavMode::Given {
+            q_av_m3_s: q * M3_PER_UL,
         },
+        None => QavMode::balance(2.0 * cycle_s),
     };
+    let mut core = CoreConfig::new(nominal.clone(), drive.clone(), a.sample_rate_hz, q_av);
+    core.options = cfg.options;
+    core.chain = chain;
+    core.calibrator = calib;
     let output = a.output.clone().unwrap_or_else(default_output);
     let mut metadata = RunMetadata::default();
     let rc = &mut metadata.run_config;

@@ -441,6 +441,10 @@ fn step_label(k: usize, s: [bool; 3]) -> String {
     )
 }
 
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 fn draw_cycle_on<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,

@@ -322,6 +322,10 @@ fn best_lag(f: &[f64], m: &[f64], around: Option<(f64, usize)>) -> Option<f64> {
 }
 
 /// Builds the core's inputs for `cap` as `spec` describes it.
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError> {
     let col = |flag: &'static str, name: &str| {
         cap.column(name).ok_or_else(|| ImportError::NoColumn {
@@ -530,22 +534,14 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         )
         .collect();
     all_inputs.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-    let mut calib =
-        pumpbench_host_core::signal::calib::CalibratorSettings::from_sequence(steps, step_s);
-    calib.first_steady_cycle = 1;
-    calib.max_sample_gap_s = 50.0 * dt;
-    calib.mean_factor = 1.0;
-    let cfg = CoreConfig {
-        pump: spec.pump.clone(),
-        options: ModelOptions::default(),
-        drive,
-        chain,
-        channel_mask: mask,
-        calibrator: calib,
-        decimate: ((0.01 / dt).round() as u32).max(1),
-        q_av,
-        model_step_s: dt.min(1e-3),
-    };
+    // The capture's own sample period (not a whole rate in Hz) sets the gap, the
+    // decimation and the model's step.
+    let mut cfg = CoreConfig::new(spec.pump.clone(), drive, 1000, q_av);
+    cfg.chain = chain;
+    cfg.channel_mask = mask;
+    cfg.calibrator.max_sample_gap_s = 50.0 * dt;
+    cfg.decimate = ((0.01 / dt).round() as u32).max(1);
+    cfg.model_step_s = dt.min(1e-3);
     Ok(Imported {
         cfg,
         inputs: all_inputs.into_iter().map(|(_, _, x)| x).collect(),

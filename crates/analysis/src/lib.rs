@@ -5,6 +5,7 @@
 //!
 //! Synchronous library code over files: it may not depend on tokio, the runtime, the
 //! conformance suite or the CLI (its `Cargo.toml` has none of them).
+#![warn(missing_docs)]
 
 pub mod export;
 pub mod figures;

@@ -4,5 +4,6 @@
 //!
 //! It sits below both the unit and the host core, so neither has to import the other. No
 //! I/O, no async: it may depend on nothing of pumpbench's but the model.
+#![warn(missing_docs)]
 pub mod balance;
 pub mod sensor;

@@ -20,8 +20,12 @@ pub const CH_SENSOR_A: usize = 0;
 pub const CH_SENSOR_B: usize = 1;
 /// ADC channels of the line pressures V1, C, V2.
 pub const CH_LINES: [usize; 3] = [2, 3, 4];
-/// Channels a fully fitted unit reports.
-pub const CHANNELS: usize = 5;
+/// Channels a fully fitted unit reports: the protocol's maximum
+/// ([`firmware_protocol::MAX_CHANNELS`]; its mask is [`firmware_protocol::ChannelMask::ALL`]).
+pub const CHANNELS: usize = firmware_protocol::MAX_CHANNELS as usize;
+/// The channel mask of the two membrane sensors alone (a unit without line sensors).
+pub const SENSOR_PAIR_MASK: u8 = (1 << CH_SENSOR_A) | (1 << CH_SENSOR_B);
+const _: () = assert!(CH_LINES[2] + 1 == CHANNELS && CH_SENSOR_B < CH_LINES[0]);
 
 /// A ratiometric gauge-pressure sensor V = offset + span · P/P_fs (for 40PC001B:
 /// offset 0.1 V_s, span 0.8 V_s, P from 0 to P_fs).

@@ -19,6 +19,7 @@
 //! Where the spec is silent the suite expects what the reference simulated unit
 //! (`pumpbench sim-unit`, [`pumpbench_unit::SimUnit`]) does; [`SPEC_SILENT_RULES`] lists those
 //! expectations.
+#![warn(missing_docs)]
 
 mod checks;
 

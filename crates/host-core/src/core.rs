@@ -5,11 +5,13 @@
 //! Time axis: `t_s` is unit time since the run's origin (the unit time of the first
 //! commanded edge, where the model's lines start at 0 Pa), in seconds.
 
+use crate::cycles::CycleAccumulator;
 use crate::events::At;
 use crate::events::EventSink;
 use crate::events::RunEvent;
 use crate::qav::QavEstimator;
 use crate::qav::QavSettings;
+use crate::schedule::Schedule;
 use crate::signal::calib::Calibrator;
 use crate::signal::calib::CalibratorSettings;
 use crate::signal::calib::RmsDiff;
@@ -19,6 +21,7 @@ use crate::signal::chain::SensorChainSettings;
 use crate::signal::chain::ZeroReading;
 use crate::signal::chain::ZeroSettings;
 use crate::signal::error::SignalError;
+use crate::timebase::{BatchTrack, TimeBase};
 use crate::topics::DeltaP;
 use crate::topics::LinePressures;
 use crate::topics::LinkGap;
@@ -43,6 +46,7 @@ use serde::{Deserialize, Serialize};
 /// Everything the core needs to know about the run (stored in the recording's metadata
 /// as `run_config.core_config`, so `replay` rebuilds the same core).
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[non_exhaustive]
 pub struct CoreConfig {
     /// The host's nominal pump (the live model's parameters).
     pub pump: Pump,
@@ -63,6 +67,47 @@ pub struct CoreConfig {
     /// Internal step of the live model, s (the sample period, at most 1 ms).
     #[serde(default = "default_model_step_s")]
     pub model_step_s: f64,
+}
+
+impl CoreConfig {
+    /// The configuration `run` gives the core for `pump` driven by `drive` at
+    /// `sample_rate_hz`, Q_av from `q_av`: the model's default options, the nominal sensor
+    /// chain, every channel, the calibrator over whole cycles from the first after the
+    /// warm-up (mean factor 1; a gap of 50 sample periods abandons the cycles it falls in),
+    /// every (rate/100)-th sample on the decimated topics (100 Hz), and the live model's
+    /// step the sample period, at most 1 ms. Change a field after it where a caller differs
+    /// (an import's sample period, a real link's mean factor).
+    pub fn new(pump: Pump, drive: Drive, sample_rate_hz: u32, q_av: QavMode) -> Self {
+        let rate = sample_rate_hz.max(1);
+        let steps = drive.sequence.len();
+        let mut calibrator = CalibratorSettings::from_sequence(steps, 1.0 / drive.freq_hz);
+        calibrator.first_steady_cycle = 1;
+        calibrator.max_sample_gap_s = 50.0 / f64::from(rate);
+        calibrator.mean_factor = 1.0;
+        CoreConfig {
+            pump,
+            options: ModelOptions::default(),
+            drive,
+            chain: SensorChainSettings::default(),
+            channel_mask: firmware_protocol::ChannelMask::ALL.0,
+            calibrator,
+            decimate: (rate / 100).max(1),
+            q_av,
+            model_step_s: (1.0 / f64::from(rate)).min(1e-3),
+        }
+    }
+}
+
+impl QavMode {
+    /// Q_av from the balance: readings from `steady_from_s` of run time on, at least 5 before
+    /// the first estimate, water at 20 °C.
+    pub fn balance(steady_from_s: f64) -> Self {
+        QavMode::Balance {
+            water_density_kg_m3: pumpbench_bench::balance::WATER_DENSITY_20C_KG_M3,
+            steady_from_s,
+            min_readings: 5,
+        }
+    }
 }
 
 fn default_model_step_s() -> f64 {
@@ -133,29 +178,17 @@ pub struct HostCore {
     chain: SensorChain,
     calib: Calibrator,
     model: PumpModel,
-    origin_us: Option<u64>,
+    time: TimeBase,
     first_sample_s: Option<f64>,
     last_sample_s: f64,
     samples: u64,
     lost_samples: u64,
     next_sequence: Option<u32>,
     decimate_phase: u32,
-    /// Steady-cycle accumulation of measured Q and of the model's outlet volume.
-    q_sum: f64,
-    q_count: u64,
-    /// The open cycle's sums, committed at its end (only whole cycles count).
-    q_sum_open: f64,
-    q_count_open: u64,
-    dp_sum: f64,
-    dp_count: u64,
-    dp_sum_open: f64,
-    dp_count_open: u64,
+    /// Steady-cycle sums of measured Q, ΔP and the model's outlet volume: the open cycle's
+    /// and the committed ones' (only whole cycles count).
+    cycles_acc: CycleAccumulator,
     rms: RmsDiff,
-    model_volume_m3: f64,
-    model_volume_open_m3: f64,
-    /// Start of the open cycle and total duration of the committed ones, s.
-    cycle_open_t_s: f64,
-    committed_s: f64,
     model_volume_t1_s: f64,
     last_model_volumes: [f64; 3],
     current_states: [bool; 3],
@@ -168,46 +201,31 @@ pub struct HostCore {
     balance_readings: u64,
     /// Balance readings left out of the fit as taken in a gap or a restart's warm-up.
     balance_in_gaps: u64,
-    /// `lost_samples` when the open cycle began (a cycle that lost samples is not averaged).
-    lost_at_cycle_open: u64,
     /// Run time from which the pump runs its table again after the latest restart, s
     /// (the end of the restart's warm-up period; −∞ before any gap).
     pumping_from_s: f64,
     late_step_events: u64,
     /// The balance fit (QavMode::Balance).
     qav: Option<QavEstimator>,
-    /// Run time of table edge 0 (re-anchored by every step event), s.
-    schedule_t0_s: Option<f64>,
-    /// Index of the next table edge to apply (cycle × steps + step).
-    next_edge: u64,
-    /// Edges applied from the schedule because their step event was lost.
-    inferred_edges: u64,
+    /// Where the table's edges fall (re-anchored by every step event), which comes next,
+    /// and their numbering across gaps.
+    schedule: Schedule,
     /// Samples before the warm-up edge (lines vented): the zero reading.
     zero: ZeroReading,
     /// Whether the run proper (the warm-up edge) has begun.
     running: bool,
     /// What the zero reading did, for the summary and metadata.
     zero_outcome: Option<String>,
-    /// Unit time → run time: t = (u − origin)·1e-6 + `shift_s` (shifted when the unit's
-    /// clock restarts across a link gap).
-    shift_s: f64,
     /// The link is down (or back but not restarted): samples are recorded raw only.
     link_down: Option<LinkDown>,
-    /// The unit's table edges and cycles are counted from here (cycle × steps) in this
-    /// segment of the run (0 until the first link gap).
-    edge_base: u64,
-    cycle_base: u32,
     /// The first cycle that counts as steady (raised after every gap).
     steady_from_cycle: u32,
     /// The gaps so far: (run time of the last sample before, run time of the restart), s.
     gaps: Vec<(f64, f64)>,
     /// What the core does with its model, when asked for (the fit's fast path).
     trace: Option<ModelTrace>,
-    /// Unit time of the last sample taken in the run proper, µs, and the last batch's
-    /// sample period and length, µs (the reference for timestamp jumps).
-    last_unit_us: Option<u64>,
-    last_dt_us: u64,
-    last_batch_len_us: u64,
+    /// The last batch taken in the run proper (the reference for timestamp jumps).
+    batches: BatchTrack,
     /// Timestamp jumps bridged as gaps.
     time_jumps: u64,
     /// Batches and step events refused (out of range, or beyond what the model may step).
@@ -337,26 +355,15 @@ impl HostCore {
             chain,
             calib,
             model,
-            origin_us: None,
+            time: TimeBase::default(),
             first_sample_s: None,
             last_sample_s: 0.0,
             samples: 0,
             lost_samples: 0,
             next_sequence: None,
             decimate_phase: 0,
-            q_sum: 0.0,
-            q_count: 0,
-            q_sum_open: 0.0,
-            q_count_open: 0,
-            dp_sum: 0.0,
-            dp_count: 0,
-            dp_sum_open: 0.0,
-            dp_count_open: 0,
+            cycles_acc: CycleAccumulator::default(),
             rms: RmsDiff::default(),
-            model_volume_m3: 0.0,
-            model_volume_open_m3: 0.0,
-            cycle_open_t_s: 0.0,
-            committed_s: 0.0,
             model_volume_t1_s: 0.0,
             last_model_volumes: [0.0; 3],
             current_states: [false; 3],
@@ -366,7 +373,6 @@ impl HostCore {
             balance_problem: None,
             balance_readings: 0,
             balance_in_gaps: 0,
-            lost_at_cycle_open: 0,
             pumping_from_s: f64::NEG_INFINITY,
             late_step_events: 0,
             qav: match cfg.q_av {
@@ -382,25 +388,18 @@ impl HostCore {
                 .ok(),
                 QavMode::Given { .. } => None,
             },
-            schedule_t0_s: None,
-            next_edge: 0,
-            inferred_edges: 0,
+            schedule: Schedule::default(),
             zero: ZeroReading::new(
                 ChannelLayout::from_mask_bits(cfg.channel_mask)?,
                 &cfg.chain.adc,
             ),
             running: false,
             zero_outcome: None,
-            shift_s: 0.0,
             link_down: None,
-            edge_base: 0,
-            cycle_base: 0,
             steady_from_cycle: cfg.calibrator.first_steady_cycle,
             gaps: Vec::new(),
             trace: None,
-            last_unit_us: None,
-            last_dt_us: 0,
-            last_batch_len_us: 0,
+            batches: BatchTrack::default(),
             time_jumps: 0,
             refused_inputs: 0,
             anchor_s: 0.0,
@@ -431,7 +430,7 @@ impl HostCore {
     /// for), to be re-run with other parameters ([`ModelTrace::run`]).
     pub fn take_model_trace(&mut self) -> Option<ModelTrace> {
         let mut t = self.trace.take()?;
-        t.committed_s = self.committed_s;
+        t.committed_s = self.cycles_acc.committed().duration_s;
         t.finish();
         Some(t)
     }
@@ -445,14 +444,11 @@ impl HostCore {
     /// The live model advanced to run time `t_s` (recorded in the trace).
     /// Sets the run's origin (unit time of the first commanded edge), µs.
     pub fn set_origin(&mut self, t_unit_us: u64) {
-        if self.origin_us.is_none() {
-            self.origin_us = Some(t_unit_us);
-        }
+        self.time.set_origin(t_unit_us);
     }
 
     fn t_s(&self, t_unit_us: u64) -> f64 {
-        let o = self.origin_us.unwrap_or(0);
-        (t_unit_us as f64 - o as f64) * 1e-6 + self.shift_s
+        self.time.run_time_s(t_unit_us)
     }
 
     /// Run time of the latest sample, s (the time axis the balance readings use).
@@ -534,22 +530,18 @@ impl HostCore {
                 None => elapsed.is_nan() || elapsed <= 0.0,
             };
         if reset {
-            self.shift_s += down.t_lost_s + wall_gap_s.clamp(1e-3, max_s) - t_cont;
+            self.time
+                .shift(down.t_lost_s + wall_gap_s.clamp(1e-3, max_s) - t_cont);
         }
-        self.last_unit_us = None;
+        self.batches.forget_last();
         let t = self.t_s(t_edge_us);
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
         // Numbering: past every cycle started before the gap.
-        self.cycle_base = u32::try_from(self.next_edge / n + 1).unwrap_or(u32::MAX);
-        self.edge_base = u64::from(self.cycle_base) * n;
-        self.next_edge = self.edge_base;
-        self.steady_from_cycle = self
-            .cycle_base
-            .saturating_add(self.cfg.calibrator.first_steady_cycle);
-        self.calib.set_steady_from_cycle(self.steady_from_cycle);
         // The table restarts one period after the warm-up edge.
-        self.schedule_t0_s = Some(t + n as f64 * step_s - self.edge_base as f64 * step_s);
+        let cycle_base = self.schedule.restart(t, n, step_s);
+        self.steady_from_cycle = cycle_base.saturating_add(self.cfg.calibrator.first_steady_cycle);
+        self.calib.set_steady_from_cycle(self.steady_from_cycle);
         self.next_sequence = None;
         self.gaps.push((down.t_lost_s, t));
         // The warm-up period after the restart edge pumps nothing (the balance's time).
@@ -661,10 +653,6 @@ impl HostCore {
         let dt = u64::from(b.sample_period_us);
         let advance_s = self.t_s(t_first) - self.model_volume_t1_s;
         let too_far = advance_s > self.max_advance_s();
-        let Some(last) = self.last_unit_us else {
-            // The first batch of a segment: only what the model may be stepped over.
-            return too_far.then_some(dt as f64 * 1e-6);
-        };
         let lost_batches = match self.next_sequence {
             Some(next) => {
                 let gap = b.sequence.wrapping_sub(next);
@@ -676,15 +664,14 @@ impl HostCore {
             }
             None => 0,
         };
-        let expected = last
-            .saturating_add(self.last_dt_us)
-            .saturating_add(lost_batches.saturating_mul(self.last_batch_len_us));
-        let tolerance =
-            MAX_JUMP_BATCHES.saturating_mul(self.last_batch_len_us.max(n * dt).max(dt).max(1));
-        let backwards = t_first <= last;
-        let ahead = t_first > expected.saturating_add(tolerance);
-        let implied_s = (expected - last) as f64 * 1e-6;
-        (backwards || ahead || too_far).then_some(implied_s.min(self.max_advance_s()))
+        let Some(timing) = self
+            .batches
+            .timing(t_first, n, dt, lost_batches, MAX_JUMP_BATCHES)
+        else {
+            // The first batch of a segment: only what the model may be stepped over.
+            return too_far.then_some(dt as f64 * 1e-6);
+        };
+        (timing.jumped || too_far).then_some(timing.implied_s.min(self.max_advance_s()))
     }
 
     /// A timestamp jump before batch `b`: marked as a gap on `/link/gap` (lost at the last
@@ -693,8 +680,8 @@ impl HostCore {
     fn time_jump(&mut self, b: &SampleBatch, bridge_s: f64, sink: &mut impl EventSink) {
         let t_lost = self.last_sample_s;
         let t_new = t_lost + bridge_s.max(1e-6);
-        self.shift_s += t_new - self.t_s(b.t_first_us.0);
-        let reason = match self.last_unit_us {
+        self.time.shift(t_new - self.t_s(b.t_first_us.0));
+        let reason = match self.batches.last_unit_us() {
             Some(last) => format!(
                 "{TIME_JUMP_REASON}: /unit/raw_batch sequence {} starts at unit time {} µs after a sample at {} µs",
                 b.sequence, b.t_first_us.0, last
@@ -759,11 +746,7 @@ impl HostCore {
 
     fn discard_open_cycle(&mut self) {
         self.trace(ModelOp::Discard);
-        self.q_sum_open = 0.0;
-        self.q_count_open = 0;
-        self.dp_sum_open = 0.0;
-        self.dp_count_open = 0;
-        self.model_volume_open_m3 = 0.0;
+        self.cycles_acc.discard_open();
     }
 
     /// Run time `t_s` with the gaps before it taken out (the pump stands still in a gap,
@@ -923,7 +906,7 @@ impl HostCore {
     /// unit time itself (the event bus maps it once the origin is known), while the link
     /// is down the last sample's time (the unit's clock may have restarted).
     pub fn at_unit(&self, t_unit_us: u64) -> At {
-        if self.origin_us.is_none() {
+        if self.time.origin_us().is_none() {
             At::Unit(t_unit_us)
         } else if self.link_down.is_some() {
             At::Run(self.last_sample_s)
@@ -934,7 +917,7 @@ impl HostCore {
 
     /// Whether the run's origin is known.
     pub fn has_origin(&self) -> bool {
-        self.origin_us.is_some()
+        self.time.origin_us().is_some()
     }
 
     /// A step event from the unit: the edge's unit time `t_edge_us`. Step events re-anchor
@@ -989,7 +972,7 @@ impl HostCore {
             }
             self.resume(t_edge_us, sink);
         }
-        if self.origin_us.is_none() {
+        if self.time.origin_us().is_none() {
             self.set_origin(t_edge_us);
             sink.origin(t_edge_us);
         }
@@ -1001,7 +984,7 @@ impl HostCore {
         let lead_s = t - self.last_sample_s.max(self.anchor_s);
         let max_lead_s = n_f
             + 1.0 / self.cfg.drive.freq_hz
-            + (MAX_JUMP_BATCHES * self.last_batch_len_us) as f64 * 1e-6;
+            + (MAX_JUMP_BATCHES * self.batches.last_batch_len_us()) as f64 * 1e-6;
         if usize::from(step_index) < self.cfg.drive.sequence.len() && lead_s > max_lead_s {
             self.refuse(
                 format!(
@@ -1035,64 +1018,64 @@ impl HostCore {
         if usize::from(step_index) >= self.cfg.drive.sequence.len() {
             self.anchor_s = self.anchor_s.max(t);
             // A commanded edge (the warm-up): the table starts one period later.
-            if self.schedule_t0_s.is_none() {
-                self.schedule_t0_s = Some(t + n as f64 * step_s);
-            }
+            self.schedule.warm_up(t, n, step_s);
             self.apply_edge(t, [lines.v1, lines.c, lines.v2], None, sink)?;
             return Ok(());
         }
-        let k = self.edge_base + u64::from(cycle_index) * n + u64::from(step_index);
-        self.schedule_t0_s = Some(t - k as f64 * step_s);
-        if k < self.next_edge {
+        let k = self.schedule.edge_index(cycle_index, step_index, n);
+        self.schedule.anchor(k, t, step_s);
+        if k < self.schedule.next_edge() {
             return Ok(()); // already applied from the schedule
         }
         // Edges to fill: at most those its time allows (f per second since the model's
         // time) and two cycles; a cycle counter that jumps further restarts the numbering.
         let max_fill = (ahead_s.max(0.0) * self.cfg.drive.freq_hz).ceil() as u64 + 2 * n;
-        if k - self.next_edge > max_fill {
+        let next = self.schedule.next_edge();
+        if k - next > max_fill {
             self.refuse(
                 format!(
                     "/unit/step cycle {cycle_index} step {step_index} at unit time {t_edge_us} µs: {} edges after the last one, more than its time allows ({max_fill}); the open cycle is abandoned and the numbering taken from it",
-                    k - self.next_edge
+                    k - next
                 ),
                 sink,
             );
             self.calib.abandon_open();
             self.cycle_open = None;
             self.discard_open_cycle();
-            self.next_edge = k;
+            self.schedule.jump_to(k);
         }
         self.fill_lost_edges(k, sink)?;
         self.apply_edge(
             t,
             [lines.v1, lines.c, lines.v2],
-            Some((step_index, self.cycle_base.saturating_add(cycle_index))),
+            Some((
+                step_index,
+                self.schedule.cycle_base().saturating_add(cycle_index),
+            )),
             sink,
         )?;
-        self.next_edge = k + 1;
+        self.schedule.applied(k, false);
         Ok(())
     }
 
     /// Applies the scheduled edges before edge `k` whose events never came.
     fn fill_lost_edges(&mut self, k: u64, sink: &mut impl EventSink) -> Result<(), CoreError> {
-        let Some(t0) = self.schedule_t0_s else {
-            return Ok(());
-        };
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
-        while self.next_edge < k {
-            let j = self.next_edge;
+        while self.schedule.next_edge() < k {
+            let j = self.schedule.next_edge();
+            let Some(t) = self.schedule.edge_time_s(j, step_s) else {
+                return Ok(());
+            };
             let st = self.cfg.drive.sequence.states(j as usize);
             let ls = |b: bool| if b { LineState::High } else { LineState::Low };
-            let t = t0 + j as f64 * step_s;
             self.apply_edge(
                 t,
                 [ls(st[0]), ls(st[1]), ls(st[2])],
                 Some(((j % n) as u8, (j / n) as u32)),
                 sink,
             )?;
-            self.inferred_edges += 1;
-            self.next_edge += 1;
+            self.schedule.applied(j, true);
         }
         Ok(())
     }
@@ -1125,21 +1108,14 @@ impl HostCore {
                 self.cycles += 1;
                 // A cycle with lost samples (a whole cycle of lost output has none) is left
                 // out of every average, as the calibration leaves it out of the scale.
-                let whole = self.dp_count_open > 0 && self.lost_samples == self.lost_at_cycle_open;
-                if open >= self.steady_from_cycle && whole {
-                    self.q_sum += self.q_sum_open;
-                    self.q_count += self.q_count_open;
-                    self.dp_sum += self.dp_sum_open;
-                    self.dp_count += self.dp_count_open;
-                    self.model_volume_m3 += self.model_volume_open_m3;
-                    self.committed_s += t - self.cycle_open_t_s;
+                if open >= self.steady_from_cycle && self.cycles_acc.is_whole(self.lost_samples) {
+                    self.cycles_acc.commit(t);
                     self.trace(ModelOp::Commit);
                     self.emit_cycle_qav(open, t, sink);
                 }
             }
             self.discard_open_cycle();
-            self.cycle_open_t_s = t;
-            self.lost_at_cycle_open = self.lost_samples;
+            self.cycles_acc.start(t, self.lost_samples);
             self.cycle_open = Some(cycle_index);
             self.calib.cycle_start(cycle_index, t)?;
         }
@@ -1152,22 +1128,23 @@ impl HostCore {
     /// every sample of the cycle is calibrated), the balance's so far, the model's and the
     /// residual. A cycle without samples is not written; a cycle cut by a gap never closes.
     fn emit_cycle_qav(&self, cycle_index: u32, t_end_s: f64, sink: &mut impl EventSink) {
-        let n = self.dp_count_open;
-        let duration_s = t_end_s - self.cycle_open_t_s;
+        let open = self.cycles_acc.open();
+        let n = open.dp_count;
+        let duration_s = t_end_s - self.cycles_acc.open_t_s();
         if n == 0 || duration_s.is_nan() || duration_s <= 0.0 {
             return;
         }
         let k = self.cfg.calibrator.mean_factor;
-        let measured = (self.q_count_open == n)
-            .then(|| self.q_sum_open / n as f64 / k / M3_PER_UL)
+        let measured = (open.q_count == n)
+            .then(|| open.q_sum_m3_s / n as f64 / k / M3_PER_UL)
             .filter(|q| q.is_finite());
-        let model = self.model_volume_open_m3 / duration_s / M3_PER_UL;
+        let model = open.model_volume_m3 / duration_s / M3_PER_UL;
         sink.emit(
             At::Run(t_end_s),
             RunEvent::CycleQav(crate::topics::CycleQav {
                 t_s: t_end_s,
                 cycle_index,
-                t_start_s: self.cycle_open_t_s,
+                t_start_s: self.cycles_acc.open_t_s(),
                 t_end_s,
                 samples: n,
                 q_av_measured_ul_s: measured,
@@ -1207,7 +1184,8 @@ impl HostCore {
             for m in 0..3 {
                 if r[m] == pumpbench_model::sequence::Route::Outlet {
                     counted[m] = true;
-                    self.model_volume_open_m3 += v[m] - self.last_model_volumes[m];
+                    self.cycles_acc
+                        .add_model_volume(v[m] - self.last_model_volumes[m]);
                 }
             }
         }
@@ -1265,12 +1243,8 @@ impl HostCore {
                     .saturating_add(u64::from(gap).saturating_mul(per));
             }
         }
-        if n_samples > 0 {
-            let dt = u64::from(b.sample_period_us);
-            self.last_unit_us = Some(b.t_first_us.0 + (n_samples - 1) * dt);
-            self.last_dt_us = dt;
-            self.last_batch_len_us = n_samples * dt;
-        }
+        self.batches
+            .record(b.t_first_us.0, n_samples, u64::from(b.sample_period_us));
         self.next_sequence = Some(b.sequence.wrapping_add(1));
         let t_first = self.t_s(b.t_first_us.0);
         raw.t_s = t_first;
@@ -1285,15 +1259,10 @@ impl HostCore {
             // Edges whose event is two sample periods overdue come from the schedule: every
             // one of them, at its own time, before the model is stepped to this sample (a
             // stretch of lost output must not leave the model in one state throughout).
-            if let Some(t0) = self.schedule_t0_s {
-                let dt = f64::from(b.sample_period_us) * 1e-6;
-                let step_s = 1.0 / self.cfg.drive.freq_hz;
-                let overdue = (t - 2.0 * dt - t0) / step_s;
-                if overdue > self.next_edge as f64 {
-                    // Edges j with t0 + j·step < t − 2·dt, i.e. j < overdue.
-                    let k = overdue.ceil().min(u64::MAX as f64) as u64;
-                    self.fill_lost_edges(k, sink)?;
-                }
+            let dt = f64::from(b.sample_period_us) * 1e-6;
+            let step_s = 1.0 / self.cfg.drive.freq_hz;
+            if let Some(k) = self.schedule.overdue_until(t, dt, step_s) {
+                self.fill_lost_edges(k, sink)?;
             }
             self.samples += 1;
             self.first_sample_s.get_or_insert(t);
@@ -1305,13 +1274,11 @@ impl HostCore {
             let ms = self.model.sample();
             let steady = self.cycle_open.is_some_and(|c| c >= steady_from);
             if steady {
-                self.dp_sum_open += p.dp_pa;
-                self.dp_count_open += 1;
+                self.cycles_acc.add_dp(p.dp_pa);
             }
             let mut compared = None;
             if let (Some(q), true) = (c.q_m3_s, steady) {
-                self.q_sum_open += q;
-                self.q_count_open += 1;
+                self.cycles_acc.add_q(q);
                 let q_ul_s = q / M3_PER_UL;
                 compared = Some(q_ul_s);
                 self.rms.push(q_ul_s, ms.q_out_m3_s / M3_PER_UL);
@@ -1414,7 +1381,7 @@ impl HostCore {
 
     /// Edges applied from the schedule because their step event was lost.
     pub fn inferred_edges(&self) -> u64 {
-        self.inferred_edges
+        self.schedule.inferred_edges()
     }
 
     /// Step events that arrived after samples past their edge.
@@ -1444,7 +1411,7 @@ impl HostCore {
     /// The summary so far (the caller fills `output`, `crc_errors` and recorder drops).
     pub fn summary(&self) -> Summary {
         let k = self.cfg.calibrator.mean_factor;
-        let dur_model = Some(self.committed_s).filter(|d| *d > 0.0);
+        let committed = self.cycles_acc.committed();
         Summary {
             output: String::new(),
             duration_s: self
@@ -1456,11 +1423,13 @@ impl HostCore {
             crc_errors: 0,
             q_av_balance_ul_s: self.calib.q_av_m3_s().map(|q| q / M3_PER_UL),
             q_av_balance_stderr_ul_s: self.q_av_stderr_m3_s.map(|q| q / M3_PER_UL),
-            q_av_measured_ul_s: match (self.calib.scale_m3_s_per_pa(), self.dp_count) {
-                (Some(scale), n) if n > 0 => Some(scale * self.dp_sum / n as f64 / k / M3_PER_UL),
+            q_av_measured_ul_s: match (self.calib.scale_m3_s_per_pa(), committed.dp_count) {
+                (Some(scale), n) if n > 0 => {
+                    Some(scale * committed.dp_sum_pa / n as f64 / k / M3_PER_UL)
+                }
                 _ => None,
             },
-            q_av_model_ul_s: dur_model.map(|d| self.model_volume_m3 / d / M3_PER_UL),
+            q_av_model_ul_s: committed.model_q_m3_s().map(|q| q / M3_PER_UL),
             q_rms_diff_ul_s: self.rms.rms(),
             gaps: self.gaps.len() as u64,
             gap_s: self.gaps.iter().fold(0.0, |sum, (a, b)| sum + (b - a)),

@@ -23,6 +23,7 @@
 use crate::topics::BalanceReading;
 use crate::topics::CycleQav;
 use crate::topics::DeltaP;
+use crate::topics::FoxgloveLog;
 use crate::topics::LinePressures;
 use crate::topics::LinkGap;
 use crate::topics::LinkStats;
@@ -32,6 +33,7 @@ use crate::topics::RawBatch;
 use crate::topics::RunSummary;
 use crate::topics::SignalVolts;
 use crate::topics::Topic;
+use crate::topics::TopicMessage;
 use crate::topics::UnitFault;
 use crate::topics::UnitStatus;
 use crate::topics::UnitStep;
@@ -229,52 +231,49 @@ macro_rules! each_variant {
     };
 }
 
+/// `$body` for the message `$m` of a recorded variant, `$log` for a log line `$l`, `$none`
+/// for the events that are not recorded: the one list of which events are recorded (their
+/// topics follow from their message types).
+macro_rules! recorded {
+    ($ev:expr, $m:ident => $body:expr, $l:ident => $log:expr, none => $none:expr) => {
+        match $ev {
+            RunEvent::RawBatch($m) => $body,
+            RunEvent::Volts($m) => $body,
+            RunEvent::DeltaP($m) => $body,
+            RunEvent::QMeasured($m) => $body,
+            RunEvent::ModelQ($m) => $body,
+            RunEvent::Lines($m) => $body,
+            RunEvent::Step($m) => $body,
+            RunEvent::Balance($m) => $body,
+            RunEvent::Status($m) => $body,
+            RunEvent::Fault($m) => $body,
+            RunEvent::LinkStats($m) => $body,
+            RunEvent::LinkGap($m) => $body,
+            RunEvent::Summary($m) => $body,
+            RunEvent::CycleQav($m) => $body,
+            RunEvent::Log($l) => $log,
+            RunEvent::Phase(_) | RunEvent::Progress(_) => $none,
+        }
+    };
+}
+
 impl RunEvent {
-    /// The topic this event is recorded on (`None`: not recorded).
+    /// The topic this event is recorded on (`None`: not recorded): its message type's
+    /// [`TopicMessage::TOPIC`].
     pub fn topic(&self) -> Option<Topic> {
-        Some(match self {
-            RunEvent::RawBatch(_) => Topic::UnitRawBatch,
-            RunEvent::Volts(_) => Topic::SignalVolts,
-            RunEvent::DeltaP(_) => Topic::SignalDeltaP,
-            RunEvent::QMeasured(_) => Topic::SignalQMeasured,
-            RunEvent::ModelQ(_) => Topic::ModelQ,
-            RunEvent::Lines(_) => Topic::LinesPressure,
-            RunEvent::Step(_) => Topic::UnitStep,
-            RunEvent::Balance(_) => Topic::BalanceReading,
-            RunEvent::Status(_) => Topic::UnitStatus,
-            RunEvent::Fault(_) => Topic::UnitFault,
-            RunEvent::LinkStats(_) => Topic::LinkStats,
-            RunEvent::LinkGap(_) => Topic::LinkGap,
-            RunEvent::Log(_) => Topic::Log,
-            RunEvent::Summary(_) => Topic::RunSummary,
-            RunEvent::CycleQav(_) => Topic::CycleQav,
-            RunEvent::Phase(_) | RunEvent::Progress(_) => return None,
-        })
+        fn of<M: TopicMessage>(_: &M) -> Topic {
+            M::TOPIC
+        }
+        recorded!(self, m => Some(of(m)), _l => Some(FoxgloveLog::TOPIC), none => None)
     }
 
     /// The topic and the JSON payload the recording holds for this event at `log_time`
     /// (`None`: not recorded). A `/log` line becomes a `foxglove.Log` stamped `log_time`.
     pub fn encode_json(&self, log_time: Nanos) -> Option<(Topic, Vec<u8>)> {
-        let topic = self.topic()?;
-        let payload = match self {
-            RunEvent::RawBatch(m) => serde_json::to_vec(m),
-            RunEvent::Volts(m) => serde_json::to_vec(m),
-            RunEvent::DeltaP(m) => serde_json::to_vec(m),
-            RunEvent::QMeasured(m) => serde_json::to_vec(m),
-            RunEvent::ModelQ(m) => serde_json::to_vec(m),
-            RunEvent::Lines(m) => serde_json::to_vec(m),
-            RunEvent::Step(m) => serde_json::to_vec(m),
-            RunEvent::Balance(m) => serde_json::to_vec(m),
-            RunEvent::Status(m) => serde_json::to_vec(m),
-            RunEvent::Fault(m) => serde_json::to_vec(m),
-            RunEvent::LinkStats(m) => serde_json::to_vec(m),
-            RunEvent::LinkGap(m) => serde_json::to_vec(m),
-            RunEvent::Summary(m) => serde_json::to_vec(m),
-            RunEvent::CycleQav(m) => serde_json::to_vec(m),
-            RunEvent::Log(l) => serde_json::to_vec(&l.to_foxglove(log_time)),
-            RunEvent::Phase(_) | RunEvent::Progress(_) => return None,
-        };
-        payload.ok().map(|p| (topic, p))
+        fn enc<M: TopicMessage>(m: &M) -> Option<(Topic, Vec<u8>)> {
+            serde_json::to_vec(m).ok().map(|p| (M::TOPIC, p))
+        }
+        recorded!(self, m => enc(m), l => enc(&l.to_foxglove(log_time)), none => None)
     }
 
     /// The event's run time, s.

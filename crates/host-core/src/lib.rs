@@ -6,13 +6,17 @@
 //! It never touches a socket, a file or a clock: callers pass the time. It may not depend on
 //! tokio, the OS links, the recorder or anything above it (its `Cargo.toml` has none of
 //! them, so such a use does not compile).
+#![warn(missing_docs)]
 
 pub mod core;
+pub mod cycles;
 pub mod events;
 pub mod qav;
+pub mod schedule;
 pub mod sequencer;
 pub mod signal;
 pub mod table;
+pub mod timebase;
 pub mod topics;
 pub mod trace;
 

@@ -28,106 +28,90 @@ pub const SCHEMA_ENCODING: &str = "jsonschema";
 /// MCAP message encoding of every channel.
 pub const MESSAGE_ENCODING: &str = "json";
 
-/// The topics of a recording. [`Topic::name`] is the MCAP channel topic.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Topic {
+/// Declares every topic once: its variant of [`Topic`] (with its doc), its message type, its
+/// MCAP topic name and its schema name. From the one entry follow [`Topic::ALL`],
+/// [`Topic::name`], [`Topic::schema_name`], [`Topic::reencode`] and the type's
+/// [`TopicMessage`] impl; its JSON Schema is [`Topic::json_schema`] (checked against the type
+/// by the tests: every property decodes into the type and survives its re-encoding, and
+/// every required property is required by the type).
+macro_rules! topics {
+    ($( $(#[$doc:meta])* $variant:ident : $ty:ty = $name:literal, $schema:literal; )*) => {
+        /// The topics of a recording. [`Topic::name`] is the MCAP channel topic.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+        pub enum Topic {
+            $( $(#[$doc])* $variant, )*
+        }
+
+        impl Topic {
+            /// Every topic, in channel-id order.
+            pub const ALL: [Topic; [$($name),*].len()] = [$(Topic::$variant),*];
+
+            /// The MCAP topic name, e.g. `"/unit/raw_batch"`.
+            pub const fn name(self) -> &'static str {
+                match self {
+                    $(Topic::$variant => $name,)*
+                }
+            }
+
+            /// The schema name, e.g. `"pumpbench.RawBatch"`.
+            pub const fn schema_name(self) -> &'static str {
+                match self {
+                    $(Topic::$variant => $schema,)*
+                }
+            }
+
+            /// Decodes `value` as this topic's message type and encodes it again: what a
+            /// reader that knows the type keeps of a message.
+            pub fn reencode(self, value: Value) -> Result<Value, serde_json::Error> {
+                match self {
+                    $(Topic::$variant => serde_json::to_value(serde_json::from_value::<$ty>(value)?),)*
+                }
+            }
+        }
+
+        $(impl TopicMessage for $ty {
+            const TOPIC: Topic = Topic::$variant;
+        })*
+    };
+}
+
+topics! {
     /// `/unit/raw_batch`: raw ADC counts at full rate, batched ([`RawBatch`]).
-    UnitRawBatch,
+    UnitRawBatch: RawBatch = "/unit/raw_batch", "pumpbench.RawBatch";
     /// `/signal/volts`: decimated sensor voltages ([`SignalVolts`]).
-    SignalVolts,
+    SignalVolts: SignalVolts = "/signal/volts", "pumpbench.SignalVolts";
     /// `/signal/delta_p`: sensor pressures and ΔP ([`DeltaP`]).
-    SignalDeltaP,
+    SignalDeltaP: DeltaP = "/signal/delta_p", "pumpbench.DeltaP";
     /// `/signal/q_measured`: measured (calibrated) flow ([`QMeasured`]).
-    SignalQMeasured,
+    SignalQMeasured: QMeasured = "/signal/q_measured", "pumpbench.QMeasured";
     /// `/model/q`: the model's flow per membrane and at the ports ([`ModelQ`]).
-    ModelQ,
+    ModelQ: ModelQ = "/model/q", "pumpbench.ModelQ";
     /// `/lines/pressure`: pneumatic line pressures, measured and modelled ([`LinePressures`]).
-    LinesPressure,
+    LinesPressure: LinePressures = "/lines/pressure", "pumpbench.LinePressures";
     /// `/unit/step`: a step edge applied by the unit ([`UnitStep`]).
-    UnitStep,
+    UnitStep: UnitStep = "/unit/step", "pumpbench.UnitStep";
     /// `/balance/reading`: one balance reading ([`BalanceReading`]).
-    BalanceReading,
+    BalanceReading: BalanceReading = "/balance/reading", "pumpbench.BalanceReading";
     /// `/unit/status`: unit status ([`UnitStatus`]).
-    UnitStatus,
+    UnitStatus: UnitStatus = "/unit/status", "pumpbench.UnitStatus";
     /// `/unit/fault`: a fault reported by the unit ([`UnitFault`]).
-    UnitFault,
+    UnitFault: UnitFault = "/unit/fault", "pumpbench.UnitFault";
     /// `/link/stats`: link counters ([`LinkStats`]).
-    LinkStats,
+    LinkStats: LinkStats = "/link/stats", "pumpbench.LinkStats";
     /// `/run/summary`: the run's outcome, written once at the end ([`RunSummary`]).
-    RunSummary,
+    RunSummary: RunSummary = "/run/summary", "pumpbench.RunSummary";
     /// `/link/gap`: the link was lost, or came back after a loss ([`LinkGap`]).
-    LinkGap,
+    LinkGap: LinkGap = "/link/gap", "pumpbench.LinkGap";
     /// `/log`: every line the run prints, as `foxglove.Log` ([`FoxgloveLog`]).
-    Log,
+    Log: FoxgloveLog = "/log", "foxglove.Log";
     /// `/cycle/qav`: Q_av over each completed steady cycle, measured and modelled
     /// ([`CycleQav`]).
-    CycleQav,
+    CycleQav: CycleQav = "/cycle/qav", "pumpbench.CycleQav";
 }
 
 impl Topic {
-    /// Every topic, in channel-id order.
-    pub const ALL: [Topic; 15] = [
-        Topic::UnitRawBatch,
-        Topic::SignalVolts,
-        Topic::SignalDeltaP,
-        Topic::SignalQMeasured,
-        Topic::ModelQ,
-        Topic::LinesPressure,
-        Topic::UnitStep,
-        Topic::BalanceReading,
-        Topic::UnitStatus,
-        Topic::UnitFault,
-        Topic::LinkStats,
-        Topic::RunSummary,
-        Topic::LinkGap,
-        Topic::Log,
-        Topic::CycleQav,
-    ];
-
     /// Number of topics.
     pub const COUNT: usize = Topic::ALL.len();
-
-    /// The MCAP topic name, e.g. `"/unit/raw_batch"`.
-    pub const fn name(self) -> &'static str {
-        match self {
-            Topic::UnitRawBatch => "/unit/raw_batch",
-            Topic::SignalVolts => "/signal/volts",
-            Topic::SignalDeltaP => "/signal/delta_p",
-            Topic::SignalQMeasured => "/signal/q_measured",
-            Topic::ModelQ => "/model/q",
-            Topic::LinesPressure => "/lines/pressure",
-            Topic::UnitStep => "/unit/step",
-            Topic::BalanceReading => "/balance/reading",
-            Topic::UnitStatus => "/unit/status",
-            Topic::UnitFault => "/unit/fault",
-            Topic::LinkStats => "/link/stats",
-            Topic::RunSummary => "/run/summary",
-            Topic::LinkGap => "/link/gap",
-            Topic::Log => "/log",
-            Topic::CycleQav => "/cycle/qav",
-        }
-    }
-
-    /// The schema name, e.g. `"pumpbench.RawBatch"`.
-    pub const fn schema_name(self) -> &'static str {
-        match self {
-            Topic::UnitRawBatch => "pumpbench.RawBatch",
-            Topic::SignalVolts => "pumpbench.SignalVolts",
-            Topic::SignalDeltaP => "pumpbench.DeltaP",
-            Topic::SignalQMeasured => "pumpbench.QMeasured",
-            Topic::ModelQ => "pumpbench.ModelQ",
-            Topic::LinesPressure => "pumpbench.LinePressures",
-            Topic::UnitStep => "pumpbench.UnitStep",
-            Topic::BalanceReading => "pumpbench.BalanceReading",
-            Topic::UnitStatus => "pumpbench.UnitStatus",
-            Topic::UnitFault => "pumpbench.UnitFault",
-            Topic::LinkStats => "pumpbench.LinkStats",
-            Topic::RunSummary => "pumpbench.RunSummary",
-            Topic::LinkGap => "pumpbench.LinkGap",
-            Topic::Log => "foxglove.Log",
-            Topic::CycleQav => "pumpbench.CycleQav",
-        }
-    }
 
     /// The topic for an MCAP topic name, `None` if it is not one of ours.
     pub fn from_name(name: &str) -> Option<Topic> {
@@ -457,10 +441,6 @@ impl From<&SampleBatch> for RawBatch {
     }
 }
 
-impl TopicMessage for RawBatch {
-    const TOPIC: Topic = Topic::UnitRawBatch;
-}
-
 /// `/signal/volts`: decimated sensor voltages, one message per sample.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -471,10 +451,6 @@ pub struct SignalVolts {
     /// Voltage per enabled ADC channel in ascending channel order, V.
     #[serde(deserialize_with = "vec_f64_or_nan")]
     pub volts: Vec<f64>,
-}
-
-impl TopicMessage for SignalVolts {
-    const TOPIC: Topic = Topic::SignalVolts;
 }
 
 /// `/signal/delta_p`: membrane sensor pressures and ΔP = P_a − P_b.
@@ -495,10 +471,6 @@ pub struct DeltaP {
     pub delta_p_pa: f64,
 }
 
-impl TopicMessage for DeltaP {
-    const TOPIC: Topic = Topic::SignalDeltaP;
-}
-
 /// `/signal/q_measured`: flow measured from ΔP.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -511,10 +483,6 @@ pub struct QMeasured {
     pub q_ul_s: Option<f64>,
     /// True once scaled by a Q_av calibration.
     pub calibrated: bool,
-}
-
-impl TopicMessage for QMeasured {
-    const TOPIC: Topic = Topic::SignalQMeasured;
 }
 
 /// `/model/q`: the model's flow at the ports and per membrane, µL/s.
@@ -541,10 +509,6 @@ pub struct ModelQ {
     pub q_v2_ul_s: f64,
 }
 
-impl TopicMessage for ModelQ {
-    const TOPIC: Topic = Topic::ModelQ;
-}
-
 /// `/lines/pressure`: pneumatic line pressures `[V1, C, V2]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -559,10 +523,6 @@ pub struct LinePressures {
     /// Modelled gauge pressure per line, kPa.
     #[serde(deserialize_with = "arr3_f64_or_nan")]
     pub model_kpa: [f64; 3],
-}
-
-impl TopicMessage for LinePressures {
-    const TOPIC: Topic = Topic::LinesPressure;
 }
 
 /// The three line states as wire codes (0 = low/−p0, 1 = high/+p0, 2 = vented), numeric so
@@ -616,10 +576,6 @@ pub struct UnitStep {
     pub lines: LineCodes,
 }
 
-impl TopicMessage for UnitStep {
-    const TOPIC: Topic = Topic::UnitStep;
-}
-
 /// `/balance/reading`: one balance reading.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -634,10 +590,6 @@ pub struct BalanceReading {
     pub stable: bool,
     /// The line as received, without its terminator.
     pub raw_line: String,
-}
-
-impl TopicMessage for BalanceReading {
-    const TOPIC: Topic = Topic::BalanceReading;
 }
 
 /// `/unit/status`: unit status.
@@ -679,10 +631,6 @@ impl UnitStatus {
     }
 }
 
-impl TopicMessage for UnitStatus {
-    const TOPIC: Topic = Topic::UnitStatus;
-}
-
 /// `/unit/fault`: a fault reported by the unit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -713,10 +661,6 @@ impl UnitFault {
     }
 }
 
-impl TopicMessage for UnitFault {
-    const TOPIC: Topic = Topic::UnitFault;
-}
-
 /// `/link/stats`: link counters since the link was opened.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -742,10 +686,6 @@ pub struct LinkStats {
     /// Serial: bytes received; CAN: frames received (count).
     #[serde(default)]
     pub rx_units: u64,
-}
-
-impl TopicMessage for LinkStats {
-    const TOPIC: Topic = Topic::LinkStats;
 }
 
 /// `/link/gap`: the link was lost, or came back after a loss.
@@ -781,10 +721,6 @@ impl LinkGap {
     pub const RESUMED: &'static str = "resumed";
 }
 
-impl TopicMessage for LinkGap {
-    const TOPIC: Topic = Topic::LinkGap;
-}
-
 /// `/run/summary`: the outcome of the run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -805,10 +741,6 @@ pub struct RunSummary {
     /// Average flow predicted by the model, µL/s (omitted when unknown).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_av_model_ul_s: Option<f64>,
-}
-
-impl TopicMessage for RunSummary {
-    const TOPIC: Topic = Topic::RunSummary;
 }
 
 /// `/cycle/qav`: Q_av over one completed steady cycle, measured and modelled (for drift
@@ -842,10 +774,6 @@ pub struct CycleQav {
     /// Measured − model, µL/s (omitted with the measured one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub residual_ul_s: Option<f64>,
-}
-
-impl TopicMessage for CycleQav {
-    const TOPIC: Topic = Topic::CycleQav;
 }
 
 /// The recording format written by this version (in the `versions` metadata as
@@ -897,13 +825,92 @@ pub struct FoxgloveLog {
     pub line: u32,
 }
 
-impl TopicMessage for FoxgloveLog {
-    const TOPIC: Topic = Topic::Log;
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A message of `schema` with every property present: numbers 1.25, integers their
+    /// first enum value or minimum (else 1), strings their first enum value (else "x"),
+    /// arrays of `minItems` (at least one) items.
+    fn example_of(schema: &Value) -> Value {
+        if let Some(first) = schema.get("enum").and_then(|e| e.get(0)) {
+            return first.clone();
+        }
+        match schema.get("type").and_then(Value::as_str) {
+            Some("object") => {
+                let mut m = serde_json::Map::new();
+                for (k, v) in schema["properties"].as_object().expect("properties") {
+                    m.insert(k.clone(), example_of(v));
+                }
+                Value::Object(m)
+            }
+            Some("array") => {
+                let n = schema
+                    .get("minItems")
+                    .and_then(Value::as_u64)
+                    .unwrap_or(1)
+                    .max(1);
+                Value::Array((0..n).map(|_| example_of(&schema["items"])).collect())
+            }
+            Some("number") => json!(1.25),
+            Some("integer") => json!(schema.get("minimum").and_then(Value::as_u64).unwrap_or(1)),
+            Some("boolean") => json!(true),
+            Some("string") => json!("x"),
+            other => panic!("no example for a schema of type {other:?}: {schema}"),
+        }
+    }
+
+    #[test]
+    fn every_schema_matches_its_message_type() {
+        for topic in Topic::ALL {
+            let schema = topic.json_schema();
+            let full = example_of(&schema);
+            // Every property decodes into the type (which denies unknown fields) and comes
+            // back unchanged: the schema has no property the type lacks, and no type that
+            // the field refuses.
+            let back = topic
+                .reencode(full.clone())
+                .unwrap_or_else(|e| panic!("{topic}: {e}: {full}"));
+            assert_eq!(back, full, "{topic}");
+            // A required property is always written by the type (it refuses a message
+            // without it, or fills it in: old recordings lack some); an optional one may be
+            // left out.
+            let required: Vec<&str> = schema["required"]
+                .as_array()
+                .map(|r| r.iter().filter_map(Value::as_str).collect())
+                .unwrap_or_default();
+            for name in schema["properties"].as_object().unwrap().keys() {
+                let mut without = full.clone();
+                without.as_object_mut().unwrap().remove(name);
+                let decoded = topic.reencode(without);
+                if required.contains(&name.as_str()) {
+                    let written = decoded.map(|v| v.get(name).is_some());
+                    assert!(
+                        !matches!(written, Ok(false)),
+                        "{topic}: {name} is required by the schema, but the type may leave it out"
+                    );
+                } else {
+                    assert!(
+                        decoded.is_ok(),
+                        "{topic}: {name} is optional in the schema only"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_type_field_missing_from_the_schema_is_caught() {
+        // The check above sees a field the schema lacks: the example without it does not
+        // decode (the field is required by the type), so the schema must list it.
+        let mut schema = Topic::SignalDeltaP.json_schema();
+        schema["properties"]
+            .as_object_mut()
+            .unwrap()
+            .remove("p_b_pa");
+        let example = example_of(&schema);
+        assert!(Topic::SignalDeltaP.reencode(example).is_err());
+    }
 
     /// Checks `value` against the subset of JSON Schema our schemas use.
     fn check(schema: &Value, value: &Value, path: &str) -> Result<(), String> {

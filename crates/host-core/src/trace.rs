@@ -111,6 +111,8 @@ struct MembraneOut {
 }
 
 impl ModelTrace {
+    /// An empty trace for a model with `options` at supply pressure `p0_pa`, stepped at most
+    /// `max_step_s` at once.
     pub fn new(options: ModelOptions, p0_pa: f64, max_step_s: f64) -> Self {
         ModelTrace {
             ops: Vec::new(),

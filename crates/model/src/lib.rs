@@ -5,6 +5,7 @@
 //!
 //! The bottom layer of the workspace: no I/O, no async, no clock (callers pass the time),
 //! and no dependency on any other pumpbench crate.
+#![warn(missing_docs)]
 pub mod bessel;
 pub mod chebyshev;
 pub mod constants;

@@ -23,6 +23,7 @@
 //! Metadata records: `"run_config"` and `"calibration"` (from the caller),
 //! `"versions"` (pumpbench, protocol and mcap versions) and `"recorder"`
 //! (messages and drops per topic, written on close).
+#![warn(missing_docs)]
 
 pub mod error;
 mod mcap_file;

@@ -6,6 +6,7 @@
 //!
 //! The sans-IO layers below (protocol, model, bench, unit, host core, record) never see
 //! tokio; everything that waits, opens a device or serves a socket is here.
+#![warn(missing_docs)]
 pub mod balance_port;
 pub mod balances;
 pub mod disk;

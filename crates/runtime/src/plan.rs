@@ -343,6 +343,10 @@ const LOSSLESS_QUEUE_MESSAGES: usize = 1024;
 /// Runs the plan: the recording, the link, the balance and the session, on the plan's
 /// clock. `subscribers` (a status line, a test) get the run's events besides the
 /// recorder; `cancel` stops the run like a signal (Stop → Vent → finish the file).
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 pub fn execute(
     plan: RunPlan,
     subscribers: Vec<Box<dyn Subscriber>>,

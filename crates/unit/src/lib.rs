@@ -26,6 +26,7 @@
 //!   seed) and its [`Faults`].
 //!
 //! Modelling choices where the spec or the model is silent are listed on [`SimUnit`].
+#![warn(missing_docs)]
 
 pub mod physics;
 pub mod settings;

@@ -475,9 +475,9 @@ impl SimUnit {
             Err(_) => return Err(NackReason::InvalidConfig),
         }
         let fitted = if self.capabilities.has_line_pressure_sensors {
-            0b1_1111
+            firmware_protocol::ChannelMask::ALL.0
         } else {
-            0b0_0011
+            pumpbench_bench::sensor::SENSOR_PAIR_MASK
         };
         if config.channel_mask.0 & !fitted != 0
             || config.sequence.len() > usize::from(self.capabilities.max_sequence_steps)

@@ -517,6 +517,10 @@ pub fn fit(
 /// Q_av calibration (its balance scales its measured Q) as its nuisance parameter. Every
 /// fitted parameter must have the same nominal value in every recording. Replays run on up
 /// to `threads` threads.
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 pub fn fit_joint(
     data: &[Dataset<'_>],
     params: &[FitParam],

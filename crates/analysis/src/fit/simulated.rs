@@ -10,9 +10,6 @@ use pumpbench_bench::balance::sim::SimBalanceSettings;
 use pumpbench_bench::balance::sim::SimulatedBalance;
 use pumpbench_host_core::core::CoreConfig;
 use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::qav::WATER_DENSITY_20C_KG_M3;
-use pumpbench_host_core::signal::calib::CalibratorSettings;
-use pumpbench_host_core::signal::chain::SensorChainSettings;
 use pumpbench_host_core::table::line_states;
 use pumpbench_host_core::table::unit_table;
 use pumpbench_model::constants::M3_PER_UL;
@@ -101,25 +98,8 @@ pub enum SimError {
 /// The core configuration `run --sim` stores for this drive.
 pub fn sim_core_config(nominal: &Pump, drive: &Drive) -> CoreConfig {
     let steps = drive.sequence.len();
-    let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / drive.freq_hz);
-    calib.first_steady_cycle = 1;
-    calib.max_sample_gap_s = 0.05;
-    calib.mean_factor = 1.0;
-    CoreConfig {
-        pump: nominal.clone(),
-        options: ModelOptions::default(),
-        drive: drive.clone(),
-        chain: SensorChainSettings::default(),
-        channel_mask: ChannelMask::ALL.0,
-        calibrator: calib,
-        decimate: 10,
-        q_av: QavMode::Balance {
-            water_density_kg_m3: WATER_DENSITY_20C_KG_M3,
-            steady_from_s: 2.0 * steps as f64 / drive.freq_hz,
-            min_readings: 5,
-        },
-        model_step_s: 1e-3,
-    }
+    let q_av = QavMode::balance(2.0 * steps as f64 / drive.freq_hz);
+    CoreConfig::new(nominal.clone(), drive.clone(), 1000, q_av)
 }
 
 /// Runs the simulated unit and balance for `spec`.
