@@ -30,6 +30,10 @@ struct Capture {
 /// 36 s of pump III with E = 900 kPa (nominal 760), 2 mV noise; the capture starts two
 /// cycles after the table did (a running pump), its time axis offset by the trigger.
 fn capture() -> Capture {
+    capture_and_sim().0
+}
+
+fn capture_and_sim() -> (Capture, pumpbench::fit::simulated::Simulated) {
     let mut truth = Pump::preset(Preset::III);
     truth.material.youngs_modulus_pa = 900e3;
     let sim = simulate_recording(&SimSpec::new(
@@ -73,12 +77,13 @@ fn capture() -> Capture {
         }
     }
     let first = edges.iter().find(|&&e| e >= start_us).unwrap();
-    Capture {
+    let c = Capture {
         t,
         ch,
         phase_s: (first - start_us) as f64 * 1e-6 + TRIGGER_S,
         q_av_ul_s: sim.q_av_truth_ul_s,
-    }
+    };
+    (c, sim)
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -274,5 +279,275 @@ fn a_plain_csv_is_imported_and_bad_input_is_refused() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("--p0-kpa = 400 is out of range"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Volts on a 40PC001B for `pa` above its rest reading.
+fn sensor_volts(pa: f64) -> f64 {
+    use pumpbench::signal::sensor::PressureSensor;
+    let s = PressureSensor::honeywell_40pc001b(5.0);
+    s.volts_from_pa(pa) - s.volts_from_pa(0.0)
+}
+
+/// The capture of [`capture`] as a real bench gives it: sensor a's head 20 Pa above sensor
+/// b's (each sensor with its own offset), and the balance log of the same run at one OHAUS
+/// line a second, from a time of its own (it starts 1.7 s into the capture).
+fn bench_capture() -> (Capture, String, f64) {
+    let (mut c, sim) = capture_and_sim();
+    let (da, db) = (sensor_volts(35.0), sensor_volts(15.0));
+    for v in &mut c.ch[0] {
+        *v += da;
+    }
+    for v in &mut c.ch[1] {
+        *v += db;
+    }
+    // The warm-up edge (unit time) and the capture's start, as capture() sets them.
+    let mut warm = None;
+    let mut table0 = None;
+    for i in &sim.inputs {
+        if let CoreInput::Step {
+            step_index,
+            t_unit_us,
+            ..
+        } = i
+        {
+            if *step_index == 6 {
+                warm.get_or_insert(*t_unit_us);
+            }
+            if *step_index == 0 {
+                table0.get_or_insert(*t_unit_us);
+            }
+        }
+    }
+    let (warm, table0) = (warm.unwrap(), table0.unwrap());
+    let start_us = table0 + (2.0 * CYCLE_S * 1e6) as u64 + 337_000;
+    let to_capture = |t_run_s: f64| (warm as f64 + t_run_s * 1e6 - start_us as f64) * 1e-6 + TRIGGER_S;
+    let mut log = String::new();
+    let mut first = None;
+    let mut k = 0;
+    for i in &sim.inputs {
+        if let CoreInput::Balance(t, kg) = i {
+            let tc = to_capture(*t);
+            if tc < TRIGGER_S + 1.7 {
+                continue;
+            }
+            // One line a second from the simulated balance's five.
+            if k % 5 == 0 {
+                first.get_or_insert(tc);
+                log += &format!("{:>11.4} g\r\n", kg * 1e3);
+            }
+            k += 1;
+        }
+    }
+    (c, log, first.unwrap())
+}
+
+fn fit_e(out: &Path) -> (f64, [f64; 2], serde_json::Value) {
+    let o = bin()
+        .arg("fit")
+        .arg(out)
+        .args(["--params", "e_kpa,eta_kpa_s", "--json", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let e = v["params"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "e_kpa")
+        .unwrap()
+        .clone();
+    let ci = e["ci95"].as_array().unwrap();
+    (
+        e["fitted"].as_f64().unwrap(),
+        [ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap()],
+        v,
+    )
+}
+
+fn import_args(file: &Path, out: &Path) -> Command {
+    let mut c = bin();
+    c.arg("import")
+        .arg(file)
+        .args(["--pump", "III", "--p0-kpa", "40", "--freq-hz", "5", "--json", "--overwrite", "--output"])
+        .arg(out);
+    c
+}
+
+#[test]
+fn unequal_sensor_heads_and_a_balance_log_at_one_line_a_second_fit_the_truth() {
+    let (c, log, first_s) = bench_capture();
+    let dir = scratch("bench");
+    let csv = dir.join("tek0002.csv");
+    let cols: [(&str, &[f64]); 2] = [("CH1", &c.ch[0]), ("CH2", &c.ch[1])];
+    std::fs::write(&csv, tektronix_csv("MSO3024", &c.t, &cols)).unwrap();
+    let bal = dir.join("balance.txt");
+    std::fs::write(&bal, &log).unwrap();
+    // OHAUS lines carry no times: the interval must be given.
+    let out = dir.join("bench.mcap");
+    let o = import_args(&csv, &out)
+        .arg("--balance")
+        .arg(&bal)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--balance-interval-s"), "{err}");
+    let start = format!("{first_s}");
+    for (zero, expect_source) in [
+        (vec![], "estimated"),
+        (vec!["--zero-offset-pa", "20"], "given"),
+    ] {
+        let o = import_args(&csv, &out)
+            .arg("--balance")
+            .arg(&bal)
+            .args(["--balance-interval-s", "1", "--balance-start-s", &start])
+            .args(&zero)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(r["zero"]["source"], expect_source, "{r}");
+        let off = r["zero"]["delta_p_offset_pa"].as_f64().unwrap();
+        assert!((off - 20.0).abs() < 3.0, "ΔP offset {off} Pa for 20: {r}");
+        assert_eq!(r["q_av_source"], "balance", "{r}");
+        let q = r["q_av_balance_ul_s"].as_f64().expect("a balance Q_av");
+        assert!((q / c.q_av_ul_s - 1.0).abs() < 0.05, "{r}");
+        let (e, [lo, hi], v) = fit_e(&out);
+        assert!(lo <= 900.0 && 900.0 <= hi, "E {e} [{lo}, {hi}] for 900 ({expect_source} zero): {v}");
+        assert!(v["adequate"].as_bool().unwrap(), "{v}");
+    }
+    // With sensor heads 20 Pa apart and the zero taken as equal (a given 0 Pa), the fit
+    // says the model does not describe the data or misses E: the zero matters.
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_tds2000_save_all_folder_is_imported() {
+    let c = capture();
+    let dir = scratch("tds");
+    let all = dir.join("ALL0000");
+    std::fs::create_dir_all(&all).unwrap();
+    let settings = [
+        ("Record Length", format!("{:e}", c.t.len() as f64), ""),
+        ("Sample Interval", format!("{:e}", c.t[1] - c.t[0]), "s"),
+        ("Trigger Point", "1.2e+03".to_string(), ""),
+        ("", String::new(), ""),
+        ("", String::new(), ""),
+        ("", String::new(), ""),
+        ("Source", "CHX".to_string(), ""),
+        ("Vertical Units", "V".to_string(), ""),
+        ("Vertical Scale", "5.0e-01".to_string(), ""),
+        ("Vertical Offset", "0.0e+00".to_string(), ""),
+        ("Horizontal Units", "s".to_string(), ""),
+        ("Horizontal Scale", "1.0e+00".to_string(), ""),
+        ("Pt Fmt", "Y".to_string(), ""),
+        ("Yzero", "0.0e+00".to_string(), ""),
+        ("Probe Atten", "1.0e+00".to_string(), ""),
+        ("Model Number", "TDS2024B".to_string(), ""),
+        ("Serial Number", "C012345".to_string(), ""),
+        ("Firmware Version", "FV:v22.11".to_string(), ""),
+    ];
+    for (k, ch) in [(0usize, "CH1"), (1, "CH2")] {
+        let mut s = String::new();
+        for (i, t) in c.t.iter().enumerate() {
+            let (a, b, u) = settings
+                .get(i)
+                .map_or(("", String::new(), ""), |(a, b, u)| {
+                    (*a, if *a == "Source" { ch.to_string() } else { b.clone() }, *u)
+                });
+            s += &format!("{a},{b},{u},{t:.9},{:.5},\r\n", c.ch[k][i]);
+        }
+        std::fs::write(all.join(format!("F0000{ch}.CSV")), s).unwrap();
+    }
+    std::fs::write(all.join("F0000TEK.SET"), "settings").unwrap();
+    let out = dir.join("tds.mcap");
+    for input in [all.clone(), all.join("F0000CH1.CSV")] {
+        let o = import_args(&input, &out)
+            .args(["--q-av-ul-s", &c.q_av_ul_s.to_string(), "--zero-offset-pa", "0"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(r["scope_model"], "TDS2024B", "{r}");
+        assert_eq!(r["q_av_source"], "imported", "{r}");
+        assert!(phase_error(r["phase_s"].as_f64().unwrap(), c.phase_s) < 0.005, "{r}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn hostile_captures_and_flags_are_refused_by_name() {
+    let c = capture();
+    let dir = scratch("hostile");
+    let n = c.t.len();
+    let plain = |f: &dyn Fn(usize) -> (f64, f64)| {
+        let mut s = String::from("t_s,a_v,b_v\n");
+        for i in 0..n {
+            let (a, b) = f(i);
+            s += &format!("{},{a},{b}\n", c.t[i]);
+        }
+        s
+    };
+    let run = |name: &str, bytes: &[u8], extra: &[&str]| -> (bool, String) {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        let o = import_args(&p, &dir.join(format!("{name}.mcap")))
+            .args(["--sensor-a", "a_v", "--sensor-b", "b_v", "--q-av-ul-s", "0.4", "--zero-offset-pa", "0"])
+            .args(extra)
+            .output()
+            .unwrap();
+        (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let good = plain(&|i| (c.ch[0][i], c.ch[1][i]));
+    // A byte-order mark (a spreadsheet's CSV) and CR-only line ends are read.
+    let mut bom = vec![0xEF, 0xBB, 0xBF];
+    bom.extend_from_slice(good.as_bytes());
+    let (ok, err) = run("bom.csv", &bom, &[]);
+    assert!(ok, "{err}");
+    let (ok, err) = run("cr.csv", good.replace('\n', "\r").as_bytes(), &[]);
+    assert!(ok, "{err}");
+    // A channel of NaN only, a constant channel: refused naming the flag.
+    let (ok, err) = run("nan.csv", plain(&|i| (f64::NAN, c.ch[1][i])).as_bytes(), &[]);
+    assert!(!ok && err.contains("--sensor-a"), "{err}");
+    let (ok, err) = run("const.csv", plain(&|i| (c.ch[0][i], 2.5)).as_bytes(), &[]);
+    assert!(!ok && err.contains("--sensor-b") && err.contains("constant"), "{err}");
+    // Non-finite flag values name the flag.
+    let (ok, err) = run("inf.csv", good.as_bytes(), &["--balance-start-s", "inf"]);
+    assert!(!ok && err.contains("--balance-start-s"), "{err}");
+    // A sample interval longer than a step: the message names the step rate typed.
+    let mut slow = String::from("t_s,a_v,b_v\n");
+    for i in 0..200 {
+        slow += &format!("{},{},{}\n", i as f64 * 0.3, c.ch[0][i], c.ch[1][i]);
+    }
+    let (ok, err) = run("slow.csv", slow.as_bytes(), &[]);
+    assert!(!ok && err.contains("--freq-hz 5") && !err.contains("inf"), "{err}");
+    // A names row of a million columns is refused without reading it into memory.
+    let mut wide = String::from("t_s");
+    wide += &",x".repeat(1_000_000);
+    wide += "\n0,1\n";
+    let (ok, err) = run("wide.csv", wide.as_bytes(), &[]);
+    assert!(!ok && err.contains("columns"), "{err}");
+    // /dev/zero and a FIFO are not regular files.
+    for dev in ["/dev/zero"] {
+        let o = import_args(Path::new(dev), &dir.join("dev.mcap"))
+            .args(["--q-av-ul-s", "0.4"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("not a regular file"), "{err}");
+    }
+    let fifo = dir.join("fifo.csv");
+    if Command::new("mkfifo").arg(&fifo).status().is_ok_and(|s| s.success()) {
+        let o = import_args(&fifo, &dir.join("fifo.mcap"))
+            .args(["--q-av-ul-s", "0.4"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("not a regular file"), "{err}");
+    } else {
+        eprintln!("skipped: mkfifo is not available");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

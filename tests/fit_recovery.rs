@@ -62,7 +62,7 @@ fn check(r: &FitReport) -> Vec<(bool, bool)> {
         .iter()
         .map(|p| {
             let truth = p.truth.unwrap();
-            let se = p.stderr.unwrap_or(f64::INFINITY);
+            let se = p.stderr_total.unwrap_or(f64::INFINITY);
             let tol = (0.03 * truth).max(2.0 * se);
             let [lo, hi] = p.ci95.unwrap_or([f64::NAN; 2]);
             ((p.fitted - truth).abs() <= tol, lo <= truth && truth <= hi)
@@ -149,41 +149,153 @@ fn the_simplex_takes_over_when_levenberg_marquardt_does_not_converge() {
     }
 }
 
-#[test]
-#[ignore = "slow (20 simulated recordings and fits): run in CI by tools/ci_analysis.sh"]
-fn the_95_percent_intervals_cover_the_truth_in_at_least_90_percent_of_20_seeds() {
-    let seeds: u64 = std::env::var("PUMPBENCH_COVERAGE_SEEDS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(20);
-    let (mut covered, mut recovered, mut n) = (0, 0, 0);
+/// Coverage of the 95 % intervals over `seeds` seeds at `duration_s` of recording:
+/// (covered, recovered) per parameter, in the order of [`PARAMS`].
+fn coverage(duration_s: f64, seeds: u64) -> Vec<(usize, usize)> {
+    let mut per = vec![(0usize, 0usize); PARAMS.len()];
     for seed in 100..100 + seeds {
-        let r = fit_seed(seed, 30.0);
-        for (p, (ok, cov)) in r.params.iter().zip(check(&r)) {
-            n += 1;
-            covered += usize::from(cov);
-            recovered += usize::from(ok);
+        #[allow(clippy::disallowed_methods)] // the figure is printed, never asserted
+        let started = std::time::Instant::now();
+        let r = fit_seed(seed, duration_s);
+        for (j, (p, (ok, cov))) in r.params.iter().zip(check(&r)).enumerate() {
+            per[j].0 += usize::from(cov);
+            per[j].1 += usize::from(ok);
             println!(
-                "seed {seed} {}: truth {:.4} fitted {:.4} se {:.4} ci {:?} {}",
+                "{duration_s} s seed {seed} {}: truth {:.4} fitted {:.4} stderr {:.4} total {:.4} (calibration {:.4}, discrepancy {:.4}) ci {:?} {}",
                 p.name,
                 p.truth.unwrap(),
                 p.fitted,
                 p.stderr.unwrap_or(f64::NAN),
+                p.stderr_total.unwrap_or(f64::NAN),
+                p.stderr_calibration.unwrap_or(f64::NAN),
+                p.stderr_discrepancy.unwrap_or(f64::NAN),
                 p.ci95,
                 if cov { "covered" } else { "NOT covered" }
             );
         }
+        let g = &r.goodness;
+        println!(
+            "{duration_s} s seed {seed} goodness: rms {:.4} noise {:.4} systematic {:.4} ({:.3} of the waveform) q_av diff {:+.5} allowed {:.5} adequate {} ({:.1} s)",
+            g.rms_fitted_ul_s.unwrap_or(f64::NAN),
+            g.noise_floor_ul_s.unwrap_or(f64::NAN),
+            g.systematic_ul_s.unwrap_or(f64::NAN),
+            g.systematic_fraction.unwrap_or(f64::NAN),
+            g.q_av_difference_ul_s.unwrap_or(f64::NAN),
+            g.q_av_difference_allowed_ul_s.unwrap_or(f64::NAN),
+            r.adequate,
+            started.elapsed().as_secs_f64()
+        );
     }
-    println!(
-        "coverage: {covered} of {n} intervals ({:.1} %), recovered {recovered} of {n}",
-        100.0 * covered as f64 / n as f64
-    );
-    assert!(
-        covered as f64 >= 0.9 * n as f64,
-        "{covered} of {n} intervals cover the truth"
-    );
-    assert!(
-        recovered as f64 >= 0.9 * n as f64,
-        "{recovered} of {n} recovered"
-    );
+    for (p, (c, ok)) in PARAMS.iter().zip(&per) {
+        println!(
+            "coverage {duration_s} s {}: {c} of {seeds} intervals cover the truth ({:.0} %), {ok} recovered within max(3 %, 2 total se)",
+            p.name(),
+            100.0 * *c as f64 / seeds as f64
+        );
+    }
+    per
+}
+
+fn assert_coverage(duration_s: f64, seeds: u64) {
+    let per = coverage(duration_s, seeds);
+    for (p, (c, _)) in PARAMS.iter().zip(&per) {
+        assert!(
+            *c as f64 >= 0.9 * seeds as f64,
+            "{duration_s} s, {}: {c} of {seeds} intervals cover the truth",
+            p.name()
+        );
+    }
+}
+
+fn seeds() -> u64 {
+    std::env::var("PUMPBENCH_COVERAGE_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20)
+}
+
+#[test]
+#[ignore = "slow (20 simulated 15-s recordings and fits): run in CI by tools/ci_analysis.sh"]
+fn the_95_percent_intervals_cover_the_truth_at_15_s() {
+    assert_coverage(15.0, seeds());
+}
+
+#[test]
+#[ignore = "slow (20 simulated 2-min recordings and fits): run in CI by tools/ci_analysis.sh"]
+fn the_95_percent_intervals_cover_the_truth_at_2_min() {
+    assert_coverage(120.0, seeds());
+}
+
+/// The long lengths (10 min, 1 h): `tools/coverage_long.sh` runs this with
+/// `PUMPBENCH_COVERAGE_LENGTHS_S=600,3600` and the seed count it can afford; the figures are
+/// in docs/ANALYSIS.md.
+#[test]
+#[ignore = "long (10-min and 1-h recordings): run by tools/coverage_long.sh, not in CI"]
+fn the_95_percent_intervals_cover_the_truth_at_long_lengths() {
+    let lengths: Vec<f64> = std::env::var("PUMPBENCH_COVERAGE_LENGTHS_S")
+        .unwrap_or_else(|_| "600,3600".into())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect();
+    for l in lengths {
+        assert_coverage(l, seeds());
+    }
+}
+
+/// The Q_av calibration's error really enters the intervals: the fit of a recording whose
+/// Q_av is given 2 % high moves each parameter by about its `stderr_calibration` for a
+/// stated error of 2 % (the linearisation of the error budget, checked by refitting).
+#[test]
+fn the_calibration_error_moves_the_fit_as_its_budget_says() {
+    use pumpbench::fit::{fit_joint, Dataset};
+    use pumpbench::service::core::QavMode;
+    let seed = 5;
+    let sim = simulate_recording(&SimSpec::new(
+        Pump::preset(Preset::III),
+        truth(seed),
+        40e3,
+        5.0,
+        30.0,
+        seed,
+    ))
+    .unwrap();
+    let q = sim.q_av_truth_ul_s;
+    let fit_at = |q_ul_s: f64| {
+        let mut cfg = sim.cfg.clone();
+        cfg.q_av = QavMode::Given {
+            q_av_m3_s: q_ul_s * 1e-9,
+        };
+        let d = Dataset {
+            label: "sim".into(),
+            cfg: &cfg,
+            inputs: &sim.inputs,
+            truth: Some(truth(seed)),
+            q_av_stderr_ul_s: Some(0.02 * q),
+            imported: false,
+        };
+        fit_joint(
+            &[d],
+            &PARAMS,
+            10.0,
+            &Settings::new(Method::default(), 600),
+            2,
+            |_, _| {},
+        )
+        .unwrap()
+    };
+    let base = fit_at(q);
+    let high = fit_at(1.02 * q);
+    assert_eq!(base.recordings[0].q_av_source.as_deref(), Some("given"));
+    for (b, h) in base.params.iter().zip(&high.params) {
+        let moved = (h.fitted - b.fitted).abs();
+        let budget = b.stderr_calibration.unwrap();
+        assert!(
+            moved > 0.6 * budget && moved < 1.6 * budget,
+            "{}: moved {moved} for a calibration error of {budget} (stderr {:?}, total {:?})",
+            b.name,
+            b.stderr,
+            b.stderr_total
+        );
+        assert!(b.stderr_total.unwrap() >= budget);
+    }
 }

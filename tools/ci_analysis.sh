@@ -33,7 +33,10 @@ echo "== fit with uncertainties: each recording, then all jointly"
 echo "== import of a Tektronix capture written from the model, then fit (tests/cli_import.rs)"
 cargo test -q --workspace --test cli_import
 
-echo "== coverage of the 95 % intervals over 20 seeds (slow, ignored in the normal suite)"
-cargo test -q --workspace --test fit_recovery -- --ignored --nocapture | grep -E "coverage|test result"
+echo "== coverage of the 95 % intervals over 20 seeds at 15 s and 2 min (slow, ignored in the normal suite)"
+# The long lengths (10 min, 1 h) are tools/coverage_long.sh, not CI.
+cargo test -q --workspace --test fit_recovery -- --ignored --nocapture \
+  the_95_percent_intervals_cover_the_truth_at_15_s the_95_percent_intervals_cover_the_truth_at_2_min \
+  | grep -E "^coverage|test result"
 
 echo "== analysis checks done"

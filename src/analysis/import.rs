@@ -16,7 +16,7 @@ use crate::model::sim::{simulate, SimSettings};
 use crate::record::topics::BalanceReading;
 use crate::record::{Nanos, RecordError, Recorder, RecorderOptions, RunMetadata};
 use crate::service::core::{CoreConfig, CoreError, HostCore, QavMode};
-use crate::service::events::{At, EventBus, EventSink, RunEvent};
+use crate::service::events::EventBus;
 use crate::service::inputs::{feed, CoreInput};
 use crate::service::recording::RecorderSubscriber;
 use crate::service::session::line_states;
@@ -65,6 +65,286 @@ pub enum ImportError {
     /// Writing the recording.
     #[error(transparent)]
     Record(#[from] RecordError),
+    /// A file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A value of the input that no capture can have (a header field, a channel, a flag).
+    #[error("{field} = {value}: {allowed}")]
+    Invalid {
+        /// The field, column or flag.
+        field: String,
+        /// The value found.
+        value: String,
+        /// What is allowed, or what is wrong.
+        allowed: String,
+    },
+}
+
+/// Most bytes of a capture (or a balance log) `import` reads: the file is held in memory
+/// with its values (about 2 bytes of memory per byte of input).
+pub const MAX_INPUT_BYTES: u64 = 1 << 30;
+/// Most columns of a capture.
+pub const MAX_COLUMNS: usize = 64;
+
+/// Reads an input file whole, refusing what is not a regular file (a FIFO, a device such as
+/// `/dev/zero`) and what is larger than [`MAX_INPUT_BYTES`] (checked while reading, so a
+/// file that grows cannot pass either).
+pub fn read_input(path: &Path, flag: &str) -> Result<Vec<u8>, ImportError> {
+    use std::io::Read;
+    let io = |source| ImportError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_file() {
+        return Err(ImportError::Invalid {
+            field: flag.to_string(),
+            value: path.display().to_string(),
+            allowed: "not a regular file (a folder, FIFO or device); give a capture file (or a Tektronix Save All folder as the capture)".into(),
+        });
+    }
+    if meta.len() > MAX_INPUT_BYTES {
+        return Err(ImportError::Invalid {
+            field: flag.to_string(),
+            value: format!("{} ({} bytes)", path.display(), meta.len()),
+            allowed: format!("at most {MAX_INPUT_BYTES} bytes (1 GiB): split the capture"),
+        });
+    }
+    let f = std::fs::File::open(path).map_err(io)?;
+    let mut buf = Vec::with_capacity(meta.len() as usize);
+    f.take(MAX_INPUT_BYTES + 1)
+        .read_to_end(&mut buf)
+        .map_err(io)?;
+    if buf.len() as u64 > MAX_INPUT_BYTES {
+        return Err(ImportError::Invalid {
+            field: flag.to_string(),
+            value: path.display().to_string(),
+            allowed: format!("grew past {MAX_INPUT_BYTES} bytes while read"),
+        });
+    }
+    Ok(buf)
+}
+
+/// Text from a file's bytes: a UTF-8 byte-order mark is dropped, UTF-16 with its mark
+/// (a spreadsheet's "Unicode text") decoded, bytes that are not UTF-8 read as Latin-1
+/// (a scope's `µ`), and line ends (CR LF, LF, CR alone) made LF.
+pub fn decode_text(bytes: &[u8]) -> String {
+    let text = match bytes {
+        [0xEF, 0xBB, 0xBF, rest @ ..] => String::from_utf8_lossy(rest).into_owned(),
+        [0xFF, 0xFE, rest @ ..] => {
+            let u: Vec<u16> = rest
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect();
+            String::from_utf16_lossy(&u)
+        }
+        [0xFE, 0xFF, rest @ ..] => {
+            let u: Vec<u16> = rest
+                .chunks_exact(2)
+                .map(|c| u16::from_be_bytes([c[0], c[1]]))
+                .collect();
+            String::from_utf16_lossy(&u)
+        }
+        _ => match std::str::from_utf8(bytes) {
+            Ok(s) => s.to_string(),
+            Err(_) => bytes.iter().map(|&b| char::from(b)).collect(),
+        },
+    };
+    if text.contains('\r') {
+        text.replace("\r\n", "\n").replace('\r', "\n")
+    } else {
+        text
+    }
+}
+
+/// Reads a capture: a CSV file (Tektronix MSO/DPO, TDS1000/TDS2000 per channel, or plain),
+/// or a Tektronix "Save All" folder (`ALL0000/F0000CH1.CSV`, …), whose channel files are
+/// merged on their common time axis. A TDS per-channel file given alone brings its sibling
+/// channels (`F0000CH2.CSV` beside `F0000CH1.CSV`).
+pub fn read_capture(path: &Path) -> Result<Capture, ImportError> {
+    let channel_files = |dir: &Path, prefix: Option<&str>| -> Result<Vec<std::path::PathBuf>, ImportError> {
+        let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+            .map_err(|source| ImportError::Io {
+                path: dir.display().to_string(),
+                source,
+            })?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let n = p
+                    .file_name()
+                    .map(|n| n.to_string_lossy().to_ascii_uppercase())
+                    .unwrap_or_default();
+                tds_channel_of(&n).is_some()
+                    && prefix.is_none_or(|pre| n.starts_with(&pre.to_ascii_uppercase()))
+            })
+            .collect();
+        v.sort();
+        Ok(v)
+    };
+    if path.is_dir() {
+        let files = channel_files(path, None)?;
+        if files.is_empty() {
+            return Err(ImportError::Invalid {
+                field: "FILE".into(),
+                value: path.display().to_string(),
+                allowed: "a folder holds no Tektronix channel files (F0000CH1.CSV, …)".into(),
+            });
+        }
+        return merge_channel_files(&files);
+    }
+    let text = decode_text(&read_input(path, "FILE")?);
+    let cap = parse_capture(&text)?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_uppercase())
+        .unwrap_or_default();
+    if cap.header_value("tds_layout").is_some() {
+        if let (Some(_), Some(dir)) = (tds_channel_of(&name), path.parent()) {
+            let prefix = &name[..name.rfind("CH").unwrap_or(0)];
+            let dir = if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            };
+            let files = channel_files(dir, Some(prefix))?;
+            if files.len() > 1 {
+                return merge_channel_files(&files);
+            }
+        }
+    }
+    Ok(cap)
+}
+
+/// `F0000CH1.CSV` → `CH1` (upper-case names).
+fn tds_channel_of(upper_name: &str) -> Option<String> {
+    let stem = upper_name.strip_suffix(".CSV")?;
+    let at = stem.rfind("CH")?;
+    let ch = &stem[at..];
+    (ch.len() > 2 && ch[2..].chars().all(|c| c.is_ascii_digit())).then(|| ch.to_string())
+}
+
+fn merge_channel_files(files: &[std::path::PathBuf]) -> Result<Capture, ImportError> {
+    let mut out: Option<Capture> = None;
+    for f in files {
+        let text = decode_text(&read_input(f, "FILE")?);
+        let mut cap = parse_capture(&text).map_err(|e| ImportError::Invalid {
+            field: "FILE".into(),
+            value: f.display().to_string(),
+            allowed: e.to_string(),
+        })?;
+        // The channel's name: its Source setting, else the file's name.
+        let upper = f
+            .file_name()
+            .map(|n| n.to_string_lossy().to_ascii_uppercase())
+            .unwrap_or_default();
+        if cap.columns.len() == 1 {
+            if let Some(ch) = cap
+                .header_value("Source")
+                .map(str::to_string)
+                .or_else(|| tds_channel_of(&upper))
+            {
+                cap.columns[0] = ch;
+            }
+        }
+        match &mut out {
+            None => out = Some(cap),
+            Some(o) => {
+                let same = o.t_s.len() == cap.t_s.len()
+                    && o
+                        .t_s
+                        .iter()
+                        .zip(&cap.t_s)
+                        .all(|(a, b)| (a - b).abs() <= 1e-9 + 1e-6 * a.abs());
+                if !same {
+                    return Err(ImportError::Invalid {
+                        field: "FILE".into(),
+                        value: f.display().to_string(),
+                        allowed: format!(
+                            "its time axis ({} samples) is not that of the first channel file ({} samples): channels of one capture must share their samples",
+                            cap.t_s.len(),
+                            o.t_s.len()
+                        ),
+                    });
+                }
+                for (c, v) in cap.columns.into_iter().zip(cap.values) {
+                    if o.columns.iter().any(|x| x.eq_ignore_ascii_case(&c)) {
+                        return Err(ImportError::Invalid {
+                            field: "FILE".into(),
+                            value: f.display().to_string(),
+                            allowed: format!("channel {c} is in two files"),
+                        });
+                    }
+                    o.columns.push(c);
+                    o.values.push(v);
+                }
+            }
+        }
+    }
+    out.ok_or_else(|| ImportError::TooShort("no channel file".into()))
+}
+
+/// Whether a row of cells is the TDS1000/TDS2000 layout: settings in the first three
+/// cells (possibly empty), the time in the fourth, the value in the fifth.
+fn is_tds_row(c: &[&str]) -> bool {
+    c.len() >= 5
+        && c[3].parse::<f64>().is_ok()
+        && c[4].parse::<f64>().is_ok()
+        && c[0].parse::<f64>().is_err()
+}
+
+/// The TDS1000/TDS2000 layout: every row `setting,value,unit,time,value[,]`.
+fn parse_tds(text: &str) -> Result<Capture, ImportError> {
+    let mut cap = Capture {
+        header: vec![("tds_layout".into(), "1".into())],
+        columns: vec!["CH".into()],
+        values: vec![Vec::new()],
+        ..Capture::default()
+    };
+    for (i, line) in text.lines().enumerate() {
+        let c = cells(line);
+        if c.iter().all(|x| x.is_empty()) {
+            continue;
+        }
+        if c.len() < 5 {
+            return Err(ImportError::Format {
+                line: i + 1,
+                message: format!("{} cells; the TDS layout has 5 (setting, value, unit, time, value)", c.len()),
+            });
+        }
+        if !c[0].is_empty() {
+            cap.header.push((c[0].to_string(), c[1].to_string()));
+        }
+        let t: f64 = c[3].parse().map_err(|_| ImportError::Format {
+            line: i + 1,
+            message: format!("time {:?} is not a number", c[3]),
+        })?;
+        if !t.is_finite() {
+            return Err(ImportError::Format {
+                line: i + 1,
+                message: "non-finite time".into(),
+            });
+        }
+        if cap.t_s.last().is_some_and(|&p| t <= p) {
+            return Err(ImportError::Format {
+                line: i + 1,
+                message: format!("time {t} s does not increase"),
+            });
+        }
+        cap.t_s.push(t);
+        cap.values[0].push(c[4].parse::<f64>().unwrap_or(f64::NAN));
+    }
+    if let Some(src) = cap.header_value("Source").map(str::to_string) {
+        cap.columns[0] = src;
+    }
+    if cap.t_s.len() < 2 {
+        return Err(ImportError::TooShort(format!("{} samples", cap.t_s.len())));
+    }
+    Ok(cap)
 }
 
 /// A parsed capture.
@@ -101,7 +381,9 @@ impl Capture {
 const TIME_NAMES: [&str; 4] = ["time", "t_s", "time_s", "t"];
 
 fn cells(line: &str) -> Vec<&str> {
+    // At most MAX_COLUMNS + 2 cells: a row of millions of commas costs no more.
     line.split(',')
+        .take(MAX_COLUMNS + 2)
         .map(|c| c.trim().trim_matches('"'))
         .collect()
 }
@@ -110,6 +392,12 @@ fn cells(line: &str) -> Vec<&str> {
 /// samples) or a plain CSV whose first row names the columns, time first (`TIME`, `t_s`,
 /// `time_s` or `t`, in s).
 pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    if let Some(first) = text.lines().find(|l| !l.trim().is_empty()) {
+        if is_tds_row(&cells(first)) {
+            return parse_tds(text);
+        }
+    }
     let mut cap = Capture::default();
     let mut lines = text.lines().enumerate();
     // The header: rows up to the column-name row.
@@ -139,6 +427,14 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
         });
     };
     let names: Vec<String> = names.into_iter().take_while(|n| !n.is_empty()).collect();
+    if names.len() > MAX_COLUMNS + 1 {
+        return Err(ImportError::Format {
+            line: row + 1,
+            message: format!(
+                "more than {MAX_COLUMNS} columns; a capture has at most {MAX_COLUMNS} channels beside its time"
+            ),
+        });
+    }
     if names.len() < 2 {
         return Err(ImportError::Format {
             line: row + 1,
@@ -215,6 +511,42 @@ pub struct ImportSpec {
     pub freq_hz: f64,
     /// Q_av.
     pub q_av: QavSource,
+    /// ΔP's zero.
+    pub zero: ZeroSpec,
+}
+
+/// How ΔP's zero (the sensors' offsets at rest: their own offsets and the water columns'
+/// heads) is known.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ZeroSpec {
+    /// Measured: each channel's mean volts with the pump stopped (or the lines vented),
+    /// from a stretch of the capture or a separate no-flow capture; `from` says which.
+    Measured {
+        /// Sensor a, V.
+        a_v: f64,
+        /// Sensor b, V.
+        b_v: f64,
+        /// The chamber line's transducer, V (if recorded).
+        c_v: Option<f64>,
+        /// `capture_window` or `no_flow_capture`.
+        from: &'static str,
+    },
+    /// A known offset of ΔP = P_a − P_b at rest, Pa.
+    OffsetPa(f64),
+    /// Estimated from the pumping data: the folded ΔP regressed on the nominal model's
+    /// folded outlet flow, ΔP(φ) = a·Q(φ) + offset (a nuisance parameter of the import).
+    Estimate,
+}
+
+/// The zero the import used.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ZeroUsed {
+    /// `capture_window`, `no_flow_capture`, `given` or `estimated`.
+    pub source: &'static str,
+    /// ΔP's offset at rest removed from the data, Pa.
+    pub delta_p_offset_pa: f64,
+    /// Its standard error, Pa (estimated zeros).
+    pub delta_p_offset_stderr_pa: Option<f64>,
 }
 
 /// An imported capture, ready to record.
@@ -237,6 +569,10 @@ pub struct Imported {
     pub phase_from: &'static str,
     /// Sample period after averaging, s.
     pub sample_period_s: f64,
+    /// The zero used.
+    pub zero: ZeroUsed,
+    /// Things the user should know (the balance log's span, an estimated zero, …).
+    pub warnings: Vec<String>,
 }
 
 /// The model's signal over one steady cycle at step `dt`: the C line pressure (Pa) or the
@@ -266,18 +602,54 @@ fn model_cycle(pump: &Pump, drive: &Drive, dt: f64, line: bool) -> Result<Vec<f6
         .collect())
 }
 
-/// The lag (bins) maximising Σ_b f(b)·m(b − lag), refined by a parabola; `window`: only lags
-/// within ± of `around`.
+/// Bins of the coarse search of [`best_lag`]: above this, the fold is averaged down to it
+/// first and the lag refined at full resolution near the coarse peak.
+pub const COARSE_BINS: usize = 512;
+
+/// The lag (bins) maximising Σ_b f(b)·m(b − lag), refined by a parabola; `around`: only lags
+/// within ± of the centre. Coarse to fine: with more than [`COARSE_BINS`] bins the search
+/// runs on the folds averaged by 8 (recursively), then at full resolution within ±2 coarse
+/// bins of the coarse peak, so its cost grows linearly with the bins (33 lags of n
+/// products per level, levels shrinking by 8), not as their square.
 fn best_lag(f: &[f64], m: &[f64], around: Option<(f64, usize)>) -> Option<f64> {
     let n = m.len();
     if n < 3 || f.len() != n {
         return None;
     }
-    let mf = f.iter().filter(|v| v.is_finite()).sum::<f64>() / n as f64;
-    let mm = m.iter().sum::<f64>() / n as f64;
+    if n > COARSE_BINS {
+        let r = 8;
+        let nc = n.div_ceil(r);
+        let down = |v: &[f64]| -> Vec<f64> {
+            (0..nc)
+                .map(|i| {
+                    let s = &v[i * r..((i + 1) * r).min(n)];
+                    let fin: Vec<f64> = s.iter().copied().filter(|x| x.is_finite()).collect();
+                    if fin.is_empty() {
+                        f64::NAN
+                    } else {
+                        fin.iter().sum::<f64>() / fin.len() as f64
+                    }
+                })
+                .collect()
+        };
+        let coarse_around = around.map(|(c, w)| (c / r as f64, (w / r).max(1)));
+        let lc = best_lag(&down(f), &down(m), coarse_around)?;
+        return best_lag_direct(f, m, Some((lc * r as f64, 2 * r)));
+    }
+    best_lag_direct(f, m, around)
+}
+
+fn best_lag_direct(f: &[f64], m: &[f64], around: Option<(f64, usize)>) -> Option<f64> {
+    let n = m.len();
+    if n < 3 || f.len() != n {
+        return None;
+    }
+    let fin = f.iter().filter(|v| v.is_finite()).count().max(1);
+    let mf = f.iter().filter(|v| v.is_finite()).sum::<f64>() / fin as f64;
+    let mm = m.iter().filter(|v| v.is_finite()).sum::<f64>() / n as f64;
     let c = |lag: usize| -> f64 {
         (0..n)
-            .filter(|b| f[*b].is_finite())
+            .filter(|b| f[*b].is_finite() && m[(b + n - lag) % n].is_finite())
             .map(|b| (f[b] - mf) * (m[(b + n - lag) % n] - mm))
             .sum()
     };
@@ -285,7 +657,8 @@ fn best_lag(f: &[f64], m: &[f64], around: Option<(f64, usize)>) -> Option<f64> {
         None => (0..n).collect(),
         Some((centre, w)) => {
             let c0 = centre.round() as i64;
-            (-(w as i64)..=w as i64)
+            let w = w.min(n / 2) as i64;
+            (-w..=w)
                 .map(|d| (c0 + d).rem_euclid(n as i64) as usize)
                 .collect()
         }
@@ -331,6 +704,78 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     if !(dt_scope > 0.0 && dt_scope.is_finite()) {
         return Err(ImportError::TooShort("no time span".into()));
     }
+    let step_s = 1.0 / drive.freq_hz;
+    if dt_scope > step_s / 4.0 {
+        return Err(ImportError::Invalid {
+            field: "the capture's sample interval".into(),
+            value: format!("{dt_scope} s (from its time column)"),
+            allowed: format!(
+                "at least 4 samples a step are needed: at --freq-hz {} a step is {step_s} s, so the interval must be at most {} s",
+                drive.freq_hz,
+                step_s / 4.0
+            ),
+        });
+    }
+    if let Some(v) = cap.header_value("Sample Interval") {
+        let hv: Option<f64> = v.trim().parse().ok();
+        match hv {
+            Some(h) if h > 0.0 && h.is_finite() && (h / dt_scope - 1.0).abs() < 0.1 => {}
+            _ => {
+                return Err(ImportError::Invalid {
+                    field: "the header's Sample Interval".into(),
+                    value: format!("{v:?}"),
+                    allowed: format!(
+                        "a positive number of seconds within 10 % of the time column's spacing ({dt_scope} s)"
+                    ),
+                })
+            }
+        }
+    }
+    if let Some(v) = cap.header_value("Record Length") {
+        match v.trim().parse::<f64>() {
+            Ok(l) if l >= 1.0 && l.is_finite() && l <= 1e10 => {}
+            _ => {
+                return Err(ImportError::Invalid {
+                    field: "the header's Record Length".into(),
+                    value: format!("{v:?}"),
+                    allowed: "a positive number of samples".into(),
+                })
+            }
+        }
+    }
+    // Each channel used must hold finite, varying values.
+    for (flag, name, v) in [
+        ("--sensor-a", spec.sensor_a.as_str(), Some(a)),
+        ("--sensor-b", spec.sensor_b.as_str(), Some(b)),
+        ("--line-c", spec.line_c.as_deref().unwrap_or(""), c),
+    ] {
+        let Some(v) = v else { continue };
+        let fin: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+        if fin.len() * 2 < v.len() {
+            return Err(ImportError::Invalid {
+                field: format!("{flag} {name:?}"),
+                value: format!("{} of {} samples finite", fin.len(), v.len()),
+                allowed: "a channel must hold numbers in at least half its samples (clipped or missing samples are not numbers)".into(),
+            });
+        }
+        let (lo, hi) = fin
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| (l.min(*x), h.max(*x)));
+        if hi - lo < 1e-6 {
+            return Err(ImportError::Invalid {
+                field: format!("{flag} {name:?}"),
+                value: format!("constant {lo} V"),
+                allowed: "a sensor channel varies with the pump's cycle; check the column and the probe".into(),
+            });
+        }
+        if lo < -1.0 || hi > 6.0 {
+            return Err(ImportError::Invalid {
+                field: format!("{flag} {name:?}"),
+                value: format!("[{lo}, {hi}] V"),
+                allowed: "the sensors' outputs lie in [0, 5] V (a 5 V supply): check the column, the probe attenuation and the vertical units".into(),
+            });
+        }
+    }
     // Average k scope samples per imported sample: the period a whole number of µs ≤ 1 ms.
     let k = ((MAX_IMPORT_PERIOD_S / dt_scope).floor() as usize).max(1);
     let period_us = (k as f64 * dt_scope * 1e6).round().max(1.0) as u32;
@@ -350,6 +795,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     let va: Vec<f64> = (0..n).map(|i| mean(a, i)).collect();
     let vb: Vec<f64> = (0..n).map(|i| mean(b, i)).collect();
     let vc: Option<Vec<f64>> = c.map(|c| (0..n).map(|i| mean(c, i)).collect());
+    let mut warnings = Vec::new();
     let t = |i: usize| t0 + i as f64 * dt;
     // The phase.
     let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
@@ -361,13 +807,15 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             n as f64 * dt
         )));
     }
+    // ΔP with the nominal sensor offsets (the zero is found or applied below).
+    let dp_raw: Vec<f64> = va
+        .iter()
+        .zip(&vb)
+        .map(|(x, y)| chain.sensor_a.pa_from_volts(*x) - chain.sensor_b.pa_from_volts(*y))
+        .collect();
     let signal: Vec<f64> = match &vc {
         Some(c) => c.iter().map(|v| chain.lines[1].pa_from_volts(*v)).collect(),
-        None => va
-            .iter()
-            .zip(&vb)
-            .map(|(x, y)| chain.sensor_a.pa_from_volts(*x) - chain.sensor_b.pa_from_volts(*y))
-            .collect(),
+        None => dp_raw.clone(),
     };
     let model = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, vc.is_some())?;
     let fold = |from: usize, to: usize| {
@@ -411,6 +859,89 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     } else {
         f64::NAN
     };
+    // ΔP's zero.
+    let zero = match &spec.zero {
+        ZeroSpec::Measured { a_v, b_v, from, .. } => ZeroUsed {
+            source: *from,
+            delta_p_offset_pa: chain.sensor_a.pa_from_volts(*a_v)
+                - chain.sensor_b.pa_from_volts(*b_v),
+            delta_p_offset_stderr_pa: None,
+        },
+        ZeroSpec::OffsetPa(x) => ZeroUsed {
+            source: "given",
+            delta_p_offset_pa: *x,
+            delta_p_offset_stderr_pa: None,
+        },
+        ZeroSpec::Estimate => {
+            let q = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?;
+            let shift = lag.round() as usize;
+            // ΔP(φ) = α·Q(φ − lag) + offset over the folded bins: the offset is the intercept.
+            let regress = |f: &[f64]| -> Option<f64> {
+                let pts: Vec<(f64, f64)> = (0..bins)
+                    .filter(|b| f[*b].is_finite())
+                    .map(|b| (q[(b + bins - shift % bins) % bins], f[b]))
+                    .collect();
+                let k = pts.len() as f64;
+                if k < 3.0 {
+                    return None;
+                }
+                let (mx, my) = (
+                    pts.iter().map(|p| p.0).sum::<f64>() / k,
+                    pts.iter().map(|p| p.1).sum::<f64>() / k,
+                );
+                let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+                let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+                (sxx > 0.0).then(|| my - sxy / sxx * mx)
+            };
+            let fold_dp = |from: usize, to: usize| {
+                let mut s = vec![0.0; bins];
+                let mut m = vec![0u32; bins];
+                for (i, v) in dp_raw.iter().enumerate().take(to).skip(from) {
+                    if v.is_finite() {
+                        let b = ((i as f64 * dt / cycle_s).fract() * bins as f64) as usize % bins;
+                        s[b] += v;
+                        m[b] += 1;
+                    }
+                }
+                s.iter()
+                    .zip(&m)
+                    .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
+                    .collect::<Vec<f64>>()
+            };
+            let offset = regress(&fold_dp(0, n))
+                .ok_or_else(|| ImportError::TooShort("no cycle to estimate ΔP's zero from".into()))?;
+            let per_cycle: Vec<f64> = (0..cycles_in)
+                .filter_map(|j| regress(&fold_dp(j * per, (j + 1) * per)))
+                .collect();
+            let k = per_cycle.len() as f64;
+            let se = (k > 1.0).then(|| {
+                let m = per_cycle.iter().sum::<f64>() / k;
+                (per_cycle.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt()
+            });
+            warnings.push(format!(
+                "ΔP's zero is estimated from the pumping data with the nominal model ({offset:+.2} Pa, the intercept of ΔP against the model's outlet flow): a measured zero is better; give --zero-window-s START,END (a stretch of this capture with the pump stopped or the lines vented), --zero-capture FILE (a no-flow capture) or --zero-offset-pa X (a known offset)"
+            ));
+            ZeroUsed {
+                source: "estimated",
+                delta_p_offset_pa: offset,
+                delta_p_offset_stderr_pa: se,
+            }
+        }
+    };
+    // The zero as the core takes it from `run`: a vented batch before the run (40 samples,
+    // dithered between neighbouring counts so their mean is the zero to 1/40 count).
+    let zero_volts: [f64; 3] = match &spec.zero {
+        ZeroSpec::Measured { a_v, b_v, c_v, .. } => [
+            *a_v,
+            *b_v,
+            c_v.unwrap_or_else(|| chain.lines[1].volts_from_pa(0.0)),
+        ],
+        _ => [
+            chain.sensor_a.volts_from_pa(zero.delta_p_offset_pa),
+            chain.sensor_b.volts_from_pa(0.0),
+            chain.lines[1].volts_from_pa(0.0),
+        ],
+    };
     // Step 1's edge: model phase 0 sits at capture bin `lag`.
     let phase_rel = lag / bins as f64 * cycle_s;
     let phase_s = t0 + phase_rel;
@@ -421,7 +952,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     let i_first = ((t_warm - t0) / dt).ceil().max(0.0) as usize;
     let to_us = |tt: f64| ((tt - t0) * 1e6).round().max(0.0) as u64 + 1_000_000;
     let steps = drive.sequence.len();
-    let step_s = 1.0 / drive.freq_hz;
+    debug_assert!(step_s > 0.0);
     let mut edges: Vec<(f64, CoreInput)> = vec![(
         t_warm,
         CoreInput::Step {
@@ -455,6 +986,37 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     let adc = chain.adc;
     let mut batches: Vec<(f64, CoreInput)> = Vec::new();
     let mut seq = 0u32;
+    {
+        let max = f64::from(adc.max_count());
+        let dither = |v: f64, k: usize| -> u16 {
+            let f = (v / adc.vref_v * max).clamp(0.0, max);
+            let lo = f.floor();
+            let ups = ((f - lo) * BATCH_SAMPLES as f64).round() as usize;
+            (lo as u16).saturating_add(u16::from(k < ups)).min(adc.max_count())
+        };
+        let mut counts = Vec::with_capacity(BATCH_SAMPLES * usize::from(channels));
+        for k in 0..BATCH_SAMPLES {
+            counts.push(dither(zero_volts[0], k));
+            counts.push(dither(zero_volts[1], k));
+            if vc.is_some() {
+                counts.push(dither(zero_volts[2], k));
+            }
+        }
+        let counts = SampleCounts::from_slice(&counts)
+            .map_err(|_| ImportError::TooShort("batch too large (a bug)".into()))?;
+        let first_us = to_us(t_warm).saturating_sub(u64::from(period_us) * (BATCH_SAMPLES as u64 + 1));
+        batches.push((
+            t_warm - 1.0,
+            CoreInput::Batch(Box::new(SampleBatch {
+                t_first_us: UnitMicros(first_us),
+                sample_period_us: period_us,
+                sequence: seq,
+                channel_count: channels,
+                counts,
+            })),
+        ));
+        seq += 1;
+    }
     let mut i = i_first;
     while i + BATCH_SAMPLES <= n {
         let mut counts = Vec::with_capacity(BATCH_SAMPLES * usize::from(channels));
@@ -481,7 +1043,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         seq = seq.wrapping_add(1);
         i += BATCH_SAMPLES;
     }
-    if batches.is_empty() {
+    if batches.len() < 2 {
         return Err(ImportError::TooShort(
             "no whole batch after the first cycle start".into(),
         ));
@@ -491,9 +1053,32 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         QavSource::Given(q) => QavMode::Given { q_av_m3_s: *q },
         QavSource::Balance(readings) => {
             for (tb, kg) in readings {
-                if *tb >= t_warm {
+                if *tb >= t_warm && *tb <= t_end {
                     balance.push((tb - t_warm, *kg));
                 }
+            }
+            let (first, last) = (
+                readings.first().map_or(f64::NAN, |r| r.0),
+                readings.last().map_or(f64::NAN, |r| r.0),
+            );
+            let steady_s = t_warm + 3.0 * cycle_s;
+            if balance.len() < 5 {
+                return Err(ImportError::Invalid {
+                    field: "--balance".into(),
+                    value: format!(
+                        "{} readings from {first:.3} s to {last:.3} s on the capture's axis",
+                        readings.len()
+                    ),
+                    allowed: format!(
+                        "at least 5 readings within the capture's pumping part ({t_warm:.3} s to {t_end:.3} s) are needed: check --balance-start-s and --balance-interval-s"
+                    ),
+                });
+            }
+            if first > steady_s || last < t_end - cycle_s.max(1.0) {
+                warnings.push(format!(
+                    "the balance log spans {first:.3} s to {last:.3} s on the capture's axis, the capture's pumping part {t_warm:.3} s to {t_end:.3} s: Q_av comes from the overlap only ({} readings); check --balance-start-s and --balance-interval-s",
+                    balance.len()
+                ));
             }
             QavMode::Balance {
                 water_density_kg_m3: crate::balance::qav::WATER_DENSITY_20C_KG_M3,
@@ -506,11 +1091,18 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         .into_iter()
         .map(|(tt, x)| (tt, 0, x))
         .chain(batches.into_iter().map(|(tt, x)| (tt, 1, x)))
-        .chain(
-            balance
-                .iter()
-                .map(|(tb, kg)| (tb + t_warm, 2, CoreInput::Balance(*tb, *kg))),
-        )
+        .chain(balance.iter().map(|(tb, kg)| {
+            (
+                tb + t_warm,
+                2,
+                CoreInput::Reading(BalanceReading {
+                    t_s: *tb,
+                    mass_g: kg * 1e3,
+                    stable: true,
+                    raw_line: format!("{:.4} g", kg * 1e3),
+                }),
+            )
+        }))
         .collect();
     all_inputs.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
     let mut calib = crate::signal::calib::CalibratorSettings::from_sequence(steps, step_s);
@@ -537,6 +1129,8 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         phase_cycles: lags.len(),
         phase_from: if vc.is_some() { "line_c" } else { "delta_p" },
         sample_period_s: dt,
+        zero,
+        warnings,
     })
 }
 
@@ -601,36 +1195,162 @@ fn write_recording_to(
         run_config,
         true,
     )));
+    // The balance readings are inputs in time order: the core emits each as it takes it.
     feed(&mut core, &imp.inputs, &mut bus)?;
-    for (t_s, kg) in &imp.balance {
-        bus.emit(
-            At::Run(*t_s),
-            RunEvent::Balance(BalanceReading {
-                t_s: *t_s,
-                mass_g: kg * 1e3,
-                stable: true,
-                raw_line: format!("{:.4} g", kg * 1e3),
-            }),
-        );
-    }
     bus.finish();
     drop(bus);
     rec.close()?;
     Ok(core.summary())
 }
 
+/// A balance log read for `import --balance`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BalanceLog {
+    /// (time on the capture's axis, s; mass, kg), in time order.
+    pub readings: Vec<(f64, f64)>,
+    /// `ohaus` (print lines at a given interval), `ohaus_timed` (lines with a time of
+    /// day) or `csv` (time, mass).
+    pub format: &'static str,
+}
+
+/// `hh:mm:ss[.fff]` → s since midnight.
+fn clock_s(s: &str) -> Option<f64> {
+    let mut it = s.split(':');
+    let (h, m, sec) = (it.next()?, it.next()?, it.next()?);
+    if it.next().is_some() {
+        return None;
+    }
+    let (h, m): (u32, u32) = (h.trim().parse().ok()?, m.trim().parse().ok()?);
+    let sec: f64 = sec.trim().parse().ok()?;
+    (h < 48 && m < 60 && (0.0..61.0).contains(&sec)).then(|| f64::from(h * 3600 + m * 60) + sec)
+}
+
+/// A time cell: seconds, or a time of day `hh:mm:ss[.fff]`.
+fn time_cell(s: &str) -> Option<f64> {
+    let s = s.trim();
+    if s.contains(':') {
+        // A date before the time (`2026-12-23 14:05:01.2`, `2026-12-23T14:05:01`): the time.
+        let t = s.rsplit([' ', 'T']).next().unwrap_or(s);
+        return clock_s(t);
+    }
+    s.parse::<f64>().ok().filter(|v| v.is_finite() && v.abs() <= 1e9)
+}
+
+/// Reads a balance log: OHAUS print lines (one reading a line; then `interval_s` is
+/// needed, as a scale printing without times gives no clock), OHAUS lines after a time of
+/// day (`14:05:01 20.0123 g`), or a CSV of time and mass (a header row optional: `t_s`,
+/// `time` …, and `mass_g`, `mass_kg`, `mass_mg` or `mass`, in g when the unit is not
+/// named). The first reading is put at `start_s` on the capture's axis; the log's own
+/// times (or the interval) give the others. Lines that are not readings are skipped.
+pub fn parse_balance_log(
+    text: &str,
+    start_s: f64,
+    interval_s: Option<f64>,
+) -> Result<BalanceLog, ImportError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut timed: Vec<(f64, f64)> = Vec::new();
+    let mut untimed: Vec<f64> = Vec::new();
+    let mut csv: Vec<(f64, f64)> = Vec::new();
+    let mut mass_per_unit_kg = 1e-3;
+    for line in text.lines() {
+        let l = line.trim();
+        if l.is_empty() {
+            continue;
+        }
+        let c: Vec<&str> = l
+            .split([',', ';', '\t'])
+            .map(|x| x.trim().trim_matches('"'))
+            .collect();
+        if c.len() >= 2 {
+            if let (Some(t), Ok(m)) = (time_cell(c[0]), c[1].parse::<f64>()) {
+                if m.is_finite() && m.abs() <= 1e9 {
+                    csv.push((t, m));
+                    continue;
+                }
+            }
+            // A header row names the mass's unit.
+            let h = c[1].to_ascii_lowercase();
+            if csv.is_empty() && c[1].parse::<f64>().is_err() {
+                if h.contains("kg") {
+                    mass_per_unit_kg = 1.0;
+                } else if h.contains("mg") {
+                    mass_per_unit_kg = 1e-6;
+                }
+                continue;
+            }
+        }
+        // A time of day, then an OHAUS line.
+        if let Some((first, rest)) = l.split_once(char::is_whitespace) {
+            if let Some(t) = first.contains(':').then(|| clock_s(first)).flatten() {
+                if let Ok(crate::balance::ohaus::OhausLine::Reading(r)) =
+                    crate::balance::ohaus::parse_line(rest.trim().as_bytes())
+                {
+                    timed.push((t, r.mass_kg()));
+                    continue;
+                }
+            }
+        }
+        if let Ok(crate::balance::ohaus::OhausLine::Reading(r)) =
+            crate::balance::ohaus::parse_line(l.as_bytes())
+        {
+            untimed.push(r.mass_kg());
+        }
+    }
+    let finish = |mut v: Vec<(f64, f64)>, format| -> Result<BalanceLog, ImportError> {
+        // By time, whatever the order of the lines; a day's midnight wrap kept in order.
+        let t0 = v.first().map_or(0.0, |r| r.0);
+        for r in &mut v {
+            if format == "ohaus_timed" && r.0 < t0 - 43_200.0 {
+                r.0 += 86_400.0;
+            }
+        }
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let first = v.first().map_or(0.0, |r| r.0);
+        Ok(BalanceLog {
+            readings: v
+                .into_iter()
+                .map(|(t, kg)| (start_s + (t - first), kg))
+                .collect(),
+            format,
+        })
+    };
+    if csv.len() >= untimed.len().max(timed.len()) && !csv.is_empty() {
+        return finish(
+            csv.into_iter()
+                .map(|(t, m)| (t, m * mass_per_unit_kg))
+                .collect(),
+            "csv",
+        );
+    }
+    if timed.len() >= untimed.len() && !timed.is_empty() {
+        return finish(timed, "ohaus_timed");
+    }
+    let Some(dt) = interval_s else {
+        return Err(ImportError::Invalid {
+            field: "--balance-interval-s".into(),
+            value: "not given".into(),
+            allowed: format!(
+                "the log's {} OHAUS lines carry no times: give the balance's print interval in s (e.g. 1 for one line a second), or a log with times (a CSV of t_s,mass_g)",
+                untimed.len()
+            ),
+        });
+    };
+    Ok(BalanceLog {
+        readings: untimed
+            .into_iter()
+            .enumerate()
+            .map(|(i, kg)| (start_s + i as f64 * dt, kg))
+            .collect(),
+        format: "ohaus",
+    })
+}
+
 /// Parses balance lines (OHAUS print format, one reading a line), `interval_s` apart from
 /// `t_start_s` on the capture's axis; lines that are not readings are skipped.
 pub fn parse_balance_lines(text: &str, t_start_s: f64, interval_s: f64) -> Vec<(f64, f64)> {
-    let mut out = Vec::new();
-    for line in text.lines() {
-        if let Ok(crate::balance::ohaus::OhausLine::Reading(r)) =
-            crate::balance::ohaus::parse_line(line.as_bytes())
-        {
-            out.push((t_start_s + out.len() as f64 * interval_s, r.mass_kg()));
-        }
-    }
-    out
+    parse_balance_log(text, t_start_s, Some(interval_s))
+        .map(|l| l.readings)
+        .unwrap_or_default()
 }
 
 /// A capture in the Tektronix MSO/DPO CSV layout: the header block, a `TIME,…` row and the
@@ -704,6 +1424,154 @@ mod tests {
             .column("CH1")
             .unwrap()[0]
             .is_nan());
+    }
+
+    use proptest::prelude::*;
+
+    fn check_capture(cap: &Capture) {
+        assert!(cap.columns.len() <= MAX_COLUMNS);
+        assert_eq!(cap.columns.len(), cap.values.len());
+        for v in &cap.values {
+            assert_eq!(v.len(), cap.t_s.len());
+        }
+        assert!(cap.t_s.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+
+        /// Any bytes: no panic, and what parses is well-formed.
+        #[test]
+        fn any_bytes_never_panic(data in proptest::collection::vec(any::<u8>(), 0..2000)) {
+            let text = decode_text(&data);
+            if let Ok(cap) = parse_capture(&text) {
+                check_capture(&cap);
+            }
+            for i in [None, Some(0.5)] {
+                if let Ok(log) = parse_balance_log(&text, 1.0, i) {
+                    prop_assert!(log.readings.windows(2).all(|w| w[0].0 <= w[1].0));
+                    prop_assert!(log.readings.iter().all(|r| r.0.is_finite() && r.1.is_finite()));
+                }
+            }
+        }
+
+        /// CSV-like text (digits, commas, signs, names, line ends of any kind).
+        #[test]
+        fn csv_like_text_never_panics(text in "(TIME|t_s|CH[0-9]|Source|Record Length|[-+0-9.eE]{0,8}|,|;|\\t| |\r|\n|\r\n|NaN|inf|g|kg|[0-9]{1,2}:[0-9]{2}:[0-9]{2}){0,300}") {
+            if let Ok(cap) = parse_capture(&decode_text(text.as_bytes())) {
+                check_capture(&cap);
+            }
+            let _ = parse_balance_log(&text, 0.0, Some(1.0));
+        }
+
+        /// The three layouts written with any line ends (and a BOM) read back the values.
+        #[test]
+        fn layouts_round_trip(
+            n in 3usize..60,
+            dt in 1e-5f64..1e-2,
+            t0 in -10.0f64..10.0,
+            crlf in 0u8..3,
+            bom in any::<bool>(),
+            seed in any::<u64>(),
+        ) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+            let t: Vec<f64> = (0..n).map(|i| t0 + i as f64 * dt).collect();
+            let a: Vec<f64> = (0..n).map(|_| rng.gen_range(0.0..5.0)).collect();
+            let b: Vec<f64> = (0..n).map(|_| rng.gen_range(0.0..5.0)).collect();
+            let end = |s: String| -> Vec<u8> {
+                let s = match crlf {
+                    0 => s,
+                    1 => s.replace('\n', "\r\n"),
+                    _ => s.replace('\n', "\r"),
+                };
+                let mut v = if bom { vec![0xEF, 0xBB, 0xBF] } else { Vec::new() };
+                v.extend_from_slice(s.as_bytes());
+                v
+            };
+            let tek = tektronix_csv("MSO3024", &t, &[("CH1", &a), ("CH2", &b)]);
+            let cap = parse_capture(&decode_text(&end(tek))).unwrap();
+            prop_assert_eq!(cap.t_s.len(), n);
+            prop_assert!((cap.column("CH2").unwrap()[n - 1] - b[n - 1]).abs() < 1e-5);
+            let mut plain = String::from("t_s,a_v,b_v\n");
+            let mut tds = String::new();
+            for i in 0..n {
+                plain += &format!("{},{},{}\n", t[i], a[i], b[i]);
+                let (k, v) = if i == 0 { ("Source", "CH1") } else { ("", "") };
+                tds += &format!("{k},{v},,{},{},\n", t[i], a[i]);
+            }
+            let cap = parse_capture(&decode_text(&end(plain))).unwrap();
+            prop_assert_eq!(&cap.columns, &vec!["a_v".to_string(), "b_v".to_string()]);
+            prop_assert_eq!(cap.column("b_v").unwrap(), &b[..]);
+            let cap = parse_capture(&decode_text(&end(tds))).unwrap();
+            prop_assert_eq!(&cap.columns, &vec!["CH1".to_string()]);
+            prop_assert_eq!(cap.column("CH1").unwrap(), &a[..]);
+            prop_assert_eq!(&cap.t_s, &t);
+        }
+
+        /// A balance log as CSV in any line order is read by time; OHAUS lines without times
+        /// need the interval.
+        #[test]
+        fn balance_logs_are_read_by_time(n in 5usize..40, seed in any::<u64>()) {
+            use rand::seq::SliceRandom;
+            use rand::SeedableRng;
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+            let mut rows: Vec<(f64, f64)> = (0..n).map(|i| (i as f64, 20.0 + 0.001 * i as f64)).collect();
+            rows.shuffle(&mut rng);
+            let mut csv = String::from("t_s,mass_g\n");
+            let mut ohaus = String::new();
+            for (t, m) in &rows {
+                csv += &format!("{t},{m}\n");
+                ohaus += &format!("{m:>11.4} g\n");
+            }
+            let log = parse_balance_log(&csv, 5.0, None).unwrap();
+            prop_assert_eq!(log.format, "csv");
+            prop_assert_eq!(log.readings.len(), n);
+            for (i, r) in log.readings.iter().enumerate() {
+                prop_assert!((r.0 - (5.0 + i as f64)).abs() < 1e-9);
+                prop_assert!((r.1 - (20.0 + 0.001 * i as f64) * 1e-3).abs() < 1e-12);
+            }
+            let e = parse_balance_log(&ohaus, 0.0, None).unwrap_err().to_string();
+            prop_assert!(e.contains("--balance-interval-s"), "{}", e);
+            let log = parse_balance_log(&ohaus, 0.0, Some(1.0)).unwrap();
+            prop_assert_eq!(log.format, "ohaus");
+            prop_assert_eq!(log.readings.len(), n);
+        }
+    }
+
+    #[test]
+    fn timed_ohaus_lines_and_text_encodings_are_read() {
+        let log = "14:05:01   20.0010 g\n14:05:02   20.0020 g\n14:05:03   20.0030 g\n";
+        let l = parse_balance_log(log, 2.0, None).unwrap();
+        assert_eq!(l.format, "ohaus_timed");
+        assert_eq!(l.readings.len(), 3);
+        assert!((l.readings[2].0 - 4.0).abs() < 1e-9);
+        let mut utf16 = vec![0xFF, 0xFE];
+        for u in "t_s,a\r\n0,1\r\n1,2\r\n".encode_utf16() {
+            utf16.extend_from_slice(&u.to_le_bytes());
+        }
+        let cap = parse_capture(&decode_text(&utf16)).unwrap();
+        assert_eq!(cap.column("a").unwrap(), &[1.0, 2.0]);
+        // Latin-1 (a scope's µ in a header) is read, not refused.
+        let latin = b"Model,TDS\xb5\nTIME,CH1\n0,1\n1,2\n";
+        assert_eq!(parse_capture(&decode_text(latin)).unwrap().t_s.len(), 2);
+    }
+
+    #[test]
+    fn the_phase_search_is_linear_in_the_bins() {
+        // 200 000 bins (a slow step rate at 1 kHz): the coarse-to-fine search finds the lag
+        // of a shifted pulse; a direct search would take 4·10¹⁰ products.
+        let n = 200_000;
+        let m: Vec<f64> = (0..n)
+            .map(|b| (-((b as f64 - 50_000.0) / 3000.0).powi(2)).exp())
+            .collect();
+        let f: Vec<f64> = (0..n)
+            .map(|b| (-((b as f64 - 50_000.0 - 71_234.4) / 3000.0).powi(2)).exp())
+            .collect();
+        let l = best_lag(&f, &m, None).unwrap();
+        assert!((l - 71_234.4).abs() < 0.5, "{l}");
+        let l = best_lag(&f, &m, Some((71_000.0, 2000))).unwrap();
+        assert!((l - 71_234.4).abs() < 0.5, "{l}");
     }
 
     #[test]

@@ -191,10 +191,20 @@ pub fn run(a: FitArgs) -> Result<u8> {
     };
     // The parts of a split recording are one run (one dataset, named after part 0).
     let runs = crate::service::inputs::group_runs(&files);
-    let files: Vec<PathBuf> = runs.iter().map(|r| r[0].clone()).collect();
+    let mut files: Vec<PathBuf> = Vec::with_capacity(runs.len());
     let mut loaded = Vec::with_capacity(runs.len());
+    // With --each a recording that cannot be read is a row of the table, not the end.
+    let mut load_failures: Vec<(String, String)> = Vec::new();
     for run in &runs {
-        let mut data = crate::service::inputs::load_inputs_set(run)?;
+        let mut data = match crate::service::inputs::load_inputs_set(run) {
+            Ok(d) => d,
+            Err(e) if a.each => {
+                load_failures.push((run[0].display().to_string(), format!("{e:#}")));
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        files.push(run[0].clone());
         if let Some(w) = &data.warning {
             eprintln!("warning: {w}");
         }
@@ -229,6 +239,7 @@ pub fn run(a: FitArgs) -> Result<u8> {
                     .get("q_av_stderr_ul_s")
                     .and_then(|v| v.parse().ok())
             }),
+            imported: d.run_config.contains_key("imported_from"),
         })
         .collect();
     let settings = crate::fit::Settings::new(a.method.into(), a.max_evaluations);
@@ -248,27 +259,54 @@ pub fn run(a: FitArgs) -> Result<u8> {
             )
         });
         let mut reports = Vec::with_capacity(n);
+        let mut rows = Vec::with_capacity(n);
+        let mut failed = 0usize;
         for (r, d) in results.into_iter().zip(&datasets) {
-            reports.push(r.with_context(|| format!("fitting {}", d.label))?);
+            match r {
+                Ok(rep) => {
+                    rows.push(Row::Fitted(reports.len()));
+                    reports.push(rep);
+                }
+                Err(e) => {
+                    failed += 1;
+                    rows.push(Row::Failed(d.label.clone(), format!("{e:#}")));
+                }
+            }
+        }
+        // Files that could not be loaded at all are failures of the table too.
+        for (file, why) in &load_failures {
+            failed += 1;
+            rows.push(Row::Failed(file.clone(), why.clone()));
         }
         if let Some(t) = &a.table {
-            let csv = table_csv(&reports);
+            let csv = table_csv(&reports, &rows);
             write_text(t, &csv, a.overwrite)?;
             write_text(
                 &t.with_extension("md"),
-                &table_markdown(&reports),
+                &table_markdown(&reports, &rows),
                 a.overwrite,
             )?;
         }
         if a.json {
-            outln!("{}", serde_json::to_string(&reports)?);
+            let mut arr: Vec<serde_json::Value> = Vec::with_capacity(rows.len());
+            for row in &rows {
+                arr.push(match row {
+                    Row::Fitted(i) => serde_json::to_value(&reports[*i])?,
+                    Row::Failed(file, why) => serde_json::json!({"file": file, "error": why}),
+                });
+            }
+            outln!("{}", serde_json::Value::Array(arr));
         } else {
-            out!("{}", table_markdown(&reports));
+            out!("{}", table_markdown(&reports, &rows));
             for r in &reports {
                 for w in &r.warnings {
                     outln!("warning: {}: {w}", r.recordings[0].file);
                 }
             }
+        }
+        if failed > 0 {
+            eprintln!("error: {failed} of {} recordings could not be fitted (see the table)", rows.len());
+            return Ok(3);
         }
         return Ok(0);
     }
@@ -336,27 +374,63 @@ fn opt(v: Option<f64>) -> String {
     v.map_or(String::new(), |x| format!("{x}"))
 }
 
-/// The per-recording table as CSV: file, p0, f, cycles, then per parameter its fitted
-/// value, standard error and interval, then the RMS and Q_av columns.
-pub fn table_csv(reports: &[FitReport]) -> String {
-    let mut s = String::from("file,p0_kpa,freq_hz,cycles");
-    if let Some(r) = reports.first() {
-        for p in &r.params {
-            let n = p.name;
-            s += &format!(",{n},{n}_stderr,{n}_ci95_low,{n}_ci95_high,{n}_truth");
-        }
+/// One row of the `--each` table: a fitted recording (its index in the reports) or one
+/// that could not be fitted, with the reason.
+#[derive(Debug, Clone)]
+pub enum Row {
+    /// Fitted: the index of its report.
+    Fitted(usize),
+    /// Not fitted: the file and why.
+    Failed(String, String),
+}
+
+fn csv_cell(v: &str) -> String {
+    if v.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", v.replace('"', "\"\""))
+    } else {
+        v.to_string()
     }
-    s += ",rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable\n";
-    for r in reports {
+}
+
+/// The per-recording table as CSV: file, p0, f, cycles, then per parameter its fitted
+/// value, standard error and interval, then the RMS and Q_av columns, `identifiable`, then
+/// per parameter its total standard error, and `adequate`, the noise floor, the systematic
+/// part, the Q_av's source and, for a recording that could not be fitted, the error.
+pub fn table_csv(reports: &[FitReport], rows: &[Row]) -> String {
+    let mut s = String::from("file,p0_kpa,freq_hz,cycles");
+    let names: Vec<&str> = reports
+        .first()
+        .map(|r| r.params.iter().map(|p| p.name).collect())
+        .unwrap_or_default();
+    for n in &names {
+        s += &format!(",{n},{n}_stderr,{n}_ci95_low,{n}_ci95_high,{n}_truth");
+    }
+    s += ",rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable";
+    for n in &names {
+        s += &format!(",{n}_stderr_total");
+    }
+    s += ",adequate,noise_floor_ul_s,systematic_ul_s,q_av_source,error\n";
+    for row in rows {
+        let r = match row {
+            Row::Fitted(i) => &reports[*i],
+            Row::Failed(file, why) => {
+                s += &csv_cell(file);
+                s += &",".repeat(3 + 5 * names.len() + 6 + names.len() + 5);
+                s += &csv_cell(why);
+                s += "\n";
+                continue;
+            }
+        };
         let Some(rec) = r.recordings.first() else {
             continue;
         };
-        let file = if rec.file.contains([',', '"']) {
-            format!("\"{}\"", rec.file.replace('"', "\"\""))
-        } else {
-            rec.file.clone()
-        };
-        s += &format!("{file},{},{},{}", rec.p0_kpa, rec.freq_hz, rec.cycles);
+        s += &format!(
+            "{},{},{},{}",
+            csv_cell(&rec.file),
+            rec.p0_kpa,
+            rec.freq_hz,
+            rec.cycles
+        );
         for p in &r.params {
             s += &format!(
                 ",{},{},{},{},{}",
@@ -368,7 +442,7 @@ pub fn table_csv(reports: &[FitReport]) -> String {
             );
         }
         s += &format!(
-            ",{},{},{},{},{},{}\n",
+            ",{},{},{},{},{},{}",
             opt(rec.rms_nominal_ul_s),
             opt(rec.rms_fitted_ul_s),
             opt(rec.q_av_balance_ul_s),
@@ -376,33 +450,59 @@ pub fn table_csv(reports: &[FitReport]) -> String {
             opt(rec.q_av_model_fitted_ul_s),
             r.identifiable
         );
+        for p in &r.params {
+            s += &format!(",{}", opt(p.stderr_total));
+        }
+        s += &format!(
+            ",{},{},{},{},\n",
+            rec.goodness.adequate,
+            opt(rec.goodness.noise_floor_ul_s),
+            opt(rec.goodness.systematic_ul_s),
+            rec.q_av_source.as_deref().unwrap_or("")
+        );
     }
     s
 }
 
 /// The per-recording table as Markdown.
-pub fn table_markdown(reports: &[FitReport]) -> String {
+pub fn table_markdown(reports: &[FitReport], rows: &[Row]) -> String {
     let mut s = String::from("| recording | p0 (kPa) | f (Hz) | cycles |");
     let mut rule = String::from("|---|---:|---:|---:|");
+    let np = reports.first().map_or(0, |r| r.params.len());
     if let Some(r) = reports.first() {
         for p in &r.params {
             s += &format!(" {} (95 % interval) |", p.name);
             rule += "---|";
         }
     }
-    s += " RMS fitted (µL/s) | identifiable |\n";
-    rule += "---:|---|\n";
+    s += " RMS fitted (µL/s) | noise floor (µL/s) | identifiable | adequate |\n";
+    rule += "---:|---:|---|---|\n";
     s += &rule;
-    for r in reports {
+    let short = |f: &str| {
+        Path::new(f)
+            .file_name()
+            .map_or(f.to_string(), |n| n.to_string_lossy().into_owned())
+    };
+    for row in rows {
+        let r = match row {
+            Row::Fitted(i) => &reports[*i],
+            Row::Failed(file, why) => {
+                let why = why.replace('|', "\\|").replace('\n', " ");
+                s += &format!("| {} | — | — | — |", short(file));
+                s += &" — |".repeat(np);
+                s += &format!(" — | — | failed: {why} | — |\n");
+                continue;
+            }
+        };
         let Some(rec) = r.recordings.first() else {
             continue;
         };
-        let name = Path::new(&rec.file)
-            .file_name()
-            .map_or(rec.file.clone(), |n| n.to_string_lossy().into_owned());
         s += &format!(
-            "| {name} | {:.1} | {:.2} | {} |",
-            rec.p0_kpa, rec.freq_hz, rec.cycles
+            "| {} | {:.1} | {:.2} | {} |",
+            short(&rec.file),
+            rec.p0_kpa,
+            rec.freq_hz,
+            rec.cycles
         );
         for p in &r.params {
             s += &match p.ci95 {
@@ -411,10 +511,14 @@ pub fn table_markdown(reports: &[FitReport]) -> String {
             };
         }
         s += &format!(
-            " {} | {} |\n",
+            " {} | {} | {} | {} |\n",
             rec.rms_fitted_ul_s
                 .map_or("—".into(), |v| format!("{v:.4}")),
-            if r.identifiable { "yes" } else { "no" }
+            rec.goodness
+                .noise_floor_ul_s
+                .map_or("—".into(), |v| format!("{v:.4}")),
+            if r.identifiable { "yes" } else { "no" },
+            if rec.goodness.adequate { "yes" } else { "no" }
         );
     }
     s
@@ -423,26 +527,32 @@ pub fn table_markdown(reports: &[FitReport]) -> String {
 fn print_report(r: &FitReport) -> Result<()> {
     let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
     outln!(
-        "{:<28} {:>12} {:>12} {:>10} {:>25} {:>12}",
+        "{:<28} {:>12} {:>12} {:>10} {:>12} {:>25} {:>12}",
         "parameter",
         "nominal",
         "fitted",
         "stderr",
+        "stderr_total",
         "95 % interval",
         "truth"
     );
+    let se = |s: Option<f64>| s.map_or("—".to_string(), |s| Sig(s).to_string());
     for p in &r.params {
         outln!(
-            "{:<28} {:>12.5} {:>12.5} {:>10} {:>25} {:>12}",
+            "{:<28} {:>12.5} {:>12.5} {:>10} {:>12} {:>25} {:>12}",
             p.name,
             p.nominal,
             p.fitted,
-            p.stderr.map_or("—".to_string(), |s| format!("{s:.3}")),
+            se(p.stderr),
+            se(p.stderr_total),
             p.ci95
                 .map_or("—".to_string(), |[l, h]| format!("[{l:.4}, {h:.4}]")),
             p.truth.map_or("—".to_string(), |t| format!("{t:.5}"))
         );
     }
+    outln!(
+        "  stderr: statistical (averages away with more cycles); stderr_total adds the Q_av calibration's error and the model-data discrepancy; the interval is from the total"
+    );
     if r.params.len() > 1 {
         outln!("correlation:");
         for (p, row) in r.params.iter().zip(&r.correlation) {
@@ -457,21 +567,24 @@ fn print_report(r: &FitReport) -> Result<()> {
     );
     if r.recordings.len() == 1 {
         outln!(
-            "Q_av model       {} → {} µL/s (balance {} ± {} µL/s)",
+            "Q_av model       {} → {} µL/s ({} {} ± {} µL/s)",
             f(r.q_av_model_nominal_ul_s),
             f(r.q_av_model_fitted_ul_s),
+            r.recordings[0].q_av_source.as_deref().unwrap_or("calibration"),
             f(r.q_av_balance_ul_s),
             f(r.q_av_balance_stderr_ul_s)
         );
     } else {
         for rec in &r.recordings {
             outln!(
-                "  {}: {} cycles, RMS {} → {} µL/s, Q_av model {} (balance {} ± {}) µL/s",
+                "  {}: {} cycles, RMS {} → {} µL/s (noise floor {}), Q_av model {} ({} {} ± {}) µL/s",
                 rec.file,
                 rec.cycles,
                 f(rec.rms_nominal_ul_s),
                 f(rec.rms_fitted_ul_s),
+                f(rec.goodness.noise_floor_ul_s),
                 f(rec.q_av_model_fitted_ul_s),
+                rec.q_av_source.as_deref().unwrap_or("calibration"),
                 f(rec.q_av_balance_ul_s),
                 f(rec.q_av_balance_stderr_ul_s)
             );
@@ -490,8 +603,38 @@ fn print_report(r: &FitReport) -> Result<()> {
         r.cycles,
         r.uncertainty_method
     );
+    let g = &r.goodness;
+    outln!(
+        "goodness         RMS {} µL/s against a noise floor of {} µL/s ({} the same in every cycle); Q_av model − {} {} µL/s (allowed ±{}): {}",
+        f(g.rms_fitted_ul_s),
+        f(g.noise_floor_ul_s),
+        f(g.systematic_ul_s),
+        g.q_av_source.as_deref().unwrap_or("calibration"),
+        f(g.q_av_difference_ul_s),
+        f(g.q_av_difference_allowed_ul_s),
+        if r.adequate {
+            "adequate"
+        } else {
+            "NOT adequate"
+        }
+    );
     for w in &r.warnings {
         outln!("warning: {w}");
     }
     Ok(())
+}
+
+/// A value printed with 4 significant digits in `{:.3}` (so a small standard error is
+/// never `0.000`).
+struct Sig(f64);
+
+impl std::fmt::Display for Sig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let v = self.0;
+        if v == 0.0 || !v.is_finite() {
+            return write!(f, "{v}");
+        }
+        let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
+        write!(f, "{v:.digits$}")
+    }
 }

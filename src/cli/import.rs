@@ -3,7 +3,8 @@
 //! recording for `replay`, `fit` and `plot`.
 
 use crate::analysis::import::{
-    import, parse_balance_lines, parse_capture, write_recording, ImportSpec, QavSource,
+    decode_text, import, parse_balance_log, read_capture, read_input, write_recording, Capture,
+    ImportSpec, QavSource, ZeroSpec,
 };
 use crate::model::constants::M3_PER_UL;
 use crate::model::pump::{Preset, Pump};
@@ -15,8 +16,9 @@ use std::path::PathBuf;
 /// Arguments of `pumpbench import`.
 #[derive(Debug, Args)]
 pub struct ImportArgs {
-    /// The capture: a Tektronix CSV (header block, then TIME,CH1,…) or a CSV whose first
-    /// row names the columns, time (s) first.
+    /// The capture: a Tektronix CSV (MSO/DPO: header block, then TIME,CH1,…; TDS1000/TDS2000:
+    /// one file per channel, settings beside the data), a Tektronix "Save All" folder
+    /// (ALL0000/), or a CSV whose first row names the columns, time (s) first.
     pub file: PathBuf,
     /// Column of sensor a (upstream 40PC001B output, V).
     #[arg(long, default_value = "CH1")]
@@ -48,13 +50,25 @@ pub struct ImportArgs {
     /// A file of OHAUS balance print lines (one reading a line, e.g. "    20.0123 g").
     #[arg(long)]
     pub balance: Option<PathBuf>,
-    /// Time between balance lines, s.
-    #[arg(long, default_value_t = 0.1)]
-    pub balance_interval_s: f64,
+    /// Time between balance lines, s: needed for OHAUS print lines without times (no
+    /// default: a scale prints at the interval it is set to).
+    #[arg(long)]
+    pub balance_interval_s: Option<f64>,
     /// Time of the first balance line on the capture's time axis, s (default: the first
     /// sample's time).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub balance_start_s: Option<f64>,
+    /// ΔP's zero from a stretch of this capture with the pump stopped or the lines vented:
+    /// START,END on the capture's time axis, s. The pumping part used is the rest after
+    /// (or before) it.
+    #[arg(long, value_name = "START,END", allow_hyphen_values = true)]
+    pub zero_window_s: Option<String>,
+    /// ΔP's zero from a separate capture taken with no flow (same channels).
+    #[arg(long, conflicts_with = "zero_window_s")]
+    pub zero_capture: Option<PathBuf>,
+    /// ΔP's zero as a known offset of P_a − P_b at rest, Pa.
+    #[arg(long, allow_hyphen_values = true, conflicts_with_all = ["zero_window_s", "zero_capture"])]
+    pub zero_offset_pa: Option<f64>,
     /// The recording to write.
     #[arg(long)]
     pub output: PathBuf,
@@ -64,6 +78,55 @@ pub struct ImportArgs {
     /// Print the import's report as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Each channel's mean volts over the samples of `cap` with time in [from, to].
+fn channel_means(cap: &Capture, names: &[(&str, &str)], from: f64, to: f64) -> Result<Vec<f64>> {
+    let mut out = Vec::new();
+    for (flag, name) in names {
+        let v = cap
+            .column(name)
+            .with_context(|| format!("{flag} {name:?}: no such column in the zero's capture"))?;
+        let xs: Vec<f64> = cap
+            .t_s
+            .iter()
+            .zip(v)
+            .filter(|(t, x)| **t >= from && **t <= to && x.is_finite())
+            .map(|(_, x)| *x)
+            .collect();
+        if xs.len() < 16 {
+            bail!(
+                "ΔP's zero: {} samples of {flag} {name:?} in [{from}, {to}] s; at least 16 are needed",
+                xs.len()
+            );
+        }
+        out.push(xs.iter().sum::<f64>() / xs.len() as f64);
+    }
+    Ok(out)
+}
+
+/// The samples of `cap` with time in [from, to].
+fn cut(cap: &Capture, from: f64, to: f64) -> Capture {
+    let keep: Vec<usize> = (0..cap.t_s.len())
+        .filter(|i| cap.t_s[*i] >= from && cap.t_s[*i] <= to)
+        .collect();
+    Capture {
+        header: cap.header.clone(),
+        columns: cap.columns.clone(),
+        t_s: keep.iter().map(|i| cap.t_s[*i]).collect(),
+        values: cap
+            .values
+            .iter()
+            .map(|v| keep.iter().map(|i| v[*i]).collect())
+            .collect(),
+    }
+}
+
+fn finite(flag: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    if !(v.is_finite() && v >= lo && v <= hi) {
+        bail!("{flag} = {v} is out of range; allowed [{lo}, {hi}]");
+    }
+    Ok(())
 }
 
 /// Runs `pumpbench import`.
@@ -80,12 +143,31 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             a.freq_hz
         );
     }
-    if !(a.balance_interval_s > 0.0 && a.balance_interval_s <= 3600.0) {
-        bail!(
-            "--balance-interval-s = {} is out of range; allowed (0, 3600]",
-            a.balance_interval_s
-        );
+    if let Some(i) = a.balance_interval_s {
+        if !(i > 0.0 && i <= 3600.0) {
+            bail!("--balance-interval-s = {i} is out of range; allowed (0, 3600]");
+        }
     }
+    if let Some(t) = a.balance_start_s {
+        finite("--balance-start-s", t, -1e9, 1e9)?;
+    }
+    if let Some(x) = a.zero_offset_pa {
+        finite("--zero-offset-pa", x, -10_000.0, 10_000.0)?;
+    }
+    let zero_window: Option<(f64, f64)> = match &a.zero_window_s {
+        None => None,
+        Some(w) => {
+            let v: Vec<Option<f64>> = w.split(',').map(|x| x.trim().parse().ok()).collect();
+            match v.as_slice() {
+                [Some(z0), Some(z1)] if z0.is_finite() && z1.is_finite() && z1 > z0 => {
+                    Some((*z0, *z1))
+                }
+                _ => bail!(
+                    "--zero-window-s = {w:?}: give START,END, two finite times in s on the capture's axis with END > START"
+                ),
+            }
+        }
+    };
     {
         let mut inputs = vec![("FILE", a.file.as_path())];
         if let Some(b) = &a.balance {
@@ -93,6 +175,9 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         }
         if let Some(c) = &a.config {
             inputs.push(("--config", c.as_path()));
+        }
+        if let Some(z) = &a.zero_capture {
+            inputs.push(("--zero-capture", z.as_path()));
         }
         super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
@@ -102,20 +187,8 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             a.output.display()
         );
     }
-    // The capture is read whole: its size is checked against that memory budget first.
-    const MAX_CAPTURE_BYTES: u64 = 2 << 30;
-    let size = std::fs::metadata(&a.file)
-        .with_context(|| format!("reading {}", a.file.display()))?
-        .len();
-    if size > MAX_CAPTURE_BYTES {
-        bail!(
-            "{} is {size} bytes; import reads a capture whole, at most {MAX_CAPTURE_BYTES} bytes (2 GiB): split the capture",
-            a.file.display()
-        );
-    }
-    let text = std::fs::read_to_string(&a.file)
-        .with_context(|| format!("reading {}", a.file.display()))?;
-    let cap = parse_capture(&text).with_context(|| format!("{}", a.file.display()))?;
+    // The capture is read whole (at most 1 GiB; not a FIFO or device).
+    let mut cap = read_capture(&a.file).with_context(|| format!("{}", a.file.display()))?;
     if let Some(u) = cap.header_value("Vertical Units") {
         if !u.eq_ignore_ascii_case("V") {
             eprintln!("warning: Vertical Units is {u:?}; the values are taken as volts");
@@ -127,6 +200,41 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         pump = crate::fit::config::pump_from_toml(&t, &pump)
             .with_context(|| format!("--config {}", p.display()))?;
     }
+    // ΔP's zero.
+    let mut names = vec![("--sensor-a", a.sensor_a.as_str()), ("--sensor-b", a.sensor_b.as_str())];
+    if let Some(c) = &a.line_c {
+        names.push(("--line-c", c.as_str()));
+    }
+    let measured = |m: Vec<f64>, from: &'static str| ZeroSpec::Measured {
+        a_v: m[0],
+        b_v: m[1],
+        c_v: m.get(2).copied(),
+        from,
+    };
+    let zero = if let Some((z0, z1)) = zero_window {
+        let m = channel_means(&cap, &names, z0, z1).context("--zero-window-s")?;
+        // The pumping part: the longer side of the capture beside the window.
+        let (t_first, t_last) = (cap.t_s[0], cap.t_s[cap.t_s.len() - 1]);
+        cap = if t_last - z1 >= z0 - t_first {
+            cut(&cap, z1, t_last)
+        } else {
+            cut(&cap, t_first, z0)
+        };
+        if cap.t_s.len() < 2 {
+            bail!("--zero-window-s {z0},{z1}: no pumping samples are left beside the window");
+        }
+        measured(m, "capture_window")
+    } else if let Some(z) = &a.zero_capture {
+        let zc = read_capture(z).with_context(|| format!("--zero-capture {}", z.display()))?;
+        let m = channel_means(&zc, &names, f64::NEG_INFINITY, f64::INFINITY)
+            .with_context(|| format!("--zero-capture {}", z.display()))?;
+        measured(m, "no_flow_capture")
+    } else if let Some(x) = a.zero_offset_pa {
+        ZeroSpec::OffsetPa(x)
+    } else {
+        ZeroSpec::Estimate
+    };
+    let mut balance_format = None;
     let q_av = match (&a.q_av_ul_s, &a.balance) {
         (Some(q), None) => {
             if !(*q > 0.0 && *q <= 1e6) {
@@ -135,24 +243,31 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             QavSource::Given(q * M3_PER_UL)
         }
         (None, Some(f)) => {
-            let t =
-                std::fs::read_to_string(f).with_context(|| format!("--balance {}", f.display()))?;
-            let r = parse_balance_lines(
-                &t,
-                a.balance_start_s.unwrap_or(cap.t_s[0]),
-                a.balance_interval_s,
+            let t = decode_text(
+                &read_input(f, "--balance").with_context(|| format!("--balance {}", f.display()))?,
             );
-            if r.len() < 5 {
+            let log = parse_balance_log(&t, a.balance_start_s.unwrap_or(cap.t_s[0]), a.balance_interval_s)
+                .with_context(|| format!("--balance {}", f.display()))?;
+            if log.readings.len() < 5 {
                 bail!(
                     "--balance {}: {} readings; at least 5 are needed",
                     f.display(),
-                    r.len()
+                    log.readings.len()
                 );
             }
-            QavSource::Balance(r)
+            if log.format != "ohaus" && a.balance_interval_s.is_some() {
+                eprintln!(
+                    "warning: --balance {}: its lines carry times ({}); --balance-interval-s is not used",
+                    f.display(),
+                    log.format
+                );
+            }
+            balance_format = Some(log.format);
+            QavSource::Balance(log.readings)
         }
         _ => bail!("give the average flow: --q-av-ul-s Q or --balance FILE"),
     };
+    let q_av_source = if a.balance.is_some() { "balance" } else { "imported" };
     let spec = ImportSpec {
         sensor_a: a.sensor_a.clone(),
         sensor_b: a.sensor_b.clone(),
@@ -161,6 +276,7 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         p0_pa: a.p0_kpa * 1e3,
         freq_hz: a.freq_hz,
         q_av,
+        zero,
     };
     let imp = import(&cap, &spec).with_context(|| format!("importing {}", a.file.display()))?;
     let mut rc = BTreeMap::new();
@@ -175,7 +291,11 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         "Sample Interval",
         "Record Length",
     ] {
-        if let Some(v) = cap.header_value(key) {
+        if let Some(v) = cap.header_value(key).or_else(|| {
+            (key == "Model")
+                .then(|| cap.header_value("Model Number"))
+                .flatten()
+        }) {
             rc.insert(
                 format!("scope_{}", key.to_ascii_lowercase().replace(' ', "_")),
                 v.to_string(),
@@ -188,12 +308,34 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         }
         rc.insert("q_av_stderr_ul_s".into(), se.to_string());
     }
+    rc.insert("q_av_source".into(), q_av_source.into());
     rc.insert("phase_s".into(), imp.phase_s.to_string());
     rc.insert("phase_stderr_s".into(), imp.phase_stderr_s.to_string());
+    rc.insert("zero_source".into(), imp.zero.source.into());
+    rc.insert(
+        "zero_delta_p_offset_pa".into(),
+        imp.zero.delta_p_offset_pa.to_string(),
+    );
+    if let Some(se) = imp.zero.delta_p_offset_stderr_pa {
+        rc.insert("zero_delta_p_offset_stderr_pa".into(), se.to_string());
+    }
     let summary = write_recording(&a.output, &imp, rc, a.overwrite)?;
+    let mut warnings = imp.warnings.clone();
+    if summary.q_av_balance_ul_s.is_none() {
+        warnings.push(format!(
+            "Q_av is unknown: {}; fit, plot and replay find no calibrated samples",
+            summary
+                .q_av_note
+                .as_deref()
+                .unwrap_or("the balance readings gave no estimate")
+        ));
+    }
+    let scope_model = cap
+        .header_value("Model")
+        .or_else(|| cap.header_value("Model Number"));
     let report = serde_json::json!({
         "output": a.output.display().to_string(),
-        "scope_model": cap.header_value("Model"),
+        "scope_model": scope_model,
         "capture_samples": cap.t_s.len(),
         "sample_period_s": imp.sample_period_s,
         "phase_s": imp.phase_s,
@@ -202,11 +344,17 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         "phase_from": imp.phase_from,
         "cycles": summary.cycles,
         "q_av_balance_ul_s": summary.q_av_balance_ul_s,
+        "q_av_balance_stderr_ul_s": summary.q_av_balance_stderr_ul_s.or(a.q_av_stderr_ul_s),
+        "q_av_source": q_av_source,
+        "balance_format": balance_format,
+        "zero": imp.zero,
         "q_rms_diff_ul_s": summary.q_rms_diff_ul_s,
+        "warnings": warnings,
     });
     if a.json {
         outln!("{report}");
     } else {
+        let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
         outln!(
             "{} → {}: {} cycles; step 1 at t = {:.5} ± {:.5} s on the capture's axis (from {}, {} cycles)",
             a.file.display(),
@@ -217,6 +365,23 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             imp.phase_from,
             imp.phase_cycles
         );
+        outln!(
+            "Q_av {q_av_source}    {} ± {} µL/s{}",
+            f(summary.q_av_balance_ul_s),
+            f(summary.q_av_balance_stderr_ul_s.or(a.q_av_stderr_ul_s)),
+            balance_format.map_or(String::new(), |b| format!(" (balance log: {b})"))
+        );
+        outln!(
+            "ΔP zero          {:+.3} Pa ({}{})",
+            imp.zero.delta_p_offset_pa,
+            imp.zero.source,
+            imp.zero
+                .delta_p_offset_stderr_pa
+                .map_or(String::new(), |s| format!(", ± {s:.3} Pa"))
+        );
+        for w in &warnings {
+            outln!("warning: {w}");
+        }
     }
     Ok(0)
 }

@@ -938,11 +938,17 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
         "duration        {:.2} s, {} whole cycles, {} samples, {} dropped, {} CRC errors",
         s.duration_s, s.cycles, s.samples, s.dropped, s.crc_errors
     )?;
+    let source = s.q_av_source.as_deref().unwrap_or("balance");
     writeln!(
         out,
-        "Q_av balance    {} ± {} µL/s",
+        "Q_av {source:<10} {} ± {} µL/s{}",
         f(s.q_av_balance_ul_s),
-        f(s.q_av_balance_stderr_ul_s)
+        f(s.q_av_balance_stderr_ul_s),
+        match source {
+            "given" => " (given by hand)",
+            "imported" => " (given to import)",
+            _ => "",
+        }
     )?;
     writeln!(
         out,

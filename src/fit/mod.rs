@@ -170,11 +170,51 @@ pub struct FittedParam {
     pub fitted: f64,
     /// The simulated pump's true value when the recording has one (`--sim` runs).
     pub truth: Option<f64>,
-    /// Standard error of `fitted` (cycle-clustered sandwich, delta method), same unit;
-    /// null when the data do not determine it.
+    /// Statistical standard error of `fitted` (cycle-clustered sandwich, delta method):
+    /// what averages away with more cycles; same unit; null when the data do not
+    /// determine it.
     pub stderr: Option<f64>,
-    /// 95 % interval `[low, high]` (built in ln(value), Student's t over the cycles).
+    /// The Q_av calibration's part alone (the balance's standard error, or the stated
+    /// error of a given Q_av), same unit.
+    pub stderr_calibration: Option<f64>,
+    /// The model–data discrepancy's part alone (the mean residual waveform propagated
+    /// through the fit), same unit.
+    pub stderr_discrepancy: Option<f64>,
+    /// The total standard error: statistical, calibration and discrepancy together (with
+    /// their covariances), same unit.
+    pub stderr_total: Option<f64>,
+    /// 95 % interval `[low, high]` from the total (built in ln(value), Student's t over
+    /// the cycles).
     pub ci95: Option<[f64; 2]>,
+}
+
+/// How well the fitted model describes a recording.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Goodness {
+    /// RMS(measured − model Q) with the fitted parameters, at every compared sample, µL/s.
+    pub rms_fitted_ul_s: Option<f64>,
+    /// The noise floor measured from the data: RMS of the residuals' cycle-to-cycle spread
+    /// at a fixed phase of the cycle (what no model can fit), µL/s.
+    pub noise_floor_ul_s: Option<f64>,
+    /// RMS of the part of the residual that is the same in every cycle (the mean residual
+    /// waveform less its noise), µL/s.
+    pub systematic_ul_s: Option<f64>,
+    /// `systematic_ul_s` ÷ the RMS of the measured Q's waveform about its mean: the share
+    /// of the signal the model misses.
+    pub systematic_fraction: Option<f64>,
+    /// The fitted model's Q_av, µL/s.
+    pub q_av_model_ul_s: Option<f64>,
+    /// The calibration's Q_av, µL/s.
+    pub q_av_calibration_ul_s: Option<f64>,
+    /// Where it comes from: `balance`, `given` or `imported`.
+    pub q_av_source: Option<String>,
+    /// model − calibration, µL/s.
+    pub q_av_difference_ul_s: Option<f64>,
+    /// The difference the intervals allow: 3 × the root of the calibration's variance and
+    /// the fitted model's Q_av variance (from the total covariance), µL/s.
+    pub q_av_difference_allowed_ul_s: Option<f64>,
+    /// Whether the model describes the recording (no goodness warning).
+    pub adequate: bool,
 }
 
 /// One recording's part of a fit.
@@ -198,6 +238,11 @@ pub struct RecordingFit {
     pub q_av_balance_ul_s: Option<f64>,
     /// Its standard error, µL/s.
     pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// Where the Q_av comes from: `balance`, `given` (by hand to `run`) or `imported`
+    /// (given to `import`).
+    pub q_av_source: Option<String>,
+    /// How well the fitted model describes this recording.
+    pub goodness: Goodness,
     /// p0, kPa.
     pub p0_kpa: f64,
     /// Step rate f, Hz.
@@ -238,9 +283,14 @@ pub struct FitReport {
     pub cycles: usize,
     /// How `stderr` and `ci95` were computed.
     pub uncertainty_method: &'static str,
-    /// Whether every parameter is determined by the data (no warning below).
+    /// Whether every parameter is determined by the data (no identifiability warning).
     pub identifiable: bool,
-    /// Identifiability warnings (empty when none).
+    /// How well the fitted model describes the data (several recordings: the worst
+    /// recording's figures; see `recordings[].goodness`).
+    pub goodness: Goodness,
+    /// Whether the model describes every recording (no goodness warning).
+    pub adequate: bool,
+    /// Identifiability and goodness warnings (empty when none).
     pub warnings: Vec<String>,
     /// Passes over the recordings in all: one replay of the host core per recording (which
     /// records the model's part, `series::Prepared`) plus the model's runs over it for the
@@ -251,7 +301,13 @@ pub struct FitReport {
 }
 
 /// The method named in [`FitReport::uncertainty_method`].
-pub const UNCERTAINTY_METHOD: &str = "cycle-clustered sandwich (linearised whole-cycle bootstrap) in ln(parameter), balance standard error propagated, Student t over cycles - 1";
+pub const UNCERTAINTY_METHOD: &str = "stderr: cycle-clustered sandwich (linearised whole-cycle bootstrap) in ln(parameter); stderr_total adds the Q_av calibration's error and the model-data discrepancy (the mean residual waveform's spectrum less its noise, propagated through the fit); ci95 from the total, Student t over cycles - 1";
+
+/// A goodness warning when the part of the residual that is the same in every cycle is
+/// more than this fraction of the measured Q's waveform (RMS about its mean).
+pub const MAX_SYSTEMATIC_FRACTION: f64 = 0.1;
+/// … and more than this multiple of the noise floor.
+pub const MAX_SYSTEMATIC_TO_NOISE: f64 = 2.0;
 
 /// A warning when a 95 % interval is wider than this fraction of the fitted value.
 pub const MAX_CI_WIDTH_FRACTION: f64 = 0.5;
@@ -273,6 +329,17 @@ pub struct Dataset<'a> {
     pub truth: Option<Pump>,
     /// Standard error of a Q_av given by hand (the recording has no balance), µL/s.
     pub q_av_stderr_ul_s: Option<f64>,
+    /// Whether the recording was made by `import` (a given Q_av is then `imported`).
+    pub imported: bool,
+}
+
+/// Where a recording's Q_av comes from: `balance`, `given` or `imported`.
+pub fn q_av_source(cfg: &CoreConfig, imported: bool) -> &'static str {
+    match (&cfg.q_av, imported) {
+        (crate::service::core::QavMode::Balance { .. }, _) => "balance",
+        (_, true) => "imported",
+        _ => "given",
+    }
 }
 
 /// The fit's objective, (µL/s)²: RMS(Q − model)² + w·(Q_av model − Q_av balance)². The
@@ -505,6 +572,7 @@ pub fn fit(
         inputs,
         truth: truth.cloned(),
         q_av_stderr_ul_s: None,
+        imported: false,
     };
     fit_joint(&[d], params, q_av_weight, settings, 1, progress)
 }
@@ -701,8 +769,10 @@ pub fn fit_joint(
     replays += jobs.len();
     let jobs = jobs.into_iter().collect::<Result<Vec<_>, _>>()?;
     let mut terms = Vec::with_capacity(data.len());
+    let mut signal = Vec::with_capacity(data.len());
+    let mut q_av_gradients: Vec<Option<Vec<f64>>> = Vec::with_capacity(data.len());
     let mut q_av_unknown_error = Vec::new();
-    let mut recordings = Vec::with_capacity(data.len());
+    let mut recordings: Vec<RecordingFit> = Vec::with_capacity(data.len());
     for (r, d) in data.iter().enumerate() {
         let at = &jobs[r * n_var..(r + 1) * n_var];
         let (s0, c) = &at[0];
@@ -732,6 +802,7 @@ pub fn fit_joint(
         if balance.is_some() && q_av_se.is_none() && q_av_weight > 0.0 {
             q_av_unknown_error.push(d.label.clone());
         }
+        q_av_gradients.push(have_q_av.then(|| g.clone()));
         terms.push(uncertainty::Terms {
             residual: (0..n)
                 .map(|i| c.q_measured_ul_s[i] - c.q_model_ul_s[i])
@@ -740,13 +811,25 @@ pub fn fit_joint(
             cycle: c.cycle.clone(),
             jacobian: jac,
             q_av_gradient: if have_q_av && balance.is_some() {
-                g
+                g.clone()
             } else {
                 Vec::new()
             },
             q_av_weight,
             balance,
+            phase: c
+                .t_s
+                .iter()
+                .map(|t| (t / series::cycle_period_s(d.cfg)).rem_euclid(1.0))
+                .collect(),
         });
+        // The measured waveform's RMS about its mean (the signal the model describes).
+        let signal_rms = {
+            let m = c.q_measured_ul_s.iter().sum::<f64>() / n.max(1) as f64;
+            (c.q_measured_ul_s.iter().map(|q| (q - m).powi(2)).sum::<f64>() / n.max(1) as f64)
+                .sqrt()
+        };
+        signal.push(signal_rms);
         let f0 = &first[r];
         recordings.push(RecordingFit {
             file: d.label.clone(),
@@ -758,6 +841,22 @@ pub fn fit_joint(
             q_av_model_fitted_ul_s: s0.q_av_model_ul_s,
             q_av_balance_ul_s: s0.q_av_balance_ul_s,
             q_av_balance_stderr_ul_s: q_av_se,
+            q_av_source: Some(q_av_source(d.cfg, d.imported).to_string()),
+            goodness: Goodness {
+                rms_fitted_ul_s: s0.q_rms_diff_ul_s,
+                noise_floor_ul_s: None,
+                systematic_ul_s: None,
+                systematic_fraction: None,
+                q_av_model_ul_s: s0.q_av_model_ul_s,
+                q_av_calibration_ul_s: s0.q_av_balance_ul_s,
+                q_av_source: Some(q_av_source(d.cfg, d.imported).to_string()),
+                q_av_difference_ul_s: match (s0.q_av_model_ul_s, s0.q_av_balance_ul_s) {
+                    (Some(m), Some(b)) => Some(m - b),
+                    _ => None,
+                },
+                q_av_difference_allowed_ul_s: None,
+                adequate: true,
+            },
             p0_kpa: d.cfg.drive.p0_pa * 1e-3,
             freq_hz: d.cfg.drive.freq_hz,
         });
@@ -768,13 +867,14 @@ pub fn fit_joint(
             "{label}: Q_av is given without a standard error, so its error is not in the intervals (give --q-av-stderr-ul-s)"
         ));
     }
-    let cov = match uncertainty::sandwich(&terms, p) {
-        Ok(c) => Some(c),
+    let budget = match uncertainty::budget(&terms, p) {
+        Ok(b) => Some(b),
         Err(e) => {
             warnings.push(format!("no standard errors: {e}"));
             None
         }
     };
+    let cov = budget.as_ref().map(|b| b.total.clone());
     let truth = {
         let t: Vec<Option<&Pump>> = data.iter().map(|d| d.truth.as_ref()).collect();
         t[0].filter(|t0| {
@@ -784,6 +884,10 @@ pub fn fit_joint(
             })
         })
     };
+    let diag = |m: &[Vec<f64>]| -> Vec<f64> { (0..p).map(|i| m[i][i].max(0.0).sqrt()).collect() };
+    let se_stat = budget.as_ref().map(|b| diag(&b.statistical.cov));
+    let se_cal = budget.as_ref().map(|b| diag(&b.calibration));
+    let se_disc = budget.as_ref().map(|b| diag(&b.discrepancy));
     let se_x = cov.as_ref().map(|c| c.stderr());
     let t95 = cov.as_ref().map_or(f64::NAN, |c| c.t95());
     let fitted: Vec<FittedParam> = params
@@ -791,13 +895,17 @@ pub fn fit_joint(
         .enumerate()
         .map(|(j, p)| {
             let v = base[j] * min.x[j].exp() * p.display_per_si();
-            let se = se_x.as_ref().map(|s| s[j]).filter(|s| s.is_finite());
+            let pick = |s: &Option<Vec<f64>>| s.as_ref().map(|s| s[j]).filter(|s| s.is_finite());
+            let se = pick(&se_x);
             FittedParam {
                 name: p.name(),
                 nominal: base[j] * p.display_per_si(),
                 fitted: v,
                 truth: truth.map(|t| p.get(t) * p.display_per_si()),
-                stderr: se.map(|s| v * s),
+                stderr: pick(&se_stat).map(|s| v * s),
+                stderr_calibration: pick(&se_cal).map(|s| v * s),
+                stderr_discrepancy: pick(&se_disc).map(|s| v * s),
+                stderr_total: se.map(|s| v * s),
                 ci95: se.map(|s| [v * (-t95 * s).exp(), v * (t95 * s).exp()]),
             }
         })
@@ -834,6 +942,83 @@ pub fn fit_joint(
             "only {cycles} whole steady cycles: the standard errors are rough"
         ));
     }
+    let identifiable = warnings.is_empty();
+    for (r, rec) in recordings.iter_mut().enumerate() {
+        let g = &mut rec.goodness;
+        if let Some(sp) = budget.as_ref().map(|b| b.spread[r]) {
+            g.noise_floor_ul_s = sp.noise_floor_ul_s;
+            g.systematic_ul_s = sp.systematic_ul_s;
+            g.systematic_fraction = sp
+                .systematic_ul_s
+                .map(|s| s / signal[r])
+                .filter(|f| f.is_finite());
+        }
+        // The Q_av difference the intervals allow: the calibration's error and the fitted
+        // model's Q_av error (G·Cov·G), 3 standard deviations.
+        if let (Some(cov), Some(grad)) = (cov.as_ref(), q_av_gradients[r].as_ref()) {
+            let var_model: f64 = (0..p)
+                .map(|j| (0..p).map(|k| grad[j] * cov.cov[j][k] * grad[k]).sum::<f64>())
+                .sum();
+            let se_cal = rec.q_av_balance_stderr_ul_s.unwrap_or(0.0);
+            g.q_av_difference_allowed_ul_s = Some(3.0 * (se_cal * se_cal + var_model.max(0.0)).sqrt());
+        }
+        let label = if data.len() > 1 {
+            format!("{}: ", rec.file)
+        } else {
+            String::new()
+        };
+        if let (Some(sys), Some(noise), Some(frac)) =
+            (g.systematic_ul_s, g.noise_floor_ul_s, g.systematic_fraction)
+        {
+            if frac > MAX_SYSTEMATIC_FRACTION && sys > MAX_SYSTEMATIC_TO_NOISE * noise {
+                g.adequate = false;
+                warnings.push(format!(
+                    "{label}the model does not describe this recording: RMS {:.3} µL/s against {noise:.3} µL/s of cycle-to-cycle noise ({sys:.3} µL/s the same in every cycle, {:.0} % of the measured waveform); the intervals give precision, not accuracy",
+                    g.rms_fitted_ul_s.unwrap_or(f64::NAN),
+                    100.0 * frac
+                ));
+            }
+        }
+        if let (Some(d), Some(allowed)) = (g.q_av_difference_ul_s, g.q_av_difference_allowed_ul_s) {
+            if d.abs() > allowed {
+                g.adequate = false;
+                warnings.push(format!(
+                    "{label}the fitted model's Q_av {:.4} µL/s differs from the {} Q_av {:.4} µL/s by {d:+.4} µL/s, more than the intervals allow ({allowed:.4}): the model cannot match both the waveform and the average flow; check the Q_av, the pump and p0",
+                    g.q_av_model_ul_s.unwrap_or(f64::NAN),
+                    g.q_av_source.as_deref().unwrap_or("calibration"),
+                    g.q_av_calibration_ul_s.unwrap_or(f64::NAN),
+                ));
+            }
+        }
+    }
+    let adequate = recordings.iter().all(|r| r.goodness.adequate);
+    // The worst recording's goodness (the largest systematic fraction among the inadequate
+    // ones, else overall).
+    let goodness = recordings
+        .iter()
+        .max_by(|a, b| {
+            (!a.goodness.adequate)
+                .cmp(&!b.goodness.adequate)
+                .then(
+                    a.goodness
+                        .systematic_fraction
+                        .unwrap_or(0.0)
+                        .total_cmp(&b.goodness.systematic_fraction.unwrap_or(0.0)),
+                )
+        })
+        .map(|r| r.goodness.clone())
+        .unwrap_or(Goodness {
+            rms_fitted_ul_s: None,
+            noise_floor_ul_s: None,
+            systematic_ul_s: None,
+            systematic_fraction: None,
+            q_av_model_ul_s: None,
+            q_av_calibration_ul_s: None,
+            q_av_source: None,
+            q_av_difference_ul_s: None,
+            q_av_difference_allowed_ul_s: None,
+            adequate: true,
+        });
     let pooled = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
         let v: Vec<f64> = recordings
             .iter()
@@ -862,7 +1047,9 @@ pub fn fit_joint(
         correlation,
         cycles,
         uncertainty_method: UNCERTAINTY_METHOD,
-        identifiable: warnings.is_empty(),
+        identifiable,
+        goodness,
+        adequate,
         warnings,
         replays,
         recordings,

@@ -37,6 +37,8 @@ pub struct Terms {
     pub q_av_weight: f64,
     /// The balance's Q_av and its standard error, µL/s.
     pub balance: Option<(f64, f64)>,
+    /// Phase of each sample in its cycle, [0, 1) (empty: no discrepancy term).
+    pub phase: Vec<f64>,
 }
 
 /// The covariance of the fitted x = ln(parameter/nominal).
@@ -103,11 +105,65 @@ impl Covariance {
     }
 }
 
-/// The sandwich covariance for `p` parameters from each recording's terms.
+/// The sandwich covariance for `p` parameters from each recording's terms: the statistical
+/// part and the calibration's (the budget without its discrepancy term).
 pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyError> {
+    let b = budget(terms, p)?;
+    let cov = (0..p)
+        .map(|i| {
+            (0..p)
+                .map(|j| b.statistical.cov[i][j] + b.calibration[i][j])
+                .collect()
+        })
+        .collect();
+    Ok(Covariance {
+        cov,
+        ..b.statistical
+    })
+}
+
+/// The error budget of a fit: Cov(x) in three parts that add up to the total.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Budget {
+    /// What averages away with more cycles: the cycle-clustered sandwich of the residuals.
+    pub statistical: Covariance,
+    /// The Q_av calibration's error (the balance's standard error, or the stated error of a
+    /// given Q_av) through the calibration scale and the Q_av term: the same in every cycle.
+    pub calibration: Vec<Vec<f64>>,
+    /// The model–data discrepancy: the mean residual waveform (the part of the mismatch that
+    /// is the same in every cycle, less its cycle-to-cycle noise) taken as one draw of a
+    /// stationary random function on the cycle, propagated through the fit.
+    pub discrepancy: Vec<Vec<f64>>,
+    /// statistical + calibration + discrepancy.
+    pub total: Covariance,
+    /// Per recording (in the order of the terms): how well the model describes it.
+    pub spread: Vec<Spread>,
+}
+
+/// The residuals of one recording split into noise and systematic mismatch, µL/s.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Spread {
+    /// The noise floor: RMS of the residuals' cycle-to-cycle spread at a fixed phase
+    /// (per sample; what no model can fit). None: fewer than 2 cycles.
+    pub noise_floor_ul_s: Option<f64>,
+    /// RMS of the mean residual waveform over the cycle, less what the noise puts in it:
+    /// the part of the mismatch that is the same in every cycle. None: fewer than 2 cycles.
+    pub systematic_ul_s: Option<f64>,
+    /// RMS of the residuals at the records' samples (the same samples as the two above).
+    pub rms_ul_s: Option<f64>,
+}
+
+/// Phase bins of the discrepancy's spectrum (at most; fewer when a cycle holds fewer samples).
+pub const DISCREPANCY_BINS: usize = 128;
+
+/// The full error budget (see [`Budget`]) for `p` parameters.
+pub fn budget(terms: &[Terms], p: usize) -> Result<Budget, UncertaintyError> {
     let mut h = vec![vec![0.0; p]; p];
-    let mut meat = vec![vec![0.0; p]; p];
+    let mut meat_stat = vec![vec![0.0; p]; p];
+    let mut meat_cal = vec![vec![0.0; p]; p];
+    let mut meat_disc = vec![vec![0.0; p]; p];
     let mut cycles = 0usize;
+    let mut spread = Vec::with_capacity(terms.len());
     for t in terms {
         let n = t.residual.len();
         if t.jacobian.len() != n * p || t.measured.len() != n || t.cycle.len() != n {
@@ -116,7 +172,11 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
         if !t.q_av_gradient.is_empty() && t.q_av_gradient.len() != p {
             return Err(UncertaintyError::Shape("Q_av gradient"));
         }
+        if !t.phase.is_empty() && t.phase.len() != n {
+            return Err(UncertaintyError::Shape("phase"));
+        }
         if n == 0 {
+            spread.push(Spread::default());
             continue;
         }
         let a = 1.0 / n as f64;
@@ -171,7 +231,7 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
             for s in &used {
                 for j in 0..p {
                     for k in 0..p {
-                        meat[j][k] += f * (s[j] - mean[j]) * (s[k] - mean[k]);
+                        meat_stat[j][k] += f * (s[j] - mean[j]) * (s[k] - mean[k]);
                     }
                 }
             }
@@ -180,25 +240,207 @@ pub fn sandwich(terms: &[Terms], p: usize) -> Result<Covariance, UncertaintyErro
             if sigma.is_finite() && sigma > 0.0 {
                 for j in 0..p {
                     for k in 0..p {
-                        meat[j][k] += sigma * sigma * u[j] * u[k];
+                        meat_cal[j][k] += sigma * sigma * u[j] * u[k];
                     }
                 }
             }
         }
+        let (d, sp) = discrepancy(t, p, n_cycles);
+        for j in 0..p {
+            for k in 0..p {
+                meat_disc[j][k] += d[j][k];
+            }
+        }
+        spread.push(sp);
     }
     if cycles < 2 {
         return Err(UncertaintyError::TooFewCycles(cycles));
     }
     let hi = invert(&h).ok_or(UncertaintyError::Singular)?;
-    let c = mul(&mul(&hi, &meat), &hi);
-    let cov = (0..p)
-        .map(|i| (0..p).map(|j| 0.5 * (c[i][j] + c[j][i])).collect())
+    let sandwich_of = |m: &[Vec<f64>]| {
+        let c = mul(&mul(&hi, m), &hi);
+        (0..p)
+            .map(|i| (0..p).map(|j| 0.5 * (c[i][j] + c[j][i])).collect())
+            .collect::<Vec<Vec<f64>>>()
+    };
+    let stat = sandwich_of(&meat_stat);
+    let cal = sandwich_of(&meat_cal);
+    let disc = sandwich_of(&meat_disc);
+    let total = (0..p)
+        .map(|i| (0..p).map(|j| stat[i][j] + cal[i][j] + disc[i][j]).collect())
         .collect();
-    Ok(Covariance {
-        cov,
-        cycles,
-        dof: cycles - 1,
+    Ok(Budget {
+        statistical: Covariance {
+            cov: stat,
+            cycles,
+            dof: cycles - 1,
+        },
+        calibration: cal,
+        discrepancy: disc,
+        total: Covariance {
+            cov: total,
+            cycles,
+            dof: cycles - 1,
+        },
+        spread,
     })
+}
+
+/// Σ_k P(k)·conj(A_j(k))·A_l(k) / B² with A the DFT of `a` (B bins): Σ_bb' a_b c(b − b') a'_b'
+/// for the circular autocovariance c whose periodogram is P.
+fn dft(x: &[f64]) -> Vec<num_complex::Complex64> {
+    let b = x.len();
+    let w = -2.0 * std::f64::consts::PI / b as f64;
+    (0..b)
+        .map(|k| {
+            x.iter()
+                .enumerate()
+                .map(|(i, v)| num_complex::Complex64::from_polar(*v, w * ((k * i) % b) as f64))
+                .sum()
+        })
+        .collect()
+}
+
+/// The discrepancy's contribution to the score's covariance for one recording, and the
+/// residuals' noise floor and systematic part.
+///
+/// The residuals folded over the cycle: at each phase bin their mean over the cycles (the
+/// part that is the same in every cycle) and their spread (the noise). The periodogram of
+/// the mean waveform less the noise's share of it (1/C of the noise's own periodogram) is
+/// the discrepancy's spectrum; taking the discrepancy δ(φ) as a stationary random function
+/// on the cycle with that spectrum (Kennedy & O'Hagan 2001's discrepancy term, with its
+/// covariance estimated from the data instead of given a prior), it moves the score by
+/// Σ_b w_b J̄_b δ_b (w_b the bin's share of the samples, J̄_b its mean Jacobian row), whose
+/// covariance is Σ_k P(k) conj(A_j(k)) A_l(k) / B² with A the DFT of w J̄.
+fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) {
+    let zero = vec![vec![0.0; p]; p];
+    let n = t.residual.len();
+    let used_cycles = {
+        let mut seen = vec![false; n_cycles];
+        for c in &t.cycle {
+            seen[*c] = true;
+        }
+        seen.iter().filter(|s| **s).count()
+    };
+    if t.phase.is_empty() || used_cycles < 2 {
+        return (zero, Spread::default());
+    }
+    let rms = (t.residual.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    let per_cycle = n as f64 / used_cycles as f64;
+    let bin_of = |phase: f64, bins: usize| ((phase.rem_euclid(1.0) * bins as f64) as usize).min(bins - 1);
+    // Fine bins (about one sample per cycle and bin): the noise floor and the systematic RMS.
+    let fine = (per_cycle.round() as usize).max(4);
+    let mut sum = vec![0.0; fine];
+    let mut cnt = vec![0usize; fine];
+    for i in 0..n {
+        let b = bin_of(t.phase[i], fine);
+        sum[b] += t.residual[i];
+        cnt[b] += 1;
+    }
+    let mean: Vec<f64> = sum
+        .iter()
+        .zip(&cnt)
+        .map(|(s, c)| if *c > 0 { s / *c as f64 } else { 0.0 })
+        .collect();
+    let mut ss = 0.0;
+    for i in 0..n {
+        let b = bin_of(t.phase[i], fine);
+        ss += (t.residual[i] - mean[b]).powi(2);
+    }
+    let filled = cnt.iter().filter(|c| **c > 0).count();
+    let noise2 = if n > filled { ss / (n - filled) as f64 } else { 0.0 };
+    let (mut sys2, mut wsum) = (0.0, 0.0);
+    for (m, c) in mean.iter().zip(&cnt) {
+        if *c > 0 {
+            let w = *c as f64;
+            sys2 += w * (m * m - noise2 / w);
+            wsum += w;
+        }
+    }
+    let sys2 = if wsum > 0.0 { (sys2 / wsum).max(0.0) } else { 0.0 };
+    let spread = Spread {
+        noise_floor_ul_s: Some(noise2.sqrt()),
+        systematic_ul_s: Some(sys2.sqrt()),
+        rms_ul_s: Some(rms),
+    };
+    // Coarse bins: the discrepancy's spectrum.
+    let bins = fine.min(DISCREPANCY_BINS);
+    let mut cell = vec![vec![(0.0, 0usize); bins]; n_cycles];
+    let mut jbar = vec![vec![0.0; p]; bins];
+    let mut nb = vec![0usize; bins];
+    for i in 0..n {
+        let b = bin_of(t.phase[i], bins);
+        let c = &mut cell[t.cycle[i]][b];
+        c.0 += t.residual[i];
+        c.1 += 1;
+        nb[b] += 1;
+        for j in 0..p {
+            jbar[b][j] += t.jacobian[i * p + j];
+        }
+    }
+    // The mean waveform over the cycles that hold each bin.
+    let mut rbar = vec![0.0; bins];
+    let mut rc = vec![0usize; bins];
+    for cyc in &cell {
+        for (b, (s, k)) in cyc.iter().enumerate() {
+            if *k > 0 {
+                rbar[b] += s / *k as f64;
+                rc[b] += 1;
+            }
+        }
+    }
+    for b in 0..bins {
+        if rc[b] > 0 {
+            rbar[b] /= rc[b] as f64;
+        }
+    }
+    // The noise's periodogram from the whole cycles' deviations from the mean waveform.
+    let mut pn = vec![0.0; bins];
+    let mut whole = 0usize;
+    for cyc in &cell {
+        if cyc.iter().all(|(_, k)| *k > 0) {
+            let d: Vec<f64> = cyc
+                .iter()
+                .zip(&rbar)
+                .map(|((s, k), m)| s / *k as f64 - m)
+                .collect();
+            for (acc, x) in pn.iter_mut().zip(dft(&d)) {
+                *acc += x.norm_sqr();
+            }
+            whole += 1;
+        }
+    }
+    let pr = dft(&rbar);
+    let c_eff = used_cycles as f64;
+    let pd: Vec<f64> = pr
+        .iter()
+        .enumerate()
+        .map(|(k, x)| {
+            let noise = if whole >= 2 {
+                pn[k] / whole as f64 * whole as f64 / (whole as f64 - 1.0) / c_eff
+            } else {
+                0.0
+            };
+            (x.norm_sqr() - noise).max(0.0)
+        })
+        .collect();
+    let a: Vec<Vec<num_complex::Complex64>> = (0..p)
+        .map(|j| {
+            let v: Vec<f64> = (0..bins).map(|b| jbar[b][j] / n as f64).collect();
+            dft(&v)
+        })
+        .collect();
+    let b2 = (bins * bins) as f64;
+    let mut d = zero;
+    for j in 0..p {
+        for l in 0..p {
+            d[j][l] = (0..bins)
+                .map(|k| pd[k] * (a[j][k].conj() * a[l][k]).re)
+                .sum::<f64>()
+                / b2;
+        }
+    }
+    (d, spread)
 }
 
 fn mul(a: &[Vec<f64>], b: &[Vec<f64>]) -> Vec<Vec<f64>> {
@@ -359,6 +601,7 @@ mod tests {
             q_av_gradient: vec![1.0],
             q_av_weight: 100.0,
             balance: Some((1.0, 0.03)),
+            phase: Vec::new(),
         };
         let se = sandwich(&[t], 1).unwrap().stderr()[0];
         assert!((se / 0.03 - 1.0).abs() < 1e-3, "{se}");

@@ -109,6 +109,10 @@ pub struct Summary {
     /// Why Q_av (and so the calibrated Q(t)) is unknown; absent when it is known.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_av_note: Option<String>,
+    /// Where `q_av_balance_ul_s` comes from: `balance` (the balance's readings), `given` (by
+    /// hand to `run`) or `imported` (given to `import`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_source: Option<String>,
 }
 
 /// The processing core.
@@ -1449,6 +1453,13 @@ impl HostCore {
             gaps: self.gaps.len() as u64,
             gap_s: self.gaps.iter().fold(0.0, |sum, (a, b)| sum + (b - a)),
             q_av_note: self.q_av_note(),
+            q_av_source: Some(
+                match self.cfg.q_av {
+                    QavMode::Balance { .. } => "balance",
+                    QavMode::Given { .. } => "given",
+                }
+                .to_string(),
+            ),
         }
     }
 }
