@@ -240,9 +240,10 @@ fn each_recording_of_a_folder_gets_a_row_and_the_fitted_pump_is_a_config() {
     ]);
     let csv = std::fs::read_to_string(&table).unwrap();
     let mut lines = csv.lines();
+    // The documented columns first, in their place; the error budget and goodness after.
     assert_eq!(
         lines.next().unwrap(),
-        "file,p0_kpa,freq_hz,cycles,e_kpa,e_kpa_stderr,e_kpa_ci95_low,e_kpa_ci95_high,e_kpa_truth,rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable"
+        "file,p0_kpa,freq_hz,cycles,e_kpa,e_kpa_stderr,e_kpa_ci95_low,e_kpa_ci95_high,e_kpa_truth,rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable,e_kpa_stderr_total,adequate,noise_floor_ul_s,systematic_ul_s,q_av_source,error"
     );
     let rows: Vec<&str> = lines.collect();
     let n = std::fs::read_dir(&folder)
@@ -383,4 +384,84 @@ fn levenberg_marquardt_finds_the_simplexs_minimum_in_fewer_evaluations() {
         err.contains("levenberg-marquardt") && err.contains("nelder-mead"),
         "{err}"
     );
+}
+
+#[test]
+fn each_fits_every_file_it_can_and_lists_the_failures() {
+    let dir = scratch("each-fail");
+    let good = recording("pump3-50kpa-5hz.mcap");
+    std::fs::copy(&good, dir.join("a-good.mcap")).unwrap();
+    std::fs::write(dir.join("b-broken.mcap"), b"not a recording at all").unwrap();
+    std::fs::copy(&good, dir.join("c-good.mcap")).unwrap();
+    let table = dir.join("t.csv");
+    let o = bin()
+        .arg("fit")
+        .arg(&dir)
+        .args(["--each", "--quiet", "--table"])
+        .arg(&table)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("a-good.mcap") && out.contains("c-good.mcap"), "{out}");
+    let broken = out.lines().find(|l| l.contains("b-broken.mcap")).unwrap();
+    assert!(broken.contains("failed:"), "{broken}");
+    let csv = std::fs::read_to_string(&table).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    for r in &rows {
+        assert_eq!(r.split(',').count(), header.len(), "{r}");
+    }
+    let b = rows.iter().find(|r| r.contains("b-broken")).unwrap();
+    assert!(!b.ends_with(','), "the error is in the last column: {b}");
+    // --json: an array with the failure as {file, error}.
+    let o = bin()
+        .arg("fit")
+        .arg(&dir)
+        .args(["--each", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(3));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let arr = v.as_array().unwrap();
+    assert_eq!(arr.len(), 3);
+    assert!(arr.iter().any(|x| x["error"].is_string()), "{v}");
+    assert!(arr.iter().filter(|x| x["adequate"].is_boolean()).count() == 2, "{v}");
+}
+
+/// The README's example with a Q_av given by hand: the one it gives fits (adequate, its
+/// provenance `given`); four times the pump's Q_av (the example's old 0.6 µL/s for pump I) does
+/// not, and the fit says so.
+#[test]
+fn a_hand_given_q_av_is_called_given_and_a_wrong_one_is_not_adequate() {
+    let dir = scratch("given");
+    let mut results = Vec::new();
+    for q in ["0.15", "0.6"] {
+        let rec = dir.join(format!("q{q}.mcap"));
+        let o = bin()
+            .args(["run", "--sim", "--q-av-ul-s", q, "--duration", "2min", "--sim-clock", "virtual", "--seed", "3", "--output"])
+            .arg(&rec)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let summary = String::from_utf8_lossy(&o.stdout);
+        assert!(summary.contains("Q_av given") && !summary.contains("Q_av balance"), "{summary}");
+        let o = bin().arg("fit").arg(&rec).args(["--quiet"]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let text = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(text.contains("(given "), "{text}");
+        let v = {
+            let o = bin().arg("fit").arg(&rec).args(["--quiet", "--json"]).output().unwrap();
+            serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+        };
+        assert_eq!(v["recordings"][0]["q_av_source"], "given");
+        results.push((text, v));
+    }
+    let (ok_text, ok) = &results[0];
+    assert_eq!(ok["adequate"], true, "{ok_text}");
+    let (bad_text, bad) = &results[1];
+    assert_eq!(bad["adequate"], false, "{bad_text}");
+    assert!(bad_text.contains("does not describe") || bad_text.contains("more than the intervals allow"), "{bad_text}");
+    assert!(bad["goodness"]["noise_floor_ul_s"].as_f64().unwrap() > 0.0);
 }

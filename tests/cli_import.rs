@@ -311,9 +311,8 @@ fn bench_capture() -> (Capture, String, f64) {
             ..
         } = i
         {
-            if *step_index == 6 {
-                warm.get_or_insert(*t_unit_us);
-            }
+            // The first edge is the warm-up edge (run time 0 of the balance's readings).
+            warm.get_or_insert(*t_unit_us);
             if *step_index == 0 {
                 table0.get_or_insert(*t_unit_us);
             }

@@ -301,7 +301,7 @@ pub struct FitReport {
 }
 
 /// The method named in [`FitReport::uncertainty_method`].
-pub const UNCERTAINTY_METHOD: &str = "stderr: cycle-clustered sandwich (linearised whole-cycle bootstrap) in ln(parameter); stderr_total adds the Q_av calibration's error and the model-data discrepancy (the mean residual waveform's spectrum less its noise, propagated through the fit); ci95 from the total, Student t over cycles - 1";
+pub const UNCERTAINTY_METHOD: &str = "stderr: sandwich of the per-cycle scores with Newey-West weights over neighbouring cycles, in ln(parameter); stderr_total adds the Q_av calibration's error and the model-data discrepancy (the mean residual waveform's spectrum less its noise, and the Q_av tension, propagated through the fit); ci95 from the total, Student t over cycles - 1";
 
 /// A goodness warning when the part of the residual that is the same in every cycle is
 /// more than this fraction of the measured Q's waveform (RMS about its mean).
@@ -817,6 +817,7 @@ pub fn fit_joint(
             },
             q_av_weight,
             balance,
+            q_av_model: s0.q_av_model_ul_s,
             phase: c
                 .t_s
                 .iter()

@@ -39,6 +39,13 @@ pub struct Terms {
     pub balance: Option<(f64, f64)>,
     /// Phase of each sample in its cycle, [0, 1) (empty: no discrepancy term).
     pub phase: Vec<f64>,
+    /// The fitted model's Q_av, µL/s (with `balance`: the Q_av tension of the discrepancy).
+    pub q_av_model: Option<f64>,
+}
+
+/// The Newey–West bandwidth (cycles) of the statistical part for `c` cycles: ⌈c^(1/3)⌉.
+pub fn hac_lags(c: usize) -> usize {
+    (c as f64).cbrt().ceil() as usize
 }
 
 /// The covariance of the fitted x = ln(parameter/nominal).
@@ -228,19 +235,52 @@ pub fn budget(terms: &[Terms], p: usize) -> Result<Budget, UncertaintyError> {
                 .map(|j| used.iter().map(|s| s[j]).sum::<f64>() / c_r as f64)
                 .collect();
             let f = c_r as f64 / (c_r as f64 - 1.0);
-            for s in &used {
-                for j in 0..p {
-                    for k in 0..p {
-                        meat_stat[j][k] += f * (s[j] - mean[j]) * (s[k] - mean[k]);
+            let d: Vec<Vec<f64>> = used
+                .iter()
+                .map(|s| (0..p).map(|j| s[j] - mean[j]).collect())
+                .collect();
+            // Newey–West (Bartlett weights) over the cycles in their order: neighbouring
+            // cycles' scores may be correlated (a slow drift, a transient), which clusters
+            // of single cycles cannot see.
+            let lags = hac_lags(c_r).min(c_r - 1);
+            for l in 0..=lags {
+                let w = if l == 0 {
+                    1.0
+                } else {
+                    2.0 * (1.0 - l as f64 / (lags as f64 + 1.0))
+                };
+                for c in 0..c_r - l {
+                    for j in 0..p {
+                        for k in 0..p {
+                            let v = if l == 0 {
+                                d[c][j] * d[c][k]
+                            } else {
+                                0.5 * (d[c][j] * d[c + l][k] + d[c + l][j] * d[c][k])
+                            };
+                            meat_stat[j][k] += f * w * v;
+                        }
                     }
                 }
             }
         }
-        if let Some((_, sigma)) = t.balance {
+        if let Some((b, sigma)) = t.balance {
             if sigma.is_finite() && sigma > 0.0 {
                 for j in 0..p {
                     for k in 0..p {
                         meat_cal[j][k] += sigma * sigma * u[j] * u[k];
+                    }
+                }
+            }
+            // The Q_av tension: where the fitted model's Q_av misses the calibration's, the
+            // waveform and the calibration disagree by that much; the calibration target is
+            // then uncertain by the miss too (a discrepancy, the same in every cycle).
+            if let Some(m) = t.q_av_model.filter(|_| !t.q_av_gradient.is_empty()) {
+                let miss = m - b;
+                if miss.is_finite() {
+                    for j in 0..p {
+                        for k in 0..p {
+                            meat_disc[j][k] += miss * miss * u[j] * u[k];
+                        }
                     }
                 }
             }
@@ -602,6 +642,7 @@ mod tests {
             q_av_weight: 100.0,
             balance: Some((1.0, 0.03)),
             phase: Vec::new(),
+            q_av_model: None,
         };
         let se = sandwich(&[t], 1).unwrap().stderr()[0];
         assert!((se / 0.03 - 1.0).abs() < 1e-3, "{se}");
