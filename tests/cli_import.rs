@@ -2,11 +2,13 @@
 //! Tektronix MSO/DPO CSV layout (and as plain CSV): the step phase is found from the data
 //! (ΔP, or the C line pressure), and `fit` on the imported recording recovers the truth.
 
-use pumpbench::analysis::import::tektronix_csv;
-use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::model::pump::{Preset, Pump};
-use pumpbench::service::inputs::CoreInput;
-use pumpbench::signal::sensor::Adc;
+use pumpbench_analysis::fit::simulated::simulate_recording;
+use pumpbench_analysis::fit::simulated::SimSpec;
+use pumpbench_analysis::import::tektronix_csv;
+use pumpbench_bench::sensor::Adc;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
+use pumpbench_record::inputs::CoreInput;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -33,7 +35,7 @@ fn capture() -> Capture {
     capture_and_sim().0
 }
 
-fn capture_and_sim() -> (Capture, pumpbench::fit::simulated::Simulated) {
+fn capture_and_sim() -> (Capture, pumpbench_analysis::fit::simulated::Simulated) {
     let mut truth = Pump::preset(Preset::III);
     truth.material.youngs_modulus_pa = 900e3;
     let sim = simulate_recording(&SimSpec::new(
@@ -284,7 +286,7 @@ fn a_plain_csv_is_imported_and_bad_input_is_refused() {
 
 /// Volts on a 40PC001B for `pa` above its rest reading.
 fn sensor_volts(pa: f64) -> f64 {
-    use pumpbench::signal::sensor::PressureSensor;
+    use pumpbench_bench::sensor::PressureSensor;
     let s = PressureSensor::honeywell_40pc001b(5.0);
     s.volts_from_pa(pa) - s.volts_from_pa(0.0)
 }

@@ -5,9 +5,15 @@
 //! truth in at least 90 % of the cases over 20 seeds (the slow test, run in CI by
 //! tools/ci_analysis.sh with --ignored).
 
-use pumpbench::fit::simulated::{simulate_recording, SimSpec};
-use pumpbench::fit::{fit, FitParam, FitReport, Method, Settings};
-use pumpbench::model::pump::{Preset, Pump};
+use pumpbench_analysis::fit::fit;
+use pumpbench_analysis::fit::simulated::simulate_recording;
+use pumpbench_analysis::fit::simulated::SimSpec;
+use pumpbench_analysis::fit::FitParam;
+use pumpbench_analysis::fit::FitReport;
+use pumpbench_analysis::fit::Method;
+use pumpbench_analysis::fit::Settings;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
 use rand::{Rng, SeedableRng};
 
 const PARAMS: [FitParam; 3] = [
@@ -153,7 +159,12 @@ fn the_simplex_takes_over_when_levenberg_marquardt_does_not_converge() {
 /// (covered, recovered) per parameter, in the order of [`PARAMS`].
 fn coverage(duration_s: f64, seeds: u64) -> Vec<(usize, usize)> {
     let mut per = vec![(0usize, 0usize); PARAMS.len()];
-    for seed in 100..100 + seeds {
+    // PUMPBENCH_COVERAGE_FIRST_SEED: where the seeds start (100), to split a long run.
+    let first: u64 = std::env::var("PUMPBENCH_COVERAGE_FIRST_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(100);
+    for seed in first..first + seeds {
         #[allow(clippy::disallowed_methods)] // the figure is printed, never asserted
         let started = std::time::Instant::now();
         let r = fit_seed(seed, duration_s);
@@ -247,8 +258,8 @@ fn the_95_percent_intervals_cover_the_truth_at_long_lengths() {
 /// stated error of 2 % (the linearisation of the error budget, checked by refitting).
 #[test]
 fn the_calibration_error_moves_the_fit_as_its_budget_says() {
-    use pumpbench::fit::{fit_joint, Dataset};
-    use pumpbench::service::core::QavMode;
+    use pumpbench_analysis::fit::{fit_joint, Dataset};
+    use pumpbench_host_core::core::QavMode;
     let seed = 5;
     let sim = simulate_recording(&SimSpec::new(
         Pump::preset(Preset::III),

@@ -9,7 +9,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use pumpbench::analysis::import::{decode_text, parse_balance_log, parse_capture, MAX_COLUMNS};
+use pumpbench_analysis::import::{decode_text, parse_balance_log, parse_capture, MAX_COLUMNS};
 
 fuzz_target!(|data: &[u8]| {
     let text = decode_text(data);

@@ -2,14 +2,15 @@
 //! --output OUT.mcap`: an oscilloscope capture (Tektronix MSO/DPO CSV, or plain CSV) as a
 //! recording for `replay`, `fit` and `plot`.
 
-use crate::analysis::import::{
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use pumpbench_analysis::import::{
     decode_text, import, parse_balance_log, read_capture, read_input, write_recording, Capture,
     ImportSpec, QavSource, ZeroSpec,
 };
-use crate::model::constants::M3_PER_UL;
-use crate::model::pump::{Preset, Pump};
-use anyhow::{bail, Context, Result};
-use clap::Args;
+use pumpbench_model::constants::M3_PER_UL;
+use pumpbench_model::pump::Preset;
+use pumpbench_model::pump::Pump;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -179,7 +180,7 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         if let Some(z) = &a.zero_capture {
             inputs.push(("--zero-capture", z.as_path()));
         }
-        super::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+        crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
     if a.output.exists() && !a.overwrite {
         bail!(
@@ -197,7 +198,7 @@ pub fn run(a: ImportArgs) -> Result<u8> {
     let mut pump = Pump::preset(a.pump);
     if let Some(p) = &a.config {
         let t = std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?;
-        pump = crate::fit::config::pump_from_toml(&t, &pump)
+        pump = pumpbench_analysis::fit::config::pump_from_toml(&t, &pump)
             .with_context(|| format!("--config {}", p.display()))?;
     }
     // ΔP's zero.
