@@ -229,7 +229,7 @@ fn long_fit(quick: bool, threads: usize, methods: &[Method], runs: usize) {
         inputs: &sim.inputs,
         truth: Some(t.clone()),
         q_av_stderr_ul_s: None,
-    imported: false,
+        imported: false,
     };
     let params4 = [
         FitParam::YoungsModulus,
@@ -339,7 +339,7 @@ fn joint_fit(quick: bool, threads: usize, methods: &[Method], runs: usize) {
             inputs: &s.inputs,
             truth: Some(t.clone()),
             q_av_stderr_ul_s: None,
-        imported: false,
+            imported: false,
         })
         .collect();
     let what = format!("joint 2-parameter fit of {n} recordings of {each_s} s");

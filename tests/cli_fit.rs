@@ -401,9 +401,17 @@ fn each_fits_every_file_it_can_and_lists_the_failures() {
         .arg(&table)
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let out = String::from_utf8_lossy(&o.stdout);
-    assert!(out.contains("a-good.mcap") && out.contains("c-good.mcap"), "{out}");
+    assert!(
+        out.contains("a-good.mcap") && out.contains("c-good.mcap"),
+        "{out}"
+    );
     let broken = out.lines().find(|l| l.contains("b-broken.mcap")).unwrap();
     assert!(broken.contains("failed:"), "{broken}");
     let csv = std::fs::read_to_string(&table).unwrap();
@@ -427,7 +435,10 @@ fn each_fits_every_file_it_can_and_lists_the_failures() {
     let arr = v.as_array().unwrap();
     assert_eq!(arr.len(), 3);
     assert!(arr.iter().any(|x| x["error"].is_string()), "{v}");
-    assert!(arr.iter().filter(|x| x["adequate"].is_boolean()).count() == 2, "{v}");
+    assert!(
+        arr.iter().filter(|x| x["adequate"].is_boolean()).count() == 2,
+        "{v}"
+    );
 }
 
 /// The README's example with a Q_av given by hand: the one it gives fits (adequate, its
@@ -440,19 +451,44 @@ fn a_hand_given_q_av_is_called_given_and_a_wrong_one_is_not_adequate() {
     for q in ["0.15", "0.6"] {
         let rec = dir.join(format!("q{q}.mcap"));
         let o = bin()
-            .args(["run", "--sim", "--q-av-ul-s", q, "--duration", "2min", "--sim-clock", "virtual", "--seed", "3", "--output"])
+            .args([
+                "run",
+                "--sim",
+                "--q-av-ul-s",
+                q,
+                "--duration",
+                "2min",
+                "--sim-clock",
+                "virtual",
+                "--seed",
+                "3",
+                "--output",
+            ])
             .arg(&rec)
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let summary = String::from_utf8_lossy(&o.stdout);
-        assert!(summary.contains("Q_av given") && !summary.contains("Q_av balance"), "{summary}");
-        let o = bin().arg("fit").arg(&rec).args(["--quiet"]).output().unwrap();
+        assert!(
+            summary.contains("Q_av given") && !summary.contains("Q_av balance"),
+            "{summary}"
+        );
+        let o = bin()
+            .arg("fit")
+            .arg(&rec)
+            .args(["--quiet"])
+            .output()
+            .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let text = String::from_utf8_lossy(&o.stdout).into_owned();
         assert!(text.contains("(given "), "{text}");
         let v = {
-            let o = bin().arg("fit").arg(&rec).args(["--quiet", "--json"]).output().unwrap();
+            let o = bin()
+                .arg("fit")
+                .arg(&rec)
+                .args(["--quiet", "--json"])
+                .output()
+                .unwrap();
             serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
         };
         assert_eq!(v["recordings"][0]["q_av_source"], "given");
@@ -462,6 +498,10 @@ fn a_hand_given_q_av_is_called_given_and_a_wrong_one_is_not_adequate() {
     assert_eq!(ok["adequate"], true, "{ok_text}");
     let (bad_text, bad) = &results[1];
     assert_eq!(bad["adequate"], false, "{bad_text}");
-    assert!(bad_text.contains("does not describe") || bad_text.contains("more than the intervals allow"), "{bad_text}");
+    assert!(
+        bad_text.contains("does not describe")
+            || bad_text.contains("more than the intervals allow"),
+        "{bad_text}"
+    );
     assert!(bad["goodness"]["noise_floor_ul_s"].as_f64().unwrap() > 0.0);
 }

@@ -322,7 +322,8 @@ fn bench_capture() -> (Capture, String, f64) {
     }
     let (warm, table0) = (warm.unwrap(), table0.unwrap());
     let start_us = table0 + (2.0 * CYCLE_S * 1e6) as u64 + 337_000;
-    let to_capture = |t_run_s: f64| (warm as f64 + t_run_s * 1e6 - start_us as f64) * 1e-6 + TRIGGER_S;
+    let to_capture =
+        |t_run_s: f64| (warm as f64 + t_run_s * 1e6 - start_us as f64) * 1e-6 + TRIGGER_S;
     let mut log = String::new();
     let mut first = None;
     let mut k = 0;
@@ -371,7 +372,17 @@ fn import_args(file: &Path, out: &Path) -> Command {
     let mut c = bin();
     c.arg("import")
         .arg(file)
-        .args(["--pump", "III", "--p0-kpa", "40", "--freq-hz", "5", "--json", "--overwrite", "--output"])
+        .args([
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "40",
+            "--freq-hz",
+            "5",
+            "--json",
+            "--overwrite",
+            "--output",
+        ])
         .arg(out);
     c
 }
@@ -416,7 +427,10 @@ fn unequal_sensor_heads_and_a_balance_log_at_one_line_a_second_fit_the_truth() {
         let q = r["q_av_balance_ul_s"].as_f64().expect("a balance Q_av");
         assert!((q / c.q_av_ul_s - 1.0).abs() < 0.05, "{r}");
         let (e, [lo, hi], v) = fit_e(&out);
-        assert!(lo <= 900.0 && 900.0 <= hi, "E {e} [{lo}, {hi}] for 900 ({expect_source} zero): {v}");
+        assert!(
+            lo <= 900.0 && 900.0 <= hi,
+            "E {e} [{lo}, {hi}] for 900 ({expect_source} zero): {v}"
+        );
         assert!(v["adequate"].as_bool().unwrap(), "{v}");
     }
     // With sensor heads 20 Pa apart and the zero taken as equal (a given 0 Pa), the fit
@@ -456,7 +470,15 @@ fn a_tds2000_save_all_folder_is_imported() {
             let (a, b, u) = settings
                 .get(i)
                 .map_or(("", String::new(), ""), |(a, b, u)| {
-                    (*a, if *a == "Source" { ch.to_string() } else { b.clone() }, *u)
+                    (
+                        *a,
+                        if *a == "Source" {
+                            ch.to_string()
+                        } else {
+                            b.clone()
+                        },
+                        *u,
+                    )
                 });
             s += &format!("{a},{b},{u},{t:.9},{:.5},\r\n", c.ch[k][i]);
         }
@@ -466,14 +488,22 @@ fn a_tds2000_save_all_folder_is_imported() {
     let out = dir.join("tds.mcap");
     for input in [all.clone(), all.join("F0000CH1.CSV")] {
         let o = import_args(&input, &out)
-            .args(["--q-av-ul-s", &c.q_av_ul_s.to_string(), "--zero-offset-pa", "0"])
+            .args([
+                "--q-av-ul-s",
+                &c.q_av_ul_s.to_string(),
+                "--zero-offset-pa",
+                "0",
+            ])
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         assert_eq!(r["scope_model"], "TDS2024B", "{r}");
         assert_eq!(r["q_av_source"], "imported", "{r}");
-        assert!(phase_error(r["phase_s"].as_f64().unwrap(), c.phase_s) < 0.005, "{r}");
+        assert!(
+            phase_error(r["phase_s"].as_f64().unwrap(), c.phase_s) < 0.005,
+            "{r}"
+        );
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -495,11 +525,23 @@ fn hostile_captures_and_flags_are_refused_by_name() {
         let p = dir.join(name);
         std::fs::write(&p, bytes).unwrap();
         let o = import_args(&p, &dir.join(format!("{name}.mcap")))
-            .args(["--sensor-a", "a_v", "--sensor-b", "b_v", "--q-av-ul-s", "0.4", "--zero-offset-pa", "0"])
+            .args([
+                "--sensor-a",
+                "a_v",
+                "--sensor-b",
+                "b_v",
+                "--q-av-ul-s",
+                "0.4",
+                "--zero-offset-pa",
+                "0",
+            ])
             .args(extra)
             .output()
             .unwrap();
-        (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
     };
     let good = plain(&|i| (c.ch[0][i], c.ch[1][i]));
     // A byte-order mark (a spreadsheet's CSV) and CR-only line ends are read.
@@ -510,10 +552,17 @@ fn hostile_captures_and_flags_are_refused_by_name() {
     let (ok, err) = run("cr.csv", good.replace('\n', "\r").as_bytes(), &[]);
     assert!(ok, "{err}");
     // A channel of NaN only, a constant channel: refused naming the flag.
-    let (ok, err) = run("nan.csv", plain(&|i| (f64::NAN, c.ch[1][i])).as_bytes(), &[]);
+    let (ok, err) = run(
+        "nan.csv",
+        plain(&|i| (f64::NAN, c.ch[1][i])).as_bytes(),
+        &[],
+    );
     assert!(!ok && err.contains("--sensor-a"), "{err}");
     let (ok, err) = run("const.csv", plain(&|i| (c.ch[0][i], 2.5)).as_bytes(), &[]);
-    assert!(!ok && err.contains("--sensor-b") && err.contains("constant"), "{err}");
+    assert!(
+        !ok && err.contains("--sensor-b") && err.contains("constant"),
+        "{err}"
+    );
     // Non-finite flag values name the flag.
     let (ok, err) = run("inf.csv", good.as_bytes(), &["--balance-start-s", "inf"]);
     assert!(!ok && err.contains("--balance-start-s"), "{err}");
@@ -523,7 +572,10 @@ fn hostile_captures_and_flags_are_refused_by_name() {
         slow += &format!("{},{},{}\n", i as f64 * 0.3, c.ch[0][i], c.ch[1][i]);
     }
     let (ok, err) = run("slow.csv", slow.as_bytes(), &[]);
-    assert!(!ok && err.contains("--freq-hz 5") && !err.contains("inf"), "{err}");
+    assert!(
+        !ok && err.contains("--freq-hz 5") && !err.contains("inf"),
+        "{err}"
+    );
     // A names row of a million columns is refused without reading it into memory.
     let mut wide = String::from("t_s");
     wide += &",x".repeat(1_000_000);
@@ -531,22 +583,33 @@ fn hostile_captures_and_flags_are_refused_by_name() {
     let (ok, err) = run("wide.csv", wide.as_bytes(), &[]);
     assert!(!ok && err.contains("columns"), "{err}");
     // /dev/zero and a FIFO are not regular files.
-    for dev in ["/dev/zero"] {
+    {
+        let dev = "/dev/zero";
         let o = import_args(Path::new(dev), &dir.join("dev.mcap"))
             .args(["--q-av-ul-s", "0.4"])
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && err.contains("not a regular file"), "{err}");
+        assert!(
+            !o.status.success() && err.contains("not a regular file"),
+            "{err}"
+        );
     }
     let fifo = dir.join("fifo.csv");
-    if Command::new("mkfifo").arg(&fifo).status().is_ok_and(|s| s.success()) {
+    if Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .is_ok_and(|s| s.success())
+    {
         let o = import_args(&fifo, &dir.join("fifo.mcap"))
             .args(["--q-av-ul-s", "0.4"])
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && err.contains("not a regular file"), "{err}");
+        assert!(
+            !o.status.success() && err.contains("not a regular file"),
+            "{err}"
+        );
     } else {
         eprintln!("skipped: mkfifo is not available");
     }

@@ -312,7 +312,10 @@ pub fn run(a: FitArgs) -> Result<u8> {
             }
         }
         if failed > 0 {
-            eprintln!("error: {failed} of {} recordings could not be fitted (see the table)", rows.len());
+            eprintln!(
+                "error: {failed} of {} recordings could not be fitted (see the table)",
+                rows.len()
+            );
             return Ok(3);
         }
         return Ok(0);
@@ -577,7 +580,10 @@ fn print_report(r: &FitReport) -> Result<()> {
             "Q_av model       {} → {} µL/s ({} {} ± {} µL/s)",
             f(r.q_av_model_nominal_ul_s),
             f(r.q_av_model_fitted_ul_s),
-            r.recordings[0].q_av_source.as_deref().unwrap_or("calibration"),
+            r.recordings[0]
+                .q_av_source
+                .as_deref()
+                .unwrap_or("calibration"),
             f(r.q_av_balance_ul_s),
             f(r.q_av_balance_stderr_ul_s)
         );

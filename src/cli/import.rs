@@ -202,7 +202,10 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             .with_context(|| format!("--config {}", p.display()))?;
     }
     // ΔP's zero.
-    let mut names = vec![("--sensor-a", a.sensor_a.as_str()), ("--sensor-b", a.sensor_b.as_str())];
+    let mut names = vec![
+        ("--sensor-a", a.sensor_a.as_str()),
+        ("--sensor-b", a.sensor_b.as_str()),
+    ];
     if let Some(c) = &a.line_c {
         names.push(("--line-c", c.as_str()));
     }
@@ -245,10 +248,15 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         }
         (None, Some(f)) => {
             let t = decode_text(
-                &read_input(f, "--balance").with_context(|| format!("--balance {}", f.display()))?,
+                &read_input(f, "--balance")
+                    .with_context(|| format!("--balance {}", f.display()))?,
             );
-            let log = parse_balance_log(&t, a.balance_start_s.unwrap_or(cap.t_s[0]), a.balance_interval_s)
-                .with_context(|| format!("--balance {}", f.display()))?;
+            let log = parse_balance_log(
+                &t,
+                a.balance_start_s.unwrap_or(cap.t_s[0]),
+                a.balance_interval_s,
+            )
+            .with_context(|| format!("--balance {}", f.display()))?;
             if log.readings.len() < 5 {
                 bail!(
                     "--balance {}: {} readings; at least 5 are needed",
@@ -268,7 +276,11 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         }
         _ => bail!("give the average flow: --q-av-ul-s Q or --balance FILE"),
     };
-    let q_av_source = if a.balance.is_some() { "balance" } else { "imported" };
+    let q_av_source = if a.balance.is_some() {
+        "balance"
+    } else {
+        "imported"
+    };
     let spec = ImportSpec {
         sensor_a: a.sensor_a.clone(),
         sensor_b: a.sensor_b.clone(),

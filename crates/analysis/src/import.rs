@@ -181,25 +181,26 @@ pub fn decode_text(bytes: &[u8]) -> String {
 /// merged on their common time axis. A TDS per-channel file given alone brings its sibling
 /// channels (`F0000CH2.CSV` beside `F0000CH1.CSV`).
 pub fn read_capture(path: &Path) -> Result<Capture, ImportError> {
-    let channel_files = |dir: &Path, prefix: Option<&str>| -> Result<Vec<std::path::PathBuf>, ImportError> {
-        let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
-            .map_err(|source| ImportError::Io {
-                path: dir.display().to_string(),
-                source,
-            })?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                let n = p
-                    .file_name()
-                    .map(|n| n.to_string_lossy().to_ascii_uppercase())
-                    .unwrap_or_default();
-                tds_channel_of(&n).is_some()
-                    && prefix.is_none_or(|pre| n.starts_with(&pre.to_ascii_uppercase()))
-            })
-            .collect();
-        v.sort();
-        Ok(v)
-    };
+    let channel_files =
+        |dir: &Path, prefix: Option<&str>| -> Result<Vec<std::path::PathBuf>, ImportError> {
+            let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+                .map_err(|source| ImportError::Io {
+                    path: dir.display().to_string(),
+                    source,
+                })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    let n = p
+                        .file_name()
+                        .map(|n| n.to_string_lossy().to_ascii_uppercase())
+                        .unwrap_or_default();
+                    tds_channel_of(&n).is_some()
+                        && prefix.is_none_or(|pre| n.starts_with(&pre.to_ascii_uppercase()))
+                })
+                .collect();
+            v.sort();
+            Ok(v)
+        };
     if path.is_dir() {
         let files = channel_files(path, None)?;
         if files.is_empty() {
@@ -269,8 +270,7 @@ fn merge_channel_files(files: &[std::path::PathBuf]) -> Result<Capture, ImportEr
             None => out = Some(cap),
             Some(o) => {
                 let same = o.t_s.len() == cap.t_s.len()
-                    && o
-                        .t_s
+                    && o.t_s
                         .iter()
                         .zip(&cap.t_s)
                         .all(|(a, b)| (a - b).abs() <= 1e-9 + 1e-6 * a.abs());
@@ -327,7 +327,10 @@ fn parse_tds(text: &str) -> Result<Capture, ImportError> {
         if c.len() < 5 {
             return Err(ImportError::Format {
                 line: i + 1,
-                message: format!("{} cells; the TDS layout has 5 (setting, value, unit, time, value)", c.len()),
+                message: format!(
+                    "{} cells; the TDS layout has 5 (setting, value, unit, time, value)",
+                    c.len()
+                ),
             });
         }
         if !c[0].is_empty() {
@@ -774,12 +777,16 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         }
         let (lo, hi) = fin
             .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| (l.min(*x), h.max(*x)));
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+                (l.min(*x), h.max(*x))
+            });
         if hi - lo < 1e-6 {
             return Err(ImportError::Invalid {
                 field: format!("{flag} {name:?}"),
                 value: format!("constant {lo} V"),
-                allowed: "a sensor channel varies with the pump's cycle; check the column and the probe".into(),
+                allowed:
+                    "a sensor channel varies with the pump's cycle; check the column and the probe"
+                        .into(),
             });
         }
         if lo < -1.0 || hi > 6.0 {
@@ -876,7 +883,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     // ΔP's zero.
     let zero = match &spec.zero {
         ZeroSpec::Measured { a_v, b_v, from, .. } => ZeroUsed {
-            source: *from,
+            source: from,
             delta_p_offset_pa: chain.sensor_a.pa_from_volts(*a_v)
                 - chain.sensor_b.pa_from_volts(*b_v),
             delta_p_offset_stderr_pa: None,
@@ -922,8 +929,9 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
                     .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
                     .collect::<Vec<f64>>()
             };
-            let offset = regress(&fold_dp(0, n))
-                .ok_or_else(|| ImportError::TooShort("no cycle to estimate ΔP's zero from".into()))?;
+            let offset = regress(&fold_dp(0, n)).ok_or_else(|| {
+                ImportError::TooShort("no cycle to estimate ΔP's zero from".into())
+            })?;
             let per_cycle: Vec<f64> = (0..cycles_in)
                 .filter_map(|j| regress(&fold_dp(j * per, (j + 1) * per)))
                 .collect();
@@ -1006,7 +1014,9 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             let f = (v / adc.vref_v * max).clamp(0.0, max);
             let lo = f.floor();
             let ups = ((f - lo) * BATCH_SAMPLES as f64).round() as usize;
-            (lo as u16).saturating_add(u16::from(k < ups)).min(adc.max_count())
+            (lo as u16)
+                .saturating_add(u16::from(k < ups))
+                .min(adc.max_count())
         };
         let mut counts = Vec::with_capacity(BATCH_SAMPLES * usize::from(channels));
         for k in 0..BATCH_SAMPLES {
@@ -1018,7 +1028,8 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         }
         let counts = SampleCounts::from_slice(&counts)
             .map_err(|_| ImportError::TooShort("batch too large (a bug)".into()))?;
-        let first_us = to_us(t_warm).saturating_sub(u64::from(period_us) * (BATCH_SAMPLES as u64 + 1));
+        let first_us =
+            to_us(t_warm).saturating_sub(u64::from(period_us) * (BATCH_SAMPLES as u64 + 1));
         batches.push((
             t_warm - 1.0,
             CoreInput::Batch(Box::new(SampleBatch {
@@ -1248,7 +1259,9 @@ fn time_cell(s: &str) -> Option<f64> {
         let t = s.rsplit([' ', 'T']).next().unwrap_or(s);
         return clock_s(t);
     }
-    s.parse::<f64>().ok().filter(|v| v.is_finite() && v.abs() <= 1e9)
+    s.parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite() && v.abs() <= 1e9)
 }
 
 /// Reads a balance log: OHAUS print lines (one reading a line; then `interval_s` is

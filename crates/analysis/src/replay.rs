@@ -132,7 +132,9 @@ pub fn replay_files(
     let (rec_q, rec_model, rec_dp) = data.recorded;
     let (crc_errors, link_dropped) = (data.crc_errors, data.link_dropped);
     let mut summary = core.emit_summary("Replayed", &mut bus);
-    if summary.q_av_source.as_deref() == Some("given") && data.run_config.contains_key("imported_from") {
+    if summary.q_av_source.as_deref() == Some("given")
+        && data.run_config.contains_key("imported_from")
+    {
         summary.q_av_source = Some("imported".into());
     }
     let (time_jumps, refused_inputs) = (core.time_jumps(), core.refused_inputs());

@@ -830,7 +830,11 @@ pub fn fit_joint(
         // The measured waveform's RMS about its mean (the signal the model describes).
         let signal_rms = {
             let m = c.q_measured_ul_s.iter().sum::<f64>() / n.max(1) as f64;
-            (c.q_measured_ul_s.iter().map(|q| (q - m).powi(2)).sum::<f64>() / n.max(1) as f64)
+            (c.q_measured_ul_s
+                .iter()
+                .map(|q| (q - m).powi(2))
+                .sum::<f64>()
+                / n.max(1) as f64)
                 .sqrt()
         };
         signal.push(signal_rms);
@@ -961,10 +965,15 @@ pub fn fit_joint(
         // model's Q_av error (G·Cov·G), 3 standard deviations.
         if let (Some(cov), Some(grad)) = (cov.as_ref(), q_av_gradients[r].as_ref()) {
             let var_model: f64 = (0..p)
-                .map(|j| (0..p).map(|k| grad[j] * cov.cov[j][k] * grad[k]).sum::<f64>())
+                .map(|j| {
+                    (0..p)
+                        .map(|k| grad[j] * cov.cov[j][k] * grad[k])
+                        .sum::<f64>()
+                })
                 .sum();
             let se_cal = rec.q_av_balance_stderr_ul_s.unwrap_or(0.0);
-            g.q_av_difference_allowed_ul_s = Some(3.0 * (se_cal * se_cal + var_model.max(0.0)).sqrt());
+            g.q_av_difference_allowed_ul_s =
+                Some(3.0 * (se_cal * se_cal + var_model.max(0.0)).sqrt());
         }
         let label = if data.len() > 1 {
             format!("{}: ", rec.file)
@@ -1001,14 +1010,12 @@ pub fn fit_joint(
     let goodness = recordings
         .iter()
         .max_by(|a, b| {
-            (!a.goodness.adequate)
-                .cmp(&!b.goodness.adequate)
-                .then(
-                    a.goodness
-                        .systematic_fraction
-                        .unwrap_or(0.0)
-                        .total_cmp(&b.goodness.systematic_fraction.unwrap_or(0.0)),
-                )
+            (!a.goodness.adequate).cmp(&!b.goodness.adequate).then(
+                a.goodness
+                    .systematic_fraction
+                    .unwrap_or(0.0)
+                    .total_cmp(&b.goodness.systematic_fraction.unwrap_or(0.0)),
+            )
         })
         .map(|r| r.goodness.clone())
         .unwrap_or(Goodness {

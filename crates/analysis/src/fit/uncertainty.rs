@@ -307,7 +307,11 @@ pub fn budget(terms: &[Terms], p: usize) -> Result<Budget, UncertaintyError> {
     let cal = sandwich_of(&meat_cal);
     let disc = sandwich_of(&meat_disc);
     let total = (0..p)
-        .map(|i| (0..p).map(|j| stat[i][j] + cal[i][j] + disc[i][j]).collect())
+        .map(|i| {
+            (0..p)
+                .map(|j| stat[i][j] + cal[i][j] + disc[i][j])
+                .collect()
+        })
         .collect();
     Ok(Budget {
         statistical: Covariance {
@@ -367,7 +371,8 @@ fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) 
     }
     let rms = (t.residual.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
     let per_cycle = n as f64 / used_cycles as f64;
-    let bin_of = |phase: f64, bins: usize| ((phase.rem_euclid(1.0) * bins as f64) as usize).min(bins - 1);
+    let bin_of =
+        |phase: f64, bins: usize| ((phase.rem_euclid(1.0) * bins as f64) as usize).min(bins - 1);
     // Fine bins (about one sample per cycle and bin): the noise floor and the systematic RMS.
     let fine = (per_cycle.round() as usize).max(4);
     let mut sum = vec![0.0; fine];
@@ -388,7 +393,11 @@ fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) 
         ss += (t.residual[i] - mean[b]).powi(2);
     }
     let filled = cnt.iter().filter(|c| **c > 0).count();
-    let noise2 = if n > filled { ss / (n - filled) as f64 } else { 0.0 };
+    let noise2 = if n > filled {
+        ss / (n - filled) as f64
+    } else {
+        0.0
+    };
     let (mut sys2, mut wsum) = (0.0, 0.0);
     for (m, c) in mean.iter().zip(&cnt) {
         if *c > 0 {
@@ -397,7 +406,11 @@ fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) 
             wsum += w;
         }
     }
-    let sys2 = if wsum > 0.0 { (sys2 / wsum).max(0.0) } else { 0.0 };
+    let sys2 = if wsum > 0.0 {
+        (sys2 / wsum).max(0.0)
+    } else {
+        0.0
+    };
     let spread = Spread {
         noise_floor_ul_s: Some(noise2.sqrt()),
         systematic_ul_s: Some(sys2.sqrt()),
@@ -407,15 +420,13 @@ fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) 
     let bins = fine.min(DISCREPANCY_BINS);
     let mut cell = vec![vec![(0.0, 0usize); bins]; n_cycles];
     let mut jbar = vec![vec![0.0; p]; bins];
-    let mut nb = vec![0usize; bins];
     for i in 0..n {
         let b = bin_of(t.phase[i], bins);
         let c = &mut cell[t.cycle[i]][b];
         c.0 += t.residual[i];
         c.1 += 1;
-        nb[b] += 1;
-        for j in 0..p {
-            jbar[b][j] += t.jacobian[i * p + j];
+        for (acc, v) in jbar[b].iter_mut().zip(&t.jacobian[i * p..(i + 1) * p]) {
+            *acc += v;
         }
     }
     // The mean waveform over the cycles that hold each bin.
