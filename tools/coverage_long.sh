@@ -4,6 +4,8 @@
 # the truth ±25 % off nominal) of 10 min and 1 h, over PUMPBENCH_COVERAGE_SEEDS seeds (default
 # 20; fewer when the machine is shared). Not in CI (minutes of CPU per seed at 1 h).
 #   tools/coverage_long.sh [LENGTHS_S] [SEEDS]      e.g. tools/coverage_long.sh 600,3600 10
+# PUMPBENCH_COVERAGE_FIRST_SEED (default 100) starts the seeds elsewhere, to split a long run
+# over several processes or sessions.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 lengths="${1:-600,3600}"
