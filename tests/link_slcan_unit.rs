@@ -3,9 +3,7 @@
 //! configure, start, sample batches and step events on the schedule, stop.
 
 use firmware_protocol::can::CanFrame;
-use firmware_protocol::{
-    ChannelMask, CommandKind, HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMsg,
-};
+use firmware_protocol::{ChannelMask, CommandKind, HostMsg, StartTime, UnitConfig, UnitMsg};
 use pumpbench_model::pump::Preset;
 use pumpbench_model::pump::Pump;
 use pumpbench_runtime::link::can::open_can;
@@ -131,30 +129,10 @@ async fn simulated_unit_serves_a_host_over_slcan() {
                 other => eprintln!("before the hello reply: {other:?}"),
             }
         }
-        let mut sequence = heapless::Vec::new();
-        for (v1, c, v2) in [
-            (0, 0, 1),
-            (1, 0, 1),
-            (1, 0, 0),
-            (1, 1, 0),
-            (1, 1, 1),
-            (0, 1, 1),
-        ] {
-            let s = |b: i32| {
-                if b == 1 {
-                    LineState::High
-                } else {
-                    LineState::Low
-                }
-            };
-            sequence
-                .push(LineStates {
-                    v1: s(v1),
-                    c: s(c),
-                    v2: s(v2),
-                })
+        // The paper's six steps, as the host sends them.
+        let sequence =
+            pumpbench_host_core::table::unit_table(&pumpbench_model::sequence::Sequence::default())
                 .unwrap();
-        }
         let cfg = UnitConfig {
             p0_pa: [30_000; 3],
             pressure_limit_pa: 60_000,

@@ -4,6 +4,7 @@
 //! recording.
 
 mod support {
+    pub mod harness;
     pub mod recordings;
 }
 
@@ -14,16 +15,12 @@ use pumpbench_record::salvage::salvage_file;
 use pumpbench_record::salvage::ReadLimits;
 use pumpbench_record::Recording;
 use std::collections::BTreeSet;
-use std::process::Command;
+use support::harness::bin;
 use support::recordings::{
     chunk_times, chunks, committed, records, rewrite, scratch, start_unix_ns,
 };
 
 const SOURCE: &str = "pump1-30kpa-3hz.mcap";
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
 
 /// A copy of the source with the middle chunk's compressed data damaged; (file, the
 /// chunk's offset).

@@ -2,22 +2,19 @@
 //! recording's time base, reproducible payloads, `replay --output` reproducing every
 //! topic, lab metadata; and the layout rule that clap lives only in the CLI.
 
+#[path = "support/harness.rs"]
+mod harness;
+
+use harness::bin;
 use pumpbench_host_core::topics::FoxgloveLog;
 use pumpbench_record::RecordedMessage;
 use pumpbench_record::Recording;
 use pumpbench_record::RECORDING_FORMAT;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
 
 fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pumpbench-stream-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    harness::temp_in("stream", name)
 }
 
 const START: &str = "2026-12-15T09:30:00Z";

@@ -30,8 +30,8 @@ echo "== fit with uncertainties: each recording, then all jointly"
 "$bin" fit recordings/pump3-50kpa-5hz.mcap recordings/pump1-30kpa-3hz.mcap recordings/pump3-30kpa-5hz-faults.mcap \
   --quiet --output "$out/fitted.toml" --overwrite
 "$bin" model --config "$out/fitted.toml" --p0-kpa 50 --freq-hz 5 > /dev/null
-echo "== import of a Tektronix capture written from the model, then fit (tests/cli_import.rs)"
-cargo test -q --workspace --test cli_import
+echo "== import of a Tektronix capture written from the model, then fit (tests/cli/import.rs)"
+cargo test -q --test cli import::
 
 echo "== coverage of the 95 % intervals over 20 seeds at 15 s and 2 min (slow, ignored in the normal suite)"
 # The long lengths (10 min, 1 h) are tools/coverage_long.sh, not CI.

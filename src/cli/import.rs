@@ -131,7 +131,10 @@ fn finite(flag: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
 }
 
 /// Runs `pumpbench import`.
-#[allow(clippy::too_many_lines, reason = "longer than the workspace's limit; to be split")]
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 pub fn run(a: ImportArgs) -> Result<u8> {
     if !a.file.exists() {
         bail!("{}: no such file", a.file.display());

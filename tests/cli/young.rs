@@ -1,23 +1,16 @@
 //! End-to-end tests of `pumpbench young` through the real binary.
 
+use crate::harness::bin;
 use std::path::PathBuf;
-use std::process::{Command, Output};
-
-const BIN: &str = env!("CARGO_BIN_EXE_pumpbench");
+use std::process::Output;
 
 /// A fresh directory under the system temp dir, unique to this test and process.
 fn temp_dir(tag: &str) -> PathBuf {
-    let nanos = pumpbench_host_core::Nanos::now_unix().0;
-    let dir = std::env::temp_dir().join(format!(
-        "pumpbench-cli-young-{tag}-{}-{nanos}",
-        std::process::id()
-    ));
-    std::fs::create_dir_all(&dir).expect("create temp dir");
-    dir
+    crate::harness::scratch_dir("cli-young", tag)
 }
 
 fn young(args: &[&str]) -> Output {
-    Command::new(BIN)
+    bin()
         .arg("young")
         .args(args)
         .output()

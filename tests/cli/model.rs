@@ -1,16 +1,11 @@
 //! `pumpbench model` end to end through the real binary.
 
 use std::path::PathBuf;
-use std::process::Command;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
+use crate::harness::bin;
 
 fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pumpbench-cli-model-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    crate::harness::temp_in("cli-model", name)
 }
 
 #[test]

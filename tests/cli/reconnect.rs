@@ -16,16 +16,10 @@ use std::time::{Duration, Instant};
 /// unit may be reused by the other's, and a stale link would then reach the wrong unit.
 static SERIAL: Mutex<()> = Mutex::new(());
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
+use crate::harness::bin;
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir =
-        std::env::temp_dir().join(format!("pumpbench-reconnect-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    crate::harness::scratch_dir("reconnect", name)
 }
 
 /// A child process killed when the test ends, also when it fails.

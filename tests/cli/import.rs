@@ -10,16 +10,14 @@ use pumpbench_model::pump::Preset;
 use pumpbench_model::pump::Pump;
 use pumpbench_record::inputs::CoreInput;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 const P0_KPA: f64 = 40.0;
 const F_HZ: f64 = 5.0;
 const CYCLE_S: f64 = 6.0 / F_HZ;
 const TRIGGER_S: f64 = -3.0;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
+use crate::harness::bin;
+use std::process::Command;
 
 struct Capture {
     t: Vec<f64>,
@@ -89,10 +87,7 @@ fn capture_and_sim() -> (Capture, pumpbench_analysis::fit::simulated::Simulated)
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("pumpbench-import-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    crate::harness::scratch_dir("import", name)
 }
 
 fn import(file: &Path, out: &Path, q: f64, extra: &[&str]) -> serde_json::Value {

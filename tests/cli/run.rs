@@ -3,16 +3,12 @@
 
 use pumpbench_record::Recording;
 use std::path::PathBuf;
+
+use crate::harness::bin;
 use std::process::Command;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
-
 fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pumpbench-cli-run-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    crate::harness::temp_in("cli-run", name)
 }
 
 #[test]

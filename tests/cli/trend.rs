@@ -11,16 +11,11 @@ use pumpbench_model::pump::Pump;
 use pumpbench_record::CycleQav;
 use pumpbench_record::Recording;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
+use crate::harness::bin;
 
 fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pumpbench-cli-trend-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    crate::harness::temp_in("cli-trend", name)
 }
 
 fn ok(o: &std::process::Output) {

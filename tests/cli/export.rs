@@ -2,11 +2,8 @@
 //! header; raw batches one row per sample; several topics with a `topic` column; refusals.
 
 use std::path::PathBuf;
-use std::process::Command;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
+use crate::harness::bin;
 
 fn recording() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("recordings/pump3-30kpa-5hz-faults.mcap")
@@ -126,9 +123,7 @@ fn unknown_topics_existing_files_and_missing_recordings_are_refused() {
         err.contains("/no/such") && err.contains("/signal/q_measured"),
         "{err}"
     );
-    let dir = std::env::temp_dir().join(format!("pumpbench-export-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let out = dir.join("q.csv");
+    let out = crate::harness::temp_in("export", "q.csv");
     std::fs::write(&out, "keep").unwrap();
     let o = bin()
         .arg("export")
@@ -150,7 +145,7 @@ fn unknown_topics_existing_files_and_missing_recordings_are_refused() {
     assert!(std::fs::read_to_string(&out)
         .unwrap()
         .starts_with("t_s,q_ul_s,calibrated\n"));
-    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_file(&out).unwrap();
     let o = bin()
         .args([
             "export",

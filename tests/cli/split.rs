@@ -9,16 +9,11 @@ use pumpbench_record::METADATA_RUN_CONFIG;
 use pumpbench_record::METADATA_SPLIT;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-}
+use crate::harness::bin;
 
 fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pumpbench-cli-split-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    crate::harness::temp_in("cli-split", name)
 }
 
 fn run(out: &Path, extra: &[&str]) -> serde_json::Value {

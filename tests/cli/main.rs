@@ -1,0 +1,17 @@
+//! The CLI end to end at the process boundary, every command in one test binary (one link
+//! for all of them): `cargo test --test cli` runs them, `cargo test --test cli fit::` one
+//! command's.
+
+#[path = "../support/harness.rs"]
+mod harness;
+
+mod export;
+mod fit;
+mod hardening;
+mod import;
+mod model;
+mod reconnect;
+mod run;
+mod split;
+mod trend;
+mod young;
