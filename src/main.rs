@@ -1,18 +1,18 @@
-//! The `pumpbench` binary. Exit codes: 0 success, 1 error (message on stderr), 2 usage
-//! error, 3 `run` completed but data was dropped or the link was lost and resumed, 130
-//! `run` interrupted by SIGINT, 143 by SIGTERM or SIGHUP (after finishing the file).
+//! The `pumpbench` binary. Exit codes (`cli::usage`): 0 success, 1 a failure during the
+//! work (message on stderr), 2 the command line refused before anything was opened, 3
+//! `run` completed but incomplete, 130 `run` interrupted by SIGINT or stopped from the
+//! live page, 143 by SIGTERM or SIGHUP (after finishing the file).
 mod cli;
 
-use clap::Parser;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    let cli = cli::Cli::parse();
+    let cli = cli::parse();
     match cli::run(cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::from(1)
+            ExitCode::from(cli::usage::exit_code_of(&e))
         }
     }
 }

@@ -30,13 +30,10 @@ pub struct ConformanceArgs {
 
 /// Runs the suite; the exit code is 0 when every check passed, 1 when one failed.
 pub fn run(a: ConformanceArgs) -> anyhow::Result<u8> {
-    let spec = match crate::cli::run::real_link_spec(a.serial.as_deref(), a.can.as_deref()) {
-        Ok(spec) => spec,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            return Ok(2);
-        }
-    };
+    let spec = crate::cli::usage::usage(crate::cli::run::real_link_spec(
+        a.serial.as_deref(),
+        a.can.as_deref(),
+    ))?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

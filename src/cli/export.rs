@@ -1,6 +1,7 @@
 //! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
 //! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
 
+use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use pumpbench_analysis::export::export_csv;
@@ -37,10 +38,61 @@ pub struct ExportArgs {
     /// Replace an existing output file.
     #[arg(long)]
     pub overwrite: bool,
+    /// No progress (on a terminal a bar, otherwise a line every 5 s).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 /// Runs `pumpbench export`.
 pub fn run(a: ExportArgs) -> Result<u8> {
+    let parts = crate::cli::usage::usage(check(&a))?;
+    let parts = parts.as_slice();
+    let progress = Progress::start(
+        Mode::detect(a.quiet),
+        &format!("export {}", parts[0].display()),
+        Some(parts.len() as u64),
+        "files",
+    );
+    let Format::Csv = a.format;
+    let report = if a.output.as_os_str() == "-" {
+        let stdout = std::io::stdout();
+        let mut w = std::io::BufWriter::new(stdout.lock());
+        match export_parts(parts, &a.topics, &mut w, &progress) {
+            // The reader closed the pipe (`| head`): not an error.
+            Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+                return Ok(0)
+            }
+            r => r.with_context(|| format!("exporting {}", parts[0].display()))?,
+        }
+    } else {
+        let mut f = AtomicFile::create(&a.output, a.overwrite)?;
+        let r = export_parts(parts, &a.topics, &mut f, &progress)
+            .with_context(|| format!("exporting {}", parts[0].display()))?;
+        f.commit()?;
+        r
+    };
+    progress.finish();
+    if let Some(d) = &report.damage {
+        let kept: u64 = report.messages.values().sum();
+        eprintln!(
+            "warning: {}",
+            d.warning(&parts[parts.len() - 1].display().to_string(), kept as usize)
+        );
+    }
+    if report.undecodable > 0 {
+        eprintln!(
+            "warning: {} messages were not valid JSON and were skipped",
+            report.undecodable
+        );
+    }
+    if a.output.as_os_str() != "-" {
+        eprintln!("{} rows → {}", report.rows, a.output.display());
+    }
+    Ok(0)
+}
+
+/// The flags and paths, before anything is read: the parts of one run.
+fn check(a: &ExportArgs) -> Result<Vec<PathBuf>> {
     let files = crate::cli::fit::expand_recordings(&a.files)?;
     let runs = pumpbench_record::inputs::group_runs(&files);
     let [parts] = runs.as_slice() else {
@@ -63,41 +115,13 @@ pub fn run(a: ExportArgs) -> Result<u8> {
             files.iter().map(|f| ("FILE", f.as_path())).collect();
         crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
     }
-    let Format::Csv = a.format;
-    let report = if a.output.as_os_str() == "-" {
-        let stdout = std::io::stdout();
-        let mut w = std::io::BufWriter::new(stdout.lock());
-        match export_parts(parts, &a.topics, &mut w) {
-            // The reader closed the pipe (`| head`): not an error.
-            Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
-                return Ok(0)
-            }
-            r => r.with_context(|| format!("exporting {}", parts[0].display()))?,
-        }
-    } else {
-        let mut f = AtomicFile::create(&a.output, a.overwrite)?;
-        let r = export_parts(parts, &a.topics, &mut f)
-            .with_context(|| format!("exporting {}", parts[0].display()))?;
-        f.commit()?;
-        r
-    };
-    if let Some(d) = &report.damage {
-        let kept: u64 = report.messages.values().sum();
-        eprintln!(
-            "warning: {}",
-            d.warning(&parts[parts.len() - 1].display().to_string(), kept as usize)
+    if a.output.as_os_str() != "-" && a.output.exists() && !a.overwrite {
+        bail!(
+            "--output {} already exists (give --overwrite to replace it)",
+            a.output.display()
         );
     }
-    if report.undecodable > 0 {
-        eprintln!(
-            "warning: {} messages were not valid JSON and were skipped",
-            report.undecodable
-        );
-    }
-    if a.output.as_os_str() != "-" {
-        eprintln!("{} rows → {}", report.rows, a.output.display());
-    }
-    Ok(0)
+    Ok(parts.clone())
 }
 
 /// Exports the parts of one run in order: the first part's header, then every part's rows
@@ -106,6 +130,7 @@ fn export_parts(
     parts: &[PathBuf],
     topics: &[String],
     out: &mut impl std::io::Write,
+    progress: &Progress,
 ) -> Result<ExportReport, ExportError> {
     let mut total = ExportReport::default();
     for (k, p) in parts.iter().enumerate() {
@@ -121,6 +146,7 @@ fn export_parts(
                 },
             )
         }?;
+        progress.inc();
         total.rows += r.rows;
         for (t, n) in r.messages {
             *total.messages.entry(t).or_default() += n;

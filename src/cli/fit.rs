@@ -2,6 +2,7 @@
 //! resistances, the throttle area) to recordings' measured Q(t), with standard errors and
 //! 95 % intervals; several recordings are fitted jointly, or each on its own (`--each`).
 
+use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_analysis::fit::config::pump_from_toml;
@@ -15,7 +16,6 @@ use pumpbench_analysis::fit::FitReport;
 use pumpbench_analysis::fit::Method;
 use pumpbench_model::pump::Pump;
 use pumpbench_record::output::write_text;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Arguments of `pumpbench fit`.
@@ -73,7 +73,7 @@ pub struct FitArgs {
     /// Print the report as JSON (--each: an array of reports).
     #[arg(long)]
     pub json: bool,
-    /// No progress line.
+    /// No progress (on a terminal a bar, otherwise a line every 5 s).
     #[arg(long)]
     pub quiet: bool,
 }
@@ -124,6 +124,12 @@ pub fn expand_recordings(files: &[PathBuf]) -> Result<Vec<PathBuf>> {
 
 /// Runs `pumpbench fit`.
 pub fn run(a: FitArgs) -> Result<u8> {
+    let (files, params, threads) = crate::cli::usage::usage(check(&a))?;
+    fit(&a, files, params, threads)
+}
+
+/// The flags and paths, before anything is read.
+fn check(a: &FitArgs) -> Result<(Vec<PathBuf>, Vec<FitParam>, usize)> {
     let files = expand_recordings(&a.files)?;
     let mut params = Vec::new();
     for name in &a.params {
@@ -190,6 +196,10 @@ pub fn run(a: FitArgs) -> Result<u8> {
             );
         }
     }
+    Ok((files, params, threads))
+}
+
+fn fit(a: &FitArgs, files: Vec<PathBuf>, params: Vec<FitParam>, threads: usize) -> Result<u8> {
     let config_text = match &a.config {
         Some(p) => {
             Some(std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?)
@@ -239,21 +249,24 @@ pub fn run(a: FitArgs) -> Result<u8> {
         })
         .collect();
     let settings = pumpbench_analysis::fit::Settings::new(a.method.into(), a.max_evaluations);
-    #[allow(clippy::disallowed_methods)] // reports the fit's wall time
-    let started = std::time::Instant::now();
+    let mode = Mode::detect(a.quiet);
     if a.each {
         let n = datasets.len();
         let per = (threads / n.max(1)).max(1);
+        let progress = Progress::start(mode, "fit --each", Some(n as u64), "recordings");
         let results = pumpbench_analysis::fit::parallel_map(n, threads.min(n), |i| {
-            pumpbench_analysis::fit::fit_joint(
+            let r = pumpbench_analysis::fit::fit_joint(
                 std::slice::from_ref(&datasets[i]),
                 &params,
                 a.q_av_weight,
                 &settings,
                 per,
                 |_, _| {},
-            )
+            );
+            progress.inc();
+            r
         });
+        progress.finish();
         let mut reports = Vec::with_capacity(n);
         for (r, d) in results.into_iter().zip(&datasets) {
             reports.push(r.with_context(|| format!("fitting {}", d.label))?);
@@ -279,6 +292,12 @@ pub fn run(a: FitArgs) -> Result<u8> {
         }
         return Ok(0);
     }
+    let progress = Progress::start(
+        mode,
+        "fit",
+        Some(a.max_evaluations as u64),
+        "evaluations at most",
+    );
     let report = fit_joint(
         &datasets,
         &params,
@@ -286,14 +305,8 @@ pub fn run(a: FitArgs) -> Result<u8> {
         &settings,
         threads,
         |n, best| {
-            if !a.quiet {
-                eprint!(
-                    "\revaluation {n:4} of at most {} | best objective {best:.6} (µL/s)² | {:.1} s   ",
-                    a.max_evaluations,
-                    started.elapsed().as_secs_f64()
-                );
-                let _ = std::io::stderr().flush();
-            }
+            progress.set_position(n as u64);
+            progress.set_message(format!("best objective {best:.6} (µL/s)²"));
         },
     )
     .with_context(|| {
@@ -306,9 +319,7 @@ pub fn run(a: FitArgs) -> Result<u8> {
                 .join(", ")
         )
     })?;
-    if !a.quiet {
-        eprintln!();
-    }
+    progress.finish();
     if let Some(out) = &a.output {
         let pump = fitted_pump(&datasets[0].cfg.pump, &report);
         let mut header = vec![format!(

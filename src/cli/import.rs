@@ -2,6 +2,7 @@
 //! --output OUT.mcap`: an oscilloscope capture (Tektronix MSO/DPO CSV, or plain CSV) as a
 //! recording for `replay`, `fit` and `plot`.
 
+use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_analysis::import::import;
@@ -68,10 +69,32 @@ pub struct ImportArgs {
     /// Print the import's report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// No progress (on a terminal a spinner, otherwise a line every 5 s).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 /// Runs `pumpbench import`.
 pub fn run(a: ImportArgs) -> Result<u8> {
+    crate::cli::usage::usage(check(&a))?;
+    import_capture(&a)
+}
+
+/// The flags and paths, before anything is read.
+fn check(a: &ImportArgs) -> Result<()> {
+    if let Some(se) = a.q_av_stderr_ul_s {
+        if !(se > 0.0 && se <= 1e6) {
+            bail!("--q-av-stderr-ul-s = {se} is out of range; allowed (0, 1e6]");
+        }
+    }
+    if let Some(q) = a.q_av_ul_s {
+        if !(q > 0.0 && q <= 1e6) {
+            bail!("--q-av-ul-s = {q} is out of range; allowed (0, 1e6]");
+        }
+    }
+    if a.q_av_ul_s.is_none() && a.balance.is_none() {
+        bail!("give the average flow: --q-av-ul-s Q or --balance FILE");
+    }
     if !a.file.exists() {
         bail!("{}: no such file", a.file.display());
     }
@@ -106,6 +129,10 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             a.output.display()
         );
     }
+    Ok(())
+}
+
+fn import_capture(a: &ImportArgs) -> Result<u8> {
     // The capture is read whole: its size is checked against that memory budget first.
     const MAX_CAPTURE_BYTES: u64 = 2 << 30;
     let size = std::fs::metadata(&a.file)
@@ -166,7 +193,15 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         freq_hz: a.freq_hz,
         q_av,
     };
-    let imp = import(&cap, &spec).with_context(|| format!("importing {}", a.file.display()))?;
+    let progress = Progress::start(
+        Mode::detect(a.quiet),
+        &format!("import {}", a.file.display()),
+        None,
+        "",
+    );
+    let imp = import(&cap, &spec).with_context(|| format!("importing {}", a.file.display()));
+    progress.finish();
+    let imp = imp?;
     let mut rc = BTreeMap::new();
     rc.insert("imported_from".to_string(), a.file.display().to_string());
     rc.insert(

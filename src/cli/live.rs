@@ -24,27 +24,76 @@ pub const RATE_RANGE_HZ: (f64, f64) = (1.0, 100.0);
 /// `--live-window-s`'s range, s.
 pub const WINDOW_RANGE_S: (f64, f64) = (1.0, 600.0);
 
+/// The heading of the live view's flags in `--help`.
+pub const HEADING_LIVE: &str = "Live view";
+
 /// The live view's flags.
 #[derive(Debug, Clone, Args)]
 pub struct LiveArgs {
     /// Serve a live page at ADDR (default 127.0.0.1:8787; port 0 picks a free one); the
     /// URL is printed at start.
-    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_LIVE_ADDR)]
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_LIVE_ADDR, help_heading = HEADING_LIVE)]
     pub live: Option<String>,
     /// With --live (run only): the page gets Stop, Vent and "add a note"; every request
     /// needs the token printed at start.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_LIVE)]
     pub live_control: bool,
     /// With --live: rows per second sent to the page, Hz, [1, 100].
-    #[arg(long, default_value_t = 20.0)]
+    #[arg(long, default_value_t = 20.0, help_heading = HEADING_LIVE)]
     pub live_rate_hz: f64,
     /// With --live: the scrolling window, s, [1, 600].
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, help_heading = HEADING_LIVE)]
     pub live_window_s: f64,
     /// Publish the run's topics on a Foxglove WebSocket at ADDR (default 127.0.0.1:8765),
     /// for Foxglove and Lichtblick.
-    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_FOXGLOVE_ADDR)]
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_FOXGLOVE_ADDR, help_heading = HEADING_LIVE)]
     pub foxglove: Option<String>,
+}
+
+/// `replay --live`'s flags: the page only (a replay has no unit to stop, and Foxglove opens
+/// a recording directly).
+#[derive(Debug, Clone, Args)]
+pub struct ReplayLiveArgs {
+    /// Play the recording on a live page at ADDR (default 127.0.0.1:8787; port 0 picks a
+    /// free one): pause, speed, seek; the URL is printed at start.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_LIVE_ADDR, help_heading = HEADING_LIVE)]
+    pub live: Option<String>,
+    /// With --live: rows per second sent to the page, Hz, [1, 100].
+    #[arg(long, default_value_t = 20.0, help_heading = HEADING_LIVE)]
+    pub live_rate_hz: f64,
+    /// With --live: the scrolling window, s, [1, 600].
+    #[arg(long, default_value_t = 30.0, help_heading = HEADING_LIVE)]
+    pub live_window_s: f64,
+}
+
+impl ReplayLiveArgs {
+    /// The same settings as `run`'s flags.
+    pub fn as_live_args(&self) -> LiveArgs {
+        LiveArgs {
+            live: self.live.clone(),
+            live_control: false,
+            live_rate_hz: self.live_rate_hz,
+            live_window_s: self.live_window_s,
+            foxglove: None,
+        }
+    }
+}
+
+/// Checks the live flags of `run` before anything is opened (`steps` and `freq_hz` are
+/// the run's).
+pub fn check(a: &LiveArgs, steps: usize, freq_hz: f64) -> Result<()> {
+    if a.live.is_none() && a.live_control {
+        bail!("--live-control goes with --live [ADDR]");
+    }
+    view_settings(a, steps, freq_hz)?;
+    for (flag, text) in [("--live", &a.live), ("--foxglove", &a.foxglove)] {
+        if let Some(t) = text {
+            t.trim().parse::<SocketAddr>().with_context(|| {
+                format!("{flag} {t}: expected IP:PORT, e.g. 127.0.0.1:8787 (port 0 to 65535)")
+            })?;
+        }
+    }
+    Ok(())
 }
 
 /// Parses an address flag.
@@ -159,18 +208,14 @@ pub fn start_for_run(
 }
 
 /// `replay FILE --live`: serves the recording on the page until Ctrl-C.
-pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
-    if a.live_control {
-        bail!("--live-control is for `run`: a replay has no unit to stop");
-    }
-    if a.foxglove.is_some() {
-        bail!("--foxglove is for `run`; open a recording in Foxglove or Lichtblick directly (File → Open)");
-    }
+pub fn replay_live(file: &std::path::Path, a: &ReplayLiveArgs) -> Result<u8> {
+    let a = a.as_live_args();
     let Some(text) = &a.live else {
         bail!("replay: --live [ADDR] missing");
     };
-    let addr = parse_addr("--live", text)?;
-    let view = view_settings(a, 6, 1.0)?;
+    let (addr, view) = crate::cli::usage::usage(
+        parse_addr("--live", text).and_then(|addr| Ok((addr, view_settings(&a, 6, 1.0)?))),
+    )?;
     let stop = CancellationToken::new();
     let _signal = crate::cli::run::listen_for_signals(stop.clone());
     pumpbench_runtime::live::player::serve_replay(

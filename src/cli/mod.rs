@@ -22,6 +22,7 @@ macro_rules! out {
     }};
 }
 
+pub mod completions;
 pub mod conformance;
 #[cfg(test)]
 mod disk_space_tests;
@@ -34,11 +35,13 @@ pub mod paths;
 pub mod plot;
 pub mod plot_cmd;
 pub mod ports;
+pub mod progress;
 pub mod replay;
 pub mod run;
 pub mod run_long;
 pub mod sim_unit;
 pub mod status;
+pub mod usage;
 pub mod young;
 
 use clap::{Parser, Subcommand};
@@ -48,7 +51,7 @@ use clap::{Parser, Subcommand};
 #[command(name = "pumpbench", version, about)]
 pub struct Cli {
     /// More diagnostics on stderr (-v: debug, -vv: trace); `RUST_LOG` overrides.
-    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    #[arg(short, long, action = clap::ArgAction::Count, global = true, help_heading = HEADING_OUTPUT)]
     pub verbose: u8,
     /// The subcommand.
     #[command(subcommand)]
@@ -72,7 +75,7 @@ pub enum Command {
     Export(export::ExportArgs),
     /// Turn an oscilloscope capture (Tektronix CSV or plain CSV) into a recording.
     Import(Box<import::ImportArgs>),
-    /// Draw the measured cycle against the model's, or Q_av against f and p0 (--qav).
+    /// Draw the measured cycle against the model's, Q_av against f and p0 (--qav), or Q_av per cycle against run time (--trend).
     Plot(plot_cmd::PlotArgs),
     /// Serve the simulated control unit on a pseudo-terminal or a CAN interface.
     SimUnit(sim_unit::SimUnitArgs),
@@ -80,6 +83,27 @@ pub enum Command {
     Conformance(conformance::ConformanceArgs),
     /// List serial ports (for --serial PORT[@BAUD] or --can slcan:PORT[@BAUD]).
     Ports(ports::PortsArgs),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    Completions(completions::CompletionsArgs),
+    /// Print the man page (roff), or write one per command into a folder (--output DIR).
+    Man(completions::ManArgs),
+}
+
+/// The heading of the output flags (`--json`, `--quiet`, `-v`, …) in every command's help.
+pub const HEADING_OUTPUT: &str = "Output";
+
+/// The command line as clap sees it: the derived [`Cli`] with the help of the flags that
+/// `run` shares with `model` adjusted to `run` (their heading, and no mention of `--sweep`).
+pub fn command() -> clap::Command {
+    use clap::CommandFactory;
+    Cli::command().mut_subcommand("run", run::adjust_help)
+}
+
+/// Parses the process's arguments (clap's refusals exit with code 2).
+pub fn parse() -> Cli {
+    use clap::FromArgMatches;
+    let matches = command().get_matches();
+    Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit())
 }
 
 /// Installs the diagnostics subscriber: warnings by default, `-v` debug, `-vv` trace;
@@ -115,5 +139,7 @@ pub fn run(cli: Cli) -> anyhow::Result<u8> {
         Command::SimUnit(a) => sim_unit::run(a).map(|()| 0),
         Command::Conformance(a) => conformance::run(a),
         Command::Ports(a) => ports::run(a).map(|()| 0),
+        Command::Completions(a) => completions::completions(&a).map(|()| 0),
+        Command::Man(a) => completions::man(&a).map(|()| 0),
     }
 }

@@ -1,5 +1,7 @@
 //! `pumpbench model`: the paper's model at the design stage.
 
+use crate::cli::progress::{Mode, Progress};
+use crate::cli::usage::usage;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_model::constants::M3_PER_UL;
@@ -21,56 +23,64 @@ use pumpbench_model::summary::ModelSummary;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use crate::cli::run::HEADING_PUMP;
+use crate::cli::HEADING_OUTPUT;
+
+/// `model --help`'s heading of what is evaluated.
+const HEADING_EVAL: &str = "Evaluation";
+
 /// Pump, drive and model parameters shared by `model` and `run`.
 #[derive(Debug, Args)]
 pub struct PumpArgs {
-    /// Pump preset (paper §2); a --config file may start from another.
-    #[arg(long)]
+    /// Pump preset (paper §2); a --config file may start from another [default: I].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub pump: Option<Preset>,
-    /// Supply pressure p0, kPa (a comma-separated list with --sweep).
-    #[arg(long, value_delimiter = ',')]
+    /// Supply pressure p0, kPa (a comma-separated list with --sweep) [default: 30, or the
+    /// --config file's p0_kpa].
+    #[arg(long, value_delimiter = ',', help_heading = HEADING_PUMP)]
     pub p0_kpa: Vec<f64>,
-    /// Step rate f, Hz: one step lasts 1/f, a cycle 6/f (a list with --sweep).
-    #[arg(long, value_delimiter = ',')]
+    /// Step rate f, Hz: one step lasts 1/f, a cycle 6/f (a list with --sweep) [default: 3,
+    /// or the --config file's freq_hz].
+    #[arg(long, value_delimiter = ',', help_heading = HEADING_PUMP)]
     pub freq_hz: Vec<f64>,
-    /// Modes in the eigen-expansion (1..=12).
-    #[arg(long)]
+    /// Modes in the eigen-expansion (1..=12) [default: 4].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub modes: Option<usize>,
     /// TOML file with pump, material, pneumatics, sequence and model keys.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub config: Option<PathBuf>,
-    /// Young modulus E, kPa.
-    #[arg(long)]
+    /// Young modulus E, kPa [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub e_kpa: Option<f64>,
-    /// PDMS viscosity η, kPa·s (0 = Hookean).
-    #[arg(long)]
+    /// PDMS viscosity η, kPa·s (0 = Hookean) [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub eta_kpa_s: Option<f64>,
-    /// Poisson ratio ν.
-    #[arg(long)]
+    /// Poisson ratio ν [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub nu: Option<f64>,
-    /// PDMS density ρ, kg/m³.
-    #[arg(long)]
+    /// PDMS density ρ, kg/m³ [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub rho_kg_m3: Option<f64>,
-    /// Hydrodynamic resistance at the chamber, Pa·s/mm³.
-    #[arg(long)]
+    /// Hydrodynamic resistance at the chamber, Pa·s/mm³ [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub r_hyd_chamber_pa_s_per_mm3: Option<f64>,
-    /// Hydrodynamic resistance at each valve, Pa·s/mm³.
-    #[arg(long)]
+    /// Hydrodynamic resistance at each valve, Pa·s/mm³ [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub r_hyd_valve_pa_s_per_mm3: Option<f64>,
-    /// Throttle orifice cross-section S̃, mm².
-    #[arg(long)]
+    /// Throttle orifice cross-section S̃, mm² [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub throttle_area_mm2: Option<f64>,
-    /// Channel height z0, µm.
-    #[arg(long)]
+    /// Channel height z0, µm [default: the preset's].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub channel_height_um: Option<f64>,
-    /// L_n: `projection` (consistent, default) or `paper` (as printed).
-    #[arg(long, value_parser = parse_ln)]
+    /// L_n: `projection` (consistent) or `paper` (as printed) [default: projection].
+    #[arg(long, value_parser = parse_ln, help_heading = HEADING_PUMP)]
     pub ln: Option<LoadCoefficient>,
-    /// Flow integral: `projected` (default) or `surface` (paper's surface element).
-    #[arg(long)]
+    /// Flow integral: `projected` or `surface` (paper's surface element) [default: projected].
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub flow_area: Option<FlowArea>,
     /// Add 1/(1 − ν²) to the viscous term like D carries.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_PUMP)]
     pub viscous_poisson: bool,
 }
 
@@ -81,29 +91,33 @@ pub struct ModelArgs {
     #[command(flatten)]
     pub p: PumpArgs,
     /// Steady cycles to evaluate.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, help_heading = HEADING_EVAL)]
     pub cycles: usize,
     /// Cycles run and discarded after the warm-up period.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, help_heading = HEADING_EVAL)]
     pub settle_cycles: usize,
     /// Output step, ms.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, help_heading = HEADING_EVAL)]
     pub dt_ms: f64,
     /// Print one JSON object instead of the summary.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_OUTPUT)]
     pub json: bool,
     /// Write the waveforms over the evaluated cycles (or the sweep table) as CSV.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_OUTPUT)]
     pub csv: Option<PathBuf>,
     /// Draw p(t) and Q(t) over the evaluated cycles (.svg or .png).
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_OUTPUT)]
     pub plot: Option<PathBuf>,
-    /// Sweep one parameter: `freq-hz=START:STOP:STEP` or `p0-kpa=START:STOP:STEP`.
-    #[arg(long)]
+    /// Sweep one parameter: `freq-hz=START:STOP:STEP` or `p0-kpa=START:STOP:STEP`; the
+    /// table goes to --csv FILE, or to stdout without --csv.
+    #[arg(long, help_heading = HEADING_EVAL)]
     pub sweep: Option<String>,
     /// Replace an existing --csv or --plot file.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_OUTPUT)]
     pub overwrite: bool,
+    /// No progress for a sweep or a long run (on a terminal a bar, otherwise a line every 5 s).
+    #[arg(long, help_heading = HEADING_OUTPUT)]
+    pub quiet: bool,
 }
 
 fn parse_ln(s: &str) -> Result<LoadCoefficient, String> {
@@ -202,6 +216,21 @@ pub fn build_config(a: &PumpArgs) -> Result<ModelConfig> {
 
 /// Runs `pumpbench model`.
 pub fn run(a: ModelArgs) -> Result<()> {
+    let cfg = usage(check(&a))?;
+    let settings = SimSettings {
+        cycles: a.cycles,
+        settle_cycles: a.settle_cycles,
+        dt_s: a.dt_ms * 1e-3,
+    };
+    if let Some(spec) = &a.sweep {
+        return run_sweep(&a, &cfg, &settings, spec);
+    }
+    let drive = usage(single_drive(&a, &cfg, &settings))?;
+    run_one(&a, &cfg, &settings, &drive)
+}
+
+/// The paths and the configuration, before anything is computed or opened.
+fn check(a: &ModelArgs) -> Result<ModelConfig> {
     let outputs = [("--csv", a.csv.as_deref()), ("--plot", a.plot.as_deref())];
     let inputs: Vec<(&str, &Path)> =
         a.p.config
@@ -217,15 +246,11 @@ pub fn run(a: ModelArgs) -> Result<()> {
             );
         }
     }
-    let cfg = build_config(&a.p)?;
-    let settings = SimSettings {
-        cycles: a.cycles,
-        settle_cycles: a.settle_cycles,
-        dt_s: a.dt_ms * 1e-3,
-    };
-    if let Some(spec) = &a.sweep {
-        return run_sweep(&a, &cfg, &settings, spec);
-    }
+    build_config(&a.p)
+}
+
+/// The one drive of a run without `--sweep`, checked with the settings.
+fn single_drive(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings) -> Result<Drive> {
     if a.p.p0_kpa.len() > 1 || a.p.freq_hz.len() > 1 {
         bail!("--p0-kpa and --freq-hz take one value each unless --sweep is given");
     }
@@ -243,7 +268,34 @@ pub fn run(a: ModelArgs) -> Result<()> {
     };
     // Ranges and budgets before any file is created.
     settings.validate(&drive, a.plot.as_ref().map(|_| 1.0))?;
+    Ok(drive)
+}
+
+/// Model steps (of at most 1 ms) above which `model` shows its progress.
+const LONG_MODEL_STEPS: f64 = 1e7;
+
+/// The progress of a model run long enough to need one: cycles done of those simulated
+/// after the warm-up.
+fn model_progress(
+    quiet: bool,
+    settings: &SimSettings,
+    drive: &Drive,
+) -> Option<(Progress, f64, f64)> {
+    let n = drive.sequence.len() as f64;
+    let cycle_s = n / drive.freq_hz;
+    let cycles = (1 + settings.settle_cycles + settings.cycles) as f64;
+    let step_s = settings.dt_s / (settings.dt_s / 1e-3).ceil();
+    if cycles * cycle_s / step_s < LONG_MODEL_STEPS {
+        return None;
+    }
+    let total = (settings.settle_cycles + settings.cycles) as u64;
+    let p = Progress::start(Mode::detect(quiet), "model", Some(total), "cycles");
+    Some((p, cycle_s, cycle_s))
+}
+
+fn run_one(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, drive: &Drive) -> Result<()> {
     if a.plot.is_none() {
+        let progress = model_progress(a.quiet, settings, drive);
         // No plot: the waveforms stream (to --csv, if given) and are not kept, so memory
         // does not grow with --cycles.
         let mut csv = match &a.csv {
@@ -256,6 +308,9 @@ pub fn run(a: ModelArgs) -> Result<()> {
         };
         let mut failed: Option<std::io::Error> = None;
         let result = simulate_streaming(&cfg.pump, &drive, &cfg.options, &settings, |s| {
+            if let Some((p, warm_s, cycle_s)) = &progress {
+                p.set_position(((s.t_s - warm_s) / cycle_s).max(0.0) as u64);
+            }
             if let (Some((w, _)), None) = (csv.as_mut(), failed.as_ref()) {
                 if let Err(e) = write_waveform_row(w, s) {
                     failed = Some(e);
@@ -268,6 +323,9 @@ pub fn run(a: ModelArgs) -> Result<()> {
             }
             w.commit()
                 .with_context(|| format!("writing {}", path.display()))?;
+        }
+        if let Some((p, _, _)) = progress {
+            p.finish();
         }
         let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
         let mut out = std::io::stdout().lock();
@@ -435,6 +493,36 @@ fn parse_sweep(spec: &str) -> Result<(String, Vec<f64>)> {
 }
 
 fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &str) -> Result<()> {
+    let points = usage(sweep_points(a, cfg, settings, spec))?;
+    let progress = Progress::start(
+        Mode::detect(a.quiet),
+        "sweep",
+        Some(points.len() as u64),
+        "points",
+    );
+    let mut rows = Vec::with_capacity(points.len());
+    for &(p0_kpa, freq_hz) in &points {
+        let drive = Drive {
+            p0_pa: p0_kpa * PA_PER_KPA,
+            freq_hz,
+            sequence: cfg.sequence.clone(),
+        };
+        let r = simulate_streaming(&cfg.pump, &drive, &cfg.options, settings, |_| {})?;
+        let s = ModelSummary::new(&cfg.pump, &drive, &cfg.options, settings, &r);
+        rows.push((p0_kpa, freq_hz, s));
+        progress.inc();
+    }
+    progress.finish();
+    write_sweep(a, cfg, &rows)
+}
+
+/// The sweep's points, every one checked before the first is computed.
+fn sweep_points(
+    a: &ModelArgs,
+    cfg: &ModelConfig,
+    settings: &SimSettings,
+    spec: &str,
+) -> Result<Vec<(f64, f64)>> {
     let (name, values) = parse_sweep(spec)?;
     if a.plot.is_some() {
         bail!("--plot draws one run's waveforms and does not go with --sweep; write the sweep with --csv FILE (or --json) instead");
@@ -483,26 +571,19 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
             .validate(&drive, None)
             .with_context(|| format!("--sweep point p0 = {p0_kpa} kPa, f = {freq_hz} Hz"))?;
     }
-    let mut rows = Vec::with_capacity(points.len());
-    for (i, &(p0_kpa, freq_hz)) in points.iter().enumerate() {
-        eprint!("\rsweep point {}/{}", i + 1, points.len());
-        let drive = Drive {
-            p0_pa: p0_kpa * PA_PER_KPA,
-            freq_hz,
-            sequence: cfg.sequence.clone(),
-        };
-        let r = simulate_streaming(&cfg.pump, &drive, &cfg.options, settings, |_| {})?;
-        let s = ModelSummary::new(&cfg.pump, &drive, &cfg.options, settings, &r);
-        rows.push((p0_kpa, freq_hz, s));
-    }
-    eprintln!();
+    Ok(points)
+}
+
+/// The sweep's table: to `--csv` (then the readable table is not printed), as JSON with
+/// `--json`, else the readable table on stdout.
+fn write_sweep(a: &ModelArgs, cfg: &ModelConfig, rows: &[(f64, f64, ModelSummary)]) -> Result<()> {
     if let Some(path) = &a.csv {
         let mut w = pumpbench_record::output::AtomicFile::create(path, true)?;
         writeln!(
             w,
             "p0_kpa,freq_hz,q_av_ul_s,q_out_peak_ul_s,q_out_min_ul_s,stroke_nl"
         )?;
-        for (p, f, s) in &rows {
+        for (p, f, s) in rows {
             writeln!(
                 w,
                 "{p},{f},{},{},{},{}",
@@ -516,6 +597,14 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
         let v: Vec<_> = rows.iter().map(|(p, f, s)| serde_json::json!({"p0_kpa": p, "freq_hz": f, "q_av_ul_s": s.q_av_ul_s, "q_out_peak_ul_s": s.q_out_peak_ul_s, "q_out_min_ul_s": s.q_out_min_ul_s, "stroke_nl": s.stroke_nl})).collect();
         serde_json::to_writer(&mut out, &v)?;
         writeln!(out)?;
+    } else if let Some(path) = &a.csv {
+        writeln!(
+            out,
+            "pump {}: {} points → {}",
+            cfg.pump.name,
+            rows.len(),
+            path.display()
+        )?;
     } else {
         writeln!(out, "pump {}: Q_av (µL/s)", cfg.pump.name)?;
         writeln!(
@@ -523,7 +612,7 @@ fn run_sweep(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, spec: &st
             "{:>10} {:>10} {:>12} {:>14} {:>12}",
             "p0_kpa", "freq_hz", "q_av_ul_s", "q_out_peak_ul_s", "stroke_nl"
         )?;
-        for (p, f, s) in &rows {
+        for (p, f, s) in rows {
             writeln!(
                 out,
                 "{p:>10} {f:>10} {:>12.4} {:>14.4} {:>12.2}",

@@ -54,17 +54,39 @@ pub struct PlotArgs {
     pub overwrite: bool,
 }
 
-/// Runs `pumpbench plot`.
-pub fn run(a: PlotArgs) -> Result<u8> {
-    {
-        let mut inputs: Vec<(&str, &std::path::Path)> =
-            a.files.iter().map(|f| ("FILES", f.as_path())).collect();
-        if let Some(f) = &a.fit {
-            inputs.push(("--fit", f.as_path()));
-        }
-        crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+/// The flags and paths, before anything is read: the recordings.
+fn check(a: &PlotArgs) -> Result<Vec<PathBuf>> {
+    let mut inputs: Vec<(&str, &std::path::Path)> =
+        a.files.iter().map(|f| ("FILES", f.as_path())).collect();
+    if let Some(f) = &a.fit {
+        inputs.push(("--fit", f.as_path()));
+    }
+    crate::cli::paths::refuse_clashes(&inputs, &[("--output", Some(a.output.as_path()))])?;
+    if a.output.exists() && !a.overwrite {
+        bail!(
+            "--output {} already exists (give --overwrite to replace it)",
+            a.output.display()
+        );
+    }
+    if a.trend && !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
+        bail!(
+            "--window-s {} is out of range; allowed [1, 86400] s",
+            a.window_s
+        );
     }
     let files = crate::cli::fit::expand_recordings(&a.files)?;
+    if !a.qav && !a.trend && files.len() != 1 {
+        bail!(
+            "plot draws the cycle of one recording ({} given); --qav draws several",
+            files.len()
+        );
+    }
+    Ok(files)
+}
+
+/// Runs `pumpbench plot`.
+pub fn run(a: PlotArgs) -> Result<u8> {
+    let files = crate::cli::usage::usage(check(&a))?;
     if a.trend {
         return trend(&a, &files);
     }

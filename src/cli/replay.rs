@@ -2,6 +2,7 @@
 //! raw samples, step events and balance readings, reports the same summary as `run`, and
 //! checks the recomputed channels against the recorded ones.
 
+use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Result};
 use clap::Args;
 use pumpbench_analysis::replay::replay_files;
@@ -27,49 +28,29 @@ pub struct ReplayArgs {
     /// Replace --output or --csv if it exists.
     #[arg(long)]
     pub overwrite: bool,
+    /// No progress (on a terminal a spinner, otherwise a line every 5 s).
+    #[arg(long)]
+    pub quiet: bool,
     /// Play the recording on the live page (`--live [ADDR]`; pause, speed, seek).
     #[command(flatten)]
-    pub live: crate::cli::live::LiveArgs,
+    pub live: crate::cli::live::ReplayLiveArgs,
 }
 
 /// Runs `pumpbench replay`.
 pub fn run(a: ReplayArgs) -> Result<u8> {
-    let files = crate::cli::fit::expand_recordings(&a.files)?;
-    let runs = pumpbench_record::inputs::group_runs(&files);
-    let [files] = runs.as_slice() else {
-        bail!(
-            "{} runs given ({}): replay takes one run, a file or the parts of one split recording",
-            runs.len(),
-            runs.iter()
-                .map(|r| r[0].display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-    };
-    let outputs = [
-        ("--output", a.output.as_deref()),
-        ("--csv", a.csv.as_deref()),
-    ];
-    let inputs: Vec<(&str, &Path)> = files.iter().map(|f| ("FILE", f.as_path())).collect();
-    crate::cli::paths::refuse_clashes(&inputs, &outputs)?;
-    for (flag, path) in outputs {
-        if let Some(p) = path.filter(|p| p.exists() && !a.overwrite) {
-            bail!(
-                "{flag} {} already exists (give --overwrite to replace it)",
-                p.display()
-            );
-        }
+    let files = crate::cli::usage::usage(check(&a))?;
+    if a.live.live.is_some() {
+        return crate::cli::live::replay_live(&files[0], &a.live);
     }
-    if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
-        let [file] = files.as_slice() else {
-            bail!(
-                "--live and --foxglove replay one file; {} were given",
-                files.len()
-            );
-        };
-        return crate::cli::live::replay_live(file, &a.live);
-    }
-    let (report, q, model) = replay_files(files, a.output.as_deref())?;
+    let progress = Progress::start(
+        Mode::detect(a.quiet),
+        &format!("replay {}", files[0].display()),
+        None,
+        "",
+    );
+    let replayed = replay_files(&files, a.output.as_deref());
+    progress.finish();
+    let (report, q, model) = replayed?;
     for w in &report.warnings {
         eprintln!("warning: {w}");
     }
@@ -102,4 +83,38 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         }
     }
     Ok(0)
+}
+
+/// The flags and paths, before anything is read: the files of one run.
+fn check(a: &ReplayArgs) -> Result<Vec<PathBuf>> {
+    let files = crate::cli::fit::expand_recordings(&a.files)?;
+    let runs = pumpbench_record::inputs::group_runs(&files);
+    let [files] = runs.as_slice() else {
+        bail!(
+            "{} runs given ({}): replay takes one run, a file or the parts of one split recording",
+            runs.len(),
+            runs.iter()
+                .map(|r| r[0].display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    };
+    let outputs = [
+        ("--output", a.output.as_deref()),
+        ("--csv", a.csv.as_deref()),
+    ];
+    let inputs: Vec<(&str, &Path)> = files.iter().map(|f| ("FILE", f.as_path())).collect();
+    crate::cli::paths::refuse_clashes(&inputs, &outputs)?;
+    for (flag, path) in outputs {
+        if let Some(p) = path.filter(|p| p.exists() && !a.overwrite) {
+            bail!(
+                "{flag} {} already exists (give --overwrite to replace it)",
+                p.display()
+            );
+        }
+    }
+    if a.live.live.is_some() && files.len() != 1 {
+        bail!("--live replays one file; {} were given", files.len());
+    }
+    Ok(files.clone())
 }

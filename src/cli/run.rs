@@ -9,6 +9,8 @@
 use crate::cli::model::build_config;
 use crate::cli::model::PumpArgs;
 use crate::cli::status::StatusLine;
+use crate::cli::usage::usage;
+use crate::cli::usage::{EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, EXIT_TERMINATED};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
@@ -51,6 +53,56 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 
+/// `run --help`'s headings.
+const HEADING_UNIT: &str = "The unit and the link";
+/// The pump and the drive (the flags `run` shares with `model`).
+pub const HEADING_PUMP: &str = "The pump, the drive and the model";
+const HEADING_ACQ: &str = "Acquisition and calibration";
+const HEADING_SIM: &str = "The simulated unit (with --sim)";
+const HEADING_REC: &str = "Recording";
+const HEADING_OUT: &str = crate::cli::HEADING_OUTPUT;
+
+/// `run --help` for the flags `run` shares with `model`: the material and geometry flags
+/// describe the simulated pump's truth (a heading of their own), and `run` takes one p0
+/// and one f (no `--sweep`).
+pub fn adjust_help(cmd: clap::Command) -> clap::Command {
+    let truth = [
+        ("e_kpa", "Young modulus E, kPa"),
+        ("eta_kpa_s", "PDMS viscosity η, kPa·s (0 = Hookean)"),
+        ("nu", "Poisson ratio ν"),
+        ("rho_kg_m3", "PDMS density ρ, kg/m³"),
+        (
+            "r_hyd_chamber_pa_s_per_mm3",
+            "hydrodynamic resistance at the chamber, Pa·s/mm³",
+        ),
+        (
+            "r_hyd_valve_pa_s_per_mm3",
+            "hydrodynamic resistance at each valve, Pa·s/mm³",
+        ),
+        ("throttle_area_mm2", "throttle orifice cross-section S̃, mm²"),
+        ("channel_height_um", "channel height z0, µm"),
+    ];
+    let mut cmd = cmd
+        .mut_arg("p0_kpa", |a| {
+            a.help("Supply pressure p0, kPa [default: 30, or the --config file's p0_kpa]")
+                .long_help(None)
+        })
+        .mut_arg("freq_hz", |a| {
+            a.help("Step rate f, Hz: one step lasts 1/f, a cycle 6/f [default: 3, or the --config file's freq_hz]")
+                .long_help(None)
+        });
+    for (id, what) in truth {
+        cmd = cmd.mut_arg(id, |a| {
+            a.help(format!(
+                "The simulated pump's true {what}; the live model keeps the nominal pump [default: the preset's]"
+            ))
+            .long_help(None)
+            .help_heading(HEADING_SIM)
+        });
+    }
+    cmd
+}
+
 /// `--sim-clock`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum)]
 pub enum SimClock {
@@ -66,28 +118,32 @@ pub enum SimClock {
 #[command(group(clap::ArgGroup::new("link").required(true).args(["sim", "serial", "can"])))]
 pub struct RunArgs {
     /// Use the built-in simulated unit (in memory).
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_UNIT)]
     pub sim: bool,
     /// Serial port of a real unit, `PORT[@BAUD]` (default 921600 baud).
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_UNIT)]
     pub serial: Option<String>,
     /// CAN interface of a real unit, `IFACE` or `slcan:PORT[@BAUD]`.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_UNIT)]
     pub can: Option<String>,
+    // The order of the fields is the order of the headings in `run --help`.
+    /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
+    #[command(flatten, next_help_heading = HEADING_PUMP)]
+    pub model: PumpArgs,
     /// Run length after the warm-up edge, seconds (`30`, `30s`, `2min`, `24h`); default: until Ctrl-C.
-    #[arg(long, value_parser = parse_duration)]
+    #[arg(long, value_parser = parse_duration, help_heading = HEADING_ACQ)]
     pub duration: Option<Duration>,
     /// MCAP file to write (default: a timestamped name under ./recordings-out/).
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_REC)]
     pub output: Option<PathBuf>,
     /// Overwrite the output file if it exists.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_REC)]
     pub overwrite: bool,
     /// Q_av measured by hand, µL/s (instead of the balance).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, help_heading = HEADING_UNIT)]
     pub q_av_ul_s: Option<f64>,
     /// Sample rate of the unit's ADC, Hz.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, help_heading = HEADING_ACQ)]
     pub sample_rate_hz: u32,
     /// Resolution of the unit's ADC counts, bits (8–16): the unit must report the same in
     /// its HelloReply, or the run is refused. With --sim, the simulated unit's ADC too.
@@ -95,8 +151,7 @@ pub struct RunArgs {
         long,
         default_value_t = 12,
         value_name = "BITS",
-        allow_negative_numbers = true
-    )]
+        allow_negative_numbers = true, help_heading = HEADING_ACQ)]
     pub adc_bits: i64,
     /// Full scale of the unit's ADC, V (V = counts · V_ref / (2^bits − 1)); the supply of
     /// the ratiometric sensors. Not on the wire: recorded with the run.
@@ -104,73 +159,69 @@ pub struct RunArgs {
         long,
         default_value_t = 5.0,
         value_name = "V",
-        allow_negative_numbers = true
-    )]
+        allow_negative_numbers = true, help_heading = HEADING_ACQ)]
     pub adc_vref_v: f64,
     /// Pressure limit the unit enforces, kPa.
-    #[arg(long, default_value_t = 80.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 80.0, allow_negative_numbers = true, help_heading = HEADING_PUMP)]
     pub pressure_limit_kpa: f64,
     /// With --sim: a TOML file (as for --config) with the simulated pump's true parameters.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_SIM)]
     pub truth: Option<PathBuf>,
     /// With --sim: noise on every ADC input, V (RMS) [default: 0.002].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, help_heading = HEADING_SIM)]
     pub noise_v: Option<f64>,
     /// With --sim: seed of the simulated unit's and balance's noise [default: 1].
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_SIM)]
     pub seed: Option<u64>,
     /// The k of Q = ΔP·Q_av/((1/(k·T))∫ΔP dt): the paper's open connection scheme has 2;
     /// the simulated unit's sensors see the whole outlet flow, so --sim defaults to 1.
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, help_heading = HEADING_ACQ)]
     pub mean_factor: Option<f64>,
     /// With --sim: the unit drops every N-th frame it sends (fault injection).
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_SIM)]
     pub sim_drop_every: Option<u64>,
     /// With --sim: the unit corrupts every N-th frame it sends (fault injection).
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_SIM)]
     pub sim_corrupt_every: Option<u64>,
     /// OHAUS balance on a serial port, `PORT[@BAUD]` (default 9600): Q_av from its readings.
-    #[arg(long)]
+    #[arg(long, help_heading = HEADING_UNIT)]
     pub balance: Option<String>,
-    /// After the run, draw Q(t) measured vs model and the line pressures (.svg or .png).
-    #[arg(long)]
-    pub plot: Option<PathBuf>,
-    /// Zero reading before the run (lines vented), s; 0 keeps the configured offsets.
-    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
-    pub zero_s: f64,
-    /// After losing a serial or CAN link, keep trying to reopen it (waits from 0.1 s
-    /// doubling to 2 s) for this long, s; 0 ends the run at the loss.
-    #[arg(long, default_value_t = 60.0, allow_negative_numbers = true)]
-    pub reconnect_timeout_s: f64,
-    /// No live status line.
-    #[arg(long)]
-    pub quiet: bool,
-    /// Print a JSON summary at the end.
-    #[arg(long)]
-    pub json: bool,
-    /// With --sim: `real` (default) or `virtual` (the simulated unit, the balance and the
-    /// host on a virtual clock, as fast as the CPU allows; same --seed, same data).
-    #[arg(long, value_enum, default_value_t = SimClock::Real)]
-    pub sim_clock: SimClock,
-    /// The run's start on the wall clock (RFC 3339, e.g. 2026-12-15T09:30:00Z); only with
-    /// --sim-clock virtual (default: the real start).
-    #[arg(long)]
-    pub start_time: Option<String>,
-    /// Lab metadata recorded in run_config.meta, `KEY=VALUE` (repeatable: operator,
-    /// sample, chip, …).
-    #[arg(long = "meta", value_name = "KEY=VALUE")]
-    pub meta: Vec<String>,
-    /// A note recorded in run_config.note.
-    #[arg(long)]
-    pub note: Option<String>,
-    /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
-    #[command(flatten)]
-    pub model: PumpArgs,
     /// The live view (`--live`, `--live-control`, `--foxglove`).
     #[command(flatten)]
     pub live: crate::cli::live::LiveArgs,
+    /// After the run, draw Q(t) measured vs model and the line pressures (.svg or .png).
+    #[arg(long, help_heading = HEADING_OUT)]
+    pub plot: Option<PathBuf>,
+    /// Zero reading before the run (lines vented), s; 0 keeps the configured offsets.
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true, help_heading = HEADING_ACQ)]
+    pub zero_s: f64,
+    /// After losing a serial or CAN link, keep trying to reopen it (waits from 0.1 s
+    /// doubling to 2 s) for this long, s; 0 ends the run at the loss.
+    #[arg(long, default_value_t = 60.0, allow_negative_numbers = true, help_heading = HEADING_UNIT)]
+    pub reconnect_timeout_s: f64,
+    /// No status line and no info lines (warnings and errors are still printed).
+    #[arg(long, help_heading = HEADING_OUT)]
+    pub quiet: bool,
+    /// Print a JSON summary at the end.
+    #[arg(long, help_heading = HEADING_OUT)]
+    pub json: bool,
+    /// With --sim: `real` (default) or `virtual` (the simulated unit, the balance and the
+    /// host on a virtual clock, as fast as the CPU allows; same --seed, same data).
+    #[arg(long, value_enum, default_value_t = SimClock::Real, help_heading = HEADING_SIM)]
+    pub sim_clock: SimClock,
+    /// The run's start on the wall clock (RFC 3339, e.g. 2026-12-15T09:30:00Z); only with
+    /// --sim-clock virtual (default: the real start).
+    #[arg(long, help_heading = HEADING_SIM)]
+    pub start_time: Option<String>,
+    /// Lab metadata recorded in run_config.meta, `KEY=VALUE` (repeatable: operator,
+    /// sample, chip, …).
+    #[arg(long = "meta", value_name = "KEY=VALUE", help_heading = HEADING_REC)]
+    pub meta: Vec<String>,
+    /// A note recorded in run_config.note.
+    #[arg(long, help_heading = HEADING_REC)]
+    pub note: Option<String>,
     /// Long runs: split recordings and the disk-space check.
-    #[command(flatten)]
+    #[command(flatten, next_help_heading = HEADING_REC)]
     pub long: crate::cli::run_long::LongRunArgs,
 }
 
@@ -753,21 +804,16 @@ pub(super) fn listen_for_signals(
 
 /// Runs `pumpbench run`; returns the process exit code.
 pub fn run(a: RunArgs) -> Result<u8> {
-    let plan = plan(&a)?;
+    let plan = usage(plan(&a))?;
     let output = plan.first_file();
-    crate::cli::paths::refuse_clashes(
-        &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
-        &[
-            ("--output", Some(output.as_path())),
-            ("--plot", a.plot.as_deref()),
-        ],
-    )?;
-    if let Some(p) = a.plot.as_deref().filter(|p| p.exists() && !a.overwrite) {
-        bail!(
-            "--plot {} already exists (give --overwrite to replace it)",
-            p.display()
-        );
-    }
+    usage(check_outputs(&a, &plan, &output))?;
+    crate::cli::live::check(
+        &a.live,
+        plan.core.drive.sequence.len(),
+        plan.core.drive.freq_hz,
+    )
+    .map_err(|e| anyhow::Error::new(crate::cli::usage::UsageError::from(e)))?;
+    create_output_folder(&output)?;
     let plot_events = Collected::default();
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
     if a.plot.is_some() {
@@ -824,6 +870,7 @@ pub fn run(a: RunArgs) -> Result<u8> {
             outln!("plot            {}", plot.display());
         }
     }
+    let cancelled = matches!(report.end, SessionEnd::Cancelled);
     match report.end {
         SessionEnd::Completed | SessionEnd::Cancelled => {}
         SessionEnd::LinkLost(e) => bail!(
@@ -835,11 +882,73 @@ pub fn run(a: RunArgs) -> Result<u8> {
     }
     let sig = signal.load(std::sync::atomic::Ordering::SeqCst);
     Ok(match sig {
-        2 => 130,
-        n if n > 0 => 143,
-        _ if summary.dropped > 0 || summary.gaps > 0 => 3,
-        _ if a.balance.is_some() && summary.q_av_balance_ul_s.is_none() => 3,
-        _ => 0,
+        2 => EXIT_INTERRUPTED,
+        n if n > 0 => EXIT_TERMINATED,
+        // No signal: Stop or Vent on the live page cancelled the run.
+        _ if cancelled => EXIT_INTERRUPTED,
+        _ if summary.dropped > 0 || summary.gaps > 0 => EXIT_INCOMPLETE,
+        _ if a.balance.is_some() && summary.q_av_balance_ul_s.is_none() => EXIT_INCOMPLETE,
+        _ => EXIT_OK,
+    })
+}
+
+/// The outputs, before anything is opened: not an input, not a folder, not replaced
+/// without `--overwrite`.
+fn check_outputs(a: &RunArgs, plan: &RunPlan, output: &Path) -> Result<()> {
+    crate::cli::paths::refuse_clashes(
+        &[("--truth", a.truth.as_deref().unwrap_or(Path::new("")))],
+        &[("--output", Some(output)), ("--plot", a.plot.as_deref())],
+    )?;
+    for (flag, path) in [("--output", Some(output)), ("--plot", a.plot.as_deref())] {
+        let Some(p) = path else { continue };
+        if p.is_dir() {
+            bail!(
+                "{flag} {} is a folder; give a file name in it, e.g. {}",
+                p.display(),
+                p.join(if flag == "--plot" {
+                    "plot.png"
+                } else {
+                    "run.mcap"
+                })
+                .display()
+            );
+        }
+        if p.exists() && !a.overwrite {
+            bail!(
+                "{flag} {} already exists (give --overwrite to replace it)",
+                p.display()
+            );
+        }
+    }
+    if plan.split.every_s.is_some() || plan.split.size_bytes.is_some() {
+        // The parts' names: a folder there would stop the run at the split.
+        let p0 = &plan.output;
+        if p0.is_dir() {
+            bail!(
+                "--output {} is a folder; give the split set's name in it, e.g. {}",
+                p0.display(),
+                p0.join("run.mcap").display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Creates the recording's missing folders: the first thing a run writes, so that a folder
+/// that cannot be made is said as such (not as a lack of free space where it would go).
+fn create_output_folder(output: &Path) -> Result<()> {
+    let Some(dir) = output.parent().filter(|d| !d.as_os_str().is_empty()) else {
+        return Ok(());
+    };
+    if dir.is_dir() {
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir).with_context(|| {
+        format!(
+            "--output {}: cannot create the folder {}",
+            output.display(),
+            dir.display()
+        )
     })
 }
 
@@ -949,7 +1058,7 @@ pub fn print_summary(s: &Summary) -> Result<()> {
 
 /// Writes the summary for a person.
 pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result<()> {
-    let f = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.4}"));
+    let f = |x: Option<f64>| x.map_or("—".to_string(), |v| significant(v, 4));
     writeln!(out, "recording       {}", s.output)?;
     writeln!(
         out,
@@ -960,7 +1069,8 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
         out,
         "Q_av balance    {} ± {} µL/s",
         f(s.q_av_balance_ul_s),
-        f(s.q_av_balance_stderr_ul_s)
+        s.q_av_balance_stderr_ul_s
+            .map_or("—".to_string(), |v| significant(v, 2))
     )?;
     writeln!(
         out,
@@ -984,4 +1094,47 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
         writeln!(out, "note            {note}")?;
     }
     Ok(())
+}
+
+/// `v` with `digits` significant digits (`0.6021`, `0.0000032`, `1.2e-12`): a small
+/// standard error never reads `0.0000`.
+pub fn significant(v: f64, digits: usize) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let magnitude = v.abs().log10().floor() as i64;
+    let decimals = digits as i64 - 1 - magnitude;
+    if !(-1..=9).contains(&decimals) && magnitude.abs() > 5 {
+        format!("{:.*e}", digits.saturating_sub(1), v)
+    } else {
+        format!("{:.*}", decimals.max(0) as usize, v)
+    }
+}
+
+#[cfg(test)]
+mod summary_tests {
+    use super::*;
+
+    #[test]
+    fn figures_keep_their_significant_digits() {
+        assert_eq!(significant(0.602_14, 4), "0.6021");
+        assert_eq!(significant(3.2e-6, 2), "0.0000032");
+        assert_eq!(significant(1.234e-12, 2), "1.2e-12");
+        assert_eq!(significant(12.345, 4), "12.35");
+        assert_eq!(significant(12_345.6, 4), "12346");
+        assert_eq!(significant(0.0, 4), "0");
+        let s = Summary {
+            q_av_balance_ul_s: Some(0.602_1),
+            q_av_balance_stderr_ul_s: Some(0.000_003_1),
+            ..Summary::default()
+        };
+        let mut out = Vec::new();
+        write_summary(&mut out, &s).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert!(
+            text.contains("Q_av balance    0.6021 ± 0.0000031 µL/s"),
+            "{text}"
+        );
+        assert!(!text.contains("0.0000 "), "{text}");
+    }
 }

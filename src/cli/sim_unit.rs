@@ -183,6 +183,16 @@ impl SimUnitArgs {
 
 /// Runs `pumpbench sim-unit` until Ctrl-C.
 pub fn run(a: SimUnitArgs) -> anyhow::Result<()> {
+    let unit = crate::cli::usage::usage(check(&a))?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")?;
+    runtime.block_on(serve(a, unit))
+}
+
+/// The flags, before anything is opened: the unit they describe.
+fn check(a: &SimUnitArgs) -> anyhow::Result<SimUnit> {
     let settings = a.settings()?;
     if a.can.is_some() && a.corrupt_every.is_some() {
         bail!("--corrupt-every works on --pty only (CAN frames are checked by the controller)");
@@ -190,12 +200,12 @@ pub fn run(a: SimUnitArgs) -> anyhow::Result<()> {
     if a.can.is_some() && a.deviate.contains(&Deviation::AcceptsBadCrc) {
         bail!("--deviate accepts-bad-crc works on --pty only (CAN frames are checked by the controller)");
     }
-    let unit = SimUnit::new(settings).context("building the simulated unit")?;
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("starting the tokio runtime")?;
-    runtime.block_on(serve(a, unit))
+    if let Some(iface) = &a.can {
+        iface
+            .parse::<CanSpec>()
+            .with_context(|| format!("--can {iface:?}"))?;
+    }
+    SimUnit::new(settings).context("the simulated unit's settings")
 }
 
 async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
@@ -207,12 +217,22 @@ async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
         );
     }
     let cancel = CancellationToken::new();
-    let on_ctrl_c = cancel.clone();
-    tokio::spawn(async move {
-        if tokio::signal::ctrl_c().await.is_ok() {
-            on_ctrl_c.cancel();
-        }
-    });
+    // SIGINT, SIGTERM (`kill`, systemd, `timeout`) and SIGHUP all stop the unit the same
+    // way, so that its --link is removed.
+    let on_signal = cancel.clone();
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate()).context("listening for SIGTERM")?;
+        let mut hup = signal(SignalKind::hangup()).context("listening for SIGHUP")?;
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+                _ = hup.recv() => {}
+            }
+            on_signal.cancel();
+        });
+    }
     let outcome = if let Some(iface) = &a.can {
         let spec: CanSpec = iface.parse().with_context(|| format!("--can {iface:?}"))?;
         let (tx, rx) = open_can::<UnitMsg, HostMsg>(&spec)

@@ -101,9 +101,10 @@ pub fn status_text(p: &Progress) -> String {
         (ph, _) => ph.label().to_string(),
     };
     let q = match (s.q_av_balance_ul_s, s.q_av_model_ul_s) {
-        (Some(b), Some(m)) => format!("Q_av {b:.3}/{m:.3} µL/s"),
-        (Some(b), None) => format!("Q_av {b:.3} µL/s"),
-        _ => "Q_av —".to_string(),
+        (Some(b), Some(m)) => format!("Q_av bal {b:.3} model {m:.3} µL/s"),
+        (Some(b), None) => format!("Q_av bal {b:.3} µL/s"),
+        (None, Some(m)) => format!("Q_av model {m:.3} µL/s"),
+        (None, None) => "Q_av —".to_string(),
     };
     let link = if !p.link_open {
         "link down".to_string()
@@ -198,6 +199,18 @@ mod tests {
             };
             let text = status_text(&p);
             assert!(text.chars().count() < COLUMNS, "{text}");
+            let short = status_text(&Progress {
+                summary: Summary {
+                    cycles: 12,
+                    samples: 30_000,
+                    q_av_balance_ul_s: Some(0.537),
+                    q_av_model_ul_s: Some(0.602),
+                    ..Summary::default()
+                },
+                ..p.clone()
+            });
+            assert!(short.contains("Q_av bal 0.537 model 0.602 µL/s"), "{short}");
+            assert!(short.chars().count() < COLUMNS, "{short}");
             if phase == Phase::Running {
                 assert!(text.starts_with("running 123456.7 / 604800 s"), "{text}");
             }

@@ -57,14 +57,25 @@ pub fn run(args: YoungArgs) -> anyhow::Result<()> {
     let r = args.radius_mm;
     let h = args.thickness_um;
     let nu = args.poisson;
-    check_range("--radius-mm", r, r > 0.0 && r <= 100.0, "(0, 100] mm")?;
-    check_range(
-        "--thickness-um",
-        h,
-        h > 0.0 && h <= r * 1e3,
-        "(0, radius] µm, i.e. at most --radius-mm × 1000",
+    crate::cli::usage::usage(
+        check_range("--radius-mm", r, r > 0.0 && r <= 100.0, "(0, 100] mm")
+            .and_then(|()| {
+                check_range(
+                    "--thickness-um",
+                    h,
+                    h > 0.0 && h <= r * 1e3,
+                    "(0, radius] µm, i.e. at most --radius-mm × 1000",
+                )
+            })
+            .and_then(|()| check_range("--poisson", nu, (0.0..0.5).contains(&nu), "[0, 0.5)"))
+            .and_then(|()| {
+                if args.table.is_file() {
+                    Ok(())
+                } else {
+                    bail!("--table {}: no such file", args.table.display())
+                }
+            }),
     )?;
-    check_range("--poisson", nu, (0.0..0.5).contains(&nu), "[0, 0.5)")?;
 
     let path = &args.table;
     let text = std::fs::read_to_string(path)

@@ -200,7 +200,25 @@ pub enum TableError {
         /// The cell's text.
         cell: String,
     },
+    /// A value outside what a membrane test can measure (a deflection below 1 pm or above
+    /// 10 cm, a pressure above 10 MPa): a unit or a typing error.
+    #[error("line {line}, column {column:?}: {value} is out of range; allowed {allowed}")]
+    OutOfRange {
+        /// One-based line number.
+        line: usize,
+        /// The column's header name.
+        column: String,
+        /// The value, in the column's unit.
+        value: f64,
+        /// The allowed range, in the column's unit.
+        allowed: String,
+    },
 }
+
+/// The smallest and largest |w0| a table may hold, m (0 is allowed too).
+pub const W0_RANGE_M: (f64, f64) = (1e-12, 0.1);
+/// The largest |p| a table may hold, Pa.
+pub const P_MAX_PA: f64 = 1e7;
 
 const ACCEPTED: &str =
     "one pressure column (p_kpa or p_pa) and one deflection column (w0_um, w0_mm or w0_m)";
@@ -273,8 +291,36 @@ pub fn parse_table(text: &str) -> Result<Vec<(f64, f64)>, TableError> {
                     cell: cell.to_string(),
                 })
         };
-        let p = number(p_col)? * p_factor;
-        let w0 = number(w_col)? * w_factor;
+        let (p_raw, w_raw) = (number(p_col)?, number(w_col)?);
+        let (p, w0) = (p_raw * p_factor, w_raw * w_factor);
+        let unit = |col: usize| names[col].rsplit('_').next().unwrap_or("").to_string();
+        // A bound in the column's unit, without the binary fraction's tail (1e5, not
+        // 1.0000000000000001e5).
+        let tidy = |x: f64| {
+            let v: f64 = format!("{x:.6e}").parse().unwrap_or(x);
+            format!("{v:e}")
+        };
+        if w0 != 0.0 && !(W0_RANGE_M.0..=W0_RANGE_M.1).contains(&w0.abs()) {
+            return Err(TableError::OutOfRange {
+                line,
+                column: names[w_col].clone(),
+                value: w_raw,
+                allowed: format!(
+                    "0 or |w0| in [{}, {}] {}",
+                    tidy(W0_RANGE_M.0 / w_factor),
+                    tidy(W0_RANGE_M.1 / w_factor),
+                    unit(w_col)
+                ),
+            });
+        }
+        if p.abs() > P_MAX_PA {
+            return Err(TableError::OutOfRange {
+                line,
+                column: names[p_col].clone(),
+                value: p_raw,
+                allowed: format!("|p| ≤ {} {}", tidy(P_MAX_PA / p_factor), unit(p_col)),
+            });
+        }
         points.push((p, w0));
     }
     Ok(points)
@@ -425,5 +471,23 @@ mod tests {
             parse_table("p_kpa,w0_um\n1\n"),
             Err(TableError::ShortRow { line: 2, .. })
         ));
+    }
+
+    #[test]
+    fn absurd_deflections_and_pressures_are_refused_naming_the_column() {
+        let e = parse_table("p_kpa,w0_um\n10,1e-300\n20,2\n").unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            matches!(&e, TableError::OutOfRange { line: 2, column, .. } if column == "w0_um"),
+            "{msg}"
+        );
+        assert!(
+            msg.contains("1e-300") && msg.contains("allowed 0 or |w0| in [1e-6, 1e5] um"),
+            "{msg}"
+        );
+        assert!(parse_table("p_kpa,w0_mm\n10,200\n").is_err(), "20 cm");
+        assert!(parse_table("p_kpa,w0_um\n1e5,5\n").is_err(), "100 MPa");
+        let ok = parse_table("p_kpa,w0_um\n0,0\n10,12.5\n").unwrap();
+        assert_eq!(ok.len(), 2);
     }
 }
