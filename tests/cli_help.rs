@@ -281,9 +281,9 @@ fn run_help_is_under_headings_with_defaults_and_no_stale_text() {
     let headings = [
         "The unit and the link:",
         "The pump, the drive and the model:",
-        "The simulated unit (with --sim):",
         "Acquisition and calibration:",
         "Recording:",
+        "The simulated unit (with --sim):",
         "Live view:",
         "Output:",
     ];
@@ -298,7 +298,12 @@ fn run_help_is_under_headings_with_defaults_and_no_stale_text() {
     let section = |h: &str| {
         let i = help.find(&format!("\n{h}\n")).unwrap();
         let rest = &help[i + h.len() + 2..];
-        let end = rest.find("\n\n").unwrap_or(rest.len());
+        // To the next heading (a line that does not start with a space).
+        let end = rest
+            .match_indices('\n')
+            .map(|(i, _)| i + 1)
+            .find(|&i| rest[i..].starts_with(|c: char| c.is_ascii_alphabetic()))
+            .unwrap_or(rest.len());
         rest[..end].to_string()
     };
     for (h, flags) in [
@@ -344,10 +349,18 @@ fn run_help_is_under_headings_with_defaults_and_no_stale_text() {
     let line = |flag: &str| {
         let i = help
             .find(&format!("--{flag} "))
+            .or_else(|| help.find(&format!("--{flag}\n")))
             .unwrap_or_else(|| panic!("--{flag}"));
         let rest = &help[i..];
-        // The flag's text runs to the next flag.
-        let end = rest[2..].find("\n  ").map_or(rest.len(), |e| e + 2);
+        // The flag's text runs to the next flag or heading.
+        let end = rest
+            .match_indices('\n')
+            .map(|(k, _)| k + 1)
+            .find(|&k| {
+                let l = &rest[k..];
+                l.trim_start().starts_with('-') || l.starts_with(|c: char| c.is_ascii_alphabetic())
+            })
+            .unwrap_or(rest.len());
         rest[..end].split_whitespace().collect::<Vec<_>>().join(" ")
     };
     assert!(line("pump").contains("[default: I]"), "{}", line("pump"));
@@ -442,7 +455,8 @@ fn man_pages_are_generated_for_every_command() {
         let page = std::fs::read_to_string(dir.join(format!("pumpbench-{c}.1")))
             .unwrap_or_else(|e| panic!("pumpbench-{c}.1: {e}"));
         assert!(
-            page.contains(&format!(".TH pumpbench\\-{c} 1")),
+            page.contains(&format!(".TH pumpbench-{c} 1"))
+                && page.contains(env!("CARGO_PKG_VERSION")),
             "{page:.200}"
         );
     }

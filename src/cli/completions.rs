@@ -49,7 +49,11 @@ pub fn man_pages() -> Result<Vec<(String, Vec<u8>)>> {
     pages.push(("pumpbench.1".to_string(), top));
     for sub in cmd.get_subcommands() {
         let name = format!("pumpbench-{}", sub.get_name());
-        let sub = sub.clone().name(name.clone()).bin_name(name.clone());
+        let sub = sub
+            .clone()
+            .name(name.clone())
+            .bin_name(name.clone())
+            .version(env!("CARGO_PKG_VERSION"));
         let mut page = Vec::new();
         clap_mangen::Man::new(sub)
             .render(&mut page)

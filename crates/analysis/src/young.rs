@@ -208,8 +208,8 @@ pub enum TableError {
         line: usize,
         /// The column's header name.
         column: String,
-        /// The value, in the column's unit.
-        value: f64,
+        /// The cell's text (the value in the column's unit).
+        value: String,
         /// The allowed range, in the column's unit.
         allowed: String,
     },
@@ -291,8 +291,7 @@ pub fn parse_table(text: &str) -> Result<Vec<(f64, f64)>, TableError> {
                     cell: cell.to_string(),
                 })
         };
-        let (p_raw, w_raw) = (number(p_col)?, number(w_col)?);
-        let (p, w0) = (p_raw * p_factor, w_raw * w_factor);
+        let (p, w0) = (number(p_col)? * p_factor, number(w_col)? * w_factor);
         let unit = |col: usize| names[col].rsplit('_').next().unwrap_or("").to_string();
         // A bound in the column's unit, without the binary fraction's tail (1e5, not
         // 1.0000000000000001e5).
@@ -304,7 +303,7 @@ pub fn parse_table(text: &str) -> Result<Vec<(f64, f64)>, TableError> {
             return Err(TableError::OutOfRange {
                 line,
                 column: names[w_col].clone(),
-                value: w_raw,
+                value: cells[w_col].trim_matches('"').to_string(),
                 allowed: format!(
                     "0 or |w0| in [{}, {}] {}",
                     tidy(W0_RANGE_M.0 / w_factor),
@@ -317,7 +316,7 @@ pub fn parse_table(text: &str) -> Result<Vec<(f64, f64)>, TableError> {
             return Err(TableError::OutOfRange {
                 line,
                 column: names[p_col].clone(),
-                value: p_raw,
+                value: cells[p_col].trim_matches('"').to_string(),
                 allowed: format!("|p| ≤ {} {}", tidy(P_MAX_PA / p_factor), unit(p_col)),
             });
         }
