@@ -87,7 +87,7 @@ fn bad_arguments_are_refused_with_the_allowed_values() {
         .args(["--params", "young"])
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("\"young\"") && err.contains("e_kpa, eta_kpa_s"),

@@ -65,23 +65,23 @@ fn conflicting_inapplicable_and_out_of_range_flags_are_refused_naming_them() {
     let cases: Vec<(Vec<&str>, i32, &[&str])> = vec![
         (
             vec!["run", "--sim", "--zero-s=-1"],
-            1,
+            2,
             &["--zero-s", "[0, 60]"],
         ),
-        (vec!["run", "--sim", "--zero-s", "-1"], 1, &["--zero-s"]),
+        (vec!["run", "--sim", "--zero-s", "-1"], 2, &["--zero-s"]),
         (
             vec!["run", "--sim", "--q-av-ul-s", "0"],
-            1,
+            2,
             &["--q-av-ul-s", "(0, 1000]"],
         ),
         (
             vec!["run", "--sim", "--q-av-ul-s", "-1"],
-            1,
+            2,
             &["--q-av-ul-s", "(0, 1000]"],
         ),
         (
             vec!["run", "--sim", "--duration", "2"],
-            1,
+            2,
             &["--duration", "warm-up", "6 s"],
         ),
         (
@@ -93,59 +93,59 @@ fn conflicting_inapplicable_and_out_of_range_flags_are_refused_naming_them() {
                 "--sample-rate-hz",
                 "1000",
             ],
-            1,
+            2,
             &["samples per step", "--sample-rate-hz"],
         ),
         (
             vec!["run", "--sim", "--sample-rate-hz", "0"],
-            1,
+            2,
             &["--sample-rate-hz", "[1, 100000]"],
         ),
-        (vec!["run", "--sim", "--noise-v", "-1"], 1, &["--noise-v"]),
+        (vec!["run", "--sim", "--noise-v", "-1"], 2, &["--noise-v"]),
         (
             vec!["run", "--sim", "--balance", "/dev/null"],
-            1,
+            2,
             &["--balance", "--sim"],
         ),
         (
             vec!["run", "--sim", "--truth", "truth-drive.toml"],
-            1,
+            2,
             &["--truth", "p0_kpa", "does not describe the pump"],
         ),
         (
             vec!["run", "--serial", "/dev/null", "--q-av-ul-s", "0.1"],
-            1,
+            2,
             &["--mean-factor", "open connection"],
         ),
         (
             vec!["run", "--serial", "/dev/null"],
-            1,
+            2,
             &["--q-av-ul-s", "--balance"],
         ),
         (
             with_real(&["--truth", "truth.toml"]),
-            1,
+            2,
             &["--truth goes with --sim, not with --serial"],
         ),
         (
             with_real(&["--e-kpa", "800"]),
-            1,
+            2,
             &["--e-kpa goes with --sim"],
         ),
         (
             with_real(&["--noise-v", "0.01"]),
-            1,
+            2,
             &["--noise-v goes with --sim"],
         ),
         (
             with_real(&["--sim-drop-every", "3"]),
-            1,
+            2,
             &["--sim-drop-every goes with --sim"],
         ),
-        (with_real(&["--seed", "3"]), 1, &["--seed goes with --sim"]),
+        (with_real(&["--seed", "3"]), 2, &["--seed goes with --sim"]),
         (
             with_real(&["--balance", "/dev/null"]),
-            1,
+            2,
             &["--balance and --q-av-ul-s"],
         ),
         (
@@ -158,37 +158,37 @@ fn conflicting_inapplicable_and_out_of_range_flags_are_refused_naming_them() {
                 "--mean-factor",
                 "2",
             ],
-            1,
+            2,
             &["--serial", "bad baud rate"],
         ),
         (
             vec!["model", "--cycles", "1000000"],
-            1,
+            2,
             &["cycles = 1000000", "[1, 100000]"],
         ),
         (
             vec!["model", "--freq-hz", "1e-9"],
-            1,
+            2,
             &["model steps", "--freq-hz"],
         ),
         (
             vec!["model", "--dt-ms", "1e-6"],
-            1,
+            2,
             &["dt_ms", "[0.001, 100]"],
         ),
         (
             vec!["model", "--settle-cycles", "4000000000"],
-            1,
+            2,
             &["settle_cycles", "[0, 100000]"],
         ),
         (
             vec!["model", "--sweep", "p0-kpa=10:20:5", "--p0-kpa", "30"],
-            1,
+            2,
             &["--sweep p0-kpa", "--p0-kpa", "keep one"],
         ),
         (
             vec!["model", "--sweep", "p0-kpa=10:20:5", "--plot", "x.png"],
-            1,
+            2,
             &["--plot", "--sweep"],
         ),
     ];
@@ -220,7 +220,7 @@ fn replay_outputs_follow_the_overwrite_rule_and_are_written_whole() {
             &dir,
             &["replay", rec.to_str().unwrap(), flag, "existing.mcap"],
         );
-        assert_eq!(code, Some(1), "{err}");
+        assert_eq!(code, Some(2), "{err}");
         assert!(err.contains(flag) && err.contains("--overwrite"), "{err}");
         assert_eq!(std::fs::read(&existing).unwrap(), b"keep me");
     }
@@ -606,7 +606,7 @@ fn every_writer_refuses_to_destroy_an_input_or_an_existing_file() {
     ];
     for (args, says) in cases {
         let (code, err) = run_in(&dir, args);
-        assert_eq!(code, Some(1), "{args:?}: {err}");
+        assert_eq!(code, Some(2), "{args:?}: {err}");
         for s in says {
             assert!(err.contains(s), "{args:?}: {err:?} lacks {s:?}");
         }
@@ -813,7 +813,7 @@ fn the_adc_resolution_and_full_scale_are_set_and_recorded() {
     assert_eq!(core["chain"]["adc"], chain["adc"]);
     for bad in [["--adc-bits", "17"], ["--adc-vref-v", "0"]] {
         let (code, err) = run_in(&dir, &["run", "--sim", "--duration", "6", bad[0], bad[1]]);
-        assert_eq!(code, Some(1), "{err}");
+        assert_eq!(code, Some(2), "{err}");
         assert!(err.contains(bad[0]) && err.contains("allowed"), "{err}");
     }
 }

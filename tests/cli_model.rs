@@ -179,7 +179,7 @@ fn sweep_prints_a_table_and_writes_csv() {
 #[test]
 fn bad_values_are_refused_naming_the_field() {
     let out = bin().args(["model", "--freq-hz", "0"]).output().unwrap();
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("freq_hz = 0 is out of range"), "{err}");
     let out = bin().args(["model", "--nu", "0.5"]).output().unwrap();
@@ -202,7 +202,7 @@ fn bad_values_are_refused_naming_the_field() {
         ])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(2));
 }
 
 #[test]

@@ -177,7 +177,7 @@ fn bad_output_is_refused_before_the_run() {
         .unwrap();
     assert_eq!(
         o.status.code(),
-        Some(1),
+        Some(2),
         "an existing file is not overwritten without --overwrite"
     );
     let o = bin().args(["run", "--duration", "2"]).output().unwrap();
@@ -322,7 +322,7 @@ fn a_configuration_the_link_cannot_carry_is_refused() {
         .arg(temp("never.mcap"))
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("B/s") && err.contains("9600 baud"), "{err}");
     assert!(
@@ -458,7 +458,7 @@ fn outputs_that_would_destroy_data_are_refused() {
             .arg(&copy)
             .output()
             .unwrap();
-        assert_eq!(o.status.code(), Some(1), "{flag}");
+        assert_eq!(o.status.code(), Some(2), "{flag}");
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(flag) && err.contains("same file"), "{err}");
     }
@@ -475,7 +475,7 @@ fn outputs_that_would_destroy_data_are_refused() {
         .arg(&copy)
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--plot"));
     assert_eq!(std::fs::read(&copy).unwrap(), before, "not truncated");
 }

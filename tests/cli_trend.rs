@@ -188,7 +188,7 @@ fn the_per_cycle_topic_agrees_with_the_summary_and_is_plotted() {
         .arg(temp("bad.png"))
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--window-s"));
     let o = bin()
         .args(["plot", "--trend"])

@@ -146,13 +146,15 @@ fn refusals_name_what_is_wrong() {
     std::fs::write(&zero, "p_kpa,w0_um\n0,10\n0,20\n").expect("write table");
     let missing = dir.join("missing.csv");
 
-    let cases: Vec<(Vec<String>, &str)> = vec![
-        (vec![missing.display().to_string()], "cannot read"),
-        (vec![header.display().to_string()], "p_kpa"),
-        (vec![one.display().to_string()], "at least 2"),
-        (vec![zero.display().to_string()], "all pressures are 0"),
+    // A table that is not there is a refusal of the command line (exit code 2); one whose
+    // content is wrong is found while working (1).
+    let cases: Vec<(Vec<String>, &str, i32)> = vec![
+        (vec![missing.display().to_string()], "no such file", 2),
+        (vec![header.display().to_string()], "p_kpa", 1),
+        (vec![one.display().to_string()], "at least 2", 1),
+        (vec![zero.display().to_string()], "all pressures are 0", 1),
     ];
-    for (table, needle) in cases {
+    for (table, needle, code) in cases {
         let out = young(&[
             "--table",
             &table[0],
@@ -161,7 +163,7 @@ fn refusals_name_what_is_wrong() {
             "--thickness-um",
             "440",
         ]);
-        assert_eq!(out.status.code(), Some(1));
+        assert_eq!(out.status.code(), Some(code), "{needle}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "expected {needle:?} in {err}");
     }
@@ -180,7 +182,7 @@ fn refusals_name_what_is_wrong() {
         let mut a = vec!["--table", &good];
         a.extend(args);
         let out = young(&a);
-        assert_eq!(out.status.code(), Some(1));
+        assert_eq!(out.status.code(), Some(2));
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "expected {needle:?} in {err}");
     }
@@ -194,7 +196,7 @@ fn refusals_name_what_is_wrong() {
         "--poisson",
         "0.5",
     ]);
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--poisson"));
     let _ = std::fs::remove_dir_all(&dir);
 }

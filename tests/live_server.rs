@@ -287,7 +287,8 @@ async fn a_sim_run_streams_to_viewers_and_obeys_control_only_with_the_token() {
     assert_eq!(outcome.as_deref(), Some("Cancelled"));
     drop(late);
     let (code, _, err) = p.wait();
-    assert_eq!(code, Some(0), "{err:?}");
+    // A run stopped from the page is an interruption, as by Ctrl-C.
+    assert_eq!(code, Some(130), "{err:?}");
 
     // The note and the stop are in the recording's /log.
     let r = pumpbench_record::Recording::open(&rec).unwrap();
@@ -371,7 +372,7 @@ fn bad_live_flags_are_refused_with_the_flag_and_the_range() {
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
-        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(want), "{args:?}: {err}");
     }
     let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
@@ -383,7 +384,9 @@ fn bad_live_flags_are_refused_with_the_flag_and_the_range() {
         ])
         .output()
         .unwrap();
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--live-control is for `run`"));
+    // replay does not take it (nor lists it in its help): clap refuses it.
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unexpected argument '--live-control'"));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

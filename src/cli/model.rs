@@ -246,6 +246,9 @@ fn check(a: &ModelArgs) -> Result<ModelConfig> {
             );
         }
     }
+    if let Some(p) = &a.plot {
+        crate::cli::plot::check_extension("--plot", p)?;
+    }
     build_config(&a.p)
 }
 

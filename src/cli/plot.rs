@@ -17,6 +17,23 @@ pub const PLOT_SIZE: (u32, u32) = (1200, 800);
 /// The extensions [`write_plot`] accepts.
 pub const PLOT_EXTENSIONS: [&str; 2] = ["svg", "png"];
 
+/// Refuses an image path whose extension is not one the plots write (a usage error,
+/// before any work).
+pub fn check_extension(flag: &str, path: &std::path::Path) -> anyhow::Result<()> {
+    let ok = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .is_some_and(|e| PLOT_EXTENSIONS.contains(&e.as_str()));
+    if !ok {
+        anyhow::bail!(
+            "{flag} {}: the image format follows the extension; allowed .svg or .png",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 /// What [`write_plot`] draws. Every series has one value per entry of `t_s`; a non-finite
 /// value breaks its curve (a gap in the data, or a flow not calibrated yet).
 pub struct PlotData<'a> {

@@ -920,6 +920,9 @@ fn check_outputs(a: &RunArgs, plan: &RunPlan, output: &Path) -> Result<()> {
             );
         }
     }
+    if let Some(p) = &a.plot {
+        crate::cli::plot::check_extension("--plot", p)?;
+    }
     if plan.split.every_s.is_some() || plan.split.size_bytes.is_some() {
         // The parts' names: a folder there would stop the run at the split.
         let p0 = &plan.output;

@@ -200,6 +200,8 @@ mod tests {
             let text = status_text(&p);
             assert!(text.chars().count() < COLUMNS, "{text}");
             let short = status_text(&Progress {
+                t_s: 12.0,
+                duration_s: Some(30.0),
                 summary: Summary {
                     cycles: 12,
                     samples: 30_000,
