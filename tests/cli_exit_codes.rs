@@ -297,3 +297,47 @@ fn failures_during_the_work_exit_1() {
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn sim_unit_removes_its_link_on_sigterm() {
+    use std::io::BufRead;
+    let dir = scratch("sigterm");
+    let link = dir.join("unit");
+    let mut unit = bin()
+        .args(["sim-unit", "--pty", "--link"])
+        .arg(&link)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufReader::new(unit.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    assert_eq!(std::fs::read_link(&link).unwrap(), Path::new(first.trim()));
+    let killed = Command::new("kill")
+        .args(["-TERM", &unit.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    // Bounded wait for the exit (not a timing assertion: a unit that ignores SIGTERM
+    // never exits).
+    let mut status = None;
+    for _ in 0..200 {
+        if let Some(s) = unit.try_wait().unwrap() {
+            status = Some(s);
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let Some(status) = status else {
+        let _ = unit.kill();
+        panic!("sim-unit did not stop on SIGTERM");
+    };
+    assert_eq!(status.code(), Some(0), "stopped cleanly");
+    assert!(
+        std::fs::symlink_metadata(&link).is_err(),
+        "the link is removed on SIGTERM"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -478,3 +478,110 @@ fn man_pages_are_generated_for_every_command() {
     assert_eq!(o.status.code(), Some(0));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// GitHub's anchor of a Markdown heading.
+fn slug(heading: &str) -> String {
+    heading
+        .trim()
+        .to_lowercase()
+        .chars()
+        .filter(|c| c.is_alphanumeric() || *c == ' ' || *c == '-' || *c == '_')
+        .map(|c| if c == ' ' { '-' } else { c })
+        .collect()
+}
+
+fn anchors(md: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let mut fenced = false;
+    for line in md.lines() {
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+        }
+        if !fenced && line.starts_with('#') {
+            let s = slug(line.trim_start_matches('#'));
+            let mut k = 0;
+            let mut name = s.clone();
+            while !out.insert(name.clone()) {
+                k += 1;
+                name = format!("{s}-{k}");
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_relative_links_of_the_readme_and_the_docs_resolve() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut docs = vec![
+        root.join("README.md"),
+        root.join("ARCHITECTURE.md"),
+        root.join("firmware-protocol/README.md"),
+        root.join("recordings/README.md"),
+    ];
+    for e in std::fs::read_dir(root.join("docs")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "md") {
+            docs.push(p);
+        }
+    }
+    let mut broken = Vec::new();
+    let mut checked = 0;
+    for doc in docs.iter().filter(|d| d.exists()) {
+        let text = std::fs::read_to_string(doc).unwrap();
+        for (i, _) in text.match_indices("](") {
+            let rest = &text[i + 2..];
+            let Some(end) = rest.find(')') else { continue };
+            let target = rest[..end].trim();
+            if target.contains("://") || target.starts_with("mailto:") || target.is_empty() {
+                continue;
+            }
+            checked += 1;
+            let (file, anchor) = target.split_once('#').unwrap_or((target, ""));
+            let path = if file.is_empty() {
+                doc.clone()
+            } else {
+                doc.parent().unwrap().join(file)
+            };
+            let name = doc.strip_prefix(root).unwrap().display().to_string();
+            if !path.exists() {
+                broken.push(format!("{name}: {target}: no such file"));
+                continue;
+            }
+            if !anchor.is_empty() && path.extension().is_some_and(|x| x == "md") {
+                let heads = anchors(&std::fs::read_to_string(&path).unwrap());
+                if !heads.contains(anchor) {
+                    broken.push(format!("{name}: {target}: no heading with that anchor"));
+                }
+            }
+        }
+    }
+    assert!(checked > 20, "{checked} links");
+    assert!(broken.is_empty(), "{}", broken.join("\n"));
+    assert_eq!(
+        slug("`pumpbench fit`, `export`: analysis"),
+        "pumpbench-fit-export-analysis"
+    );
+    assert_eq!(
+        slug("Speed (`cargo bench --bench fit`)"),
+        "speed-cargo-bench---bench-fit"
+    );
+}
+
+#[test]
+fn the_live_page_asks_before_stop_and_vent_and_says_they_end_the_run() {
+    let page = read("crates/runtime/src/live/page.html");
+    for id in ["btn-stop", "btn-vent"] {
+        let handler = page
+            .lines()
+            .find(|l| l.contains(&format!("$(\"{id}\").onclick")))
+            .unwrap_or_else(|| panic!("no handler for {id}"));
+        assert!(handler.contains("confirm("), "{handler}");
+        let button = page
+            .lines()
+            .find(|l| l.contains(&format!("id=\"{id}\"")))
+            .unwrap();
+        assert!(button.contains("ends the run"), "{button}");
+    }
+    assert!(page.contains("ENDS_RUN") && page.contains("exit code 130"));
+}
