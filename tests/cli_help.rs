@@ -169,7 +169,7 @@ fn documented(md: &str, commands: &[String]) -> BTreeMap<String, BTreeSet<String
                 }
                 rest = &rest[at + "pumpbench ".len()..];
                 let word: String = rest.chars().take_while(|c| !c.is_whitespace()).collect();
-                owner = if commands.iter().any(|c| *c == word) {
+                owner = if commands.contains(&word) {
                     vec![word]
                 } else {
                     vec![String::new()]

@@ -310,7 +310,7 @@ fn run_one(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, drive: &Dri
             None => None,
         };
         let mut failed: Option<std::io::Error> = None;
-        let result = simulate_streaming(&cfg.pump, &drive, &cfg.options, &settings, |s| {
+        let result = simulate_streaming(&cfg.pump, drive, &cfg.options, settings, |s| {
             if let Some((p, warm_s, cycle_s)) = &progress {
                 p.set_position(((s.t_s - warm_s) / cycle_s).max(0.0) as u64);
             }
@@ -330,7 +330,7 @@ fn run_one(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, drive: &Dri
         if let Some((p, _, _)) = progress {
             p.finish();
         }
-        let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
+        let summary = ModelSummary::new(&cfg.pump, drive, &cfg.options, settings, &result);
         let mut out = std::io::stdout().lock();
         if a.json {
             serde_json::to_writer(&mut out, &summary)?;
@@ -340,8 +340,8 @@ fn run_one(a: &ModelArgs, cfg: &ModelConfig, settings: &SimSettings, drive: &Dri
         }
         return Ok(());
     }
-    let result = simulate(&cfg.pump, &drive, &cfg.options, &settings)?;
-    let summary = ModelSummary::new(&cfg.pump, &drive, &cfg.options, &settings, &result);
+    let result = simulate(&cfg.pump, drive, &cfg.options, settings)?;
+    let summary = ModelSummary::new(&cfg.pump, drive, &cfg.options, settings, &result);
     if let Some(path) = &a.csv {
         write_waveforms_csv(path, &result)
             .with_context(|| format!("writing {}", path.display()))?;
