@@ -584,4 +584,7 @@ fn the_live_page_asks_before_stop_and_vent_and_says_they_end_the_run() {
         assert!(button.contains("ends the run"), "{button}");
     }
     assert!(page.contains("ENDS_RUN") && page.contains("exit code 130"));
+    // A paused replay reads "paused", also after a seek (whose replayed events say running).
+    assert!(page.contains(r#"replayPaused && recordedPhase !== "done" ? "paused""#));
+    assert!(page.contains("replayPaused = !!r.paused;\n  showPhase();"));
 }
