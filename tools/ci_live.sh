@@ -87,7 +87,9 @@ if kill -0 "$run_pid" 2>/dev/null; then
   kill -INT "$run_pid" 2>/dev/null || true
   wait "$run_pid" 2>/dev/null || true
 else
-  wait "$run_pid" || { echo "ci_live: the run exited with $?" >&2; status=1; }
+  # A run stopped from the page is an interruption: exit code 130, as after Ctrl-C.
+  rc=0; wait "$run_pid" || rc=$?
+  [ "$rc" = 130 ] || { echo "ci_live: the run exited with $rc, expected 130 (stopped from the page)" >&2; status=1; }
 fi
 run_pid=""
 exit "$status"

@@ -141,8 +141,15 @@ async function main() {
   writeFileSync(args.screenshot, Buffer.from(shot.data, "base64"));
   check("screenshot saved", true, args.screenshot);
 
-  // Stop from the page, with the token: the run ends (Stop → Vent → finish the file).
-  await evaluate(`document.getElementById("btn-stop").click(), true`);
+  // Stop from the page, with the token: the run ends (Stop → Vent → finish the file). The
+  // button asks first: declined, nothing is sent; accepted, the stop goes out.
+  const declined = await evaluate(`(() => { const before = document.body.dataset.controlLastStatus ?? "";
+    window.__asked = []; window.confirm = (m) => (window.__asked.push(m), false);
+    document.getElementById("btn-stop").click();
+    return window.__asked.length === 1 && /ends? the run|recording is finished/.test(window.__asked[0])
+      && (document.body.dataset.controlLastStatus ?? "") === before; })()`);
+  check("Stop asks for confirmation, and a declined Stop sends nothing", declined === true);
+  await evaluate(`(window.confirm = (m) => (window.__asked.push(m), true), document.getElementById("btn-stop").click(), true)`);
   d = await waitFor("stop accepted", (d) => d.controlLastStatus === "200" && /stop requested/.test(d.logText), 20);
   check("Stop with the token is accepted", d.controlLastStatus === "200");
 
