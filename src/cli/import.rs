@@ -2,6 +2,7 @@
 //! --output OUT.mcap`: an oscilloscope capture (Tektronix MSO/DPO CSV, or plain CSV) as a
 //! recording for `replay`, `fit` and `plot`.
 
+use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_analysis::import::{
@@ -79,6 +80,9 @@ pub struct ImportArgs {
     /// Print the import's report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// No progress (on a terminal a spinner, otherwise a line every 5 s).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 /// Each channel's mean volts over the samples of `cap` with time in [from, to].
@@ -131,11 +135,26 @@ fn finite(flag: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
 }
 
 /// Runs `pumpbench import`.
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
 pub fn run(a: ImportArgs) -> Result<u8> {
+    let zero_window = crate::cli::usage::usage(check(&a))?;
+    import_capture(&a, zero_window)
+}
+
+/// The flags and paths, before anything is read; the zero's window, when given.
+fn check(a: &ImportArgs) -> Result<Option<(f64, f64)>> {
+    if let Some(se) = a.q_av_stderr_ul_s {
+        if !(se > 0.0 && se <= 1e6) {
+            bail!("--q-av-stderr-ul-s = {se} is out of range; allowed (0, 1e6]");
+        }
+    }
+    if let Some(q) = a.q_av_ul_s {
+        if !(q > 0.0 && q <= 1e6) {
+            bail!("--q-av-ul-s = {q} is out of range; allowed (0, 1e6]");
+        }
+    }
+    if a.q_av_ul_s.is_none() && a.balance.is_none() {
+        bail!("give the average flow: --q-av-ul-s Q or --balance FILE");
+    }
     if !a.file.exists() {
         bail!("{}: no such file", a.file.display());
     }
@@ -192,6 +211,10 @@ pub fn run(a: ImportArgs) -> Result<u8> {
             a.output.display()
         );
     }
+    Ok(zero_window)
+}
+
+fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8> {
     // The capture is read whole (at most 1 GiB; not a FIFO or device).
     let mut cap = read_capture(&a.file).with_context(|| format!("{}", a.file.display()))?;
     if let Some(u) = cap.header_value("Vertical Units") {
@@ -295,7 +318,15 @@ pub fn run(a: ImportArgs) -> Result<u8> {
         q_av,
         zero,
     };
-    let imp = import(&cap, &spec).with_context(|| format!("importing {}", a.file.display()))?;
+    let progress = Progress::start(
+        Mode::detect(a.quiet),
+        &format!("import {}", a.file.display()),
+        None,
+        "",
+    );
+    let imp = import(&cap, &spec).with_context(|| format!("importing {}", a.file.display()));
+    progress.finish();
+    let imp = imp?;
     let mut rc = BTreeMap::new();
     rc.insert("imported_from".to_string(), a.file.display().to_string());
     rc.insert(
