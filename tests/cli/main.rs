@@ -5,11 +5,14 @@
 #[path = "../support/harness.rs"]
 mod harness;
 
+mod exit_codes;
 mod export;
 mod fit;
 mod hardening;
+mod help;
 mod import;
 mod model;
+mod progress;
 mod reconnect;
 mod run;
 mod split;
