@@ -124,58 +124,6 @@ fn args_with(out: &std::path::Path, extra: &[&str]) -> RunArgs {
 }
 
 #[test]
-fn a_file_longer_than_replay_and_fit_read_is_warned_about_with_the_split_that_fits() {
-    use pumpbench::service::plan::{readable_span_s, readable_span_warning};
-    let out = temp("long.mcap");
-    // 10 kHz × 5 channels: about 0.36 MB/s of JSON payload, so the reader's 2 GiB of
-    // message payloads per file are about 1.6 h, the tightest of the per-file limits.
-    let day = plan(&args_with(
-        &out,
-        &["--sample-rate-hz", "10000", "--duration", "24h"],
-    ))
-    .unwrap();
-    let span_h = readable_span_s(&day) / 3600.0;
-    assert!((1.5..1.8).contains(&span_h), "{span_h} h");
-    let w = readable_span_warning(&day).expect("a warning for 24 h in one file");
-    assert!(
-        w.contains("24.0 h") && w.contains("--split-every 90min") && w.contains("10000 Hz"),
-        "{w}"
-    );
-    // Split within the limit (by time or by size): no warning.
-    for split in [
-        ["--split-every", "1h"],
-        ["--split-every", "90min"],
-        ["--split-size", "500"],
-    ] {
-        let mut extra = vec!["--sample-rate-hz", "10000", "--duration", "24h"];
-        extra.extend_from_slice(&split);
-        let p = plan(&args_with(&out, &extra)).unwrap();
-        assert_eq!(readable_span_warning(&p), None, "{split:?}");
-    }
-    // A split above the limit is warned about too.
-    let p = plan(&args_with(
-        &out,
-        &[
-            "--sample-rate-hz",
-            "10000",
-            "--duration",
-            "24h",
-            "--split-every",
-            "4h",
-        ],
-    ))
-    .unwrap();
-    assert!(readable_span_warning(&p).unwrap().contains("4.0 h"));
-    // The default rate (1 kHz): an hour is far inside; a day is not (about 0.1 MB/s of
-    // payload: 2 GiB in about 6 h).
-    let p = plan(&args_with(&out, &["--duration", "1h"])).unwrap();
-    assert_eq!(readable_span_warning(&p), None);
-    let p = plan(&args_with(&out, &["--duration", "24h"])).unwrap();
-    let w = readable_span_warning(&p).unwrap();
-    assert!(w.contains("--split-every 6h"), "{w}");
-}
-
-#[test]
 fn the_split_warning_is_on_log_before_the_run() {
     let out = temp("warned-split.mcap");
     let mut p = plan(&args_with(

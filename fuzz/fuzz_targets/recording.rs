@@ -17,6 +17,7 @@ use pumpbench::fit::simulated::sim_core_config;
 use pumpbench::model::pump::{Drive, Preset, Pump};
 use pumpbench::model::sequence::Sequence;
 use pumpbench::record::salvage::{salvage_bytes, ReadLimits};
+use pumpbench::record::stream::FileStream;
 use pumpbench::service::core::{HostCore, ModelBudget};
 use pumpbench::service::events::Discard;
 use pumpbench::service::inputs::{feed, load_inputs_from_bytes};
@@ -28,6 +29,7 @@ const LIMITS: ReadLimits = ReadLimits {
     max_decompressed_bytes: 16 << 20,
     max_message_bytes: 4 << 20,
     max_messages: 20_000,
+    max_reorder_bytes: 1 << 20,
 };
 
 const TOPICS: [&str; 8] = [
@@ -216,8 +218,29 @@ fn build(input: &[u8]) -> Vec<u8> {
     w.into_inner().into_inner()
 }
 
-fn run(bytes: &[u8]) {
-    let _ = salvage_bytes(bytes, &LIMITS);
+/// `intact_index`: no byte was flipped, so a summary that is there is true.
+fn run(bytes: &[u8], intact_index: bool) {
+    let salvaged = salvage_bytes(bytes, &LIMITS).ok();
+    // The time-ordered stream: never more messages than the salvaging read, and in
+    // log-time order when the file's chunk index is there and true (unless it said that
+    // the chunks overlap by more than its reorder budget).
+    let mut stream = FileStream::from_bytes(Path::new("fuzz.mcap"), bytes.to_vec(), &LIMITS);
+    let mut last = 0u64;
+    let mut n = 0usize;
+    let mut out_of_order = false;
+    while let Ok(Some(m)) = stream.next_message() {
+        out_of_order |= n > 0 && m.log_time.0 < last;
+        last = m.log_time.0;
+        n += 1;
+    }
+    let damage = stream.damage();
+    if let Some(s) = &salvaged {
+        assert!(n <= s.messages.len(), "{n} streamed, {} salvaged", s.messages.len());
+    }
+    let overlapped = damage.problems.iter().any(|p| p.contains("overlap"));
+    if intact_index && damage.used_index && !overlapped {
+        assert!(!out_of_order, "messages out of log-time order with an intact index");
+    }
     let Ok(data) = load_inputs_from_bytes(bytes, Path::new("fuzz.mcap"), &LIMITS) else {
         return;
     };
@@ -238,7 +261,8 @@ fuzz_target!(|data: &[u8]| {
         return;
     };
     if mode & 1 == 0 {
-        run(rest);
+        // Arbitrary bytes: a summary in them may say anything.
+        run(rest, false);
         return;
     }
     // Split: the recording's choices, then the damage.
@@ -258,5 +282,5 @@ fuzz_target!(|data: &[u8]| {
         let keep = bytes.len() * usize::from(damage[0]) / 256;
         bytes.truncate(keep);
     }
-    run(&bytes);
+    run(&bytes, mode & 2 == 0);
 });

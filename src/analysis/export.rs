@@ -1,7 +1,7 @@
-//! Export of recorded topics to CSV, row by row (the file is held in memory, up to the
-//! reader's 2 GiB limit; the rows are decoded and written one message at a time), at the
-//! recorded rate: one row per message, except `/unit/raw_batch`, which becomes one row per
-//! sample time with a column per channel.
+//! Export of recorded topics to CSV, row by row, as a stream (one file or the parts of a
+//! split set, read chunk by chunk in log-time order: memory does not grow with the
+//! recording), at the recorded rate: one row per message, except `/unit/raw_batch`, which
+//! becomes one row per sample time with a column per channel.
 //!
 //! Messages are read as generic JSON, so absent fields (e.g. `q_ul_s` of an uncalibrated
 //! sample) give empty cells and topics this version does not know are exported by
@@ -9,8 +9,8 @@
 //! the MCAP log time. With several topics, the first column is `topic` and the others are
 //! the union of the topics' columns (empty where a topic has no such column).
 
-use crate::record::reader::RecordedMessage;
-use crate::record::salvage::{read_bounded, Item, ReadLimits, Walker};
+use crate::record::salvage::ReadLimits;
+use crate::record::stream::RunStream;
 use crate::record::{ReadError, Topic};
 use serde_json::Value;
 use std::io::Write;
@@ -170,6 +170,8 @@ pub struct ExportReport {
     pub undecodable: u64,
     /// What was wrong with the file (None: intact): chunks skipped, run time lost.
     pub damage: Option<crate::service::inputs::DamageReport>,
+    /// The warning of each damaged or unfinished part (of a set), in part order.
+    pub damaged_parts: Vec<String>,
 }
 
 /// Why an export failed.
@@ -215,10 +217,23 @@ fn cell(v: Option<&Value>, out: &mut String) {
     }
 }
 
-/// Streams `topics` of the recording at `path` to `out` as CSV. Two passes over the file:
-/// the first (which stops as soon as every topic has been seen) fixes the columns.
+/// Streams `topics` of the recording at `path` to `out` as CSV (see [`export_csv_set`]).
 pub fn export_csv(
     path: &Path,
+    topics: &[String],
+    out: &mut impl Write,
+) -> Result<ExportReport, ExportError> {
+    export_csv_set(&[path.to_path_buf()], topics, out)
+}
+
+/// Streams `topics` of one run (one file, or every part of a split recording: the set is
+/// checked first, see [`RunStream::open`]) to `out` as CSV: one header, then a row per
+/// message in log-time order. Two passes: the first (which stops as soon as every topic
+/// has been seen) fixes the columns. With several topics the first column is `topic`,
+/// then every topic's columns once (a column both topics have, such as `t_s`, is shared);
+/// every row has every column, empty where its topic has none.
+pub fn export_csv_set(
+    paths: &[std::path::PathBuf],
     topics: &[String],
     out: &mut impl Write,
 ) -> Result<ExportReport, ExportError> {
@@ -226,22 +241,16 @@ pub fn export_csv(
     let mut layouts: Vec<Option<Layout>> = vec![None; topics.len()];
     let mut seen_topics = std::collections::BTreeSet::new();
     let limits = ReadLimits::default();
-    let bytes = read_bounded(path, &limits)?;
-    let limit_err = |source| ReadError::Limit {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut first = Walker::new(&bytes, limits);
-    while let Some(item) = first.next_item().map_err(limit_err)? {
-        let Item::Message(raw) = item else { continue };
-        let Some(topic) = first.topic_of(raw.channel_id) else {
-            continue;
-        };
-        seen_topics.insert(topic.to_string());
-        if let Some(i) = topics.iter().position(|t| t == topic) {
+    let mut first = RunStream::open(paths, &limits)?;
+    for c in first.channels() {
+        seen_topics.insert(c.topic);
+    }
+    while let Some(m) = first.next_message()? {
+        seen_topics.insert(m.topic.clone());
+        if let Some(i) = topics.iter().position(|t| *t == m.topic) {
             if layouts[i].is_none() {
-                if let Ok(v) = serde_json::from_slice::<Value>(&raw.data) {
-                    layouts[i] = Some(layout_from(topic, &v));
+                if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
+                    layouts[i] = Some(layout_from(&m.topic, &v));
                 }
             }
         }
@@ -252,6 +261,7 @@ pub fn export_csv(
     for c in first.channels() {
         seen_topics.insert(c.topic);
     }
+    drop(first);
     for (i, t) in topics.iter().enumerate() {
         if layouts[i].is_none() && !seen_topics.contains(t) {
             return Err(ExportError::NoSuchTopic {
@@ -289,31 +299,9 @@ pub fn export_csv(
     line.push('\n');
     out.write_all(line.as_bytes())?;
     let mut report = ExportReport::default();
-    let mut walk = Walker::new(&bytes, limits);
-    let mut metadata = std::collections::BTreeMap::new();
+    let mut walk = RunStream::open(paths, &limits)?;
     let mut cells: Vec<String> = vec![String::new(); header.len()];
-    while let Some(item) = walk.next_item().map_err(limit_err)? {
-        let raw = match item {
-            Item::Message(raw) => raw,
-            Item::Metadata(name, map) => {
-                metadata.insert(name, map);
-                continue;
-            }
-        };
-        let Some(topic) = walk
-            .topic_of(raw.channel_id)
-            .or_else(|| first.topic_of(raw.channel_id))
-            .map(str::to_string)
-        else {
-            continue;
-        };
-        let m = RecordedMessage {
-            topic,
-            sequence: raw.sequence,
-            log_time: crate::record::Nanos(raw.log_time),
-            publish_time: crate::record::Nanos(raw.publish_time),
-            data: raw.data,
-        };
+    while let Some(m) = walk.next_message()? {
         let Some(i) = topics.iter().position(|t| *t == m.topic) else {
             continue;
         };
@@ -380,9 +368,10 @@ pub fn export_csv(
             }
         }
     }
-    let damage = walk.finish();
+    let damage = walk.damage();
     if !damage.is_intact() {
-        let start = metadata
+        let start = walk
+            .metadata()
             .get(crate::record::METADATA_RUN_CONFIG)
             .and_then(|rc| rc.get("start_time_unix_ns"))
             .and_then(|s| s.parse().ok())
@@ -391,6 +380,14 @@ pub fn export_csv(
         report.damage = Some(crate::service::inputs::DamageReport::from_damage(
             &damage, start,
         ));
+        report.damaged_parts = walk
+            .damaged_parts()
+            .into_iter()
+            .map(|(p, d, kept)| {
+                crate::service::inputs::DamageReport::from_damage(&d, start)
+                    .warning(&p.display().to_string(), kept as usize)
+            })
+            .collect();
     }
     out.flush()?;
     Ok(report)

@@ -14,7 +14,7 @@
 use crate::fit::series::{cycle_period_s, Collector};
 use crate::model::pump::Pump;
 use crate::service::core::{CoreConfig, CoreError, HostCore};
-use crate::service::inputs::{feed, CoreInput};
+use crate::service::inputs::CoreInput;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::ops::Range;
@@ -32,6 +32,9 @@ pub enum FigureError {
     /// Replaying the recording failed.
     #[error(transparent)]
     Core(#[from] CoreError),
+    /// Reading the recording failed.
+    #[error(transparent)]
+    Load(#[from] crate::service::inputs::LoadError),
     /// Not enough data.
     #[error("nothing to plot: {0}")]
     Empty(&'static str),
@@ -131,17 +134,44 @@ pub fn fold_cycle(
     inputs: &[CoreInput],
     fitted: Option<&Pump>,
 ) -> Result<FoldedCycle, FigureError> {
-    let replay = |pump: &Pump| -> Result<Collector, CoreError> {
+    let mut it = inputs.iter().cloned().map(Ok::<_, FigureError>);
+    fold_cycle_stream(cfg, &mut it, fitted)
+}
+
+/// One sample waiting for its cycle to be known whole.
+struct Pending {
+    cycle: i64,
+    bin: usize,
+    q_ul_s: f64,
+    nominal_ul_s: f64,
+    fitted_ul_s: f64,
+    lines_model_kpa: Option<[f64; 3]>,
+    lines_measured_kpa: Option<[f64; 3]>,
+}
+
+/// As [`fold_cycle`], over inputs as they come (a recording's stream): both cores are fed
+/// each input in turn, the samples are folded as they come, and only the samples of the
+/// cycle in progress wait (until a later sample shows that it is whole): memory does not
+/// grow with the recording.
+pub fn fold_cycle_stream<E>(
+    cfg: &CoreConfig,
+    inputs: &mut dyn Iterator<Item = Result<CoreInput, E>>,
+    fitted: Option<&Pump>,
+) -> Result<FoldedCycle, FigureError>
+where
+    FigureError: From<E>,
+{
+    let core_for = |pump: &Pump| -> Result<HostCore, CoreError> {
         let mut c = cfg.clone();
         c.pump = pump.clone();
         c.decimate = 1;
-        let mut core = HostCore::new(c)?;
-        let mut sink = Collector::collecting(true);
-        feed(&mut core, inputs, &mut sink)?;
-        Ok(sink)
+        HostCore::new(c)
     };
-    let nominal = replay(&cfg.pump)?;
-    let fit = fitted.map(replay).transpose()?;
+    let mut nominal = (core_for(&cfg.pump)?, Collector::collecting(true));
+    let mut fit = match fitted {
+        Some(p) => Some((core_for(p)?, Collector::collecting(true))),
+        None => None,
+    };
     let period = cycle_period_s(cfg);
     let first = f64::from(cfg.calibrator.first_steady_cycle);
     let bins = PHASE_BINS;
@@ -153,42 +183,101 @@ pub fn fold_cycle(
     );
     let mut lm: [Acc; 3] = [Acc::new(bins), Acc::new(bins), Acc::new(bins)];
     let mut lmod: [Acc; 3] = [Acc::new(bins), Acc::new(bins), Acc::new(bins)];
-    let last_t = nominal
-        .measured
-        .iter()
-        .map(|q| q.t_s)
-        .fold(f64::NEG_INFINITY, f64::max);
     let mut cycles = std::collections::BTreeSet::new();
-    let model_ref = fit.as_ref().unwrap_or(&nominal);
-    for (i, q) in nominal.measured.iter().enumerate() {
-        let c = (q.t_s / period).floor() - 1.0;
-        if c < first || (c + 2.0) * period > last_t || !q.calibrated {
-            continue;
-        }
-        let phase = q.t_s - (c + 1.0) * period;
-        let b = ((phase / period * bins as f64) as usize).min(bins - 1);
-        cycles.insert(c as i64);
-        let q_ul_s = q.q_ul_s.unwrap_or(f64::NAN);
-        qm.push(b, q_ul_s);
-        let mn = nominal.model.get(i).map_or(f64::NAN, |m| m.q_out_ul_s);
-        qn.push(b, mn);
-        let mf = fit
-            .as_ref()
-            .and_then(|f| f.model.get(i))
-            .map_or(f64::NAN, |m| m.q_out_ul_s);
-        qf.push(b, mf);
-        res.push(b, q_ul_s - if fit.is_some() { mf } else { mn });
-        if let Some(lp) = model_ref.lines.get(i) {
-            for (acc, v) in lmod.iter_mut().zip(lp.model_kpa) {
+    let mut pending: std::collections::VecDeque<Pending> = std::collections::VecDeque::new();
+    // The samples of each core, paired by their place (the cores emit one of each per
+    // sample, in the same feed step).
+    use std::collections::VecDeque;
+    let (mut nq, mut nm, mut nl) = (VecDeque::new(), VecDeque::new(), VecDeque::new());
+    let (mut fm, mut fl) = (VecDeque::new(), VecDeque::new());
+    let has_fit = fit.is_some();
+    let mut commit = |p: Pending, cycles: &mut std::collections::BTreeSet<i64>| {
+        cycles.insert(p.cycle);
+        let b = p.bin;
+        qm.push(b, p.q_ul_s);
+        qn.push(b, p.nominal_ul_s);
+        qf.push(b, p.fitted_ul_s);
+        res.push(
+            b,
+            p.q_ul_s - if has_fit { p.fitted_ul_s } else { p.nominal_ul_s },
+        );
+        if let Some(l) = p.lines_model_kpa {
+            for (acc, v) in lmod.iter_mut().zip(l) {
                 acc.push(b, v);
             }
         }
-        if let Some(lp) = nominal.lines.get(i) {
-            for (acc, v) in lm.iter_mut().zip(lp.measured_kpa.unwrap_or([f64::NAN; 3])) {
+        if let Some(l) = p.lines_measured_kpa {
+            for (acc, v) in lm.iter_mut().zip(l) {
                 acc.push(b, v);
             }
+        }
+    };
+    let mut i = 0usize;
+    let mut done = false;
+    while !done {
+        match inputs.next() {
+            Some(input) => {
+                let input = input?;
+                let what = |e: CoreError| CoreError::At {
+                    input: crate::service::inputs::describe(i, &input),
+                    source: Box::new(e),
+                };
+                crate::service::inputs::feed_one(&mut nominal.0, &input, &mut nominal.1)
+                    .map_err(what)?;
+                if let Some(f) = fit.as_mut() {
+                    crate::service::inputs::feed_one(&mut f.0, &input, &mut f.1).map_err(what)?;
+                }
+                i += 1;
+            }
+            None => done = true,
+        }
+        nq.extend(nominal.1.measured.drain(..));
+        nm.extend(nominal.1.model.drain(..).map(|m| m.q_out_ul_s));
+        nl.extend(nominal.1.lines.drain(..));
+        if let Some(f) = fit.as_mut() {
+            fm.extend(f.1.model.drain(..).map(|m| m.q_out_ul_s));
+            fl.extend(f.1.lines.drain(..));
+        }
+        while !nq.is_empty() && (done || (!nm.is_empty() && (!has_fit || !fm.is_empty()))) {
+            let Some(q) = nq.pop_front() else { break };
+            let mn = nm.pop_front().unwrap_or(f64::NAN);
+            let mf = if has_fit {
+                fm.pop_front().unwrap_or(f64::NAN)
+            } else {
+                f64::NAN
+            };
+            let l_nominal = nl.pop_front();
+            let l_fit = if has_fit { fl.pop_front() } else { None };
+            // Every cycle that ends by this sample is whole.
+            while pending
+                .front()
+                .is_some_and(|p| (p.cycle as f64 + 2.0) * period <= q.t_s)
+            {
+                if let Some(p) = pending.pop_front() {
+                    commit(p, &mut cycles);
+                }
+            }
+            let c = (q.t_s / period).floor() - 1.0;
+            if c < first || !q.calibrated || !q.t_s.is_finite() {
+                continue;
+            }
+            let phase = q.t_s - (c + 1.0) * period;
+            let b = ((phase / period * bins as f64) as usize).min(bins - 1);
+            let model_lines = if has_fit { l_fit.as_ref() } else { l_nominal.as_ref() };
+            pending.push_back(Pending {
+                cycle: c as i64,
+                bin: b,
+                q_ul_s: q.q_ul_s.unwrap_or(f64::NAN),
+                nominal_ul_s: mn,
+                fitted_ul_s: mf,
+                lines_model_kpa: model_lines.map(|l| l.model_kpa),
+                lines_measured_kpa: l_nominal
+                    .as_ref()
+                    .map(|l| l.measured_kpa.unwrap_or([f64::NAN; 3])),
+            });
         }
     }
+    drop(commit);
     if cycles.is_empty() {
         return Err(FigureError::Empty(
             "no calibrated samples in steady whole cycles",

@@ -37,34 +37,43 @@ pub struct TrendData {
 pub fn from_messages(messages: &[RecordedMessage]) -> (TrendData, u64) {
     let mut out = TrendData::default();
     let mut refused = 0u64;
-    let path = std::path::Path::new("");
     for m in messages {
-        match m.topic() {
-            Some(Topic::CycleQav) => match m.decode::<CycleQav>(path) {
-                Ok(c) if c.t_start_s.is_finite() && c.t_end_s.is_finite() => out.cycles.push(c),
-                _ => refused += 1,
-            },
-            Some(Topic::BalanceReading) => match m.decode::<BalanceReading>(path) {
-                Ok(r) if r.t_s.is_finite() && r.mass_g.is_finite() => {
-                    out.balance.push((r.t_s, r.mass_g * 1e-3))
-                }
-                _ => refused += 1,
-            },
-            Some(Topic::LinkGap) => match m.decode::<LinkGap>(path) {
-                Ok(g) if g.event == LinkGap::RESUMED && g.t_s.is_finite() => {
-                    if g.t_lost_s.is_finite() {
-                        out.gaps.push((g.t_lost_s, g.t_s));
-                    }
-                }
-                Ok(_) => {}
-                Err(_) => refused += 1,
-            },
-            _ => {}
-        }
+        take(&mut out, &mut refused, m);
     }
+    sort(&mut out);
+    (out, refused)
+}
+
+fn sort(out: &mut TrendData) {
     out.cycles.sort_by(|a, b| a.t_end_s.total_cmp(&b.t_end_s));
     out.balance.sort_by(|a, b| a.0.total_cmp(&b.0));
-    (out, refused)
+}
+
+/// Keeps what the trend needs of one message.
+fn take(out: &mut TrendData, refused: &mut u64, m: &RecordedMessage) {
+    let path = std::path::Path::new("");
+    match m.topic() {
+        Some(Topic::CycleQav) => match m.decode::<CycleQav>(path) {
+            Ok(c) if c.t_start_s.is_finite() && c.t_end_s.is_finite() => out.cycles.push(c),
+            _ => *refused += 1,
+        },
+        Some(Topic::BalanceReading) => match m.decode::<BalanceReading>(path) {
+            Ok(r) if r.t_s.is_finite() && r.mass_g.is_finite() => {
+                out.balance.push((r.t_s, r.mass_g * 1e-3))
+            }
+            _ => *refused += 1,
+        },
+        Some(Topic::LinkGap) => match m.decode::<LinkGap>(path) {
+            Ok(g) if g.event == LinkGap::RESUMED && g.t_s.is_finite() => {
+                if g.t_lost_s.is_finite() {
+                    out.gaps.push((g.t_lost_s, g.t_s));
+                }
+            }
+            Ok(_) => {}
+            Err(_) => *refused += 1,
+        },
+        _ => {}
+    }
 }
 
 /// What [`read_run`] found in a run's files.
@@ -78,53 +87,43 @@ pub struct TrendRead {
     pub refused: u64,
     /// Whether a file was damaged or unfinished (what was intact is used).
     pub damaged: bool,
+    /// The warning of each damaged or unfinished file, as `replay` gives it.
+    pub warnings: Vec<String>,
 }
 
-/// Reads the `/cycle/qav`, `/balance/reading` and `/link/gap` messages of one run's files
-/// (one file, or the parts of a split recording in order), one file at a time and keeping
-/// only those topics, so a day-long split run needs the memory of one part; every intact
+/// Reads the `/cycle/qav`, `/balance/reading` and `/link/gap` messages of one run (one
+/// file, or every part of a split recording: the set is checked first) as a stream,
+/// decoding them as they come: memory is what the figure needs (one record per cycle and
+/// per balance reading, about 100 bytes a cycle), not the recording's size; every intact
 /// chunk of a damaged or unfinished file is used.
 pub fn read_run(paths: &[std::path::PathBuf]) -> Result<TrendRead, crate::record::ReadError> {
-    use crate::record::salvage::{read_bounded, Item, ReadLimits, Walker};
-    let limits = ReadLimits::default();
-    let mut kept = Vec::new();
-    let mut out = TrendRead::default();
-    for (k, path) in paths.iter().enumerate() {
-        let bytes = read_bounded(path, &limits)?;
-        let mut walk = Walker::new(&bytes, limits);
-        loop {
-            let item = walk
-                .next_item()
-                .map_err(|source| crate::record::ReadError::Limit {
-                    path: path.clone(),
-                    source,
-                })?;
-            match item {
-                None => break,
-                Some(Item::Metadata(name, map)) => {
-                    if k == 0 && name == crate::record::METADATA_RUN_CONFIG {
-                        out.run_config = Some(map);
-                    }
-                }
-                Some(Item::Message(raw)) => {
-                    let wanted = matches!(
-                        walk.topic_of(raw.channel_id)
-                            .and_then(crate::record::topics::Topic::from_name),
-                        Some(Topic::CycleQav | Topic::BalanceReading | Topic::LinkGap)
-                    );
-                    if wanted {
-                        if let Some(m) = walk.resolve(raw) {
-                            kept.push(m);
-                        }
-                    }
-                }
-            }
-        }
-        out.damaged |= !walk.finish().is_intact();
+    use crate::record::salvage::ReadLimits;
+    use crate::record::stream::RunStream;
+    let mut stream = RunStream::open(paths, &ReadLimits::default())?;
+    let mut out = TrendRead {
+        run_config: stream
+            .metadata()
+            .get(crate::record::METADATA_RUN_CONFIG)
+            .cloned(),
+        ..TrendRead::default()
+    };
+    while let Some(m) = stream.next_message()? {
+        take(&mut out.data, &mut out.refused, &m);
     }
-    let (data, refused) = from_messages(&kept);
-    out.data = data;
-    out.refused = refused;
+    sort(&mut out.data);
+    let start = out
+        .run_config
+        .as_ref()
+        .and_then(|rc| rc.get("start_time_unix_ns"))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0u64);
+    for (p, d, kept) in stream.damaged_parts() {
+        out.damaged = true;
+        out.warnings.push(
+            crate::service::inputs::DamageReport::from_damage(&d, start)
+                .warning(&p.display().to_string(), kept as usize),
+        );
+    }
     Ok(out)
 }
 
@@ -146,6 +145,25 @@ pub fn replay_cycles(cfg: &CoreConfig, inputs: &[CoreInput]) -> Result<Vec<Cycle
     let mut core = HostCore::new(cfg.clone())?;
     let mut sink = CycleSink::default();
     feed(&mut core, inputs, &mut sink)?;
+    Ok(sink.0)
+}
+
+/// As [`replay_cycles`], over inputs as they come (a recording's stream).
+pub fn replay_cycles_stream(
+    cfg: &CoreConfig,
+    inputs: &mut dyn Iterator<Item = Result<CoreInput, crate::service::inputs::LoadError>>,
+) -> Result<Vec<CycleQav>, crate::service::inputs::LoadError> {
+    let mut core = HostCore::new(cfg.clone())?;
+    let mut sink = CycleSink::default();
+    for (i, input) in inputs.enumerate() {
+        let input = input?;
+        crate::service::inputs::feed_one(&mut core, &input, &mut sink).map_err(|e| {
+            CoreError::At {
+                input: crate::service::inputs::describe(i, &input),
+                source: Box::new(e),
+            }
+        })?;
+    }
     Ok(sink.0)
 }
 

@@ -1,7 +1,7 @@
 //! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
 //! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
 
-use crate::analysis::export::{export_csv, ExportError, ExportReport};
+use crate::analysis::export::{export_csv_set, ExportError};
 use crate::analysis::output::AtomicFile;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
@@ -18,7 +18,7 @@ pub enum Format {
 #[derive(Debug, Args)]
 pub struct ExportArgs {
     /// The recording: one file, or the parts of a split recording (or a folder holding
-    /// them), exported as one run: one header, the parts' rows in order.
+    /// them), exported as one run: one header, the rows in log-time order.
     #[arg(required = true, value_name = "FILE")]
     pub files: Vec<PathBuf>,
     /// Topic to export (repeat for several: a `topic` column comes first), e.g.
@@ -65,7 +65,7 @@ pub fn run(a: ExportArgs) -> Result<u8> {
     let report = if a.output.as_os_str() == "-" {
         let stdout = std::io::stdout();
         let mut w = std::io::BufWriter::new(stdout.lock());
-        match export_parts(parts, &a.topics, &mut w) {
+        match export_csv_set(parts, &a.topics, &mut w) {
             // The reader closed the pipe (`| head`): not an error.
             Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
                 return Ok(0)
@@ -74,17 +74,13 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         }
     } else {
         let mut f = AtomicFile::create(&a.output, a.overwrite)?;
-        let r = export_parts(parts, &a.topics, &mut f)
+        let r = export_csv_set(parts, &a.topics, &mut f)
             .with_context(|| format!("exporting {}", parts[0].display()))?;
         f.commit()?;
         r
     };
-    if let Some(d) = &report.damage {
-        let kept: u64 = report.messages.values().sum();
-        eprintln!(
-            "warning: {}",
-            d.warning(&parts[parts.len() - 1].display().to_string(), kept as usize)
-        );
+    for w in &report.damaged_parts {
+        eprintln!("warning: {w}");
     }
     if report.undecodable > 0 {
         eprintln!(
@@ -96,62 +92,4 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         eprintln!("{} rows → {}", report.rows, a.output.display());
     }
     Ok(0)
-}
-
-/// Exports the parts of one run in order: the first part's header, then every part's rows
-/// (each part has the same topics, hence the same header).
-fn export_parts(
-    parts: &[PathBuf],
-    topics: &[String],
-    out: &mut impl std::io::Write,
-) -> Result<ExportReport, ExportError> {
-    let mut total = ExportReport::default();
-    for (k, p) in parts.iter().enumerate() {
-        let r = if k == 0 {
-            export_csv(p, topics, out)
-        } else {
-            export_csv(
-                p,
-                topics,
-                &mut SkipFirstLine {
-                    inner: out,
-                    done: false,
-                },
-            )
-        }?;
-        total.rows += r.rows;
-        for (t, n) in r.messages {
-            *total.messages.entry(t).or_default() += n;
-        }
-        total.undecodable += r.undecodable;
-        if r.truncated.is_some() {
-            total.truncated = r.truncated;
-        }
-        if total.damage.is_none() {
-            total.damage = r.damage;
-        }
-    }
-    Ok(total)
-}
-
-/// Drops everything up to and including the first newline (a later part's header).
-struct SkipFirstLine<'a, W: std::io::Write> {
-    inner: &'a mut W,
-    done: bool,
-}
-
-impl<W: std::io::Write> std::io::Write for SkipFirstLine<'_, W> {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        if self.done {
-            return self.inner.write(buf);
-        }
-        if let Some(i) = buf.iter().position(|&b| b == b'\n') {
-            self.done = true;
-            self.inner.write_all(&buf[i + 1..])?;
-        }
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush()
-    }
 }

@@ -6,7 +6,7 @@
 //! against run time, the residual and the balance's rolling slope (one run: a file, the
 //! parts of a split recording or their folder).
 
-use crate::analysis::figures::{draw_cycle, draw_qav, fold_cycle, QavCurve, QavPoint};
+use crate::analysis::figures::{draw_cycle, draw_qav, QavCurve, QavPoint};
 use crate::fit::config::pump_from_toml;
 use crate::model::constants::M3_PER_UL;
 use crate::model::pump::{Drive, Pump};
@@ -89,10 +89,25 @@ pub fn run(a: PlotArgs) -> Result<u8> {
                 files.len()
             );
         }
-        let data = crate::service::inputs::load_inputs(&files[0])?;
+        let runs = crate::service::inputs::group_runs(&files);
+        let [run] = runs.as_slice() else {
+            bail!(
+                "plot draws the cycle of one run ({} given)",
+                runs.len()
+            );
+        };
+        let mut data = crate::service::inputs::InputStream::open(run)?;
         let fp = fitted(&data.cfg.pump)?;
-        let folded = fold_cycle(&data.cfg, &data.inputs, fp.as_ref())
-            .with_context(|| format!("folding {}", files[0].display()))?;
+        let cfg = data.cfg.clone();
+        let folded = crate::analysis::figures::fold_cycle_stream(
+            &cfg,
+            &mut data.inputs(),
+            fp.as_ref(),
+        )
+        .with_context(|| format!("folding {}", files[0].display()))?;
+        if let (Some(w), _) = data.finish() {
+            eprintln!("warning: {w}");
+        }
         let title = a.title.clone().unwrap_or_else(|| {
             format!(
                 "{}: pump {}, p0 = {} kPa, f = {} Hz, one cycle T = {:.3} s",
@@ -115,9 +130,13 @@ pub fn run(a: PlotArgs) -> Result<u8> {
     let mut f_all = Vec::new();
     let mut p_all = Vec::new();
     for f in &files {
-        let data = crate::service::inputs::load_inputs(f)?;
-        let s = crate::fit::series::replay_summary(&data.cfg, &data.cfg.pump, &data.inputs)
+        let mut stream = crate::service::inputs::InputStream::open(std::slice::from_ref(f))?;
+        let s = crate::fit::series::replay_summary_stream(&mut stream)
             .with_context(|| format!("replaying {}", f.display()))?;
+        if let (Some(w), _) = stream.finish() {
+            eprintln!("warning: {w}");
+        }
+        let data = stream;
         let Some(q) = s.q_av_balance_ul_s else {
             eprintln!(
                 "warning: {}: no Q_av (no balance readings); left out",
@@ -233,7 +252,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
 /// `plot --trend`: one run's per-cycle Q_av against run time.
 fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
     use crate::analysis::trend::{
-        cycle_points, least_squares, read_run, replay_cycles, rolling_balance_ul_s,
+        cycle_points, least_squares, read_run, replay_cycles_stream, rolling_balance_ul_s,
     };
     if !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
         bail!(
@@ -271,18 +290,18 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
         .and_then(|c| serde_json::from_str(c).ok());
     if data.cycles.is_empty() {
         // A recording made before /cycle/qav: recompute it as replay would.
-        let inputs = crate::service::inputs::load_inputs_set(run)?;
-        if let Some(w) = &inputs.warning {
+        let mut inputs = crate::service::inputs::InputStream::open(run)?;
+        let cfg = inputs.cfg.clone();
+        data.cycles = replay_cycles_stream(&cfg, &mut inputs.inputs())
+            .with_context(|| format!("replaying {}", first.display()))?;
+        if let (Some(w), _) = inputs.finish() {
             eprintln!("warning: {w}");
         }
-        data.cycles = replay_cycles(&inputs.cfg, &inputs.inputs)
-            .with_context(|| format!("replaying {}", first.display()))?;
         data.recomputed = true;
-    } else if read.damaged {
-        eprintln!(
-            "warning: {} is damaged or unfinished; plotting what was intact",
-            first.display()
-        );
+    } else {
+        for w in &read.warnings {
+            eprintln!("warning: {w}");
+        }
     }
     let density = match cfg.as_ref().map(|c| c.q_av) {
         Some(crate::service::core::QavMode::Balance {

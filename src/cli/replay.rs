@@ -2,16 +2,16 @@
 //! raw samples, step events and balance readings, reports the same summary as `run`, and
 //! checks the recomputed channels against the recorded ones.
 
-use crate::record::topics::{DeltaP, ModelQ, QMeasured};
+use crate::record::topics::{ModelQ, QMeasured};
 use crate::record::{Recorder, RecorderOptions, RunMetadata, Topic};
-use crate::service::core::{HostCore, Summary};
+use crate::service::core::{CoreError, HostCore, Summary};
 use crate::service::events::{Collected, Collector, EventBus, RunEvent};
-use crate::service::inputs::{feed, load_inputs_set};
+use crate::service::inputs::{describe, feed_one, InputStream, StreamItem};
 use crate::service::recording::RecorderSubscriber;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -58,22 +58,95 @@ pub struct ReplayReport {
     pub refused_inputs: u64,
 }
 
-/// The recomputed signals.
+/// Largest difference of pairs, paired in order as they come (recomputed and recorded
+/// arrive interleaved; a side that runs ahead waits in a bounded queue).
 #[derive(Default)]
-struct Collect {
-    q: Vec<QMeasured>,
-    model: Vec<ModelQ>,
-    dp: Vec<DeltaP>,
+struct Pairing {
+    a: VecDeque<f64>,
+    b: VecDeque<f64>,
+    max: f64,
+    pairs: u64,
+    total_a: u64,
+    total_b: u64,
+}
+
+/// Values one side of a [`Pairing`] may run ahead of the other (8 MiB each; beyond it the
+/// oldest are dropped unpaired, and the counts differ in the report).
+const PAIRING_QUEUE: usize = 1 << 20;
+
+impl Pairing {
+    fn push(&mut self, first: bool, v: f64) {
+        let q = if first {
+            self.total_a += 1;
+            &mut self.a
+        } else {
+            self.total_b += 1;
+            &mut self.b
+        };
+        if q.len() >= PAIRING_QUEUE {
+            q.pop_front();
+        }
+        q.push_back(v);
+        while let (Some(&x), Some(&y)) = (self.a.front(), self.b.front()) {
+            self.a.pop_front();
+            self.b.pop_front();
+            self.pairs += 1;
+            if x.is_nan() && y.is_nan() {
+                continue;
+            }
+            self.max = self.max.max((x - y).abs());
+            if x.is_nan() != y.is_nan() {
+                self.max = f64::INFINITY;
+            }
+        }
+    }
+}
+
+/// The recomputed `/signal/q_measured` and `/model/q`, paired for `--csv`.
+#[derive(Default)]
+struct CsvRows {
+    q: VecDeque<QMeasured>,
+    model: VecDeque<ModelQ>,
+}
+
+impl CsvRows {
+    fn write(&mut self, w: &mut dyn Write) -> std::io::Result<()> {
+        while let (Some(a), Some(b)) = (self.q.front(), self.model.front()) {
+            writeln!(
+                w,
+                "{},{},{},{},{},{}",
+                a.t_s,
+                a.q_ul_s.map_or(String::new(), |q| q.to_string()),
+                a.calibrated,
+                b.q_out_ul_s,
+                b.q_in_ul_s,
+                b.q_c_ul_s
+            )?;
+            self.q.pop_front();
+            self.model.pop_front();
+        }
+        if self.q.len() > PAIRING_QUEUE {
+            self.q.pop_front();
+        }
+        if self.model.len() > PAIRING_QUEUE {
+            self.model.pop_front();
+        }
+        Ok(())
+    }
 }
 
 /// Replays `path`; the recomputed stream goes to `output` when given: the core's topics
 /// recomputed, the unit status and faults, balance readings, log lines and link
-/// statistics passed through, and a new `/run/summary`.
+/// statistics passed through, and a new `/run/summary`. Returns the recomputed
+/// `/signal/q_measured` and `/model/q` too (held in memory: for tests and short files;
+/// `replay` itself holds nothing that grows with the recording).
 pub fn replay_file(
     path: &Path,
     output: Option<&Path>,
 ) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
-    replay_files(&[path.to_path_buf()], output)
+    let mut kept = (Vec::new(), Vec::new());
+    let report = replay_stream(&[path.to_path_buf()], output, None, Some(&mut kept))?;
+    Ok((report, kept.0, kept.1))
 }
 
 /// Replays one run recorded in `paths` (one file, or the parts of a split recording) as
@@ -82,10 +155,25 @@ pub fn replay_files(
     paths: &[PathBuf],
     output: Option<&Path>,
 ) -> Result<(ReplayReport, Vec<QMeasured>, Vec<ModelQ>)> {
-    let data = load_inputs_set(paths)?;
-    if let Some(w) = &data.warning {
-        eprintln!("warning: {w}");
-    }
+    let mut kept = (Vec::new(), Vec::new());
+    let report = replay_stream(paths, output, None, Some(&mut kept))?;
+    Ok((report, kept.0, kept.1))
+}
+
+/// The recomputed samples a replay keeps for its caller.
+type Kept = (Vec<QMeasured>, Vec<ModelQ>);
+
+/// Replays one run as a stream: the recording is read chunk by chunk, every input fed to
+/// the core as it comes, the recomputed channels compared with the recorded ones in order
+/// (and written to `csv` as they come); memory does not grow with the recording unless
+/// `keep` asks for the recomputed samples.
+pub fn replay_stream(
+    paths: &[PathBuf],
+    output: Option<&Path>,
+    mut csv: Option<&mut dyn Write>,
+    mut keep: Option<&mut Kept>,
+) -> Result<ReplayReport> {
+    let mut data = InputStream::open(paths)?;
     let mut core = HostCore::new(data.cfg.clone()).context("rebuilding the signal chain")?;
     // The new recording is written under a temporary name beside it and renamed into
     // place once complete (the caller has applied the --overwrite rule).
@@ -123,10 +211,77 @@ pub fn replay_files(
             RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::DeltaP(_)
         )
     })));
-    feed(&mut core, &data.inputs, &mut bus)?;
-    let (rec_q, rec_model, rec_dp) = data.recorded;
+    let (mut pq, mut pm, mut pd) = (
+        Pairing::default(),
+        Pairing::default(),
+        Pairing::default(),
+    );
+    let mut rows = CsvRows::default();
+    let mut i = 0usize;
+    let drain = |pq: &mut Pairing,
+                     pm: &mut Pairing,
+                     pd: &mut Pairing,
+                     rows: &mut CsvRows,
+                     keep: &mut Option<&mut Kept>,
+                     csv: &mut Option<&mut dyn Write>|
+     -> std::io::Result<()> {
+        for (_, e) in got.take() {
+            match e {
+                RunEvent::QMeasured(q) => {
+                    pq.push(true, q.q_ul_s.unwrap_or(f64::NAN));
+                    if let Some(k) = keep.as_deref_mut() {
+                        k.0.push(q.clone());
+                    }
+                    if csv.is_some() {
+                        rows.q.push_back(q);
+                    }
+                }
+                RunEvent::ModelQ(m) => {
+                    pm.push(true, m.q_out_ul_s);
+                    if let Some(k) = keep.as_deref_mut() {
+                        k.1.push(m.clone());
+                    }
+                    if csv.is_some() {
+                        rows.model.push_back(m);
+                    }
+                }
+                RunEvent::DeltaP(d) => pd.push(true, d.delta_p_pa),
+                _ => {}
+            }
+        }
+        if let Some(w) = csv.as_deref_mut() {
+            rows.write(w)?;
+        }
+        Ok(())
+    };
+    if let Some(w) = csv.as_deref_mut() {
+        writeln!(
+            w,
+            "t_s,q_measured_ul_s,calibrated,q_model_out_ul_s,q_model_in_ul_s,q_model_c_ul_s"
+        )?;
+    }
+    while let Some(item) = data.next_item()? {
+        match item {
+            StreamItem::Input(input) => {
+                feed_one(&mut core, &input, &mut bus).map_err(|e| CoreError::At {
+                    input: describe(i, &input),
+                    source: Box::new(e),
+                })?;
+                i += 1;
+                drain(&mut pq, &mut pm, &mut pd, &mut rows, &mut keep, &mut csv)?;
+            }
+            StreamItem::Q(q) => pq.push(false, q.q_ul_s.unwrap_or(f64::NAN)),
+            StreamItem::Model(m) => pm.push(false, m.q_out_ul_s),
+            StreamItem::DeltaP(d) => pd.push(false, d.delta_p_pa),
+        }
+    }
+    let (warning, damage) = data.finish();
+    if let Some(w) = &warning {
+        eprintln!("warning: {w}");
+    }
     let (crc_errors, link_dropped) = (data.crc_errors, data.link_dropped);
     let mut summary = core.emit_summary("Replayed", &mut bus);
+    drain(&mut pq, &mut pm, &mut pd, &mut rows, &mut keep, &mut csv)?;
     let (time_jumps, refused_inputs) = (core.time_jumps(), core.refused_inputs());
     if time_jumps > 0 || refused_inputs > 0 {
         eprintln!(
@@ -141,68 +296,23 @@ pub fn replay_files(
         .map_or(String::new(), |p| p.display().to_string());
     summary.crc_errors = crc_errors;
     summary.dropped += link_dropped;
-    let mut sink = Collect::default();
-    for (_, e) in got.take() {
-        match e {
-            RunEvent::QMeasured(q) => sink.q.push(q),
-            RunEvent::ModelQ(m) => sink.model.push(m),
-            RunEvent::DeltaP(d) => sink.dp.push(d),
-            _ => {}
-        }
-    }
     let mut diff = BTreeMap::new();
     let mut compared = BTreeMap::new();
-    let mut max = |name: &str, a: &mut dyn Iterator<Item = (f64, f64)>| {
-        let mut m = 0.0_f64;
-        let mut n = 0;
-        for (x, y) in a {
-            n += 1;
-            if x.is_nan() && y.is_nan() {
-                continue;
-            }
-            m = m.max((x - y).abs());
-            if x.is_nan() != y.is_nan() {
-                m = f64::INFINITY;
-            }
-        }
-        diff.insert(name.to_string(), m);
-        n
-    };
-    let nq = max(
-        "q_measured_ul_s",
-        &mut sink
-            .q
-            .iter()
-            .zip(rec_q.iter())
-            .map(|(a, b)| (a.q_ul_s.unwrap_or(f64::NAN), b.q_ul_s.unwrap_or(f64::NAN))),
-    );
-    let nm = max(
-        "q_model_out_ul_s",
-        &mut sink
-            .model
-            .iter()
-            .zip(rec_model.iter())
-            .map(|(a, b)| (a.q_out_ul_s, b.q_out_ul_s)),
-    );
-    let nd = max(
-        "delta_p_pa",
-        &mut sink
-            .dp
-            .iter()
-            .zip(rec_dp.iter())
-            .map(|(a, b)| (a.delta_p_pa, b.delta_p_pa)),
-    );
-    compared.insert(Topic::SignalQMeasured.name().to_string(), nq);
-    compared.insert(Topic::ModelQ.name().to_string(), nm);
-    compared.insert(Topic::SignalDeltaP.name().to_string(), nd);
-    if sink.q.len() != rec_q.len() || sink.model.len() != rec_model.len() {
+    diff.insert("q_measured_ul_s".to_string(), pq.max);
+    diff.insert("q_model_out_ul_s".to_string(), pm.max);
+    diff.insert("delta_p_pa".to_string(), pd.max);
+    compared.insert(Topic::SignalQMeasured.name().to_string(), pq.pairs);
+    compared.insert(Topic::ModelQ.name().to_string(), pm.pairs);
+    compared.insert(Topic::SignalDeltaP.name().to_string(), pd.pairs);
+    if pq.total_a != pq.total_b || pm.total_a != pm.total_b {
         diff.insert(
             "message_count_mismatch".into(),
-            (sink.q.len() as f64 - rec_q.len() as f64).abs(),
+            (pq.total_a as f64 - pq.total_b as f64).abs(),
         );
     }
-    let (q, model) = (std::mem::take(&mut sink.q), std::mem::take(&mut sink.model));
-    drop(sink);
+    if let Some(w) = csv {
+        w.flush()?;
+    }
     if let (Some(r), Some(temp), Some(target)) = (out, &temp, output) {
         let closed = r.close();
         if let Err(e) = closed {
@@ -211,18 +321,14 @@ pub fn replay_files(
         }
         std::fs::rename(temp, target).with_context(|| format!("writing {}", target.display()))?;
     }
-    Ok((
-        ReplayReport {
-            summary,
-            recomputed_max_abs_diff: diff,
-            compared,
-            damage: data.damage,
-            time_jumps,
-            refused_inputs,
-        },
-        q,
-        model,
-    ))
+    Ok(ReplayReport {
+        summary,
+        recomputed_max_abs_diff: diff,
+        compared,
+        damage,
+        time_jumps,
+        refused_inputs,
+    })
 }
 
 /// Runs `pumpbench replay`.
@@ -262,27 +368,15 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         };
         return super::live::replay_live(file, &a.live);
     }
-    let (report, q, model) = replay_files(files, a.output.as_deref())?;
-    if let Some(path) = &a.csv {
-        let mut w = crate::analysis::output::AtomicFile::create(path, a.overwrite)?;
-        writeln!(
-            w,
-            "t_s,q_measured_ul_s,calibrated,q_model_out_ul_s,q_model_in_ul_s,q_model_c_ul_s"
-        )?;
-        for (a, b) in q.iter().zip(model.iter()) {
-            writeln!(
-                w,
-                "{},{},{},{},{},{}",
-                a.t_s,
-                a.q_ul_s.map_or(String::new(), |q| q.to_string()),
-                a.calibrated,
-                b.q_out_ul_s,
-                b.q_in_ul_s,
-                b.q_c_ul_s
-            )?;
+    let report = match &a.csv {
+        Some(path) => {
+            let mut w = crate::analysis::output::AtomicFile::create(path, a.overwrite)?;
+            let r = replay_stream(files, a.output.as_deref(), Some(&mut w), None)?;
+            w.commit()?;
+            r
         }
-        w.commit()?;
-    }
+        None => replay_stream(files, a.output.as_deref(), None, None)?,
+    };
     if a.json {
         outln!("{}", serde_json::to_string(&report)?);
     } else {

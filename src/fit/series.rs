@@ -79,6 +79,18 @@ pub fn replay_summary(
     Ok(core.summary())
 }
 
+/// As [`replay_summary`] with the recording's own pump, over a recording's stream: each
+/// input is fed as it is read, nothing is kept.
+pub fn replay_summary_stream(
+    stream: &mut crate::service::inputs::InputStream,
+) -> Result<Summary, crate::service::inputs::LoadError> {
+    let mut c = stream.cfg.clone();
+    c.decimate = u32::MAX;
+    let mut core = HostCore::new(c)?;
+    stream.feed_all(&mut core, &mut Collector::default(), |_| {})?;
+    Ok(core.summary())
+}
+
 /// A replay that also returns the compared samples (at the recorded per-sample rate, at
 /// most every 10th sample).
 pub fn replay_series(

@@ -161,6 +161,14 @@ pub enum ReadError {
         /// The file.
         path: PathBuf,
     },
+    /// Files given as one run that are not every part of one split recording.
+    #[error("{}: {reason}", path.display())]
+    NotOneRun {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, naming the parts.
+        reason: String,
+    },
     /// A message did not decode as the type of its topic.
     #[error("message {sequence} on {topic} in {} does not decode", path.display())]
     Decode {

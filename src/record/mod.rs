@@ -23,6 +23,7 @@ pub mod error;
 mod mcap_file;
 pub mod reader;
 pub mod salvage;
+pub mod stream;
 pub mod topics;
 pub mod writer;
 
@@ -55,6 +56,9 @@ pub const METADATA_RECORDER: &str = "recorder";
 /// name of part 0), `split_every_s` / `split_size_mb` (the policy), `t_start_s` (run
 /// time at which the part begins: a cycle start; absent for part 0).
 pub const METADATA_SPLIT: &str = "split";
+/// Metadata record a split recording's part ends with when the run goes on in another
+/// part: `index` and `next_file` of that part. The last part has none.
+pub const METADATA_SPLIT_NEXT: &str = "split_next";
 
 /// An MCAP timestamp: nanoseconds (log and publish time of a message).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]

@@ -17,6 +17,8 @@
 //! ranges are given as MCAP log times (the caller maps them to run time).
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::fs::File;
+use std::io::{self, Read, Seek, SeekFrom};
 use std::path::Path;
 
 use mcap::records::op;
@@ -35,9 +37,15 @@ const FOOTER_RECORD: usize = RECORD_HEADER + 20;
 
 /// The memory (and work) budget of one read. Every size read from a file is checked
 /// against it before it is used; exceeding a total is an error naming the limit.
+///
+/// The walk reads the file through a window of a few records (never the whole file), so
+/// memory is bounded by [`Self::max_record_bytes`] (one chunk, compressed and decompressed)
+/// and, for the time-ordered stream, [`Self::max_reorder_bytes`]: the default totals are
+/// unbounded, so that a recording is limited by the disk alone. A caller that wants a
+/// smaller budget (a fuzzer, a service) sets the totals.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ReadLimits {
-    /// Largest file read (it is read into memory whole), bytes.
+    /// Largest file read, bytes (default: any).
     pub max_file_bytes: u64,
     /// Largest record: a chunk, compressed or decompressed, or any record in it, bytes.
     pub max_record_bytes: usize,
@@ -48,16 +56,20 @@ pub struct ReadLimits {
     pub max_message_bytes: u64,
     /// Messages kept.
     pub max_messages: u64,
+    /// Payload bytes the time-ordered stream holds back to put one file's messages in
+    /// log-time order (see [`super::stream`]); beyond it messages go out in file order.
+    pub max_reorder_bytes: u64,
 }
 
-/// The default budget: files up to 2 GiB, chunks up to 256 MiB, 8 GiB decompressed in
-/// all, 2 GiB of message payloads, 16 Mi messages.
+/// The default budget: any file size and any number of messages (the walk holds one chunk
+/// at a time), records (chunks) up to 256 MiB, 256 MiB held back for time order.
 pub const DEFAULT_READ_LIMITS: ReadLimits = ReadLimits {
-    max_file_bytes: 2 << 30,
+    max_file_bytes: u64::MAX,
     max_record_bytes: super::reader::STREAM_RECORD_LIMIT_BYTES,
-    max_decompressed_bytes: 8 << 30,
-    max_message_bytes: 2 << 30,
-    max_messages: 16 << 20,
+    max_decompressed_bytes: u64::MAX,
+    max_message_bytes: u64::MAX,
+    max_messages: u64::MAX,
+    max_reorder_bytes: 256 << 20,
 };
 
 impl Default for ReadLimits {
@@ -122,6 +134,11 @@ impl Damage {
     }
 
     fn problem(&mut self, p: String) {
+        self.note(p);
+    }
+
+    /// Adds a problem (the first eight are kept).
+    pub fn note(&mut self, p: String) {
         if self.problems.len() < 8 {
             self.problems.push(p);
         }
@@ -154,8 +171,8 @@ pub struct LimitError {
 /// Reads `path`, salvaging what is intact (see the module docs).
 pub fn salvage_file(path: impl AsRef<Path>, limits: &ReadLimits) -> Result<Salvaged, ReadError> {
     let path = path.as_ref();
-    let bytes = read_bounded(path, limits)?;
-    salvage_bytes(&bytes, limits).map_err(|source| ReadError::Limit {
+    let source = FileSource::open(path, limits)?;
+    salvage_source(Box::new(source), limits).map_err(|source| ReadError::Limit {
         path: path.to_path_buf(),
         source,
     })
@@ -182,7 +199,11 @@ pub fn read_bounded(path: &Path, limits: &ReadLimits) -> Result<Vec<u8>, ReadErr
 
 /// Salvages a recording held in memory.
 pub fn salvage_bytes(bytes: &[u8], limits: &ReadLimits) -> Result<Salvaged, LimitError> {
-    let mut walker = Walker::new(bytes, *limits);
+    salvage_source(Box::new(bytes), limits)
+}
+
+fn salvage_source(source: Box<dyn ReadAt + '_>, limits: &ReadLimits) -> Result<Salvaged, LimitError> {
+    let mut walker = Walker::from_source(source, *limits);
     let mut raw = Vec::new();
     let mut metadata = BTreeMap::new();
     while let Some(item) = walker.next_item()? {
@@ -215,6 +236,134 @@ pub fn salvage_bytes(bytes: &[u8], limits: &ReadLimits) -> Result<Salvaged, Limi
         channels,
         damage,
     })
+}
+
+/// Random access to a recording's bytes (a file, or bytes in memory).
+pub trait ReadAt {
+    /// The length, bytes.
+    fn len(&self) -> u64;
+    /// Fills `buf` with the bytes from `pos` on.
+    fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()>;
+}
+
+impl ReadAt for &[u8] {
+    fn len(&self) -> u64 {
+        <[u8]>::len(self) as u64
+    }
+    fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()> {
+        let at = usize::try_from(pos).map_err(io::Error::other)?;
+        let src = self
+            .get(at..at.saturating_add(buf.len()))
+            .ok_or_else(|| io::Error::from(io::ErrorKind::UnexpectedEof))?;
+        buf.copy_from_slice(src);
+        Ok(())
+    }
+}
+
+impl ReadAt for Vec<u8> {
+    fn len(&self) -> u64 {
+        <[u8]>::len(self) as u64
+    }
+    fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()> {
+        self.as_slice().read_exact_at(pos, buf)
+    }
+}
+
+/// A recording file, read where the walk needs it (its length taken at open).
+pub struct FileSource {
+    file: File,
+    len: u64,
+}
+
+impl FileSource {
+    /// Opens `path`, refusing a file larger than `limits.max_file_bytes`.
+    pub fn open(path: &Path, limits: &ReadLimits) -> Result<FileSource, ReadError> {
+        let io = |source| ReadError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::open(path).map_err(io)?;
+        let meta = file.metadata().map_err(io)?;
+        if meta.is_dir() {
+            return Err(io(io::Error::other("is a directory")));
+        }
+        let len = meta.len();
+        if len > limits.max_file_bytes {
+            return Err(ReadError::Limit {
+                path: path.to_path_buf(),
+                source: LimitError {
+                    what: "the file's size",
+                    limit: limits.max_file_bytes,
+                },
+            });
+        }
+        Ok(FileSource { file, len })
+    }
+}
+
+impl ReadAt for FileSource {
+    fn len(&self) -> u64 {
+        self.len
+    }
+    fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()> {
+        self.file.seek(SeekFrom::Start(pos))?;
+        self.file.read_exact(buf)
+    }
+}
+
+/// Bytes read from the source at a time (a record larger than this is read whole).
+const WINDOW_BYTES: usize = 1 << 20;
+
+/// The part of the source the walk is looking at: at most one window or one record.
+struct Window<'a> {
+    src: Box<dyn ReadAt + 'a>,
+    len: usize,
+    buf: Vec<u8>,
+    start: usize,
+    /// A read failed: the walk sees the file end there.
+    failed: Option<String>,
+}
+
+impl<'a> Window<'a> {
+    fn new(src: Box<dyn ReadAt + 'a>) -> Self {
+        let len = usize::try_from(src.len()).unwrap_or(usize::MAX);
+        Window {
+            src,
+            len,
+            buf: Vec::new(),
+            start: 0,
+            failed: None,
+        }
+    }
+
+    /// The `n` bytes at `pos`, `None` past the end (or after a failed read).
+    fn get(&mut self, pos: usize, n: usize) -> Option<&[u8]> {
+        let end = pos.checked_add(n)?;
+        if end > self.len {
+            return None;
+        }
+        let have = self.start..self.start + self.buf.len();
+        if pos >= have.start && end <= have.end {
+            return Some(&self.buf[pos - self.start..end - self.start]);
+        }
+        if self.failed.is_some() {
+            return None;
+        }
+        let want = n.max(WINDOW_BYTES).min(self.len - pos);
+        if self.buf.capacity() > want.saturating_mul(2) {
+            // A large record is done with: give its memory back.
+            self.buf = Vec::new();
+        }
+        self.buf.clear();
+        self.buf.resize(want, 0);
+        if let Err(e) = self.src.read_exact_at(pos as u64, &mut self.buf) {
+            self.failed = Some(format!("reading at byte {pos} failed: {e}"));
+            self.buf.clear();
+            return None;
+        }
+        self.start = pos;
+        Some(&self.buf[..n])
+    }
 }
 
 /// A message as found, before its channel is resolved.
@@ -252,7 +401,7 @@ struct IndexedChunk {
 /// The walk over a file's records (see the module docs); yields items lazily, one chunk
 /// decompressed at a time.
 pub struct Walker<'a> {
-    bytes: &'a [u8],
+    src: Window<'a>,
     limits: ReadLimits,
     pos: usize,
     /// Where the data section ends when the summary is known (the walk stops there).
@@ -273,6 +422,11 @@ pub struct Walker<'a> {
     /// Message indexes that follow a skipped chunk count its messages.
     after_lost_chunk: bool,
     done: bool,
+    summary_metadata: Vec<String>,
+    /// (chunk offset, earliest start of it and the chunks after it), by offset.
+    horizons: Vec<(usize, u64)>,
+    /// Earliest log time of the last chunk committed.
+    last_chunk_start: Option<u64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -328,8 +482,11 @@ impl<'a> Cur<'a> {
     }
 }
 
-fn record_at(bytes: &[u8], pos: usize, end: usize) -> Option<(u8, usize)> {
-    let h = bytes.get(pos..pos.checked_add(RECORD_HEADER)?)?;
+fn record_at(w: &mut Window<'_>, pos: usize, end: usize) -> Option<(u8, usize)> {
+    if pos.checked_add(RECORD_HEADER)? > end {
+        return None;
+    }
+    let h = w.get(pos, RECORD_HEADER)?;
     let opcode = h[0];
     let len = u64::from_le_bytes(h[1..9].try_into().ok()?);
     let avail = end.checked_sub(pos + RECORD_HEADER)?;
@@ -403,20 +560,22 @@ struct SummaryInfo {
     data_end: usize,
     chunks: BTreeMap<usize, IndexedChunk>,
     inner: Vec<Inner>,
+    /// The names of the summary's metadata indexes.
+    metadata_names: Vec<String>,
 }
 
-fn read_summary(bytes: &[u8]) -> Option<SummaryInfo> {
-    let len = bytes.len();
-    if len < MAGIC.len() * 2 + FOOTER_RECORD || &bytes[len - MAGIC.len()..] != MAGIC {
+fn read_summary(w: &mut Window<'_>, max_record_bytes: usize) -> Option<SummaryInfo> {
+    let len = w.len;
+    if len < MAGIC.len() * 2 + FOOTER_RECORD || w.get(len - MAGIC.len(), MAGIC.len())? != MAGIC {
         return None;
     }
     let footer_pos = len - MAGIC.len() - FOOTER_RECORD;
-    let (opcode, flen) = record_at(bytes, footer_pos, len - MAGIC.len())?;
+    let (opcode, flen) = record_at(w, footer_pos, len - MAGIC.len())?;
     if opcode != op::FOOTER || flen != 20 {
         return None;
     }
     let mut c = Cur {
-        b: &bytes[footer_pos + RECORD_HEADER..],
+        b: w.get(footer_pos + RECORD_HEADER, 20)?,
     };
     let summary_start = usize::try_from(c.u64()?).ok()?;
     if summary_start < MAGIC.len() || summary_start > footer_pos {
@@ -426,17 +585,26 @@ fn read_summary(bytes: &[u8]) -> Option<SummaryInfo> {
         data_end: summary_start,
         chunks: BTreeMap::new(),
         inner: Vec::new(),
+        metadata_names: Vec::new(),
     };
     let mut pos = summary_start;
     while pos < footer_pos {
-        let (opcode, rlen) = record_at(bytes, pos, footer_pos)?;
-        let data = &bytes[pos + RECORD_HEADER..pos + RECORD_HEADER + rlen];
+        let (opcode, rlen) = record_at(w, pos, footer_pos)?;
+        if rlen > max_record_bytes {
+            return None;
+        }
+        let data = w.get(pos + RECORD_HEADER, rlen)?;
         match opcode {
             op::SCHEMA => out.inner.push(parse_schema(data)?),
             op::CHANNEL => out.inner.push(parse_channel(data)?),
             op::CHUNK_INDEX => {
                 let (offset, chunk) = parse_chunk_index(data)?;
                 out.chunks.insert(offset, chunk);
+            }
+            op::METADATA_INDEX => {
+                let mut c = Cur { b: data };
+                let (_, _, name) = (c.u64()?, c.u64()?, c.string()?);
+                out.metadata_names.push(name);
             }
             _ => {}
         }
@@ -448,8 +616,21 @@ fn read_summary(bytes: &[u8]) -> Option<SummaryInfo> {
 impl<'a> Walker<'a> {
     /// A walk over `bytes`.
     pub fn new(bytes: &'a [u8], limits: ReadLimits) -> Self {
+        Walker::from_source(Box::new(bytes), limits)
+    }
+
+    /// A walk over a file.
+    pub fn open(path: &Path, limits: ReadLimits) -> Result<Walker<'static>, ReadError> {
+        Ok(Walker::from_source(
+            Box::new(FileSource::open(path, &limits)?),
+            limits,
+        ))
+    }
+
+    /// A walk over any source.
+    pub fn from_source(source: Box<dyn ReadAt + 'a>, limits: ReadLimits) -> Self {
         let mut w = Walker {
-            bytes,
+            src: Window::new(source),
             limits,
             pos: MAGIC.len(),
             data_end: None,
@@ -467,16 +648,33 @@ impl<'a> Walker<'a> {
             last_good: None,
             after_lost_chunk: false,
             done: false,
+            summary_metadata: Vec::new(),
+            horizons: Vec::new(),
+            last_chunk_start: None,
         };
-        if let Some(s) = read_summary(bytes) {
+        if let Some(s) = read_summary(&mut w.src, limits.max_record_bytes) {
             w.damage.used_index = true;
             w.data_end = Some(s.data_end);
             w.known = s.chunks;
+            w.summary_metadata = s.metadata_names;
             for i in s.inner {
                 w.define(i);
             }
+            // From each indexed chunk on, the earliest start of it and every later chunk.
+            let mut min = u64::MAX;
+            let mut h: Vec<(usize, u64)> = w
+                .known
+                .iter()
+                .rev()
+                .map(|(&offset, c)| {
+                    min = min.min(c.start);
+                    (offset, min)
+                })
+                .collect();
+            h.reverse();
+            w.horizons = h;
         }
-        if bytes.get(..MAGIC.len()) != Some(MAGIC.as_slice()) {
+        if w.src.get(0, MAGIC.len()) != Some(MAGIC.as_slice()) {
             w.damage
                 .problem("the file does not start with the MCAP magic".into());
             w.resync_from(0);
@@ -489,7 +687,38 @@ impl<'a> Walker<'a> {
     }
 
     fn end(&self) -> usize {
-        self.data_end.unwrap_or(self.bytes.len())
+        self.data_end.unwrap_or(self.src.len)
+    }
+
+    /// The names of the metadata records the summary lists (empty without a summary).
+    pub fn summary_metadata_names(&self) -> &[String] {
+        &self.summary_metadata
+    }
+
+    /// Whether every item has been yielded.
+    pub fn is_done(&self) -> bool {
+        self.done && self.pending.is_empty()
+    }
+
+    /// Whether the items of the last chunk read have all been yielded.
+    pub fn between_chunks(&self) -> bool {
+        self.pending.is_empty()
+    }
+
+    /// The earliest log time a message not yet yielded can have, as far as the file
+    /// tells: with the summary's chunk indexes, the earliest start of the chunks from the
+    /// walk's position on; without them, the start of the last chunk read (the recorder
+    /// writes chunks in time order). `u64::MAX` once the walk is done. Call it between
+    /// chunks ([`Self::between_chunks`]).
+    pub fn horizon(&self) -> u64 {
+        if self.done {
+            return u64::MAX;
+        }
+        if self.data_end.is_some() {
+            let i = self.horizons.partition_point(|(offset, _)| *offset < self.pos);
+            return self.horizons.get(i).map_or(u64::MAX, |h| h.1);
+        }
+        self.last_chunk_start.unwrap_or(0)
     }
 
     fn define(&mut self, i: Inner) {
@@ -548,6 +777,17 @@ impl<'a> Walker<'a> {
         self.damage
     }
 
+    /// Ends the walk without giving it up: what was wrong.
+    pub fn finish_ref(&mut self) -> Damage {
+        self.close_loss(None);
+        self.damage.clone()
+    }
+
+    /// Notes a problem found by the caller (it goes into the damage's problems).
+    pub fn note_problem(&mut self, p: String) {
+        self.damage.note(p);
+    }
+
     /// The damage found so far (complete once the walk has ended).
     pub fn damage(&self) -> &Damage {
         &self.damage
@@ -599,9 +839,17 @@ impl<'a> Walker<'a> {
         pos: usize,
         len: usize,
     ) -> Result<Result<Vec<Item>, String>, LimitError> {
-        let data = &self.bytes[pos + RECORD_HEADER..pos + RECORD_HEADER + len];
+        if len > self.limits.max_record_bytes {
+            return Ok(Err(format!(
+                "chunk length {len} exceeds the limit of {} bytes",
+                self.limits.max_record_bytes
+            )));
+        }
         // The header's uncompressed size, checked before anything is decompressed.
-        let mut c = Cur { b: data };
+        let Some(head) = self.src.get(pos + RECORD_HEADER, len.min(24)) else {
+            return Ok(Err("the chunk cannot be read".into()));
+        };
+        let mut c = Cur { b: head };
         let (Some(_), Some(_), Some(uncompressed)) = (c.u64(), c.u64(), c.u64()) else {
             return Ok(Err("chunk header too short".into()));
         };
@@ -618,12 +866,15 @@ impl<'a> Walker<'a> {
                 limit: self.limits.max_decompressed_bytes,
             });
         }
-        let record = &self.bytes[pos..pos + RECORD_HEADER + len];
+        let max_record_bytes = self.limits.max_record_bytes;
+        let Some(record) = self.src.get(pos, RECORD_HEADER + len) else {
+            return Ok(Err("the chunk cannot be read".into()));
+        };
         let options = LinearReaderOptions::default()
             .with_skip_start_magic(true)
             .with_skip_end_magic(true)
             .with_prevalidate_chunk_crcs(true)
-            .with_record_length_limit(self.limits.max_record_bytes);
+            .with_record_length_limit(max_record_bytes);
         let mut reader = LinearReader::new_with_options(options);
         let mut fed = 0;
         let mut out = Vec::new();
@@ -669,7 +920,7 @@ impl<'a> Walker<'a> {
     /// end when there is none).
     fn resync_from(&mut self, from: usize) {
         let end = self.end();
-        let budget = (self.bytes.len() as u64)
+        let budget = (self.src.len as u64)
             .saturating_mul(16)
             .saturating_add(1 << 20);
         let mut p = from;
@@ -680,10 +931,13 @@ impl<'a> Walker<'a> {
                 break;
             }
             self.resync_work += 1;
-            if let Some((opcode, len)) = record_at(self.bytes, p, end) {
-                let data = &self.bytes[p + RECORD_HEADER..p + RECORD_HEADER + len];
-                let next_ok = |q: usize| q == end || record_at(self.bytes, q, end).is_some();
+            if let Some((opcode, len)) = record_at(&mut self.src, p, end) {
+                let file_len = self.src.len;
+                let max = self.limits.max_record_bytes;
+                let next_ok =
+                    |w: &mut Window<'_>, q: usize| q == end || record_at(w, q, end).is_some();
                 let ok = match opcode {
+                    _ if len > max => false,
                     op::CHUNK => {
                         self.resync_work += len as u64;
                         match self.decode_chunk(p, len) {
@@ -699,21 +953,20 @@ impl<'a> Walker<'a> {
                             }
                         }
                     }
-                    op::METADATA => {
+                    op::METADATA | op::SCHEMA | op::CHANNEL => {
                         self.resync_work += len as u64;
-                        parse_metadata(data).is_some() && next_ok(p + RECORD_HEADER + len)
+                        let parsed = self
+                            .src
+                            .get(p + RECORD_HEADER, len)
+                            .is_some_and(|data| match opcode {
+                                op::METADATA => parse_metadata(data).is_some(),
+                                op::SCHEMA => parse_schema(data).is_some(),
+                                _ => parse_channel(data).is_some(),
+                            });
+                        parsed && next_ok(&mut self.src, p + RECORD_HEADER + len)
                     }
-                    op::SCHEMA | op::CHANNEL => {
-                        self.resync_work += len as u64;
-                        let parsed = if opcode == op::SCHEMA {
-                            parse_schema(data)
-                        } else {
-                            parse_channel(data)
-                        };
-                        parsed.is_some() && next_ok(p + RECORD_HEADER + len)
-                    }
-                    op::DATA_END => len == 4 && next_ok(p + RECORD_HEADER + len),
-                    op::FOOTER => len == 20 && p + FOOTER_RECORD + MAGIC.len() == self.bytes.len(),
+                    op::DATA_END => len == 4 && next_ok(&mut self.src, p + RECORD_HEADER + len),
+                    op::FOOTER => len == 20 && p + FOOTER_RECORD + MAGIC.len() == file_len,
                     _ => false,
                 };
                 if ok {
@@ -732,13 +985,13 @@ impl<'a> Walker<'a> {
     fn skip_damaged(&mut self, pos: usize, len: Option<usize>, chunk: bool) {
         let end = self.end();
         let indexed = self.known.get(&pos).copied();
-        let is_record = |q: usize| q == end || record_at(self.bytes, q, end).is_some();
+        let mut is_record = |q: usize| q == end || record_at(&mut self.src, q, end).is_some();
         let by_index = indexed
             .and_then(|c| usize::try_from(c.length).ok())
             .and_then(|l| pos.checked_add(l))
             .filter(|q| *q > pos && *q <= end && is_record(*q));
         let by_len = len
-            .map(|l| pos + RECORD_HEADER + l)
+            .and_then(|l| pos.checked_add(RECORD_HEADER + l))
             .filter(|q| is_record(*q));
         match by_index.or(by_len) {
             Some(q) => {
@@ -779,6 +1032,15 @@ impl<'a> Walker<'a> {
         if let Some(f) = first {
             self.close_loss(Some(f));
             self.last_good = last;
+            let min = items
+                .iter()
+                .filter_map(|it| match it {
+                    Item::Message(m) => Some(m.log_time),
+                    Item::Metadata(..) => None,
+                })
+                .min()
+                .unwrap_or(f);
+            self.last_chunk_start = Some(min);
         }
         self.pending.extend(items);
         Ok(())
@@ -806,23 +1068,28 @@ impl<'a> Walker<'a> {
             if self.data_end.is_some() {
                 self.damage.finished = true;
             } else if !self.damage.finished && self.damage.truncated.is_none() {
-                self.damage.truncated =
-                    Some(format!("after {} bytes: no footer", self.bytes.len()));
+                self.damage.truncated = Some(match &self.src.failed {
+                    Some(why) => format!("after {pos} bytes: {why}"),
+                    None => format!("after {} bytes: no footer", self.src.len),
+                });
             }
             return Ok(());
         }
-        let Some((opcode, len)) = record_at(self.bytes, pos, end) else {
+        let Some((opcode, len)) = record_at(&mut self.src, pos, end) else {
             // A header that does not fit: the file stops here, or this record is damaged.
             let stated = self
-                .bytes
-                .get(pos + 1..pos + RECORD_HEADER)
+                .src
+                .get(pos + 1, RECORD_HEADER - 1)
                 .and_then(|h| h.try_into().ok())
                 .map(u64::from_le_bytes);
-            let problem = match stated {
-                Some(l) => format!("the record at byte {pos} (length {l}) runs past the end"),
-                None => format!(
+            let problem = match (&self.src.failed, stated) {
+                (Some(why), _) => why.clone(),
+                (None, Some(l)) => {
+                    format!("the record at byte {pos} (length {l}) runs past the end")
+                }
+                (None, None) => format!(
                     "the file stops at byte {} inside a record header",
-                    self.bytes.len()
+                    self.src.len
                 ),
             };
             let indexed = self.known.contains_key(&pos);
@@ -836,8 +1103,30 @@ impl<'a> Walker<'a> {
             }
             return Ok(());
         };
-        let data = &self.bytes[pos + RECORD_HEADER..pos + RECORD_HEADER + len];
         let next = pos + RECORD_HEADER + len;
+        if len > self.limits.max_record_bytes {
+            self.damage.problem(format!(
+                "the record at byte {pos} (opcode {opcode:#04x}, length {len}) exceeds the limit of {} bytes",
+                self.limits.max_record_bytes
+            ));
+            self.skip_damaged(pos, Some(len), opcode == op::CHUNK);
+            return Ok(());
+        }
+        // Every record but a chunk (read by `decode_chunk`) is small: copied out.
+        let data: Vec<u8> = if opcode == op::CHUNK {
+            Vec::new()
+        } else {
+            match self.src.get(pos + RECORD_HEADER, len) {
+                Some(d) => d.to_vec(),
+                None => {
+                    let why = self.src.failed.clone().unwrap_or_default();
+                    self.damage.truncated = Some(format!("after {pos} bytes: {why}"));
+                    self.done = true;
+                    return Ok(());
+                }
+            }
+        };
+        let data = data.as_slice();
         match opcode {
             op::CHUNK => {
                 self.after_lost_chunk = false;
@@ -904,8 +1193,8 @@ impl<'a> Walker<'a> {
             },
             op::FOOTER => {
                 if len == 20
-                    && next + MAGIC.len() == self.bytes.len()
-                    && &self.bytes[next..] == MAGIC
+                    && next + MAGIC.len() == self.src.len
+                    && self.src.get(next, MAGIC.len()) == Some(MAGIC.as_slice())
                 {
                     self.damage.finished = true;
                 } else {

@@ -33,7 +33,7 @@ use super::mcap_file::{IndexSpill, McapFile};
 use super::topics::{Topic, TopicMessage, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{
     Nanos, METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT,
-    METADATA_VERSIONS,
+    METADATA_SPLIT_NEXT, METADATA_VERSIONS,
 };
 
 /// How the recorder is set up. `Default` gives the values documented per field.
@@ -1110,7 +1110,20 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         // Finish this file first, so that its chunk buffer and compressor are freed before
         // the next file's are allocated (the heap does not grow at each split).
         let stats = self.shared.stats();
-        if let Some(done) = self.writer.take() {
+        if let Some(mut done) = self.writer.take() {
+            // This part says that the run goes on, and where: a set whose last part is
+            // missing is told from a complete one by it.
+            let mut next_part = BTreeMap::new();
+            next_part.insert(
+                "next_file".to_string(),
+                path.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+            );
+            if let Some(i) = split.get("index") {
+                next_part.insert("index".to_string(), i.clone());
+            }
+            done.write_metadata(METADATA_SPLIT_NEXT, &next_part)?;
             finish_file(
                 done,
                 recorder_entries(&stats, &self.file_base, &self.file_base_dropped),

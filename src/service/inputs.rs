@@ -4,11 +4,12 @@
 use super::core::{CoreConfig, CoreError, HostCore, MAX_SAMPLE_PERIOD_US, TIME_JUMP_REASON};
 use super::events::{At, EventSink, LogLevel, LogLine, RunEvent};
 use crate::record::reader::RecordedMessage;
-use crate::record::salvage::{salvage_bytes, salvage_file, Damage, ReadLimits, Salvaged};
+use crate::record::salvage::{salvage_bytes, Damage, ReadLimits};
+use crate::record::stream::{peek_metadata, RunStream};
 use crate::record::topics::{
     BalanceReading, DeltaP, FoxgloveLog, LinkGap, ModelQ, QMeasured, RawBatch, Topic, UnitStep,
 };
-use crate::record::{Recording, METADATA_RUN_CONFIG, METADATA_SPLIT};
+use crate::record::{METADATA_RUN_CONFIG, METADATA_SPLIT};
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -58,7 +59,8 @@ pub fn feed(
     Ok(())
 }
 
-fn describe(i: usize, input: &CoreInput) -> String {
+/// How an input is named in an error: its place, kind and time.
+pub fn describe(i: usize, input: &CoreInput) -> String {
     match input {
         CoreInput::Step {
             step_index,
@@ -80,7 +82,8 @@ fn describe(i: usize, input: &CoreInput) -> String {
     }
 }
 
-fn feed_one(
+/// Feeds one input to a core.
+pub fn feed_one(
     core: &mut HostCore,
     input: &CoreInput,
     sink: &mut impl EventSink,
@@ -112,6 +115,9 @@ pub enum LoadError {
     /// The file could not be read, or a message did not decode.
     #[error(transparent)]
     Read(#[from] crate::record::ReadError),
+    /// The core could not take an input (or could not be built).
+    #[error(transparent)]
+    Core(#[from] CoreError),
     /// No `run_config` metadata, or no `core_config` in it.
     #[error("{path}: no {what} (not a recording of pumpbench run?)")]
     Missing {
@@ -305,104 +311,33 @@ pub struct CoreInputs {
 /// Metadata records by name.
 pub type Metadata = BTreeMap<String, BTreeMap<String, String>>;
 
-/// The metadata, messages and damage of a recording: every intact chunk of a damaged or
-/// unfinished one, within the default [`ReadLimits`].
-fn load(path: &Path) -> Result<(Metadata, Vec<RecordedMessage>, Damage), LoadError> {
-    let s = salvage_file(path, &ReadLimits::default())?;
-    Ok((s.metadata, s.messages, s.damage))
+/// The metadata, messages and damage of one run recorded in `paths`: one file, or every
+/// part of a split recording (in any order; see [`RunStream::open`] for what is refused),
+/// the messages in log-time order. For tests and small files: the messages are held in
+/// memory (commands read a run as a stream, [`InputStream`]).
+pub fn load_set(paths: &[PathBuf]) -> Result<(Metadata, Vec<RecordedMessage>, Damage), LoadError> {
+    let mut stream = RunStream::open(paths, &ReadLimits::default())?;
+    let messages = crate::record::stream::collect(&mut stream)?;
+    Ok((stream.metadata().clone(), messages, stream.damage()))
 }
 
 /// Reads and decodes a recording: every intact chunk of a damaged or unfinished one (with
-/// a warning saying what was lost), within the default [`ReadLimits`].
+/// a warning saying what was lost), into memory.
 pub fn load_inputs(path: &Path) -> Result<CoreInputs, LoadError> {
     load_inputs_set(&[path.to_path_buf()])
-}
-
-/// The index of a split recording's part (`split` metadata), None for a plain file.
-fn part_index(meta: &Metadata) -> Option<u32> {
-    meta.get(METADATA_SPLIT)?.get("index")?.parse().ok()
-}
-
-/// The metadata and messages of one run recorded in `paths`: one file, or every part of
-/// a split recording (in any order: they are put in the order of their `split` index,
-/// which must run 0, 1, … without a gap, all with the same start time). The messages are
-/// concatenated; the metadata are part 0's.
-/// The damage is that of the first damaged part.
-pub fn load_set(paths: &[PathBuf]) -> Result<(Metadata, Vec<RecordedMessage>, Damage), LoadError> {
-    let Some(first) = paths.first() else {
-        return Err(LoadError::NotOneRun {
-            path: String::new(),
-            reason: "no recording given".into(),
-        });
-    };
-    if paths.len() == 1 {
-        return load(first);
-    }
-    let mut parts = Vec::with_capacity(paths.len());
-    for p in paths {
-        let (meta, msgs, damage) = load(p)?;
-        let index = part_index(&meta).ok_or_else(|| LoadError::NotOneRun {
-            path: p.display().to_string(),
-            reason: format!(
-                "not a part of a split recording (no `{METADATA_SPLIT}` metadata); give one plain recording, or every part of one split run"
-            ),
-        })?;
-        parts.push((index, p, meta, msgs, damage));
-    }
-    parts.sort_by_key(|p| p.0);
-    let start = |m: &Metadata| {
-        m.get(METADATA_RUN_CONFIG)
-            .and_then(|rc| rc.get("start_time_unix_ns"))
-            .cloned()
-    };
-    let start0 = start(&parts[0].2);
-    for (k, (index, p, meta, _, _)) in parts.iter().enumerate() {
-        if *index as usize != k {
-            return Err(LoadError::NotOneRun {
-                path: p.display().to_string(),
-                reason: format!(
-                    "is part {index} of its split recording; part {k} is missing (the parts given: {})",
-                    parts.iter().map(|p| p.0.to_string()).collect::<Vec<_>>().join(", ")
-                ),
-            });
-        }
-        if start(meta) != start0 {
-            return Err(LoadError::NotOneRun {
-                path: p.display().to_string(),
-                reason: format!(
-                    "starts at {:?} (run_config.start_time_unix_ns), part 0 at {start0:?}: not the same run",
-                    start(meta)
-                ),
-            });
-        }
-    }
-    let mut damage: Option<Damage> = None;
-    let mut messages = Vec::new();
-    let mut meta0 = None;
-    for (_, _, meta, msgs, d) in parts {
-        meta0.get_or_insert(meta);
-        messages.extend(msgs);
-        if damage.is_none() && !d.is_intact() {
-            damage = Some(d);
-        }
-    }
-    let damage = damage.unwrap_or(Damage {
-        finished: true,
-        ..Damage::default()
-    });
-    Ok((meta0.unwrap_or_default(), messages, damage))
 }
 
 /// Groups recordings into runs: the parts of one split recording (same `split.first_file`
 /// and start time) form one run, in the order of their part index; every other file is a
 /// run of its own. Runs keep the order of their first file in `paths`. A file whose
-/// metadata cannot be read is a run of its own (loading it reports why).
+/// metadata cannot be read is a run of its own (loading it reports why). Reads each
+/// file's beginning only.
 pub fn group_runs(paths: &[PathBuf]) -> Vec<Vec<PathBuf>> {
     // (first file, start time) of a split set, or None; the parts with their index.
     type Run = (Option<(String, String)>, Vec<(u32, PathBuf)>);
     let mut runs: Vec<Run> = Vec::new();
     for p in paths {
-        let meta = Recording::open(p).and_then(|r| r.metadata()).ok();
+        let meta = peek_metadata(p, &ReadLimits::default()).ok();
         let key = meta.as_ref().and_then(|m| {
             let split = m.get(METADATA_SPLIT)?;
             let index: u32 = split.get("index")?.parse().ok()?;
@@ -432,13 +367,48 @@ pub fn group_runs(paths: &[PathBuf]) -> Vec<Vec<PathBuf>> {
         .collect()
 }
 
-/// Reads and decodes one run from `paths` (one file, or the parts of a split recording;
-/// see [`load_set`]).
+/// Reads and decodes one run from `paths` (one file, or the parts of a split recording)
+/// into memory; at most [`MAX_BATCHES`] sample batches (a run longer than that is read
+/// as a stream, [`InputStream`]).
 pub fn load_inputs_set(paths: &[PathBuf]) -> Result<CoreInputs, LoadError> {
-    let (meta, messages, damage) = load_set(paths)?;
-    let path: &Path = paths.first().map_or(Path::new(""), |p| p.as_path());
-    inputs_from_parts(path, meta, messages, damage)
+    let mut s = InputStream::open(paths)?;
+    let mut inputs = Vec::new();
+    let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
+    let mut batches = 0u64;
+    while let Some(item) = s.next_item()? {
+        match item {
+            StreamItem::Input(i) => {
+                if matches!(i, CoreInput::Batch(_)) {
+                    batches += 1;
+                    if batches > MAX_BATCHES {
+                        return Err(LoadError::Limit {
+                            path: s.name(),
+                            what: "the number of /unit/raw_batch messages read into memory",
+                            limit: MAX_BATCHES,
+                        });
+                    }
+                }
+                inputs.push(i);
+            }
+            StreamItem::Q(q) => rec_q.push(q),
+            StreamItem::Model(m) => rec_model.push(m),
+            StreamItem::DeltaP(d) => rec_dp.push(d),
+        }
+    }
+    let (warning, damage) = s.finish();
+    Ok(CoreInputs {
+        run_config: s.run_config.clone(),
+        cfg: s.cfg.clone(),
+        inputs,
+        recorded: (rec_q, rec_model, rec_dp),
+        crc_errors: s.crc_errors,
+        link_dropped: s.link_dropped,
+        start_unix_ns: s.start_unix_ns,
+        warning,
+        damage,
+    })
 }
+
 /// As [`load_inputs`], from a recording in memory (`name` for the messages).
 pub fn load_inputs_from_bytes(
     bytes: &[u8],
@@ -450,21 +420,73 @@ pub fn load_inputs_from_bytes(
             path: name.to_path_buf(),
             source,
         })?;
-    inputs_from(name, salvaged)
+    inputs_from_parts(name, salvaged.metadata, salvaged.messages, salvaged.damage)
 }
 
-fn inputs_from(path: &Path, salvaged: Salvaged) -> Result<CoreInputs, LoadError> {
-    inputs_from_parts(path, salvaged.metadata, salvaged.messages, salvaged.damage)
+/// One item of a recording's stream: an input of the core, or a recorded channel to
+/// compare with.
+#[derive(Debug, Clone)]
+pub enum StreamItem {
+    /// An input of the host core.
+    Input(CoreInput),
+    /// A recorded `/signal/q_measured`.
+    Q(QMeasured),
+    /// A recorded `/model/q`.
+    Model(ModelQ),
+    /// A recorded `/signal/delta_p`.
+    DeltaP(DeltaP),
 }
 
-fn inputs_from_parts(
+/// Decodes a run's messages one at a time (range-checked; the refused are counted).
+struct Decoder {
+    path: PathBuf,
+    start_unix_ns: u64,
+    channels: usize,
+    refused: u64,
+    problems: Vec<String>,
+    crc_errors: u64,
+    link_dropped: u64,
+}
+
+impl Decoder {
+    fn decode(&mut self, m: &RecordedMessage) -> Option<StreamItem> {
+        let topic = m.topic()?;
+        match decode_input(m, topic, &self.path, self.start_unix_ns, self.channels) {
+            Ok(Decoded::Input(i)) => {
+                if let CoreInput::Passthrough(ev) = &i {
+                    if let RunEvent::LinkStats(s) = &**ev {
+                        self.crc_errors = s.crc_errors;
+                        self.link_dropped = s.dropped;
+                    }
+                }
+                Some(StreamItem::Input(i))
+            }
+            Ok(Decoded::Q(q)) => Some(StreamItem::Q(q)),
+            Ok(Decoded::Model(q)) => Some(StreamItem::Model(q)),
+            Ok(Decoded::DeltaP(d)) => Some(StreamItem::DeltaP(d)),
+            Ok(Decoded::Nothing) => None,
+            Err(why) => {
+                self.refused += 1;
+                if self.problems.len() < 4 {
+                    let t = (m.log_time.0 as f64 - self.start_unix_ns as f64) * 1e-9;
+                    self.problems.push(format!(
+                        "{} message {} at {t:.3} s: {why}",
+                        m.topic, m.sequence
+                    ));
+                }
+                None
+            }
+        }
+    }
+}
+
+/// The run configuration of a recording's metadata: (`run_config`, the core's
+/// configuration, the start time in Unix ns).
+fn run_config_of(
     path: &Path,
-    meta: Metadata,
-    messages: Vec<RecordedMessage>,
-    damage: Damage,
-) -> Result<CoreInputs, LoadError> {
+    meta: &Metadata,
+) -> Result<(BTreeMap<String, String>, CoreConfig, u64), LoadError> {
     let name = || path.display().to_string();
-
     let run_config = meta
         .get(METADATA_RUN_CONFIG)
         .ok_or_else(|| LoadError::Missing {
@@ -487,19 +509,169 @@ fn inputs_from_parts(
         .get("start_time_unix_ns")
         .and_then(|s| s.parse().ok())
         .unwrap_or(0u64);
-    let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut crc_errors, mut link_dropped) = (0, 0);
-    let mut inputs = Vec::new();
-    let mut refused = 0u64;
-    let mut problems: Vec<String> = Vec::new();
-    let mut batches = 0u64;
-    let channels = crate::signal::chain::ChannelLayout::from_mask_bits(cfg.channel_mask)
+    Ok((run_config, cfg, start_unix_ns))
+}
+
+fn channel_count(cfg: &CoreConfig) -> usize {
+    crate::signal::chain::ChannelLayout::from_mask_bits(cfg.channel_mask)
         .map(|l| l.channel_count())
-        .unwrap_or(0);
+        .unwrap_or(0)
+}
+
+/// One run's decoded inputs and recorded channels, in log-time order, read as a stream:
+/// memory does not grow with the recording (see [`RunStream`]).
+pub struct InputStream {
+    stream: RunStream,
+    decoder: Decoder,
+    kept: u64,
+    /// `run_config` metadata.
+    pub run_config: BTreeMap<String, String>,
+    /// The core configuration the run used.
+    pub cfg: CoreConfig,
+    /// Unix time of the run's start, ns.
+    pub start_unix_ns: u64,
+    /// The last `/link/stats`: CRC errors (final at the end of the stream).
+    pub crc_errors: u64,
+    /// The last `/link/stats`: records dropped (final at the end of the stream).
+    pub link_dropped: u64,
+}
+
+impl InputStream {
+    /// Opens one run (see [`RunStream::open`]: a set is checked first).
+    pub fn open(paths: &[PathBuf]) -> Result<InputStream, LoadError> {
+        let stream = RunStream::open(paths, &ReadLimits::default())?;
+        let path = paths.first().cloned().unwrap_or_default();
+        let (run_config, cfg, start_unix_ns) = run_config_of(&path, stream.metadata())?;
+        let decoder = Decoder {
+            path,
+            start_unix_ns,
+            channels: channel_count(&cfg),
+            refused: 0,
+            problems: Vec::new(),
+            crc_errors: 0,
+            link_dropped: 0,
+        };
+        Ok(InputStream {
+            stream,
+            decoder,
+            kept: 0,
+            run_config,
+            cfg,
+            start_unix_ns,
+            crc_errors: 0,
+            link_dropped: 0,
+        })
+    }
+
+    /// The first file, as text.
+    pub fn name(&self) -> String {
+        self.decoder.path.display().to_string()
+    }
+
+    /// The next item, `None` at the end.
+    pub fn next_item(&mut self) -> Result<Option<StreamItem>, LoadError> {
+        loop {
+            let Some(m) = self.stream.next_message()? else {
+                return Ok(None);
+            };
+            self.kept += 1;
+            if let Some(item) = self.decoder.decode(&m) {
+                self.crc_errors = self.decoder.crc_errors;
+                self.link_dropped = self.decoder.link_dropped;
+                return Ok(Some(item));
+            }
+        }
+    }
+
+    /// The core's inputs only (the recorded channels are skipped), as an iterator.
+    pub fn inputs(&mut self) -> impl Iterator<Item = Result<CoreInput, LoadError>> + '_ {
+        std::iter::from_fn(move || loop {
+            match self.next_item() {
+                Err(e) => return Some(Err(e)),
+                Ok(None) => return None,
+                Ok(Some(StreamItem::Input(i))) => return Some(Ok(i)),
+                Ok(Some(_)) => {}
+            }
+        })
+    }
+
+    /// Feeds every input to `core` (recorded channels go to `recorded`), in order, as
+    /// [`feed`] does.
+    pub fn feed_all(
+        &mut self,
+        core: &mut HostCore,
+        sink: &mut impl EventSink,
+        mut recorded: impl FnMut(StreamItem),
+    ) -> Result<(), LoadError> {
+        let mut i = 0usize;
+        while let Some(item) = self.next_item()? {
+            match item {
+                StreamItem::Input(input) => {
+                    feed_one(core, &input, sink).map_err(|e| CoreError::At {
+                        input: describe(i, &input),
+                        source: Box::new(e),
+                    })?;
+                    i += 1;
+                }
+                other => recorded(other),
+            }
+        }
+        Ok(())
+    }
+
+    /// At the end: the warning to print (one line per damaged part; `None` when every
+    /// part was intact and every message decoded) and the damage report.
+    pub fn finish(&self) -> (Option<String>, Option<DamageReport>) {
+        let damage = self.stream.damage();
+        let mut report = DamageReport::from_damage(&damage, self.start_unix_ns);
+        report.messages_refused = self.decoder.refused;
+        report.problems.extend(self.decoder.problems.iter().cloned());
+        if damage.is_intact() && self.decoder.refused == 0 {
+            return (None, None);
+        }
+        let parts = self.stream.damaged_parts();
+        let warning = if parts.len() <= 1 {
+            let name = parts
+                .first()
+                .map_or_else(|| self.name(), |p| p.0.display().to_string());
+            report.warning(&name, self.kept as usize)
+        } else {
+            parts
+                .iter()
+                .map(|(p, d, kept)| {
+                    DamageReport::from_damage(d, self.start_unix_ns)
+                        .warning(&p.display().to_string(), *kept as usize)
+                })
+                .collect::<Vec<_>>()
+                .join("\nwarning: ")
+        };
+        (Some(warning), Some(report))
+    }
+}
+
+fn inputs_from_parts(
+    path: &Path,
+    meta: Metadata,
+    messages: Vec<RecordedMessage>,
+    damage: Damage,
+) -> Result<CoreInputs, LoadError> {
+    let name = || path.display().to_string();
+    let (run_config, cfg, start_unix_ns) = run_config_of(path, &meta)?;
+    let mut decoder = Decoder {
+        path: path.to_path_buf(),
+        start_unix_ns,
+        channels: channel_count(&cfg),
+        refused: 0,
+        problems: Vec::new(),
+        crc_errors: 0,
+        link_dropped: 0,
+    };
+    let (mut rec_q, mut rec_model, mut rec_dp) = (Vec::new(), Vec::new(), Vec::new());
+    let mut inputs = Vec::new();
+    let mut batches = 0u64;
     for m in &messages {
-        let Some(topic) = m.topic() else { continue };
-        match decode_input(m, topic, path, start_unix_ns, channels) {
-            Ok(Decoded::Input(i)) => {
+        match decoder.decode(m) {
+            Some(StreamItem::Input(i)) => {
                 if matches!(i, CoreInput::Batch(_)) {
                     batches += 1;
                     if batches > MAX_BATCHES {
@@ -510,33 +682,18 @@ fn inputs_from_parts(
                         });
                     }
                 }
-                if let CoreInput::Passthrough(ev) = &i {
-                    if let RunEvent::LinkStats(s) = &**ev {
-                        crc_errors = s.crc_errors;
-                        link_dropped = s.dropped;
-                    }
-                }
                 inputs.push(i);
             }
-            Ok(Decoded::Q(q)) => rec_q.push(q),
-            Ok(Decoded::Model(q)) => rec_model.push(q),
-            Ok(Decoded::DeltaP(d)) => rec_dp.push(d),
-            Ok(Decoded::Nothing) => {}
-            Err(why) => {
-                refused += 1;
-                if problems.len() < 4 {
-                    let t = (m.log_time.0 as f64 - start_unix_ns as f64) * 1e-9;
-                    problems.push(format!(
-                        "{} message {} at {t:.3} s: {why}",
-                        m.topic, m.sequence
-                    ));
-                }
-            }
+            Some(StreamItem::Q(q)) => rec_q.push(q),
+            Some(StreamItem::Model(q)) => rec_model.push(q),
+            Some(StreamItem::DeltaP(d)) => rec_dp.push(d),
+            None => {}
         }
     }
+    let refused = decoder.refused;
     let mut report = DamageReport::from_damage(&damage, start_unix_ns);
     report.messages_refused = refused;
-    report.problems.extend(problems);
+    report.problems.extend(decoder.problems);
     let intact = damage.is_intact() && refused == 0;
     let warning = (!intact).then(|| report.warning(&name(), messages.len()));
     let damage = (!intact).then_some(report);
@@ -545,8 +702,8 @@ fn inputs_from_parts(
         cfg,
         inputs,
         recorded: (rec_q, rec_model, rec_dp),
-        crc_errors,
-        link_dropped,
+        crc_errors: decoder.crc_errors,
+        link_dropped: decoder.link_dropped,
         start_unix_ns,
         warning,
         damage,

@@ -227,87 +227,6 @@ impl Connector for PlanConnector {
     }
 }
 
-/// Messages per second besides the raw batches and the decimated rows (unit status at
-/// 10 Hz, balance readings, link stats, steps, cycle records), an upper estimate.
-const OTHER_MESSAGES_PER_S: f64 = 25.0;
-/// Topics with a row per decimated sample: `/signal/volts`, `/signal/delta_p`,
-/// `/signal/q_measured`, `/model/q`, `/lines/pressure`.
-const DECIMATED_TOPICS: f64 = 5.0;
-/// JSON payload bytes per channel per sample of `/unit/raw_batch`, and of everything else
-/// per second (the decimated rows at 100 Hz, status, balance, …): fitted to `--sim`
-/// recordings of 5 channels, 331 kB/s at 10 kHz and 88 kB/s at 1 kHz.
-const PAYLOAD_BYTES_PER_CHANNEL_SAMPLE: f64 = 5.4;
-const PAYLOAD_BYTES_PER_S_FIXED: f64 = 61_000.0;
-/// Safety factor on the payload estimate (real noise prints more digits).
-const PAYLOAD_MARGIN: f64 = 1.1;
-
-/// The longest run time one recording of `plan` can span and still be read whole by
-/// `replay` and `fit`, s: the least of what their per-file limits allow
-/// ([`super::inputs::MAX_BATCHES`] raw batches; the reader's file size, message payloads
-/// and message count, [`crate::record::salvage::DEFAULT_READ_LIMITS`]) at the plan's
-/// sample rate, channels, batch size, decimation and estimated recording rate. At 10 kHz ×
-/// 5 channels the payloads bind (about 1.6 h), at 1 kHz too (about 6 h).
-pub fn readable_span_s(plan: &RunPlan) -> f64 {
-    let u = &plan.seq.unit_config;
-    let rate = f64::from(u.sample_rate_hz.max(1));
-    let batches_per_s = rate / f64::from(u.samples_per_batch.max(1));
-    let messages_per_s = batches_per_s
-        + DECIMATED_TOPICS * rate / f64::from(plan.core.decimate.max(1))
-        + OTHER_MESSAGES_PER_S;
-    let channels = f64::from(u.channel_mask.channel_count());
-    let payload_per_s = PAYLOAD_MARGIN
-        * (PAYLOAD_BYTES_PER_CHANNEL_SAMPLE * channels * rate + PAYLOAD_BYTES_PER_S_FIXED);
-    let limits = crate::record::salvage::DEFAULT_READ_LIMITS;
-    let mut span = (super::inputs::MAX_BATCHES as f64 / batches_per_s)
-        .min(limits.max_messages as f64 / messages_per_s)
-        .min(limits.max_message_bytes as f64 / payload_per_s);
-    if let Some(d) = &plan.disk {
-        span = span.min(limits.max_file_bytes as f64 / d.bytes_per_s.max(1.0));
-    }
-    span
-}
-
-/// A warning when one file of `plan` would span more run time than `replay` and `fit`
-/// read from one recording ([`readable_span_s`]), naming the `--split-every`
-/// that keeps each file within it. None for a run without a duration or a split limit.
-pub fn readable_span_warning(plan: &RunPlan) -> Option<String> {
-    let by_size = match (plan.split.size_bytes, &plan.disk) {
-        (Some(b), Some(d)) => Some(b as f64 / d.bytes_per_s.max(1.0)),
-        _ => None,
-    };
-    let file_span_s = [plan.duration_s, plan.split.every_s, by_size]
-        .into_iter()
-        .flatten()
-        .fold(f64::INFINITY, f64::min);
-    let max_s = readable_span_s(plan);
-    if !file_span_s.is_finite() || file_span_s <= max_s {
-        return None;
-    }
-    let hours = |s: f64| s / 3600.0;
-    // A round --split-every below the limit: whole hours from 2 h, tens of minutes from
-    // 30 min, else whole minutes.
-    let minutes = max_s / 60.0;
-    let split = if minutes >= 120.0 {
-        format!("{}h", (minutes / 60.0).floor())
-    } else if minutes >= 30.0 {
-        format!("{}min", (minutes / 10.0).floor() * 10.0)
-    } else {
-        format!("{}min", minutes.floor().max(1.0))
-    };
-    let limits = crate::record::salvage::DEFAULT_READ_LIMITS;
-    let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
-    Some(format!(
-        "one file of this run would span {:.1} h, but replay and fit read at most about {:.1} h of one recording at {} Hz (per file: {:.0} GiB of messages, {} messages, {} raw batches, {:.0} GiB of file): record with --split-every {split} or less so that each file can be analysed",
-        hours(file_span_s),
-        hours(max_s),
-        plan.seq.unit_config.sample_rate_hz,
-        gib(limits.max_message_bytes),
-        limits.max_messages,
-        super::inputs::MAX_BATCHES,
-        gib(limits.max_file_bytes),
-    ))
-}
-
 /// The recorder's queue on the virtual clock, messages.
 const LOSSLESS_QUEUE_MESSAGES: usize = 1024;
 
@@ -387,9 +306,6 @@ pub fn execute(
     }
     if let Some(w) = disk_warning {
         bus.log(LogLevel::Warning, "pumpbench.disk", w);
-    }
-    if let Some(w) = readable_span_warning(&plan) {
-        bus.log(LogLevel::Warning, "pumpbench.recording", w);
     }
     let sim_balance_events = match &plan.balance {
         BalancePlan::Sim(_) => {
