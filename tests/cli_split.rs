@@ -297,3 +297,96 @@ fn split_flags_out_of_range_are_refused() {
         assert!(err.contains(flag) && err.contains(want), "{err}");
     }
 }
+
+/// Issue 23: a set that is not one whole run is refused by every command that reads sets,
+/// naming the part: the first, a middle or the last part missing, a part given twice, a
+/// part of another run.
+#[test]
+fn a_set_that_is_not_one_whole_run_is_refused_by_name_everywhere() {
+    let split = temp("refuse.mcap");
+    run(&split, &["--split-every", "10"]);
+    let files = parts(&split);
+    assert_eq!(files.len(), 5, "{files:?}");
+    let dup = temp("refuse-copy-of-part-2.mcap");
+    std::fs::copy(&files[2], &dup).unwrap();
+    // The same set's names, another run (another start time).
+    let other_dir = temp("other");
+    std::fs::create_dir_all(&other_dir).unwrap();
+    let other = other_dir.join("refuse.mcap");
+    let o = bin()
+        .args([
+            "run", "--sim", "--sim-clock", "virtual", "--seed", "4", "--freq-hz", "5",
+            "--duration", "25", "--start-time", "2026-12-15T10:30:00Z", "--quiet",
+            "--overwrite", "--split-every", "10", "--output",
+        ])
+        .arg(&other)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let foreign = parts(&other)[2].clone();
+    let name = |i: usize| format!("refuse-{i:04}.mcap");
+    let without = |k: usize| -> Vec<PathBuf> {
+        files
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != k)
+            .map(|(_, f)| f.clone())
+            .collect()
+    };
+    let mut twice = files.clone();
+    twice.push(dup.clone());
+    let mut mixed = without(2);
+    mixed.push(foreign.clone());
+    let cases: Vec<(&str, Vec<PathBuf>, Vec<String>)> = vec![
+        ("first missing", without(0), vec!["part 0 is missing".into(), name(0)]),
+        ("middle missing", without(2), vec!["part 2 is missing".into(), name(2)]),
+        ("last missing", without(4), vec!["part 4 is missing".into(), name(4)]),
+        ("twice", twice, vec!["given twice".into(), "part 2".into()]),
+        // Named as the other run's file (`2 runs given (…)`), or as the part it lacks
+        // (`fit`, which fits several runs, reads each).
+        ("another run", mixed, vec![name(2)]),
+    ];
+    let png = temp("refuse.png");
+    let csv = temp("refuse.csv");
+    let commands: Vec<Vec<String>> = vec![
+        vec!["replay".into()],
+        vec!["replay".into(), "--live".into(), "127.0.0.1:0".into()],
+        vec![
+            "export".into(),
+            "--topic".into(),
+            "/signal/delta_p".into(),
+            "--overwrite".into(),
+            "--output".into(),
+            csv.display().to_string(),
+        ],
+        vec![
+            "plot".into(),
+            "--trend".into(),
+            "--overwrite".into(),
+            "--output".into(),
+            png.display().to_string(),
+        ],
+        vec![
+            "plot".into(),
+            "--overwrite".into(),
+            "--output".into(),
+            png.display().to_string(),
+        ],
+        vec!["fit".into(), "--quiet".into(), "--max-evaluations".into(), "10".into()],
+    ];
+    for (case, inputs, says) in &cases {
+        for cmd in &commands {
+            let o = bin().args(cmd).args(inputs).output().unwrap();
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(!o.status.success(), "{case}: {cmd:?} accepted the set");
+            for s in says {
+                assert!(err.contains(s.as_str()), "{case}: {cmd:?} said {err}");
+            }
+        }
+    }
+    assert!(!csv.exists() && !png.exists(), "nothing is written for a refused set");
+    for f in files.iter().chain([&dup]) {
+        let _ = std::fs::remove_file(f);
+    }
+    let _ = std::fs::remove_dir_all(&other_dir);
+}

@@ -154,7 +154,7 @@ pub fn start_for_run(
 }
 
 /// `replay FILE --live`: serves the recording on the page until Ctrl-C.
-pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
+pub fn replay_live(files: &[std::path::PathBuf], a: &LiveArgs) -> Result<u8> {
     if a.live_control {
         bail!("--live-control is for `run`: a replay has no unit to stop");
     }
@@ -168,8 +168,9 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
     let view = view_settings(a, 6, 1.0)?;
     let stop = CancellationToken::new();
     let _signal = super::run::listen_for_signals(stop.clone());
+    let file = files.first().map_or(std::path::Path::new(""), |p| p.as_path());
     crate::live::player::serve_replay(
-        file,
+        files,
         LiveOptions {
             addr,
             view,

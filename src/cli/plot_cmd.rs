@@ -83,17 +83,15 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             })
     };
     if !a.qav {
-        if files.len() != 1 {
-            bail!(
-                "plot draws the cycle of one recording ({} given); --qav draws several",
-                files.len()
-            );
-        }
         let runs = crate::service::inputs::group_runs(&files);
         let [run] = runs.as_slice() else {
             bail!(
-                "plot draws the cycle of one run ({} given)",
-                runs.len()
+                "plot draws the cycle of one run ({} given: {}); --qav draws several",
+                runs.len(),
+                runs.iter()
+                    .map(|r| r[0].display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
         };
         let mut data = crate::service::inputs::InputStream::open(run)?;

@@ -360,13 +360,7 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         }
     }
     if a.live.live.is_some() || a.live.foxglove.is_some() || a.live.live_control {
-        let [file] = files.as_slice() else {
-            bail!(
-                "--live and --foxglove replay one file; {} were given",
-                files.len()
-            );
-        };
-        return super::live::replay_live(file, &a.live);
+        return super::live::replay_live(files, &a.live);
     }
     let report = match &a.csv {
         Some(path) => {

@@ -14,7 +14,7 @@ use crate::service::core::{CoreError, HostCore};
 use crate::service::events::{
     At, Collected, Collector, EventBus, EventSink, Phase, Progress, RunEvent,
 };
-use crate::service::inputs::{feed, load_inputs, CoreInputs, LoadError};
+use crate::service::inputs::{describe, feed_one, InputStream, LoadError, StreamItem};
 use serde_json::json;
 use std::sync::Arc;
 use std::time::Duration;
@@ -45,19 +45,123 @@ pub struct Timeline {
     pub events: Vec<RunEvent>,
     /// First and last run time, s.
     pub span_s: (f64, f64),
+    /// The timeline's resolution, s: of each kind of sample-like event, at most one per
+    /// interval of this length is kept (0: every event).
+    pub resolution_s: f64,
 }
 
-/// Replays `data` through the core into a timeline (with a progress snapshot every
-/// second of run time).
-pub fn timeline(data: &CoreInputs) -> Result<Timeline, CoreError> {
+/// Most events a timeline holds (about 150 MB): a longer recording is kept at a coarser
+/// resolution (see [`TimelineSink`]).
+pub const TIMELINE_EVENTS: usize = 1 << 20;
+
+/// Keeps the page's events at a resolution that coarsens (doubling) whenever more than
+/// `budget` are held: of each kind of event, at most one per interval of the resolution;
+/// log lines, faults, link gaps and the run summary are all kept.
+pub struct TimelineSink {
+    events: Vec<RunEvent>,
+    budget: usize,
+    resolution_s: f64,
+    last: std::collections::HashMap<std::mem::Discriminant<RunEvent>, i64>,
+}
+
+impl TimelineSink {
+    /// An empty timeline of at most `budget` events.
+    pub fn new(budget: usize) -> Self {
+        TimelineSink {
+            events: Vec::new(),
+            budget: budget.max(16),
+            resolution_s: 0.0,
+            last: std::collections::HashMap::new(),
+        }
+    }
+
+    fn always(e: &RunEvent) -> bool {
+        matches!(
+            e,
+            RunEvent::Log(_) | RunEvent::Fault(_) | RunEvent::LinkGap(_) | RunEvent::Summary(_)
+        )
+    }
+
+    /// Whether `e` is kept at the current resolution (and marks its interval taken).
+    fn admit(
+        last: &mut std::collections::HashMap<std::mem::Discriminant<RunEvent>, i64>,
+        resolution_s: f64,
+        e: &RunEvent,
+    ) -> bool {
+        if resolution_s <= 0.0 || Self::always(e) {
+            return true;
+        }
+        let bucket = (e.t_s() / resolution_s).floor() as i64;
+        let slot = last.entry(std::mem::discriminant(e)).or_insert(i64::MIN);
+        if *slot == bucket {
+            return false;
+        }
+        *slot = bucket;
+        true
+    }
+
+    fn push(&mut self, e: RunEvent) {
+        if !wanted(&e) || !e.t_s().is_finite() {
+            return;
+        }
+        if Self::admit(&mut self.last, self.resolution_s, &e) {
+            self.events.push(e);
+        }
+        while self.events.len() > self.budget {
+            self.resolution_s = if self.resolution_s > 0.0 {
+                self.resolution_s * 2.0
+            } else {
+                1e-3
+            };
+            self.last.clear();
+            let (last, res) = (&mut self.last, self.resolution_s);
+            self.events.retain(|e| Self::admit(last, res, e));
+        }
+    }
+
+    /// The timeline, sorted by run time.
+    pub fn finish(self) -> Timeline {
+        let mut events = self.events;
+        events.sort_by(|a, b| a.t_s().total_cmp(&b.t_s()));
+        let span_s = (
+            events.first().map_or(0.0, RunEvent::t_s),
+            events.last().map_or(0.0, RunEvent::t_s),
+        );
+        Timeline {
+            events,
+            span_s,
+            resolution_s: self.resolution_s,
+        }
+    }
+}
+
+impl EventSink for TimelineSink {
+    fn emit(&mut self, _at: At, ev: RunEvent) {
+        self.push(ev);
+    }
+}
+
+/// Replays a recording's stream through the core into a timeline of at most `budget`
+/// events (with a progress snapshot every second of run time): memory is bounded by the
+/// budget, whatever the recording's length.
+pub fn timeline(data: &mut InputStream, budget: usize) -> Result<Timeline, PlayError> {
     let mut core = HostCore::new(data.cfg.clone())?;
     let got = Collected::default();
     let start = (data.start_unix_ns > 0).then_some(data.start_unix_ns);
     let mut bus = EventBus::new(data.start_unix_ns, Some(start.unwrap_or(0)));
     bus.subscribe(Box::new(Collector::new(got.clone(), wanted)));
+    let mut sink = TimelineSink::new(budget);
     let mut next_progress = f64::NEG_INFINITY;
-    for i in 0..data.inputs.len() {
-        feed(&mut core, &data.inputs[i..=i], &mut bus)?;
+    let mut i = 0usize;
+    while let Some(item) = data.next_item()? {
+        let StreamItem::Input(input) = item else {
+            continue;
+        };
+        feed_one(&mut core, &input, &mut bus).map_err(|e| CoreError::At {
+            input: describe(i, &input),
+            source: Box::new(e),
+        })?;
+        i += 1;
         let t = core.run_time_s();
         if t.is_finite() && t >= next_progress && bus.start().is_some() {
             next_progress = t.floor() + 1.0;
@@ -66,27 +170,26 @@ pub fn timeline(data: &CoreInputs) -> Result<Timeline, CoreError> {
             } else {
                 Phase::Running
             };
-            bus.emit(At::Run(t), progress(&core, data, t, phase));
+            bus.emit(At::Run(t), progress(&core, data.crc_errors, t, phase));
+        }
+        for (_, e) in got.take() {
+            sink.push(e);
         }
     }
     let t_end = core.run_time_s();
-    bus.emit(At::Run(t_end), progress(&core, data, t_end, Phase::Done));
+    bus.emit(At::Run(t_end), progress(&core, data.crc_errors, t_end, Phase::Done));
     bus.finish();
     drop(bus);
-    let mut events: Vec<RunEvent> = got.take().into_iter().map(|(_, e)| e).collect();
-    events.retain(|e| e.t_s().is_finite());
-    events.sort_by(|a, b| a.t_s().total_cmp(&b.t_s()));
-    let span_s = (
-        events.first().map_or(0.0, RunEvent::t_s),
-        events.last().map_or(0.0, RunEvent::t_s),
-    );
-    Ok(Timeline { events, span_s })
+    for (_, e) in got.take() {
+        sink.push(e);
+    }
+    Ok(sink.finish())
 }
 
 /// A progress snapshot at run time `t_s`, as a live run's session emits every second.
-fn progress(core: &HostCore, data: &CoreInputs, t_s: f64, phase: Phase) -> RunEvent {
+fn progress(core: &HostCore, crc_errors: u64, t_s: f64, phase: Phase) -> RunEvent {
     let mut summary = core.summary();
-    summary.crc_errors = data.crc_errors;
+    summary.crc_errors = crc_errors;
     RunEvent::Progress(Box::new(Progress {
         t_s,
         phase,
@@ -107,19 +210,27 @@ pub struct Playback {
     pub paused: bool,
 }
 
-/// Serves `path` on the page at `opts.addr` until `stop`; returns the server's counters.
+/// Serves the run recorded in `paths` (one file, or every part of a split recording) on
+/// the page at `opts.addr` until `stop`; returns the server's counters.
 pub fn serve_replay(
-    path: &std::path::Path,
+    paths: &[std::path::PathBuf],
     mut opts: LiveOptions,
     speed: f64,
     stop: CancellationToken,
     on_ready: impl FnOnce(&LiveServer),
 ) -> Result<Arc<LiveStats>, PlayError> {
-    let data = load_inputs(path)?;
-    if let Some(w) = &data.warning {
+    let mut data = InputStream::open(paths)?;
+    let tl = timeline(&mut data, TIMELINE_EVENTS)?;
+    if let (Some(w), _) = data.finish() {
         eprintln!("warning: {w}");
     }
-    let tl = timeline(&data)?;
+    if tl.resolution_s > 0.0 {
+        eprintln!(
+            "replay --live: the timeline holds one sample per {:.3} s of each channel (a long recording is shown at a coarser resolution)",
+            tl.resolution_s
+        );
+    }
+    let path = paths.first().map_or(std::path::Path::new(""), |p| p.as_path());
     let cfg = &data.cfg;
     opts.view.steps = cfg.drive.sequence.len();
     opts.view.freq_hz = cfg.drive.freq_hz;

@@ -426,7 +426,7 @@ fn missing_last(path: &Path, index: Option<u32>, next: &BTreeMap<String, String>
     set_error(
         path,
         format!(
-            "is part {} of its split recording and the run goes on in part {next_index} ({next_file}), which is missing; give every part of the run",
+            "is part {} of its split recording and the run goes on: part {next_index} is missing ({next_file}); give every part of the run",
             index.map_or(String::new(), |i| i.to_string())
         ),
     )
@@ -485,15 +485,26 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
     let last = given.last().copied().unwrap_or(0);
     let missing: Vec<u32> = (0..=last).filter(|i| !given.contains(i)).collect();
     if let Some(&m) = missing.first() {
-        let names: Vec<String> = missing
+        let shown: Vec<u32> = missing.iter().take(8).copied().collect();
+        let numbers = shown
             .iter()
-            .take(8)
-            .map(|&i| format!("part {i} ({})", part_name(&first_file, i)))
-            .collect();
+            .map(|i| i.to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        let names = shown
+            .iter()
+            .map(|&i| part_name(&first_file, i))
+            .collect::<Vec<_>>()
+            .join(", ");
         let more = if missing.len() > 8 {
             format!(" and {} more", missing.len() - 8)
         } else {
             String::new()
+        };
+        let what = if missing.len() == 1 {
+            format!("part {numbers} is missing ({names})")
+        } else {
+            format!("parts {numbers}{more} are missing ({names}{more})")
         };
         let at = parts
             .iter()
@@ -502,9 +513,8 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
         return Err(set_error(
             at.stream.path(),
             format!(
-                "{}{more} of its split recording {} missing (the parts given: {}); give every part of the run",
-                names.join(", "),
-                if missing.len() == 1 { "is" } else { "are" },
+                "is part {} of a split recording; {what} (the parts given: {}); give every part of the run",
+                at.index.unwrap_or(0),
                 given
                     .iter()
                     .map(|i| i.to_string())
@@ -693,12 +703,12 @@ mod tests {
         };
         // The first, a middle and the last part missing.
         let e = err(&parts[1..]);
-        assert!(e.contains("part 0 (run-0000.mcap)") && e.contains("missing"), "{e}");
+        assert!(e.contains("part 0 is missing (run-0000.mcap)"), "{e}");
         let e = err(&[parts[0].clone(), parts[1].clone(), parts[3].clone()]);
-        assert!(e.contains("part 2 (run-0002.mcap)") && e.contains("missing"), "{e}");
+        assert!(e.contains("part 2 is missing (run-0002.mcap)"), "{e}");
         let e = err(&parts[..3]);
         assert!(
-            e.contains("run-0002.mcap") && e.contains("part 3 (run-0003.mcap)"),
+            e.contains("run-0002.mcap") && e.contains("part 3 is missing (run-0003.mcap)"),
             "{e}"
         );
         // A part twice (the same file, or a copy).
@@ -740,7 +750,7 @@ mod tests {
         let b = std::fs::read(&parts[1]).unwrap();
         std::fs::write(&parts[1], &b[..b.len() - 40]).unwrap();
         let e = read_all(&parts[..2]).err().expect("refused").to_string();
-        assert!(e.contains("part 2 (run-0002.mcap)"), "{e}");
+        assert!(e.contains("part 2 is missing (run-0002.mcap)"), "{e}");
         std::fs::remove_dir_all(&d).unwrap();
     }
 
