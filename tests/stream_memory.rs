@@ -17,11 +17,11 @@ use std::path::PathBuf;
 
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{WriteOptions, Writer};
-use pumpbench::fit::simulated::sim_core_config;
-use pumpbench::model::pump::{Drive, Preset, Pump};
-use pumpbench::model::sequence::Sequence;
-use pumpbench::record::salvage::ReadLimits;
-use pumpbench::record::stream::RunStream;
+use pumpbench_analysis::fit::simulated::sim_core_config;
+use pumpbench_model::pump::{Drive, Preset, Pump};
+use pumpbench_model::sequence::Sequence;
+use pumpbench_record::salvage::ReadLimits;
+use pumpbench_record::stream::RunStream;
 
 /// The reader's former per-file budget of message payloads, bytes.
 const OLD_PAYLOAD_BUDGET: u64 = 2 << 30;
@@ -112,7 +112,7 @@ fn a_recording_of_twice_the_old_payload_budget_replays_in_bounded_memory() {
     assert!(bytes > 2 * OLD_PAYLOAD_BUDGET, "{bytes} bytes of payload");
 
     // And `replay` reads it through (nothing to recompute: no raw samples).
-    let report = pumpbench::cli::replay::replay_stream(&[path.clone()], None, None, None)
+    let report = pumpbench_analysis::replay::replay_stream(&[path.clone()], None, None, None)
         .expect("replays");
     assert_eq!(report.damage, None);
     let peak = peak_rss_bytes().unwrap();

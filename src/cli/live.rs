@@ -1,12 +1,17 @@
 //! The live view's flags (`--live`, `--live-control`, `--live-rate-hz`, `--live-window-s`,
 //! `--foxglove`) for `run` and `replay`, and starting its servers.
 
-use crate::live::foxglove::{FoxgloveServer, FoxgloveSubscriber};
-use crate::live::server::Control;
-use crate::live::{new_token, LiveOptions, LiveServer, NoteInbox, ViewSettings};
-use crate::service::events::Subscriber;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_host_core::events::Subscriber;
+use pumpbench_runtime::live::foxglove::FoxgloveServer;
+use pumpbench_runtime::live::foxglove::FoxgloveSubscriber;
+use pumpbench_runtime::live::new_token;
+use pumpbench_runtime::live::server::Control;
+use pumpbench_runtime::live::LiveOptions;
+use pumpbench_runtime::live::LiveServer;
+use pumpbench_runtime::live::NoteInbox;
+use pumpbench_runtime::live::ViewSettings;
 use std::net::SocketAddr;
 use tokio_util::sync::CancellationToken;
 
@@ -169,7 +174,7 @@ pub fn replay_live(files: &[std::path::PathBuf], a: &LiveArgs) -> Result<u8> {
     let stop = CancellationToken::new();
     let _signal = super::run::listen_for_signals(stop.clone());
     let file = files.first().map_or(std::path::Path::new(""), |p| p.as_path());
-    crate::live::player::serve_replay(
+    pumpbench_runtime::live::player::serve_replay(
         files,
         LiveOptions {
             addr,
