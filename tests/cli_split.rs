@@ -318,9 +318,23 @@ fn a_set_that_is_not_one_whole_run_is_refused_by_name_everywhere() {
     let other = other_dir.join("refuse.mcap");
     let o = bin()
         .args([
-            "run", "--sim", "--sim-clock", "virtual", "--seed", "4", "--freq-hz", "5",
-            "--duration", "25", "--start-time", "2026-12-15T10:30:00Z", "--quiet",
-            "--overwrite", "--split-every", "10", "--output",
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--seed",
+            "4",
+            "--freq-hz",
+            "5",
+            "--duration",
+            "25",
+            "--start-time",
+            "2026-12-15T10:30:00Z",
+            "--quiet",
+            "--overwrite",
+            "--split-every",
+            "10",
+            "--output",
         ])
         .arg(&other)
         .output()
@@ -341,9 +355,21 @@ fn a_set_that_is_not_one_whole_run_is_refused_by_name_everywhere() {
     let mut mixed = without(2);
     mixed.push(foreign.clone());
     let cases: Vec<(&str, Vec<PathBuf>, Vec<String>)> = vec![
-        ("first missing", without(0), vec!["part 0 is missing".into(), name(0)]),
-        ("middle missing", without(2), vec!["part 2 is missing".into(), name(2)]),
-        ("last missing", without(4), vec!["part 4 is missing".into(), name(4)]),
+        (
+            "first missing",
+            without(0),
+            vec!["part 0 is missing".into(), name(0)],
+        ),
+        (
+            "middle missing",
+            without(2),
+            vec!["part 2 is missing".into(), name(2)],
+        ),
+        (
+            "last missing",
+            without(4),
+            vec!["part 4 is missing".into(), name(4)],
+        ),
         ("twice", twice, vec!["given twice".into(), "part 2".into()]),
         // Named as the other run's file (`2 runs given (…)`), or as the part it lacks
         // (`fit`, which fits several runs, reads each).
@@ -375,7 +401,12 @@ fn a_set_that_is_not_one_whole_run_is_refused_by_name_everywhere() {
             "--output".into(),
             png.display().to_string(),
         ],
-        vec!["fit".into(), "--quiet".into(), "--max-evaluations".into(), "10".into()],
+        vec![
+            "fit".into(),
+            "--quiet".into(),
+            "--max-evaluations".into(),
+            "10".into(),
+        ],
     ];
     for (case, inputs, says) in &cases {
         for cmd in &commands {
@@ -387,7 +418,10 @@ fn a_set_that_is_not_one_whole_run_is_refused_by_name_everywhere() {
             }
         }
     }
-    assert!(!csv.exists() && !png.exists(), "nothing is written for a refused set");
+    assert!(
+        !csv.exists() && !png.exists(),
+        "nothing is written for a refused set"
+    );
     for f in files.iter().chain([&dup]) {
         let _ = std::fs::remove_file(f);
     }

@@ -1,13 +1,9 @@
 //! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
 //! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
 
-use pumpbench_analysis::export::{export_csv_set, ExportError};
-use pumpbench_record::output::AtomicFile;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
-use pumpbench_analysis::export::export_csv;
-use pumpbench_analysis::export::ExportError;
-use pumpbench_analysis::export::ExportReport;
+use pumpbench_analysis::export::{export_csv_set, ExportError};
 use pumpbench_record::output::AtomicFile;
 use std::path::PathBuf;
 

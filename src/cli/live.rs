@@ -173,7 +173,9 @@ pub fn replay_live(files: &[std::path::PathBuf], a: &LiveArgs) -> Result<u8> {
     let view = view_settings(a, 6, 1.0)?;
     let stop = CancellationToken::new();
     let _signal = super::run::listen_for_signals(stop.clone());
-    let file = files.first().map_or(std::path::Path::new(""), |p| p.as_path());
+    let file = files
+        .first()
+        .map_or(std::path::Path::new(""), |p| p.as_path());
     pumpbench_runtime::live::player::serve_replay(
         files,
         LiveOptions {

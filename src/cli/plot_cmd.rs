@@ -6,24 +6,13 @@
 //! against run time, the residual and the balance's rolling slope (one run: a file, the
 //! parts of a split recording or their folder).
 
+use anyhow::{bail, Context, Result};
+use clap::Args;
 use pumpbench_analysis::figures::{draw_cycle, draw_qav, QavCurve, QavPoint};
 use pumpbench_analysis::fit::config::pump_from_toml;
 use pumpbench_model::constants::M3_PER_UL;
 use pumpbench_model::pump::{Drive, Pump};
 use pumpbench_model::sim::{simulate, SimSettings};
-use anyhow::{bail, Context, Result};
-use clap::Args;
-use pumpbench_analysis::figures::draw_cycle;
-use pumpbench_analysis::figures::draw_qav;
-use pumpbench_analysis::figures::fold_cycle;
-use pumpbench_analysis::figures::QavCurve;
-use pumpbench_analysis::figures::QavPoint;
-use pumpbench_analysis::fit::config::pump_from_toml;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::SimSettings;
 use std::path::PathBuf;
 
 /// Arguments of `pumpbench plot`.
@@ -108,12 +97,9 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         let mut data = pumpbench_record::inputs::InputStream::open(run)?;
         let fp = fitted(&data.cfg.pump)?;
         let cfg = data.cfg.clone();
-        let folded = pumpbench_analysis::figures::fold_cycle_stream(
-            &cfg,
-            &mut data.inputs(),
-            fp.as_ref(),
-        )
-        .with_context(|| format!("folding {}", files[0].display()))?;
+        let folded =
+            pumpbench_analysis::figures::fold_cycle_stream(&cfg, &mut data.inputs(), fp.as_ref())
+                .with_context(|| format!("folding {}", files[0].display()))?;
         if let (Some(w), _) = data.finish() {
             eprintln!("warning: {w}");
         }

@@ -202,7 +202,12 @@ where
         qf.push(b, p.fitted_ul_s);
         res.push(
             b,
-            p.q_ul_s - if has_fit { p.fitted_ul_s } else { p.nominal_ul_s },
+            p.q_ul_s
+                - if has_fit {
+                    p.fitted_ul_s
+                } else {
+                    p.nominal_ul_s
+                },
         );
         if let Some(l) = p.lines_model_kpa {
             for (acc, v) in lmod.iter_mut().zip(l) {
@@ -266,7 +271,11 @@ where
             }
             let phase = q.t_s - (c + 1.0) * period;
             let b = ((phase / period * bins as f64) as usize).min(bins - 1);
-            let model_lines = if has_fit { l_fit.as_ref() } else { l_nominal.as_ref() };
+            let model_lines = if has_fit {
+                l_fit.as_ref()
+            } else {
+                l_nominal.as_ref()
+            };
             pending.push_back(Pending {
                 cycle: c as i64,
                 bin: b,

@@ -226,11 +226,7 @@ pub fn replay_stream(
             RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::DeltaP(_)
         )
     })));
-    let (mut pq, mut pm, mut pd) = (
-        Pairing::default(),
-        Pairing::default(),
-        Pairing::default(),
-    );
+    let (mut pq, mut pm, mut pd) = (Pairing::default(), Pairing::default(), Pairing::default());
     let mut rows = CsvRows::default();
     let mut i = 0usize;
     let drain = |pq: &mut Pairing,
@@ -294,8 +290,7 @@ pub fn replay_stream(
     warnings.extend(warning);
     let (crc_errors, link_dropped) = (data.crc_errors, data.link_dropped);
     let mut summary = core.emit_summary("Replayed", &mut bus);
-    drain(&mut pq, &mut pm, &mut pd, &mut rows, &mut keep, &mut csv)
-        .map_err(ReplayError::Csv)?;
+    drain(&mut pq, &mut pm, &mut pd, &mut rows, &mut keep, &mut csv).map_err(ReplayError::Csv)?;
     let (time_jumps, refused_inputs) = (core.time_jumps(), core.refused_inputs());
     if time_jumps > 0 || refused_inputs > 0 {
         warnings.push(format!(

@@ -4,6 +4,7 @@
 use crate::reader::RecordedMessage;
 use crate::salvage::{salvage_bytes, Damage, ReadLimits};
 use crate::stream::{peek_metadata, RunStream};
+use crate::{METADATA_RUN_CONFIG, METADATA_SPLIT};
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
 use pumpbench_host_core::core::CoreConfig;
 use pumpbench_host_core::core::CoreError;
@@ -428,11 +429,10 @@ pub fn load_inputs_from_bytes(
     name: &Path,
     limits: &ReadLimits,
 ) -> Result<CoreInputs, LoadError> {
-    let salvaged =
-        salvage_bytes(bytes, limits).map_err(|source| crate::ReadError::Limit {
-            path: name.to_path_buf(),
-            source,
-        })?;
+    let salvaged = salvage_bytes(bytes, limits).map_err(|source| crate::ReadError::Limit {
+        path: name.to_path_buf(),
+        source,
+    })?;
     inputs_from_parts(name, salvaged.metadata, salvaged.messages, salvaged.damage)
 }
 
@@ -638,7 +638,9 @@ impl InputStream {
         let damage = self.stream.damage();
         let mut report = DamageReport::from_damage(&damage, self.start_unix_ns);
         report.messages_refused = self.decoder.refused;
-        report.problems.extend(self.decoder.problems.iter().cloned());
+        report
+            .problems
+            .extend(self.decoder.problems.iter().cloned());
         if damage.is_intact() && self.decoder.refused == 0 {
             return (None, None);
         }

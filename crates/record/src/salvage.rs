@@ -203,7 +203,10 @@ pub fn salvage_bytes(bytes: &[u8], limits: &ReadLimits) -> Result<Salvaged, Limi
     salvage_source(Box::new(bytes), limits)
 }
 
-fn salvage_source(source: Box<dyn ReadAt + '_>, limits: &ReadLimits) -> Result<Salvaged, LimitError> {
+fn salvage_source(
+    source: Box<dyn ReadAt + '_>,
+    limits: &ReadLimits,
+) -> Result<Salvaged, LimitError> {
     let mut walker = Walker::from_source(source, *limits);
     let mut raw = Vec::new();
     let mut metadata = BTreeMap::new();
@@ -716,7 +719,9 @@ impl<'a> Walker<'a> {
             return u64::MAX;
         }
         if self.data_end.is_some() {
-            let i = self.horizons.partition_point(|(offset, _)| *offset < self.pos);
+            let i = self
+                .horizons
+                .partition_point(|(offset, _)| *offset < self.pos);
             return self.horizons.get(i).map_or(u64::MAX, |h| h.1);
         }
         self.last_chunk_start.unwrap_or(0)
@@ -956,14 +961,14 @@ impl<'a> Walker<'a> {
                     }
                     op::METADATA | op::SCHEMA | op::CHANNEL => {
                         self.resync_work += len as u64;
-                        let parsed = self
-                            .src
-                            .get(p + RECORD_HEADER, len)
-                            .is_some_and(|data| match opcode {
-                                op::METADATA => parse_metadata(data).is_some(),
-                                op::SCHEMA => parse_schema(data).is_some(),
-                                _ => parse_channel(data).is_some(),
-                            });
+                        let parsed =
+                            self.src
+                                .get(p + RECORD_HEADER, len)
+                                .is_some_and(|data| match opcode {
+                                    op::METADATA => parse_metadata(data).is_some(),
+                                    op::SCHEMA => parse_schema(data).is_some(),
+                                    _ => parse_channel(data).is_some(),
+                                });
                         parsed && next_ok(&mut self.src, p + RECORD_HEADER + len)
                     }
                     op::DATA_END => len == 4 && next_ok(&mut self.src, p + RECORD_HEADER + len),

@@ -530,14 +530,18 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
         .any(|n| n == METADATA_SPLIT_NEXT)
         || s.metadata().contains_key(METADATA_SPLIT_NEXT)
     {
-        let next = s.metadata().get(METADATA_SPLIT_NEXT).cloned().unwrap_or_else(|| {
-            let mut m = BTreeMap::new();
-            m.insert(
-                "next_file".to_string(),
-                part_name(&first_file, lastp.index.unwrap_or(0) + 1),
-            );
-            m
-        });
+        let next = s
+            .metadata()
+            .get(METADATA_SPLIT_NEXT)
+            .cloned()
+            .unwrap_or_else(|| {
+                let mut m = BTreeMap::new();
+                m.insert(
+                    "next_file".to_string(),
+                    part_name(&first_file, lastp.index.unwrap_or(0) + 1),
+                );
+                m
+            });
         return Err(missing_last(s.path(), lastp.index, &next));
     }
     Ok(())
@@ -665,7 +669,12 @@ mod tests {
             let lo = (k * per).min(msgs.len());
             let hi = ((k + 1) * per).min(msgs.len());
             let next = (k + 1 < parts).then_some(k as u32 + 1);
-            let bytes = write(&msgs[lo..hi], chunk, flush, &split_meta(k as u32, "7", next));
+            let bytes = write(
+                &msgs[lo..hi],
+                chunk,
+                flush,
+                &split_meta(k as u32, "7", next),
+            );
             let p = d.join(part_name("run-0000.mcap", k as u32));
             std::fs::write(&p, bytes).unwrap();
             out.push(p);
@@ -730,7 +739,10 @@ mod tests {
             parts[3].clone(),
         ];
         let e = err(&mixed);
-        assert!(e.contains("another run") && e.contains("run-0002.mcap"), "{e}");
+        assert!(
+            e.contains("another run") && e.contains("run-0002.mcap"),
+            "{e}"
+        );
         // A plain file among parts.
         let plain = d.join("plain.mcap");
         std::fs::write(&plain, write(&msgs[..10], 1024, 0, &Metadata::new())).unwrap();

@@ -35,6 +35,7 @@ use crate::METADATA_CALIBRATION;
 use crate::METADATA_RECORDER;
 use crate::METADATA_RUN_CONFIG;
 use crate::METADATA_SPLIT;
+use crate::METADATA_SPLIT_NEXT;
 use crate::METADATA_VERSIONS;
 use pumpbench_host_core::topics::Topic;
 use pumpbench_host_core::topics::TopicMessage;

@@ -177,7 +177,10 @@ pub fn timeline(data: &mut InputStream, budget: usize) -> Result<Timeline, PlayE
         }
     }
     let t_end = core.run_time_s();
-    bus.emit(At::Run(t_end), progress(&core, data.crc_errors, t_end, Phase::Done));
+    bus.emit(
+        At::Run(t_end),
+        progress(&core, data.crc_errors, t_end, Phase::Done),
+    );
     bus.finish();
     drop(bus);
     for (_, e) in got.take() {
@@ -230,7 +233,9 @@ pub fn serve_replay(
             tl.resolution_s
         );
     }
-    let path = paths.first().map_or(std::path::Path::new(""), |p| p.as_path());
+    let path = paths
+        .first()
+        .map_or(std::path::Path::new(""), |p| p.as_path());
     let cfg = &data.cfg;
     opts.view.steps = cfg.drive.sequence.len();
     opts.view.freq_hz = cfg.drive.freq_hz;
