@@ -531,8 +531,9 @@ fn channel_count(cfg: &CoreConfig) -> usize {
         .unwrap_or(0)
 }
 
-/// One run's decoded inputs and recorded channels, in log-time order, read as a stream:
-/// memory does not grow with the recording (see [`RunStream`]).
+/// One run's decoded inputs and recorded channels, in the order the run recorded them
+/// (each part in file order, the parts in turn), read as a stream: memory does not grow
+/// with the recording (see [`RunStream`]).
 pub struct InputStream {
     stream: RunStream,
     decoder: Decoder,
@@ -552,7 +553,9 @@ pub struct InputStream {
 impl InputStream {
     /// Opens one run (see [`RunStream::open`]: a set is checked first).
     pub fn open(paths: &[PathBuf]) -> Result<InputStream, LoadError> {
-        let stream = RunStream::open(paths, &ReadLimits::default())?;
+        // The order the run's core processed its inputs in (see
+        // [`RunStream::open_in_file_order`]): the replay reproduces the run.
+        let stream = RunStream::open_in_file_order(paths, &ReadLimits::default())?;
         let path = paths.first().cloned().unwrap_or_default();
         let (run_config, cfg, start_unix_ns) = run_config_of(&path, stream.metadata())?;
         let decoder = Decoder {

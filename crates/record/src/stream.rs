@@ -18,7 +18,9 @@
 //! chunks in time order). At most [`ReadLimits::max_reorder_bytes`] of payload are held;
 //! a file whose chunks overlap more than that goes out in file order from there, with a
 //! problem noted in its damage. The parts' streams are merged by log time (ties: the
-//! earlier part, then file order).
+//! earlier part, then file order). [`RunStream::open_in_file_order`] gives the messages
+//! as the run recorded them instead (each file in file order, the parts in turn): the
+//! order a replay feeds its core in.
 //!
 //! A set is checked before anything is read from it: every part's `split` record, the same
 //! run (`first_file` and `run_config.start_time_unix_ns`), no part twice, none missing from
@@ -74,6 +76,8 @@ pub struct FileStream {
     overflowed: bool,
     yielded: u64,
     damage: Option<Damage>,
+    /// Log-time order (else file order: every message as soon as it is read).
+    by_time: bool,
 }
 
 impl FileStream {
@@ -101,7 +105,15 @@ impl FileStream {
             overflowed: false,
             yielded: 0,
             damage: None,
+            by_time: true,
         }
+    }
+
+    /// Messages in file order instead (as the run recorded them: the order its core
+    /// processed them in), each as soon as its chunk is read.
+    pub fn in_file_order(mut self) -> FileStream {
+        self.by_time = false;
+        self
     }
 
     /// The file.
@@ -153,7 +165,7 @@ impl FileStream {
                 let horizon = self.walker.horizon();
                 if let Some(Reverse(top)) = self.held.peek() {
                     let over = self.held_bytes > self.limits.max_reorder_bytes;
-                    if top.t <= horizon || over {
+                    if top.t <= horizon || over || !self.by_time {
                         if over && top.t > horizon && !self.overflowed {
                             self.overflowed = true;
                             self.walker.note_problem(format!(
@@ -200,7 +212,7 @@ impl FileStream {
                     self.held_bytes += m.data.len() as u64;
                     self.ordinal += 1;
                     self.held.push(Reverse(Held {
-                        t: m.log_time,
+                        t: if self.by_time { m.log_time } else { 0 },
                         ordinal: self.ordinal,
                         msg: m,
                     }));
@@ -224,6 +236,7 @@ pub struct RunStream {
     parts: Vec<Part>,
     heap: BinaryHeap<Reverse<(u64, usize)>>,
     metadata: Metadata,
+    by_time: bool,
 }
 
 /// The index of a split recording's part (`split` metadata), `None` for a plain file.
@@ -271,12 +284,35 @@ impl RunStream {
     /// Opens one run: one file, or every part of one split recording in any order; the
     /// set is checked (see the module docs) and every part's first chunk is read.
     pub fn open(paths: &[PathBuf], limits: &ReadLimits) -> Result<RunStream, ReadError> {
+        RunStream::open_with(paths, limits, true)
+    }
+
+    /// As [`Self::open`], the messages in the order the run recorded them: each file in
+    /// file order, the parts one after the other. This is the order the run's core
+    /// processed its inputs in (the recorder writes them as they are emitted, and a log
+    /// time is the run time an event is about, which can be earlier than events written
+    /// before it, e.g. a balance reading): a replay keeps it to reproduce the run.
+    pub fn open_in_file_order(
+        paths: &[PathBuf],
+        limits: &ReadLimits,
+    ) -> Result<RunStream, ReadError> {
+        RunStream::open_with(paths, limits, false)
+    }
+
+    fn open_with(
+        paths: &[PathBuf],
+        limits: &ReadLimits,
+        by_time: bool,
+    ) -> Result<RunStream, ReadError> {
         let Some(first) = paths.first() else {
             return Err(set_error(Path::new(""), "no recording given".into()));
         };
         let mut parts = Vec::with_capacity(paths.len());
         for p in paths {
             let mut stream = FileStream::open(p, limits)?;
+            if !by_time {
+                stream = stream.in_file_order();
+            }
             let head = stream.next_message()?;
             let index = part_index(stream.metadata());
             parts.push(Part {
@@ -292,7 +328,7 @@ impl RunStream {
         let mut heap = BinaryHeap::new();
         for (k, p) in parts.iter().enumerate() {
             if let Some(m) = &p.head {
-                heap.push(Reverse((m.log_time.0, k)));
+                heap.push(Reverse((if by_time { m.log_time.0 } else { k as u64 }, k)));
             }
         }
         let _ = first;
@@ -300,6 +336,7 @@ impl RunStream {
             parts,
             heap,
             metadata,
+            by_time,
         })
     }
 
@@ -336,7 +373,10 @@ impl RunStream {
         let out = part.head.take();
         part.head = part.stream.next_message()?;
         match &part.head {
-            Some(m) => self.heap.push(Reverse((m.log_time.0, k))),
+            Some(m) => {
+                let key = if self.by_time { m.log_time.0 } else { k as u64 };
+                self.heap.push(Reverse((key, k)))
+            }
             None => self.check_last(k)?,
         }
         Ok(out)
