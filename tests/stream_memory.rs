@@ -26,8 +26,9 @@ use pumpbench_record::stream::RunStream;
 /// The reader's former per-file budget of message payloads, bytes.
 const OLD_PAYLOAD_BUDGET: u64 = 2 << 30;
 const MESSAGE_BYTES: usize = 1 << 20;
-/// Peak resident memory allowed for the whole test, bytes: far below the payload.
-const MEMORY_BOUND: u64 = 300 << 20;
+/// Peak resident memory allowed for the whole test, bytes: far below the payload (measured:
+/// 19.8 MB, and 32 s of wall time on the shared 2-core machine at opt-level 2).
+const MEMORY_BOUND: u64 = 64 << 20;
 
 fn peak_rss_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -112,8 +113,9 @@ fn a_recording_of_twice_the_old_payload_budget_replays_in_bounded_memory() {
     assert!(bytes > 2 * OLD_PAYLOAD_BUDGET, "{bytes} bytes of payload");
 
     // And `replay` reads it through (nothing to recompute: no raw samples).
-    let report = pumpbench_analysis::replay::replay_stream(&[path.clone()], None, None, None)
-        .expect("replays");
+    let report =
+        pumpbench_analysis::replay::replay_stream(std::slice::from_ref(&path), None, None, None)
+            .expect("replays");
     assert_eq!(report.damage, None);
     let peak = peak_rss_bytes().unwrap();
     eprintln!(

@@ -289,7 +289,6 @@ where
             });
         }
     }
-    drop(commit);
     if cycles.is_empty() {
         return Err(FigureError::Empty(
             "no calibrated samples in steady whole cycles",

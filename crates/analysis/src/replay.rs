@@ -241,7 +241,7 @@ pub fn replay_stream(
                 RunEvent::QMeasured(q) => {
                     pq.push(true, q.q_ul_s.unwrap_or(f64::NAN));
                     if let Some(k) = keep.as_deref_mut() {
-                        k.0.push(q.clone());
+                        k.0.push(q);
                     }
                     if csv.is_some() {
                         rows.q.push_back(q);
@@ -250,7 +250,7 @@ pub fn replay_stream(
                 RunEvent::ModelQ(m) => {
                     pm.push(true, m.q_out_ul_s);
                     if let Some(k) = keep.as_deref_mut() {
-                        k.1.push(m.clone());
+                        k.1.push(m);
                     }
                     if csv.is_some() {
                         rows.model.push_back(m);

@@ -245,13 +245,13 @@ fn salvage_source(
 /// Random access to a recording's bytes (a file, or bytes in memory).
 pub trait ReadAt {
     /// The length, bytes.
-    fn len(&self) -> u64;
+    fn size_bytes(&self) -> u64;
     /// Fills `buf` with the bytes from `pos` on.
     fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()>;
 }
 
 impl ReadAt for &[u8] {
-    fn len(&self) -> u64 {
+    fn size_bytes(&self) -> u64 {
         <[u8]>::len(self) as u64
     }
     fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()> {
@@ -265,7 +265,7 @@ impl ReadAt for &[u8] {
 }
 
 impl ReadAt for Vec<u8> {
-    fn len(&self) -> u64 {
+    fn size_bytes(&self) -> u64 {
         <[u8]>::len(self) as u64
     }
     fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()> {
@@ -306,7 +306,7 @@ impl FileSource {
 }
 
 impl ReadAt for FileSource {
-    fn len(&self) -> u64 {
+    fn size_bytes(&self) -> u64 {
         self.len
     }
     fn read_exact_at(&mut self, pos: u64, buf: &mut [u8]) -> io::Result<()> {
@@ -330,7 +330,7 @@ struct Window<'a> {
 
 impl<'a> Window<'a> {
     fn new(src: Box<dyn ReadAt + 'a>) -> Self {
-        let len = usize::try_from(src.len()).unwrap_or(usize::MAX);
+        let len = usize::try_from(src.size_bytes()).unwrap_or(usize::MAX);
         Window {
             src,
             len,

@@ -801,7 +801,7 @@ mod tests {
         // in the data section, is still found.
         let b = std::fs::read(&parts[1]).unwrap();
         std::fs::write(&parts[1], &b[..b.len() - 40]).unwrap();
-        let e = read_all(&parts[..2]).err().expect("refused").to_string();
+        let e = read_all(&parts[..2]).expect_err("refused").to_string();
         assert!(e.contains("part 2 is missing (run-0002.mcap)"), "{e}");
         std::fs::remove_dir_all(&d).unwrap();
     }
