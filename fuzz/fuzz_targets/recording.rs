@@ -242,8 +242,7 @@ fn run(bytes: &[u8], intact_index: bool) {
     if let Some(s) = &salvaged {
         assert!(n <= s.messages.len(), "{n} streamed, {} salvaged", s.messages.len());
     }
-    let overlapped = damage.problems.iter().any(|p| p.contains("overlap"));
-    if intact_index && damage.used_index && !overlapped {
+    if intact_index && damage.used_index && !stream.reorder_budget_spent() {
         assert!(!out_of_order, "messages out of log-time order with an intact index");
     }
     let Ok(data) = load_inputs_from_bytes(bytes, Path::new("fuzz.mcap"), &LIMITS) else {

@@ -137,6 +137,12 @@ impl FileStream {
         self.walker.channels()
     }
 
+    /// Whether the chunks' time ranges overlapped by more than
+    /// [`ReadLimits::max_reorder_bytes`], so that messages went out in file order from there.
+    pub fn reorder_budget_spent(&self) -> bool {
+        self.overflowed
+    }
+
     /// Messages yielded so far.
     pub fn yielded(&self) -> u64 {
         self.yielded
