@@ -129,8 +129,9 @@ fn args_with(out: &std::path::Path, extra: &[&str]) -> RunArgs {
     Cli::parse_from(argv).run
 }
 
+/// A day in one file is read back as a stream: `run` no longer warns about its span.
 #[test]
-fn the_split_warning_is_on_log_before_the_run() {
+fn a_day_in_one_file_is_not_warned_about() {
     let out = temp("warned-split.mcap");
     let mut p = plan(&args_with(
         &out,
@@ -151,9 +152,9 @@ fn the_split_warning_is_on_log_before_the_run() {
         .filter(|m| m.topic == "/log")
         .map(|m| String::from_utf8_lossy(&m.data).into_owned())
         .collect();
+    assert!(!logs.is_empty(), "the run's start is on /log");
     assert!(
-        logs.iter()
-            .any(|l| l.contains("pumpbench.recording") && l.contains("--split-every 90min")),
+        !logs.iter().any(|l| l.contains("--split-every")),
         "{logs:#?}"
     );
     let _ = std::fs::remove_file(&out);
