@@ -208,7 +208,7 @@ pub fn start_for_run(
 }
 
 /// `replay FILE --live`: serves the recording on the page until Ctrl-C.
-pub fn replay_live(file: &std::path::Path, a: &ReplayLiveArgs) -> Result<u8> {
+pub fn replay_live(files: &[std::path::PathBuf], a: &ReplayLiveArgs) -> Result<u8> {
     let a = a.as_live_args();
     let Some(text) = &a.live else {
         bail!("replay: --live [ADDR] missing");
@@ -217,9 +217,12 @@ pub fn replay_live(file: &std::path::Path, a: &ReplayLiveArgs) -> Result<u8> {
         parse_addr("--live", text).and_then(|addr| Ok((addr, view_settings(&a, 6, 1.0)?))),
     )?;
     let stop = CancellationToken::new();
-    let _signal = crate::cli::run::listen_for_signals(stop.clone());
+    let _signal = super::run::listen_for_signals(stop.clone());
+    let file = files
+        .first()
+        .map_or(std::path::Path::new(""), |p| p.as_path());
     pumpbench_runtime::live::player::serve_replay(
-        file,
+        files,
         LiveOptions {
             addr,
             view,

@@ -8,17 +8,11 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use pumpbench_analysis::figures::draw_cycle;
-use pumpbench_analysis::figures::draw_qav;
-use pumpbench_analysis::figures::fold_cycle;
-use pumpbench_analysis::figures::QavCurve;
-use pumpbench_analysis::figures::QavPoint;
+use pumpbench_analysis::figures::{draw_cycle, draw_qav, QavCurve, QavPoint};
 use pumpbench_analysis::fit::config::pump_from_toml;
 use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::SimSettings;
+use pumpbench_model::pump::{Drive, Pump};
+use pumpbench_model::sim::{simulate, SimSettings};
 use std::path::PathBuf;
 
 /// Arguments of `pumpbench plot`.
@@ -111,16 +105,26 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             })
     };
     if !a.qav {
-        if files.len() != 1 {
+        let runs = pumpbench_record::inputs::group_runs(&files);
+        let [run] = runs.as_slice() else {
             bail!(
-                "plot draws the cycle of one recording ({} given); --qav draws several",
-                files.len()
+                "plot draws the cycle of one run ({} given: {}); --qav draws several",
+                runs.len(),
+                runs.iter()
+                    .map(|r| r[0].display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
-        }
-        let data = pumpbench_record::inputs::load_inputs(&files[0])?;
+        };
+        let mut data = pumpbench_record::inputs::InputStream::open(run)?;
         let fp = fitted(&data.cfg.pump)?;
-        let folded = fold_cycle(&data.cfg, &data.inputs, fp.as_ref())
-            .with_context(|| format!("folding {}", files[0].display()))?;
+        let cfg = data.cfg.clone();
+        let folded =
+            pumpbench_analysis::figures::fold_cycle_stream(&cfg, &mut data.inputs(), fp.as_ref())
+                .with_context(|| format!("folding {}", files[0].display()))?;
+        if let (Some(w), _) = data.finish() {
+            eprintln!("warning: {w}");
+        }
         let title = a.title.clone().unwrap_or_else(|| {
             format!(
                 "{}: pump {}, p0 = {} kPa, f = {} Hz, one cycle T = {:.3} s",
@@ -143,13 +147,13 @@ pub fn run(a: PlotArgs) -> Result<u8> {
     let mut f_all = Vec::new();
     let mut p_all = Vec::new();
     for f in &files {
-        let data = pumpbench_record::inputs::load_inputs(f)?;
-        let s = pumpbench_analysis::fit::series::replay_summary(
-            &data.cfg,
-            &data.cfg.pump,
-            &data.inputs,
-        )
-        .with_context(|| format!("replaying {}", f.display()))?;
+        let mut stream = pumpbench_record::inputs::InputStream::open(std::slice::from_ref(f))?;
+        let s = pumpbench_analysis::fit::series::replay_summary_stream(&mut stream)
+            .with_context(|| format!("replaying {}", f.display()))?;
+        if let (Some(w), _) = stream.finish() {
+            eprintln!("warning: {w}");
+        }
+        let data = stream;
         let Some(q) = s.q_av_balance_ul_s else {
             eprintln!(
                 "warning: {}: no Q_av (no balance readings); left out",
@@ -265,11 +269,9 @@ pub fn run(a: PlotArgs) -> Result<u8> {
 
 /// `plot --trend`: one run's per-cycle Q_av against run time.
 fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
-    use pumpbench_analysis::trend::cycle_points;
-    use pumpbench_analysis::trend::least_squares;
-    use pumpbench_analysis::trend::read_run;
-    use pumpbench_analysis::trend::replay_cycles;
-    use pumpbench_analysis::trend::rolling_balance_ul_s;
+    use pumpbench_analysis::trend::{
+        cycle_points, least_squares, read_run, replay_cycles_stream, rolling_balance_ul_s,
+    };
     if !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
         bail!(
             "--window-s {} is out of range; allowed [1, 86400] s",
@@ -306,18 +308,18 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
         .and_then(|c| serde_json::from_str(c).ok());
     if data.cycles.is_empty() {
         // A recording made before /cycle/qav: recompute it as replay would.
-        let inputs = pumpbench_record::inputs::load_inputs_set(run)?;
-        if let Some(w) = &inputs.warning {
+        let mut inputs = pumpbench_record::inputs::InputStream::open(run)?;
+        let cfg = inputs.cfg.clone();
+        data.cycles = replay_cycles_stream(&cfg, &mut inputs.inputs())
+            .with_context(|| format!("replaying {}", first.display()))?;
+        if let (Some(w), _) = inputs.finish() {
             eprintln!("warning: {w}");
         }
-        data.cycles = replay_cycles(&inputs.cfg, &inputs.inputs)
-            .with_context(|| format!("replaying {}", first.display()))?;
         data.recomputed = true;
-    } else if read.damaged {
-        eprintln!(
-            "warning: {} is damaged or unfinished; plotting what was intact",
-            first.display()
-        );
+    } else {
+        for w in &read.warnings {
+            eprintln!("warning: {w}");
+        }
     }
     let density = match cfg.as_ref().map(|c| c.q_av) {
         Some(pumpbench_host_core::core::QavMode::Balance {

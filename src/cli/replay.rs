@@ -5,8 +5,7 @@
 use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Result};
 use clap::Args;
-use pumpbench_analysis::replay::replay_files;
-use std::io::Write;
+use pumpbench_analysis::replay::replay_stream;
 use std::path::{Path, PathBuf};
 
 /// Arguments of `pumpbench replay`.
@@ -40,7 +39,7 @@ pub struct ReplayArgs {
 pub fn run(a: ReplayArgs) -> Result<u8> {
     let files = crate::cli::usage::usage(check(&a))?;
     if a.live.live.is_some() {
-        return crate::cli::live::replay_live(&files[0], &a.live);
+        return crate::cli::live::replay_live(&files, &a.live);
     }
     let progress = Progress::start(
         Mode::detect(a.quiet),
@@ -48,31 +47,21 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         None,
         "",
     );
-    let replayed = replay_files(&files, a.output.as_deref());
+    let replayed = (|| -> Result<_> {
+        Ok(match &a.csv {
+            Some(path) => {
+                let mut w = pumpbench_record::output::AtomicFile::create(path, a.overwrite)?;
+                let r = replay_stream(&files, a.output.as_deref(), Some(&mut w), None)?;
+                w.commit()?;
+                r
+            }
+            None => replay_stream(&files, a.output.as_deref(), None, None)?,
+        })
+    })();
     progress.finish();
-    let (report, q, model) = replayed?;
+    let report = replayed?;
     for w in &report.warnings {
         eprintln!("warning: {w}");
-    }
-    if let Some(path) = &a.csv {
-        let mut w = pumpbench_record::output::AtomicFile::create(path, a.overwrite)?;
-        writeln!(
-            w,
-            "t_s,q_measured_ul_s,calibrated,q_model_out_ul_s,q_model_in_ul_s,q_model_c_ul_s"
-        )?;
-        for (a, b) in q.iter().zip(model.iter()) {
-            writeln!(
-                w,
-                "{},{},{},{},{},{}",
-                a.t_s,
-                a.q_ul_s.map_or(String::new(), |q| q.to_string()),
-                a.calibrated,
-                b.q_out_ul_s,
-                b.q_in_ul_s,
-                b.q_c_ul_s
-            )?;
-        }
-        w.commit()?;
     }
     if a.json {
         outln!("{}", serde_json::to_string(&report)?);
@@ -112,9 +101,6 @@ fn check(a: &ReplayArgs) -> Result<Vec<PathBuf>> {
                 p.display()
             );
         }
-    }
-    if a.live.live.is_some() && files.len() != 1 {
-        bail!("--live replays one file; {} were given", files.len());
     }
     Ok(files.clone())
 }

@@ -29,6 +29,7 @@ pub mod error;
 mod mcap_file;
 pub mod reader;
 pub mod salvage;
+pub mod stream;
 pub mod writer;
 
 pub use error::{ReadError, RecordError};
@@ -58,6 +59,9 @@ pub const METADATA_RECORDER: &str = "recorder";
 /// name of part 0), `split_every_s` / `split_size_mb` (the policy), `t_start_s` (run
 /// time at which the part begins: a cycle start; absent for part 0).
 pub const METADATA_SPLIT: &str = "split";
+/// Metadata record a split recording's part ends with when the run goes on in another
+/// part: `index` and `next_file` of that part. The last part has none.
+pub const METADATA_SPLIT_NEXT: &str = "split_next";
 
 pub mod inputs;
 pub mod output;
