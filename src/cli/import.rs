@@ -214,6 +214,10 @@ fn check(a: &ImportArgs) -> Result<Option<(f64, f64)>> {
     Ok(zero_window)
 }
 
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
 fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8> {
     // The capture is read whole (at most 1 GiB; not a FIFO or device).
     let mut cap = read_capture(&a.file).with_context(|| format!("{}", a.file.display()))?;

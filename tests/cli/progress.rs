@@ -4,7 +4,6 @@
 //! sweep's table goes to stdout only without `--csv`.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use crate::harness::bin;
 
