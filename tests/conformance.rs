@@ -182,3 +182,28 @@ fn usage_errors_exit_2() {
         Some(1)
     );
 }
+
+/// A unit that answers nothing (unpowered, the wrong port or baud): the suite says so
+/// after the Hello checks and a few more Heartbeats, not after waiting in vain on every
+/// check.
+#[tokio::test(start_paused = true)]
+async fn a_dead_unit_is_reported_as_not_answering_without_running_every_check() {
+    // The other end of the pipe is held open and never written: nothing answers.
+    let (host, _dead_unit) = tokio::io::duplex(8 * firmware_protocol::MAX_FRAME_SIZE);
+    let (tx, rx) = split_stream::<_, HostMsg, UnitMsg>(host);
+    let t0 = tokio::time::Instant::now();
+    let report = run_suite(tx, rx, "memory").await.expect("the suite ends");
+    let took = t0.elapsed();
+    print!("{}", report.table());
+    let dead = report.check("unit.answers").expect("a unit.answers row");
+    assert_eq!(dead.verdict, Verdict::Fail);
+    assert!(dead.observed.contains("not answering"), "{}", dead.observed);
+    // The Hello checks and this one: nothing else waited for an answer.
+    assert!(report.checks.len() <= 5, "{} checks ran", report.checks.len());
+    assert!(report.check("state.unconfigured.start_now").is_none());
+    // Virtual time (the paused clock): 8 messages of 500 ms each.
+    assert!(
+        took <= std::time::Duration::from_secs(5),
+        "{took:?} of waiting before saying so"
+    );
+}

@@ -112,6 +112,11 @@ fn http(
     for (k, v) in headers {
         req.push_str(&format!("{k}: {v}\r\n"));
     }
+    // A POST here is JSON (the server refuses others: a page on another origin could send
+    // them without asking the browser first).
+    if method == "POST" && !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("content-type")) {
+        req.push_str("Content-Type: application/json\r\n");
+    }
     req.push_str("\r\n");
     req.push_str(body);
     s.write_all(req.as_bytes()).unwrap();
@@ -395,6 +400,7 @@ async fn replay_live_plays_a_committed_recording_with_pause_speed_and_seek() {
         "127.0.0.1:0",
     ]);
     let host = host_of(&p.wait_for("live view:"));
+    let token = p.wait_for("live control token:");
     let mut ws = ws_connect(&host).await;
     let snap = next_json(&mut ws).await.unwrap();
     assert_eq!(snap["mode"], "replay");
@@ -407,7 +413,21 @@ async fn replay_live_plays_a_committed_recording_with_pause_speed_and_seek() {
         }
     };
     assert!(end > 10.0, "{end}");
-    let post = |body: &str| http(&host, "POST", "/api/replay", &[], body).0;
+    // The controls need the token, as a run's do.
+    assert_eq!(
+        http(&host, "POST", "/api/replay", &[], r#"{"action":"pause"}"#).0,
+        401
+    );
+    let post = |body: &str| {
+        http(
+            &host,
+            "POST",
+            "/api/replay",
+            &[("x-pumpbench-token", token.as_str())],
+            body,
+        )
+        .0
+    };
     assert_eq!(post(r#"{"action":"speed","value":1000}"#), 400);
     assert_eq!(post(r#"{"action":"speed","value":"fast"}"#), 400);
     assert_eq!(post(r#"{"action":"seek"}"#), 400);

@@ -3,7 +3,8 @@
 # headless Chromium (Debian's package, installed here if missing) driven over the
 # DevTools protocol by tools/live_cdp.mjs (Node 20.10+, nothing from npm). Checks through
 # the DOM that the plots received data and the figures changed, that a control request
-# without the token is refused, and saves a screenshot (default docs/live.png).
+# without the token is refused, that a page on another origin can neither read nor steer
+# the run (nor, second, a `replay --live`), and saves a screenshot (default docs/live.png).
 #
 #   tools/ci_live.sh [SCREENSHOT.png]
 # Environment: PUMPBENCH_BIN (default: builds and uses target/debug/pumpbench),
@@ -88,6 +89,35 @@ if kill -0 "$run_pid" 2>/dev/null; then
   wait "$run_pid" 2>/dev/null || true
 else
   wait "$run_pid" || { echo "ci_live: the run exited with $?" >&2; status=1; }
+fi
+run_pid=""
+
+# The same for a replay: a page on another origin can neither read nor steer it; Ctrl-C
+# ends it (within the live server's bounded shutdown).
+"$bin" replay recordings/pump3-50kpa-5hz.mcap --live 127.0.0.1:0 2>"$work/replay.err" &
+run_pid=$!
+url=""
+token=""
+for _ in $(seq 1 300); do
+  url="$(sed -n 's/^live view: \(http[^ ]*\).*/\1/p' "$work/replay.err" | head -1)"
+  token="$(sed -n 's/^live control token: //p' "$work/replay.err" | head -1)"
+  [ -n "$url" ] && [ -n "$token" ] && break
+  kill -0 "$run_pid" 2>/dev/null || { cat "$work/replay.err" >&2; echo "ci_live: the replay ended early" >&2; exit 1; }
+  sleep 0.1
+done
+echo "ci_live: replay at $url"
+node --experimental-websocket --no-warnings tools/live_cdp.mjs --cdp-port "$port" --url "$url" \
+  --token "$token" --mode replay || status=$?
+kill -INT "$run_pid"
+for _ in $(seq 1 100); do
+  kill -0 "$run_pid" 2>/dev/null || break
+  sleep 0.1
+done
+if kill -0 "$run_pid" 2>/dev/null; then
+  echo "ci_live: replay --live did not end within 10 s of Ctrl-C" >&2
+  status=1
+else
+  wait "$run_pid" || { echo "ci_live: the replay exited with $?" >&2; status=1; }
 fi
 run_pid=""
 exit "$status"

@@ -1,12 +1,15 @@
 // Drives headless Chromium over the DevTools protocol against a `pumpbench run --sim --live`
 // page: checks through the DOM that the plots received data and the figures changed, that
-// a control request without the token is refused and one with it works, measures the
-// page's latency and render time, and saves a screenshot.
+// a control request without the token is refused and one with it works, that a page on
+// another origin can neither read nor steer the run, measures the page's latency and
+// render time, and saves a screenshot. With --mode replay (a `replay --live` page) it only
+// checks that a page on another origin can neither read nor steer the replay.
 //
 // node --experimental-websocket tools/live_cdp.mjs --cdp-port P --url URL --token T \
-//      --screenshot docs/live.png [--report report.json] [--settle-s 12]
+//      --screenshot docs/live.png [--report report.json] [--settle-s 12] [--mode run|replay]
 // Needs Node 20.10+ (the WebSocket global) and nothing from npm.
 import { writeFileSync } from "node:fs";
+import { createServer } from "node:http";
 
 const args = Object.fromEntries(
   process.argv.slice(2).reduce((acc, a, i, all) => (a.startsWith("--") ? [...acc, [a.slice(2), all[i + 1]]] : acc), []),
@@ -28,6 +31,50 @@ async function target(port) {
     await sleep(200);
   }
   throw new Error("no page target on the DevTools port");
+}
+
+// A page on another origin (another port of 127.0.0.1: the same machine, so the browser's
+// Private Network Access rules do not help) that tries what a hostile site would: read
+// the WebSocket, read /api/state, and steer with the requests a page may send without
+// asking first (a text/plain fetch, a form) and with one that asks (JSON with the token).
+function attackPage(live, token) {
+  const host = new URL(live).host;
+  return `<!doctype html><html><body><iframe name="sink"></iframe><script>
+  const R = { wsOpen: false, wsFrames: 0, stateRead: false, preflighted: "not tried", done: false };
+  const ws = new WebSocket("ws://${host}/ws");
+  ws.onopen = () => { R.wsOpen = true; };
+  ws.onmessage = () => { R.wsFrames++; };
+  fetch("http://${host}/api/state").then((r) => r.text()).then(() => { R.stateRead = true; }).catch(() => {});
+  const steer = (path, body) => {
+    fetch("http://${host}" + path, { method: "POST", mode: "no-cors", headers: { "content-type": "text/plain" }, body }).catch(() => {});
+    const f = document.createElement("form");
+    f.method = "POST"; f.action = "http://${host}" + path; f.enctype = "text/plain"; f.target = "sink";
+    const i = document.createElement("input"); i.name = body.slice(0, -2); i.value = body.slice(-2); f.appendChild(i);
+    document.body.appendChild(f); f.submit();
+  };
+  steer("/api/control", JSON.stringify({ action: "stop" }));
+  steer("/api/replay", JSON.stringify({ action: "pause" }));
+  fetch("http://${host}/api/control", { method: "POST", headers: { "content-type": "application/json", "x-pumpbench-token": ${JSON.stringify(token)} },
+    body: JSON.stringify({ action: "stop" }) }).then((r) => { R.preflighted = "sent: HTTP " + r.status; }).catch(() => { R.preflighted = "blocked"; });
+  fetch("http://${host}/api/replay", { method: "POST", headers: { "content-type": "application/json", "x-pumpbench-token": ${JSON.stringify(token)} },
+    body: JSON.stringify({ action: "seek", value: 0 }) }).catch(() => {});
+  setTimeout(() => { R.done = true; }, 3000);
+  window.R = R;
+  </script></body></html>`;
+}
+
+async function serveAttack(live, token) {
+  const server = createServer((req, res) => {
+    res.writeHead(200, { "content-type": "text/html; charset=utf-8" });
+    res.end(attackPage(live, token));
+  });
+  await new Promise((ok) => server.listen(0, "127.0.0.1", ok));
+  return { server, url: `http://127.0.0.1:${server.address().port}/` };
+}
+
+/// The live server's state, read as a script (no Origin: not a browser page).
+async function liveState(live) {
+  return (await fetch(new URL("/api/state", live))).json();
 }
 
 async function main() {
@@ -76,6 +123,46 @@ async function main() {
   await send("Runtime.enable");
   await send("Performance.enable");
   await send("Emulation.setDeviceMetricsOverride", { width: 1400, height: 1000, deviceScaleFactor: 1, mobile: false });
+
+  // A page on another origin first: it must get nothing and change nothing.
+  if (args.mode === "replay") {
+    // Slow, so that it is still playing (not at the end) when the other page is done.
+    const r = await fetch(new URL("/api/replay", args.url), { method: "POST",
+      headers: { "content-type": "application/json", "x-pumpbench-token": args.token },
+      body: JSON.stringify({ action: "speed", value: 0.1 }) });
+    check("the lab's script sets the replay's speed with the token", r.status === 200, `HTTP ${r.status}`);
+    await sleep(500);
+  }
+  const before = await liveState(args.url);
+  const attack = await serveAttack(args.url, args.token);
+  await send("Page.navigate", { url: attack.url });
+  let r = {};
+  for (let i = 0; i < 40 && !r.done; i++) {
+    await sleep(250);
+    try { r = await evaluate("window.R ? Object.assign({}, window.R) : {}"); } catch (e) { r = {}; }
+  }
+  attack.server.close();
+  check("another origin's page cannot open the live WebSocket", r.done && !r.wsOpen && r.wsFrames === 0, JSON.stringify(r));
+  check("another origin's page cannot read /api/state", r.done && !r.stateRead);
+  check("another origin's JSON request with the token is blocked (no preflight answer)", r.preflighted === "blocked", r.preflighted);
+  await sleep(1000);
+  const after = await liveState(args.url);
+  if (args.mode === "replay") {
+    check("the replay was not paused or moved back by the other page",
+      after.replay && !after.replay.paused && after.replay.t_s > before.replay.t_s,
+      `t ${before.replay && before.replay.t_s} → ${after.replay && after.replay.t_s}, paused ${after.replay && after.replay.paused}`);
+  } else {
+    const logs = JSON.stringify(after.logs || []);
+    check("the run was not stopped by the other page", !/stop requested/.test(logs) && after.status.phase !== "done",
+      `phase ${after.status && after.status.phase}`);
+  }
+  if (args.mode === "replay") {
+    ws.close();
+    const failed = results.filter((r) => !r.ok).length;
+    console.log(`live browser (replay): ${results.length - failed} passed, ${failed} failed`);
+    process.exit(failed ? 1 : 0);
+  }
+
   await send("Page.navigate", { url: args.url });
 
   let d = await waitFor("the page connects", (d) => d.connected === "true", 30);

@@ -48,6 +48,12 @@ pub fn run(a: ConformanceArgs) -> anyhow::Result<u8> {
             .await
             .with_context(|| format!("conformance run on {spec}"))
     })?;
+    if let Some(c) = report
+        .check("unit.answers")
+        .filter(|c| c.verdict == crate::conformance::Verdict::Fail)
+    {
+        eprintln!("error: {spec}: {}", c.observed);
+    }
     if a.json {
         let mut value = serde_json::to_value(&report).context("encoding the report")?;
         if a.rules {

@@ -1,7 +1,9 @@
 //! The live view's flags (`--live`, `--live-control`, `--live-rate-hz`, `--live-window-s`,
-//! `--foxglove`) for `run` and `replay`, and starting its servers.
+//! `--foxglove`, `--live-allow-host`, `--live-allow-origin`) for `run` and `replay`, and
+//! starting its servers.
 
 use crate::live::foxglove::{FoxgloveServer, FoxgloveSubscriber};
+use crate::live::guard::Guard;
 use crate::live::server::Control;
 use crate::live::{new_token, LiveOptions, LiveServer, NoteInbox, ViewSettings};
 use crate::service::events::Subscriber;
@@ -40,6 +42,29 @@ pub struct LiveArgs {
     /// for Foxglove and Lichtblick.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_FOXGLOVE_ADDR)]
     pub foxglove: Option<String>,
+    /// With --live / --foxglove: also answer requests whose Host is NAME (a name for this
+    /// machine; the bound address and localhost always are); repeatable; * for any
+    /// (turns off the protection against DNS rebinding).
+    #[arg(long, value_name = "NAME")]
+    pub live_allow_host: Vec<String>,
+    /// With --live / --foxglove: also accept browser requests from ORIGIN
+    /// (SCHEME://HOST[:PORT], e.g. https://app.foxglove.dev for Foxglove's web app; the
+    /// page's own origin always is); repeatable; * for any page on any site.
+    #[arg(long, value_name = "ORIGIN")]
+    pub live_allow_origin: Vec<String>,
+}
+
+/// The guard for a server bound to `addr`, from the flags.
+fn guard_for(a: &LiveArgs, addr: SocketAddr) -> Result<Guard> {
+    let g = Guard::new(addr, &a.live_allow_host, &a.live_allow_origin)?;
+    if a.live_allow_host.iter().any(|h| h.trim() == "*") {
+        eprintln!("warning: --live-allow-host *: any Host is answered, so a web page whose name is made to point at this machine (DNS rebinding) can read the run");
+    }
+    if a.live_allow_origin.iter().any(|o| o.trim() == "*") {
+        eprintln!("warning: --live-allow-origin *: any web page open in a browser on this machine can watch the run{}",
+            if a.live_control { " (control still needs the token)" } else { "" });
+    }
+    Ok(g)
 }
 
 /// Parses an address flag.
@@ -93,13 +118,15 @@ pub struct LiveServers {
 }
 
 impl LiveServers {
-    /// Ends them (the page gets the run's last events first).
-    pub fn finish(self) {
+    /// Ends them (the page gets the run's last events first); at most
+    /// [`crate::live::server::FINISH_BOUND`] + [`crate::live::foxglove::FINISH_BOUND`],
+    /// whatever the viewers do; `hurry` (a signal) skips the waits for the last frames.
+    pub fn finish(self, hurry: &CancellationToken) {
         if let Some(f) = self.foxglove {
-            f.finish();
+            f.finish(hurry);
         }
         if let Some(l) = self.live {
-            l.finish();
+            l.finish(hurry);
         }
     }
 }
@@ -116,6 +143,12 @@ pub fn start_for_run(
     if a.live.is_none() && a.live_control {
         bail!("--live-control goes with --live [ADDR]");
     }
+    if a.live.is_none()
+        && a.foxglove.is_none()
+        && !(a.live_allow_host.is_empty() && a.live_allow_origin.is_empty())
+    {
+        bail!("--live-allow-host and --live-allow-origin go with --live [ADDR] or --foxglove [ADDR]");
+    }
     let mut servers = LiveServers::default();
     let mut subs: Vec<Box<dyn Subscriber>> = Vec::new();
     if let Some(text) = &a.live {
@@ -128,10 +161,12 @@ pub fn start_for_run(
             notes: NoteInbox::default(),
         });
         let token = control.as_ref().map(|c| c.token.clone());
+        let guard = guard_for(a, addr)?;
         let (server, sub) = LiveServer::start(LiveOptions {
             addr,
             view,
             control,
+            guard,
         })
         .context("--live")?;
         eprintln!("live view: {}", server.url());
@@ -145,7 +180,7 @@ pub fn start_for_run(
     if let Some(text) = &a.foxglove {
         let addr = parse_addr("--foxglove", text)?;
         let (server, sub): (FoxgloveServer, FoxgloveSubscriber) =
-            FoxgloveServer::start(addr).context("--foxglove")?;
+            FoxgloveServer::start(addr, guard_for(a, addr)?).context("--foxglove")?;
         eprintln!("foxglove websocket: ws://{}", server.addr());
         subs.push(Box::new(sub));
         servers.foxglove = Some(server);
@@ -166,14 +201,16 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
     };
     let addr = parse_addr("--live", text)?;
     let view = view_settings(a, 6, 1.0)?;
+    let guard = guard_for(a, addr)?;
     let stop = CancellationToken::new();
-    let _signal = super::run::listen_for_signals(stop.clone());
+    let _signal = super::run::listen_for_signals(stop.clone(), CancellationToken::new());
     crate::live::player::serve_replay(
         file,
         LiveOptions {
             addr,
             view,
             control: None,
+            guard,
         },
         1.0,
         stop,
@@ -182,7 +219,12 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
                 "live view: {} (replaying {}; Ctrl-C ends)",
                 s.url(),
                 file.display()
-            )
+            );
+            if let Some(t) = s.replay_token() {
+                // The controls (pause, speed, seek) need it, as a run's do.
+                eprintln!("live control token: {t}");
+                eprintln!("live view with control: {}#token={t}", s.url());
+            }
         },
     )
     .context("--live")?;

@@ -90,6 +90,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             );
         }
         let data = crate::service::inputs::load_inputs(&files[0])?;
+        warn_partial(&data);
         let fp = fitted(&data.cfg.pump)?;
         let folded = fold_cycle(&data.cfg, &data.inputs, fp.as_ref())
             .with_context(|| format!("folding {}", files[0].display()))?;
@@ -116,6 +117,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
     let mut p_all = Vec::new();
     for f in &files {
         let data = crate::service::inputs::load_inputs(f)?;
+        warn_partial(&data);
         let s = crate::fit::series::replay_summary(&data.cfg, &data.cfg.pump, &data.inputs)
             .with_context(|| format!("replaying {}", f.display()))?;
         let Some(q) = s.q_av_balance_ul_s else {
@@ -228,6 +230,14 @@ pub fn run(a: PlotArgs) -> Result<u8> {
     )?;
     eprintln!("{} recordings → {}", points.len(), a.output.display());
     Ok(0)
+}
+
+/// A recording that is unfinished or damaged is drawn from what was intact, and the plot
+/// says so on stderr (as `replay` does): part of the run is missing from it.
+fn warn_partial(data: &crate::service::inputs::CoreInputs) {
+    if let Some(w) = &data.warning {
+        eprintln!("warning: {w}; the plot shows only what was intact");
+    }
 }
 
 /// `plot --trend`: one run's per-cycle Q_av against run time.

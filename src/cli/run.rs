@@ -686,8 +686,11 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
 }
 
 /// The signal that stopped a run (its exit code is 128 + the number).
+/// Every signal cancels `cancel` (the run: Stop → Vent → finish the file) and `hurry`
+/// (the live servers' last waits after the run); a second one exits at once.
 pub(super) fn listen_for_signals(
     cancel: CancellationToken,
+    hurry: CancellationToken,
 ) -> std::sync::Arc<std::sync::atomic::AtomicI32> {
     use std::sync::atomic::{AtomicI32, Ordering};
     let got = std::sync::Arc::new(AtomicI32::new(0));
@@ -727,6 +730,7 @@ pub(super) fn listen_for_signals(
                     std::process::exit(if n == 2 { 130 } else { 143 });
                 }
                 cancel.cancel();
+                hurry.cancel();
             }
         });
     });
@@ -774,9 +778,13 @@ pub fn run(a: RunArgs) -> Result<u8> {
         &cancel,
     )?;
     subscribers.extend(live_subscribers);
-    let signal = listen_for_signals(cancel.clone());
+    let hurry = CancellationToken::new();
+    let signal = listen_for_signals(cancel.clone(), hurry.clone());
     let report = execute(plan, subscribers, cancel)?;
-    live.finish();
+    // A signal after the run ended (while the live servers finish) only cuts their waits
+    // short: the run completed, and its exit code says so.
+    let sig = signal.load(std::sync::atomic::Ordering::SeqCst);
+    live.finish(&hurry);
     let mut summary: Summary = report.summary;
     if let Some(e) = &report.unit_error {
         eprintln!("simulated unit: {e}");
@@ -815,7 +823,6 @@ pub fn run(a: RunArgs) -> Result<u8> {
         SessionEnd::UnitRefused(e) => bail!("{e}"),
         SessionEnd::RecorderFailed(e) => bail!("writing {}: {e}", summary.output),
     }
-    let sig = signal.load(std::sync::atomic::Ordering::SeqCst);
     Ok(match sig {
         2 => 130,
         n if n > 0 => 143,

@@ -124,7 +124,11 @@ fn configure_payload_with_steps(c: &UnitConfig, steps: usize) -> Vec<u8> {
 pub(super) async fn run_all<T: MsgTx<HostMsg> + RawTx>(
     d: &mut Driver<'_, T>,
 ) -> Result<(), LinkError> {
+    let started = Instant::now();
     let caps = hello(d).await?;
+    if !unit_answers(d, started).await? {
+        return Ok(());
+    }
     let caps = caps.unwrap_or(FALLBACK_CAPS);
     states(d, &caps).await?;
     config_limits(d, &caps).await?;
@@ -135,6 +139,45 @@ pub(super) async fn run_all<T: MsgTx<HostMsg> + RawTx>(
     // Leave the unit safe.
     let _ = d.request(&HostMsg::Vent).await?;
     Ok(())
+}
+
+/// Heartbeats sent after a silent Hello, [`ANSWER_TIMEOUT`] each, before the unit is
+/// called dead: with the Hello checks' four messages, 8 messages over 4 s.
+const DEAD_UNIT_RETRIES: usize = 4;
+
+/// True when the unit has answered anything. A unit that stays silent through the Hello
+/// checks and [`DEAD_UNIT_RETRIES`] more Heartbeats is reported as not answering (one
+/// failed check, `unit.answers`) and the rest is not run: every further check would wait
+/// [`ANSWER_TIMEOUT`] in vain (about 100 of them, some 45 s).
+async fn unit_answers<T: MsgTx<HostMsg> + RawTx>(
+    d: &mut Driver<'_, T>,
+    started: Instant,
+) -> Result<bool, LinkError> {
+    for _ in 0..DEAD_UNIT_RETRIES {
+        if d.received > 0 {
+            break;
+        }
+        let _ = d.heartbeat().await?;
+    }
+    if d.received > 0 {
+        return Ok(true);
+    }
+    let waited = Instant::now().duration_since(started).as_secs_f64();
+    d.record(
+        "unit.answers",
+        format!(
+            "Heartbeat, Hello ×2, Heartbeat, then {DEAD_UNIT_RETRIES} Heartbeats, {} ms apart",
+            ANSWER_TIMEOUT.as_millis()
+        ),
+        "an answer to each (Status, HelloReply, Nack)",
+        format!(
+            "nothing received in {waited:.1} s: the unit is not answering (powered? on this port, baud or bus? running firmware that speaks protocol {PROTOCOL_VERSION}?); the other checks were not run"
+        ),
+        false,
+    );
+    // Leave it safe, in case it listens without answering.
+    let _ = d.send(&HostMsg::Vent).await;
+    Ok(false)
 }
 
 // ----- Hello (README "Behaviour and timing", Hello; "Messages", Capabilities) ---------

@@ -294,6 +294,8 @@ struct Driver<'a, T> {
     log: Vec<Received>,
     heartbeat_counter: u32,
     checks: Vec<Check>,
+    /// Messages received from the unit so far (any kind).
+    received: usize,
 }
 
 impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
@@ -304,6 +306,7 @@ impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
             log: Vec::new(),
             heartbeat_counter: 0x1000,
             checks: Vec::new(),
+            received: 0,
         }
     }
 
@@ -349,7 +352,10 @@ impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
                 "the link reader stopped",
             )),
             Ok(Some(Err(e))) => Err(e),
-            Ok(Some(Ok(msg))) => Ok(Some(Received { msg })),
+            Ok(Some(Ok(msg))) => {
+                self.received += 1;
+                Ok(Some(Received { msg }))
+            }
         }
     }
 

@@ -9,12 +9,14 @@
 //! `unsubscribe`; each message as a binary frame: opcode 0x01, the subscription id (u32
 //! LE), the log time (u64 LE, ns since 1970), the JSON payload.
 
-use super::server::{bind, serve, StartError, BROADCAST_FRAMES};
+use super::guard::Guard;
+use super::net::{guarded, reserve, Conn, GuardState};
+use super::server::{bind, serve, StartError, BROADCAST_FRAMES, RUNTIME_GRACE};
 use crate::record::topics::{Topic, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::record::Nanos;
 use crate::service::events::{RunEvent, Subscriber};
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::State;
+use axum::extract::{ConnectInfo, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -113,11 +115,17 @@ pub struct FoxgloveServer {
     thread: Option<std::thread::JoinHandle<()>>,
     /// Events the run could not queue.
     pub dropped: Arc<AtomicU64>,
+    /// Requests the guard refused.
+    pub refused: Arc<AtomicU64>,
 }
 
 impl FoxgloveServer {
-    /// Binds `addr` and serves on a thread of its own.
-    pub fn start(addr: SocketAddr) -> Result<(FoxgloveServer, FoxgloveSubscriber), StartError> {
+    /// Binds `addr` and serves on a thread of its own; `guard` says who may connect
+    /// (a Foxglove web app's origin must be on it).
+    pub fn start(
+        addr: SocketAddr,
+        guard: Guard,
+    ) -> Result<(FoxgloveServer, FoxgloveSubscriber), StartError> {
         let (listener, local) = bind(addr)?;
         let (etx, mut erx) = tokio::sync::mpsc::channel::<(Nanos, RunEvent)>(QUEUE);
         let dropped = Arc::new(AtomicU64::new(0));
@@ -133,9 +141,17 @@ impl FoxgloveServer {
             .enable_all()
             .build()
             .map_err(StartError::Runtime)?;
-        let app = Router::new()
-            .route("/", get(upgrade))
-            .with_state(shared.clone());
+        let refused = Arc::new(AtomicU64::new(0));
+        let app = guarded(
+            Router::new()
+                .route("/", get(upgrade))
+                .with_state(shared.clone()),
+            Arc::new(GuardState {
+                guard,
+                refused: refused.clone(),
+                name: "foxglove websocket",
+            }),
+        );
         let stop = shutdown.clone();
         let thread = std::thread::Builder::new()
             .name("pumpbench-foxglove".into())
@@ -157,7 +173,7 @@ impl FoxgloveServer {
                     };
                     tokio::join!(serve(listener, app, stop.clone()), encoder);
                 });
-                rt.shutdown_timeout(Duration::from_millis(500));
+                rt.shutdown_timeout(RUNTIME_GRACE);
             })
             .map_err(StartError::Runtime)?;
         Ok((
@@ -166,6 +182,7 @@ impl FoxgloveServer {
                 shutdown,
                 thread: Some(thread),
                 dropped: dropped.clone(),
+                refused,
             },
             FoxgloveSubscriber { tx: etx, dropped },
         ))
@@ -177,11 +194,15 @@ impl FoxgloveServer {
     }
 
     /// Waits (up to 2 s of wall-clock time, after the run) for the last messages to go
-    /// out, then closes.
+    /// out, then closes (at most [`FINISH_BOUND`] in all, whatever the clients do); with
+    /// `hurry` cancelled (a signal) it does not wait for them.
     #[allow(clippy::disallowed_methods)] // a bounded wall-clock wait at shutdown
-    pub fn finish(mut self) {
+    pub fn finish(mut self, hurry: &CancellationToken) {
         let deadline = std::time::Instant::now() + Duration::from_secs(2);
-        while !self.shutdown.is_cancelled() && std::time::Instant::now() < deadline {
+        while !self.shutdown.is_cancelled()
+            && !hurry.is_cancelled()
+            && std::time::Instant::now() < deadline
+        {
             std::thread::sleep(Duration::from_millis(20));
         }
         self.shutdown.cancel();
@@ -197,10 +218,24 @@ impl Drop for FoxgloveServer {
     }
 }
 
-async fn upgrade(State(sh): State<Arc<FoxShared>>, up: WebSocketUpgrade) -> Response {
-    if sh.clients.load(Ordering::Relaxed) >= MAX_CLIENTS {
-        return (StatusCode::SERVICE_UNAVAILABLE, "too many clients").into_response();
+/// The longest a Foxglove server's `finish` takes: the clients' last messages (2 s),
+/// [`super::net::SHUTDOWN_GRACE`] and the runtime's grace.
+pub const FINISH_BOUND: Duration = Duration::from_millis(3500);
+
+/// One client's place among the [`MAX_CLIENTS`], taken before the upgrade.
+struct ClientSlot(Arc<FoxShared>);
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        self.0.clients.fetch_sub(1, Ordering::AcqRel);
     }
+}
+
+async fn upgrade(
+    State(sh): State<Arc<FoxShared>>,
+    ConnectInfo(conn): ConnectInfo<Conn>,
+    up: WebSocketUpgrade,
+) -> Response {
     let up = up.protocols([SUBPROTOCOL]);
     if up.selected_protocol().is_none() {
         return (
@@ -209,8 +244,13 @@ async fn upgrade(State(sh): State<Arc<FoxShared>>, up: WebSocketUpgrade) -> Resp
         )
             .into_response();
     }
+    if !reserve(&sh.clients, MAX_CLIENTS) {
+        return (StatusCode::SERVICE_UNAVAILABLE, "too many clients").into_response();
+    }
+    let slot = ClientSlot(sh.clone());
+    conn.upgrading();
     up.max_message_size(256 * 1024)
-        .on_upgrade(move |s| client(sh, s))
+        .on_upgrade(move |s| client(sh, s, slot))
 }
 
 /// Applies one client text message to its subscriptions (subscription id → channel).
@@ -255,8 +295,7 @@ fn on_client_text(text: &str, subs: &mut HashMap<u32, u32>) {
     }
 }
 
-async fn client(sh: Arc<FoxShared>, mut socket: WebSocket) {
-    sh.clients.fetch_add(1, Ordering::Relaxed);
+async fn client(sh: Arc<FoxShared>, mut socket: WebSocket, _slot: ClientSlot) {
     let mut rx = sh.tx.subscribe();
     let info = json!({
         "op": "serverInfo",
@@ -270,7 +309,6 @@ async fn client(sh: Arc<FoxShared>, mut socket: WebSocket) {
     let hello = [info.to_string(), advertise().to_string()];
     for h in hello {
         if socket.send(Message::Text(h.into())).await.is_err() {
-            sh.clients.fetch_sub(1, Ordering::Relaxed);
             return;
         }
     }
@@ -278,7 +316,11 @@ async fn client(sh: Arc<FoxShared>, mut socket: WebSocket) {
         tokio::select! {
             biased;
             () = sh.shutdown.cancelled() => {
-                let _ = socket.send(Message::Close(None)).await;
+                let _ = tokio::time::timeout(
+                    Duration::from_millis(200),
+                    socket.send(Message::Close(None)),
+                )
+                .await;
                 break;
             }
             m = rx.recv() => match m {
@@ -309,7 +351,6 @@ async fn client(sh: Arc<FoxShared>, mut socket: WebSocket) {
             },
         }
     }
-    sh.clients.fetch_sub(1, Ordering::Relaxed);
 }
 
 #[cfg(test)]

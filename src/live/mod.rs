@@ -19,6 +19,8 @@
 //! recording through the same page ([`player`]).
 
 pub mod foxglove;
+pub mod guard;
+pub mod net;
 pub mod player;
 pub mod server;
 pub mod state;
@@ -98,6 +100,52 @@ impl Subscriber for LiveSubscriber {
     }
 }
 
+/// Text from a client made safe for a terminal and the log: control characters (C0, DEL,
+/// C1: escape sequences, carriage returns, new lines), bidirectional overrides and other
+/// invisible format characters are written as `\u{…}` (`\n`, `\t`, `\r` as such);
+/// at most `max_chars` characters are kept (`…` marks a cut).
+pub fn escape_text(text: &str, max_chars: usize) -> String {
+    use std::fmt::Write;
+    let mut out = String::with_capacity(text.len().min(4 * max_chars));
+    for (i, c) in text.chars().enumerate() {
+        if i >= max_chars {
+            out.push('…');
+            break;
+        }
+        match c {
+            '\n' => out.push_str("\\n"),
+            '\t' => out.push_str("\\t"),
+            '\r' => out.push_str("\\r"),
+            c if is_unsafe_char(c) => {
+                let _ = write!(out, "\\u{{{:x}}}", c as u32);
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// Characters that move the cursor, change the terminal's state or reorder text.
+fn is_unsafe_char(c: char) -> bool {
+    c.is_control()
+        || matches!(c,
+            '\u{200b}'..='\u{200f}'   // zero-width, LRM/RLM
+            | '\u{2028}'..='\u{202e}' // line/paragraph separators, bidi embeddings/overrides
+            | '\u{2060}'..='\u{206f}' // word joiner, bidi isolates, deprecated formats
+            | '\u{feff}'
+            | '\u{fff9}'..='\u{fffb}')
+}
+
+/// Cases per property test of the live servers' request handling: 2,000, or
+/// `PUMPBENCH_LIVE_FUZZ_CASES` (CI runs more, for a bounded time).
+#[cfg(test)]
+pub(crate) fn fuzz_cases() -> u32 {
+    std::env::var("PUMPBENCH_LIVE_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000)
+}
+
 /// A token for control requests: 128 random bits, hex.
 pub fn new_token() -> String {
     let bytes: [u8; 16] = rand::random();
@@ -136,5 +184,14 @@ mod tests {
         }
         assert!(!n.push("one too many".into()));
         assert_eq!(n.pop().as_deref(), Some("0"));
+    }
+
+    #[test]
+    fn client_text_reaches_a_terminal_escaped() {
+        assert_eq!(escape_text("plain µL/s Δp", 100), "plain µL/s Δp");
+        let e = escape_text("\u{1b}[2J\u{1b}]0;owned\u{7}a\rb\nc\\\u{9b}31m\u{202e}x", 100);
+        assert!(!e.chars().any(is_unsafe_char), "{e:?}");
+        assert_eq!(e, "\\u{1b}[2J\\u{1b}]0;owned\\u{7}a\\rb\\nc\\\\u{9b}31m\\u{202e}x");
+        assert_eq!(escape_text("abcdef", 3), "abc…");
     }
 }

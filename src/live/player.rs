@@ -129,7 +129,7 @@ pub fn serve_replay(
     opts.control = None;
     let (tx, rx) = tokio::sync::mpsc::channel(64);
     let stats = Arc::new(LiveStats::default());
-    let server = LiveServer::start_with(opts, stats.clone(), Some(tx))?;
+    let server = LiveServer::start_with(opts, stats.clone(), Some((tx, super::new_token())))?;
     on_ready(&server);
     let shared = server.shared.clone();
     server.spawn(play(shared, tl, rx, speed));
@@ -138,7 +138,7 @@ pub fn serve_replay(
         .build()
         .map_err(StartError::Runtime)?;
     rt.block_on(stop.cancelled());
-    server.finish();
+    server.finish(&stop);
     Ok(stats)
 }
 
@@ -237,6 +237,8 @@ fn seek(sh: &super::server::Shared, tl: &Timeline, idx: &mut usize, t: f64, wind
     }
     drop(frames);
     let _ = st.take_frame();
-    sh.send([st.snapshot(json!({}))]);
+    drop(st);
+    // Each viewer joins again and gets the new window in parts (not one frame of it all).
+    sh.resync();
     *idx = to;
 }

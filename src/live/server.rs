@@ -4,13 +4,17 @@
 //! `GET /ws` the live WebSocket (JSON text frames: a `snapshot`, then `points`, `status`,
 //! `phase`, `link`, `log`, `cycle`, `summary`), `GET /api/state` the snapshot as JSON,
 //! `POST /api/control` (Stop, Vent, note; only with `--live-control` and the token),
-//! `POST /api/replay` (pause, play, speed, seek; only in `replay --live`).
+//! `POST /api/replay` (pause, play, speed, seek; only in `replay --live`, with the token).
+//! Every request passes the guard first ([`super::guard`], [`super::net`]): Host and
+//! Origin allow-lists, JSON for a POST, read and write deadlines.
 
-use super::state::{LiveState, ViewSettings};
-use super::{token_matches, LiveSubscriber, NoteInbox, FEED_QUEUE};
+use super::guard::Guard;
+use super::net::{guarded, reserve, Conn, GuardState};
+use super::state::{LiveState, SnapshotCursor, ViewSettings, SNAPSHOT_PART_ROWS};
+use super::{escape_text, token_matches, LiveSubscriber, NoteInbox, FEED_QUEUE};
 use crate::service::events::RunEvent;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{DefaultBodyLimit, State};
+use axum::extract::{ConnectInfo, DefaultBodyLimit, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -51,8 +55,9 @@ pub struct LiveStats {
     pub frames: AtomicU64,
     /// Frames viewers missed by falling behind (each was resynced).
     pub frames_lost: AtomicU64,
-    /// Control requests refused (no control, a wrong or missing token, bad input).
-    pub refused: AtomicU64,
+    /// Requests refused (by the guard: Host, Origin, not JSON; by control: no control, a
+    /// wrong or missing token, bad input).
+    pub refused: Arc<AtomicU64>,
 }
 
 /// A replay's commands from the page.
@@ -70,6 +75,9 @@ pub enum ReplayCmd {
 
 /// Playback speeds the page may ask for.
 pub const SPEED_RANGE: (f64, f64) = (0.05, 100.0);
+
+/// Sent to the viewers instead of a frame: join again (a replay's seek cleared the view).
+pub(crate) const RESYNC: &str = "{\"type\":\"resync\"}";
 
 /// What the run does on a control request.
 #[derive(Debug, Clone)]
@@ -89,8 +97,10 @@ pub struct LiveOptions {
     pub addr: SocketAddr,
     /// What the page shows.
     pub view: ViewSettings,
-    /// Control (with `--live-control`).
+    /// Control (with `--live-control`; a replay's controls need its token too).
     pub control: Option<Control>,
+    /// Who may connect.
+    pub guard: Guard,
 }
 
 pub(crate) struct Shared {
@@ -98,6 +108,8 @@ pub(crate) struct Shared {
     pub(crate) tx: broadcast::Sender<Arc<str>>,
     pub(crate) stats: Arc<LiveStats>,
     control: Option<Control>,
+    /// The replay's token (`replay --live`).
+    pub(crate) replay_token: Option<String>,
     pub(crate) replay: Option<tokio::sync::mpsc::Sender<ReplayCmd>>,
     pub(crate) extra: Mutex<Value>,
     shutdown: CancellationToken,
@@ -124,6 +136,11 @@ impl Shared {
         self.send(frames);
     }
 
+    /// Tells every viewer to join again (a replay's seek cleared the view).
+    pub(crate) fn resync(&self) {
+        let _ = self.tx.send(Arc::from(RESYNC));
+    }
+
     pub(crate) fn flush(&self) {
         let mut st = self.lock();
         if let Some(f) = st.take_frame() {
@@ -132,6 +149,10 @@ impl Shared {
     }
 
     fn snapshot(&self, st: &LiveState) -> Value {
+        st.snapshot(self.snapshot_extra())
+    }
+
+    fn snapshot_extra(&self) -> Value {
         let mut extra = self.extra.lock().unwrap_or_else(|p| p.into_inner()).clone();
         if let Value::Object(m) = &mut extra {
             m.insert(
@@ -140,10 +161,11 @@ impl Shared {
                     "events_dropped": self.stats.events_dropped.load(Ordering::Relaxed),
                     "viewers": self.stats.viewers.load(Ordering::Relaxed),
                     "frames_lost": self.stats.frames_lost.load(Ordering::Relaxed),
+                    "refused": self.stats.refused.load(Ordering::Relaxed),
                 }),
             );
         }
-        st.snapshot(extra)
+        extra
     }
 }
 
@@ -183,24 +205,13 @@ pub(crate) fn bind(addr: SocketAddr) -> Result<(std::net::TcpListener, SocketAdd
     Ok((l, local))
 }
 
-/// Serves `app` on `listener` until `shutdown`, on the current runtime.
-pub(crate) async fn serve(
-    listener: std::net::TcpListener,
-    app: Router,
-    shutdown: CancellationToken,
-) {
-    match tokio::net::TcpListener::from_std(listener) {
-        Ok(l) => {
-            if let Err(e) = axum::serve(l, app)
-                .with_graceful_shutdown(shutdown.cancelled_owned())
-                .await
-            {
-                tracing::warn!(target: "pumpbench", "live server: {e}");
-            }
-        }
-        Err(e) => tracing::warn!(target: "pumpbench", "live server: {e}"),
-    }
-}
+pub(crate) use super::net::serve;
+
+/// After the server's last connection is dropped, its runtime's tasks get this long.
+pub const RUNTIME_GRACE: Duration = Duration::from_millis(500);
+/// The longest a live server's `finish` takes: the feed's last events (1 s), the viewers'
+/// last frames (0.3 s), [`super::net::SHUTDOWN_GRACE`] and [`RUNTIME_GRACE`].
+pub const FINISH_BOUND: Duration = Duration::from_millis(2800);
 
 impl LiveServer {
     /// Binds `opts.addr` and serves the page on a thread of its own; returns the server
@@ -229,8 +240,12 @@ impl LiveServer {
     pub(crate) fn start_with(
         opts: LiveOptions,
         stats: Arc<LiveStats>,
-        replay: Option<tokio::sync::mpsc::Sender<ReplayCmd>>,
+        replay: Option<(tokio::sync::mpsc::Sender<ReplayCmd>, String)>,
     ) -> Result<LiveServer, StartError> {
+        let (replay, replay_token) = match replay {
+            Some((tx, token)) => (Some(tx), Some(token)),
+            None => (None, None),
+        };
         let (listener, addr) = bind(opts.addr)?;
         let (btx, _) = broadcast::channel(BROADCAST_FRAMES);
         let shutdown = CancellationToken::new();
@@ -239,6 +254,7 @@ impl LiveServer {
             tx: btx,
             stats,
             control: opts.control.clone(),
+            replay_token,
             replay,
             extra: Mutex::new(json!({})),
             shutdown: shutdown.clone(),
@@ -248,12 +264,19 @@ impl LiveServer {
             .build()
             .map_err(StartError::Runtime)?;
         let handle = rt.handle().clone();
-        let app = router(shared.clone());
+        let app = guarded(
+            router(shared.clone()),
+            Arc::new(GuardState {
+                guard: opts.guard.clone(),
+                refused: shared.stats.refused.clone(),
+                name: "live view",
+            }),
+        );
         let thread = std::thread::Builder::new()
             .name("pumpbench-live".into())
             .spawn(move || {
                 rt.block_on(serve(listener, app, shutdown));
-                rt.shutdown_timeout(Duration::from_millis(500));
+                rt.shutdown_timeout(RUNTIME_GRACE);
             })
             .map_err(StartError::Runtime)?;
         Ok(LiveServer {
@@ -298,17 +321,27 @@ impl LiveServer {
         self.addr
     }
 
+    /// The replay's token (`replay --live`), for the controls.
+    pub fn replay_token(&self) -> Option<&str> {
+        self.shared.replay_token.as_deref()
+    }
+
     /// The counters.
     pub fn stats(&self) -> Arc<LiveStats> {
         self.shared.stats.clone()
     }
 
     /// Ends the server: waits (up to 1 s) for the feed to pass on the run's last events
-    /// and the viewers to get them, then closes.
-    pub fn finish(mut self) {
+    /// and the viewers to get them, then closes; at most [`FINISH_BOUND`] in all, whatever
+    /// the viewers do. With `hurry` cancelled (a signal) it does not wait for the feed.
+    pub fn finish(mut self, hurry: &CancellationToken) {
         if let Some(done) = self.feed_done.take() {
-            let _ = done.recv_timeout(Duration::from_secs(1));
-            std::thread::sleep(Duration::from_millis(300));
+            if !hurry.is_cancelled() {
+                let _ = done.recv_timeout(Duration::from_secs(1));
+            }
+            if !hurry.is_cancelled() {
+                std::thread::sleep(Duration::from_millis(300));
+            }
         }
         self.shared.shutdown.cancel();
         if let Some(t) = self.thread.take() {
@@ -403,6 +436,42 @@ struct ControlReq {
     text: Option<String>,
 }
 
+/// What a control request asks for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ControlAction {
+    /// Stop the run.
+    Stop,
+    /// Vent (ends the run as Stop does).
+    Vent,
+    /// A note for the recording's `/log`, already escaped ([`escape_text`]).
+    Note(String),
+}
+
+/// Parses a control request's body (any bytes: from the network): the action, or the
+/// message for a 400.
+pub fn parse_control(body: &[u8]) -> Result<ControlAction, String> {
+    let Ok(req) = serde_json::from_slice::<ControlReq>(body) else {
+        return Err("expected JSON {\"action\": \"stop\"|\"vent\"|\"note\", \"text\": …}".into());
+    };
+    match req.action.as_str() {
+        "stop" => Ok(ControlAction::Stop),
+        "vent" => Ok(ControlAction::Vent),
+        "note" => {
+            let t = req.text.unwrap_or_default();
+            let t = t.trim();
+            if t.is_empty() || t.chars().count() > MAX_NOTE_CHARS {
+                return Err(format!("a note has 1 to {MAX_NOTE_CHARS} characters"));
+            }
+            // Escaped: the note goes to the operator's terminal and the recording's /log.
+            Ok(ControlAction::Note(escape_text(t, MAX_NOTE_CHARS)))
+        }
+        other => Err(format!(
+            "unknown action `{}`; allowed: stop, vent, note",
+            escape_text(other, 40)
+        )),
+    }
+}
+
 async fn api_control(
     State(sh): State<Arc<Shared>>,
     headers: HeaderMap,
@@ -426,33 +495,18 @@ async fn api_control(
             "a control request needs the token printed at start (header x-pumpbench-token)",
         );
     }
-    let Ok(req) = serde_json::from_slice::<ControlReq>(&body) else {
-        return refuse(
-            &sh,
-            StatusCode::BAD_REQUEST,
-            "expected JSON {\"action\": \"stop\"|\"vent\"|\"note\", \"text\": …}",
-        );
-    };
-    match req.action.as_str() {
-        "stop" | "vent" => {
+    match parse_control(&body) {
+        Err(why) => refuse(&sh, StatusCode::BAD_REQUEST, &why),
+        Ok(a @ (ControlAction::Stop | ControlAction::Vent)) => {
+            let name = if a == ControlAction::Stop { "stop" } else { "vent" };
             c.notes.push(format!(
-                "{} requested from the live page: Stop → Vent → finish the file",
-                req.action
+                "{name} requested from the live page: Stop → Vent → finish the file"
             ));
             c.cancel.cancel();
-            Json(json!({"ok": true, "action": req.action})).into_response()
+            Json(json!({"ok": true, "action": name})).into_response()
         }
-        "note" => {
-            let t = req.text.unwrap_or_default();
-            let t = t.trim();
-            if t.is_empty() || t.chars().count() > MAX_NOTE_CHARS {
-                return refuse(
-                    &sh,
-                    StatusCode::BAD_REQUEST,
-                    &format!("a note has 1 to {MAX_NOTE_CHARS} characters"),
-                );
-            }
-            if !c.notes.push(t.to_string()) {
+        Ok(ControlAction::Note(text)) => {
+            if !c.notes.push(text) {
                 return refuse(
                     &sh,
                     StatusCode::TOO_MANY_REQUESTS,
@@ -461,14 +515,6 @@ async fn api_control(
             }
             Json(json!({"ok": true, "action": "note"})).into_response()
         }
-        other => refuse(
-            &sh,
-            StatusCode::BAD_REQUEST,
-            &format!(
-                "unknown action `{}`; allowed: stop, vent, note",
-                other.chars().take(40).collect::<String>()
-            ),
-        ),
     }
 }
 
@@ -480,45 +526,54 @@ struct ReplayReq {
     value: Option<f64>,
 }
 
-async fn api_replay(State(sh): State<Arc<Shared>>, body: axum::body::Bytes) -> Response {
-    let Some(tx) = &sh.replay else {
+/// Parses a replay request's body (any bytes): the command, or the message for a 400.
+pub fn parse_replay(body: &[u8]) -> Result<ReplayCmd, String> {
+    let Ok(req) = serde_json::from_slice::<ReplayReq>(body) else {
+        return Err(
+            "expected JSON {\"action\": \"pause\"|\"play\"|\"speed\"|\"seek\", \"value\": number}".into(),
+        );
+    };
+    let v = req.value.filter(|v| v.is_finite());
+    match (req.action.as_str(), v) {
+        ("pause", _) => Ok(ReplayCmd::Pause),
+        ("play", _) => Ok(ReplayCmd::Play),
+        ("speed", Some(s)) if (SPEED_RANGE.0..=SPEED_RANGE.1).contains(&s) => Ok(ReplayCmd::Speed(s)),
+        ("speed", _) => Err(format!(
+            "speed: a number in [{}, {}] (times real time)",
+            SPEED_RANGE.0, SPEED_RANGE.1
+        )),
+        ("seek", Some(t)) => Ok(ReplayCmd::Seek(t)),
+        ("seek", None) => Err("seek: a run time in s".into()),
+        _ => Err("unknown action; allowed: pause, play, speed, seek".into()),
+    }
+}
+
+async fn api_replay(
+    State(sh): State<Arc<Shared>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    let (Some(tx), Some(token)) = (&sh.replay, &sh.replay_token) else {
         return refuse(
             &sh,
             StatusCode::FORBIDDEN,
             "not a replay: pause, speed and seek are for `pumpbench replay FILE --live`",
         );
     };
-    let Ok(req) = serde_json::from_slice::<ReplayReq>(&body) else {
+    let given = headers
+        .get("x-pumpbench-token")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    if !token_matches(given, token) {
         return refuse(
             &sh,
-            StatusCode::BAD_REQUEST,
-            "expected JSON {\"action\": \"pause\"|\"play\"|\"speed\"|\"seek\", \"value\": number}",
+            StatusCode::UNAUTHORIZED,
+            "a replay request needs the token printed at start (header x-pumpbench-token)",
         );
-    };
-    let v = req.value.filter(|v| v.is_finite());
-    let cmd = match (req.action.as_str(), v) {
-        ("pause", _) => ReplayCmd::Pause,
-        ("play", _) => ReplayCmd::Play,
-        ("speed", Some(s)) if (SPEED_RANGE.0..=SPEED_RANGE.1).contains(&s) => ReplayCmd::Speed(s),
-        ("speed", _) => {
-            return refuse(
-                &sh,
-                StatusCode::BAD_REQUEST,
-                &format!(
-                    "speed: a number in [{}, {}] (times real time)",
-                    SPEED_RANGE.0, SPEED_RANGE.1
-                ),
-            )
-        }
-        ("seek", Some(t)) => ReplayCmd::Seek(t),
-        ("seek", None) => return refuse(&sh, StatusCode::BAD_REQUEST, "seek: a run time in s"),
-        _ => {
-            return refuse(
-                &sh,
-                StatusCode::BAD_REQUEST,
-                "unknown action; allowed: pause, play, speed, seek",
-            )
-        }
+    }
+    let cmd = match parse_replay(&body) {
+        Ok(c) => c,
+        Err(why) => return refuse(&sh, StatusCode::BAD_REQUEST, &why),
     };
     if tx.try_send(cmd).is_err() {
         return refuse(&sh, StatusCode::TOO_MANY_REQUESTS, "the player is busy");
@@ -526,49 +581,104 @@ async fn api_replay(State(sh): State<Arc<Shared>>, body: axum::body::Bytes) -> R
     Json(json!({"ok": true})).into_response()
 }
 
-async fn ws(State(sh): State<Arc<Shared>>, up: WebSocketUpgrade) -> Response {
-    if sh.stats.viewers.load(Ordering::Relaxed) >= MAX_VIEWERS {
+/// One viewer's place among the [`MAX_VIEWERS`]: taken before the upgrade, given back
+/// when dropped (the viewer left, or the upgrade failed).
+struct ViewerSlot(Arc<LiveStats>);
+
+impl ViewerSlot {
+    fn take(stats: &Arc<LiveStats>) -> Option<ViewerSlot> {
+        reserve(&stats.viewers, MAX_VIEWERS).then(|| {
+            stats.viewers_total.fetch_add(1, Ordering::Relaxed);
+            ViewerSlot(stats.clone())
+        })
+    }
+}
+
+impl Drop for ViewerSlot {
+    fn drop(&mut self) {
+        self.0.viewers.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+async fn ws(
+    State(sh): State<Arc<Shared>>,
+    ConnectInfo(conn): ConnectInfo<Conn>,
+    up: WebSocketUpgrade,
+) -> Response {
+    let Some(slot) = ViewerSlot::take(&sh.stats) else {
         return refuse(
             &sh,
             StatusCode::SERVICE_UNAVAILABLE,
             &format!("at most {MAX_VIEWERS} viewers at once"),
         );
-    }
+    };
+    conn.upgrading();
     up.max_message_size(64 * 1024)
-        .on_upgrade(move |socket| viewer(sh, socket))
+        .on_upgrade(move |socket| viewer(sh, socket, slot))
 }
 
-/// Subscribes and takes a snapshot under the state's lock: no frame is lost between.
-fn join(sh: &Shared) -> (broadcast::Receiver<Arc<str>>, String) {
+/// Subscribes and takes the snapshot's first part under the state's lock: no frame is
+/// lost between.
+fn join(sh: &Shared) -> (broadcast::Receiver<Arc<str>>, String, Option<SnapshotCursor>) {
     let st = sh.lock();
     let rx = sh.tx.subscribe();
-    (rx, sh.snapshot(&st).to_string())
+    let extra = sh.snapshot_extra();
+    let (first, cur) = st.snapshot_first(extra, SNAPSHOT_PART_ROWS);
+    (rx, first.to_string(), cur)
 }
 
-async fn viewer(sh: Arc<Shared>, mut socket: WebSocket) {
-    sh.stats.viewers.fetch_add(1, Ordering::Relaxed);
-    sh.stats.viewers_total.fetch_add(1, Ordering::Relaxed);
-    let (mut rx, snap) = join(&sh);
+/// How long a viewer's Close may take at shutdown.
+const CLOSE_WAIT: Duration = Duration::from_millis(200);
+
+async fn viewer(sh: Arc<Shared>, mut socket: WebSocket, _slot: ViewerSlot) {
+    let (mut rx, snap, mut cursor) = join(&sh);
     let mut out = Some(snap);
     loop {
+        // A send that makes no progress ends at the connection's write deadline
+        // (super::net::WRITE_DEADLINE): a viewer that never reads is disconnected.
         if let Some(text) = out.take() {
             if socket.send(Message::Text(text.into())).await.is_err() {
                 break;
             }
         }
+        if sh.shutdown.is_cancelled() {
+            let _ = tokio::time::timeout(CLOSE_WAIT, socket.send(Message::Close(None))).await;
+            break;
+        }
+        // The rest of the snapshot, part by part, before the frames that came since.
+        if let Some(cur) = &mut cursor {
+            let part = sh
+                .lock()
+                .snapshot_next(cur, SNAPSHOT_PART_ROWS)
+                .map(|v| v.to_string());
+            match part {
+                Some(p) => {
+                    out = Some(p);
+                    continue;
+                }
+                None => cursor = None,
+            }
+        }
         tokio::select! {
             biased;
             () = sh.shutdown.cancelled() => {
-                let _ = socket.send(Message::Close(None)).await;
+                let _ = tokio::time::timeout(CLOSE_WAIT, socket.send(Message::Close(None))).await;
                 break;
             }
             msg = rx.recv() => match msg {
+                Ok(frame) if &*frame == RESYNC => {
+                    let (rx2, snap, cur) = join(&sh);
+                    rx = rx2;
+                    out = Some(snap);
+                    cursor = cur;
+                }
                 Ok(frame) => out = Some(frame.to_string()),
                 Err(broadcast::error::RecvError::Lagged(n)) => {
                     sh.stats.frames_lost.fetch_add(n, Ordering::Relaxed);
-                    let (rx2, snap) = join(&sh);
+                    let (rx2, snap, cur) = join(&sh);
                     rx = rx2;
                     out = Some(snap);
+                    cursor = cur;
                 }
                 Err(broadcast::error::RecvError::Closed) => break,
             },
@@ -579,5 +689,58 @@ async fn viewer(sh: Arc<Shared>, mut socket: WebSocket) {
             },
         }
     }
-    sh.stats.viewers.fetch_sub(1, Ordering::Relaxed);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn control_and_replay_requests_parse_or_say_what_is_allowed() {
+        assert_eq!(parse_control(br#"{"action":"stop"}"#), Ok(ControlAction::Stop));
+        assert_eq!(parse_control(br#"{"action":"vent","text":null}"#), Ok(ControlAction::Vent));
+        assert_eq!(
+            parse_control(b"{\"action\":\"note\",\"text\":\" a\\u001b[31mb \"}"),
+            Ok(ControlAction::Note("a\\u{1b}[31mb".into()))
+        );
+        for bad in [&b""[..], b"{", b"[]", br#"{"action":1}"#, br#"{"action":"note","text":"   "}"#] {
+            assert!(parse_control(bad).is_err(), "{:?}", String::from_utf8_lossy(bad));
+        }
+        let e = parse_control(b"{\"action\":\"\\u001b]0;x\"}").unwrap_err();
+        assert!(!e.contains('\u{1b}'), "{e:?}");
+        assert_eq!(parse_replay(br#"{"action":"seek","value":3.5}"#), Ok(ReplayCmd::Seek(3.5)));
+        assert!(parse_replay(br#"{"action":"speed","value":1000}"#).is_err());
+        assert!(parse_replay(br#"{"action":"seek","value":"NaN"}"#).is_err());
+        assert!(parse_replay(br#"{"action":"seek","value":1e400}"#).is_err());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(crate::live::fuzz_cases()))]
+
+        /// Any body: no panic; a note is escaped and bounded; a command is in range.
+        #[test]
+        fn any_body_is_parsed_or_refused_safely(body in proptest::collection::vec(any::<u8>(), 0..200),
+                                               text in "\\PC{0,40}|[\\x00-\\x1f\\x7f-\\u{9f}]{0,10}") {
+            if let Ok(ControlAction::Note(n)) = parse_control(&body) {
+                prop_assert!(!n.chars().any(char::is_control));
+            }
+            let req = serde_json::json!({"action": "note", "text": text}).to_string();
+            match parse_control(req.as_bytes()) {
+                Ok(ControlAction::Note(n)) => {
+                    prop_assert!(!n.chars().any(char::is_control), "{n:?}");
+                    prop_assert!(n.chars().count() <= 10 * MAX_NOTE_CHARS);
+                }
+                Ok(other) => prop_assert!(false, "{other:?}"),
+                Err(e) => prop_assert!(text.trim().is_empty(), "{e}"),
+            }
+            if let Ok(cmd) = parse_replay(&body) {
+                match cmd {
+                    ReplayCmd::Speed(s) => prop_assert!((SPEED_RANGE.0..=SPEED_RANGE.1).contains(&s)),
+                    ReplayCmd::Seek(t) => prop_assert!(t.is_finite()),
+                    ReplayCmd::Pause | ReplayCmd::Play => {}
+                }
+            }
+        }
+    }
 }

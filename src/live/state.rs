@@ -494,6 +494,77 @@ impl LiveState {
     }
 }
 
+/// Rows at most in one frame of a viewer's snapshot: a longer window is sent as the
+/// snapshot and then `points` frames marked `"snapshot": true`, so that no frame (and no
+/// viewer's send buffer) holds the whole window (600 s at 100 rows/s: 60,000 rows,
+/// about 9.7 MB of JSON in one frame; 2,000 rows are about 330 kB).
+pub const SNAPSHOT_PART_ROWS: usize = 2000;
+
+/// Where a viewer's snapshot has got to (see [`SNAPSHOT_PART_ROWS`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SnapshotCursor {
+    /// Rows and edges up to this run time were sent, s.
+    sent_t: f64,
+    /// The last row in the window when the viewer joined, s.
+    end_t: f64,
+    /// The last edge then, s.
+    edges_end_t: f64,
+    done: bool,
+}
+
+impl LiveState {
+    /// The snapshot with at most `max_rows` rows (the oldest), and a cursor for the rest
+    /// (`None`: it is whole). See [`LiveState::snapshot_next`].
+    pub fn snapshot_first(&self, extra: Value, max_rows: usize) -> (Value, Option<SnapshotCursor>) {
+        let max_rows = max_rows.max(1);
+        let n = self.rows.len();
+        if n <= max_rows {
+            return (self.snapshot(extra), None);
+        }
+        let last_t = self.rows[max_rows - 1].t;
+        let edges: Vec<Edge> = self.edges.iter().filter(|e| e.t <= last_t).copied().collect();
+        let mut v = self.snapshot(extra);
+        v["points"] = rows_json(self.rows.range(..max_rows), &edges, true);
+        let cur = SnapshotCursor {
+            sent_t: last_t,
+            end_t: self.rows[n - 1].t,
+            edges_end_t: self.edges.back().map_or(f64::NEG_INFINITY, |e| e.t),
+            done: false,
+        };
+        (v, Some(cur))
+    }
+
+    /// The next part of a viewer's snapshot: a `points` frame marked `"snapshot": true`
+    /// with at most `max_rows` rows after the last part; `None` when all is sent. Rows
+    /// that scrolled out of the window meanwhile are not sent.
+    pub fn snapshot_next(&self, cur: &mut SnapshotCursor, max_rows: usize) -> Option<Value> {
+        if cur.done {
+            return None;
+        }
+        let start = self.rows.partition_point(|r| r.t <= cur.sent_t);
+        let stop = self.rows.partition_point(|r| r.t <= cur.end_t).max(start);
+        let last = (start + max_rows.max(1)).min(stop);
+        let done = last >= stop;
+        let upto = if done {
+            cur.end_t.max(cur.edges_end_t)
+        } else {
+            self.rows[last - 1].t
+        };
+        let edges: Vec<Edge> = self
+            .edges
+            .iter()
+            .filter(|e| e.t > cur.sent_t && e.t <= upto)
+            .copied()
+            .collect();
+        cur.sent_t = upto;
+        cur.done = done;
+        if start >= last && edges.is_empty() {
+            return None;
+        }
+        Some(rows_json(self.rows.range(start..last), &edges, true))
+    }
+}
+
 fn rows_json<'a>(rows: impl Iterator<Item = &'a Row>, edges: &[Edge], snapshot: bool) -> Value {
     let mut c: [Vec<f64>; 11] = Default::default();
     for r in rows {
@@ -691,4 +762,52 @@ mod tests {
         assert_eq!(snap["logs"].as_array().unwrap().len(), LOG_LINES_KEPT);
         assert_eq!(snap["extra"], json!(1));
     }
+    #[test]
+    fn a_snapshot_in_parts_holds_the_same_rows_and_edges_as_the_whole() {
+        let mut cfg = settings();
+        cfg.rate_hz = 100.0;
+        cfg.window_s = 60.0;
+        let mut st = LiveState::new(cfg);
+        let mut k = 0u32;
+        for i in 0..5000 {
+            let t = i as f64 * 0.01;
+            sample(&mut st, t, (t * 3.0).sin());
+            if i % 37 == 0 {
+                edge(&mut st, t, (k % 6) as u8, k / 6);
+                k += 1;
+            }
+        }
+        let _ = st.take_frame();
+        let whole = st.snapshot(json!({}));
+        let cols = |v: &Value, key: &str| -> Vec<f64> {
+            v[key].as_array().unwrap().iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()
+        };
+        let (first, cur) = st.snapshot_first(json!({}), 700);
+        let mut cur = cur.expect("more rows than one part");
+        assert_eq!(first["type"], "snapshot");
+        let mut t = cols(&first["points"], "t");
+        let mut qm = cols(&first["points"], "qm");
+        let mut edges: Vec<Value> = first["points"]["edges"].as_array().unwrap().clone();
+        assert_eq!(t.len(), 700);
+        let mut parts = 0;
+        while let Some(p) = st.snapshot_next(&mut cur, 700) {
+            assert_eq!(p["type"], "points");
+            assert_eq!(p["snapshot"], true, "a part is marked as such (no latency counted)");
+            assert!(p["t"].as_array().unwrap().len() <= 700);
+            t.extend(cols(&p, "t"));
+            qm.extend(cols(&p, "qm"));
+            edges.extend(p["edges"].as_array().unwrap().iter().cloned());
+            parts += 1;
+        }
+        assert!(parts >= 6, "{parts} parts");
+        assert_eq!(t, cols(&whole["points"], "t"));
+        assert_eq!(qm.len(), cols(&whole["points"], "qm").len());
+        assert_eq!(&edges, whole["points"]["edges"].as_array().unwrap());
+        assert!(st.snapshot_next(&mut cur, 700).is_none(), "done stays done");
+        // A short window is one frame, as before.
+        let (one, none) = LiveState::new(settings()).snapshot_first(json!({}), 700);
+        assert!(none.is_none());
+        assert_eq!(one["type"], "snapshot");
+    }
 }
+
