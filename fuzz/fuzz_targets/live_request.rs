@@ -12,8 +12,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use pumpbench::live::guard::{norm_origin, parse_host, Guard, HostName};
-use pumpbench::live::server::{parse_control, parse_replay, ControlAction, ReplayCmd, SPEED_RANGE};
+use pumpbench_runtime::live::guard::{norm_origin, parse_host, Guard, HostName};
+use pumpbench_runtime::live::server::{parse_control, parse_replay, ControlAction, ReplayCmd, SPEED_RANGE};
 
 fuzz_target!(|data: &[u8]| {
     let Some((&mode, rest)) = data.split_first() else {

@@ -2,13 +2,18 @@
 //! `--foxglove`, `--live-allow-host`, `--live-allow-origin`) for `run` and `replay`, and
 //! starting its servers.
 
-use crate::live::foxglove::{FoxgloveServer, FoxgloveSubscriber};
-use crate::live::guard::Guard;
-use crate::live::server::Control;
-use crate::live::{new_token, LiveOptions, LiveServer, NoteInbox, ViewSettings};
-use crate::service::events::Subscriber;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use pumpbench_host_core::events::Subscriber;
+use pumpbench_runtime::live::foxglove::FoxgloveServer;
+use pumpbench_runtime::live::guard::Guard;
+use pumpbench_runtime::live::foxglove::FoxgloveSubscriber;
+use pumpbench_runtime::live::new_token;
+use pumpbench_runtime::live::server::Control;
+use pumpbench_runtime::live::LiveOptions;
+use pumpbench_runtime::live::LiveServer;
+use pumpbench_runtime::live::NoteInbox;
+use pumpbench_runtime::live::ViewSettings;
 use std::net::SocketAddr;
 use tokio_util::sync::CancellationToken;
 
@@ -119,7 +124,7 @@ pub struct LiveServers {
 
 impl LiveServers {
     /// Ends them (the page gets the run's last events first); at most
-    /// [`crate::live::server::FINISH_BOUND`] + [`crate::live::foxglove::FINISH_BOUND`],
+    /// [`pumpbench_runtime::live::server::FINISH_BOUND`] + [`pumpbench_runtime::live::foxglove::FINISH_BOUND`],
     /// whatever the viewers do; `hurry` (a signal) skips the waits for the last frames.
     pub fn finish(self, hurry: &CancellationToken) {
         if let Some(f) = self.foxglove {
@@ -203,8 +208,8 @@ pub fn replay_live(file: &std::path::Path, a: &LiveArgs) -> Result<u8> {
     let view = view_settings(a, 6, 1.0)?;
     let guard = guard_for(a, addr)?;
     let stop = CancellationToken::new();
-    let _signal = super::run::listen_for_signals(stop.clone(), CancellationToken::new());
-    crate::live::player::serve_replay(
+    let _signal = crate::cli::run::listen_for_signals(stop.clone(), CancellationToken::new());
+    pumpbench_runtime::live::player::serve_replay(
         file,
         LiveOptions {
             addr,
