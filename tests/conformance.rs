@@ -204,7 +204,11 @@ async fn a_dead_unit_is_reported_as_not_answering_without_running_every_check() 
     assert_eq!(dead.verdict, Verdict::Fail);
     assert!(dead.observed.contains("not answering"), "{}", dead.observed);
     // The Hello checks and this one: nothing else waited for an answer.
-    assert!(report.checks.len() <= 5, "{} checks ran", report.checks.len());
+    assert!(
+        report.checks.len() <= 5,
+        "{} checks ran",
+        report.checks.len()
+    );
     assert!(report.check("state.unconfigured.start_now").is_none());
     // Virtual time (the paused clock): 8 messages of 500 ms each.
     assert!(

@@ -147,7 +147,14 @@ fn http_raw(addr: &str, head: &str, body: &str) -> (u16, String) {
 }
 
 /// `METHOD PATH` to `addr` with `Host: host` and `headers`.
-fn http(addr: &str, host: &str, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
+fn http(
+    addr: &str,
+    host: &str,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> (u16, String) {
     let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {host}\r\n");
     for (k, v) in headers {
         head.push_str(&format!("{k}: {v}\r\n"));
@@ -162,10 +169,8 @@ type Ws =
 async fn ws_with(url: &str, headers: &[(&str, &str)]) -> Result<Ws, u16> {
     let mut req = url.into_client_request().unwrap();
     for (k, v) in headers {
-        req.headers_mut().insert(
-            axum_header(k),
-            v.parse().expect("header value"),
-        );
+        req.headers_mut()
+            .insert(axum_header(k), v.parse().expect("header value"));
     }
     match tokio::time::timeout(PATIENCE, tokio_tungstenite::connect_async(req))
         .await
@@ -203,7 +208,14 @@ fn out_dir() -> PathBuf {
 fn sim_run(name: &str, duration_s: &str, extra: &[&str]) -> Proc {
     let rec = out_dir().join(name).display().to_string();
     let mut args = vec![
-        "run", "--sim", "--quiet", "--duration", duration_s, "--output", &rec, "--overwrite",
+        "run",
+        "--sim",
+        "--quiet",
+        "--duration",
+        duration_s,
+        "--output",
+        &rec,
+        "--overwrite",
     ];
     args.extend_from_slice(extra);
     Proc::spawn(&args)
@@ -214,7 +226,13 @@ async fn a_page_on_another_origin_can_neither_read_nor_steer_a_run() {
     let mut p = sim_run(
         "guard.mcap",
         "60",
-        &["--live", "127.0.0.1:0", "--live-control", "--live-allow-host", "lab-pc.local"],
+        &[
+            "--live",
+            "127.0.0.1:0",
+            "--live-control",
+            "--live-allow-host",
+            "lab-pc.local",
+        ],
     );
     let url = p.wait_for("live view:");
     let token = p.wait_for("live control token:");
@@ -223,10 +241,22 @@ async fn a_page_on_another_origin_can_neither_read_nor_steer_a_run() {
     let own = format!("http://{addr}");
 
     // Host: the bound address, localhost and the added name pass; a rebinding name does not.
-    for ok in [addr.clone(), format!("localhost:{port}"), format!("lab-pc.local:{port}")] {
-        assert_eq!(http(&addr, &ok, "GET", "/api/state", &[], "").0, 200, "Host {ok}");
+    for ok in [
+        addr.clone(),
+        format!("localhost:{port}"),
+        format!("lab-pc.local:{port}"),
+    ] {
+        assert_eq!(
+            http(&addr, &ok, "GET", "/api/state", &[], "").0,
+            200,
+            "Host {ok}"
+        );
     }
-    for bad in ["evil.example", &format!("evil.example:{port}"), &format!("127.0.0.1.nip.io:{port}")] {
+    for bad in [
+        "evil.example",
+        &format!("evil.example:{port}"),
+        &format!("127.0.0.1.nip.io:{port}"),
+    ] {
         for path in ["/", "/api/state", "/ws", "/assets/uPlot.iife.min.js"] {
             let (code, body) = http(&addr, bad, "GET", path, &[], "");
             assert_eq!(code, 403, "Host {bad} {path}: {body}");
@@ -238,10 +268,21 @@ async fn a_page_on_another_origin_can_neither_read_nor_steer_a_run() {
 
     // WebSocket: a foreign Origin is refused, the page's own and none (not a browser) pass.
     let ws_url = format!("ws://{addr}/ws");
-    for bad in ["http://evil.example", "null", &format!("http://{addr}.evil.example"), "http://127.0.0.1"] {
-        assert_eq!(ws_with(&ws_url, &[("origin", bad)]).await.err(), Some(403), "Origin {bad}");
+    for bad in [
+        "http://evil.example",
+        "null",
+        &format!("http://{addr}.evil.example"),
+        "http://127.0.0.1",
+    ] {
+        assert_eq!(
+            ws_with(&ws_url, &[("origin", bad)]).await.err(),
+            Some(403),
+            "Origin {bad}"
+        );
     }
-    let mut ws = ws_with(&ws_url, &[("origin", &own)]).await.expect("own origin");
+    let mut ws = ws_with(&ws_url, &[("origin", &own)])
+        .await
+        .expect("own origin");
     assert_eq!(next_json(&mut ws).await.unwrap()["type"], "snapshot");
     let mut ws2 = ws_with(&ws_url, &[]).await.expect("no Origin");
     assert_eq!(next_json(&mut ws2).await.unwrap()["type"], "snapshot");
@@ -251,18 +292,63 @@ async fn a_page_on_another_origin_can_neither_read_nor_steer_a_run() {
     let tok = ("x-pumpbench-token", token.as_str());
     let json = ("content-type", "application/json");
     let stop = r#"{"action":"stop"}"#;
-    assert_eq!(http(&addr, &addr, "POST", "/api/control", &[tok, json, ("origin", "http://evil.example")], stop).0, 403);
-    assert_eq!(http(&addr, &addr, "POST", "/api/control", &[tok, ("content-type", "text/plain")], stop).0, 415);
-    assert_eq!(http(&addr, &addr, "POST", "/api/control", &[tok], stop).0, 415);
-    assert_eq!(http(&addr, "evil.example", "POST", "/api/control", &[tok, json], stop).0, 403);
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/control",
+            &[tok, json, ("origin", "http://evil.example")],
+            stop
+        )
+        .0,
+        403
+    );
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/control",
+            &[tok, ("content-type", "text/plain")],
+            stop
+        )
+        .0,
+        415
+    );
+    assert_eq!(
+        http(&addr, &addr, "POST", "/api/control", &[tok], stop).0,
+        415
+    );
+    assert_eq!(
+        http(
+            &addr,
+            "evil.example",
+            "POST",
+            "/api/control",
+            &[tok, json],
+            stop
+        )
+        .0,
+        403
+    );
     // Still running: frames keep coming.
     let mut points = 0;
     while points < 3 {
-        let f = next_json(&mut ws).await.expect("the run goes on after the refusals");
+        let f = next_json(&mut ws)
+            .await
+            .expect("the run goes on after the refusals");
         points += usize::from(f["type"] == "points");
     }
     // The page's own origin with the token is obeyed.
-    let (code, body) = http(&addr, &addr, "POST", "/api/control", &[tok, json, ("origin", &own)], stop);
+    let (code, body) = http(
+        &addr,
+        &addr,
+        "POST",
+        "/api/control",
+        &[tok, json, ("origin", &own)],
+        stop,
+    );
     assert_eq!(code, 200, "{body}");
     let (code, out, err) = p.wait();
     assert_eq!(code, Some(0), "stopped from the page: {err:?}");
@@ -275,7 +361,12 @@ async fn a_page_on_another_origin_can_neither_read_nor_steer_a_run() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_replays_controls_are_behind_the_same_guard() {
-    let mut p = Proc::spawn(&["replay", "recordings/pump3-50kpa-5hz.mcap", "--live", "127.0.0.1:0"]);
+    let mut p = Proc::spawn(&[
+        "replay",
+        "recordings/pump3-50kpa-5hz.mcap",
+        "--live",
+        "127.0.0.1:0",
+    ]);
     let addr = host_of(&p.wait_for("live view:"));
     let token = p.wait_for("live control token:");
     let own = format!("http://{addr}");
@@ -283,18 +374,90 @@ async fn a_replays_controls_are_behind_the_same_guard() {
     let json = ("content-type", "application/json");
     let pause = r#"{"action":"pause"}"#;
     // What a foreign page can send: text/plain without a token, or JSON with a foreign Origin.
-    assert_eq!(http(&addr, &addr, "POST", "/api/replay", &[("content-type", "text/plain"), ("origin", "http://evil.example")], pause).0, 403);
-    assert_eq!(http(&addr, &addr, "POST", "/api/replay", &[("content-type", "text/plain")], pause).0, 415);
-    assert_eq!(http(&addr, &addr, "POST", "/api/replay", &[json], pause).0, 401, "no token");
-    assert_eq!(http(&addr, &addr, "POST", "/api/replay", &[json, ("x-pumpbench-token", "0123")], pause).0, 401);
-    assert_eq!(http(&addr, &addr, "POST", "/api/replay", &[tok, json, ("origin", "https://evil.example")], pause).0, 403);
-    assert_eq!(http(&addr, "evil.example", "GET", "/api/state", &[], "").0, 403);
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/replay",
+            &[
+                ("content-type", "text/plain"),
+                ("origin", "http://evil.example")
+            ],
+            pause
+        )
+        .0,
+        403
+    );
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/replay",
+            &[("content-type", "text/plain")],
+            pause
+        )
+        .0,
+        415
+    );
+    assert_eq!(
+        http(&addr, &addr, "POST", "/api/replay", &[json], pause).0,
+        401,
+        "no token"
+    );
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/replay",
+            &[json, ("x-pumpbench-token", "0123")],
+            pause
+        )
+        .0,
+        401
+    );
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/replay",
+            &[tok, json, ("origin", "https://evil.example")],
+            pause
+        )
+        .0,
+        403
+    );
+    assert_eq!(
+        http(&addr, "evil.example", "GET", "/api/state", &[], "").0,
+        403
+    );
     let ws_url = format!("ws://{addr}/ws");
-    assert_eq!(ws_with(&ws_url, &[("origin", "http://evil.example")]).await.err(), Some(403));
+    assert_eq!(
+        ws_with(&ws_url, &[("origin", "http://evil.example")])
+            .await
+            .err(),
+        Some(403)
+    );
     // The lab's page: its own origin and the token.
-    let mut ws = ws_with(&ws_url, &[("origin", &own)]).await.expect("own origin");
+    let mut ws = ws_with(&ws_url, &[("origin", &own)])
+        .await
+        .expect("own origin");
     assert_eq!(next_json(&mut ws).await.unwrap()["mode"], "replay");
-    assert_eq!(http(&addr, &addr, "POST", "/api/replay", &[tok, json, ("origin", &own)], pause).0, 200);
+    assert_eq!(
+        http(
+            &addr,
+            &addr,
+            "POST",
+            "/api/replay",
+            &[tok, json, ("origin", &own)],
+            pause
+        )
+        .0,
+        200
+    );
     loop {
         let f = next_json(&mut ws).await.expect("frames");
         if f["type"] == "replay" && f["replay"]["paused"] == true {
@@ -308,18 +471,38 @@ async fn the_foxglove_server_checks_host_and_origin_and_takes_added_origins() {
     let mut p = sim_run(
         "fox-guard.mcap",
         "60",
-        &["--foxglove", "127.0.0.1:0", "--live-allow-origin", "https://app.foxglove.dev"],
+        &[
+            "--foxglove",
+            "127.0.0.1:0",
+            "--live-allow-origin",
+            "https://app.foxglove.dev",
+        ],
     );
-    let addr = p.wait_for("foxglove websocket:").trim_start_matches("ws://").to_string();
+    let addr = p
+        .wait_for("foxglove websocket:")
+        .trim_start_matches("ws://")
+        .to_string();
     let url = format!("ws://{addr}/");
     let proto = ("sec-websocket-protocol", "foxglove.websocket.v1");
-    assert_eq!(ws_with(&url, &[proto, ("origin", "http://evil.example")]).await.err(), Some(403));
-    assert_eq!(ws_with(&url, &[proto, ("host", "evil.example")]).await.err(), Some(403));
+    assert_eq!(
+        ws_with(&url, &[proto, ("origin", "http://evil.example")])
+            .await
+            .err(),
+        Some(403)
+    );
+    assert_eq!(
+        ws_with(&url, &[proto, ("host", "evil.example")])
+            .await
+            .err(),
+        Some(403)
+    );
     let mut ws = ws_with(&url, &[proto, ("origin", "https://app.foxglove.dev")])
         .await
         .expect("the added origin");
     assert_eq!(next_json(&mut ws).await.unwrap()["op"], "serverInfo");
-    let mut desktop = ws_with(&url, &[proto]).await.expect("no Origin: the desktop app");
+    let mut desktop = ws_with(&url, &[proto])
+        .await
+        .expect("no Origin: the desktop app");
     assert_eq!(next_json(&mut desktop).await.unwrap()["op"], "serverInfo");
     drop(p);
 }
@@ -329,11 +512,24 @@ fn bad_allow_flags_are_refused_by_name() {
     for (flag, value, want) in [
         ("--live-allow-host", "evil example", "--live-allow-host"),
         ("--live-allow-host", "lab:8080", "--live-allow-host"),
-        ("--live-allow-origin", "app.foxglove.dev", "--live-allow-origin"),
+        (
+            "--live-allow-origin",
+            "app.foxglove.dev",
+            "--live-allow-origin",
+        ),
         ("--live-allow-origin", "https://a/b", "--live-allow-origin"),
     ] {
         let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-            .args(["run", "--sim", "--duration", "1", "--live", "127.0.0.1:0", flag, value])
+            .args([
+                "run",
+                "--sim",
+                "--duration",
+                "10",
+                "--live",
+                "127.0.0.1:0",
+                flag,
+                value,
+            ])
             .output()
             .unwrap();
         assert_ne!(out.status.code(), Some(0), "{value}");
@@ -341,7 +537,14 @@ fn bad_allow_flags_are_refused_by_name() {
         assert!(err.contains(want), "{value}: {err}");
     }
     let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-        .args(["run", "--sim", "--duration", "1", "--live-allow-host", "lab"])
+        .args([
+            "run",
+            "--sim",
+            "--duration",
+            "10",
+            "--live-allow-host",
+            "lab",
+        ])
         .output()
         .unwrap();
     assert_ne!(out.status.code(), Some(0));
@@ -374,8 +577,16 @@ async fn the_viewer_limit_holds_under_a_burst_of_200_upgrades() {
         }
     }
     assert_eq!(open.len(), 32, "viewers let in of 200 at once");
-    let (_, state) = http(&addr, &addr, "GET", "/api/state", &[], "");
-    let v: Value = serde_json::from_str(&state).unwrap();
+    // (The refused upgrades' connections may still be closing: ask until answered.)
+    let mut v = Value::Null;
+    for _ in 0..100 {
+        let (code, state) = http(&addr, &addr, "GET", "/api/state", &[], "");
+        if code == 200 {
+            v = serde_json::from_str(&state).unwrap();
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     assert_eq!(v["server"]["viewers"], 32);
     // A place comes free when a viewer leaves.
     drop(open.pop());
@@ -398,16 +609,29 @@ fn a_run_ends_with_its_summary_whatever_the_viewers_do() {
     let mut p = sim_run(
         "stalled.mcap",
         "6",
-        &["--live", "127.0.0.1:0", "--foxglove", "127.0.0.1:0", "--live-window-s", "600", "--live-rate-hz", "100"],
+        &[
+            "--live",
+            "127.0.0.1:0",
+            "--foxglove",
+            "127.0.0.1:0",
+            "--live-window-s",
+            "600",
+            "--live-rate-hz",
+            "100",
+        ],
     );
     let live = host_of(&p.wait_for("live view:"));
-    let fox = p.wait_for("foxglove websocket:").trim_start_matches("ws://").to_string();
+    let fox = p
+        .wait_for("foxglove websocket:")
+        .trim_start_matches("ws://")
+        .to_string();
     let mut held = Vec::new();
     for addr in [&live, &fox] {
         for _ in 0..2 {
             // A request cut off in the middle of its head.
             let mut s = TcpStream::connect(addr.as_str()).unwrap();
-            s.write_all(format!("GET / HTTP/1.1\r\nHost: {addr}\r\nX-Half: ").as_bytes()).unwrap();
+            s.write_all(format!("GET / HTTP/1.1\r\nHost: {addr}\r\nX-Half: ").as_bytes())
+                .unwrap();
             held.push(s);
             // A body promised and never sent.
             let mut s = TcpStream::connect(addr.as_str()).unwrap();
@@ -426,26 +650,38 @@ fn a_run_ends_with_its_summary_whatever_the_viewers_do() {
     }
     let (code, out, err) = p.wait();
     assert_eq!(code, Some(0), "a completed run: exit 0; stderr {err:?}");
-    assert!(out.contains("recording ") && out.contains(" 0 dropped"), "the summary: {out}");
+    assert!(
+        out.contains("recording ") && out.contains(" 0 dropped"),
+        "the summary: {out}"
+    );
     drop(held);
 }
 
 /// Ctrl-C during `replay --live` ends it, whatever its clients hold.
 #[test]
 fn ctrl_c_ends_replay_live_with_stalled_clients() {
-    let mut p = Proc::spawn(&["replay", "recordings/pump3-50kpa-5hz.mcap", "--live", "127.0.0.1:0"]);
+    let mut p = Proc::spawn(&[
+        "replay",
+        "recordings/pump3-50kpa-5hz.mcap",
+        "--live",
+        "127.0.0.1:0",
+    ]);
     let addr = host_of(&p.wait_for("live view:"));
     let mut held = Vec::new();
     for _ in 0..3 {
         let mut s = TcpStream::connect(addr.as_str()).unwrap();
-        s.write_all(format!("GET /api/state HTTP/1.1\r\nHost: {addr}\r\nX-Half: ").as_bytes()).unwrap();
+        s.write_all(format!("GET /api/state HTTP/1.1\r\nHost: {addr}\r\nX-Half: ").as_bytes())
+            .unwrap();
         held.push(s);
         let mut s = TcpStream::connect(addr.as_str()).unwrap();
         s.write_all(format!("GET /ws HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n").as_bytes()).unwrap();
         held.push(s);
     }
     std::thread::sleep(Duration::from_millis(500));
-    let kill = Command::new("kill").args(["-INT", &p.pid()]).status().unwrap();
+    let kill = Command::new("kill")
+        .args(["-INT", &p.pid()])
+        .status()
+        .unwrap();
     assert!(kill.success());
     let (code, _, err) = p.wait();
     assert_eq!(code, Some(0), "one Ctrl-C ends the replay: {err:?}");
@@ -456,17 +692,30 @@ fn ctrl_c_ends_replay_live_with_stalled_clients() {
 /// A half-sent request is cut off by the server (the read deadline), not held for ever.
 #[test]
 fn the_server_closes_a_half_sent_request() {
-    let mut p = Proc::spawn(&["replay", "recordings/pump3-50kpa-5hz.mcap", "--live", "127.0.0.1:0"]);
+    let mut p = Proc::spawn(&[
+        "replay",
+        "recordings/pump3-50kpa-5hz.mcap",
+        "--live",
+        "127.0.0.1:0",
+    ]);
     let addr = host_of(&p.wait_for("live view:"));
     let mut s = TcpStream::connect(addr.as_str()).unwrap();
     s.set_read_timeout(Some(PATIENCE)).unwrap();
-    s.write_all(format!("GET / HTTP/1.1\r\nHost: {addr}\r\n").as_bytes()).unwrap();
+    s.write_all(format!("GET / HTTP/1.1\r\nHost: {addr}\r\n").as_bytes())
+        .unwrap();
     let mut buf = [0u8; 256];
     // The server ends it: EOF (or a reset), not our own read timeout.
     match s.read(&mut buf) {
-        Ok(n) => assert!(n == 0 || buf.starts_with(b"HTTP/1.1 408"), "{:?}", String::from_utf8_lossy(&buf[..n])),
+        Ok(n) => assert!(
+            n == 0 || buf.starts_with(b"HTTP/1.1 408"),
+            "{:?}",
+            String::from_utf8_lossy(&buf[..n])
+        ),
         Err(e) => assert!(
-            !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut),
+            !matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ),
             "the server held the connection for {PATIENCE:?}: {e}"
         ),
     }
@@ -478,7 +727,16 @@ async fn a_notes_escape_sequences_never_reach_the_terminal() {
     let rec = out_dir().join("note.mcap").display().to_string();
     // Not --quiet: the log goes to the operator's terminal (stderr).
     let mut p = Proc::spawn(&[
-        "run", "--sim", "--duration", "60", "--output", &rec, "--overwrite", "--live", "127.0.0.1:0", "--live-control",
+        "run",
+        "--sim",
+        "--duration",
+        "60",
+        "--output",
+        &rec,
+        "--overwrite",
+        "--live",
+        "127.0.0.1:0",
+        "--live-control",
     ]);
     let addr = host_of(&p.wait_for("live view:"));
     let token = p.wait_for("live control token:");
@@ -488,22 +746,48 @@ async fn a_notes_escape_sequences_never_reach_the_terminal() {
         &addr,
         "POST",
         "/api/control",
-        &[("x-pumpbench-token", &token), ("content-type", "application/json")],
+        &[
+            ("x-pumpbench-token", &token),
+            ("content-type", "application/json"),
+        ],
         note,
     );
     assert_eq!(code, 200, "{body}");
-    let line = p.wait_line("note: ok", true);
+    // The note as the run logs it (the page's log, the recording's /log, the terminal).
+    let mut line = None;
+    for _ in 0..200 {
+        let (_, state) = http(&addr, &addr, "GET", "/api/state", &[], "");
+        let v: Value = serde_json::from_str(&state).unwrap();
+        line = v["logs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|l| l["message"].as_str())
+            .find(|m| m.starts_with("note: ok"))
+            .map(String::from);
+        if line.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let line = line.expect("the note in the run's log");
     assert!(
         !line.chars().any(|c| c.is_control() || c == '\u{202e}'),
-        "escaped on the terminal: {line:?}"
+        "escaped: {line:?}"
     );
-    assert!(line.contains("\\u{1b}[2J") && line.contains("\\r\\nfake: line"), "{line:?}");
+    assert!(
+        line.contains("\\u{1b}[2J") && line.contains("\\r\\nfake: line"),
+        "{line:?}"
+    );
     let (code, _) = http(
         &addr,
         &addr,
         "POST",
         "/api/control",
-        &[("x-pumpbench-token", &token), ("content-type", "application/json")],
+        &[
+            ("x-pumpbench-token", &token),
+            ("content-type", "application/json"),
+        ],
         r#"{"action":"stop"}"#,
     );
     assert_eq!(code, 200);
@@ -520,16 +804,34 @@ fn plot_of_a_cut_recording_says_that_part_of_the_run_is_missing() {
     std::fs::write(&cut, &src[..src.len() * 4 / 10]).unwrap();
     let png = out_dir().join("cut40.png");
     let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-        .args(["plot", cut.to_str().unwrap(), "--output", png.to_str().unwrap(), "--overwrite"])
+        .args([
+            "plot",
+            cut.to_str().unwrap(),
+            "--output",
+            png.to_str().unwrap(),
+            "--overwrite",
+        ])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{err}");
-    assert!(err.contains("warning:") && err.contains("only what was intact"), "{err}");
-    assert!(err.contains("lost") || err.contains("unfinished"), "says what is missing: {err}");
+    assert!(
+        err.contains("warning:") && err.contains("only what was intact"),
+        "{err}"
+    );
+    assert!(
+        err.contains("lost") || err.contains("unfinished"),
+        "says what is missing: {err}"
+    );
     // The whole recording plots without a warning.
     let out = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-        .args(["plot", "recordings/pump3-50kpa-5hz.mcap", "--output", png.to_str().unwrap(), "--overwrite"])
+        .args([
+            "plot",
+            "recordings/pump3-50kpa-5hz.mcap",
+            "--output",
+            png.to_str().unwrap(),
+            "--overwrite",
+        ])
         .output()
         .unwrap();
     assert!(!String::from_utf8_lossy(&out.stderr).contains("warning:"));

@@ -114,7 +114,11 @@ fn http(
     }
     // A POST here is JSON (the server refuses others: a page on another origin could send
     // them without asking the browser first).
-    if method == "POST" && !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("content-type")) {
+    if method == "POST"
+        && !headers
+            .iter()
+            .any(|(k, _)| k.eq_ignore_ascii_case("content-type"))
+    {
         req.push_str("Content-Type: application/json\r\n");
     }
     req.push_str("\r\n");

@@ -6,8 +6,8 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_host_core::events::Subscriber;
 use pumpbench_runtime::live::foxglove::FoxgloveServer;
-use pumpbench_runtime::live::guard::Guard;
 use pumpbench_runtime::live::foxglove::FoxgloveSubscriber;
+use pumpbench_runtime::live::guard::Guard;
 use pumpbench_runtime::live::new_token;
 use pumpbench_runtime::live::server::Control;
 use pumpbench_runtime::live::LiveOptions;
@@ -152,7 +152,9 @@ pub fn start_for_run(
         && a.foxglove.is_none()
         && !(a.live_allow_host.is_empty() && a.live_allow_origin.is_empty())
     {
-        bail!("--live-allow-host and --live-allow-origin go with --live [ADDR] or --foxglove [ADDR]");
+        bail!(
+            "--live-allow-host and --live-allow-origin go with --live [ADDR] or --foxglove [ADDR]"
+        );
     }
     let mut servers = LiveServers::default();
     let mut subs: Vec<Box<dyn Subscriber>> = Vec::new();

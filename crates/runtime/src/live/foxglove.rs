@@ -332,7 +332,12 @@ async fn client(sh: Arc<FoxShared>, mut socket: WebSocket, _slot: ClientSlot) {
                     for (sub, ch) in &subs {
                         if *ch == e.channel {
                             let f = data_frame(*sub, e.log_time, &e.payload);
-                            if socket.send(Message::Binary(f.into())).await.is_err() {
+                            let sent = tokio::time::timeout(
+                                super::net::WRITE_DEADLINE,
+                                socket.send(Message::Binary(f.into())),
+                            )
+                            .await;
+                            if !matches!(sent, Ok(Ok(()))) {
                                 ok = false;
                                 break;
                             }

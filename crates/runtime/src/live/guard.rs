@@ -197,7 +197,11 @@ pub fn norm_origin(value: &str) -> Option<String> {
 
 impl Guard {
     /// The rules for a server bound to `bound`, with the names and origins the user added.
-    pub fn new(bound: SocketAddr, hosts: &[String], origins: &[String]) -> Result<Guard, AllowError> {
+    pub fn new(
+        bound: SocketAddr,
+        hosts: &[String],
+        origins: &[String],
+    ) -> Result<Guard, AllowError> {
         let mut g = Guard {
             bound: bound.ip(),
             hosts: vec!["localhost".into()],
@@ -306,14 +310,45 @@ mod tests {
     #[test]
     fn the_bound_address_and_localhost_pass_other_names_do_not() {
         let g = guard("127.0.0.1:8787");
-        for ok in ["127.0.0.1:8787", "127.0.0.1", "localhost:8787", "LOCALHOST", "localhost."] {
+        for ok in [
+            "127.0.0.1:8787",
+            "127.0.0.1",
+            "localhost:8787",
+            "LOCALHOST",
+            "localhost.",
+        ] {
             assert_eq!(g.check_host(Some(ok.as_bytes())), Ok(()), "{ok}");
         }
-        for bad in ["evil.example", "evil.example:8787", "127.0.0.2:8787", "localhost.evil.example", "[::1]:8787"] {
-            assert!(matches!(g.check_host(Some(bad.as_bytes())), Err(Refusal::HostNotAllowed(_))), "{bad}");
+        for bad in [
+            "evil.example",
+            "evil.example:8787",
+            "127.0.0.2:8787",
+            "localhost.evil.example",
+            "[::1]:8787",
+        ] {
+            assert!(
+                matches!(
+                    g.check_host(Some(bad.as_bytes())),
+                    Err(Refusal::HostNotAllowed(_))
+                ),
+                "{bad}"
+            );
         }
-        for junk in ["", "127.0.0.1:99999", "a b", "127.1", "0x7f.1", "[::1", "x:", "é.example"] {
-            assert_eq!(g.check_host(Some(junk.as_bytes())), Err(Refusal::BadHost), "{junk:?}");
+        for junk in [
+            "",
+            "127.0.0.1:99999",
+            "a b",
+            "127.1",
+            "0x7f.1",
+            "[::1",
+            "x:",
+            "é.example",
+        ] {
+            assert_eq!(
+                g.check_host(Some(junk.as_bytes())),
+                Err(Refusal::BadHost),
+                "{junk:?}"
+            );
         }
         assert_eq!(g.check_host(None), Err(Refusal::BadHost));
         assert_eq!(g.check_host(Some(b"\xff\xfe")), Err(Refusal::BadHost));
@@ -341,7 +376,11 @@ mod tests {
         )
         .unwrap();
         let h = Some(&b"127.0.0.1:8787"[..]);
-        assert_eq!(g.check_origin(None, h), Ok(()), "no Origin: not a browser page");
+        assert_eq!(
+            g.check_origin(None, h),
+            Ok(()),
+            "no Origin: not a browser page"
+        );
         assert_eq!(g.check_origin(Some(b"http://127.0.0.1:8787"), h), Ok(()));
         assert_eq!(g.check_origin(Some(b"HTTP://127.0.0.1:8787"), h), Ok(()));
         assert_eq!(g.check_origin(Some(b"https://app.foxglove.dev"), h), Ok(()));
@@ -357,7 +396,10 @@ mod tests {
             "",
         ] {
             assert!(
-                matches!(g.check_origin(Some(bad.as_bytes()), h), Err(Refusal::OriginNotAllowed(_))),
+                matches!(
+                    g.check_origin(Some(bad.as_bytes()), h),
+                    Err(Refusal::OriginNotAllowed(_))
+                ),
                 "{bad:?}"
             );
         }
@@ -369,13 +411,25 @@ mod tests {
     #[test]
     fn star_opens_a_rule_on_purpose_and_bad_flags_are_named() {
         let g = Guard::new("127.0.0.1:1".parse().unwrap(), &["*".into()], &["*".into()]).unwrap();
-        assert_eq!(g.check(Some(b"evil.example"), Some(b"http://evil.example")), Ok(()));
-        assert_eq!(g.check(None, None), Err(Refusal::BadHost), "a Host is still needed");
+        assert_eq!(
+            g.check(Some(b"evil.example"), Some(b"http://evil.example")),
+            Ok(())
+        );
+        assert_eq!(
+            g.check(None, None),
+            Err(Refusal::BadHost),
+            "a Host is still needed"
+        );
         let e = Guard::new("127.0.0.1:1".parse().unwrap(), &["a b".into()], &[]).unwrap_err();
         assert!(e.to_string().contains("--live-allow-host"), "{e}");
         let e = Guard::new("127.0.0.1:1".parse().unwrap(), &["lab:80".into()], &[]).unwrap_err();
         assert!(e.to_string().contains("--live-allow-host"), "{e}");
-        let e = Guard::new("127.0.0.1:1".parse().unwrap(), &[], &["app.foxglove.dev".into()]).unwrap_err();
+        let e = Guard::new(
+            "127.0.0.1:1".parse().unwrap(),
+            &[],
+            &["app.foxglove.dev".into()],
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("--live-allow-origin"), "{e}");
     }
 

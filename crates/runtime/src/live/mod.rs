@@ -190,9 +190,15 @@ mod tests {
     #[test]
     fn client_text_reaches_a_terminal_escaped() {
         assert_eq!(escape_text("plain µL/s Δp", 100), "plain µL/s Δp");
-        let e = escape_text("\u{1b}[2J\u{1b}]0;owned\u{7}a\rb\nc\\\u{9b}31m\u{202e}x", 100);
+        let e = escape_text(
+            "\u{1b}[2J\u{1b}]0;owned\u{7}a\rb\nc\\\u{9b}31m\u{202e}x",
+            100,
+        );
         assert!(!e.chars().any(is_unsafe_char), "{e:?}");
-        assert_eq!(e, "\\u{1b}[2J\\u{1b}]0;owned\\u{7}a\\rb\\nc\\\\u{9b}31m\\u{202e}x");
+        assert_eq!(
+            e,
+            "\\u{1b}[2J\\u{1b}]0;owned\\u{7}a\\rb\\nc\\\\u{9b}31m\\u{202e}x"
+        );
         assert_eq!(escape_text("abcdef", 3), "abc…");
     }
 }

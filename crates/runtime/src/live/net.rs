@@ -7,8 +7,9 @@
 //!   it (a half-sent request, a body that never comes, bytes trickling in). A WebSocket, once upgraded, is exempt: a viewer
 //!   sends nothing.
 //! - **Write deadline** ([`WRITE_DEADLINE`]): a connection whose writes make no progress
-//!   for this long is closed (a viewer that never reads: its frames stop at its socket's
-//!   buffers, and after the deadline it is disconnected and its memory freed).
+//!   for this long is closed, and a WebSocket frame not taken whole within it ends its
+//!   viewer (a viewer that never reads: its frames stop at its socket's buffers, and
+//!   after the deadline it is disconnected and its memory freed).
 //! - At most [`MAX_CONNECTIONS`] connections at once per server; more are closed at once.
 //! - **Shutdown**: the server stops accepting, asks every connection to close, and after
 //!   [`SHUTDOWN_GRACE`] drops the ones still open.
@@ -247,7 +248,9 @@ impl Connected<IncomingStream<'_, DeadlineListener>> for Conn {
 /// upgrades cannot overshoot.
 pub fn reserve(counter: &AtomicU64, max: u64) -> bool {
     counter
-        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1))
+        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+            (n < max).then_some(n + 1)
+        })
         .is_ok()
 }
 
@@ -356,7 +359,11 @@ mod tests {
 
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-    fn pipe() -> (DeadlineIo<tokio::io::DuplexStream>, tokio::io::DuplexStream, Arc<AtomicUsize>) {
+    fn pipe() -> (
+        DeadlineIo<tokio::io::DuplexStream>,
+        tokio::io::DuplexStream,
+        Arc<AtomicUsize>,
+    ) {
         let open = Arc::new(AtomicUsize::new(1));
         let (a, b) = tokio::io::duplex(1024);
         (DeadlineIo::new(a, open.clone()), b, open)
@@ -365,10 +372,13 @@ mod tests {
     #[tokio::test(start_paused = true)]
     async fn a_half_sent_request_is_cut_at_the_read_deadline() {
         let (mut io, mut client, open) = pipe();
-        client.write_all(b"GET / HTTP/1.1\r\nHost: 127.").await.unwrap();
+        client
+            .write_all(b"GET / HTTP/1.1\r\nHost: 127.")
+            .await
+            .unwrap();
         let mut buf = [0u8; 64];
         let n = io.read(&mut buf).await.unwrap();
-        assert_eq!(n, 28);
+        assert_eq!(n, 26);
         // The rest trickles in, a byte every 3 s: the deadline counts from the first byte.
         let t0 = tokio::time::Instant::now();
         let trickle = tokio::spawn(async move {
@@ -388,7 +398,11 @@ mod tests {
             }
         };
         assert_eq!(err.kind(), std::io::ErrorKind::TimedOut);
-        assert_eq!(t0.elapsed(), READ_DEADLINE, "paused clock: exactly the deadline");
+        assert_eq!(
+            t0.elapsed(),
+            READ_DEADLINE,
+            "paused clock: exactly the deadline"
+        );
         drop(trickle);
         drop(io);
         assert_eq!(open.load(Ordering::Relaxed), 0, "the place is given back");

@@ -498,7 +498,11 @@ async fn api_control(
     match parse_control(&body) {
         Err(why) => refuse(&sh, StatusCode::BAD_REQUEST, &why),
         Ok(a @ (ControlAction::Stop | ControlAction::Vent)) => {
-            let name = if a == ControlAction::Stop { "stop" } else { "vent" };
+            let name = if a == ControlAction::Stop {
+                "stop"
+            } else {
+                "vent"
+            };
             c.notes.push(format!(
                 "{name} requested from the live page: Stop → Vent → finish the file"
             ));
@@ -530,14 +534,17 @@ struct ReplayReq {
 pub fn parse_replay(body: &[u8]) -> Result<ReplayCmd, String> {
     let Ok(req) = serde_json::from_slice::<ReplayReq>(body) else {
         return Err(
-            "expected JSON {\"action\": \"pause\"|\"play\"|\"speed\"|\"seek\", \"value\": number}".into(),
+            "expected JSON {\"action\": \"pause\"|\"play\"|\"speed\"|\"seek\", \"value\": number}"
+                .into(),
         );
     };
     let v = req.value.filter(|v| v.is_finite());
     match (req.action.as_str(), v) {
         ("pause", _) => Ok(ReplayCmd::Pause),
         ("play", _) => Ok(ReplayCmd::Play),
-        ("speed", Some(s)) if (SPEED_RANGE.0..=SPEED_RANGE.1).contains(&s) => Ok(ReplayCmd::Speed(s)),
+        ("speed", Some(s)) if (SPEED_RANGE.0..=SPEED_RANGE.1).contains(&s) => {
+            Ok(ReplayCmd::Speed(s))
+        }
         ("speed", _) => Err(format!(
             "speed: a number in [{}, {}] (times real time)",
             SPEED_RANGE.0, SPEED_RANGE.1
@@ -619,7 +626,13 @@ async fn ws(
 
 /// Subscribes and takes the snapshot's first part under the state's lock: no frame is
 /// lost between.
-fn join(sh: &Shared) -> (broadcast::Receiver<Arc<str>>, String, Option<SnapshotCursor>) {
+fn join(
+    sh: &Shared,
+) -> (
+    broadcast::Receiver<Arc<str>>,
+    String,
+    Option<SnapshotCursor>,
+) {
     let st = sh.lock();
     let rx = sh.tx.subscribe();
     let extra = sh.snapshot_extra();
@@ -637,7 +650,14 @@ async fn viewer(sh: Arc<Shared>, mut socket: WebSocket, _slot: ViewerSlot) {
         // A send that makes no progress ends at the connection's write deadline
         // (super::net::WRITE_DEADLINE): a viewer that never reads is disconnected.
         if let Some(text) = out.take() {
-            if socket.send(Message::Text(text.into())).await.is_err() {
+            // And one frame must be taken whole within the deadline: a viewer whose
+            // socket takes it in drips is cut off too.
+            let sent = tokio::time::timeout(
+                super::net::WRITE_DEADLINE,
+                socket.send(Message::Text(text.into())),
+            )
+            .await;
+            if !matches!(sent, Ok(Ok(()))) {
                 break;
             }
         }
@@ -698,18 +718,37 @@ mod tests {
 
     #[test]
     fn control_and_replay_requests_parse_or_say_what_is_allowed() {
-        assert_eq!(parse_control(br#"{"action":"stop"}"#), Ok(ControlAction::Stop));
-        assert_eq!(parse_control(br#"{"action":"vent","text":null}"#), Ok(ControlAction::Vent));
+        assert_eq!(
+            parse_control(br#"{"action":"stop"}"#),
+            Ok(ControlAction::Stop)
+        );
+        assert_eq!(
+            parse_control(br#"{"action":"vent","text":null}"#),
+            Ok(ControlAction::Vent)
+        );
         assert_eq!(
             parse_control(b"{\"action\":\"note\",\"text\":\" a\\u001b[31mb \"}"),
             Ok(ControlAction::Note("a\\u{1b}[31mb".into()))
         );
-        for bad in [&b""[..], b"{", b"[]", br#"{"action":1}"#, br#"{"action":"note","text":"   "}"#] {
-            assert!(parse_control(bad).is_err(), "{:?}", String::from_utf8_lossy(bad));
+        for bad in [
+            &b""[..],
+            b"{",
+            b"[]",
+            br#"{"action":1}"#,
+            br#"{"action":"note","text":"   "}"#,
+        ] {
+            assert!(
+                parse_control(bad).is_err(),
+                "{:?}",
+                String::from_utf8_lossy(bad)
+            );
         }
         let e = parse_control(b"{\"action\":\"\\u001b]0;x\"}").unwrap_err();
         assert!(!e.contains('\u{1b}'), "{e:?}");
-        assert_eq!(parse_replay(br#"{"action":"seek","value":3.5}"#), Ok(ReplayCmd::Seek(3.5)));
+        assert_eq!(
+            parse_replay(br#"{"action":"seek","value":3.5}"#),
+            Ok(ReplayCmd::Seek(3.5))
+        );
         assert!(parse_replay(br#"{"action":"speed","value":1000}"#).is_err());
         assert!(parse_replay(br#"{"action":"seek","value":"NaN"}"#).is_err());
         assert!(parse_replay(br#"{"action":"seek","value":1e400}"#).is_err());

@@ -473,6 +473,11 @@ impl LiveState {
     /// overlay, the figures and the log.
     pub fn snapshot(&self, extra: Value) -> Value {
         let edges: Vec<Edge> = self.edges.iter().copied().collect();
+        self.snapshot_of(extra, rows_json(self.rows.iter(), &edges, true))
+    }
+
+    /// The snapshot with `points` as given.
+    fn snapshot_of(&self, extra: Value, points: Value) -> Value {
         let mut v = json!({
             "type": "snapshot",
             "mode": self.cfg.mode,
@@ -483,7 +488,7 @@ impl LiveState {
             "steps": self.cfg.steps,
             "freq_hz": self.cfg.freq_hz,
             "cycle_s": self.cycle_s(),
-            "points": rows_json(self.rows.iter(), &edges, true),
+            "points": points,
             "cycle": self.overlay,
             "status": self.status,
             "logs": self.logs.iter().collect::<Vec<_>>(),
@@ -523,9 +528,13 @@ impl LiveState {
             return (self.snapshot(extra), None);
         }
         let last_t = self.rows[max_rows - 1].t;
-        let edges: Vec<Edge> = self.edges.iter().filter(|e| e.t <= last_t).copied().collect();
-        let mut v = self.snapshot(extra);
-        v["points"] = rows_json(self.rows.range(..max_rows), &edges, true);
+        let edges: Vec<Edge> = self
+            .edges
+            .iter()
+            .filter(|e| e.t <= last_t)
+            .copied()
+            .collect();
+        let v = self.snapshot_of(extra, rows_json(self.rows.range(..max_rows), &edges, true));
         let cur = SnapshotCursor {
             sent_t: last_t,
             end_t: self.rows[n - 1].t,
@@ -785,7 +794,12 @@ mod tests {
         let _ = st.take_frame();
         let whole = st.snapshot(json!({}));
         let cols = |v: &Value, key: &str| -> Vec<f64> {
-            v[key].as_array().unwrap().iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()
+            v[key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap_or(f64::NAN))
+                .collect()
         };
         let (first, cur) = st.snapshot_first(json!({}), 700);
         let mut cur = cur.expect("more rows than one part");
@@ -797,7 +811,10 @@ mod tests {
         let mut parts = 0;
         while let Some(p) = st.snapshot_next(&mut cur, 700) {
             assert_eq!(p["type"], "points");
-            assert_eq!(p["snapshot"], true, "a part is marked as such (no latency counted)");
+            assert_eq!(
+                p["snapshot"], true,
+                "a part is marked as such (no latency counted)"
+            );
             assert!(p["t"].as_array().unwrap().len() <= 700);
             t.extend(cols(&p, "t"));
             qm.extend(cols(&p, "qm"));
@@ -815,4 +832,3 @@ mod tests {
         assert_eq!(one["type"], "snapshot");
     }
 }
-
