@@ -248,9 +248,9 @@ impl Guard {
             HostName::Ip(ip) => {
                 ip == self.bound
                     || self.bound.is_unspecified()
-                    || self.hosts.iter().any(|h| *h == ip.to_string())
+                    || self.hosts.contains(&ip.to_string())
             }
-            HostName::Name(n) => self.hosts.iter().any(|h| *h == n),
+            HostName::Name(n) => self.hosts.contains(&n),
         };
         if ok {
             Ok(())
@@ -462,12 +462,11 @@ mod tests {
         /// Any name made of DNS labels other than the listed ones is refused, with any port.
         #[test]
         fn other_dns_names_are_refused(
-            labels in proptest::collection::vec("[a-z0-9]{1,10}", 1..4),
+            labels in proptest::collection::vec("[a-z][a-z0-9-]{0,8}[a-z0-9]", 1..4),
             port in proptest::option::of(any::<u16>()),
         ) {
             let name = labels.join(".");
-            prop_assume!(name != "localhost" && name.parse::<std::net::Ipv4Addr>().is_err());
-            prop_assume!(!name.bytes().all(|b| b.is_ascii_digit() || b == b'.'));
+            prop_assume!(name != "localhost");
             let g = guard("127.0.0.1:8787");
             let host = match port { Some(p) => format!("{name}:{p}"), None => name.clone() };
             prop_assert!(g.check_host(Some(host.as_bytes())).is_err());

@@ -413,7 +413,7 @@ mod tests {
         let (mut io, mut client, _open) = pipe();
         let mut buf = [0u8; 64];
         client.write_all(b"x").await.unwrap();
-        io.read(&mut buf).await.unwrap();
+        assert_eq!(io.read(&mut buf).await.unwrap(), 1);
         tokio::time::sleep(READ_DEADLINE / 2).await;
         io.write_all(b"answer").await.unwrap();
         client.read_exact(&mut [0u8; 6]).await.unwrap();
