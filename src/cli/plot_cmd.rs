@@ -123,7 +123,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             pumpbench_analysis::figures::fold_cycle_stream(&cfg, &mut data.inputs(), fp.as_ref())
                 .with_context(|| format!("folding {}", files[0].display()))?;
         if let (Some(w), _) = data.finish() {
-            eprintln!("warning: {w}");
+            eprintln!("warning: {w}; the plot shows only what was intact");
         }
         let title = a.title.clone().unwrap_or_else(|| {
             format!(
@@ -151,7 +151,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         let s = pumpbench_analysis::fit::series::replay_summary_stream(&mut stream)
             .with_context(|| format!("replaying {}", f.display()))?;
         if let (Some(w), _) = stream.finish() {
-            eprintln!("warning: {w}");
+            eprintln!("warning: {w}; the plot shows only what was intact");
         }
         let data = stream;
         let Some(q) = s.q_av_balance_ul_s else {
