@@ -53,12 +53,12 @@ pub struct LiveArgs {
     /// With --live / --foxglove: also answer requests whose Host is NAME (a name for this
     /// machine; the bound address and localhost always are); repeatable; * for any
     /// (turns off the protection against DNS rebinding).
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", help_heading = HEADING_LIVE)]
     pub live_allow_host: Vec<String>,
     /// With --live / --foxglove: also accept browser requests from ORIGIN
     /// (SCHEME://HOST[:PORT], e.g. https://app.foxglove.dev for Foxglove's web app; the
     /// page's own origin always is); repeatable; * for any page on any site.
-    #[arg(long, value_name = "ORIGIN")]
+    #[arg(long, value_name = "ORIGIN", help_heading = HEADING_LIVE)]
     pub live_allow_origin: Vec<String>,
 }
 
@@ -89,6 +89,15 @@ pub struct ReplayLiveArgs {
     /// With --live: the scrolling window, s, [1, 600].
     #[arg(long, default_value_t = 30.0, help_heading = HEADING_LIVE)]
     pub live_window_s: f64,
+    /// With --live: also answer requests whose Host is NAME (a name for this machine; the
+    /// bound address and localhost always are); repeatable; * for any (turns off the
+    /// protection against DNS rebinding).
+    #[arg(long, value_name = "NAME", help_heading = HEADING_LIVE)]
+    pub live_allow_host: Vec<String>,
+    /// With --live: also accept browser requests from ORIGIN (SCHEME://HOST[:PORT]; the
+    /// page's own origin always is); repeatable; * for any page on any site.
+    #[arg(long, value_name = "ORIGIN", help_heading = HEADING_LIVE)]
+    pub live_allow_origin: Vec<String>,
 }
 
 impl ReplayLiveArgs {
@@ -100,6 +109,8 @@ impl ReplayLiveArgs {
             live_rate_hz: self.live_rate_hz,
             live_window_s: self.live_window_s,
             foxglove: None,
+            live_allow_host: self.live_allow_host.clone(),
+            live_allow_origin: self.live_allow_origin.clone(),
         }
     }
 }
@@ -250,9 +261,10 @@ pub fn replay_live(files: &[std::path::PathBuf], a: &ReplayLiveArgs) -> Result<u
     let Some(text) = &a.live else {
         bail!("replay: --live [ADDR] missing");
     };
-    let (addr, view, guard) = crate::cli::usage::usage(parse_addr("--live", text).and_then(
-        |addr| Ok((addr, view_settings(&a, 6, 1.0)?, guard_for(&a, addr)?)),
-    ))?;
+    let (addr, view, guard) = crate::cli::usage::usage(
+        parse_addr("--live", text)
+            .and_then(|addr| Ok((addr, view_settings(&a, 6, 1.0)?, guard_for(&a, addr)?))),
+    )?;
     let stop = CancellationToken::new();
     let _signal = crate::cli::run::listen_for_signals(stop.clone(), CancellationToken::new());
     let file = files
