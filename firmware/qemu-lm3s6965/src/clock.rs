@@ -1,0 +1,50 @@
+//! The unit clock: SysTick on the core clock, interrupting every [`TICK_US`]; microseconds
+//! since boot = ticks · TICK_US + the counter's progress within the tick.
+
+use core::cell::Cell;
+
+use cortex_m::interrupt::{self, Mutex};
+use cortex_m::peripheral::syst::SystClkSource;
+use cortex_m::peripheral::{SCB, SYST};
+use cortex_m_rt::exception;
+use firmware_protocol::UnitMicros;
+
+use crate::hw::CPU_HZ;
+
+/// SysTick period, µs: the main loop wakes at least this often.
+pub const TICK_US: u32 = 100;
+const CYCLES_PER_TICK: u32 = CPU_HZ / 1_000_000 * TICK_US;
+
+static TICKS: Mutex<Cell<u64>> = Mutex::new(Cell::new(0));
+
+/// Starts the clock at 0.
+pub fn start(syst: &mut SYST) {
+    syst.set_clock_source(SystClkSource::Core);
+    syst.set_reload(CYCLES_PER_TICK - 1);
+    syst.clear_current();
+    syst.enable_interrupt();
+    syst.enable_counter();
+}
+
+/// The unit time now.
+pub fn now() -> UnitMicros {
+    let cycles = interrupt::free(|cs| {
+        let mut ticks = TICKS.borrow(cs).get();
+        let mut current = SYST::get_current();
+        if SCB::is_pendst_pending() {
+            // The counter wrapped after interrupts were masked: count that tick here.
+            current = SYST::get_current();
+            ticks += 1;
+        }
+        ticks * u64::from(CYCLES_PER_TICK) + u64::from(CYCLES_PER_TICK - 1 - current.min(CYCLES_PER_TICK - 1))
+    });
+    UnitMicros(cycles / u64::from(CPU_HZ / 1_000_000))
+}
+
+#[exception]
+fn SysTick() {
+    interrupt::free(|cs| {
+        let t = TICKS.borrow(cs);
+        t.set(t.get().wrapping_add(1));
+    });
+}
