@@ -125,6 +125,10 @@ fn catches(d: Deviation) -> (&'static str, &'static [&'static str]) {
                 "frames.unknown_tag",
             ],
         ),
+        Deviation::LimitBeforeInvalid => (
+            "config.order.negative_before_limit",
+            &["config.p0_above_limit", "config.rate_zero", "config.order.busy_first"],
+        ),
         Deviation::WrongVersion => (
             "hello.reply",
             &["hello.unsupported_version", "state.configured.hello"],

@@ -58,6 +58,7 @@ for pair in \
   late-edges:start_at.edges \
   batch-gap:sampling.batches \
   accepts-bad-crc:frames.bad_crc \
+  limit-before-invalid:config.order.negative_before_limit \
   wrong-version:hello.reply; do
   deviation="${pair%%:*}"
   check="${pair#*:}"

@@ -58,6 +58,11 @@ if [ -z "$pty" ]; then
   cat "$log" >&2
   exit 1
 fi
+# QEMU's pty backend drops what the guest sends while no one holds the terminal open and
+# notices a new opener only on its 1-s poll; holding it open from here on (never reading)
+# makes the first frame of every host that opens the link arrive.
+exec 3<> "$pty"
+sleep 1.2
 ln -sfn "$pty" "$link"
 echo "qemu-unit: LM3S6965 firmware on $pty, linked at $link (QEMU pid $qemu_pid)"
 wait "$qemu_pid"

@@ -237,6 +237,25 @@ fn lost_config_frame_is_detected() {
     }
 }
 
+/// Spec ("Frames the unit cannot use"): a frame with an identifier not in the CAN table is
+/// ignored: reported to the link layer as `UnknownId` (which drops it without an answer),
+/// and a message in progress is not disturbed by it.
+#[test]
+fn frames_with_unknown_identifiers_are_ignored_mid_message() {
+    let cfg = HostMsg::Configure(example_config());
+    let frames = encode_host(&cfg).unwrap();
+    let stray = CanFrame::new(CanId::new(0x7F0).unwrap(), &[1, 2, 3]).unwrap();
+    let mut r = Reassembler::<HostMsg>::for_unit();
+    let mut last = None;
+    for (i, f) in frames.as_slice().iter().enumerate() {
+        if i == 1 {
+            assert_eq!(r.push(&stray), Err(CanDecodeError::UnknownId { id: 0x7F0 }));
+        }
+        last = Some(r.push(f));
+    }
+    assert_eq!(last, Some(Ok(Some(cfg))));
+}
+
 // ---- DBC ----
 
 fn extract(data: &[u8; 8], start: u64, size: u64, signed: bool) -> i64 {

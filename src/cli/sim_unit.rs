@@ -88,7 +88,8 @@ pub struct SimUnitArgs {
     pub unplug_after_s: Option<f64>,
     /// Deliberately break one rule of the protocol (repeatable), to see `pumpbench
     /// conformance` catch it: ignores-watchdog, acks-start-unconfigured, wrong-config-nack,
-    /// late-edges, batch-gap, accepts-bad-crc (--pty only), wrong-version.
+    /// late-edges, batch-gap, accepts-bad-crc (--pty only), limit-before-invalid,
+    /// wrong-version.
     #[arg(long, value_name = "NAME")]
     pub deviate: Vec<Deviation>,
     /// With --pty: also make a symbolic link at PATH to the slave device (an existing

@@ -10,6 +10,8 @@ use firmware_protocol::{
 };
 use tokio::time::{sleep, Instant};
 
+mod more;
+
 use crate::show;
 use crate::show_answer;
 use crate::Driver;
@@ -139,6 +141,7 @@ pub(super) async fn run_all<T: MsgTx<HostMsg> + RawTx>(
     config_limits(d, &caps).await?;
     schedule(d, &caps).await?;
     frames(d, &caps).await?;
+    more::run(d, &caps).await?;
     start_at(d, &caps).await?;
     watchdog(d, &caps).await?;
     // Leave the unit safe.
@@ -663,6 +666,22 @@ async fn config_limits<T: MsgTx<HostMsg> + RawTx>(
             c.pressure_limit_pa = 0;
             c.p0_pa = [0; 3];
         },
+        invalid,
+    );
+    let over = base.pressure_limit_pa.saturating_add(1);
+    with(
+        "config.order.invalid_before_limit",
+        format!("sample_rate_hz {above} (above max) and p0 of line V1 {over} Pa (above the limit)"),
+        &|c| {
+            c.sample_rate_hz = above;
+            c.p0_pa[0] = over;
+        },
+        invalid,
+    );
+    with(
+        "config.order.negative_before_limit",
+        format!("p0 of line V2 −{over} Pa: negative, and its magnitude above the limit"),
+        &|c| c.p0_pa[2] = -over,
         invalid,
     );
     with(

@@ -131,19 +131,23 @@ pub enum Deviation {
     /// Frames whose only fault is a bad CRC are accepted (serial only; applied by the
     /// link wrapper of `sim-unit`, [`pumpbench_runtime::unit_task::serve_stream`]).
     AcceptsBadCrc,
+    /// A Configure whose p0 exceeds its limit is answered `PressureLimit` even when an
+    /// `InvalidConfig` rule also applies (the wrong order of Nack reasons).
+    LimitBeforeInvalid,
     /// HelloReply carries protocol version 2 instead of 1.
     WrongVersion,
 }
 
 impl Deviation {
     /// Every deviation, in the order of [`Deviation::name`]s in the help text.
-    pub const ALL: [Deviation; 7] = [
+    pub const ALL: [Deviation; 8] = [
         Deviation::IgnoresWatchdog,
         Deviation::AcksStartUnconfigured,
         Deviation::WrongConfigNack,
         Deviation::LateEdges,
         Deviation::BatchGap,
         Deviation::AcceptsBadCrc,
+        Deviation::LimitBeforeInvalid,
         Deviation::WrongVersion,
     ];
 
@@ -156,6 +160,7 @@ impl Deviation {
             Deviation::LateEdges => "late-edges",
             Deviation::BatchGap => "batch-gap",
             Deviation::AcceptsBadCrc => "accepts-bad-crc",
+            Deviation::LimitBeforeInvalid => "limit-before-invalid",
             Deviation::WrongVersion => "wrong-version",
         }
     }

@@ -364,8 +364,23 @@ impl SimUnit {
                 .on_message(now, msg, &mut self.board, &mut |m| buf.push(m));
         }
         self.watchdog_hooks(watchdog);
-        if matches!(msg, HostMsg::Configure(_)) {
+        if let HostMsg::Configure(config) = msg {
             self.update_injected();
+            let above = config
+                .p0_pa
+                .iter()
+                .any(|p| p.unsigned_abs() > config.pressure_limit_pa.unsigned_abs());
+            if above && self.deviates(Deviation::LimitBeforeInvalid) {
+                for m in &mut buf {
+                    if let UnitMsg::Nack {
+                        command: CommandKind::Configure,
+                        reason: reason @ NackReason::InvalidConfig,
+                    } = m
+                    {
+                        *reason = NackReason::PressureLimit;
+                    }
+                }
+            }
         }
         self.deliver(buf, out);
     }

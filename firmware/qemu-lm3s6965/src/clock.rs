@@ -1,5 +1,8 @@
-//! The unit clock: SysTick on the core clock, interrupting every [`TICK_US`]; microseconds
-//! since boot = ticks · TICK_US + the counter's progress within the tick.
+//! The unit clock: SysTick on the core clock with its full 24-bit period (1.34 s at
+//! 12.5 MHz); the interrupt counts the wraps, and microseconds since boot = (wraps · 2²⁴ +
+//! the counter's progress) / 12.5. A long period loses no wrap when the emulator is
+//! descheduled by its host for a while: a 100-µs tick counted this way ran at a tenth of
+//! real time on a loaded 2-core host (measured), because QEMU merges the wraps it missed.
 
 use core::cell::Cell;
 
@@ -11,9 +14,8 @@ use firmware_protocol::UnitMicros;
 
 use crate::hw::CPU_HZ;
 
-/// SysTick period, µs: the main loop wakes at least this often.
-pub const TICK_US: u32 = 100;
-const CYCLES_PER_TICK: u32 = CPU_HZ / 1_000_000 * TICK_US;
+/// SysTick period, cycles (the counter's full 24 bits).
+const CYCLES_PER_TICK: u32 = 1 << 24;
 
 static TICKS: Mutex<Cell<u64>> = Mutex::new(Cell::new(0));
 
@@ -38,7 +40,7 @@ pub fn now() -> UnitMicros {
         }
         ticks * u64::from(CYCLES_PER_TICK) + u64::from(CYCLES_PER_TICK - 1 - current.min(CYCLES_PER_TICK - 1))
     });
-    UnitMicros(cycles / u64::from(CPU_HZ / 1_000_000))
+    UnitMicros(cycles * 1_000_000 / u64::from(CPU_HZ))
 }
 
 #[exception]

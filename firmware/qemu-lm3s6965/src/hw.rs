@@ -1,11 +1,10 @@
 //! The LM3S6965's registers this firmware touches, as QEMU's `lm3s6965evb` emulates them:
-//! the system-control clock divider, UART0 (a PL011) and GPIO port B (a PL061, the valve
+//! the peripheral clock gates, UART0 (a PL011) and GPIO port B (a PL061, the valve
 //! outputs). Every `unsafe` of the firmware is here: volatile reads and writes of
 //! memory-mapped registers at their documented addresses.
 #![allow(unsafe_code)]
 
-/// System control: RCC (clock configuration) and the peripheral clock gates.
-const SYSCTL_RCC: usize = 0x400F_E060;
+/// System control: the peripheral clock gates.
 const SYSCTL_RCGC1: usize = 0x400F_E104;
 const SYSCTL_RCGC2: usize = 0x400F_E108;
 
@@ -25,8 +24,9 @@ const GPIOB_DATA_ALL: usize = GPIOB + 0x3FC;
 const GPIOB_DIR: usize = GPIOB + 0x400;
 const GPIOB_DEN: usize = GPIOB + 0x51C;
 
-/// The core clock after [`init`], Hz: the 200 MHz PLL divided by 4 (SYSDIV 3).
-pub const CPU_HZ: u32 = 50_000_000;
+/// The core clock, Hz: the LM3S6965's reset configuration as QEMU's `lm3s6965evb` runs it
+/// (RCC SYSDIV 15: the 200 MHz PLL / 16 = 12.5 MHz; measured against the host clock).
+pub const CPU_HZ: u32 = 12_500_000;
 
 fn read(addr: usize) -> u32 {
     // SAFETY: `addr` is one of the register addresses above (LM3S6965 data sheet), aligned
@@ -39,21 +39,15 @@ fn write(addr: usize, value: u32) {
     unsafe { core::ptr::write_volatile(addr as *mut u32, value) }
 }
 
-/// Clock at 50 MHz, UART0 at 921 600 baud 8N1 with FIFOs, PB0–PB5 outputs (all off).
+/// UART0 at 115 200 baud 8N1 with FIFOs (QEMU does not pace the UART: bytes move as fast
+/// as the host reads them), PB0–PB5 outputs (all off). The clock stays at its reset value.
 pub fn init() {
-    // SYSDIV = 3 (/4), USESYSDIV, PLL on (PWRDN and BYPASS cleared), 8 MHz crystal.
-    let rcc = read(SYSCTL_RCC);
-    let rcc = (rcc & !(0xF << 23) & !(1 << 13) & !(1 << 11) & !(0x1F << 6))
-        | (3 << 23)
-        | (1 << 22)
-        | (0xE << 6);
-    write(SYSCTL_RCC, rcc);
     write(SYSCTL_RCGC1, read(SYSCTL_RCGC1) | 1); // UART0
     write(SYSCTL_RCGC2, read(SYSCTL_RCGC2) | (1 << 1)); // GPIO B
-    // 50 MHz / (16 · 921 600) = 3.391 → IBRD 3, FBRD round(0.391 · 64) = 25.
+    // 12.5 MHz / (16 · 115 200) = 6.782 → IBRD 6, FBRD round(0.782 · 64) = 50.
     write(UART_CTL, 0);
-    write(UART_IBRD, 3);
-    write(UART_FBRD, 25);
+    write(UART_IBRD, 6);
+    write(UART_FBRD, 50);
     write(UART_LCRH, (0b11 << 5) | (1 << 4)); // 8 bits, FIFOs on
     write(UART_CTL, (1 << 9) | (1 << 8) | 1); // RXE, TXE, UARTEN
     write(GPIOB_DIR, 0x3F);
@@ -68,11 +62,6 @@ pub fn uart_read() -> Option<u8> {
     } else {
         Some((read(UART_DR) & 0xFF) as u8)
     }
-}
-
-/// True when a received byte waits.
-pub fn uart_rx_ready() -> bool {
-    read(UART_FR) & FR_RXFE == 0
 }
 
 /// Sends `byte` if the transmit FIFO has room; false when it is full.

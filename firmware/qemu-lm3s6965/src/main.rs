@@ -2,13 +2,13 @@
 //!
 //! ```text
 //!  UART0 rx ──► FrameDecoder<HostMsg> ──► UnitCore ──► encode_frame ──► tx ring ──► UART0 tx
-//!  SysTick (unit clock, 10 kHz tick) ─────► advance ──► StandIn: GPIO B valves, ADC stand-in
+//!  SysTick (unit clock) ────────────────► advance ──► StandIn: GPIO B valves, ADC stand-in
 //! ```
 //!
 //! The behaviour is `pumpbench-unit-core` (the same code as `pumpbench sim-unit`); this
-//! file is the I/O loop. It sleeps (WFI) between SysTick ticks unless a byte waits, a frame
-//! is being sent or the core's next event is due within a tick (then it polls, so edges are
-//! applied within microseconds of their due time).
+//! file is the I/O loop. It polls (no sleep), so an edge is applied within one loop pass
+//! (microseconds) of its due time; a board with a compare timer would sleep until
+//! `UnitCore::next_event_due` instead.
 #![no_std]
 #![no_main]
 
@@ -155,10 +155,6 @@ fn main() -> ! {
             core.advance(now, &mut board, &mut |m| tx.push(&m));
         }
         tx.drain();
-        let soon = due.is_some_and(|t| t.0 <= now.0 + u64::from(clock::TICK_US));
-        if tx.ring.is_empty() && !soon && !hw::uart_rx_ready() {
-            cortex_m::asm::wfi();
-        }
     }
 }
 
