@@ -155,8 +155,18 @@ fn main() -> ! {
             core.advance(now, &mut board, &mut |m| tx.push(&m));
         }
         tx.drain();
+        if tx.ring.is_empty() {
+            // A pause without register access: every UART or SysTick read takes QEMU's
+            // global lock, and a loop that polls them back to back starves QEMU's I/O
+            // thread, which then feeds the UART's receive FIFO only every few ms.
+            cortex_m::asm::delay(IDLE_SPIN_CYCLES);
+        }
     }
 }
+
+/// The idle pause of the main loop, core cycles (a few µs of host time under QEMU, well
+/// within one sample period at 10 kHz).
+const IDLE_SPIN_CYCLES: u32 = 4_000;
 
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
