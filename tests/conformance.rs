@@ -191,3 +191,166 @@ fn usage_errors_exit_2() {
         Some(1)
     );
 }
+
+// ----- every MUST of the spec maps to a check (firmware-protocol/conformance-map.toml) -----
+
+/// The normative sentences of the spec: every sentence (a table row counts as one) that says
+/// "must", "is refused" or "is answered", outside code blocks, with `**` removed and
+/// whitespace collapsed. The RFC 2119 sentence that defines the words is not a rule.
+fn normative_sentences(readme: &str) -> Vec<String> {
+    let mut blocks: Vec<String> = Vec::new();
+    let mut current = String::new();
+    let mut in_code = false;
+    let flush = |current: &mut String, blocks: &mut Vec<String>| {
+        if !current.trim().is_empty() {
+            blocks.push(std::mem::take(current));
+        }
+        current.clear();
+    };
+    for line in readme.lines() {
+        let s = line.trim();
+        if s.starts_with("```") {
+            in_code = !in_code;
+            flush(&mut current, &mut blocks);
+            continue;
+        }
+        if in_code {
+            continue;
+        }
+        if s.is_empty() || s.starts_with('#') {
+            flush(&mut current, &mut blocks);
+            continue;
+        }
+        if s.starts_with('|') {
+            flush(&mut current, &mut blocks);
+            blocks.push(s.to_string());
+            continue;
+        }
+        let numbered = s
+            .split_once(". ")
+            .is_some_and(|(n, _)| !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()));
+        if s.starts_with("- ") || numbered {
+            flush(&mut current, &mut blocks);
+        }
+        current.push(' ');
+        current.push_str(s);
+    }
+    flush(&mut current, &mut blocks);
+    let mut out = Vec::new();
+    for block in blocks {
+        let text = block.replace("**", "");
+        let text = text.split_whitespace().collect::<Vec<_>>().join(" ");
+        let text = text
+            .strip_prefix("- ")
+            .map(str::to_string)
+            .unwrap_or_else(|| match text.split_once(". ") {
+                Some((n, rest)) if n.chars().all(|c| c.is_ascii_digit()) => rest.to_string(),
+                _ => text.clone(),
+            });
+        // Sentences end at ". " before an upper-case letter, a backtick, `*` or `(`.
+        let chars: Vec<char> = text.chars().collect();
+        let mut start = 0;
+        let mut sentences = Vec::new();
+        for i in 0..chars.len() {
+            let end = matches!(chars[i], '.' | '!' | '?')
+                && chars.get(i + 1) == Some(&' ')
+                && chars
+                    .get(i + 2)
+                    .is_some_and(|c| c.is_uppercase() || matches!(c, '`' | '*' | '('));
+            if end {
+                sentences.push(chars[start..=i].iter().collect::<String>());
+                start = i + 2;
+            }
+        }
+        if start < chars.len() {
+            sentences.push(chars[start..].iter().collect::<String>());
+        }
+        for s in sentences {
+            let lower = s.to_lowercase();
+            let words: Vec<&str> = lower
+                .split(|c: char| !c.is_alphanumeric())
+                .filter(|w| !w.is_empty())
+                .collect();
+            let normative = words.contains(&"must")
+                || words
+                    .windows(2)
+                    .any(|w| w == ["is", "refused"] || w == ["is", "answered"]);
+            if normative && !s.contains("RFC 2119") {
+                out.push(s.trim().to_string());
+            }
+        }
+    }
+    out
+}
+
+#[derive(serde::Deserialize)]
+struct SpecMap {
+    rule: Vec<MappedRule>,
+}
+
+#[derive(serde::Deserialize)]
+struct MappedRule {
+    sentence: String,
+    checks: Vec<String>,
+}
+
+#[tokio::test(start_paused = true)]
+async fn every_normative_sentence_maps_to_a_check() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let readme = std::fs::read_to_string(root.join("firmware-protocol/README.md")).unwrap();
+    let map: SpecMap = toml::from_str(
+        &std::fs::read_to_string(root.join("firmware-protocol/conformance-map.toml")).unwrap(),
+    )
+    .expect("the mapping parses");
+    let sentences = normative_sentences(&readme);
+    assert!(sentences.len() >= 28, "found only {} sentences", sentences.len());
+    let unmapped: Vec<&String> = sentences
+        .iter()
+        .filter(|s| !map.rule.iter().any(|r| s.starts_with(&r.sentence)))
+        .collect();
+    assert!(unmapped.is_empty(), "normative sentences without a check: {unmapped:#?}");
+    let stale: Vec<&str> = map
+        .rule
+        .iter()
+        .filter(|r| !sentences.iter().any(|s| s.starts_with(&r.sentence)))
+        .map(|r| r.sentence.as_str())
+        .collect();
+    assert!(stale.is_empty(), "entries that match no sentence: {stale:#?}");
+    // Every named row runs (against the reference unit), every named test exists.
+    let report = suite_against(&[]).await;
+    let ids: Vec<&str> = report.checks.iter().map(|c| c.id.as_str()).collect();
+    for rule in &map.rule {
+        assert!(!rule.checks.is_empty(), "{}: no check", rule.sentence);
+        for check in &rule.checks {
+            if let Some(test) = check.strip_prefix("test:") {
+                let (file, function) = test.split_once("::").expect("test:FILE::FUNCTION");
+                let source = std::fs::read_to_string(root.join(file))
+                    .unwrap_or_else(|e| panic!("{check}: {e}"));
+                assert!(
+                    source.contains(&format!("fn {function}(")),
+                    "{check}: no such test"
+                );
+            } else if let Some(prefix) = check.strip_suffix('*') {
+                assert!(
+                    ids.iter().any(|id| id.starts_with(prefix)),
+                    "{check}: no row under it"
+                );
+            } else {
+                assert!(ids.contains(&check.as_str()), "{check}: not a row of the suite");
+            }
+        }
+    }
+}
+
+#[test]
+fn the_sentence_splitter_finds_rules_in_lists_tables_and_paragraphs() {
+    let text = "# T\n\nA unit may do X. It must do Y when\nZ holds. Done.\n\n- First **must** item.\n- Second item.\n\n| a | b is refused |\n\n```text\ncode must not count\n```\n\n**Must** and may are used as in RFC 2119: ok.\n";
+    assert_eq!(
+        normative_sentences(text),
+        [
+            "It must do Y when Z holds.",
+            "First must item.",
+            "| a | b is refused |"
+        ]
+    );
+}
