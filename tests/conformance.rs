@@ -127,7 +127,11 @@ fn catches(d: Deviation) -> (&'static str, &'static [&'static str]) {
         ),
         Deviation::LimitBeforeInvalid => (
             "config.order.negative_before_limit",
-            &["config.p0_above_limit", "config.rate_zero", "config.order.busy_first"],
+            &[
+                "config.p0_above_limit",
+                "config.rate_zero",
+                "config.order.busy_first",
+            ],
         ),
         Deviation::WrongVersion => (
             "hello.reply",
@@ -303,19 +307,29 @@ async fn every_normative_sentence_maps_to_a_check() {
     )
     .expect("the mapping parses");
     let sentences = normative_sentences(&readme);
-    assert!(sentences.len() >= 28, "found only {} sentences", sentences.len());
+    assert!(
+        sentences.len() >= 28,
+        "found only {} sentences",
+        sentences.len()
+    );
     let unmapped: Vec<&String> = sentences
         .iter()
         .filter(|s| !map.rule.iter().any(|r| s.starts_with(&r.sentence)))
         .collect();
-    assert!(unmapped.is_empty(), "normative sentences without a check: {unmapped:#?}");
+    assert!(
+        unmapped.is_empty(),
+        "normative sentences without a check: {unmapped:#?}"
+    );
     let stale: Vec<&str> = map
         .rule
         .iter()
         .filter(|r| !sentences.iter().any(|s| s.starts_with(&r.sentence)))
         .map(|r| r.sentence.as_str())
         .collect();
-    assert!(stale.is_empty(), "entries that match no sentence: {stale:#?}");
+    assert!(
+        stale.is_empty(),
+        "entries that match no sentence: {stale:#?}"
+    );
     // Every named row runs (against the reference unit), every named test exists.
     let report = suite_against(&[]).await;
     let ids: Vec<&str> = report.checks.iter().map(|c| c.id.as_str()).collect();
@@ -336,7 +350,10 @@ async fn every_normative_sentence_maps_to_a_check() {
                     "{check}: no row under it"
                 );
             } else {
-                assert!(ids.contains(&check.as_str()), "{check}: not a row of the suite");
+                assert!(
+                    ids.contains(&check.as_str()),
+                    "{check}: not a row of the suite"
+                );
             }
         }
     }

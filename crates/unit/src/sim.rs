@@ -1,8 +1,8 @@
 //! [`SimUnit`]: the sans-IO state machine of the simulated control unit.
 
 use firmware_protocol::{
-    Capabilities, CommandKind, HostMsg, LineState, LineStates, NackReason,
-    RunState, UnitConfig, UnitMicros, UnitMsg, MAX_SEQUENCE_STEPS, PROTOCOL_VERSION,
+    Capabilities, CommandKind, HostMsg, LineState, LineStates, NackReason, RunState, UnitConfig,
+    UnitMicros, UnitMsg, MAX_SEQUENCE_STEPS, PROTOCOL_VERSION,
 };
 use pumpbench_unit_core::{Board, Counts, Injected, UnitCore, UnitIdentity};
 use rand::SeedableRng;
@@ -485,4 +485,3 @@ impl SimUnit {
         }
     }
 }
-

@@ -38,7 +38,8 @@ pub fn now() -> UnitMicros {
             current = SYST::get_current();
             ticks += 1;
         }
-        ticks * u64::from(CYCLES_PER_TICK) + u64::from(CYCLES_PER_TICK - 1 - current.min(CYCLES_PER_TICK - 1))
+        ticks * u64::from(CYCLES_PER_TICK)
+            + u64::from(CYCLES_PER_TICK - 1 - current.min(CYCLES_PER_TICK - 1))
     });
     UnitMicros(cycles * 1_000_000 / u64::from(CPU_HZ))
 }

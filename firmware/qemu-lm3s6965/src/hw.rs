@@ -44,7 +44,7 @@ fn write(addr: usize, value: u32) {
 pub fn init() {
     write(SYSCTL_RCGC1, read(SYSCTL_RCGC1) | 1); // UART0
     write(SYSCTL_RCGC2, read(SYSCTL_RCGC2) | (1 << 1)); // GPIO B
-    // 12.5 MHz / (16 · 115 200) = 6.782 → IBRD 6, FBRD round(0.782 · 64) = 50.
+                                                        // 12.5 MHz / (16 · 115 200) = 6.782 → IBRD 6, FBRD round(0.782 · 64) = 50.
     write(UART_CTL, 0);
     write(UART_IBRD, 6);
     write(UART_FBRD, 50);

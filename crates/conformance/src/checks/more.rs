@@ -78,7 +78,9 @@ async fn long_batches<T: MsgTx<HostMsg> + RawTx>(
     );
     let batch_s = f64::from(config.samples_per_batch) / f64::from(config.sample_rate_hz.max(1));
     let listen_s = 0.6f64.max(4.0 * batch_s);
-    let want_full = ((listen_s / batch_s).floor() as usize).saturating_sub(2).max(1);
+    let want_full = ((listen_s / batch_s).floor() as usize)
+        .saturating_sub(2)
+        .max(1);
     let expected = format!(
         "at least {want_full} batches of {counts} counts in 0 … 2^adc_bits − 1, sequence 0, 1, … without a gap, contiguous t_first_us"
     );
@@ -93,14 +95,23 @@ async fn long_batches<T: MsgTx<HostMsg> + RawTx>(
         })
         .await?;
     if !Want::Ack(CommandKind::Start).matches(got.as_ref()) {
-        d.record(id, what, expected, format!("Start: {}", show_answer(got.as_ref())), false);
+        d.record(
+            id,
+            what,
+            expected,
+            format!("Start: {}", show_answer(got.as_ref())),
+            false,
+        );
         return Ok(());
     }
     d.listen(Duration::from_secs_f64(listen_s)).await?;
     let _ = d.request(&HostMsg::Stop).await?;
     d.listen(Duration::from_millis(50)).await?;
     let batches = super::batches(&d.log);
-    let full: Vec<_> = batches.iter().filter(|b| b.counts.len() == counts).collect();
+    let full: Vec<_> = batches
+        .iter()
+        .filter(|b| b.counts.len() == counts)
+        .collect();
     let mut problems = Vec::new();
     if full.len() < want_full {
         problems.push(format!("{} full batches", full.len()));
@@ -131,7 +142,11 @@ async fn long_batches<T: MsgTx<HostMsg> + RawTx>(
         }
     }
     let observed = if problems.is_empty() {
-        format!("{} batches ({} full), contiguous", batches.len(), full.len())
+        format!(
+            "{} batches ({} full), contiguous",
+            batches.len(),
+            full.len()
+        )
     } else {
         problems.join("; ")
     };
@@ -148,7 +163,8 @@ async fn several_faults<T: MsgTx<HostMsg> + RawTx>(
     caps: &Capabilities,
 ) -> Result<(), LinkError> {
     let id = "frames.several_faults";
-    let what = "a bad-CRC frame, a truncated frame and a frame with tag 9, back to back, then a Heartbeat";
+    let what =
+        "a bad-CRC frame, a truncated frame and a frame with tag 9, back to back, then a Heartbeat";
     let expected = "only the Heartbeat answered; Fault{FrameError} details adding up to 2; Fault{UnknownCommand, 9}";
     if !d.tx.raw_supported() {
         d.skip(id, what, expected, "needs a serial link");
@@ -212,7 +228,8 @@ async fn answers_in_arrival_order<T: MsgTx<HostMsg> + RawTx>(
 ) -> Result<(), LinkError> {
     let id = "order.answers";
     let what = "Heartbeat a, SetLinesNow{V1 High}, Heartbeat b without waiting in between";
-    let expected = "Status a, Ack{SetLinesNow}, Status b in this order; the StepEvent(255) after the Ack";
+    let expected =
+        "Status a, Ack{SetLinesNow}, Status b in this order; the StepEvent(255) after the Ack";
     if let Err(e) = enter(d, Setup::Configured, &base_config(caps, 0)).await? {
         d.record(id, what, expected, e, false);
         return Ok(());
@@ -228,9 +245,10 @@ async fn answers_in_arrival_order<T: MsgTx<HostMsg> + RawTx>(
     d.send(&HostMsg::Heartbeat { counter: a }).await?;
     d.send(&HostMsg::SetLinesNow { lines }).await?;
     d.send(&HostMsg::Heartbeat { counter: b }).await?;
-    d.wait_for(crate::ANSWER_TIMEOUT, |m| {
-        matches!(m, UnitMsg::Status { heartbeat_counter, .. } if *heartbeat_counter == b)
-    })
+    d.wait_for(
+        crate::ANSWER_TIMEOUT,
+        |m| matches!(m, UnitMsg::Status { heartbeat_counter, .. } if *heartbeat_counter == b),
+    )
     .await?;
     d.listen(Duration::from_millis(50)).await?;
     let seen: Vec<&str> = d
