@@ -691,10 +691,8 @@ fn long_batches_of_48_samples_fill_240_counts() {
             start: StartTime::Now,
         },
     );
-    let mut hb = 0;
-    for t in (3_000..=203_000).step_by(50_000) {
-        hb += 1;
-        rig.send(t, HostMsg::Heartbeat { counter: hb });
+    for (hb, t) in (3_000..=203_000).step_by(50_000).enumerate() {
+        rig.send(t, HostMsg::Heartbeat { counter: hb as u32 });
     }
     let b = batches(&rig.out);
     assert_eq!(b.len(), 2000 / 48);
