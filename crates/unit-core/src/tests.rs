@@ -722,3 +722,104 @@ fn refuses_capabilities_out_of_range() {
     id.capabilities.schedule_queue_len = 65;
     assert!(UnitCore::new(id, UnitMicros(0)).is_err());
 }
+
+mod properties {
+    //! Any sequence of host messages at any times: no panic, exactly one answer per message
+    //! (and it comes first), nothing answer-like unprompted, StepEvent times never go
+    //! backwards, every batch well formed.
+    use super::*;
+    use proptest::prelude::*;
+
+    fn any_lines() -> impl Strategy<Value = LineStates> {
+        let s = prop_oneof![Just(H), Just(L), Just(V)];
+        (s.clone(), s.clone(), s).prop_map(|(v1, c, v2)| LineStates { v1, c, v2 })
+    }
+
+    fn any_config() -> impl Strategy<Value = UnitConfig> {
+        (
+            prop_oneof![Just(20_000), Just(-1), Just(50_000)],
+            prop_oneof![Just(1_000u32), Just(0), Just(20_000), Just(3_333)],
+            prop_oneof![Just(0x1Fu8), Just(0x03), Just(0), Just(0x80)],
+            prop_oneof![Just(20u16), Just(48), Just(0), Just(49)],
+            0usize..5,
+            prop_oneof![Just(10_000u32), Just(0), Just(7_777)],
+            prop_oneof![Just(0u32), Just(50), Just(500)],
+        )
+            .prop_map(|(p0, rate, mask, per_batch, steps, period, timeout)| {
+                let mut c = config();
+                c.p0_pa = [p0, 20_000, 20_000];
+                c.sample_rate_hz = rate;
+                c.channel_mask = ChannelMask(mask);
+                c.samples_per_batch = per_batch;
+                c.sequence.truncate(steps);
+                c.step_period_us = period;
+                c.heartbeat_timeout_ms = timeout;
+                c
+            })
+    }
+
+    fn any_msg() -> impl Strategy<Value = HostMsg> {
+        prop_oneof![
+            (0u16..3).prop_map(|v| HostMsg::Hello {
+                protocol_version: v
+            }),
+            any_config().prop_map(HostMsg::Configure),
+            (0u64..3_000_000, any_lines()).prop_map(|(t, lines)| HostMsg::ScheduleLines {
+                at_us: UnitMicros(t),
+                lines
+            }),
+            any_lines().prop_map(|lines| HostMsg::SetLinesNow { lines }),
+            Just(HostMsg::Start {
+                start: StartTime::Now
+            }),
+            (0u64..3_000_000).prop_map(|t| HostMsg::Start {
+                start: StartTime::At(UnitMicros(t))
+            }),
+            Just(HostMsg::Stop),
+            Just(HostMsg::Vent),
+            any::<u32>().prop_map(|counter| HostMsg::Heartbeat { counter }),
+        ]
+    }
+
+    fn is_answer(m: &UnitMsg) -> bool {
+        matches!(
+            m,
+            UnitMsg::HelloReply { .. }
+                | UnitMsg::Status { .. }
+                | UnitMsg::Ack { .. }
+                | UnitMsg::Nack { .. }
+        )
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        #[test]
+        fn one_answer_per_message_and_ordered_output(
+            steps in proptest::collection::vec((0u64..60_000, any_msg()), 1..60)
+        ) {
+            let mut rig = Rig::new();
+            let mut t = 1_000;
+            let mut last_edge = 0;
+            for (dt, msg) in steps {
+                t += dt;
+                // Time passes first (what the unit does by itself), then the message.
+                for m in rig.advance(t) {
+                    prop_assert!(!is_answer(&m), "unprompted {m:?}");
+                }
+                let out = rig.send(t, msg.clone());
+                prop_assert_eq!(out.iter().filter(|m| is_answer(m)).count(), 1, "{:?} → {:?}", msg, out);
+                prop_assert!(is_answer(&out[0]), "{:?} → {:?}", msg, out);
+            }
+            for m in &rig.out {
+                if let UnitMsg::StepEvent { t_edge_us, .. } = m {
+                    prop_assert!(t_edge_us.0 >= last_edge);
+                    last_edge = t_edge_us.0;
+                }
+                if let UnitMsg::SampleBatch(b) = m {
+                    prop_assert!(b.is_well_formed());
+                    prop_assert!(b.counts.len() <= 240);
+                }
+            }
+        }
+    }
+}
