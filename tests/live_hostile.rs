@@ -351,7 +351,8 @@ async fn a_page_on_another_origin_can_neither_read_nor_steer_a_run() {
     );
     assert_eq!(code, 200, "{body}");
     let (code, out, err) = p.wait();
-    assert_eq!(code, Some(0), "stopped from the page: {err:?}");
+    // A Stop from the page is an interruption, as Ctrl-C is (README, exit codes).
+    assert_eq!(code, Some(130), "stopped from the page: {err:?}");
     assert!(out.contains("recording "), "the summary: {out}");
     assert!(
         err.iter().any(|l| l.contains("refused a request")),

@@ -244,7 +244,7 @@ fn start_time_and_clock_flags_are_checked() {
     for (args, says) in cases {
         let o = bin().args(args).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
-        assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
+        assert_eq!(o.status.code(), Some(2), "{args:?}: a refused flag: {err}");
         assert!(err.contains(says), "{args:?}: {err}");
     }
 }

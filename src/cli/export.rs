@@ -69,6 +69,7 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         f.commit()?;
         r
     };
+    progress.set_position(parts.len() as u64);
     progress.finish();
     for w in &report.damaged_parts {
         eprintln!("warning: {w}");

@@ -69,10 +69,17 @@ fn check(a: &PlotArgs) -> Result<Vec<PathBuf>> {
         );
     }
     let files = crate::cli::fit::expand_recordings(&a.files)?;
-    if !a.qav && !a.trend && files.len() != 1 {
+    // The cycle plot draws one run: a file or the parts of one split recording (a missing
+    // or foreign part is refused by name when the set is opened).
+    let runs = pumpbench_record::inputs::group_runs(&files);
+    if !a.qav && !a.trend && runs.len() != 1 {
         bail!(
-            "plot draws the cycle of one recording ({} given); --qav draws several",
-            files.len()
+            "plot draws the cycle of one run ({} given: {}); --qav draws several",
+            runs.len(),
+            runs.iter()
+                .map(|r| r[0].display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     Ok(files)
