@@ -15,17 +15,12 @@
 //! the medians.
 #![allow(clippy::disallowed_methods)] // measures wall time
 
-use pumpbench_analysis::fit::default_threads;
-use pumpbench_analysis::fit::fit_joint;
-use pumpbench_analysis::fit::series;
-use pumpbench_analysis::fit::simulated::simulate_recording;
-use pumpbench_analysis::fit::simulated::SimSpec;
-use pumpbench_analysis::fit::Dataset;
-use pumpbench_analysis::fit::FitParam;
-use pumpbench_analysis::fit::Method;
-use pumpbench_analysis::fit::Settings;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
+use pumpbench_analysis::fit::{
+    default_threads, fit_joint, series,
+    simulated::{simulate_recording, SimSpec},
+    Dataset, FitParam, Method, Settings,
+};
+use pumpbench_model::pump::{Preset, Pump};
 use std::time::Instant;
 
 fn truth() -> Pump {

@@ -5,16 +5,12 @@
 //! shared machine compare the ratios printed in the same run, not absolute times.
 #![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::PumpModel;
-use pumpbench_model::sim::SimSettings;
-use std::hint::black_box;
-use std::time::Instant;
+use pumpbench_model::{
+    pump::{Drive, ModelOptions, Preset, Pump},
+    sequence::Sequence,
+    sim::{simulate, PumpModel, SimSettings},
+};
+use std::{hint::black_box, time::Instant};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);

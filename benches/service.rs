@@ -26,58 +26,49 @@
 //! compare ratios measured in the same run rather than absolute times.
 #![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
-use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::{
+    collections::BTreeMap,
+    fs::File,
+    io::{BufRead, BufReader, BufWriter},
+    path::{Path, PathBuf},
+    process::{Child, Command, Stdio},
+    sync::{
+        atomic::{AtomicBool, Ordering},
+        Arc, Mutex,
+    },
+    time::Duration,
+};
 
 use firmware_protocol::{
     ChannelMask, FrameBuf, HostMsg, LineStates, SampleBatch, SampleCounts, UnitConfig, UnitMicros,
     UnitMsg,
 };
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::events::EventBus;
-use pumpbench_host_core::sequencer::ReconnectPolicy;
-use pumpbench_host_core::sequencer::SequencerConfig;
-use pumpbench_host_core::sequencer::SessionEnd;
-use pumpbench_host_core::table::line_states;
-use pumpbench_host_core::table::unit_table;
-use pumpbench_host_core::Nanos;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_record::recording::RecorderSubscriber;
-use pumpbench_record::RawBatch;
-use pumpbench_record::RecordSender;
-use pumpbench_record::Recorder;
-use pumpbench_record::RecorderOptions;
-use pumpbench_record::Recording;
-use pumpbench_record::RunMetadata;
-use pumpbench_record::Topic;
-use pumpbench_record::TopicMessage;
-use pumpbench_runtime::link::memory::memory_link;
-use pumpbench_runtime::link::serial::open_serial;
-use pumpbench_runtime::link::serial::SerialSpec;
-use pumpbench_runtime::link::split_stream;
-use pumpbench_runtime::link::LinkError;
-use pumpbench_runtime::link::LinkStats;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
-use pumpbench_runtime::session::run_session;
-use pumpbench_runtime::session::OnceLink;
-use pumpbench_runtime::session::SessionConfig;
-use pumpbench_runtime::unit_task::faulty_unit_tx;
-use pumpbench_runtime::unit_task::run_unit_with_clock;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
+use pumpbench_host_core::{
+    core::{CoreConfig, HostCore, QavMode},
+    events::EventBus,
+    sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
+    table::{line_states, unit_table},
+    Nanos,
+};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, Preset, Pump},
+    sequence::Sequence,
+};
+use pumpbench_record::{
+    recording::RecorderSubscriber, RawBatch, RecordSender, Recorder, RecorderOptions, Recording,
+    RunMetadata, Topic, TopicMessage,
+};
+use pumpbench_runtime::{
+    link::{
+        memory::memory_link,
+        serial::{open_serial, SerialSpec},
+        split_stream, LinkError, LinkStats, MsgRx, MsgTx,
+    },
+    session::{run_session, OnceLink, SessionConfig},
+    unit_task::{faulty_unit_tx, run_unit_with_clock},
+};
+use pumpbench_unit::{SimUnit, UnitSettings};
 use tokio::time::Instant;
 use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;

@@ -2,13 +2,9 @@
 //! variants, and the reader's counters under any chunking.
 
 use proptest::prelude::*;
-use pumpbench_bench::balance::format_reading;
-use pumpbench_bench::balance::parse_line;
-use pumpbench_bench::balance::BalanceReader;
-use pumpbench_bench::balance::MassUnit;
-use pumpbench_bench::balance::OhausLine;
-use pumpbench_bench::balance::OhausReading;
-use pumpbench_bench::balance::WeighMode;
+use pumpbench_bench::balance::{
+    format_reading, parse_line, BalanceReader, MassUnit, OhausLine, OhausReading, WeighMode,
+};
 
 fn unit() -> impl Strategy<Value = MassUnit> {
     proptest::sample::select(MassUnit::ALL.to_vec())

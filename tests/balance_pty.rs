@@ -1,15 +1,12 @@
 //! The simulated balance on a real pseudo-terminal (`SerialStream::pair()`): the balance
 //! serves the master, the host opens the slave by its path like a serial port.
 
-use pumpbench_bench::balance::BalanceError;
-use pumpbench_bench::balance::SimBalanceSettings;
-use pumpbench_bench::balance::SimulatedBalance;
-use pumpbench_runtime::balance_port::BalanceCommand;
-use pumpbench_runtime::balance_port::BalancePort;
-use pumpbench_runtime::balance_port::DEFAULT_BAUD_RATE;
-use pumpbench_runtime::link::serial::open_port;
-use pumpbench_runtime::link::serial::SerialSpec;
-use pumpbench_runtime::sim_balance::serve_simulated_balance;
+use pumpbench_bench::balance::{BalanceError, SimBalanceSettings, SimulatedBalance};
+use pumpbench_runtime::{
+    balance_port::{BalanceCommand, BalancePort, DEFAULT_BAUD_RATE},
+    link::serial::{open_port, SerialSpec},
+    sim_balance::serve_simulated_balance,
+};
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_serial::{SerialPort, SerialStream};

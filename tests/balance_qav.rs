@@ -1,14 +1,11 @@
 //! Q_av from mass vs time: slope and standard error against theory, exact data, the
 //! unstable-reading setting, and the simulated balance end to end (sans-IO).
 
-use pumpbench_bench::balance::BalanceError;
-use pumpbench_bench::balance::BalanceReader;
-use pumpbench_bench::balance::OhausLine;
-use pumpbench_bench::balance::SimBalanceSettings;
-use pumpbench_bench::balance::SimulatedBalance;
-use pumpbench_bench::balance::WATER_DENSITY_20C_KG_M3;
-use pumpbench_host_core::qav::QavEstimator;
-use pumpbench_host_core::qav::QavSettings;
+use pumpbench_bench::balance::{
+    BalanceError, BalanceReader, OhausLine, SimBalanceSettings, SimulatedBalance,
+    WATER_DENSITY_20C_KG_M3,
+};
+use pumpbench_host_core::qav::{QavEstimator, QavSettings};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64;

@@ -12,22 +12,17 @@
 //! the VM, so `CARGO_PUMPBENCH_VCAN` / `CARGO_PUMPBENCH_VCAN2` are accepted as
 //! the same settings (the CI script sets both spellings).
 
-use std::io::Write;
-use std::time::Duration;
+use std::{io::Write, time::Duration};
 
-use firmware_protocol::can::{CanFrame, CanId};
 use firmware_protocol::{
+    can::{CanFrame, CanId},
     ChannelMask, CommandKind, HostMsg, LineState, LineStates, SampleBatch, SampleCounts,
     UnitConfig, UnitMicros, UnitMsg,
 };
-use pumpbench_runtime::link::can::open_can;
-use pumpbench_runtime::link::can::open_socketcan;
-use pumpbench_runtime::link::can::CanFrameRx;
-use pumpbench_runtime::link::can::CanFrameTx;
-use pumpbench_runtime::link::can::CanSpec;
-use pumpbench_runtime::link::LinkErrorKind;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
+use pumpbench_runtime::link::{
+    can::{open_can, open_socketcan, CanFrameRx, CanFrameTx, CanSpec},
+    LinkErrorKind, MsgRx, MsgTx,
+};
 use tokio::time::timeout;
 
 const LIMIT: Duration = Duration::from_secs(20);
@@ -264,11 +259,9 @@ async fn a_missing_interface_is_an_error() {
 #[tokio::test]
 #[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn simulated_unit_serves_a_host_over_socketcan() {
-    use pumpbench_model::pump::Preset;
-    use pumpbench_model::pump::Pump;
+    use pumpbench_model::pump::{Preset, Pump};
     use pumpbench_runtime::unit_task::run_unit;
-    use pumpbench_unit::SimUnit;
-    use pumpbench_unit::UnitSettings;
+    use pumpbench_unit::{SimUnit, UnitSettings};
     use tokio_util::sync::CancellationToken;
     if vcan().is_none() {
         return;
@@ -380,33 +373,26 @@ async fn simulated_unit_serves_a_host_over_socketcan() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "needs SocketCAN vcan interfaces: run .ci/can-vm-tests.sh (a VM with vcan0..vcan3)"]
 async fn a_session_resumes_after_the_interface_was_down() {
-    use pumpbench_host_core::core::CoreConfig;
-    use pumpbench_host_core::core::HostCore;
-    use pumpbench_host_core::core::QavMode;
-    use pumpbench_host_core::events::EventBus;
-    use pumpbench_host_core::sequencer::ReconnectPolicy;
-    use pumpbench_host_core::sequencer::SequencerConfig;
-    use pumpbench_host_core::sequencer::SessionEnd;
-    use pumpbench_host_core::signal::calib::CalibratorSettings;
+    use pumpbench_host_core::{
+        core::{CoreConfig, HostCore, QavMode},
+        events::EventBus,
+        sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
+        signal::calib::CalibratorSettings,
+    };
 
-    use pumpbench_host_core::table::line_states;
-    use pumpbench_host_core::table::unit_table;
-    use pumpbench_model::constants::M3_PER_UL;
-    use pumpbench_model::pump::Drive;
+    use pumpbench_host_core::table::{line_states, unit_table};
+    use pumpbench_model::{constants::M3_PER_UL, pump::Drive};
 
-    use pumpbench_model::pump::Preset;
-    use pumpbench_model::pump::Pump;
-    use pumpbench_model::sequence::Sequence;
-    use pumpbench_record::recording::RecorderSubscriber;
-    use pumpbench_record::Recorder;
-    use pumpbench_record::RecorderOptions;
-    use pumpbench_record::RunMetadata;
-    use pumpbench_runtime::session::run_session;
-    use pumpbench_runtime::session::Reopen;
-    use pumpbench_runtime::session::SessionConfig;
-    use pumpbench_runtime::unit_task::run_unit;
-    use pumpbench_unit::SimUnit;
-    use pumpbench_unit::UnitSettings;
+    use pumpbench_model::{
+        pump::{Preset, Pump},
+        sequence::Sequence,
+    };
+    use pumpbench_record::{recording::RecorderSubscriber, Recorder, RecorderOptions, RunMetadata};
+    use pumpbench_runtime::{
+        session::{run_session, Reopen, SessionConfig},
+        unit_task::run_unit,
+    };
+    use pumpbench_unit::{SimUnit, UnitSettings};
     use std::sync::Arc;
     use tokio_util::sync::CancellationToken;
     if vcan().is_none() {

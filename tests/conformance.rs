@@ -3,14 +3,9 @@
 //! that names it while the checks it has nothing to do with still pass.
 
 use firmware_protocol::{HostMsg, UnitMsg};
-use pumpbench_conformance::run_suite;
-use pumpbench_conformance::Report;
-use pumpbench_conformance::Verdict;
-use pumpbench_runtime::link::split_stream;
-use pumpbench_runtime::unit_task::serve_stream;
-use pumpbench_unit::Deviation;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
+use pumpbench_conformance::{run_suite, Report, Verdict};
+use pumpbench_runtime::{link::split_stream, unit_task::serve_stream};
+use pumpbench_unit::{Deviation, SimUnit, UnitSettings};
 use tokio_util::sync::CancellationToken;
 
 /// Runs the suite against a simulated unit with `deviations`, over a byte pipe carrying

@@ -10,27 +10,23 @@
 use firmware_protocol::{
     ChannelMask, HostMsg, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench_analysis::fit::objective;
-use pumpbench_analysis::fit::series::prepare;
-use pumpbench_analysis::fit::series::replay_series;
-use pumpbench_analysis::fit::series::replay_summary;
-use pumpbench_analysis::fit::simulated::sim_core_config;
-use pumpbench_analysis::fit::simulated::simulate_recording;
-use pumpbench_analysis::fit::simulated::SimSpec;
-use pumpbench_analysis::fit::FitParam;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::table::line_states;
-use pumpbench_host_core::table::unit_table;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_record::inputs::load_inputs;
-use pumpbench_record::inputs::CoreInput;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
+use pumpbench_analysis::fit::{
+    objective,
+    series::{prepare, replay_series, replay_summary},
+    simulated::{sim_core_config, simulate_recording, SimSpec},
+    FitParam,
+};
+use pumpbench_host_core::{
+    core::{CoreConfig, QavMode},
+    table::{line_states, unit_table},
+};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, Preset, Pump},
+    sequence::Sequence,
+};
+use pumpbench_record::inputs::{load_inputs, CoreInput};
+use pumpbench_unit::{SimUnit, UnitSettings};
 use std::path::Path;
 
 /// Relative agreement asked of the objective and of every model sample.

@@ -5,15 +5,12 @@
 //! truth in at least 90 % of the cases over 20 seeds (the slow test, run in CI by
 //! tools/ci_analysis.sh with --ignored).
 
-use pumpbench_analysis::fit::fit;
-use pumpbench_analysis::fit::simulated::simulate_recording;
-use pumpbench_analysis::fit::simulated::SimSpec;
-use pumpbench_analysis::fit::FitParam;
-use pumpbench_analysis::fit::FitReport;
-use pumpbench_analysis::fit::Method;
-use pumpbench_analysis::fit::Settings;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
+use pumpbench_analysis::fit::{
+    fit,
+    simulated::{simulate_recording, SimSpec},
+    FitParam, FitReport, Method, Settings,
+};
+use pumpbench_model::pump::{Preset, Pump};
 use rand::{Rng, SeedableRng};
 
 const PARAMS: [FitParam; 3] = [

@@ -9,18 +9,14 @@ use firmware_protocol::{
     Capabilities, CommandKind, FirmwareVersion, FrameBuf, HostMsg, SampleBatch, SampleCounts,
     UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench_runtime::link::serial::open_serial;
-use pumpbench_runtime::link::serial::SerialRx;
-use pumpbench_runtime::link::serial::SerialSpec;
-use pumpbench_runtime::link::serial::SerialTx;
-use pumpbench_runtime::link::split_stream;
-use pumpbench_runtime::link::LinkErrorKind;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
-use pumpbench_runtime::link::StreamRx;
-use pumpbench_runtime::link::StreamTx;
-use tokio::io::{AsyncWriteExt, ReadHalf, WriteHalf};
-use tokio::time::timeout;
+use pumpbench_runtime::link::{
+    serial::{open_serial, SerialRx, SerialSpec, SerialTx},
+    split_stream, LinkErrorKind, MsgRx, MsgTx, StreamRx, StreamTx,
+};
+use tokio::{
+    io::{AsyncWriteExt, ReadHalf, WriteHalf},
+    time::timeout,
+};
 use tokio_serial::{SerialPort, SerialStream};
 
 const LIMIT: Duration = Duration::from_secs(5);

@@ -5,24 +5,25 @@
 
 use std::time::Duration;
 
-use firmware_protocol::can::{encode_unit, CanFrame, CanId, Reassembler};
 use firmware_protocol::{
+    can::{encode_unit, CanFrame, CanId, Reassembler},
     ChannelMask, HostMsg, LineState, LineStates, SampleBatch, SampleCounts, UnitConfig, UnitMicros,
     UnitMsg,
 };
 use proptest::prelude::*;
-use pumpbench_runtime::link::can::open_can;
-use pumpbench_runtime::link::can::slcan::encode_line;
-use pumpbench_runtime::link::can::slcan::parse_line;
-use pumpbench_runtime::link::can::slcan::SlcanEvent;
-use pumpbench_runtime::link::can::slcan::SlcanParser;
-use pumpbench_runtime::link::can::CanSpec;
-use pumpbench_runtime::link::LinkErrorKind;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::sync::mpsc;
-use tokio::time::timeout;
+use pumpbench_runtime::link::{
+    can::{
+        open_can,
+        slcan::{encode_line, parse_line, SlcanEvent, SlcanParser},
+        CanSpec,
+    },
+    LinkErrorKind, MsgRx, MsgTx,
+};
+use tokio::{
+    io::{AsyncReadExt, AsyncWriteExt},
+    sync::mpsc,
+    time::timeout,
+};
 use tokio_serial::{SerialPort, SerialStream};
 
 const LIMIT: Duration = Duration::from_secs(5);

@@ -2,33 +2,29 @@
 //! (`--can slcan:PORT`), the test plays the adapter with the unit on its bus. Hello,
 //! configure, start, sample batches and step events on the schedule, stop.
 
-use firmware_protocol::can::CanFrame;
-use firmware_protocol::{ChannelMask, CommandKind, HostMsg, StartTime, UnitConfig, UnitMsg};
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_runtime::link::can::open_can;
-use pumpbench_runtime::link::can::slcan::encode_line;
-use pumpbench_runtime::link::can::slcan::SlcanEvent;
-use pumpbench_runtime::link::can::slcan::SlcanRx;
-use pumpbench_runtime::link::can::CanFrameRx;
-use pumpbench_runtime::link::can::CanFrameTx;
-use pumpbench_runtime::link::can::CanMsgRx;
-use pumpbench_runtime::link::can::CanMsgTx;
-use pumpbench_runtime::link::can::CanRxStats;
-use pumpbench_runtime::link::can::CanSpec;
-use pumpbench_runtime::link::serial::SerialSpec;
-use pumpbench_runtime::link::LinkError;
-use pumpbench_runtime::link::LinkErrorKind;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
-use pumpbench_runtime::unit_task::run_unit;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
-use std::sync::Arc;
-use std::time::Duration;
-use tokio::io::{AsyncWriteExt, ReadHalf, WriteHalf};
-use tokio::sync::Mutex;
-use tokio::time::timeout;
+use firmware_protocol::{
+    can::CanFrame, ChannelMask, CommandKind, HostMsg, StartTime, UnitConfig, UnitMsg,
+};
+use pumpbench_model::pump::{Preset, Pump};
+use pumpbench_runtime::{
+    link::{
+        can::{
+            open_can,
+            slcan::{encode_line, SlcanEvent, SlcanRx},
+            CanFrameRx, CanFrameTx, CanMsgRx, CanMsgTx, CanRxStats, CanSpec,
+        },
+        serial::SerialSpec,
+        LinkError, LinkErrorKind, MsgRx, MsgTx,
+    },
+    unit_task::run_unit,
+};
+use pumpbench_unit::{SimUnit, UnitSettings};
+use std::{sync::Arc, time::Duration};
+use tokio::{
+    io::{AsyncWriteExt, ReadHalf, WriteHalf},
+    sync::Mutex,
+    time::timeout,
+};
 use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
 

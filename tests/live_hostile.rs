@@ -9,14 +9,15 @@
 
 use futures_util::StreamExt;
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
-use std::time::Duration;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-use tokio_tungstenite::tungstenite::Message;
+use std::{
+    io::{BufRead, BufReader, Read, Write},
+    net::TcpStream,
+    path::PathBuf,
+    process::{Child, Command, Stdio},
+    sync::mpsc,
+    time::Duration,
+};
+use tokio_tungstenite::tungstenite::{client::IntoClientRequest, Message};
 
 /// Guards every wait so that a broken server fails the test instead of hanging it.
 const PATIENCE: Duration = Duration::from_secs(60);

@@ -4,21 +4,15 @@ mod support {
     pub mod fd_plate;
 }
 
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::membrane::MembraneModel;
-use pumpbench_model::modes::modes;
-use pumpbench_model::modes::LoadCoefficient;
-use pumpbench_model::pneumatics::edge_up_s;
-use pumpbench_model::pneumatics::Line;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::FlowArea;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sequence::C;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::SimSettings;
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    membrane::MembraneModel,
+    modes::{modes, LoadCoefficient},
+    pneumatics::{edge_up_s, Line},
+    pump::{Drive, FlowArea, ModelOptions, Preset, Pump},
+    sequence::{Sequence, C},
+    sim::{simulate, SimSettings},
+};
 use std::f64::consts::PI;
 use support::fd_plate::{simulate_extrapolated, PlateParams};
 

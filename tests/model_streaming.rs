@@ -1,14 +1,11 @@
 //! The streaming simulation (what `model --json` and `--csv` use without `--plot`) gives
 //! the same samples and summary as the stored one, without keeping the samples.
 
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::simulate_streaming;
-use pumpbench_model::sim::SimSettings;
+use pumpbench_model::{
+    pump::{Drive, ModelOptions, Preset, Pump},
+    sequence::Sequence,
+    sim::{simulate, simulate_streaming, SimSettings},
+};
 
 #[test]
 fn streamed_samples_and_figures_equal_the_stored_ones() {

@@ -4,9 +4,11 @@
 //! ignored `record_kill_child` test, which records until it is killed.
 #![allow(clippy::disallowed_methods)] // waits on and measures the wall clock; unbounded test pipes
 
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::{
+    path::PathBuf,
+    process::{Command, Stdio},
+    time::{Duration, Instant},
+};
 
 use pumpbench_record::*;
 

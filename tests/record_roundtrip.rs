@@ -2,9 +2,11 @@
 //! metadata, Drop finishes the file, counted drops, up-front path checks,
 //! time-based flushing.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+    time::Duration,
+};
 
 use firmware_protocol::{FaultCode, LineState, LineStates, RunState};
 use pumpbench_record::*;

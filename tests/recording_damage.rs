@@ -10,14 +10,14 @@ mod support {
 
 use proptest::prelude::*;
 use pumpbench_analysis::replay::replay_file;
-use pumpbench_record::salvage::salvage_bytes;
-use pumpbench_record::salvage::salvage_file;
-use pumpbench_record::salvage::ReadLimits;
-use pumpbench_record::Recording;
+use pumpbench_record::{
+    salvage::{salvage_bytes, salvage_file, ReadLimits},
+    Recording,
+};
 use std::collections::BTreeSet;
-use support::harness::bin;
-use support::recordings::{
-    chunk_times, chunks, committed, records, rewrite, scratch, start_unix_ns,
+use support::{
+    harness::bin,
+    recordings::{chunk_times, chunks, committed, records, rewrite, scratch, start_unix_ns},
 };
 
 const SOURCE: &str = "pump1-30kpa-3hz.mcap";

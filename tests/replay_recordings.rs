@@ -3,13 +3,12 @@
 //! within the noise.
 
 use pumpbench_analysis::replay::replay_file;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::SimSettings;
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, ModelOptions, Pump},
+    sequence::Sequence,
+    sim::{simulate, SimSettings},
+};
 use pumpbench_record::Recording;
 use std::path::PathBuf;
 

@@ -7,11 +7,11 @@ mod harness;
 
 use harness::bin;
 use pumpbench_host_core::topics::FoxgloveLog;
-use pumpbench_record::RecordedMessage;
-use pumpbench_record::Recording;
-use pumpbench_record::RECORDING_FORMAT;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use pumpbench_record::{RecordedMessage, Recording, RECORDING_FORMAT};
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+};
 
 fn temp(name: &str) -> PathBuf {
     harness::temp_in("stream", name)

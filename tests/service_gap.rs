@@ -8,24 +8,18 @@ use firmware_protocol::{
     ChannelMask, HostMsg, RunState, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
 use pumpbench_bench::balance::WATER_DENSITY_20C_KG_M3;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::core::Summary;
-use pumpbench_host_core::events::At;
-use pumpbench_host_core::events::EventSink;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::table::line_states;
-use pumpbench_host_core::table::unit_table;
-use pumpbench_host_core::topics::CycleQav;
-use pumpbench_host_core::topics::LinkGap;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
+use pumpbench_host_core::{
+    core::{CoreConfig, HostCore, QavMode, Summary},
+    events::{At, EventSink, RunEvent},
+    table::{line_states, unit_table},
+    topics::{CycleQav, LinkGap},
+};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, Preset, Pump},
+    sequence::Sequence,
+};
+use pumpbench_unit::{SimUnit, UnitSettings};
 
 const P0_PA: f64 = 30e3;
 const FREQ_HZ: f64 = 5.0;

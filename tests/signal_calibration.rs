@@ -1,11 +1,9 @@
 //! The streaming calibrator: exact means over whole cycles, the uncalibrated phase,
 //! late cycle starts, gaps, and the integration order.
 
-use pumpbench_host_core::signal::Calibrator;
-use pumpbench_host_core::signal::CalibratorSettings;
-use pumpbench_host_core::signal::CycleStats;
-use pumpbench_host_core::signal::SignalError;
-use pumpbench_host_core::signal::Uncalibrated;
+use pumpbench_host_core::signal::{
+    Calibrator, CalibratorSettings, CycleStats, SignalError, Uncalibrated,
+};
 use std::f64::consts::PI;
 
 /// Relative tolerance of the "exact" checks (rounding only).

@@ -3,19 +3,12 @@
 
 use firmware_protocol::{ChannelMask, SampleBatch, SampleCounts, UnitMicros};
 use proptest::prelude::*;
-use pumpbench_bench::sensor::Adc;
-use pumpbench_bench::sensor::PressureSensor;
-use pumpbench_bench::sensor::CHANNELS;
-use pumpbench_bench::sensor::CH_LINES;
-use pumpbench_bench::sensor::CH_SENSOR_A;
-use pumpbench_bench::sensor::CH_SENSOR_B;
-use pumpbench_bench::sensor::PA_PER_PSI;
-use pumpbench_host_core::signal::ChannelLayout;
-use pumpbench_host_core::signal::SensorChain;
-use pumpbench_host_core::signal::SensorChainSettings;
-use pumpbench_host_core::signal::SignalError;
-use pumpbench_host_core::signal::ZeroReading;
-use pumpbench_host_core::signal::ZeroSettings;
+use pumpbench_bench::sensor::{
+    Adc, PressureSensor, CHANNELS, CH_LINES, CH_SENSOR_A, CH_SENSOR_B, PA_PER_PSI,
+};
+use pumpbench_host_core::signal::{
+    ChannelLayout, SensorChain, SensorChainSettings, SignalError, ZeroReading, ZeroSettings,
+};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 

@@ -12,17 +12,11 @@ use firmware_protocol::{
     ChannelMask, CommandKind, FaultCode, HostMsg, LineState, LineStates, RunState, SampleBatch,
     StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench_runtime::link::memory_link;
-use pumpbench_runtime::link::split_stream;
-use pumpbench_runtime::link::LinkErrorKind;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
-use pumpbench_runtime::unit_task::faulty_unit_tx;
-use pumpbench_runtime::unit_task::run_unit;
-use pumpbench_runtime::unit_task::UnitOutcome;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
-use pumpbench_unit::Unplug;
+use pumpbench_runtime::{
+    link::{memory_link, split_stream, LinkErrorKind, MsgRx, MsgTx},
+    unit_task::{faulty_unit_tx, run_unit, UnitOutcome},
+};
+use pumpbench_unit::{SimUnit, UnitSettings, Unplug};
 use tokio::time::{timeout, Instant};
 use tokio_util::sync::CancellationToken;
 

@@ -11,17 +11,18 @@
 //! recordings in memory. Its own process (an integration test binary) makes the peak
 //! resident memory (VmHWM) its own.
 
-use std::collections::BTreeMap;
-use std::io::BufWriter;
-use std::path::PathBuf;
+use std::{collections::BTreeMap, io::BufWriter, path::PathBuf};
 
-use mcap::records::{MessageHeader, Metadata};
-use mcap::{WriteOptions, Writer};
+use mcap::{
+    records::{MessageHeader, Metadata},
+    WriteOptions, Writer,
+};
 use pumpbench_analysis::fit::simulated::sim_core_config;
-use pumpbench_model::pump::{Drive, Preset, Pump};
-use pumpbench_model::sequence::Sequence;
-use pumpbench_record::salvage::ReadLimits;
-use pumpbench_record::stream::RunStream;
+use pumpbench_model::{
+    pump::{Drive, Preset, Pump},
+    sequence::Sequence,
+};
+use pumpbench_record::{salvage::ReadLimits, stream::RunStream};
 
 /// The reader's former per-file budget of message payloads, bytes.
 const OLD_PAYLOAD_BUDGET: u64 = 2 << 30;

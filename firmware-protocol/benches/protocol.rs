@@ -4,9 +4,10 @@
 //! `cargo bench -p firmware-protocol --bench protocol`
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
-use firmware_protocol::can::{encode_unit, Reassembler};
-use firmware_protocol::capacity;
-use firmware_protocol::*;
+use firmware_protocol::{
+    can::{encode_unit, Reassembler},
+    capacity, *,
+};
 
 const CHANNELS: u8 = 5;
 

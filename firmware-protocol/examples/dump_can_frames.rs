@@ -9,10 +9,10 @@
 mod common;
 
 use common::can_expect::{expected_host, expected_unit, ExpectedFrame};
-use firmware_protocol::can::{
-    encode_host, encode_unit, CanFrame, FAULT_CODES, NACK_REASONS, RUN_STATES,
+use firmware_protocol::{
+    can::{encode_host, encode_unit, CanFrame, FAULT_CODES, NACK_REASONS, RUN_STATES},
+    CommandKind, UnitMicros, UnitMsg,
 };
-use firmware_protocol::{CommandKind, UnitMicros, UnitMsg};
 
 fn emit(frames: &[CanFrame], expected: Vec<ExpectedFrame>) {
     assert_eq!(frames.len(), expected.len());

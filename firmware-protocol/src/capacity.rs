@@ -6,8 +6,7 @@
 //! are upper bounds. CAN figures use the worst-case classic-frame length
 //! [`CAN_WORST_CASE_BITS_PER_FRAME`].
 
-use crate::can::can_frames_per_batch;
-use crate::serial::framing_overhead;
+use crate::{can::can_frames_per_batch, serial::framing_overhead};
 
 /// Worst-case postcard size of a `UnitMsg::SampleBatch` header: variant tag
 /// (1) + `t_first_us` (10) + `sample_period_us` (5) + `sequence` (5) +

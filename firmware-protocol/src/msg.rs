@@ -8,8 +8,10 @@
 
 use core::fmt;
 
-use serde::de::{self, SeqAccess, Visitor};
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use serde::{
+    de::{self, SeqAccess, Visitor},
+    Deserialize, Deserializer, Serialize, Serializer,
+};
 
 /// Number of pneumatic lines (V1, C, V2).
 pub const LINE_COUNT: usize = 3;

@@ -16,8 +16,7 @@
 
 use core::marker::PhantomData;
 
-use serde::de::DeserializeOwned;
-use serde::Serialize;
+use serde::{de::DeserializeOwned, Serialize};
 
 /// Length of the CRC trailer inside a frame, bytes.
 pub const CRC_LEN: usize = 4;

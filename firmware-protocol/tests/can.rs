@@ -3,10 +3,11 @@
 
 mod common;
 
-use common::can_expect::{expected_host, expected_unit, ExpectedFrame};
-use common::*;
-use firmware_protocol::can::*;
-use firmware_protocol::*;
+use common::{
+    can_expect::{expected_host, expected_unit, ExpectedFrame},
+    *,
+};
+use firmware_protocol::{can::*, *};
 use proptest::prelude::*;
 
 fn can_safe_micros() -> impl Strategy<Value = UnitMicros> {

@@ -4,8 +4,10 @@
 mod common;
 
 use common::*;
-use firmware_protocol::serial::{framing_overhead, MAX_ENCODED_BODY_SIZE};
-use firmware_protocol::*;
+use firmware_protocol::{
+    serial::{framing_overhead, MAX_ENCODED_BODY_SIZE},
+    *,
+};
 use proptest::prelude::*;
 
 fn frame_of<M: serde::Serialize>(msg: &M) -> Vec<u8> {

@@ -2,9 +2,10 @@
 //! the SampleBatch frame-size bound and the table quoting it, and COBS at an exact
 //! multiple of 254 bytes.
 
-use firmware_protocol::capacity::serial_batch_frame_bytes;
-use firmware_protocol::serial::decode_body;
-use firmware_protocol::{FrameBuf, SampleBatch, SampleCounts, UnitMicros, UnitMsg};
+use firmware_protocol::{
+    capacity::serial_batch_frame_bytes, serial::decode_body, FrameBuf, SampleBatch, SampleCounts,
+    UnitMicros, UnitMsg,
+};
 
 fn readme() -> String {
     std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md"))

@@ -3,8 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use std::io::Write;
-use std::path::PathBuf;
+use std::{io::Write, path::PathBuf};
 
 /// Arguments of `pumpbench completions`.
 #[derive(Debug, Args)]

@@ -5,8 +5,7 @@
 
 use anyhow::Context;
 
-use pumpbench_conformance::run_suite;
-use pumpbench_conformance::SPEC_SILENT_RULES;
+use pumpbench_conformance::{run_suite, SPEC_SILENT_RULES};
 use pumpbench_runtime::link::open_host_link;
 
 /// Arguments of `pumpbench conformance`.

@@ -4,17 +4,14 @@
 //! warning on `/log` while it runs. (A unit test of the binary while the run plan is built
 //! from the flags here.)
 
-use crate::cli::run::plan;
-use crate::cli::run::RunArgs;
+use crate::cli::run::{plan, RunArgs};
 use clap::Parser;
-use pumpbench_host_core::events::Collected;
-use pumpbench_host_core::events::Collector;
-use pumpbench_host_core::events::RunEvent;
+use pumpbench_host_core::events::{Collected, Collector, RunEvent};
 use pumpbench_record::Recording;
-use pumpbench_runtime::disk::DiskError;
-use pumpbench_runtime::disk::FreeSpaceSource;
-use pumpbench_runtime::plan::execute;
-use pumpbench_runtime::plan::PlanError;
+use pumpbench_runtime::{
+    disk::{DiskError, FreeSpaceSource},
+    plan::{execute, PlanError},
+};
 use std::path::PathBuf;
 use tokio_util::sync::CancellationToken;
 

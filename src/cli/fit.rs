@@ -5,15 +5,10 @@
 use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use pumpbench_analysis::fit::config::pump_from_toml;
-use pumpbench_analysis::fit::config::pump_toml;
-use pumpbench_analysis::fit::default_threads;
-use pumpbench_analysis::fit::fit_joint;
-use pumpbench_analysis::fit::fitted_pump;
-use pumpbench_analysis::fit::Dataset;
-use pumpbench_analysis::fit::FitParam;
-use pumpbench_analysis::fit::FitReport;
-use pumpbench_analysis::fit::Method;
+use pumpbench_analysis::fit::{
+    config::{pump_from_toml, pump_toml},
+    default_threads, fit_joint, fitted_pump, Dataset, FitParam, FitReport, Method,
+};
 use pumpbench_model::pump::Pump;
 use pumpbench_record::output::write_text;
 use std::path::{Path, PathBuf};

@@ -9,11 +9,11 @@ use pumpbench_analysis::import::{
     decode_text, import, parse_balance_log, read_capture, read_input, write_recording, Capture,
     ImportSpec, QavSource, ZeroSpec,
 };
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use std::collections::BTreeMap;
-use std::path::PathBuf;
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Preset, Pump},
+};
+use std::{collections::BTreeMap, path::PathBuf};
 
 /// Arguments of `pumpbench import`.
 #[derive(Debug, Args)]

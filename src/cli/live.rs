@@ -5,15 +5,13 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_host_core::events::Subscriber;
-use pumpbench_runtime::live::foxglove::FoxgloveServer;
-use pumpbench_runtime::live::foxglove::FoxgloveSubscriber;
-use pumpbench_runtime::live::guard::Guard;
-use pumpbench_runtime::live::new_token;
-use pumpbench_runtime::live::server::Control;
-use pumpbench_runtime::live::LiveOptions;
-use pumpbench_runtime::live::LiveServer;
-use pumpbench_runtime::live::NoteInbox;
-use pumpbench_runtime::live::ViewSettings;
+use pumpbench_runtime::live::{
+    foxglove::{FoxgloveServer, FoxgloveSubscriber},
+    guard::Guard,
+    new_token,
+    server::Control,
+    LiveOptions, LiveServer, NoteInbox, ViewSettings,
+};
 use std::net::SocketAddr;
 use tokio_util::sync::CancellationToken;
 

@@ -1,30 +1,25 @@
 //! `pumpbench model`: the paper's model at the design stage.
 
-use crate::cli::progress::{Mode, Progress};
-use crate::cli::usage::usage;
+use crate::cli::{
+    progress::{Mode, Progress},
+    usage::usage,
+};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::constants::PA_PER_KPA;
-use pumpbench_model::modes::LoadCoefficient;
-use pumpbench_model::pump::ConfigFile;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::FlowArea;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::simulate_streaming;
-use pumpbench_model::sim::PumpSample;
-use pumpbench_model::sim::SimResult;
-use pumpbench_model::sim::SimSettings;
-use pumpbench_model::summary::ModelSummary;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use pumpbench_model::{
+    constants::{M3_PER_UL, PA_PER_KPA},
+    modes::LoadCoefficient,
+    pump::{ConfigFile, Drive, FlowArea, ModelOptions, Preset, Pump},
+    sequence::Sequence,
+    sim::{simulate, simulate_streaming, PumpSample, SimResult, SimSettings},
+    summary::ModelSummary,
+};
+use std::{
+    io::Write,
+    path::{Path, PathBuf},
+};
 
-use crate::cli::run::HEADING_PUMP;
-use crate::cli::HEADING_OUTPUT;
+use crate::cli::{run::HEADING_PUMP, HEADING_OUTPUT};
 
 /// `model --help`'s heading of what is evaluated.
 const HEADING_EVAL: &str = "Evaluation";

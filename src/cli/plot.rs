@@ -5,11 +5,9 @@
 //! feature), so a machine needs at least one font installed (Debian: `fonts-dejavu-core`).
 
 use anyhow::{anyhow, bail, Context};
-use plotters::coord::Shift;
-use plotters::prelude::*;
+use plotters::{coord::Shift, prelude::*};
 use pumpbench_analysis::figures::runs;
-use std::ops::Range;
-use std::path::Path;
+use std::{ops::Range, path::Path};
 
 /// Size of the image in pixels (SVG user units for `.svg`).
 pub const PLOT_SIZE: (u32, u32) = (1200, 800);

@@ -8,11 +8,15 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use pumpbench_analysis::figures::{draw_cycle, draw_qav, QavCurve, QavPoint};
-use pumpbench_analysis::fit::config::pump_from_toml;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::{Drive, Pump};
-use pumpbench_model::sim::{simulate, SimSettings};
+use pumpbench_analysis::{
+    figures::{draw_cycle, draw_qav, QavCurve, QavPoint},
+    fit::config::pump_from_toml,
+};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, Pump},
+    sim::{simulate, SimSettings},
+};
 use std::path::PathBuf;
 
 /// Arguments of `pumpbench plot`.

@@ -7,8 +7,7 @@
 
 use anyhow::Context;
 
-use pumpbench_runtime::link::serial::list_ports;
-use pumpbench_runtime::link::serial::PortInfo;
+use pumpbench_runtime::link::serial::{list_ports, PortInfo};
 
 /// Arguments of `pumpbench ports`.
 #[derive(Debug, clap::Args)]

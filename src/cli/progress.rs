@@ -4,11 +4,15 @@
 //! nothing with `--quiet`. Results stay on stdout.
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::io::{IsTerminal, Write};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, RecvTimeoutError, SyncSender};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::{
+    io::{IsTerminal, Write},
+    sync::{
+        atomic::{AtomicU64, Ordering},
+        mpsc::{sync_channel, RecvTimeoutError, SyncSender},
+        Arc, Mutex,
+    },
+    time::Duration,
+};
 
 /// Plain progress lines (stderr not a terminal): one every this many seconds.
 pub const PLAIN_EVERY_S: u64 = 5;

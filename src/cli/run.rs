@@ -6,50 +6,43 @@
 //! the --balance), 130 interrupted by SIGINT, 143 by SIGTERM or SIGHUP (the file is
 //! finished first).
 
-use crate::cli::model::build_config;
-use crate::cli::model::PumpArgs;
-use crate::cli::status::StatusLine;
-use crate::cli::usage::usage;
-use crate::cli::usage::{EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, EXIT_TERMINATED};
+use crate::cli::{
+    model::{build_config, PumpArgs},
+    status::StatusLine,
+    usage::{usage, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, EXIT_TERMINATED},
+};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
 use pumpbench_bench::sensor::CHANNELS;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::core::Summary;
-use pumpbench_host_core::events::Collected;
-use pumpbench_host_core::events::Collector;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::sequencer::ReconnectPolicy;
-use pumpbench_host_core::sequencer::SequencerConfig;
-use pumpbench_host_core::sequencer::SessionEnd;
-use pumpbench_host_core::signal::calib::CalibratorSettings;
-use pumpbench_host_core::signal::chain::SensorChainSettings;
-use pumpbench_host_core::table::line_states;
-use pumpbench_host_core::table::unit_table;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::ConfigFile;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_record::recording::unix_ns_from_rfc3339;
-use pumpbench_record::RecorderOptions;
-use pumpbench_record::RunMetadata;
-use pumpbench_runtime::balances::SimBalance;
-use pumpbench_runtime::link::can::CanSpec;
-use pumpbench_runtime::link::serial::SerialSpec;
-use pumpbench_runtime::link::serial::DEFAULT_BAUD as SERIAL_DEFAULT_BAUD;
-use pumpbench_runtime::link::LinkSpec;
-use pumpbench_runtime::plan::execute;
-use pumpbench_runtime::plan::BalancePlan;
-use pumpbench_runtime::plan::ClockKind;
-use pumpbench_runtime::plan::RunPlan;
+use pumpbench_host_core::{
+    core::{CoreConfig, QavMode, Summary},
+    events::{Collected, Collector, RunEvent, Subscriber},
+    sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
+    signal::{calib::CalibratorSettings, chain::SensorChainSettings},
+    table::{line_states, unit_table},
+};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{ConfigFile, Preset, Pump},
+    sequence::Sequence,
+};
+use pumpbench_record::{recording::unix_ns_from_rfc3339, RecorderOptions, RunMetadata};
+use pumpbench_runtime::{
+    balances::SimBalance,
+    link::{
+        can::CanSpec,
+        serial::{SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD},
+        LinkSpec,
+    },
+    plan::{execute, BalancePlan, ClockKind, RunPlan},
+};
 use pumpbench_unit::UnitSettings;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+    time::Duration,
+};
 use tokio_util::sync::CancellationToken;
 
 /// `run --help`'s headings.
@@ -356,8 +349,7 @@ fn parse_meta(items: &[String]) -> Result<BTreeMap<String, String>> {
 /// and the line transducers ratiometric at that supply (firmware-protocol/README.md,
 /// "ADC transfer").
 fn sensor_chain(bits: u32, vref_v: f64) -> SensorChainSettings {
-    use pumpbench_bench::sensor::Adc;
-    use pumpbench_bench::sensor::PressureSensor;
+    use pumpbench_bench::sensor::{Adc, PressureSensor};
     SensorChainSettings {
         adc: Adc { bits, vref_v },
         sensor_a: PressureSensor::honeywell_40pc001b(vref_v),

@@ -3,9 +3,7 @@
 
 use clap::Args;
 use pumpbench_record::split::SplitPolicy;
-use pumpbench_runtime::disk::estimate_bytes_per_s;
-use pumpbench_runtime::disk::DiskPlan;
-use pumpbench_runtime::disk::FreeSpaceSource;
+use pumpbench_runtime::disk::{estimate_bytes_per_s, DiskPlan, FreeSpaceSource};
 use std::time::Duration;
 
 /// Split recordings.

@@ -8,8 +8,7 @@
 //! `--can IFACE` serves on SocketCAN (`can0`, `vcan0`) or an slcan adapter
 //! (`slcan:PORT[@BAUD]`).
 
-use std::io::Write;
-use std::time::Duration;
+use std::{io::Write, time::Duration};
 
 use anyhow::{bail, Context};
 use firmware_protocol::{HostMsg, UnitMicros, UnitMsg};
@@ -17,17 +16,12 @@ use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
 
 use pumpbench_bench::sensor::CHANNELS;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_runtime::link::can::open_can;
-use pumpbench_runtime::link::can::CanSpec;
-use pumpbench_runtime::unit_task::run_unit;
-use pumpbench_runtime::unit_task::serve_stream;
-use pumpbench_runtime::unit_task::UnitOutcome;
-use pumpbench_unit::Deviation;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
-use pumpbench_unit::Unplug;
+use pumpbench_model::pump::{Preset, Pump};
+use pumpbench_runtime::{
+    link::can::{open_can, CanSpec},
+    unit_task::{run_unit, serve_stream, UnitOutcome},
+};
+use pumpbench_unit::{Deviation, SimUnit, UnitSettings, Unplug};
 
 /// Arguments of `pumpbench sim-unit`.
 #[derive(Debug, Clone, clap::Args)]

@@ -7,14 +7,14 @@
 //! 5 s instead. Log lines at warning and above are always printed; info lines unless
 //! `--quiet`, which also hides the status line.
 
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::Phase;
-use pumpbench_host_core::events::Progress;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::Nanos;
-use std::io::{IsTerminal, Write};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use pumpbench_host_core::{
+    events::{LogLevel, Phase, Progress, RunEvent, Subscriber},
+    Nanos,
+};
+use std::{
+    io::{IsTerminal, Write},
+    sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError},
+};
 
 /// Width of the status line.
 const COLUMNS: usize = 80;

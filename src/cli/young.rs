@@ -2,8 +2,7 @@
 //! the computation is [`pumpbench_analysis::young`], this file reads the flags and prints.
 
 use anyhow::{bail, Context};
-use pumpbench_analysis::young::fit_young;
-use pumpbench_analysis::young::parse_table;
+use pumpbench_analysis::young::{fit_young, parse_table};
 use serde::Serialize;
 use std::path::PathBuf;
 

@@ -1,8 +1,10 @@
 //! Exit codes that mean one thing (issue 22): 2 for every refusal of the command line
 //! before anything is opened, in every command; 1 for a failure during the work.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::{
+    path::{Path, PathBuf},
+    process::{Command, Stdio},
+};
 
 use crate::harness::bin;
 

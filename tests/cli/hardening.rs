@@ -3,8 +3,10 @@
 //! anything is opened or written; results written to a full standard output are an
 //! error, not a panic; outputs never destroy data.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::{
+    path::{Path, PathBuf},
+    process::{Command, Stdio},
+};
 
 use crate::harness::bin;
 

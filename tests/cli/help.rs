@@ -4,8 +4,10 @@
 //! command does not take; shell completions and man pages are generated from the same
 //! definition.
 
-use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
+use std::{
+    collections::{BTreeMap, BTreeSet},
+    path::Path,
+};
 
 use crate::harness::bin;
 

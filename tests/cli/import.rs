@@ -2,12 +2,12 @@
 //! Tektronix MSO/DPO CSV layout (and as plain CSV): the step phase is found from the data
 //! (ΔP, or the C line pressure), and `fit` on the imported recording recovers the truth.
 
-use pumpbench_analysis::fit::simulated::simulate_recording;
-use pumpbench_analysis::fit::simulated::SimSpec;
-use pumpbench_analysis::import::tektronix_csv;
+use pumpbench_analysis::{
+    fit::simulated::{simulate_recording, SimSpec},
+    import::tektronix_csv,
+};
 use pumpbench_bench::sensor::Adc;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
+use pumpbench_model::pump::{Preset, Pump};
 use pumpbench_record::inputs::CoreInput;
 use std::path::{Path, PathBuf};
 

@@ -6,11 +6,13 @@
 
 use pumpbench_host_core::topics::LinkGap;
 use pumpbench_record::Recording;
-use std::io::{BufRead, BufReader, Read};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::{
+    io::{BufRead, BufReader, Read},
+    path::{Path, PathBuf},
+    process::{Child, Command, Stdio},
+    sync::{Arc, Mutex},
+    time::{Duration, Instant},
+};
 
 /// The two tests run one after the other: a pseudo-terminal number freed by one test's
 /// unit may be reused by the other's, and a stale link would then reach the wrong unit.

@@ -3,12 +3,11 @@
 //! is complete on its own (its metadata repeated, the same time base); `replay` and
 //! `export` take the parts as one run.
 
-use pumpbench_record::Recording;
-use pumpbench_record::METADATA_RECORDER;
-use pumpbench_record::METADATA_RUN_CONFIG;
-use pumpbench_record::METADATA_SPLIT;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use pumpbench_record::{Recording, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT};
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+};
 
 use crate::harness::bin;
 

@@ -2,14 +2,12 @@
 //! virtual-clock run agrees with the run's summary, `replay` recomputes it, `plot --trend`
 //! draws it (PNG and SVG), and a sensor drift shows as a slope of the residual.
 
-use pumpbench_analysis::fit::simulated::simulate_recording;
-use pumpbench_analysis::fit::simulated::SimSpec;
-use pumpbench_analysis::trend::replay_cycles;
-use pumpbench_analysis::trend::residual_slope_ul_s_per_s;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_record::CycleQav;
-use pumpbench_record::Recording;
+use pumpbench_analysis::{
+    fit::simulated::{simulate_recording, SimSpec},
+    trend::{replay_cycles, residual_slope_ul_s_per_s},
+};
+use pumpbench_model::pump::{Preset, Pump};
+use pumpbench_record::{CycleQav, Recording};
 use std::path::{Path, PathBuf};
 
 use crate::harness::bin;

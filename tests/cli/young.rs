@@ -1,8 +1,7 @@
 //! End-to-end tests of `pumpbench young` through the real binary.
 
 use crate::harness::bin;
-use std::path::PathBuf;
-use std::process::Output;
+use std::{path::PathBuf, process::Output};
 
 /// A fresh directory under the system temp dir, unique to this test and process.
 fn temp_dir(tag: &str) -> PathBuf {

@@ -2,8 +2,10 @@
 //! test area, the committed recordings, and the paper's six-step table.
 #![allow(dead_code)] // each test binary uses the part it needs
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::{
+    path::{Path, PathBuf},
+    process::Command,
+};
 
 /// The `pumpbench` binary under test.
 pub fn bin() -> Command {

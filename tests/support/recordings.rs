@@ -2,8 +2,10 @@
 //! of a recording with its metadata and messages edited.
 
 use pumpbench_record::Recording;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+};
 
 /// A committed recording.
 pub fn committed(name: &str) -> PathBuf {

@@ -9,12 +9,9 @@
 //! the MCAP log time. With several topics, the first column is `topic` and the others are
 //! the union of the topics' columns (empty where a topic has no such column).
 
-use pumpbench_record::salvage::ReadLimits;
-use pumpbench_record::stream::RunStream;
-use pumpbench_record::{ReadError, Topic};
+use pumpbench_record::{salvage::ReadLimits, stream::RunStream, ReadError, Topic};
 use serde_json::Value;
-use std::io::Write;
-use std::path::Path;
+use std::{io::Write, path::Path};
 
 /// The columns of a known topic: (CSV header, JSON pointer into the message).
 fn known_columns(topic: &str) -> Option<Vec<(&'static str, &'static str)>> {

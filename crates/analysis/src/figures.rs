@@ -12,16 +12,15 @@
 //! the data. Files are written under a temporary name and renamed into place.
 
 use crate::fit::series::{cycle_period_s, Collector};
-use plotters::coord::Shift;
-use plotters::prelude::*;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::CoreError;
-use pumpbench_host_core::core::HostCore;
+use plotters::{coord::Shift, prelude::*};
+use pumpbench_host_core::core::{CoreConfig, CoreError, HostCore};
 use pumpbench_model::pump::Pump;
 
 use pumpbench_record::inputs::CoreInput;
-use std::ops::Range;
-use std::path::{Path, PathBuf};
+use std::{
+    ops::Range,
+    path::{Path, PathBuf},
+};
 
 /// Image size, pixels (SVG user units).
 pub const FIGURE_SIZE: (u32, u32) = (1400, 1000);

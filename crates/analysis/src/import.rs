@@ -11,34 +11,26 @@
 //! uncertainty is the spread of the same estimate made cycle by cycle, ÷ √cycles.
 
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
-use pumpbench_bench::sensor::CH_LINES;
-use pumpbench_bench::sensor::CH_SENSOR_A;
-use pumpbench_bench::sensor::CH_SENSOR_B;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::CoreError;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::events::EventBus;
-use pumpbench_host_core::signal::chain::SensorChainSettings;
-use pumpbench_host_core::table::line_states;
-use pumpbench_host_core::topics::BalanceReading;
-use pumpbench_host_core::Nanos;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::ParamError;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::SimSettings;
-use pumpbench_record::inputs::feed;
-use pumpbench_record::inputs::CoreInput;
-use pumpbench_record::recording::RecorderSubscriber;
-use pumpbench_record::RecordError;
-use pumpbench_record::Recorder;
-use pumpbench_record::RecorderOptions;
-use pumpbench_record::RunMetadata;
-use std::collections::BTreeMap;
-use std::path::Path;
+use pumpbench_bench::sensor::{CH_LINES, CH_SENSOR_A, CH_SENSOR_B};
+use pumpbench_host_core::{
+    core::{CoreConfig, CoreError, HostCore, QavMode},
+    events::EventBus,
+    signal::chain::SensorChainSettings,
+    table::line_states,
+    topics::BalanceReading,
+    Nanos,
+};
+use pumpbench_model::{
+    pump::{Drive, ModelOptions, ParamError, Pump},
+    sequence::Sequence,
+    sim::{simulate, SimSettings},
+};
+use pumpbench_record::{
+    inputs::{feed, CoreInput},
+    recording::RecorderSubscriber,
+    RecordError, Recorder, RecorderOptions, RunMetadata,
+};
+use std::{collections::BTreeMap, path::Path};
 
 /// Samples per imported batch.
 pub const BATCH_SAMPLES: usize = 40;

@@ -1,16 +1,22 @@
 //! Replay-and-compare: a recording's inputs fed through the host core again, the recomputed
 //! measured flow, model flow and ΔP compared with what the recording holds, and optionally
 //! the recomputed stream written to a new recording (`pumpbench replay`).
-use pumpbench_host_core::core::{CoreError, HostCore, Summary};
-use pumpbench_host_core::events::{Collected, Collector, EventBus, RunEvent};
-use pumpbench_host_core::topics::{ModelQ, QMeasured};
-use pumpbench_record::inputs::{describe, feed_one, InputStream, LoadError, StreamItem};
-use pumpbench_record::recording::RecorderSubscriber;
-use pumpbench_record::{RecordError, Recorder, RecorderOptions, RunMetadata, Topic};
+use pumpbench_host_core::{
+    core::{CoreError, HostCore, Summary},
+    events::{Collected, Collector, EventBus, RunEvent},
+    topics::{ModelQ, QMeasured},
+};
+use pumpbench_record::{
+    inputs::{describe, feed_one, InputStream, LoadError, StreamItem},
+    recording::RecorderSubscriber,
+    RecordError, Recorder, RecorderOptions, RunMetadata, Topic,
+};
 use serde::Serialize;
-use std::collections::{BTreeMap, VecDeque};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::{
+    collections::{BTreeMap, VecDeque},
+    io::Write,
+    path::{Path, PathBuf},
+};
 
 /// Why a replay failed.
 #[derive(Debug, thiserror::Error)]

@@ -6,20 +6,16 @@
 //! A recording made before `/cycle/qav` existed has its per-cycle records recomputed by
 //! replaying its inputs through the host core (as `replay` does).
 
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::CoreError;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::events::At;
-use pumpbench_host_core::events::EventSink;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::topics::BalanceReading;
-use pumpbench_host_core::topics::CycleQav;
-use pumpbench_host_core::topics::LinkGap;
-use pumpbench_host_core::topics::Topic;
+use pumpbench_host_core::{
+    core::{CoreConfig, CoreError, HostCore},
+    events::{At, EventSink, RunEvent},
+    topics::{BalanceReading, CycleQav, LinkGap, Topic},
+};
 use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_record::inputs::feed;
-use pumpbench_record::inputs::CoreInput;
-use pumpbench_record::reader::RecordedMessage;
+use pumpbench_record::{
+    inputs::{feed, CoreInput},
+    reader::RecordedMessage,
+};
 
 /// Default trailing window of the balance's rolling slope, s.
 pub const DEFAULT_WINDOW_S: f64 = 60.0;
@@ -105,8 +101,7 @@ pub struct TrendRead {
 /// per balance reading, about 100 bytes a cycle), not the recording's size; every intact
 /// chunk of a damaged or unfinished file is used.
 pub fn read_run(paths: &[std::path::PathBuf]) -> Result<TrendRead, pumpbench_record::ReadError> {
-    use pumpbench_record::salvage::ReadLimits;
-    use pumpbench_record::stream::RunStream;
+    use pumpbench_record::{salvage::ReadLimits, stream::RunStream};
     let mut stream = RunStream::open(paths, &ReadLimits::default())?;
     let mut out = TrendRead {
         run_config: stream

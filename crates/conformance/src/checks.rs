@@ -12,18 +12,11 @@ use tokio::time::{sleep, Instant};
 
 mod more;
 
-use crate::show;
-use crate::show_answer;
-use crate::Driver;
-use crate::RawTx;
-use crate::StatusInfo;
-use crate::Want;
-use crate::ANSWER_TIMEOUT;
-use pumpbench_runtime::link::raw::cobs_decode;
-use pumpbench_runtime::link::raw::frame_for_payload;
-use pumpbench_runtime::link::raw::frame_with_crc;
-use pumpbench_runtime::link::LinkError;
-use pumpbench_runtime::link::MsgTx;
+use crate::{show, show_answer, Driver, RawTx, StatusInfo, Want, ANSWER_TIMEOUT};
+use pumpbench_runtime::link::{
+    raw::{cobs_decode, frame_for_payload, frame_with_crc},
+    LinkError, MsgTx,
+};
 
 use LineState::{High, Low};
 

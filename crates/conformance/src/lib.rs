@@ -23,20 +23,17 @@
 
 mod checks;
 
-use std::fmt;
-use std::time::Duration;
+use std::{fmt, time::Duration};
 
 use firmware_protocol::{CommandKind, HostMsg, NackReason, RunState, UnitMicros, UnitMsg};
 use serde::Serialize;
-use tokio::io::AsyncWrite;
-use tokio::sync::mpsc;
-use tokio::time::{timeout_at, Instant};
+use tokio::{
+    io::AsyncWrite,
+    sync::mpsc,
+    time::{timeout_at, Instant},
+};
 
-use pumpbench_runtime::link::HostTx;
-use pumpbench_runtime::link::LinkError;
-use pumpbench_runtime::link::MsgRx;
-use pumpbench_runtime::link::MsgTx;
-use pumpbench_runtime::link::StreamTx;
+use pumpbench_runtime::link::{HostTx, LinkError, MsgRx, MsgTx, StreamTx};
 
 /// How long the suite waits for the answer to one message. The spec requires 20 ms; the
 /// rest is room for the host and the link (a loaded CI machine, a USB adapter).

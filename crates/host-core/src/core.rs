@@ -5,42 +5,30 @@
 //! Time axis: `t_s` is unit time since the run's origin (the unit time of the first
 //! commanded edge, where the model's lines start at 0 Pa), in seconds.
 
-use crate::cycles::CycleAccumulator;
-use crate::events::At;
-use crate::events::EventSink;
-use crate::events::RunEvent;
-use crate::qav::QavEstimator;
-use crate::qav::QavSettings;
-use crate::schedule::Schedule;
-use crate::signal::calib::Calibrator;
-use crate::signal::calib::CalibratorSettings;
-use crate::signal::calib::RmsDiff;
-use crate::signal::chain::ChannelLayout;
-use crate::signal::chain::SensorChain;
-use crate::signal::chain::SensorChainSettings;
-use crate::signal::chain::ZeroReading;
-use crate::signal::chain::ZeroSettings;
-use crate::signal::error::SignalError;
-use crate::timebase::{BatchTrack, TimeBase};
-use crate::topics::DeltaP;
-use crate::topics::LinePressures;
-use crate::topics::LinkGap;
-use crate::topics::ModelQ;
-use crate::topics::QMeasured;
-use crate::topics::RawBatch;
-use crate::topics::SignalVolts;
-use crate::topics::UnitFault;
-use crate::topics::UnitStatus;
-use crate::topics::UnitStep;
-use crate::trace::ModelOp;
-use crate::trace::ModelTrace;
+use crate::{
+    cycles::CycleAccumulator,
+    events::{At, EventSink, RunEvent},
+    qav::{QavEstimator, QavSettings},
+    schedule::Schedule,
+    signal::{
+        calib::{Calibrator, CalibratorSettings, RmsDiff},
+        chain::{ChannelLayout, SensorChain, SensorChainSettings, ZeroReading, ZeroSettings},
+        error::SignalError,
+    },
+    timebase::{BatchTrack, TimeBase},
+    topics::{
+        DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SignalVolts, UnitFault,
+        UnitStatus, UnitStep,
+    },
+    trace::{ModelOp, ModelTrace},
+};
 use firmware_protocol::{LineState, LineStates, SampleBatch, UnitMsg};
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::routes;
-use pumpbench_model::sim::PumpModel;
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, ModelOptions, Pump},
+    sequence::routes,
+    sim::PumpModel,
+};
 use serde::{Deserialize, Serialize};
 
 /// Everything the core needs to know about the run (stored in the recording's metadata

@@ -20,24 +20,14 @@
 //! queue (an async task) uses a bounded one and counts what it drops
 //! ([`ChannelSubscriber`]), so a slow subscriber never stalls acquisition.
 
-use crate::topics::BalanceReading;
-use crate::topics::CycleQav;
-use crate::topics::DeltaP;
-use crate::topics::FoxgloveLog;
-use crate::topics::LinePressures;
-use crate::topics::LinkGap;
-use crate::topics::LinkStats;
-use crate::topics::ModelQ;
-use crate::topics::QMeasured;
-use crate::topics::RawBatch;
-use crate::topics::RunSummary;
-use crate::topics::SignalVolts;
-use crate::topics::Topic;
-use crate::topics::TopicMessage;
-use crate::topics::UnitFault;
-use crate::topics::UnitStatus;
-use crate::topics::UnitStep;
-use crate::Nanos;
+use crate::{
+    topics::{
+        BalanceReading, CycleQav, DeltaP, FoxgloveLog, LinePressures, LinkGap, LinkStats, ModelQ,
+        QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus,
+        UnitStep,
+    },
+    Nanos,
+};
 
 use std::sync::Arc;
 

@@ -22,15 +22,12 @@
 //! (drain [`Sequencer::poll_command`] and [`Sequencer::poll_event`] after every call,
 //! then sleep until [`Sequencer::poll_timeout`]).
 
-use crate::events::LogLevel;
-use crate::events::Phase;
+use crate::events::{LogLevel, Phase};
 use firmware_protocol::{
     CommandKind, HostMsg, LineState, LineStates, NackReason, StartTime, UnitConfig, UnitMicros,
     UnitMsg, PROTOCOL_VERSION,
 };
-use std::collections::VecDeque;
-use std::fmt;
-use std::time::Duration;
+use std::{collections::VecDeque, fmt, time::Duration};
 
 /// Reopening a lost link: waits of `first_wait`, doubling up to `max_wait`, until the link
 /// is back, `give_up_after` has passed, or the run's duration is over.

@@ -19,8 +19,7 @@
 use std::fmt;
 
 use firmware_protocol::{FaultCode, LineState, LineStates, RunState, SampleBatch};
-use serde::de::DeserializeOwned;
-use serde::{Deserialize, Deserializer, Serialize};
+use serde::{de::DeserializeOwned, Deserialize, Deserializer, Serialize};
 use serde_json::{json, Value};
 
 /// MCAP schema encoding of every channel.

@@ -26,14 +26,13 @@
 //! the results agree to the iteration's tolerance (relative 1e-12 in the radius), not to
 //! the last bit (`tests/fit_fast_path.rs` checks 1e-9 relative on the objective).
 
-use crate::signal::calib::RmsDiff;
-use crate::topics::QMeasured;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::membrane::MembraneModel;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::ParamError;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sim::PumpModel;
+use crate::{signal::calib::RmsDiff, topics::QMeasured};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    membrane::MembraneModel,
+    pump::{ModelOptions, ParamError, Pump},
+    sim::PumpModel,
+};
 
 /// One thing the core did with its live model.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -20,21 +20,14 @@
 //! The hot loop (`advance_to`, `flow_m3_s`) does no allocation: all state lives in
 //! fixed arrays sized [`MAX_MODES`] and [`CHEB_LEN`].
 
-use crate::chebyshev::clenshaw;
-use crate::chebyshev::clenshaw_t;
-use crate::chebyshev::clenshaw_with_derivative_t;
-use crate::chebyshev::u_of_xi;
-use crate::chebyshev::xi_of_u;
-use crate::chebyshev::CHEB_LEN;
-use crate::modes::Mode;
-use crate::modes::MAX_MODES;
-use crate::oscillator::Propagator;
-use crate::pneumatics::Line;
-use crate::pump::FlowArea;
-use crate::pump::Material;
-use crate::pump::Membrane;
-use crate::pump::ModelOptions;
-use crate::quadrature::GL8;
+use crate::{
+    chebyshev::{clenshaw, clenshaw_t, clenshaw_with_derivative_t, u_of_xi, xi_of_u, CHEB_LEN},
+    modes::{Mode, MAX_MODES},
+    oscillator::Propagator,
+    pneumatics::Line,
+    pump::{FlowArea, Material, Membrane, ModelOptions},
+    quadrature::GL8,
+};
 use std::f64::consts::PI;
 
 /// Modal constants of one membrane.

@@ -10,12 +10,10 @@
 //! - ∫_ξ¹ f_n s ds = 2J1(λ)/λ − ξ [J1(λξ) − c I1(λξ)]/λ,
 //! - f_n′(ξ) = −λ [J1(λξ) + c I1(λξ)].
 
-use crate::bessel::i0;
-use crate::bessel::i1;
-use crate::bessel::j0;
-use crate::bessel::j1;
-use crate::chebyshev::Cheb;
-use crate::chebyshev::ChebEven;
+use crate::{
+    bessel::{i0, i1, j0, j1},
+    chebyshev::{Cheb, ChebEven},
+};
 
 /// Most modes the model supports.
 pub const MAX_MODES: usize = 12;

@@ -1,12 +1,12 @@
 //! Pump geometry and material: the presets I, II, III (paper §2, docs/MODEL.md §"Pumps") and
 //! custom values from a TOML file, validated with errors that name the field.
 
-use crate::constants::*;
-use crate::modes::LoadCoefficient;
-use crate::modes::MAX_MODES;
-use crate::pneumatics::Pneumatics;
-use crate::sequence::Sequence;
-use crate::sequence::SequenceError;
+use crate::{
+    constants::*,
+    modes::{LoadCoefficient, MAX_MODES},
+    pneumatics::Pneumatics,
+    sequence::{Sequence, SequenceError},
+};
 use serde::{Deserialize, Serialize};
 
 /// PDMS properties (Kelvin–Voigt solid).

@@ -5,17 +5,12 @@
 //! the same code runs live beside a real unit; [`simulate`] drives it through the
 //! warm-up and `settle + cycles` periods of a sequence for the `model` command.
 
-use crate::membrane::MembraneModel;
-use crate::membrane::MembraneState;
-use crate::modes::modes;
-use crate::modes::Mode;
-use crate::pump::Drive;
-use crate::pump::ModelOptions;
-use crate::pump::ParamError;
-use crate::pump::Pump;
-use crate::sequence::routes;
-use crate::sequence::Route;
-use crate::sequence::C;
+use crate::{
+    membrane::{MembraneModel, MembraneState},
+    modes::{modes, Mode},
+    pump::{Drive, ModelOptions, ParamError, Pump},
+    sequence::{routes, Route, C},
+};
 
 /// The streaming model of a pump.
 #[derive(Debug, Clone)]

@@ -1,17 +1,12 @@
 //! The figures the `model` command reports, in display units (names carry the unit).
 
-use crate::constants::M3_PER_NL;
-use crate::constants::M3_PER_UL;
-use crate::modes::eigenvalues;
-use crate::modes::LoadCoefficient;
-use crate::pneumatics::edge_dn_s;
-use crate::pneumatics::edge_up_s;
-use crate::pump::Drive;
-use crate::pump::FlowArea;
-use crate::pump::ModelOptions;
-use crate::pump::Pump;
-use crate::sim::SimResult;
-use crate::sim::SimSettings;
+use crate::{
+    constants::{M3_PER_NL, M3_PER_UL},
+    modes::{eigenvalues, LoadCoefficient},
+    pneumatics::{edge_dn_s, edge_up_s},
+    pump::{Drive, FlowArea, ModelOptions, Pump},
+    sim::{SimResult, SimSettings},
+};
 use serde::Serialize;
 
 /// The settings a summary was computed with.

@@ -1,8 +1,6 @@
 //! Errors of the recorder ([`RecordError`]) and of the reader ([`ReadError`]).
 
-use std::io;
-use std::path::PathBuf;
-use std::sync::Arc;
+use std::{io, path::PathBuf, sync::Arc};
 
 use pumpbench_host_core::topics::Topic;
 

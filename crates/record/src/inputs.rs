@@ -1,33 +1,25 @@
 //! A recording's inputs to the host core, decoded once: `replay` feeds them to one core,
 //! `fit` to one core per trial parameter set.
 
-use crate::reader::RecordedMessage;
-use crate::salvage::{salvage_bytes, Damage, ReadLimits};
-use crate::stream::{peek_metadata, RunStream};
-use crate::{METADATA_RUN_CONFIG, METADATA_SPLIT};
+use crate::{
+    reader::RecordedMessage,
+    salvage::{salvage_bytes, Damage, ReadLimits},
+    stream::{peek_metadata, RunStream},
+    METADATA_RUN_CONFIG, METADATA_SPLIT,
+};
 use firmware_protocol::{SampleBatch, SampleCounts, UnitMicros};
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::CoreError;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::MAX_SAMPLE_PERIOD_US;
-use pumpbench_host_core::core::TIME_JUMP_REASON;
-use pumpbench_host_core::events::At;
-use pumpbench_host_core::events::EventSink;
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::LogLine;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::topics::BalanceReading;
-use pumpbench_host_core::topics::DeltaP;
-use pumpbench_host_core::topics::FoxgloveLog;
-use pumpbench_host_core::topics::LinkGap;
-use pumpbench_host_core::topics::ModelQ;
-use pumpbench_host_core::topics::QMeasured;
-use pumpbench_host_core::topics::RawBatch;
-use pumpbench_host_core::topics::Topic;
-use pumpbench_host_core::topics::UnitStep;
+use pumpbench_host_core::{
+    core::{CoreConfig, CoreError, HostCore, MAX_SAMPLE_PERIOD_US, TIME_JUMP_REASON},
+    events::{At, EventSink, LogLevel, LogLine, RunEvent},
+    topics::{
+        BalanceReading, DeltaP, FoxgloveLog, LinkGap, ModelQ, QMeasured, RawBatch, Topic, UnitStep,
+    },
+};
 use serde::Serialize;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+};
 
 /// One input of the host core, decoded from a recording.
 #[derive(Debug, Clone)]

@@ -68,8 +68,7 @@ pub mod output;
 pub mod recording;
 pub mod split;
 
-pub use pumpbench_host_core::topics;
-pub use pumpbench_host_core::Nanos;
+pub use pumpbench_host_core::{topics, Nanos};
 
 #[cfg(test)]
 mod tests;

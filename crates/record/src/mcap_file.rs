@@ -25,13 +25,14 @@
 //! the `mcap` crate's strict, summary and streaming readers; CI reads them with the Python
 //! `mcap` package's indexed and streaming readers.
 
-use std::collections::BTreeMap;
-use std::fs::{File, OpenOptions};
-use std::io::{self, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
-use std::path::Path;
+use std::{
+    collections::BTreeMap,
+    fs::{File, OpenOptions},
+    io::{self, BufReader, BufWriter, Read, Seek, SeekFrom, Write},
+    path::Path,
+};
 
-use mcap::records::op;
-use mcap::McapError;
+use mcap::{records::op, McapError};
 
 /// The compression name in chunk headers and chunk indexes.
 const ZSTD: &str = "zstd";

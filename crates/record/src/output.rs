@@ -2,9 +2,11 @@
 //! temporary name in the same folder renamed into place at the end (a reader never sees a
 //! half-written file, a failed write leaves nothing behind).
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::{
+    fs::File,
+    io::{BufWriter, Write},
+    path::{Path, PathBuf},
+};
 
 /// An output file that could not be written.
 #[derive(Debug, thiserror::Error)]

@@ -6,18 +6,23 @@
 //!   message of every complete, CRC-checked chunk and then reports how the file
 //!   ended in [`StreamEnd`].
 
-use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
-use std::io::{BufReader, Read};
-use std::path::{Path, PathBuf};
+use std::{
+    collections::{BTreeMap, HashMap},
+    fs::File,
+    io::{BufReader, Read},
+    path::{Path, PathBuf},
+};
 
-use mcap::records::Record;
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::{
+    records::Record,
+    sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions},
+};
 
 use crate::error::ReadError;
-use pumpbench_host_core::topics::Topic;
-use pumpbench_host_core::topics::TopicMessage;
-use pumpbench_host_core::Nanos;
+use pumpbench_host_core::{
+    topics::{Topic, TopicMessage},
+    Nanos,
+};
 
 /// One message as stored.
 #[derive(Debug, Clone, PartialEq, Eq)]

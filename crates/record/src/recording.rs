@@ -2,15 +2,14 @@
 //! message on its topic, at its log time (the run's start on the wall clock + run time);
 //! the run configuration is written once the start is known, with `start_time_utc`.
 
-use crate::split::part_path;
-use crate::split::SplitPolicy;
-use crate::split::Splitter;
-use crate::RecordSender;
-use crate::METADATA_SPLIT;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::RunStart;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::Nanos;
+use crate::{
+    split::{part_path, SplitPolicy, Splitter},
+    RecordSender, METADATA_SPLIT,
+};
+use pumpbench_host_core::{
+    events::{RunEvent, RunStart, Subscriber},
+    Nanos,
+};
 use std::collections::BTreeMap;
 
 /// Writes the stream into a recording.

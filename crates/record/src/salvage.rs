@@ -16,17 +16,22 @@
 //! the bytes that are there and against [`ReadLimits`] before it is used. The lost time
 //! ranges are given as MCAP log times (the caller maps them to run time).
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::fs::File;
-use std::io::{self, Read, Seek, SeekFrom};
-use std::path::Path;
+use std::{
+    collections::{BTreeMap, HashMap, VecDeque},
+    fs::File,
+    io::{self, Read, Seek, SeekFrom},
+    path::Path,
+};
 
-use mcap::records::op;
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::{
+    records::op,
+    sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions},
+};
 
-use crate::error::ReadError;
-use crate::reader::ChannelInfo;
-use crate::reader::RecordedMessage;
+use crate::{
+    error::ReadError,
+    reader::{ChannelInfo, RecordedMessage},
+};
 use pumpbench_host_core::Nanos;
 
 /// The MCAP magic at both ends of a file.

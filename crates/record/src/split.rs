@@ -5,8 +5,10 @@
 //! so the same time base) and the split happens at one point of the recorder's queue, so
 //! the parts' messages, concatenated, are the unsplit run's.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+};
 
 /// A cycle start this close before the split time counts as at it (the unit's edges fall
 /// on whole µs, a few µs off the nominal schedule), s.

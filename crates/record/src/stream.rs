@@ -27,14 +27,18 @@
 //! part 0 to the last given, and the last given is the run's last (it has no `split_next`
 //! record). What is wrong is said by name.
 
-use std::cmp::Reverse;
-use std::collections::{BTreeMap, BinaryHeap};
-use std::path::{Path, PathBuf};
+use std::{
+    cmp::Reverse,
+    collections::{BTreeMap, BinaryHeap},
+    path::{Path, PathBuf},
+};
 
-use crate::error::ReadError;
-use crate::reader::{ChannelInfo, RecordedMessage};
-use crate::salvage::{Damage, Item, RawMessage, ReadLimits, Walker};
-use crate::{Nanos, METADATA_RUN_CONFIG, METADATA_SPLIT, METADATA_SPLIT_NEXT};
+use crate::{
+    error::ReadError,
+    reader::{ChannelInfo, RecordedMessage},
+    salvage::{Damage, Item, RawMessage, ReadLimits, Walker},
+    Nanos, METADATA_RUN_CONFIG, METADATA_SPLIT, METADATA_SPLIT_NEXT,
+};
 
 /// Metadata records by name.
 pub type Metadata = BTreeMap<String, BTreeMap<String, String>>;

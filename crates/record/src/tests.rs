@@ -1,7 +1,9 @@
 //! Unit tests that need crate-private hooks (a failing sink in place of a file).
 
-use std::io::{self, Cursor, Seek, SeekFrom, Write};
-use std::sync::{Arc, Mutex};
+use std::{
+    io::{self, Cursor, Seek, SeekFrom, Write},
+    sync::{Arc, Mutex},
+};
 
 use super::*;
 

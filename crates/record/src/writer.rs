@@ -18,30 +18,30 @@
 //! every metadata record written so far again (the same `run_config`, hence the same time
 //! base), its own `split` record and a `recorder` record with its own counters.
 
-use std::collections::BTreeMap;
-use std::fs::{File, OpenOptions};
-use std::io::{self, BufWriter, Seek, SeekFrom, Write};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::{
+    collections::BTreeMap,
+    fs::{File, OpenOptions},
+    io::{self, BufWriter, Seek, SeekFrom, Write},
+    path::{Path, PathBuf},
+    sync::{
+        atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering},
+        mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError},
+        Arc, Condvar, Mutex,
+    },
+    thread::JoinHandle,
+    time::{Duration, Instant},
+};
 
-use crate::error::RecordError;
-use crate::mcap_file::IndexSpill;
-use crate::mcap_file::McapFile;
-use crate::METADATA_CALIBRATION;
-use crate::METADATA_RECORDER;
-use crate::METADATA_RUN_CONFIG;
-use crate::METADATA_SPLIT;
-use crate::METADATA_SPLIT_NEXT;
-use crate::METADATA_VERSIONS;
-use pumpbench_host_core::topics::Topic;
-use pumpbench_host_core::topics::TopicMessage;
-use pumpbench_host_core::topics::MESSAGE_ENCODING;
-use pumpbench_host_core::topics::SCHEMA_ENCODING;
-use pumpbench_host_core::Nanos;
+use crate::{
+    error::RecordError,
+    mcap_file::{IndexSpill, McapFile},
+    METADATA_CALIBRATION, METADATA_RECORDER, METADATA_RUN_CONFIG, METADATA_SPLIT,
+    METADATA_SPLIT_NEXT, METADATA_VERSIONS,
+};
+use pumpbench_host_core::{
+    topics::{Topic, TopicMessage, MESSAGE_ENCODING, SCHEMA_ENCODING},
+    Nanos,
+};
 
 /// How the recorder is set up. `Default` gives the values documented per field.
 #[derive(Debug, Clone, PartialEq)]

@@ -7,15 +7,15 @@
 //! with `crate::link::serial::open_port` (8N1, no flow control, as OHAUS ships), then
 //! wrap the stream in a [`BalancePort`].
 
-use pumpbench_bench::balance::error::BalanceError;
-use pumpbench_bench::balance::ohaus::BalanceCounters;
-use pumpbench_bench::balance::ohaus::BalanceReader;
-use pumpbench_bench::balance::ohaus::OhausLine;
-use pumpbench_bench::balance::ohaus::OhausReading;
-use std::collections::VecDeque;
-use std::time::Duration;
-use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::time::Instant;
+use pumpbench_bench::balance::{
+    error::BalanceError,
+    ohaus::{BalanceCounters, BalanceReader, OhausLine, OhausReading},
+};
+use std::{collections::VecDeque, time::Duration};
+use tokio::{
+    io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt},
+    time::Instant,
+};
 
 /// OHAUS factory default baud rate (9600 8N1, no handshake); pass it as the default of
 /// `SerialSpec::parse_with_default`.

@@ -1,23 +1,22 @@
 //! The balance tasks that feed a session with [`MassReading`]s: an OHAUS balance on a
 //! serial port, or the simulated balance that weighs the true pump's outflow.
 
-use crate::balance_port::BalanceCommand;
-use crate::balance_port::BalancePort;
-use crate::link::serial::SerialSpec;
-use crate::session::BalanceFeed;
-use crate::session::MassReading;
+use crate::{
+    balance_port::{BalanceCommand, BalancePort},
+    link::serial::SerialSpec,
+    session::{BalanceFeed, MassReading},
+};
 use firmware_protocol::LineState;
-use pumpbench_host_core::events::At;
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::Nanos;
-use pumpbench_model::constants::WATER_DENSITY_20C_KG_M3;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::routes;
-use pumpbench_model::sequence::Route;
-use pumpbench_model::sim::PumpModel;
+use pumpbench_host_core::{
+    events::{At, LogLevel, RunEvent},
+    Nanos,
+};
+use pumpbench_model::{
+    constants::WATER_DENSITY_20C_KG_M3,
+    pump::{Drive, ModelOptions, Pump},
+    sequence::{routes, Route},
+    sim::PumpModel,
+};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use std::time::Duration;

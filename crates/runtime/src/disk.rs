@@ -6,11 +6,10 @@
 //! from a [`FreeSpaceSource`], so tests give it by hand. The recorder's own stop on a full
 //! disk (the first write error) stays as it is.
 
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::LogLine;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::Nanos;
+use pumpbench_host_core::{
+    events::{LogLevel, LogLine, RunEvent, Subscriber},
+    Nanos,
+};
 use std::path::{Path, PathBuf};
 
 /// Run time between free-space checks during a run, s.

@@ -6,51 +6,27 @@
 //! finishes the file. One link type ([`LinkSpec`]) covers the simulated unit, serial,
 //! SocketCAN and slcan, so the session is called once.
 
-use crate::balances::ohaus_balance;
-use crate::balances::simulated_balance;
-use crate::balances::BalanceTaskError;
-use crate::balances::SimBalance;
-use crate::disk::check_before_run;
-use crate::disk::recording_dir;
-use crate::disk::DiskError;
-use crate::disk::DiskPlan;
-use crate::disk::DiskWatch;
-use crate::link::memory_link;
-use crate::link::open_host_link;
-use crate::link::serial::SerialSpec;
-use crate::link::HostRx;
-use crate::link::HostTx;
-use crate::link::LinkSpec;
-use crate::session::run_session;
-use crate::session::BalanceFeed;
-use crate::session::Connector;
-use crate::session::SessionConfig;
-use crate::subscribers::ChannelSubscriber;
-use crate::unit_task::faulty_unit_tx;
-use crate::unit_task::run_unit;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::Summary;
-use pumpbench_host_core::events::EventBus;
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::sequencer::SequencerConfig;
-use pumpbench_host_core::sequencer::SessionEnd;
-use pumpbench_host_core::Nanos;
-use pumpbench_record::recording::RecorderSubscriber;
-use pumpbench_record::split::part_path;
-use pumpbench_record::split::SplitPolicy;
-use pumpbench_record::RecordError;
-use pumpbench_record::Recorder;
-use pumpbench_record::RecorderOptions;
-use pumpbench_record::RecorderStats;
-use pumpbench_record::RecordingSummary;
-use pumpbench_record::RunMetadata;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
-use std::path::PathBuf;
-use std::time::Duration;
+use crate::{
+    balances::{ohaus_balance, simulated_balance, BalanceTaskError, SimBalance},
+    disk::{check_before_run, recording_dir, DiskError, DiskPlan, DiskWatch},
+    link::{memory_link, open_host_link, serial::SerialSpec, HostRx, HostTx, LinkSpec},
+    session::{run_session, BalanceFeed, Connector, SessionConfig},
+    subscribers::ChannelSubscriber,
+    unit_task::{faulty_unit_tx, run_unit},
+};
+use pumpbench_host_core::{
+    core::{CoreConfig, HostCore, Summary},
+    events::{EventBus, LogLevel, RunEvent, Subscriber},
+    sequencer::{SequencerConfig, SessionEnd},
+    Nanos,
+};
+use pumpbench_record::{
+    recording::RecorderSubscriber,
+    split::{part_path, SplitPolicy},
+    RecordError, Recorder, RecorderOptions, RecorderStats, RecordingSummary, RunMetadata,
+};
+use pumpbench_unit::{SimUnit, UnitSettings};
+use std::{path::PathBuf, time::Duration};
 use tokio_util::sync::CancellationToken;
 
 /// Which clock the run's tasks read.

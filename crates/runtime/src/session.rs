@@ -14,39 +14,25 @@
 //! link is drained for its drain time, the loop returns, the caller finishes the bus (and
 //! with it the recording).
 
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
-use crate::link::LinkStats as RxStats;
-use crate::link::MsgRx;
-use crate::link::MsgTx;
+use crate::link::{LinkError, LinkErrorKind, LinkStats as RxStats, MsgRx, MsgTx};
 use firmware_protocol::{HostMsg, UnitMsg};
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::Summary;
-use pumpbench_host_core::events::At;
-use pumpbench_host_core::events::EventBus;
-use pumpbench_host_core::events::EventSink;
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::Phase;
-use pumpbench_host_core::events::Progress;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::sequencer::Command;
-use pumpbench_host_core::sequencer::SeqEvent;
-use pumpbench_host_core::sequencer::Sequencer;
-use pumpbench_host_core::sequencer::SequencerConfig;
-use pumpbench_host_core::sequencer::SessionEnd;
-use pumpbench_host_core::topics::BalanceReading;
-use pumpbench_host_core::topics::LinkStats;
+use pumpbench_host_core::{
+    core::{HostCore, Summary},
+    events::{At, EventBus, EventSink, LogLevel, Phase, Progress, RunEvent},
+    sequencer::{Command, SeqEvent, Sequencer, SequencerConfig, SessionEnd},
+    topics::{BalanceReading, LinkStats},
+};
 use pumpbench_record::RecordSender;
-use std::future::Future;
-use std::pin::Pin;
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
-use tokio::sync::mpsc;
-use tokio::time::Instant;
+use std::{
+    future::Future,
+    pin::Pin,
+    sync::{Arc, Mutex},
+    time::Duration,
+};
+use tokio::{sync::mpsc, time::Instant};
 use tokio_util::sync::CancellationToken;
 
-pub use pumpbench_host_core::sequencer::all_lines;
-pub use pumpbench_host_core::sequencer::ReconnectPolicy;
+pub use pumpbench_host_core::sequencer::{all_lines, ReconnectPolicy};
 
 /// A balance reading handed to the session.
 #[derive(Debug, Clone)]

@@ -3,8 +3,10 @@
 use std::time::Duration;
 
 use pumpbench_bench::balance::{BalanceError, SimulatedBalance};
-use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::sync::mpsc;
+use tokio::{
+    io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt},
+    sync::mpsc,
+};
 
 fn is_hang_up(e: &std::io::Error) -> bool {
     use std::io::ErrorKind as K;

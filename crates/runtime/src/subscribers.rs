@@ -1,8 +1,12 @@
 //! Subscribers of the event stream that need the async runtime.
-use pumpbench_host_core::events::{RunEvent, Subscriber};
-use pumpbench_host_core::Nanos;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use pumpbench_host_core::{
+    events::{RunEvent, Subscriber},
+    Nanos,
+};
+use std::sync::{
+    atomic::{AtomicU64, Ordering},
+    Arc,
+};
 
 /// A subscriber that forwards every event into a bounded tokio channel (for an async
 /// task); a full queue drops the event and counts it, never blocks.

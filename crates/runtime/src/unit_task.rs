@@ -1,25 +1,23 @@
 //! The thin async shell around [`SimUnit`]: time from `tokio::time`, messages from a
 //! link, link-level fault injection.
 
-use std::collections::VecDeque;
-use std::time::Duration;
+use std::{collections::VecDeque, time::Duration};
 
 use firmware_protocol::{HostMsg, UnitMicros, UnitMsg};
-use tokio::sync::mpsc;
-use tokio::time::{sleep_until, Instant};
+use tokio::{
+    sync::mpsc,
+    time::{sleep_until, Instant},
+};
 use tokio_util::sync::CancellationToken;
 
-use crate::link;
-use crate::link::FaultyTx;
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
-use crate::link::MsgRx;
-use crate::link::MsgTx;
-use crate::link::StreamTx;
-use pumpbench_unit::settings::Deviation;
-use pumpbench_unit::settings::Faults;
-use pumpbench_unit::settings::Unplug;
-use pumpbench_unit::sim::SimUnit;
+use crate::{
+    link,
+    link::{FaultyTx, LinkError, LinkErrorKind, MsgRx, MsgTx, StreamTx},
+};
+use pumpbench_unit::{
+    settings::{Deviation, Faults, Unplug},
+    sim::SimUnit,
+};
 
 /// Messages buffered between the link reader and the unit.
 const RX_QUEUE_DEPTH: usize = 64;

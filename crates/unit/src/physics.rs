@@ -16,15 +16,12 @@
 
 use firmware_protocol::{LineState, UnitMicros};
 
-use pumpbench_model::membrane::MembraneModel;
-use pumpbench_model::modes::modes;
-use pumpbench_model::modes::Mode;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::ParamError;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::routes;
-use pumpbench_model::sequence::Route;
-use pumpbench_model::sequence::C;
+use pumpbench_model::{
+    membrane::MembraneModel,
+    modes::{modes, Mode},
+    pump::{ModelOptions, ParamError, Pump},
+    sequence::{routes, Route, C},
+};
 
 /// One line and its membrane.
 #[derive(Debug, Clone)]
@@ -218,8 +215,7 @@ fn build_membrane(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pumpbench_model::pump::Preset;
-    use pumpbench_model::sim::PumpModel;
+    use pumpbench_model::{pump::Preset, sim::PumpModel};
     use LineState::{High, Low, Vented};
 
     #[test]

@@ -5,12 +5,8 @@ use std::time::Duration;
 
 use firmware_protocol::{Capabilities, FirmwareVersion, UnitMicros, MAX_SEQUENCE_STEPS};
 
-use pumpbench_bench::sensor::Adc;
-use pumpbench_bench::sensor::PressureSensor;
-use pumpbench_bench::sensor::CHANNELS;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
+use pumpbench_bench::sensor::{Adc, PressureSensor, CHANNELS};
+use pumpbench_model::pump::{ModelOptions, Preset, Pump};
 
 /// The sensing chain of the unit (docs/MODEL.md §"Sensors and calibration").
 ///

@@ -9,16 +9,11 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64;
 
-use crate::physics::Physics;
-use crate::physics::PhysicsSample;
-use crate::settings::Deviation;
-use crate::settings::Faults;
-use crate::settings::SensorSettings;
-use crate::settings::UnitSettings;
-use pumpbench_bench::sensor::CHANNELS;
-use pumpbench_bench::sensor::CH_LINES;
-use pumpbench_bench::sensor::CH_SENSOR_A;
-use pumpbench_bench::sensor::CH_SENSOR_B;
+use crate::{
+    physics::{Physics, PhysicsSample},
+    settings::{Deviation, Faults, SensorSettings, UnitSettings},
+};
+use pumpbench_bench::sensor::{CHANNELS, CH_LINES, CH_SENSOR_A, CH_SENSOR_B};
 use pumpbench_model::pump::ParamError;
 
 pub use pumpbench_unit_core::{EDGE_STEP_INDEX_COMMAND, FRAME_ERROR_REPORT_INTERVAL_US};

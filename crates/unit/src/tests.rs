@@ -7,10 +7,10 @@ use firmware_protocol::{
 
 use super::*;
 use pumpbench_bench::sensor::PressureSensor;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Preset;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sim::PumpModel;
+use pumpbench_model::{
+    pump::{ModelOptions, Preset, Pump},
+    sim::PumpModel,
+};
 use LineState::{High, Low, Vented};
 
 const fn ls(v1: LineState, c: LineState, v2: LineState) -> LineStates {

@@ -1,8 +1,7 @@
 //! Expected CAN signal values of a message, written from the message fields
 //! (independently of the encoder) and named as in `pumpbench.dbc`.
 
-use firmware_protocol::can::ids;
-use firmware_protocol::*;
+use firmware_protocol::{can::ids, *};
 
 /// One expected frame: identifier and (signal name, value) pairs.
 pub type ExpectedFrame = (u16, Vec<(String, i64)>);

@@ -1,10 +1,10 @@
 //! The fitted pump as a TOML configuration (the format `--config` and `run --truth` read,
 //! [`pumpbench_model::pump::ConfigFile`]): every pump parameter written out, in the file's units.
 
-use pumpbench_model::pump::ConfigFile;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
+use pumpbench_model::{
+    pump::{ConfigFile, ModelOptions, Pump},
+    sequence::Sequence,
+};
 use std::fmt::Write;
 
 /// The TOML text of `pump`; `header` lines become `#` comments at the top.

@@ -22,11 +22,8 @@ pub mod series;
 pub mod simulated;
 pub mod uncertainty;
 
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::CoreError;
-use pumpbench_host_core::core::Summary;
-use pumpbench_model::pump::ParamError;
-use pumpbench_model::pump::Pump;
+use pumpbench_host_core::core::{CoreConfig, CoreError, Summary};
+use pumpbench_model::pump::{ParamError, Pump};
 use pumpbench_record::inputs::CoreInput;
 
 /// A parameter `fit` can vary.

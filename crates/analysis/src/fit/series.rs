@@ -10,20 +10,14 @@
 //! with its model ([`ModelTrace`]), and then runs only the model for each trial pump (the
 //! fit's path; `tests/fit_fast_path.rs` checks that both agree).
 
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::CoreError;
-use pumpbench_host_core::core::HostCore;
-use pumpbench_host_core::core::Summary;
-use pumpbench_host_core::events::At;
-use pumpbench_host_core::events::EventSink;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::topics::LinePressures;
-use pumpbench_host_core::topics::ModelQ;
-use pumpbench_host_core::topics::QMeasured;
-use pumpbench_host_core::trace::ModelTrace;
+use pumpbench_host_core::{
+    core::{CoreConfig, CoreError, HostCore, Summary},
+    events::{At, EventSink, RunEvent},
+    topics::{LinePressures, ModelQ, QMeasured},
+    trace::ModelTrace,
+};
 use pumpbench_model::pump::Pump;
-use pumpbench_record::inputs::feed;
-use pumpbench_record::inputs::CoreInput;
+use pumpbench_record::inputs::{feed, CoreInput};
 
 /// The fit's sink: drops every event, or keeps the measured and model Q samples.
 #[derive(Default)]

@@ -6,23 +6,19 @@
 use firmware_protocol::{
     ChannelMask, HostMsg, StartTime, UnitConfig, UnitMicros, UnitMsg, PROTOCOL_VERSION,
 };
-use pumpbench_bench::balance::sim::SimBalanceSettings;
-use pumpbench_bench::balance::sim::SimulatedBalance;
-use pumpbench_host_core::core::CoreConfig;
-use pumpbench_host_core::core::QavMode;
-use pumpbench_host_core::table::line_states;
-use pumpbench_host_core::table::unit_table;
-use pumpbench_model::constants::M3_PER_UL;
-use pumpbench_model::pump::Drive;
-use pumpbench_model::pump::ModelOptions;
-use pumpbench_model::pump::ParamError;
-use pumpbench_model::pump::Pump;
-use pumpbench_model::sequence::Sequence;
-use pumpbench_model::sim::simulate;
-use pumpbench_model::sim::SimSettings;
+use pumpbench_bench::balance::sim::{SimBalanceSettings, SimulatedBalance};
+use pumpbench_host_core::{
+    core::{CoreConfig, QavMode},
+    table::{line_states, unit_table},
+};
+use pumpbench_model::{
+    constants::M3_PER_UL,
+    pump::{Drive, ModelOptions, ParamError, Pump},
+    sequence::Sequence,
+    sim::{simulate, SimSettings},
+};
 use pumpbench_record::inputs::CoreInput;
-use pumpbench_unit::SimUnit;
-use pumpbench_unit::UnitSettings;
+use pumpbench_unit::{SimUnit, UnitSettings};
 
 /// What to simulate.
 #[derive(Debug, Clone)]

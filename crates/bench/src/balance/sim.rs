@@ -9,10 +9,10 @@
 //! drives it over any byte stream (a pseudo-terminal master, `tokio::io::duplex`).
 
 use super::WATER_DENSITY_20C_KG_M3;
-use crate::balance::error::BalanceError;
-use crate::balance::ohaus::format_reading;
-use crate::balance::ohaus::MassUnit;
-use crate::balance::ohaus::OhausReading;
+use crate::balance::{
+    error::BalanceError,
+    ohaus::{format_reading, MassUnit, OhausReading},
+};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64;
@@ -254,8 +254,7 @@ impl SimulatedBalance {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::balance::ohaus::parse_line;
-    use crate::balance::ohaus::OhausLine;
+    use crate::balance::ohaus::{parse_line, OhausLine};
 
     fn quiet() -> SimBalanceSettings {
         SimBalanceSettings {

@@ -7,8 +7,9 @@ use firmware_protocol::{
     StartTime, UnitMsg, MAX_BATCH_COUNTS,
 };
 
-use super::{base_config, enter, frame_for_payload, frame_with_crc, payload_of, Setup};
-use super::{Duration, FAULT_WAIT};
+use super::{
+    base_config, enter, frame_for_payload, frame_with_crc, payload_of, Duration, Setup, FAULT_WAIT,
+};
 use crate::{show, show_answer, Driver, RawTx, Want};
 use pumpbench_runtime::link::{LinkError, MsgTx};
 

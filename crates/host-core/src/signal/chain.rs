@@ -17,12 +17,7 @@
 
 use crate::signal::error::SignalError;
 use firmware_protocol::{ChannelMask, SampleBatch, UnitMicros};
-use pumpbench_bench::sensor::Adc;
-use pumpbench_bench::sensor::PressureSensor;
-use pumpbench_bench::sensor::CHANNELS;
-use pumpbench_bench::sensor::CH_LINES;
-use pumpbench_bench::sensor::CH_SENSOR_A;
-use pumpbench_bench::sensor::CH_SENSOR_B;
+use pumpbench_bench::sensor::{Adc, PressureSensor, CHANNELS, CH_LINES, CH_SENSOR_A, CH_SENSOR_B};
 use serde::{Deserialize, Serialize};
 
 /// Fewest samples a zero reading needs by default (16 samples average the ADC's

@@ -1,19 +1,12 @@
 //! One host-side link type over every transport (memory, serial, SocketCAN and slcan), so
 //! the session is called once whatever the link. A new transport adds a variant here.
 
-use crate::link::can::open_can;
-use crate::link::can::CanRx;
-use crate::link::can::CanSpec;
-use crate::link::can::CanTx;
-use crate::link::memory::HostEnd;
-use crate::link::serial::open_serial;
-use crate::link::serial::SerialRx;
-use crate::link::serial::SerialSpec;
-use crate::link::serial::SerialTx;
-use crate::link::LinkError;
-use crate::link::LinkStats;
-use crate::link::MsgRx;
-use crate::link::MsgTx;
+use crate::link::{
+    can::{open_can, CanRx, CanSpec, CanTx},
+    memory::HostEnd,
+    serial::{open_serial, SerialRx, SerialSpec, SerialTx},
+    LinkError, LinkStats, MsgRx, MsgTx,
+};
 use firmware_protocol::{HostMsg, UnitMsg};
 
 /// Where a host link goes.

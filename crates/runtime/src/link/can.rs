@@ -15,24 +15,21 @@
 pub mod slcan;
 pub mod socket;
 
-use std::fmt;
-use std::marker::PhantomData;
-use std::str::FromStr;
+use std::{fmt, marker::PhantomData, str::FromStr};
 
-use firmware_protocol::can::{
-    encode_host, encode_unit, CanDecodeError, CanEncodeError, CanFrame, CanFrames, Reassembler,
+use firmware_protocol::{
+    can::{
+        encode_host, encode_unit, CanDecodeError, CanEncodeError, CanFrame, CanFrames, Reassembler,
+    },
+    HostMsg, UnitMsg,
 };
-use firmware_protocol::{HostMsg, UnitMsg};
 use tokio::io::{ReadHalf, WriteHalf};
 use tokio_serial::SerialStream;
 
-use crate::link::serial::open_port;
-use crate::link::serial::SerialSpec;
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
-use crate::link::LinkStats;
-use crate::link::MsgRx;
-use crate::link::MsgTx;
+use crate::link::{
+    serial::{open_port, SerialSpec},
+    LinkError, LinkErrorKind, LinkStats, MsgRx, MsgTx,
+};
 
 pub use slcan::{open_slcan, SlcanBitrate, SlcanRx, SlcanTx};
 pub use socket::{open_socketcan, SocketCanRx, SocketCanTx};

@@ -8,12 +8,10 @@ use firmware_protocol::{HostMsg, UnitMsg};
 use serde::Serialize;
 use tokio::io::{AsyncWrite, DuplexStream, ReadHalf, WriteHalf};
 
-use crate::link::stream::encode_frame_buf;
-use crate::link::stream::split_stream;
-use crate::link::stream::StreamRx;
-use crate::link::stream::StreamTx;
-use crate::link::LinkError;
-use crate::link::MsgTx;
+use crate::link::{
+    stream::{encode_frame_buf, split_stream, StreamRx, StreamTx},
+    LinkError, MsgTx,
+};
 
 /// The host's end of a memory link: sends [`HostMsg`], receives [`UnitMsg`].
 pub type HostEnd = (
@@ -131,8 +129,7 @@ impl<W: AsyncWrite + Unpin, M: Serialize> MsgTx<M> for FaultyTx<W, M> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::LinkErrorKind;
-    use crate::link::MsgRx;
+    use crate::link::{LinkErrorKind, MsgRx};
 
     #[tokio::test]
     async fn round_trip_and_hangup() {

@@ -9,17 +9,15 @@
 //! the same path fails). Any baud rate the driver accepts can be used; a
 //! pseudo-terminal accepts and ignores it.
 
-use std::fmt;
-use std::str::FromStr;
+use std::{fmt, str::FromStr};
 
 use tokio::io::{ReadHalf, WriteHalf};
 use tokio_serial::{SerialPortBuilderExt, SerialPortType, SerialStream};
 
-use crate::link::stream::split_stream;
-use crate::link::stream::StreamRx;
-use crate::link::stream::StreamTx;
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
+use crate::link::{
+    stream::{split_stream, StreamRx, StreamTx},
+    LinkError, LinkErrorKind,
+};
 
 /// The protocol's recommended UART rate (firmware-protocol README).
 pub const DEFAULT_BAUD: u32 = 921_600;

@@ -8,20 +8,13 @@
 //! feeds it to the decoder and returns the next message, counting every
 //! dropped frame in [`LinkStats`].
 
-use std::fmt;
-use std::io;
-use std::marker::PhantomData;
+use std::{fmt, io, marker::PhantomData};
 
 use firmware_protocol::{DecoderStats, Feed, FrameBuf, FrameDecoder, FrameError};
-use serde::de::DeserializeOwned;
-use serde::Serialize;
+use serde::{de::DeserializeOwned, Serialize};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadHalf, WriteHalf};
 
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
-use crate::link::LinkStats;
-use crate::link::MsgRx;
-use crate::link::MsgTx;
+use crate::link::{LinkError, LinkErrorKind, LinkStats, MsgRx, MsgTx};
 
 /// Bytes read from the stream in one `read` call.
 pub const READ_CHUNK_BYTES: usize = 4096;

@@ -9,27 +9,36 @@
 //! `unsubscribe`; each message as a binary frame: opcode 0x01, the subscription id (u32
 //! LE), the log time (u64 LE, ns since 1970), the JSON payload.
 
-use super::guard::Guard;
-use super::net::{guarded, reserve, Conn, GuardState};
-use super::server::{bind, serve, StartError, BROADCAST_FRAMES, RUNTIME_GRACE};
-use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{ConnectInfo, State};
-use axum::http::StatusCode;
-use axum::response::{IntoResponse, Response};
-use axum::routing::get;
-use axum::Router;
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::topics::Topic;
-use pumpbench_host_core::topics::MESSAGE_ENCODING;
-use pumpbench_host_core::topics::SCHEMA_ENCODING;
-use pumpbench_host_core::Nanos;
+use super::{
+    guard::Guard,
+    net::{guarded, reserve, Conn, GuardState},
+    server::{bind, serve, StartError, BROADCAST_FRAMES, RUNTIME_GRACE},
+};
+use axum::{
+    extract::{
+        ws::{Message, WebSocket, WebSocketUpgrade},
+        ConnectInfo, State,
+    },
+    http::StatusCode,
+    response::{IntoResponse, Response},
+    routing::get,
+    Router,
+};
+use pumpbench_host_core::{
+    events::{RunEvent, Subscriber},
+    topics::{Topic, MESSAGE_ENCODING, SCHEMA_ENCODING},
+    Nanos,
+};
 use serde_json::{json, Value};
-use std::collections::HashMap;
-use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
-use std::time::Duration;
+use std::{
+    collections::HashMap,
+    net::SocketAddr,
+    sync::{
+        atomic::{AtomicU64, Ordering},
+        Arc,
+    },
+    time::Duration,
+};
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 

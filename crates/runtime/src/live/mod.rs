@@ -28,12 +28,17 @@ pub mod state;
 pub use server::{LiveOptions, LiveServer, LiveStats};
 pub use state::{LiveState, ViewSettings};
 
-use pumpbench_host_core::events::RunEvent;
-use pumpbench_host_core::events::Subscriber;
-use pumpbench_host_core::Nanos;
-use std::collections::VecDeque;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use pumpbench_host_core::{
+    events::{RunEvent, Subscriber},
+    Nanos,
+};
+use std::{
+    collections::VecDeque,
+    sync::{
+        atomic::{AtomicU64, Ordering},
+        Arc, Mutex,
+    },
+};
 
 /// Events queued between the run and the live view's feed task.
 pub const FEED_QUEUE: usize = 8192;

@@ -8,16 +8,17 @@
 //! clock: `speed` times real time, held while paused; a seek clears the state and
 //! replays the window before the new time at once.
 
-use super::server::{LiveOptions, LiveServer, LiveStats, ReplayCmd, StartError};
-use super::{unix_ms_now, wanted};
-use pumpbench_host_core::core::{CoreError, HostCore};
-use pumpbench_host_core::events::{
-    At, Collected, Collector, EventBus, EventSink, Phase, Progress, RunEvent,
+use super::{
+    server::{LiveOptions, LiveServer, LiveStats, ReplayCmd, StartError},
+    unix_ms_now, wanted,
+};
+use pumpbench_host_core::{
+    core::{CoreError, HostCore},
+    events::{At, Collected, Collector, EventBus, EventSink, Phase, Progress, RunEvent},
 };
 use pumpbench_record::inputs::{describe, feed_one, InputStream, LoadError, StreamItem};
 use serde_json::json;
-use std::sync::Arc;
-use std::time::Duration;
+use std::{sync::Arc, time::Duration};
 use tokio_util::sync::CancellationToken;
 
 /// How often the player moves its clock.

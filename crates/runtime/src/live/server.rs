@@ -8,23 +8,34 @@
 //! Every request passes the guard first ([`super::guard`], [`super::net`]): Host and
 //! Origin allow-lists, JSON for a POST, read and write deadlines.
 
-use super::guard::Guard;
-use super::net::{guarded, reserve, Conn, GuardState};
-use super::state::{LiveState, SnapshotCursor, ViewSettings, SNAPSHOT_PART_ROWS};
-use super::{escape_text, token_matches, LiveSubscriber, NoteInbox, FEED_QUEUE};
-use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{ConnectInfo, DefaultBodyLimit, State};
-use axum::http::{header, HeaderMap, StatusCode};
-use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
-use axum::{Json, Router};
+use super::{
+    escape_text,
+    guard::Guard,
+    net::{guarded, reserve, Conn, GuardState},
+    state::{LiveState, SnapshotCursor, ViewSettings, SNAPSHOT_PART_ROWS},
+    token_matches, LiveSubscriber, NoteInbox, FEED_QUEUE,
+};
+use axum::{
+    extract::{
+        ws::{Message, WebSocket, WebSocketUpgrade},
+        ConnectInfo, DefaultBodyLimit, State,
+    },
+    http::{header, HeaderMap, StatusCode},
+    response::{IntoResponse, Response},
+    routing::{get, post},
+    Json, Router,
+};
 use pumpbench_host_core::events::RunEvent;
 use serde::Deserialize;
 use serde_json::{json, Value};
-use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::{
+    net::SocketAddr,
+    sync::{
+        atomic::{AtomicU64, Ordering},
+        Arc, Mutex,
+    },
+    time::Duration,
+};
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 

@@ -9,8 +9,7 @@
 //! a clock: the caller passes the wall-clock time an event arrived, for the page's latency
 //! figure.
 
-use pumpbench_host_core::events::LogLevel;
-use pumpbench_host_core::events::RunEvent;
+use pumpbench_host_core::events::{LogLevel, RunEvent};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::VecDeque;
@@ -624,11 +623,7 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pumpbench_host_core::topics::DeltaP;
-    use pumpbench_host_core::topics::LineCodes;
-    use pumpbench_host_core::topics::ModelQ;
-    use pumpbench_host_core::topics::QMeasured;
-    use pumpbench_host_core::topics::UnitStep;
+    use pumpbench_host_core::topics::{DeltaP, LineCodes, ModelQ, QMeasured, UnitStep};
 
     fn settings() -> ViewSettings {
         ViewSettings {

@@ -11,18 +11,16 @@
 //! counted. [`SlcanTx`] / [`SlcanRx`] are its async shells, and
 //! [`open_slcan`] runs the `C`/`S`/`O` handshake on a stream.
 
-use std::fmt;
-use std::time::Duration;
+use std::{fmt, time::Duration};
 
 use firmware_protocol::can::{CanFrame, CanId};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadHalf, WriteHalf};
 
-use crate::link::can::CanFrameRx;
-use crate::link::can::CanFrameTx;
-use crate::link::can::CanRxStats;
-use crate::link::stream::link_error_from_io;
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
+use crate::link::{
+    can::{CanFrameRx, CanFrameTx, CanRxStats},
+    stream::link_error_from_io,
+    LinkError, LinkErrorKind,
+};
 
 /// Longest line the parser keeps (`T` + 8 id + 1 DLC + 16 data + 4
 /// timestamp = 30, plus headroom); longer lines are dropped as malformed.

@@ -3,20 +3,16 @@
 //! Only classic data frames with standard identifiers are delivered;
 //! extended, remote and error frames are skipped and counted as ignored.
 
-use std::fmt;
-use std::io;
-use std::sync::Arc;
-use std::time::Duration;
+use std::{fmt, io, sync::Arc, time::Duration};
 
 use firmware_protocol::can::{CanFrame, CanId};
 use socketcan::{EmbeddedFrame, Frame, SocketOptions, StandardId};
 
-use crate::link::can::CanFrameRx;
-use crate::link::can::CanFrameTx;
-use crate::link::can::CanRxStats;
-use crate::link::stream::link_error_from_io;
-use crate::link::LinkError;
-use crate::link::LinkErrorKind;
+use crate::link::{
+    can::{CanFrameRx, CanFrameTx, CanRxStats},
+    stream::link_error_from_io,
+    LinkError, LinkErrorKind,
+};
 
 /// ENOBUFS: the interface's transmit queue is full (common on real
 /// controllers when a whole 82-frame batch is written back to back).
