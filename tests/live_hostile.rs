@@ -10,121 +10,17 @@
 use futures_util::StreamExt;
 use serde_json::Value;
 use std::{
-    io::{BufRead, BufReader, Read, Write},
+    io::{Read, Write},
     net::TcpStream,
     path::PathBuf,
-    process::{Child, Command, Stdio},
-    sync::mpsc,
+    process::Command,
     time::Duration,
 };
 use tokio_tungstenite::tungstenite::{client::IntoClientRequest, Message};
 
-/// Guards every wait so that a broken server fails the test instead of hanging it.
-const PATIENCE: Duration = Duration::from_secs(60);
-
-struct Proc {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-    seen: Vec<String>,
-}
-
-impl Proc {
-    fn spawn(args: &[&str]) -> Proc {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start pumpbench");
-        let err = child.stderr.take().unwrap();
-        let (tx, rx) = mpsc::sync_channel(4096);
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Proc {
-            child,
-            lines: rx,
-            seen: Vec::new(),
-        }
-    }
-
-    /// The rest of the first stderr line that starts with `prefix` (or contains it, with
-    /// `anywhere`).
-    fn wait_line(&mut self, pat: &str, anywhere: bool) -> String {
-        let hit = |l: &str| {
-            if anywhere {
-                l.contains(pat).then(|| l.to_string())
-            } else {
-                l.strip_prefix(pat).map(|r| r.trim().to_string())
-            }
-        };
-        if let Some(r) = self.seen.iter().find_map(|l| hit(l)) {
-            return r;
-        }
-        loop {
-            let l = self
-                .lines
-                .recv_timeout(PATIENCE)
-                .unwrap_or_else(|_| panic!("no `{pat}` on stderr; saw {:?}", self.seen));
-            self.seen.push(l.clone());
-            if let Some(r) = hit(&l) {
-                return r;
-            }
-        }
-    }
-
-    fn wait_for(&mut self, prefix: &str) -> String {
-        self.wait_line(prefix, false)
-    }
-
-    fn pid(&self) -> String {
-        self.child.id().to_string()
-    }
-
-    /// Waits (at most PATIENCE) for the exit; the code, stdout and the stderr lines.
-    fn wait(mut self) -> (Option<i32>, String, Vec<String>) {
-        let mut waited = Duration::ZERO;
-        let status = loop {
-            if let Some(s) = self.child.try_wait().expect("wait") {
-                break s;
-            }
-            assert!(
-                waited < PATIENCE,
-                "pumpbench did not exit within {PATIENCE:?}; stderr: {:?}",
-                self.seen
-            );
-            std::thread::sleep(Duration::from_millis(100));
-            waited += Duration::from_millis(100);
-        };
-        let mut out = String::new();
-        if let Some(mut o) = self.child.stdout.take() {
-            let _ = o.read_to_string(&mut out);
-        }
-        while let Ok(l) = self.lines.recv_timeout(Duration::from_secs(2)) {
-            self.seen.push(l);
-        }
-        (status.code(), out, std::mem::take(&mut self.seen))
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn host_of(url: &str) -> String {
-    url.trim_start_matches("http://")
-        .split(['/', ' '])
-        .next()
-        .unwrap()
-        .to_string()
-}
+#[path = "support/live_proc.rs"]
+mod live_proc;
+use live_proc::{host_of, Proc, PATIENCE};
 
 /// One HTTP/1.1 request written by hand (the `Host` and every header as given).
 fn http_raw(addr: &str, head: &str, body: &str) -> (u16, String) {

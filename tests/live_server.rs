@@ -7,95 +7,16 @@
 use futures_util::{SinkExt, StreamExt};
 use serde_json::Value;
 use std::{
-    io::{BufRead, BufReader, Read, Write},
+    io::{Read, Write},
     net::TcpStream,
     path::PathBuf,
-    process::{Child, Command, Stdio},
-    sync::mpsc,
-    time::Duration,
+    process::Command,
 };
 use tokio_tungstenite::tungstenite::Message;
 
-/// Guards every wait so that a broken server fails the test instead of hanging it.
-const PATIENCE: Duration = Duration::from_secs(60);
-
-struct Proc {
-    child: Child,
-    /// stderr lines as they come.
-    lines: mpsc::Receiver<String>,
-    seen: Vec<String>,
-}
-
-impl Proc {
-    fn spawn(args: &[&str]) -> Proc {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_pumpbench"))
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start pumpbench");
-        let err = child.stderr.take().unwrap();
-        let (tx, rx) = mpsc::sync_channel(4096);
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Proc {
-            child,
-            lines: rx,
-            seen: Vec::new(),
-        }
-    }
-
-    /// The rest of the first stderr line that starts with `prefix`.
-    fn wait_for(&mut self, prefix: &str) -> String {
-        if let Some(l) = self.seen.iter().find(|l| l.starts_with(prefix)) {
-            return l[prefix.len()..].trim().to_string();
-        }
-        loop {
-            let l = self
-                .lines
-                .recv_timeout(PATIENCE)
-                .unwrap_or_else(|_| panic!("no `{prefix}` on stderr; saw {:?}", self.seen));
-            self.seen.push(l.clone());
-            if let Some(rest) = l.strip_prefix(prefix) {
-                return rest.trim().to_string();
-            }
-        }
-    }
-
-    /// Waits for the exit; returns the code and stdout.
-    fn wait(mut self) -> (Option<i32>, String, Vec<String>) {
-        let status = self.child.wait().expect("wait");
-        let mut out = String::new();
-        if let Some(mut o) = self.child.stdout.take() {
-            let _ = o.read_to_string(&mut out);
-        }
-        while let Ok(l) = self.lines.recv_timeout(Duration::from_secs(2)) {
-            self.seen.push(l);
-        }
-        (status.code(), out, std::mem::take(&mut self.seen))
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// `host:port` of a printed `http://host:port/` URL.
-fn host_of(url: &str) -> String {
-    url.trim_start_matches("http://")
-        .split(['/', ' '])
-        .next()
-        .unwrap()
-        .to_string()
-}
+#[path = "support/live_proc.rs"]
+mod live_proc;
+use live_proc::{host_of, Proc, PATIENCE};
 
 /// One HTTP/1.1 request by hand; returns the status and the body.
 fn http(
