@@ -6,9 +6,11 @@
 //! ```
 //!
 //! The behaviour is `pumpbench-unit-core` (the same code as `pumpbench sim-unit`); this
-//! file is the I/O loop. It polls (no sleep), so an edge is applied within one loop pass
-//! (microseconds) of its due time; a board with a compare timer would sleep until
-//! `UnitCore::next_event_due` instead.
+//! file is the I/O loop. Between events it sleeps (`wfi`) until the next one is due
+//! (`UnitCore::next_event_due`, on timer 0) or a byte arrives (UART0's receive interrupt),
+//! so an edge is applied within one wake-up of its due time. Sleeping matters under QEMU
+//! too: a loop that polls keeps one host core busy, and the host's scheduler then
+//! preempts it for milliseconds at a time, which lands edges late on the unit clock.
 #![no_std]
 #![no_main]
 
@@ -19,7 +21,7 @@ mod standin;
 use cortex_m_rt::entry;
 use firmware_protocol::{
     encode_frame, Capabilities, CommandKind, FaultCode, Feed, FirmwareVersion, FrameError,
-    HostMsgDecoder, UnitMsg, MAX_FRAME_SIZE,
+    HostMsgDecoder, UnitMicros, UnitMsg, MAX_FRAME_SIZE,
 };
 use heapless::Deque;
 use pumpbench_unit_core::{UnitCore, UnitIdentity};
@@ -155,18 +157,56 @@ fn main() -> ! {
             core.advance(now, &mut board, &mut |m| tx.push(&m));
         }
         tx.drain();
-        if tx.ring.is_empty() {
-            // A pause without register access: every UART or SysTick read takes QEMU's
-            // global lock, and a loop that polls them back to back starves QEMU's I/O
-            // thread, which then feeds the UART's receive FIFO only every few ms.
-            cortex_m::asm::delay(IDLE_SPIN_CYCLES);
+        if !tx.ring.is_empty() {
+            // The transmit FIFO is full: a pause without register access (every UART
+            // or SysTick read takes QEMU's global lock, and a loop that polls them back
+            // to back starves QEMU's I/O thread), then drain again.
+            cortex_m::asm::delay(BUSY_SPIN_CYCLES);
+            continue;
         }
+        sleep_until(core.next_event_due());
     }
 }
 
-/// The idle pause of the main loop, core cycles (a few µs of host time under QEMU, well
-/// within one sample period at 10 kHz).
-const IDLE_SPIN_CYCLES: u32 = 4_000;
+/// The pause of the main loop while frames wait for the transmit FIFO, core cycles.
+const BUSY_SPIN_CYCLES: u32 = 4_000;
+
+/// Sleeps until `due` (unit time) or until a byte arrives, whichever is first.
+///
+/// Interrupts are masked while the conditions are checked and during `wfi` (which wakes
+/// on a pending enabled interrupt even so), so that a byte or the alarm arriving between
+/// the check and the sleep cannot be missed. Unmasked, the pending interrupt's handler
+/// ([`DefaultHandler`]) disables it at the NVIC; it is enabled again before each sleep.
+fn sleep_until(due: Option<UnitMicros>) {
+    cortex_m::interrupt::free(|_| {
+        if hw::uart_rx_ready() {
+            return;
+        }
+        let now = clock::now();
+        if let Some(due) = due {
+            let Some(wait_us) = due.0.checked_sub(now.0).filter(|&us| us > 0) else {
+                return;
+            };
+            let cycles = wait_us.saturating_mul(u64::from(hw::CPU_HZ)) / 1_000_000;
+            hw::alarm_after(u32::try_from(cycles).unwrap_or(u32::MAX));
+            hw::irq_enable(hw::IRQ_TIMER0A);
+        }
+        hw::irq_enable(hw::IRQ_UART0);
+        cortex_m::asm::wfi();
+    });
+    hw::alarm_cancel();
+}
+
+/// Every interrupt but SysTick: UART0's receive and timer 0's alarm only wake the main
+/// loop, so the handler disables the one that fired (its source stays asserted until the
+/// main loop has read the FIFO or cancelled the alarm).
+#[cortex_m_rt::exception]
+#[allow(unsafe_code, reason = "cortex-m-rt requires DefaultHandler to be declared unsafe")]
+unsafe fn DefaultHandler(irqn: i16) {
+    if let Ok(irq) = u16::try_from(irqn) {
+        hw::irq_disable(irq);
+    }
+}
 
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
