@@ -6,9 +6,11 @@
 //! commanded edge, where the model's lines start at 0 Pa), in seconds.
 
 use crate::{
+    balance::BalanceFit,
     cycles::CycleAccumulator,
     events::{At, EventSink, RunEvent},
-    qav::{QavEstimator, QavSettings},
+    gaps::Gaps,
+    qav::QavSettings,
     schedule::Schedule,
     signal::{
         calib::{Calibrator, CalibratorSettings, RmsDiff},
@@ -187,18 +189,9 @@ pub struct HostCore {
     cycles: u64,
     cycle_open: Option<u32>,
     q_av_stderr_m3_s: Option<f64>,
-    /// The first problem a balance task reported (silence, garbage, a lost port).
-    balance_problem: Option<String>,
-    /// Balance readings offered, in all.
-    balance_readings: u64,
-    /// Balance readings left out of the fit as taken in a gap or a restart's warm-up.
-    balance_in_gaps: u64,
-    /// Run time from which the pump runs its table again after the latest restart, s
-    /// (the end of the restart's warm-up period; −∞ before any gap).
-    pumping_from_s: f64,
     late_step_events: u64,
-    /// The balance fit (QavMode::Balance).
-    qav: Option<QavEstimator>,
+    /// The balance fit (QavMode::Balance; None when Q_av is given).
+    balance: Option<BalanceFit>,
     /// Where the table's edges fall (re-anchored by every step event), which comes next,
     /// and their numbering across gaps.
     schedule: Schedule,
@@ -208,18 +201,15 @@ pub struct HostCore {
     running: bool,
     /// What the zero reading did, for the summary and metadata.
     zero_outcome: Option<String>,
-    /// The link is down (or back but not restarted): samples are recorded raw only.
-    link_down: Option<LinkDown>,
     /// The first cycle that counts as steady (raised after every gap).
     steady_from_cycle: u32,
-    /// The gaps so far: (run time of the last sample before, run time of the restart), s.
-    gaps: Vec<(f64, f64)>,
+    /// The gaps so far and whether the link is down now (samples are then recorded raw
+    /// only).
+    gaps: Gaps,
     /// What the core does with its model, when asked for (the fit's fast path).
     trace: Option<ModelTrace>,
     /// The last batch taken in the run proper (the reference for timestamp jumps).
     batches: BatchTrack,
-    /// Timestamp jumps bridged as gaps.
-    time_jumps: u64,
     /// Batches and step events refused (out of range, or beyond what the model may step).
     refused_inputs: u64,
     /// Run time of the last commanded edge (warm-up or restart), s.
@@ -309,14 +299,6 @@ fn check_limits(cfg: &CoreConfig) -> Result<(), CoreError> {
     Ok(())
 }
 
-/// The state while the link is down.
-#[derive(Debug, Clone, Default)]
-struct LinkDown {
-    t_lost_s: f64,
-    /// Set when the link is back: host wall time of the gap, s, and attempts.
-    restored: Option<(f64, u32)>,
-}
-
 fn high(s: LineState) -> Option<bool> {
     match s {
         LineState::High => Some(true),
@@ -362,22 +344,20 @@ impl HostCore {
             cycles: 0,
             cycle_open: None,
             q_av_stderr_m3_s: None,
-            balance_problem: None,
-            balance_readings: 0,
-            balance_in_gaps: 0,
-            pumping_from_s: f64::NEG_INFINITY,
             late_step_events: 0,
-            qav: match cfg.q_av {
+            balance: match cfg.q_av {
                 QavMode::Balance {
                     water_density_kg_m3,
                     steady_from_s,
-                    ..
-                } => QavEstimator::new(QavSettings {
-                    water_density_kg_m3,
-                    steady_from_s,
-                    include_unstable: false,
-                })
-                .ok(),
+                    min_readings,
+                } => Some(BalanceFit::new(
+                    QavSettings {
+                        water_density_kg_m3,
+                        steady_from_s,
+                        include_unstable: false,
+                    },
+                    min_readings,
+                )),
                 QavMode::Given { .. } => None,
             },
             schedule: Schedule::default(),
@@ -387,12 +367,10 @@ impl HostCore {
             ),
             running: false,
             zero_outcome: None,
-            link_down: None,
             steady_from_cycle: cfg.calibrator.first_steady_cycle,
-            gaps: Vec::new(),
+            gaps: Gaps::default(),
             trace: None,
             batches: BatchTrack::default(),
-            time_jumps: 0,
             refused_inputs: 0,
             anchor_s: 0.0,
             model_steps: 0.0,
@@ -456,16 +434,12 @@ impl HostCore {
         reason: &str,
         sink: &mut impl EventSink,
     ) -> Result<(), CoreError> {
-        if self.link_down.is_some() {
+        let t = self.last_sample_s;
+        if !self.gaps.lose(t) {
             return Ok(());
         }
-        let t = self.last_sample_s;
-        self.link_down = Some(LinkDown {
-            t_lost_s: t,
-            restored: None,
-        });
-        if let Some(est) = self.qav.as_mut() {
-            est.new_segment();
+        if let Some(b) = self.balance.as_mut() {
+            b.new_segment();
         }
         sink.emit(
             At::Run(t),
@@ -499,15 +473,13 @@ impl HostCore {
     /// The link is back after `wall_gap_s` of host time and `attempts` connection
     /// attempts; the next warm-up edge restarts the run.
     pub fn on_link_restored(&mut self, wall_gap_s: f64, attempts: u32) {
-        if let Some(d) = self.link_down.as_mut() {
-            d.restored = Some((wall_gap_s.max(0.0), attempts));
-        }
+        self.gaps.restore(wall_gap_s, attempts);
     }
 
     /// The restart edge after a gap at unit time `t_edge_us`: the run-time axis (shifted if
     /// the unit's clock restarted), the edge and cycle numbering and the steady bound.
     fn resume(&mut self, t_edge_us: u64, sink: &mut impl EventSink) -> f64 {
-        let down = self.link_down.take().unwrap_or_default();
+        let down = self.gaps.take_down();
         let (wall_gap_s, attempts) = down.restored.unwrap_or((0.0, 0));
         let t_cont = self.t_s(t_edge_us);
         // The unit's clock ran on if the restart edge lies after the loss by no more than
@@ -535,9 +507,8 @@ impl HostCore {
         self.steady_from_cycle = cycle_base.saturating_add(self.cfg.calibrator.first_steady_cycle);
         self.calib.set_steady_from_cycle(self.steady_from_cycle);
         self.next_sequence = None;
-        self.gaps.push((down.t_lost_s, t));
         // The warm-up period after the restart edge pumps nothing (the balance's time).
-        self.pumping_from_s = t + n as f64 * step_s;
+        self.gaps.resumed(down.t_lost_s, t, t + n as f64 * step_s);
         sink.emit(
             At::Run(t),
             RunEvent::LinkGap(LinkGap {
@@ -685,10 +656,9 @@ impl HostCore {
                 t_lost - self.model_volume_t1_s
             ),
         };
-        self.time_jumps += 1;
-        self.gaps.push((t_lost, t_new));
-        if let Some(est) = self.qav.as_mut() {
-            est.new_segment();
+        self.gaps.jumped(t_lost, t_new);
+        if let Some(b) = self.balance.as_mut() {
+            b.new_segment();
         }
         let gap = |event: &str, t_s: f64, reason: String| LinkGap {
             t_s,
@@ -728,7 +698,7 @@ impl HostCore {
 
     /// Timestamp jumps bridged as gaps.
     pub fn time_jumps(&self) -> u64 {
-        self.time_jumps
+        self.gaps.time_jumps()
     }
 
     /// Batches and step events refused (out of range).
@@ -739,20 +709,6 @@ impl HostCore {
     fn discard_open_cycle(&mut self) {
         self.trace(ModelOp::Discard);
         self.cycles_acc.discard_open();
-    }
-
-    /// Run time `t_s` with the gaps before it taken out (the pump stands still in a gap,
-    /// so the balance's mass is linear in this time).
-    fn pumping_time_s(&self, t_s: f64) -> f64 {
-        let mut out = t_s;
-        for &(lost, resumed) in &self.gaps {
-            if t_s >= resumed {
-                out -= resumed - lost;
-            } else if t_s > lost {
-                out -= t_s - lost;
-            }
-        }
-        out
     }
 
     /// Q_av known (from the balance or given), m³/s, with its standard error.
@@ -772,25 +728,15 @@ impl HostCore {
     /// segment), since the pump may run on for part of a gap (until the unit's watchdog
     /// vents) and the mass steps by an unknown amount.
     pub fn on_balance(&mut self, t_s: f64, mass_kg: f64, stable: bool) -> Result<(), CoreError> {
-        let QavMode::Balance { min_readings, .. } = self.cfg.q_av else {
+        let pumping_t_s = self
+            .gaps
+            .pumping_at(t_s)
+            .then(|| self.gaps.pumping_time_s(t_s));
+        let Some(b) = self.balance.as_mut() else {
             return Ok(());
         };
-        self.balance_readings += 1;
-        if self.link_down.is_some() || t_s < self.pumping_from_s {
-            self.balance_in_gaps += 1;
-            return Ok(());
-        }
-        let t_s = self.pumping_time_s(t_s);
-        let Some(est) = self.qav.as_mut() else {
-            return Ok(());
-        };
-        let min = min_readings.max(3) + est.segments().saturating_sub(1);
-        if est.push(t_s, mass_kg, stable).unwrap_or(false) && est.points() >= min {
-            if let Ok(e) = est.estimate() {
-                if e.q_av_m3_s > 0.0 {
-                    self.set_q_av(e.q_av_m3_s, Some(e.q_av_stderr_m3_s))?;
-                }
-            }
+        if let Some(e) = b.offer(pumping_t_s, mass_kg, stable) {
+            self.set_q_av(e.q_av_m3_s, Some(e.q_av_stderr_m3_s))?;
         }
         Ok(())
     }
@@ -803,8 +749,8 @@ impl HostCore {
     /// A balance task reported a problem: kept (the first one) for the summary's
     /// `q_av_note` if Q_av stays unknown.
     pub fn note_balance_problem(&mut self, text: &str) {
-        if self.balance_problem.is_none() {
-            self.balance_problem = Some(text.to_string());
+        if let Some(b) = self.balance.as_mut() {
+            b.note_problem(text);
         }
     }
 
@@ -813,40 +759,10 @@ impl HostCore {
         if self.calib.q_av_m3_s().is_some() || self.samples == 0 {
             return None;
         }
-        let QavMode::Balance {
-            steady_from_s,
-            min_readings,
-            ..
-        } = self.cfg.q_av
-        else {
+        let QavMode::Balance { steady_from_s, .. } = self.cfg.q_av else {
             return None;
         };
-        let why = match (&self.qav, self.balance_readings) {
-            (_, 0) => "no reading from the balance".to_string(),
-            (Some(est), n) => {
-                let (unsteady, unstable) = est.skipped();
-                let mut why = format!(
-                    "{n} balance readings, {} in the steady part (from {steady_from_s:.1} s of pumping); at least {} are needed",
-                    est.points(),
-                    min_readings.max(3) + est.segments().saturating_sub(1),
-                );
-                for (count, what) in [
-                    (unsteady, "before it"),
-                    (unstable, "marked unstable"),
-                    (self.balance_in_gaps, "in link gaps or restart warm-ups"),
-                ] {
-                    if count > 0 {
-                        why += &format!(", {count} {what}");
-                    }
-                }
-                why
-            }
-            (None, n) => format!("{n} balance readings, no fit"),
-        };
-        Some(match &self.balance_problem {
-            Some(p) => format!("Q(t) is not calibrated: {why}; {p}"),
-            None => format!("Q(t) is not calibrated: {why}"),
-        })
+        self.balance.as_ref().map(|b| b.unknown_note(steady_from_s))
     }
 
     /// Handles one message from the unit.
@@ -900,7 +816,7 @@ impl HostCore {
     pub fn at_unit(&self, t_unit_us: u64) -> At {
         if self.time.origin_us().is_none() {
             At::Unit(t_unit_us)
-        } else if self.link_down.is_some() {
+        } else if self.gaps.link_down() {
             At::Run(self.last_sample_s)
         } else {
             At::Run(self.t_s(t_unit_us))
@@ -946,7 +862,7 @@ impl HostCore {
             self.finish_zero();
         }
         let n_table = self.cfg.drive.sequence.len();
-        if self.link_down.is_some() {
+        if self.gaps.link_down() {
             if usize::from(step_index) < n_table {
                 // A table edge before the restart edge: recorded only.
                 let t = self.last_sample_s;
@@ -1193,7 +1109,7 @@ impl HostCore {
         sink: &mut impl EventSink,
     ) -> Result<(), CoreError> {
         let mut raw = RawBatch::from(b);
-        if self.link_down.is_some() {
+        if self.gaps.link_down() {
             // Between a loss and the restart edge: the unit's clock may have restarted.
             raw.t_s = self.last_sample_s;
             sink.emit(At::Run(self.last_sample_s), RunEvent::RawBatch(raw));
@@ -1423,8 +1339,8 @@ impl HostCore {
             },
             q_av_model_ul_s: committed.model_q_m3_s().map(|q| q / M3_PER_UL),
             q_rms_diff_ul_s: self.rms.rms(),
-            gaps: self.gaps.len() as u64,
-            gap_s: self.gaps.iter().fold(0.0, |sum, (a, b)| sum + (b - a)),
+            gaps: self.gaps.count(),
+            gap_s: self.gaps.total_s(),
             q_av_note: self.q_av_note(),
             q_av_source: Some(
                 match self.cfg.q_av {

@@ -8,9 +8,11 @@
 //! them, so such a use does not compile).
 #![warn(missing_docs)]
 
+pub mod balance;
 pub mod core;
 pub mod cycles;
 pub mod events;
+pub mod gaps;
 pub mod qav;
 pub mod schedule;
 pub mod sequencer;
