@@ -12,13 +12,15 @@ use std::{io::Write, time::Duration};
 
 use anyhow::{bail, Context};
 use firmware_protocol::{HostMsg, UnitMicros, UnitMsg};
-use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
 
 use pumpbench_bench::sensor::CHANNELS;
 use pumpbench_model::pump::{Preset, Pump};
 use pumpbench_runtime::{
-    link::can::{open_can, CanSpec},
+    link::{
+        can::{open_can, CanSpec},
+        serial::Pty,
+    },
     unit_task::{run_unit, serve_stream, UnitOutcome},
 };
 use pumpbench_unit::{Deviation, SimUnit, UnitSettings, Unplug};
@@ -236,16 +238,15 @@ async fn serve(a: SimUnitArgs, unit: SimUnit) -> anyhow::Result<()> {
         eprintln!("sim-unit: serving on CAN {spec}; Ctrl-C to stop");
         run_unit(unit, tx, rx, cancel).await?
     } else {
-        let (master, slave) = SerialStream::pair().context("creating a pseudo-terminal")?;
-        let path = slave
-            .name()
-            .context("the pseudo-terminal has no slave path")?;
+        let pty = Pty::open()?;
+        let path = pty.path().to_string();
         if let Some(link) = &a.link {
             make_link(link, &path)?;
         }
         let mut stdout = std::io::stdout();
         writeln!(stdout, "{path}").and_then(|()| stdout.flush())?;
         eprintln!("sim-unit: serving on {path}; Ctrl-C to stop");
+        let (master, slave) = pty.into_streams();
         let outcome = serve_stream(unit, master, cancel).await;
         if let Some(link) = &a.link {
             // Only our own link: a newer unit may have replaced it.

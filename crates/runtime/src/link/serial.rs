@@ -211,6 +211,51 @@ impl From<tokio_serial::SerialPortInfo> for PortInfo {
     }
 }
 
+/// A pseudo-terminal pair to serve a unit on: the master end for the unit, the slave's
+/// device path for a host to open. The pair keeps its own handle on the slave, so hosts
+/// may close and reopen the path while the unit is served.
+pub struct Pty {
+    master: SerialStream,
+    slave: SerialStream,
+    path: String,
+}
+
+impl Pty {
+    /// Creates the pair.
+    pub fn open() -> Result<Pty, LinkError> {
+        use tokio_serial::SerialPort;
+        let (master, slave) = SerialStream::pair().map_err(|e| {
+            LinkError::new(
+                LinkErrorKind::Io,
+                format!("creating a pseudo-terminal: {e}"),
+            )
+        })?;
+        let path = slave.name().ok_or_else(|| {
+            LinkError::new(LinkErrorKind::Io, "the pseudo-terminal has no slave path")
+        })?;
+        Ok(Pty {
+            master,
+            slave,
+            path,
+        })
+    }
+
+    /// The slave's device path (`/dev/pts/N`).
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// The master end to serve on, and the slave's handle to keep open meanwhile.
+    pub fn into_streams(
+        self,
+    ) -> (
+        impl tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+        impl Sized,
+    ) {
+        (self.master, self.slave)
+    }
+}
+
 /// Serial ports the OS reports (`tokio_serial::available_ports`), sorted by
 /// path. Pseudo-terminals are not listed; containers often have no port.
 pub fn list_ports() -> Result<Vec<PortInfo>, LinkError> {
