@@ -257,144 +257,272 @@ fn check(
 }
 
 impl Pump {
-    /// Validates every field (names and ranges as in the TOML file).
+    /// Validates every field (names and ranges as in the TOML file, [`PUMP_PARAMS`]).
     pub fn validate(&self) -> Result<(), ParamError> {
-        let m = &self.material;
-        check(
-            "material.youngs_modulus_kpa",
-            m.youngs_modulus_pa,
-            1e3,
-            0.0,
-            false,
-            1e6,
-            true,
-        )?;
-        check(
-            "material.poisson_ratio",
-            m.poisson_ratio,
-            1.0,
-            0.0,
-            true,
-            0.5,
-            false,
-        )?;
-        check(
-            "material.viscosity_kpa_s",
-            m.viscosity_pa_s,
-            1e3,
-            0.0,
-            true,
-            1e6,
-            true,
-        )?;
-        check(
-            "material.density_kg_m3",
-            m.density_kg_m3,
-            1.0,
-            0.0,
-            false,
-            1e5,
-            true,
-        )?;
-        for (name, mb) in ["valve1", "chamber", "valve2"]
-            .iter()
-            .zip(self.membranes.iter())
-        {
+        for p in PUMP_PARAMS {
+            let (lo, lo_inclusive) = p.lo;
             check(
-                &format!("{name}.radius_mm"),
-                mb.radius_m,
-                1e-3,
-                0.0,
-                false,
-                100.0,
-                true,
-            )?;
-            check(
-                &format!("{name}.thickness_um"),
-                mb.thickness_m,
-                1e-6,
-                0.0,
-                false,
-                mb.radius_m / 1e-6,
-                true,
-            )?;
-            check(
-                &format!("{name}.r_hyd_pa_s_per_mm3"),
-                mb.r_hyd_pa_s_per_m3,
-                1e9,
-                0.0,
-                true,
-                1e9,
-                true,
+                &p.name(),
+                (p.get)(self),
+                p.si_per_unit,
+                lo,
+                lo_inclusive,
+                (p.hi)(self),
+                p.hi_inclusive,
             )?;
         }
-        check(
-            "channel.height_um",
-            self.channel_height_m,
-            1e-6,
-            0.0,
-            false,
-            1e5,
-            true,
-        )?;
-        let p = &self.pneumatics;
-        check(
-            "pneumatics.throttle_area_mm2",
-            p.throttle_area_m2,
-            1e-6,
-            0.0,
-            false,
-            1e4,
-            true,
-        )?;
-        check(
-            "pneumatics.line_volume_mm3",
-            p.line_volume_m3,
-            1e-9,
-            0.0,
-            false,
-            1e9,
-            true,
-        )?;
-        check(
-            "pneumatics.temperature_k",
-            p.temperature_k,
-            1.0,
-            0.0,
-            false,
-            1e4,
-            true,
-        )?;
-        check(
-            "pneumatics.gas_constant_j_per_kg_k",
-            p.gas_constant_j_per_kg_k,
-            1.0,
-            0.0,
-            false,
-            1e5,
-            true,
-        )?;
-        check(
-            "pneumatics.efflux_b",
-            p.efflux_b,
-            1.0,
-            0.0,
-            false,
-            1e3,
-            true,
-        )?;
-        check(
-            "pneumatics.efflux_mu",
-            p.efflux_mu,
-            1.0,
-            0.0,
-            false,
-            1.0,
-            true,
-        )?;
         Ok(())
     }
+
+    /// The pump as the TOML configuration file reads it ([`ConfigFile`]): `pump` for a
+    /// preset's name, then every parameter of [`PUMP_PARAMS`] in its section and unit;
+    /// `header` lines become `#` comments at the top. Reading it back gives the same pump.
+    pub fn to_toml(&self, header: &[String]) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        for h in header {
+            let _ = writeln!(s, "# {h}");
+        }
+        if matches!(self.name.as_str(), "I" | "II" | "III") {
+            let _ = writeln!(s, "pump = \"{}\"", self.name);
+        }
+        let mut section = "";
+        for p in PUMP_PARAMS {
+            if p.section != section {
+                section = p.section;
+                let _ = writeln!(s, "\n[{section}]");
+            }
+            let _ = writeln!(s, "{} = {:?}", p.key, (p.get)(self) * (1.0 / p.si_per_unit));
+        }
+        s
+    }
 }
+
+/// One pump parameter: its place in the TOML file, its unit, its range and where it sits
+/// in [`Pump`]. [`PUMP_PARAMS`] is the one list of them: the file's reader
+/// ([`ConfigFile::apply`]), its writer ([`Pump::to_toml`]) and [`Pump::validate`] all
+/// follow it, so a new parameter is one entry here (and its field in the struct).
+#[derive(Debug, Clone, Copy)]
+pub struct PumpParam {
+    /// The file's `[section]`.
+    pub section: &'static str,
+    /// The key, with its unit (`radius_mm`).
+    pub key: &'static str,
+    /// SI value of one unit of the key (1e-3 for mm).
+    pub si_per_unit: f64,
+    /// Lower bound in the key's unit, and whether it is allowed.
+    pub lo: (f64, bool),
+    /// Upper bound in the key's unit (it may depend on other parameters: a membrane is no
+    /// thicker than its radius).
+    pub hi: fn(&Pump) -> f64,
+    /// Whether the upper bound is allowed.
+    pub hi_inclusive: bool,
+    /// The SI value.
+    pub get: fn(&Pump) -> f64,
+    /// Sets the SI value.
+    pub set: fn(&mut Pump, f64),
+}
+
+impl PumpParam {
+    /// `section.key`, as error messages name it.
+    pub fn name(&self) -> String {
+        format!("{}.{}", self.section, self.key)
+    }
+
+    /// The parameter at `section`.`key`, if there is one.
+    pub fn find(section: &str, key: &str) -> Option<&'static PumpParam> {
+        PUMP_PARAMS
+            .iter()
+            .find(|p| p.section == section && p.key == key)
+    }
+}
+
+/// The `[section]`s of pump parameters, in file order.
+pub const PUMP_SECTIONS: [&str; 6] = [
+    "material",
+    "valve1",
+    "chamber",
+    "valve2",
+    "channel",
+    "pneumatics",
+];
+
+/// One membrane's three parameters in `[section]` for membrane `i`.
+macro_rules! membrane_params {
+    ($section:literal, $i:literal) => {
+        [
+            PumpParam {
+                section: $section,
+                key: "radius_mm",
+                si_per_unit: 1e-3,
+                lo: (0.0, false),
+                hi: |_| 100.0,
+                hi_inclusive: true,
+                get: |p| p.membranes[$i].radius_m,
+                set: |p, v| p.membranes[$i].radius_m = v,
+            },
+            PumpParam {
+                section: $section,
+                key: "thickness_um",
+                si_per_unit: 1e-6,
+                lo: (0.0, false),
+                hi: |p| p.membranes[$i].radius_m / 1e-6,
+                hi_inclusive: true,
+                get: |p| p.membranes[$i].thickness_m,
+                set: |p, v| p.membranes[$i].thickness_m = v,
+            },
+            PumpParam {
+                section: $section,
+                key: "r_hyd_pa_s_per_mm3",
+                si_per_unit: 1e9,
+                lo: (0.0, true),
+                hi: |_| 1e9,
+                hi_inclusive: true,
+                get: |p| p.membranes[$i].r_hyd_pa_s_per_m3,
+                set: |p, v| p.membranes[$i].r_hyd_pa_s_per_m3 = v,
+            },
+        ]
+    };
+}
+
+const VALVE1_PARAMS: [PumpParam; 3] = membrane_params!("valve1", 0);
+const CHAMBER_PARAMS: [PumpParam; 3] = membrane_params!("chamber", 1);
+const VALVE2_PARAMS: [PumpParam; 3] = membrane_params!("valve2", 2);
+
+/// A parameter with constant bounds.
+const fn param(
+    section: &'static str,
+    key: &'static str,
+    si_per_unit: f64,
+    lo: (f64, bool),
+    hi: fn(&Pump) -> f64,
+    get: fn(&Pump) -> f64,
+    set: fn(&mut Pump, f64),
+) -> PumpParam {
+    PumpParam {
+        section,
+        key,
+        si_per_unit,
+        lo,
+        hi,
+        hi_inclusive: true,
+        get,
+        set,
+    }
+}
+
+/// Every pump parameter, in file order (sections as [`PUMP_SECTIONS`]).
+pub const PUMP_PARAMS: &[PumpParam] = &[
+    param(
+        "material",
+        "youngs_modulus_kpa",
+        1e3,
+        (0.0, false),
+        |_| 1e6,
+        |p| p.material.youngs_modulus_pa,
+        |p, v| p.material.youngs_modulus_pa = v,
+    ),
+    PumpParam {
+        section: "material",
+        key: "poisson_ratio",
+        si_per_unit: 1.0,
+        lo: (0.0, true),
+        hi: |_| 0.5,
+        hi_inclusive: false,
+        get: |p| p.material.poisson_ratio,
+        set: |p, v| p.material.poisson_ratio = v,
+    },
+    param(
+        "material",
+        "viscosity_kpa_s",
+        1e3,
+        (0.0, true),
+        |_| 1e6,
+        |p| p.material.viscosity_pa_s,
+        |p, v| p.material.viscosity_pa_s = v,
+    ),
+    param(
+        "material",
+        "density_kg_m3",
+        1.0,
+        (0.0, false),
+        |_| 1e5,
+        |p| p.material.density_kg_m3,
+        |p, v| p.material.density_kg_m3 = v,
+    ),
+    VALVE1_PARAMS[0],
+    VALVE1_PARAMS[1],
+    VALVE1_PARAMS[2],
+    CHAMBER_PARAMS[0],
+    CHAMBER_PARAMS[1],
+    CHAMBER_PARAMS[2],
+    VALVE2_PARAMS[0],
+    VALVE2_PARAMS[1],
+    VALVE2_PARAMS[2],
+    param(
+        "channel",
+        "height_um",
+        1e-6,
+        (0.0, false),
+        |_| 1e5,
+        |p| p.channel_height_m,
+        |p, v| p.channel_height_m = v,
+    ),
+    param(
+        "pneumatics",
+        "throttle_area_mm2",
+        1e-6,
+        (0.0, false),
+        |_| 1e4,
+        |p| p.pneumatics.throttle_area_m2,
+        |p, v| p.pneumatics.throttle_area_m2 = v,
+    ),
+    param(
+        "pneumatics",
+        "line_volume_mm3",
+        1e-9,
+        (0.0, false),
+        |_| 1e9,
+        |p| p.pneumatics.line_volume_m3,
+        |p, v| p.pneumatics.line_volume_m3 = v,
+    ),
+    param(
+        "pneumatics",
+        "temperature_k",
+        1.0,
+        (0.0, false),
+        |_| 1e4,
+        |p| p.pneumatics.temperature_k,
+        |p, v| p.pneumatics.temperature_k = v,
+    ),
+    param(
+        "pneumatics",
+        "gas_constant_j_per_kg_k",
+        1.0,
+        (0.0, false),
+        |_| 1e5,
+        |p| p.pneumatics.gas_constant_j_per_kg_k,
+        |p, v| p.pneumatics.gas_constant_j_per_kg_k = v,
+    ),
+    param(
+        "pneumatics",
+        "efflux_b",
+        1.0,
+        (0.0, false),
+        |_| 1e3,
+        |p| p.pneumatics.efflux_b,
+        |p, v| p.pneumatics.efflux_b = v,
+    ),
+    param(
+        "pneumatics",
+        "efflux_mu",
+        1.0,
+        (0.0, false),
+        |_| 1.0,
+        |p| p.pneumatics.efflux_mu,
+        |p, v| p.pneumatics.efflux_mu = v,
+    ),
+];
 
 impl Drive {
     /// Validates p0 and f.
@@ -433,22 +561,22 @@ pub struct ConfigFile {
     pub freq_hz: Option<f64>,
     /// `[material]`.
     #[serde(default)]
-    pub material: MaterialFile,
+    pub material: Section,
     /// `[valve1]`.
     #[serde(default)]
-    pub valve1: MembraneFile,
+    pub valve1: Section,
     /// `[chamber]`.
     #[serde(default)]
-    pub chamber: MembraneFile,
+    pub chamber: Section,
     /// `[valve2]`.
     #[serde(default)]
-    pub valve2: MembraneFile,
+    pub valve2: Section,
     /// `[channel]`.
     #[serde(default)]
-    pub channel: ChannelFile,
+    pub channel: Section,
     /// `[pneumatics]`.
     #[serde(default)]
-    pub pneumatics: PneumaticsFile,
+    pub pneumatics: Section,
     /// `[sequence]`.
     pub sequence: Option<SequenceFile>,
     /// `[model]`.
@@ -456,57 +584,11 @@ pub struct ConfigFile {
     pub model: ModelFile,
 }
 
-/// `[material]` keys.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MaterialFile {
-    /// E, kPa.
-    pub youngs_modulus_kpa: Option<f64>,
-    /// ν.
-    pub poisson_ratio: Option<f64>,
-    /// η, kPa·s.
-    pub viscosity_kpa_s: Option<f64>,
-    /// ρ, kg/m³.
-    pub density_kg_m3: Option<f64>,
-}
-
-/// `[valve1]`, `[chamber]`, `[valve2]` keys.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MembraneFile {
-    /// R, mm.
-    pub radius_mm: Option<f64>,
-    /// h, µm.
-    pub thickness_um: Option<f64>,
-    /// R_hyd, Pa·s/mm³.
-    pub r_hyd_pa_s_per_mm3: Option<f64>,
-}
-
-/// `[channel]` keys.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ChannelFile {
-    /// z0, µm.
-    pub height_um: Option<f64>,
-}
-
-/// `[pneumatics]` keys.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PneumaticsFile {
-    /// S̃, mm².
-    pub throttle_area_mm2: Option<f64>,
-    /// V, mm³.
-    pub line_volume_mm3: Option<f64>,
-    /// T_k, K.
-    pub temperature_k: Option<f64>,
-    /// R_z, J/(kg·K).
-    pub gas_constant_j_per_kg_k: Option<f64>,
-    /// b, (kg·K/J)^½.
-    pub efflux_b: Option<f64>,
-    /// μ̃.
-    pub efflux_mu: Option<f64>,
-}
+/// One `[section]` of pump parameters: key → value in the key's unit (the keys are those
+/// of [`PUMP_PARAMS`]; [`ConfigFile::parse`] refuses any other).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(transparent)]
+pub struct Section(pub std::collections::BTreeMap<String, f64>);
 
 /// `[sequence]` keys.
 #[derive(Debug, Clone, Deserialize)]
@@ -530,24 +612,40 @@ pub struct ModelFile {
     pub viscous_poisson: Option<bool>,
 }
 
-fn set(target: &mut f64, value: Option<f64>, per_unit: f64) {
-    if let Some(v) = value {
-        *target = v * per_unit;
-    }
-}
-
-impl MembraneFile {
-    fn apply(&self, m: &mut Membrane) {
-        set(&mut m.radius_m, self.radius_mm, 1e-3);
-        set(&mut m.thickness_m, self.thickness_um, 1e-6);
-        set(&mut m.r_hyd_pa_s_per_m3, self.r_hyd_pa_s_per_mm3, 1e9);
-    }
-}
-
 impl ConfigFile {
-    /// Parses TOML text.
+    /// Parses TOML text; a key that is no pump parameter of its section is refused.
     pub fn parse(text: &str) -> Result<Self, toml::de::Error> {
-        toml::from_str(text)
+        let file: ConfigFile = toml::from_str(text)?;
+        for (section, keys) in file.sections() {
+            if let Some(key) = keys
+                .0
+                .keys()
+                .find(|k| PumpParam::find(section, k).is_none())
+            {
+                let allowed: Vec<&str> = PUMP_PARAMS
+                    .iter()
+                    .filter(|p| p.section == section)
+                    .map(|p| p.key)
+                    .collect();
+                return Err(<toml::de::Error as serde::de::Error>::custom(format!(
+                    "unknown key `{key}` in [{section}]; expected one of {}",
+                    allowed.join(", ")
+                )));
+            }
+        }
+        Ok(file)
+    }
+
+    /// The pump parameters' sections with their names, in file order.
+    fn sections(&self) -> [(&'static str, &Section); 6] {
+        [
+            (PUMP_SECTIONS[0], &self.material),
+            (PUMP_SECTIONS[1], &self.valve1),
+            (PUMP_SECTIONS[2], &self.chamber),
+            (PUMP_SECTIONS[3], &self.valve2),
+            (PUMP_SECTIONS[4], &self.channel),
+            (PUMP_SECTIONS[5], &self.pneumatics),
+        ]
     }
 
     /// Applies the file to a pump (starting from its preset if `pump` is set), sequence and options.
@@ -560,38 +658,16 @@ impl ConfigFile {
         if let Some(p) = self.pump {
             *pump = Pump::preset(p);
         }
-        let m = &mut pump.material;
-        set(
-            &mut m.youngs_modulus_pa,
-            self.material.youngs_modulus_kpa,
-            1e3,
-        );
-        set(&mut m.poisson_ratio, self.material.poisson_ratio, 1.0);
-        set(&mut m.viscosity_pa_s, self.material.viscosity_kpa_s, 1e3);
-        set(&mut m.density_kg_m3, self.material.density_kg_m3, 1.0);
-        self.valve1.apply(&mut pump.membranes[0]);
-        self.chamber.apply(&mut pump.membranes[1]);
-        self.valve2.apply(&mut pump.membranes[2]);
-        set(&mut pump.channel_height_m, self.channel.height_um, 1e-6);
-        let pn = &mut pump.pneumatics;
-        set(
-            &mut pn.throttle_area_m2,
-            self.pneumatics.throttle_area_mm2,
-            1e-6,
-        );
-        set(
-            &mut pn.line_volume_m3,
-            self.pneumatics.line_volume_mm3,
-            1e-9,
-        );
-        set(&mut pn.temperature_k, self.pneumatics.temperature_k, 1.0);
-        set(
-            &mut pn.gas_constant_j_per_kg_k,
-            self.pneumatics.gas_constant_j_per_kg_k,
-            1.0,
-        );
-        set(&mut pn.efflux_b, self.pneumatics.efflux_b, 1.0);
-        set(&mut pn.efflux_mu, self.pneumatics.efflux_mu, 1.0);
+        // In file order, so that a file that sets a radius and a thickness applies both.
+        for p in PUMP_PARAMS {
+            let section = self
+                .sections()
+                .into_iter()
+                .find_map(|(name, sec)| (name == p.section).then_some(sec));
+            if let Some(v) = section.and_then(|sec| sec.0.get(p.key)) {
+                (p.set)(pump, v * p.si_per_unit);
+            }
+        }
         if let Some(s) = &self.sequence {
             *sequence = Sequence::from_bits(&s.steps)?;
         }
@@ -614,9 +690,9 @@ impl ConfigFile {
     }
 
     fn has_geometry(&self) -> bool {
-        [&self.valve1, &self.chamber, &self.valve2].iter().any(|m| {
-            m.radius_mm.is_some() || m.thickness_um.is_some() || m.r_hyd_pa_s_per_mm3.is_some()
-        })
+        [&self.valve1, &self.chamber, &self.valve2]
+            .iter()
+            .any(|m| !m.0.is_empty())
     }
 }
 
@@ -690,5 +766,75 @@ mod tests {
             .unwrap_err()
             .to_string()
             .starts_with("freq_hz = 0 is out of range"));
+    }
+
+    #[test]
+    fn every_parameter_is_read_written_and_validated_from_the_one_table() {
+        // A distinct in-range value for each parameter, written, read back, applied.
+        let mut p = Pump::preset(Preset::II);
+        for (i, param) in PUMP_PARAMS.iter().enumerate() {
+            let v = (param.get)(&p) * (1.0 + 0.01 * (i as f64 + 1.0));
+            let v = if param.key == "poisson_ratio" {
+                0.41
+            } else {
+                v
+            };
+            (param.set)(&mut p, v);
+        }
+        p.validate().unwrap();
+        let text = p.to_toml(&["a test".into()]);
+        assert!(text.starts_with("# a test\npump = \"II\"\n"), "{text}");
+        for section in PUMP_SECTIONS {
+            assert_eq!(text.matches(&format!("[{section}]")).count(), 1, "{text}");
+        }
+        assert_eq!(
+            text.lines().filter(|l| l.contains(" = ")).count(),
+            PUMP_PARAMS.len() + 1,
+            "every parameter written once: {text}"
+        );
+        let file = ConfigFile::parse(&text).unwrap();
+        let mut back = Pump::preset(Preset::I);
+        let (mut s, mut o) = (Sequence::default(), ModelOptions::default());
+        file.apply(&mut back, &mut s, &mut o).unwrap();
+        for param in PUMP_PARAMS {
+            let (a, b) = ((param.get)(&p), (param.get)(&back));
+            assert!(
+                (a - b).abs() <= 1e-15 * a.abs(),
+                "{}: {a} vs {b}",
+                param.name()
+            );
+        }
+        // Each parameter below its lower bound is refused by its own name and unit.
+        for param in PUMP_PARAMS {
+            let mut bad = Pump::preset(Preset::I);
+            (param.set)(&mut bad, -1.0 * param.si_per_unit);
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(
+                e.starts_with(&format!("{} = -1 is out of range; allowed ", param.name())),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
+    fn unknown_keys_and_sections_are_refused_by_name() {
+        let e = ConfigFile::parse("[chamber]\nradius = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("unknown key `radius` in [chamber]; expected one of radius_mm, thickness_um, r_hyd_pa_s_per_mm3"),
+            "{e}"
+        );
+        let e = ConfigFile::parse("[membrane]\nradius_mm = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("membrane"), "{e}");
+        let e = ConfigFile::parse("[material]\nyoungs_modulus_kpa = \"soft\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("youngs_modulus_kpa") || e.contains("invalid type"),
+            "{e}"
+        );
     }
 }

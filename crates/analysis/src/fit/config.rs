@@ -5,44 +5,11 @@ use pumpbench_model::{
     pump::{ConfigFile, ModelOptions, Pump},
     sequence::Sequence,
 };
-use std::fmt::Write;
 
-/// The TOML text of `pump`; `header` lines become `#` comments at the top.
+/// The TOML text of `pump` ([`Pump::to_toml`]); `header` lines become `#` comments at the
+/// top.
 pub fn pump_toml(pump: &Pump, header: &[String]) -> String {
-    let mut s = String::new();
-    for h in header {
-        let _ = writeln!(s, "# {h}");
-    }
-    if matches!(pump.name.as_str(), "I" | "II" | "III") {
-        let _ = writeln!(s, "pump = \"{}\"", pump.name);
-    }
-    let m = &pump.material;
-    let _ = writeln!(s, "\n[material]");
-    let _ = writeln!(s, "youngs_modulus_kpa = {:?}", m.youngs_modulus_pa * 1e-3);
-    let _ = writeln!(s, "poisson_ratio = {:?}", m.poisson_ratio);
-    let _ = writeln!(s, "viscosity_kpa_s = {:?}", m.viscosity_pa_s * 1e-3);
-    let _ = writeln!(s, "density_kg_m3 = {:?}", m.density_kg_m3);
-    for (name, mb) in ["valve1", "chamber", "valve2"].iter().zip(&pump.membranes) {
-        let _ = writeln!(s, "\n[{name}]");
-        let _ = writeln!(s, "radius_mm = {:?}", mb.radius_m * 1e3);
-        let _ = writeln!(s, "thickness_um = {:?}", mb.thickness_m * 1e6);
-        let _ = writeln!(s, "r_hyd_pa_s_per_mm3 = {:?}", mb.r_hyd_pa_s_per_m3 * 1e-9);
-    }
-    let _ = writeln!(s, "\n[channel]");
-    let _ = writeln!(s, "height_um = {:?}", pump.channel_height_m * 1e6);
-    let p = &pump.pneumatics;
-    let _ = writeln!(s, "\n[pneumatics]");
-    let _ = writeln!(s, "throttle_area_mm2 = {:?}", p.throttle_area_m2 * 1e6);
-    let _ = writeln!(s, "line_volume_mm3 = {:?}", p.line_volume_m3 * 1e9);
-    let _ = writeln!(s, "temperature_k = {:?}", p.temperature_k);
-    let _ = writeln!(
-        s,
-        "gas_constant_j_per_kg_k = {:?}",
-        p.gas_constant_j_per_kg_k
-    );
-    let _ = writeln!(s, "efflux_b = {:?}", p.efflux_b);
-    let _ = writeln!(s, "efflux_mu = {:?}", p.efflux_mu);
-    s
+    pump.to_toml(header)
 }
 
 /// Reads a pump from TOML text (as `--config`), starting from `base`.
