@@ -807,7 +807,7 @@ mod tests {
         // Each parameter below its lower bound is refused by its own name and unit.
         for param in PUMP_PARAMS {
             let mut bad = Pump::preset(Preset::I);
-            (param.set)(&mut bad, -1.0 * param.si_per_unit);
+            (param.set)(&mut bad, -param.si_per_unit);
             let e = bad.validate().unwrap_err().to_string();
             assert!(
                 e.starts_with(&format!("{} = -1 is out of range; allowed ", param.name())),
