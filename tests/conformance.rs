@@ -64,6 +64,7 @@ async fn the_reference_unit_passes_every_check() {
         "frames.truncated",
         "frames.garbage_between",
         "frames.unknown_tag",
+        "frames.cobs_254",
         "start_at.edges",
         "sampling.batches",
         "sampling.count",
@@ -131,6 +132,10 @@ fn catches(d: Deviation) -> (&'static str, &'static [&'static str]) {
         Deviation::WrongVersion => (
             "hello.reply",
             &["hello.unsupported_version", "state.configured.hello"],
+        ),
+        Deviation::Cobs254 => (
+            "frames.cobs_254",
+            &["frames.bad_crc", "sampling.batches", "sampling.long_frames"],
         ),
     }
 }

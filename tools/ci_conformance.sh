@@ -59,7 +59,8 @@ for pair in \
   batch-gap:sampling.batches \
   accepts-bad-crc:frames.bad_crc \
   limit-before-invalid:config.order.negative_before_limit \
-  wrong-version:hello.reply; do
+  wrong-version:hello.reply \
+  cobs-254:frames.cobs_254; do
   deviation="${pair%%:*}"
   check="${pair#*:}"
   echo "-- sim-unit --deviate $deviation: exit 1, $check FAIL"

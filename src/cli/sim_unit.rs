@@ -83,7 +83,7 @@ pub struct SimUnitArgs {
     /// Deliberately break one rule of the protocol (repeatable), to see `pumpbench
     /// conformance` catch it: ignores-watchdog, acks-start-unconfigured, wrong-config-nack,
     /// late-edges, batch-gap, accepts-bad-crc (--pty only), limit-before-invalid,
-    /// wrong-version.
+    /// wrong-version, cobs-254 (--pty only).
     #[arg(long, value_name = "NAME")]
     pub deviate: Vec<Deviation>,
     /// With --pty: also make a symbolic link at PATH to the slave device (an existing
@@ -194,6 +194,9 @@ fn check(a: &SimUnitArgs) -> anyhow::Result<SimUnit> {
     }
     if a.can.is_some() && a.deviate.contains(&Deviation::AcceptsBadCrc) {
         bail!("--deviate accepts-bad-crc works on --pty only (CAN frames are checked by the controller)");
+    }
+    if a.can.is_some() && a.deviate.contains(&Deviation::Cobs254) {
+        bail!("--deviate cobs-254 works on --pty only (CAN frames carry no COBS)");
     }
     if let Some(iface) = &a.can {
         iface

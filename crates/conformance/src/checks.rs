@@ -10,6 +10,7 @@ use firmware_protocol::{
 };
 use tokio::time::{sleep, Instant};
 
+mod cobs;
 mod more;
 
 use crate::{show, show_answer, Driver, RawTx, StatusInfo, Want, ANSWER_TIMEOUT};

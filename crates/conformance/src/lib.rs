@@ -33,7 +33,7 @@ use tokio::{
     time::{timeout_at, Instant},
 };
 
-use pumpbench_runtime::link::{HostTx, LinkError, MsgRx, MsgTx, StreamTx};
+use pumpbench_runtime::link::{HostTx, LinkError, LinkStats, MsgRx, MsgTx, StreamTx};
 
 /// How long the suite waits for the answer to one message. The spec requires 20 ms; the
 /// rest is room for the host and the link (a loaded CI machine, a USB adapter).
@@ -251,12 +251,12 @@ where
     T: MsgTx<HostMsg> + RawTx,
     R: MsgRx<UnitMsg>,
 {
-    let (in_tx, mut in_rx) = mpsc::channel::<Result<UnitMsg, LinkError>>(INBOX_DEPTH);
+    let (in_tx, mut in_rx) = mpsc::channel::<Inbound>(INBOX_DEPTH);
     // The receiver runs in its own future so that no pending `recv` is dropped by a
     // timeout (the trait does not promise cancel safety).
     let reader = async move {
         loop {
-            let received = rx.recv().await;
+            let received = rx.recv().await.map(|m| (m, rx.stats()));
             let end = received.is_err();
             if in_tx.send(received).await.is_err() || end {
                 break;
@@ -277,6 +277,9 @@ where
     Ok(Report::new(link.into(), checks))
 }
 
+/// What the link reader forwards: a message with the receiver's counters after it.
+type Inbound = Result<(UnitMsg, LinkStats), LinkError>;
+
 /// A received message.
 #[derive(Debug, Clone)]
 struct Received {
@@ -294,7 +297,9 @@ struct StatusInfo {
 /// The link plus what the checks need to talk to it.
 struct Driver<'a, T> {
     tx: &'a mut T,
-    inbox: &'a mut mpsc::Receiver<Result<UnitMsg, LinkError>>,
+    inbox: &'a mut mpsc::Receiver<Inbound>,
+    /// The receiver's counters as of the last message (frames it dropped: CRC, COBS).
+    link_stats: LinkStats,
     /// Everything received that was not the answer being waited for.
     log: Vec<Received>,
     heartbeat_counter: u32,
@@ -304,10 +309,11 @@ struct Driver<'a, T> {
 }
 
 impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
-    fn new(tx: &'a mut T, inbox: &'a mut mpsc::Receiver<Result<UnitMsg, LinkError>>) -> Self {
+    fn new(tx: &'a mut T, inbox: &'a mut mpsc::Receiver<Inbound>) -> Self {
         Driver {
             tx,
             inbox,
+            link_stats: LinkStats::default(),
             log: Vec::new(),
             heartbeat_counter: 0x1000,
             checks: Vec::new(),
@@ -357,8 +363,9 @@ impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
                 "the link reader stopped",
             )),
             Ok(Some(Err(e))) => Err(e),
-            Ok(Some(Ok(msg))) => {
+            Ok(Some(Ok((msg, stats)))) => {
                 self.received += 1;
+                self.link_stats = stats;
                 Ok(Some(Received { msg }))
             }
         }

@@ -279,10 +279,12 @@ async fn serve(
 
 /// Serves `unit` on a byte stream (a pseudo-terminal master, one end of a
 /// `tokio::io::duplex` pipe) with the serial framing, as `pumpbench sim-unit --pty` does:
-/// [`faulty_unit_tx`] on the sending side, and with [`Deviation::AcceptsBadCrc`] a reader
-/// that repairs the CRC of every frame that would decode with it.
+/// [`faulty_unit_tx`] on the sending side; with [`Deviation::AcceptsBadCrc`] a reader
+/// that repairs the CRC of every frame that would decode with it; with
+/// [`Deviation::Cobs254`] a writer that re-encodes every outgoing frame with the 254-byte
+/// COBS bug ([`link::raw::with_miscoded_254`]).
 ///
-/// Errors: as [`run_unit`], and a read error of the stream under the CRC repair.
+/// Errors: as [`run_unit`], and a read or write error of the stream under a wrapper.
 pub async fn serve_stream<S>(
     unit: SimUnit,
     stream: S,
@@ -293,27 +295,61 @@ where
 {
     let faults = unit.faults().clone();
     let (reader, writer) = tokio::io::split(stream);
-    let tx = faulty_unit_tx(link::StreamTx::new(writer), &faults);
-    if !faults.deviates(Deviation::AcceptsBadCrc) {
+    let repair = faults.deviates(Deviation::AcceptsBadCrc);
+    let miscode = faults.deviates(Deviation::Cobs254);
+    if !repair && !miscode {
+        let tx = faulty_unit_tx(link::StreamTx::new(writer), &faults);
         return run_unit(unit, tx, link::StreamRx::new(reader), cancel).await;
     }
-    let (repaired_w, repaired_r) = tokio::io::duplex(4 * firmware_protocol::MAX_FRAME_SIZE);
-    let rx = link::StreamRx::new(repaired_r);
+    // The unit on two pipes; a copier between each pipe and the stream, which re-frames
+    // what its deviation changes and passes the rest through.
+    let pipe = 4 * firmware_protocol::MAX_FRAME_SIZE;
+    let (unit_in, copier_in) = tokio::io::duplex(pipe);
+    let (unit_out, copier_out) = tokio::io::duplex(pipe);
+    let tx = faulty_unit_tx(link::StreamTx::new(unit_out), &faults);
+    let rx = link::StreamRx::new(unit_in);
+    let inbound = async {
+        if repair {
+            reframe(reader, copier_in, Reframe::RepairCrc).await
+        } else {
+            reframe(reader, copier_in, Reframe::None).await
+        }
+    };
+    let outbound = async {
+        if miscode {
+            reframe(copier_out, writer, Reframe::Miscode254).await
+        } else {
+            reframe(copier_out, writer, Reframe::None).await
+        }
+    };
+    let ended = |end: Result<(), LinkError>| match end {
+        Ok(()) => Ok(UnitOutcome::HostDisconnected),
+        Err(e) => link_outcome(e),
+    };
     tokio::select! {
         outcome = run_unit(unit, tx, rx, cancel) => outcome,
-        end = repair_crc(reader, repaired_w) => match end {
-            Ok(()) => Ok(UnitOutcome::HostDisconnected),
-            Err(e) => link_outcome(e),
-        },
+        end = inbound => ended(end),
+        end = outbound => ended(end),
     }
 }
 
-/// Copies frames from `r` to `w`, re-framing with the correct CRC every frame that then
-/// decodes as a `HostMsg` (the others are copied unchanged, so the unit counts them).
-/// Returns at the end of `r`.
-async fn repair_crc(
+/// What [`reframe`] does to each frame it copies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Reframe {
+    /// Nothing: bytes pass unchanged.
+    None,
+    /// Host frames that decode once their CRC is fixed get the right CRC.
+    RepairCrc,
+    /// Every frame is re-encoded with the 254-byte COBS bug.
+    Miscode254,
+}
+
+/// Copies frames from `r` to `w` (flushing after every read), changing each as `how`
+/// says; frames it cannot change are copied unchanged. Returns at the end of `r`.
+async fn reframe(
     mut r: impl tokio::io::AsyncRead + Unpin,
     mut w: impl tokio::io::AsyncWrite + Unpin,
+    how: Reframe,
 ) -> Result<(), LinkError> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut body: Vec<u8> = Vec::new();
@@ -322,12 +358,16 @@ async fn repair_crc(
         let n = r
             .read(&mut buf)
             .await
-            .map_err(|e| link::stream::link_error_from_io("reading (CRC repair)", &e))?;
+            .map_err(|e| link::stream::link_error_from_io("reading (re-framing)", &e))?;
         if n == 0 {
             return Ok(());
         }
+        let chunk = buf.get(..n).unwrap_or(&[]);
         let mut out = Vec::new();
-        for &byte in buf.get(..n).unwrap_or(&[]) {
+        if how == Reframe::None {
+            out.extend_from_slice(chunk);
+        }
+        for &byte in chunk.iter().filter(|_| how != Reframe::None) {
             if byte != 0 {
                 if body.len() <= firmware_protocol::MAX_FRAME_SIZE {
                     body.push(byte);
@@ -338,12 +378,17 @@ async fn repair_crc(
                 out.push(0);
                 continue;
             }
-            let repaired = link::raw::with_crc_fixed(&body).filter(|frame| {
-                let mut copy = frame.clone();
-                firmware_protocol::decode_frame::<HostMsg>(&mut copy).is_ok()
-            });
-            match repaired {
-                Some(frame) => out.extend_from_slice(&frame),
+            let changed = match how {
+                Reframe::None => None,
+                Reframe::RepairCrc => link::raw::with_crc_fixed(&body).filter(|frame| {
+                    let mut copy = frame.clone();
+                    firmware_protocol::decode_frame::<HostMsg>(&mut copy).is_ok()
+                }),
+                Reframe::Miscode254 => link::raw::with_miscoded_254(&body),
+            };
+            match changed {
+                // The re-made frame carries both delimiters; the leading one was sent.
+                Some(frame) => out.extend_from_slice(frame.get(1..).unwrap_or(&[])),
                 None => {
                     out.extend_from_slice(&body);
                     out.push(0);
@@ -353,6 +398,9 @@ async fn repair_crc(
         }
         w.write_all(&out)
             .await
-            .map_err(|e| link::stream::link_error_from_io("writing (CRC repair)", &e))?;
+            .map_err(|e| link::stream::link_error_from_io("writing (re-framing)", &e))?;
+        w.flush()
+            .await
+            .map_err(|e| link::stream::link_error_from_io("flushing (re-framing)", &e))?;
     }
 }

@@ -132,11 +132,18 @@ pub enum Deviation {
     LimitBeforeInvalid,
     /// HelloReply carries protocol version 2 instead of 1.
     WrongVersion,
+    /// The COBS encoder mis-encodes a run of exactly 254 non-zero bytes (the full block,
+    /// code 0xFF, with no implied zero after it): it writes the block's code as 0xFE, its
+    /// length instead of length + 1. Runs of 253 or 255 bytes are encoded correctly. A
+    /// receiver then fails the frame (COBS or CRC), so every frame whose body holds such a
+    /// run is lost (serial only; applied by the link wrapper of `sim-unit`,
+    /// [`pumpbench_runtime::unit_task::serve_stream`]).
+    Cobs254,
 }
 
 impl Deviation {
     /// Every deviation, in the order of [`Deviation::name`]s in the help text.
-    pub const ALL: [Deviation; 8] = [
+    pub const ALL: [Deviation; 9] = [
         Deviation::IgnoresWatchdog,
         Deviation::AcksStartUnconfigured,
         Deviation::WrongConfigNack,
@@ -145,6 +152,7 @@ impl Deviation {
         Deviation::AcceptsBadCrc,
         Deviation::LimitBeforeInvalid,
         Deviation::WrongVersion,
+        Deviation::Cobs254,
     ];
 
     /// The command-line name (`--deviate NAME`).
@@ -158,6 +166,7 @@ impl Deviation {
             Deviation::AcceptsBadCrc => "accepts-bad-crc",
             Deviation::LimitBeforeInvalid => "limit-before-invalid",
             Deviation::WrongVersion => "wrong-version",
+            Deviation::Cobs254 => "cobs-254",
         }
     }
 }

@@ -20,6 +20,7 @@ pub(super) async fn run<T: MsgTx<HostMsg> + RawTx>(
 ) -> Result<(), LinkError> {
     busy_first(d, caps).await?;
     long_batches(d, caps).await?;
+    super::cobs::blocks_around_254(d, caps).await?;
     several_faults(d, caps).await?;
     answers_in_arrival_order(d, caps).await?;
     vent_while_running(d, caps).await?;

@@ -56,6 +56,57 @@ pub fn cobs_decode(body: &[u8]) -> Option<Vec<u8>> {
     Some(out)
 }
 
+/// COBS-encodes `data` as the spec's encoder does (firmware-protocol/README.md, "Serial
+/// framing": no trailing `0x01` after a final full block), except that with `miscode_254`
+/// every maximal run of exactly 254 non-zero bytes gets the code 0xFE instead of 0xFF: the
+/// deliberate encoder bug of `sim-unit --deviate cobs-254`. Runs of other lengths, and
+/// everything with `miscode_254` false, encode exactly as firmware_protocol's encoder.
+pub fn cobs_encode_spec(data: &[u8], miscode_254: bool) -> Vec<u8> {
+    let mut out = Vec::with_capacity(data.len() + data.len() / 254 + 2);
+    let segments: Vec<&[u8]> = data.split(|&b| b == 0).collect();
+    let last = segments.len().saturating_sub(1);
+    for (i, segment) in segments.iter().enumerate() {
+        if miscode_254 && segment.len() == 254 {
+            out.push(0xFE);
+            out.extend_from_slice(segment);
+            if i < last {
+                out.push(1);
+            }
+            continue;
+        }
+        let mut rest = *segment;
+        while rest.len() >= 254 {
+            let (block, tail) = rest.split_at(254);
+            out.push(0xFF);
+            out.extend_from_slice(block);
+            rest = tail;
+        }
+        // A zero follows (or this is the last segment): the closing block, omitted only
+        // after a full block that ends the data.
+        if !rest.is_empty() || i < last || segment.is_empty() {
+            out.push(rest.len() as u8 + 1);
+            out.extend_from_slice(rest);
+        }
+    }
+    out
+}
+
+/// The frame body (between the delimiters) re-encoded by [`cobs_encode_spec`] with the
+/// 254-byte bug, as a whole frame; `None` when `body` is not valid COBS.
+pub fn with_miscoded_254(body: &[u8]) -> Option<Vec<u8>> {
+    let decoded = cobs_decode(body)?;
+    let mut frame = vec![0];
+    frame.extend(cobs_encode_spec(&decoded, true));
+    frame.push(0);
+    Some(frame)
+}
+
+/// The lengths of the maximal runs of non-zero bytes in `data` (the COBS blocks before
+/// splitting at 254), in order; a zero at either end or two zeros in a row give runs of 0.
+pub fn nonzero_runs(data: &[u8]) -> Vec<usize> {
+    data.split(|&b| b == 0).map(<[u8]>::len).collect()
+}
+
 /// A whole frame (both delimiters) around `payload` with the given CRC trailer.
 pub fn frame_with_crc(payload: &[u8], crc: u32) -> Vec<u8> {
     let mut body = payload.to_vec();
@@ -102,6 +153,57 @@ mod tests {
             assert_eq!(frame_for_payload(payload), bytes);
             assert_eq!(with_crc_fixed(body).unwrap(), bytes);
         }
+    }
+
+    /// The spec encoder equals the crate's on sample batches whose body holds runs of every
+    /// length around the 254-byte block (ending the frame, or followed by a zero); with the
+    /// bug exactly the frames holding a run of 254 differ, and those no longer decode.
+    #[test]
+    fn spec_encoder_matches_the_crate_and_the_bug_hits_only_254() {
+        use firmware_protocol::{decode_frame, SampleBatch, SampleCounts, UnitMicros, UnitMsg};
+        let mut seen = std::collections::BTreeSet::new();
+        // Two sample periods (1- and 2-byte varints): bodies of both parities.
+        for (n, period_us) in (100..140usize).flat_map(|n| [(n, 100), (n, 200)]) {
+            // zero_at: a count whose low byte is 0 (a zero inside the counts), or none.
+            for zero_at in [None, Some(n - 3), Some(n / 2)] {
+                let counts: Vec<u16> = (0..n)
+                    .map(|i| {
+                        if Some(i) == zero_at {
+                            0x0700
+                        } else {
+                            0x0701 + (i as u16 % 200)
+                        }
+                    })
+                    .collect();
+                let msg = UnitMsg::SampleBatch(SampleBatch {
+                    t_first_us: UnitMicros(3_000_000),
+                    sample_period_us: period_us,
+                    sequence: 5,
+                    channel_count: 1,
+                    counts: SampleCounts::from_slice(&counts).unwrap(),
+                });
+                let frame = FrameBuf::encode(&msg).unwrap();
+                let wire = frame.as_bytes();
+                let body = cobs_decode(&wire[1..wire.len() - 1]).unwrap();
+                let runs = nonzero_runs(&body);
+                seen.extend(runs.iter().copied().filter(|r| (253..=255).contains(r)));
+                let mut ours = vec![0];
+                ours.extend(cobs_encode_spec(&body, false));
+                ours.push(0);
+                assert_eq!(ours, wire, "n {n}, zero at {zero_at:?}, runs {runs:?}");
+                let bad = with_miscoded_254(&wire[1..wire.len() - 1]).unwrap();
+                assert_eq!(bad != wire, runs.contains(&254), "n {n}: runs {runs:?}");
+                let mut inner = bad[1..bad.len() - 1].to_vec();
+                let decoded = decode_frame::<UnitMsg>(&mut inner);
+                assert_eq!(
+                    decoded.is_ok(),
+                    !runs.contains(&254),
+                    "n {n}: runs {runs:?}"
+                );
+            }
+        }
+        assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![253, 254, 255]);
+        assert_eq!(nonzero_runs(&[0, 1, 2, 0, 0, 3]), vec![0, 2, 0, 1]);
     }
 
     #[test]
