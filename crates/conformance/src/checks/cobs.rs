@@ -53,8 +53,8 @@ fn period_us(rate_hz: u32) -> u64 {
 /// The plan that gives a run of `target` bytes at unit time ~`t_us`, if any: a whole-body
 /// run at the fastest rate whose period's varint gives the right parity, else batch 0's
 /// tail (odd targets only).
-fn plan_for(target: usize, t_us: u64, caps: &Capabilities) -> Option<Plan> {
-    let max = caps.max_sample_rate_hz.max(1);
+fn plan_for(target: usize, t_us: u64, caps: &Capabilities, rate_cap_hz: u32) -> Option<Plan> {
+    let max = caps.max_sample_rate_hz.min(rate_cap_hz).max(1);
     let mut rates = [max.min(10_000), max.min(2_000), max.min(50)].to_vec();
     rates.dedup();
     let lt = varint_len(t_us);
@@ -115,7 +115,9 @@ pub(super) async fn blocks_around_254<T: MsgTx<HostMsg> + RawTx>(
     let mut seen: BTreeMap<usize, (u32, u32)> = BTreeMap::new();
     let mut problems: Vec<String> = Vec::new();
     let mut ran: Vec<String> = Vec::new();
-    for _attempt in 0..2 {
+    // Lowered when the unit reports Fault{AdcOverrun}: its link does not carry the rate.
+    let mut rate_cap_hz = u32::MAX;
+    for _attempt in 0..3 {
         let missing: Vec<usize> = TARGETS
             .into_iter()
             .filter(|t| !seen.contains_key(t))
@@ -133,13 +135,28 @@ pub(super) async fn blocks_around_254<T: MsgTx<HostMsg> + RawTx>(
                 break;
             };
             // Batches start ~0.3 s from now (Configure, Start).
-            let Some(plan) = plan_for(target, status.t_unit.0 + 300_000, caps) else {
+            let Some(plan) = plan_for(target, status.t_unit.0 + 300_000, caps, rate_cap_hz) else {
                 ran.push(format!("no plan for a {target}-byte run"));
                 continue;
             };
-            if let Err(e) = run_plan(d, caps, plan, &mut seen, &mut ran).await? {
-                problems.push(e);
-                break;
+            match run_plan(d, caps, plan, &mut seen, &mut ran).await? {
+                PlanEnd::Done => {}
+                PlanEnd::Overrun if rate_cap_hz > 2_000 => {
+                    // Not the encoder: the link. Again (next attempt) at ≤ 2 kHz.
+                    rate_cap_hz = 2_000;
+                    break;
+                }
+                PlanEnd::Overrun => {
+                    problems.push(format!(
+                        "Fault{{AdcOverrun}} at {} Hz × 1 channel",
+                        plan.sample_rate_hz
+                    ));
+                    break;
+                }
+                PlanEnd::Failed(e) => {
+                    problems.push(e);
+                    break;
+                }
             }
         }
     }
@@ -186,7 +203,7 @@ async fn run_plan<T: MsgTx<HostMsg> + RawTx>(
     plan: Plan,
     seen: &mut BTreeMap<usize, (u32, u32)>,
     ran: &mut Vec<String>,
-) -> Result<Result<(), String>, LinkError> {
+) -> Result<PlanEnd, LinkError> {
     let mut config: UnitConfig = base_config(caps, 0);
     config.channel_mask = ChannelMask(1);
     config.sample_rate_hz = plan.sample_rate_hz;
@@ -199,7 +216,7 @@ async fn run_plan<T: MsgTx<HostMsg> + RawTx>(
         plan.sample_rate_hz, plan.samples_per_batch
     );
     if let Err(e) = enter(d, Setup::Configured, &config).await? {
-        return Ok(Err(format!("{label}: {e}")));
+        return Ok(PlanEnd::Failed(format!("{label}: {e}")));
     }
     d.log.clear();
     let dropped = |s: &pumpbench_runtime::link::LinkStats| s.crc_errors + s.decode_errors;
@@ -210,7 +227,7 @@ async fn run_plan<T: MsgTx<HostMsg> + RawTx>(
         })
         .await?;
     if !Want::Ack(CommandKind::Start).matches(got.as_ref()) {
-        return Ok(Err(format!(
+        return Ok(PlanEnd::Failed(format!(
             "{label}: Start: {}",
             show_answer(got.as_ref())
         )));
@@ -231,11 +248,24 @@ async fn run_plan<T: MsgTx<HostMsg> + RawTx>(
     // A message after everything of the run: the counters then include its last frame.
     let _ = d.heartbeat().await?;
     let lost_frames = dropped(&d.link_stats).saturating_sub(before);
+    let overrun = d.log.iter().any(|r| {
+        matches!(
+            r.msg,
+            UnitMsg::Fault {
+                code: firmware_protocol::FaultCode::AdcOverrun,
+                ..
+            }
+        )
+    });
+    if overrun {
+        ran.push(format!("{label}: Fault{{AdcOverrun}} (the link is slower)"));
+        return Ok(PlanEnd::Overrun);
+    }
     let batches = super::batches(&d.log);
     ran.push(format!("{label}: {} batches", batches.len()));
     for (i, b) in batches.iter().enumerate() {
         if b.sequence != i as u32 {
-            return Ok(Err(format!(
+            return Ok(PlanEnd::Failed(format!(
                 "{label}: batch {i} missing (the next to arrive has sequence {}), {lost_frames} frames dropped by the host's decoder",
                 b.sequence
             )));
@@ -252,17 +282,28 @@ async fn run_plan<T: MsgTx<HostMsg> + RawTx>(
         }
     }
     if lost_frames > 0 {
-        return Ok(Err(format!(
+        return Ok(PlanEnd::Failed(format!(
             "{label}: {lost_frames} frames dropped by the host's decoder"
         )));
     }
     if batches.is_empty() {
-        return Ok(Err(format!(
+        return Ok(PlanEnd::Failed(format!(
             "{label}: no batch in {:.0} ms",
             1e3 * batch_s * (batches_wanted + 0.5) + 100.0
         )));
     }
-    Ok(Ok(()))
+    Ok(PlanEnd::Done)
+}
+
+/// How one plan ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum PlanEnd {
+    /// Every batch arrived.
+    Done,
+    /// The unit reported Fault{AdcOverrun}: it could not send at this rate.
+    Overrun,
+    /// A batch was lost or a command refused.
+    Failed(String),
 }
 
 #[cfg(test)]
@@ -292,7 +333,7 @@ mod tests {
             };
             for t in [300_000u64, 3_000_000, 300_000_000] {
                 for target in TARGETS {
-                    let Some(plan) = plan_for(target, t, &caps) else {
+                    let Some(plan) = plan_for(target, t, &caps, u32::MAX) else {
                         // Only an even target can lack a plan (no tail run), and only
                         // when no rate gives the parity.
                         assert_eq!(target % 2, 0, "rate {max_rate}, t {t}");
@@ -329,7 +370,16 @@ mod tests {
         };
         for t in [300_000u64, 3_000_000, 300_000_000] {
             assert!(
-                TARGETS.iter().all(|&x| plan_for(x, t, &caps).is_some()),
+                TARGETS
+                    .iter()
+                    .all(|&x| plan_for(x, t, &caps, u32::MAX).is_some()),
+                "t {t}"
+            );
+            // Capped at 2 kHz (a slow link): still a plan for every target.
+            assert!(
+                TARGETS
+                    .iter()
+                    .all(|&x| plan_for(x, t, &caps, 2_000).is_some()),
                 "t {t}"
             );
         }
