@@ -33,7 +33,7 @@ const TARGETS: [usize; 3] = [253, 254, 255];
 
 /// Bytes of `v` as a postcard varint.
 fn varint_len(v: u64) -> usize {
-    (((64 - v.leading_zeros()).max(1) as usize) + 6) / 7
+    ((64 - v.leading_zeros()).max(1) as usize).div_ceil(7)
 }
 
 /// One run to make: a configuration and how many batches to wait for.
@@ -47,7 +47,8 @@ struct Plan {
 
 /// The sample period of a rate (the spec: `round(1e6 / rate)`), µs.
 fn period_us(rate_hz: u32) -> u64 {
-    (2_000_000 / u64::from(rate_hz.max(1)) + 1) / 2
+    let rate = u64::from(rate_hz.max(1));
+    (1_000_000 + rate / 2) / rate
 }
 
 /// The plan that gives a run of `target` bytes at unit time ~`t_us`, if any: a whole-body
