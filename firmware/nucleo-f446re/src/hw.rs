@@ -78,7 +78,8 @@ const IWDG_RLR: usize = IWDG_KR + 0x08;
 const IWDG_SR: usize = IWDG_KR + 0x0C;
 
 // ---- the configuration ----
-/// The core clock: 8 MHz from the ST-LINK's MCO (HSE bypass) × 336 / 8 / 2.
+/// The core clock: 8 MHz from the ST-LINK's MCO (HSE bypass) / 8 × 336 / 2 (or the
+/// 16 MHz HSI / 16 × 336 / 2 when no HSE comes).
 pub const CPU_HZ: u32 = 168_000_000;
 /// APB1 (USART2) at CPU / 4; its timers (TIM2, TIM5) at twice that.
 const PCLK1_HZ: u32 = CPU_HZ / 4;
@@ -121,9 +122,20 @@ pub fn init() {
     modify(RCC_APB1ENR, 0, 1 << 28);
     modify(PWR_CR, 0, 0b11 << 14);
     modify(RCC_CR, 0, (1 << 18) | (1 << 16));
-    while read(RCC_CR) & (1 << 17) == 0 {}
-    // PLLM 8, PLLN 336, PLLP 2 (00), PLLSRC HSE, PLLQ 7 (48 MHz), PLLR 2.
-    write(RCC_PLLCFGR, 8 | (336 << 6) | (1 << 22) | (7 << 24) | (2 << 28));
+    // HSERDY within ~100 000 polls (a few ms on the 16 MHz HSI); a board whose solder
+    // bridges do not bring the ST-LINK's 8 MHz to PH0 runs from the HSI (16 MHz, ±1 %).
+    let hse = (0..100_000).any(|_| read(RCC_CR) & (1 << 17) != 0);
+    let (pllm, pllsrc) = if hse {
+        (8, 1 << 22)
+    } else {
+        modify(RCC_CR, 1 << 16, 0);
+        (16, 0)
+    };
+    // PLLM for 1 MHz in, PLLN 336, PLLP 2 (00), PLLQ 7 (48 MHz), PLLR 2.
+    write(
+        RCC_PLLCFGR,
+        pllm | (336 << 6) | pllsrc | (7 << 24) | (2 << 28),
+    );
     modify(RCC_CR, 0, 1 << 24);
     while read(RCC_CR) & (1 << 25) == 0 {}
     // 5 wait states at 168 MHz and 3.3 V; prefetch, instruction and data caches.
@@ -161,7 +173,7 @@ fn init_usart() {
     write(USART_BRR, div16);
     write(USART_CR3, (1 << 6) | (1 << 7)); // DMAR, DMAT
     write(USART_CR1, (1 << 13) | (1 << 3) | (1 << 2)); // UE, TE, RE
-    // The receive ring: circular, peripheral → memory, bytes.
+                                                       // The receive ring: circular, peripheral → memory, bytes.
     write(RX_STREAM, 0);
     while read(RX_STREAM) & DMA_CR_EN != 0 {}
     write(DMA1 + DMA_HIFCR, 0b11_1101 << 6);
@@ -205,8 +217,11 @@ fn init_adc() {
     write(ADC_SQR3, sqr3);
     write(ADC_SQR1, (ADC_INPUTS.len() as u32 - 1) << 20);
     write(ADC_CR1, 1 << 8); // SCAN
-    // ADON, DMA, DDS; EXTEN rising edge, EXTSEL 0110: TIM2 TRGO.
-    write(ADC_CR2, 1 | (1 << 8) | (1 << 9) | (0b01 << 28) | (0b0110 << 24));
+                            // ADON, DMA, DDS; EXTEN rising edge, EXTSEL 0110: TIM2 TRGO.
+    write(
+        ADC_CR2,
+        1 | (1 << 8) | (1 << 9) | (0b01 << 28) | (0b0110 << 24),
+    );
     // TIM2: update event → TRGO.
     write(TIM2 + TIM_CR2, 0b010 << 4);
 }
@@ -282,7 +297,10 @@ pub fn uart_tx_start(bytes: &[u8]) {
     write(TX_STREAM + 0x08, USART_DR as u32);
     write(TX_STREAM + 0x0C, bytes.as_ptr() as u32);
     write(TX_STREAM + 0x04, bytes.len().min(0xFFFF) as u32);
-    write(TX_STREAM, chsel(4) | DMA_CR_MINC | DMA_CR_DIR_M2P | DMA_CR_EN);
+    write(
+        TX_STREAM,
+        chsel(4) | DMA_CR_MINC | DMA_CR_DIR_M2P | DMA_CR_EN,
+    );
 }
 
 /// Drives the six valve outputs (bit 2i: line i to +p0, bit 2i+1: to −p0) in one write.
