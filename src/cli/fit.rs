@@ -6,12 +6,14 @@ use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_analysis::fit::{
-    config::{pump_from_toml, pump_toml},
-    default_threads, fit_joint, fitted_pump, Dataset, FitParam, FitReport, Method,
+    config::pump_toml,
+    default_threads, fitted_pump,
+    run::{fit_recordings, table_csv, table_markdown, FitOptions, Observer, Outcome, Row},
+    series::Thinning,
+    FitParam, FitReport, Method,
 };
-use pumpbench_model::pump::Pump;
 use pumpbench_record::output::write_text;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Arguments of `pumpbench fit`.
 #[derive(Debug, Args)]
@@ -118,10 +120,6 @@ pub fn expand_recordings(files: &[PathBuf]) -> Result<Vec<PathBuf>> {
 }
 
 /// Runs `pumpbench fit`.
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
 pub fn run(a: FitArgs) -> Result<u8> {
     let (files, params, threads) = crate::cli::usage::usage(check(&a))?;
     fit(&a, files, params, threads)
@@ -198,350 +196,188 @@ fn check(a: &FitArgs) -> Result<(Vec<PathBuf>, Vec<FitParam>, usize)> {
     Ok((files, params, threads))
 }
 
-fn fit(a: &FitArgs, files: Vec<PathBuf>, params: Vec<FitParam>, threads: usize) -> Result<u8> {
-    let config_text = match &a.config {
-        Some(p) => {
-            Some(std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?)
+/// The progress of a fit, on the status line.
+struct Shown {
+    progress: std::sync::Mutex<Option<Progress>>,
+    mode: Mode,
+    each: Option<u64>,
+    max_evaluations: u64,
+}
+
+impl Shown {
+    fn with<T>(&self, f: impl FnOnce(&Progress) -> T) -> Option<T> {
+        self.progress.lock().ok()?.as_ref().map(f)
+    }
+
+    fn finish(&self) {
+        if let Some(p) = self.progress.lock().ok().and_then(|mut p| p.take()) {
+            p.finish();
         }
+    }
+}
+
+impl Observer for Shown {
+    fn warning(&self, text: &str) {
+        eprintln!("warning: {text}");
+    }
+
+    fn prepared(&self, label: &str, t: &Thinning) {
+        if !t.is_whole() {
+            eprintln!(
+                "note: {label}: the fit compares {:.3} % of its {} samples in steady whole cycles and takes the standard errors from {:.3} % of its {} records (an even share of every cycle's phase; see --help)",
+                100.0 * t.compared_share,
+                t.compared,
+                100.0 * t.records_share,
+                t.records
+            );
+        }
+        if self.each.is_none() {
+            // The evaluations follow.
+            let mut p = self.progress.lock().ok();
+            if let Some(p) = p.as_mut() {
+                if let Some(old) = p.take() {
+                    old.finish();
+                }
+                **p = Some(Progress::start(
+                    self.mode,
+                    "fit",
+                    Some(self.max_evaluations),
+                    "evaluations at most",
+                ));
+            }
+        }
+    }
+
+    fn reading(&self, label: &str, inputs: u64) {
+        if self.each.is_none() {
+            self.with(|p| {
+                p.set_position(inputs);
+                p.set_message(format!("replaying {label}"));
+            });
+        }
+    }
+
+    fn evaluation(&self, count: usize, best: f64) {
+        self.with(|p| {
+            p.set_position(count as u64);
+            p.set_message(format!("best objective {best:.6} (µL/s)²"));
+        });
+    }
+
+    fn run_done(&self) {
+        self.with(Progress::inc);
+    }
+}
+
+fn fit(a: &FitArgs, files: Vec<PathBuf>, params: Vec<FitParam>, threads: usize) -> Result<u8> {
+    let config = match &a.config {
+        Some(p) => Some((
+            p.clone(),
+            std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?,
+        )),
         None => None,
     };
-    // The parts of a split recording are one run (one dataset, named after part 0).
-    let runs = pumpbench_record::inputs::group_runs(&files);
-    let mut files: Vec<PathBuf> = Vec::with_capacity(runs.len());
-    let mut loaded = Vec::with_capacity(runs.len());
-    // With --each a recording that cannot be read is a row of the table, not the end.
-    let mut load_failures: Vec<(String, String)> = Vec::new();
-    for run in &runs {
-        let mut data = match pumpbench_record::inputs::load_inputs_set(run) {
-            Ok(d) => d,
-            Err(e) if a.each => {
-                load_failures.push((run[0].display().to_string(), format!("{e:#}")));
-                continue;
-            }
-            Err(e) => return Err(e.into()),
-        };
-        files.push(run[0].clone());
-        if let Some(w) = &data.warning {
-            eprintln!("warning: {w}");
-        }
-        if a.first_fraction < 1.0 {
-            let keep = (data.inputs.len() as f64 * a.first_fraction).ceil() as usize;
-            data.inputs.truncate(keep);
-        }
-        if let Some(text) = &config_text {
-            data.cfg.pump = pump_from_toml(text, &data.cfg.pump).with_context(|| {
-                format!(
-                    "--config {}",
-                    a.config.as_deref().unwrap_or(Path::new("")).display()
-                )
-            })?;
-        }
-        let truth: Option<Pump> = data
-            .run_config
-            .get("pump_truth")
-            .and_then(|t| serde_json::from_str(t).ok());
-        loaded.push((data, truth));
-    }
-    let datasets: Vec<Dataset<'_>> = files
-        .iter()
-        .zip(&loaded)
-        .map(|(f, (d, t))| Dataset {
-            label: f.display().to_string(),
-            cfg: &d.cfg,
-            inputs: &d.inputs,
-            truth: t.clone(),
-            q_av_stderr_ul_s: a.q_av_stderr_ul_s.or_else(|| {
-                d.run_config
-                    .get("q_av_stderr_ul_s")
-                    .and_then(|v| v.parse().ok())
-            }),
-            imported: d.run_config.contains_key("imported_from"),
-        })
-        .collect();
-    let settings = pumpbench_analysis::fit::Settings::new(a.method.into(), a.max_evaluations);
-    let mode = Mode::detect(a.quiet);
-    if a.each {
-        let n = datasets.len();
-        let per = (threads / n.max(1)).max(1);
-        let progress = Progress::start(mode, "fit --each", Some(n as u64), "recordings");
-        let results = pumpbench_analysis::fit::parallel_map(n, threads.min(n), |i| {
-            let r = pumpbench_analysis::fit::fit_joint(
-                std::slice::from_ref(&datasets[i]),
-                &params,
-                a.q_av_weight,
-                &settings,
-                per,
-                |_, _| {},
-            );
-            progress.inc();
-            r
-        });
-        progress.finish();
-        let mut reports = Vec::with_capacity(n);
-        let mut rows = Vec::with_capacity(n);
-        let mut failed = 0usize;
-        for (r, d) in results.into_iter().zip(&datasets) {
-            match r {
-                Ok(rep) => {
-                    rows.push(Row::Fitted(reports.len()));
-                    reports.push(rep);
-                }
-                Err(e) => {
-                    failed += 1;
-                    rows.push(Row::Failed(d.label.clone(), format!("{e:#}")));
-                }
-            }
-        }
-        // Files that could not be loaded at all are failures of the table too.
-        for (file, why) in &load_failures {
-            failed += 1;
-            rows.push(Row::Failed(file.clone(), why.clone()));
-        }
-        if let Some(t) = &a.table {
-            let csv = table_csv(&reports, &rows);
-            write_text(t, &csv, a.overwrite)?;
-            write_text(
-                &t.with_extension("md"),
-                &table_markdown(&reports, &rows),
-                a.overwrite,
-            )?;
-        }
-        if a.json {
-            let mut arr: Vec<serde_json::Value> = Vec::with_capacity(rows.len());
-            for row in &rows {
-                arr.push(match row {
-                    Row::Fitted(i) => serde_json::to_value(&reports[*i])?,
-                    Row::Failed(file, why) => serde_json::json!({"file": file, "error": why}),
-                });
-            }
-            outln!("{}", serde_json::Value::Array(arr));
-        } else {
-            out!("{}", table_markdown(&reports, &rows));
-            for r in &reports {
-                for w in &r.warnings {
-                    outln!("warning: {}: {w}", r.recordings[0].file);
-                }
-            }
-        }
-        if failed > 0 {
-            eprintln!(
-                "error: {failed} of {} recordings could not be fitted (see the table)",
-                rows.len()
-            );
-            return Ok(3);
-        }
-        return Ok(0);
-    }
-    let progress = Progress::start(
-        mode,
-        "fit",
-        Some(a.max_evaluations as u64),
-        "evaluations at most",
-    );
-    let report = fit_joint(
-        &datasets,
-        &params,
-        a.q_av_weight,
-        &settings,
+    let opts = FitOptions {
+        params,
+        q_av_weight: a.q_av_weight,
+        max_evaluations: a.max_evaluations,
+        method: a.method.into(),
+        each: a.each,
+        config,
+        q_av_stderr_ul_s: a.q_av_stderr_ul_s,
+        first_fraction: a.first_fraction,
         threads,
-        |n, best| {
-            progress.set_position(n as u64);
-            progress.set_message(format!("best objective {best:.6} (µL/s)²"));
-        },
-    )
-    .with_context(|| {
-        format!(
-            "fitting {}",
-            files
-                .iter()
-                .map(|f| f.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        )
-    })?;
-    progress.finish();
-    if let Some(out) = &a.output {
-        let pump = fitted_pump(&datasets[0].cfg.pump, &report);
-        let mut header = vec![format!(
-            "pumpbench {} fit of {}",
-            env!("CARGO_PKG_VERSION"),
-            files
-                .iter()
-                .map(|f| f.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        )];
-        for p in &report.params {
-            header.push(format!(
-                "{} = {} (95 % interval {})",
-                p.name,
-                p.fitted,
-                p.ci95
-                    .map_or("unknown".to_string(), |[l, h]| format!("[{l}, {h}]"))
-            ));
+        ..FitOptions::default()
+    };
+    let mode = Mode::detect(a.quiet);
+    let n_runs = pumpbench_record::inputs::group_runs(&files).len() as u64;
+    let shown = Shown {
+        progress: std::sync::Mutex::new(Some(if a.each {
+            Progress::start(mode, "fit --each", Some(n_runs), "recordings")
+        } else {
+            Progress::start(mode, "fit: replaying", None, "inputs")
+        })),
+        mode,
+        each: a.each.then_some(n_runs),
+        max_evaluations: a.max_evaluations as u64,
+    };
+    let outcome = fit_recordings(&files, &opts, &shown);
+    shown.finish();
+    match outcome? {
+        Outcome::Each { reports, rows } => print_each(a, &reports, &rows),
+        Outcome::Joint {
+            report,
+            files,
+            nominal,
+        } => {
+            if let Some(out) = &a.output {
+                let pump = fitted_pump(&nominal, &report);
+                let mut header = vec![format!(
+                    "pumpbench {} fit of {}",
+                    env!("CARGO_PKG_VERSION"),
+                    files
+                        .iter()
+                        .map(|f| f.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )];
+                for p in &report.params {
+                    header.push(format!(
+                        "{} = {} (95 % interval {})",
+                        p.name,
+                        p.fitted,
+                        p.ci95
+                            .map_or("unknown".to_string(), |[l, h]| format!("[{l}, {h}]"))
+                    ));
+                }
+                write_text(out, &pump_toml(&pump, &header), a.overwrite)?;
+            }
+            if a.json {
+                outln!("{}", serde_json::to_string(&report)?);
+            } else {
+                print_report(&report)?;
+            }
+            Ok(0)
         }
-        write_text(out, &pump_toml(&pump, &header), a.overwrite)?;
+    }
+}
+
+/// Prints (and writes, with --table) the --each table; 3 when a run could not be fitted.
+fn print_each(a: &FitArgs, reports: &[FitReport], rows: &[Row]) -> Result<u8> {
+    let failed = rows.iter().filter(|r| matches!(r, Row::Failed(..))).count();
+    if let Some(t) = &a.table {
+        write_text(t, &table_csv(reports, rows), a.overwrite)?;
+        write_text(
+            &t.with_extension("md"),
+            &table_markdown(reports, rows),
+            a.overwrite,
+        )?;
     }
     if a.json {
-        outln!("{}", serde_json::to_string(&report)?);
+        let mut arr: Vec<serde_json::Value> = Vec::with_capacity(rows.len());
+        for row in rows {
+            arr.push(match row {
+                Row::Fitted(i) => serde_json::to_value(&reports[*i])?,
+                Row::Failed(file, why) => serde_json::json!({"file": file, "error": why}),
+            });
+        }
+        outln!("{}", serde_json::Value::Array(arr));
     } else {
-        print_report(&report)?;
+        out!("{}", table_markdown(reports, rows));
+        for r in reports {
+            for w in &r.warnings {
+                outln!("warning: {}: {w}", r.recordings[0].file);
+            }
+        }
+    }
+    if failed > 0 {
+        eprintln!(
+            "error: {failed} of {} recordings could not be fitted (see the table)",
+            rows.len()
+        );
+        return Ok(3);
     }
     Ok(0)
-}
-
-fn opt(v: Option<f64>) -> String {
-    v.map_or(String::new(), |x| format!("{x}"))
-}
-
-/// One row of the `--each` table: a fitted recording (its index in the reports) or one
-/// that could not be fitted, with the reason.
-#[derive(Debug, Clone)]
-pub enum Row {
-    /// Fitted: the index of its report.
-    Fitted(usize),
-    /// Not fitted: the file and why.
-    Failed(String, String),
-}
-
-fn csv_cell(v: &str) -> String {
-    if v.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", v.replace('"', "\"\""))
-    } else {
-        v.to_string()
-    }
-}
-
-/// The per-recording table as CSV: file, p0, f, cycles, then per parameter its fitted
-/// value, standard error and interval, then the RMS and Q_av columns, `identifiable`, then
-/// per parameter its total standard error, and `adequate`, the noise floor, the systematic
-/// part, the Q_av's source and, for a recording that could not be fitted, the error.
-pub fn table_csv(reports: &[FitReport], rows: &[Row]) -> String {
-    let mut s = String::from("file,p0_kpa,freq_hz,cycles");
-    let names: Vec<&str> = reports
-        .first()
-        .map(|r| r.params.iter().map(|p| p.name).collect())
-        .unwrap_or_default();
-    for n in &names {
-        s += &format!(",{n},{n}_stderr,{n}_ci95_low,{n}_ci95_high,{n}_truth");
-    }
-    s += ",rms_nominal_ul_s,rms_fitted_ul_s,q_av_balance_ul_s,q_av_balance_stderr_ul_s,q_av_model_fitted_ul_s,identifiable";
-    for n in &names {
-        s += &format!(",{n}_stderr_total");
-    }
-    s += ",adequate,noise_floor_ul_s,systematic_ul_s,q_av_source,error\n";
-    for row in rows {
-        let r = match row {
-            Row::Fitted(i) => &reports[*i],
-            Row::Failed(file, why) => {
-                s += &csv_cell(file);
-                s += &",".repeat(3 + 5 * names.len() + 6 + names.len() + 5);
-                s += &csv_cell(why);
-                s += "\n";
-                continue;
-            }
-        };
-        let Some(rec) = r.recordings.first() else {
-            continue;
-        };
-        s += &format!(
-            "{},{},{},{}",
-            csv_cell(&rec.file),
-            rec.p0_kpa,
-            rec.freq_hz,
-            rec.cycles
-        );
-        for p in &r.params {
-            s += &format!(
-                ",{},{},{},{},{}",
-                p.fitted,
-                opt(p.stderr),
-                opt(p.ci95.map(|c| c[0])),
-                opt(p.ci95.map(|c| c[1])),
-                opt(p.truth)
-            );
-        }
-        s += &format!(
-            ",{},{},{},{},{},{}",
-            opt(rec.rms_nominal_ul_s),
-            opt(rec.rms_fitted_ul_s),
-            opt(rec.q_av_balance_ul_s),
-            opt(rec.q_av_balance_stderr_ul_s),
-            opt(rec.q_av_model_fitted_ul_s),
-            r.identifiable
-        );
-        for p in &r.params {
-            s += &format!(",{}", opt(p.stderr_total));
-        }
-        s += &format!(
-            ",{},{},{},{},\n",
-            rec.goodness.adequate,
-            opt(rec.goodness.noise_floor_ul_s),
-            opt(rec.goodness.systematic_ul_s),
-            rec.q_av_source.as_deref().unwrap_or("")
-        );
-    }
-    s
-}
-
-/// The per-recording table as Markdown.
-pub fn table_markdown(reports: &[FitReport], rows: &[Row]) -> String {
-    let mut s = String::from("| recording | p0 (kPa) | f (Hz) | cycles |");
-    let mut rule = String::from("|---|---:|---:|---:|");
-    let np = reports.first().map_or(0, |r| r.params.len());
-    if let Some(r) = reports.first() {
-        for p in &r.params {
-            s += &format!(" {} (95 % interval) |", p.name);
-            rule += "---|";
-        }
-    }
-    s += " RMS fitted (µL/s) | noise floor (µL/s) | identifiable | adequate |\n";
-    rule += "---:|---:|---|---|\n";
-    s += &rule;
-    let short = |f: &str| {
-        Path::new(f)
-            .file_name()
-            .map_or(f.to_string(), |n| n.to_string_lossy().into_owned())
-    };
-    for row in rows {
-        let r = match row {
-            Row::Fitted(i) => &reports[*i],
-            Row::Failed(file, why) => {
-                let why = why.replace('|', "\\|").replace('\n', " ");
-                s += &format!("| {} | — | — | — |", short(file));
-                s += &" — |".repeat(np);
-                s += &format!(" — | — | failed: {why} | — |\n");
-                continue;
-            }
-        };
-        let Some(rec) = r.recordings.first() else {
-            continue;
-        };
-        s += &format!(
-            "| {} | {:.1} | {:.2} | {} |",
-            short(&rec.file),
-            rec.p0_kpa,
-            rec.freq_hz,
-            rec.cycles
-        );
-        for p in &r.params {
-            s += &match p.ci95 {
-                Some([l, h]) => format!(" {:.4} [{l:.4}, {h:.4}] |", p.fitted),
-                None => format!(" {:.4} [—] |", p.fitted),
-            };
-        }
-        s += &format!(
-            " {} | {} | {} | {} |\n",
-            rec.rms_fitted_ul_s
-                .map_or("—".into(), |v| format!("{v:.4}")),
-            rec.goodness
-                .noise_floor_ul_s
-                .map_or("—".into(), |v| format!("{v:.4}")),
-            if r.identifiable { "yes" } else { "no" },
-            if rec.goodness.adequate { "yes" } else { "no" }
-        );
-    }
-    s
 }
 
 fn print_report(r: &FitReport) -> Result<()> {

@@ -411,10 +411,17 @@ impl HostCore {
     /// [`HostCore::take_model_trace`] (call it before the first input). The core's own
     /// results are unchanged.
     pub fn record_model_trace(&mut self) {
-        self.trace = Some(ModelTrace::new(
+        self.record_model_trace_bounded(crate::trace::TraceBounds::UNBOUNDED);
+    }
+
+    /// As [`HostCore::record_model_trace`], keeping at most `bounds` samples in the trace
+    /// (it thins itself beyond them: [`crate::trace::thinning_key`]).
+    pub fn record_model_trace_bounded(&mut self, bounds: crate::trace::TraceBounds) {
+        self.trace = Some(ModelTrace::with_bounds(
             self.cfg.options,
             self.cfg.drive.p0_pa,
             self.cfg.model_step_s.clamp(1e-6, 1e-3),
+            bounds,
         ));
     }
 
@@ -429,7 +436,10 @@ impl HostCore {
 
     fn trace(&mut self, op: ModelOp) {
         if let Some(t) = self.trace.as_mut() {
-            t.ops.push(op);
+            match op {
+                ModelOp::Advance(t_s) => t.push_advance(t_s),
+                op => t.push(op),
+            }
         }
     }
 
@@ -1280,19 +1290,15 @@ impl HostCore {
             if let Some(tr) = self.trace.as_mut() {
                 if record || compared.is_some() {
                     let r = routes(self.model.commanded());
-                    tr.ops.push(ModelOp::Sample {
-                        outlet: r.map(|x| x == pumpbench_model::sequence::Route::Outlet),
-                        record,
-                        compared: compared.is_some(),
-                        measured_ul_s: compared.unwrap_or(0.0),
-                    });
-                }
-                if record {
-                    tr.records.push(QMeasured {
-                        t_s: t,
-                        q_ul_s: c.q_m3_s.map(|q| q / M3_PER_UL),
-                        calibrated: c.q_m3_s.is_some(),
-                    });
+                    tr.push_sample(
+                        r.map(|x| x == pumpbench_model::sequence::Route::Outlet),
+                        compared,
+                        record.then(|| QMeasured {
+                            t_s: t,
+                            q_ul_s: c.q_m3_s.map(|q| q / M3_PER_UL),
+                            calibrated: c.q_m3_s.is_some(),
+                        }),
+                    );
                 }
             }
             if record {

@@ -60,7 +60,54 @@ pub(crate) enum ModelOp {
         compared: bool,
         /// The measured Q it is compared with, µL/s.
         measured_ul_s: f64,
+        /// The sample's thinning key ([`thinning_key`]): kept at level L while
+        /// `key < 2^16 >> L`.
+        key: u16,
     },
+}
+
+/// The thinning key of the `i`-th sample: the top 16 bits of frac(i·φ) (Fibonacci
+/// hashing). The samples kept at level L (key below 2^16 >> L) are about a 2^-L share of
+/// every stretch of samples, spread evenly over the cycle's phase whatever the cycle's
+/// length in samples (no stride that could alias with the period), and the set kept at
+/// level L + 1 is a subset of the set at level L.
+pub fn thinning_key(i: u64) -> u16 {
+    (i.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 48) as u16
+}
+
+/// Whether a sample with `key` is kept at thinning `level`.
+fn kept(key: u16, level: u32) -> bool {
+    u32::from(key) < (1u32 << 16) >> level.min(16)
+}
+
+/// How many samples a trace keeps at most ([`ModelTrace::with_bounds`]): beyond them it
+/// thins itself (halving the share kept, [`thinning_key`]), so its memory is bounded
+/// whatever the recording's length.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TraceBounds {
+    /// Compared samples (the RMS's and the least-squares residuals' samples) kept at most.
+    pub max_compared: usize,
+    /// Records (the standard errors' samples) kept at most.
+    pub max_records: usize,
+}
+
+impl Default for TraceBounds {
+    /// 2^21 compared samples and 2^20 records: about 3.5 min and 17 min at 10 kHz (records
+    /// every 10th sample) before any thinning; a trace then holds about 100 MB.
+    fn default() -> Self {
+        TraceBounds {
+            max_compared: 1 << 21,
+            max_records: 1 << 20,
+        }
+    }
+}
+
+impl TraceBounds {
+    /// No thinning at all (memory grows with the recording).
+    pub const UNBOUNDED: TraceBounds = TraceBounds {
+        max_compared: usize::MAX,
+        max_records: usize::MAX,
+    };
 }
 
 /// The core's model operations over a replay, with what the evaluation needs to rebuild
@@ -82,6 +129,20 @@ pub struct ModelTrace {
     accounts: usize,
     /// Compared samples (the length of [`TraceRun::residual_ul_s`]).
     compared: usize,
+    bounds: TraceBounds,
+    /// Thinning levels of the compared samples and of the records (0: all kept).
+    level_compared: u32,
+    level_records: u32,
+    /// Samples offered so far (the next sample's index for [`thinning_key`]).
+    offered: u64,
+    /// Compared samples and records offered, and compared samples kept now.
+    offered_compared: u64,
+    offered_records: u64,
+    kept_compared: usize,
+    /// Run time of the last record offered and the spacing of the first two, s (the end of
+    /// the samples, whatever was thinned).
+    last_record_s: Option<f64>,
+    record_spacing_s: Option<f64>,
 }
 
 /// What a run of the trace gives: the model's side of the core's summary.
@@ -123,7 +184,163 @@ impl ModelTrace {
             flows: [[None; 3]; 2],
             accounts: 0,
             compared: 0,
+            bounds: TraceBounds::UNBOUNDED,
+            level_compared: 0,
+            level_records: 0,
+            offered: 0,
+            offered_compared: 0,
+            offered_records: 0,
+            kept_compared: 0,
+            last_record_s: None,
+            record_spacing_s: None,
         }
+    }
+
+    /// As [`ModelTrace::new`], keeping at most `bounds` samples (thinned beyond them).
+    pub fn with_bounds(
+        options: ModelOptions,
+        p0_pa: f64,
+        max_step_s: f64,
+        bounds: TraceBounds,
+    ) -> Self {
+        ModelTrace {
+            bounds,
+            ..ModelTrace::new(options, p0_pa, max_step_s)
+        }
+    }
+
+    /// The model advanced to `t_s`. Once the trace thins, two advances with nothing
+    /// between are one: the model steps its nominal steps either way, and the results
+    /// agree to the rounding of t when the samples lie on the model's step grid (a step of
+    /// 1/rate, as `run` records); a trace that never thinned is the core's, op for op.
+    pub(crate) fn push_advance(&mut self, t_s: f64) {
+        if self.level_compared + self.level_records > 0 {
+            if let Some(ModelOp::Advance(last)) = self.ops.last_mut() {
+                *last = t_s;
+                return;
+            }
+        }
+        self.ops.push(ModelOp::Advance(t_s));
+    }
+
+    /// Any other operation.
+    pub(crate) fn push(&mut self, op: ModelOp) {
+        self.ops.push(op);
+    }
+
+    /// A sample the core compared (`compared`: its measured Q) and/or recorded (`record`:
+    /// its measured side), kept or thinned away by the trace's bounds.
+    pub(crate) fn push_sample(
+        &mut self,
+        outlet: [bool; 3],
+        compared: Option<f64>,
+        record: Option<QMeasured>,
+    ) {
+        let key = thinning_key(self.offered);
+        self.offered += 1;
+        if let Some(r) = &record {
+            self.offered_records += 1;
+            if let (Some(last), None) = (self.last_record_s, self.record_spacing_s) {
+                self.record_spacing_s = Some((r.t_s - last).max(0.0));
+            }
+            self.last_record_s = Some(r.t_s);
+        }
+        self.offered_compared += u64::from(compared.is_some());
+        let keep_c = compared.is_some() && kept(key, self.level_compared);
+        let keep_r = record.is_some() && kept(key, self.level_records);
+        if !keep_c && !keep_r {
+            return;
+        }
+        self.ops.push(ModelOp::Sample {
+            outlet,
+            record: keep_r,
+            compared: keep_c,
+            measured_ul_s: if keep_c { compared.unwrap_or(0.0) } else { 0.0 },
+            key,
+        });
+        if keep_r {
+            if let Some(r) = record {
+                self.records.push(r);
+            }
+        }
+        self.kept_compared += usize::from(keep_c);
+        let over_c = self.kept_compared > self.bounds.max_compared && self.level_compared < 16;
+        let over_r = self.records.len() > self.bounds.max_records && self.level_records < 16;
+        if over_c || over_r {
+            self.level_compared += u32::from(over_c);
+            self.level_records += u32::from(over_r);
+            self.thin();
+        }
+    }
+
+    /// Drops the samples no longer kept at the current levels, and joins the advances
+    /// they separated.
+    fn thin(&mut self) {
+        let (lc, lr) = (self.level_compared, self.level_records);
+        let mut w = 0usize;
+        let (mut rec_read, mut rec_write) = (0usize, 0usize);
+        let mut kept_compared = 0usize;
+        for r in 0..self.ops.len() {
+            let mut op = self.ops[r];
+            if let ModelOp::Sample {
+                record,
+                compared,
+                key,
+                ..
+            } = &mut op
+            {
+                *compared &= kept(*key, lc);
+                kept_compared += usize::from(*compared);
+                if *record {
+                    *record = kept(*key, lr);
+                    if *record {
+                        self.records[rec_write] = self.records[rec_read];
+                        rec_write += 1;
+                    }
+                    rec_read += 1;
+                }
+                if !*compared && !*record {
+                    continue;
+                }
+            }
+            if let ModelOp::Advance(_) = op {
+                if w > 0 && matches!(self.ops[w - 1], ModelOp::Advance(_)) {
+                    self.ops[w - 1] = op;
+                    continue;
+                }
+            }
+            self.ops[w] = op;
+            w += 1;
+        }
+        self.ops.truncate(w);
+        self.records.truncate(rec_write);
+        self.kept_compared = kept_compared;
+    }
+
+    /// The share of the compared samples and of the records kept (1: none thinned away).
+    pub fn kept_shares(&self) -> (f64, f64) {
+        let share = |kept: usize, offered: u64| {
+            if offered == 0 {
+                1.0
+            } else {
+                kept as f64 / offered as f64
+            }
+        };
+        (
+            share(self.kept_compared, self.offered_compared),
+            share(self.records.len(), self.offered_records),
+        )
+    }
+
+    /// Compared samples and records the core offered (before any thinning).
+    pub fn offered(&self) -> (u64, u64) {
+        (self.offered_compared, self.offered_records)
+    }
+
+    /// The run time of the last record the core made, plus the spacing of its first two
+    /// records, s (None: fewer than two): where the samples end, thinned or not.
+    pub fn records_end_s(&self) -> Option<f64> {
+        Some(self.last_record_s? + self.record_spacing_s?)
     }
 
     /// Counts, once, what each run needs: which membranes and how many of their flows.
@@ -297,6 +514,7 @@ impl ModelTrace {
                     record,
                     compared,
                     measured_ul_s,
+                    ..
                 } => {
                     if !(compared || (record && records)) {
                         continue;

@@ -18,6 +18,7 @@
 pub mod config;
 pub mod levenberg_marquardt;
 pub mod nelder_mead;
+pub mod run;
 pub mod series;
 pub mod simulated;
 pub mod uncertainty;
@@ -577,23 +578,8 @@ pub fn fit(
     fit_joint(&[d], params, q_av_weight, settings, 1, progress)
 }
 
-/// Fits `params`, shared by every recording (one E, one η, …), to all of `data` at once:
-/// the objective is the sum of each recording's [`objective`]; each recording keeps its own
-/// Q_av calibration (its balance scales its measured Q) as its nuisance parameter. Every
-/// fitted parameter must have the same nominal value in every recording. Replays run on up
-/// to `threads` threads.
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
-pub fn fit_joint(
-    data: &[Dataset<'_>],
-    params: &[FitParam],
-    q_av_weight: f64,
-    settings: &Settings,
-    threads: usize,
-    mut progress: impl FnMut(usize, f64),
-) -> Result<FitReport, FitError> {
+/// The checks of a joint fit; the fitted parameters' nominal values (SI).
+fn check_joint(data: &[Dataset<'_>], params: &[FitParam]) -> Result<Vec<f64>, FitError> {
     if params.is_empty() {
         return Err(FitError::NoParameters);
     }
@@ -629,13 +615,23 @@ pub fn fit_joint(
             }
         }
     }
-    let pump_at = |d: &Dataset<'_>, x: &[f64]| {
-        let mut pump = d.cfg.pump.clone();
-        for ((p, b), xi) in params.iter().zip(&base).zip(x) {
-            p.set(&mut pump, b * xi.exp());
-        }
-        pump
-    };
+    Ok(base)
+}
+
+/// Fits `params`, shared by every recording (one E, one η, …), to all of `data` at once:
+/// the objective is the sum of each recording's [`objective`]; each recording keeps its own
+/// Q_av calibration (its balance scales its measured Q) as its nuisance parameter. Every
+/// fitted parameter must have the same nominal value in every recording. Replays run on up
+/// to `threads` threads.
+pub fn fit_joint(
+    data: &[Dataset<'_>],
+    params: &[FitParam],
+    q_av_weight: f64,
+    settings: &Settings,
+    threads: usize,
+    progress: impl FnMut(usize, f64),
+) -> Result<FitReport, FitError> {
+    check_joint(data, params)?;
     // Each recording replayed once through the host core, recording its model's part; every
     // evaluation below runs only the model over that trace (`series::Prepared`).
     let prepared = parallel_map(data.len(), threads, |i| {
@@ -643,6 +639,36 @@ pub fn fit_joint(
     })
     .into_iter()
     .collect::<Result<Vec<_>, _>>()?;
+    fit_prepared(data, &prepared, params, q_av_weight, settings, threads, progress)
+}
+
+/// As [`fit_joint`], with each recording already prepared (`prepared[i]` for `data[i]`, by
+/// [`series::prepare`], [`series::prepare_bounded`] or [`series::prepare_stream`]): the
+/// `inputs` of `data` are not read.
+#[allow(
+    clippy::too_many_lines,
+    reason = "longer than the workspace's limit; to be split"
+)]
+pub fn fit_prepared(
+    data: &[Dataset<'_>],
+    prepared: &[series::Prepared],
+    params: &[FitParam],
+    q_av_weight: f64,
+    settings: &Settings,
+    threads: usize,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<FitReport, FitError> {
+    let base = check_joint(data, params)?;
+    if prepared.len() != data.len() {
+        return Err(FitError::NoRecordings);
+    }
+    let pump_at = |d: &Dataset<'_>, x: &[f64]| {
+        let mut pump = d.cfg.pump.clone();
+        for ((p, b), xi) in params.iter().zip(&base).zip(x) {
+            p.set(&mut pump, b * xi.exp());
+        }
+        pump
+    };
     let mut replays = data.len();
     // Threads: across the recordings first, the rest to each run's membranes.
     let split = |jobs: usize| {

@@ -14,10 +14,10 @@ use pumpbench_host_core::{
     core::{CoreConfig, CoreError, HostCore, Summary},
     events::{At, EventSink, RunEvent},
     topics::{LinePressures, ModelQ, QMeasured},
-    trace::ModelTrace,
+    trace::{ModelTrace, TraceBounds},
 };
 use pumpbench_model::pump::Pump;
-use pumpbench_record::inputs::{feed, CoreInput};
+use pumpbench_record::inputs::{describe, feed, feed_one, CoreInput, InputStream, LoadError};
 
 /// The fit's sink: drops every event, or keeps the measured and model Q samples.
 #[derive(Default)]
@@ -113,7 +113,7 @@ pub fn replay_series(
     feed(&mut core, inputs, &mut sink)?;
     let summary = core.summary();
     let model: Vec<f64> = sink.model.iter().map(|m| m.q_out_ul_s).collect();
-    Ok((summary, select(&sink.measured, &model, period_s, first)))
+    Ok((summary, select(&sink.measured, &model, period_s, first, None)))
 }
 
 /// A recording prepared for the fit: the host core replayed once with the nominal pump,
@@ -131,26 +131,96 @@ pub struct Prepared {
 }
 
 /// Replays `inputs` once through a core built from `cfg` (its nominal pump), recording the
-/// model trace, at the records' rate of [`replay_series`].
+/// model trace, at the records' rate of [`replay_series`]; every sample is kept.
 pub fn prepare(cfg: &CoreConfig, inputs: &[CoreInput]) -> Result<Prepared, CoreError> {
-    let mut c = cfg.clone();
-    c.decimate = c.decimate.clamp(1, 10);
-    let period_s = cycle_period_s(&c);
-    let first_steady = f64::from(c.calibrator.first_steady_cycle);
-    let (options, p0_pa) = (c.options, c.drive.p0_pa);
-    let mut core = HostCore::new(c)?;
-    core.record_model_trace();
-    feed(&mut core, inputs, &mut Collector::default())?;
-    let summary = core.summary();
-    let trace = core
-        .take_model_trace()
-        .unwrap_or_else(|| ModelTrace::new(options, p0_pa, 1e-3));
-    Ok(Prepared {
-        trace,
-        summary,
-        period_s,
-        first_steady,
-    })
+    prepare_bounded(cfg, inputs, TraceBounds::UNBOUNDED)
+}
+
+/// As [`prepare`], keeping at most `bounds` samples in the trace ([`TraceBounds`]).
+pub fn prepare_bounded(
+    cfg: &CoreConfig,
+    inputs: &[CoreInput],
+    bounds: TraceBounds,
+) -> Result<Prepared, CoreError> {
+    let mut p = Preparing::new(cfg, bounds)?;
+    feed(&mut p.core, inputs, &mut Collector::default())?;
+    Ok(p.finish())
+}
+
+/// As [`prepare_bounded`] over a recording's stream (one file or a split set): each input
+/// is fed as it is read, so memory is the trace's (bounded by `bounds`), not the
+/// recording's. `cfg` is the core configuration to replay with (the stream's, or with
+/// another nominal pump); `limit`: feed only the first this many inputs. `progress` is
+/// called every 4096 inputs with the count fed so far.
+pub fn prepare_stream(
+    stream: &mut InputStream,
+    cfg: &CoreConfig,
+    limit: Option<u64>,
+    bounds: TraceBounds,
+    mut progress: impl FnMut(u64),
+) -> Result<Prepared, LoadError> {
+    let mut p = Preparing::new(cfg, bounds)?;
+    let mut sink = Collector::default();
+    let mut i = 0u64;
+    let limit = limit.unwrap_or(u64::MAX);
+    for input in stream.inputs() {
+        if i >= limit {
+            break;
+        }
+        let input = input?;
+        feed_one(&mut p.core, &input, &mut sink).map_err(|e| CoreError::At {
+            input: describe(i as usize, &input),
+            source: Box::new(e),
+        })?;
+        i += 1;
+        if i % 4096 == 0 {
+            progress(i);
+        }
+    }
+    progress(i);
+    Ok(p.finish())
+}
+
+/// A core replaying with its model trace on.
+struct Preparing {
+    core: HostCore,
+    period_s: f64,
+    first_steady: f64,
+    options: pumpbench_model::pump::ModelOptions,
+    p0_pa: f64,
+}
+
+impl Preparing {
+    fn new(cfg: &CoreConfig, bounds: TraceBounds) -> Result<Self, CoreError> {
+        let mut c = cfg.clone();
+        c.decimate = c.decimate.clamp(1, 10);
+        let period_s = cycle_period_s(&c);
+        let first_steady = f64::from(c.calibrator.first_steady_cycle);
+        let (options, p0_pa) = (c.options, c.drive.p0_pa);
+        let mut core = HostCore::new(c)?;
+        core.record_model_trace_bounded(bounds);
+        Ok(Preparing {
+            core,
+            period_s,
+            first_steady,
+            options,
+            p0_pa,
+        })
+    }
+
+    fn finish(mut self) -> Prepared {
+        let summary = self.core.summary();
+        let trace = self
+            .core
+            .take_model_trace()
+            .unwrap_or_else(|| ModelTrace::new(self.options, self.p0_pa, 1e-3));
+        Prepared {
+            trace,
+            summary,
+            period_s: self.period_s,
+            first_steady: self.first_steady,
+        }
+    }
 }
 
 impl Prepared {
@@ -186,13 +256,47 @@ impl Prepared {
             &r.record_q_ul_s,
             self.period_s,
             self.first_steady,
+            self.trace.records_end_s(),
         );
         Ok((s, series))
+    }
+
+    /// The trace's share of the compared samples and of the records kept, and the counts
+    /// the core offered before thinning ([`TraceBounds`]).
+    pub fn thinning(&self) -> Thinning {
+        let (compared_share, records_share) = self.trace.kept_shares();
+        let (compared, records) = self.trace.offered();
+        Thinning {
+            compared,
+            records,
+            compared_share,
+            records_share,
+        }
     }
 
     /// The model operations each evaluation runs (about two per sample).
     pub fn trace_len(&self) -> usize {
         self.trace.len()
+    }
+}
+
+/// How much of a recording a prepared trace keeps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Thinning {
+    /// Compared samples of the whole replay.
+    pub compared: u64,
+    /// Records of the whole replay.
+    pub records: u64,
+    /// The share of the compared samples the objective uses, (0, 1].
+    pub compared_share: f64,
+    /// The share of the records the standard errors use, (0, 1].
+    pub records_share: f64,
+}
+
+impl Thinning {
+    /// Whether every sample is used.
+    pub fn is_whole(&self) -> bool {
+        self.compared_share >= 1.0 && self.records_share >= 1.0
     }
 }
 
@@ -202,8 +306,15 @@ pub fn cycle_period_s(cfg: &CoreConfig) -> f64 {
 }
 
 /// The calibrated samples of the whole cycles from table cycle `first_steady` on. Run time 0
-/// is the warm-up edge; table cycle c spans [(c + 1)·T, (c + 2)·T).
-fn select(q: &[QMeasured], m: &[f64], period_s: f64, first_steady: f64) -> Series {
+/// is the warm-up edge; table cycle c spans [(c + 1)·T, (c + 2)·T). `end_s`: where the
+/// samples end (None: the last record plus the spacing of the first two).
+fn select(
+    q: &[QMeasured],
+    m: &[f64],
+    period_s: f64,
+    first_steady: f64,
+    end_s: Option<f64>,
+) -> Series {
     let mut s = Series::default();
     if period_s.is_nan() || period_s <= 0.0 {
         return s;
@@ -213,7 +324,9 @@ fn select(q: &[QMeasured], m: &[f64], period_s: f64, first_steady: f64) -> Serie
         [a, b, ..] => (b.t_s - a.t_s).max(0.0),
         _ => 0.0,
     };
-    let last_t = q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max) + spacing;
+    let last_t = end_s.unwrap_or_else(|| {
+        q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max) + spacing
+    });
     let mut index: Option<(i64, usize)> = None;
     for (a, b) in q.iter().zip(m) {
         let Some(q_ul_s) = a.q_ul_s.filter(|v| v.is_finite()) else {
@@ -270,7 +383,7 @@ mod tests {
         // Run time 0..5.4 s: table cycle 0 is [1, 2), steady from cycle 1: [2, 3), [3, 4);
         // [4, 5) ends at 5 ≤ 5.4 so it is whole; [5, 6) is not.
         let m: Vec<f64> = m.iter().map(|x| x.q_out_ul_s).collect();
-        let s = select(&q, &m, period, 1.0);
+        let s = select(&q, &m, period, 1.0, None);
         assert_eq!(s.cycles, 3);
         assert_eq!(s.t_s.len(), 29, "sample 31 (t = 3.1) is uncalibrated");
         assert!(s.t_s.iter().all(|t| (1.99..4.99).contains(t)));
