@@ -6,10 +6,12 @@
 //! tools/ci_analysis.sh with --ignored).
 
 use pumpbench_analysis::fit::{
-    fit,
+    fit, fit_prepared,
+    series::prepare_bounded,
     simulated::{simulate_recording, SimSpec},
-    FitParam, FitReport, Method, Settings,
+    Dataset, FitParam, FitReport, Method, Settings,
 };
+use pumpbench_host_core::trace::TraceBounds;
 use pumpbench_model::pump::{Preset, Pump};
 use rand::{Rng, SeedableRng};
 
@@ -34,6 +36,50 @@ fn truth(seed: u64) -> Pump {
 fn fit_seed(seed: u64, duration_s: f64) -> FitReport {
     fit_seed_with(seed, duration_s, &Settings::new(Method::default(), 600))
 }
+
+/// As [`fit_seed`], the recording prepared into a trace that keeps at most `bounds`
+/// samples (thinned to an even share beyond them, as `pumpbench fit` does with a long
+/// recording); the share of the compared samples kept is returned too.
+fn fit_seed_bounded(seed: u64, duration_s: f64, bounds: TraceBounds) -> (FitReport, f64) {
+    let nominal = Pump::preset(Preset::III);
+    let sim = simulate_recording(&SimSpec::new(
+        nominal,
+        truth(seed),
+        40e3,
+        5.0,
+        duration_s,
+        seed,
+    ))
+    .unwrap();
+    let prepared = prepare_bounded(&sim.cfg, &sim.inputs, bounds).unwrap();
+    let share = prepared.thinning().compared_share;
+    let d = Dataset {
+        label: format!("seed {seed}"),
+        cfg: &sim.cfg,
+        inputs: &[],
+        truth: Some(truth(seed)),
+        q_av_stderr_ul_s: None,
+        imported: false,
+    };
+    let r = fit_prepared(
+        &[d],
+        std::slice::from_ref(&prepared),
+        &PARAMS,
+        10.0,
+        &Settings::new(Method::default(), 600),
+        1,
+        |_, _| {},
+    )
+    .unwrap();
+    (r, share)
+}
+
+/// Bounds that keep about an eighth of a 2-min recording's compared samples and records
+/// (1 kHz, ~1.1e5 compared samples, records every 10th sample).
+const EIGHTH: TraceBounds = TraceBounds {
+    max_compared: 1 << 14,
+    max_records: 1 << 11,
+};
 
 fn fit_seed_with(seed: u64, duration_s: f64, settings: &Settings) -> FitReport {
     let nominal = Pump::preset(Preset::III);
@@ -155,6 +201,11 @@ fn the_simplex_takes_over_when_levenberg_marquardt_does_not_converge() {
 /// Coverage of the 95 % intervals over `seeds` seeds at `duration_s` of recording:
 /// (covered, recovered) per parameter, in the order of [`PARAMS`].
 fn coverage(duration_s: f64, seeds: u64) -> Vec<(usize, usize)> {
+    coverage_with(duration_s, seeds, None)
+}
+
+/// As [`coverage`], each recording's trace thinned to `bounds` when given.
+fn coverage_with(duration_s: f64, seeds: u64, bounds: Option<TraceBounds>) -> Vec<(usize, usize)> {
     let mut per = vec![(0usize, 0usize); PARAMS.len()];
     // PUMPBENCH_COVERAGE_FIRST_SEED: where the seeds start (100), to split a long run.
     let first: u64 = std::env::var("PUMPBENCH_COVERAGE_FIRST_SEED")
@@ -164,7 +215,10 @@ fn coverage(duration_s: f64, seeds: u64) -> Vec<(usize, usize)> {
     for seed in first..first + seeds {
         #[allow(clippy::disallowed_methods)] // the figure is printed, never asserted
         let started = std::time::Instant::now();
-        let r = fit_seed(seed, duration_s);
+        let r = match bounds {
+            Some(b) => fit_seed_bounded(seed, duration_s, b).0,
+            None => fit_seed(seed, duration_s),
+        };
         for (j, (p, (ok, cov))) in r.params.iter().zip(check(&r)).enumerate() {
             per[j].0 += usize::from(cov);
             per[j].1 += usize::from(ok);
@@ -205,7 +259,11 @@ fn coverage(duration_s: f64, seeds: u64) -> Vec<(usize, usize)> {
 }
 
 fn assert_coverage(duration_s: f64, seeds: u64) {
-    let per = coverage(duration_s, seeds);
+    assert_coverage_with(duration_s, seeds, None);
+}
+
+fn assert_coverage_with(duration_s: f64, seeds: u64, bounds: Option<TraceBounds>) {
+    let per = coverage_with(duration_s, seeds, bounds);
     for (p, (c, _)) in PARAMS.iter().zip(&per) {
         assert!(
             *c as f64 >= 0.9 * seeds as f64,
@@ -232,6 +290,49 @@ fn the_95_percent_intervals_cover_the_truth_at_15_s() {
 #[ignore = "slow (20 simulated 2-min recordings and fits): run in CI by tools/ci_analysis.sh"]
 fn the_95_percent_intervals_cover_the_truth_at_2_min() {
     assert_coverage(120.0, seeds());
+}
+
+/// The fit of a long recording compares an even share of its samples (the trace's bounds):
+/// its intervals must cover as the whole recording's do. Here a 2-min recording thinned to
+/// about an eighth.
+#[test]
+#[ignore = "slow (20 simulated 2-min recordings and fits): run in CI by tools/ci_analysis.sh"]
+fn the_95_percent_intervals_cover_the_truth_when_thinned() {
+    assert_coverage_with(120.0, seeds(), Some(EIGHTH));
+}
+
+/// A trace thinned to an eighth fits as the whole one: the fitted values agree within a
+/// third of their total standard error, and the total standard errors within 25 %.
+#[test]
+fn a_thinned_trace_fits_as_the_whole_one() {
+    let seed = 3;
+    let whole = fit_seed(seed, 120.0);
+    let (thin, share) = fit_seed_bounded(seed, 120.0, EIGHTH);
+    assert!(
+        (0.05..0.2).contains(&share),
+        "the bounds keep {share} of the compared samples, not about an eighth"
+    );
+    assert_eq!(thin.cycles, whole.cycles, "every cycle keeps samples");
+    for (w, t) in whole.params.iter().zip(&thin.params) {
+        let se = w.stderr_total.unwrap();
+        let moved = (t.fitted - w.fitted).abs();
+        println!(
+            "{}: whole {} ± {se}, thinned {} ± {:?} (moved {:.3} se)",
+            w.name,
+            w.fitted,
+            t.fitted,
+            t.stderr_total,
+            moved / se
+        );
+        assert!(moved <= se / 3.0, "{}: moved {moved} against {se}", w.name);
+        let ratio = t.stderr_total.unwrap() / se;
+        assert!(
+            (0.8..1.25).contains(&ratio),
+            "{}: stderr_total ratio {ratio}",
+            w.name
+        );
+    }
+    assert_eq!(thin.adequate, whole.adequate);
 }
 
 /// The long lengths (10 min, 1 h): `tools/coverage_long.sh` runs this with

@@ -33,10 +33,11 @@ echo "== fit with uncertainties: each recording, then all jointly"
 echo "== import of a Tektronix capture written from the model, then fit (tests/cli/import.rs)"
 cargo test -q --test cli import::
 
-echo "== coverage of the 95 % intervals over 20 seeds at 15 s and 2 min (slow, ignored in the normal suite)"
+echo "== coverage of the 95 % intervals over 20 seeds at 15 s and 2 min, and at 2 min with the trace thinned to an eighth (slow, ignored in the normal suite)"
 # The long lengths (10 min, 1 h) are tools/coverage_long.sh, not CI.
 cargo test -q --workspace --test fit_recovery -- --ignored --nocapture \
   the_95_percent_intervals_cover_the_truth_at_15_s the_95_percent_intervals_cover_the_truth_at_2_min \
+  the_95_percent_intervals_cover_the_truth_when_thinned \
   | grep -E "^coverage|test result"
 
 echo "== analysis checks done"

@@ -224,7 +224,7 @@ impl Observer for Shown {
     fn prepared(&self, label: &str, t: &Thinning) {
         if !t.is_whole() {
             eprintln!(
-                "note: {label}: the fit compares {:.3} % of its {} samples in steady whole cycles and takes the standard errors from {:.3} % of its {} records (an even share of every cycle's phase; see --help)",
+                "note: {label}: the fit compares {:.3} % of its {} samples in steady whole cycles and takes the standard errors from {:.3} % of its {} records (an even share of every cycle's phase)",
                 100.0 * t.compared_share,
                 t.compared,
                 100.0 * t.records_share,

@@ -553,3 +553,118 @@ impl ModelTrace {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn trace(bounds: TraceBounds) -> ModelTrace {
+        ModelTrace::with_bounds(ModelOptions::default(), 30e3, 1e-3, bounds)
+    }
+
+    /// Offers `n` samples at 1 kHz, each compared, every 10th a record; returns the trace.
+    fn offer(mut t: ModelTrace, n: u64) -> ModelTrace {
+        for i in 0..n {
+            let t_s = i as f64 * 1e-3;
+            t.push_advance(t_s);
+            t.push_sample(
+                [false, true, false],
+                Some(i as f64),
+                (i % 10 == 0).then_some(QMeasured {
+                    t_s,
+                    q_ul_s: Some(i as f64),
+                    calibrated: true,
+                }),
+            );
+        }
+        t
+    }
+
+    #[test]
+    fn the_kept_sets_are_nested_and_an_even_share() {
+        for level in 0..8 {
+            let n = 1 << 16;
+            let kept_now = (0..n).filter(|&i| kept(thinning_key(i), level)).count();
+            let share = kept_now as f64 / n as f64;
+            assert!(
+                (share * f64::from(1u32 << level) - 1.0).abs() < 0.01,
+                "{level}: {share}"
+            );
+            // Every key kept at level + 1 is kept at level.
+            assert!(
+                (0..n).all(|i| !kept(thinning_key(i), level + 1) || kept(thinning_key(i), level))
+            );
+        }
+        // An even share of every phase of a cycle of 1000 samples (no aliasing).
+        let mut per_phase = [0usize; 10];
+        for i in 0..200_000u64 {
+            if kept(thinning_key(i), 6) {
+                per_phase[(i % 1000 / 100) as usize] += 1;
+            }
+        }
+        let mean = per_phase.iter().sum::<usize>() as f64 / 10.0;
+        assert!(
+            per_phase
+                .iter()
+                .all(|&c| (c as f64 / mean - 1.0).abs() < 0.1),
+            "{per_phase:?}"
+        );
+    }
+
+    #[test]
+    fn a_bounded_trace_stays_within_its_bounds_and_keeps_its_records_in_step() {
+        let bounds = TraceBounds {
+            max_compared: 1000,
+            max_records: 200,
+        };
+        let t = offer(trace(bounds), 100_000);
+        let (c, r) = t.kept_shares();
+        assert!(
+            t.kept_compared <= 1000 && t.kept_compared > 500,
+            "{}",
+            t.kept_compared
+        );
+        assert!(
+            t.records.len() <= 200 && t.records.len() > 100,
+            "{}",
+            t.records.len()
+        );
+        assert_eq!(t.offered(), (100_000, 10_000));
+        assert!((c - t.kept_compared as f64 / 1e5).abs() < 1e-12 && r < 0.02);
+        // Each kept record sample carries the measured side of the same sample, and each
+        // kept compared sample its measured Q (here the sample's index).
+        let mut rec = t.records.iter();
+        let mut last_advance = f64::NEG_INFINITY;
+        let mut ops = 0usize;
+        for op in &t.ops {
+            ops += 1;
+            match *op {
+                ModelOp::Advance(a) => last_advance = a,
+                ModelOp::Sample {
+                    record,
+                    compared,
+                    measured_ul_s,
+                    ..
+                } => {
+                    let i = (last_advance * 1e3).round();
+                    if compared {
+                        assert_eq!(measured_ul_s, i);
+                    }
+                    if record {
+                        assert_eq!(rec.next().map(|q| q.t_s), Some(last_advance));
+                    }
+                }
+                _ => {}
+            }
+        }
+        assert!(rec.next().is_none());
+        // Thinned: an advance before each kept sample, no more.
+        assert!(ops <= 2 * (1000 + 200), "{ops} operations");
+        let end = t.records_end_s().unwrap_or(f64::NAN);
+        assert!((end - 100.0).abs() < 1e-9, "{end}");
+        // Unbounded: every sample.
+        let all = offer(trace(TraceBounds::UNBOUNDED), 10_000);
+        assert_eq!((all.kept_compared, all.records.len()), (10_000, 1000));
+        assert_eq!(all.ops.len(), 20_000);
+    }
+}

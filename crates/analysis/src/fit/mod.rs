@@ -639,7 +639,15 @@ pub fn fit_joint(
     })
     .into_iter()
     .collect::<Result<Vec<_>, _>>()?;
-    fit_prepared(data, &prepared, params, q_av_weight, settings, threads, progress)
+    fit_prepared(
+        data,
+        &prepared,
+        params,
+        q_av_weight,
+        settings,
+        threads,
+        progress,
+    )
 }
 
 /// As [`fit_joint`], with each recording already prepared (`prepared[i]` for `data[i]`, by

@@ -113,7 +113,10 @@ pub fn replay_series(
     feed(&mut core, inputs, &mut sink)?;
     let summary = core.summary();
     let model: Vec<f64> = sink.model.iter().map(|m| m.q_out_ul_s).collect();
-    Ok((summary, select(&sink.measured, &model, period_s, first, None)))
+    Ok((
+        summary,
+        select(&sink.measured, &model, period_s, first, None),
+    ))
 }
 
 /// A recording prepared for the fit: the host core replayed once with the nominal pump,
@@ -324,9 +327,8 @@ fn select(
         [a, b, ..] => (b.t_s - a.t_s).max(0.0),
         _ => 0.0,
     };
-    let last_t = end_s.unwrap_or_else(|| {
-        q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max) + spacing
-    });
+    let last_t = end_s
+        .unwrap_or_else(|| q.iter().map(|x| x.t_s).fold(f64::NEG_INFINITY, f64::max) + spacing);
     let mut index: Option<(i64, usize)> = None;
     for (a, b) in q.iter().zip(m) {
         let Some(q_ul_s) = a.q_ul_s.filter(|v| v.is_finite()) else {
