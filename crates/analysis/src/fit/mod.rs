@@ -856,6 +856,9 @@ pub fn fit_prepared(
             q_av_weight,
             balance,
             q_av_model: s0.q_av_model_ul_s,
+            discrepancy_group: (1.0 / prepared[r].thinning().records_share)
+                .round()
+                .max(1.0) as usize,
             phase: c
                 .t_s
                 .iter()

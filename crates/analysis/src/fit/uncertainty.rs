@@ -41,6 +41,11 @@ pub struct Terms {
     pub phase: Vec<f64>,
     /// The fitted model's Q_av, µL/s (with `balance`: the Q_av tension of the discrepancy).
     pub q_av_model: Option<f64>,
+    /// Consecutive cycles the discrepancy, the noise floor and the systematic part take as
+    /// one (0 or 1: each cycle on its own): a recording whose records were thinned to a
+    /// share s has them 1/s at a time, so that each holds about one whole cycle's samples at
+    /// every phase, as the phase bins need. The statistical part is per cycle regardless.
+    pub discrepancy_group: usize,
 }
 
 /// The Newey–West bandwidth (cycles) of the statistical part for `c` cycles: ⌈c^(1/3)⌉.
@@ -359,10 +364,14 @@ fn dft(x: &[f64]) -> Vec<num_complex::Complex64> {
 fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) {
     let zero = vec![vec![0.0; p]; p];
     let n = t.residual.len();
+    // A thinned recording's cycles taken `group` at a time, so that each holds about the
+    // samples of one whole cycle (`Terms::discrepancy_group`).
+    let group = t.discrepancy_group.max(1);
+    let n_cycles = n_cycles.div_ceil(group);
     let used_cycles = {
         let mut seen = vec![false; n_cycles];
         for c in &t.cycle {
-            seen[*c] = true;
+            seen[*c / group] = true;
         }
         seen.iter().filter(|s| **s).count()
     };
@@ -422,7 +431,7 @@ fn discrepancy(t: &Terms, p: usize, n_cycles: usize) -> (Vec<Vec<f64>>, Spread) 
     let mut jbar = vec![vec![0.0; p]; bins];
     for i in 0..n {
         let b = bin_of(t.phase[i], bins);
-        let c = &mut cell[t.cycle[i]][b];
+        let c = &mut cell[t.cycle[i] / group][b];
         c.0 += t.residual[i];
         c.1 += 1;
         for (acc, v) in jbar[b].iter_mut().zip(&t.jacobian[i * p..(i + 1) * p]) {
@@ -654,6 +663,7 @@ mod tests {
             balance: Some((1.0, 0.03)),
             phase: Vec::new(),
             q_av_model: None,
+            discrepancy_group: 1,
         };
         let se = sandwich(&[t], 1).unwrap().stderr()[0];
         assert!((se / 0.03 - 1.0).abs() < 1e-3, "{se}");
