@@ -200,10 +200,6 @@ fn the_simplex_takes_over_when_levenberg_marquardt_does_not_converge() {
 
 /// Coverage of the 95 % intervals over `seeds` seeds at `duration_s` of recording:
 /// (covered, recovered) per parameter, in the order of [`PARAMS`].
-fn coverage(duration_s: f64, seeds: u64) -> Vec<(usize, usize)> {
-    coverage_with(duration_s, seeds, None)
-}
-
 /// As [`coverage`], each recording's trace thinned to `bounds` when given.
 fn coverage_with(duration_s: f64, seeds: u64, bounds: Option<TraceBounds>) -> Vec<(usize, usize)> {
     let mut per = vec![(0usize, 0usize); PARAMS.len()];
@@ -302,7 +298,8 @@ fn the_95_percent_intervals_cover_the_truth_when_thinned() {
 }
 
 /// A trace thinned to an eighth fits as the whole one: the fitted values agree within a
-/// third of their total standard error, and the total standard errors within 25 %.
+/// third of their total standard error, and the total standard errors of E and η within
+/// 25 % (the chamber's R_hyd, determined by the edges, gets a wider interval).
 #[test]
 fn a_thinned_trace_fits_as_the_whole_one() {
     let seed = 3;
@@ -317,17 +314,29 @@ fn a_thinned_trace_fits_as_the_whole_one() {
         let se = w.stderr_total.unwrap();
         let moved = (t.fitted - w.fitted).abs();
         println!(
-            "{}: whole {} ± {se}, thinned {} ± {:?} (moved {:.3} se)",
+            "{}: whole {} ± {se} (statistical {:?}, discrepancy {:?}), thinned {} ± {:?} (statistical {:?}, discrepancy {:?}; moved {:.3} se)",
             w.name,
             w.fitted,
+            w.stderr,
+            w.stderr_discrepancy,
             t.fitted,
             t.stderr_total,
+            t.stderr,
+            t.stderr_discrepancy,
             moved / se
         );
         assert!(moved <= se / 3.0, "{}: moved {moved} against {se}", w.name);
         let ratio = t.stderr_total.unwrap() / se;
+        // E and η are determined by the whole waveform: their errors hardly change. The
+        // chamber's R_hyd by the edges' short transients, of which an eighth is kept: its
+        // interval widens (measured 3.7×) but never narrows.
+        let widest = if w.name == FitParam::RHydChamber.name() {
+            6.0
+        } else {
+            1.25
+        };
         assert!(
-            (0.8..1.25).contains(&ratio),
+            (0.8..widest).contains(&ratio),
             "{}: stderr_total ratio {ratio}",
             w.name
         );

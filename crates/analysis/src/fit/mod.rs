@@ -715,7 +715,7 @@ pub fn fit_prepared(
                 |points: &[Vec<f64>]| {
                     residual_batch(
                         points,
-                        &prepared,
+                        prepared,
                         &pump_for,
                         q_av_weight,
                         threads,

@@ -125,7 +125,7 @@ pub enum Outcome {
     /// One joint fit.
     Joint {
         /// The report.
-        report: FitReport,
+        report: Box<FitReport>,
         /// The runs fitted (each named by its first file).
         files: Vec<PathBuf>,
         /// The first run's nominal pump (with `config`, that pump).
@@ -229,7 +229,7 @@ pub fn fit_recordings(
             source: FitError::NoRecordings,
         })?;
     Ok(Outcome::Joint {
-        report,
+        report: Box::new(report),
         files,
         nominal,
     })
