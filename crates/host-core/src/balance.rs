@@ -30,6 +30,12 @@ impl BalanceFit {
         }
     }
 
+    /// A fresh fit with `settings` (a plan's next segment), the counts of readings and the
+    /// first problem kept.
+    pub fn restart(&mut self, settings: QavSettings) {
+        self.est = QavEstimator::new(settings).ok();
+    }
+
     /// A gap: the fit starts a new segment (one slope, an intercept per segment).
     pub fn new_segment(&mut self) {
         if let Some(est) = self.est.as_mut() {
@@ -200,5 +206,28 @@ mod tests {
             })
             .collect();
         assert!(got.is_empty(), "{got:?}");
+    }
+
+    #[test]
+    fn restart_starts_a_new_fit_and_keeps_the_counts() {
+        let mut f = fit(3);
+        for t in [3.0, 4.0, 5.0] {
+            f.offer(Some(t), mass(0.1, t), true);
+        }
+        f.restart(QavSettings {
+            water_density_kg_m3: 1000.0,
+            steady_from_s: 10.0,
+            include_unstable: false,
+        });
+        // The old points are gone: three new steady ones are needed (readings before 10 s
+        // do not count), at a new rate.
+        assert!(f.offer(Some(9.0), 0.3, true).is_none());
+        assert!(f.offer(Some(10.0), 0.3 + 1e-6 * 10.0, true).is_none());
+        assert!(f.offer(Some(11.0), 0.3 + 1e-6 * 11.0, true).is_none());
+        let e = f
+            .offer(Some(12.0), 0.3 + 1e-6 * 12.0, true)
+            .expect("3 new points");
+        assert!((e.q_av_m3_s - 1e-9).abs() < 1e-15, "{}", e.q_av_m3_s);
+        assert_eq!(f.readings(), 7);
     }
 }

@@ -77,6 +77,12 @@ impl Gaps {
         self.pumping_from_s = pumping_from_s;
     }
 
+    /// The pump runs its table again from run time `t_s` (a plan's next segment: its
+    /// warm-up period pumps nothing).
+    pub fn pumping_from(&mut self, t_s: f64) {
+        self.pumping_from_s = t_s;
+    }
+
     /// A timestamp jump bridged as a gap from `t_lost_s` to `t_new_s`.
     pub fn jumped(&mut self, t_lost_s: f64, t_new_s: f64) {
         self.time_jumps += 1;
@@ -182,5 +188,13 @@ mod tests {
     fn take_down_when_up_gives_the_default() {
         let mut g = Gaps::default();
         assert_eq!(g.take_down(), LinkDown::default());
+    }
+
+    #[test]
+    fn pumping_from_moves_the_warm_up_bound_only() {
+        let mut g = Gaps::default();
+        g.pumping_from(5.0);
+        assert!(!g.pumping_at(4.9) && g.pumping_at(5.0));
+        assert_eq!((g.count(), g.pumping_time_s(7.0)), (0, 7.0));
     }
 }
