@@ -74,7 +74,7 @@ fn by_topic(msgs: &[RecordedMessage]) -> BTreeMap<String, Vec<(u64, Vec<u8>)>> {
     for x in msgs {
         m.entry(x.topic.clone())
             .or_default()
-            .push((x.log_time.0, x.data.clone()));
+            .push((x.publish_time.0, x.data.clone()));
     }
     for v in m.values_mut() {
         v.sort();
@@ -126,6 +126,45 @@ fn every_message_is_on_one_time_base() {
         RECORDING_FORMAT.to_string()
     );
     let msgs = rec.messages().unwrap();
+    // The log time is the recording's clock: strictly increasing in file order, never before
+    // the time a message is about (its publish time), and shortly after it (a balance
+    // reading recorded after a later batch).
+    for w in msgs.windows(2) {
+        assert!(
+            w[0].log_time < w[1].log_time,
+            "{} logged at {} after {} at {}",
+            w[1].topic,
+            w[1].log_time.0,
+            w[0].topic,
+            w[0].log_time.0
+        );
+    }
+    let late = msgs
+        .iter()
+        .filter(|m| m.log_time.0 > m.publish_time.0 + 1000)
+        .count();
+    // (The summary is about the run's end and is recorded after the drain.)
+    let worst = msgs
+        .iter()
+        .filter(|m| m.topic != "/run/summary")
+        .max_by_key(|m| m.log_time.0.saturating_sub(m.publish_time.0))
+        .unwrap();
+    assert!(
+        msgs.iter().all(|m| m.log_time >= m.publish_time),
+        "a log time before its publish time"
+    );
+    assert!(
+        worst.log_time.0 - worst.publish_time.0 < 100_000_000,
+        "{} logged {} ns after its publish time",
+        worst.topic,
+        worst.log_time.0 - worst.publish_time.0
+    );
+    eprintln!(
+        "{late} of {} messages logged more than 1 µs after their publish time; the latest {} by {} ns",
+        msgs.len(),
+        worst.topic,
+        worst.log_time.0 - worst.publish_time.0
+    );
     let (mut first_batch, mut last_batch) = (f64::INFINITY, f64::NEG_INFINITY);
     let mut unit_times = Vec::new();
     let mut logs = 0;
@@ -138,7 +177,7 @@ fn every_message_is_on_one_time_base() {
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         if m.topic == "/log" {
             let l: FoxgloveLog = serde_json::from_slice(&m.data).unwrap();
-            assert_eq!(l.timestamp.unix_ns(), m.log_time.0, "{}", l.message);
+            assert_eq!(l.timestamp.unix_ns(), m.publish_time.0, "{}", l.message);
             logs += 1;
             continue;
         }
@@ -147,10 +186,10 @@ fn every_message_is_on_one_time_base() {
             .unwrap_or_else(|| panic!("{}: no t_s in {v}", m.topic));
         let expect = START_NS as f64 + t_s * 1e9;
         assert!(
-            (m.log_time.0 as f64 - expect).abs() < 1e6,
-            "{}: log time {} vs start + t_s {expect}",
+            (m.publish_time.0 as f64 - expect).abs() < 1e6,
+            "{}: publish time {} vs start + t_s {expect}",
             m.topic,
-            m.log_time.0
+            m.publish_time.0
         );
         match m.topic.as_str() {
             "/unit/raw_batch" => {

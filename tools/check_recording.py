@@ -34,7 +34,7 @@ except ImportError as e:  # pragma: no cover - depends on the environment
     print(f"error: {e}; pip install mcap zstandard jsonschema", file=sys.stderr)
     sys.exit(2)
 
-RECORDING_FORMAT = "2"
+RECORDING_FORMAT = "3"
 JAN_2020_NS = 1_577_836_800 * 10**9
 DATA_TOPICS = ["/unit/raw_batch", "/signal/volts", "/signal/delta_p", "/signal/q_measured",
                "/model/q", "/lines/pressure", "/unit/step", "/balance/reading",
@@ -45,7 +45,8 @@ def read(path):
     with open(path, "rb") as f:
         reader = make_reader(f)
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        msgs = [(ch.topic, sch, m.log_time, m.data) for sch, ch, m in reader.iter_messages(log_time_order=False)]
+        msgs = [(ch.topic, sch, m.publish_time, m.data, m.log_time)
+                for sch, ch, m in reader.iter_messages(log_time_order=False)]
     return meta, msgs
 
 
@@ -72,7 +73,13 @@ def main() -> int:
     early, off, worst = 0, 0, 0.0
     t_batch = []
     unit_times = []
-    for topic, schema, log_time, data in msgs:
+    # Format 3: the log time is the recording's clock (strictly increasing in file order);
+    # the time a message is about is its publish time, within 1 ms of start + t_s.
+    log_times = [m[4] for m in msgs]
+    check("log times strictly increase in file order",
+          all(a < b for a, b in zip(log_times, log_times[1:])),
+          f"{sum(1 for a, b in zip(log_times, log_times[1:]) if a >= b)} not after the one before")
+    for topic, schema, log_time, data, _log in msgs:
         if topic not in validators:
             s = json.loads(schema.data)
             jsonschema.Draft202012Validator.check_schema(s)
@@ -102,7 +109,7 @@ def main() -> int:
     check("every message validates against its schema", invalid == 0,
           f"{len(msgs)} messages on {len(validators)} topics, {invalid} invalid {examples}")
     check("every log time after 2020", early == 0, f"{early} earlier")
-    check("log time = start + t_s within 1 ms", off == 0, f"{off} off, worst {worst * 1e3:.3f} ms")
+    check("publish time = start + t_s within 1 ms", off == 0, f"{off} off, worst {worst * 1e3:.3f} ms")
     if t_batch:
         lo, hi = min(t_batch) - 1.0, max(t_batch) + 1.0
         outside = [t for _, t in unit_times if not lo <= t <= hi]
@@ -124,7 +131,7 @@ def main() -> int:
 
         def data(ms):
             out = {}
-            for topic, _s, log_time, payload in ms:
+            for topic, _s, log_time, payload, _log in ms:
                 if topic in DATA_TOPICS:
                     out.setdefault(topic, []).append((log_time, payload))
             return {k: sorted(v) for k, v in out.items()}

@@ -610,3 +610,80 @@ fn hostile_captures_and_flags_are_refused_by_name() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The chamber line's transducer recorded too (CH3, for the phase), as a bench gives it:
+/// every sensor off its datasheet rest reading (sensor a's head 20 Pa above sensor b's, the
+/// line transducer 0.6 kPa off its own rest), and the transducer not where the model's line
+/// pressure is: it reads the line through tubing, 12 ms late and smoothed (a first-order
+/// lag of 5 ms). The import's fit recovers the truth (E = 900 kPa, nominal 760) within its
+/// interval and says the fit is adequate, as from the same capture without CH3; the line's
+/// own phase would put the edges some 15 ms late (E then off by tens of percent).
+#[test]
+fn a_capture_with_the_chamber_line_recorded_fits_its_truth() {
+    let (mut c, log, first_s) = bench_capture();
+    let line = pumpbench_bench::sensor::PressureSensor::line_transducer(5.0);
+    let dc = line.volts_from_pa(600.0) - line.volts_from_pa(0.0);
+    let dt = c.t[1] - c.t[0];
+    let late = (0.012 / dt).round() as usize;
+    let orig = c.ch[2].clone();
+    let a = dt / (0.005 + dt);
+    let mut y = orig[0];
+    for (i, v) in c.ch[2].iter_mut().enumerate() {
+        y += a * (orig[i.saturating_sub(late)] - y);
+        *v = y + dc;
+    }
+    let dir = scratch("chamber-line");
+    let csv = dir.join("tek0003.csv");
+    let cols: [(&str, &[f64]); 3] = [("CH1", &c.ch[0]), ("CH2", &c.ch[1]), ("CH3", &c.ch[2])];
+    std::fs::write(&csv, tektronix_csv("MSO3024", &c.t, &cols)).unwrap();
+    let bal = dir.join("balance.txt");
+    std::fs::write(&bal, &log).unwrap();
+    let start = format!("{first_s}");
+    let mut found = Vec::new();
+    for line_c in [None, Some("CH3")] {
+        let out = dir.join("chamber.mcap");
+        let mut cmd = import_args(&csv, &out);
+        cmd.arg("--balance").arg(&bal).args([
+            "--balance-interval-s",
+            "1",
+            "--balance-start-s",
+            &start,
+        ]);
+        if let Some(l) = line_c {
+            cmd.args(["--line-c", l]);
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let (e, [lo, hi], v) = fit_e(&out);
+        eprintln!(
+            "line C {line_c:?}: phase {} ± {} s from {} (truth {}), zero {}, E {e} [{lo}, {hi}]",
+            r["phase_s"], r["phase_stderr_s"], r["phase_from"], c.phase_s, r["zero"]
+        );
+        assert_eq!(
+            r["phase_from"],
+            if line_c.is_some() {
+                "line_c"
+            } else {
+                "delta_p"
+            }
+        );
+        assert!(
+            phase_error(r["phase_s"].as_f64().unwrap(), c.phase_s) <= 0.003,
+            "{r}"
+        );
+        assert!(
+            lo <= 900.0 && 900.0 <= hi,
+            "E {e} [{lo}, {hi}] for 900 (line C {line_c:?}): {v}"
+        );
+        assert!(v["adequate"].as_bool().unwrap(), "{v}");
+        if line_c.is_some() {
+            // The line's lag is said.
+            assert!(r["warnings"].to_string().contains("chamber line"), "{r}");
+        }
+        found.push(e);
+    }
+    // The C line chose the step, ΔP gave the phase: the same fit.
+    assert!((found[0] - found[1]).abs() < 1e-6 * found[0], "{found:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

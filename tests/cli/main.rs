@@ -16,5 +16,6 @@ mod progress;
 mod reconnect;
 mod run;
 mod split;
+mod time_order;
 mod trend;
 mod young;

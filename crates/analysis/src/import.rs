@@ -574,7 +574,8 @@ pub struct Imported {
     pub phase_stderr_s: f64,
     /// Cycles the phase was estimated from.
     pub phase_cycles: usize,
-    /// What the phase was found from: "line_c" or "delta_p".
+    /// What the phase was found from: "line_c" (the C line pressure chose the step, ΔP
+    /// near it gave the phase) or "delta_p".
     pub phase_from: &'static str,
     /// Sample period after averaging, s.
     pub sample_period_s: f64,
@@ -835,10 +836,16 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         None => dp_raw.clone(),
     };
     let model = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, vc.is_some())?;
-    let fold = |from: usize, to: usize| {
+    // The model's outlet flow over a cycle: what ΔP follows.
+    let model_q = if vc.is_some() {
+        model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?
+    } else {
+        model.clone()
+    };
+    let fold_of = |sig: &[f64], from: usize, to: usize| {
         let mut s = vec![0.0; bins];
         let mut m = vec![0u32; bins];
-        for (i, v) in signal.iter().enumerate().take(to).skip(from) {
+        for (i, v) in sig.iter().enumerate().take(to).skip(from) {
             if v.is_finite() {
                 let b = ((i as f64 * dt / cycle_s).fract() * bins as f64) as usize % bins;
                 s[b] += v;
@@ -850,14 +857,42 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
             .collect::<Vec<f64>>()
     };
-    let all = fold(0, n);
-    let lag = best_lag(&all, &model, None)
+    let lag_signal = best_lag(&fold_of(&signal, 0, n), &model, None)
         .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
+    // With the C line: its pressure tells which step is which (ΔP's cycle has six similar
+    // steps), and ΔP, within half a step of it, gives the phase the fit needs. The line
+    // pressure alone would put the edges where the nominal model's line rises, not where
+    // the bench's did: a transducer at the valves, other tubing or a slower line shift it
+    // by milliseconds, which move E by tens of percent.
+    let lag = if vc.is_some() {
+        let l = best_lag(
+            &fold_of(&dp_raw, 0, n),
+            &model_q,
+            Some((lag_signal, bins / 12)),
+        )
+        .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
+        let mut d = (l - lag_signal) / bins as f64 * cycle_s;
+        if d > cycle_s / 2.0 {
+            d -= cycle_s;
+        }
+        if d < -cycle_s / 2.0 {
+            d += cycle_s;
+        }
+        if d.abs() > 0.002 {
+            warnings.push(format!(
+                "the chamber line's pressure (--line-c) puts the step edges {:+.1} ms from where ΔP does (its rise differs from the model's line: the transducer's place, the tubing): the phase is ΔP's, the C line chose the step",
+                -d * 1e3
+            ));
+        }
+        l
+    } else {
+        lag_signal
+    };
     let per = (cycle_s / dt).round() as usize;
     let mut lags = Vec::new();
     for j in 0..cycles_in {
-        let f = fold(j * per, (j + 1) * per);
-        if let Some(l) = best_lag(&f, &model, Some((lag, bins / 12))) {
+        let f = fold_of(&dp_raw, j * per, (j + 1) * per);
+        if let Some(l) = best_lag(&f, &model_q, Some((lag, bins / 12))) {
             // Unwrap around the global lag.
             let mut d = l - lag;
             if d > bins as f64 / 2.0 {
@@ -890,7 +925,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             delta_p_offset_stderr_pa: None,
         },
         ZeroSpec::Estimate => {
-            let q = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?;
+            let q = &model_q;
             let shift = lag.round() as usize;
             // ΔP(φ) = α·Q(φ − lag) + offset over the folded bins: the offset is the intercept.
             let regress = |f: &[f64]| -> Option<f64> {
@@ -910,21 +945,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
                 let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
                 (sxx > 0.0).then(|| my - sxy / sxx * mx)
             };
-            let fold_dp = |from: usize, to: usize| {
-                let mut s = vec![0.0; bins];
-                let mut m = vec![0u32; bins];
-                for (i, v) in dp_raw.iter().enumerate().take(to).skip(from) {
-                    if v.is_finite() {
-                        let b = ((i as f64 * dt / cycle_s).fract() * bins as f64) as usize % bins;
-                        s[b] += v;
-                        m[b] += 1;
-                    }
-                }
-                s.iter()
-                    .zip(&m)
-                    .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
-                    .collect::<Vec<f64>>()
-            };
+            let fold_dp = |from: usize, to: usize| fold_of(&dp_raw, from, to);
             let offset = regress(&fold_dp(0, n)).ok_or_else(|| {
                 ImportError::TooShort("no cycle to estimate ΔP's zero from".into())
             })?;

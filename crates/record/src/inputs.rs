@@ -523,9 +523,24 @@ fn channel_count(cfg: &CoreConfig) -> usize {
         .unwrap_or(0)
 }
 
-/// One run's decoded inputs and recorded channels, in the order the run recorded them
-/// (each part in file order, the parts in turn), read as a stream: memory does not grow
-/// with the recording (see [`RunStream`]).
+/// Whether a recording's inputs go to the core in file order rather than by log time: a
+/// recording pumpbench wrote in format 2 or before (`versions.recording_format`), whose
+/// log times are the times the messages are about (a balance reading's can be earlier
+/// than a batch's recorded before it) and whose file order is the order its core took
+/// them in. Every other file (format 3 on, another program's) goes by log time.
+pub fn feeds_in_file_order(meta: &Metadata) -> bool {
+    let Some(v) = meta.get(crate::METADATA_VERSIONS) else {
+        return false;
+    };
+    v.contains_key("pumpbench")
+        && v.get("recording_format")
+            .and_then(|f| f.parse::<u32>().ok())
+            .is_some_and(|f| f <= 2)
+}
+
+/// One run's decoded inputs and recorded channels, in the order the run's core took them
+/// (by log time; file order for an older recording, [`feeds_in_file_order`]), read as a
+/// stream: memory does not grow with the recording (see [`RunStream`]).
 pub struct InputStream {
     stream: RunStream,
     decoder: Decoder,
@@ -545,10 +560,18 @@ pub struct InputStream {
 impl InputStream {
     /// Opens one run (see [`RunStream::open`]: a set is checked first).
     pub fn open(paths: &[PathBuf]) -> Result<InputStream, LoadError> {
-        // The order the run's core processed its inputs in (see
-        // [`RunStream::open_in_file_order`]): the replay reproduces the run.
-        let stream = RunStream::open_in_file_order(paths, &ReadLimits::default())?;
         let path = paths.first().cloned().unwrap_or_default();
+        // By log time: the order the run's core took its inputs in for a recording of
+        // format 3 on (its log times strictly increase in that order), whatever the order
+        // of its channels and chunks in the file (another writer's copy, a merge). A
+        // pumpbench recording of format 2 or before is read in file order, which is that
+        // order there (see [`feeds_in_file_order`]).
+        let limits = ReadLimits::default();
+        let stream = if !paths.is_empty() && feeds_in_file_order(&peek_metadata(&path, &limits)?) {
+            RunStream::open_in_file_order(paths, &limits)?
+        } else {
+            RunStream::open(paths, &limits)?
+        };
         let (run_config, cfg, start_unix_ns) = run_config_of(&path, stream.metadata())?;
         let decoder = Decoder {
             path,

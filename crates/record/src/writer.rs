@@ -329,7 +329,9 @@ fn encode<M: TopicMessage>(msg: &M) -> Result<Vec<u8>, RecordError> {
 
 #[allow(clippy::disallowed_methods)] // a bounded wait on the wall clock (record_timeout)
 impl RecordSender {
-    /// Queues `msg` without blocking. `log_time` is also used as publish time.
+    /// Queues `msg` without blocking. `log_time` is the time the message is about: its
+    /// publish time, and its log time unless a message recorded before it was logged at or
+    /// after it (then 1 ns after that one, [`log_time_after`]).
     ///
     /// A full queue drops the message, counts it in [`RecorderStats::dropped_per_topic`]
     /// and returns [`RecordError::QueueFull`]; a stopped writer returns
@@ -635,6 +637,7 @@ impl Recorder {
                     writer: Some(writer),
                     channel_ids,
                     sequences: [0; Topic::COUNT],
+                    last_log_ns: None,
                     shared: thread_shared,
                     flush_interval,
                     reopen,
@@ -910,12 +913,30 @@ fn new_mcap_file<W: Write>(
     )
 }
 
+/// The log time of a message recorded after one logged at `last_ns` whose own time (the
+/// time it is about, its publish time) is `t_ns`: `t_ns`, or 1 ns after the message before
+/// it when that is later. Log times so strictly increase in the order the messages were
+/// recorded, which is the order the run's core took its inputs in (a balance reading is
+/// about the host time it arrived at, which can be earlier than a batch's first sample
+/// recorded before it): a reader that sorts by log time, as MCAP readers do, gets that
+/// order back from a file whose channels or chunks are in any order
+/// ([`crate::RECORDING_FORMAT`] 3).
+pub fn log_time_after(last_ns: Option<u64>, t_ns: u64) -> u64 {
+    match last_ns {
+        Some(l) if t_ns <= l => l.saturating_add(1),
+        _ => t_ns,
+    }
+}
+
 struct WriterThread<W: Write + Seek + Send + 'static> {
     /// None only after a split failed half-way (the writer thread then stops with it).
     writer: Option<McapWriter<W>>,
     channel_ids: [u16; Topic::COUNT],
     /// Per-channel sequence numbers, continued across a split (unique over the set).
     sequences: [u32; Topic::COUNT],
+    /// The recording's clock: the log time of the last message written (continued across
+    /// a split), see [`log_time_after`].
+    last_log_ns: Option<u64>,
     shared: Arc<Shared>,
     flush_interval: Duration,
     /// Opens the next file of a split (None: the sink is not a file).
@@ -1080,8 +1101,10 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         let sequence = self.sequences[i];
         self.sequences[i] = sequence.wrapping_add(1);
         let channel_id = self.channel_ids[i];
+        let log_ns = log_time_after(self.last_log_ns, log_time.0);
+        self.last_log_ns = Some(log_ns);
         self.mcap()?
-            .write_message(channel_id, sequence, log_time.0, publish_time.0, data)?;
+            .write_message(channel_id, sequence, log_ns, publish_time.0, data)?;
         self.shared.written[i].fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
