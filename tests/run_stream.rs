@@ -126,10 +126,23 @@ fn every_message_is_on_one_time_base() {
         RECORDING_FORMAT.to_string()
     );
     let msgs = rec.messages().unwrap();
-    // The log time is the recording's clock: strictly increasing in file order, never before
-    // the time a message is about (its publish time), and shortly after it (a balance
-    // reading recorded after a later batch).
-    for w in msgs.windows(2) {
+    // The core's inputs are logged on the recording's clock: strictly increasing in file
+    // order, never before the time a message is about (its publish time), and shortly after
+    // it (a balance reading recorded after a later batch, a batch after a step event later
+    // than its first sample); every other topic at the time it is about.
+    let inputs: Vec<&RecordedMessage> = msgs
+        .iter()
+        .filter(|m| {
+            [
+                "/unit/step",
+                "/unit/raw_batch",
+                "/balance/reading",
+                "/link/gap",
+            ]
+            .contains(&m.topic.as_str())
+        })
+        .collect();
+    for w in inputs.windows(2) {
         assert!(
             w[0].log_time < w[1].log_time,
             "{} logged at {} after {} at {}",
@@ -139,20 +152,20 @@ fn every_message_is_on_one_time_base() {
             w[0].log_time.0
         );
     }
-    let late = msgs
+    for m in &msgs {
+        if !inputs.iter().any(|i| std::ptr::eq(*i, m)) {
+            assert_eq!(m.log_time, m.publish_time, "{}", m.topic);
+        }
+        assert!(m.log_time >= m.publish_time, "{}", m.topic);
+    }
+    let late = inputs
         .iter()
         .filter(|m| m.log_time.0 > m.publish_time.0 + 1000)
         .count();
-    // (The summary is about the run's end and is recorded after the drain.)
-    let worst = msgs
+    let worst = inputs
         .iter()
-        .filter(|m| m.topic != "/run/summary")
-        .max_by_key(|m| m.log_time.0.saturating_sub(m.publish_time.0))
+        .max_by_key(|m| m.log_time.0 - m.publish_time.0)
         .unwrap();
-    assert!(
-        msgs.iter().all(|m| m.log_time >= m.publish_time),
-        "a log time before its publish time"
-    );
     assert!(
         worst.log_time.0 - worst.publish_time.0 < 100_000_000,
         "{} logged {} ns after its publish time",
@@ -160,8 +173,8 @@ fn every_message_is_on_one_time_base() {
         worst.log_time.0 - worst.publish_time.0
     );
     eprintln!(
-        "{late} of {} messages logged more than 1 µs after their publish time; the latest {} by {} ns",
-        msgs.len(),
+        "{late} of {} inputs logged more than 1 µs after their publish time; the latest {} by {} ns",
+        inputs.len(),
         worst.topic,
         worst.log_time.0 - worst.publish_time.0
     );

@@ -73,12 +73,16 @@ def main() -> int:
     early, off, worst = 0, 0, 0.0
     t_batch = []
     unit_times = []
-    # Format 3: the log time is the recording's clock (strictly increasing in file order);
-    # the time a message is about is its publish time, within 1 ms of start + t_s.
-    log_times = [m[4] for m in msgs]
-    check("log times strictly increase in file order",
-          all(a < b for a, b in zip(log_times, log_times[1:])),
-          f"{sum(1 for a, b in zip(log_times, log_times[1:]) if a >= b)} not after the one before")
+    # Format 3: the core's inputs are logged on the recording's clock (strictly increasing
+    # in file order); the time a message is about is its publish time, within 1 ms of
+    # start + t_s, and the log time of every other topic.
+    inputs = [m[4] for m in msgs if m[0] in ("/unit/step", "/unit/raw_batch", "/balance/reading", "/link/gap")]
+    check("the core's inputs' log times strictly increase in file order",
+          all(a < b for a, b in zip(inputs, inputs[1:])),
+          f"{sum(1 for a, b in zip(inputs, inputs[1:]) if a >= b)} of {len(inputs)} not after the one before")
+    others = [m for m in msgs if m[0] not in ("/unit/step", "/unit/raw_batch", "/balance/reading", "/link/gap")]
+    check("every other message's log time is its publish time",
+          all(m[2] == m[4] for m in others), f"{sum(1 for m in others if m[2] != m[4])} differ")
     for topic, schema, log_time, data, _log in msgs:
         if topic not in validators:
             s = json.loads(schema.data)

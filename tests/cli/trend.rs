@@ -197,14 +197,38 @@ fn the_per_cycle_topic_agrees_with_the_summary_and_is_plotted() {
     }
 }
 
+/// `src` without its `/cycle/qav` messages (as a recording made before the topic existed),
+/// rewritten by the `mcap` crate's writer, into `dst`.
+fn without_cycle_topic(src: &Path, dst: &Path) {
+    let bytes = std::fs::read(src).unwrap();
+    let meta = Recording::open(src).unwrap().metadata().unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .create(std::io::Cursor::new(Vec::new()))
+        .unwrap();
+    for (name, m) in &meta {
+        w.write_metadata(&mcap::records::Metadata {
+            name: name.clone(),
+            metadata: m.clone(),
+        })
+        .unwrap();
+    }
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic != "/cycle/qav" {
+            w.write(&m).unwrap();
+        }
+    }
+    w.finish().unwrap();
+    std::fs::write(dst, w.into_inner().into_inner()).unwrap();
+}
+
 #[test]
 fn a_recording_without_the_topic_is_replayed_for_the_trend() {
-    // Committed before /cycle/qav existed (recordings/README.md).
-    let rec = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump3-50kpa-5hz.mcap");
-    assert!(
-        cycles_of(&rec).is_empty(),
-        "the committed recording predates the topic"
-    );
+    let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/pump3-50kpa-5hz.mcap");
+    let rec = temp("without-cycle-topic.mcap");
+    without_cycle_topic(&committed, &rec);
+    assert!(!cycles_of(&committed).is_empty());
+    assert!(cycles_of(&rec).is_empty(), "the copy has no /cycle/qav");
     let out = temp("old.svg");
     let o = bin()
         .args(["plot", "--trend"])
@@ -228,7 +252,7 @@ fn a_recording_without_the_topic_is_replayed_for_the_trend() {
     let n = cycles_of(&replayed).len();
     assert!(n >= 5, "{n}");
     assert!(err.contains(&format!("{n} cycles")), "{err}");
-    for f in [out, replayed] {
+    for f in [out, replayed, rec] {
         let _ = std::fs::remove_file(f);
     }
 }

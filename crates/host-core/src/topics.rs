@@ -778,12 +778,12 @@ pub struct CycleQav {
 /// The recording format written by this version (in the `versions` metadata as
 /// `recording_format`). Raised whenever a topic's fields or the time base change;
 /// 2: one time base (wall-clock log times, run time `t_s` on every topic), `/log`,
-/// absent values omitted. 3: the log time is the recording's clock, strictly increasing
-/// in the order the messages were recorded (the order the run's core took its inputs
-/// in); the time a message is about is its publish time (start + `t_s`), which equals
-/// its log time but for a message recorded after a later one (a balance reading, a
-/// batch whose step event came first), logged 1 ns after the message before it. A reader
-/// of a format-2 file keeps file order for the core (its log times do not give it).
+/// absent values omitted. 3: the core's inputs (steps, raw batches, balance readings, link
+/// gaps) are logged on the recording's clock, strictly increasing in the order the core
+/// took them; the time a message is about is its publish time (start + `t_s`), which is
+/// its log time but for an input recorded after a later one (a balance reading, a batch
+/// after a step event), logged 1 ns after it. A reader of a format-2 file keeps file order
+/// for the core (its log times do not give it).
 pub const RECORDING_FORMAT: u32 = 3;
 
 /// A `foxglove.Log` time: seconds and nanoseconds since the Unix epoch.

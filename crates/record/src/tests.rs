@@ -189,3 +189,41 @@ fn nanos_conversions_saturate() {
     assert_eq!(Nanos::from_us(3), Nanos(3000));
     assert!((Nanos(2_500_000_000).as_secs_f64() - 2.5).abs() < 1e-12);
 }
+
+#[test]
+fn core_inputs_are_logged_on_a_clock_that_never_goes_back() {
+    use crate::writer::log_time_after;
+    // In order: the time itself; at or before the last: 1 ns after it.
+    assert_eq!(log_time_after(None, 5), 5);
+    assert_eq!(log_time_after(Some(5), 9), 9);
+    assert_eq!(log_time_after(Some(9), 9), 10);
+    assert_eq!(log_time_after(Some(10), 3), 11);
+    assert_eq!(log_time_after(Some(u64::MAX), 3), u64::MAX);
+}
+
+#[test]
+fn only_older_pumpbench_recordings_feed_the_core_in_file_order() {
+    use crate::inputs::{feeds_in_file_order, Metadata};
+    let versions = |format: Option<&str>, pumpbench: bool| {
+        let mut v = std::collections::BTreeMap::new();
+        if pumpbench {
+            v.insert("pumpbench".to_string(), "0.1.0".to_string());
+        }
+        if let Some(f) = format {
+            v.insert("recording_format".to_string(), f.to_string());
+        }
+        let mut m = Metadata::new();
+        m.insert(METADATA_VERSIONS.to_string(), v);
+        m
+    };
+    assert!(feeds_in_file_order(&versions(Some("2"), true)));
+    assert!(feeds_in_file_order(&versions(Some("1"), true)));
+    assert!(!feeds_in_file_order(&versions(
+        Some(&RECORDING_FORMAT.to_string()),
+        true
+    )));
+    // Another program's file (no versions, or not pumpbench's): by log time.
+    assert!(!feeds_in_file_order(&Metadata::new()));
+    assert!(!feeds_in_file_order(&versions(Some("2"), false)));
+    assert!(!feeds_in_file_order(&versions(None, true)));
+}

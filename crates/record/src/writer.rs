@@ -330,7 +330,7 @@ fn encode<M: TopicMessage>(msg: &M) -> Result<Vec<u8>, RecordError> {
 #[allow(clippy::disallowed_methods)] // a bounded wait on the wall clock (record_timeout)
 impl RecordSender {
     /// Queues `msg` without blocking. `log_time` is the time the message is about: its
-    /// publish time, and its log time unless a message recorded before it was logged at or
+    /// publish time, and its log time but for a core input recorded after one logged at or
     /// after it (then 1 ns after that one, [`log_time_after`]).
     ///
     /// A full queue drops the message, counts it in [`RecorderStats::dropped_per_topic`]
@@ -637,7 +637,7 @@ impl Recorder {
                     writer: Some(writer),
                     channel_ids,
                     sequences: [0; Topic::COUNT],
-                    last_log_ns: None,
+                    last_input_log_ns: None,
                     shared: thread_shared,
                     flush_interval,
                     reopen,
@@ -913,14 +913,25 @@ fn new_mcap_file<W: Write>(
     )
 }
 
-/// The log time of a message recorded after one logged at `last_ns` whose own time (the
-/// time it is about, its publish time) is `t_ns`: `t_ns`, or 1 ns after the message before
-/// it when that is later. Log times so strictly increase in the order the messages were
-/// recorded, which is the order the run's core took its inputs in (a balance reading is
-/// about the host time it arrived at, which can be earlier than a batch's first sample
-/// recorded before it): a reader that sorts by log time, as MCAP readers do, gets that
-/// order back from a file whose channels or chunks are in any order
-/// ([`crate::RECORDING_FORMAT`] 3).
+/// The topics the host core takes as its inputs (`replay` and `fit` feed them back to a
+/// core): their log times are the recording's clock ([`log_time_after`]), so that their
+/// order is known from the times alone. Every other topic (what the core computes, what
+/// passes through it) is logged at the time it is about.
+pub const CORE_INPUT_TOPICS: [Topic; 4] = [
+    Topic::UnitStep,
+    Topic::UnitRawBatch,
+    Topic::BalanceReading,
+    Topic::LinkGap,
+];
+
+/// The log time of a core input ([`CORE_INPUT_TOPICS`]) recorded after one logged at
+/// `last_ns`, whose own time (the time it is about, its publish time) is `t_ns`: `t_ns`, or
+/// 1 ns after the input before it when that is later. The inputs' log times so strictly
+/// increase in the order the core took them (a balance reading is about the host time it
+/// arrived at, which can be earlier than the first sample of a batch taken before it; a
+/// batch can arrive after a step event later than its first sample): a reader that sorts
+/// by log time, as MCAP readers do, gets that order back from a file whose channels or
+/// chunks are in any order ([`crate::RECORDING_FORMAT`] 3).
 pub fn log_time_after(last_ns: Option<u64>, t_ns: u64) -> u64 {
     match last_ns {
         Some(l) if t_ns <= l => l.saturating_add(1),
@@ -934,9 +945,9 @@ struct WriterThread<W: Write + Seek + Send + 'static> {
     channel_ids: [u16; Topic::COUNT],
     /// Per-channel sequence numbers, continued across a split (unique over the set).
     sequences: [u32; Topic::COUNT],
-    /// The recording's clock: the log time of the last message written (continued across
-    /// a split), see [`log_time_after`].
-    last_log_ns: Option<u64>,
+    /// The recording's clock: the log time of the last core input written (continued
+    /// across a split), see [`log_time_after`].
+    last_input_log_ns: Option<u64>,
     shared: Arc<Shared>,
     flush_interval: Duration,
     /// Opens the next file of a split (None: the sink is not a file).
@@ -1101,8 +1112,13 @@ impl<W: Write + Seek + Send + 'static> WriterThread<W> {
         let sequence = self.sequences[i];
         self.sequences[i] = sequence.wrapping_add(1);
         let channel_id = self.channel_ids[i];
-        let log_ns = log_time_after(self.last_log_ns, log_time.0);
-        self.last_log_ns = Some(log_ns);
+        let log_ns = if CORE_INPUT_TOPICS.contains(&topic) {
+            let l = log_time_after(self.last_input_log_ns, log_time.0);
+            self.last_input_log_ns = Some(l);
+            l
+        } else {
+            log_time.0
+        };
         self.mcap()?
             .write_message(channel_id, sequence, log_ns, publish_time.0, data)?;
         self.shared.written[i].fetch_add(1, Ordering::Relaxed);
