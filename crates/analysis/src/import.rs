@@ -452,6 +452,8 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
     }
     cap.columns = names[1..].to_vec();
     cap.values = vec![Vec::new(); cap.columns.len()];
+    let mut in_order = true;
+    let mut line_of: Vec<usize> = Vec::new();
     for (i, line) in lines {
         let c = cells(line);
         if c.iter().all(|x| x.is_empty()) {
@@ -477,12 +479,10 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
             });
         }
         if cap.t_s.last().is_some_and(|&p| t <= p) {
-            return Err(ImportError::Format {
-                line: i + 1,
-                message: format!("time {t} s does not increase"),
-            });
+            in_order = false;
         }
         cap.t_s.push(t);
+        line_of.push(i + 1);
         for (k, v) in cap.values.iter_mut().enumerate() {
             // Scopes write clipped samples as out-of-range markers; keep them as NaN.
             v.push(c[k + 1].parse::<f64>().unwrap_or(f64::NAN));
@@ -490,6 +490,27 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
     }
     if cap.t_s.len() < 2 {
         return Err(ImportError::TooShort(format!("{} samples", cap.t_s.len())));
+    }
+    if !in_order {
+        // Rows by time, whatever their order in the file (a merged or re-sorted export).
+        let mut order: Vec<usize> = (0..cap.t_s.len()).collect();
+        order.sort_by(|&x, &y| cap.t_s[x].total_cmp(&cap.t_s[y]).then(x.cmp(&y)));
+        for w in order.windows(2) {
+            if cap.t_s[w[0]] == cap.t_s[w[1]] {
+                return Err(ImportError::Format {
+                    line: line_of[w[0].max(w[1])],
+                    message: format!(
+                        "time {} s does not increase: line {} has it too",
+                        cap.t_s[w[1]],
+                        line_of[w[0].min(w[1])]
+                    ),
+                });
+            }
+        }
+        cap.t_s = order.iter().map(|&k| cap.t_s[k]).collect();
+        for v in &mut cap.values {
+            *v = order.iter().map(|&k| v[k]).collect();
+        }
     }
     Ok(cap)
 }
@@ -1456,6 +1477,15 @@ mod tests {
             "{e}"
         );
         assert!(parse_capture("1,2\n").is_err());
+        // Rows in any order are read by time; a time twice is refused by its lines.
+        let sorted = parse_capture("t_s,a_v,b_v\n0,1,5\n1,2,6\n2,3,7\n3,4,8\n").unwrap();
+        let shuffled = parse_capture("t_s,a_v,b_v\n2,3,7\n0,1,5\n3,4,8\n1,2,6\n").unwrap();
+        assert_eq!(shuffled.t_s, sorted.t_s);
+        assert_eq!(shuffled.values, sorted.values);
+        let e = parse_capture("t_s,a_v\n2,3\n0,1\n2,4\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 4") && e.contains("line 2"), "{e}");
         assert!(parse_capture("TIME,CH1\n0,x\n1,2\n")
             .unwrap()
             .column("CH1")

@@ -20,7 +20,9 @@
 //! problem noted in its damage. The parts' streams are merged by log time (ties: the
 //! earlier part, then file order). [`RunStream::open_in_file_order`] gives the messages
 //! as the run recorded them instead (each file in file order, the parts in turn): the
-//! order a replay feeds its core in.
+//! order a replay feeds its core for a recording of format 2 or older, whose log times do
+//! not give it (from format 3 the core's inputs are logged in that order,
+//! [`crate::writer::log_time_after`]).
 //!
 //! A set is checked before anything is read from it: every part's `split` record, the same
 //! run (`first_file` and `run_config.start_time_unix_ns`), no part twice, none missing from
@@ -299,9 +301,11 @@ impl RunStream {
 
     /// As [`Self::open`], the messages in the order the run recorded them: each file in
     /// file order, the parts one after the other. This is the order the run's core
-    /// processed its inputs in (the recorder writes them as they are emitted, and a log
-    /// time is the run time an event is about, which can be earlier than events written
-    /// before it, e.g. a balance reading): a replay keeps it to reproduce the run.
+    /// processed its inputs in (the recorder writes them as they are emitted). In a
+    /// recording of format 2 or older a log time is the run time an event is about, which
+    /// can be earlier than inputs written before it (a balance reading), so a replay of
+    /// such a file keeps file order to reproduce the run
+    /// ([`crate::inputs::feeds_in_file_order`]).
     pub fn open_in_file_order(
         paths: &[PathBuf],
         limits: &ReadLimits,
