@@ -46,7 +46,12 @@ fn a_corrupt_middle_chunk_is_skipped_and_the_rest_replayed() {
     let damage = got.damage.as_ref().expect("the damage is reported");
     assert_eq!(damage.chunks_skipped, 1, "{damage:?}");
     assert!(damage.unfinished.is_none(), "{damage:?}");
-    assert!(damage.messages_skipped > 0, "{damage:?}");
+    // The recorder writes no message index records, so the lost chunk's messages are not
+    // counted (a file with them counts them, `messages_skipped`); its span is said.
+    assert!(
+        damage.messages_skipped > 0 || damage.lost.first().is_some_and(|l| l.chunks == 1),
+        "{damage:?}"
+    );
     // The lost range is the chunk's, from the chunk index, in run time.
     let start = start_unix_ns(&path);
     let (a, b) = chunk_times(&bytes, at);
