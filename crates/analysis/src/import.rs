@@ -452,6 +452,8 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
     }
     cap.columns = names[1..].to_vec();
     cap.values = vec![Vec::new(); cap.columns.len()];
+    let mut in_order = true;
+    let mut line_of: Vec<usize> = Vec::new();
     for (i, line) in lines {
         let c = cells(line);
         if c.iter().all(|x| x.is_empty()) {
@@ -477,12 +479,10 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
             });
         }
         if cap.t_s.last().is_some_and(|&p| t <= p) {
-            return Err(ImportError::Format {
-                line: i + 1,
-                message: format!("time {t} s does not increase"),
-            });
+            in_order = false;
         }
         cap.t_s.push(t);
+        line_of.push(i + 1);
         for (k, v) in cap.values.iter_mut().enumerate() {
             // Scopes write clipped samples as out-of-range markers; keep them as NaN.
             v.push(c[k + 1].parse::<f64>().unwrap_or(f64::NAN));
@@ -490,6 +490,27 @@ pub fn parse_capture(text: &str) -> Result<Capture, ImportError> {
     }
     if cap.t_s.len() < 2 {
         return Err(ImportError::TooShort(format!("{} samples", cap.t_s.len())));
+    }
+    if !in_order {
+        // Rows by time, whatever their order in the file (a merged or re-sorted export).
+        let mut order: Vec<usize> = (0..cap.t_s.len()).collect();
+        order.sort_by(|&x, &y| cap.t_s[x].total_cmp(&cap.t_s[y]).then(x.cmp(&y)));
+        for w in order.windows(2) {
+            if cap.t_s[w[0]] == cap.t_s[w[1]] {
+                return Err(ImportError::Format {
+                    line: line_of[w[0].max(w[1])],
+                    message: format!(
+                        "time {} s does not increase: line {} has it too",
+                        cap.t_s[w[1]],
+                        line_of[w[0].min(w[1])]
+                    ),
+                });
+            }
+        }
+        cap.t_s = order.iter().map(|&k| cap.t_s[k]).collect();
+        for v in &mut cap.values {
+            *v = order.iter().map(|&k| v[k]).collect();
+        }
     }
     Ok(cap)
 }
@@ -574,7 +595,8 @@ pub struct Imported {
     pub phase_stderr_s: f64,
     /// Cycles the phase was estimated from.
     pub phase_cycles: usize,
-    /// What the phase was found from: "line_c" or "delta_p".
+    /// What the phase was found from: "line_c" (the C line pressure chose the step, ΔP
+    /// near it gave the phase) or "delta_p".
     pub phase_from: &'static str,
     /// Sample period after averaging, s.
     pub sample_period_s: f64,
@@ -835,10 +857,16 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         None => dp_raw.clone(),
     };
     let model = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, vc.is_some())?;
-    let fold = |from: usize, to: usize| {
+    // The model's outlet flow over a cycle: what ΔP follows.
+    let model_q = if vc.is_some() {
+        model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?
+    } else {
+        model.clone()
+    };
+    let fold_of = |sig: &[f64], from: usize, to: usize| {
         let mut s = vec![0.0; bins];
         let mut m = vec![0u32; bins];
-        for (i, v) in signal.iter().enumerate().take(to).skip(from) {
+        for (i, v) in sig.iter().enumerate().take(to).skip(from) {
             if v.is_finite() {
                 let b = ((i as f64 * dt / cycle_s).fract() * bins as f64) as usize % bins;
                 s[b] += v;
@@ -850,14 +878,42 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
             .collect::<Vec<f64>>()
     };
-    let all = fold(0, n);
-    let lag = best_lag(&all, &model, None)
+    let lag_signal = best_lag(&fold_of(&signal, 0, n), &model, None)
         .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
+    // With the C line: its pressure tells which step is which (ΔP's cycle has six similar
+    // steps), and ΔP, within half a step of it, gives the phase the fit needs. The line
+    // pressure alone would put the edges where the nominal model's line rises, not where
+    // the bench's did: a transducer at the valves, other tubing or a slower line shift it
+    // by milliseconds, which move E by tens of percent.
+    let lag = if vc.is_some() {
+        let l = best_lag(
+            &fold_of(&dp_raw, 0, n),
+            &model_q,
+            Some((lag_signal, bins / 12)),
+        )
+        .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
+        let mut d = (l - lag_signal) / bins as f64 * cycle_s;
+        if d > cycle_s / 2.0 {
+            d -= cycle_s;
+        }
+        if d < -cycle_s / 2.0 {
+            d += cycle_s;
+        }
+        if d.abs() > 0.002 {
+            warnings.push(format!(
+                "the chamber line's pressure (--line-c) puts the step edges {:+.1} ms from where ΔP does (its rise differs from the model's line: the transducer's place, the tubing): the phase is ΔP's, the C line chose the step",
+                -d * 1e3
+            ));
+        }
+        l
+    } else {
+        lag_signal
+    };
     let per = (cycle_s / dt).round() as usize;
     let mut lags = Vec::new();
     for j in 0..cycles_in {
-        let f = fold(j * per, (j + 1) * per);
-        if let Some(l) = best_lag(&f, &model, Some((lag, bins / 12))) {
+        let f = fold_of(&dp_raw, j * per, (j + 1) * per);
+        if let Some(l) = best_lag(&f, &model_q, Some((lag, bins / 12))) {
             // Unwrap around the global lag.
             let mut d = l - lag;
             if d > bins as f64 / 2.0 {
@@ -890,7 +946,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             delta_p_offset_stderr_pa: None,
         },
         ZeroSpec::Estimate => {
-            let q = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?;
+            let q = &model_q;
             let shift = lag.round() as usize;
             // ΔP(φ) = α·Q(φ − lag) + offset over the folded bins: the offset is the intercept.
             let regress = |f: &[f64]| -> Option<f64> {
@@ -910,21 +966,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
                 let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
                 (sxx > 0.0).then(|| my - sxy / sxx * mx)
             };
-            let fold_dp = |from: usize, to: usize| {
-                let mut s = vec![0.0; bins];
-                let mut m = vec![0u32; bins];
-                for (i, v) in dp_raw.iter().enumerate().take(to).skip(from) {
-                    if v.is_finite() {
-                        let b = ((i as f64 * dt / cycle_s).fract() * bins as f64) as usize % bins;
-                        s[b] += v;
-                        m[b] += 1;
-                    }
-                }
-                s.iter()
-                    .zip(&m)
-                    .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
-                    .collect::<Vec<f64>>()
-            };
+            let fold_dp = |from: usize, to: usize| fold_of(&dp_raw, from, to);
             let offset = regress(&fold_dp(0, n)).ok_or_else(|| {
                 ImportError::TooShort("no cycle to estimate ΔP's zero from".into())
             })?;
@@ -1435,6 +1477,15 @@ mod tests {
             "{e}"
         );
         assert!(parse_capture("1,2\n").is_err());
+        // Rows in any order are read by time; a time twice is refused by its lines.
+        let sorted = parse_capture("t_s,a_v,b_v\n0,1,5\n1,2,6\n2,3,7\n3,4,8\n").unwrap();
+        let shuffled = parse_capture("t_s,a_v,b_v\n2,3,7\n0,1,5\n3,4,8\n1,2,6\n").unwrap();
+        assert_eq!(shuffled.t_s, sorted.t_s);
+        assert_eq!(shuffled.values, sorted.values);
+        let e = parse_capture("t_s,a_v\n2,3\n0,1\n2,4\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 4") && e.contains("line 2"), "{e}");
         assert!(parse_capture("TIME,CH1\n0,x\n1,2\n")
             .unwrap()
             .column("CH1")
