@@ -35,7 +35,7 @@ use pumpbench_runtime::{
         serial::{SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD},
         LinkSpec,
     },
-    plan::{execute, BalancePlan, ClockKind, RunPlan},
+    plan::{execute, BalancePlan, ClockKind, RunOptions, RunPlan},
 };
 use pumpbench_unit::UnitSettings;
 use std::{
@@ -567,7 +567,8 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             firmware_protocol::MAX_SEQUENCE_STEPS
         )
     })?;
-    let samples_per_batch: u16 = 40;
+    let opts = RunOptions::default();
+    let samples_per_batch = opts.samples_per_batch;
     check_capacity(&link, CHANNELS as u8, a.sample_rate_hz, samples_per_batch)?;
     let unit_config = UnitConfig {
         p0_pa: [p0_pa.round() as i32; 3],
@@ -577,14 +578,14 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         samples_per_batch,
         sequence: seq,
         step_period_us: step_us,
-        heartbeat_timeout_ms: 500,
+        heartbeat_timeout_ms: opts.heartbeat_timeout_ms(),
     };
     let steps = drive.sequence.len();
     let cycle_s = steps as f64 / freq_hz;
     let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
     calib.first_steady_cycle = 1;
-    // A gap of 50 sample periods or more abandons the cycles it falls in (a lost link).
-    calib.max_sample_gap_s = 50.0 / f64::from(a.sample_rate_hz.max(1));
+    // A gap of `max_sample_gap_samples` sample periods or more abandons the cycles it falls in (a lost link).
+    calib.max_sample_gap_s = opts.max_sample_gap_s(a.sample_rate_hz);
     // A real link needs --mean-factor (refuse_conflicts); the simulated unit's sensors
     // see the whole outlet flow.
     calib.mean_factor = a.mean_factor.unwrap_or(1.0);
@@ -665,7 +666,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     metadata
         .calibration
         .insert("mean_factor".into(), calib.mean_factor.to_string());
-    let heartbeat = Duration::from_millis(100);
+    let heartbeat = opts.heartbeat;
     let seq_cfg = SequencerConfig {
         watchdog: SequencerConfig::watchdog_for(&unit_config, heartbeat),
         unit_config,
@@ -684,13 +685,13 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             ReconnectPolicy::NEVER
         },
         reconnects: !a.sim,
-        reply_timeout: Duration::from_secs(3),
-        drain: Duration::from_millis(300),
+        reply_timeout: opts.reply_timeout,
+        drain: opts.drain,
     };
     let sim_unit = a.sim.then(|| {
         let mut us = UnitSettings::new(truth.clone());
         us.options = cfg.options;
-        us.sensors.noise_v = a.noise_v.unwrap_or(0.002);
+        us.sensors.noise_v = a.noise_v.unwrap_or(opts.sim_noise_v);
         us.seed = a.seed.unwrap_or(1);
         us.faults.drop_tx_every = a.sim_drop_every;
         us.faults.corrupt_tx_every = a.sim_corrupt_every;
@@ -704,7 +705,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             options: cfg.options,
             drive,
             seed: a.seed.unwrap_or(1),
-            period: Duration::from_millis(200),
+            period: opts.balance_period,
         })),
         (_, Some(port)) => BalancePlan::Ohaus(
             SerialSpec::parse_with_default(port, 9600)
@@ -727,7 +728,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         metadata,
         clock,
         start_time_unix_ns,
-        stats_period: Duration::from_secs(1),
+        stats_period: opts.stats_period,
         split: a.long.split_policy(),
         disk: Some(
             a.long

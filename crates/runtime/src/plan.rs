@@ -41,6 +41,61 @@ pub enum ClockKind {
     Virtual,
 }
 
+/// A run's policy: the batching, timeouts and periods a run uses whatever the drive,
+/// with their defaults. The CLI maps its flags onto these; nothing else writes them out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub struct RunOptions {
+    /// Samples per channel in one batch from the unit (`UnitConfig::samples_per_batch`).
+    pub samples_per_batch: u16,
+    /// The unit vents its lines when no heartbeat arrives for this long
+    /// (`UnitConfig::heartbeat_timeout_ms`).
+    pub heartbeat_timeout: Duration,
+    /// How often the host sends a heartbeat.
+    pub heartbeat: Duration,
+    /// How long the unit has to answer a command.
+    pub reply_timeout: Duration,
+    /// How long the link is drained after Stop and Vent.
+    pub drain: Duration,
+    /// How often the simulated balance prints a reading.
+    pub balance_period: Duration,
+    /// How often `/link/stats` and progress are emitted.
+    pub stats_period: Duration,
+    /// A gap of this many sample periods or more abandons the cycles it falls in (a lost
+    /// link), samples.
+    pub max_sample_gap_samples: f64,
+    /// The simulated unit's sensor noise when none is given, V (RMS).
+    pub sim_noise_v: f64,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            samples_per_batch: 40,
+            heartbeat_timeout: Duration::from_millis(500),
+            heartbeat: Duration::from_millis(100),
+            reply_timeout: Duration::from_secs(3),
+            drain: Duration::from_millis(300),
+            balance_period: Duration::from_millis(200),
+            stats_period: Duration::from_secs(1),
+            max_sample_gap_samples: 50.0,
+            sim_noise_v: 0.002,
+        }
+    }
+}
+
+impl RunOptions {
+    /// The longest gap between samples that does not abandon a cycle at `sample_rate_hz`, s.
+    pub fn max_sample_gap_s(&self, sample_rate_hz: u32) -> f64 {
+        self.max_sample_gap_samples / f64::from(sample_rate_hz.max(1))
+    }
+
+    /// `heartbeat_timeout` in the unit's milliseconds.
+    pub fn heartbeat_timeout_ms(&self) -> u32 {
+        u32::try_from(self.heartbeat_timeout.as_millis()).unwrap_or(u32::MAX)
+    }
+}
+
 /// Where Q_av's balance readings come from.
 #[derive(Debug, Clone)]
 pub enum BalancePlan {
