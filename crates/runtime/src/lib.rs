@@ -10,6 +10,7 @@
 pub mod balance_port;
 pub mod balances;
 pub mod disk;
+pub mod experiment;
 pub mod link;
 pub mod live;
 pub mod plan;
