@@ -881,6 +881,7 @@ where
             reconnects: false,
             reply_timeout: Duration::from_secs(3),
             drain: Duration::from_millis(300),
+            next_segments: Vec::new(),
         },
         stats_period: Duration::from_secs(1),
     };

@@ -468,6 +468,7 @@ async fn a_session_resumes_after_the_interface_was_down() {
             reconnects: true,
             reply_timeout: Duration::from_secs(3),
             drain: Duration::from_millis(300),
+            next_segments: Vec::new(),
         },
         stats_period: Duration::from_secs(1),
     };

@@ -25,7 +25,7 @@ use crate::cli::{run::HEADING_PUMP, HEADING_OUTPUT};
 const HEADING_EVAL: &str = "Evaluation";
 
 /// Pump, drive and model parameters shared by `model` and `run`.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct PumpArgs {
     /// Pump preset (paper §2); a --config file may start from another [default: I].
     #[arg(long, help_heading = HEADING_PUMP)]

@@ -16,9 +16,9 @@ use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
 use pumpbench_bench::sensor::CHANNELS;
 use pumpbench_host_core::{
-    core::{CoreConfig, QavMode, Summary},
+    core::{CoreConfig, QavMode, SegmentConfig, Summary},
     events::{Collected, Collector, RunEvent, Subscriber},
-    sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
+    sequencer::{ReconnectPolicy, SegmentSettings, SequencerConfig, SessionEnd},
     signal::{calib::CalibratorSettings, chain::SensorChainSettings},
     table::{line_states, unit_table},
 };
@@ -122,6 +122,10 @@ pub struct RunArgs {
     /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
     #[command(flatten, next_help_heading = HEADING_PUMP)]
     pub model: PumpArgs,
+    /// An experiment plan (TOML): segments at other p0 and f (grid and list sweeps), run
+    /// back to back into one recording without a new zero reading; its length is the plan's.
+    #[arg(long, value_name = "PLAN.toml", help_heading = HEADING_ACQ)]
+    pub plan: Option<PathBuf>,
     /// Run length after the warm-up edge, seconds (`30`, `30s`, `2min`, `24h`); default: until Ctrl-C.
     #[arg(long, value_parser = parse_duration, help_heading = HEADING_ACQ)]
     pub duration: Option<Duration>,
@@ -452,7 +456,12 @@ fn refuse_conflicts(a: &RunArgs) -> Result<()> {
 
 /// A run must be able to measure: steps of a few samples, and (with --duration) the
 /// warm-up plus two whole cycles.
-fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
+fn refuse_unmeasurable(
+    a: &RunArgs,
+    duration: Option<Duration>,
+    freq_hz: f64,
+    steps: usize,
+) -> Result<()> {
     const MIN_SAMPLES_PER_STEP: f64 = 5.0;
     let per_step = f64::from(a.sample_rate_hz) / freq_hz;
     if per_step < MIN_SAMPLES_PER_STEP {
@@ -461,7 +470,7 @@ fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
             a.sample_rate_hz
         );
     }
-    if let Some(d) = a.duration {
+    if let Some(d) = duration {
         let cycle_s = steps as f64 / freq_hz;
         let min_s = 3.0 * cycle_s;
         if d.as_secs_f64() < min_s - 1e-9 {
@@ -472,6 +481,122 @@ fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The checks every drive of a run takes (a single run's, and every segment of a plan):
+/// the drive's ranges, the samples per step, the warm-up and two cycles within
+/// `duration`, p0 within the pressure limit, the table on the wire.
+fn check_drive(
+    a: &RunArgs,
+    drive: &pumpbench_model::pump::Drive,
+    duration: Option<Duration>,
+) -> Result<()> {
+    drive.validate()?;
+    refuse_unmeasurable(a, duration, drive.freq_hz, drive.sequence.len())?;
+    if drive.p0_pa > a.pressure_limit_kpa * 1e3 {
+        bail!(
+            "p0_kpa = {} is above --pressure-limit-kpa {}",
+            drive.p0_pa / 1e3,
+            a.pressure_limit_kpa
+        );
+    }
+    unit_table(&drive.sequence).map_err(|n| {
+        anyhow::anyhow!(
+            "sequence.steps: {n} steps; at most {} go on the wire",
+            firmware_protocol::MAX_SEQUENCE_STEPS
+        )
+    })?;
+    Ok(())
+}
+
+/// Reads and expands `--plan FILE` (the flags it replaces refused).
+fn read_plan(
+    a: &RunArgs,
+    path: &Path,
+) -> Result<(pumpbench_runtime::experiment::ExperimentPlan, String)> {
+    for (flag, given) in [
+        ("--duration", a.duration.is_some()),
+        ("--q-av-ul-s", a.q_av_ul_s.is_some()),
+    ] {
+        if given {
+            bail!(
+                "{flag} does not go with --plan: {}",
+                if flag == "--duration" {
+                    "the plan's segments give the run's length"
+                } else {
+                    "every segment has a Q_av of its own (from the balance)"
+                }
+            );
+        }
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let x = pumpbench_runtime::experiment::parse(&text)
+        .with_context(|| format!("--plan {}", path.display()))?;
+    if x.rezero {
+        bail!(
+            "--plan {}: `rezero = true` (a zero reading before every segment) is not supported yet; the zero reading before the first segment holds for the whole plan",
+            path.display()
+        );
+    }
+    Ok((x, text))
+}
+
+/// The plan's segments as the core runs them, each checked as a single run's drive is.
+fn plan_segments(
+    a: &RunArgs,
+    x: &pumpbench_runtime::experiment::ExperimentPlan,
+    base: &pumpbench_model::pump::Drive,
+) -> Result<Vec<SegmentConfig>> {
+    use pumpbench_runtime::experiment::SegmentDrive;
+    let path = a.plan.as_deref().unwrap_or(Path::new(""));
+    let mut out = Vec::with_capacity(x.segments.len());
+    for (i, seg) in x.segments.iter().enumerate() {
+        let mut drive = base.clone();
+        if let Some(p) = seg.p0_pa {
+            drive.p0_pa = p;
+        }
+        if let Some(s) = &seg.sequence {
+            drive.sequence = s.clone();
+        }
+        let target_q_m3_s = match seg.drive {
+            None => None,
+            Some(SegmentDrive::Freq { freq_hz }) => {
+                drive.freq_hz = freq_hz;
+                None
+            }
+            Some(SegmentDrive::TargetQ { .. }) => bail!(
+                "--plan {}: segment {i}: `target_q_ul_s` segments are not supported yet; give `f_hz`",
+                path.display()
+            ),
+        };
+        let what_text = format!(
+            "--plan {}: segment {i} (p0 = {} kPa, f = {} Hz)",
+            path.display(),
+            drive.p0_pa / 1e3,
+            drive.freq_hz
+        );
+        let what = || what_text.clone();
+        let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
+        let cycles = seg.cycles(cycle_s);
+        if cycles == 0 {
+            bail!(
+                "{}: duration_s leaves no whole cycle after the warm-up period and {} settle cycles ({cycle_s} s each)",
+                what(),
+                seg.settle_cycles
+            );
+        }
+        let sc = SegmentConfig {
+            drive,
+            settle_cycles: seg.settle_cycles,
+            cycles,
+            target_q_m3_s,
+        };
+        check_drive(a, &sc.drive, Some(Duration::from_secs_f64(sc.duration_s())))
+            .with_context(what)?;
+        out.push(sc);
+    }
+    Ok(out)
 }
 
 /// Turns the flags into a validated plan (nothing is opened or written here).
@@ -501,7 +626,21 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         })?),
     };
     let meta = parse_meta(&a.meta)?;
-    let cfg = build_config(&a.model)?;
+    let (experiment, plan_text) = match &a.plan {
+        None => (None, None),
+        Some(path) => {
+            let (x, text) = read_plan(a, path)?;
+            (Some(x), Some(text))
+        }
+    };
+    let mut model_args = a.model.clone();
+    if let Some(p) = experiment.as_ref().and_then(|x| x.pump) {
+        if model_args.pump.is_some_and(|q| q != p) {
+            bail!("--pump and `pump` in the --plan file name different presets; keep one");
+        }
+        model_args.pump = Some(p);
+    }
+    let cfg = build_config(&model_args)?;
     if a.model.p0_kpa.len() > 1 || a.model.freq_hz.len() > 1 {
         bail!("--p0-kpa and --freq-hz take one value each for `run`");
     }
@@ -524,15 +663,22 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         freq_hz,
         sequence: cfg.sequence.clone(),
     };
-    drive.validate()?;
-    refuse_unmeasurable(a, freq_hz, drive.sequence.len())?;
-    if p0_pa > a.pressure_limit_kpa * 1e3 {
-        bail!(
-            "p0_kpa = {} is above --pressure-limit-kpa {}",
-            p0_pa / 1e3,
-            a.pressure_limit_kpa
-        );
-    }
+    let base_drive = drive.clone();
+    let segments = match &experiment {
+        Some(x) => plan_segments(a, x, &base_drive)?,
+        None => {
+            check_drive(a, &drive, a.duration)?;
+            Vec::new()
+        }
+    };
+    let (drive, duration) = match segments.first() {
+        Some(s) => (
+            s.drive.clone(),
+            Some(Duration::from_secs_f64(s.duration_s())),
+        ),
+        None => (drive, a.duration),
+    };
+    let (p0_pa, freq_hz) = (drive.p0_pa, drive.freq_hz);
     if !(a.zero_s >= 0.0 && a.zero_s <= 60.0) {
         bail!("--zero-s = {} is out of range; allowed [0, 60]", a.zero_s);
     }
@@ -551,7 +697,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     }
     // The host's nominal model: the CLI material overrides only describe the truth in --sim.
     let nominal = {
-        let mut p = Pump::preset(a.model.pump.unwrap_or(Preset::I));
+        let mut p = Pump::preset(model_args.pump.unwrap_or(Preset::I));
         if let Some(path) = &a.model.config {
             let text = std::fs::read_to_string(path)?;
             let file = ConfigFile::parse(&text)?;
@@ -583,7 +729,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     let steps = drive.sequence.len();
     let cycle_s = steps as f64 / freq_hz;
     let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
-    calib.first_steady_cycle = 1;
+    calib.first_steady_cycle = segments.first().map_or(1, |s| s.settle_cycles);
     // A gap of `max_sample_gap_samples` sample periods or more abandons the cycles it falls in (a lost link).
     calib.max_sample_gap_s = opts.max_sample_gap_s(a.sample_rate_hz);
     // A real link needs --mean-factor (refuse_conflicts); the simulated unit's sensors
@@ -624,6 +770,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     core.options = cfg.options;
     core.chain = chain;
     core.calibrator = calib;
+    core.segments = segments.clone();
     let output = a.output.clone().unwrap_or_else(default_output);
     let mut metadata = RunMetadata::default();
     let rc = &mut metadata.run_config;
@@ -659,6 +806,9 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     if let Some(n) = &a.note {
         rc.insert("note".into(), n.clone());
     }
+    if let Some(t) = &plan_text {
+        rc.insert("plan".into(), t.clone());
+    }
     rc.insert("core_config".into(), serde_json::to_string(&core)?);
     metadata
         .calibration
@@ -667,12 +817,29 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         .calibration
         .insert("mean_factor".into(), calib.mean_factor.to_string());
     let heartbeat = opts.heartbeat;
+    let next_segments = segments
+        .iter()
+        .skip(1)
+        .map(|s| {
+            let mut uc = unit_config.clone();
+            uc.p0_pa = [s.drive.p0_pa.round() as i32; 3];
+            uc.step_period_us = (1e6 / s.drive.freq_hz).round() as u32;
+            uc.sequence = unit_table(&s.drive.sequence)
+                .map_err(|n| anyhow::anyhow!("sequence.steps: {n} steps"))?;
+            Ok(SegmentSettings {
+                unit_config: uc,
+                warm_up: line_states(s.drive.sequence.warm_up_states()),
+                steps: s.drive.sequence.len(),
+                duration: Duration::from_secs_f64(s.duration_s()),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let seq_cfg = SequencerConfig {
         watchdog: SequencerConfig::watchdog_for(&unit_config, heartbeat),
         unit_config,
         warm_up: line_states(drive.sequence.warm_up_states()),
         steps,
-        duration: a.duration,
+        duration,
         heartbeat,
         drive: true,
         zero: Duration::from_secs_f64(a.zero_s),
@@ -687,6 +854,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         reconnects: !a.sim,
         reply_timeout: opts.reply_timeout,
         drain: opts.drain,
+        next_segments: next_segments,
     };
     let sim_unit = a.sim.then(|| {
         let mut us = UnitSettings::new(truth.clone());
@@ -706,6 +874,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             drive,
             seed: a.seed.unwrap_or(1),
             period: opts.balance_period,
+            segments: segments.iter().map(|s| s.drive.clone()).collect(),
         })),
         (_, Some(port)) => BalancePlan::Ohaus(
             SerialSpec::parse_with_default(port, 9600)
@@ -734,7 +903,11 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             a.long
                 .disk_plan(ChannelMask::ALL.0.count_ones(), a.sample_rate_hz),
         ),
-        duration_s: a.duration.map(|d| d.as_secs_f64()),
+        duration_s: if segments.is_empty() {
+            a.duration.map(|d| d.as_secs_f64())
+        } else {
+            Some(segments.iter().map(SegmentConfig::duration_s).sum())
+        },
     };
     plan.validate()?;
     Ok(plan)
@@ -1094,6 +1267,55 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
     }
     if let Some(note) = &s.q_av_note {
         writeln!(out, "note            {note}")?;
+    }
+    write_segments(out, s)
+}
+
+/// A plan's segments: one row each (the Q_av figures above are the last segment's).
+fn write_segments(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result<()> {
+    let Some(planned) = s.segments_planned else {
+        return Ok(());
+    };
+    let done = s.segments.iter().filter(|r| r.completed).count();
+    writeln!(
+        out,
+        "segments        {done} of {planned} completed ({} started; the Q_av lines above are the last segment's)",
+        s.segments.len()
+    )?;
+    let f = |x: Option<f64>| x.map_or("—".to_string(), |v| significant(v, 4));
+    writeln!(
+        out,
+        "  {:>3} {:>7} {:>6} {:>9} {:>9} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}",
+        "#",
+        "p0_kPa",
+        "f_Hz",
+        "t_start_s",
+        "t_end_s",
+        "cycles",
+        "Q_bal_µL/s",
+        "±_µL/s",
+        "Q_meas",
+        "Q_model",
+        "RMS"
+    )?;
+    for r in &s.segments {
+        writeln!(
+            out,
+            "  {:>3} {:>7} {:>6} {:>9.2} {:>9.2} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}{}",
+            r.index,
+            significant(r.p0_kpa, 4),
+            significant(r.f_hz, 4),
+            r.t_start_s,
+            r.t_end_s,
+            format!("{}/{}", r.cycles, r.cycles_planned),
+            f(r.q_av_balance_ul_s),
+            r.q_av_balance_stderr_ul_s
+                .map_or("—".to_string(), |v| significant(v, 2)),
+            f(r.q_av_measured_ul_s),
+            f(r.q_av_model_ul_s),
+            f(r.q_rms_diff_ul_s),
+            if r.completed { "" } else { "  (not completed)" }
+        )?;
     }
     Ok(())
 }

@@ -113,8 +113,11 @@ pub fn status_text(p: &Progress) -> String {
     } else {
         "link ok".to_string()
     };
+    let seg = s.segments_planned.map_or(String::new(), |n| {
+        format!("seg {}/{n} | ", (s.segments.len() + 1).min(n as usize))
+    });
     let text = format!(
-        "{phase} | cyc {} | {} smp | {q} | {link}",
+        "{seg}{phase} | cyc {} | {} smp | {q} | {link}",
         s.cycles, s.samples
     );
     text.chars().take(COLUMNS - 1).collect()
@@ -216,6 +219,15 @@ mod tests {
             if phase == Phase::Running {
                 assert!(text.starts_with("running 123456.7 / 604800 s"), "{text}");
             }
+            let plan = status_text(&Progress {
+                summary: Summary {
+                    segments_planned: Some(15),
+                    ..p.summary.clone()
+                },
+                ..p.clone()
+            });
+            assert!(plan.starts_with("seg 1/15 | "), "{plan}");
+            assert!(plan.chars().count() < COLUMNS, "{plan}");
         }
     }
 }

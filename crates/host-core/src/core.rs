@@ -55,6 +55,54 @@ pub struct CoreConfig {
     /// Internal step of the live model, s (the sample period, at most 1 ms).
     #[serde(default = "default_model_step_s")]
     pub model_step_s: f64,
+    /// An experiment plan's segments, in the order they run (`run --plan`; empty for a
+    /// single run). The first one's drive is `drive`; every warm-up edge of the run proper
+    /// that is not a restart after a gap starts the next one.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<SegmentConfig>,
+}
+
+/// One segment of an experiment plan, as the core runs it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegmentConfig {
+    /// p0, f and the table.
+    pub drive: Drive,
+    /// Whole cycles after the warm-up period left out of the segment's averages.
+    pub settle_cycles: u32,
+    /// Whole cycles averaged over after them.
+    pub cycles: u32,
+    /// A flow-rate setpoint, m³/s (None: at the drive's f).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_q_m3_s: Option<f64>,
+}
+
+impl SegmentConfig {
+    /// One cycle, s.
+    pub fn cycle_s(&self) -> f64 {
+        self.drive.sequence.len() as f64 / self.drive.freq_hz
+    }
+
+    /// The segment's length from its warm-up edge, s: the warm-up period, the settle
+    /// cycles, the averaged cycles and half a step, so that the last averaged cycle is
+    /// closed by the next one's first edge before the unit is stopped.
+    pub fn duration_s(&self) -> f64 {
+        let whole = 1.0 + f64::from(self.settle_cycles) + f64::from(self.cycles);
+        whole * self.cycle_s() + 0.5 / self.drive.freq_hz
+    }
+
+    /// Run time from which the segment is steady, for a warm-up edge at `t_start_s`, s.
+    pub fn steady_from_s(&self, t_start_s: f64) -> f64 {
+        t_start_s + (1.0 + f64::from(self.settle_cycles)) * self.cycle_s()
+    }
+}
+
+/// The segment that runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct OpenSegment {
+    index: usize,
+    t_start_s: f64,
+    /// Steady whole cycles committed in it.
+    cycles: u64,
 }
 
 impl CoreConfig {
@@ -82,6 +130,7 @@ impl CoreConfig {
             decimate: (rate / 100).max(1),
             q_av,
             model_step_s: (1.0 / f64::from(rate)).min(1e-3),
+            segments: Vec::new(),
         }
     }
 }
@@ -162,6 +211,13 @@ pub struct Summary {
     /// hand to `run`) or `imported` (given to `import`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_av_source: Option<String>,
+    /// An experiment plan's segments that started, one row each as on `/plan/result`
+    /// (absent for a single run; the Q_av figures above are then the last segment's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<crate::topics::PlanResult>,
+    /// Segments in the plan (absent for a single run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segments_planned: Option<u32>,
 }
 
 /// The processing core.
@@ -227,6 +283,12 @@ pub struct HostCore {
     /// Model steps taken, and the budget.
     model_steps: f64,
     budget: ModelBudget,
+    /// The plan's segment that runs (None: a single run, or before the first).
+    segment: Option<OpenSegment>,
+    /// The results of the plan's segments that ended.
+    segment_results: Vec<crate::topics::PlanResult>,
+    /// Committed steady time of the plan's segments before the open one, s.
+    plan_committed_s: f64,
 }
 
 /// How much later than the host's wall-clock gap the restart edge may come on a unit
@@ -295,16 +357,28 @@ fn check_limits(cfg: &CoreConfig) -> Result<(), CoreError> {
             "1e-6 ..= 1e-3 s".into(),
         );
     }
-    let period_s = cfg.drive.sequence.len() as f64 / cfg.drive.freq_hz;
-    if period_s / m > MAX_MODEL_ADVANCE_STEPS {
-        return limit(
-            "core_config.drive.freq_hz",
-            cfg.drive.freq_hz.to_string(),
-            format!(
-                "a cycle of at most {MAX_MODEL_ADVANCE_STEPS} model steps (>= {} Hz at this model step)",
-                cfg.drive.sequence.len() as f64 / (MAX_MODEL_ADVANCE_STEPS * m)
-            ),
-        );
+    for drive in std::iter::once(&cfg.drive).chain(cfg.segments.iter().map(|s| &s.drive)) {
+        let period_s = drive.sequence.len() as f64 / drive.freq_hz;
+        if period_s / m > MAX_MODEL_ADVANCE_STEPS {
+            return limit(
+                "core_config.drive.freq_hz",
+                drive.freq_hz.to_string(),
+                format!(
+                    "a cycle of at most {MAX_MODEL_ADVANCE_STEPS} model steps (>= {} Hz at this model step)",
+                    drive.sequence.len() as f64 / (MAX_MODEL_ADVANCE_STEPS * m)
+                ),
+            );
+        }
+    }
+    for (i, seg) in cfg.segments.iter().enumerate() {
+        seg.drive.validate()?;
+        if seg.drive.sequence.is_empty() || seg.drive.sequence.len() > usize::from(u8::MAX) {
+            return limit(
+                "core_config.segments[].drive.sequence",
+                format!("segment {i}: {} steps", seg.drive.sequence.len()),
+                "1 ..= 255 steps".into(),
+            );
+        }
     }
     Ok(())
 }
@@ -397,6 +471,9 @@ impl HostCore {
             anchor_s: 0.0,
             model_steps: 0.0,
             budget: ModelBudget::default(),
+            segment: None,
+            segment_results: Vec::new(),
+            plan_committed_s: 0.0,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -422,7 +499,7 @@ impl HostCore {
     /// for), to be re-run with other parameters ([`ModelTrace::run`]).
     pub fn take_model_trace(&mut self) -> Option<ModelTrace> {
         let mut t = self.trace.take()?;
-        t.committed_s = self.cycles_acc.committed().duration_s;
+        t.committed_s = self.cycles_acc.committed().duration_s + self.plan_committed_s;
         t.finish();
         Some(t)
     }
@@ -946,6 +1023,7 @@ impl HostCore {
             self.finish_zero();
         }
         let n_table = self.cfg.drive.sequence.len();
+        let mut resumed = false;
         if self.link_down.is_some() {
             if usize::from(step_index) < n_table {
                 // A table edge before the restart edge: recorded only.
@@ -963,6 +1041,7 @@ impl HostCore {
                 return Ok(());
             }
             self.resume(t_edge_us, sink);
+            resumed = true;
         }
         if self.time.origin_us().is_none() {
             self.set_origin(t_edge_us);
@@ -1005,6 +1084,19 @@ impl HostCore {
                 lines: lines.into(),
             }),
         );
+        if usize::from(step_index) >= self.cfg.drive.sequence.len() && !self.cfg.segments.is_empty()
+        {
+            // A commanded edge of a plan: the first segment's start, or (not a restart
+            // after a gap) the next segment's.
+            match self.segment {
+                None => self.open_segment(0, t, sink)?,
+                Some(s) if !resumed && s.index + 1 < self.cfg.segments.len() => {
+                    self.close_segment(sink);
+                    self.open_segment(s.index + 1, t, sink)?;
+                }
+                Some(_) => {}
+            }
+        }
         let n = self.cfg.drive.sequence.len() as u64;
         let step_s = 1.0 / self.cfg.drive.freq_hz;
         if usize::from(step_index) >= self.cfg.drive.sequence.len() {
@@ -1102,6 +1194,9 @@ impl HostCore {
                 // out of every average, as the calibration leaves it out of the scale.
                 if open >= self.steady_from_cycle && self.cycles_acc.is_whole(self.lost_samples) {
                     self.cycles_acc.commit(t);
+                    if let Some(s) = self.segment.as_mut() {
+                        s.cycles += 1;
+                    }
                     self.trace(ModelOp::Commit);
                     self.emit_cycle_qav(open, t, sink);
                 }
@@ -1383,7 +1478,11 @@ impl HostCore {
 
     /// Emits `/run/summary` at the run time of the last sample, with `outcome`; returns the
     /// summary it was made from.
-    pub fn emit_summary(&self, outcome: &str, sink: &mut impl EventSink) -> Summary {
+    /// A plan's open segment is closed first (its `/plan/result`).
+    pub fn emit_summary(&mut self, outcome: &str, sink: &mut impl EventSink) -> Summary {
+        if self.segment.is_some() {
+            self.close_segment(sink);
+        }
         let summary = self.summary();
         let t_end = self.run_time_s();
         sink.emit(
@@ -1433,7 +1532,130 @@ impl HostCore {
                 }
                 .to_string(),
             ),
+            segments: self.segment_results.clone(),
+            segments_planned: (!self.cfg.segments.is_empty())
+                .then(|| u32::try_from(self.cfg.segments.len()).unwrap_or(u32::MAX)),
         }
+    }
+
+    /// The plan's segment `index` starts at its warm-up edge at run time `t_s`: its drive,
+    /// and a fresh calibration, balance fit, schedule, live model (at rest, its lines at
+    /// 0 Pa, as the unit re-pressurises them for a new p0) and averages. The zero reading,
+    /// the time base, the counters and the gaps carry on. Written on `/plan/segment`.
+    fn open_segment(
+        &mut self,
+        index: usize,
+        t_s: f64,
+        sink: &mut impl EventSink,
+    ) -> Result<(), CoreError> {
+        let Some(seg) = self.cfg.segments.get(index).cloned() else {
+            return Ok(());
+        };
+        self.cfg.drive = seg.drive.clone();
+        let steps = seg.drive.sequence.len();
+        let mut cs = self.cfg.calibrator;
+        cs.cycle_period_s = seg.cycle_s();
+        cs.first_steady_cycle = seg.settle_cycles;
+        self.calib = Calibrator::new(cs)?;
+        self.q_av_stderr_m3_s = None;
+        if let QavMode::Given { q_av_m3_s } = self.cfg.q_av {
+            self.set_q_av(q_av_m3_s, None)?;
+        }
+        self.model = PumpModel::new(
+            &self.cfg.pump,
+            &self.cfg.options,
+            seg.drive.p0_pa,
+            self.cfg.model_step_s,
+        )?;
+        self.model.start_at(t_s);
+        self.trace(ModelOp::Restart {
+            p0_pa: seg.drive.p0_pa,
+            t_s,
+        });
+        self.last_model_volumes = self.model.volumes_m3();
+        self.model_volume_t1_s = t_s;
+        self.current_states = [false; 3];
+        self.schedule = Schedule::default();
+        self.discard_open_cycle();
+        self.plan_committed_s += self.cycles_acc.committed().duration_s;
+        self.cycles_acc = CycleAccumulator::default();
+        self.rms = RmsDiff::default();
+        self.cycle_open = None;
+        self.steady_from_cycle = seg.settle_cycles;
+        self.batches.forget_last();
+        self.next_sequence = None;
+        self.pumping_from_s = t_s + seg.cycle_s();
+        if let QavMode::Balance {
+            water_density_kg_m3,
+            ..
+        } = self.cfg.q_av
+        {
+            self.qav = QavEstimator::new(QavSettings {
+                water_density_kg_m3,
+                steady_from_s: self.pumping_time_s(seg.steady_from_s(t_s)),
+                include_unstable: false,
+            })
+            .ok();
+        }
+        self.segment = Some(OpenSegment {
+            index,
+            t_start_s: t_s,
+            cycles: 0,
+        });
+        sink.emit(
+            At::Run(t_s),
+            RunEvent::PlanSegment(crate::topics::PlanSegment {
+                t_s,
+                index: u32::try_from(index).unwrap_or(u32::MAX),
+                count: u32::try_from(self.cfg.segments.len()).unwrap_or(u32::MAX),
+                p0_kpa: seg.drive.p0_pa / 1e3,
+                f_hz: seg.drive.freq_hz,
+                steps: u32::try_from(steps).unwrap_or(u32::MAX),
+                settle_cycles: seg.settle_cycles,
+                cycles: seg.cycles,
+                target_q_ul_s: seg.target_q_m3_s.map(|q| q / M3_PER_UL),
+                t_start_s: t_s,
+                t_end_s: t_s + seg.duration_s(),
+            }),
+        );
+        Ok(())
+    }
+
+    /// The open segment ends (at the last sample): its results on `/plan/result`, kept for
+    /// the summary's `segments`.
+    fn close_segment(&mut self, sink: &mut impl EventSink) {
+        let Some(open) = self.segment.take() else {
+            return;
+        };
+        let Some(seg) = self.cfg.segments.get(open.index) else {
+            return;
+        };
+        let s = self.summary();
+        let t_end = self.last_sample_s.max(open.t_start_s);
+        let r = crate::topics::PlanResult {
+            t_s: t_end,
+            index: u32::try_from(open.index).unwrap_or(u32::MAX),
+            p0_kpa: seg.drive.p0_pa / 1e3,
+            f_hz: self.cfg.drive.freq_hz,
+            t_start_s: open.t_start_s,
+            t_end_s: t_end,
+            steady_from_s: seg.steady_from_s(open.t_start_s),
+            cycles: open.cycles,
+            cycles_planned: seg.cycles,
+            completed: open.cycles >= u64::from(seg.cycles),
+            q_av_balance_ul_s: s.q_av_balance_ul_s,
+            q_av_balance_stderr_ul_s: s.q_av_balance_stderr_ul_s,
+            q_av_measured_ul_s: s.q_av_measured_ul_s,
+            q_av_model_ul_s: s.q_av_model_ul_s,
+            q_rms_diff_ul_s: s.q_rms_diff_ul_s,
+        };
+        sink.emit(At::Run(t_end), RunEvent::PlanResult(r.clone()));
+        self.segment_results.push(r);
+    }
+
+    /// The plan's segment that runs, as (index, segments in the plan).
+    pub fn plan_segment(&self) -> Option<(usize, usize)> {
+        self.segment.map(|s| (s.index, self.cfg.segments.len()))
     }
 }
 

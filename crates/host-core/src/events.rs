@@ -23,8 +23,8 @@
 use crate::{
     topics::{
         BalanceReading, CycleQav, DeltaP, FoxgloveLog, LinePressures, LinkGap, LinkStats, ModelQ,
-        QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus,
-        UnitStep,
+        PlanResult, PlanSegment, QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage,
+        UnitFault, UnitStatus, UnitStep,
     },
     Nanos,
 };
@@ -190,6 +190,10 @@ pub enum RunEvent {
     Summary(RunSummary),
     /// `/cycle/qav`.
     CycleQav(CycleQav),
+    /// `/plan/segment`.
+    PlanSegment(PlanSegment),
+    /// `/plan/result`.
+    PlanResult(PlanResult),
     /// A phase change (not recorded).
     Phase(PhaseChange),
     /// A progress snapshot (not recorded).
@@ -215,6 +219,8 @@ macro_rules! each_variant {
             RunEvent::Log($m) => $body,
             RunEvent::Summary($m) => $body,
             RunEvent::CycleQav($m) => $body,
+            RunEvent::PlanSegment($m) => $body,
+            RunEvent::PlanResult($m) => $body,
             RunEvent::Phase($m) => $body,
             RunEvent::Progress($m) => $body,
         }
@@ -241,6 +247,8 @@ macro_rules! recorded {
             RunEvent::LinkGap($m) => $body,
             RunEvent::Summary($m) => $body,
             RunEvent::CycleQav($m) => $body,
+            RunEvent::PlanSegment($m) => $body,
+            RunEvent::PlanResult($m) => $body,
             RunEvent::Log($l) => $log,
             RunEvent::Phase(_) | RunEvent::Progress(_) => $none,
         }

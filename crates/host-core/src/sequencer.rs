@@ -88,6 +88,23 @@ pub struct SequencerConfig {
     /// No frame from the unit for this long (while the link is open and Hello was
     /// answered) is a lost link.
     pub watchdog: Duration,
+    /// An experiment plan's segments after the first (whose settings are the fields
+    /// above), run back to back: at the end of each, Stop → Configure the next → its
+    /// warm-up states → Start one period later, without a new zero reading.
+    pub next_segments: Vec<SegmentSettings>,
+}
+
+/// What the sequencer sends for one segment of a plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentSettings {
+    /// Sent in Configure.
+    pub unit_config: UnitConfig,
+    /// The warm-up states.
+    pub warm_up: LineStates,
+    /// Steps per cycle.
+    pub steps: usize,
+    /// Its length from its warm-up edge.
+    pub duration: Duration,
 }
 
 impl SequencerConfig {
@@ -232,6 +249,7 @@ enum State {
     ZeroConfigure { deadline: Duration },
     Zeroing { until: Duration },
     ZeroStop { deadline: Duration },
+    SegmentStop { deadline: Duration },
     Configure { deadline: Duration },
     WarmUpEdge { deadline: Duration },
     Running,
@@ -270,6 +288,8 @@ pub struct Sequencer {
     lost_reason: String,
     /// Unit time of the run's origin, µs.
     origin_us: Option<u64>,
+    /// Segments of the plan started after the first.
+    segments_done: usize,
 }
 
 impl Sequencer {
@@ -292,7 +312,13 @@ impl Sequencer {
             last_error: String::new(),
             lost_reason: String::new(),
             origin_us: None,
+            segments_done: 0,
         }
+    }
+
+    /// The plan's segment that runs (0 for a single run).
+    pub fn segment(&self) -> usize {
+        self.segments_done
     }
 
     // ---- getters ----
@@ -457,6 +483,32 @@ impl Sequencer {
                     command: CommandKind::Stop,
                 },
             ) => self.configure(now),
+            (
+                State::SegmentStop { .. },
+                UnitMsg::Ack {
+                    command: CommandKind::Stop,
+                },
+            ) => {
+                let Some(next) = self.cfg.next_segments.get(self.segments_done).cloned() else {
+                    self.stop(now, SessionEnd::Completed);
+                    return;
+                };
+                self.segments_done += 1;
+                self.cfg.unit_config = next.unit_config;
+                self.cfg.warm_up = next.warm_up;
+                self.cfg.steps = next.steps;
+                self.cfg.duration = Some(next.duration);
+                self.run_deadline = None;
+                self.log(
+                    LogLevel::Info,
+                    format!(
+                        "plan segment {} of {}",
+                        self.segments_done + 1,
+                        self.cfg.next_segments.len() + 1
+                    ),
+                );
+                self.configure(now);
+            }
             (State::Configure { .. }, UnitMsg::Ack { .. }) => {
                 if let Some((since, attempts)) = self.down_since {
                     self.events.push_back(SeqEvent::LinkRestored {
@@ -554,6 +606,9 @@ impl Sequencer {
             State::ZeroStop { deadline } if now >= deadline => {
                 self.no_answer(now, "Stop (zero reading)");
             }
+            State::SegmentStop { deadline } if now >= deadline => {
+                self.no_answer(now, "Stop (between plan segments)");
+            }
             State::Configure { deadline } if now >= deadline => {
                 self.no_answer(now, "Configure");
             }
@@ -567,7 +622,15 @@ impl Sequencer {
                 };
             }
             State::Running if self.run_deadline.is_some_and(|d| now >= d) => {
-                self.stop(now, SessionEnd::Completed);
+                if self.segments_done < self.cfg.next_segments.len() {
+                    // The next segment of the plan: Stop, then its configuration.
+                    self.send(HostMsg::Stop);
+                    self.state = State::SegmentStop {
+                        deadline: now + self.cfg.reply_timeout,
+                    };
+                } else {
+                    self.stop(now, SessionEnd::Completed);
+                }
             }
             State::Backoff { until } if now >= until => self.attempt(now),
             State::Stopping { until, end } if now >= until => self.finish(end),
@@ -609,6 +672,7 @@ impl Sequencer {
             State::Hello { deadline }
             | State::ZeroConfigure { deadline }
             | State::ZeroStop { deadline }
+            | State::SegmentStop { deadline }
             | State::Configure { deadline }
             | State::WarmUpEdge { deadline } => Some(*deadline),
             State::Zeroing { until } | State::Backoff { until } | State::Stopping { until, .. } => {
@@ -847,6 +911,7 @@ mod tests {
             reconnects: true,
             reply_timeout: Duration::from_secs(3),
             drain: Duration::from_millis(300),
+            next_segments: Vec::new(),
         }
     }
 

@@ -106,6 +106,10 @@ topics! {
     /// `/cycle/qav`: Q_av over each completed steady cycle, measured and modelled
     /// ([`CycleQav`]).
     CycleQav: CycleQav = "/cycle/qav", "pumpbench.CycleQav";
+    /// `/plan/segment`: a segment of an experiment plan starts ([`PlanSegment`]).
+    PlanSegment: PlanSegment = "/plan/segment", "pumpbench.PlanSegment";
+    /// `/plan/result`: a segment's results, at its end ([`PlanResult`]).
+    PlanResult: PlanResult = "/plan/result", "pumpbench.PlanResult";
 }
 
 impl Topic {
@@ -268,6 +272,42 @@ impl Topic {
                     ("q_av_balance_ul_s", optional(num()), "The balance's Q_av so far (the running slope; or the Q_av given by hand), uL/s; omitted while unknown."),
                     ("q_av_model_ul_s", num(), "The live model's outlet volume over the cycle / its duration, uL/s."),
                     ("residual_ul_s", optional(num()), "q_av_measured_ul_s - q_av_model_ul_s, uL/s; omitted with q_av_measured_ul_s."),
+                ],
+            ),
+            Topic::PlanSegment => (
+                "A segment of an experiment plan starts (run --plan), at its warm-up edge: its settings and its planned end.",
+                vec![
+                    ("t_s", num(), "Run time of the segment's warm-up edge, s."),
+                    ("index", int(), "The segment's index in the plan, from 0."),
+                    ("count", int(), "Segments in the plan."),
+                    ("p0_kpa", num(), "Supply pressure p0, kPa."),
+                    ("f_hz", num(), "Step rate f, Hz."),
+                    ("steps", int(), "Steps per cycle of the segment's table."),
+                    ("settle_cycles", int(), "Whole cycles after the warm-up period left out of the segment's averages."),
+                    ("cycles", int(), "Whole cycles averaged over, after the settle cycles."),
+                    ("target_q_ul_s", optional(num()), "The flow-rate setpoint, uL/s; omitted for a segment at a fixed f."),
+                    ("t_start_s", num(), "Run time of the segment's start (its warm-up edge), s."),
+                    ("t_end_s", num(), "Run time the segment is planned to end, s."),
+                ],
+            ),
+            Topic::PlanResult => (
+                "A segment's results, written at its end: the balance's Q_av over its steady part (after its settle cycles) with its standard error, Q_av measured from dP and modelled over its steady whole cycles, the RMS of measured - model.",
+                vec![
+                    ("t_s", num(), "Run time of the segment's end, s."),
+                    ("index", int(), "The segment's index in the plan, from 0."),
+                    ("p0_kpa", num(), "Supply pressure p0, kPa."),
+                    ("f_hz", num(), "Step rate f, Hz (for a setpoint: the last f)."),
+                    ("t_start_s", num(), "Run time of the segment's start, s."),
+                    ("t_end_s", num(), "Run time of the segment's end (the last sample), s."),
+                    ("steady_from_s", num(), "Run time from which the segment counts as steady, s."),
+                    ("cycles", int(), "Steady whole cycles averaged over."),
+                    ("cycles_planned", int(), "Steady whole cycles the plan asked for."),
+                    ("completed", boolean(), "Whether the segment ran all its planned cycles."),
+                    ("q_av_balance_ul_s", optional(num()), "Q_av from the balance's slope over the steady part, uL/s; omitted when unknown."),
+                    ("q_av_balance_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
+                    ("q_av_measured_ul_s", optional(num()), "Mean calibrated Q(t) over the steady whole cycles / the mean factor, uL/s."),
+                    ("q_av_model_ul_s", optional(num()), "The live model's Q_av over the same cycles, uL/s."),
+                    ("q_rms_diff_ul_s", optional(num()), "RMS of measured - model Q over the steady cycles, uL/s."),
                 ],
             ),
             Topic::Log => return foxglove_log_schema(),
@@ -775,6 +815,87 @@ pub struct CycleQav {
     pub residual_ul_s: Option<f64>,
 }
 
+/// `/plan/segment`: a segment of an experiment plan starts (`run --plan`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanSegment {
+    /// Run time of the segment's warm-up edge, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
+    /// Index in the plan, from 0.
+    pub index: u32,
+    /// Segments in the plan.
+    pub count: u32,
+    /// p0, kPa.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub p0_kpa: f64,
+    /// f, Hz.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub f_hz: f64,
+    /// Steps per cycle.
+    pub steps: u32,
+    /// Cycles left out of the averages after the warm-up period.
+    pub settle_cycles: u32,
+    /// Cycles averaged over.
+    pub cycles: u32,
+    /// The flow-rate setpoint, µL/s (omitted at a fixed f).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_q_ul_s: Option<f64>,
+    /// Run time of the start, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_start_s: f64,
+    /// Run time of the planned end, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_end_s: f64,
+}
+
+/// `/plan/result`: a segment's results at its end (also the summary's `segments` rows).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanResult {
+    /// Run time of the end, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
+    /// Index in the plan, from 0.
+    pub index: u32,
+    /// p0, kPa.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub p0_kpa: f64,
+    /// f, Hz.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub f_hz: f64,
+    /// Run time of the start, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_start_s: f64,
+    /// Run time of the end (the last sample), s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_end_s: f64,
+    /// Run time from which the segment is steady, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub steady_from_s: f64,
+    /// Steady whole cycles averaged over.
+    pub cycles: u64,
+    /// Steady whole cycles planned.
+    pub cycles_planned: u32,
+    /// Whether all the planned cycles ran.
+    pub completed: bool,
+    /// Q_av from the balance over the steady part, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_balance_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_balance_stderr_ul_s: Option<f64>,
+    /// Q_av measured over the steady whole cycles, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_measured_ul_s: Option<f64>,
+    /// Q_av of the live model over the same cycles, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_model_ul_s: Option<f64>,
+    /// RMS of measured − model, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_rms_diff_ul_s: Option<f64>,
+}
+
 /// The recording format written by this version (in the `versions` metadata as
 /// `recording_format`). Raised whenever a topic's fields or the time base change;
 /// 2: one time base (wall-clock log times, run time `t_s` on every topic), `/log`,
@@ -1079,6 +1200,53 @@ mod tests {
             q_av_balance_ul_s: None,
             q_av_model_ul_s: 0.29,
             residual_ul_s: None,
+        });
+        check_msg(PlanSegment {
+            t_s: 12.0,
+            index: 3,
+            count: 15,
+            p0_kpa: 30.0,
+            f_hz: 2.0,
+            steps: 6,
+            settle_cycles: 2,
+            cycles: 8,
+            target_q_ul_s: Some(0.5),
+            t_start_s: 12.0,
+            t_end_s: 45.0,
+        });
+        check_msg(PlanResult {
+            t_s: 45.0,
+            index: 3,
+            p0_kpa: 30.0,
+            f_hz: 2.0,
+            t_start_s: 12.0,
+            t_end_s: 45.0,
+            steady_from_s: 21.0,
+            cycles: 8,
+            cycles_planned: 8,
+            completed: true,
+            q_av_balance_ul_s: Some(0.4),
+            q_av_balance_stderr_ul_s: Some(0.001),
+            q_av_measured_ul_s: Some(0.41),
+            q_av_model_ul_s: Some(0.39),
+            q_rms_diff_ul_s: Some(0.05),
+        });
+        check_msg(PlanResult {
+            t_s: 45.0,
+            index: 0,
+            p0_kpa: 30.0,
+            f_hz: 2.0,
+            t_start_s: 12.0,
+            t_end_s: 14.0,
+            steady_from_s: 21.0,
+            cycles: 0,
+            cycles_planned: 8,
+            completed: false,
+            q_av_balance_ul_s: None,
+            q_av_balance_stderr_ul_s: None,
+            q_av_measured_ul_s: None,
+            q_av_model_ul_s: None,
+            q_rms_diff_ul_s: None,
         });
         check_msg(FoxgloveLog {
             timestamp: FoxgloveTime::from_unix_ns(1_765_800_000_123_456_789),

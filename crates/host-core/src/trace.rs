@@ -48,6 +48,14 @@ pub(crate) enum ModelOp {
     Commit,
     /// The open cycle's volume dropped.
     Discard,
+    /// A plan's next segment: a fresh model at supply pressure `p0_pa`, at rest from run
+    /// time `t_s` (its volumes read as the reference of the next accounting).
+    Restart {
+        /// p0, Pa.
+        p0_pa: f64,
+        /// Run time, s.
+        t_s: f64,
+    },
     /// The model's outlet Q now (the sum of the flows of the membranes set in `outlet`):
     /// if `compared`, compared with `measured_ul_s` in the RMS, and, if `record`, kept as
     /// the next record.
@@ -134,6 +142,7 @@ impl ModelTrace {
         self.compared = 0;
         for op in &self.ops {
             match *op {
+                ModelOp::Restart { .. } => self.accounts += 1,
                 ModelOp::Account(mask) => {
                     self.accounts += 1;
                     for need in &mut needed {
@@ -186,7 +195,13 @@ impl ModelTrace {
     }
 
     /// Runs membrane `m` of a fresh model through the trace.
-    fn run_membrane(&self, mut mb: MembraneModel, m: usize, records: bool) -> MembraneOut {
+    fn run_membrane(
+        &self,
+        pump: &Pump,
+        mut mb: MembraneModel,
+        m: usize,
+        records: bool,
+    ) -> MembraneOut {
         let flows = self.flows[usize::from(records)][m].unwrap_or(0);
         let mut out = MembraneOut {
             flows_m3_s: Vec::with_capacity(flows),
@@ -207,6 +222,16 @@ impl ModelTrace {
                     if outlet[m] && (compared || (record && records)) {
                         out.flows_m3_s.push(mb.flow_m3_s());
                     }
+                }
+                ModelOp::Restart { p0_pa, t_s } => {
+                    // The pump was validated when the first model was built.
+                    if let Ok(mut fresh) =
+                        PumpModel::new(pump, &self.options, p0_pa, self.max_step_s)
+                    {
+                        fresh.start_at(t_s);
+                        mb = fresh.into_membranes()[m].clone();
+                    }
+                    out.volumes_m3.push(mb.volume_m3());
                 }
                 ModelOp::Commit | ModelOp::Discard => {}
             }
@@ -240,7 +265,7 @@ impl ModelTrace {
         let threads = threads.clamp(1, needed.len().max(1));
         if threads == 1 {
             for &m in &needed {
-                outs[m] = self.run_membrane(membranes[m].clone(), m, records);
+                outs[m] = self.run_membrane(pump, membranes[m].clone(), m, records);
             }
         } else {
             let done: Vec<(usize, MembraneOut)> = std::thread::scope(|s| {
@@ -248,7 +273,7 @@ impl ModelTrace {
                     .iter()
                     .map(|&m| {
                         let mb = membranes[m].clone();
-                        s.spawn(move || (m, self.run_membrane(mb, m, records)))
+                        s.spawn(move || (m, self.run_membrane(pump, mb, m, records)))
                     })
                     .collect();
                 handles
@@ -289,6 +314,12 @@ impl ModelTrace {
                         }
                     }
                     last = v;
+                }
+                ModelOp::Restart { .. } => {
+                    for (m, lm) in last.iter_mut().enumerate() {
+                        *lm = outs[m].volumes_m3.get(volume_at).copied().unwrap_or(0.0);
+                    }
+                    volume_at += 1;
                 }
                 ModelOp::Commit => total_m3 += open_m3,
                 ModelOp::Discard => open_m3 = 0.0,

@@ -226,6 +226,16 @@ impl MembraneModel {
         self.t_s
     }
 
+    /// Moves the clock of a membrane that was never commanded (at rest, its line at 0 Pa)
+    /// to `t_s`: the same membrane built at a later time origin. A commanded membrane is
+    /// left as it is.
+    pub fn start_at(&mut self, t_s: f64) {
+        if self.line.commanded().is_none() && t_s.is_finite() {
+            self.t_s = t_s;
+            self.contact_history = [(f64::NAN, 0.0); 2];
+        }
+    }
+
     /// Modal amplitudes g_n, m.
     pub fn amplitudes(&self) -> &[f64] {
         &self.g[..self.n]

@@ -80,6 +80,14 @@ impl PumpModel {
         }
     }
 
+    /// Moves the clock of a model that was never commanded to `t_s`
+    /// ([`MembraneModel::start_at`]): a pump at rest from `t_s` on.
+    pub fn start_at(&mut self, t_s: f64) {
+        for m in &mut self.membranes {
+            m.start_at(t_s);
+        }
+    }
+
     /// A (s⁻¹) of the lines.
     pub fn a_per_s(&self) -> f64 {
         self.a_per_s

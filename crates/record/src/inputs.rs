@@ -853,9 +853,12 @@ fn decode_input(
             })))
         }
         // Recomputed by the replay.
-        Topic::LinesPressure | Topic::SignalVolts | Topic::RunSummary | Topic::CycleQav => {
-            return Ok(Decoded::Nothing)
-        }
+        Topic::LinesPressure
+        | Topic::SignalVolts
+        | Topic::RunSummary
+        | Topic::CycleQav
+        | Topic::PlanSegment
+        | Topic::PlanResult => return Ok(Decoded::Nothing),
     };
     Ok(Decoded::Input(input))
 }

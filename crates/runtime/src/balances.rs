@@ -197,6 +197,9 @@ pub struct SimBalance {
     pub seed: u64,
     /// Reading period.
     pub period: Duration,
+    /// An experiment plan's drives, one per segment (empty: a single run at `drive`); a
+    /// `/plan/segment` event restarts the true pump at its segment's drive.
+    pub segments: Vec<Drive>,
 }
 
 /// The simulated balance: the true pump's model follows the unit's schedule (anchored by
@@ -217,8 +220,9 @@ pub async fn simulated_balance(
     let Ok(noise) = Normal::new(0.0, 0.1e-6) else {
         return;
     };
-    let n = s.drive.sequence.len() as u64;
-    let step_s = 1.0 / s.drive.freq_hz;
+    let mut drive = s.drive.clone();
+    let mut n = drive.sequence.len() as u64;
+    let mut step_s = 1.0 / drive.freq_hz;
     // Run time of the model's t = 0 (the warm-up edge).
     let mut origin_s: Option<f64> = None;
     let mut latest_s = f64::NEG_INFINITY;
@@ -257,8 +261,29 @@ pub async fn simulated_balance(
                         } else {
                             st.t_s - (k + n) as f64 * step_s
                         });
-                        model.command(s.drive.sequence.warm_up_states());
+                        model.command(drive.sequence.warm_up_states());
                     }
+                }
+                Some((_, RunEvent::PlanSegment(seg))) => {
+                    // The unit re-pressurises its lines at the segment's configuration: the
+                    // true pump restarts at rest at the warm-up edge, the water weighed so
+                    // far stays on the balance.
+                    let Some(d) = s.segments.get(seg.index as usize) else { continue };
+                    if let Some(origin) = origin_s {
+                        let t = seg.t_s - origin;
+                        if t > 0.0 {
+                            advance(&mut model, t, &mut last_v, &mut volume);
+                        }
+                    }
+                    let Ok(fresh) = PumpModel::new(&s.truth, &s.options, d.p0_pa, 1e-3) else { continue };
+                    model = fresh;
+                    drive = d.clone();
+                    n = drive.sequence.len() as u64;
+                    step_s = 1.0 / drive.freq_hz;
+                    origin_s = Some(seg.t_s);
+                    next_edge = 0;
+                    last_v = model.volumes_m3();
+                    model.command(drive.sequence.warm_up_states());
                 }
                 Some(_) => {}
             },
@@ -271,7 +296,7 @@ pub async fn simulated_balance(
                 let t0 = n as f64 * step_s;
                 while t0 + next_edge as f64 * step_s <= t {
                     advance(&mut model, t0 + next_edge as f64 * step_s, &mut last_v, &mut volume);
-                    model.command(s.drive.sequence.states(next_edge as usize));
+                    model.command(drive.sequence.states(next_edge as usize));
                     next_edge += 1;
                 }
                 advance(&mut model, t, &mut last_v, &mut volume);

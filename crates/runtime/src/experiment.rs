@@ -225,7 +225,14 @@ fn values(
 fn expand(table: &str, s: &SweepFile, out: &mut Vec<Segment>) -> Result<(), PlanFileError> {
     let p0 = values(table, "p0_kpa", &s.p0_kpa, 0.0, 1000.0, "kPa")?;
     let f = values(table, "f_hz", &s.f_hz, 0.0, 1000.0, "Hz")?;
-    let q = values(table, "target_q_ul_s", &s.target_q_ul_s, 0.0, 1000.0, "µL/s")?;
+    let q = values(
+        table,
+        "target_q_ul_s",
+        &s.target_q_ul_s,
+        0.0,
+        1000.0,
+        "µL/s",
+    )?;
     if f.is_some() && q.is_some() {
         return Err(PlanFileError::Keys(format!(
             "{table}: give `f_hz` or `target_q_ul_s`, not both"
@@ -462,7 +469,10 @@ steps = [[1, 1, 0], [0, 1, 1], [1, 0, 1]]
     fn bad_values_name_the_key_and_the_range() {
         let err = |text: &str| parse(text).unwrap_err().to_string();
         let e = err("[grid]\np0_kpa = [20, -3]\nf_hz = 2\n");
-        assert!(e.contains("grid.p0_kpa[1]") && e.contains("(0, 1000] kPa"), "{e}");
+        assert!(
+            e.contains("grid.p0_kpa[1]") && e.contains("(0, 1000] kPa"),
+            "{e}"
+        );
         let e = err("[[segment]]\nf_hz = 2\n[[segment]]\nf_hz = 2\ncycles = 0\n");
         assert!(e.contains("segment[1].cycles") && e.contains("[1, "), "{e}");
         let e = err("[grid]\nf_hz = 2\ntarget_q_ul_s = 1\n");

@@ -374,7 +374,10 @@ pub fn execute(
     let sim_balance_events = match &plan.balance {
         BalancePlan::Sim(_) => {
             let (sub, rx, _) = ChannelSubscriber::new(4096, |e| {
-                matches!(e, RunEvent::Step(_) | RunEvent::RawBatch(_))
+                matches!(
+                    e,
+                    RunEvent::Step(_) | RunEvent::RawBatch(_) | RunEvent::PlanSegment(_)
+                )
             });
             bus.subscribe(Box::new(sub));
             Some(rx)

@@ -140,6 +140,8 @@ pub struct LiveState {
     overlay: Option<Value>,
     status: Value,
     logs: VecDeque<Value>,
+    /// The experiment plan's segment that runs (null: a single run).
+    plan_segment: Value,
     /// Rows made since the start (not only those in the window).
     pub rows_total: u64,
 }
@@ -173,6 +175,7 @@ impl LiveState {
             overlay: None,
             status: json!({}),
             logs: VecDeque::new(),
+            plan_segment: Value::Null,
             rows_total: 0,
         }
     }
@@ -422,6 +425,7 @@ impl LiveState {
                     "q_av_model_ul_s": s.q_av_model_ul_s,
                     "q_rms_diff_ul_s": s.q_rms_diff_ul_s,
                     "rows_total": self.rows_total,
+                    "plan_segment": self.plan_segment,
                 });
                 out.push(self.status.clone());
             }
@@ -441,6 +445,22 @@ impl LiveState {
                     "decode_errors": s.decode_errors,
                     "recorder_dropped": s.dropped,
                 }));
+            }
+            RunEvent::PlanSegment(g) => {
+                self.plan_segment = json!({
+                    "index": g.index,
+                    "count": g.count,
+                    "p0_kpa": g.p0_kpa,
+                    "f_hz": g.f_hz,
+                    "t_start_s": g.t_start_s,
+                    "t_end_s": g.t_end_s,
+                });
+                if let Value::Object(m) = &mut self.status {
+                    m.insert("plan_segment".into(), self.plan_segment.clone());
+                }
+                out.push(
+                    json!({"type": "plan_segment", "t_s": g.t_s, "segment": self.plan_segment}),
+                );
             }
             RunEvent::Summary(s) => {
                 out.push(json!({
