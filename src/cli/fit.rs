@@ -240,7 +240,33 @@ fn fit(a: &FitArgs, files: Vec<PathBuf>, params: Vec<FitParam>, threads: usize) 
             .run_config
             .get("pump_truth")
             .and_then(|t| serde_json::from_str(t).ok());
-        loaded.push((data, truth));
+        // An experiment plan's recording: one dataset per segment, fitted jointly.
+        let segments = pumpbench_analysis::plan::split_segments(&data.cfg, &data.inputs)
+            .with_context(|| format!("reading the plan's segments of {}", run[0].display()))?;
+        if segments.is_empty() {
+            loaded.push((data, truth));
+            continue;
+        }
+        files.pop();
+        for seg in segments {
+            files.push(PathBuf::from(format!(
+                "{} segment {}",
+                run[0].display(),
+                seg.index
+            )));
+            let part = pumpbench_record::inputs::CoreInputs {
+                run_config: data.run_config.clone(),
+                cfg: seg.cfg,
+                inputs: seg.inputs,
+                recorded: Default::default(),
+                crc_errors: data.crc_errors,
+                link_dropped: data.link_dropped,
+                start_unix_ns: data.start_unix_ns,
+                warning: None,
+                damage: None,
+            };
+            loaded.push((part, truth.clone()));
+        }
     }
     let datasets: Vec<Dataset<'_>> = files
         .iter()

@@ -165,43 +165,65 @@ pub fn run(a: PlotArgs) -> Result<u8> {
             eprintln!("warning: {w}; the plot shows only what was intact");
         }
         let data = stream;
-        let Some(q) = s.q_av_balance_ul_s else {
-            eprintln!(
-                "warning: {}: no Q_av (no balance readings); left out",
-                f.display()
-            );
-            continue;
-        };
         // The fitted pump applies to the recordings of the pump it names; others are nominal.
         let pump = fitted(&data.cfg.pump)?
             .filter(|p| p.name == data.cfg.pump.name)
             .unwrap_or_else(|| data.cfg.pump.clone());
-        let (p0, fr) = (data.cfg.drive.p0_pa * 1e-3, data.cfg.drive.freq_hz);
-        points.push(QavPoint {
-            pump: data.cfg.pump.name.clone(),
-            p0_kpa: p0,
-            freq_hz: fr,
-            q_av_ul_s: q,
-            stderr_ul_s: s.q_av_balance_stderr_ul_s.unwrap_or(0.0),
-        });
-        f_all.push(fr);
-        p_all.push(p0);
-        if !groups_f
-            .iter()
-            .any(|g| g.0 == data.cfg.pump.name && (g.1 - p0).abs() < 1e-9)
-        {
-            groups_f.push((
-                data.cfg.pump.name.clone(),
-                p0,
-                pump.clone(),
-                data.cfg.clone(),
-            ));
+        // A plan's recording gives a point per segment (its balance's Q_av over its steady
+        // part), a single run one.
+        let mut found: Vec<(pumpbench_host_core::core::CoreConfig, f64, f64)> = Vec::new();
+        if s.segments.is_empty() {
+            match s.q_av_balance_ul_s {
+                Some(q) => found.push((
+                    data.cfg.clone(),
+                    q,
+                    s.q_av_balance_stderr_ul_s.unwrap_or(0.0),
+                )),
+                None => eprintln!(
+                    "warning: {}: no Q_av (no balance readings); left out",
+                    f.display()
+                ),
+            }
         }
-        if !groups_p
-            .iter()
-            .any(|g| g.0 == data.cfg.pump.name && (g.1 - fr).abs() < 1e-9)
-        {
-            groups_p.push((data.cfg.pump.name.clone(), fr, pump, data.cfg.clone()));
+        for r in &s.segments {
+            let (Some(q), Some(seg)) =
+                (r.q_av_balance_ul_s, data.cfg.segments.get(r.index as usize))
+            else {
+                eprintln!(
+                    "warning: {}: plan segment {} has no Q_av; left out",
+                    f.display(),
+                    r.index
+                );
+                continue;
+            };
+            let mut cfg = data.cfg.clone();
+            cfg.drive = seg.drive.clone();
+            cfg.segments.clear();
+            found.push((cfg, q, r.q_av_balance_stderr_ul_s.unwrap_or(0.0)));
+        }
+        for (cfg, q, stderr) in found {
+            let (p0, fr) = (cfg.drive.p0_pa * 1e-3, cfg.drive.freq_hz);
+            points.push(QavPoint {
+                pump: cfg.pump.name.clone(),
+                p0_kpa: p0,
+                freq_hz: fr,
+                q_av_ul_s: q,
+                stderr_ul_s: stderr,
+            });
+            f_all.push(fr);
+            p_all.push(p0);
+            if !groups_f
+                .iter()
+                .any(|g| g.0 == cfg.pump.name && (g.1 - p0).abs() < 1e-9)
+            {
+                groups_f.push((cfg.pump.name.clone(), p0, pump.clone(), cfg.clone()));
+            }
+            if !groups_p
+                .iter()
+                .any(|g| g.0 == cfg.pump.name && (g.1 - fr).abs() < 1e-9)
+            {
+                groups_p.push((cfg.pump.name.clone(), fr, pump.clone(), cfg));
+            }
         }
     }
     if points.is_empty() {
@@ -260,7 +282,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         .collect();
     let title = a.title.clone().unwrap_or_else(|| {
         format!(
-            "Average flow rate Q_av: {} recordings against the model",
+            "Average flow rate Q_av: {} points against the model",
             points.len()
         )
     });
@@ -274,7 +296,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         &model_label,
         a.overwrite,
     )?;
-    eprintln!("{} recordings → {}", points.len(), a.output.display());
+    eprintln!("{} points → {}", points.len(), a.output.display());
     Ok(0)
 }
 

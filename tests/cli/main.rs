@@ -12,6 +12,7 @@ mod hardening;
 mod help;
 mod import;
 mod model;
+mod plan;
 mod progress;
 mod reconnect;
 mod run;

@@ -11,6 +11,7 @@ pub mod export;
 pub mod figures;
 pub mod fit;
 pub mod import;
+pub mod plan;
 pub mod replay;
 pub mod trend;
 pub mod young;

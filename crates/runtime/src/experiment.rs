@@ -45,7 +45,7 @@ pub const DEFAULT_SETTLE_CYCLES: u32 = 1;
 #[non_exhaustive]
 pub enum PlanFileError {
     /// Not TOML, an unknown key, or a value of the wrong type.
-    #[error("{0}")]
+    #[error(transparent)]
     Toml(#[from] toml::de::Error),
     /// A value out of its range.
     #[error("`{key}` = {value} is out of range; allowed {allowed}")]
