@@ -114,7 +114,8 @@ pub fn status_text(p: &Progress) -> String {
         "link ok".to_string()
     };
     let seg = s.segments_planned.map_or(String::new(), |n| {
-        format!("seg {}/{n} | ", (s.segments.len() + 1).min(n as usize))
+        // The open segment is the summary's last row.
+        format!("seg {}/{n} | ", s.segments.len().clamp(1, n as usize))
     });
     let text = format!(
         "{seg}{phase} | cyc {} | {} smp | {q} | {link}",

@@ -1499,8 +1499,16 @@ impl HostCore {
         summary
     }
 
-    /// The summary so far (the caller fills `output`, `crc_errors` and recorder drops).
+    /// The summary so far (the caller fills `output`, `crc_errors` and recorder drops). A
+    /// plan's open segment is its last row of `segments`, as it stands.
     pub fn summary(&self) -> Summary {
+        let mut s = self.run_summary();
+        s.segments.extend(self.open_segment_result());
+        s
+    }
+
+    /// The summary without the open segment's row.
+    fn run_summary(&self) -> Summary {
         let k = self.cfg.calibrator.mean_factor;
         let committed = self.cycles_acc.committed();
         Summary {
@@ -1624,15 +1632,22 @@ impl HostCore {
     /// The open segment ends (at the last sample): its results on `/plan/result`, kept for
     /// the summary's `segments`.
     fn close_segment(&mut self, sink: &mut impl EventSink) {
-        let Some(open) = self.segment.take() else {
+        let Some(r) = self.open_segment_result() else {
+            self.segment = None;
             return;
         };
-        let Some(seg) = self.cfg.segments.get(open.index) else {
-            return;
-        };
-        let s = self.summary();
+        self.segment = None;
+        sink.emit(At::Run(r.t_s), RunEvent::PlanResult(r.clone()));
+        self.segment_results.push(r);
+    }
+
+    /// The open segment's results so far (ended at the last sample).
+    fn open_segment_result(&self) -> Option<crate::topics::PlanResult> {
+        let open = self.segment?;
+        let seg = self.cfg.segments.get(open.index)?;
+        let s = self.run_summary();
         let t_end = self.last_sample_s.max(open.t_start_s);
-        let r = crate::topics::PlanResult {
+        Some(crate::topics::PlanResult {
             t_s: t_end,
             index: u32::try_from(open.index).unwrap_or(u32::MAX),
             p0_kpa: seg.drive.p0_pa / 1e3,
@@ -1648,9 +1663,7 @@ impl HostCore {
             q_av_measured_ul_s: s.q_av_measured_ul_s,
             q_av_model_ul_s: s.q_av_model_ul_s,
             q_rms_diff_ul_s: s.q_rms_diff_ul_s,
-        };
-        sink.emit(At::Run(t_end), RunEvent::PlanResult(r.clone()));
-        self.segment_results.push(r);
+        })
     }
 
     /// The plan's segment that runs, as (index, segments in the plan).
