@@ -122,6 +122,10 @@ pub struct RunArgs {
     /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
     #[command(flatten, next_help_heading = HEADING_PUMP)]
     pub model: PumpArgs,
+    /// A flow-rate setpoint, µL/s: f chosen at p0 from the nominal model, then trimmed
+    /// from the balance's Q_av (PI on f) in segments until --duration.
+    #[arg(long, value_name = "Q", allow_negative_numbers = true, help_heading = HEADING_ACQ)]
+    pub target_q_ul_s: Option<f64>,
     /// An experiment plan (TOML): segments at other p0 and f (grid and list sweeps), run
     /// back to back into one recording without a new zero reading; its length is the plan's.
     #[arg(long, value_name = "PLAN.toml", help_heading = HEADING_ACQ)]
@@ -515,6 +519,7 @@ fn read_plan(
     path: &Path,
 ) -> Result<(pumpbench_runtime::experiment::ExperimentPlan, String)> {
     for (flag, given) in [
+        ("--target-q-ul-s", a.target_q_ul_s.is_some()),
         ("--duration", a.duration.is_some()),
         ("--q-av-ul-s", a.q_av_ul_s.is_some()),
     ] {
@@ -523,6 +528,8 @@ fn read_plan(
                 "{flag} does not go with --plan: {}",
                 if flag == "--duration" {
                     "the plan's segments give the run's length"
+                } else if flag == "--target-q-ul-s" {
+                    "give a segment `target_q_ul_s` in the plan"
                 } else {
                     "every segment has a Q_av of its own (from the balance)"
                 }
@@ -547,6 +554,8 @@ fn plan_segments(
     a: &RunArgs,
     x: &pumpbench_runtime::experiment::ExperimentPlan,
     base: &pumpbench_model::pump::Drive,
+    nominal: &Pump,
+    options: &pumpbench_model::pump::ModelOptions,
 ) -> Result<Vec<SegmentConfig>> {
     use pumpbench_runtime::experiment::SegmentDrive;
     let path = a.plan.as_deref().unwrap_or(Path::new(""));
@@ -565,10 +574,17 @@ fn plan_segments(
                 drive.freq_hz = freq_hz;
                 None
             }
-            Some(SegmentDrive::TargetQ { .. }) => bail!(
-                "--plan {}: segment {i}: `target_q_ul_s` segments are not supported yet; give `f_hz`",
-                path.display()
-            ),
+            Some(SegmentDrive::TargetQ { q_av_m3_s }) => {
+                // The feed-forward f from the nominal model (a plan's setpoint segment is
+                // not trimmed; `--target-q-ul-s` is).
+                let (lo, hi) = setpoint_range_hz(a);
+                let c = pumpbench_host_core::setpoint::choose_freq(
+                    nominal, options, &drive, q_av_m3_s, lo, hi,
+                )
+                .with_context(|| format!("--plan {}: segment {i}", path.display()))?;
+                drive.freq_hz = c.freq_hz;
+                Some(q_av_m3_s)
+            }
         };
         let what_text = format!(
             "--plan {}: segment {i} (p0 = {} kPa, f = {} Hz)",
@@ -597,6 +613,67 @@ fn plan_segments(
         out.push(sc);
     }
     Ok(out)
+}
+
+/// The f a setpoint may set, Hz: from 0.5 Hz up to 5 samples per step (at most 50 Hz).
+fn setpoint_range_hz(a: &RunArgs) -> (f64, f64) {
+    (0.5, (f64::from(a.sample_rate_hz) / 5.0).clamp(0.5, 50.0))
+}
+
+/// `--target-q-ul-s Q`: the first trim segment at the feed-forward f from the nominal
+/// model, and the controller's settings (the run's length is `--duration`).
+fn setpoint_segment(
+    a: &RunArgs,
+    q_ul_s: f64,
+    base: &pumpbench_model::pump::Drive,
+    nominal: &Pump,
+    options: &pumpbench_model::pump::ModelOptions,
+) -> Result<(SegmentConfig, pumpbench_host_core::setpoint::SetpointConfig)> {
+    use pumpbench_host_core::setpoint::{choose_freq, trim_cycles, SetpointConfig};
+    if !(q_ul_s > 0.0 && q_ul_s <= 1000.0) {
+        bail!("--target-q-ul-s = {q_ul_s} is out of range; allowed (0, 1000] µL/s");
+    }
+    if !a.model.freq_hz.is_empty() {
+        bail!("--target-q-ul-s and --freq-hz both set f; keep one");
+    }
+    if a.q_av_ul_s.is_some() {
+        bail!("--target-q-ul-s trims f from the balance's Q_av; --q-av-ul-s does not go with it");
+    }
+    let Some(total) = a.duration else {
+        bail!("--target-q-ul-s needs --duration (the trim runs in segments until then)");
+    };
+    let (lo, hi) = setpoint_range_hz(a);
+    let q = q_ul_s * M3_PER_UL;
+    let c = choose_freq(nominal, options, base, q, lo, hi).context("--target-q-ul-s")?;
+    let mut drive = base.clone();
+    drive.freq_hz = c.freq_hz;
+    let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
+    let seg = SegmentConfig {
+        drive,
+        settle_cycles: 1,
+        cycles: trim_cycles(cycle_s),
+        target_q_m3_s: Some(q),
+    };
+    check_drive(a, &seg.drive, Some(total)).context("--target-q-ul-s")?;
+    if seg.duration_s() > total.as_secs_f64() {
+        bail!(
+            "--duration {} s is shorter than one trim segment ({:.1} s at the feed-forward f = {:.3} Hz)",
+            total.as_secs_f64(),
+            seg.duration_s(),
+            c.freq_hz
+        );
+    }
+    if !a.quiet {
+        eprintln!(
+            "setpoint Q_av = {q_ul_s} µL/s at p0 = {} kPa: f = {:.4} Hz from the nominal model (Q_av there {:.4} µL/s), trimmed every {} cycles from the balance",
+            base.p0_pa / 1e3,
+            c.freq_hz,
+            c.q_model_m3_s / M3_PER_UL,
+            seg.cycles
+        );
+    }
+    let sp = SetpointConfig::new(q, &c, lo, hi, total.as_secs_f64());
+    Ok((seg, sp))
 }
 
 /// Turns the flags into a validated plan (nothing is opened or written here).
@@ -663,10 +740,27 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         freq_hz,
         sequence: cfg.sequence.clone(),
     };
+    // The host's nominal model: the CLI material overrides only describe the truth in --sim.
+    let nominal = {
+        let mut p = Pump::preset(model_args.pump.unwrap_or(Preset::I));
+        if let Some(path) = &a.model.config {
+            let text = std::fs::read_to_string(path)?;
+            let file = ConfigFile::parse(&text)?;
+            let (mut seq, mut opt) = (Sequence::default(), cfg.options);
+            file.apply(&mut p, &mut seq, &mut opt)?;
+        }
+        p
+    };
     let base_drive = drive.clone();
-    let segments = match &experiment {
-        Some(x) => plan_segments(a, x, &base_drive)?,
-        None => {
+    let mut setpoint = None;
+    let segments = match (&experiment, a.target_q_ul_s) {
+        (Some(x), _) => plan_segments(a, x, &base_drive, &nominal, &cfg.options)?,
+        (None, Some(q)) => {
+            let (seg, sp) = setpoint_segment(a, q, &base_drive, &nominal, &cfg.options)?;
+            setpoint = Some(sp);
+            vec![seg]
+        }
+        (None, None) => {
             check_drive(a, &drive, a.duration)?;
             Vec::new()
         }
@@ -695,17 +789,6 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             .with_context(|| format!("in {}", path.display()))?;
         truth.validate()?;
     }
-    // The host's nominal model: the CLI material overrides only describe the truth in --sim.
-    let nominal = {
-        let mut p = Pump::preset(model_args.pump.unwrap_or(Preset::I));
-        if let Some(path) = &a.model.config {
-            let text = std::fs::read_to_string(path)?;
-            let file = ConfigFile::parse(&text)?;
-            let (mut seq, mut opt) = (Sequence::default(), cfg.options);
-            file.apply(&mut p, &mut seq, &mut opt)?;
-        }
-        p
-    };
     let step_us = (1e6 / freq_hz).round() as u32;
     let seq = unit_table(&drive.sequence).map_err(|n| {
         anyhow::anyhow!(
@@ -771,6 +854,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     core.chain = chain;
     core.calibrator = calib;
     core.segments = segments.clone();
+    core.setpoint = setpoint;
     let output = a.output.clone().unwrap_or_else(default_output);
     let mut metadata = RunMetadata::default();
     let rc = &mut metadata.run_config;
@@ -903,7 +987,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             a.long
                 .disk_plan(ChannelMask::ALL.0.count_ones(), a.sample_rate_hz),
         ),
-        duration_s: if segments.is_empty() {
+        duration_s: if segments.is_empty() || setpoint.is_some() {
             a.duration.map(|d| d.as_secs_f64())
         } else {
             Some(segments.iter().map(SegmentConfig::duration_s).sum())
@@ -1267,6 +1351,17 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
     }
     if let Some(note) = &s.q_av_note {
         writeln!(out, "note            {note}")?;
+    }
+    if let Some(e) = s.setpoint_error_fraction {
+        writeln!(
+            out,
+            "setpoint        last trim error {:+.2} %; {}",
+            100.0 * e,
+            match (s.setpoint_settled_s, s.setpoint_settled_cycles) {
+                (Some(t), Some(c)) => format!("within ±2 % at {t:.1} s, after {c} whole cycles"),
+                _ => "not within ±2 %".to_string(),
+            }
+        )?;
     }
     write_segments(out, s)
 }

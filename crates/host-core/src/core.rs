@@ -60,6 +60,11 @@ pub struct CoreConfig {
     /// that is not a restart after a gap starts the next one.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub segments: Vec<SegmentConfig>,
+    /// A flow-rate setpoint (`run --target-q-ul-s`): at the close of the last segment's
+    /// last cycle the core's controller adds the next trim segment to `segments`
+    /// ([`crate::setpoint`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint: Option<crate::setpoint::SetpointConfig>,
 }
 
 /// One segment of an experiment plan, as the core runs it.
@@ -131,6 +136,7 @@ impl CoreConfig {
             q_av,
             model_step_s: (1.0 / f64::from(rate)).min(1e-3),
             segments: Vec::new(),
+            setpoint: None,
         }
     }
 }
@@ -218,6 +224,16 @@ pub struct Summary {
     /// Segments in the plan (absent for a single run).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub segments_planned: Option<u32>,
+    /// With `--target-q-ul-s`: run time at which a trim segment's Q_av first came within
+    /// the tolerance (±2 %) of the setpoint, s (absent: not settled).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint_settled_s: Option<f64>,
+    /// … and the whole cycles run by then (warm-up periods not counted).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint_settled_cycles: Option<u64>,
+    /// The last trim segment's error ÷ the setpoint (absent: none measured).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint_error_fraction: Option<f64>,
 }
 
 /// The processing core.
@@ -289,6 +305,12 @@ pub struct HostCore {
     segment_results: Vec<crate::topics::PlanResult>,
     /// Committed steady time of the plan's segments before the open one, s.
     plan_committed_s: f64,
+    /// The setpoint's controller, its settling (run time, whole cycles), the last error
+    /// fraction, and a trim segment the sequencer has not been given yet.
+    controller: crate::setpoint::Controller,
+    setpoint_settled: Option<(f64, u64)>,
+    setpoint_error: Option<f64>,
+    new_segment: Option<SegmentConfig>,
 }
 
 /// How much later than the host's wall-clock gap the restart edge may come on a unit
@@ -474,6 +496,10 @@ impl HostCore {
             segment: None,
             segment_results: Vec::new(),
             plan_committed_s: 0.0,
+            controller: crate::setpoint::Controller::default(),
+            setpoint_settled: None,
+            setpoint_error: None,
+            new_segment: None,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -1197,6 +1223,7 @@ impl HostCore {
                     if let Some(s) = self.segment.as_mut() {
                         s.cycles += 1;
                     }
+                    self.trim(t, sink);
                     self.trace(ModelOp::Commit);
                     self.emit_cycle_qav(open, t, sink);
                 }
@@ -1543,6 +1570,9 @@ impl HostCore {
             segments: self.segment_results.clone(),
             segments_planned: (!self.cfg.segments.is_empty())
                 .then(|| u32::try_from(self.cfg.segments.len()).unwrap_or(u32::MAX)),
+            setpoint_settled_s: self.setpoint_settled.map(|(t, _)| t),
+            setpoint_settled_cycles: self.setpoint_settled.map(|(_, c)| c),
+            setpoint_error_fraction: self.setpoint_error,
         }
     }
 
@@ -1664,6 +1694,75 @@ impl HostCore {
             q_av_model_ul_s: s.q_av_model_ul_s,
             q_rms_diff_ul_s: s.q_rms_diff_ul_s,
         })
+    }
+
+    /// The setpoint's trim at run time `t_s`, when the open segment (the last one) has run
+    /// its cycles: the next segment's f from the balance's Q_av over this one's steady part
+    /// (`/setpoint`), added to the plan if it can end by the run's end.
+    fn trim(&mut self, t_s: f64, sink: &mut impl EventSink) {
+        let Some(sp) = self.cfg.setpoint else { return };
+        let Some(open) = self.segment else { return };
+        let Some(seg) = self.cfg.segments.get(open.index).cloned() else {
+            return;
+        };
+        if open.index + 1 != self.cfg.segments.len() || open.cycles != u64::from(seg.cycles) {
+            return;
+        }
+        let f = seg.drive.freq_hz;
+        let q = self
+            .calib
+            .q_av_m3_s()
+            .filter(|_| self.q_av_stderr_m3_s.is_some());
+        let (step, err) = match q {
+            Some(q) => {
+                let s = self.controller.step(&sp, f, q);
+                (s, Some(s.error_m3_s))
+            }
+            None => (
+                crate::setpoint::Step {
+                    error_m3_s: f64::NAN,
+                    next_f_hz: f,
+                    limited: false,
+                },
+                None,
+            ),
+        };
+        let frac = err.map(|e| e / sp.target_q_m3_s);
+        let settled = frac.is_some_and(|x| x.abs() <= sp.tolerance_fraction);
+        self.setpoint_error = frac.or(self.setpoint_error);
+        if settled && self.setpoint_settled.is_none() {
+            self.setpoint_settled = Some((t_s, self.cycles));
+        }
+        sink.emit(
+            At::Run(t_s),
+            RunEvent::Setpoint(crate::topics::SetpointState {
+                t_s,
+                index: u32::try_from(open.index).unwrap_or(u32::MAX),
+                target_q_ul_s: sp.target_q_m3_s / M3_PER_UL,
+                f_hz: f,
+                f_ff_hz: sp.f_ff_hz,
+                q_av_ul_s: q.map(|v| v / M3_PER_UL),
+                q_av_stderr_ul_s: self.q_av_stderr_m3_s.map(|v| v / M3_PER_UL),
+                error_ul_s: err.map(|e| e / M3_PER_UL),
+                error_fraction: frac,
+                next_f_hz: step.next_f_hz,
+                limited: step.limited,
+                settled,
+            }),
+        );
+        let mut next = seg.clone();
+        next.drive.freq_hz = step.next_f_hz;
+        next.cycles = crate::setpoint::trim_cycles(next.cycle_s());
+        // The next segment starts about now (half a step, then the restart).
+        if t_s + next.duration_s() <= sp.total_s {
+            self.cfg.segments.push(next.clone());
+            self.new_segment = Some(next);
+        }
+    }
+
+    /// A trim segment the core added, for the sequencer (once).
+    pub fn take_new_segment(&mut self) -> Option<SegmentConfig> {
+        self.new_segment.take()
     }
 
     /// The plan's segment that runs, as (index, segments in the plan).

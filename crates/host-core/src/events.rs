@@ -23,8 +23,8 @@
 use crate::{
     topics::{
         BalanceReading, CycleQav, DeltaP, FoxgloveLog, LinePressures, LinkGap, LinkStats, ModelQ,
-        PlanResult, PlanSegment, QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage,
-        UnitFault, UnitStatus, UnitStep,
+        PlanResult, PlanSegment, QMeasured, RawBatch, RunSummary, SetpointState, SignalVolts,
+        Topic, TopicMessage, UnitFault, UnitStatus, UnitStep,
     },
     Nanos,
 };
@@ -194,6 +194,8 @@ pub enum RunEvent {
     PlanSegment(PlanSegment),
     /// `/plan/result`.
     PlanResult(PlanResult),
+    /// `/setpoint`.
+    Setpoint(SetpointState),
     /// A phase change (not recorded).
     Phase(PhaseChange),
     /// A progress snapshot (not recorded).
@@ -221,6 +223,7 @@ macro_rules! each_variant {
             RunEvent::CycleQav($m) => $body,
             RunEvent::PlanSegment($m) => $body,
             RunEvent::PlanResult($m) => $body,
+            RunEvent::Setpoint($m) => $body,
             RunEvent::Phase($m) => $body,
             RunEvent::Progress($m) => $body,
         }
@@ -249,6 +252,7 @@ macro_rules! recorded {
             RunEvent::CycleQav($m) => $body,
             RunEvent::PlanSegment($m) => $body,
             RunEvent::PlanResult($m) => $body,
+            RunEvent::Setpoint($m) => $body,
             RunEvent::Log($l) => $log,
             RunEvent::Phase(_) | RunEvent::Progress(_) => $none,
         }

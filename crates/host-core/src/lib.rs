@@ -14,6 +14,7 @@ pub mod events;
 pub mod qav;
 pub mod schedule;
 pub mod sequencer;
+pub mod setpoint;
 pub mod signal;
 pub mod table;
 pub mod timebase;

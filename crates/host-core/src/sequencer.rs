@@ -316,6 +316,24 @@ impl Sequencer {
         }
     }
 
+    /// Adds a segment after the planned ones (a setpoint's next trim segment); it runs if
+    /// it is given before the last one ends.
+    pub fn push_segment(&mut self, s: SegmentSettings) {
+        self.cfg.next_segments.push(s);
+    }
+
+    /// The settings of a segment like the current one at `freq_hz`, lasting `duration`.
+    pub fn settings_at(&self, freq_hz: f64, duration: Duration) -> SegmentSettings {
+        let mut unit_config = self.cfg.unit_config.clone();
+        unit_config.step_period_us = (1e6 / freq_hz).round() as u32;
+        SegmentSettings {
+            unit_config,
+            warm_up: self.cfg.warm_up,
+            steps: self.cfg.steps,
+            duration,
+        }
+    }
+
     /// The plan's segment that runs (0 for a single run).
     pub fn segment(&self) -> usize {
         self.segments_done

@@ -110,6 +110,9 @@ topics! {
     PlanSegment: PlanSegment = "/plan/segment", "pumpbench.PlanSegment";
     /// `/plan/result`: a segment's results, at its end ([`PlanResult`]).
     PlanResult: PlanResult = "/plan/result", "pumpbench.PlanResult";
+    /// `/setpoint`: the flow-rate setpoint's controller after each trim segment
+    /// ([`SetpointState`]).
+    Setpoint: SetpointState = "/setpoint", "pumpbench.SetpointState";
 }
 
 impl Topic {
@@ -308,6 +311,23 @@ impl Topic {
                     ("q_av_measured_ul_s", optional(num()), "Mean calibrated Q(t) over the steady whole cycles / the mean factor, uL/s."),
                     ("q_av_model_ul_s", optional(num()), "The live model's Q_av over the same cycles, uL/s."),
                     ("q_rms_diff_ul_s", optional(num()), "RMS of measured - model Q over the steady cycles, uL/s."),
+                ],
+            ),
+            Topic::Setpoint => (
+                "The flow-rate setpoint (run --target-q-ul-s): at the close of each trim segment's last cycle, the balance's Q_av over its steady part, the error, and the f the controller sets next (PI on f in velocity form, bounded step, clamped f).",
+                vec![
+                    ("t_s", num(), "Run time of the segment's last cycle's close, s."),
+                    ("index", int(), "The trim segment's index, from 0 (0: at the feed-forward f)."),
+                    ("target_q_ul_s", num(), "The setpoint, uL/s."),
+                    ("f_hz", num(), "f of the segment, Hz."),
+                    ("f_ff_hz", num(), "The feed-forward f from the nominal model, Hz."),
+                    ("q_av_ul_s", optional(num()), "The balance's Q_av over the segment's steady part, uL/s; omitted when unknown (f is kept)."),
+                    ("q_av_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
+                    ("error_ul_s", optional(num()), "target - Q_av, uL/s."),
+                    ("error_fraction", optional(num()), "error / target."),
+                    ("next_f_hz", num(), "f of the next trim segment, Hz."),
+                    ("limited", boolean(), "The step was bounded or f clamped."),
+                    ("settled", boolean(), "|error| within the tolerance."),
                 ],
             ),
             Topic::Log => return foxglove_log_schema(),
@@ -896,6 +916,45 @@ pub struct PlanResult {
     pub q_rms_diff_ul_s: Option<f64>,
 }
 
+/// `/setpoint`: the setpoint's controller after a trim segment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetpointState {
+    /// Run time, s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub t_s: f64,
+    /// The trim segment.
+    pub index: u32,
+    /// The setpoint, µL/s.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub target_q_ul_s: f64,
+    /// f of the segment, Hz.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub f_hz: f64,
+    /// The feed-forward f, Hz.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub f_ff_hz: f64,
+    /// The balance's Q_av over the steady part, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_ul_s: Option<f64>,
+    /// Its standard error, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_av_stderr_ul_s: Option<f64>,
+    /// Target − Q_av, µL/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error_ul_s: Option<f64>,
+    /// Error ÷ target.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error_fraction: Option<f64>,
+    /// f of the next trim segment, Hz.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub next_f_hz: f64,
+    /// Bounded or clamped.
+    pub limited: bool,
+    /// Within the tolerance.
+    pub settled: bool,
+}
+
 /// The recording format written by this version (in the `versions` metadata as
 /// `recording_format`). Raised whenever a topic's fields or the time base change;
 /// 2: one time base (wall-clock log times, run time `t_s` on every topic), `/log`,
@@ -1247,6 +1306,34 @@ mod tests {
             q_av_measured_ul_s: None,
             q_av_model_ul_s: None,
             q_rms_diff_ul_s: None,
+        });
+        check_msg(SetpointState {
+            t_s: 30.0,
+            index: 1,
+            target_q_ul_s: 0.5,
+            f_hz: 6.0,
+            f_ff_hz: 5.5,
+            q_av_ul_s: Some(0.49),
+            q_av_stderr_ul_s: Some(0.002),
+            error_ul_s: Some(0.01),
+            error_fraction: Some(0.02),
+            next_f_hz: 6.1,
+            limited: false,
+            settled: true,
+        });
+        check_msg(SetpointState {
+            t_s: 30.0,
+            index: 0,
+            target_q_ul_s: 0.5,
+            f_hz: 6.0,
+            f_ff_hz: 6.0,
+            q_av_ul_s: None,
+            q_av_stderr_ul_s: None,
+            error_ul_s: None,
+            error_fraction: None,
+            next_f_hz: 6.0,
+            limited: false,
+            settled: false,
         });
         check_msg(FoxgloveLog {
             timestamp: FoxgloveTime::from_unix_ns(1_765_800_000_123_456_789),

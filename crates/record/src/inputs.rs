@@ -858,7 +858,8 @@ fn decode_input(
         | Topic::RunSummary
         | Topic::CycleQav
         | Topic::PlanSegment
-        | Topic::PlanResult => return Ok(Decoded::Nothing),
+        | Topic::PlanResult
+        | Topic::Setpoint => return Ok(Decoded::Nothing),
     };
     Ok(Decoded::Input(input))
 }

@@ -268,7 +268,14 @@ pub async fn simulated_balance(
                     // The unit re-pressurises its lines at the segment's configuration: the
                     // true pump restarts at rest at the warm-up edge, the water weighed so
                     // far stays on the balance.
-                    let Some(d) = s.segments.get(seg.index as usize) else { continue };
+                    // A planned segment's drive, or a setpoint's trim segment (the same
+                    // table at the f and p0 it says).
+                    let d = s.segments.get(seg.index as usize).cloned().unwrap_or(Drive {
+                        p0_pa: seg.p0_kpa * 1e3,
+                        freq_hz: seg.f_hz,
+                        sequence: drive.sequence.clone(),
+                    });
+                    let d = &d;
                     if let Some(origin) = origin_s {
                         let t = seg.t_s - origin;
                         if t > 0.0 {

@@ -355,6 +355,12 @@ pub async fn run_session<C: Connector>(
                         format!("processing error: {e}"),
                     );
                 }
+                // A setpoint's next trim segment, chosen by the core's controller.
+                if let Some(next) = core.take_new_segment() {
+                    let d = Duration::from_secs_f64(next.duration_s());
+                    let s = seq.settings_at(next.drive.freq_hz, d);
+                    seq.push_segment(s);
+                }
                 if let UnitMsg::Fault { code, detail, .. } = &msg {
                     bus.log(
                         LogLevel::Warning,
