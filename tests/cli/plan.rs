@@ -258,3 +258,95 @@ fn a_plan_that_cannot_run_is_refused_before_anything_is_opened() {
         assert!(!rec.exists(), "case {i}: {} was created", rec.display());
     }
 }
+
+/// The setpoint's bound (issue 21, item 4): 0.5 µL/s at p0 = 30 kPa on the simulated unit
+/// whose true pump is 20 % stiffer than the nominal model (E = 912 kPa for 760). The
+/// feed-forward f from the model gives too little; the trim brings the balance's Q_av
+/// within ±2 % after one trim segment (at most 60 whole cycles) and keeps it there, with f
+/// within 5 samples per step and p0 never above the pressure limit.
+#[test]
+fn the_setpoint_holds_two_percent_with_a_stiffer_pump_than_the_model() {
+    let rec = temp("setpoint.mcap");
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "30",
+            "--target-q-ul-s",
+            "0.5",
+            "--duration",
+            "150",
+            "--e-kpa",
+            "912",
+            "--seed",
+            "9",
+        ])
+        .arg("--output")
+        .arg(&rec)
+        .args(["--overwrite", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    let summary = json_of(&o);
+    let states: Vec<pumpbench_record::SetpointState> = topic(&rec, "/setpoint");
+    assert!(states.len() >= 4, "{states:#?}");
+    let frac: Vec<f64> = states.iter().map(|s| s.error_fraction.unwrap()).collect();
+    // The model alone misses by more than the bound: the trim is what holds it.
+    assert!(frac[0] > 0.05, "{frac:?}");
+    assert!(frac[1..].iter().all(|e| e.abs() <= 0.02), "{frac:?}");
+    let cycles = summary["setpoint_settled_cycles"].as_u64().unwrap();
+    assert!(cycles <= 60, "{cycles}");
+    assert!(summary["setpoint_error_fraction"].as_f64().unwrap().abs() <= 0.02);
+    for s in &states {
+        assert!(
+            s.next_f_hz > 0.5 - 1e-9 && s.next_f_hz <= 1000.0 / 5.0,
+            "{s:?}"
+        );
+        assert!(
+            (s.next_f_hz - s.f_hz).abs() <= 0.25 * s.f_hz + 1e-9,
+            "{s:?}"
+        );
+        // The balance's own error bar is well inside the bound.
+        assert!(
+            s.q_av_stderr_ul_s.unwrap() < 0.01 * s.target_q_ul_s,
+            "{s:?}"
+        );
+    }
+    let faults: Vec<serde_json::Value> = topic(&rec, "/unit/fault");
+    assert!(faults.is_empty(), "{faults:?}");
+    let segs: Vec<PlanSegment> = topic(&rec, "/plan/segment");
+    assert!(segs
+        .iter()
+        .all(|s| s.p0_kpa <= 80.0 && s.target_q_ul_s == Some(0.5)));
+    // A setpoint the pump cannot give is refused, saying what it can.
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "30",
+            "--target-q-ul-s",
+            "5",
+            "--duration",
+            "60",
+            "--quiet",
+        ])
+        .arg("--output")
+        .arg(temp("unreachable.mcap"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("cannot be reached") && err.contains("up to"),
+        "{err}"
+    );
+}
