@@ -181,6 +181,62 @@ fn write_all_topics(rec: &Recorder) {
         .unwrap();
         rec.record_blocking(
             at,
+            &PlanSegment {
+                t_s,
+                index: i,
+                count: 99,
+                p0_kpa: 30.0,
+                f_hz: 1.0 + x,
+                steps: 6,
+                settle_cycles: 2,
+                cycles: 8,
+                target_q_ul_s: (i % 2 == 0).then_some(0.5),
+                t_start_s: t_s,
+                t_end_s: t_s + 10.0,
+            },
+        )
+        .unwrap();
+        rec.record_blocking(
+            at,
+            &PlanResult {
+                t_s,
+                index: i,
+                p0_kpa: 30.0,
+                f_hz: 1.0 + x,
+                t_start_s: t_s - 10.0,
+                t_end_s: t_s,
+                steady_from_s: t_s - 8.0,
+                cycles: 8,
+                cycles_planned: 8,
+                completed: i % 2 == 0,
+                q_av_balance_ul_s: (i % 2 == 0).then_some(0.3),
+                q_av_balance_stderr_ul_s: (i % 2 == 0).then_some(0.003),
+                q_av_measured_ul_s: Some(0.3),
+                q_av_model_ul_s: Some(0.29),
+                q_rms_diff_ul_s: None,
+            },
+        )
+        .unwrap();
+        rec.record_blocking(
+            at,
+            &SetpointState {
+                t_s,
+                index: i,
+                target_q_ul_s: 0.5,
+                f_hz: 5.0 + x,
+                f_ff_hz: 5.0,
+                q_av_ul_s: (i % 2 == 0).then_some(0.49),
+                q_av_stderr_ul_s: (i % 2 == 0).then_some(0.002),
+                error_ul_s: (i % 2 == 0).then_some(0.01),
+                error_fraction: (i % 2 == 0).then_some(0.02),
+                next_f_hz: 5.1 + x,
+                limited: i % 3 == 0,
+                settled: i % 2 == 0,
+            },
+        )
+        .unwrap();
+        rec.record_blocking(
+            at,
             &FoxgloveLog {
                 timestamp: FoxgloveTime::from_unix_ns(at.0),
                 level: 2,
@@ -289,6 +345,9 @@ fn every_topic_round_trips_with_schemas_and_metadata() {
             Topic::LinkGap => m.decode::<LinkGap>(&path).is_ok(),
             Topic::Log => m.decode::<FoxgloveLog>(&path).is_ok(),
             Topic::CycleQav => m.decode::<CycleQav>(&path).is_ok(),
+            Topic::PlanSegment => m.decode::<PlanSegment>(&path).is_ok(),
+            Topic::PlanResult => m.decode::<PlanResult>(&path).is_ok(),
+            Topic::Setpoint => m.decode::<SetpointState>(&path).is_ok(),
         };
         assert!(ok, "{} #{} does not decode", m.topic, m.sequence);
     }
