@@ -277,62 +277,70 @@ impl Topic {
                     ("residual_ul_s", optional(num()), "q_av_measured_ul_s - q_av_model_ul_s, uL/s; omitted with q_av_measured_ul_s."),
                 ],
             ),
-            Topic::PlanSegment => (
-                "A segment of an experiment plan starts (run --plan), at its warm-up edge: its settings and its planned end.",
-                vec![
-                    ("t_s", num(), "Run time of the segment's warm-up edge, s."),
-                    ("index", int(), "The segment's index in the plan, from 0."),
-                    ("count", int(), "Segments in the plan."),
-                    ("p0_kpa", num(), "Supply pressure p0, kPa."),
-                    ("f_hz", num(), "Step rate f, Hz."),
-                    ("steps", int(), "Steps per cycle of the segment's table."),
-                    ("settle_cycles", int(), "Whole cycles after the warm-up period left out of the segment's averages."),
-                    ("cycles", int(), "Whole cycles averaged over, after the settle cycles."),
-                    ("target_q_ul_s", optional(num()), "The flow-rate setpoint, uL/s; omitted for a segment at a fixed f."),
-                    ("t_start_s", num(), "Run time of the segment's start (its warm-up edge), s."),
-                    ("t_end_s", num(), "Run time the segment is planned to end, s."),
-                ],
-            ),
-            Topic::PlanResult => (
-                "A segment's results, written at its end: the balance's Q_av over its steady part (after its settle cycles) with its standard error, Q_av measured from dP and modelled over its steady whole cycles, the RMS of measured - model.",
-                vec![
-                    ("t_s", num(), "Run time of the segment's end, s."),
-                    ("index", int(), "The segment's index in the plan, from 0."),
-                    ("p0_kpa", num(), "Supply pressure p0, kPa."),
-                    ("f_hz", num(), "Step rate f, Hz (for a setpoint: the last f)."),
-                    ("t_start_s", num(), "Run time of the segment's start, s."),
-                    ("t_end_s", num(), "Run time of the segment's end (the last sample), s."),
-                    ("steady_from_s", num(), "Run time from which the segment counts as steady, s."),
-                    ("cycles", int(), "Steady whole cycles averaged over."),
-                    ("cycles_planned", int(), "Steady whole cycles the plan asked for."),
-                    ("completed", boolean(), "Whether the segment ran all its planned cycles."),
-                    ("q_av_balance_ul_s", optional(num()), "Q_av from the balance's slope over the steady part, uL/s; omitted when unknown."),
-                    ("q_av_balance_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
-                    ("q_av_measured_ul_s", optional(num()), "Mean calibrated Q(t) over the steady whole cycles / the mean factor, uL/s."),
-                    ("q_av_model_ul_s", optional(num()), "The live model's Q_av over the same cycles, uL/s."),
-                    ("q_rms_diff_ul_s", optional(num()), "RMS of measured - model Q over the steady cycles, uL/s."),
-                ],
-            ),
-            Topic::Setpoint => (
-                "The flow-rate setpoint (run --target-q-ul-s): at the close of each trim segment's last cycle, the balance's Q_av over its steady part, the error, and the f the controller sets next (PI on f in velocity form, bounded step, clamped f).",
-                vec![
-                    ("t_s", num(), "Run time of the segment's last cycle's close, s."),
-                    ("index", int(), "The trim segment's index, from 0 (0: at the feed-forward f)."),
-                    ("target_q_ul_s", num(), "The setpoint, uL/s."),
-                    ("f_hz", num(), "f of the segment, Hz."),
-                    ("f_ff_hz", num(), "The feed-forward f from the nominal model, Hz."),
-                    ("q_av_ul_s", optional(num()), "The balance's Q_av over the segment's steady part, uL/s; omitted when unknown (f is kept)."),
-                    ("q_av_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
-                    ("error_ul_s", optional(num()), "target - Q_av, uL/s."),
-                    ("error_fraction", optional(num()), "error / target."),
-                    ("next_f_hz", num(), "f of the next trim segment, Hz."),
-                    ("limited", boolean(), "The step was bounded or f clamped."),
-                    ("settled", boolean(), "|error| within the tolerance."),
-                ],
-            ),
+            Topic::PlanSegment | Topic::PlanResult | Topic::Setpoint => plan_properties(self),
             Topic::Log => return foxglove_log_schema(),
         };
         object_schema(self.schema_name(), description, &properties)
+    }
+}
+
+/// The description and properties of the experiment plan's and the setpoint's topics.
+fn plan_properties(topic: Topic) -> (&'static str, Vec<Prop>) {
+    match topic {
+        Topic::PlanSegment => (
+            "A segment of an experiment plan starts (run --plan), at its warm-up edge: its settings and its planned end.",
+            vec![
+                ("t_s", num(), "Run time of the segment's warm-up edge, s."),
+                ("index", int(), "The segment's index in the plan, from 0."),
+                ("count", int(), "Segments in the plan."),
+                ("p0_kpa", num(), "Supply pressure p0, kPa."),
+                ("f_hz", num(), "Step rate f, Hz."),
+                ("steps", int(), "Steps per cycle of the segment's table."),
+                ("settle_cycles", int(), "Whole cycles after the warm-up period left out of the segment's averages."),
+                ("cycles", int(), "Whole cycles averaged over, after the settle cycles."),
+                ("target_q_ul_s", optional(num()), "The flow-rate setpoint, uL/s; omitted for a segment at a fixed f."),
+                ("t_start_s", num(), "Run time of the segment's start (its warm-up edge), s."),
+                ("t_end_s", num(), "Run time the segment is planned to end, s."),
+            ],
+        ),
+        Topic::PlanResult => (
+            "A segment's results, written at its end: the balance's Q_av over its steady part (after its settle cycles) with its standard error, Q_av measured from dP and modelled over its steady whole cycles, the RMS of measured - model.",
+            vec![
+                ("t_s", num(), "Run time of the segment's end, s."),
+                ("index", int(), "The segment's index in the plan, from 0."),
+                ("p0_kpa", num(), "Supply pressure p0, kPa."),
+                ("f_hz", num(), "Step rate f, Hz (for a setpoint: the last f)."),
+                ("t_start_s", num(), "Run time of the segment's start, s."),
+                ("t_end_s", num(), "Run time of the segment's end (the last sample), s."),
+                ("steady_from_s", num(), "Run time from which the segment counts as steady, s."),
+                ("cycles", int(), "Steady whole cycles averaged over."),
+                ("cycles_planned", int(), "Steady whole cycles the plan asked for."),
+                ("completed", boolean(), "Whether the segment ran all its planned cycles."),
+                ("q_av_balance_ul_s", optional(num()), "Q_av from the balance's slope over the steady part, uL/s; omitted when unknown."),
+                ("q_av_balance_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
+                ("q_av_measured_ul_s", optional(num()), "Mean calibrated Q(t) over the steady whole cycles / the mean factor, uL/s."),
+                ("q_av_model_ul_s", optional(num()), "The live model's Q_av over the same cycles, uL/s."),
+                ("q_rms_diff_ul_s", optional(num()), "RMS of measured - model Q over the steady cycles, uL/s."),
+            ],
+        ),
+        Topic::Setpoint => (
+            "The flow-rate setpoint (run --target-q-ul-s): at the close of each trim segment's last cycle, the balance's Q_av over its steady part, the error, and the f the controller sets next (PI on f in velocity form, bounded step, clamped f).",
+            vec![
+                ("t_s", num(), "Run time of the segment's last cycle's close, s."),
+                ("index", int(), "The trim segment's index, from 0 (0: at the feed-forward f)."),
+                ("target_q_ul_s", num(), "The setpoint, uL/s."),
+                ("f_hz", num(), "f of the segment, Hz."),
+                ("f_ff_hz", num(), "The feed-forward f from the nominal model, Hz."),
+                ("q_av_ul_s", optional(num()), "The balance's Q_av over the segment's steady part, uL/s; omitted when unknown (f is kept)."),
+                ("q_av_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
+                ("error_ul_s", optional(num()), "target - Q_av, uL/s."),
+                ("error_fraction", optional(num()), "error / target."),
+                ("next_f_hz", num(), "f of the next trim segment, Hz."),
+                ("limited", boolean(), "The step was bounded or f clamped."),
+                ("settled", boolean(), "|error| within the tolerance."),
+            ],
+        ),
+        _ => ("", Vec::new()),
     }
 }
 
