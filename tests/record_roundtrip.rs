@@ -34,6 +34,66 @@ fn metadata() -> RunMetadata {
 
 const N: u32 = 25;
 
+/// One message of each of the experiment plan's and the setpoint's topics.
+fn write_plan_topics(rec: &Recorder, i: u32, at: Nanos, t_s: f64, x: f64) {
+    rec.record_blocking(
+        at,
+        &PlanSegment {
+            t_s,
+            index: i,
+            count: 99,
+            p0_kpa: 30.0,
+            f_hz: 1.0 + x,
+            steps: 6,
+            settle_cycles: 2,
+            cycles: 8,
+            target_q_ul_s: (i % 2 == 0).then_some(0.5),
+            t_start_s: t_s,
+            t_end_s: t_s + 10.0,
+        },
+    )
+    .unwrap();
+    rec.record_blocking(
+        at,
+        &PlanResult {
+            t_s,
+            index: i,
+            p0_kpa: 30.0,
+            f_hz: 1.0 + x,
+            t_start_s: t_s - 10.0,
+            t_end_s: t_s,
+            steady_from_s: t_s - 8.0,
+            cycles: 8,
+            cycles_planned: 8,
+            completed: i % 2 == 0,
+            q_av_balance_ul_s: (i % 2 == 0).then_some(0.3),
+            q_av_balance_stderr_ul_s: (i % 2 == 0).then_some(0.003),
+            q_av_measured_ul_s: Some(0.3),
+            q_av_model_ul_s: Some(0.29),
+            q_rms_diff_ul_s: None,
+        },
+    )
+    .unwrap();
+    rec.record_blocking(
+        at,
+        &SetpointState {
+            t_s,
+            index: i,
+            target_q_ul_s: 0.5,
+            f_hz: 5.0 + x,
+            f_ff_hz: 5.0,
+            q_av_ul_s: (i % 2 == 0).then_some(0.49),
+            q_av_stderr_ul_s: (i % 2 == 0).then_some(0.002),
+            error_ul_s: (i % 2 == 0).then_some(0.01),
+            error_fraction: (i % 2 == 0).then_some(0.02),
+            next_f_hz: 5.1 + x,
+            limited: i % 3 == 0,
+            settled: i % 2 == 0,
+        },
+    )
+    .unwrap();
+}
+
 /// Writes `N` distinct messages on every topic through `rec`.
 fn write_all_topics(rec: &Recorder) {
     for i in 0..N {
@@ -179,62 +239,7 @@ fn write_all_topics(rec: &Recorder) {
             },
         )
         .unwrap();
-        rec.record_blocking(
-            at,
-            &PlanSegment {
-                t_s,
-                index: i,
-                count: 99,
-                p0_kpa: 30.0,
-                f_hz: 1.0 + x,
-                steps: 6,
-                settle_cycles: 2,
-                cycles: 8,
-                target_q_ul_s: (i % 2 == 0).then_some(0.5),
-                t_start_s: t_s,
-                t_end_s: t_s + 10.0,
-            },
-        )
-        .unwrap();
-        rec.record_blocking(
-            at,
-            &PlanResult {
-                t_s,
-                index: i,
-                p0_kpa: 30.0,
-                f_hz: 1.0 + x,
-                t_start_s: t_s - 10.0,
-                t_end_s: t_s,
-                steady_from_s: t_s - 8.0,
-                cycles: 8,
-                cycles_planned: 8,
-                completed: i % 2 == 0,
-                q_av_balance_ul_s: (i % 2 == 0).then_some(0.3),
-                q_av_balance_stderr_ul_s: (i % 2 == 0).then_some(0.003),
-                q_av_measured_ul_s: Some(0.3),
-                q_av_model_ul_s: Some(0.29),
-                q_rms_diff_ul_s: None,
-            },
-        )
-        .unwrap();
-        rec.record_blocking(
-            at,
-            &SetpointState {
-                t_s,
-                index: i,
-                target_q_ul_s: 0.5,
-                f_hz: 5.0 + x,
-                f_ff_hz: 5.0,
-                q_av_ul_s: (i % 2 == 0).then_some(0.49),
-                q_av_stderr_ul_s: (i % 2 == 0).then_some(0.002),
-                error_ul_s: (i % 2 == 0).then_some(0.01),
-                error_fraction: (i % 2 == 0).then_some(0.02),
-                next_f_hz: 5.1 + x,
-                limited: i % 3 == 0,
-                settled: i % 2 == 0,
-            },
-        )
-        .unwrap();
+        write_plan_topics(rec, i, at, t_s, x);
         rec.record_blocking(
             at,
             &FoxgloveLog {

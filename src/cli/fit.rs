@@ -198,6 +198,44 @@ fn check(a: &FitArgs) -> Result<(Vec<PathBuf>, Vec<FitParam>, usize)> {
     Ok((files, params, threads))
 }
 
+/// A loaded run as the fit's datasets: itself, or (an experiment plan's recording) one
+/// per segment, fitted jointly. `files` already ends with the run's name.
+fn push_datasets(
+    files: &mut Vec<PathBuf>,
+    loaded: &mut Vec<(pumpbench_record::inputs::CoreInputs, Option<Pump>)>,
+    run0: &Path,
+    data: pumpbench_record::inputs::CoreInputs,
+    truth: Option<Pump>,
+) -> Result<()> {
+    let segments = pumpbench_analysis::plan::split_segments(&data.cfg, &data.inputs)
+        .with_context(|| format!("reading the plan's segments of {}", run0.display()))?;
+    if segments.is_empty() {
+        loaded.push((data, truth));
+        return Ok(());
+    }
+    files.pop();
+    for seg in segments {
+        files.push(PathBuf::from(format!(
+            "{} segment {}",
+            run0.display(),
+            seg.index
+        )));
+        let part = pumpbench_record::inputs::CoreInputs {
+            run_config: data.run_config.clone(),
+            cfg: seg.cfg,
+            inputs: seg.inputs,
+            recorded: Default::default(),
+            crc_errors: data.crc_errors,
+            link_dropped: data.link_dropped,
+            start_unix_ns: data.start_unix_ns,
+            warning: None,
+            damage: None,
+        };
+        loaded.push((part, truth.clone()));
+    }
+    Ok(())
+}
+
 fn fit(a: &FitArgs, files: Vec<PathBuf>, params: Vec<FitParam>, threads: usize) -> Result<u8> {
     let config_text = match &a.config {
         Some(p) => {
@@ -240,33 +278,7 @@ fn fit(a: &FitArgs, files: Vec<PathBuf>, params: Vec<FitParam>, threads: usize) 
             .run_config
             .get("pump_truth")
             .and_then(|t| serde_json::from_str(t).ok());
-        // An experiment plan's recording: one dataset per segment, fitted jointly.
-        let segments = pumpbench_analysis::plan::split_segments(&data.cfg, &data.inputs)
-            .with_context(|| format!("reading the plan's segments of {}", run[0].display()))?;
-        if segments.is_empty() {
-            loaded.push((data, truth));
-            continue;
-        }
-        files.pop();
-        for seg in segments {
-            files.push(PathBuf::from(format!(
-                "{} segment {}",
-                run[0].display(),
-                seg.index
-            )));
-            let part = pumpbench_record::inputs::CoreInputs {
-                run_config: data.run_config.clone(),
-                cfg: seg.cfg,
-                inputs: seg.inputs,
-                recorded: Default::default(),
-                crc_errors: data.crc_errors,
-                link_dropped: data.link_dropped,
-                start_unix_ns: data.start_unix_ns,
-                warning: None,
-                damage: None,
-            };
-            loaded.push((part, truth.clone()));
-        }
+        push_datasets(&mut files, &mut loaded, &run[0], data, truth)?;
     }
     let datasets: Vec<Dataset<'_>> = files
         .iter()

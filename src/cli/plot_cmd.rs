@@ -17,7 +17,7 @@ use pumpbench_model::{
     pump::{Drive, Pump},
     sim::{simulate, SimSettings},
 };
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `pumpbench plot`.
 #[derive(Debug, Args)]
@@ -87,6 +87,41 @@ fn check(a: &PlotArgs) -> Result<Vec<PathBuf>> {
         );
     }
     Ok(files)
+}
+
+/// The Q_av points of one recording, with the configuration of each: a plan's recording
+/// gives one per segment (its balance's Q_av over its steady part ± its standard error), a
+/// single run one.
+fn qav_points_of(
+    f: &Path,
+    cfg: &pumpbench_host_core::core::CoreConfig,
+    s: &pumpbench_host_core::core::Summary,
+) -> Vec<(pumpbench_host_core::core::CoreConfig, f64, f64)> {
+    let mut found = Vec::new();
+    if s.segments.is_empty() {
+        match s.q_av_balance_ul_s {
+            Some(q) => found.push((cfg.clone(), q, s.q_av_balance_stderr_ul_s.unwrap_or(0.0))),
+            None => eprintln!(
+                "warning: {}: no Q_av (no balance readings); left out",
+                f.display()
+            ),
+        }
+    }
+    for r in &s.segments {
+        let (Some(q), Some(seg)) = (r.q_av_balance_ul_s, cfg.segments.get(r.index as usize)) else {
+            eprintln!(
+                "warning: {}: plan segment {} has no Q_av; left out",
+                f.display(),
+                r.index
+            );
+            continue;
+        };
+        let mut c = cfg.clone();
+        c.drive = seg.drive.clone();
+        c.segments.clear();
+        found.push((c, q, r.q_av_balance_stderr_ul_s.unwrap_or(0.0)));
+    }
+    found
 }
 
 /// Runs `pumpbench plot`.
@@ -169,38 +204,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
         let pump = fitted(&data.cfg.pump)?
             .filter(|p| p.name == data.cfg.pump.name)
             .unwrap_or_else(|| data.cfg.pump.clone());
-        // A plan's recording gives a point per segment (its balance's Q_av over its steady
-        // part), a single run one.
-        let mut found: Vec<(pumpbench_host_core::core::CoreConfig, f64, f64)> = Vec::new();
-        if s.segments.is_empty() {
-            match s.q_av_balance_ul_s {
-                Some(q) => found.push((
-                    data.cfg.clone(),
-                    q,
-                    s.q_av_balance_stderr_ul_s.unwrap_or(0.0),
-                )),
-                None => eprintln!(
-                    "warning: {}: no Q_av (no balance readings); left out",
-                    f.display()
-                ),
-            }
-        }
-        for r in &s.segments {
-            let (Some(q), Some(seg)) =
-                (r.q_av_balance_ul_s, data.cfg.segments.get(r.index as usize))
-            else {
-                eprintln!(
-                    "warning: {}: plan segment {} has no Q_av; left out",
-                    f.display(),
-                    r.index
-                );
-                continue;
-            };
-            let mut cfg = data.cfg.clone();
-            cfg.drive = seg.drive.clone();
-            cfg.segments.clear();
-            found.push((cfg, q, r.q_av_balance_stderr_ul_s.unwrap_or(0.0)));
-        }
+        let found = qav_points_of(f, &data.cfg, &s);
         for (cfg, q, stderr) in found {
             let (p0, fr) = (cfg.drive.p0_pa * 1e-3, cfg.drive.freq_hz);
             points.push(QavPoint {

@@ -938,7 +938,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         reconnects: !a.sim,
         reply_timeout: opts.reply_timeout,
         drain: opts.drain,
-        next_segments: next_segments,
+        next_segments,
     };
     let sim_unit = a.sim.then(|| {
         let mut us = UnitSettings::new(truth.clone());
