@@ -16,9 +16,9 @@ use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
 use pumpbench_bench::sensor::CHANNELS;
 use pumpbench_host_core::{
-    core::{CoreConfig, QavMode, Summary},
+    core::{CoreConfig, QavMode, SegmentConfig, Summary},
     events::{Collected, Collector, RunEvent, Subscriber},
-    sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
+    sequencer::{ReconnectPolicy, SegmentSettings, SequencerConfig, SessionEnd},
     signal::{calib::CalibratorSettings, chain::SensorChainSettings},
     table::{line_states, unit_table},
 };
@@ -35,7 +35,7 @@ use pumpbench_runtime::{
         serial::{SerialSpec, DEFAULT_BAUD as SERIAL_DEFAULT_BAUD},
         LinkSpec,
     },
-    plan::{execute, BalancePlan, ClockKind, RunPlan},
+    plan::{execute, BalancePlan, ClockKind, RunOptions, RunPlan},
 };
 use pumpbench_unit::UnitSettings;
 use std::{
@@ -122,6 +122,14 @@ pub struct RunArgs {
     /// Pump, p0, f, model and (with --sim) truth overrides, as for `pumpbench model`.
     #[command(flatten, next_help_heading = HEADING_PUMP)]
     pub model: PumpArgs,
+    /// A flow-rate setpoint, µL/s: f chosen at p0 from the nominal model, then trimmed
+    /// from the balance's Q_av (PI on f) in segments until --duration.
+    #[arg(long, value_name = "Q", allow_negative_numbers = true, help_heading = HEADING_ACQ)]
+    pub target_q_ul_s: Option<f64>,
+    /// An experiment plan (TOML): segments at other p0 and f (grid and list sweeps), run
+    /// back to back into one recording without a new zero reading; its length is the plan's.
+    #[arg(long, value_name = "PLAN.toml", help_heading = HEADING_ACQ)]
+    pub plan: Option<PathBuf>,
     /// Run length after the warm-up edge, seconds (`30`, `30s`, `2min`, `24h`); default: until Ctrl-C.
     #[arg(long, value_parser = parse_duration, help_heading = HEADING_ACQ)]
     pub duration: Option<Duration>,
@@ -452,7 +460,12 @@ fn refuse_conflicts(a: &RunArgs) -> Result<()> {
 
 /// A run must be able to measure: steps of a few samples, and (with --duration) the
 /// warm-up plus two whole cycles.
-fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
+fn refuse_unmeasurable(
+    a: &RunArgs,
+    duration: Option<Duration>,
+    freq_hz: f64,
+    steps: usize,
+) -> Result<()> {
     const MIN_SAMPLES_PER_STEP: f64 = 5.0;
     let per_step = f64::from(a.sample_rate_hz) / freq_hz;
     if per_step < MIN_SAMPLES_PER_STEP {
@@ -461,7 +474,7 @@ fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
             a.sample_rate_hz
         );
     }
-    if let Some(d) = a.duration {
+    if let Some(d) = duration {
         let cycle_s = steps as f64 / freq_hz;
         let min_s = 3.0 * cycle_s;
         if d.as_secs_f64() < min_s - 1e-9 {
@@ -472,6 +485,195 @@ fn refuse_unmeasurable(a: &RunArgs, freq_hz: f64, steps: usize) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The checks every drive of a run takes (a single run's, and every segment of a plan):
+/// the drive's ranges, the samples per step, the warm-up and two cycles within
+/// `duration`, p0 within the pressure limit, the table on the wire.
+fn check_drive(
+    a: &RunArgs,
+    drive: &pumpbench_model::pump::Drive,
+    duration: Option<Duration>,
+) -> Result<()> {
+    drive.validate()?;
+    refuse_unmeasurable(a, duration, drive.freq_hz, drive.sequence.len())?;
+    if drive.p0_pa > a.pressure_limit_kpa * 1e3 {
+        bail!(
+            "p0_kpa = {} is above --pressure-limit-kpa {}",
+            drive.p0_pa / 1e3,
+            a.pressure_limit_kpa
+        );
+    }
+    unit_table(&drive.sequence).map_err(|n| {
+        anyhow::anyhow!(
+            "sequence.steps: {n} steps; at most {} go on the wire",
+            firmware_protocol::MAX_SEQUENCE_STEPS
+        )
+    })?;
+    Ok(())
+}
+
+/// Reads and expands `--plan FILE` (the flags it replaces refused).
+fn read_plan(
+    a: &RunArgs,
+    path: &Path,
+) -> Result<(pumpbench_runtime::experiment::ExperimentPlan, String)> {
+    for (flag, given) in [
+        ("--target-q-ul-s", a.target_q_ul_s.is_some()),
+        ("--duration", a.duration.is_some()),
+        ("--q-av-ul-s", a.q_av_ul_s.is_some()),
+    ] {
+        if given {
+            bail!(
+                "{flag} does not go with --plan: {}",
+                if flag == "--duration" {
+                    "the plan's segments give the run's length"
+                } else if flag == "--target-q-ul-s" {
+                    "give a segment `target_q_ul_s` in the plan"
+                } else {
+                    "every segment has a Q_av of its own (from the balance)"
+                }
+            );
+        }
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let x = pumpbench_runtime::experiment::parse(&text)
+        .with_context(|| format!("--plan {}", path.display()))?;
+    if x.rezero {
+        bail!(
+            "--plan {}: `rezero = true` (a zero reading before every segment) is not supported yet; the zero reading before the first segment holds for the whole plan",
+            path.display()
+        );
+    }
+    Ok((x, text))
+}
+
+/// The plan's segments as the core runs them, each checked as a single run's drive is.
+fn plan_segments(
+    a: &RunArgs,
+    x: &pumpbench_runtime::experiment::ExperimentPlan,
+    base: &pumpbench_model::pump::Drive,
+    nominal: &Pump,
+    options: &pumpbench_model::pump::ModelOptions,
+) -> Result<Vec<SegmentConfig>> {
+    use pumpbench_runtime::experiment::SegmentDrive;
+    let path = a.plan.as_deref().unwrap_or(Path::new(""));
+    let mut out = Vec::with_capacity(x.segments.len());
+    for (i, seg) in x.segments.iter().enumerate() {
+        let mut drive = base.clone();
+        if let Some(p) = seg.p0_pa {
+            drive.p0_pa = p;
+        }
+        if let Some(s) = &seg.sequence {
+            drive.sequence = s.clone();
+        }
+        let target_q_m3_s = match seg.drive {
+            None => None,
+            Some(SegmentDrive::Freq { freq_hz }) => {
+                drive.freq_hz = freq_hz;
+                None
+            }
+            Some(SegmentDrive::TargetQ { q_av_m3_s }) => {
+                // The feed-forward f from the nominal model (a plan's setpoint segment is
+                // not trimmed; `--target-q-ul-s` is).
+                let (lo, hi) = setpoint_range_hz(a);
+                let c = pumpbench_host_core::setpoint::choose_freq(
+                    nominal, options, &drive, q_av_m3_s, lo, hi,
+                )
+                .with_context(|| format!("--plan {}: segment {i}", path.display()))?;
+                drive.freq_hz = c.freq_hz;
+                Some(q_av_m3_s)
+            }
+        };
+        let what_text = format!(
+            "--plan {}: segment {i} (p0 = {} kPa, f = {} Hz)",
+            path.display(),
+            drive.p0_pa / 1e3,
+            drive.freq_hz
+        );
+        let what = || what_text.clone();
+        let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
+        let cycles = seg.cycles(cycle_s);
+        if cycles == 0 {
+            bail!(
+                "{}: duration_s leaves no whole cycle after the warm-up period and {} settle cycles ({cycle_s} s each)",
+                what(),
+                seg.settle_cycles
+            );
+        }
+        let sc = SegmentConfig {
+            drive,
+            settle_cycles: seg.settle_cycles,
+            cycles,
+            target_q_m3_s,
+        };
+        check_drive(a, &sc.drive, Some(Duration::from_secs_f64(sc.duration_s())))
+            .with_context(what)?;
+        out.push(sc);
+    }
+    Ok(out)
+}
+
+/// The f a setpoint may set, Hz: from 0.5 Hz up to 5 samples per step (at most 50 Hz).
+fn setpoint_range_hz(a: &RunArgs) -> (f64, f64) {
+    (0.5, (f64::from(a.sample_rate_hz) / 5.0).clamp(0.5, 50.0))
+}
+
+/// `--target-q-ul-s Q`: the first trim segment at the feed-forward f from the nominal
+/// model, and the controller's settings (the run's length is `--duration`).
+fn setpoint_segment(
+    a: &RunArgs,
+    q_ul_s: f64,
+    base: &pumpbench_model::pump::Drive,
+    nominal: &Pump,
+    options: &pumpbench_model::pump::ModelOptions,
+) -> Result<(SegmentConfig, pumpbench_host_core::setpoint::SetpointConfig)> {
+    use pumpbench_host_core::setpoint::{choose_freq, trim_cycles, SetpointConfig};
+    if !(q_ul_s > 0.0 && q_ul_s <= 1000.0) {
+        bail!("--target-q-ul-s = {q_ul_s} is out of range; allowed (0, 1000] µL/s");
+    }
+    if !a.model.freq_hz.is_empty() {
+        bail!("--target-q-ul-s and --freq-hz both set f; keep one");
+    }
+    if a.q_av_ul_s.is_some() {
+        bail!("--target-q-ul-s trims f from the balance's Q_av; --q-av-ul-s does not go with it");
+    }
+    let Some(total) = a.duration else {
+        bail!("--target-q-ul-s needs --duration (the trim runs in segments until then)");
+    };
+    let (lo, hi) = setpoint_range_hz(a);
+    let q = q_ul_s * M3_PER_UL;
+    let c = choose_freq(nominal, options, base, q, lo, hi).context("--target-q-ul-s")?;
+    let mut drive = base.clone();
+    drive.freq_hz = c.freq_hz;
+    let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
+    let seg = SegmentConfig {
+        drive,
+        settle_cycles: 1,
+        cycles: trim_cycles(cycle_s),
+        target_q_m3_s: Some(q),
+    };
+    check_drive(a, &seg.drive, Some(total)).context("--target-q-ul-s")?;
+    if seg.duration_s() > total.as_secs_f64() {
+        bail!(
+            "--duration {} s is shorter than one trim segment ({:.1} s at the feed-forward f = {:.3} Hz)",
+            total.as_secs_f64(),
+            seg.duration_s(),
+            c.freq_hz
+        );
+    }
+    if !a.quiet {
+        eprintln!(
+            "setpoint Q_av = {q_ul_s} µL/s at p0 = {} kPa: f = {:.4} Hz from the nominal model (Q_av there {:.4} µL/s), trimmed every {} cycles from the balance",
+            base.p0_pa / 1e3,
+            c.freq_hz,
+            c.q_model_m3_s / M3_PER_UL,
+            seg.cycles
+        );
+    }
+    let sp = SetpointConfig::new(q, &c, lo, hi, total.as_secs_f64());
+    Ok((seg, sp))
 }
 
 /// Turns the flags into a validated plan (nothing is opened or written here).
@@ -501,7 +703,21 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         })?),
     };
     let meta = parse_meta(&a.meta)?;
-    let cfg = build_config(&a.model)?;
+    let (experiment, plan_text) = match &a.plan {
+        None => (None, None),
+        Some(path) => {
+            let (x, text) = read_plan(a, path)?;
+            (Some(x), Some(text))
+        }
+    };
+    let mut model_args = a.model.clone();
+    if let Some(p) = experiment.as_ref().and_then(|x| x.pump) {
+        if model_args.pump.is_some_and(|q| q != p) {
+            bail!("--pump and `pump` in the --plan file name different presets; keep one");
+        }
+        model_args.pump = Some(p);
+    }
+    let cfg = build_config(&model_args)?;
     if a.model.p0_kpa.len() > 1 || a.model.freq_hz.len() > 1 {
         bail!("--p0-kpa and --freq-hz take one value each for `run`");
     }
@@ -524,15 +740,39 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         freq_hz,
         sequence: cfg.sequence.clone(),
     };
-    drive.validate()?;
-    refuse_unmeasurable(a, freq_hz, drive.sequence.len())?;
-    if p0_pa > a.pressure_limit_kpa * 1e3 {
-        bail!(
-            "p0_kpa = {} is above --pressure-limit-kpa {}",
-            p0_pa / 1e3,
-            a.pressure_limit_kpa
-        );
-    }
+    // The host's nominal model: the CLI material overrides only describe the truth in --sim.
+    let nominal = {
+        let mut p = Pump::preset(model_args.pump.unwrap_or(Preset::I));
+        if let Some(path) = &a.model.config {
+            let text = std::fs::read_to_string(path)?;
+            let file = ConfigFile::parse(&text)?;
+            let (mut seq, mut opt) = (Sequence::default(), cfg.options);
+            file.apply(&mut p, &mut seq, &mut opt)?;
+        }
+        p
+    };
+    let base_drive = drive.clone();
+    let mut setpoint = None;
+    let segments = match (&experiment, a.target_q_ul_s) {
+        (Some(x), _) => plan_segments(a, x, &base_drive, &nominal, &cfg.options)?,
+        (None, Some(q)) => {
+            let (seg, sp) = setpoint_segment(a, q, &base_drive, &nominal, &cfg.options)?;
+            setpoint = Some(sp);
+            vec![seg]
+        }
+        (None, None) => {
+            check_drive(a, &drive, a.duration)?;
+            Vec::new()
+        }
+    };
+    let (drive, duration) = match segments.first() {
+        Some(s) => (
+            s.drive.clone(),
+            Some(Duration::from_secs_f64(s.duration_s())),
+        ),
+        None => (drive, a.duration),
+    };
+    let (p0_pa, freq_hz) = (drive.p0_pa, drive.freq_hz);
     if !(a.zero_s >= 0.0 && a.zero_s <= 60.0) {
         bail!("--zero-s = {} is out of range; allowed [0, 60]", a.zero_s);
     }
@@ -549,17 +789,6 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             .with_context(|| format!("in {}", path.display()))?;
         truth.validate()?;
     }
-    // The host's nominal model: the CLI material overrides only describe the truth in --sim.
-    let nominal = {
-        let mut p = Pump::preset(a.model.pump.unwrap_or(Preset::I));
-        if let Some(path) = &a.model.config {
-            let text = std::fs::read_to_string(path)?;
-            let file = ConfigFile::parse(&text)?;
-            let (mut seq, mut opt) = (Sequence::default(), cfg.options);
-            file.apply(&mut p, &mut seq, &mut opt)?;
-        }
-        p
-    };
     let step_us = (1e6 / freq_hz).round() as u32;
     let seq = unit_table(&drive.sequence).map_err(|n| {
         anyhow::anyhow!(
@@ -567,7 +796,8 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             firmware_protocol::MAX_SEQUENCE_STEPS
         )
     })?;
-    let samples_per_batch: u16 = 40;
+    let opts = RunOptions::default();
+    let samples_per_batch = opts.samples_per_batch;
     check_capacity(&link, CHANNELS as u8, a.sample_rate_hz, samples_per_batch)?;
     let unit_config = UnitConfig {
         p0_pa: [p0_pa.round() as i32; 3],
@@ -577,14 +807,14 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         samples_per_batch,
         sequence: seq,
         step_period_us: step_us,
-        heartbeat_timeout_ms: 500,
+        heartbeat_timeout_ms: opts.heartbeat_timeout_ms(),
     };
     let steps = drive.sequence.len();
     let cycle_s = steps as f64 / freq_hz;
     let mut calib = CalibratorSettings::from_sequence(steps, 1.0 / freq_hz);
-    calib.first_steady_cycle = 1;
-    // A gap of 50 sample periods or more abandons the cycles it falls in (a lost link).
-    calib.max_sample_gap_s = 50.0 / f64::from(a.sample_rate_hz.max(1));
+    calib.first_steady_cycle = segments.first().map_or(1, |s| s.settle_cycles);
+    // A gap of `max_sample_gap_samples` sample periods or more abandons the cycles it falls in (a lost link).
+    calib.max_sample_gap_s = opts.max_sample_gap_s(a.sample_rate_hz);
     // A real link needs --mean-factor (refuse_conflicts); the simulated unit's sensors
     // see the whole outlet flow.
     calib.mean_factor = a.mean_factor.unwrap_or(1.0);
@@ -623,6 +853,8 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     core.options = cfg.options;
     core.chain = chain;
     core.calibrator = calib;
+    core.segments = segments.clone();
+    core.setpoint = setpoint;
     let output = a.output.clone().unwrap_or_else(default_output);
     let mut metadata = RunMetadata::default();
     let rc = &mut metadata.run_config;
@@ -658,6 +890,9 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     if let Some(n) = &a.note {
         rc.insert("note".into(), n.clone());
     }
+    if let Some(t) = &plan_text {
+        rc.insert("plan".into(), t.clone());
+    }
     rc.insert("core_config".into(), serde_json::to_string(&core)?);
     metadata
         .calibration
@@ -665,13 +900,30 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     metadata
         .calibration
         .insert("mean_factor".into(), calib.mean_factor.to_string());
-    let heartbeat = Duration::from_millis(100);
+    let heartbeat = opts.heartbeat;
+    let next_segments = segments
+        .iter()
+        .skip(1)
+        .map(|s| {
+            let mut uc = unit_config.clone();
+            uc.p0_pa = [s.drive.p0_pa.round() as i32; 3];
+            uc.step_period_us = (1e6 / s.drive.freq_hz).round() as u32;
+            uc.sequence = unit_table(&s.drive.sequence)
+                .map_err(|n| anyhow::anyhow!("sequence.steps: {n} steps"))?;
+            Ok(SegmentSettings {
+                unit_config: uc,
+                warm_up: line_states(s.drive.sequence.warm_up_states()),
+                steps: s.drive.sequence.len(),
+                duration: Duration::from_secs_f64(s.duration_s()),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let seq_cfg = SequencerConfig {
         watchdog: SequencerConfig::watchdog_for(&unit_config, heartbeat),
         unit_config,
         warm_up: line_states(drive.sequence.warm_up_states()),
         steps,
-        duration: a.duration,
+        duration,
         heartbeat,
         drive: true,
         zero: Duration::from_secs_f64(a.zero_s),
@@ -684,13 +936,14 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             ReconnectPolicy::NEVER
         },
         reconnects: !a.sim,
-        reply_timeout: Duration::from_secs(3),
-        drain: Duration::from_millis(300),
+        reply_timeout: opts.reply_timeout,
+        drain: opts.drain,
+        next_segments,
     };
     let sim_unit = a.sim.then(|| {
         let mut us = UnitSettings::new(truth.clone());
         us.options = cfg.options;
-        us.sensors.noise_v = a.noise_v.unwrap_or(0.002);
+        us.sensors.noise_v = a.noise_v.unwrap_or(opts.sim_noise_v);
         us.seed = a.seed.unwrap_or(1);
         us.faults.drop_tx_every = a.sim_drop_every;
         us.faults.corrupt_tx_every = a.sim_corrupt_every;
@@ -704,7 +957,8 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             options: cfg.options,
             drive,
             seed: a.seed.unwrap_or(1),
-            period: Duration::from_millis(200),
+            period: opts.balance_period,
+            segments: segments.iter().map(|s| s.drive.clone()).collect(),
         })),
         (_, Some(port)) => BalancePlan::Ohaus(
             SerialSpec::parse_with_default(port, 9600)
@@ -727,13 +981,17 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         metadata,
         clock,
         start_time_unix_ns,
-        stats_period: Duration::from_secs(1),
+        stats_period: opts.stats_period,
         split: a.long.split_policy(),
         disk: Some(
             a.long
                 .disk_plan(ChannelMask::ALL.0.count_ones(), a.sample_rate_hz),
         ),
-        duration_s: a.duration.map(|d| d.as_secs_f64()),
+        duration_s: if segments.is_empty() || setpoint.is_some() {
+            a.duration.map(|d| d.as_secs_f64())
+        } else {
+            Some(segments.iter().map(SegmentConfig::duration_s).sum())
+        },
     };
     plan.validate()?;
     Ok(plan)
@@ -1093,6 +1351,66 @@ pub fn write_summary(out: &mut impl std::io::Write, s: &Summary) -> std::io::Res
     }
     if let Some(note) = &s.q_av_note {
         writeln!(out, "note            {note}")?;
+    }
+    if let Some(e) = s.setpoint_error_fraction {
+        writeln!(
+            out,
+            "setpoint        last trim error {:+.2} %; {}",
+            100.0 * e,
+            match (s.setpoint_settled_s, s.setpoint_settled_cycles) {
+                (Some(t), Some(c)) => format!("within ±2 % at {t:.1} s, after {c} whole cycles"),
+                _ => "not within ±2 %".to_string(),
+            }
+        )?;
+    }
+    write_segments(out, s)
+}
+
+/// A plan's segments: one row each (the Q_av figures above are the last segment's).
+fn write_segments(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result<()> {
+    let Some(planned) = s.segments_planned else {
+        return Ok(());
+    };
+    let done = s.segments.iter().filter(|r| r.completed).count();
+    writeln!(
+        out,
+        "segments        {done} of {planned} completed ({} started; the Q_av lines above are the last segment's)",
+        s.segments.len()
+    )?;
+    let f = |x: Option<f64>| x.map_or("—".to_string(), |v| significant(v, 4));
+    writeln!(
+        out,
+        "  {:>3} {:>7} {:>6} {:>9} {:>9} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}",
+        "#",
+        "p0_kPa",
+        "f_Hz",
+        "t_start_s",
+        "t_end_s",
+        "cycles",
+        "Q_bal_µL/s",
+        "±_µL/s",
+        "Q_meas",
+        "Q_model",
+        "RMS"
+    )?;
+    for r in &s.segments {
+        writeln!(
+            out,
+            "  {:>3} {:>7} {:>6} {:>9.2} {:>9.2} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}{}",
+            r.index,
+            significant(r.p0_kpa, 4),
+            significant(r.f_hz, 4),
+            r.t_start_s,
+            r.t_end_s,
+            format!("{}/{}", r.cycles, r.cycles_planned),
+            f(r.q_av_balance_ul_s),
+            r.q_av_balance_stderr_ul_s
+                .map_or("—".to_string(), |v| significant(v, 2)),
+            f(r.q_av_measured_ul_s),
+            f(r.q_av_model_ul_s),
+            f(r.q_rms_diff_ul_s),
+            if r.completed { "" } else { "  (not completed)" }
+        )?;
     }
     Ok(())
 }

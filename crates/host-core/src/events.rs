@@ -23,8 +23,8 @@
 use crate::{
     topics::{
         BalanceReading, CycleQav, DeltaP, FoxgloveLog, LinePressures, LinkGap, LinkStats, ModelQ,
-        QMeasured, RawBatch, RunSummary, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus,
-        UnitStep,
+        PlanResult, PlanSegment, QMeasured, RawBatch, RunSummary, SetpointState, SignalVolts,
+        Topic, TopicMessage, UnitFault, UnitStatus, UnitStep,
     },
     Nanos,
 };
@@ -190,6 +190,12 @@ pub enum RunEvent {
     Summary(RunSummary),
     /// `/cycle/qav`.
     CycleQav(CycleQav),
+    /// `/plan/segment`.
+    PlanSegment(PlanSegment),
+    /// `/plan/result`.
+    PlanResult(PlanResult),
+    /// `/setpoint`.
+    Setpoint(SetpointState),
     /// A phase change (not recorded).
     Phase(PhaseChange),
     /// A progress snapshot (not recorded).
@@ -215,6 +221,9 @@ macro_rules! each_variant {
             RunEvent::Log($m) => $body,
             RunEvent::Summary($m) => $body,
             RunEvent::CycleQav($m) => $body,
+            RunEvent::PlanSegment($m) => $body,
+            RunEvent::PlanResult($m) => $body,
+            RunEvent::Setpoint($m) => $body,
             RunEvent::Phase($m) => $body,
             RunEvent::Progress($m) => $body,
         }
@@ -241,6 +250,9 @@ macro_rules! recorded {
             RunEvent::LinkGap($m) => $body,
             RunEvent::Summary($m) => $body,
             RunEvent::CycleQav($m) => $body,
+            RunEvent::PlanSegment($m) => $body,
+            RunEvent::PlanResult($m) => $body,
+            RunEvent::Setpoint($m) => $body,
             RunEvent::Log($l) => $log,
             RunEvent::Phase(_) | RunEvent::Progress(_) => $none,
         }

@@ -16,6 +16,7 @@ pub mod gaps;
 pub mod qav;
 pub mod schedule;
 pub mod sequencer;
+pub mod setpoint;
 pub mod signal;
 pub mod table;
 pub mod timebase;

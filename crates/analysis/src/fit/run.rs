@@ -78,6 +78,16 @@ pub enum RunError {
         #[source]
         source: PumpFileError,
     },
+    /// An experiment plan's recording could not be split into its segments, or a
+    /// segment not replayed.
+    #[error("reading the plan's segments of {file}")]
+    Plan {
+        /// The recording (or the segment).
+        file: String,
+        /// Why.
+        #[source]
+        source: pumpbench_host_core::core::CoreError,
+    },
     /// The fit failed.
     #[error("fitting {files}")]
     Fit {
@@ -148,6 +158,9 @@ struct Opened {
     paths: Vec<PathBuf>,
     cfg: CoreConfig,
     run_config: BTreeMap<String, String>,
+    /// An experiment plan's segment: its inputs, in memory (a plan's recording is read
+    /// whole to be split, [`crate::plan::split_segments`]); None: replayed from `paths`.
+    segment_inputs: Option<Vec<pumpbench_record::inputs::CoreInput>>,
 }
 
 /// Fits `opts.params` to the runs in `files` (the parts of a split recording are one run,
@@ -177,19 +190,42 @@ pub fn fit_recordings(
                 source,
             })?;
         }
-        opened.push(Opened {
-            label: run[0].display().to_string(),
-            paths: run.clone(),
-            cfg,
-            run_config: stream.run_config.clone(),
-        });
+        let run_config = stream.run_config.clone();
+        if cfg.segments.is_empty() {
+            opened.push(Opened {
+                label: run[0].display().to_string(),
+                paths: run.clone(),
+                cfg,
+                run_config,
+                segment_inputs: None,
+            });
+            continue;
+        }
+        // An experiment plan's recording: one dataset per segment, fitted jointly.
+        let mut stream = stream;
+        let inputs = stream.inputs().collect::<Result<Vec<_>, _>>()?;
+        let segments =
+            crate::plan::split_segments(&cfg, &inputs).map_err(|source| RunError::Plan {
+                file: run[0].display().to_string(),
+                source,
+            })?;
+        for seg in segments {
+            opened.push(Opened {
+                label: format!("{} segment {}", run[0].display(), seg.index),
+                paths: run.clone(),
+                cfg: seg.cfg,
+                run_config: run_config.clone(),
+                segment_inputs: Some(seg.inputs),
+            });
+        }
     }
     let settings = Settings::new(opts.method, opts.max_evaluations);
     let threads = opts.threads.max(1);
     if opts.each {
         return Ok(fit_each(opened, load_failures, opts, &settings, observer));
     }
-    let files: Vec<PathBuf> = runs.iter().map(|r| r[0].clone()).collect();
+    // One name per dataset: the run's, or (a plan) each segment's.
+    let files: Vec<PathBuf> = opened.iter().map(|o| PathBuf::from(&o.label)).collect();
     let joined = || {
         files
             .iter()
@@ -293,6 +329,16 @@ fn fit_each(
 /// Replays one run from its stream into a bounded trace (a counting pass first when only a
 /// fraction is fitted).
 fn prepare(o: &Opened, opts: &FitOptions, observer: &dyn Observer) -> Result<Prepared, RunError> {
+    if let Some(inputs) = &o.segment_inputs {
+        let n = ((inputs.len() as f64) * opts.first_fraction.min(1.0)).ceil() as usize;
+        let p = series::prepare_bounded(&o.cfg, &inputs[..n.min(inputs.len())], opts.bounds)
+            .map_err(|source| RunError::Plan {
+                file: o.label.clone(),
+                source,
+            })?;
+        observer.prepared(&o.label, &p.thinning());
+        return Ok(p);
+    }
     let limit = if opts.first_fraction < 1.0 {
         // The inputs in all, counted on a stream of their own.
         let mut count = InputStream::open(&o.paths)?;
