@@ -1,4 +1,6 @@
-//! Plots of a run: line pressures p(t) on top, flows Q(t) below, sharing the time axis.
+//! `model --plot`: the model's pressures acting on the membranes p(t) on top (after the
+//! valve clamp; not the line pressures `run --plot` draws), flows Q(t) below, sharing the
+//! time axis.
 //!
 //! The format follows the file's extension: `.svg` (vector) or `.png` (1200×800 bitmap).
 //! Text is rendered with the system's fonts through fontconfig/FreeType (plotters' `ttf`
@@ -6,7 +8,7 @@
 
 use anyhow::{anyhow, bail, Context};
 use plotters::{coord::Shift, prelude::*};
-use pumpbench_analysis::figures::runs;
+use pumpbench_analysis::figures::{axis_labels, runs};
 use std::{ops::Range, path::Path};
 
 /// Size of the image in pixels (SVG user units for `.svg`).
@@ -196,6 +198,7 @@ fn draw<DB: DrawingBackend>(
 
     // Top: pressures.
     let p_range = padded_range(series.pressures_kpa.iter().flat_map(|s| s.iter()));
+    let (fx, fp) = (axis_labels(&x_range), axis_labels(&p_range));
     // The time axis is shared: its name is written under the bottom panel only.
     let mut chart = ChartBuilder::on(&top)
         .margin(12)
@@ -206,7 +209,9 @@ fn draw<DB: DrawingBackend>(
         .map_err(err("the pressure panel"))?;
     chart
         .configure_mesh()
-        .y_desc("p (kPa)")
+        .y_desc("p on membrane (kPa)")
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fp)
         .label_style(("sans-serif", 18))
         .axis_desc_style(("sans-serif", 20))
         .draw()
@@ -224,7 +229,7 @@ fn draw<DB: DrawingBackend>(
         chart
             .draw_series(LineSeries::new(std::iter::empty(), color.stroke_width(2)))
             .map_err(err("a pressure curve"))?
-            .label(format!("p_{name}"))
+            .label(format!("p on membrane {name}"))
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2))
             });
@@ -240,6 +245,7 @@ fn draw<DB: DrawingBackend>(
 
     // Bottom: flows.
     let q_range = padded_range(series.flows_ul_s.iter().flat_map(|(_, s)| s.iter()));
+    let fq = axis_labels(&q_range);
     let mut chart = ChartBuilder::on(&bottom)
         .margin(12)
         .margin_right(30)
@@ -251,6 +257,8 @@ fn draw<DB: DrawingBackend>(
         .configure_mesh()
         .x_desc("t (s)")
         .y_desc("Q (µL/s)")
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fq)
         .label_style(("sans-serif", 18))
         .axis_desc_style(("sans-serif", 20))
         .draw()
@@ -362,7 +370,19 @@ mod tests {
             assert!(len > 1000, "{} is only {len} bytes", p.display());
         }
         let text = std::fs::read_to_string(&svg).expect("svg text");
-        for label in ["t (s)", "p (kPa)", "Q (µL/s)", "Q_out", "p_V1", "pump III"] {
+        assert!(
+            !text.contains(">-0<") && !text.contains(">-0.0<"),
+            "a -0 tick"
+        );
+        assert!(!text.contains("p_V1"), "the label of run's line pressure");
+        for label in [
+            "t (s)",
+            "p on membrane (kPa)",
+            "Q (µL/s)",
+            "Q_out",
+            "p on membrane V1",
+            "pump III",
+        ] {
             assert!(text.contains(label), "SVG lacks {label:?}");
         }
         let bytes = std::fs::read(&png).expect("png bytes");

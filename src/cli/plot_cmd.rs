@@ -281,7 +281,7 @@ pub fn run(a: PlotArgs) -> Result<u8> {
 /// `plot --trend`: one run's per-cycle Q_av against run time.
 fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
     use pumpbench_analysis::trend::{
-        cycle_points, least_squares, read_run, replay_cycles_stream, rolling_balance_ul_s,
+        cycle_points, read_run, replay_cycles_stream, rolling_balance_ul_s,
     };
     if !(a.window_s.is_finite() && (1.0..=86_400.0).contains(&a.window_s)) {
         bail!(
@@ -348,14 +348,12 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
                 .map(|r| (0.5 * (c.t_start_s + c.t_end_s), r))
         })
         .collect();
-    let line = least_squares(&residuals);
+    let trend_line = pumpbench_analysis::trend::residual_trend(&residuals);
     let fig = pumpbench_analysis::figures::TrendFigure {
         cycles: cycle_points(&data.cycles),
         balance_slope: slope,
         window_s: a.window_s,
-        residual_slope_ul_s_per_s: line.map(|l| l.0),
-        residual_mean_ul_s: line.map_or(0.0, |l| l.1),
-        residual_mean_t_s: line.map_or(0.0, |l| l.2),
+        residual_trend: trend_line.ok(),
     };
     let span_s = data.cycles.last().map_or(0.0, |c| c.t_end_s);
     let (unit, per) = pumpbench_analysis::trend::time_unit(span_s);
@@ -383,11 +381,10 @@ fn trend(a: &PlotArgs, files: &[PathBuf]) -> Result<u8> {
         } else {
             ""
         },
-        fig.residual_slope_ul_s_per_s
-            .map_or("undetermined".to_string(), |s| format!(
-                "{:+.3e} µL/s per h",
-                s * 3600.0
-            )),
+        match &trend_line {
+            Ok(t) => format!("{:+.3e} µL/s per h", t.slope_ul_s_per_s * 3600.0),
+            Err(why) => format!("not given ({why})"),
+        },
         a.output.display()
     );
     Ok(0)

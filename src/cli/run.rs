@@ -14,10 +14,11 @@ use crate::cli::{
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use firmware_protocol::{ChannelMask, UnitConfig};
+use pumpbench_analysis::run_figure::RunPicture;
 use pumpbench_bench::sensor::CHANNELS;
 use pumpbench_host_core::{
     core::{CoreConfig, QavMode, Summary},
-    events::{Collected, Collector, RunEvent, Subscriber},
+    events::{RunEvent, Subscriber},
     sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
     signal::{calib::CalibratorSettings, chain::SensorChainSettings},
     table::{line_states, unit_table},
@@ -41,6 +42,7 @@ use pumpbench_unit::UnitSettings;
 use std::{
     collections::BTreeMap,
     path::{Path, PathBuf},
+    sync::{Arc, Mutex},
     time::Duration,
 };
 use tokio_util::sync::CancellationToken;
@@ -803,20 +805,15 @@ pub fn run(a: RunArgs) -> Result<u8> {
     )
     .map_err(|e| anyhow::Error::new(crate::cli::usage::UsageError::from(e)))?;
     create_output_folder(&output)?;
-    let plot_events = Collected::default();
+    let picture = Arc::new(Mutex::new(RunPicture::new(
+        plan.core.drive.sequence.len() as f64 / plan.core.drive.freq_hz,
+    )));
+    let plot_title = plot_title(&plan, &output);
     let mut subscribers: Vec<Box<dyn Subscriber>> = vec![Box::new(StatusLine::start(a.quiet))];
     if a.plot.is_some() {
-        // The last PLOT_WINDOW_S of the run at least (bounded memory on a day-long run).
-        subscribers.push(Box::new(Collector::latest(
-            plot_events.clone(),
-            |e| {
-                matches!(
-                    e,
-                    RunEvent::QMeasured(_) | RunEvent::ModelQ(_) | RunEvent::Lines(_)
-                )
-            },
-            3 * PLOT_ROWS_PER_S * PLOT_WINDOW_S,
-        )));
+        // The last cycles, the whole run's envelope and Q_av per cycle: memory bounded
+        // whatever the run's length.
+        subscribers.push(Box::new(PictureSubscriber(picture.clone())));
     }
     let cancel = CancellationToken::new();
     let (live, live_subscribers) = crate::cli::live::start_for_run(
@@ -858,7 +855,9 @@ pub fn run(a: RunArgs) -> Result<u8> {
     summary.output = output.display().to_string();
     print_result(&summary, a.json)?;
     if let Some(plot) = &a.plot {
-        plot_events_to(&plot_events.take(), &output, plot)?;
+        let picture = picture.lock().unwrap_or_else(|p| p.into_inner());
+        pumpbench_analysis::run_figure::draw_run(plot, &plot_title, &picture, true)
+            .with_context(|| format!("writing {}", plot.display()))?;
         if !a.json {
             outln!("plot            {}", plot.display());
         }
@@ -947,11 +946,6 @@ fn create_output_folder(output: &Path) -> Result<()> {
     })
 }
 
-/// `run --plot` draws at least the run's last this many seconds (all of a shorter run).
-const PLOT_WINDOW_S: usize = 600;
-/// Rows per second on the decimated topics the plot draws (sample rate / decimation).
-const PLOT_ROWS_PER_S: usize = 100;
-
 fn print_result(s: &Summary, json: bool) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
@@ -964,85 +958,29 @@ fn print_result(s: &Summary, json: bool) -> Result<()> {
     Ok(())
 }
 
-/// Draws Q(t) measured vs model and the line pressures from the run's own events.
-fn plot_events_to(
-    events: &[(pumpbench_host_core::Nanos, RunEvent)],
-    recording: &std::path::Path,
-    plot: &std::path::Path,
-) -> Result<()> {
-    let mut t = Vec::new();
-    let mut qm = Vec::new();
-    let mut qo = Vec::new();
-    let mut p: [Vec<f64>; 3] = Default::default();
-    for (_, e) in events {
-        match e {
-            RunEvent::QMeasured(q) => {
-                t.push(q.t_s);
-                qm.push(if q.calibrated {
-                    q.q_ul_s.unwrap_or(f64::NAN)
-                } else {
-                    f64::NAN
-                });
-            }
-            RunEvent::ModelQ(m) => qo.push(m.q_out_ul_s),
-            RunEvent::Lines(l) => {
-                for (i, c) in p.iter_mut().enumerate() {
-                    c.push(l.measured_kpa.map_or(l.model_kpa[i], |m| m[i]));
-                }
-            }
-            _ => {}
-        }
+/// Feeds the run's events to the picture `run --plot` draws.
+struct PictureSubscriber(Arc<Mutex<RunPicture>>);
+
+impl Subscriber for PictureSubscriber {
+    fn on_event(&mut self, _log_time: pumpbench_host_core::Nanos, ev: &RunEvent) {
+        self.0
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .on_event(ev);
     }
-    plot_series(recording, plot, &t, &p, &qm, &qo)
 }
 
-fn plot_series(
-    recording: &std::path::Path,
-    plot: &std::path::Path,
-    t: &[f64],
-    p: &[Vec<f64>; 3],
-    qm: &[f64],
-    qo: &[f64],
-) -> Result<()> {
-    let n = t.len().min(p[0].len()).min(qo.len()).min(qm.len());
-    if n < 2 {
-        bail!(
-            "nothing to plot into {}: the run recorded fewer than 2 samples",
-            plot.display()
-        );
-    }
-    // A gap in the data (a lost link) breaks every curve: a row of NaN between the points.
-    let mut cols: [Vec<f64>; 6] = Default::default();
-    let dt_min = t[..n]
-        .windows(2)
-        .map(|w| w[1] - w[0])
-        .filter(|d| *d > 0.0)
-        .fold(f64::INFINITY, f64::min);
-    for i in 0..n {
-        if i > 0 && t[i] - t[i - 1] > 10.0 * dt_min {
-            for c in &mut cols {
-                c.push(f64::NAN);
-            }
-        }
-        for (c, v) in cols
-            .iter_mut()
-            .zip([t[i], p[0][i], p[1][i], p[2][i], qm[i], qo[i]])
-        {
-            c.push(v);
-        }
-    }
-    let [t, p0, p1, p2, qm, qo] = &cols;
-    let data = crate::cli::plot::PlotData {
-        t_s: t,
-        pressures_kpa: [p0, p1, p2],
-        flows_ul_s: vec![("Q measured", qm), ("Q model (outlet)", qo)],
-    };
-    crate::cli::plot::write_plot(
-        plot,
-        &format!("{}: Q(t) measured vs model", recording.display()),
-        &data,
+/// The picture's title: the recording's file name (not its path), the pump and the drive.
+fn plot_title(plan: &RunPlan, output: &Path) -> String {
+    let name = output
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    format!(
+        "{name}: pump {}, p0 = {} kPa, f = {} Hz",
+        plan.core.pump.name,
+        plan.core.drive.p0_pa * 1e-3,
+        plan.core.drive.freq_hz
     )
-    .with_context(|| format!("writing {}", plot.display()))
 }
 
 /// Prints the summary for a person.

@@ -157,6 +157,11 @@ fn the_per_cycle_topic_agrees_with_the_summary_and_is_plotted() {
         ok(&o);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(&format!("{} cycles", cycles.len())), "{err}");
+        // 72 s of cycles support no trend per hour: none is printed or drawn.
+        assert!(
+            err.contains("residual trend not given") && !err.contains("per h"),
+            "{err}"
+        );
         let bytes = std::fs::read(&out).unwrap();
         assert!(bytes.len() > 10_000, "{name}: {} bytes", bytes.len());
         if name.ends_with(".svg") {
@@ -169,6 +174,17 @@ fn the_per_cycle_topic_agrees_with_the_summary_and_is_plotted() {
             ] {
                 assert!(text.contains(label), "{label} in the SVG");
             }
+            assert!(!text.contains("per h"), "a trend drawn from 72 s");
+            assert!(
+                !text.contains(">-0<") && !text.contains(">-0.0<"),
+                "a -0 tick"
+            );
+            // The title names the file, not its path.
+            assert!(text.contains("run.mcap: Q_av per cycle"));
+            assert!(
+                !text.contains(&*rec.to_string_lossy()),
+                "the whole path in the SVG"
+            );
         } else {
             assert_eq!(&bytes[..4], b"\x89PNG");
         }

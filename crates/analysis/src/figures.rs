@@ -90,6 +90,11 @@ pub struct FoldedCycle {
     pub lines_model: [Band; 3],
     /// Residual measured − model (fitted when given), µL/s.
     pub residual: Band,
+    /// The whole run's calibrated measured Q, peak and trough per cycle (per a few cycles
+    /// on long runs), µL/s.
+    pub envelope_measured: crate::run_figure::Envelope,
+    /// The whole run's model Q (fitted when given), likewise, µL/s.
+    pub envelope_model: crate::run_figure::Envelope,
 }
 
 struct Acc {
@@ -186,6 +191,10 @@ where
     let mut lm: [Acc; 3] = [Acc::new(bins), Acc::new(bins), Acc::new(bins)];
     let mut lmod: [Acc; 3] = [Acc::new(bins), Acc::new(bins), Acc::new(bins)];
     let mut cycles = std::collections::BTreeSet::new();
+    // Bins of whole cycles: the peak and trough of each (of a few on long runs).
+    let mut env_measured =
+        crate::run_figure::Envelope::new(crate::run_figure::ENVELOPE_BINS, period);
+    let mut env_model = env_measured.clone();
     let mut pending: std::collections::VecDeque<Pending> = std::collections::VecDeque::new();
     // The samples of each core, paired by their place (the cores emit one of each per
     // sample, in the same feed step).
@@ -264,6 +273,10 @@ where
                     commit(p, &mut cycles);
                 }
             }
+            if q.calibrated {
+                env_measured.push(q.t_s, q.q_ul_s.unwrap_or(f64::NAN));
+            }
+            env_model.push(q.t_s, if has_fit { mf } else { mn });
             let c = (q.t_s / period).floor() - 1.0;
             if c < first || !q.calibrated || !q.t_s.is_finite() {
                 continue;
@@ -308,6 +321,8 @@ where
         lines_measured: [lm[0].band(), lm[1].band(), lm[2].band()],
         lines_model: [lmod[0].band(), lmod[1].band(), lmod[2].band()],
         residual: res.band(),
+        envelope_measured: env_measured,
+        envelope_model: env_model,
     })
 }
 
@@ -339,7 +354,7 @@ pub struct QavCurve {
     pub q_av_ul_s: Vec<f64>,
 }
 
-const COLORS: [RGBColor; 8] = [
+pub(crate) const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
@@ -350,7 +365,7 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(23, 190, 207),
 ];
 
-fn range<'a>(values: impl Iterator<Item = &'a f64>, include_zero: bool) -> Range<f64> {
+pub(crate) fn range<'a>(values: impl Iterator<Item = &'a f64>, include_zero: bool) -> Range<f64> {
     let (mut lo, mut hi) = values
         .filter(|v| v.is_finite())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
@@ -370,7 +385,7 @@ fn range<'a>(values: impl Iterator<Item = &'a f64>, include_zero: bool) -> Range
 /// As [`range`], but from the 1st to the 99th percentile of `values` widened by half their
 /// spread (at least 50 values; fewer: all of them), so that a start-up transient (the
 /// balance's first estimates) does not flatten the rest; what lies beyond is clipped.
-fn robust_range(values: &[f64], include_zero: bool) -> Range<f64> {
+pub(crate) fn robust_range(values: &[f64], include_zero: bool) -> Range<f64> {
     let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
     if v.len() < 50 {
         return range(v.iter(), include_zero);
@@ -403,7 +418,7 @@ fn targets(path: &Path, overwrite: bool) -> Result<(bool, PathBuf), FigureError>
     Ok((svg, temp))
 }
 
-fn render(
+pub(crate) fn render(
     path: &Path,
     overwrite: bool,
     draw: impl Fn(&DrawingArea<SVGBackend, Shift>) -> Result<(), String>,
@@ -430,15 +445,14 @@ fn render(
 }
 
 /// A legend entry: a line (or a marker) and its text.
-struct Entry {
-    label: String,
-    color: RGBColor,
-    dashed: bool,
-    band: bool,
-    marker: bool,
+pub(crate) struct Entry {
+    pub(crate) label: String,
+    pub(crate) color: RGBColor,
+    pub(crate) band: bool,
+    pub(crate) marker: bool,
 }
 
-fn legend<DB: DrawingBackend>(
+pub(crate) fn legend<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     title: &str,
     entries: &[Entry],
@@ -462,15 +476,6 @@ fn legend<DB: DrawingBackend>(
         if en.marker {
             area.draw(&Circle::new((30, y), 5, en.color.filled()))
                 .map_err(e)?;
-        } else if en.dashed {
-            for k in 0..4 {
-                let x0 = 10 + 10 * k;
-                area.draw(&PathElement::new(
-                    vec![(x0, y), (x0 + 6, y)],
-                    en.color.stroke_width(3),
-                ))
-                .map_err(e)?;
-            }
         } else {
             area.draw(&PathElement::new(
                 vec![(10, y), (50, y)],
@@ -508,12 +513,28 @@ pub fn runs(x: &[f64], y: &[f64]) -> Vec<Vec<(f64, f64)>> {
     out
 }
 
-fn dashed(points: &[(f64, f64)], every: usize) -> Vec<Vec<(f64, f64)>> {
-    points
-        .chunks(every.max(2))
-        .step_by(2)
-        .map(|c| c.to_vec())
-        .collect()
+/// A tick label with `decimals` decimals and never a negative zero (`-0.0` is `0.0`).
+pub fn tick_label(v: f64, decimals: usize) -> String {
+    let s = format!("{v:.decimals$}");
+    match s.strip_prefix('-') {
+        Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+        _ => s,
+    }
+}
+
+/// The decimals an axis over `r` needs for ticks about a tenth of its span apart.
+pub fn axis_decimals(r: &Range<f64>) -> usize {
+    let span = (r.end - r.start).abs();
+    if !(span.is_finite() && span > 0.0) {
+        return 1;
+    }
+    (-(span / 10.0).log10()).ceil().clamp(0.0, 6.0) as usize
+}
+
+/// The tick formatter of an axis over `r` ([`tick_label`] with [`axis_decimals`]).
+pub fn axis_labels(r: &Range<f64>) -> impl Fn(&f64) -> String {
+    let d = axis_decimals(r);
+    move |v: &f64| tick_label(*v, d)
 }
 
 /// The step labels: which lines are high (+p0) from each step on.
@@ -536,6 +557,76 @@ fn step_label(k: usize, s: [bool; 3]) -> String {
     )
 }
 
+/// The legend of the cycle figure: only what [`draw_cycle`] draws of `f` (label, colour,
+/// drawn as a band).
+pub fn cycle_legend(f: &FoldedCycle) -> Vec<(String, RGBColor, bool)> {
+    let drawn = |b: &Band| b.mean.iter().any(|v| v.is_finite());
+    let mut out = Vec::new();
+    if drawn(&f.q_measured) {
+        out.push((
+            format!("Q measured ± SD ({} cycles)", f.cycles),
+            CYCLE_MEASURED,
+            true,
+        ));
+    }
+    if drawn(&f.q_nominal) {
+        out.push(("Q model, nominal".into(), CYCLE_NOMINAL, false));
+    }
+    if let Some(b) = f.q_fitted.as_ref().filter(|b| drawn(b)) {
+        let _ = b;
+        out.push(("Q model, fitted".into(), CYCLE_FITTED, false));
+    }
+    for (k, n) in ["V1", "C", "V2"].iter().enumerate() {
+        if drawn(&f.lines_measured[k]) {
+            out.push((format!("line {n} p, measured"), COLORS[2 + k], false));
+        }
+        if drawn(&f.lines_model[k]) {
+            out.push((format!("line {n} p, model"), LINE_MODEL[k], false));
+        }
+    }
+    if drawn(&f.residual) {
+        out.push((
+            format!(
+                "residual vs {} model, ± SD",
+                if f.q_fitted.is_some() {
+                    "fitted"
+                } else {
+                    "nominal"
+                }
+            ),
+            CYCLE_RESIDUAL,
+            true,
+        ));
+    }
+    out.push((
+        "steps: k, lines at +p0".into(),
+        RGBColor(170, 170, 170),
+        false,
+    ));
+    if !f.envelope_measured.points().is_empty() {
+        out.push((
+            "whole run: measured peak/trough".into(),
+            CYCLE_MEASURED,
+            false,
+        ));
+    }
+    if !f.envelope_model.points().is_empty() {
+        out.push(("whole run: model peak/trough".into(), CYCLE_NOMINAL, false));
+    }
+    out
+}
+
+const CYCLE_MEASURED: RGBColor = COLORS[0];
+const CYCLE_NOMINAL: RGBColor = RGBColor(255, 127, 14);
+const CYCLE_FITTED: RGBColor = RGBColor(148, 103, 189);
+const CYCLE_RESIDUAL: RGBColor = COLORS[1];
+/// The model's line pressures: lighter tints of the measured lines' colours.
+const LINE_MODEL: [RGBColor; 3] = [
+    RGBColor(161, 217, 155),
+    RGBColor(253, 190, 133),
+    RGBColor(203, 183, 227),
+];
+
 #[allow(
     clippy::too_many_lines,
     reason = "longer than the workspace's limit; to be split"
@@ -547,13 +638,30 @@ fn draw_cycle_on<DB: DrawingBackend>(
 ) -> Result<(), String> {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
     root.fill(&WHITE).map_err(e)?;
-    let body = root.titled(title, ("sans-serif", 28)).map_err(e)?;
+    let body = root.titled(title, ("sans-serif", 26)).map_err(e)?;
     let (w, _) = body.dim_in_pixel();
-    let (plots, side) = body.split_horizontally(w - 300);
+    let (plots, side) = body.split_horizontally(w - 330);
     let h = plots.dim_in_pixel().1;
-    let (top, rest) = plots.split_vertically(h * 45 / 100);
-    let (mid, bottom) = rest.split_vertically(h * 30 / 100);
+    let drawn = |b: &Band| b.mean.iter().any(|v| v.is_finite());
+    let has_lines = f.lines_measured.iter().chain(&f.lines_model).any(drawn);
+    let has_whole = !f.envelope_measured.points().is_empty();
+    // The panels' shares of the height (no panel for what is not there).
+    let (sq, sl, sr) = match (has_lines, has_whole) {
+        (true, true) => (34, 22, 18),
+        (true, false) => (45, 30, 25),
+        (false, true) => (45, 0, 25),
+        (false, false) => (65, 0, 35),
+    };
+    let (top, rest) = plots.split_vertically(h * sq / 100);
+    let (mid, rest) = rest.split_vertically(h * sl / 100);
+    let (bottom, whole) = if has_whole {
+        rest.split_vertically(h * sr / 100)
+    } else {
+        let (a, b) = rest.split_vertically(rest.dim_in_pixel().1);
+        (a, b)
+    };
     let x = 0.0..f.period_s;
+    let fx = axis_labels(&x);
     let bands_q: Vec<&Band> = std::iter::once(&f.q_measured)
         .chain(std::iter::once(&f.q_nominal))
         .chain(f.q_fitted.iter())
@@ -574,16 +682,16 @@ fn draw_cycle_on<DB: DrawingBackend>(
     );
     let step_s = f.period_s / f.steps.max(1) as f64;
     let black = RGBColor(0, 0, 0);
-    let measured_c = COLORS[0];
-    let nominal_c = RGBColor(110, 110, 110);
-    let fitted_c = COLORS[1];
+    // (band, colour, stroke width, spread drawn): models first and wider, so that the
+    // measured curve drawn after them stays visible.
     let draw_panel = |area: &DrawingArea<DB, Shift>,
                       y: Range<f64>,
                       ydesc: &str,
                       xdesc: &str,
-                      series: &[(&Band, RGBColor, bool, bool)],
+                      series: &[(&Band, RGBColor, u32, bool)],
                       labels: bool|
      -> Result<(), String> {
+        let fy = axis_labels(&y);
         let mut ch = ChartBuilder::on(area)
             .margin(10)
             .margin_top(if labels { 30 } else { 10 })
@@ -595,6 +703,8 @@ fn draw_cycle_on<DB: DrawingBackend>(
             .disable_x_mesh()
             .y_desc(ydesc)
             .x_desc(xdesc)
+            .x_label_formatter(&fx)
+            .y_label_formatter(&fy)
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
             .draw()
@@ -607,7 +717,7 @@ fn draw_cycle_on<DB: DrawingBackend>(
             )))
             .map_err(e)?;
         }
-        for (band, color, dash, spread) in series {
+        for (band, color, width, spread) in series {
             if *spread {
                 let upper: Vec<(f64, f64)> = f
                     .phase_s
@@ -634,15 +744,8 @@ fn draw_cycle_on<DB: DrawingBackend>(
                 }
             }
             for run in runs(&f.phase_s, &band.mean) {
-                if *dash {
-                    for piece in dashed(&run, 4) {
-                        ch.draw_series(LineSeries::new(piece, color.stroke_width(2)))
-                            .map_err(e)?;
-                    }
-                } else {
-                    ch.draw_series(LineSeries::new(run, color.stroke_width(2)))
-                        .map_err(e)?;
-                }
+                ch.draw_series(LineSeries::new(run, color.stroke_width(*width)))
+                    .map_err(e)?;
             }
         }
         if labels {
@@ -659,33 +762,36 @@ fn draw_cycle_on<DB: DrawingBackend>(
         }
         Ok(())
     };
-    let mut q_series: Vec<(&Band, RGBColor, bool, bool)> = vec![
-        (&f.q_measured, measured_c, false, true),
-        (&f.q_nominal, nominal_c, true, false),
-    ];
+    let mut q_series: Vec<(&Band, RGBColor, u32, bool)> =
+        vec![(&f.q_nominal, CYCLE_NOMINAL, 4, false)];
     if let Some(b) = &f.q_fitted {
-        q_series.push((b, fitted_c, false, false));
+        q_series.push((b, CYCLE_FITTED, 4, false));
     }
+    q_series.push((&f.q_measured, CYCLE_MEASURED, 2, true));
     draw_panel(&top, yq, "Q (µL/s)", "", &q_series, true)?;
-    let line_bands: Vec<&Band> = f
-        .lines_measured
-        .iter()
-        .chain(f.lines_model.iter())
-        .collect();
-    let yl = range(
-        line_bands
+    if has_lines {
+        let line_bands: Vec<&Band> = f
+            .lines_measured
             .iter()
-            .flat_map(|b| b.mean.iter())
-            .collect::<Vec<_>>()
-            .into_iter(),
-        false,
-    );
-    let mut l_series = Vec::new();
-    for k in 0..3 {
-        l_series.push((&f.lines_model[k], COLORS[2 + k], true, false));
-        l_series.push((&f.lines_measured[k], COLORS[2 + k], false, false));
+            .chain(f.lines_model.iter())
+            .collect();
+        let yl = range(
+            line_bands
+                .iter()
+                .flat_map(|b| b.mean.iter())
+                .collect::<Vec<_>>()
+                .into_iter(),
+            false,
+        );
+        let mut l_series = Vec::new();
+        for k in 0..3 {
+            l_series.push((&f.lines_model[k], LINE_MODEL[k], 5, false));
+        }
+        for k in 0..3 {
+            l_series.push((&f.lines_measured[k], COLORS[2 + k], 2, false));
+        }
+        draw_panel(&mid, yl, "line p (kPa)", "", &l_series, false)?;
     }
-    draw_panel(&mid, yl, "line p (kPa)", "", &l_series, false)?;
     let yr = range(
         f.residual
             .mean
@@ -701,72 +807,90 @@ fn draw_cycle_on<DB: DrawingBackend>(
         yr,
         "residual (µL/s)",
         "time in cycle (s)",
-        &[(&f.residual, fitted_c, false, true)],
+        &[(&f.residual, CYCLE_RESIDUAL, 2, true)],
         false,
     )?;
-    let mut entries = vec![
-        Entry {
-            label: format!("measured, mean ± SD ({} cycles)", f.cycles),
-            color: measured_c,
-            dashed: false,
-            band: true,
-            marker: false,
-        },
-        Entry {
-            label: "model, nominal".into(),
-            color: nominal_c,
-            dashed: true,
-            band: false,
-            marker: false,
-        },
-    ];
-    if f.q_fitted.is_some() {
-        entries.push(Entry {
-            label: "model, fitted".into(),
-            color: fitted_c,
-            dashed: false,
-            band: false,
-            marker: false,
-        });
+    if has_whole {
+        draw_whole_run(&whole, &f.envelope_measured, &f.envelope_model, f.period_s)?;
     }
-    for (k, n) in ["V1", "C", "V2"].iter().enumerate() {
-        entries.push(Entry {
-            label: format!("p {n} measured"),
-            color: COLORS[2 + k],
-            dashed: false,
-            band: false,
+    let entries: Vec<Entry> = cycle_legend(f)
+        .into_iter()
+        .map(|(label, color, band)| Entry {
+            label,
+            color,
+            band,
             marker: false,
-        });
-        entries.push(Entry {
-            label: format!("p {n} model"),
-            color: COLORS[2 + k],
-            dashed: true,
-            band: false,
-            marker: false,
-        });
-    }
-    entries.push(Entry {
-        label: format!(
-            "residual vs {} model, ± SD",
-            if f.q_fitted.is_some() {
-                "fitted"
-            } else {
-                "nominal"
-            }
-        ),
-        color: fitted_c,
-        dashed: false,
-        band: true,
-        marker: false,
-    });
-    entries.push(Entry {
-        label: "steps: k, lines at +p0".into(),
-        color: RGBColor(170, 170, 170),
-        dashed: false,
-        band: false,
-        marker: false,
-    });
+        })
+        .collect();
     legend(&side, "Legend", &entries)
+}
+
+/// The whole run's Q(t) as an envelope: measured min–max per bin filled, the model's as
+/// its two edges.
+pub(crate) fn draw_whole_run<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    measured: &crate::run_figure::Envelope,
+    model: &crate::run_figure::Envelope,
+    period_s: f64,
+) -> Result<(), String> {
+    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
+    let env_m = measured.points();
+    let env_o = model.points();
+    let t_end = env_m
+        .iter()
+        .chain(&env_o)
+        .map(|b| b.0 + 0.5 * measured.bin_s())
+        .fold(0.0, f64::max);
+    let (unit, per) = crate::trend::time_unit(t_end);
+    let xw = 0.0..(t_end / per).max(1e-6);
+    let fw = axis_labels(&xw);
+    let ev: Vec<f64> = env_m
+        .iter()
+        .chain(&env_o)
+        .flat_map(|b| [b.1, b.2])
+        .collect();
+    let ye = range(ev.iter(), true);
+    let fe = axis_labels(&ye);
+    let mut ch = ChartBuilder::on(area)
+        .margin(10)
+        .x_label_area_size(50)
+        .y_label_area_size(90)
+        .caption(
+            {
+                let cycles = (measured.bin_s() / period_s).round();
+                if cycles > 1.0 {
+                    format!("whole run: Q(t) peak and trough per {cycles} cycles")
+                } else {
+                    "whole run: Q(t) peak and trough per cycle".to_string()
+                }
+            },
+            ("sans-serif", 16),
+        )
+        .build_cartesian_2d(xw, ye)
+        .map_err(e)?;
+    ch.configure_mesh()
+        .disable_x_mesh()
+        .y_desc("Q (µL/s)")
+        .x_desc(format!("run time ({unit})"))
+        .x_label_formatter(&fw)
+        .y_label_formatter(&fe)
+        .label_style(("sans-serif", 16))
+        .axis_desc_style(("sans-serif", 18))
+        .draw()
+        .map_err(e)?;
+    // Lines, not a filled band (a band of a pulsed flow is a solid block): the model's
+    // first and wider, the measured over them.
+    for (env, color, width) in [(&env_o, CYCLE_NOMINAL, 4), (&env_m, CYCLE_MEASURED, 2)] {
+        for hi in [false, true] {
+            let pts: Vec<(f64, f64)> = env
+                .iter()
+                .map(|b| (b.0 / per, if hi { b.2 } else { b.1 }))
+                .collect();
+            ch.draw_series(LineSeries::new(pts, color.stroke_width(width)))
+                .map_err(e)?;
+        }
+    }
+    Ok(())
 }
 
 /// Draws the folded cycle to `path` (`.png` or `.svg`).
@@ -837,11 +961,14 @@ fn draw_qav_on<DB: DrawingBackend>(
             .margin(14)
             .x_label_area_size(50)
             .y_label_area_size(80)
-            .build_cartesian_2d(xr, yq.clone())
+            .build_cartesian_2d(xr.clone(), yq.clone())
             .map_err(e)?;
+        let (fx, fy) = (axis_labels(&xr), axis_labels(&yq));
         ch.configure_mesh()
             .x_desc(xdesc)
             .y_desc("Q_av (µL/s)")
+            .x_label_formatter(&fx)
+            .y_label_formatter(&fy)
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
             .draw()
@@ -887,14 +1014,12 @@ fn draw_qav_on<DB: DrawingBackend>(
         entries.push(Entry {
             label: format!("pump {p}: balance ± SE"),
             color: color_of(p),
-            dashed: false,
             band: false,
             marker: true,
         });
         entries.push(Entry {
             label: format!("pump {p}: {model_label}"),
             color: color_of(p),
-            dashed: false,
             band: false,
             marker: false,
         });
@@ -933,12 +1058,57 @@ pub struct TrendFigure {
     pub balance_slope: Vec<(f64, f64)>,
     /// Its trailing window, s.
     pub window_s: f64,
-    /// The residual's least-squares slope, µL/s per s (None: not determined).
-    pub residual_slope_ul_s_per_s: Option<f64>,
-    /// The residual line's value at `residual_mean_t_s`, µL/s.
-    pub residual_mean_ul_s: f64,
-    /// The mean run time of the residuals, s.
-    pub residual_mean_t_s: f64,
+    /// The residual's least-squares line, when the residuals span enough run time to
+    /// support one ([`crate::trend::residual_trend`]); drawn over their span only.
+    pub residual_trend: Option<crate::trend::ResidualTrend>,
+}
+
+const TREND_MEASURED: RGBColor = COLORS[0];
+const TREND_MODEL: RGBColor = RGBColor(255, 127, 14);
+const TREND_BALANCE: RGBColor = COLORS[2];
+const TREND_SLOPE: RGBColor = COLORS[4];
+const TREND_RESIDUAL: RGBColor = COLORS[1];
+const TREND_LINE: RGBColor = RGBColor(0, 0, 0);
+
+/// The legend of the trend figure: only what [`draw_trend`] draws of `f`.
+pub fn trend_legend(f: &TrendFigure) -> Vec<(String, RGBColor)> {
+    let any = |g: fn(&crate::trend::CyclePoint) -> f64| {
+        f.cycles
+            .iter()
+            .any(|c| g(c).is_finite() && c.t_s.is_finite())
+    };
+    let mut out = Vec::new();
+    if any(|c| c.measured_ul_s) {
+        out.push(("Q_av measured (per cycle, ΔP)".to_string(), TREND_MEASURED));
+    }
+    if any(|c| c.model_ul_s) {
+        out.push(("Q_av model (per cycle)".to_string(), TREND_MODEL));
+    }
+    if any(|c| c.balance_ul_s) {
+        out.push(("Q_av balance, fit so far".to_string(), TREND_BALANCE));
+    }
+    if f.balance_slope
+        .iter()
+        .any(|p| p.0.is_finite() && p.1.is_finite())
+    {
+        out.push((
+            format!("balance slope, last {} s", tick_label(f.window_s, 0)),
+            TREND_SLOPE,
+        ));
+    }
+    if any(|c| c.residual_ul_s) {
+        out.push(("residual measured − model".to_string(), TREND_RESIDUAL));
+    }
+    if let Some(t) = &f.residual_trend {
+        out.push((
+            format!(
+                "residual trend {:+.2e} µL/s per h",
+                t.slope_ul_s_per_s * 3600.0
+            ),
+            TREND_LINE,
+        ));
+    }
+    out
 }
 
 fn draw_trend_on<DB: DrawingBackend>(
@@ -948,7 +1118,7 @@ fn draw_trend_on<DB: DrawingBackend>(
 ) -> Result<(), String> {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
     root.fill(&WHITE).map_err(e)?;
-    let body = root.titled(title, ("sans-serif", 28)).map_err(e)?;
+    let body = root.titled(title, ("sans-serif", 26)).map_err(e)?;
     let (w, _) = body.dim_in_pixel();
     let (plots, side) = body.split_horizontally(w - 360);
     let h = plots.dim_in_pixel().1;
@@ -966,12 +1136,8 @@ fn draw_trend_on<DB: DrawingBackend>(
         times.iter().map(|t| t / per).collect::<Vec<_>>().iter(),
         true,
     );
+    let fx = axis_labels(&x);
     let xs = |t: f64| t / per;
-    let measured_c = COLORS[0];
-    let model_c = RGBColor(110, 110, 110);
-    let running_c = COLORS[2];
-    let slope_c = COLORS[3];
-    let residual_c = COLORS[1];
     let col = |g: fn(&crate::trend::CyclePoint) -> f64| -> (Vec<f64>, Vec<f64>) {
         (
             f.cycles.iter().map(|c| xs(c.t_s)).collect(),
@@ -985,6 +1151,7 @@ fn draw_trend_on<DB: DrawingBackend>(
         .chain(f.balance_slope.iter().map(|p| p.1))
         .collect();
     let yq = robust_range(&q_values, false);
+    let fq = axis_labels(&yq);
     let mut ch = ChartBuilder::on(&top)
         .margin(10)
         .x_label_area_size(30)
@@ -993,41 +1160,41 @@ fn draw_trend_on<DB: DrawingBackend>(
         .map_err(e)?;
     ch.configure_mesh()
         .y_desc("Q_av (µL/s)")
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fq)
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
         .draw()
         .map_err(e)?;
-    let (cx, cq) = col(|c| c.measured_ul_s);
+    // The model first and wider: the measured curve drawn over it stays visible.
+    let (cx, cm) = col(|c| c.model_ul_s);
+    for run in runs(&cx, &cm) {
+        ch.draw_series(LineSeries::new(run, TREND_MODEL.mix(0.7).stroke_width(4)))
+            .map_err(e)?;
+    }
+    let (_, cq) = col(|c| c.measured_ul_s);
     for run in runs(&cx, &cq) {
-        ch.draw_series(LineSeries::new(run, measured_c.stroke_width(2)))
+        ch.draw_series(LineSeries::new(run, TREND_MEASURED.stroke_width(2)))
             .map_err(e)?;
     }
     let bx: Vec<f64> = f.balance_slope.iter().map(|p| xs(p.0)).collect();
     let by: Vec<f64> = f.balance_slope.iter().map(|p| p.1).collect();
     for run in runs(&bx, &by) {
-        ch.draw_series(LineSeries::new(run, slope_c.stroke_width(2)))
+        ch.draw_series(LineSeries::new(run, TREND_SLOPE.stroke_width(2)))
             .map_err(e)?;
     }
     let (_, cb) = col(|c| c.balance_ul_s);
     for run in runs(&cx, &cb) {
-        ch.draw_series(LineSeries::new(run, running_c.stroke_width(2)))
+        ch.draw_series(LineSeries::new(run, TREND_BALANCE.stroke_width(2)))
             .map_err(e)?;
-    }
-    let (_, cm) = col(|c| c.model_ul_s);
-    for run in runs(&cx, &cm) {
-        for piece in dashed(&run, 6.max(run.len() / 60)) {
-            ch.draw_series(LineSeries::new(piece, model_c.stroke_width(3)))
-                .map_err(e)?;
-        }
     }
     let (_, cr) = col(|c| c.residual_ul_s);
     let mut yr_values = cr.clone();
-    if let Some(s) = f.residual_slope_ul_s_per_s {
-        for t in [x.start * per, x.end * per] {
-            yr_values.push(f.residual_mean_ul_s + s * (t - f.residual_mean_t_s));
-        }
+    if let Some(t) = &f.residual_trend {
+        yr_values.extend([t.at(t.t_from_s), t.at(t.t_to_s)]);
     }
     let yr = robust_range(&yr_values, true);
+    let fr = axis_labels(&yr);
     let mut ch = ChartBuilder::on(&bottom)
         .margin(10)
         .x_label_area_size(50)
@@ -1037,6 +1204,8 @@ fn draw_trend_on<DB: DrawingBackend>(
     ch.configure_mesh()
         .y_desc("residual (µL/s)")
         .x_desc(format!("run time ({unit})"))
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fr)
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
         .draw()
@@ -1047,49 +1216,26 @@ fn draw_trend_on<DB: DrawingBackend>(
     )))
     .map_err(e)?;
     for run in runs(&cx, &cr) {
-        ch.draw_series(LineSeries::new(run, residual_c.stroke_width(2)))
+        ch.draw_series(LineSeries::new(run, TREND_RESIDUAL.stroke_width(2)))
             .map_err(e)?;
     }
-    if let Some(s) = f.residual_slope_ul_s_per_s {
-        let line: Vec<(f64, f64)> = (0..=160)
-            .map(|k| {
-                let xv = x.start + (x.end - x.start) * f64::from(k) / 160.0;
-                (
-                    xv,
-                    f.residual_mean_ul_s + s * (xv * per - f.residual_mean_t_s),
-                )
-            })
-            .collect();
-        for piece in dashed(&line, 4) {
-            ch.draw_series(LineSeries::new(piece, RGBColor(0, 0, 0).stroke_width(2)))
-                .map_err(e)?;
-        }
+    if let Some(t) = &f.residual_trend {
+        // Over the residuals' span only: no line beyond the data.
+        ch.draw_series(LineSeries::new(
+            [t.t_from_s, t.t_to_s].map(|ts| (xs(ts), t.at(ts))),
+            TREND_LINE.stroke_width(2),
+        ))
+        .map_err(e)?;
     }
-    let line = |label: String, color: RGBColor, dashed: bool| Entry {
-        label,
-        color,
-        dashed,
-        band: false,
-        marker: false,
-    };
-    let mut entries = vec![
-        line("Q_av measured (per cycle, ΔP)".into(), measured_c, false),
-        line("Q_av model (per cycle)".into(), model_c, true),
-        line("Q_av balance, fit so far".into(), running_c, false),
-        line(
-            format!("balance slope, last {:.0} s", f.window_s),
-            slope_c,
-            false,
-        ),
-        line("residual measured − model".into(), residual_c, false),
-    ];
-    if let Some(s) = f.residual_slope_ul_s_per_s {
-        entries.push(line(
-            format!("residual trend {:+.2e} µL/s per h", s * 3600.0),
-            RGBColor(0, 0, 0),
-            true,
-        ));
-    }
+    let entries: Vec<Entry> = trend_legend(f)
+        .into_iter()
+        .map(|(label, color)| Entry {
+            label,
+            color,
+            band: false,
+            marker: false,
+        })
+        .collect();
     legend(&side, "Legend", &entries)
 }
 
@@ -1131,5 +1277,150 @@ mod tests {
         assert!(b.std[1].is_nan());
         assert_eq!(step_label(0, [true, false, true]), "1 V1+V2");
         assert_eq!(step_label(5, [false; 3]), "6 -");
+    }
+
+    #[test]
+    fn tick_labels_never_read_minus_zero() {
+        assert_eq!(tick_label(-0.0, 1), "0.0");
+        assert_eq!(tick_label(-0.00004, 2), "0.00");
+        assert_eq!(tick_label(-1e-17, 0), "0");
+        assert_eq!(tick_label(-2.5, 1), "-2.5");
+        assert_eq!(tick_label(0.30000000000000004, 1), "0.3");
+        assert_eq!(axis_decimals(&(0.0..100.0)), 0);
+        assert_eq!(axis_decimals(&(-4.6..14.0)), 0);
+        assert_eq!(axis_decimals(&(0.59..0.61)), 3);
+        assert_eq!(axis_decimals(&(0.0..1.2)), 1);
+    }
+
+    fn band(v: f64, n: usize) -> Band {
+        Band {
+            mean: vec![v; n],
+            std: vec![0.1; n],
+        }
+    }
+
+    fn folded(lines: bool) -> FoldedCycle {
+        let n = 24;
+        let none = || Band {
+            mean: vec![f64::NAN; n],
+            std: vec![f64::NAN; n],
+        };
+        let mut env = crate::run_figure::Envelope::new(100, 1.2);
+        let mut env_model = env.clone();
+        for i in 0..200 {
+            let t = f64::from(i) * 0.05;
+            env.push(t, (t * 5.0).sin() - 0.2);
+            env_model.push(t, (t * 5.0).sin());
+        }
+        FoldedCycle {
+            period_s: 1.2,
+            steps: 6,
+            states: vec![[true, false, false]; 6],
+            phase_s: (0..n).map(|b| (b as f64 + 0.5) / n as f64 * 1.2).collect(),
+            cycles: 10,
+            q_measured: band(0.5, n),
+            q_nominal: band(0.6, n),
+            q_fitted: None,
+            lines_measured: if lines {
+                [band(10.0, n), band(-10.0, n), band(5.0, n)]
+            } else {
+                [none(), none(), none()]
+            },
+            lines_model: if lines {
+                [band(11.0, n), band(-9.0, n), band(6.0, n)]
+            } else {
+                [none(), none(), none()]
+            },
+            residual: band(-0.1, n),
+            envelope_measured: env,
+            envelope_model: env_model,
+        }
+    }
+
+    fn temp_svg(tag: &str) -> PathBuf {
+        std::env::temp_dir().join(format!(
+            "pumpbench-figures-{tag}-{}.svg",
+            std::process::id()
+        ))
+    }
+
+    #[test]
+    fn the_cycle_legend_lists_only_what_is_drawn() {
+        let labels =
+            |f: &FoldedCycle| -> Vec<String> { cycle_legend(f).into_iter().map(|e| e.0).collect() };
+        // An import without line pressures: no line entries.
+        let without = labels(&folded(false));
+        assert!(without.iter().all(|l| !l.contains("line ")), "{without:?}");
+        assert!(without.iter().any(|l| l.contains("Q model, nominal")));
+        assert!(without.iter().all(|l| !l.contains("fitted")));
+        let with = labels(&folded(true));
+        assert_eq!(with.iter().filter(|l| l.starts_with("line ")).count(), 6);
+        assert!(with.iter().any(|l| l.starts_with("whole run: measured")));
+        // And the drawn SVG says the same, with no -0 tick.
+        let path = temp_svg("cycle");
+        draw_cycle(&path, "run.mcap: pump III", &folded(false), true).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        assert!(text.contains("run.mcap: pump III"));
+        assert!(!text.contains("line V1 p"), "a legend entry for no line");
+        assert!(text.contains("Q model, nominal"));
+        assert!(
+            !text.contains(">-0<") && !text.contains(">-0.0<"),
+            "a -0 tick"
+        );
+    }
+
+    fn trend_figure(span_s: f64, balance: bool) -> TrendFigure {
+        let n = 40;
+        let cycles: Vec<crate::trend::CyclePoint> = (0..n)
+            .map(|i| {
+                let t = span_s * f64::from(i) / f64::from(n - 1);
+                crate::trend::CyclePoint {
+                    t_s: t,
+                    measured_ul_s: 0.6 + 0.001 * (t * 3.0).sin(),
+                    model_ul_s: 0.6,
+                    balance_ul_s: 0.6,
+                    residual_ul_s: 0.001 * (t * 3.0).sin() + 1e-5 * t,
+                }
+            })
+            .collect();
+        let residuals: Vec<(f64, f64)> = cycles.iter().map(|c| (c.t_s, c.residual_ul_s)).collect();
+        TrendFigure {
+            cycles,
+            balance_slope: if balance {
+                vec![(span_s, 0.6), (span_s + 1.0, 0.601)]
+            } else {
+                Vec::new()
+            },
+            window_s: 60.0,
+            residual_trend: crate::trend::residual_trend(&residuals).ok(),
+        }
+    }
+
+    #[test]
+    fn a_short_trend_figure_draws_no_trend_and_no_slope_it_lacks() {
+        let short = trend_figure(12.0, false);
+        assert!(short.residual_trend.is_none());
+        let labels: Vec<String> = trend_legend(&short).into_iter().map(|e| e.0).collect();
+        assert!(labels.iter().all(|l| !l.contains("per h")), "{labels:?}");
+        assert!(
+            labels.iter().all(|l| !l.contains("balance slope")),
+            "{labels:?}"
+        );
+        let path = temp_svg("trend-short");
+        draw_trend(&path, "short.mcap", &short, true).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        assert!(!text.contains("per h") && !text.contains("balance slope"));
+        // Two hours: the trend is given, drawn over the data's span only.
+        let long = trend_figure(7200.0, true);
+        let t = long.residual_trend.expect("a trend over 2 h");
+        assert_eq!((t.t_from_s, t.t_to_s), (0.0, 7200.0));
+        let labels: Vec<String> = trend_legend(&long).into_iter().map(|e| e.0).collect();
+        assert!(labels.iter().any(|l| l.contains("per h")), "{labels:?}");
+        assert!(
+            labels.iter().any(|l| l == "balance slope, last 60 s"),
+            "{labels:?}"
+        );
     }
 }

@@ -12,5 +12,6 @@ pub mod figures;
 pub mod fit;
 pub mod import;
 pub mod replay;
+pub mod run_figure;
 pub mod trend;
 pub mod young;

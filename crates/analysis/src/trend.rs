@@ -192,6 +192,82 @@ pub fn least_squares(points: &[(f64, f64)]) -> Option<(f64, f64, f64)> {
     (sxx > 0.0).then(|| (sxy / sxx, my, mx))
 }
 
+/// The shortest span of run time over which the residuals give a trend, s: below it a
+/// slope "per h" extrapolates a few cycles' noise.
+pub const MIN_TREND_SPAN_S: f64 = 300.0;
+/// The fewest cycles with a residual that give a trend.
+pub const MIN_TREND_CYCLES: usize = 20;
+
+/// The residual's least-squares line over run time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ResidualTrend {
+    /// Slope, µL/s per s.
+    pub slope_ul_s_per_s: f64,
+    /// The line's value at `mean_t_s`, µL/s.
+    pub mean_ul_s: f64,
+    /// The residuals' mean run time, s.
+    pub mean_t_s: f64,
+    /// The first residual's run time, s.
+    pub t_from_s: f64,
+    /// The last residual's run time, s.
+    pub t_to_s: f64,
+}
+
+impl ResidualTrend {
+    /// The line's value at run time `t_s`, µL/s.
+    pub fn at(&self, t_s: f64) -> f64 {
+        self.mean_ul_s + self.slope_ul_s_per_s * (t_s - self.mean_t_s)
+    }
+}
+
+/// Why no trend is given.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum NoTrend {
+    /// Too few cycles with a residual.
+    #[error("{cycles} cycles with a residual; a trend needs at least {MIN_TREND_CYCLES}")]
+    FewCycles {
+        /// Cycles with a residual.
+        cycles: usize,
+    },
+    /// The residuals span too little run time.
+    #[error(
+        "the residuals span {span_s:.1} s of run time; a trend needs at least {MIN_TREND_SPAN_S} s"
+    )]
+    ShortSpan {
+        /// Their span, s.
+        span_s: f64,
+    },
+}
+
+/// The residual's least-squares line over `(run time s, residual µL/s)` points, when they
+/// are at least [`MIN_TREND_CYCLES`] over at least [`MIN_TREND_SPAN_S`] (non-finite points
+/// left out).
+pub fn residual_trend(points: &[(f64, f64)]) -> Result<ResidualTrend, NoTrend> {
+    let pts: Vec<(f64, f64)> = points
+        .iter()
+        .copied()
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .collect();
+    if pts.len() < MIN_TREND_CYCLES {
+        return Err(NoTrend::FewCycles { cycles: pts.len() });
+    }
+    let t_from_s = pts.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+    let t_to_s = pts.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
+    let span_s = t_to_s - t_from_s;
+    if span_s < MIN_TREND_SPAN_S {
+        return Err(NoTrend::ShortSpan { span_s });
+    }
+    let (slope_ul_s_per_s, mean_ul_s, mean_t_s) =
+        least_squares(&pts).ok_or(NoTrend::ShortSpan { span_s })?;
+    Ok(ResidualTrend {
+        slope_ul_s_per_s,
+        mean_ul_s,
+        mean_t_s,
+        t_from_s,
+        t_to_s,
+    })
+}
+
 /// The residual's least-squares slope over run time, µL/s per s (None: fewer than two
 /// cycles with a residual).
 pub fn residual_slope_ul_s_per_s(cycles: &[CycleQav]) -> Option<f64> {
@@ -404,5 +480,30 @@ mod tests {
             p.len()
         );
         assert!(p.iter().all(|c| c.residual_ul_s == 0.5));
+    }
+
+    #[test]
+    fn a_trend_needs_cycles_over_five_minutes() {
+        // 12 s of cycles (the run of the issue): refused, whatever the slope.
+        let short: Vec<(f64, f64)> = (0..30)
+            .map(|i| (0.4 * f64::from(i), f64::from(i)))
+            .collect();
+        assert!(matches!(
+            residual_trend(&short),
+            Err(NoTrend::ShortSpan { span_s }) if (span_s - 11.6).abs() < 1e-9
+        ));
+        let few: Vec<(f64, f64)> = (0..5).map(|i| (1000.0 * f64::from(i), 0.0)).collect();
+        assert_eq!(residual_trend(&few), Err(NoTrend::FewCycles { cycles: 5 }));
+        // An hour with a slope of 1e-4 µL/s per s from t = 100 s: found, over the data's span.
+        let long: Vec<(f64, f64)> = (0..100)
+            .map(|i| {
+                let t = 100.0 + 36.0 * f64::from(i);
+                (t, 0.01 + 1e-4 * t)
+            })
+            .collect();
+        let t = residual_trend(&long).unwrap();
+        assert!((t.slope_ul_s_per_s - 1e-4).abs() < 1e-12);
+        assert_eq!((t.t_from_s, t.t_to_s), (100.0, 100.0 + 36.0 * 99.0));
+        assert!((t.at(1000.0) - 0.11).abs() < 1e-9);
     }
 }
