@@ -475,3 +475,48 @@ fn outputs_that_would_destroy_data_are_refused() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--plot"));
     assert_eq!(std::fs::read(&copy).unwrap(), before, "not truncated");
 }
+
+/// The zero reading's outcome is said when it is applied (at the run's first edge), before
+/// `running` and `stopping`, on stderr and in the recording's `/log`.
+#[test]
+fn the_zero_reading_is_said_when_it_is_applied() {
+    let out = temp("zero-order.mcap");
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--duration",
+            "8",
+            "--overwrite",
+            "--output",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    let err = String::from_utf8_lossy(&o.stderr);
+    let at = |what: &str| {
+        err.find(what)
+            .unwrap_or_else(|| panic!("{what:?} not in {err}"))
+    };
+    assert!(at("zero reading: applied") < at("stopping"), "{err}");
+    let o = bin()
+        .arg("export")
+        .arg(&out)
+        .args(["--topic", "/log", "--output", "-"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    let csv = String::from_utf8_lossy(&o.stdout);
+    let line = |what: &str| {
+        csv.lines()
+            .position(|l| l.contains(what))
+            .unwrap_or_else(|| panic!("{what:?} not in {csv}"))
+    };
+    assert!(line("warm-up") < line("zero reading: applied"), "{csv}");
+    assert!(line("zero reading: applied") < line(",running,"), "{csv}");
+    assert!(line(",running,") < line("stopping"), "{csv}");
+    let _ = std::fs::remove_file(&out);
+}

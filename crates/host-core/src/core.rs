@@ -943,7 +943,7 @@ impl HostCore {
                 return Ok(());
             }
             self.running = true;
-            self.finish_zero();
+            self.finish_zero(sink);
         }
         let n_table = self.cfg.drive.sequence.len();
         if self.link_down.is_some() {
@@ -1147,18 +1147,33 @@ impl HostCore {
         );
     }
 
-    /// Applies the zero reading taken before the run, if there is one.
-    fn finish_zero(&mut self) {
+    /// Applies the zero reading taken before the run, if there is one, and says so on
+    /// `/log` at once (run time 0, the run's first edge): before the run's own lines.
+    fn finish_zero(&mut self, sink: &mut impl EventSink) {
         if self.zero.samples() == 0 {
             return;
         }
         let n = self.zero.samples();
-        self.zero_outcome = Some(
-            match self.chain.apply_zero(&self.zero, &ZeroSettings::default()) {
-                Ok(()) => format!("applied from {n} samples with the lines vented"),
-                Err(e) => format!("refused ({e}); datasheet offsets kept"),
-            },
+        let (level, outcome) = match self.chain.apply_zero(&self.zero, &ZeroSettings::default()) {
+            Ok(()) => (
+                crate::events::LogLevel::Info,
+                format!("applied from {n} samples with the lines vented"),
+            ),
+            Err(e) => (
+                crate::events::LogLevel::Warning,
+                format!("refused ({e}); datasheet offsets kept"),
+            ),
+        };
+        sink.emit(
+            At::Run(0.0),
+            RunEvent::Log(crate::events::LogLine {
+                t_s: 0.0,
+                level,
+                message: format!("zero reading: {outcome}"),
+                name: "pumpbench.core".into(),
+            }),
         );
+        self.zero_outcome = Some(outcome);
     }
 
     /// What the zero reading did (None: no zero phase).

@@ -418,14 +418,8 @@ pub fn execute(
     if let Some(e) = &balance_error {
         bus.log(LogLevel::Warning, "pumpbench.balance", e.to_string());
     }
+    // The core said the zero reading's outcome on /log when it applied it.
     let zero_outcome = core.zero_outcome().map(str::to_string);
-    if let Some(z) = &zero_outcome {
-        bus.log(
-            LogLevel::Info,
-            "pumpbench.core",
-            format!("zero reading: {z}"),
-        );
-    }
     let mut summary = core.emit_summary(end.name(), &mut bus);
     if let Some(note) = &summary.q_av_note {
         bus.log(LogLevel::Warning, "pumpbench.core", note.clone());
