@@ -9,8 +9,10 @@ Usage:
     tools/check_mcap.py FILE [--expect-topic T ...] [--min-count N] [--allow-truncated]
 
     --expect-topic T   the topic must be present (repeatable)
-    --min-count N      every expected topic (or, with none given, every topic)
-                       must hold at least N messages
+    --min-count N      every expected topic (or, with none given, every topic
+                       but those a healthy run leaves empty: /link/gap,
+                       /unit/fault) must hold at least N messages; an empty
+                       topic of those is said as info, not as a failure
     --allow-truncated  read linearly with the streaming reader (no summary
                        needed), stopping at the first damaged/partial record;
                        for recordings of a killed process
@@ -35,6 +37,11 @@ try:
 except ImportError:  # pragma: no cover - depends on the environment
     print("error: the Python `mcap` package is missing (pip install mcap)", file=sys.stderr)
     sys.exit(2)
+
+
+# Topics a healthy run leaves empty (no link gap, no unit fault): without --expect-topic,
+# an empty one is said as info; named with --expect-topic, it is checked like any other.
+NORMALLY_EMPTY = ("/link/gap", "/unit/fault")
 
 
 @dataclass
@@ -157,11 +164,15 @@ def main(argv: list[str]) -> int:
     for topic in args.expect_topic:
         if topic not in report.topics:
             failures.append(f"expected topic {topic} is missing")
-    checked = args.expect_topic or sorted(report.topics)
+    checked = args.expect_topic or [t for t in sorted(report.topics) if t not in NORMALLY_EMPTY]
     for topic in checked:
         info = report.topics.get(topic)
         if info is not None and info.count < args.min_count:
             failures.append(f"{topic} has {info.count} messages, fewer than {args.min_count}")
+    for topic in NORMALLY_EMPTY:
+        info = report.topics.get(topic)
+        if topic not in checked and info is not None and info.count == 0:
+            print(f"info: {topic} has no messages (none in a healthy run)")
     for topic, info in sorted(report.topics.items()):
         if info.undecodable:
             failures.append(f"{topic}: {info.undecodable} messages are not valid JSON")
