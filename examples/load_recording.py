@@ -6,9 +6,10 @@
 
 One DataFrame per topic, one row per message; `/unit/raw_batch` becomes one row per
 sample time (t_unit_us) with a column per channel (ch0_counts, ...), as
-`pumpbench export` writes it. Times are the messages' own `t_s` (run time since the
-origin, s) or `t_unit_us` (the unit's clock) fields, never the MCAP log time. Fields a
-message leaves out (e.g. `q_ul_s` before the calibration) are NaN.
+`pumpbench export` writes it. Every topic has `t_run_s`, the run time (s): the
+message's own `t_s` (per raw sample: the batch's `t_s` + k * dt_us), or, for a message
+without one (`/log`), its MCAP log time less the run's start. Fields a message leaves
+out (e.g. `q_ul_s` before the calibration) are NaN.
 
 `--compare CSV --topic T` checks the DataFrame of T against `pumpbench export`'s CSV of
 the same topic (used in CI: tools/ci_analysis.sh).
@@ -38,24 +39,31 @@ def load(path):
     rows = {}
     metadata = {}
     with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            metadata[m.name] = dict(m.metadata)
+        start = metadata.get("run_config", {}).get("start_time_unix_ns")
+        f.seek(0)
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages():
             msg = json.loads(message.data)
+            t_s = msg.get("t_s")
+            if not isinstance(t_s, (int, float)) or t_s != t_s:
+                t_s = None
+            t_run = t_s if t_s is not None else (
+                (message.log_time - int(start)) / 1e9 if start is not None else float("nan"))
             if channel.topic == "/unit/raw_batch":
                 n = msg["channel_count"]
                 counts = msg["counts"]
                 for k in range(len(counts) // n):
-                    row = {"t_unit_us": msg["t0_us"] + k * msg["dt_us"], "sequence": msg["sequence"]}
+                    row = {"t_run_s": t_run + k * msg["dt_us"] * 1e-6,
+                           "t_unit_us": msg["t0_us"] + k * msg["dt_us"], "sequence": msg["sequence"]}
                     for c in range(n):
                         row[f"ch{c}_counts"] = counts[k * n + c]
                     rows.setdefault(channel.topic, []).append(row)
                 continue
-            flat = {}
+            flat = {"t_run_s": t_run}
             _flatten("", msg, flat)
             rows.setdefault(channel.topic, []).append(flat)
-        f.seek(0)
-        for m in make_reader(f).iter_metadata():
-            metadata[m.name] = dict(m.metadata)
     frames = {t: pd.DataFrame(r) for t, r in rows.items()}
     # Names as `pumpbench export` writes them for the line pressures and volts.
     lp = frames.get("/lines/pressure")

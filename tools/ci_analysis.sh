@@ -6,7 +6,8 @@
 # opt-level 2); without it, builds and uses the release binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore mcap zstandard pandas
+# pyarrow for pandas' read_parquet (a wheel: about 20-60 s to install).
+python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore mcap zstandard pandas pyarrow
 bin="${PUMPBENCH:-}"
 if [ -z "$bin" ]; then
   cargo build --release -q
@@ -24,6 +25,17 @@ for topic in /signal/q_measured /model/q /signal/delta_p /signal/volts /lines/pr
 done
 "$bin" export "$rec" --topic /signal/q_measured --topic /model/q --output - > "$out/two-topics.csv"
 head -n 3 "$out/two-topics.csv"
+
+echo "== export --format parquet: a folder of exports read as one pandas table (examples/read_exports.py)"
+rm -rf "$out/parquet"
+mkdir -p "$out/parquet"
+for r in recordings/pump3-50kpa-5hz.mcap recordings/pump1-30kpa-3hz.mcap; do
+  "$bin" export "$r" --topic /signal/q_measured --topic /model/q --format parquet --quiet \
+    --output "$out/parquet/$(basename "$r" .mcap).parquet"
+done
+python3 examples/read_exports.py "$out/parquet" | tee "$out/parquet.txt"
+grep -q "calibrated: boolean" "$out/parquet.txt"
+grep -q "t_run_s: Float64" "$out/parquet.txt"
 
 echo "== fit with uncertainties: each recording, then all jointly"
 "$bin" fit recordings --each --quiet --table "$out/fits.csv" --overwrite

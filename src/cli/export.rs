@@ -1,10 +1,11 @@
-//! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv --output OUT.csv`:
-//! any recorded topic at its full rate as CSV (see docs/ANALYSIS.md for the columns).
+//! `pumpbench export FILE.mcap --topic T [--topic T2 …] --format csv|parquet --output OUT`:
+//! any recorded topic at its full rate as CSV or Parquet (see docs/ANALYSIS.md for the
+//! columns).
 
 use crate::cli::progress::{Mode, Progress};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
-use pumpbench_analysis::export::{export_csv_set, ExportError};
+use pumpbench_analysis::export::{export_csv_set, export_parquet_set, ExportError};
 use pumpbench_record::output::AtomicFile;
 use std::path::PathBuf;
 
@@ -13,6 +14,9 @@ use std::path::PathBuf;
 pub enum Format {
     /// Comma-separated values with a header row.
     Csv,
+    /// Apache Parquet: typed columns (f64, i64, boolean, text; nullable), uncompressed; a
+    /// folder of them reads as one table in pandas, polars, DuckDB or Spark.
+    Parquet,
 }
 
 /// Arguments of `pumpbench export`.
@@ -51,23 +55,33 @@ pub fn run(a: ExportArgs) -> Result<u8> {
         Some(parts.len() as u64),
         "files",
     );
-    let Format::Csv = a.format;
-    let report = if a.output.as_os_str() == "-" {
-        let stdout = std::io::stdout();
-        let mut w = std::io::BufWriter::new(stdout.lock());
-        match export_csv_set(parts, &a.topics, &mut w) {
-            // The reader closed the pipe (`| head`): not an error.
-            Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
-                return Ok(0)
+    let report = match (a.format, a.output.as_os_str() == "-") {
+        (Format::Csv, true) => {
+            let stdout = std::io::stdout();
+            let mut w = std::io::BufWriter::new(stdout.lock());
+            match export_csv_set(parts, &a.topics, &mut w) {
+                // The reader closed the pipe (`| head`): not an error.
+                Err(ExportError::Write(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+                    return Ok(0)
+                }
+                r => r.with_context(|| format!("exporting {}", parts[0].display()))?,
             }
-            r => r.with_context(|| format!("exporting {}", parts[0].display()))?,
         }
-    } else {
-        let mut f = AtomicFile::create(&a.output, a.overwrite)?;
-        let r = export_csv_set(parts, &a.topics, &mut f)
+        (Format::Parquet, true) => {
+            let w = std::io::BufWriter::new(std::io::stdout());
+            export_parquet_set(parts, &a.topics, w)
+                .with_context(|| format!("exporting {}", parts[0].display()))?
+        }
+        (format, false) => {
+            let mut f = AtomicFile::create(&a.output, a.overwrite)?;
+            let r = match format {
+                Format::Csv => export_csv_set(parts, &a.topics, &mut f),
+                Format::Parquet => export_parquet_set(parts, &a.topics, &mut f),
+            }
             .with_context(|| format!("exporting {}", parts[0].display()))?;
-        f.commit()?;
-        r
+            f.commit()?;
+            r
+        }
     };
     progress.set_position(parts.len() as u64);
     progress.finish();

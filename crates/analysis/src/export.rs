@@ -5,9 +5,17 @@
 //!
 //! Messages are read as generic JSON, so absent fields (e.g. `q_ul_s` of an uncalibrated
 //! sample) give empty cells and topics this version does not know are exported by
-//! flattening their fields. Times are the messages' own `t_s` / `t_unit_us` fields, never
-//! the MCAP log time. With several topics, the first column is `topic` and the others are
-//! the union of the topics' columns (empty where a topic has no such column).
+//! flattening their fields. Every topic's first column is `t_run_s`, the run time, s: the
+//! message's own `t_s` (per sample of a `/unit/raw_batch`: its `t_s` + k · `dt_us`), or,
+//! for a message without one (`/log`, the zero reading's steps), its log time less the
+//! run's start. Run times print rounded to the nanosecond (`1.209`, not
+//! `1.2089999999999999`); every other number as recorded, in its shortest form that reads
+//! back to the same f64. With several topics, the first column is `topic` and the others
+//! are the union of the topics' columns (empty where a topic has no such column).
+//!
+//! Two formats: CSV ([`export_csv_set`]) and Parquet ([`export_parquet_set`]), whose
+//! columns are typed (f64, i64, boolean, string; nullable), so that pandas, polars, DuckDB
+//! or Spark read a folder of exports as one table.
 
 use pumpbench_record::{salvage::ReadLimits, stream::RunStream, ReadError, Topic};
 use serde_json::Value;
@@ -46,6 +54,7 @@ fn known_columns(topic: &str) -> Option<Vec<(&'static str, &'static str)>> {
             ("model_v2_kpa", "/model_kpa/2"),
         ],
         Topic::UnitStep => vec![
+            ("t_s", "/t_s"),
             ("t_unit_us", "/t_unit_us"),
             ("step_index", "/step_index"),
             ("cycle_index", "/cycle_index"),
@@ -75,6 +84,60 @@ fn known_columns(topic: &str) -> Option<Vec<(&'static str, &'static str)>> {
     })
 }
 
+/// The run-time column every topic has, first.
+pub const T_RUN: &str = "t_run_s";
+
+/// Whether a column holds a run time (printed rounded to the nanosecond).
+fn is_time(header: &str) -> bool {
+    matches!(header, "t_s" | "t_start_s" | "t_end_s" | T_RUN)
+}
+
+/// A run time rounded to the nanosecond: the clock's float noise (`1.2089999999999999`)
+/// goes, the value reads back within 0.5 ns.
+pub fn round_ns(t_s: f64) -> f64 {
+    if t_s.is_finite() && t_s.abs() < 9.0e6 {
+        (t_s * 1e9).round() / 1e9
+    } else {
+        t_s
+    }
+}
+
+/// The type of a column (Parquet's; CSV writes them as text).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// f64.
+    Float,
+    /// i64.
+    Int,
+    /// Boolean.
+    Bool,
+    /// UTF-8 text.
+    Text,
+}
+
+impl Kind {
+    fn of(v: Option<&Value>) -> Kind {
+        match v {
+            Some(Value::Bool(_)) => Kind::Bool,
+            Some(Value::String(_)) => Kind::Text,
+            Some(Value::Number(n)) if n.is_i64() || n.is_u64() => Kind::Int,
+            Some(Value::Array(_) | Value::Object(_)) => Kind::Text,
+            // Numbers, and fields the first message leaves out (optional numbers).
+            _ => Kind::Float,
+        }
+    }
+
+    /// Both kinds in one column (topics that share it): numbers widen to f64, anything
+    /// else to text.
+    fn join(self, o: Kind) -> Kind {
+        match (self, o) {
+            (a, b) if a == b => a,
+            (Kind::Int | Kind::Float, Kind::Int | Kind::Float) => Kind::Float,
+            _ => Kind::Text,
+        }
+    }
+}
+
 /// How one topic becomes columns.
 #[derive(Debug, Clone, PartialEq)]
 enum Layout {
@@ -88,6 +151,12 @@ enum Layout {
 
 impl Layout {
     fn headers(&self) -> Vec<String> {
+        std::iter::once(T_RUN.to_string())
+            .chain(self.own_headers())
+            .collect()
+    }
+
+    fn own_headers(&self) -> Vec<String> {
         match self {
             Layout::Fields(f) => f.iter().map(|(h, _)| h.clone()).collect(),
             Layout::Raw { channels } => ["t_unit_us".to_string(), "sequence".to_string()]
@@ -122,6 +191,25 @@ fn flatten(prefix: &str, pointer: &str, v: &Value, out: &mut Vec<(String, String
         }
         _ => out.push((prefix.to_string(), pointer.to_string())),
     }
+}
+
+/// The kinds of a topic's columns (as [`Layout::headers`]), from its first message.
+fn kinds_from(layout: &Layout, first: &Value) -> Vec<Kind> {
+    let mut k = vec![Kind::Float];
+    match layout {
+        Layout::Fields(f) => {
+            for (h, p) in f {
+                k.push(if is_time(h) {
+                    Kind::Float
+                } else {
+                    Kind::of(first.pointer(p))
+                });
+            }
+        }
+        Layout::Raw { channels } => k.extend(std::iter::repeat_n(Kind::Int, 2 + channels)),
+        Layout::Volts { channels } => k.extend(std::iter::repeat_n(Kind::Float, 1 + channels)),
+    }
+    k
 }
 
 fn layout_from(topic: &str, first: &Value) -> Layout {
@@ -187,8 +275,11 @@ pub enum ExportError {
         have: Vec<String>,
     },
     /// Writing the output failed.
-    #[error("writing the CSV: {0}")]
+    #[error("writing the export: {0}")]
     Write(#[from] std::io::Error),
+    /// The Parquet writer failed.
+    #[error("writing the Parquet file: {0}")]
+    Parquet(String),
 }
 
 fn cell(v: Option<&Value>, out: &mut String) {
@@ -214,6 +305,56 @@ fn cell(v: Option<&Value>, out: &mut String) {
     }
 }
 
+/// Where the rows go: a CSV or a Parquet writer.
+pub(crate) trait RowSink {
+    /// The columns (after `topic` with several topics) and their kinds.
+    fn start(&mut self, multi: bool, header: &[String], kinds: &[Kind]) -> Result<(), ExportError>;
+    /// One row: its topic (with several), a value per column (None: empty).
+    fn row(&mut self, topic: Option<&str>, cells: &[Option<Value>]) -> Result<(), ExportError>;
+    /// After the last row.
+    fn finish(&mut self) -> Result<(), ExportError>;
+}
+
+struct CsvSink<'a, W: Write> {
+    out: &'a mut W,
+    line: String,
+}
+
+impl<W: Write> RowSink for CsvSink<'_, W> {
+    fn start(&mut self, multi: bool, header: &[String], _: &[Kind]) -> Result<(), ExportError> {
+        self.line.clear();
+        if multi {
+            self.line.push_str("topic,");
+        }
+        self.line.push_str(&header.join(","));
+        self.line.push('\n');
+        Ok(self.out.write_all(self.line.as_bytes())?)
+    }
+    fn row(&mut self, topic: Option<&str>, cells: &[Option<Value>]) -> Result<(), ExportError> {
+        self.line.clear();
+        if let Some(t) = topic {
+            self.line.push_str(t);
+            self.line.push(',');
+        }
+        for (k, c) in cells.iter().enumerate() {
+            if k > 0 {
+                self.line.push(',');
+            }
+            cell(c.as_ref(), &mut self.line);
+        }
+        self.line.push('\n');
+        Ok(self.out.write_all(self.line.as_bytes())?)
+    }
+    fn finish(&mut self) -> Result<(), ExportError> {
+        Ok(self.out.flush()?)
+    }
+}
+
+/// A number as f64 (None: not a number).
+fn as_f64(v: Option<&Value>) -> Option<f64> {
+    v.and_then(Value::as_f64)
+}
+
 /// Streams `topics` of the recording at `path` to `out` as CSV (see [`export_csv_set`]).
 pub fn export_csv(
     path: &Path,
@@ -234,8 +375,32 @@ pub fn export_csv_set(
     topics: &[String],
     out: &mut impl Write,
 ) -> Result<ExportReport, ExportError> {
+    let mut sink = CsvSink {
+        out,
+        line: String::new(),
+    };
+    export_set(paths, topics, &mut sink)
+}
+
+/// As [`export_csv_set`], to Parquet: the same columns, typed (f64, i64, boolean, UTF-8;
+/// every column nullable), in row groups of [`crate::export_parquet::ROWS_PER_GROUP`]
+/// rows, uncompressed.
+pub fn export_parquet_set<W: Write + Send>(
+    paths: &[std::path::PathBuf],
+    topics: &[String],
+    out: W,
+) -> Result<ExportReport, ExportError> {
+    let mut sink = crate::export_parquet::ParquetSink::new(out);
+    export_set(paths, topics, &mut sink)
+}
+
+fn export_set(
+    paths: &[std::path::PathBuf],
+    topics: &[String],
+    sink: &mut dyn RowSink,
+) -> Result<ExportReport, ExportError> {
     // Pass 1: the first message of every topic.
-    let mut layouts: Vec<Option<Layout>> = vec![None; topics.len()];
+    let mut layouts: Vec<Option<(Layout, Vec<Kind>)>> = vec![None; topics.len()];
     let mut seen_topics = std::collections::BTreeSet::new();
     let limits = ReadLimits::default();
     let mut first = RunStream::open(paths, &limits)?;
@@ -247,7 +412,9 @@ pub fn export_csv_set(
         if let Some(i) = topics.iter().position(|t| *t == m.topic) {
             if layouts[i].is_none() {
                 if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
-                    layouts[i] = Some(layout_from(&m.topic, &v));
+                    let l = layout_from(&m.topic, &v);
+                    let k = kinds_from(&l, &v);
+                    layouts[i] = Some((l, k));
                 }
             }
         }
@@ -268,36 +435,54 @@ pub fn export_csv_set(
         }
     }
     // A topic with a channel but no message: its known columns (or none).
-    let layouts: Vec<Layout> = layouts
+    let layouts: Vec<(Layout, Vec<Kind>)> = layouts
         .into_iter()
         .zip(topics)
-        .map(|(l, t)| l.unwrap_or_else(|| layout_from(t, &Value::Null)))
+        .map(|(l, t)| {
+            l.unwrap_or_else(|| {
+                let l = layout_from(t, &Value::Null);
+                let k = kinds_from(&l, &Value::Null);
+                (l, k)
+            })
+        })
         .collect();
     let multi = topics.len() > 1;
     // The union of headers, in topic order; each topic's columns mapped into it.
     let mut header: Vec<String> = Vec::new();
+    let mut kinds: Vec<Kind> = Vec::new();
     let mut maps: Vec<Vec<usize>> = Vec::new();
-    for l in &layouts {
+    for (l, k) in &layouts {
         let mut m = Vec::new();
-        for h in l.headers() {
-            let at = header.iter().position(|x| *x == h).unwrap_or_else(|| {
-                header.push(h.clone());
-                header.len() - 1
-            });
+        for (h, kind) in l.headers().into_iter().zip(k) {
+            let at = match header.iter().position(|x| *x == h) {
+                Some(at) => {
+                    kinds[at] = kinds[at].join(*kind);
+                    at
+                }
+                None => {
+                    header.push(h.clone());
+                    kinds.push(*kind);
+                    header.len() - 1
+                }
+            };
             m.push(at);
         }
         maps.push(m);
     }
-    let mut line = String::new();
-    if multi {
-        line.push_str("topic,");
-    }
-    line.push_str(&header.join(","));
-    line.push('\n');
-    out.write_all(line.as_bytes())?;
+    let times: Vec<bool> = header.iter().map(|h| is_time(h)).collect();
+    sink.start(multi, &header, &kinds)?;
     let mut report = ExportReport::default();
     let mut walk = RunStream::open(paths, &limits)?;
-    let mut cells: Vec<String> = vec![String::new(); header.len()];
+    // The run's start (Unix ns): run time of the messages without a `t_s` of their own.
+    let start_ns: Option<i128> = walk
+        .metadata()
+        .get(pumpbench_record::METADATA_RUN_CONFIG)
+        .and_then(|rc| rc.get("start_time_unix_ns"))
+        .and_then(|s| s.parse::<i128>().ok());
+    let mut cells: Vec<Option<Value>> = vec![None; header.len()];
+    let time_value = |t: f64| -> Option<Value> {
+        serde_json::Number::from_f64(round_ns(t)).map(Value::Number)
+    };
     while let Some(m) = walk.next_message()? {
         let Some(i) = topics.iter().position(|t| *t == m.topic) else {
             continue;
@@ -307,39 +492,40 @@ pub fn export_csv_set(
             report.undecodable += 1;
             continue;
         };
-        let mut emit = |cells: &mut Vec<String>, out: &mut dyn Write| -> std::io::Result<()> {
-            line.clear();
-            if multi {
-                line.push_str(&m.topic);
-                line.push(',');
-            }
-            for (k, c) in cells.iter_mut().enumerate() {
-                if k > 0 {
-                    line.push(',');
+        let topic = multi.then_some(m.topic.as_str());
+        let own_t = as_f64(v.get("t_s")).filter(|t| t.is_finite());
+        let log_t = start_ns.map(|s| (i128::from(m.log_time.0) - s) as f64 * 1e-9);
+        let t_run = own_t.or(log_t);
+        let map = &maps[i];
+        let mut emit = |cells: &mut Vec<Option<Value>>| -> Result<(), ExportError> {
+            for (c, time) in cells.iter_mut().zip(&times) {
+                // Run times to the nanosecond, wherever they are.
+                if *time {
+                    if let Some(t) = as_f64(c.as_ref()) {
+                        *c = time_value(t);
+                    }
                 }
-                line.push_str(c);
-                c.clear();
             }
-            line.push('\n');
             report.rows += 1;
-            out.write_all(line.as_bytes())
+            let r = sink.row(topic, cells);
+            cells.iter_mut().for_each(|c| *c = None);
+            r
         };
-        match &layouts[i] {
+        match &layouts[i].0 {
             Layout::Fields(f) => {
-                for ((_, p), &col) in f.iter().zip(&maps[i]) {
-                    cell(v.pointer(p), &mut cells[col]);
+                cells[map[0]] = t_run.and_then(time_value);
+                for ((_, p), &col) in f.iter().zip(&map[1..]) {
+                    cells[col] = v.pointer(p).cloned();
                 }
-                emit(&mut cells, out)?;
+                emit(&mut cells)?;
             }
             Layout::Volts { channels } => {
-                cell(v.get("t_s"), &mut cells[maps[i][0]]);
+                cells[map[0]] = t_run.and_then(time_value);
+                cells[map[1]] = v.get("t_s").cloned();
                 for c in 0..*channels {
-                    cell(
-                        v.pointer(&format!("/volts/{c}")),
-                        &mut cells[maps[i][1 + c]],
-                    );
+                    cells[map[2 + c]] = v.pointer(&format!("/volts/{c}")).cloned();
                 }
-                emit(&mut cells, out)?;
+                emit(&mut cells)?;
             }
             Layout::Raw { channels } => {
                 let cc = v.get("channel_count").and_then(Value::as_u64).unwrap_or(0) as usize;
@@ -355,12 +541,14 @@ pub fn export_csv_set(
                     continue;
                 }
                 for (k, sample) in counts.chunks(cc).enumerate() {
-                    cells[maps[i][0]].push_str(&(t0 + k as u64 * dt).to_string());
-                    cell(v.get("sequence"), &mut cells[maps[i][1]]);
+                    let dt_s = (k as u64 * dt) as f64 * 1e-6;
+                    cells[map[0]] = t_run.map(|t| t + dt_s).and_then(time_value);
+                    cells[map[1]] = Some(Value::from(t0 + k as u64 * dt));
+                    cells[map[2]] = v.get("sequence").cloned();
                     for c in 0..(*channels).min(sample.len()) {
-                        cell(Some(&sample[c]), &mut cells[maps[i][2 + c]]);
+                        cells[map[3 + c]] = Some(sample[c].clone());
                     }
-                    emit(&mut cells, out)?;
+                    emit(&mut cells)?;
                 }
             }
         }
@@ -386,7 +574,7 @@ pub fn export_csv_set(
             })
             .collect();
     }
-    out.flush()?;
+    sink.finish()?;
     Ok(report)
 }
 
