@@ -105,7 +105,12 @@ fn raw_batches_become_one_row_per_sample_time() {
     assert_eq!(rows.len(), samples);
     let (_, b0) = &batches[0];
     // Each sample's run time: the batch's t_s + k·dt.
-    assert!((t_run[0] - b0.t_s).abs() < 1e-9, "{} vs {}", t_run[0], b0.t_s);
+    assert!(
+        (t_run[0] - b0.t_s).abs() < 1e-9,
+        "{} vs {}",
+        t_run[0],
+        b0.t_s
+    );
     assert!((t_run[1] - b0.t_s - f64::from(b0.dt_us) * 1e-6).abs() < 1e-9);
     assert_eq!(rows[0][0], b0.t0_us);
     assert_eq!(rows[1][0], b0.t0_us + u64::from(b0.dt_us));
@@ -125,7 +130,9 @@ fn several_topics_share_one_file_with_a_topic_column() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
-        Some("topic,t_run_s,t_s,q_ul_s,calibrated,q_out_ul_s,q_in_ul_s,q_v1_ul_s,q_c_ul_s,q_v2_ul_s")
+        Some(
+            "topic,t_run_s,t_s,q_ul_s,calibrated,q_out_ul_s,q_in_ul_s,q_v1_ul_s,q_c_ul_s,q_v2_ul_s"
+        )
     );
     let rows: Vec<&str> = lines.collect();
     assert_eq!(rows.len() as u64, n["/signal/q_measured"] + n["/model/q"]);
@@ -217,7 +224,15 @@ fn parquet_has_the_csv_rows_with_typed_columns() {
     assert_eq!(rows as u64, n["/signal/q_measured"] + n["/model/q"]);
     // The /model/q rows have no `calibrated`: null, not false.
     assert_eq!(calibrated_nulls as u64, n["/model/q"]);
-    let csv_first: f64 = csv.lines().nth(1).unwrap().split(',').nth(1).unwrap().parse().unwrap();
+    let csv_first: f64 = csv
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
     assert_eq!(first_t, Some(csv_first));
     std::fs::remove_file(&out).unwrap();
 }

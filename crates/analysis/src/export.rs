@@ -480,9 +480,8 @@ fn export_set(
         .and_then(|rc| rc.get("start_time_unix_ns"))
         .and_then(|s| s.parse::<i128>().ok());
     let mut cells: Vec<Option<Value>> = vec![None; header.len()];
-    let time_value = |t: f64| -> Option<Value> {
-        serde_json::Number::from_f64(round_ns(t)).map(Value::Number)
-    };
+    let time_value =
+        |t: f64| -> Option<Value> { serde_json::Number::from_f64(round_ns(t)).map(Value::Number) };
     while let Some(m) = walk.next_message()? {
         let Some(i) = topics.iter().position(|t| *t == m.topic) else {
             continue;

@@ -145,7 +145,7 @@ impl<W: Write + Send> crate::export::RowSink for ParquetSink<W> {
         self.columns = kinds.iter().map(|k| Column::new(*k)).collect();
         let schema = Arc::new(Schema::new(fields));
         let props = WriterProperties::builder()
-            .set_max_row_group_size(ROWS_PER_GROUP)
+            .set_max_row_group_row_count(Some(ROWS_PER_GROUP))
             .set_created_by(format!("pumpbench {}", env!("CARGO_PKG_VERSION")))
             .build();
         let out = self

@@ -577,10 +577,19 @@ fn draw_run_on<DB: DrawingBackend>(
     let xdesc = format!("run time ({unit})");
 
     // The whole run: Q_av per cycle.
+    // The range holds the min–max band too (else a long run's band fills the panel).
     let cv: Vec<f64> = p
         .cycles
         .iter()
-        .flat_map(|c| [c.measured_ul_s, c.model_ul_s, c.balance_ul_s])
+        .flat_map(|c| {
+            [
+                c.measured_ul_s,
+                c.model_ul_s,
+                c.balance_ul_s,
+                c.measured_lo_ul_s,
+                c.measured_hi_ul_s,
+            ]
+        })
         .collect();
     let yc = crate::figures::robust_range(&cv, false);
     let n_per = p.cycles.first().map_or(1, |c| c.n);
