@@ -395,7 +395,7 @@ pub fn run_legend(p: &RunPicture) -> Vec<(String, RGBColor, bool)> {
     let any = |g: fn(&CycleRow) -> f64| p.cycles.iter().any(|c| g(c).is_finite());
     if any(|c| c.measured_ul_s) {
         if p.cycles.iter().any(|c| c.n > 1) {
-            out.push(("Q_av measured, mean and min–max".into(), MEASURED, true));
+            out.push(("Q_av measured, mean, range".into(), MEASURED, true));
         } else {
             out.push(("Q_av measured, per cycle".into(), MEASURED, false));
         }
