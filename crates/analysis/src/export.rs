@@ -604,4 +604,19 @@ mod tests {
         cell(Some(&json!(true)), &mut s);
         assert_eq!(s, "true");
     }
+
+    #[test]
+    fn run_times_round_to_the_nanosecond_and_kinds_widen() {
+        assert_eq!(round_ns(1.2089999999999999).to_string(), "1.209");
+        assert_eq!(round_ns(-0.499_999_999_999_999_9), -0.5);
+        assert_eq!(round_ns(7199.123_456_789_4), 7199.123_456_789);
+        assert!(round_ns(f64::NAN).is_nan());
+        assert_eq!(Kind::of(Some(&json!(3))), Kind::Int);
+        assert_eq!(Kind::of(Some(&json!(3.5))), Kind::Float);
+        assert_eq!(Kind::of(None), Kind::Float);
+        assert_eq!(Kind::of(Some(&json!(true))), Kind::Bool);
+        assert_eq!(Kind::Int.join(Kind::Float), Kind::Float);
+        assert_eq!(Kind::Bool.join(Kind::Float), Kind::Text);
+        assert_eq!(Kind::Bool.join(Kind::Bool), Kind::Bool);
+    }
 }
