@@ -572,8 +572,7 @@ pub fn cycle_legend(f: &FoldedCycle) -> Vec<(String, RGBColor, bool)> {
     if drawn(&f.q_nominal) {
         out.push(("Q model, nominal".into(), CYCLE_NOMINAL, false));
     }
-    if let Some(b) = f.q_fitted.as_ref().filter(|b| drawn(b)) {
-        let _ = b;
+    if f.q_fitted.as_ref().is_some_and(drawn) {
         out.push(("Q model, fitted".into(), CYCLE_FITTED, false));
     }
     for (k, n) in ["V1", "C", "V2"].iter().enumerate() {
@@ -784,11 +783,11 @@ fn draw_cycle_on<DB: DrawingBackend>(
             false,
         );
         let mut l_series = Vec::new();
-        for k in 0..3 {
-            l_series.push((&f.lines_model[k], LINE_MODEL[k], 5, false));
+        for (band, color) in f.lines_model.iter().zip(LINE_MODEL) {
+            l_series.push((band, color, 5, false));
         }
-        for k in 0..3 {
-            l_series.push((&f.lines_measured[k], COLORS[2 + k], 2, false));
+        for (band, color) in f.lines_measured.iter().zip(&COLORS[2..]) {
+            l_series.push((band, *color, 2, false));
         }
         draw_panel(&mid, yl, "line p (kPa)", "", &l_series, false)?;
     }

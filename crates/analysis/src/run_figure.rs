@@ -279,7 +279,7 @@ impl RunPicture {
 
     fn push_cycle(&mut self, c: CycleRow) {
         if self.cycles.len() >= CYCLE_POINTS {
-            self.cycles = self.cycles.chunks(2).map(|p| average_cycles(p)).collect();
+            self.cycles = self.cycles.chunks(2).map(average_cycles).collect();
         }
         // After a merge, new cycles join the last point until it holds as many as the rest.
         let per = self.cycles.first().map_or(1, |p| p.n);
@@ -360,21 +360,12 @@ pub fn run_legend(p: &RunPicture) -> Vec<(String, RGBColor, bool)> {
         r.lines_measured_kpa
             .is_some_and(|l| l.iter().any(|v| v.is_finite()))
     });
-    let names = ["V1", "C", "V2"];
-    for k in 0..3 {
+    for (k, name) in ["V1", "C", "V2"].iter().enumerate() {
         if has_measured_lines {
-            out.push((
-                format!("line {} p, measured", names[k]),
-                LINE_COLORS[k],
-                false,
-            ));
+            out.push((format!("line {name} p, measured"), LINE_COLORS[k], false));
         }
         if p.recent.iter().any(|r| r.lines_model_kpa[k].is_finite()) {
-            out.push((
-                format!("line {} p, model", names[k]),
-                LINE_MODEL_COLORS[k],
-                false,
-            ));
+            out.push((format!("line {name} p, model"), LINE_MODEL_COLORS[k], false));
         }
     }
     if p.recent.iter().any(|r| r.q_measured_ul_s.is_finite()) {
@@ -475,21 +466,21 @@ fn draw_run_on<DB: DrawingBackend>(
         .axis_desc_style(axis)
         .draw()
         .map_err(e)?;
-    for k in 0..3 {
+    for (k, color) in LINE_MODEL_COLORS.iter().enumerate() {
         let model: Vec<f64> = p.recent.iter().map(|r| r.lines_model_kpa[k]).collect();
         for run in runs(&t, &model) {
-            ch.draw_series(LineSeries::new(run, LINE_MODEL_COLORS[k].stroke_width(5)))
+            ch.draw_series(LineSeries::new(run, color.stroke_width(5)))
                 .map_err(e)?;
         }
     }
-    for k in 0..3 {
+    for (k, color) in LINE_COLORS.iter().enumerate() {
         let measured: Vec<f64> = p
             .recent
             .iter()
             .map(|r| r.lines_measured_kpa.map_or(f64::NAN, |m| m[k]))
             .collect();
         for run in runs(&t, &measured) {
-            ch.draw_series(LineSeries::new(run, LINE_COLORS[k].stroke_width(2)))
+            ch.draw_series(LineSeries::new(run, color.stroke_width(2)))
                 .map_err(e)?;
         }
     }
