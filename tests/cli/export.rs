@@ -168,6 +168,7 @@ fn log_lines_have_their_run_time() {
 /// `--format parquet`: the same rows and columns, typed; read back with the parquet crate.
 #[test]
 fn parquet_has_the_csv_rows_with_typed_columns() {
+    use arrow_array::RecordBatchReader;
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let out = crate::harness::temp_in("export", "two.parquet");
     let o = bin()
