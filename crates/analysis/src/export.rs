@@ -609,7 +609,7 @@ mod tests {
     fn run_times_round_to_the_nanosecond_and_kinds_widen() {
         assert_eq!(round_ns(1.2089999999999999).to_string(), "1.209");
         assert_eq!(round_ns(-0.499_999_999_999_999_9), -0.5);
-        assert_eq!(round_ns(7199.123_456_789_4), 7199.123_456_789);
+        assert_eq!(round_ns(7_199.123_456_789_4), 7_199.123_456_789);
         assert!(round_ns(f64::NAN).is_nan());
         assert_eq!(Kind::of(Some(&json!(3))), Kind::Int);
         assert_eq!(Kind::of(Some(&json!(3.5))), Kind::Float);
