@@ -303,6 +303,10 @@ pub struct HostCore {
     new_segment: Option<SegmentConfig>,
 }
 
+/// The `name` of the log lines the core itself emits (`/log`): a replay recomputes them, so
+/// the recorded ones are not passed through again.
+pub const CORE_LOG_NAME: &str = "pumpbench.core";
+
 /// How much later than the host's wall-clock gap the restart edge may come on a unit
 /// clock that ran on (the reconnection handshake and the warm-up command), s.
 const RESUME_SLACK_S: f64 = 5.0;
@@ -716,7 +720,7 @@ impl HostCore {
                 t_s: t,
                 level: crate::events::LogLevel::Warning,
                 message: what,
-                name: "pumpbench.core".into(),
+                name: CORE_LOG_NAME.into(),
             }),
         );
     }
@@ -801,7 +805,7 @@ impl HostCore {
                 t_s: t_lost,
                 level: crate::events::LogLevel::Warning,
                 message: format!("{reason}; marked as a gap of {:.6} s", t_new - t_lost),
-                name: "pumpbench.core".into(),
+                name: CORE_LOG_NAME.into(),
             }),
         );
         self.calib.abandon_open();
@@ -1218,7 +1222,7 @@ impl HostCore {
                 t_s: 0.0,
                 level,
                 message: format!("zero reading: {outcome}"),
-                name: "pumpbench.core".into(),
+                name: CORE_LOG_NAME.into(),
             }),
         );
         self.zero_outcome = Some(outcome);

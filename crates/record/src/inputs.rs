@@ -867,6 +867,10 @@ fn decode_input(
         Topic::UnitFault => CoreInput::Passthrough(Box::new(RunEvent::Fault(dec(m, path)?))),
         Topic::Log => {
             let l: FoxgloveLog = dec(m, path)?;
+            if l.name == pumpbench_host_core::core::CORE_LOG_NAME {
+                // The core's own lines: the replay's core says them again.
+                return Ok(Decoded::Nothing);
+            }
             let t_s = (l.timestamp.unix_ns() as f64 - start_unix_ns as f64) * 1e-9;
             CoreInput::Passthrough(Box::new(RunEvent::Log(LogLine {
                 t_s,

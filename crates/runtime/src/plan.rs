@@ -480,7 +480,7 @@ pub fn execute(
     let zero_outcome = core.zero_outcome().map(str::to_string);
     let mut summary = core.emit_summary(end.name(), &mut bus);
     if let Some(note) = &summary.q_av_note {
-        bus.log(LogLevel::Warning, "pumpbench.core", note.clone());
+        bus.log(LogLevel::Warning, "pumpbench.session", note.clone());
     }
     bus.log(
         match end {

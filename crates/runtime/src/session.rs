@@ -296,7 +296,7 @@ pub async fn run_session<C: Connector>(
                 SeqEvent::Log(level, text) => bus.log(level, "pumpbench.session", text),
                 SeqEvent::LinkLost(reason) => {
                     if let Err(e) = core.on_link_lost(&reason, bus) {
-                        bus.log(LogLevel::Error, "pumpbench.core", e.to_string());
+                        bus.log(LogLevel::Error, "pumpbench.session", e.to_string());
                     }
                 }
                 SeqEvent::LinkRestored {
@@ -351,7 +351,7 @@ pub async fn run_session<C: Connector>(
                 if let Err(e) = core.on_unit_msg(&msg, bus) {
                     bus.log(
                         LogLevel::Error,
-                        "pumpbench.core",
+                        "pumpbench.session",
                         format!("processing error: {e}"),
                     );
                 }
