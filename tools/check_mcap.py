@@ -11,7 +11,8 @@ Usage:
     --expect-topic T   the topic must be present (repeatable)
     --min-count N      every expected topic (or, with none given, every topic
                        but those a healthy run leaves empty: /link/gap,
-                       /unit/fault) must hold at least N messages; an empty
+                       /unit/fault, and /plan/segment, /plan/result, /setpoint
+                       outside a plan or setpoint run) must hold at least N messages; an empty
                        topic of those is said as info, not as a failure
     --allow-truncated  read linearly with the streaming reader (no summary
                        needed), stopping at the first damaged/partial record;
@@ -41,7 +42,9 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 # Topics a healthy run leaves empty (no link gap, no unit fault): without --expect-topic,
 # an empty one is said as info; named with --expect-topic, it is checked like any other.
-NORMALLY_EMPTY = ("/link/gap", "/unit/fault")
+# /plan/segment, /plan/result and /setpoint hold messages only in a run with --plan or
+# --target-q-ul-s.
+NORMALLY_EMPTY = ("/link/gap", "/unit/fault", "/plan/segment", "/plan/result", "/setpoint")
 
 
 @dataclass
@@ -172,7 +175,7 @@ def main(argv: list[str]) -> int:
     for topic in NORMALLY_EMPTY:
         info = report.topics.get(topic)
         if topic not in checked and info is not None and info.count == 0:
-            print(f"info: {topic} has no messages (none in a healthy run)")
+            print(f"info: {topic} has no messages (a healthy run may leave it empty)")
     for topic, info in sorted(report.topics.items()):
         if info.undecodable:
             failures.append(f"{topic}: {info.undecodable} messages are not valid JSON")
