@@ -43,7 +43,7 @@ echo "== fit with uncertainties: each recording, then all jointly"
   --quiet --output "$out/fitted.toml" --overwrite
 "$bin" model --config "$out/fitted.toml" --p0-kpa 50 --freq-hz 5 > /dev/null
 echo "== import of a Tektronix capture written from the model, then fit (tests/cli/import.rs)"
-cargo test -q --test cli import::
+cargo test -q --workspace --test cli import::
 
 echo "== coverage of the 95 % intervals over 20 seeds at 15 s and 2 min, and at 2 min with the trace thinned to an eighth (slow, ignored in the normal suite)"
 # The long lengths (10 min, 1 h) are tools/coverage_long.sh, not CI.

@@ -110,7 +110,18 @@ for key in ("dropped", "crc_errors", "gaps"):
 
 edges, missed, dt_us = [], 0, None
 with open(sys.argv[2], "rb") as f:
-    for _, channel, message in make_reader(f).iter_messages(
+    reader = make_reader(f)
+    # The unit's step periods are whole microseconds the host configured: the run's,
+    # round(1e6 / freq_hz) (host-core's sequencer), and the zero reading's 100 ms. A period
+    # estimated from the edges themselves is off by tens of µs with QEMU's jitter, and that
+    # error times the edge index (up to ~60) misplaces the late edges' due times by more
+    # than a sample period; so the edges only pick which configured period a segment ran.
+    periods_us = [100_000]
+    for record in reader.iter_metadata():
+        if record.name == "run_config":
+            drive = json.loads(record.metadata["core_config"])["drive"]
+            periods_us.append(round(1e6 / drive["freq_hz"]))
+    for _, channel, message in reader.iter_messages(
         topics=["/unit/step", "/unit/fault", "/unit/raw_batch"], log_time_order=True
     ):
         d = json.loads(message.data)
@@ -141,13 +152,17 @@ for seg in segments:
         continue
     n = max(step for _, step, _ in seg) + 1
     ks = [cycle * n + step for _, step, cycle in seg]
-    gaps = sorted((b[0] - a[0]) / (kb - ka) for a, b, ka, kb in zip(seg, seg[1:], ks, ks[1:]))
-    step_us = gaps[len(gaps) // 2]
-    t0 = min(t - k * step_us for (t, _, _), k in zip(seg, ks))
-    late += [t - t0 - k * step_us for (t, _, _), k in zip(seg, ks)]
-margin_us = 100
-surely_late = sum(1 for x in late if x > dt_us + margin_us)
-maybe_late = sum(1 for x in late if x > dt_us - margin_us)
+    # The configured period under which the segment's edges are least late (median).
+    def lateness(step_us):
+        t0 = min(t - k * step_us for (t, _, _), k in zip(seg, ks))
+        return [t - t0 - k * step_us for (t, _, _), k in zip(seg, ks)]
+    step_us = min(periods_us, key=lambda p: sorted(lateness(p))[len(seg) // 2])
+    late += lateness(step_us)
+# Due times are placed by the segment's least late edge, so an edge's lateness here is its
+# true lateness less that edge's (≥ 0, a few hundred µs at most on QEMU): more than a sample
+# period here is surely late; one the firmware may rightly call late is at least half one.
+surely_late = sum(1 for x in late if x > dt_us + 100)
+maybe_late = sum(1 for x in late if x > dt_us // 2)
 print(f"ci_firmware: {len(late)} sequence edges, {surely_late} more than one sample period "
       f"({dt_us} µs) late on the unit clock (latest {max(late, default=0) / 1000:.1f} ms), "
       f"{missed} reported late by the firmware (Fault{{ScheduleMissed}})")
