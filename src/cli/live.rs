@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use pumpbench_host_core::events::Subscriber;
 use pumpbench_runtime::live::{
-    foxglove::{FoxgloveServer, FoxgloveSubscriber},
+    foxglove::{FoxgloveOptions, FoxgloveServer, FoxgloveSubscriber},
     guard::Guard,
     new_token,
     server::Control,
@@ -34,8 +34,9 @@ pub struct LiveArgs {
     /// URL is printed at start.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_LIVE_ADDR, help_heading = HEADING_LIVE)]
     pub live: Option<String>,
-    /// With --live (run only): the page gets Stop, Vent and "add a note"; every request
-    /// needs the token printed at start.
+    /// With --live or --foxglove (run only): the page gets Stop, Vent and "add a note", and
+    /// the Foxglove WebSocket the same as services; every request needs the token printed
+    /// at start.
     #[arg(long, help_heading = HEADING_LIVE)]
     pub live_control: bool,
     /// With --live: rows per second sent to the page, Hz, [1, 100].
@@ -116,8 +117,8 @@ impl ReplayLiveArgs {
 /// Checks the live flags of `run` before anything is opened (`steps` and `freq_hz` are
 /// the run's).
 pub fn check(a: &LiveArgs, steps: usize, freq_hz: f64) -> Result<()> {
-    if a.live.is_none() && a.live_control {
-        bail!("--live-control goes with --live [ADDR]");
+    if a.live.is_none() && a.foxglove.is_none() && a.live_control {
+        bail!("--live-control goes with --live [ADDR] or --foxglove [ADDR]");
     }
     view_settings(a, steps, freq_hz)?;
     for (flag, text) in [("--live", &a.live), ("--foxglove", &a.foxglove)] {
@@ -194,17 +195,33 @@ impl LiveServers {
     }
 }
 
+/// What a run hands its live servers.
+pub struct RunLive<'a> {
+    /// Steps per cycle.
+    pub steps: usize,
+    /// The step rate, Hz.
+    pub freq_hz: f64,
+    /// The page's title (the recording).
+    pub title: &'a str,
+    /// The run's settings (`run_config`): Foxglove's metadata and parameters.
+    pub settings: &'a std::collections::BTreeMap<String, String>,
+}
+
 /// Starts what the flags ask for a run; returns the servers and their subscribers.
-/// `cancel` is the run's: Stop and Vent from the page cancel it.
+/// `cancel` is the run's: Stop and Vent from the page or from Foxglove cancel it.
 pub fn start_for_run(
     a: &LiveArgs,
-    steps: usize,
-    freq_hz: f64,
-    title: &str,
+    run: &RunLive<'_>,
     cancel: &CancellationToken,
 ) -> Result<(LiveServers, Vec<Box<dyn Subscriber>>)> {
-    if a.live.is_none() && a.live_control {
-        bail!("--live-control goes with --live [ADDR]");
+    let RunLive {
+        steps,
+        freq_hz,
+        title,
+        settings,
+    } = *run;
+    if a.live.is_none() && a.foxglove.is_none() && a.live_control {
+        bail!("--live-control goes with --live [ADDR] or --foxglove [ADDR]");
     }
     if a.live.is_none()
         && a.foxglove.is_none()
@@ -216,15 +233,18 @@ pub fn start_for_run(
     }
     let mut servers = LiveServers::default();
     let mut subs: Vec<Box<dyn Subscriber>> = Vec::new();
+    // One token and one note inbox for the page and Foxglove.
+    let control = a.live_control.then(|| Control {
+        token: new_token(),
+        cancel: cancel.clone(),
+        notes: NoteInbox::default(),
+    });
+    let mut token_shown = false;
     if let Some(text) = &a.live {
         let addr = parse_addr("--live", text)?;
         let mut view = view_settings(a, steps, freq_hz)?;
         view.title = title.to_string();
-        let control = a.live_control.then(|| Control {
-            token: new_token(),
-            cancel: cancel.clone(),
-            notes: NoteInbox::default(),
-        });
+        let control = control.clone();
         let token = control.as_ref().map(|c| c.token.clone());
         let guard = guard_for(a, addr)?;
         let (server, sub) = LiveServer::start(LiveOptions {
@@ -238,6 +258,7 @@ pub fn start_for_run(
         if let Some(t) = token {
             eprintln!("live control token: {t}");
             eprintln!("live view with control: {}#token={t}", server.url());
+            token_shown = true;
         }
         subs.push(Box::new(sub));
         servers.live = Some(server);
@@ -245,8 +266,17 @@ pub fn start_for_run(
     if let Some(text) = &a.foxglove {
         let addr = parse_addr("--foxglove", text)?;
         let (server, sub): (FoxgloveServer, FoxgloveSubscriber) =
-            FoxgloveServer::start(addr, guard_for(a, addr)?).context("--foxglove")?;
+            FoxgloveServer::start(FoxgloveOptions {
+                addr,
+                guard: guard_for(a, addr)?,
+                settings: settings.clone(),
+                control: control.clone(),
+            })
+            .context("--foxglove")?;
         eprintln!("foxglove websocket: ws://{}", server.addr());
+        if let (Some(c), false) = (&control, token_shown) {
+            eprintln!("live control token: {}", c.token);
+        }
         subs.push(Box::new(sub));
         servers.foxglove = Some(server);
     }

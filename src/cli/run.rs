@@ -1074,11 +1074,15 @@ pub fn run(a: RunArgs) -> Result<u8> {
         subscribers.push(Box::new(PictureSubscriber(picture.clone())));
     }
     let cancel = CancellationToken::new();
+    let title = output.display().to_string();
     let (live, live_subscribers) = crate::cli::live::start_for_run(
         &a.live,
-        plan.core.drive.sequence.len(),
-        plan.core.drive.freq_hz,
-        &output.display().to_string(),
+        &crate::cli::live::RunLive {
+            steps: plan.core.drive.sequence.len(),
+            freq_hz: plan.core.drive.freq_hz,
+            title: &title,
+            settings: &plan.metadata.run_config,
+        },
         &cancel,
     )?;
     subscribers.extend(live_subscribers);

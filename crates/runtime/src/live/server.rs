@@ -101,6 +101,36 @@ pub struct Control {
     pub notes: NoteInbox,
 }
 
+impl Control {
+    /// Carries out a parsed request (`from` names the client in the run's `/log`: "the
+    /// live page", "Foxglove"): Stop and Vent cancel the run (a note says who asked), a
+    /// note is queued for the recording's `/log`. The action's name, or why it was not
+    /// carried out.
+    pub fn apply(&self, action: ControlAction, from: &str) -> Result<&'static str, &'static str> {
+        match action {
+            ControlAction::Stop | ControlAction::Vent => {
+                let name = if action == ControlAction::Stop {
+                    "stop"
+                } else {
+                    "vent"
+                };
+                self.notes.push(format!(
+                    "{name} requested from {from}: Stop → Vent → finish the file"
+                ));
+                self.cancel.cancel();
+                Ok(name)
+            }
+            ControlAction::Note(text) => {
+                if self.notes.push(text) {
+                    Ok("note")
+                } else {
+                    Err("too many notes waiting for the recording")
+                }
+            }
+        }
+    }
+}
+
 /// How to start the server.
 #[derive(Debug, Clone)]
 pub struct LiveOptions {
@@ -508,28 +538,10 @@ async fn api_control(
     }
     match parse_control(&body) {
         Err(why) => refuse(&sh, StatusCode::BAD_REQUEST, &why),
-        Ok(a @ (ControlAction::Stop | ControlAction::Vent)) => {
-            let name = if a == ControlAction::Stop {
-                "stop"
-            } else {
-                "vent"
-            };
-            c.notes.push(format!(
-                "{name} requested from the live page: Stop → Vent → finish the file"
-            ));
-            c.cancel.cancel();
-            Json(json!({"ok": true, "action": name})).into_response()
-        }
-        Ok(ControlAction::Note(text)) => {
-            if !c.notes.push(text) {
-                return refuse(
-                    &sh,
-                    StatusCode::TOO_MANY_REQUESTS,
-                    "too many notes waiting for the recording",
-                );
-            }
-            Json(json!({"ok": true, "action": "note"})).into_response()
-        }
+        Ok(a) => match c.apply(a, "the live page") {
+            Ok(name) => Json(json!({"ok": true, "action": name})).into_response(),
+            Err(why) => refuse(&sh, StatusCode::TOO_MANY_REQUESTS, why),
+        },
     }
 }
 
