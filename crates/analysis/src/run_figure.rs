@@ -810,6 +810,18 @@ mod tests {
     }
 
     #[test]
+    fn every_legend_label_fits_the_side_panel() {
+        // The side panel is 300 px wide, a label starts 60 px in, and 18 px sans-serif
+        // takes up to about 8.5 px a character: 28 characters fit (a longer label was cut
+        // off at the picture's edge).
+        for p in [picture(false), picture(true)] {
+            for (label, _, _) in run_legend(&p) {
+                assert!(label.chars().count() <= 28, "{label:?} is cut off");
+            }
+        }
+    }
+
+    #[test]
     fn the_run_legend_lists_only_what_is_drawn() {
         let labels =
             |p: &RunPicture| -> Vec<String> { run_legend(p).into_iter().map(|e| e.0).collect() };
