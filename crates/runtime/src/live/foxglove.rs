@@ -632,6 +632,10 @@ impl ClientSubs {
     pub fn is_empty(&self) -> bool {
         self.subs.is_empty()
     }
+    /// How many subscriptions.
+    pub fn len(&self) -> usize {
+        self.subs.len()
+    }
 }
 
 /// What a client's text message asks the server to send.
