@@ -66,6 +66,11 @@ fn write_plan_topics(rec: &Recorder, i: u32, at: Nanos, t_s: f64, x: f64) {
             cycles: 8,
             cycles_planned: 8,
             completed: i % 2 == 0,
+            status: if i % 2 == 0 {
+                pumpbench_record::SegmentStatus::Completed
+            } else {
+                pumpbench_record::SegmentStatus::Interrupted
+            },
             q_av_balance_ul_s: (i % 2 == 0).then_some(0.3),
             q_av_balance_stderr_ul_s: (i % 2 == 0).then_some(0.003),
             q_av_measured_ul_s: Some(0.3),

@@ -108,7 +108,14 @@ fn qav_points_of(
         }
     }
     for r in &s.segments {
-        let (Some(q), Some(seg)) = (r.q_av_balance_ul_s, cfg.segments.get(r.index as usize)) else {
+        // A setpoint's trim segments after the first are not in the recorded configuration:
+        // the same table at the p0 and f of its row.
+        let seg = cfg
+            .segments
+            .get(r.index as usize)
+            .or(cfg.segments.last())
+            .filter(|_| r.status != pumpbench_host_core::topics::SegmentStatus::NotStarted);
+        let (Some(q), Some(seg)) = (r.q_av_balance_ul_s, seg) else {
             eprintln!(
                 "warning: {}: plan segment {} has no Q_av; left out",
                 f.display(),
@@ -118,6 +125,8 @@ fn qav_points_of(
         };
         let mut c = cfg.clone();
         c.drive = seg.drive.clone();
+        c.drive.p0_pa = r.p0_kpa * 1e3;
+        c.drive.freq_hz = r.f_hz;
         c.segments.clear();
         found.push((c, q, r.q_av_balance_stderr_ul_s.unwrap_or(0.0)));
     }

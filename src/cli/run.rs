@@ -185,6 +185,10 @@ pub struct RunArgs {
     /// With --sim: the unit corrupts every N-th frame it sends (fault injection).
     #[arg(long, help_heading = HEADING_SIM)]
     pub sim_corrupt_every: Option<u64>,
+    /// With --sim: the unit's link goes silent S seconds after the unit starts (unit time;
+    /// fault injection: a lost link).
+    #[arg(long, value_name = "S", help_heading = HEADING_SIM)]
+    pub sim_unplug_after_s: Option<f64>,
     /// OHAUS balance on a serial port, `PORT[@BAUD]` (default 9600): Q_av from its readings.
     #[arg(long, help_heading = HEADING_UNIT)]
     pub balance: Option<String>,
@@ -378,8 +382,9 @@ fn refuse_conflicts(a: &RunArgs) -> Result<()> {
     };
     if !a.sim {
         let m = &a.model;
-        let sim_only: [(&str, bool); 15] = [
+        let sim_only: [(&str, bool); 16] = [
             ("--truth", a.truth.is_some()),
+            ("--sim-unplug-after-s", a.sim_unplug_after_s.is_some()),
             ("--noise-v", a.noise_v.is_some()),
             ("--seed", a.seed.is_some()),
             ("--sim-drop-every", a.sim_drop_every.is_some()),
@@ -443,6 +448,11 @@ fn refuse_conflicts(a: &RunArgs) -> Result<()> {
     ] {
         if n == Some(0) {
             bail!("{flag} = 0 is out of range; allowed [1, 2^64)");
+        }
+    }
+    if let Some(s) = a.sim_unplug_after_s {
+        if !(s.is_finite() && (0.0..=7.0 * 86_400.0).contains(&s)) {
+            bail!("--sim-unplug-after-s = {s} is out of range; allowed [0, 604800] s");
         }
     }
     if !(a.pressure_limit_kpa > 0.0 && a.pressure_limit_kpa <= 1000.0) {
@@ -542,9 +552,9 @@ fn read_plan(
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let x = pumpbench_runtime::experiment::parse(&text)
         .with_context(|| format!("--plan {}", path.display()))?;
-    if x.rezero {
+    if a.zero_s == 0.0 && x.segments.iter().skip(1).any(|s| s.rezero) {
         bail!(
-            "--plan {}: `rezero = true` (a zero reading before every segment) is not supported yet; the zero reading before the first segment holds for the whole plan",
+            "--plan {}: `rezero = true` asks for zero readings between segments; --zero-s 0 takes none (give --zero-s > 0)",
             path.display()
         );
     }
@@ -609,6 +619,8 @@ fn plan_segments(
             settle_cycles: seg.settle_cycles,
             cycles,
             target_q_m3_s,
+            // The first segment's zero reading is the run's.
+            rezero: seg.rezero && i > 0,
         };
         check_drive(a, &sc.drive, Some(Duration::from_secs_f64(sc.duration_s())))
             .with_context(what)?;
@@ -655,6 +667,7 @@ fn setpoint_segment(
         settle_cycles: 1,
         cycles: trim_cycles(cycle_s),
         target_q_m3_s: Some(q),
+        rezero: false,
     };
     check_drive(a, &seg.drive, Some(total)).context("--target-q-ul-s")?;
     if seg.duration_s() > total.as_secs_f64() {
@@ -917,6 +930,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
                 warm_up: line_states(s.drive.sequence.warm_up_states()),
                 steps: s.drive.sequence.len(),
                 duration: Duration::from_secs_f64(s.duration_s()),
+                zero: rezero_length(s, a.zero_s),
             })
         })
         .collect::<Result<Vec<_>>>()?;
@@ -949,6 +963,12 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         us.seed = a.seed.unwrap_or(1);
         us.faults.drop_tx_every = a.sim_drop_every;
         us.faults.corrupt_tx_every = a.sim_corrupt_every;
+        if let Some(s) = a.sim_unplug_after_s {
+            us.faults.unplug_at = Some(firmware_protocol::UnitMicros(
+                us.boot_time.0 + (s * 1e6).round() as u64,
+            ));
+            us.faults.unplug = pumpbench_unit::Unplug::Silent;
+        }
         us.capabilities.adc_bits = a.adc_bits as u8;
         us.sensors.adc = chain.adc;
         us
@@ -992,11 +1012,25 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
         duration_s: if segments.is_empty() || setpoint.is_some() {
             a.duration.map(|d| d.as_secs_f64())
         } else {
-            Some(segments.iter().map(SegmentConfig::duration_s).sum())
+            Some(
+                segments
+                    .iter()
+                    .map(|s| s.duration_s() + rezero_length(s, a.zero_s).as_secs_f64())
+                    .sum(),
+            )
         },
     };
     plan.validate()?;
     Ok(plan)
+}
+
+/// How long the unit is vented for a segment's zero reading between segments (none: zero).
+fn rezero_length(s: &SegmentConfig, zero_s: f64) -> Duration {
+    if s.rezero {
+        Duration::from_secs_f64(pumpbench_host_core::core::REZERO_SETTLE_S + zero_s)
+    } else {
+        Duration::ZERO
+    }
 }
 
 /// The signal that stopped a run (its exit code is 128 + the number).
@@ -1309,16 +1343,32 @@ fn write_segments(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result
     let Some(planned) = s.segments_planned else {
         return Ok(());
     };
-    let done = s.segments.iter().filter(|r| r.completed).count();
+    use pumpbench_host_core::topics::SegmentStatus;
+    let done = s
+        .segments
+        .iter()
+        .filter(|r| r.status == SegmentStatus::Completed)
+        .count();
+    let started = s
+        .segments
+        .iter()
+        .filter(|r| r.status != SegmentStatus::NotStarted)
+        .count();
     writeln!(
         out,
-        "segments        {done} of {planned} completed ({} started; the Q_av lines above are the last segment's)",
-        s.segments.len()
+        "segments        {done} of {planned} completed ({started} started; the Q_av lines above are the last segment's)",
     )?;
+    let t = |v: f64| {
+        if v.is_finite() {
+            format!("{v:.2}")
+        } else {
+            "—".to_string()
+        }
+    };
     let f = |x: Option<f64>| x.map_or("—".to_string(), |v| significant(v, 4));
     writeln!(
         out,
-        "  {:>3} {:>7} {:>6} {:>9} {:>9} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}",
+        "  {:>3} {:>7} {:>6} {:>9} {:>9} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}  status",
         "#",
         "p0_kPa",
         "f_Hz",
@@ -1334,12 +1384,12 @@ fn write_segments(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result
     for r in &s.segments {
         writeln!(
             out,
-            "  {:>3} {:>7} {:>6} {:>9.2} {:>9.2} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}{}",
+            "  {:>3} {:>7} {:>6} {:>9} {:>9} {:>6} {:>11} {:>9} {:>9} {:>9} {:>9}  {}",
             r.index,
             significant(r.p0_kpa, 4),
             significant(r.f_hz, 4),
-            r.t_start_s,
-            r.t_end_s,
+            t(r.t_start_s),
+            t(r.t_end_s),
             format!("{}/{}", r.cycles, r.cycles_planned),
             f(r.q_av_balance_ul_s),
             r.q_av_balance_stderr_ul_s
@@ -1347,7 +1397,7 @@ fn write_segments(out: &mut impl std::io::Write, s: &Summary) -> std::io::Result
             f(r.q_av_measured_ul_s),
             f(r.q_av_model_ul_s),
             f(r.q_rms_diff_ul_s),
-            if r.completed { "" } else { "  (not completed)" }
+            r.status.name()
         )?;
     }
     Ok(())

@@ -73,7 +73,7 @@ fn the_issue_s_grid_runs_into_one_recording_and_replay_recomputes_every_segment(
         assert_eq!(r.p0_kpa, [20.0, 30.0, 40.0][k / 5], "{r:?}");
         assert_eq!(r.f_hz, fs[k % 5], "{r:?}");
         assert!(
-            r.completed && r.cycles == 8 && r.cycles_planned == 8,
+            r.completed && r.cycles == 8 && r.cycles_planned == 8 && r.status.name() == "completed",
             "{r:?}"
         );
         let cycle_s = 6.0 / r.f_hz;
@@ -352,4 +352,158 @@ fn the_setpoint_holds_two_percent_with_a_stiffer_pump_than_the_model() {
         err.contains("cannot be reached") && err.contains("up to"),
         "{err}"
     );
+}
+
+/// Statuses of the summary's rows, in order.
+fn statuses(rows: &[PlanResult]) -> Vec<&'static str> {
+    rows.iter().map(|r| r.status.name()).collect()
+}
+
+/// What an interrupted plan must leave: the recording finished and readable, the
+/// `/plan/result` of every segment that started (the last one interrupted, with fewer
+/// cycles than planned), the summary's table with a row for every segment, and `replay`
+/// recomputing the same rows from the recorded inputs.
+fn check_interrupted_plan(rec: &Path, summary: &serde_json::Value, interrupted: usize) {
+    let results = rows(summary);
+    assert_eq!(summary["segments_planned"], 3);
+    assert_eq!(results.len(), 3, "{results:#?}");
+    let mut wanted = vec!["completed"; interrupted];
+    wanted.push("interrupted");
+    wanted.resize(3, "not_started");
+    assert_eq!(statuses(&results), wanted, "{results:#?}");
+    let cut = &results[interrupted];
+    assert!(
+        !cut.completed && cut.cycles < u64::from(cut.cycles_planned),
+        "{cut:?}"
+    );
+    for r in &results[interrupted + 1..] {
+        assert!(
+            r.t_start_s.is_nan() && r.cycles == 0 && r.q_av_balance_ul_s.is_none(),
+            "{r:?}"
+        );
+    }
+    // The file is finished (its summary section is there) and holds what started.
+    let recording = Recording::open(rec).expect("a readable recording");
+    assert!(recording.summary().is_ok(), "the recording is finished");
+    let segs: Vec<PlanSegment> = topic(rec, "/plan/segment");
+    let recorded: Vec<PlanResult> = topic(rec, "/plan/result");
+    assert_eq!(segs.len(), interrupted + 1, "{segs:#?}");
+    assert_eq!(recorded, results[..=interrupted], "{recorded:#?}");
+    // replay: the same rows, the same statuses.
+    let replay = bin().arg("replay").arg(rec).arg("--json").output().unwrap();
+    let again = rows(&json_of(&replay));
+    assert_eq!(statuses(&again), statuses(&results), "{again:#?}");
+    for (a, b) in again.iter().zip(&results) {
+        assert_eq!((a.cycles, a.completed), (b.cycles, b.completed), "{a:?}");
+        for (x, y) in [
+            (a.q_av_balance_ul_s, b.q_av_balance_ul_s),
+            (a.q_av_measured_ul_s, b.q_av_measured_ul_s),
+            (a.q_av_model_ul_s, b.q_av_model_ul_s),
+        ] {
+            match (x, y) {
+                (Some(x), Some(y)) => {
+                    assert!((x - y).abs() <= 1e-9 * y.abs().max(1.0), "{a:?} vs {b:?}")
+                }
+                (x, y) => assert_eq!(x, y, "{a:?} vs {b:?}"),
+            }
+        }
+    }
+}
+
+/// A plan interrupted by SIGINT in the middle of its second segment (a long one, on the
+/// virtual clock) ends as a run does: exit 130, the file finished, and the summary says
+/// which segments completed.
+#[test]
+fn a_plan_interrupted_by_sigint_says_which_segments_completed() {
+    use std::io::{BufRead, BufReader};
+    let plan = temp("sigint.toml");
+    std::fs::write(
+        &plan,
+        "[[segment]]\np0_kpa = 30\nf_hz = 3\ncycles = 4\n[[segment]]\np0_kpa = 30\nf_hz = 2\nduration_s = 3000\n[[segment]]\np0_kpa = 40\nf_hz = 3\ncycles = 4\n",
+    )
+    .unwrap();
+    let rec = temp("sigint.mcap");
+    let mut child = bin()
+        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
+        .arg(&plan)
+        .arg("--output")
+        .arg(&rec)
+        .args(["--overwrite", "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(child.stderr.take().unwrap());
+    // Until the second segment runs (its warm-up edge taken): the signal then falls in
+    // its 3000 s of virtual time, whatever the machine's speed.
+    let mut seen = String::new();
+    let mut second = false;
+    loop {
+        let mut line = String::new();
+        if err.read_line(&mut line).unwrap() == 0 {
+            let _ = child.kill();
+            panic!("the run ended before its second segment ran: {seen}");
+        }
+        seen.push_str(&line);
+        if line.starts_with("plan segment 2 of 3") {
+            second = true;
+        } else if second && line.trim() == "running" {
+            break;
+        }
+    }
+    assert!(std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut err, &mut rest).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "{seen}{rest}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let summary: serde_json::Value =
+        serde_json::from_str(text.lines().last().unwrap_or("")).expect("the summary");
+    check_interrupted_plan(&rec, &summary, 1);
+    // The readable summary says it too.
+    let o = bin().arg("replay").arg(&rec).output().unwrap();
+    let readable = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        readable.contains("1 of 3 completed (2 started")
+            && readable.contains("interrupted")
+            && readable.contains("not_started"),
+        "{readable}"
+    );
+}
+
+/// A plan whose simulated unit falls silent in its second segment (the unit's link
+/// unplugged, `--sim-unplug-after-s`): the run ends as a run on a lost link does (exit 1,
+/// the file finished), with the segments' statuses.
+#[test]
+fn a_plan_whose_link_dies_says_which_segments_completed() {
+    let plan = temp("unplug.toml");
+    // 18.25 s, then 30 s from about 19 s: the unit's clock at 25 s is in the second.
+    std::fs::write(
+        &plan,
+        "[[segment]]\np0_kpa = 30\nf_hz = 2\ncycles = 4\n[[segment]]\np0_kpa = 30\nf_hz = 3\nduration_s = 30\n[[segment]]\np0_kpa = 40\nf_hz = 3\ncycles = 4\n",
+    )
+    .unwrap();
+    let rec = temp("unplug.mcap");
+    let o = bin()
+        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
+        .arg(&plan)
+        .args(["--sim-unplug-after-s", "25", "--output"])
+        .arg(&rec)
+        .args(["--overwrite", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("link lost") && err.contains("valid up to here"),
+        "{err}"
+    );
+    let text = String::from_utf8_lossy(&o.stdout);
+    let summary: serde_json::Value =
+        serde_json::from_str(text.lines().last().unwrap_or("")).expect("the summary");
+    check_interrupted_plan(&rec, &summary, 1);
 }

@@ -49,6 +49,8 @@ pub fn split_segments(
     let mut core = HostCore::new(cfg.clone())?;
     let mut starts = Starts(Vec::new());
     feed(&mut core, inputs, &mut starts)?;
+    // The segments as the run had them: a setpoint's trim segments are added as it runs.
+    let segments = core.segments().to_vec();
     // Where each segment's warm-up edge is among the inputs: a commanded edge with a line
     // not vented, not the restart edge after a gap.
     let mut at: Vec<usize> = Vec::new();
@@ -71,21 +73,21 @@ pub fn split_segments(
                     continue;
                 }
                 at.push(i);
-                if let Some(next) = cfg.segments.get(at.len()) {
+                if let Some(next) = segments.get(at.len()) {
                     table_len = next.drive.sequence.len();
                 }
             }
             _ => {}
         }
     }
-    let n = at.len().min(starts.0.len()).min(cfg.segments.len());
+    let n = at.len().min(starts.0.len()).min(segments.len());
     let Some(&first) = at.first() else {
         return Ok(Vec::new());
     };
     let zero = &inputs[..first];
     let mut out = Vec::with_capacity(n);
     for k in 0..n {
-        let seg = &cfg.segments[k];
+        let seg = &segments[k];
         let end = at.get(k + 1).copied().unwrap_or(inputs.len());
         let t0 = starts.0[k];
         let mut own = Vec::with_capacity(zero.len() + end - at[k]);

@@ -19,8 +19,8 @@ use crate::{
     },
     timebase::{BatchTrack, TimeBase},
     topics::{
-        DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SignalVolts, UnitFault,
-        UnitStatus, UnitStep,
+        DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SegmentStatus, SignalVolts,
+        UnitFault, UnitStatus, UnitStep,
     },
     trace::{ModelOp, ModelTrace},
 };
@@ -81,6 +81,11 @@ pub struct SegmentConfig {
     /// A flow-rate setpoint, m³/s (None: at the drive's f).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target_q_m3_s: Option<f64>,
+    /// A new zero reading (lines vented) before it (the plan's `rezero`). The core takes
+    /// one wherever the recording has it (edges of the all-vented table during the run),
+    /// so this records what the plan asked for.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub rezero: bool,
 }
 
 impl SegmentConfig {
@@ -273,6 +278,9 @@ pub struct HostCore {
     running: bool,
     /// What the zero reading did, for the summary and metadata.
     zero_outcome: Option<String>,
+    /// A zero reading during the run (between a plan's segments): the run time of its
+    /// first vented edge and its window, applied at the next segment's warm-up edge.
+    rezero: Option<(f64, ZeroReading)>,
     /// The first cycle that counts as steady (raised after every gap).
     steady_from_cycle: u32,
     /// The gaps so far and whether the link is down now (samples are then recorded raw
@@ -302,6 +310,11 @@ pub struct HostCore {
     setpoint_error: Option<f64>,
     new_segment: Option<SegmentConfig>,
 }
+
+/// A zero reading between a plan's segments (`rezero`) leaves out the samples of its first
+/// this many seconds after the lines are vented (the lines and the liquid coming to rest
+/// after pumping), s; the sequencer vents for this long plus `--zero-s`.
+pub const REZERO_SETTLE_S: f64 = 0.25;
 
 /// The `name` of the log lines the core itself emits (`/log`): a replay recomputes them, so
 /// the recorded ones are not passed through again.
@@ -467,6 +480,7 @@ impl HostCore {
             ),
             running: false,
             zero_outcome: None,
+            rezero: None,
             steady_from_cycle: cfg.calibrator.first_steady_cycle,
             gaps: Gaps::default(),
             trace: None,
@@ -555,6 +569,8 @@ impl HostCore {
         if !self.gaps.lose(t) {
             return Ok(());
         }
+        // A zero reading between segments that the loss cut is not applied.
+        self.rezero = None;
         if let Some(b) = self.balance.as_mut() {
             b.new_segment();
         }
@@ -845,9 +861,8 @@ impl HostCore {
     /// segment), since the pump may run on for part of a gap (until the unit's watchdog
     /// vents) and the mass steps by an unknown amount.
     pub fn on_balance(&mut self, t_s: f64, mass_kg: f64, stable: bool) -> Result<(), CoreError> {
-        let pumping_t_s = self
-            .gaps
-            .pumping_at(t_s)
+        // Not while the lines are vented for a zero reading between segments.
+        let pumping_t_s = (self.gaps.pumping_at(t_s) && self.rezero.is_none())
             .then(|| self.gaps.pumping_time_s(t_s));
         let Some(b) = self.balance.as_mut() else {
             return Ok(());
@@ -1004,6 +1019,33 @@ impl HostCore {
             sink.origin(t_edge_us);
         }
         let t = self.t_s(t_edge_us);
+        if vented && usize::from(step_index) < n_table && !resumed {
+            // An edge of the all-vented table during the run (a table's own rows are never
+            // all vented): a zero reading between a plan's segments. Recorded; its samples
+            // go to a zero window, applied at the next segment's warm-up edge.
+            sink.emit(
+                At::Run(t),
+                RunEvent::Step(UnitStep {
+                    t_s: t,
+                    t_unit_us: t_edge_us,
+                    step_index,
+                    cycle_index,
+                    lines: lines.into(),
+                }),
+            );
+            if self.rezero.is_none() {
+                self.discard_open_cycle();
+                self.cycle_open = None;
+                self.rezero = Some((
+                    t,
+                    ZeroReading::new(
+                        ChannelLayout::from_mask_bits(self.cfg.channel_mask)?,
+                        &self.cfg.chain.adc,
+                    ),
+                ));
+            }
+            return Ok(());
+        }
         let ahead_s = t - self.model_volume_t1_s;
         // A table edge may lead the data (the last sample, or the warm-up / restart edge)
         // by one period and a few batches, no more: the model never runs ahead of the data.
@@ -1044,13 +1086,16 @@ impl HostCore {
         {
             // A commanded edge of a plan: the first segment's start, or (not a restart
             // after a gap) the next segment's.
+            // (Not the vent at the end: every line vented.)
             match self.segment {
-                None => self.open_segment(0, t, sink)?,
-                Some(s) if !resumed && s.index + 1 < self.cfg.segments.len() => {
-                    self.close_segment(sink);
+                None if !vented => self.open_segment(0, t, sink)?,
+                Some(s) if !resumed && !vented && s.index + 1 < self.cfg.segments.len() => {
+                    // It ran to its end: the sequencer moved on.
+                    self.close_segment(false, sink);
+                    self.finish_rezero(s.index + 1, t, sink);
                     self.open_segment(s.index + 1, t, sink)?;
                 }
-                Some(_) => {}
+                _ => {}
             }
         }
         let n = self.cfg.drive.sequence.len() as u64;
@@ -1228,6 +1273,34 @@ impl HostCore {
         self.zero_outcome = Some(outcome);
     }
 
+    /// Applies the zero reading taken between segments (if one was) before segment
+    /// `index` starts at run time `t_s`, and says so on `/log`.
+    fn finish_rezero(&mut self, index: usize, t_s: f64, sink: &mut impl EventSink) {
+        let Some((_, zero)) = self.rezero.take() else {
+            return;
+        };
+        let n = zero.samples();
+        let (level, outcome) = match self.chain.apply_zero(&zero, &ZeroSettings::default()) {
+            Ok(()) => (
+                crate::events::LogLevel::Info,
+                format!("applied from {n} samples with the lines vented"),
+            ),
+            Err(e) => (
+                crate::events::LogLevel::Warning,
+                format!("refused ({e}); the offsets before it kept"),
+            ),
+        };
+        sink.emit(
+            At::Run(t_s),
+            RunEvent::Log(crate::events::LogLine {
+                t_s,
+                level,
+                message: format!("zero reading before plan segment {index}: {outcome}"),
+                name: CORE_LOG_NAME.into(),
+            }),
+        );
+    }
+
     /// What the zero reading did (None: no zero phase).
     pub fn zero_outcome(&self) -> Option<&str> {
         self.zero_outcome.as_deref()
@@ -1286,6 +1359,20 @@ impl HostCore {
                 ),
                 sink,
             );
+            return Ok(());
+        }
+        if let Some((t0, zero)) = self.rezero.as_mut() {
+            // A zero reading between segments: its samples after the settle time.
+            let t_first = self.time.run_time_s(b.t_first_us.0);
+            raw.t_s = t_first;
+            sink.emit(At::Run(t_first), RunEvent::RawBatch(raw));
+            let from = *t0 + REZERO_SETTLE_S;
+            for (i, counts) in b.samples().enumerate() {
+                let t_unit = b.t_first_us.0 + i as u64 * u64::from(b.sample_period_us);
+                if self.time.run_time_s(t_unit) >= from {
+                    zero.push(counts)?;
+                }
+            }
             return Ok(());
         }
         if n_samples > 0 {
@@ -1447,11 +1534,34 @@ impl HostCore {
     /// Emits `/run/summary` at the run time of the last sample, with `outcome`; returns the
     /// summary it was made from.
     /// A plan's open segment is closed first (its `/plan/result`).
+    /// Its `segments` then has a row for every planned segment, those that did not start
+    /// with the status `not_started` (no times, no Q_av).
     pub fn emit_summary(&mut self, outcome: &str, sink: &mut impl EventSink) -> Summary {
         if self.segment.is_some() {
-            self.close_segment(sink);
+            self.close_segment(true, sink);
         }
-        let summary = self.summary();
+        let mut summary = self.summary();
+        let next = summary.segments.last().map_or(0, |r| r.index as usize + 1);
+        for (i, seg) in self.cfg.segments.iter().enumerate().skip(next) {
+            summary.segments.push(crate::topics::PlanResult {
+                t_s: f64::NAN,
+                index: u32::try_from(i).unwrap_or(u32::MAX),
+                p0_kpa: seg.drive.p0_pa / 1e3,
+                f_hz: seg.drive.freq_hz,
+                t_start_s: f64::NAN,
+                t_end_s: f64::NAN,
+                steady_from_s: f64::NAN,
+                cycles: 0,
+                cycles_planned: seg.cycles,
+                completed: false,
+                status: SegmentStatus::NotStarted,
+                q_av_balance_ul_s: None,
+                q_av_balance_stderr_ul_s: None,
+                q_av_measured_ul_s: None,
+                q_av_model_ul_s: None,
+                q_rms_diff_ul_s: None,
+            });
+        }
         let t_end = self.run_time_s();
         sink.emit(
             At::Run(t_end),
@@ -1471,7 +1581,7 @@ impl HostCore {
     /// plan's open segment is its last row of `segments`, as it stands.
     pub fn summary(&self) -> Summary {
         let mut s = self.run_summary();
-        s.segments.extend(self.open_segment_result());
+        s.segments.extend(self.open_segment_result(None));
         s
     }
 
@@ -1603,9 +1713,25 @@ impl HostCore {
     }
 
     /// The open segment ends (at the last sample): its results on `/plan/result`, kept for
-    /// the summary's `segments`.
-    fn close_segment(&mut self, sink: &mut impl EventSink) {
-        let Some(r) = self.open_segment_result() else {
+    /// the summary's `segments`. `at_run_end`: the run ends with it (else the next segment
+    /// starts, so it ran its length); its status then follows from what it ran, not from
+    /// why the run ended, so that `replay` gives the same.
+    fn close_segment(&mut self, at_run_end: bool, sink: &mut impl EventSink) {
+        let status = self.segment.and_then(|open| {
+            let seg = self.cfg.segments.get(open.index)?;
+            let ran_length = !at_run_end
+                || self.last_sample_s
+                    >= seg.steady_from_s(open.t_start_s) + f64::from(seg.cycles) * seg.cycle_s()
+                        - 1e-9;
+            Some(if open.cycles >= u64::from(seg.cycles) {
+                SegmentStatus::Completed
+            } else if ran_length {
+                SegmentStatus::Incomplete
+            } else {
+                SegmentStatus::Interrupted
+            })
+        });
+        let Some(r) = self.open_segment_result(status) else {
             self.segment = None;
             return;
         };
@@ -1614,8 +1740,12 @@ impl HostCore {
         self.segment_results.push(r);
     }
 
-    /// The open segment's results so far (ended at the last sample).
-    fn open_segment_result(&self) -> Option<crate::topics::PlanResult> {
+    /// The open segment's results so far (ended at the last sample), with `status` (None:
+    /// running).
+    fn open_segment_result(
+        &self,
+        status: Option<SegmentStatus>,
+    ) -> Option<crate::topics::PlanResult> {
         let open = self.segment?;
         let seg = self.cfg.segments.get(open.index)?;
         let s = self.run_summary();
@@ -1631,6 +1761,7 @@ impl HostCore {
             cycles: open.cycles,
             cycles_planned: seg.cycles,
             completed: open.cycles >= u64::from(seg.cycles),
+            status: status.unwrap_or(SegmentStatus::Running),
             q_av_balance_ul_s: s.q_av_balance_ul_s,
             q_av_balance_stderr_ul_s: s.q_av_balance_stderr_ul_s,
             q_av_measured_ul_s: s.q_av_measured_ul_s,
@@ -1706,6 +1837,17 @@ impl HostCore {
     /// A trim segment the core added, for the sequencer (once).
     pub fn take_new_segment(&mut self) -> Option<SegmentConfig> {
         self.new_segment.take()
+    }
+
+    /// The plan's segments as they stand: the configured ones and a setpoint's trim
+    /// segments added so far.
+    pub fn segments(&self) -> &[SegmentConfig] {
+        &self.cfg.segments
+    }
+
+    /// The sensor chain's settings now (its offsets after the last zero reading).
+    pub fn sensor_chain(&self) -> &SensorChainSettings {
+        self.chain.settings()
     }
 
     /// The plan's segment that runs, as (index, segments in the plan).

@@ -23,6 +23,9 @@ pub mod timebase;
 pub mod topics;
 pub mod trace;
 
+#[cfg(test)]
+mod plan_tests;
+
 use std::time::Duration;
 
 /// An MCAP timestamp: nanoseconds (log and publish time of a message).

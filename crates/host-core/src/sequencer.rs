@@ -105,6 +105,10 @@ pub struct SegmentSettings {
     pub steps: usize,
     /// Its length from its warm-up edge.
     pub duration: Duration,
+    /// A zero reading before it (the plan's `rezero`): after the previous segment's Stop,
+    /// the one-step all-vented table for this long (the settle time
+    /// [`crate::core::REZERO_SETTLE_S`] and the zero reading), then Stop; zero = none.
+    pub zero: Duration,
 }
 
 impl SequencerConfig {
@@ -290,11 +294,14 @@ pub struct Sequencer {
     origin_us: Option<u64>,
     /// Segments of the plan started after the first.
     segments_done: usize,
+    /// Length of the zero reading under way.
+    zero_len: Duration,
 }
 
 impl Sequencer {
     /// A sequencer; call [`Sequencer::start`] to begin.
     pub fn new(cfg: SequencerConfig) -> Self {
+        let zero_len = cfg.zero;
         Sequencer {
             cfg,
             state: State::Connecting,
@@ -313,6 +320,7 @@ impl Sequencer {
             lost_reason: String::new(),
             origin_us: None,
             segments_done: 0,
+            zero_len,
         }
     }
 
@@ -331,6 +339,7 @@ impl Sequencer {
             warm_up: self.cfg.warm_up,
             steps: self.cfg.steps,
             duration,
+            zero: Duration::ZERO,
         }
     }
 
@@ -467,14 +476,7 @@ impl Sequencer {
                 } else if !self.cfg.drive {
                     self.state = State::Listening;
                 } else if !self.cfg.zero.is_zero() && !self.started {
-                    let mut zc = self.cfg.unit_config.clone();
-                    zc.sequence.clear();
-                    let _ = zc.sequence.push(all_lines(LineState::Vented));
-                    zc.step_period_us = 100_000;
-                    self.send(HostMsg::Configure(zc));
-                    self.state = State::ZeroConfigure {
-                        deadline: now + self.cfg.reply_timeout,
-                    };
+                    self.begin_zero(now, self.cfg.zero);
                 } else {
                     self.configure(now);
                 }
@@ -485,7 +487,7 @@ impl Sequencer {
                     start: StartTime::Now,
                 });
                 self.state = State::Zeroing {
-                    until: now + self.cfg.zero,
+                    until: now + self.zero_len,
                 };
             }
             (State::ZeroConfigure { .. }, UnitMsg::Nack { reason, .. }) => {
@@ -520,12 +522,21 @@ impl Sequencer {
                 self.log(
                     LogLevel::Info,
                     format!(
-                        "plan segment {} of {}",
+                        "plan segment {} of {}{}",
                         self.segments_done + 1,
-                        self.cfg.next_segments.len() + 1
+                        self.cfg.next_segments.len() + 1,
+                        if next.zero.is_zero() {
+                            ""
+                        } else {
+                            " (a zero reading first)"
+                        }
                     ),
                 );
-                self.configure(now);
+                if next.zero.is_zero() {
+                    self.configure(now);
+                } else {
+                    self.begin_zero(now, next.zero);
+                }
             }
             (State::Configure { .. }, UnitMsg::Ack { .. }) => {
                 if let Some((since, attempts)) = self.down_since {
@@ -723,6 +734,20 @@ impl Sequencer {
 
     fn log(&mut self, level: LogLevel, text: String) {
         self.events.push_back(SeqEvent::Log(level, text));
+    }
+
+    /// A zero reading of `len`: the run's configuration with a one-step all-vented table
+    /// (100 ms steps), Start now, Stop after `len`, then the run's configuration.
+    fn begin_zero(&mut self, now: Duration, len: Duration) {
+        let mut zc = self.cfg.unit_config.clone();
+        zc.sequence.clear();
+        let _ = zc.sequence.push(all_lines(LineState::Vented));
+        zc.step_period_us = 100_000;
+        self.zero_len = len;
+        self.send(HostMsg::Configure(zc));
+        self.state = State::ZeroConfigure {
+            deadline: now + self.cfg.reply_timeout,
+        };
     }
 
     fn configure(&mut self, now: Duration) {

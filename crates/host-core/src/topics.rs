@@ -316,6 +316,7 @@ fn plan_properties(topic: Topic) -> (&'static str, Vec<Prop>) {
                 ("cycles", int(), "Steady whole cycles averaged over."),
                 ("cycles_planned", int(), "Steady whole cycles the plan asked for."),
                 ("completed", boolean(), "Whether the segment ran all its planned cycles."),
+                ("status", json!({"type": "string", "enum": ["completed", "incomplete", "interrupted", "not_started", "running"]}), "How the segment ended: completed (every planned cycle), incomplete (its planned length, fewer steady cycles: a link gap), interrupted (the run ended before its planned end: a signal, a lost link), not_started (a summary row only), running (a summary taken during the run)."),
                 ("q_av_balance_ul_s", optional(num()), "Q_av from the balance's slope over the steady part, uL/s; omitted when unknown."),
                 ("q_av_balance_stderr_ul_s", optional(num()), "Its standard error, uL/s."),
                 ("q_av_measured_ul_s", optional(num()), "Mean calibrated Q(t) over the steady whole cycles / the mean factor, uL/s."),
@@ -907,6 +908,9 @@ pub struct PlanResult {
     pub cycles_planned: u32,
     /// Whether all the planned cycles ran.
     pub completed: bool,
+    /// How the segment ended ([`SegmentStatus`]).
+    #[serde(default)]
+    pub status: SegmentStatus,
     /// Q_av from the balance over the steady part, µL/s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_av_balance_ul_s: Option<f64>,
@@ -922,6 +926,40 @@ pub struct PlanResult {
     /// RMS of measured − model, µL/s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_rms_diff_ul_s: Option<f64>,
+}
+
+/// How a plan's segment ended (`/plan/result`'s and the summary's `status`). Derived from
+/// the recorded inputs alone, so that `replay` gives the same.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SegmentStatus {
+    /// It ran every planned steady cycle.
+    #[default]
+    Completed,
+    /// It ran its planned length, but fewer steady cycles than planned (a link gap left
+    /// some out).
+    Incomplete,
+    /// The run ended while it ran, before its planned end (a signal, a lost link, an
+    /// error).
+    Interrupted,
+    /// The run ended before it began (a row of the run's summary only, with no times and
+    /// no Q_av).
+    NotStarted,
+    /// It is running (a summary taken during the run: the progress, the live page).
+    Running,
+}
+
+impl SegmentStatus {
+    /// Its name, as in the JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            SegmentStatus::Completed => "completed",
+            SegmentStatus::Incomplete => "incomplete",
+            SegmentStatus::Interrupted => "interrupted",
+            SegmentStatus::NotStarted => "not_started",
+            SegmentStatus::Running => "running",
+        }
+    }
 }
 
 /// `/setpoint`: the setpoint's controller after a trim segment.
@@ -1297,6 +1335,7 @@ mod tests {
             cycles: 8,
             cycles_planned: 8,
             completed: true,
+            status: SegmentStatus::Completed,
             q_av_balance_ul_s: Some(0.4),
             q_av_balance_stderr_ul_s: Some(0.001),
             q_av_measured_ul_s: Some(0.41),
@@ -1314,6 +1353,7 @@ mod tests {
             cycles: 0,
             cycles_planned: 8,
             completed: false,
+            status: SegmentStatus::Interrupted,
             q_av_balance_ul_s: None,
             q_av_balance_stderr_ul_s: None,
             q_av_measured_ul_s: None,

@@ -39,9 +39,9 @@ pub use reader::{
 };
 pub use topics::{
     BalanceReading, CycleQav, DeltaP, FoxgloveLog, FoxgloveTime, LineCodes, LinePressures, LinkGap,
-    LinkStats, ModelQ, PlanResult, PlanSegment, QMeasured, RawBatch, RunSummary, SetpointState,
-    SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus, UnitStep, MESSAGE_ENCODING,
-    RECORDING_FORMAT, SCHEMA_ENCODING,
+    LinkStats, ModelQ, PlanResult, PlanSegment, QMeasured, RawBatch, RunSummary, SegmentStatus,
+    SetpointState, SignalVolts, Topic, TopicMessage, UnitFault, UnitStatus, UnitStep,
+    MESSAGE_ENCODING, RECORDING_FORMAT, SCHEMA_ENCODING,
 };
 pub use writer::{
     versions_metadata, RecordSender, Recorder, RecorderOptions, RecorderStats, RecordingSummary,

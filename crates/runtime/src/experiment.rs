@@ -7,7 +7,9 @@
 //! pump = "III"              # optional: the preset of the host's nominal pump
 //! order = "shuffled"        # "in_order" (default), "reversed" or "shuffled"
 //! seed = 7                  # the shuffle's seed (default 1)
-//! rezero = false            # a new zero reading before every segment (default false)
+//! rezero = false            # a new zero reading before every segment after the first
+//!                           # (default false; a [grid] or [[segment]] table may say
+//!                           # otherwise for its own segments)
 //! [grid]                    # every p0 with every f, p0 outermost
 //! p0_kpa = [20, 30, 40]
 //! f_hz = [1, 2, 3, 5, 8]
@@ -18,7 +20,8 @@
 //! or `[[segment]]` tables with the same keys (each value a number or a list; lists
 //! expand as in `[grid]`), `duration_s` (the segment's whole length, warm-up and settle
 //! cycles included) in place of `cycles`, `target_q_ul_s` (a flow-rate setpoint) in place
-//! of `f_hz`, and `steps = [[1, 1, 0], …]` for a segment's own step table. A file gives
+//! of `f_hz`, `steps = [[1, 1, 0], …]` for a segment's own step table, and `rezero` (a
+//! new zero reading before the table's segments, in place of the top-level one). A file gives
 //! `[grid]` or `[[segment]]` tables, not both.
 //!
 //! [`parse`] checks the file's own ranges; what depends on the unit and the link (the
@@ -91,6 +94,7 @@ struct SweepFile {
     duration_s: Option<f64>,
     settle_cycles: Option<u32>,
     steps: Option<Vec<[i64; 3]>>,
+    rezero: Option<bool>,
 }
 
 /// The file.
@@ -156,6 +160,8 @@ pub struct Segment {
     pub length: SegmentLength,
     /// Whole cycles after its warm-up period left out of its averages.
     pub settle_cycles: u32,
+    /// A new zero reading (lines vented) before it (the first segment's is the run's).
+    pub rezero: bool,
 }
 
 impl Segment {
@@ -177,7 +183,7 @@ impl Segment {
 pub struct ExperimentPlan {
     /// The nominal pump's preset, if the file names one.
     pub pump: Option<Preset>,
-    /// A new zero reading before every segment.
+    /// The file's top-level `rezero` (every segment's default).
     pub rezero: bool,
     /// The segments in the order they run.
     pub segments: Vec<Segment>,
@@ -222,7 +228,13 @@ fn values(
 }
 
 /// Expands one `[grid]` or `[[segment]]` table (p0 outermost, then f or the setpoint).
-fn expand(table: &str, s: &SweepFile, out: &mut Vec<Segment>) -> Result<(), PlanFileError> {
+fn expand(
+    table: &str,
+    s: &SweepFile,
+    rezero: bool,
+    out: &mut Vec<Segment>,
+) -> Result<(), PlanFileError> {
+    let rezero = s.rezero.unwrap_or(rezero);
     let p0 = values(table, "p0_kpa", &s.p0_kpa, 0.0, 1000.0, "kPa")?;
     let f = values(table, "f_hz", &s.f_hz, 0.0, 1000.0, "Hz")?;
     let q = values(
@@ -314,6 +326,7 @@ fn expand(table: &str, s: &SweepFile, out: &mut Vec<Segment>) -> Result<(), Plan
                 sequence: sequence.clone(),
                 length,
                 settle_cycles,
+                rezero,
             });
         }
     }
@@ -323,6 +336,7 @@ fn expand(table: &str, s: &SweepFile, out: &mut Vec<Segment>) -> Result<(), Plan
 /// Parses and expands a plan file's text (nothing else is read).
 pub fn parse(text: &str) -> Result<ExperimentPlan, PlanFileError> {
     let file: PlanFile = toml::from_str(text)?;
+    let rezero = file.rezero.unwrap_or(false);
     let mut segments = Vec::new();
     match (&file.grid, &file.segment) {
         (Some(_), Some(_)) => {
@@ -330,10 +344,10 @@ pub fn parse(text: &str) -> Result<ExperimentPlan, PlanFileError> {
                 "give a [grid] table or [[segment]] tables, not both".into(),
             ))
         }
-        (Some(g), None) => expand("grid", g, &mut segments)?,
+        (Some(g), None) => expand("grid", g, rezero, &mut segments)?,
         (None, Some(list)) => {
             for (i, s) in list.iter().enumerate() {
-                expand(&format!("segment[{i}]"), s, &mut segments)?;
+                expand(&format!("segment[{i}]"), s, rezero, &mut segments)?;
             }
         }
         (None, None) => {
@@ -360,7 +374,7 @@ pub fn parse(text: &str) -> Result<ExperimentPlan, PlanFileError> {
     }
     Ok(ExperimentPlan {
         pump: file.pump,
-        rezero: file.rezero.unwrap_or(false),
+        rezero,
         segments,
     })
 }
@@ -463,6 +477,21 @@ steps = [[1, 1, 0], [0, 1, 1], [1, 0, 1]]
         );
         assert_eq!(s.sequence.as_ref().map(Sequence::len), Some(3));
         assert_eq!(s.settle_cycles, 0);
+    }
+
+    #[test]
+    fn rezero_is_the_file_s_default_and_a_table_s_own() {
+        let p = parse(
+            "rezero = true\n[[segment]]\nf_hz = [2, 3]\n[[segment]]\nf_hz = 4\nrezero = false\n",
+        )
+        .unwrap();
+        let got: Vec<bool> = p.segments.iter().map(|s| s.rezero).collect();
+        assert_eq!(got, [true, true, false]);
+        let p = parse("[grid]\nf_hz = [2, 3]\nrezero = true\n").unwrap();
+        assert!(!p.rezero && p.segments.iter().all(|s| s.rezero));
+        let p = parse("[grid]\nf_hz = [2, 3]\n").unwrap();
+        assert!(p.segments.iter().all(|s| !s.rezero));
+        assert!(parse("rezero = 1\n[grid]\nf_hz = 2\n").is_err());
     }
 
     #[test]
