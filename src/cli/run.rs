@@ -580,22 +580,22 @@ fn plan_segments(
         if let Some(s) = &seg.sequence {
             drive.sequence = s.clone();
         }
-        let target_q_m3_s = match seg.drive {
-            None => None,
+        let (target_q_m3_s, choice) = match seg.drive {
+            None => (None, None),
             Some(SegmentDrive::Freq { freq_hz }) => {
                 drive.freq_hz = freq_hz;
-                None
+                (None, None)
             }
             Some(SegmentDrive::TargetQ { q_av_m3_s }) => {
-                // The feed-forward f from the nominal model (a plan's setpoint segment is
-                // not trimmed; `--target-q-ul-s` is).
+                // The feed-forward f from the nominal model, trimmed within the segment's
+                // length as `--target-q-ul-s` is.
                 let (lo, hi) = setpoint_range_hz(a);
                 let c = pumpbench_host_core::setpoint::choose_freq(
                     nominal, options, &drive, q_av_m3_s, lo, hi,
                 )
                 .with_context(|| format!("--plan {}: segment {i}", path.display()))?;
                 drive.freq_hz = c.freq_hz;
-                Some(q_av_m3_s)
+                (Some(q_av_m3_s), Some(c))
             }
         };
         let what_text = format!(
@@ -614,16 +614,29 @@ fn plan_segments(
                 seg.settle_cycles
             );
         }
-        let sc = SegmentConfig {
+        let mut sc = SegmentConfig {
             drive,
             settle_cycles: seg.settle_cycles,
             cycles,
             target_q_m3_s,
+            setpoint: None,
             // The first segment's zero reading is the run's.
             rezero: seg.rezero && i > 0,
         };
         check_drive(a, &sc.drive, Some(Duration::from_secs_f64(sc.duration_s())))
             .with_context(what)?;
+        if let (Some(q), Some(c)) = (target_q_m3_s, choice) {
+            // Its trim segments fill its planned length: the first at the feed-forward f
+            // for at most the trim window's cycles, then one per trim while it fits.
+            let (lo, hi) = setpoint_range_hz(a);
+            let length_s = sc.duration_s();
+            sc.cycles = sc
+                .cycles
+                .min(pumpbench_host_core::setpoint::trim_cycles(cycle_s));
+            sc.setpoint = Some(pumpbench_host_core::setpoint::SetpointConfig::new(
+                q, &c, lo, hi, length_s,
+            ));
+        }
         out.push(sc);
     }
     Ok(out)
@@ -667,6 +680,7 @@ fn setpoint_segment(
         settle_cycles: 1,
         cycles: trim_cycles(cycle_s),
         target_q_m3_s: Some(q),
+        setpoint: None,
         rezero: false,
     };
     check_drive(a, &seg.drive, Some(total)).context("--target-q-ul-s")?;
@@ -1015,7 +1029,12 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             Some(
                 segments
                     .iter()
-                    .map(|s| s.duration_s() + rezero_length(s, a.zero_s).as_secs_f64())
+                    .map(|s| {
+                        // A setpoint segment's trim segments fill its planned length.
+                        s.setpoint
+                            .map_or(s.duration_s(), |sp| sp.total_s.max(s.duration_s()))
+                            + rezero_length(s, a.zero_s).as_secs_f64()
+                    })
                     .sum(),
             )
         },

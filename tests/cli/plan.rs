@@ -507,3 +507,220 @@ fn a_plan_whose_link_dies_says_which_segments_completed() {
         serde_json::from_str(text.lines().last().unwrap_or("")).expect("the summary");
     check_interrupted_plan(&rec, &summary, 1);
 }
+
+/// A setpoint run's trim segments after the first are added as it runs (they are not in
+/// the recorded configuration): `fit` still takes every one as a dataset of the joint fit,
+/// and `plot --qav` draws a point for each, at its own f.
+#[test]
+fn fit_and_plot_see_every_trim_segment_of_a_setpoint_run() {
+    let rec = temp("setpoint-fit.mcap");
+    let o = bin()
+        .args([
+            "run",
+            "--sim",
+            "--sim-clock",
+            "virtual",
+            "--pump",
+            "III",
+            "--p0-kpa",
+            "30",
+            "--target-q-ul-s",
+            "0.5",
+            "--duration",
+            "100",
+            "--e-kpa",
+            "912",
+        ])
+        .arg("--output")
+        .arg(&rec)
+        .args(["--overwrite", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    let summary = json_of(&o);
+    let segs: Vec<PlanSegment> = topic(&rec, "/plan/segment");
+    assert!(segs.len() >= 3, "{segs:#?}");
+    assert_eq!(rows(&summary).len(), segs.len());
+    let fs: Vec<f64> = segs.iter().map(|s| s.f_hz).collect();
+    assert!(fs.windows(2).any(|w| w[0] != w[1]), "trimmed: {fs:?}");
+    let fit = bin()
+        .arg("fit")
+        .arg(&rec)
+        .args(["--params", "e_kpa", "--json"])
+        .output()
+        .unwrap();
+    let report = json_of(&fit);
+    let files: Vec<String> = report["recordings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["file"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(files.len(), segs.len(), "{files:?}");
+    for (k, f) in files.iter().enumerate() {
+        assert!(f.ends_with(&format!("segment {k}")), "{files:?}");
+    }
+    // One E for every segment: the stiffer truth (912 kPa for the nominal 760).
+    let e = report["params"][0]["fitted"].as_f64().unwrap();
+    assert!((e / 912.0 - 1.0).abs() < 0.1, "E = {e} kPa");
+    let svg = temp("setpoint-qav.svg");
+    let plot = bin()
+        .args(["plot", "--qav"])
+        .arg(&rec)
+        .arg("--output")
+        .arg(&svg)
+        .arg("--overwrite")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&plot.stderr);
+    assert!(plot.status.success(), "{err}");
+    assert!(
+        err.contains(&format!("{} points →", segs.len())) && !err.contains("left out"),
+        "{err}"
+    );
+}
+
+/// `rezero = true`: a zero reading before every segment after the first, said on `/log`
+/// with its samples (`--zero-s` of them after the settle time), the segments as without
+/// it, and `replay --output` recomputing the same zero readings.
+#[test]
+fn rezero_takes_a_zero_reading_before_each_later_segment_and_replays_it() {
+    let plan = temp("rezero.toml");
+    std::fs::write(
+        &plan,
+        "rezero = true\n[[segment]]\np0_kpa = 30\nf_hz = [3, 5]\ncycles = 4\n[[segment]]\np0_kpa = 40\nf_hz = 5\ncycles = 4\nrezero = false\n",
+    )
+    .unwrap();
+    let rec = temp("rezero.mcap");
+    let o = bin()
+        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
+        .arg(&plan)
+        .args(["--zero-s", "0.4", "--output"])
+        .arg(&rec)
+        .args(["--overwrite", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    let results = rows(&json_of(&o));
+    assert_eq!(statuses(&results), ["completed"; 3], "{results:#?}");
+    let zero_lines = |path: &Path| -> Vec<String> {
+        topic::<serde_json::Value>(path, "/log")
+            .iter()
+            .filter_map(|l| l["message"].as_str().map(str::to_string))
+            .filter(|m| m.starts_with("zero reading:") || m.starts_with("zero reading before"))
+            .collect()
+    };
+    let lines = zero_lines(&rec);
+    // The run's own, then segment 1's; segment 2's table says rezero = false.
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    assert!(lines[0].starts_with("zero reading: applied"), "{lines:?}");
+    assert!(
+        lines[1].starts_with("zero reading before plan segment 1: applied from"),
+        "{lines:?}"
+    );
+    let n: u64 = lines[1]
+        .split_whitespace()
+        .find_map(|w| w.parse().ok())
+        .unwrap();
+    assert!((360..=440).contains(&n), "{lines:?}");
+    let out = temp("rezero-replayed.mcap");
+    let r = bin()
+        .arg("replay")
+        .arg(&rec)
+        .arg("--output")
+        .arg(&out)
+        .args(["--overwrite", "--json"])
+        .output()
+        .unwrap();
+    let again = rows(&json_of(&r));
+    assert_eq!(statuses(&again), statuses(&results));
+    assert_eq!(zero_lines(&out), lines);
+    for (a, b) in again.iter().zip(&results) {
+        let (x, y) = (a.q_av_measured_ul_s.unwrap(), b.q_av_measured_ul_s.unwrap());
+        assert!((x - y).abs() <= 1e-9 * y.abs().max(1.0), "{a:?} vs {b:?}");
+    }
+    // Without --zero-s there is no zero reading to take: refused before anything runs.
+    let o = bin()
+        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
+        .arg(&plan)
+        .args(["--zero-s", "0", "--quiet", "--output"])
+        .arg(temp("rezero-refused.mcap"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("rezero") && err.contains("--zero-s"), "{err}");
+}
+
+/// A plan's setpoint segment (`target_q_ul_s`) is trimmed as `run --target-q-ul-s` is,
+/// within its own planned length: its trim segments follow it, before the plan's next
+/// segment, each on `/plan/segment` and `/setpoint`; with the pump 20 % stiffer than the
+/// model the trims bring the balance's Q_av within ±2 %, and `replay` recomputes them.
+#[test]
+fn a_setpoint_segment_in_a_plan_is_trimmed_within_its_length() {
+    let plan = temp("plan-setpoint.toml");
+    std::fs::write(
+        &plan,
+        "pump = \"III\"\n[[segment]]\np0_kpa = 30\ntarget_q_ul_s = 0.5\nduration_s = 100\n[[segment]]\np0_kpa = 40\nf_hz = 3\ncycles = 4\n",
+    )
+    .unwrap();
+    let rec = temp("plan-setpoint.mcap");
+    let o = bin()
+        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
+        .arg(&plan)
+        .args(["--e-kpa", "912", "--output"])
+        .arg(&rec)
+        .args(["--overwrite", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    let summary = json_of(&o);
+    let results = rows(&summary);
+    let segs: Vec<PlanSegment> = topic(&rec, "/plan/segment");
+    let states: Vec<pumpbench_record::SetpointState> = topic(&rec, "/setpoint");
+    assert!(segs.len() >= 4, "{segs:#?}");
+    assert_eq!(results.len(), segs.len());
+    assert_eq!(
+        summary["segments_planned"].as_u64(),
+        Some(segs.len() as u64)
+    );
+    assert!(
+        results.iter().all(|r| r.status.name() == "completed"),
+        "{results:#?}"
+    );
+    // The trims first, at p0 = 30 kPa, within the segment's 100 s; the plan's next segment
+    // last, as written.
+    let (trims, last) = segs.split_at(segs.len() - 1);
+    assert!(trims
+        .iter()
+        .all(|s| s.p0_kpa == 30.0 && s.target_q_ul_s == Some(0.5)));
+    let end = results[trims.len() - 1].t_end_s;
+    assert!(end - trims[0].t_start_s <= 100.0, "{end} {trims:#?}");
+    assert_eq!(
+        (last[0].p0_kpa, last[0].f_hz, last[0].target_q_ul_s),
+        (40.0, 3.0, None)
+    );
+    assert_eq!(states.len(), trims.len(), "{states:#?}");
+    let frac: Vec<f64> = states.iter().map(|s| s.error_fraction.unwrap()).collect();
+    assert!(frac[0] > 0.05, "the model alone misses: {frac:?}");
+    assert!(frac.last().unwrap().abs() <= 0.02, "{frac:?}");
+    for s in &states {
+        assert!(
+            (s.next_f_hz - s.f_hz).abs() <= 0.25 * s.f_hz + 1e-9,
+            "{s:?}"
+        );
+    }
+    for (s, st) in trims.iter().skip(1).zip(&states) {
+        assert!((s.f_hz - st.next_f_hz).abs() < 1e-9, "{s:?} {st:?}");
+    }
+    let replay = bin()
+        .arg("replay")
+        .arg(&rec)
+        .arg("--json")
+        .output()
+        .unwrap();
+    let again = rows(&json_of(&replay));
+    assert_eq!(again.len(), results.len());
+    for (a, b) in again.iter().zip(&results) {
+        assert_eq!((a.f_hz, a.cycles), (b.f_hz, b.cycles), "{a:?} vs {b:?}");
+        let (x, y) = (a.q_av_balance_ul_s.unwrap(), b.q_av_balance_ul_s.unwrap());
+        assert!((x - y).abs() <= 1e-9 * y.abs().max(1.0), "{a:?} vs {b:?}");
+    }
+}

@@ -81,6 +81,12 @@ pub struct SegmentConfig {
     /// A flow-rate setpoint, m³/s (None: at the drive's f).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target_q_m3_s: Option<f64>,
+    /// A plan's setpoint segment (`target_q_ul_s`): its controller's settings, with
+    /// `total_s` the plan segment's planned length from its warm-up edge. The core trims it
+    /// as `run --target-q-ul-s` is trimmed, its trim segments inserted after it while they
+    /// end within that length (they carry the same `target_q_m3_s` and no `setpoint`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint: Option<crate::setpoint::SetpointConfig>,
     /// A new zero reading (lines vented) before it (the plan's `rezero`). The core takes
     /// one wherever the recording has it (edges of the all-vented table during the run),
     /// so this records what the plan asked for.
@@ -309,6 +315,8 @@ pub struct HostCore {
     setpoint_settled: Option<(f64, u64)>,
     setpoint_error: Option<f64>,
     new_segment: Option<SegmentConfig>,
+    /// A plan's setpoint segment being trimmed: its settings, `total_s` as run time.
+    trim_series: Option<crate::setpoint::SetpointConfig>,
 }
 
 /// A zero reading between a plan's segments (`rezero`) leaves out the samples of its first
@@ -496,6 +504,7 @@ impl HostCore {
             setpoint_settled: None,
             setpoint_error: None,
             new_segment: None,
+            trim_series: None,
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -1693,6 +1702,16 @@ impl HostCore {
             t_start_s: t_s,
             cycles: 0,
         });
+        // A plan's setpoint segment starts its trim series; its trim segments continue it.
+        match (seg.setpoint, seg.target_q_m3_s) {
+            (Some(mut sp), _) => {
+                sp.total_s += t_s;
+                self.trim_series = Some(sp);
+                self.controller = crate::setpoint::Controller::default();
+            }
+            (None, Some(_)) => {}
+            (None, None) => self.trim_series = None,
+        }
         sink.emit(
             At::Run(t_s),
             RunEvent::PlanSegment(crate::topics::PlanSegment {
@@ -1774,12 +1793,18 @@ impl HostCore {
     /// its cycles: the next segment's f from the balance's Q_av over this one's steady part
     /// (`/setpoint`), added to the plan if it can end by the run's end.
     fn trim(&mut self, t_s: f64, sink: &mut impl EventSink) {
-        let Some(sp) = self.cfg.setpoint else { return };
         let Some(open) = self.segment else { return };
         let Some(seg) = self.cfg.segments.get(open.index).cloned() else {
             return;
         };
-        if open.index + 1 != self.cfg.segments.len() || open.cycles != u64::from(seg.cycles) {
+        // `run --target-q-ul-s`: the last segment; a plan's setpoint segment: the latest of
+        // its series.
+        let sp = match (self.cfg.setpoint, self.trim_series) {
+            (Some(sp), _) if open.index + 1 == self.cfg.segments.len() => sp,
+            (None, Some(sp)) if seg.target_q_m3_s.is_some() => sp,
+            _ => return,
+        };
+        if open.cycles != u64::from(seg.cycles) {
             return;
         }
         let f = seg.drive.freq_hz;
@@ -1827,9 +1852,12 @@ impl HostCore {
         let mut next = seg.clone();
         next.drive.freq_hz = step.next_f_hz;
         next.cycles = crate::setpoint::trim_cycles(next.cycle_s());
-        // The next segment starts about now (half a step, then the restart).
+        next.setpoint = None;
+        next.rezero = false;
+        // The next segment starts about now (half a step, then the restart), right after
+        // this one (before a plan's later segments).
         if t_s + next.duration_s() <= sp.total_s {
-            self.cfg.segments.push(next.clone());
+            self.cfg.segments.insert(open.index + 1, next.clone());
             self.new_segment = Some(next);
         }
     }

@@ -50,6 +50,7 @@ fn segment(p0_pa: f64, rezero: bool) -> SegmentConfig {
         settle_cycles: 1,
         cycles: 8,
         target_q_m3_s: None,
+        setpoint: None,
         rezero,
     }
 }

@@ -324,10 +324,11 @@ impl Sequencer {
         }
     }
 
-    /// Adds a segment after the planned ones (a setpoint's next trim segment); it runs if
-    /// it is given before the last one ends.
+    /// Adds a segment right after the one that runs (a setpoint's next trim segment,
+    /// before the plan's later segments); it runs if it is given before that one ends.
     pub fn push_segment(&mut self, s: SegmentSettings) {
-        self.cfg.next_segments.push(s);
+        let at = self.segments_done.min(self.cfg.next_segments.len());
+        self.cfg.next_segments.insert(at, s);
     }
 
     /// The settings of a segment like the current one at `freq_hz`, lasting `duration`.

@@ -227,6 +227,10 @@ pub async fn simulated_balance(
     let mut origin_s: Option<f64> = None;
     let mut latest_s = f64::NEG_INFINITY;
     let mut next_edge: u64 = 0;
+    // The next planned segment's drive, and the last segment's setpoint (µL/s, p0 kPa,
+    // steps): a setpoint's trim segments are not among the planned ones.
+    let mut planned: usize = 0;
+    let mut last_target: Option<(f64, f64, u32)> = None;
     let mut last_v = [0.0; 3];
     let mut volume = 0.0;
     let mut tick = tokio::time::interval(s.period);
@@ -268,13 +272,26 @@ pub async fn simulated_balance(
                     // The unit re-pressurises its lines at the segment's configuration: the
                     // true pump restarts at rest at the warm-up edge, the water weighed so
                     // far stays on the balance.
-                    // A planned segment's drive, or a setpoint's trim segment (the same
-                    // table at the f and p0 it says).
-                    let d = s.segments.get(seg.index as usize).cloned().unwrap_or(Drive {
+                    // A planned segment's drive (its table; p0 and f as the event says), or
+                    // a setpoint's trim segment, inserted after the segment it trims (the
+                    // same target, p0 and table length: that segment's table at its f).
+                    let trim = seg.target_q_ul_s.is_some()
+                        && last_target.is_some_and(|(q, p, n)| {
+                            Some(q) == seg.target_q_ul_s && p == seg.p0_kpa && n == seg.steps
+                        });
+                    let sequence = if trim {
+                        drive.sequence.clone()
+                    } else {
+                        let table = s.segments.get(planned).map(|d| d.sequence.clone());
+                        planned += 1;
+                        table.unwrap_or_else(|| drive.sequence.clone())
+                    };
+                    last_target = seg.target_q_ul_s.map(|q| (q, seg.p0_kpa, seg.steps));
+                    let d = Drive {
                         p0_pa: seg.p0_kpa * 1e3,
                         freq_hz: seg.f_hz,
-                        sequence: drive.sequence.clone(),
-                    });
+                        sequence,
+                    };
                     let d = &d;
                     if let Some(origin) = origin_s {
                         let t = seg.t_s - origin;
