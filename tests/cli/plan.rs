@@ -637,6 +637,15 @@ fn rezero_takes_a_zero_reading_before_each_later_segment_and_replays_it() {
         let (x, y) = (a.q_av_measured_ul_s.unwrap(), b.q_av_measured_ul_s.unwrap());
         assert!((x - y).abs() <= 1e-9 * y.abs().max(1.0), "{a:?} vs {b:?}");
     }
+    // `fit` takes a dataset per segment (each with the offsets its segment ran with).
+    let fit = bin()
+        .arg("fit")
+        .arg(&rec)
+        .args(["--params", "e_kpa", "--json"])
+        .output()
+        .unwrap();
+    let report = json_of(&fit);
+    assert_eq!(report["recordings"].as_array().map(Vec::len), Some(3));
     // Without --zero-s there is no zero reading to take: refused before anything runs.
     let o = bin()
         .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])

@@ -2,18 +2,19 @@
 //! `fit` fits every segment jointly (one E, one η, each segment with its own Q_av
 //! calibration) through the joint fit of several recordings.
 //!
-//! Segment k's dataset is the recording's zero phase (the inputs before the first
-//! commanded edge: the zero reading) followed by the inputs from segment k's warm-up edge
-//! to segment k+1's, with the balance's run times shifted so that the segment's warm-up
-//! edge is run time 0; its core configuration is the plan's with the segment's drive,
-//! settle cycles and balance window, as a single run of that segment would have.
+//! Segment k's dataset is the inputs from segment k's warm-up edge to segment k+1's, with
+//! the balance's run times shifted so that the segment's warm-up edge is run time 0; its
+//! core configuration is the plan's with the segment's drive, settle cycles and balance
+//! window, as a single run of that segment would have, and the sensor offsets the run had
+//! at the segment's start (after the run's zero reading, or the segment's own with
+//! `rezero`), so that no zero phase is needed.
 
 use firmware_protocol::LineState;
 use pumpbench_host_core::{
     core::{CoreConfig, CoreError, HostCore, QavMode},
     events::{At, EventSink, RunEvent},
 };
-use pumpbench_record::inputs::{feed, CoreInput};
+use pumpbench_record::inputs::{describe, feed_one, CoreInput};
 
 /// Collects the run times of the plan's segment starts.
 struct Starts(Vec<f64>);
@@ -33,7 +34,7 @@ pub struct SegmentData {
     pub index: usize,
     /// Its core configuration (a single run at its drive).
     pub cfg: CoreConfig,
-    /// Its inputs (the zero phase, then the segment's).
+    /// Its inputs (the segment's, from its warm-up edge).
     pub inputs: Vec<CoreInput>,
 }
 
@@ -48,7 +49,17 @@ pub fn split_segments(
     }
     let mut core = HostCore::new(cfg.clone())?;
     let mut starts = Starts(Vec::new());
-    feed(&mut core, inputs, &mut starts)?;
+    // The sensor chain at each segment's start (after the input that started it).
+    let mut chains = Vec::new();
+    for (i, input) in inputs.iter().enumerate() {
+        feed_one(&mut core, input, &mut starts).map_err(|e| CoreError::At {
+            input: describe(i, input),
+            source: Box::new(e),
+        })?;
+        if starts.0.len() > chains.len() {
+            chains.push(*core.sensor_chain());
+        }
+    }
     // The segments as the run had them: a setpoint's trim segments are added as it runs.
     let segments = core.segments().to_vec();
     // Where each segment's warm-up edge is among the inputs: a commanded edge with a line
@@ -80,18 +91,17 @@ pub fn split_segments(
             _ => {}
         }
     }
-    let n = at.len().min(starts.0.len()).min(segments.len());
-    let Some(&first) = at.first() else {
-        return Ok(Vec::new());
-    };
-    let zero = &inputs[..first];
+    let n = at
+        .len()
+        .min(starts.0.len())
+        .min(segments.len())
+        .min(chains.len());
     let mut out = Vec::with_capacity(n);
     for k in 0..n {
         let seg = &segments[k];
         let end = at.get(k + 1).copied().unwrap_or(inputs.len());
         let t0 = starts.0[k];
-        let mut own = Vec::with_capacity(zero.len() + end - at[k]);
-        own.extend(zero.iter().cloned());
+        let mut own = Vec::with_capacity(end - at[k]);
         for input in &inputs[at[k]..end] {
             match input {
                 CoreInput::Balance(t, m) => own.push(CoreInput::Balance(t - t0, *m)),
@@ -105,6 +115,7 @@ pub fn split_segments(
             }
         }
         let mut c = cfg.clone();
+        c.chain = chains[k];
         c.drive = seg.drive.clone();
         c.segments.clear();
         c.calibrator.cycle_period_s = seg.cycle_s();
