@@ -231,33 +231,6 @@ pub struct RunArgs {
     pub long: crate::cli::run_long::LongRunArgs,
 }
 
-/// Refuses a configuration the link cannot carry (at most 80 % of its capacity for the
-/// samples, leaving room for step events, status and heartbeats).
-fn check_capacity(link: &LinkSpec, channels: u8, rate_hz: u32, per_batch: u16) -> Result<()> {
-    use firmware_protocol::capacity::{
-        can_frames_per_s, can_link_frames_per_s, serial_bytes_per_s, serial_link_bytes_per_s,
-    };
-    match link {
-        LinkSpec::Memory => Ok(()),
-        LinkSpec::Serial(s) => {
-            let need = serial_bytes_per_s(channels, rate_hz, per_batch);
-            let have = u64::from(serial_link_bytes_per_s(s.baud));
-            if need * 5 > have * 4 {
-                bail!("{channels} channels at {rate_hz} Hz need {need} B/s on the wire; {} baud carries {have} B/s (at most 80 % usable): lower --sample-rate-hz or raise the baud rate", s.baud);
-            }
-            Ok(())
-        }
-        LinkSpec::Can(_) => {
-            let need = can_frames_per_s(channels, rate_hz, per_batch);
-            let have = u64::from(can_link_frames_per_s(1_000_000));
-            if need * 5 > have * 4 {
-                bail!("{channels} channels at {rate_hz} Hz need {need} CAN frames/s; classic CAN at 1 Mbit/s carries {have} (at most 80 % usable): lower --sample-rate-hz");
-            }
-            Ok(())
-        }
-    }
-}
-
 /// `--truth` describes the simulated pump only: keys for the drive or the model options
 /// would be ignored there, so they are refused.
 fn refuse_non_pump_keys(file: &ConfigFile, path: &Path) -> Result<()> {
@@ -359,19 +332,6 @@ fn parse_meta(items: &[String]) -> Result<BTreeMap<String, String>> {
 }
 
 /// Flags that do not apply to the link, or contradict each other: refused, naming both.
-/// The host's signal chain for an ADC of `bits` and full scale `vref_v`: the two 40PC001B
-/// and the line transducers ratiometric at that supply (firmware-protocol/README.md,
-/// "ADC transfer").
-fn sensor_chain(bits: u32, vref_v: f64) -> SensorChainSettings {
-    use pumpbench_bench::sensor::{Adc, PressureSensor};
-    SensorChainSettings {
-        adc: Adc { bits, vref_v },
-        sensor_a: PressureSensor::honeywell_40pc001b(vref_v),
-        sensor_b: PressureSensor::honeywell_40pc001b(vref_v),
-        lines: [PressureSensor::line_transducer(vref_v); 3],
-    }
-}
-
 fn refuse_conflicts(a: &RunArgs) -> Result<()> {
     let link = if a.sim {
         "--sim"
@@ -827,7 +787,7 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
     })?;
     let opts = RunOptions::default();
     let samples_per_batch = opts.samples_per_batch;
-    check_capacity(&link, CHANNELS as u8, a.sample_rate_hz, samples_per_batch)?;
+    link.check_capacity(CHANNELS as u8, a.sample_rate_hz, samples_per_batch)?;
     let unit_config = UnitConfig {
         p0_pa: [p0_pa.round() as i32; 3],
         pressure_limit_pa: (a.pressure_limit_kpa * 1e3).round() as i32,
@@ -871,7 +831,10 @@ pub fn plan(a: &RunArgs) -> Result<RunPlan> {
             a.adc_vref_v
         );
     }
-    let chain = sensor_chain(a.adc_bits as u32, a.adc_vref_v);
+    let chain = SensorChainSettings::ratiometric(pumpbench_bench::sensor::Adc {
+        bits: a.adc_bits as u32,
+        vref_v: a.adc_vref_v,
+    });
     let q_av = match a.q_av_ul_s {
         Some(q) => QavMode::Given {
             q_av_m3_s: q * M3_PER_UL,

@@ -97,16 +97,23 @@ pub struct SensorChainSettings {
 impl Default for SensorChainSettings {
     /// Two 40PC001B and three ±100 kPa line transducers at 5 V, a 12-bit 5 V ADC.
     fn default() -> Self {
-        SensorChainSettings {
-            adc: Adc::default(),
-            sensor_a: PressureSensor::honeywell_40pc001b(5.0),
-            sensor_b: PressureSensor::honeywell_40pc001b(5.0),
-            lines: [PressureSensor::line_transducer(5.0); 3],
-        }
+        SensorChainSettings::ratiometric(Adc::default())
     }
 }
 
 impl SensorChainSettings {
+    /// The bench's chain for `adc`: the two 40PC001B and the line transducers ratiometric
+    /// at the ADC's full scale (firmware-protocol/README.md, "ADC transfer").
+    pub fn ratiometric(adc: Adc) -> Self {
+        let supply_v = adc.vref_v;
+        SensorChainSettings {
+            adc,
+            sensor_a: PressureSensor::honeywell_40pc001b(supply_v),
+            sensor_b: PressureSensor::honeywell_40pc001b(supply_v),
+            lines: [PressureSensor::line_transducer(supply_v); 3],
+        }
+    }
+
     /// The sensor on ADC channel `channel` (0..5).
     pub fn sensor(&self, channel: usize) -> Option<&PressureSensor> {
         match channel {

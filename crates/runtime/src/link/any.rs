@@ -30,6 +30,84 @@ impl std::fmt::Display for LinkSpec {
     }
 }
 
+/// A configuration a link cannot carry: its samples would take more than 80 % of the
+/// link's capacity (the rest is for step events, status and heartbeats).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum CapacityError {
+    /// A serial link's bytes per second.
+    #[error("{channels} channels at {rate_hz} Hz need {need} B/s on the wire; {baud} baud carries {have} B/s (at most 80 % usable): lower --sample-rate-hz or raise the baud rate")]
+    Serial {
+        /// Channels sampled.
+        channels: u8,
+        /// Sample rate, Hz.
+        rate_hz: u32,
+        /// Bytes per second the samples need.
+        need: u64,
+        /// The link's baud rate.
+        baud: u32,
+        /// Bytes per second it carries.
+        have: u64,
+    },
+    /// Classic CAN's frames per second.
+    #[error("{channels} channels at {rate_hz} Hz need {need} CAN frames/s; classic CAN at 1 Mbit/s carries {have} (at most 80 % usable): lower --sample-rate-hz")]
+    Can {
+        /// Channels sampled.
+        channels: u8,
+        /// Sample rate, Hz.
+        rate_hz: u32,
+        /// Frames per second the samples need.
+        need: u64,
+        /// Frames per second the bus carries.
+        have: u64,
+    },
+}
+
+impl LinkSpec {
+    /// Refuses `channels` sampled at `rate_hz` in batches of `per_batch` when the samples
+    /// would take more than 80 % of the link's capacity (`firmware_protocol::capacity`).
+    pub fn check_capacity(
+        &self,
+        channels: u8,
+        rate_hz: u32,
+        per_batch: u16,
+    ) -> Result<(), CapacityError> {
+        use firmware_protocol::capacity::{
+            can_frames_per_s, can_link_frames_per_s, serial_bytes_per_s, serial_link_bytes_per_s,
+        };
+        match self {
+            LinkSpec::Memory => Ok(()),
+            LinkSpec::Serial(s) => {
+                let need = serial_bytes_per_s(channels, rate_hz, per_batch);
+                let have = u64::from(serial_link_bytes_per_s(s.baud));
+                if need * 5 > have * 4 {
+                    return Err(CapacityError::Serial {
+                        channels,
+                        rate_hz,
+                        need,
+                        baud: s.baud,
+                        have,
+                    });
+                }
+                Ok(())
+            }
+            LinkSpec::Can(_) => {
+                let need = can_frames_per_s(channels, rate_hz, per_batch);
+                let have = u64::from(can_link_frames_per_s(1_000_000));
+                if need * 5 > have * 4 {
+                    return Err(CapacityError::Can {
+                        channels,
+                        rate_hz,
+                        need,
+                        have,
+                    });
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
 /// The sending half of any host link.
 pub enum HostTx {
     /// In memory.
