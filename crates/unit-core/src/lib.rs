@@ -163,6 +163,17 @@ pub struct Injected {
     pub sequence_shift_us: u32,
 }
 
+/// The next output change the core makes by itself ([`UnitCore::next_output`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlannedOutput {
+    /// When the outputs change (unit time; the core processes the edges then).
+    pub due: UnitMicros,
+    /// The outputs after every edge at `due`.
+    pub lines: LineStates,
+    /// How many edges the core applies at `due` (1, or 2: a sequence and a scheduled edge).
+    pub edges: u8,
+}
+
 /// An accepted configuration and what the core derived from it.
 #[derive(Debug, Clone)]
 struct Active {
@@ -329,6 +340,54 @@ impl UnitCore {
             .flatten()
             .min()
             .map(UnitMicros)
+    }
+
+    /// The next change of the valve outputs the core will make by itself if no message
+    /// arrives first: a sequence edge, a scheduled edge, or the watchdog's vent. A firmware
+    /// programs a timer compare for it, so the outputs change at the due time in an
+    /// interrupt; when [`UnitCore::advance`] later reaches that time the core calls
+    /// [`Board::set_lines`] `edges` times with that due time (and reports the edges), and
+    /// the board answers with the time its interrupt wrote the outputs.
+    ///
+    /// `lines` are the outputs after every edge at `due` (a sequence edge and a scheduled
+    /// edge at the same time: the scheduled one's). Not included: the over-pressure vent (it
+    /// depends on a sample not yet taken) and answers to commands. The plan changes with
+    /// every message the core handles: ask again after each.
+    pub fn next_output(&self) -> Option<PlannedOutput> {
+        let sequence = self.next_edge_time();
+        let queued = self.queued_edge_time();
+        let edge = [sequence, queued].into_iter().flatten().min();
+        if let Some(watchdog) = self.watchdog_at {
+            if edge.is_none_or(|e| watchdog <= e) {
+                // The watchdog comes first (at equal times too): it ends the run and clears
+                // the queue, so no edge follows; it changes the outputs only if a line is
+                // not vented.
+                return (self.lines != LineStates::VENTED).then_some(PlannedOutput {
+                    due: UnitMicros(watchdog),
+                    lines: LineStates::VENTED,
+                    edges: 1,
+                });
+            }
+        }
+        let due = edge?;
+        let mut planned = PlannedOutput {
+            due: UnitMicros(due),
+            lines: self.lines,
+            edges: 0,
+        };
+        if sequence == Some(due) {
+            if let Some(lines) = self.sequence_lines() {
+                planned.lines = lines;
+                planned.edges += 1;
+            }
+        }
+        if queued == Some(due) {
+            if let Some(&(_, lines)) = self.queue.first() {
+                planned.lines = lines;
+                planned.edges += 1;
+            }
+        }
+        (planned.edges > 0).then_some(planned)
     }
 
     /// Unit time of the next thing the core must do by itself (watchdog, edge, sample, a
@@ -593,6 +652,16 @@ impl UnitCore {
             .checked_mul(u64::from(active.config.step_period_us))?
             .checked_add(run.t0)?
             .checked_add(u64::from(self.injected.sequence_shift_us))
+    }
+
+    /// The lines of the next sequence edge.
+    fn sequence_lines(&self) -> Option<LineStates> {
+        let run = self.run.as_ref()?;
+        let sequence = &self.active.as_ref()?.config.sequence;
+        let n = sequence.len().max(1) as u64;
+        sequence
+            .get(usize::try_from(run.next_edge % n).ok()?)
+            .copied()
     }
 
     fn next_edge_time(&self) -> Option<u64> {

@@ -9,7 +9,8 @@ use firmware_protocol::{
 };
 
 use super::{
-    spec_line_counts, Board, Counts, Injected, UnitCore, UnitIdentity, EDGE_STEP_INDEX_COMMAND,
+    spec_line_counts, Board, Counts, Injected, PlannedOutput, UnitCore, UnitIdentity,
+    EDGE_STEP_INDEX_COMMAND,
 };
 
 const H: LineState = LineState::High;
@@ -22,7 +23,7 @@ fn ls(v1: LineState, c: LineState, v2: LineState) -> LineStates {
 
 /// Valves and an ADC: line channels read the spec transfer of ±p0 per commanded state
 /// (plus `extra_pa` on line C), sensor channels a ramp, so batches are distinguishable.
-#[derive(Default)]
+#[derive(Default, Clone)]
 struct TestBoard {
     edges: Vec<(u64, LineStates)>,
     samples: Vec<u64>,
@@ -106,6 +107,7 @@ fn config() -> UnitConfig {
     }
 }
 
+#[derive(Clone)]
 struct Rig {
     core: UnitCore,
     board: TestBoard,
@@ -555,6 +557,54 @@ fn a_sequence_edge_and_a_scheduled_edge_at_the_same_time_apply_sequence_first() 
 }
 
 #[test]
+fn the_plan_names_the_next_output_change_with_both_edges_at_one_time_and_the_watchdog_vent() {
+    let mut rig = Rig::configured(2_000);
+    // Configured, idle, lines vented: the watchdog would change nothing.
+    assert_eq!(rig.core.next_output(), None);
+    rig.send(3_000, HostMsg::SetLinesNow { lines: ls(H, V, V) });
+    assert_eq!(
+        rig.core.next_output(),
+        Some(PlannedOutput {
+            due: UnitMicros(3_000 + 500_000 + 1),
+            lines: LineStates::VENTED,
+            edges: 1,
+        })
+    );
+    rig.send(
+        4_000,
+        HostMsg::Start {
+            start: StartTime::At(UnitMicros(100_000)),
+        },
+    );
+    let at = UnitMicros(150_000);
+    rig.send(
+        5_000,
+        HostMsg::ScheduleLines {
+            at_us: at,
+            lines: ls(V, V, H),
+        },
+    );
+    assert_eq!(
+        rig.core.next_output(),
+        Some(PlannedOutput {
+            due: UnitMicros(100_000),
+            lines: ls(H, L, L),
+            edges: 1
+        })
+    );
+    rig.advance(100_000);
+    // The second sequence edge and the scheduled edge at 150 ms: the scheduled one last.
+    assert_eq!(
+        rig.core.next_output(),
+        Some(PlannedOutput {
+            due: at,
+            lines: ls(V, V, H),
+            edges: 2
+        })
+    );
+}
+
+#[test]
 fn late_edges_are_reported_and_carry_the_time_the_outputs_changed() {
     let mut rig = Rig::configured(10_000);
     rig.board.lateness_us = 1_500; // more than one 1 ms sample period
@@ -818,6 +868,40 @@ mod properties {
                 if let UnitMsg::SampleBatch(b) = m {
                     prop_assert!(b.is_well_formed());
                     prop_assert!(b.counts.len() <= 240);
+                }
+            }
+        }
+
+        /// After any message, the planned output change (what a firmware arms its timer
+        /// compare with) is exactly what the core then does by itself: no output change
+        /// before it, `edges` changes at its due time ending at its lines, and none at all
+        /// when there is no plan. (The over-pressure vent is outside the plan; this board's
+        /// line pressures stay within the limit.)
+        #[test]
+        fn the_planned_output_is_what_the_core_then_does(
+            steps in proptest::collection::vec((0u64..60_000, any_msg()), 1..40)
+        ) {
+            let mut rig = Rig::new();
+            let mut t = 1_000;
+            for (dt, msg) in steps {
+                t += dt;
+                rig.advance(t);
+                rig.send(t, msg);
+                let plan = rig.core.next_output();
+                let mut ahead = rig.clone();
+                let before = ahead.board.edges.len();
+                let horizon = plan.map_or(t + 3_000_000, |p| p.due.0);
+                let out = ahead.advance(horizon);
+                prop_assert!(faults(&out).iter().all(|(c, _)| *c != FaultCode::OverPressure));
+                let edges = &ahead.board.edges[before..];
+                match plan {
+                    None => prop_assert!(edges.is_empty(), "no plan, but {edges:?}"),
+                    Some(PlannedOutput { due, lines, edges: n }) => {
+                        prop_assert!(due.0 > t || (due.0 == t && n > 0));
+                        prop_assert_eq!(edges.len(), usize::from(n), "{:?} → {:?}", plan, edges);
+                        prop_assert!(edges.iter().all(|(at, _)| *at == due.0), "{:?} → {:?}", plan, edges);
+                        prop_assert_eq!(edges.last().map(|e| e.1), Some(lines));
+                    }
                 }
             }
         }

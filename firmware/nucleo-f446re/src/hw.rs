@@ -56,8 +56,14 @@ const TIM2: usize = 0x4000_0000;
 const TIM5: usize = 0x4000_0C00;
 const TIM_CR1: usize = 0x00;
 const TIM_CR2: usize = 0x04;
+const TIM_DIER: usize = 0x0C;
+const TIM_SR: usize = 0x10;
 const TIM_EGR: usize = 0x14;
 const TIM_CNT: usize = 0x24;
+const TIM_CCR1: usize = 0x34;
+/// Capture/compare 1: its interrupt enable (DIER), flag (SR, cleared by writing 0) and
+/// software event (EGR).
+const TIM_CC1: u32 = 1 << 1;
 const TIM_PSC: usize = 0x28;
 const TIM_ARR: usize = 0x2C;
 
@@ -71,6 +77,13 @@ const ADC_SQR1: usize = ADC1 + 0x2C;
 const ADC_SQR3: usize = ADC1 + 0x34;
 const ADC_DR: usize = ADC1 + 0x4C;
 const ADC_CCR: usize = 0x4001_2304;
+
+/// TIM5's interrupt (RM0390 §10.2, table 38: position 50) at the NVIC: set-enable,
+/// clear-enable and clear-pending registers for interrupts 32–63.
+pub const TIM5_IRQ: u16 = 50;
+const NVIC_ISER1: usize = 0xE000_E104;
+const NVIC_ICER1: usize = 0xE000_E184;
+const NVIC_ICPR1: usize = 0xE000_E284;
 
 const IWDG_KR: usize = 0x4000_3000;
 const IWDG_PR: usize = IWDG_KR + 0x04;
@@ -303,8 +316,9 @@ pub fn uart_tx_start(bytes: &[u8]) {
     );
 }
 
-/// Drives the six valve outputs (bit 2i: line i to +p0, bit 2i+1: to −p0) in one write.
-pub fn set_valves(bits: u8) {
+/// GPIOB's BSRR word that drives the six valve outputs to `bits` (bit 2i: line i to +p0,
+/// bit 2i+1: to −p0): set the pins that are on, reset the others. Never 0.
+pub fn valve_word(bits: u8) -> u32 {
     let (set, reset) = VALVE_PINS
         .iter()
         .enumerate()
@@ -315,7 +329,88 @@ pub fn set_valves(bits: u8) {
                 (s, r | 1 << pin)
             }
         });
-    write(GPIOB + BSRR, set | (reset << 16));
+    set | (reset << 16)
+}
+
+/// Drives the six valve outputs (bit 2i: line i to +p0, bit 2i+1: to −p0) in one write.
+pub fn set_valves(bits: u8) {
+    write_valves(valve_word(bits));
+}
+
+/// Drives the six valve outputs to a [`valve_word`] in one write.
+pub fn write_valves(word: u32) {
+    write(GPIOB + BSRR, word);
+}
+
+// ---- timer-driven edges ----
+//
+// The main loop arms TIM5's compare channel 1 with the next edge's due time (the unit
+// clock's low 32 bits) and its BSRR word; at the compare match the interrupt writes the
+// word to GPIOB (all six valve outputs in one write) and records the TIM5 count just
+// after. The main loop arms, disarms and collects with interrupts masked.
+
+/// The armed edge's BSRR word; 0: nothing armed (a valve word is never 0).
+static ARMED_WORD: AtomicU32 = AtomicU32::new(0);
+/// The word the interrupt wrote (0: none since the last [`take_fired`]) and the TIM5
+/// count read just after the write.
+static FIRED_WORD: AtomicU32 = AtomicU32::new(0);
+static FIRED_AT: AtomicU32 = AtomicU32::new(0);
+
+/// TIM5's compare interrupt: the edge's one GPIO write, first.
+#[inline(always)]
+pub fn on_edge_compare() {
+    let word = ARMED_WORD.load(Ordering::Relaxed);
+    if word != 0 {
+        write(GPIOB + BSRR, word);
+        FIRED_AT.store(read(TIM5 + TIM_CNT), Ordering::Relaxed);
+        FIRED_WORD.store(word, Ordering::Relaxed);
+        ARMED_WORD.store(0, Ordering::Relaxed);
+    }
+    write(TIM5 + TIM_DIER, 0);
+    write(TIM5 + TIM_SR, !TIM_CC1);
+    // The flag's clear reaches the timer before the handler returns (no second entry).
+    let _ = read(TIM5 + TIM_SR);
+}
+
+/// Arms the compare for TIM5 count `due_low` (call with interrupts masked): the interrupt
+/// writes `word` then. A due time the counter has already reached (or reaches while this
+/// runs) fires at once, by a software compare event.
+pub fn arm_edge(due_low: u32, word: u32) {
+    write(TIM5 + TIM_DIER, 0);
+    write(TIM5 + TIM_CCR1, due_low);
+    write(TIM5 + TIM_SR, !TIM_CC1);
+    ARMED_WORD.store(word, Ordering::Relaxed);
+    write(TIM5 + TIM_DIER, TIM_CC1);
+    // Reached: at or past `due_low` by less than half the counter's range.
+    if clock_counter().wrapping_sub(due_low) < 1 << 31 {
+        write(TIM5 + TIM_EGR, TIM_CC1);
+    }
+}
+
+/// Disarms the compare (call with interrupts masked); an edge that already fired stays
+/// recorded for [`take_fired`].
+pub fn disarm_edge() {
+    ARMED_WORD.store(0, Ordering::Relaxed);
+    write(TIM5 + TIM_DIER, 0);
+    write(TIM5 + TIM_SR, !TIM_CC1);
+    write(NVIC_ICPR1, 1 << (TIM5_IRQ - 32));
+}
+
+/// The edge the interrupt wrote since the last call, if any: its word and the TIM5 count
+/// just after the write (call with interrupts masked).
+pub fn take_fired() -> Option<(u32, u32)> {
+    let word = FIRED_WORD.swap(0, Ordering::Relaxed);
+    (word != 0).then(|| (word, FIRED_AT.load(Ordering::Relaxed)))
+}
+
+/// Lets TIM5's interrupt through at the NVIC (its source, CC1IE, stays off until armed).
+pub fn enable_edge_interrupt() {
+    write(NVIC_ISER1, 1 << (TIM5_IRQ - 32));
+}
+
+/// Masks TIM5's interrupt at the NVIC (the panic handler: no edge after the safe state).
+pub fn disable_edge_interrupt() {
+    write(NVIC_ICER1, 1 << (TIM5_IRQ - 32));
 }
 
 /// The independent watchdog: LSI (32 kHz) / 4, reload 400: a reset 50 ms (34 … 94 ms over

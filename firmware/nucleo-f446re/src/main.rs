@@ -2,7 +2,8 @@
 //!
 //! ```text
 //!  USART2 rx ─DMA1 ring─► Rx (FrameDecoder<HostMsg>) ─► UnitCore ─► Tx (encode, ring) ─DMA1─► USART2 tx
-//!  TIM5 (1 MHz, unit clock) ──────────────► service ─► advance ─► Nucleo: GPIOB valves
+//!  TIM5 (1 MHz, unit clock) ──────────────► service ─► advance ─► Nucleo::set_lines
+//!  UnitCore::next_output ─► Nucleo::sync ─► TIM5 compare ─interrupt─► GPIOB valves
 //!  TIM2 (sample period) ─TRGO─► ADC1 scan of 5 inputs ─DMA2 ring─► Nucleo::sample
 //!  IWDG: reset 50 ms after the loop stops (outputs off at reset: every line vented)
 //! ```
@@ -10,7 +11,9 @@
 //! USART2 is wired to the ST-LINK's virtual COM port (the Nucleo's USB connector), so the
 //! host opens it as `/dev/ttyACM0@921600`. The behaviour is `pumpbench-unit-core`, the
 //! loop `pumpbench-fw-common` (the same as the QEMU firmware's); this file ties them to
-//! the board. The loop polls: an edge is applied in the pass that sees its due time.
+//! the board. Edges are timer-driven: after every call into the core the loop arms TIM5's
+//! compare with the core's next output change, and the compare interrupt writes the
+//! valves at the due time (board.rs); the loop polls for everything else.
 #![no_std]
 #![no_main]
 
@@ -85,6 +88,7 @@ fn main() -> ! {
     };
     hw::start_watchdog();
     let mut board = board::Nucleo::new();
+    hw::enable_edge_interrupt();
     let mut rx = Rx::new();
     let mut rx_pos = 0usize;
     let mut tx_dma = TxDma { in_flight: 0 };
@@ -98,18 +102,36 @@ fn main() -> ! {
         hw::feed_watchdog();
         while let Some(byte) = hw::uart_read(&mut rx_pos) {
             rx.feed(clock::now(), byte, &mut core, &mut board, tx);
+            board.sync(core.next_output(), core.lines());
         }
         let now = clock::now();
         board.poll(now);
         service(now, &mut core, &mut board, tx);
+        // Every pass (not only after a service): a plan beyond the compare's horizon is
+        // armed once it comes within it.
+        board.sync(core.next_output(), core.lines());
         tx_dma.pump(tx);
         hw::record_pass(DWT::cycle_count().wrapping_sub(pass_start));
     }
 }
 
+/// TIM5's compare (the only interrupt enabled): the armed edge's GPIO write. The vector
+/// table is cortex-m-rt's (no device crate), so every interrupt enters here.
+#[cortex_m_rt::exception]
+#[allow(
+    unsafe_code,
+    reason = "cortex-m-rt requires DefaultHandler to be declared unsafe"
+)]
+unsafe fn DefaultHandler(_irqn: i16) {
+    hw::on_edge_compare();
+}
+
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo) -> ! {
-    // The safe state: every line vented; the watchdog then resets the MCU.
+    // The safe state: every line vented, no armed edge after it; the watchdog then resets
+    // the MCU.
+    cortex_m::interrupt::disable();
+    hw::disable_edge_interrupt();
     hw::set_valves(0);
     loop {
         cortex_m::asm::nop();
