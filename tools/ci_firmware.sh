@@ -29,6 +29,10 @@ elf=firmware/target/thumbv7m-none-eabi/release/pumpbench-fw-qemu
 echo "-- firmware image (flash = .vector_table + .text + .rodata + .data, RAM = .data + .bss)"
 size -A "$elf" | grep -E '^\.(vector_table|text|rodata|data|bss) '
 
+# The core's per-sample work at 10 kHz × 5 channels in instructions, counted under
+# QEMU's -icount (tools/fw_budget.sh; deterministic, printed, not asserted; ~3 s).
+tools/fw_budget.sh --no-build
+
 # QEMU runs under the real-time FIFO policy where the machine allows it (root or
 # CAP_SYS_NICE), so that the host and other processes do not deschedule it: without it,
 # on a loaded 2-core machine, start_at.edges failed in 3 of 3 attempts (edges 4–9 ms

@@ -516,6 +516,7 @@ fn the_relative_links_of_the_readme_and_the_docs_resolve() {
         root.join("README.md"),
         root.join("ARCHITECTURE.md"),
         root.join("firmware-protocol/README.md"),
+        root.join("firmware/README.md"),
         root.join("recordings/README.md"),
     ];
     for e in std::fs::read_dir(root.join("docs")).unwrap() {
