@@ -65,6 +65,7 @@ async fn the_reference_unit_passes_every_check() {
         "frames.garbage_between",
         "frames.unknown_tag",
         "frames.cobs_254",
+        "frames.no_trailing_01",
         "start_at.edges",
         "sampling.batches",
         "sampling.count",
@@ -136,6 +137,10 @@ fn catches(d: Deviation) -> (&'static str, &'static [&'static str]) {
         Deviation::Cobs254 => (
             "frames.cobs_254",
             &["frames.bad_crc", "sampling.batches", "sampling.long_frames"],
+        ),
+        Deviation::TrailingCode => (
+            "frames.no_trailing_01",
+            &["frames.cobs_254", "frames.bad_crc", "sampling.long_frames"],
         ),
     }
 }

@@ -60,7 +60,8 @@ for pair in \
   accepts-bad-crc:frames.bad_crc \
   limit-before-invalid:config.order.negative_before_limit \
   wrong-version:hello.reply \
-  cobs-254:frames.cobs_254; do
+  cobs-254:frames.cobs_254 \
+  trailing-01:frames.no_trailing_01; do
   deviation="${pair%%:*}"
   check="${pair#*:}"
   echo "-- sim-unit --deviate $deviation: exit 1, $check FAIL"

@@ -22,8 +22,9 @@ pub mod serial;
 pub use can::{CanFrame, CanId, HostMsgReassembler, Reassembler, UnitMsgReassembler};
 pub use msg::*;
 pub use serial::{
-    decode_frame, encode_frame, DecoderStats, EncodeError, Feed, FrameBuf, FrameDecoder,
-    FrameError, HostMsgDecoder, UnitMsgDecoder, MAX_FRAME_SIZE, MAX_PAYLOAD_SIZE,
+    decode_frame, encode_frame, has_trailing_code_after_full_block, DecoderStats, EncodeError,
+    Feed, FrameBuf, FrameDecoder, FrameError, HostMsgDecoder, UnitMsgDecoder, MAX_FRAME_SIZE,
+    MAX_PAYLOAD_SIZE,
 };
 
 /// The protocol version spoken by this crate. Exchanged in

@@ -203,6 +203,29 @@ pub struct DecoderStats {
     /// Bytes (between the delimiters, as received) of every dropped frame: garbage on
     /// the line and the remains of damaged frames (wrapping).
     pub dropped_bytes: u32,
+    /// Frames (decoded or not) whose body ends with a `0x01` code byte right after a full
+    /// `0xFF` block: the trailing code the spec's encoder must not append (README, "Serial
+    /// framing", step 3). Such a frame still decodes; this counts the sender's fault.
+    pub trailing_code_frames: u32,
+}
+
+/// True when a COBS `body` (between the delimiters) ends with a `0x01` code byte right
+/// after a full block (code `0xFF`): the non-canonical trailing code. Walks the code bytes
+/// only; a body that is not valid COBS gives false.
+pub fn has_trailing_code_after_full_block(body: &[u8]) -> bool {
+    let mut i = 0;
+    let mut previous = None;
+    while let Some(&code) = body.get(i) {
+        if code == 0 {
+            return false;
+        }
+        if i + 1 == body.len() {
+            return code == 0x01 && previous == Some(0xFF);
+        }
+        previous = Some(code);
+        i += usize::from(code);
+    }
+    false
 }
 
 /// Decodes one frame's bytes *between* the delimiters (COBS body, no
@@ -315,6 +338,7 @@ impl<M> FrameDecoder<M> {
                 framing_errors: 0,
                 decode_errors: 0,
                 dropped_bytes: 0,
+                trailing_code_frames: 0,
             },
             rejected_first_byte: None,
             _msg: PhantomData,
@@ -386,6 +410,9 @@ impl<M: DeserializeOwned> FrameDecoder<M> {
             let len = self.len;
             self.len = 0;
             let body = self.buf.get_mut(..len).unwrap_or(&mut []);
+            if has_trailing_code_after_full_block(body) {
+                self.stats.trailing_code_frames = self.stats.trailing_code_frames.wrapping_add(1);
+            }
             let result = decode_body::<M>(body);
             // Decoded in place: the payload starts the buffer.
             self.rejected_first_byte = match &result {
@@ -462,8 +489,99 @@ impl<M: DeserializeOwned> Iterator for Frames<'_, '_, M> {
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
+
     use super::*;
     use crate::HostMsg;
+
+    fn canonical(data: &[u8]) -> std::vec::Vec<u8> {
+        let mut out = std::vec![0u8; cobs::max_encoding_length(data.len())];
+        let n = cobs::encode(data, &mut out);
+        out.truncate(n);
+        out
+    }
+
+    #[test]
+    fn the_trailing_code_after_a_full_block_is_recognised_and_nothing_else() {
+        let full = [7u8; 254];
+        let body = canonical(&full);
+        assert_eq!(body.len(), 255, "the spec's encoder: n + n/254 bytes");
+        assert!(!has_trailing_code_after_full_block(&body));
+        let mut trailing = body.clone();
+        trailing.push(0x01);
+        assert!(has_trailing_code_after_full_block(&trailing));
+        // Both decode to the same bytes.
+        let mut a = body.clone();
+        let mut b = trailing.clone();
+        let (na, nb) = (
+            cobs::decode_in_place(&mut a).unwrap(),
+            cobs::decode_in_place(&mut b).unwrap(),
+        );
+        assert_eq!(a[..na], b[..nb]);
+        // A zero after the full block: its codes 0x01 0x01 are needed.
+        let mut with_zero = full.to_vec();
+        with_zero.push(0);
+        assert!(!has_trailing_code_after_full_block(&canonical(&with_zero)));
+        // A 0x01 after a block that is not full is data's zero, not the trailing code.
+        assert!(!has_trailing_code_after_full_block(&canonical(&[5, 0])));
+        // Two full blocks, then the trailing code.
+        let mut two = canonical(&[9u8; 508]);
+        assert!(!has_trailing_code_after_full_block(&two));
+        two.push(0x01);
+        assert!(has_trailing_code_after_full_block(&two));
+        assert!(!has_trailing_code_after_full_block(&[]));
+        assert!(!has_trailing_code_after_full_block(&[0xFF, 1, 2]));
+    }
+
+    #[test]
+    fn the_decoder_counts_frames_with_the_trailing_code_and_still_decodes_them() {
+        // A payload + CRC of exactly 254 non-zero bytes: a one-channel batch of 120 counts
+        // without a zero byte (tag 1, t_first 4 bytes, period 1, sequence 1, channel
+        // count 1, length 2, counts 240, CRC 4), over t_first values (the CRC must hold no
+        // zero byte) so that the body is one full block.
+        let mut decoder = crate::UnitMsgDecoder::new();
+        let mut tried = 0;
+        for (n, t) in (2_100_000u64..2_100_100).map(|t| (120, t)) {
+            let batch = crate::UnitMsg::SampleBatch(crate::SampleBatch {
+                t_first_us: crate::UnitMicros(t),
+                sample_period_us: 100,
+                sequence: 1,
+                channel_count: 1,
+                counts: crate::SampleCounts::from_slice(&std::vec![0x0733; n]).unwrap(),
+            });
+            let frame = FrameBuf::encode(&batch).unwrap();
+            let body = &frame.as_bytes()[1..frame.as_bytes().len() - 1];
+            if body.len() != 255 || body[0] != 0xFF {
+                continue;
+            }
+            tried += 1;
+            let mut wire = std::vec![0u8];
+            wire.extend_from_slice(body);
+            wire.extend([0x01, 0x00]);
+            let before = decoder.stats().trailing_code_frames;
+            match decoder.feed(&wire) {
+                Feed::Message { msg, .. } => assert_eq!(msg, batch),
+                other => panic!("{other:?}"),
+            }
+            assert_eq!(decoder.stats().trailing_code_frames, before + 1);
+            // The spec's own frame is not counted.
+            let _ = decoder.feed(frame.as_bytes());
+            assert_eq!(decoder.stats().trailing_code_frames, before + 1);
+        }
+        assert!(tried > 50, "{tried} frames with a full block");
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn canonical_encodings_never_have_the_trailing_code(
+            data in proptest::collection::vec(
+                proptest::prop_oneof![9 => 1u8..=255, 1 => proptest::strategy::Just(0u8)],
+                0..800,
+            )
+        ) {
+            proptest::prop_assert!(!has_trailing_code_after_full_block(&canonical(&data)));
+        }
+    }
 
     #[test]
     fn decode_frame_accepts_with_or_without_delimiters() {

@@ -197,6 +197,7 @@ impl Totals {
             framing_errors: self.closed.framing_errors + o.framing_errors,
             garbage_units: self.closed.garbage_units + o.garbage_units,
             rx_units: self.closed.rx_units + o.rx_units,
+            trailing_code_frames: self.closed.trailing_code_frames + o.trailing_code_frames,
         }
     }
 }

@@ -282,7 +282,8 @@ async fn serve(
 /// [`faulty_unit_tx`] on the sending side; with [`Deviation::AcceptsBadCrc`] a reader
 /// that repairs the CRC of every frame that would decode with it; with
 /// [`Deviation::Cobs254`] a writer that re-encodes every outgoing frame with the 254-byte
-/// COBS bug ([`link::raw::with_miscoded_254`]).
+/// COBS bug ([`link::raw::with_miscoded_254`]); with [`Deviation::TrailingCode`] one that
+/// appends the trailing `0x01` after a final full block ([`link::raw::with_trailing_code`]).
 ///
 /// Errors: as [`run_unit`], and a read or write error of the stream under a wrapper.
 pub async fn serve_stream<S>(
@@ -297,7 +298,8 @@ where
     let (reader, writer) = tokio::io::split(stream);
     let repair = faults.deviates(Deviation::AcceptsBadCrc);
     let miscode = faults.deviates(Deviation::Cobs254);
-    if !repair && !miscode {
+    let trailing = faults.deviates(Deviation::TrailingCode);
+    if !repair && !miscode && !trailing {
         let tx = faulty_unit_tx(link::StreamTx::new(writer), &faults);
         return run_unit(unit, tx, link::StreamRx::new(reader), cancel).await;
     }
@@ -318,6 +320,8 @@ where
     let outbound = async {
         if miscode {
             reframe(copier_out, writer, Reframe::Miscode254).await
+        } else if trailing {
+            reframe(copier_out, writer, Reframe::TrailingCode).await
         } else {
             reframe(copier_out, writer, Reframe::None).await
         }
@@ -342,6 +346,8 @@ enum Reframe {
     RepairCrc,
     /// Every frame is re-encoded with the 254-byte COBS bug.
     Miscode254,
+    /// A frame whose body ends with a full block gets the trailing `0x01` code.
+    TrailingCode,
 }
 
 /// Copies frames from `r` to `w` (flushing after every read), changing each as `how`
@@ -385,6 +391,7 @@ async fn reframe(
                     firmware_protocol::decode_frame::<HostMsg>(&mut copy).is_ok()
                 }),
                 Reframe::Miscode254 => link::raw::with_miscoded_254(&body),
+                Reframe::TrailingCode => link::raw::with_trailing_code(&body),
             };
             match changed {
                 // The re-made frame carries both delimiters; the leading one was sent.

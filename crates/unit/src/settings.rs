@@ -139,11 +139,17 @@ pub enum Deviation {
     /// run is lost (serial only; applied by the link wrapper of `sim-unit`,
     /// [`pumpbench_runtime::unit_task::serve_stream`]).
     Cobs254,
+    /// The COBS encoder appends the trailing `0x01` code byte after a final full block
+    /// (a frame whose payload + CRC ends with a run of 254 non-zero bytes), which the spec's
+    /// encoder must not do. The frames still decode (a receiver must accept both), so only
+    /// a look at the bytes on the wire sees it (serial only; applied by the link wrapper of
+    /// `sim-unit`, [`pumpbench_runtime::unit_task::serve_stream`]).
+    TrailingCode,
 }
 
 impl Deviation {
     /// Every deviation, in the order of [`Deviation::name`]s in the help text.
-    pub const ALL: [Deviation; 9] = [
+    pub const ALL: [Deviation; 10] = [
         Deviation::IgnoresWatchdog,
         Deviation::AcksStartUnconfigured,
         Deviation::WrongConfigNack,
@@ -153,6 +159,7 @@ impl Deviation {
         Deviation::LimitBeforeInvalid,
         Deviation::WrongVersion,
         Deviation::Cobs254,
+        Deviation::TrailingCode,
     ];
 
     /// The command-line name (`--deviate NAME`).
@@ -167,6 +174,7 @@ impl Deviation {
             Deviation::LimitBeforeInvalid => "limit-before-invalid",
             Deviation::WrongVersion => "wrong-version",
             Deviation::Cobs254 => "cobs-254",
+            Deviation::TrailingCode => "trailing-01",
         }
     }
 }

@@ -110,6 +110,12 @@ pub(super) async fn blocks_around_254<T: MsgTx<HostMsg> + RawTx>(
     let expected = "every batch arrives (sequence 0, 1, … without a gap; no frame dropped by the host's decoder); the 254-byte run observed";
     if !d.tx.raw_supported() {
         d.skip(id, what, expected, "COBS is the serial framing only");
+        d.skip(
+            TRAILING_ID,
+            TRAILING_WHAT,
+            TRAILING_EXPECTED,
+            "COBS is the serial framing only",
+        );
         return Ok(());
     }
     // (run length) → (batches with it ending the body, with a zero after it)
@@ -193,7 +199,44 @@ pub(super) async fn blocks_around_254<T: MsgTx<HostMsg> + RawTx>(
     }
     let _ = d.request(&HostMsg::Stop).await?;
     d.log.clear();
+    no_trailing_code(d, seen.get(&254).map_or(0, |e| e.0));
     Ok(())
+}
+
+const TRAILING_ID: &str = "frames.no_trailing_01";
+const TRAILING_WHAT: &str = "the bytes on the wire of every frame so far, among them the SampleBatch frames of frames.cobs_254 whose body ends with a full 254-byte block";
+const TRAILING_EXPECTED: &str = "no 0x01 code byte after a final 0xFF block (the encoded body is n + n/254 bytes; such a frame still decodes, so only the wire shows it)";
+
+/// The encoder must not append a `0x01` after a final full block: the host's frame
+/// decoder counts frames that do ([`pumpbench_runtime::link::LinkStats`]'s
+/// `trailing_code_frames`, from the raw body before decoding). `ending_full` is how many
+/// batches of [`blocks_around_254`] ended with a full block (where the rule applies).
+fn no_trailing_code<T: MsgTx<HostMsg> + RawTx>(d: &mut Driver<'_, T>, ending_full: u32) {
+    let bad = d.link_stats.trailing_code_frames;
+    if bad > 0 {
+        d.record(
+            TRAILING_ID,
+            TRAILING_WHAT,
+            TRAILING_EXPECTED,
+            format!("{bad} frames ended with the trailing 0x01 ({ending_full} batches of frames.cobs_254 ended with a full block)"),
+            false,
+        );
+    } else if ending_full == 0 {
+        d.skip(
+            TRAILING_ID,
+            TRAILING_WHAT,
+            TRAILING_EXPECTED,
+            "no frame body ended with a full block (frames.cobs_254 saw no 254-byte run ending a frame)",
+        );
+    } else {
+        d.record(
+            TRAILING_ID,
+            TRAILING_WHAT,
+            TRAILING_EXPECTED,
+            format!("{ending_full} batches ended with a full block, none with a trailing 0x01"),
+            true,
+        );
+    }
 }
 
 /// Configures and runs one plan, adds the runs of every batch to `seen`; `Err` names a
@@ -310,6 +353,181 @@ enum PlanEnd {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A unit on a link of `link_bytes_per_s` (the unit core a firmware runs, on tokio's
+    /// paused clock): a batch that the link cannot carry yet is dropped and reported as
+    /// `Fault{AdcOverrun}` before the next message that fits, as the reference firmware's
+    /// transmit ring does. Answers always go out.
+    async fn slow_unit(
+        stream: tokio::io::DuplexStream,
+        link_bytes_per_s: f64,
+        max_sample_rate_hz: u32,
+    ) {
+        use firmware_protocol::{FaultCode, FirmwareVersion, UnitMicros};
+        use pumpbench_runtime::link::{split_stream, MsgRx};
+        use pumpbench_unit_core::{Board, Counts, UnitCore, UnitIdentity};
+        use tokio::time::Instant;
+
+        struct Steady;
+        impl Board for Steady {
+            fn set_lines(&mut self, due: UnitMicros, _: LineStates) -> UnitMicros {
+                due
+            }
+            fn sample(&mut self, _: UnitMicros) -> Counts {
+                // No zero byte in any count, line channels at mid-scale.
+                [0x0733, 0x0735, 2048, 2048, 2048]
+            }
+        }
+        let identity = UnitIdentity {
+            capabilities: Capabilities {
+                channel_count: 5,
+                adc_bits: 12,
+                max_sample_rate_hz,
+                max_sequence_steps: 16,
+                schedule_queue_len: 16,
+                has_can: false,
+                has_serial: true,
+                has_line_pressure_sensors: true,
+            },
+            firmware_version: FirmwareVersion {
+                major: 0,
+                minor: 1,
+                patch: 0,
+            },
+            hardware_max_pa: 100_000,
+        };
+        let start = Instant::now();
+        let clock = move || UnitMicros(1_000 + start.elapsed().as_micros() as u64);
+        let Ok(mut core) = UnitCore::new(identity, clock()) else {
+            return;
+        };
+        let (mut tx, mut rx) = split_stream::<_, UnitMsg, HostMsg>(stream);
+        // The receiver in its own task (recv is not promised to be cancel safe).
+        let (in_tx, mut inbox) = tokio::sync::mpsc::channel(64);
+        tokio::spawn(async move {
+            while let Ok(m) = rx.recv().await {
+                if in_tx.send(m).await.is_err() {
+                    break;
+                }
+            }
+        });
+        let burst = firmware_protocol::MAX_FRAME_SIZE as f64;
+        let (mut tokens, mut last_us, mut lost) = (burst, clock().0, 0u8);
+        loop {
+            let due = core
+                .next_event_due()
+                .map(|t| start + std::time::Duration::from_micros(t.0.saturating_sub(1_000)));
+            let mut out = Vec::new();
+            tokio::select! {
+                msg = inbox.recv() => match msg {
+                    Some(m) => core.on_message(clock(), &m, &mut Steady, &mut |u| out.push(u)),
+                    None => return,
+                },
+                () = async {
+                    match due {
+                        Some(at) => tokio::time::sleep_until(at).await,
+                        None => std::future::pending().await,
+                    }
+                } => core.advance(clock(), &mut Steady, &mut |u| out.push(u)),
+            }
+            let now = clock();
+            tokens = (tokens + (now.0 - last_us) as f64 * link_bytes_per_s / 1e6).min(burst);
+            last_us = now.0;
+            for m in out {
+                let bytes = FrameBuf::encode(&m).map_or(0, |f| f.as_bytes().len()) as f64;
+                if matches!(m, UnitMsg::SampleBatch(_)) {
+                    if tokens < bytes {
+                        lost = lost.saturating_add(1);
+                        continue;
+                    }
+                    tokens -= bytes;
+                }
+                if lost > 0 {
+                    let fault = UnitMsg::Fault {
+                        t_unit_us: now,
+                        code: FaultCode::AdcOverrun,
+                        detail: lost,
+                    };
+                    lost = 0;
+                    if tx.send(&fault).await.is_err() {
+                        return;
+                    }
+                }
+                if tx.send(&m).await.is_err() {
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Runs frames.cobs_254 (and frames.no_trailing_01) against [`slow_unit`].
+    async fn cobs_rows_against_a_slow_unit(link_bytes_per_s: f64) -> Vec<crate::Check> {
+        use pumpbench_runtime::link::{split_stream, MsgRx};
+        let (host, unit) = tokio::io::duplex(8 * firmware_protocol::MAX_FRAME_SIZE);
+        let served = tokio::spawn(slow_unit(unit, link_bytes_per_s, 10_000));
+        let (mut tx, mut rx) = split_stream::<_, HostMsg, UnitMsg>(host);
+        let (in_tx, mut inbox) = tokio::sync::mpsc::channel(crate::INBOX_DEPTH);
+        tokio::spawn(async move {
+            loop {
+                let received = rx.recv().await.map(|m| (m, rx.stats()));
+                let end = received.is_err();
+                if in_tx.send(received).await.is_err() || end {
+                    break;
+                }
+            }
+        });
+        let mut d = Driver::new(&mut tx, &mut inbox);
+        let caps = Capabilities {
+            channel_count: 5,
+            max_sample_rate_hz: 10_000,
+            max_sequence_steps: 16,
+            schedule_queue_len: 16,
+            has_line_pressure_sensors: true,
+            ..super::super::FALLBACK_CAPS
+        };
+        blocks_around_254(&mut d, &caps)
+            .await
+            .expect("the link stays up");
+        let checks = d.checks.clone();
+        served.abort();
+        checks
+    }
+
+    fn row<'c>(checks: &'c [crate::Check], id: &str) -> &'c crate::Check {
+        checks
+            .iter()
+            .find(|c| c.id == id)
+            .unwrap_or_else(|| panic!("no {id} in {checks:?}"))
+    }
+
+    /// A unit whose link carries 2 kHz × 1 channel but not 10 kHz reports
+    /// Fault{AdcOverrun} at 10 kHz: the check tries again at ≤ 2 kHz and passes there (a
+    /// slow link is not an encoder fault). A unit that overruns at 2 kHz too fails.
+    #[tokio::test(start_paused = true)]
+    async fn an_overrun_at_10_khz_is_retried_at_2_khz_and_an_overrun_there_fails() {
+        // 10 kHz × 1 channel needs ~21 kB/s of frames, 2 kHz ~4.2 kB/s.
+        let checks = cobs_rows_against_a_slow_unit(10_000.0).await;
+        let cobs = row(&checks, "frames.cobs_254");
+        assert_eq!(cobs.verdict, crate::Verdict::Pass, "{cobs:?}");
+        assert!(
+            cobs.observed.contains("AdcOverrun") && cobs.observed.contains("2000 Hz"),
+            "{}",
+            cobs.observed
+        );
+        assert_eq!(
+            row(&checks, "frames.no_trailing_01").verdict,
+            crate::Verdict::Pass
+        );
+
+        let checks = cobs_rows_against_a_slow_unit(300.0).await;
+        let cobs = row(&checks, "frames.cobs_254");
+        assert_eq!(cobs.verdict, crate::Verdict::Fail, "{cobs:?}");
+        assert!(
+            cobs.observed.contains("Fault{AdcOverrun} at 2000 Hz"),
+            "{}",
+            cobs.observed
+        );
+    }
 
     #[test]
     fn varint_lengths() {

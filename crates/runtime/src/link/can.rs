@@ -237,6 +237,7 @@ impl<F: CanFrameRx, M: CanDecode> MsgRx<M> for CanMsgRx<F, M> {
             framing_errors: self.reassembly_errors,
             garbage_units: fs.malformed,
             rx_units: fs.frames,
+            trailing_code_frames: 0,
         }
     }
 }

@@ -59,6 +59,11 @@ pub struct LinkStats {
     pub garbage_units: u64,
     /// Bytes (or CAN frames) received.
     pub rx_units: u64,
+    /// Serial: frames whose body ends with the `0x01` code after a full `0xFF` block, which
+    /// the spec's encoder must not append (they still decode; the sender is at fault).
+    /// Not serialized (a conformance check's counter, not a link figure).
+    #[serde(skip)]
+    pub trailing_code_frames: u64,
 }
 
 /// Sends messages of type `M`.

@@ -101,6 +101,31 @@ pub fn with_miscoded_254(body: &[u8]) -> Option<Vec<u8>> {
     Some(frame)
 }
 
+/// The frame body (between the delimiters) with the trailing `0x01` code byte the spec's
+/// encoder must not append, as a whole frame: `Some` only when the body ends with a full
+/// block (its last code is 0xFF and covers the body's end): the deliberate encoder bug of
+/// `sim-unit --deviate trailing-01`.
+pub fn with_trailing_code(body: &[u8]) -> Option<Vec<u8>> {
+    let mut i = 0;
+    let mut last = None;
+    while let Some(&code) = body.get(i) {
+        if code == 0 {
+            return None;
+        }
+        last = Some((code, i + usize::from(code)));
+        i += usize::from(code);
+    }
+    match last {
+        Some((0xFF, end)) if end == body.len() => {
+            let mut frame = vec![0];
+            frame.extend_from_slice(body);
+            frame.extend([0x01, 0]);
+            Some(frame)
+        }
+        _ => None,
+    }
+}
+
 /// The lengths of the maximal runs of non-zero bytes in `data` (the COBS blocks before
 /// splitting at 254), in order; a zero at either end or two zeros in a row give runs of 0.
 pub fn nonzero_runs(data: &[u8]) -> Vec<usize> {
@@ -200,6 +225,21 @@ mod tests {
                     !runs.contains(&254),
                     "n {n}: runs {runs:?}"
                 );
+                // The trailing-code bug: only a body ending with a full block, and the
+                // frame still decodes to the same message.
+                let trailing = with_trailing_code(&wire[1..wire.len() - 1]);
+                assert_eq!(
+                    trailing.is_some(),
+                    runs.last() == Some(&254),
+                    "n {n}: runs {runs:?}"
+                );
+                if let Some(t) = trailing {
+                    let mut inner = t[1..t.len() - 1].to_vec();
+                    assert!(firmware_protocol::has_trailing_code_after_full_block(
+                        &inner
+                    ));
+                    assert_eq!(decode_frame::<UnitMsg>(&mut inner), Ok(msg.clone()));
+                }
             }
         }
         assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![253, 254, 255]);

@@ -286,7 +286,10 @@ impl<R: AsyncRead + Unpin, M: DeserializeOwned> MsgRx<M> for StreamRx<R, M> {
     }
 
     fn stats(&self) -> LinkStats {
-        self.stats
+        LinkStats {
+            trailing_code_frames: u64::from(self.decoder.stats().trailing_code_frames),
+            ..self.stats
+        }
     }
 
     fn take_rejected_tags(&mut self) -> Vec<u8> {
