@@ -36,3 +36,9 @@ print(f"ci_firmware_boards: flash {flash} B of {flash_max} ({100 * flash / flash
 if flash > flash_max or ram > ram_max - 16 * 1024:
     sys.exit("ci_firmware_boards: the image does not fit (flash, or RAM with 16 KiB left for the stack)")
 '
+
+# The edge's code path (firmware/README.md, "Figures"): the compare interrupt's instructions
+# to its GPIO write and the longest section with interrupts masked. Printed, not asserted.
+if command -v llvm-objdump > /dev/null; then
+  llvm-objdump -d --no-show-raw-insn "$elf" | tools/fw_masked_sections.py
+fi

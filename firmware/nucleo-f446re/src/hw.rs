@@ -399,7 +399,9 @@ pub fn disarm_edge() {
 /// The edge the interrupt wrote since the last call, if any: its word and the TIM5 count
 /// just after the write (call with interrupts masked).
 pub fn take_fired() -> Option<(u32, u32)> {
-    let word = FIRED_WORD.swap(0, Ordering::Relaxed);
+    // Interrupts are masked: a load and a store (no exclusive-access loop).
+    let word = FIRED_WORD.load(Ordering::Relaxed);
+    FIRED_WORD.store(0, Ordering::Relaxed);
     (word != 0).then(|| (word, FIRED_AT.load(Ordering::Relaxed)))
 }
 
