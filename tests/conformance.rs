@@ -66,6 +66,7 @@ async fn the_reference_unit_passes_every_check() {
         "frames.unknown_tag",
         "frames.cobs_254",
         "frames.no_trailing_01",
+        "order.status_prompted",
         "start_at.edges",
         "sampling.batches",
         "sampling.count",
@@ -141,6 +142,10 @@ fn catches(d: Deviation) -> (&'static str, &'static [&'static str]) {
         Deviation::TrailingCode => (
             "frames.no_trailing_01",
             &["frames.cobs_254", "frames.bad_crc", "sampling.long_frames"],
+        ),
+        Deviation::UnpromptedStatus => (
+            "order.status_prompted",
+            &["hello.reply", "config.rate_zero", "frames.bad_crc"],
         ),
     }
 }

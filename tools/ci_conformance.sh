@@ -61,7 +61,8 @@ for pair in \
   limit-before-invalid:config.order.negative_before_limit \
   wrong-version:hello.reply \
   cobs-254:frames.cobs_254 \
-  trailing-01:frames.no_trailing_01; do
+  trailing-01:frames.no_trailing_01 \
+  unprompted-status:order.status_prompted; do
   deviation="${pair%%:*}"
   check="${pair#*:}"
   echo "-- sim-unit --deviate $deviation: exit 1, $check FAIL"

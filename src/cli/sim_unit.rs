@@ -85,7 +85,7 @@ pub struct SimUnitArgs {
     /// Deliberately break one rule of the protocol (repeatable), to see `pumpbench
     /// conformance` catch it: ignores-watchdog, acks-start-unconfigured, wrong-config-nack,
     /// late-edges, batch-gap, accepts-bad-crc (--pty only), limit-before-invalid,
-    /// wrong-version, cobs-254 (--pty only), trailing-01 (--pty only).
+    /// wrong-version, cobs-254 (--pty only), trailing-01 (--pty only), unprompted-status.
     #[arg(long, value_name = "NAME")]
     pub deviate: Vec<Deviation>,
     /// With --pty: also make a symbolic link at PATH to the slave device (an existing

@@ -144,7 +144,36 @@ pub(super) async fn run_all<T: MsgTx<HostMsg> + RawTx>(
     watchdog(d, &caps).await?;
     // Leave the unit safe.
     let _ = d.request(&HostMsg::Vent).await?;
+    status_prompted(d);
     Ok(())
+}
+
+/// Every Status of the whole run answered one Heartbeat, once (README, "Behaviour and
+/// timing": a unit must not send Status unprompted; every host message is answered
+/// exactly once).
+fn status_prompted<T: MsgTx<HostMsg> + RawTx>(d: &mut Driver<'_, T>) {
+    let what = "every Status received during the suite, against the Heartbeats sent (also those inside raw frames)";
+    let expected = "each Status echoes the counter of a Heartbeat the suite sent, and each Heartbeat is answered by one Status only: none unprompted";
+    let observed = if d.unprompted_status.is_empty() {
+        format!(
+            "{} Heartbeats answered, no other Status",
+            d.heartbeats_answered.len()
+        )
+    } else {
+        let first: Vec<&str> = d
+            .unprompted_status
+            .iter()
+            .take(3)
+            .map(String::as_str)
+            .collect();
+        format!(
+            "{} unprompted: {}",
+            d.unprompted_status.len(),
+            first.join("; ")
+        )
+    };
+    let pass = d.unprompted_status.is_empty();
+    d.record("order.status_prompted", what, expected, observed, pass);
 }
 
 /// Heartbeats sent after a silent Hello, [`ANSWER_TIMEOUT`] each, before the unit is
@@ -917,7 +946,7 @@ async fn frame_check<T: MsgTx<HostMsg> + RawTx>(
     unknown: Option<u8>,
 ) -> Result<(), LinkError> {
     d.log.clear();
-    d.tx.send_raw_bytes(&bytes).await?;
+    d.send_raw(&bytes).await?;
     let counter = d.next_counter();
     d.send(&HostMsg::Heartbeat { counter }).await?;
     let mut stray = Vec::new();
@@ -1108,7 +1137,7 @@ async fn garbage_check<T: MsgTx<HostMsg> + RawTx>(
     counters: [u32; 2],
 ) -> Result<(), LinkError> {
     d.log.clear();
-    d.tx.send_raw_bytes(&bytes).await?;
+    d.send_raw(&bytes).await?;
     let mut answered = Vec::new();
     let deadline = Instant::now() + ANSWER_TIMEOUT;
     while answered.len() < 2 {

@@ -23,7 +23,7 @@
 
 mod checks;
 
-use std::{fmt, time::Duration};
+use std::{collections::HashSet, fmt, time::Duration};
 
 use firmware_protocol::{CommandKind, HostMsg, NackReason, RunState, UnitMicros, UnitMsg};
 use serde::Serialize;
@@ -306,6 +306,12 @@ struct Driver<'a, T> {
     checks: Vec<Check>,
     /// Messages received from the unit so far (any kind).
     received: usize,
+    /// Counters of every Heartbeat sent (also inside raw frames), and of those a Status
+    /// has answered: a Status is the answer to one Heartbeat, once.
+    heartbeats_sent: HashSet<u32>,
+    heartbeats_answered: HashSet<u32>,
+    /// Status messages that answered no Heartbeat sent, or one already answered.
+    unprompted_status: Vec<String>,
 }
 
 impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
@@ -318,7 +324,44 @@ impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
             heartbeat_counter: 0x1000,
             checks: Vec::new(),
             received: 0,
+            heartbeats_sent: HashSet::new(),
+            heartbeats_answered: HashSet::new(),
+            unprompted_status: Vec::new(),
         }
+    }
+
+    /// Writes raw bytes; the Heartbeats of any valid frames among them count as sent.
+    async fn send_raw(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
+        let mut decoder = firmware_protocol::HostMsgDecoder::new();
+        for msg in decoder.frames(bytes).flatten() {
+            if let HostMsg::Heartbeat { counter } = msg {
+                self.heartbeats_sent.insert(counter);
+            }
+        }
+        self.tx.send_raw_bytes(bytes).await
+    }
+
+    /// Notes a received Status against the Heartbeats sent.
+    fn note_status(&mut self, msg: &UnitMsg) {
+        let UnitMsg::Status {
+            heartbeat_counter,
+            state,
+            ..
+        } = msg
+        else {
+            return;
+        };
+        let why = if !self.heartbeats_sent.contains(heartbeat_counter) {
+            "no Heartbeat sent with that counter"
+        } else if !self.heartbeats_answered.insert(*heartbeat_counter) {
+            "that Heartbeat was answered already"
+        } else {
+            return;
+        };
+        self.unprompted_status.push(format!(
+            "Status{{{state:?}, #{heartbeat_counter}}} after {} messages: {why}",
+            self.received
+        ));
     }
 
     fn record(
@@ -366,12 +409,16 @@ impl<'a, T: MsgTx<HostMsg> + RawTx> Driver<'a, T> {
             Ok(Some(Ok((msg, stats)))) => {
                 self.received += 1;
                 self.link_stats = stats;
+                self.note_status(&msg);
                 Ok(Some(Received { msg }))
             }
         }
     }
 
     async fn send(&mut self, msg: &HostMsg) -> Result<(), LinkError> {
+        if let HostMsg::Heartbeat { counter } = msg {
+            self.heartbeats_sent.insert(*counter);
+        }
         self.tx.send(msg).await
     }
 

@@ -145,11 +145,16 @@ pub enum Deviation {
     /// a look at the bytes on the wire sees it (serial only; applied by the link wrapper of
     /// `sim-unit`, [`pumpbench_runtime::unit_task::serve_stream`]).
     TrailingCode,
+    /// After the fourth SampleBatch of every run (sequence 3) the unit also sends a Status,
+    /// unprompted, echoing the last Heartbeat's counter again (a firmware that reports its
+    /// state along with its data): the spec allows Status only as the answer to a
+    /// Heartbeat.
+    UnpromptedStatus,
 }
 
 impl Deviation {
     /// Every deviation, in the order of [`Deviation::name`]s in the help text.
-    pub const ALL: [Deviation; 10] = [
+    pub const ALL: [Deviation; 11] = [
         Deviation::IgnoresWatchdog,
         Deviation::AcksStartUnconfigured,
         Deviation::WrongConfigNack,
@@ -160,6 +165,7 @@ impl Deviation {
         Deviation::WrongVersion,
         Deviation::Cobs254,
         Deviation::TrailingCode,
+        Deviation::UnpromptedStatus,
     ];
 
     /// The command-line name (`--deviate NAME`).
@@ -175,6 +181,7 @@ impl Deviation {
             Deviation::WrongVersion => "wrong-version",
             Deviation::Cobs254 => "cobs-254",
             Deviation::TrailingCode => "trailing-01",
+            Deviation::UnpromptedStatus => "unprompted-status",
         }
     }
 }

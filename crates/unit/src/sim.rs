@@ -85,6 +85,8 @@ fn bad(field: &'static str, reason: impl Into<String>) -> UnitError {
 pub struct SimUnit {
     core: UnitCore,
     board: SimBoard,
+    /// The counter of the last Heartbeat received ([`Deviation::UnpromptedStatus`]).
+    last_heartbeat: u32,
 }
 
 /// The simulated hardware behind the core: valves into the pump model, sensors into the ADC.
@@ -245,6 +247,7 @@ impl SimUnit {
         )?;
         let mut unit = SimUnit {
             core,
+            last_heartbeat: 0,
             board: SimBoard {
                 sensors: settings.sensors,
                 max_model_step_s: settings.max_model_step_s,
@@ -346,6 +349,9 @@ impl SimUnit {
         let mut buf = Vec::new();
         self.core
             .advance(now, &mut self.board, &mut |m| buf.push(m));
+        if let HostMsg::Heartbeat { counter } = msg {
+            self.last_heartbeat = *counter;
+        }
         let watchdog = self.core.watchdog_deadline();
         if matches!(msg, HostMsg::Start { .. })
             && self.core.config().is_none()
@@ -476,7 +482,21 @@ impl SimUnit {
                 }
                 _ => {}
             }
+            let unprompted = matches!(&msg, UnitMsg::SampleBatch(b) if b.sequence == 3)
+                && self.deviates(Deviation::UnpromptedStatus);
             emit(out, msg);
+            if unprompted {
+                emit(
+                    out,
+                    UnitMsg::Status {
+                        t_unit_us: self.core.now(),
+                        state: self.core.state(),
+                        heartbeat_counter: self.last_heartbeat,
+                        queued_commands: u8::try_from(self.core.queued_commands())
+                            .unwrap_or(u8::MAX),
+                    },
+                );
+            }
         }
     }
 }

@@ -186,7 +186,7 @@ async fn several_faults<T: MsgTx<HostMsg> + RawTx>(
     bytes.extend(full.get(..full.len() / 2).unwrap_or(&[]));
     bytes.push(0);
     bytes.extend(frame_for_payload(&[9]));
-    d.tx.send_raw_bytes(&bytes).await?;
+    d.send_raw(&bytes).await?;
     let status = d.heartbeat().await?;
     d.listen(FAULT_WAIT).await?;
     let mut frame_errors = 0u32;
