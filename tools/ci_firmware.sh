@@ -25,6 +25,10 @@ bin="${PUMPBENCH:-target/release/pumpbench}"
 [ -x "$bin" ] || { echo "ci_firmware: $bin is missing (build it, or set PUMPBENCH)" >&2; exit 1; }
 
 (cd firmware && cargo build --release --quiet && cargo clippy --release --quiet -- -D warnings)
+# The timer-driven edges of the Nucleo firmware (firmware/common/src/edges.rs) against the
+# unit core, with a simulated compare timer and a main loop whose passes come up to three
+# sample periods apart: host tests (~20 s on a fresh target dir, under 1 s to run).
+(cd firmware && cargo test --quiet -p pumpbench-fw-common --target "$(rustc -vV | sed -n 's/^host: //p')")
 elf=firmware/target/thumbv7m-none-eabi/release/pumpbench-fw-qemu
 echo "-- firmware image (flash = .vector_table + .text + .rodata + .data, RAM = .data + .bss)"
 size -A "$elf" | grep -E '^\.(vector_table|text|rodata|data|bss) '

@@ -13,6 +13,13 @@
 //! (detail: batches lost) before the next message that fits.
 #![no_std]
 
+#[cfg(test)]
+extern crate std;
+
+pub mod edges;
+#[cfg(test)]
+mod tests;
+
 use firmware_protocol::{
     encode_frame, CommandKind, FaultCode, Feed, FrameError, HostMsgDecoder, UnitMicros, UnitMsg,
     MAX_FRAME_SIZE,

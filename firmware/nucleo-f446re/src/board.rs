@@ -2,16 +2,11 @@
 //! a ULN2803A to the solenoids) and ADC1's scans, one per sample period, triggered by TIM2
 //! and written by DMA into a ring.
 //!
-//! Edges are timer-driven: after every call into the core the main loop hands the core's
-//! next planned output change ([`UnitCore::next_output`]) to [`Nucleo::sync`], which arms
-//! TIM5's compare with it; the compare interrupt writes all six outputs at the due time.
-//! When the core later processes that edge, [`Board::set_lines`] finds it written and
-//! returns the time the interrupt wrote it (so StepEvent times and the core's
-//! `ScheduleMissed` rule see the interrupt's time). An edge the interrupt has not written
-//! (armed too late, or not planned: SetLinesNow, Vent, the over-pressure vent) is written
-//! by `set_lines` itself at once. A planned edge the core then drops (a message changed
-//! the plan after the interrupt wrote it) is undone by `sync`, which writes the core's
-//! lines back.
+//! Edges are timer-driven (`pumpbench_fw_common::edges`): after every call into the core
+//! the main loop hands the core's next planned output change to [`Nucleo::sync`], which
+//! arms TIM5's compare channel 1 with it; the compare interrupt (`hw::on_edge_compare`)
+//! writes all six outputs at the due time, and [`Board::set_lines`] answers with that
+//! time when the core reaches the edge.
 //!
 //! Sample k of a run is due at t₀ + k·P. TIM2 starts [`LEAD_US`] before t₀ (Start At) or at
 //! once (Start Now), so scan j is complete at `start + j·P + SCAN_US`; the sample due at t
@@ -21,6 +16,7 @@
 
 use cortex_m::interrupt;
 use firmware_protocol::{LineState, LineStates, UnitConfig, UnitMicros};
+use pumpbench_fw_common::edges::{EdgeTimer, TimedEdges};
 use pumpbench_unit_core::{Board, Counts, PlannedOutput};
 
 use crate::{clock, hw};
@@ -30,33 +26,39 @@ pub const LEAD_US: u64 = 30;
 /// One scan of five channels: 5 × (84 + 12) ADC cycles at 21 MHz, rounded up, µs.
 pub const SCAN_US: u64 = 23;
 
-/// An output change armed on TIM5's compare, or written by its interrupt.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Edge {
-    /// Due time, µs on the unit clock.
-    due: u64,
-    /// GPIOB's BSRR word.
-    word: u32,
-}
+/// TIM5's compare and GPIOB's set/reset register, for the timer-driven edges.
+#[derive(Debug)]
+struct Tim5Edges;
 
-/// An armed edge the interrupt wrote, not yet taken by the core.
-#[derive(Debug, Clone, Copy)]
-struct Fired {
-    edge: Edge,
-    /// When the interrupt wrote it, µs on the unit clock.
-    at: u64,
-    /// The core's `set_lines` calls at `edge.due` it still answers.
-    calls_left: u8,
+impl EdgeTimer for Tim5Edges {
+    fn word(&self, lines: LineStates) -> u32 {
+        hw::valve_word(valve_bits(lines))
+    }
+    fn arm(&mut self, due_low: u32, word: u32) {
+        hw::arm_edge(due_low, word);
+    }
+    fn disarm(&mut self) {
+        hw::disarm_edge();
+    }
+    fn take_fired(&mut self) -> Option<(u32, u32)> {
+        hw::take_fired()
+    }
+    fn write(&mut self, word: u32) {
+        hw::write_valves(word);
+    }
+    fn now(&mut self) -> u64 {
+        clock::now().0
+    }
+    fn masked<R>(&mut self, f: impl FnOnce(&mut Self) -> R) -> R {
+        interrupt::free(|_| f(self))
+    }
 }
-
-/// Plans further ahead than this are not armed yet (the compare sees 32 bits), µs.
-const ARM_HORIZON_US: u64 = 1 << 31;
 
 /// The valves and the ADC.
 #[derive(Debug)]
 pub struct Nucleo {
-    armed_edge: Option<(Edge, u8)>,
-    fired: Option<Fired>,
+    edges: TimedEdges,
+    timer: Tim5Edges,
     period_us: u32,
     /// The time to start the sample timer (a Start At ahead).
     armed: Option<u64>,
@@ -68,8 +70,8 @@ impl Nucleo {
     /// Every valve off, not sampling.
     pub const fn new() -> Self {
         Nucleo {
-            armed_edge: None,
-            fired: None,
+            edges: TimedEdges::new(),
+            timer: Tim5Edges,
             period_us: 1_000,
             armed: None,
             started: None,
@@ -85,64 +87,9 @@ impl Nucleo {
     }
 
     /// Arms TIM5's compare with the core's next planned output change (call after every
-    /// call into the core, with its `next_output()` and `lines()`), collects what the
-    /// interrupt wrote, and undoes a written edge the core no longer plans.
+    /// call into the core, with its `next_output()` and `lines()`).
     pub fn sync(&mut self, plan: Option<PlannedOutput>, core_lines: LineStates) {
-        let planned = plan.map(|p| {
-            let edge = Edge {
-                due: p.due.0,
-                word: hw::valve_word(valve_bits(p.lines)),
-            };
-            (edge, p.edges)
-        });
-        let core_word = hw::valve_word(valve_bits(core_lines));
-        // Interrupts masked from here on: straight-line code (the latency bound of an edge
-        // includes the longest such section, firmware/README.md).
-        interrupt::free(|_| {
-            self.collect_fired();
-            if let Some(fired) = self.fired {
-                if planned.is_some_and(|(edge, _)| edge == fired.edge) {
-                    // Written ahead of the core, which has yet to reach it.
-                    return;
-                }
-                // The core has taken it (its plan moved on) or dropped it: the outputs are
-                // the core's lines.
-                self.fired = None;
-                hw::write_valves(core_word);
-            }
-            let now = clock::now().0;
-            match planned {
-                Some(p) if self.armed_edge == Some(p) => {}
-                Some((edge, calls)) if edge.due.saturating_sub(now) < ARM_HORIZON_US => {
-                    self.armed_edge = Some((edge, calls));
-                    hw::arm_edge(edge.due as u32, edge.word);
-                }
-                _ => {
-                    self.armed_edge = None;
-                    hw::disarm_edge();
-                }
-            }
-        });
-    }
-
-    /// Moves what the interrupt wrote (if anything) from the armed edge to `fired`; call
-    /// with interrupts masked.
-    fn collect_fired(&mut self) {
-        let Some((_, at_low)) = hw::take_fired() else {
-            return;
-        };
-        let Some((edge, calls)) = self.armed_edge.take() else {
-            return;
-        };
-        // The interrupt ran at or after the due time (a compare match, or at once for a
-        // due time already reached when armed), less than 2³¹ µs later.
-        let late = at_low.wrapping_sub(edge.due as u32);
-        let late = if late < 1 << 31 { u64::from(late) } else { 0 };
-        self.fired = Some(Fired {
-            edge,
-            at: edge.due + late,
-            calls_left: calls,
-        });
+        self.edges.sync(&mut self.timer, plan, core_lines);
     }
 
     fn start(&mut self) {
@@ -168,23 +115,7 @@ pub fn valve_bits(lines: LineStates) -> u8 {
 
 impl Board for Nucleo {
     fn set_lines(&mut self, due: UnitMicros, lines: LineStates) -> UnitMicros {
-        let word = hw::valve_word(valve_bits(lines));
-        interrupt::free(|_| {
-            self.collect_fired();
-            if let Some(fired) = self.fired.as_mut() {
-                if fired.edge.due == due.0 && fired.calls_left > 0 {
-                    // The interrupt wrote this edge (the outputs after every edge at `due`).
-                    fired.calls_left -= 1;
-                    return UnitMicros(fired.at);
-                }
-            }
-            // Not written by the timer: at once, and nothing armed may overwrite it
-            // (`sync` arms the next plan after this call into the core).
-            self.armed_edge = None;
-            hw::disarm_edge();
-            hw::write_valves(word);
-            UnitMicros(clock::now().0.max(due.0))
-        })
+        self.edges.set_lines(&mut self.timer, due, lines)
     }
 
     fn sample(&mut self, t: UnitMicros) -> Counts {

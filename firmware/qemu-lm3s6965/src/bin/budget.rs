@@ -14,7 +14,10 @@
 #![no_std]
 #![no_main]
 
-#[allow(dead_code, reason = "the measurement uses only the UART of the firmware's hw module")]
+#[allow(
+    dead_code,
+    reason = "the measurement uses only the UART of the firmware's hw module"
+)]
 #[path = "../hw.rs"]
 mod hw;
 
