@@ -145,7 +145,7 @@ pub enum Deviation {
     /// a look at the bytes on the wire sees it (serial only; applied by the link wrapper of
     /// `sim-unit`, [`pumpbench_runtime::unit_task::serve_stream`]).
     TrailingCode,
-    /// After the fourth SampleBatch of every run (sequence 3) the unit also sends a Status,
+    /// After the sixth SampleBatch of every run (sequence 5) the unit also sends a Status,
     /// unprompted, echoing the last Heartbeat's counter again (a firmware that reports its
     /// state along with its data): the spec allows Status only as the answer to a
     /// Heartbeat.

@@ -482,7 +482,7 @@ impl SimUnit {
                 }
                 _ => {}
             }
-            let unprompted = matches!(&msg, UnitMsg::SampleBatch(b) if b.sequence == 3)
+            let unprompted = matches!(&msg, UnitMsg::SampleBatch(b) if b.sequence == 5)
                 && self.deviates(Deviation::UnpromptedStatus);
             emit(out, msg);
             if unprompted {
