@@ -65,6 +65,8 @@ async fn the_reference_unit_passes_every_check() {
         "frames.garbage_between",
         "frames.unknown_tag",
         "frames.cobs_254",
+        "frames.no_trailing_01",
+        "order.status_prompted",
         "start_at.edges",
         "sampling.batches",
         "sampling.count",
@@ -136,6 +138,14 @@ fn catches(d: Deviation) -> (&'static str, &'static [&'static str]) {
         Deviation::Cobs254 => (
             "frames.cobs_254",
             &["frames.bad_crc", "sampling.batches", "sampling.long_frames"],
+        ),
+        Deviation::TrailingCode => (
+            "frames.no_trailing_01",
+            &["frames.cobs_254", "frames.bad_crc", "sampling.long_frames"],
+        ),
+        Deviation::UnpromptedStatus => (
+            "order.status_prompted",
+            &["hello.reply", "config.rate_zero", "frames.bad_crc"],
         ),
     }
 }

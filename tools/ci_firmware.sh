@@ -25,9 +25,17 @@ bin="${PUMPBENCH:-target/release/pumpbench}"
 [ -x "$bin" ] || { echo "ci_firmware: $bin is missing (build it, or set PUMPBENCH)" >&2; exit 1; }
 
 (cd firmware && cargo build --release --quiet && cargo clippy --release --quiet -- -D warnings)
+# The timer-driven edges of the Nucleo firmware (firmware/common/src/edges.rs) against the
+# unit core, with a simulated compare timer and a main loop whose passes come up to three
+# sample periods apart: host tests (~20 s on a fresh target dir, under 1 s to run).
+(cd firmware && cargo test --quiet -p pumpbench-fw-common --target "$(rustc -vV | sed -n 's/^host: //p')")
 elf=firmware/target/thumbv7m-none-eabi/release/pumpbench-fw-qemu
 echo "-- firmware image (flash = .vector_table + .text + .rodata + .data, RAM = .data + .bss)"
 size -A "$elf" | grep -E '^\.(vector_table|text|rodata|data|bss) '
+
+# The core's per-sample work at 10 kHz × 5 channels in instructions, counted under
+# QEMU's -icount (tools/fw_budget.sh; deterministic, printed, not asserted; ~3 s).
+tools/fw_budget.sh --no-build
 
 # QEMU runs under the real-time FIFO policy where the machine allows it (root or
 # CAP_SYS_NICE), so that the host and other processes do not deschedule it: without it,
