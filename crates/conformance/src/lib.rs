@@ -219,7 +219,11 @@ impl<W: AsyncWrite + Unpin> RawTx for StreamTx<W, HostMsg> {
 
 impl RawTx for HostTx {
     fn raw_supported(&self) -> bool {
-        !matches!(self, HostTx::Can(_))
+        // A match, not `matches!`: a new link type must say whether it carries raw bytes.
+        match self {
+            HostTx::Memory(_) | HostTx::Serial(_) => true,
+            HostTx::Can(_) => false,
+        }
     }
 
     async fn send_raw_bytes(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
