@@ -193,3 +193,43 @@ impl MsgRx<UnitMsg> for HostRx {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each link's limit against `firmware_protocol::capacity` (5 channels, batches of 40):
+    /// the last rate under 80 % passes, the first over it is refused with the figures.
+    #[test]
+    fn the_capacity_check_refuses_what_the_link_cannot_carry() {
+        use firmware_protocol::capacity::{
+            can_frames_per_s, can_link_frames_per_s, serial_bytes_per_s, serial_link_bytes_per_s,
+        };
+        let serial =
+            LinkSpec::Serial(SerialSpec::parse_with_default("/dev/ttyUSB0", 921_600).unwrap());
+        let have = u64::from(serial_link_bytes_per_s(921_600));
+        let ok = |rate: u32| serial_bytes_per_s(5, rate, 40) * 5 <= have * 4;
+        let first_refused = (1..=20_000)
+            .find(|&r| !ok(r))
+            .expect("a rate the serial link cannot carry");
+        assert!(serial.check_capacity(5, first_refused - 1, 40).is_ok());
+        let e = serial.check_capacity(5, first_refused, 40).unwrap_err();
+        assert!(
+            matches!(e, CapacityError::Serial { baud: 921_600, rate_hz, .. } if rate_hz == first_refused)
+        );
+        assert!(e.to_string().contains("921600 baud"), "{e}");
+
+        let can = LinkSpec::Can("vcan0".parse().unwrap());
+        let have = u64::from(can_link_frames_per_s(1_000_000));
+        let ok = |rate: u32| can_frames_per_s(5, rate, 40) * 5 <= have * 4;
+        let first_refused = (1..=20_000)
+            .find(|&r| !ok(r))
+            .expect("a rate CAN cannot carry");
+        assert!(can.check_capacity(5, first_refused - 1, 40).is_ok());
+        let e = can.check_capacity(5, first_refused, 40).unwrap_err();
+        assert!(matches!(e, CapacityError::Can { .. }), "{e}");
+        assert!(e.to_string().contains("CAN frames/s"), "{e}");
+
+        assert!(LinkSpec::Memory.check_capacity(5, 20_000, 40).is_ok());
+    }
+}
