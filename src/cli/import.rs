@@ -214,24 +214,15 @@ fn check(a: &ImportArgs) -> Result<Option<(f64, f64)>> {
     Ok(zero_window)
 }
 
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
-fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8> {
-    // The capture is read whole (at most 1 GiB; not a FIFO or device).
-    let mut cap = read_capture(&a.file).with_context(|| format!("{}", a.file.display()))?;
-    if let Some(u) = cap.header_value("Vertical Units") {
-        if !u.eq_ignore_ascii_case("V") {
-            eprintln!("warning: Vertical Units is {u:?}; the values are taken as volts");
-        }
-    }
-    let mut pump = Pump::preset(a.pump);
-    if let Some(p) = &a.config {
-        let t = std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?;
-        pump = pumpbench_analysis::fit::config::pump_from_toml(&t, &pump)
-            .with_context(|| format!("--config {}", p.display()))?;
-    }
+/// The import's specification from the flags: ΔP's zero (a window of `cap`, which is then
+/// cut to the pumping part beside it, a no-flow capture, an offset, or an estimate) and
+/// the average flow (given, or a balance log, whose format is returned too).
+fn spec_from_flags(
+    a: &ImportArgs,
+    cap: &mut Capture,
+    zero_window: Option<(f64, f64)>,
+    pump: Pump,
+) -> Result<(ImportSpec, Option<&'static str>)> {
     // ΔP's zero.
     let mut names = vec![
         ("--sensor-a", a.sensor_a.as_str()),
@@ -247,13 +238,13 @@ fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8>
         from,
     };
     let zero = if let Some((z0, z1)) = zero_window {
-        let m = channel_means(&cap, &names, z0, z1).context("--zero-window-s")?;
+        let m = channel_means(cap, &names, z0, z1).context("--zero-window-s")?;
         // The pumping part: the longer side of the capture beside the window.
         let (t_first, t_last) = (cap.t_s[0], cap.t_s[cap.t_s.len() - 1]);
-        cap = if t_last - z1 >= z0 - t_first {
-            cut(&cap, z1, t_last)
+        *cap = if t_last - z1 >= z0 - t_first {
+            cut(cap, z1, t_last)
         } else {
-            cut(&cap, t_first, z0)
+            cut(cap, t_first, z0)
         };
         if cap.t_s.len() < 2 {
             bail!("--zero-window-s {z0},{z1}: no pumping samples are left beside the window");
@@ -307,11 +298,6 @@ fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8>
         }
         _ => bail!("give the average flow: --q-av-ul-s Q or --balance FILE"),
     };
-    let q_av_source = if a.balance.is_some() {
-        "balance"
-    } else {
-        "imported"
-    };
     let spec = ImportSpec {
         sensor_a: a.sensor_a.clone(),
         sensor_b: a.sensor_b.clone(),
@@ -321,6 +307,29 @@ fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8>
         freq_hz: a.freq_hz,
         q_av,
         zero,
+    };
+    Ok((spec, balance_format))
+}
+
+fn import_capture(a: &ImportArgs, zero_window: Option<(f64, f64)>) -> Result<u8> {
+    // The capture is read whole (at most 1 GiB; not a FIFO or device).
+    let mut cap = read_capture(&a.file).with_context(|| format!("{}", a.file.display()))?;
+    if let Some(u) = cap.header_value("Vertical Units") {
+        if !u.eq_ignore_ascii_case("V") {
+            eprintln!("warning: Vertical Units is {u:?}; the values are taken as volts");
+        }
+    }
+    let mut pump = Pump::preset(a.pump);
+    if let Some(p) = &a.config {
+        let t = std::fs::read_to_string(p).with_context(|| format!("--config {}", p.display()))?;
+        pump = pumpbench_analysis::fit::config::pump_from_toml(&t, &pump)
+            .with_context(|| format!("--config {}", p.display()))?;
+    }
+    let (spec, balance_format) = spec_from_flags(a, &mut cap, zero_window, pump)?;
+    let q_av_source = if a.balance.is_some() {
+        "balance"
+    } else {
+        "imported"
     };
     let progress = Progress::start(
         Mode::detect(a.quiet),

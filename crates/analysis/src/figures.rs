@@ -626,10 +626,6 @@ const LINE_MODEL: [RGBColor; 3] = [
     RGBColor(203, 183, 227),
 ];
 
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
 fn draw_cycle_on<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,

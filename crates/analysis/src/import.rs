@@ -708,11 +708,10 @@ fn best_lag_direct(f: &[f64], m: &[f64], around: Option<(f64, usize)>) -> Option
     Some(best as f64 + d.clamp(-0.5, 0.5))
 }
 
-/// Builds the core's inputs for `cap` as `spec` describes it.
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
+/// Builds the core's inputs for `cap` as `spec` describes it: the capture checked, its
+/// samples averaged to at most [`MAX_IMPORT_PERIOD_S`], the step phase found by correlation
+/// with the nominal model ([`Phase::find`]), ΔP's zero ([`find_zero`]), then the step
+/// edges, the batches and the balance's readings in time order.
 pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError> {
     let col = |flag: &'static str, name: &str| {
         cap.column(name).ok_or_else(|| ImportError::NoColumn {
@@ -735,6 +734,146 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     };
     drive.validate()?;
     spec.pump.validate()?;
+    let dt_scope = check_capture(cap, spec, &drive, [Some(a), Some(b), c])?;
+    let av = Averaged::new(cap, a, b, c, dt_scope);
+    let (n, dt, t0) = (av.n, av.dt, av.t0);
+    let chain = SensorChainSettings::default();
+    let mut warnings = Vec::new();
+    let t = |i: usize| t0 + i as f64 * dt;
+    // The phase.
+    let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
+    let fold = Fold {
+        bins: (cycle_s / dt).round() as usize,
+        dt,
+        cycle_s,
+    };
+    let bins = fold.bins;
+    let cycles_in = (n as f64 * dt / cycle_s).floor() as usize;
+    if cycles_in < 3 {
+        return Err(ImportError::TooShort(format!(
+            "{:.3} s holds {cycles_in} cycles of {cycle_s:.3} s; at least 3 are needed",
+            n as f64 * dt
+        )));
+    }
+    // ΔP with the nominal sensor offsets (the zero is found or applied below).
+    let dp_raw: Vec<f64> = av
+        .va
+        .iter()
+        .zip(&av.vb)
+        .map(|(x, y)| chain.sensor_a.pa_from_volts(*x) - chain.sensor_b.pa_from_volts(*y))
+        .collect();
+    let signal: Vec<f64> = match &av.vc {
+        Some(c) => c.iter().map(|v| chain.lines[1].pa_from_volts(*v)).collect(),
+        None => dp_raw.clone(),
+    };
+    let model = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, av.vc.is_some())?;
+    // The model's outlet flow over a cycle: what ΔP follows.
+    let model_q = if av.vc.is_some() {
+        model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?
+    } else {
+        model.clone()
+    };
+    let phase = Phase::find(
+        &fold,
+        &signal,
+        &dp_raw,
+        &model,
+        &model_q,
+        av.vc.is_some(),
+        cycles_in,
+        &mut warnings,
+    )?;
+    let lag = phase.lag;
+    let zero = find_zero(
+        spec,
+        &chain,
+        &fold,
+        &dp_raw,
+        &model_q,
+        lag,
+        cycles_in,
+        &mut warnings,
+    )?;
+    // The zero as the core takes it from `run`: a vented batch before the run (40 samples,
+    // dithered between neighbouring counts so their mean is the zero to 1/40 count).
+    let zero_volts: [f64; 3] = match &spec.zero {
+        ZeroSpec::Measured { a_v, b_v, c_v, .. } => [
+            *a_v,
+            *b_v,
+            c_v.unwrap_or_else(|| chain.lines[1].volts_from_pa(0.0)),
+        ],
+        _ => [
+            chain.sensor_a.volts_from_pa(zero.delta_p_offset_pa),
+            chain.sensor_b.volts_from_pa(0.0),
+            chain.lines[1].volts_from_pa(0.0),
+        ],
+    };
+    // Step 1's edge: model phase 0 sits at capture bin `lag`.
+    let phase_rel = lag / bins as f64 * cycle_s;
+    let phase_s = t0 + phase_rel;
+    // The run: the warm-up edge at the first table start, the table one period later;
+    // samples before the warm-up edge are not fed (the core would take them for a zero
+    // reading with the lines vented).
+    let t_warm = phase_s;
+    let i_first = ((t_warm - t0) / dt).ceil().max(0.0) as usize;
+    let t_end = t(n - 1);
+    let edges = step_edges(&drive, t0, t_warm, t_end);
+    let mask = (1u8 << CH_SENSOR_A)
+        | (1u8 << CH_SENSOR_B)
+        | av.vc.as_ref().map_or(0, |_| 1u8 << CH_LINES[1]);
+    let batches = sample_batches(&av, &chain, zero_volts, t_warm, i_first)?;
+    let (q_av, balance) = balance_q_av(spec, t_warm, t_end, cycle_s, &mut warnings)?;
+    let mut all_inputs: Vec<(f64, u8, CoreInput)> = edges
+        .into_iter()
+        .map(|(tt, x)| (tt, 0, x))
+        .chain(batches.into_iter().map(|(tt, x)| (tt, 1, x)))
+        .chain(balance.iter().map(|(tb, kg)| {
+            (
+                tb + t_warm,
+                2,
+                CoreInput::Reading(BalanceReading {
+                    t_s: *tb,
+                    mass_g: kg * 1e3,
+                    stable: true,
+                    raw_line: format!("{:.4} g", kg * 1e3),
+                }),
+            )
+        }))
+        .collect();
+    all_inputs.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+    // The capture's own sample period (not a whole rate in Hz) sets the gap, the
+    // decimation and the model's step.
+    let mut cfg = CoreConfig::new(spec.pump.clone(), drive, 1000, q_av);
+    cfg.chain = chain;
+    cfg.channel_mask = mask;
+    cfg.calibrator.max_sample_gap_s = 50.0 * dt;
+    cfg.decimate = ((0.01 / dt).round() as u32).max(1);
+    cfg.model_step_s = dt.min(1e-3);
+    Ok(Imported {
+        cfg,
+        inputs: all_inputs.into_iter().map(|(_, _, x)| x).collect(),
+        balance,
+        phase_s: phase_s + if phase_s < t0 { cycle_s } else { 0.0 },
+        phase_stderr_s: phase.spread / (phase.lags as f64).sqrt() * dt,
+        phase_cycles: phase.lags,
+        phase_from: if av.vc.is_some() { "line_c" } else { "delta_p" },
+        sample_period_s: dt,
+        zero,
+        warnings,
+    })
+}
+
+/// The capture's sample interval from its time column, s, after checking it (at least 4
+/// samples a step), the header's Sample Interval and Record Length, and each channel used
+/// (`channels`: sensor a, sensor b, the C line): finite in half its samples, varying, within
+/// the sensors' output range.
+fn check_capture(
+    cap: &Capture,
+    spec: &ImportSpec,
+    drive: &Drive,
+    channels: [Option<&[f64]>; 3],
+) -> Result<f64, ImportError> {
+    let [a, b, c] = channels;
     let dt_scope = (cap.t_s[cap.t_s.len() - 1] - cap.t_s[0]) / (cap.t_s.len() - 1) as f64;
     if !(dt_scope > 0.0 && dt_scope.is_finite()) {
         return Err(ImportError::TooShort("no time span".into()));
@@ -780,8 +919,8 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
     }
     // Each channel used must hold finite, varying values.
     for (flag, name, v) in [
-        ("--sensor-a", spec.sensor_a.as_str(), Some(a)),
-        ("--sensor-b", spec.sensor_b.as_str(), Some(b)),
+        ("--sensor-a", spec.sensor_a.as_str(), a),
+        ("--sensor-b", spec.sensor_b.as_str(), b),
         ("--line-c", spec.line_c.as_deref().unwrap_or(""), c),
     ] {
         let Some(v) = v else { continue };
@@ -815,55 +954,63 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             });
         }
     }
-    // Average k scope samples per imported sample: the period a whole number of µs ≤ 1 ms.
-    let k = ((MAX_IMPORT_PERIOD_S / dt_scope).floor() as usize).max(1);
-    let period_us = (k as f64 * dt_scope * 1e6).round().max(1.0) as u32;
-    let dt = f64::from(period_us) * 1e-6;
-    let chain = SensorChainSettings::default();
-    let mean = |v: &[f64], i: usize| {
-        let s = &v[i * k..((i + 1) * k).min(v.len())];
-        let f: Vec<f64> = s.iter().copied().filter(|x| x.is_finite()).collect();
-        if f.is_empty() {
-            f64::NAN
-        } else {
-            f.iter().sum::<f64>() / f.len() as f64
+    Ok(dt_scope)
+}
+
+/// The capture averaged k scope samples per imported sample, k such that the period is a
+/// whole number of µs of at most [`MAX_IMPORT_PERIOD_S`].
+struct Averaged {
+    /// Sensor a's, sensor b's and the C line's volts per imported sample.
+    va: Vec<f64>,
+    vb: Vec<f64>,
+    vc: Option<Vec<f64>>,
+    /// Imported samples.
+    n: usize,
+    /// Their period, µs and s.
+    period_us: u32,
+    dt: f64,
+    /// The capture's first time, s.
+    t0: f64,
+}
+
+impl Averaged {
+    fn new(cap: &Capture, a: &[f64], b: &[f64], c: Option<&[f64]>, dt_scope: f64) -> Self {
+        let k = ((MAX_IMPORT_PERIOD_S / dt_scope).floor() as usize).max(1);
+        let period_us = (k as f64 * dt_scope * 1e6).round().max(1.0) as u32;
+        let mean = |v: &[f64], i: usize| {
+            let s = &v[i * k..((i + 1) * k).min(v.len())];
+            let f: Vec<f64> = s.iter().copied().filter(|x| x.is_finite()).collect();
+            if f.is_empty() {
+                f64::NAN
+            } else {
+                f.iter().sum::<f64>() / f.len() as f64
+            }
+        };
+        let n = cap.t_s.len() / k;
+        Averaged {
+            va: (0..n).map(|i| mean(a, i)).collect(),
+            vb: (0..n).map(|i| mean(b, i)).collect(),
+            vc: c.map(|c| (0..n).map(|i| mean(c, i)).collect()),
+            n,
+            period_us,
+            dt: f64::from(period_us) * 1e-6,
+            t0: cap.t_s[0],
         }
-    };
-    let n = cap.t_s.len() / k;
-    let t0 = cap.t_s[0];
-    let va: Vec<f64> = (0..n).map(|i| mean(a, i)).collect();
-    let vb: Vec<f64> = (0..n).map(|i| mean(b, i)).collect();
-    let vc: Option<Vec<f64>> = c.map(|c| (0..n).map(|i| mean(c, i)).collect());
-    let mut warnings = Vec::new();
-    let t = |i: usize| t0 + i as f64 * dt;
-    // The phase.
-    let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
-    let bins = (cycle_s / dt).round() as usize;
-    let cycles_in = (n as f64 * dt / cycle_s).floor() as usize;
-    if cycles_in < 3 {
-        return Err(ImportError::TooShort(format!(
-            "{:.3} s holds {cycles_in} cycles of {cycle_s:.3} s; at least 3 are needed",
-            n as f64 * dt
-        )));
     }
-    // ΔP with the nominal sensor offsets (the zero is found or applied below).
-    let dp_raw: Vec<f64> = va
-        .iter()
-        .zip(&vb)
-        .map(|(x, y)| chain.sensor_a.pa_from_volts(*x) - chain.sensor_b.pa_from_volts(*y))
-        .collect();
-    let signal: Vec<f64> = match &vc {
-        Some(c) => c.iter().map(|v| chain.lines[1].pa_from_volts(*v)).collect(),
-        None => dp_raw.clone(),
-    };
-    let model = model_cycle(&spec.pump, &drive, cycle_s / bins as f64, vc.is_some())?;
-    // The model's outlet flow over a cycle: what ΔP follows.
-    let model_q = if vc.is_some() {
-        model_cycle(&spec.pump, &drive, cycle_s / bins as f64, false)?
-    } else {
-        model.clone()
-    };
-    let fold_of = |sig: &[f64], from: usize, to: usize| {
+}
+
+/// Folds a signal over the cycle: `bins` bins of the cycle's phase.
+struct Fold {
+    bins: usize,
+    /// The samples' period, s.
+    dt: f64,
+    cycle_s: f64,
+}
+
+impl Fold {
+    /// The mean of `sig`'s finite samples `from..to` in each phase bin (NaN: none).
+    fn of(&self, sig: &[f64], from: usize, to: usize) -> Vec<f64> {
+        let (bins, dt, cycle_s) = (self.bins, self.dt, self.cycle_s);
         let mut s = vec![0.0; bins];
         let mut m = vec![0u32; bins];
         for (i, v) in sig.iter().enumerate().take(to).skip(from) {
@@ -877,63 +1024,126 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             .zip(&m)
             .map(|(s, m)| if *m > 0 { s / f64::from(*m) } else { f64::NAN })
             .collect::<Vec<f64>>()
-    };
-    let lag_signal = best_lag(&fold_of(&signal, 0, n), &model, None)
-        .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
-    // With the C line: its pressure tells which step is which (ΔP's cycle has six similar
-    // steps), and ΔP, within half a step of it, gives the phase the fit needs. The line
-    // pressure alone would put the edges where the nominal model's line rises, not where
-    // the bench's did: a transducer at the valves, other tubing or a slower line shift it
-    // by milliseconds, which move E by tens of percent.
-    let lag = if vc.is_some() {
-        let l = best_lag(
-            &fold_of(&dp_raw, 0, n),
-            &model_q,
-            Some((lag_signal, bins / 12)),
-        )
-        .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
-        let mut d = (l - lag_signal) / bins as f64 * cycle_s;
-        if d > cycle_s / 2.0 {
-            d -= cycle_s;
-        }
-        if d < -cycle_s / 2.0 {
-            d += cycle_s;
-        }
-        if d.abs() > 0.002 {
-            warnings.push(format!(
-                "the chamber line's pressure (--line-c) puts the step edges {:+.1} ms from where ΔP does (its rise differs from the model's line: the transducer's place, the tubing): the phase is ΔP's, the C line chose the step",
-                -d * 1e3
-            ));
-        }
-        l
-    } else {
-        lag_signal
-    };
-    let per = (cycle_s / dt).round() as usize;
-    let mut lags = Vec::new();
-    for j in 0..cycles_in {
-        let f = fold_of(&dp_raw, j * per, (j + 1) * per);
-        if let Some(l) = best_lag(&f, &model_q, Some((lag, bins / 12))) {
-            // Unwrap around the global lag.
-            let mut d = l - lag;
-            if d > bins as f64 / 2.0 {
-                d -= bins as f64;
-            }
-            if d < -(bins as f64) / 2.0 {
-                d += bins as f64;
-            }
-            lags.push(d);
-        }
     }
-    let nl = lags.len() as f64;
-    let spread = if nl > 1.0 {
-        let m = lags.iter().sum::<f64>() / nl;
-        (lags.iter().map(|d| (d - m).powi(2)).sum::<f64>() / (nl - 1.0)).sqrt()
-    } else {
-        f64::NAN
-    };
-    // ΔP's zero.
-    let zero = match &spec.zero {
+
+    /// Samples per cycle.
+    fn per_cycle(&self) -> usize {
+        (self.cycle_s / self.dt).round() as usize
+    }
+}
+
+/// The step phase: where the model's phase 0 sits in the capture, and how much it moves
+/// from cycle to cycle.
+struct Phase {
+    /// The capture bin of model phase 0 (fractional).
+    lag: f64,
+    /// Cycles whose own lag was found.
+    lags: usize,
+    /// The cycles' lags' standard deviation, bins (NaN: fewer than 2).
+    spread: f64,
+}
+
+impl Phase {
+    /// The phase of `signal` (the C line's pressure, or ΔP without it) against `model`,
+    /// refined on ΔP against the model's outlet flow `model_q` with the C line; then each
+    /// of the `cycles` cycles' own lag on ΔP.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the stages' inputs, each used once"
+    )]
+    fn find(
+        fold: &Fold,
+        signal: &[f64],
+        dp_raw: &[f64],
+        model: &[f64],
+        model_q: &[f64],
+        line_c: bool,
+        cycles: usize,
+        warnings: &mut Vec<String>,
+    ) -> Result<Phase, ImportError> {
+        let (bins, cycle_s) = (fold.bins, fold.cycle_s);
+        let n = dp_raw.len();
+        let lag_signal = best_lag(&fold.of(signal, 0, n), model, None)
+            .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
+        // With the C line: its pressure tells which step is which (ΔP's cycle has six
+        // similar steps), and ΔP, within half a step of it, gives the phase the fit needs.
+        // The line pressure alone would put the edges where the nominal model's line
+        // rises, not where the bench's did: a transducer at the valves, other tubing or a
+        // slower line shift it by milliseconds, which move E by tens of percent.
+        let lag = if line_c {
+            let l = best_lag(
+                &fold.of(dp_raw, 0, n),
+                model_q,
+                Some((lag_signal, bins / 12)),
+            )
+            .ok_or_else(|| ImportError::TooShort("no cycle to correlate".into()))?;
+            let mut d = (l - lag_signal) / bins as f64 * cycle_s;
+            if d > cycle_s / 2.0 {
+                d -= cycle_s;
+            }
+            if d < -cycle_s / 2.0 {
+                d += cycle_s;
+            }
+            if d.abs() > 0.002 {
+                warnings.push(format!(
+                    "the chamber line's pressure (--line-c) puts the step edges {:+.1} ms from where ΔP does (its rise differs from the model's line: the transducer's place, the tubing): the phase is ΔP's, the C line chose the step",
+                    -d * 1e3
+                ));
+            }
+            l
+        } else {
+            lag_signal
+        };
+        let per = fold.per_cycle();
+        let mut lags = Vec::new();
+        for j in 0..cycles {
+            let f = fold.of(dp_raw, j * per, (j + 1) * per);
+            if let Some(l) = best_lag(&f, model_q, Some((lag, bins / 12))) {
+                // Unwrap around the global lag.
+                let mut d = l - lag;
+                if d > bins as f64 / 2.0 {
+                    d -= bins as f64;
+                }
+                if d < -(bins as f64) / 2.0 {
+                    d += bins as f64;
+                }
+                lags.push(d);
+            }
+        }
+        let nl = lags.len() as f64;
+        let spread = if nl > 1.0 {
+            let m = lags.iter().sum::<f64>() / nl;
+            (lags.iter().map(|d| (d - m).powi(2)).sum::<f64>() / (nl - 1.0)).sqrt()
+        } else {
+            f64::NAN
+        };
+        Ok(Phase {
+            lag,
+            lags: lags.len(),
+            spread,
+        })
+    }
+}
+
+/// ΔP's zero: measured (a window or a no-flow capture), given, or estimated from the
+/// pumping data as the intercept of ΔP against the nominal model's outlet flow
+/// `model_q` shifted by `lag` (with a warning).
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the stages' inputs, each used once"
+)]
+fn find_zero(
+    spec: &ImportSpec,
+    chain: &SensorChainSettings,
+    fold: &Fold,
+    dp_raw: &[f64],
+    model_q: &[f64],
+    lag: f64,
+    cycles_in: usize,
+    warnings: &mut Vec<String>,
+) -> Result<ZeroUsed, ImportError> {
+    let (bins, n, per) = (fold.bins, dp_raw.len(), fold.per_cycle());
+    Ok(match &spec.zero {
         ZeroSpec::Measured { a_v, b_v, from, .. } => ZeroUsed {
             source: from,
             delta_p_offset_pa: chain.sensor_a.pa_from_volts(*a_v)
@@ -966,7 +1176,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
                 let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
                 (sxx > 0.0).then(|| my - sxy / sxx * mx)
             };
-            let fold_dp = |from: usize, to: usize| fold_of(&dp_raw, from, to);
+            let fold_dp = |from: usize, to: usize| fold.of(dp_raw, from, to);
             let offset = regress(&fold_dp(0, n)).ok_or_else(|| {
                 ImportError::TooShort("no cycle to estimate ΔP's zero from".into())
             })?;
@@ -987,29 +1197,14 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
                 delta_p_offset_stderr_pa: se,
             }
         }
-    };
-    // The zero as the core takes it from `run`: a vented batch before the run (40 samples,
-    // dithered between neighbouring counts so their mean is the zero to 1/40 count).
-    let zero_volts: [f64; 3] = match &spec.zero {
-        ZeroSpec::Measured { a_v, b_v, c_v, .. } => [
-            *a_v,
-            *b_v,
-            c_v.unwrap_or_else(|| chain.lines[1].volts_from_pa(0.0)),
-        ],
-        _ => [
-            chain.sensor_a.volts_from_pa(zero.delta_p_offset_pa),
-            chain.sensor_b.volts_from_pa(0.0),
-            chain.lines[1].volts_from_pa(0.0),
-        ],
-    };
-    // Step 1's edge: model phase 0 sits at capture bin `lag`.
-    let phase_rel = lag / bins as f64 * cycle_s;
-    let phase_s = t0 + phase_rel;
-    // The run: the warm-up edge at the first table start, the table one period later;
-    // samples before the warm-up edge are not fed (the core would take them for a zero
-    // reading with the lines vented).
-    let t_warm = phase_s;
-    let i_first = ((t_warm - t0) / dt).ceil().max(0.0) as usize;
+    })
+}
+
+/// The step edges from the warm-up edge at `t_warm` (the table one period later) to
+/// `t_end`, at their run times, s (`t0`: the capture's first time).
+fn step_edges(drive: &Drive, t0: f64, t_warm: f64, t_end: f64) -> Vec<(f64, CoreInput)> {
+    let step_s = 1.0 / drive.freq_hz;
+    let cycle_s = drive.sequence.len() as f64 / drive.freq_hz;
     let to_us = |tt: f64| ((tt - t0) * 1e6).round().max(0.0) as u64 + 1_000_000;
     let steps = drive.sequence.len();
     debug_assert!(step_s > 0.0);
@@ -1022,7 +1217,6 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             lines: line_states(drive.sequence.warm_up_states()),
         },
     )];
-    let t_end = t(n - 1);
     let mut kk = 0usize;
     loop {
         let te = t_warm + cycle_s + kk as f64 * step_s;
@@ -1040,9 +1234,24 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
         ));
         kk += 1;
     }
-    let mask =
-        (1u8 << CH_SENSOR_A) | (1u8 << CH_SENSOR_B) | vc.as_ref().map_or(0, |_| 1u8 << CH_LINES[1]);
-    let channels = mask.count_ones() as u8;
+    edges
+}
+
+/// The batches: one vented batch at the zero `zero_volts` before the run, then the
+/// samples from `i_first` in whole batches of [`BATCH_SAMPLES`], each at its last sample's
+/// run time, s.
+fn sample_batches(
+    av: &Averaged,
+    chain: &SensorChainSettings,
+    zero_volts: [f64; 3],
+    t_warm: f64,
+    i_first: usize,
+) -> Result<Vec<(f64, CoreInput)>, ImportError> {
+    let (va, vb, vc, n, period_us) = (&av.va, &av.vb, &av.vc, av.n, av.period_us);
+    let (t0, dt) = (av.t0, av.dt);
+    let t = |i: usize| t0 + i as f64 * dt;
+    let to_us = |tt: f64| ((tt - t0) * 1e6).round().max(0.0) as u64 + 1_000_000;
+    let channels = 2 + u8::from(vc.is_some());
     let adc = chain.adc;
     let mut batches: Vec<(f64, CoreInput)> = Vec::new();
     let mut seq = 0u32;
@@ -1111,6 +1320,18 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             "no whole batch after the first cycle start".into(),
         ));
     }
+    Ok(batches)
+}
+
+/// The Q_av mode and, from a balance log, its readings within the capture's pumping part
+/// (`t_warm` to `t_end`), as (run time, kg).
+fn balance_q_av(
+    spec: &ImportSpec,
+    t_warm: f64,
+    t_end: f64,
+    cycle_s: f64,
+    warnings: &mut Vec<String>,
+) -> Result<(QavMode, Vec<(f64, f64)>), ImportError> {
     let mut balance = Vec::new();
     let q_av = match &spec.q_av {
         QavSource::Given(q) => QavMode::Given { q_av_m3_s: *q },
@@ -1150,44 +1371,7 @@ pub fn import(cap: &Capture, spec: &ImportSpec) -> Result<Imported, ImportError>
             }
         }
     };
-    let mut all_inputs: Vec<(f64, u8, CoreInput)> = edges
-        .into_iter()
-        .map(|(tt, x)| (tt, 0, x))
-        .chain(batches.into_iter().map(|(tt, x)| (tt, 1, x)))
-        .chain(balance.iter().map(|(tb, kg)| {
-            (
-                tb + t_warm,
-                2,
-                CoreInput::Reading(BalanceReading {
-                    t_s: *tb,
-                    mass_g: kg * 1e3,
-                    stable: true,
-                    raw_line: format!("{:.4} g", kg * 1e3),
-                }),
-            )
-        }))
-        .collect();
-    all_inputs.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-    // The capture's own sample period (not a whole rate in Hz) sets the gap, the
-    // decimation and the model's step.
-    let mut cfg = CoreConfig::new(spec.pump.clone(), drive, 1000, q_av);
-    cfg.chain = chain;
-    cfg.channel_mask = mask;
-    cfg.calibrator.max_sample_gap_s = 50.0 * dt;
-    cfg.decimate = ((0.01 / dt).round() as u32).max(1);
-    cfg.model_step_s = dt.min(1e-3);
-    Ok(Imported {
-        cfg,
-        inputs: all_inputs.into_iter().map(|(_, _, x)| x).collect(),
-        balance,
-        phase_s: phase_s + if phase_s < t0 { cycle_s } else { 0.0 },
-        phase_stderr_s: spread / nl.sqrt() * dt,
-        phase_cycles: lags.len(),
-        phase_from: if vc.is_some() { "line_c" } else { "delta_p" },
-        sample_period_s: dt,
-        zero,
-        warnings,
-    })
+    Ok((q_av, balance))
 }
 
 /// Writes `imp` as a recording at `path`: the core replayed over the inputs records every

@@ -26,7 +26,8 @@ use pumpbench_record::{
     RecordError, Recorder, RecorderOptions, RecorderStats, RecordingSummary, RunMetadata,
 };
 use pumpbench_unit::{SimUnit, UnitSettings};
-use std::{path::PathBuf, time::Duration};
+use std::{collections::BTreeMap, path::PathBuf, time::Duration};
+use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 /// Which clock the run's tasks read.
@@ -287,16 +288,75 @@ impl Connector for PlanConnector {
     }
 }
 
+/// The run's event bus: the recorder (lossless on the virtual clock), the placing of the
+/// recording at its name, the disk watch, the caller's `subscribers`; and, with the
+/// simulated balance, the events it follows.
+fn run_bus(
+    plan: &RunPlan,
+    run_config: BTreeMap<String, String>,
+    recorder: &Recorder,
+    place: PlaceAtOrigin,
+    subscribers: Vec<Box<dyn Subscriber>>,
+) -> (EventBus, Option<mpsc::Receiver<(Nanos, RunEvent)>>) {
+    let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
+    bus.subscribe(Box::new(
+        RecorderSubscriber::new(
+            recorder.sender(),
+            run_config,
+            plan.clock == ClockKind::Virtual,
+        )
+        .with_split(plan.split, &plan.output),
+    ));
+    bus.subscribe(Box::new(place));
+    if let Some(d) = &plan.disk {
+        let sender = recorder.sender();
+        bus.subscribe(Box::new(DiskWatch::new(
+            d.clone(),
+            recording_dir(&plan.first_file()),
+            Box::new(move || sender.stats().bytes_written),
+        )));
+    }
+    for s in subscribers {
+        bus.subscribe(s);
+    }
+    let sim_balance_events = match &plan.balance {
+        BalancePlan::Sim(_) => {
+            let (sub, rx, _) = ChannelSubscriber::new(4096, |e| {
+                matches!(
+                    e,
+                    RunEvent::Step(_) | RunEvent::RawBatch(_) | RunEvent::PlanSegment(_)
+                )
+            });
+            bus.subscribe(Box::new(sub));
+            Some(rx)
+        }
+        _ => None,
+    };
+    (bus, sim_balance_events)
+}
+
+/// The plan's tokio runtime: two workers on the wall clock, one paused thread on the
+/// virtual clock.
+fn runtime(clock: ClockKind) -> Result<tokio::runtime::Runtime, PlanError> {
+    match clock {
+        ClockKind::Real => tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build(),
+        ClockKind::Virtual => tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .start_paused(true)
+            .build(),
+    }
+    .map_err(PlanError::Runtime)
+}
+
 /// The recorder's queue on the virtual clock, messages.
 const LOSSLESS_QUEUE_MESSAGES: usize = 1024;
 
 /// Runs the plan: the recording, the link, the balance and the session, on the plan's
 /// clock. `subscribers` (a status line, a test) get the run's events besides the
 /// recorder; `cancel` stops the run like a signal (Stop → Vent → finish the file).
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
 pub fn execute(
     plan: RunPlan,
     subscribers: Vec<Box<dyn Subscriber>>,
@@ -347,54 +407,21 @@ pub fn execute(
         source,
     })?;
     let placed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let mut bus = EventBus::new(Nanos::now_unix().0, plan.start_time_unix_ns);
-    bus.subscribe(Box::new(
-        RecorderSubscriber::new(recorder.sender(), run_config, lossless)
-            .with_split(plan.split, &plan.output),
-    ));
-    bus.subscribe(Box::new(PlaceAtOrigin {
-        temp: temp.clone(),
-        target: first_file.clone(),
-        placed: placed.clone(),
-    }));
-    if let Some(d) = &plan.disk {
-        let sender = recorder.sender();
-        bus.subscribe(Box::new(DiskWatch::new(
-            d.clone(),
-            dir.clone(),
-            Box::new(move || sender.stats().bytes_written),
-        )));
-    }
-    for s in subscribers {
-        bus.subscribe(s);
-    }
+    let (mut bus, sim_balance_events) = run_bus(
+        &plan,
+        run_config,
+        &recorder,
+        PlaceAtOrigin {
+            temp: temp.clone(),
+            target: first_file.clone(),
+            placed: placed.clone(),
+        },
+        subscribers,
+    );
     if let Some(w) = disk_warning {
         bus.log(LogLevel::Warning, "pumpbench.disk", w);
     }
-    let sim_balance_events = match &plan.balance {
-        BalancePlan::Sim(_) => {
-            let (sub, rx, _) = ChannelSubscriber::new(4096, |e| {
-                matches!(
-                    e,
-                    RunEvent::Step(_) | RunEvent::RawBatch(_) | RunEvent::PlanSegment(_)
-                )
-            });
-            bus.subscribe(Box::new(sub));
-            Some(rx)
-        }
-        _ => None,
-    };
-    let rt = match plan.clock {
-        ClockKind::Real => tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build(),
-        ClockKind::Virtual => tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .start_paused(true)
-            .build(),
-    }
-    .map_err(PlanError::Runtime)?;
+    let rt = runtime(plan.clock)?;
     let session_cfg = SessionConfig {
         seq: plan.seq.clone(),
         stats_period: plan.stats_period,

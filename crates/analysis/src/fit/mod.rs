@@ -218,6 +218,22 @@ pub struct Goodness {
     pub adequate: bool,
 }
 
+impl Goodness {
+    /// No figures: what a recording without a run has (adequate, nothing measured).
+    pub const NONE: Goodness = Goodness {
+        rms_fitted_ul_s: None,
+        noise_floor_ul_s: None,
+        systematic_ul_s: None,
+        systematic_fraction: None,
+        q_av_model_ul_s: None,
+        q_av_calibration_ul_s: None,
+        q_av_source: None,
+        q_av_difference_ul_s: None,
+        q_av_difference_allowed_ul_s: None,
+        adequate: true,
+    };
+}
+
 /// One recording's part of a fit.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct RecordingFit {
@@ -653,10 +669,13 @@ pub fn fit_joint(
 /// As [`fit_joint`], with each recording already prepared (`prepared[i]` for `data[i]`, by
 /// [`series::prepare`], [`series::prepare_bounded`] or [`series::prepare_stream`]): the
 /// `inputs` of `data` are not read.
-#[allow(
-    clippy::too_many_lines,
-    reason = "longer than the workspace's limit; to be split"
-)]
+///
+/// In four stages: the solvers find the minimum ([`Problem::minimize`]); central
+/// differences around it give each recording's Jacobian ([`Problem::jacobian_runs`]);
+/// each recording's uncertainty terms and report follow ([`Problem::recording`]); the
+/// budget gives the parameters' errors, and the warnings judge what the data determine
+/// ([`identifiability_warnings`]) and whether the model describes each recording
+/// ([`judge_recordings`]).
 pub fn fit_prepared(
     data: &[Dataset<'_>],
     prepared: &[series::Prepared],
@@ -664,410 +683,71 @@ pub fn fit_prepared(
     q_av_weight: f64,
     settings: &Settings,
     threads: usize,
-    mut progress: impl FnMut(usize, f64),
+    progress: impl FnMut(usize, f64),
 ) -> Result<FitReport, FitError> {
     let base = check_joint(data, params)?;
     if prepared.len() != data.len() {
         return Err(FitError::NoRecordings);
     }
-    let pump_at = |d: &Dataset<'_>, x: &[f64]| {
-        let mut pump = d.cfg.pump.clone();
-        for ((p, b), xi) in params.iter().zip(&base).zip(x) {
-            p.set(&mut pump, b * xi.exp());
-        }
-        pump
+    let problem = Problem {
+        data,
+        prepared,
+        params,
+        base,
+        q_av_weight,
+        threads,
     };
-    let mut replays = data.len();
-    // Threads: across the recordings first, the rest to each run's membranes.
-    let split = |jobs: usize| {
-        let outer = threads.clamp(1, jobs.max(1));
-        (outer, (threads / outer).max(1))
-    };
-    let summaries = |x: &[f64]| -> Result<Option<Vec<Summary>>, FitError> {
-        let pumps: Vec<Pump> = data.iter().map(|d| pump_at(d, x)).collect();
-        if pumps.iter().any(|p| p.validate().is_err()) {
-            return Ok(None);
-        }
-        let (outer, inner) = split(data.len());
-        let out = parallel_map(data.len(), outer, |i| prepared[i].summary(&pumps[i], inner));
-        Ok(Some(out.into_iter().collect::<Result<Vec<_>, _>>()?))
-    };
-    let pump_for = |r: usize, x: &[f64]| pump_at(&data[r], x);
-    // Both solvers start at the nominal point (x = 0), so the first evaluation is the
-    // nominal one (`first`).
-    let mut tally = Tally {
-        first: None,
-        count: 0,
-        best: f64::INFINITY,
-        replays: 0,
-    };
-    let start = vec![0.0; params.len()];
-    let mut method = settings.method.name();
-    let mut min = match settings.method {
-        Method::LevenbergMarquardt => {
-            let lm_settings = levenberg_marquardt::Settings {
-                max_evaluations: settings
-                    .max_evaluations
-                    .min(settings.levenberg_marquardt.max_evaluations),
-                ..settings.levenberg_marquardt
-            };
-            let lm = levenberg_marquardt::minimize(
-                |points: &[Vec<f64>]| {
-                    residual_batch(
-                        points,
-                        prepared,
-                        &pump_for,
-                        q_av_weight,
-                        threads,
-                        &mut tally,
-                        &mut progress,
-                    )
-                },
-                &start,
-                &lm_settings,
-            )?;
-            Minimum {
-                converged: lm.converged(),
-                x: lm.x,
-                evaluations: lm.evaluations,
-            }
-        }
-        Method::NelderMead => Minimum {
-            x: start.clone(),
-            evaluations: 0,
-            converged: false,
-        },
-    };
-    // The simplex: the method asked for, or the fallback when Levenberg–Marquardt did not
-    // converge (from its best point, with the rest of the budget).
-    let remaining = settings.max_evaluations.saturating_sub(min.evaluations);
-    let fallback = !min.converged && remaining > params.len() + 1;
-    if settings.method == Method::NelderMead || fallback {
-        if settings.method == Method::LevenbergMarquardt {
-            method = "levenberg-marquardt, then nelder-mead";
-        }
-        let nm_settings = nelder_mead::Settings {
-            max_evaluations: remaining,
-            ..settings.nelder_mead
-        };
-        let nm = nelder_mead::minimize(
-            |x| {
-                let Some(s) = summaries(x)? else {
-                    return Ok(f64::INFINITY);
-                };
-                tally.replays += s.len();
-                if tally.first.is_none() {
-                    if s.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
-                        return Err(FitError::NothingToFit);
-                    }
-                    tally.first = Some(s.clone());
-                }
-                let v: f64 = s.iter().map(|s| objective(s, q_av_weight)).sum();
-                tally.count += 1;
-                tally.best = tally.best.min(v);
-                progress(tally.count, tally.best);
-                Ok::<f64, FitError>(v)
-            },
-            &min.x,
-            &nm_settings,
-        )?;
-        min = Minimum {
-            x: nm.x,
-            evaluations: min.evaluations + nm.evaluations,
-            converged: nm.converged,
-        };
-    }
-    let Tally {
-        first, replays: r, ..
-    } = tally;
-    replays += r;
-    let Some(first) = first else {
+    let (min, method, tally) = problem.minimize(settings, progress)?;
+    let mut replays = data.len() + tally.replays;
+    let Some(first) = tally.first else {
         return Err(FitError::NothingToFit);
     };
-    // The Jacobian: central differences around the fitted point, per recording. Not the
-    // solver's: Levenberg–Marquardt's last Jacobian is a forward difference (first-order)
-    // taken at the point before its last step, over every compared sample, while the
-    // sandwich wants ∂e/∂x at the fitted point at the records' samples, to second order, the
-    // same whichever solver found the point (2p + 1 runs: 9 of the 31 of the 4-parameter
-    // bench fit, docs/ANALYSIS.md §"Speed").
-    let p = params.len();
-    let h = JACOBIAN_STEP;
-    let n_var = 2 * p + 1;
-    let (outer, inner) = split(data.len() * n_var);
-    let jobs = parallel_map(data.len() * n_var, outer, |k| {
-        let (r, v) = (k / n_var, k % n_var);
-        let mut x = min.x.clone();
-        if v > 0 {
-            let j = (v - 1) / 2;
-            x[j] += if v % 2 == 1 { h } else { -h };
-        }
-        let pump = pump_at(&data[r], &x);
-        prepared[r].series(&pump, inner)
-    });
+    let jobs = problem.jacobian_runs(&min.x)?;
     replays += jobs.len();
-    let jobs = jobs.into_iter().collect::<Result<Vec<_>, _>>()?;
-    let mut terms = Vec::with_capacity(data.len());
-    let mut signal = Vec::with_capacity(data.len());
-    let mut q_av_gradients: Vec<Option<Vec<f64>>> = Vec::with_capacity(data.len());
-    let mut q_av_unknown_error = Vec::new();
-    let mut recordings: Vec<RecordingFit> = Vec::with_capacity(data.len());
-    for (r, d) in data.iter().enumerate() {
-        let at = &jobs[r * n_var..(r + 1) * n_var];
-        let (s0, c) = &at[0];
-        let n = c.t_s.len();
-        let mut jac = vec![0.0; n * p];
-        let mut g = vec![0.0; p];
-        let mut have_q_av = true;
-        for j in 0..p {
-            let (sp, cp) = &at[1 + 2 * j];
-            let (sm, cm) = &at[2 + 2 * j];
-            if cp.t_s.len() != n || cm.t_s.len() != n {
-                return Err(FitError::Unstable(d.label.clone()));
-            }
-            for i in 0..n {
-                jac[i * p + j] = -(cp.q_model_ul_s[i] - cm.q_model_ul_s[i]) / (2.0 * h);
-            }
-            match (sp.q_av_model_ul_s, sm.q_av_model_ul_s) {
-                (Some(a), Some(b)) => g[j] = (a - b) / (2.0 * h),
-                _ => have_q_av = false,
-            }
-        }
-        let q_av_se = s0.q_av_balance_stderr_ul_s.or(d.q_av_stderr_ul_s);
-        let balance = match (s0.q_av_balance_ul_s, s0.q_av_model_ul_s) {
-            (Some(b), Some(_)) => Some((b, q_av_se.unwrap_or(0.0))),
-            _ => None,
-        };
-        if balance.is_some() && q_av_se.is_none() && q_av_weight > 0.0 {
-            q_av_unknown_error.push(d.label.clone());
-        }
-        q_av_gradients.push(have_q_av.then(|| g.clone()));
-        terms.push(uncertainty::Terms {
-            residual: (0..n)
-                .map(|i| c.q_measured_ul_s[i] - c.q_model_ul_s[i])
-                .collect(),
-            measured: c.q_measured_ul_s.clone(),
-            cycle: c.cycle.clone(),
-            jacobian: jac,
-            q_av_gradient: if have_q_av && balance.is_some() {
-                g.clone()
-            } else {
-                Vec::new()
-            },
-            q_av_weight,
-            balance,
-            q_av_model: s0.q_av_model_ul_s,
-            discrepancy_group: (1.0 / prepared[r].thinning().records_share)
-                .round()
-                .max(1.0) as usize,
-            phase: c
-                .t_s
-                .iter()
-                .map(|t| (t / series::cycle_period_s(d.cfg)).rem_euclid(1.0))
-                .collect(),
-        });
-        // The measured waveform's RMS about its mean (the signal the model describes).
-        let signal_rms = {
-            let m = c.q_measured_ul_s.iter().sum::<f64>() / n.max(1) as f64;
-            (c.q_measured_ul_s
-                .iter()
-                .map(|q| (q - m).powi(2))
-                .sum::<f64>()
-                / n.max(1) as f64)
-                .sqrt()
-        };
-        signal.push(signal_rms);
-        let f0 = &first[r];
-        recordings.push(RecordingFit {
-            file: d.label.clone(),
-            cycles: c.cycles,
-            samples: n,
-            rms_nominal_ul_s: f0.q_rms_diff_ul_s,
-            rms_fitted_ul_s: s0.q_rms_diff_ul_s,
-            q_av_model_nominal_ul_s: f0.q_av_model_ul_s,
-            q_av_model_fitted_ul_s: s0.q_av_model_ul_s,
-            q_av_balance_ul_s: s0.q_av_balance_ul_s,
-            q_av_balance_stderr_ul_s: q_av_se,
-            q_av_source: Some(q_av_source(d.cfg, d.imported).to_string()),
-            goodness: Goodness {
-                rms_fitted_ul_s: s0.q_rms_diff_ul_s,
-                noise_floor_ul_s: None,
-                systematic_ul_s: None,
-                systematic_fraction: None,
-                q_av_model_ul_s: s0.q_av_model_ul_s,
-                q_av_calibration_ul_s: s0.q_av_balance_ul_s,
-                q_av_source: Some(q_av_source(d.cfg, d.imported).to_string()),
-                q_av_difference_ul_s: match (s0.q_av_model_ul_s, s0.q_av_balance_ul_s) {
-                    (Some(m), Some(b)) => Some(m - b),
-                    _ => None,
-                },
-                q_av_difference_allowed_ul_s: None,
-                adequate: true,
-            },
-            p0_kpa: d.cfg.drive.p0_pa * 1e-3,
-            freq_hz: d.cfg.drive.freq_hz,
-        });
+    let n_var = 2 * params.len() + 1;
+    let mut parts = Vec::with_capacity(data.len());
+    for (r, at) in jobs.chunks(n_var).enumerate() {
+        parts.push(problem.recording(r, at, &first[r])?);
     }
-    let mut warnings = Vec::new();
-    for label in &q_av_unknown_error {
-        warnings.push(format!(
-            "{label}: Q_av is given without a standard error, so its error is not in the intervals (give --q-av-stderr-ul-s)"
-        ));
-    }
-    let budget = match uncertainty::budget(&terms, p) {
+    let mut warnings: Vec<String> = parts
+        .iter()
+        .filter(|part| part.q_av_unknown_error)
+        .map(|part| {
+            format!(
+                "{}: Q_av is given without a standard error, so its error is not in the intervals (give --q-av-stderr-ul-s)",
+                part.fit.file
+            )
+        })
+        .collect();
+    let terms: Vec<uncertainty::Terms> = parts
+        .iter_mut()
+        .map(|p| std::mem::take(&mut p.terms))
+        .collect();
+    let budget = match uncertainty::budget(&terms, params.len()) {
         Ok(b) => Some(b),
         Err(e) => {
             warnings.push(format!("no standard errors: {e}"));
             None
         }
     };
-    let cov = budget.as_ref().map(|b| b.total.clone());
-    let truth = {
-        let t: Vec<Option<&Pump>> = data.iter().map(|d| d.truth.as_ref()).collect();
-        t[0].filter(|t0| {
-            params.iter().all(|p| {
-                t.iter()
-                    .all(|ti| ti.is_some_and(|ti| (p.get(ti) / p.get(t0) - 1.0).abs() < 1e-9))
-            })
-        })
-    };
-    let diag = |m: &[Vec<f64>]| -> Vec<f64> { (0..p).map(|i| m[i][i].max(0.0).sqrt()).collect() };
-    let se_stat = budget.as_ref().map(|b| diag(&b.statistical.cov));
-    let se_cal = budget.as_ref().map(|b| diag(&b.calibration));
-    let se_disc = budget.as_ref().map(|b| diag(&b.discrepancy));
-    let se_x = cov.as_ref().map(|c| c.stderr());
-    let t95 = cov.as_ref().map_or(f64::NAN, |c| c.t95());
-    let fitted: Vec<FittedParam> = params
-        .iter()
-        .enumerate()
-        .map(|(j, p)| {
-            let v = base[j] * min.x[j].exp() * p.display_per_si();
-            let pick = |s: &Option<Vec<f64>>| s.as_ref().map(|s| s[j]).filter(|s| s.is_finite());
-            let se = pick(&se_x);
-            FittedParam {
-                name: p.name(),
-                nominal: base[j] * p.display_per_si(),
-                fitted: v,
-                truth: truth.map(|t| p.get(t) * p.display_per_si()),
-                stderr: pick(&se_stat).map(|s| v * s),
-                stderr_calibration: pick(&se_cal).map(|s| v * s),
-                stderr_discrepancy: pick(&se_disc).map(|s| v * s),
-                stderr_total: se.map(|s| v * s),
-                ci95: se.map(|s| [v * (-t95 * s).exp(), v * (t95 * s).exp()]),
-            }
-        })
-        .collect();
-    let correlation = cov
-        .as_ref()
-        .map_or_else(|| vec![vec![f64::NAN; p]; p], |c| c.correlation());
-    for q in &fitted {
-        match q.ci95 {
-            Some([lo, hi]) if (hi - lo) > MAX_CI_WIDTH_FRACTION * q.fitted => warnings.push(format!(
-                "{} is not determined by the data: its 95 % interval [{lo:.4}, {hi:.4}] is wider than {:.0} % of the fitted {:.4}",
-                q.name,
-                MAX_CI_WIDTH_FRACTION * 100.0,
-                q.fitted
-            )),
-            _ => {}
-        }
-    }
-    for a in 0..p {
-        for b in a + 1..p {
-            let r = correlation[a][b];
-            if r.abs() > MAX_ABS_CORRELATION {
-                warnings.push(format!(
-                    "{} and {} are correlated (ρ = {r:.3}): the data determine a combination of them, not each",
-                    params[a].name(),
-                    params[b].name()
-                ));
-            }
-        }
-    }
-    let cycles: usize = recordings.iter().map(|r| r.cycles).sum();
-    if cov.is_some() && cycles < 5 {
-        warnings.push(format!(
-            "only {cycles} whole steady cycles: the standard errors are rough"
-        ));
-    }
+    let fitted = problem.fitted_params(&min.x, budget.as_ref());
+    let cov = budget.as_ref().map(|b| &b.total);
+    let correlation = cov.map_or_else(
+        || vec![vec![f64::NAN; params.len()]; params.len()],
+        |c| c.correlation(),
+    );
+    let cycles: usize = parts.iter().map(|p| p.fit.cycles).sum();
+    identifiability_warnings(
+        &mut warnings,
+        params,
+        &fitted,
+        &correlation,
+        cycles,
+        cov.is_some(),
+    );
     let identifiable = warnings.is_empty();
-    for (r, rec) in recordings.iter_mut().enumerate() {
-        let g = &mut rec.goodness;
-        if let Some(sp) = budget.as_ref().map(|b| b.spread[r]) {
-            g.noise_floor_ul_s = sp.noise_floor_ul_s;
-            g.systematic_ul_s = sp.systematic_ul_s;
-            g.systematic_fraction = sp
-                .systematic_ul_s
-                .map(|s| s / signal[r])
-                .filter(|f| f.is_finite());
-        }
-        // The Q_av difference the intervals allow: the calibration's error and the fitted
-        // model's Q_av error (G·Cov·G), 3 standard deviations.
-        if let (Some(cov), Some(grad)) = (cov.as_ref(), q_av_gradients[r].as_ref()) {
-            let var_model: f64 = (0..p)
-                .map(|j| {
-                    (0..p)
-                        .map(|k| grad[j] * cov.cov[j][k] * grad[k])
-                        .sum::<f64>()
-                })
-                .sum();
-            let se_cal = rec.q_av_balance_stderr_ul_s.unwrap_or(0.0);
-            g.q_av_difference_allowed_ul_s =
-                Some(3.0 * (se_cal * se_cal + var_model.max(0.0)).sqrt());
-        }
-        let label = if data.len() > 1 {
-            format!("{}: ", rec.file)
-        } else {
-            String::new()
-        };
-        if let (Some(sys), Some(noise), Some(frac)) =
-            (g.systematic_ul_s, g.noise_floor_ul_s, g.systematic_fraction)
-        {
-            if frac > MAX_SYSTEMATIC_FRACTION && sys > MAX_SYSTEMATIC_TO_NOISE * noise {
-                g.adequate = false;
-                warnings.push(format!(
-                    "{label}the model does not describe this recording: RMS {:.3} µL/s against {noise:.3} µL/s of cycle-to-cycle noise ({sys:.3} µL/s the same in every cycle, {:.0} % of the measured waveform); the intervals give precision, not accuracy",
-                    g.rms_fitted_ul_s.unwrap_or(f64::NAN),
-                    100.0 * frac
-                ));
-            }
-        }
-        if let (Some(d), Some(allowed)) = (g.q_av_difference_ul_s, g.q_av_difference_allowed_ul_s) {
-            if d.abs() > allowed {
-                g.adequate = false;
-                warnings.push(format!(
-                    "{label}the fitted model's Q_av {:.4} µL/s differs from the {} Q_av {:.4} µL/s by {d:+.4} µL/s, more than the intervals allow ({allowed:.4}): the model cannot match both the waveform and the average flow; check the Q_av, the pump and p0",
-                    g.q_av_model_ul_s.unwrap_or(f64::NAN),
-                    g.q_av_source.as_deref().unwrap_or("calibration"),
-                    g.q_av_calibration_ul_s.unwrap_or(f64::NAN),
-                ));
-            }
-        }
-    }
+    let recordings = judge_recordings(parts, budget.as_ref(), &mut warnings);
     let adequate = recordings.iter().all(|r| r.goodness.adequate);
-    // The worst recording's goodness (the largest systematic fraction among the inadequate
-    // ones, else overall).
-    let goodness = recordings
-        .iter()
-        .max_by(|a, b| {
-            (!a.goodness.adequate).cmp(&!b.goodness.adequate).then(
-                a.goodness
-                    .systematic_fraction
-                    .unwrap_or(0.0)
-                    .total_cmp(&b.goodness.systematic_fraction.unwrap_or(0.0)),
-            )
-        })
-        .map(|r| r.goodness.clone())
-        .unwrap_or(Goodness {
-            rms_fitted_ul_s: None,
-            noise_floor_ul_s: None,
-            systematic_ul_s: None,
-            systematic_fraction: None,
-            q_av_model_ul_s: None,
-            q_av_calibration_ul_s: None,
-            q_av_source: None,
-            q_av_difference_ul_s: None,
-            q_av_difference_allowed_ul_s: None,
-            adequate: true,
-        });
     let pooled = |f: &dyn Fn(&RecordingFit) -> Option<f64>| {
         let v: Vec<f64> = recordings
             .iter()
@@ -1097,12 +777,457 @@ pub fn fit_prepared(
         cycles,
         uncertainty_method: UNCERTAINTY_METHOD,
         identifiable,
-        goodness,
+        goodness: worst_goodness(&recordings),
         adequate,
         warnings,
         replays,
         recordings,
     })
+}
+
+/// A joint fit's fixed inputs: the recordings, their traces, the parameters (fitted as
+/// x = ln(value / nominal)) and their nominal values.
+struct Problem<'a, 'd> {
+    data: &'a [Dataset<'d>],
+    prepared: &'a [series::Prepared],
+    params: &'a [FitParam],
+    /// The parameters' nominal values (SI).
+    base: Vec<f64>,
+    q_av_weight: f64,
+    threads: usize,
+}
+
+/// One recording's part of the fit, before the budget.
+struct RecordingPart {
+    terms: uncertainty::Terms,
+    /// The measured waveform's RMS about its mean (the signal the model describes), µL/s.
+    signal_rms_ul_s: f64,
+    /// ∂Q_av,model/∂x (None: a run without a model Q_av).
+    q_av_gradient: Option<Vec<f64>>,
+    /// A Q_av given without a standard error, weighed in the objective.
+    q_av_unknown_error: bool,
+    fit: RecordingFit,
+}
+
+impl Problem<'_, '_> {
+    /// Recording `r`'s nominal pump with the parameters at `x`.
+    fn pump_at(&self, r: usize, x: &[f64]) -> Pump {
+        let mut pump = self.data[r].cfg.pump.clone();
+        for ((p, b), xi) in self.params.iter().zip(&self.base).zip(x) {
+            p.set(&mut pump, b * xi.exp());
+        }
+        pump
+    }
+
+    /// Threads for `jobs` runs: across the runs first, the rest to each run's membranes.
+    fn split(&self, jobs: usize) -> (usize, usize) {
+        let outer = self.threads.clamp(1, jobs.max(1));
+        (outer, (self.threads / outer).max(1))
+    }
+
+    /// Every recording's summary at `x` (None: a trial pump outside the valid ranges).
+    fn summaries(&self, x: &[f64]) -> Result<Option<Vec<Summary>>, FitError> {
+        let n = self.data.len();
+        let pumps: Vec<Pump> = (0..n).map(|r| self.pump_at(r, x)).collect();
+        if pumps.iter().any(|p| p.validate().is_err()) {
+            return Ok(None);
+        }
+        let (outer, inner) = self.split(n);
+        let out = parallel_map(n, outer, |i| self.prepared[i].summary(&pumps[i], inner));
+        Ok(Some(out.into_iter().collect::<Result<Vec<_>, _>>()?))
+    }
+
+    /// The solvers: Levenberg–Marquardt on the residuals (or the simplex alone, as
+    /// `settings` say), the simplex from its best point when it did not converge. Both
+    /// start at the nominal point (x = 0), so the first evaluation is the nominal one
+    /// (`Tally::first`).
+    fn minimize(
+        &self,
+        settings: &Settings,
+        mut progress: impl FnMut(usize, f64),
+    ) -> Result<(Minimum, &'static str, Tally), FitError> {
+        let mut tally = Tally {
+            first: None,
+            count: 0,
+            best: f64::INFINITY,
+            replays: 0,
+        };
+        let start = vec![0.0; self.params.len()];
+        let mut method = settings.method.name();
+        let mut min = match settings.method {
+            Method::LevenbergMarquardt => {
+                let lm_settings = levenberg_marquardt::Settings {
+                    max_evaluations: settings
+                        .max_evaluations
+                        .min(settings.levenberg_marquardt.max_evaluations),
+                    ..settings.levenberg_marquardt
+                };
+                let pump_for = |r: usize, x: &[f64]| self.pump_at(r, x);
+                let lm = levenberg_marquardt::minimize(
+                    |points: &[Vec<f64>]| {
+                        residual_batch(
+                            points,
+                            self.prepared,
+                            &pump_for,
+                            self.q_av_weight,
+                            self.threads,
+                            &mut tally,
+                            &mut progress,
+                        )
+                    },
+                    &start,
+                    &lm_settings,
+                )?;
+                Minimum {
+                    converged: lm.converged(),
+                    x: lm.x,
+                    evaluations: lm.evaluations,
+                }
+            }
+            Method::NelderMead => Minimum {
+                x: start.clone(),
+                evaluations: 0,
+                converged: false,
+            },
+        };
+        // The simplex: the method asked for, or the fallback when Levenberg–Marquardt did
+        // not converge (from its best point, with the rest of the budget).
+        let remaining = settings.max_evaluations.saturating_sub(min.evaluations);
+        let fallback = !min.converged && remaining > self.params.len() + 1;
+        if settings.method == Method::NelderMead || fallback {
+            if settings.method == Method::LevenbergMarquardt {
+                method = "levenberg-marquardt, then nelder-mead";
+            }
+            let nm_settings = nelder_mead::Settings {
+                max_evaluations: remaining,
+                ..settings.nelder_mead
+            };
+            let nm = nelder_mead::minimize(
+                |x| {
+                    let Some(s) = self.summaries(x)? else {
+                        return Ok(f64::INFINITY);
+                    };
+                    tally.replays += s.len();
+                    if tally.first.is_none() {
+                        if s.iter().any(|s| s.q_rms_diff_ul_s.is_none()) {
+                            return Err(FitError::NothingToFit);
+                        }
+                        tally.first = Some(s.clone());
+                    }
+                    let v: f64 = s.iter().map(|s| objective(s, self.q_av_weight)).sum();
+                    tally.count += 1;
+                    tally.best = tally.best.min(v);
+                    progress(tally.count, tally.best);
+                    Ok::<f64, FitError>(v)
+                },
+                &min.x,
+                &nm_settings,
+            )?;
+            min = Minimum {
+                x: nm.x,
+                evaluations: min.evaluations + nm.evaluations,
+                converged: nm.converged,
+            };
+        }
+        Ok((min, method, tally))
+    }
+
+    /// The Jacobian's runs: central differences around the fitted point `x`, per
+    /// recording (2p + 1 runs each: the point, then +h and −h in each parameter). Not the
+    /// solver's: Levenberg–Marquardt's last Jacobian is a forward difference
+    /// (first-order) taken at the point before its last step, over every compared sample,
+    /// while the sandwich wants ∂e/∂x at the fitted point at the records' samples, to
+    /// second order, the same whichever solver found the point (9 of the 31 runs of the
+    /// 4-parameter bench fit, docs/ANALYSIS.md §"Speed").
+    fn jacobian_runs(&self, x: &[f64]) -> Result<Vec<(Summary, series::Series)>, FitError> {
+        let h = JACOBIAN_STEP;
+        let n_var = 2 * self.params.len() + 1;
+        let (outer, inner) = self.split(self.data.len() * n_var);
+        let jobs = parallel_map(self.data.len() * n_var, outer, |k| {
+            let (r, v) = (k / n_var, k % n_var);
+            let mut x = x.to_vec();
+            if v > 0 {
+                let j = (v - 1) / 2;
+                x[j] += if v % 2 == 1 { h } else { -h };
+            }
+            let pump = self.pump_at(r, &x);
+            self.prepared[r].series(&pump, inner)
+        });
+        Ok(jobs.into_iter().collect::<Result<Vec<_>, _>>()?)
+    }
+
+    /// Recording `r`'s uncertainty terms and report from its Jacobian's runs `at`
+    /// ([`Problem::jacobian_runs`]) and its nominal summary `f0`.
+    fn recording(
+        &self,
+        r: usize,
+        at: &[(Summary, series::Series)],
+        f0: &Summary,
+    ) -> Result<RecordingPart, FitError> {
+        let d = &self.data[r];
+        let p = self.params.len();
+        let h = JACOBIAN_STEP;
+        let (s0, c) = &at[0];
+        let n = c.t_s.len();
+        let mut jac = vec![0.0; n * p];
+        let mut g = vec![0.0; p];
+        let mut have_q_av = true;
+        for j in 0..p {
+            let (sp, cp) = &at[1 + 2 * j];
+            let (sm, cm) = &at[2 + 2 * j];
+            if cp.t_s.len() != n || cm.t_s.len() != n {
+                return Err(FitError::Unstable(d.label.clone()));
+            }
+            for i in 0..n {
+                jac[i * p + j] = -(cp.q_model_ul_s[i] - cm.q_model_ul_s[i]) / (2.0 * h);
+            }
+            match (sp.q_av_model_ul_s, sm.q_av_model_ul_s) {
+                (Some(a), Some(b)) => g[j] = (a - b) / (2.0 * h),
+                _ => have_q_av = false,
+            }
+        }
+        let q_av_se = s0.q_av_balance_stderr_ul_s.or(d.q_av_stderr_ul_s);
+        let balance = match (s0.q_av_balance_ul_s, s0.q_av_model_ul_s) {
+            (Some(b), Some(_)) => Some((b, q_av_se.unwrap_or(0.0))),
+            _ => None,
+        };
+        let q_av_unknown_error = balance.is_some() && q_av_se.is_none() && self.q_av_weight > 0.0;
+        let terms = uncertainty::Terms {
+            residual: (0..n)
+                .map(|i| c.q_measured_ul_s[i] - c.q_model_ul_s[i])
+                .collect(),
+            measured: c.q_measured_ul_s.clone(),
+            cycle: c.cycle.clone(),
+            jacobian: jac,
+            q_av_gradient: if have_q_av && balance.is_some() {
+                g.clone()
+            } else {
+                Vec::new()
+            },
+            q_av_weight: self.q_av_weight,
+            balance,
+            q_av_model: s0.q_av_model_ul_s,
+            discrepancy_group: (1.0 / self.prepared[r].thinning().records_share)
+                .round()
+                .max(1.0) as usize,
+            phase: c
+                .t_s
+                .iter()
+                .map(|t| (t / series::cycle_period_s(d.cfg)).rem_euclid(1.0))
+                .collect(),
+        };
+        let signal_rms_ul_s = {
+            let m = c.q_measured_ul_s.iter().sum::<f64>() / n.max(1) as f64;
+            (c.q_measured_ul_s
+                .iter()
+                .map(|q| (q - m).powi(2))
+                .sum::<f64>()
+                / n.max(1) as f64)
+                .sqrt()
+        };
+        let source = q_av_source(d.cfg, d.imported).to_string();
+        let fit = RecordingFit {
+            file: d.label.clone(),
+            cycles: c.cycles,
+            samples: n,
+            rms_nominal_ul_s: f0.q_rms_diff_ul_s,
+            rms_fitted_ul_s: s0.q_rms_diff_ul_s,
+            q_av_model_nominal_ul_s: f0.q_av_model_ul_s,
+            q_av_model_fitted_ul_s: s0.q_av_model_ul_s,
+            q_av_balance_ul_s: s0.q_av_balance_ul_s,
+            q_av_balance_stderr_ul_s: q_av_se,
+            q_av_source: Some(source.clone()),
+            goodness: Goodness {
+                rms_fitted_ul_s: s0.q_rms_diff_ul_s,
+                q_av_model_ul_s: s0.q_av_model_ul_s,
+                q_av_calibration_ul_s: s0.q_av_balance_ul_s,
+                q_av_source: Some(source),
+                q_av_difference_ul_s: match (s0.q_av_model_ul_s, s0.q_av_balance_ul_s) {
+                    (Some(m), Some(b)) => Some(m - b),
+                    _ => None,
+                },
+                ..Goodness::NONE
+            },
+            p0_kpa: d.cfg.drive.p0_pa * 1e-3,
+            freq_hz: d.cfg.drive.freq_hz,
+        };
+        Ok(RecordingPart {
+            terms,
+            signal_rms_ul_s,
+            q_av_gradient: have_q_av.then_some(g),
+            q_av_unknown_error,
+            fit,
+        })
+    }
+
+    /// The fitted parameters at `x`, in display units, with their errors from `budget`.
+    fn fitted_params(&self, x: &[f64], budget: Option<&uncertainty::Budget>) -> Vec<FittedParam> {
+        let p = self.params.len();
+        let diag =
+            |m: &[Vec<f64>]| -> Vec<f64> { (0..p).map(|i| m[i][i].max(0.0).sqrt()).collect() };
+        let se_stat = budget.map(|b| diag(&b.statistical.cov));
+        let se_cal = budget.map(|b| diag(&b.calibration));
+        let se_disc = budget.map(|b| diag(&b.discrepancy));
+        let se_x = budget.map(|b| b.total.stderr());
+        let t95 = budget.map_or(f64::NAN, |b| b.total.t95());
+        let truth = {
+            let t: Vec<Option<&Pump>> = self.data.iter().map(|d| d.truth.as_ref()).collect();
+            t[0].filter(|t0| {
+                self.params.iter().all(|p| {
+                    t.iter()
+                        .all(|ti| ti.is_some_and(|ti| (p.get(ti) / p.get(t0) - 1.0).abs() < 1e-9))
+                })
+            })
+        };
+        self.params
+            .iter()
+            .enumerate()
+            .map(|(j, p)| {
+                let v = self.base[j] * x[j].exp() * p.display_per_si();
+                let pick =
+                    |s: &Option<Vec<f64>>| s.as_ref().map(|s| s[j]).filter(|s| s.is_finite());
+                let se = pick(&se_x);
+                FittedParam {
+                    name: p.name(),
+                    nominal: self.base[j] * p.display_per_si(),
+                    fitted: v,
+                    truth: truth.map(|t| p.get(t) * p.display_per_si()),
+                    stderr: pick(&se_stat).map(|s| v * s),
+                    stderr_calibration: pick(&se_cal).map(|s| v * s),
+                    stderr_discrepancy: pick(&se_disc).map(|s| v * s),
+                    stderr_total: se.map(|s| v * s),
+                    ci95: se.map(|s| [v * (-t95 * s).exp(), v * (t95 * s).exp()]),
+                }
+            })
+            .collect()
+    }
+}
+
+/// What the data do not determine: a parameter whose interval is wider than
+/// [`MAX_CI_WIDTH_FRACTION`] of its value, two parameters correlated beyond
+/// [`MAX_ABS_CORRELATION`], standard errors from fewer than 5 cycles.
+fn identifiability_warnings(
+    warnings: &mut Vec<String>,
+    params: &[FitParam],
+    fitted: &[FittedParam],
+    correlation: &[Vec<f64>],
+    cycles: usize,
+    have_errors: bool,
+) {
+    for q in fitted {
+        match q.ci95 {
+            Some([lo, hi]) if (hi - lo) > MAX_CI_WIDTH_FRACTION * q.fitted => warnings.push(format!(
+                "{} is not determined by the data: its 95 % interval [{lo:.4}, {hi:.4}] is wider than {:.0} % of the fitted {:.4}",
+                q.name,
+                MAX_CI_WIDTH_FRACTION * 100.0,
+                q.fitted
+            )),
+            _ => {}
+        }
+    }
+    for a in 0..params.len() {
+        for b in a + 1..params.len() {
+            let r = correlation[a][b];
+            if r.abs() > MAX_ABS_CORRELATION {
+                warnings.push(format!(
+                    "{} and {} are correlated (ρ = {r:.3}): the data determine a combination of them, not each",
+                    params[a].name(),
+                    params[b].name()
+                ));
+            }
+        }
+    }
+    if have_errors && cycles < 5 {
+        warnings.push(format!(
+            "only {cycles} whole steady cycles: the standard errors are rough"
+        ));
+    }
+}
+
+/// Each recording's goodness from the budget's spread, and whether the model describes
+/// it: not when its systematic mismatch is more than [`MAX_SYSTEMATIC_FRACTION`] of the
+/// waveform and [`MAX_SYSTEMATIC_TO_NOISE`] times the noise, nor when the fitted model's
+/// Q_av differs from the calibration's by more than the intervals allow (3 standard
+/// deviations of the calibration's and the fitted model's Q_av errors, G·Cov·G).
+fn judge_recordings(
+    parts: Vec<RecordingPart>,
+    budget: Option<&uncertainty::Budget>,
+    warnings: &mut Vec<String>,
+) -> Vec<RecordingFit> {
+    let many = parts.len() > 1;
+    let cov = budget.map(|b| &b.total);
+    let mut recordings = Vec::with_capacity(parts.len());
+    for (r, part) in parts.into_iter().enumerate() {
+        let mut rec = part.fit;
+        let g = &mut rec.goodness;
+        if let Some(sp) = budget.map(|b| b.spread[r]) {
+            g.noise_floor_ul_s = sp.noise_floor_ul_s;
+            g.systematic_ul_s = sp.systematic_ul_s;
+            g.systematic_fraction = sp
+                .systematic_ul_s
+                .map(|s| s / part.signal_rms_ul_s)
+                .filter(|f| f.is_finite());
+        }
+        if let (Some(cov), Some(grad)) = (cov, part.q_av_gradient.as_ref()) {
+            let p = grad.len();
+            let var_model: f64 = (0..p)
+                .map(|j| {
+                    (0..p)
+                        .map(|k| grad[j] * cov.cov[j][k] * grad[k])
+                        .sum::<f64>()
+                })
+                .sum();
+            let se_cal = rec.q_av_balance_stderr_ul_s.unwrap_or(0.0);
+            g.q_av_difference_allowed_ul_s =
+                Some(3.0 * (se_cal * se_cal + var_model.max(0.0)).sqrt());
+        }
+        let label = if many {
+            format!("{}: ", rec.file)
+        } else {
+            String::new()
+        };
+        if let (Some(sys), Some(noise), Some(frac)) =
+            (g.systematic_ul_s, g.noise_floor_ul_s, g.systematic_fraction)
+        {
+            if frac > MAX_SYSTEMATIC_FRACTION && sys > MAX_SYSTEMATIC_TO_NOISE * noise {
+                g.adequate = false;
+                warnings.push(format!(
+                    "{label}the model does not describe this recording: RMS {:.3} µL/s against {noise:.3} µL/s of cycle-to-cycle noise ({sys:.3} µL/s the same in every cycle, {:.0} % of the measured waveform); the intervals give precision, not accuracy",
+                    g.rms_fitted_ul_s.unwrap_or(f64::NAN),
+                    100.0 * frac
+                ));
+            }
+        }
+        if let (Some(d), Some(allowed)) = (g.q_av_difference_ul_s, g.q_av_difference_allowed_ul_s) {
+            if d.abs() > allowed {
+                g.adequate = false;
+                warnings.push(format!(
+                    "{label}the fitted model's Q_av {:.4} µL/s differs from the {} Q_av {:.4} µL/s by {d:+.4} µL/s, more than the intervals allow ({allowed:.4}): the model cannot match both the waveform and the average flow; check the Q_av, the pump and p0",
+                    g.q_av_model_ul_s.unwrap_or(f64::NAN),
+                    g.q_av_source.as_deref().unwrap_or("calibration"),
+                    g.q_av_calibration_ul_s.unwrap_or(f64::NAN),
+                ));
+            }
+        }
+        recordings.push(rec);
+    }
+    recordings
+}
+
+/// The worst recording's goodness: the largest systematic fraction among the inadequate
+/// ones, else overall.
+fn worst_goodness(recordings: &[RecordingFit]) -> Goodness {
+    recordings
+        .iter()
+        .max_by(|a, b| {
+            (!a.goodness.adequate).cmp(&!b.goodness.adequate).then(
+                a.goodness
+                    .systematic_fraction
+                    .unwrap_or(0.0)
+                    .total_cmp(&b.goodness.systematic_fraction.unwrap_or(0.0)),
+            )
+        })
+        .map_or(Goodness::NONE, |r| r.goodness.clone())
 }
 
 /// The nominal pump with the report's fitted values.
