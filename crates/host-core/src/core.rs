@@ -12,6 +12,7 @@ use crate::{
     gaps::Gaps,
     qav::QavSettings,
     schedule::Schedule,
+    segments::{SegmentEdge, SegmentFigures, Segments},
     signal::{
         calib::{Calibrator, CalibratorSettings, RmsDiff},
         chain::{ChannelLayout, SensorChain, SensorChainSettings, ZeroReading, ZeroSettings},
@@ -19,8 +20,8 @@ use crate::{
     },
     timebase::{BatchTrack, TimeBase},
     topics::{
-        DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SegmentStatus, SignalVolts,
-        UnitFault, UnitStatus, UnitStep,
+        DeltaP, LinePressures, LinkGap, ModelQ, QMeasured, RawBatch, SignalVolts, UnitFault,
+        UnitStatus, UnitStep,
     },
     trace::{ModelOp, ModelTrace},
 };
@@ -69,59 +70,7 @@ pub struct CoreConfig {
     pub setpoint: Option<crate::setpoint::SetpointConfig>,
 }
 
-/// One segment of an experiment plan, as the core runs it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SegmentConfig {
-    /// p0, f and the table.
-    pub drive: Drive,
-    /// Whole cycles after the warm-up period left out of the segment's averages.
-    pub settle_cycles: u32,
-    /// Whole cycles averaged over after them.
-    pub cycles: u32,
-    /// A flow-rate setpoint, m³/s (None: at the drive's f).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub target_q_m3_s: Option<f64>,
-    /// A plan's setpoint segment (`target_q_ul_s`): its controller's settings, with
-    /// `total_s` the plan segment's planned length from its warm-up edge. The core trims it
-    /// as `run --target-q-ul-s` is trimmed, its trim segments inserted after it while they
-    /// end within that length (they carry the same `target_q_m3_s` and no `setpoint`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub setpoint: Option<crate::setpoint::SetpointConfig>,
-    /// A new zero reading (lines vented) before it (the plan's `rezero`). The core takes
-    /// one wherever the recording has it (edges of the all-vented table during the run),
-    /// so this records what the plan asked for.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub rezero: bool,
-}
-
-impl SegmentConfig {
-    /// One cycle, s.
-    pub fn cycle_s(&self) -> f64 {
-        self.drive.sequence.len() as f64 / self.drive.freq_hz
-    }
-
-    /// The segment's length from its warm-up edge, s: the warm-up period, the settle
-    /// cycles, the averaged cycles and half a step, so that the last averaged cycle is
-    /// closed by the next one's first edge before the unit is stopped.
-    pub fn duration_s(&self) -> f64 {
-        let whole = 1.0 + f64::from(self.settle_cycles) + f64::from(self.cycles);
-        whole * self.cycle_s() + 0.5 / self.drive.freq_hz
-    }
-
-    /// Run time from which the segment is steady, for a warm-up edge at `t_start_s`, s.
-    pub fn steady_from_s(&self, t_start_s: f64) -> f64 {
-        t_start_s + (1.0 + f64::from(self.settle_cycles)) * self.cycle_s()
-    }
-}
-
-/// The segment that runs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct OpenSegment {
-    index: usize,
-    t_start_s: f64,
-    /// Steady whole cycles committed in it.
-    cycles: u64,
-}
+pub use crate::segments::{SegmentConfig, REZERO_SETTLE_S};
 
 impl CoreConfig {
     /// The configuration `run` gives the core for `pump` driven by `drive` at
@@ -284,9 +233,6 @@ pub struct HostCore {
     running: bool,
     /// What the zero reading did, for the summary and metadata.
     zero_outcome: Option<String>,
-    /// A zero reading during the run (between a plan's segments): the run time of its
-    /// first vented edge and its window, applied at the next segment's warm-up edge.
-    rezero: Option<(f64, ZeroReading)>,
     /// The first cycle that counts as steady (raised after every gap).
     steady_from_cycle: u32,
     /// The gaps so far and whether the link is down now (samples are then recorded raw
@@ -303,26 +249,10 @@ pub struct HostCore {
     /// Model steps taken, and the budget.
     model_steps: f64,
     budget: ModelBudget,
-    /// The plan's segment that runs (None: a single run, or before the first).
-    segment: Option<OpenSegment>,
-    /// The results of the plan's segments that ended.
-    segment_results: Vec<crate::topics::PlanResult>,
-    /// Committed steady time of the plan's segments before the open one, s.
-    plan_committed_s: f64,
-    /// The setpoint's controller, its settling (run time, whole cycles), the last error
-    /// fraction, and a trim segment the sequencer has not been given yet.
-    controller: crate::setpoint::Controller,
-    setpoint_settled: Option<(f64, u64)>,
-    setpoint_error: Option<f64>,
-    new_segment: Option<SegmentConfig>,
-    /// A plan's setpoint segment being trimmed: its settings, `total_s` as run time.
-    trim_series: Option<crate::setpoint::SetpointConfig>,
+    /// The plan's segments (empty for a single run), the one that runs, their results, a
+    /// zero reading between them and the setpoint's trims.
+    plan: Segments,
 }
-
-/// A zero reading between a plan's segments (`rezero`) leaves out the samples of its first
-/// this many seconds after the lines are vented (the lines and the liquid coming to rest
-/// after pumping), s; the sequencer vents for this long plus `--zero-s`.
-pub const REZERO_SETTLE_S: f64 = 0.25;
 
 /// The `name` of the log lines the core itself emits (`/log`): a replay recomputes them, so
 /// the recorded ones are not passed through again.
@@ -430,7 +360,7 @@ fn high(s: LineState) -> Option<bool> {
 
 impl HostCore {
     /// A core for `cfg`.
-    pub fn new(cfg: CoreConfig) -> Result<Self, CoreError> {
+    pub fn new(mut cfg: CoreConfig) -> Result<Self, CoreError> {
         // The configuration may come from a file (replay): validate what the core relies on.
         cfg.drive.validate()?;
         check_limits(&cfg)?;
@@ -488,7 +418,6 @@ impl HostCore {
             ),
             running: false,
             zero_outcome: None,
-            rezero: None,
             steady_from_cycle: cfg.calibrator.first_steady_cycle,
             gaps: Gaps::default(),
             trace: None,
@@ -497,14 +426,8 @@ impl HostCore {
             anchor_s: 0.0,
             model_steps: 0.0,
             budget: ModelBudget::default(),
-            segment: None,
-            segment_results: Vec::new(),
-            plan_committed_s: 0.0,
-            controller: crate::setpoint::Controller::default(),
-            setpoint_settled: None,
-            setpoint_error: None,
-            new_segment: None,
-            trim_series: None,
+            // The segments live in the plan from here (a setpoint's trim segments join them).
+            plan: Segments::new(std::mem::take(&mut cfg.segments), cfg.setpoint),
             cfg,
         })
         .and_then(|mut c: HostCore| {
@@ -537,7 +460,7 @@ impl HostCore {
     /// for), to be re-run with other parameters ([`ModelTrace::run`]).
     pub fn take_model_trace(&mut self) -> Option<ModelTrace> {
         let mut t = self.trace.take()?;
-        t.committed_s = self.cycles_acc.committed().duration_s + self.plan_committed_s;
+        t.committed_s = self.cycles_acc.committed().duration_s + self.plan.committed_before_s();
         t.finish();
         Some(t)
     }
@@ -579,7 +502,7 @@ impl HostCore {
             return Ok(());
         }
         // A zero reading between segments that the loss cut is not applied.
-        self.rezero = None;
+        self.plan.cancel_rezero();
         if let Some(b) = self.balance.as_mut() {
             b.new_segment();
         }
@@ -871,7 +794,7 @@ impl HostCore {
     /// vents) and the mass steps by an unknown amount.
     pub fn on_balance(&mut self, t_s: f64, mass_kg: f64, stable: bool) -> Result<(), CoreError> {
         // Not while the lines are vented for a zero reading between segments.
-        let pumping_t_s = (self.gaps.pumping_at(t_s) && self.rezero.is_none())
+        let pumping_t_s = (self.gaps.pumping_at(t_s) && !self.plan.rezeroing())
             .then(|| self.gaps.pumping_time_s(t_s));
         let Some(b) = self.balance.as_mut() else {
             return Ok(());
@@ -1042,16 +965,16 @@ impl HostCore {
                     lines: lines.into(),
                 }),
             );
-            if self.rezero.is_none() {
+            if !self.plan.rezeroing() {
                 self.discard_open_cycle();
                 self.cycle_open = None;
-                self.rezero = Some((
+                self.plan.start_rezero(
                     t,
                     ZeroReading::new(
                         ChannelLayout::from_mask_bits(self.cfg.channel_mask)?,
                         &self.cfg.chain.adc,
                     ),
-                ));
+                );
             }
             return Ok(());
         }
@@ -1091,20 +1014,19 @@ impl HostCore {
                 lines: lines.into(),
             }),
         );
-        if usize::from(step_index) >= self.cfg.drive.sequence.len() && !self.cfg.segments.is_empty()
-        {
+        if usize::from(step_index) >= self.cfg.drive.sequence.len() {
             // A commanded edge of a plan: the first segment's start, or (not a restart
             // after a gap) the next segment's.
             // (Not the vent at the end: every line vented.)
-            match self.segment {
-                None if !vented => self.open_segment(0, t, sink)?,
-                Some(s) if !resumed && !vented && s.index + 1 < self.cfg.segments.len() => {
+            match self.plan.at_commanded_edge(resumed, vented) {
+                Some(SegmentEdge::First) => self.open_segment(0, t, sink)?,
+                Some(SegmentEdge::Next(index)) => {
                     // It ran to its end: the sequencer moved on.
                     self.close_segment(false, sink);
-                    self.finish_rezero(s.index + 1, t, sink);
-                    self.open_segment(s.index + 1, t, sink)?;
+                    self.finish_rezero(index, t, sink);
+                    self.open_segment(index, t, sink)?;
                 }
-                _ => {}
+                None => {}
             }
         }
         let n = self.cfg.drive.sequence.len() as u64;
@@ -1204,9 +1126,7 @@ impl HostCore {
                 // out of every average, as the calibration leaves it out of the scale.
                 if open >= self.steady_from_cycle && self.cycles_acc.is_whole(self.lost_samples) {
                     self.cycles_acc.commit(t);
-                    if let Some(s) = self.segment.as_mut() {
-                        s.cycles += 1;
-                    }
+                    self.plan.count_cycle();
                     self.trim(t, sink);
                     self.trace(ModelOp::Commit);
                     self.emit_cycle_qav(open, t, sink);
@@ -1259,25 +1179,13 @@ impl HostCore {
         if self.zero.samples() == 0 {
             return;
         }
-        let n = self.zero.samples();
-        let (level, outcome) = match self.chain.apply_zero(&self.zero, &ZeroSettings::default()) {
-            Ok(()) => (
-                crate::events::LogLevel::Info,
-                format!("applied from {n} samples with the lines vented"),
-            ),
-            Err(e) => (
-                crate::events::LogLevel::Warning,
-                format!("refused ({e}); datasheet offsets kept"),
-            ),
-        };
-        sink.emit(
-            At::Run(0.0),
-            RunEvent::Log(crate::events::LogLine {
-                t_s: 0.0,
-                level,
-                message: format!("zero reading: {outcome}"),
-                name: CORE_LOG_NAME.into(),
-            }),
+        let outcome = apply_zero(
+            &mut self.chain,
+            &self.zero,
+            "zero reading",
+            "datasheet offsets kept",
+            0.0,
+            sink,
         );
         self.zero_outcome = Some(outcome);
     }
@@ -1285,28 +1193,16 @@ impl HostCore {
     /// Applies the zero reading taken between segments (if one was) before segment
     /// `index` starts at run time `t_s`, and says so on `/log`.
     fn finish_rezero(&mut self, index: usize, t_s: f64, sink: &mut impl EventSink) {
-        let Some((_, zero)) = self.rezero.take() else {
+        let Some(rezero) = self.plan.take_rezero() else {
             return;
         };
-        let n = zero.samples();
-        let (level, outcome) = match self.chain.apply_zero(&zero, &ZeroSettings::default()) {
-            Ok(()) => (
-                crate::events::LogLevel::Info,
-                format!("applied from {n} samples with the lines vented"),
-            ),
-            Err(e) => (
-                crate::events::LogLevel::Warning,
-                format!("refused ({e}); the offsets before it kept"),
-            ),
-        };
-        sink.emit(
-            At::Run(t_s),
-            RunEvent::Log(crate::events::LogLine {
-                t_s,
-                level,
-                message: format!("zero reading before plan segment {index}: {outcome}"),
-                name: CORE_LOG_NAME.into(),
-            }),
+        apply_zero(
+            &mut self.chain,
+            rezero.zero(),
+            &format!("zero reading before plan segment {index}"),
+            "the offsets before it kept",
+            t_s,
+            sink,
         );
     }
 
@@ -1370,17 +1266,14 @@ impl HostCore {
             );
             return Ok(());
         }
-        if let Some((t0, zero)) = self.rezero.as_mut() {
+        if let Some(rezero) = self.plan.rezero_mut() {
             // A zero reading between segments: its samples after the settle time.
             let t_first = self.time.run_time_s(b.t_first_us.0);
             raw.t_s = t_first;
             sink.emit(At::Run(t_first), RunEvent::RawBatch(raw));
-            let from = *t0 + REZERO_SETTLE_S;
             for (i, counts) in b.samples().enumerate() {
                 let t_unit = b.t_first_us.0 + i as u64 * u64::from(b.sample_period_us);
-                if self.time.run_time_s(t_unit) >= from {
-                    zero.push(counts)?;
-                }
+                rezero.push(self.time.run_time_s(t_unit), counts)?;
             }
             return Ok(());
         }
@@ -1546,31 +1439,11 @@ impl HostCore {
     /// Its `segments` then has a row for every planned segment, those that did not start
     /// with the status `not_started` (no times, no Q_av).
     pub fn emit_summary(&mut self, outcome: &str, sink: &mut impl EventSink) -> Summary {
-        if self.segment.is_some() {
+        if self.plan.is_open() {
             self.close_segment(true, sink);
         }
         let mut summary = self.summary();
-        let next = summary.segments.last().map_or(0, |r| r.index as usize + 1);
-        for (i, seg) in self.cfg.segments.iter().enumerate().skip(next) {
-            summary.segments.push(crate::topics::PlanResult {
-                t_s: f64::NAN,
-                index: u32::try_from(i).unwrap_or(u32::MAX),
-                p0_kpa: seg.drive.p0_pa / 1e3,
-                f_hz: seg.drive.freq_hz,
-                t_start_s: f64::NAN,
-                t_end_s: f64::NAN,
-                steady_from_s: f64::NAN,
-                cycles: 0,
-                cycles_planned: seg.cycles,
-                completed: false,
-                status: SegmentStatus::NotStarted,
-                q_av_balance_ul_s: None,
-                q_av_balance_stderr_ul_s: None,
-                q_av_measured_ul_s: None,
-                q_av_model_ul_s: None,
-                q_rms_diff_ul_s: None,
-            });
-        }
+        self.plan.add_not_started(&mut summary.segments);
         let t_end = self.run_time_s();
         sink.emit(
             At::Run(t_end),
@@ -1590,7 +1463,10 @@ impl HostCore {
     /// plan's open segment is its last row of `segments`, as it stands.
     pub fn summary(&self) -> Summary {
         let mut s = self.run_summary();
-        s.segments.extend(self.open_segment_result(None));
+        let open = self
+            .plan
+            .result(None, self.last_sample_s, &segment_figures(&s));
+        s.segments.extend(open);
         s
     }
 
@@ -1627,12 +1503,11 @@ impl HostCore {
                 }
                 .to_string(),
             ),
-            segments: self.segment_results.clone(),
-            segments_planned: (!self.cfg.segments.is_empty())
-                .then(|| u32::try_from(self.cfg.segments.len()).unwrap_or(u32::MAX)),
-            setpoint_settled_s: self.setpoint_settled.map(|(t, _)| t),
-            setpoint_settled_cycles: self.setpoint_settled.map(|(_, c)| c),
-            setpoint_error_fraction: self.setpoint_error,
+            segments: self.plan.results().to_vec(),
+            segments_planned: self.plan.planned(),
+            setpoint_settled_s: self.plan.settled().map(|(t, _)| t),
+            setpoint_settled_cycles: self.plan.settled().map(|(_, c)| c),
+            setpoint_error_fraction: self.plan.error_fraction(),
         }
     }
 
@@ -1646,11 +1521,10 @@ impl HostCore {
         t_s: f64,
         sink: &mut impl EventSink,
     ) -> Result<(), CoreError> {
-        let Some(seg) = self.cfg.segments.get(index).cloned() else {
+        let Some(seg) = self.plan.get(index).cloned() else {
             return Ok(());
         };
         self.cfg.drive = seg.drive.clone();
-        let steps = seg.drive.sequence.len();
         let mut cs = self.cfg.calibrator;
         cs.cycle_period_s = seg.cycle_s();
         cs.first_steady_cycle = seg.settle_cycles;
@@ -1675,7 +1549,7 @@ impl HostCore {
         self.current_states = [false; 3];
         self.schedule = Schedule::default();
         self.discard_open_cycle();
-        self.plan_committed_s += self.cycles_acc.committed().duration_s;
+        let committed_s = self.cycles_acc.committed().duration_s;
         self.cycles_acc = CycleAccumulator::default();
         self.rms = RmsDiff::default();
         self.cycle_open = None;
@@ -1697,37 +1571,9 @@ impl HostCore {
                 });
             }
         }
-        self.segment = Some(OpenSegment {
-            index,
-            t_start_s: t_s,
-            cycles: 0,
-        });
-        // A plan's setpoint segment starts its trim series; its trim segments continue it.
-        match (seg.setpoint, seg.target_q_m3_s) {
-            (Some(mut sp), _) => {
-                sp.total_s += t_s;
-                self.trim_series = Some(sp);
-                self.controller = crate::setpoint::Controller::default();
-            }
-            (None, Some(_)) => {}
-            (None, None) => self.trim_series = None,
+        if let Some(event) = self.plan.open(index, t_s, committed_s) {
+            sink.emit(At::Run(t_s), RunEvent::PlanSegment(event));
         }
-        sink.emit(
-            At::Run(t_s),
-            RunEvent::PlanSegment(crate::topics::PlanSegment {
-                t_s,
-                index: u32::try_from(index).unwrap_or(u32::MAX),
-                count: u32::try_from(self.cfg.segments.len()).unwrap_or(u32::MAX),
-                p0_kpa: seg.drive.p0_pa / 1e3,
-                f_hz: seg.drive.freq_hz,
-                steps: u32::try_from(steps).unwrap_or(u32::MAX),
-                settle_cycles: seg.settle_cycles,
-                cycles: seg.cycles,
-                target_q_ul_s: seg.target_q_m3_s.map(|q| q / M3_PER_UL),
-                t_start_s: t_s,
-                t_end_s: t_s + seg.duration_s(),
-            }),
-        );
         Ok(())
     }
 
@@ -1736,141 +1582,34 @@ impl HostCore {
     /// starts, so it ran its length); its status then follows from what it ran, not from
     /// why the run ended, so that `replay` gives the same.
     fn close_segment(&mut self, at_run_end: bool, sink: &mut impl EventSink) {
-        let status = self.segment.and_then(|open| {
-            let seg = self.cfg.segments.get(open.index)?;
-            let ran_length = !at_run_end
-                || self.last_sample_s
-                    >= seg.steady_from_s(open.t_start_s) + f64::from(seg.cycles) * seg.cycle_s()
-                        - 1e-9;
-            Some(if open.cycles >= u64::from(seg.cycles) {
-                SegmentStatus::Completed
-            } else if ran_length {
-                SegmentStatus::Incomplete
-            } else {
-                SegmentStatus::Interrupted
-            })
-        });
-        let Some(r) = self.open_segment_result(status) else {
-            self.segment = None;
-            return;
-        };
-        self.segment = None;
-        sink.emit(At::Run(r.t_s), RunEvent::PlanResult(r.clone()));
-        self.segment_results.push(r);
-    }
-
-    /// The open segment's results so far (ended at the last sample), with `status` (None:
-    /// running).
-    fn open_segment_result(
-        &self,
-        status: Option<SegmentStatus>,
-    ) -> Option<crate::topics::PlanResult> {
-        let open = self.segment?;
-        let seg = self.cfg.segments.get(open.index)?;
-        let s = self.run_summary();
-        let t_end = self.last_sample_s.max(open.t_start_s);
-        Some(crate::topics::PlanResult {
-            t_s: t_end,
-            index: u32::try_from(open.index).unwrap_or(u32::MAX),
-            p0_kpa: seg.drive.p0_pa / 1e3,
-            f_hz: self.cfg.drive.freq_hz,
-            t_start_s: open.t_start_s,
-            t_end_s: t_end,
-            steady_from_s: seg.steady_from_s(open.t_start_s),
-            cycles: open.cycles,
-            cycles_planned: seg.cycles,
-            completed: open.cycles >= u64::from(seg.cycles),
-            status: status.unwrap_or(SegmentStatus::Running),
-            q_av_balance_ul_s: s.q_av_balance_ul_s,
-            q_av_balance_stderr_ul_s: s.q_av_balance_stderr_ul_s,
-            q_av_measured_ul_s: s.q_av_measured_ul_s,
-            q_av_model_ul_s: s.q_av_model_ul_s,
-            q_rms_diff_ul_s: s.q_rms_diff_ul_s,
-        })
+        let figures = segment_figures(&self.run_summary());
+        if let Some(r) = self.plan.close(at_run_end, self.last_sample_s, &figures) {
+            sink.emit(At::Run(r.t_s), RunEvent::PlanResult(r));
+        }
     }
 
     /// The setpoint's trim at run time `t_s`, when the open segment (the last one) has run
     /// its cycles: the next segment's f from the balance's Q_av over this one's steady part
     /// (`/setpoint`), added to the plan if it can end by the run's end.
     fn trim(&mut self, t_s: f64, sink: &mut impl EventSink) {
-        let Some(open) = self.segment else { return };
-        let Some(seg) = self.cfg.segments.get(open.index).cloned() else {
-            return;
-        };
-        // `run --target-q-ul-s`: the last segment; a plan's setpoint segment: the latest of
-        // its series.
-        let sp = match (self.cfg.setpoint, self.trim_series) {
-            (Some(sp), _) if open.index + 1 == self.cfg.segments.len() => sp,
-            (None, Some(sp)) if seg.target_q_m3_s.is_some() => sp,
-            _ => return,
-        };
-        if open.cycles != u64::from(seg.cycles) {
-            return;
-        }
-        let f = seg.drive.freq_hz;
         let q = self
             .calib
             .q_av_m3_s()
             .filter(|_| self.q_av_stderr_m3_s.is_some());
-        let (step, err) = match q {
-            Some(q) => {
-                let s = self.controller.step(&sp, f, q);
-                (s, Some(s.error_m3_s))
-            }
-            None => (
-                crate::setpoint::Step {
-                    error_m3_s: f64::NAN,
-                    next_f_hz: f,
-                    limited: false,
-                },
-                None,
-            ),
-        };
-        let frac = err.map(|e| e / sp.target_q_m3_s);
-        let settled = frac.is_some_and(|x| x.abs() <= sp.tolerance_fraction);
-        self.setpoint_error = frac.or(self.setpoint_error);
-        if settled && self.setpoint_settled.is_none() {
-            self.setpoint_settled = Some((t_s, self.cycles));
-        }
-        sink.emit(
-            At::Run(t_s),
-            RunEvent::Setpoint(crate::topics::SetpointState {
-                t_s,
-                index: u32::try_from(open.index).unwrap_or(u32::MAX),
-                target_q_ul_s: sp.target_q_m3_s / M3_PER_UL,
-                f_hz: f,
-                f_ff_hz: sp.f_ff_hz,
-                q_av_ul_s: q.map(|v| v / M3_PER_UL),
-                q_av_stderr_ul_s: self.q_av_stderr_m3_s.map(|v| v / M3_PER_UL),
-                error_ul_s: err.map(|e| e / M3_PER_UL),
-                error_fraction: frac,
-                next_f_hz: step.next_f_hz,
-                limited: step.limited,
-                settled,
-            }),
-        );
-        let mut next = seg.clone();
-        next.drive.freq_hz = step.next_f_hz;
-        next.cycles = crate::setpoint::trim_cycles(next.cycle_s());
-        next.setpoint = None;
-        next.rezero = false;
-        // The next segment starts about now (half a step, then the restart), right after
-        // this one (before a plan's later segments).
-        if t_s + next.duration_s() <= sp.total_s {
-            self.cfg.segments.insert(open.index + 1, next.clone());
-            self.new_segment = Some(next);
+        if let Some(state) = self.plan.trim(t_s, q, self.q_av_stderr_m3_s, self.cycles) {
+            sink.emit(At::Run(t_s), RunEvent::Setpoint(state));
         }
     }
 
     /// A trim segment the core added, for the sequencer (once).
     pub fn take_new_segment(&mut self) -> Option<SegmentConfig> {
-        self.new_segment.take()
+        self.plan.take_new_segment()
     }
 
     /// The plan's segments as they stand: the configured ones and a setpoint's trim
     /// segments added so far.
     pub fn segments(&self) -> &[SegmentConfig] {
-        &self.cfg.segments
+        self.plan.segments()
     }
 
     /// The sensor chain's settings now (its offsets after the last zero reading).
@@ -1880,7 +1619,51 @@ impl HostCore {
 
     /// The plan's segment that runs, as (index, segments in the plan).
     pub fn plan_segment(&self) -> Option<(usize, usize)> {
-        self.segment.map(|s| (s.index, self.cfg.segments.len()))
+        self.plan.running()
+    }
+}
+
+/// Applies the zero reading `zero` to `chain` and says so on `/log` at run time `t_s`:
+/// `label` names the reading, `kept` what stays if it is refused. Returns the outcome.
+fn apply_zero(
+    chain: &mut SensorChain,
+    zero: &ZeroReading,
+    label: &str,
+    kept: &str,
+    t_s: f64,
+    sink: &mut impl EventSink,
+) -> String {
+    let n = zero.samples();
+    let (level, outcome) = match chain.apply_zero(zero, &ZeroSettings::default()) {
+        Ok(()) => (
+            crate::events::LogLevel::Info,
+            format!("applied from {n} samples with the lines vented"),
+        ),
+        Err(e) => (
+            crate::events::LogLevel::Warning,
+            format!("refused ({e}); {kept}"),
+        ),
+    };
+    sink.emit(
+        At::Run(t_s),
+        RunEvent::Log(crate::events::LogLine {
+            t_s,
+            level,
+            message: format!("{label}: {outcome}"),
+            name: CORE_LOG_NAME.into(),
+        }),
+    );
+    outcome
+}
+
+/// The Q_av figures of `s` for a plan segment's result.
+fn segment_figures(s: &Summary) -> SegmentFigures {
+    SegmentFigures {
+        q_av_balance_ul_s: s.q_av_balance_ul_s,
+        q_av_balance_stderr_ul_s: s.q_av_balance_stderr_ul_s,
+        q_av_measured_ul_s: s.q_av_measured_ul_s,
+        q_av_model_ul_s: s.q_av_model_ul_s,
+        q_rms_diff_ul_s: s.q_rms_diff_ul_s,
     }
 }
 

@@ -15,6 +15,7 @@ pub mod events;
 pub mod gaps;
 pub mod qav;
 pub mod schedule;
+pub mod segments;
 pub mod sequencer;
 pub mod setpoint;
 pub mod signal;
