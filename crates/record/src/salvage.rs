@@ -1225,3 +1225,145 @@ impl<'a> Walker<'a> {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::writer::tests::{batch, batch_time, recording};
+    use pumpbench_host_core::topics::{RawBatch, Topic};
+
+    const N: u32 = 300;
+
+    /// The raw batches salvaged, with their log times, ns.
+    fn batches(s: &Salvaged) -> Vec<(u64, RawBatch)> {
+        s.messages
+            .iter()
+            .filter(|m| m.topic() == Some(Topic::UnitRawBatch))
+            .map(|m| (m.log_time.0, serde_json::from_slice(&m.data).unwrap()))
+            .collect()
+    }
+
+    /// The batches written whose log time lies in `keep`.
+    fn written(keep: impl Fn(u64) -> bool) -> Vec<(u64, RawBatch)> {
+        (0..N)
+            .filter(|&i| keep(batch_time(i).0))
+            .map(|i| (batch_time(i).0, batch(i)))
+            .collect()
+    }
+
+    fn chunk_indexes(bytes: &[u8]) -> Vec<mcap::records::ChunkIndex> {
+        let summary = mcap::Summary::read(bytes).unwrap().expect("a summary");
+        assert!(summary.chunk_indexes.len() >= 10);
+        summary.chunk_indexes
+    }
+
+    #[test]
+    fn a_file_cut_inside_a_chunk_gives_every_whole_chunk_before_it() {
+        let bytes = recording(N);
+        let chunks = chunk_indexes(&bytes);
+        let k = chunks.len() / 2;
+        let c = &chunks[k];
+        let cut = (c.chunk_start_offset + c.chunk_length / 2) as usize;
+        let s = salvage_bytes(&bytes[..cut], &ReadLimits::default()).unwrap();
+        // Every batch of the chunks before the cut one (by the intact file's index), in
+        // order, decoded as written; none of the cut chunk's.
+        let last_whole_ns = chunks[k - 1].message_end_time;
+        assert_eq!(batches(&s), written(|t| t <= last_whole_ns));
+        // The report: unfinished, stopped where the cut chunk starts, its bytes lost from
+        // the last message read to the end, no whole chunk skipped.
+        let d = &s.damage;
+        assert!(!d.finished && !d.used_index && !d.is_intact(), "{d:?}");
+        let why = d.truncated.as_deref().expect("says where the file stops");
+        assert!(
+            why.starts_with(&format!("after {} bytes", c.chunk_start_offset)),
+            "{why}"
+        );
+        let tail = cut as u64 - c.chunk_start_offset;
+        assert_eq!(d.bytes_skipped, tail, "{d:?}");
+        assert_eq!(d.chunks_skipped, 0, "{d:?}");
+        assert_eq!(
+            d.lost,
+            [LostRange {
+                from: Some(Nanos(last_whole_ns)),
+                to: None,
+                chunks: 0,
+                messages: 0,
+                bytes: tail,
+            }]
+        );
+        // The metadata written before the first chunk survives; the recorder's counters
+        // (written at the close) do not.
+        assert!(s.metadata.contains_key(crate::METADATA_RUN_CONFIG));
+        assert!(!s.metadata.contains_key(crate::METADATA_RECORDER));
+    }
+
+    #[test]
+    fn a_file_cut_between_chunks_loses_nothing_but_its_end() {
+        let bytes = recording(N);
+        let chunks = chunk_indexes(&bytes);
+        let k = chunks.len() / 3;
+        let cut = (chunks[k].chunk_start_offset + chunks[k].chunk_length) as usize;
+        let s = salvage_bytes(&bytes[..cut], &ReadLimits::default()).unwrap();
+        let last_ns = chunks[k].message_end_time;
+        assert_eq!(batches(&s), written(|t| t <= last_ns));
+        assert!(s.damage.truncated.is_some() && !s.damage.has_losses());
+        assert_eq!(s.damage.chunks_skipped, 0);
+    }
+
+    #[test]
+    fn a_damaged_middle_chunk_is_skipped_and_its_time_reported() {
+        let mut bytes = recording(N);
+        let chunks = chunk_indexes(&bytes);
+        let k = chunks.len() / 2;
+        let c = &chunks[k];
+        // A byte in the chunk's compressed records.
+        let at = (c.chunk_start_offset + c.chunk_length - 8) as usize;
+        bytes[at] ^= 0x5a;
+        let s = salvage_bytes(&bytes, &ReadLimits::default()).unwrap();
+        let (from, to) = (c.message_start_time, c.message_end_time);
+        assert_eq!(batches(&s), written(|t| t < from || t > to));
+        let d = &s.damage;
+        assert!(d.finished && d.used_index && d.has_losses(), "{d:?}");
+        assert_eq!(d.chunks_skipped, 1, "{d:?}");
+        assert_eq!(d.lost.len(), 1, "{d:?}");
+        assert_eq!(
+            (d.lost[0].from, d.lost[0].to),
+            (Some(Nanos(from)), Some(Nanos(to)))
+        );
+        assert_eq!(d.lost[0].chunks, 1);
+        assert_eq!(d.lost[0].bytes, c.chunk_length, "{d:?}");
+        assert!(!d.problems.is_empty());
+        // Everything else is there, the recorder's counters included.
+        assert!(s.metadata.contains_key(crate::METADATA_RECORDER));
+    }
+
+    #[test]
+    fn the_budget_stops_a_read_and_names_the_limit() {
+        let bytes = recording(N);
+        let limits = ReadLimits {
+            max_messages: 10,
+            ..ReadLimits::default()
+        };
+        let e = salvage_bytes(&bytes, &limits).unwrap_err();
+        assert_eq!(e.limit, 10);
+        assert!(e.to_string().contains("exceeds the limit of 10"), "{e}");
+        // Within the budget, the same file reads whole.
+        let limits = ReadLimits {
+            max_messages: u64::from(N),
+            ..ReadLimits::default()
+        };
+        assert_eq!(
+            batches(&salvage_bytes(&bytes, &limits).unwrap()).len(),
+            N as usize
+        );
+    }
+
+    #[test]
+    fn bytes_that_are_not_a_recording_give_no_message_and_a_report() {
+        for bytes in [&b""[..], &b"not an mcap file at all"[..], &MAGIC[..]] {
+            let s = salvage_bytes(bytes, &ReadLimits::default()).unwrap();
+            assert!(s.messages.is_empty());
+            assert!(!s.damage.is_intact(), "{:?}", s.damage);
+        }
+    }
+}

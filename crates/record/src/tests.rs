@@ -10,19 +10,19 @@ use super::*;
 /// An in-memory sink that fails with `StorageFull` once `limit` bytes are written,
 /// like a disk filling up.
 #[derive(Clone)]
-struct FillingDisk {
+pub(crate) struct FillingDisk {
     data: Arc<Mutex<Cursor<Vec<u8>>>>,
     limit: Arc<Mutex<usize>>,
 }
 
 impl FillingDisk {
-    fn new(limit: usize) -> Self {
+    pub(crate) fn new(limit: usize) -> Self {
         FillingDisk {
             data: Arc::default(),
             limit: Arc::new(Mutex::new(limit)),
         }
     }
-    fn bytes(&self) -> Vec<u8> {
+    pub(crate) fn bytes(&self) -> Vec<u8> {
         self.data.lock().unwrap().get_ref().clone()
     }
     fn len(&self) -> usize {

@@ -1259,3 +1259,169 @@ fn finish_file<W: Write + Seek + Send + 'static>(
     counting.inner.sync_all_data()?;
     Ok(())
 }
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::{
+        salvage::{salvage_bytes, ReadLimits},
+        tests::FillingDisk,
+        METADATA_RUN_CONFIG,
+    };
+    use pumpbench_host_core::topics::{BalanceReading, RawBatch};
+
+    /// Batch `i` of 4 channels × 5 samples, 48 ms after the one before.
+    pub(crate) fn batch(i: u32) -> RawBatch {
+        RawBatch {
+            t_s: f64::from(i) * 0.048,
+            t0_us: u64::from(i) * 48_000,
+            dt_us: 9_600,
+            sequence: i,
+            channel_count: 4,
+            counts: (0..20u32)
+                .map(|k| ((i.wrapping_mul(2_654_435_761) ^ k.wrapping_mul(40_503)) % 4096) as u16)
+                .collect(),
+        }
+    }
+
+    /// Log time of batch `i`.
+    pub(crate) fn batch_time(i: u32) -> Nanos {
+        Nanos(u64::from(i) * 48_000_000)
+    }
+
+    /// A finished recording of `n` batches in chunks of about 1 KiB (a few batches each),
+    /// with a `run_config` record; its bytes.
+    pub(crate) fn recording(n: u32) -> Vec<u8> {
+        let disk = FillingDisk::new(usize::MAX);
+        let metadata = RunMetadata {
+            run_config: BTreeMap::from([("cli_args".into(), "run --sim".into())]),
+            ..RunMetadata::default()
+        };
+        let options = RecorderOptions {
+            chunk_size_bytes: 1024,
+            ..RecorderOptions::default()
+        };
+        let rec = Recorder::start("/mem/rec.mcap".into(), disk.clone(), &metadata, &options)
+            .expect("an in-memory recorder");
+        for i in 0..n {
+            rec.record_blocking(batch_time(i), &batch(i)).unwrap();
+        }
+        let summary = rec.close().expect("the recording finishes");
+        assert_eq!(summary.stats.messages(Topic::UnitRawBatch), u64::from(n));
+        assert_eq!(summary.stats.total_dropped(), 0);
+        disk.bytes()
+    }
+
+    fn batches(bytes: &[u8]) -> Vec<(Nanos, RawBatch)> {
+        salvage_bytes(bytes, &ReadLimits::default())
+            .unwrap()
+            .messages
+            .iter()
+            .filter(|m| m.topic() == Some(Topic::UnitRawBatch))
+            .map(|m| (m.log_time, serde_json::from_slice(&m.data).unwrap()))
+            .collect()
+    }
+
+    #[test]
+    fn every_message_reads_back_in_order_across_chunks_and_their_index() {
+        let n = 300;
+        let bytes = recording(n);
+        let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+        let chunks = &summary.chunk_indexes;
+        assert!(chunks.len() >= 10, "{} chunks", chunks.len());
+        // The index: chunks in file order, each after the one before in time, covering
+        // every batch's time once.
+        for w in chunks.windows(2) {
+            assert!(w[0].chunk_start_offset + w[0].chunk_length <= w[1].chunk_start_offset);
+            assert!(w[0].message_end_time < w[1].message_start_time, "{w:?}");
+        }
+        let in_chunks: u64 = (0..n)
+            .map(|i| {
+                let t = batch_time(i).0;
+                chunks
+                    .iter()
+                    .filter(|c| c.message_start_time <= t && t <= c.message_end_time)
+                    .count() as u64
+            })
+            .sum();
+        assert_eq!(in_chunks, u64::from(n));
+        // The messages: every batch, in order, at its time, with its sequence number.
+        let salvaged = salvage_bytes(&bytes, &ReadLimits::default()).unwrap();
+        assert!(salvaged.damage.is_intact(), "{:?}", salvaged.damage);
+        assert!(salvaged.damage.used_index);
+        let got = batches(&bytes);
+        assert_eq!(got.len(), n as usize);
+        for (i, (t, b)) in got.iter().enumerate() {
+            assert_eq!((*t, b), (batch_time(i as u32), &batch(i as u32)));
+        }
+        let seqs: Vec<u32> = salvaged
+            .messages
+            .iter()
+            .filter(|m| m.topic() == Some(Topic::UnitRawBatch))
+            .map(|m| m.sequence)
+            .collect();
+        assert_eq!(seqs, (0..n).collect::<Vec<_>>());
+        // The metadata: the caller's, the versions and the recorder's counters.
+        let md = &salvaged.metadata;
+        assert_eq!(md[METADATA_RUN_CONFIG]["cli_args"], "run --sim");
+        assert!(md.contains_key(crate::METADATA_VERSIONS));
+        assert!(md.contains_key(crate::METADATA_RECORDER));
+    }
+
+    #[test]
+    fn core_inputs_are_logged_after_the_input_before_and_other_topics_at_their_own_time() {
+        let disk = FillingDisk::new(usize::MAX);
+        let rec = Recorder::start(
+            "/mem/inputs.mcap".into(),
+            disk.clone(),
+            &RunMetadata::default(),
+            &RecorderOptions::default(),
+        )
+        .unwrap();
+        let reading = |t_s: f64| BalanceReading {
+            t_s,
+            mass_g: 1.5,
+            stable: true,
+            raw_line: "     1.5000 g".into(),
+        };
+        // A batch whose first sample is at 1 s, then a balance reading taken at 0.9 s of
+        // host time, another at the same time, and a later one.
+        rec.record_blocking(Nanos(1_000_000_000), &batch(0))
+            .unwrap();
+        rec.record_blocking(Nanos(900_000_000), &reading(0.9))
+            .unwrap();
+        rec.record_blocking(Nanos(900_000_000), &reading(0.9))
+            .unwrap();
+        rec.record_blocking(Nanos(2_000_000_000), &reading(2.0))
+            .unwrap();
+        // Not a core input: logged at its own time.
+        rec.record_blocking(Nanos(500_000_000), &log_line())
+            .unwrap();
+        rec.close().unwrap();
+        let m = salvage_bytes(&disk.bytes(), &ReadLimits::default())
+            .unwrap()
+            .messages;
+        let times: Vec<(u64, u64)> = m.iter().map(|m| (m.log_time.0, m.publish_time.0)).collect();
+        assert_eq!(
+            times,
+            [
+                (1_000_000_000, 1_000_000_000),
+                (1_000_000_001, 900_000_000),
+                (1_000_000_002, 900_000_000),
+                (2_000_000_000, 2_000_000_000),
+                (500_000_000, 500_000_000),
+            ]
+        );
+    }
+
+    fn log_line() -> pumpbench_host_core::topics::FoxgloveLog {
+        pumpbench_host_core::topics::FoxgloveLog {
+            timestamp: pumpbench_host_core::topics::FoxgloveTime::from_unix_ns(500_000_000),
+            level: 2,
+            message: "a line".into(),
+            name: "pumpbench.test".into(),
+            file: String::new(),
+            line: 0,
+        }
+    }
+}
