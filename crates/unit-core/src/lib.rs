@@ -103,6 +103,34 @@ pub struct UnitIdentity {
     pub hardware_max_pa: i32,
 }
 
+impl UnitIdentity {
+    /// The reference unit's identity (the firmwares in `firmware/` and the tools and tests
+    /// that stand in for them): 5 channels of 12 bits (the two flow sensors and the three
+    /// line sensors) sampled at up to `max_sample_rate_hz` per channel, tables of up to 16
+    /// steps, a schedule queue of 16, a serial link and no CAN, firmware 0.1.0, p0 up to
+    /// 100 kPa. The boards differ only in their rate (what their link carries).
+    pub const fn reference(max_sample_rate_hz: u32) -> Self {
+        UnitIdentity {
+            capabilities: Capabilities {
+                channel_count: 5,
+                adc_bits: 12,
+                max_sample_rate_hz,
+                max_sequence_steps: 16,
+                schedule_queue_len: 16,
+                has_can: false,
+                has_serial: true,
+                has_line_pressure_sensors: true,
+            },
+            firmware_version: FirmwareVersion {
+                major: 0,
+                minor: 1,
+                patch: 0,
+            },
+            hardware_max_pa: 100_000,
+        }
+    }
+}
+
 /// Why a [`UnitCore`] could not be built.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[non_exhaustive]

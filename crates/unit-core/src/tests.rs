@@ -773,6 +773,21 @@ fn refuses_capabilities_out_of_range() {
     assert!(UnitCore::new(id, UnitMicros(0)).is_err());
 }
 
+#[test]
+fn the_reference_identity_is_taken_and_reported_at_its_rate() {
+    for rate_hz in [8_000, 10_000] {
+        let id = UnitIdentity::reference(rate_hz);
+        let core = UnitCore::new(id, UnitMicros(0)).unwrap();
+        let caps = core.identity().capabilities;
+        assert_eq!(caps.max_sample_rate_hz, rate_hz);
+        assert_eq!((caps.channel_count, caps.adc_bits), (5, 12));
+        assert!(caps.has_line_pressure_sensors && caps.has_serial && !caps.has_can);
+        assert_eq!(core.identity().hardware_max_pa, 100_000);
+    }
+    // Out of range, it is refused as any identity is.
+    assert!(UnitCore::new(UnitIdentity::reference(0), UnitMicros(0)).is_err());
+}
+
 mod properties {
     //! Any sequence of host messages at any times: no panic, exactly one answer per message
     //! (and it comes first), nothing answer-like unprompted, StepEvent times never go

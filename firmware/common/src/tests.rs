@@ -7,8 +7,8 @@
 use std::vec::Vec;
 
 use firmware_protocol::{
-    Capabilities, ChannelMask, FaultCode, FirmwareVersion, HostMsg, LineState, LineStates,
-    StartTime, UnitConfig, UnitMicros, UnitMsg,
+    ChannelMask, FaultCode, HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMicros,
+    UnitMsg,
 };
 use pumpbench_unit_core::{Board, Counts, UnitCore, UnitIdentity};
 
@@ -136,24 +136,7 @@ impl Board for SimBoard {
 }
 
 fn identity() -> UnitIdentity {
-    UnitIdentity {
-        capabilities: Capabilities {
-            channel_count: 5,
-            adc_bits: 12,
-            max_sample_rate_hz: 10_000,
-            max_sequence_steps: 16,
-            schedule_queue_len: 16,
-            has_can: false,
-            has_serial: true,
-            has_line_pressure_sensors: true,
-        },
-        firmware_version: FirmwareVersion {
-            major: 0,
-            minor: 1,
-            patch: 0,
-        },
-        hardware_max_pa: 100_000,
-    }
+    UnitIdentity::reference(10_000)
 }
 
 fn config() -> UnitConfig {

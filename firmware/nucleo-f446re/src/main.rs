@@ -23,30 +23,13 @@ mod hw;
 
 use cortex_m::peripheral::DWT;
 use cortex_m_rt::entry;
-use firmware_protocol::{Capabilities, FirmwareVersion, MAX_FRAME_SIZE};
+use firmware_protocol::MAX_FRAME_SIZE;
 use pumpbench_fw_common::{service, Rx, Tx};
 use pumpbench_unit_core::{UnitCore, UnitIdentity};
 
 /// What this firmware reports in HelloReply. 8 kHz × 5 channels is what 921 600 baud
 /// carries (10.4 wire bytes per sample of 5 channels in batches of 48: 83 kB/s of 92 kB/s).
-const IDENTITY: UnitIdentity = UnitIdentity {
-    capabilities: Capabilities {
-        channel_count: 5,
-        adc_bits: 12,
-        max_sample_rate_hz: 8_000,
-        max_sequence_steps: 16,
-        schedule_queue_len: 16,
-        has_can: false,
-        has_serial: true,
-        has_line_pressure_sensors: true,
-    },
-    firmware_version: FirmwareVersion {
-        major: 0,
-        minor: 1,
-        patch: 0,
-    },
-    hardware_max_pa: 100_000,
-};
+const IDENTITY: UnitIdentity = UnitIdentity::reference(8_000);
 
 /// Bytes queued for USART2: 16 full-size frames (87 ms of the link at 921 600 baud).
 const TX_RING_BYTES: usize = 16 * MAX_FRAME_SIZE;

@@ -20,29 +20,12 @@ mod hw;
 mod standin;
 
 use cortex_m_rt::entry;
-use firmware_protocol::{Capabilities, FirmwareVersion, UnitMicros, MAX_FRAME_SIZE};
+use firmware_protocol::{UnitMicros, MAX_FRAME_SIZE};
 use pumpbench_fw_common::{service, Rx, Tx};
 use pumpbench_unit_core::{UnitCore, UnitIdentity};
 
 /// What this firmware reports in HelloReply.
-const IDENTITY: UnitIdentity = UnitIdentity {
-    capabilities: Capabilities {
-        channel_count: 5,
-        adc_bits: 12,
-        max_sample_rate_hz: 10_000,
-        max_sequence_steps: 16,
-        schedule_queue_len: 16,
-        has_can: false,
-        has_serial: true,
-        has_line_pressure_sensors: true,
-    },
-    firmware_version: FirmwareVersion {
-        major: 0,
-        minor: 1,
-        patch: 0,
-    },
-    hardware_max_pa: 100_000,
-};
+const IDENTITY: UnitIdentity = UnitIdentity::reference(10_000);
 
 /// Bytes queued for UART0: 16 full-size frames.
 const TX_RING_BYTES: usize = 16 * MAX_FRAME_SIZE;
@@ -131,7 +114,10 @@ fn sleep_until(due: Option<UnitMicros>) {
 /// loop, so the handler disables the one that fired (its source stays asserted until the
 /// main loop has read the FIFO or cancelled the alarm).
 #[cortex_m_rt::exception]
-#[allow(unsafe_code, reason = "cortex-m-rt requires DefaultHandler to be declared unsafe")]
+#[allow(
+    unsafe_code,
+    reason = "cortex-m-rt requires DefaultHandler to be declared unsafe"
+)]
 unsafe fn DefaultHandler(irqn: i16) {
     if let Ok(irq) = u16::try_from(irqn) {
         hw::irq_disable(irq);

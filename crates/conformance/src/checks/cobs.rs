@@ -363,7 +363,7 @@ mod tests {
         link_bytes_per_s: f64,
         max_sample_rate_hz: u32,
     ) {
-        use firmware_protocol::{FaultCode, FirmwareVersion, UnitMicros};
+        use firmware_protocol::{FaultCode, UnitMicros};
         use pumpbench_runtime::link::{split_stream, MsgRx};
         use pumpbench_unit_core::{Board, Counts, UnitCore, UnitIdentity};
         use tokio::time::Instant;
@@ -378,24 +378,7 @@ mod tests {
                 [0x0733, 0x0735, 2048, 2048, 2048]
             }
         }
-        let identity = UnitIdentity {
-            capabilities: Capabilities {
-                channel_count: 5,
-                adc_bits: 12,
-                max_sample_rate_hz,
-                max_sequence_steps: 16,
-                schedule_queue_len: 16,
-                has_can: false,
-                has_serial: true,
-                has_line_pressure_sensors: true,
-            },
-            firmware_version: FirmwareVersion {
-                major: 0,
-                minor: 1,
-                patch: 0,
-            },
-            hardware_max_pa: 100_000,
-        };
+        let identity = UnitIdentity::reference(max_sample_rate_hz);
         let start = Instant::now();
         let clock = move || UnitMicros(1_000 + start.elapsed().as_micros() as u64);
         let Ok(mut core) = UnitCore::new(identity, clock()) else {
@@ -477,14 +460,7 @@ mod tests {
             }
         });
         let mut d = Driver::new(&mut tx, &mut inbox);
-        let caps = Capabilities {
-            channel_count: 5,
-            max_sample_rate_hz: 10_000,
-            max_sequence_steps: 16,
-            schedule_queue_len: 16,
-            has_line_pressure_sensors: true,
-            ..super::super::FALLBACK_CAPS
-        };
+        let caps = pumpbench_unit_core::UnitIdentity::reference(10_000).capabilities;
         blocks_around_254(&mut d, &caps)
             .await
             .expect("the link stays up");

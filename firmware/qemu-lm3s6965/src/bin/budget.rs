@@ -27,8 +27,8 @@ use cortex_m::peripheral::syst::SystClkSource;
 use cortex_m::peripheral::{DWT, SYST};
 use cortex_m_rt::entry;
 use firmware_protocol::{
-    Capabilities, ChannelMask, FirmwareVersion, HostMsg, LineState, LineStates, StartTime,
-    UnitConfig, UnitMicros, UnitMsg, MAX_FRAME_SIZE,
+    ChannelMask, HostMsg, LineState, LineStates, StartTime, UnitConfig, UnitMicros, UnitMsg,
+    MAX_FRAME_SIZE,
 };
 use pumpbench_fw_common::Tx;
 use pumpbench_unit_core::{Board, Counts, UnitCore, UnitIdentity};
@@ -157,24 +157,7 @@ fn main() -> ! {
     calibration_loop();
     let calibration_ticks = ticks.now() - t0;
 
-    let identity = UnitIdentity {
-        capabilities: Capabilities {
-            channel_count: 5,
-            adc_bits: 12,
-            max_sample_rate_hz: RATE_HZ,
-            max_sequence_steps: 16,
-            schedule_queue_len: 16,
-            has_can: false,
-            has_serial: true,
-            has_line_pressure_sensors: true,
-        },
-        firmware_version: FirmwareVersion {
-            major: 0,
-            minor: 1,
-            patch: 0,
-        },
-        hardware_max_pa: 100_000,
-    };
+    let identity = UnitIdentity::reference(RATE_HZ);
     let Ok(mut core) = UnitCore::new(identity, UnitMicros(1_000)) else {
         let _ = writeln!(uart, "budget: bad identity");
         loop {
