@@ -637,7 +637,7 @@ mod tests {
         assert_eq!(r.q_av_balance_ul_s, Some(0.3));
         assert_eq!(r.q_av_model_ul_s, Some(0.3 * 0.9));
         assert!(!s.is_open());
-        assert_eq!(s.results(), &[r.clone()]);
+        assert_eq!(s.results(), std::slice::from_ref(&r));
         // The summary's rows: the one that ran and the one that did not start.
         let mut rows = s.results().to_vec();
         s.add_not_started(&mut rows);
