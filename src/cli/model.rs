@@ -9,11 +9,11 @@ use clap::Args;
 use pumpbench_model::{
     constants::{M3_PER_UL, PA_PER_KPA},
     modes::LoadCoefficient,
-    pump::{ConfigFile, Drive, FlowArea, ModelOptions, Preset, Pump},
-    sequence::Sequence,
+    pump::{Drive, FlowArea, Preset},
     sim::{simulate, simulate_streaming, PumpSample, SimResult, SimSettings},
     summary::ModelSummary,
 };
+use pumpbench_runtime::run_request::PumpRequest;
 use std::{
     io::Write,
     path::{Path, PathBuf},
@@ -123,90 +123,31 @@ fn parse_ln(s: &str) -> Result<LoadCoefficient, String> {
     }
 }
 
-/// The validated configuration a model run uses.
-#[derive(Debug, Clone)]
-pub struct ModelConfig {
-    /// Pump.
-    pub pump: Pump,
-    /// Options.
-    pub options: ModelOptions,
-    /// Sequence.
-    pub sequence: Sequence,
-    /// p0 from the config file, Pa.
-    pub p0_pa: Option<f64>,
-    /// f from the config file, Hz.
-    pub freq_hz: Option<f64>,
+pub use pumpbench_runtime::run_request::ModelConfig;
+
+/// The pump and the model options the flags ask for, in SI units.
+pub fn pump_request(a: &PumpArgs) -> PumpRequest {
+    let mut r = PumpRequest::default();
+    r.preset = a.pump;
+    r.config.clone_from(&a.config);
+    r.youngs_modulus_pa = a.e_kpa.map(|v| v * 1e3);
+    r.viscosity_pa_s = a.eta_kpa_s.map(|v| v * 1e3);
+    r.poisson_ratio = a.nu;
+    r.density_kg_m3 = a.rho_kg_m3;
+    r.r_hyd_chamber_pa_s_per_m3 = a.r_hyd_chamber_pa_s_per_mm3.map(|v| v * 1e9);
+    r.r_hyd_valve_pa_s_per_m3 = a.r_hyd_valve_pa_s_per_mm3.map(|v| v * 1e9);
+    r.throttle_area_m2 = a.throttle_area_mm2.map(|v| v * 1e-6);
+    r.channel_height_m = a.channel_height_um.map(|v| v * 1e-6);
+    r.modes = a.modes;
+    r.load = a.ln;
+    r.flow_area = a.flow_area;
+    r.viscous_poisson = a.viscous_poisson;
+    r
 }
 
-/// Preset → config file → command-line overrides, validated.
+/// The validated pump and model options: the preset, the config file, then the flags.
 pub fn build_config(a: &PumpArgs) -> Result<ModelConfig> {
-    let mut pump = Pump::preset(a.pump.unwrap_or(Preset::I));
-    let mut options = ModelOptions::default();
-    let mut sequence = Sequence::default();
-    let (mut p0_pa, mut freq_hz) = (None, None);
-    if let Some(path) = &a.config {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config {}", path.display()))?;
-        let cfg = ConfigFile::parse(&text)
-            .with_context(|| format!("parsing config {}", path.display()))?;
-        if a.pump.is_some() && cfg.pump.is_some() {
-            bail!(
-                "both --pump and `pump` in {} name a preset; keep one",
-                path.display()
-            );
-        }
-        cfg.apply(&mut pump, &mut sequence, &mut options)
-            .with_context(|| format!("in {}", path.display()))?;
-        p0_pa = cfg.p0_kpa.map(|v| v * PA_PER_KPA);
-        freq_hz = cfg.freq_hz;
-    }
-    let m = &mut pump.material;
-    if let Some(v) = a.e_kpa {
-        m.youngs_modulus_pa = v * 1e3;
-    }
-    if let Some(v) = a.eta_kpa_s {
-        m.viscosity_pa_s = v * 1e3;
-    }
-    if let Some(v) = a.nu {
-        m.poisson_ratio = v;
-    }
-    if let Some(v) = a.rho_kg_m3 {
-        m.density_kg_m3 = v;
-    }
-    if let Some(v) = a.r_hyd_chamber_pa_s_per_mm3 {
-        pump.membranes[1].r_hyd_pa_s_per_m3 = v * 1e9;
-    }
-    if let Some(v) = a.r_hyd_valve_pa_s_per_mm3 {
-        pump.membranes[0].r_hyd_pa_s_per_m3 = v * 1e9;
-        pump.membranes[2].r_hyd_pa_s_per_m3 = v * 1e9;
-    }
-    if let Some(v) = a.throttle_area_mm2 {
-        pump.pneumatics.throttle_area_m2 = v * 1e-6;
-    }
-    if let Some(v) = a.channel_height_um {
-        pump.channel_height_m = v * 1e-6;
-    }
-    if let Some(n) = a.modes {
-        options.modes = n;
-    }
-    if let Some(l) = a.ln {
-        options.load = l;
-    }
-    if let Some(f) = a.flow_area {
-        options.flow_area = f;
-    }
-    if a.viscous_poisson {
-        options.viscous_poisson = true;
-    }
-    pump.validate()?;
-    options.validate()?;
-    Ok(ModelConfig {
-        pump,
-        options,
-        sequence,
-        p0_pa,
-        freq_hz,
-    })
+    Ok(pump_request(a).build()?)
 }
 
 /// Runs `pumpbench model`.

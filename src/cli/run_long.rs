@@ -3,7 +3,7 @@
 
 use clap::Args;
 use pumpbench_record::split::SplitPolicy;
-use pumpbench_runtime::disk::{estimate_bytes_per_s, DiskPlan, FreeSpaceSource};
+use pumpbench_runtime::run_request::RunRequest;
 use std::time::Duration;
 
 /// Split recordings.
@@ -20,18 +20,14 @@ pub struct LongRunArgs {
     pub split_size: Option<f64>,
     /// Warn (before the run and on /log during it) when less than this much free space,
     /// MB, is or would be left where the recording goes ([0, 10000000]).
-    #[arg(long, value_name = "MB", default_value_t = 1000.0, value_parser = parse_margin)]
+    #[arg(long, value_name = "MB", default_value_t = RunRequest::DEFAULT_DISK_MARGIN_BYTES as f64 / 1e6, value_parser = parse_margin)]
     pub disk_margin_mb: f64,
 }
 
 impl LongRunArgs {
-    /// The disk-space check for `channels` channels at `sample_rate_hz`.
-    pub fn disk_plan(&self, channels: u32, sample_rate_hz: u32) -> DiskPlan {
-        DiskPlan {
-            bytes_per_s: estimate_bytes_per_s(channels, sample_rate_hz),
-            margin_bytes: (self.disk_margin_mb * 1e6).round() as u64,
-            source: FreeSpaceSource::System,
-        }
+    /// The free space to keep, bytes.
+    pub fn disk_margin_bytes(&self) -> u64 {
+        (self.disk_margin_mb * 1e6).round() as u64
     }
 
     /// The split policy the flags ask for.

@@ -14,6 +14,7 @@ pub mod experiment;
 pub mod link;
 pub mod live;
 pub mod plan;
+pub mod run_request;
 pub mod session;
 pub mod sim_balance;
 pub mod subscribers;
