@@ -26,11 +26,7 @@ use pumpbench_unit::UnitSettings;
 use std::{path::PathBuf, time::Duration};
 
 /// The plan from the checked drives and the simulated pump's truth.
-pub(super) fn plan(
-    r: &RunRequest,
-    d: Drives,
-    truth: Pump,
-) -> Result<PlannedRun, RunRequestError> {
+pub(super) fn plan(r: &RunRequest, d: Drives, truth: Pump) -> Result<PlannedRun, RunRequestError> {
     let opts = r.options;
     let table = wire_table(&d.drive.sequence)?;
     r.link
@@ -147,12 +143,7 @@ fn core_config(r: &RunRequest, d: &Drives) -> Result<CoreConfig, RunRequestError
         Some(q) => QavMode::Given { q_av_m3_s: q },
         None => QavMode::balance(2.0 * cycle_s),
     };
-    let mut core = CoreConfig::new(
-        d.nominal.clone(),
-        d.drive.clone(),
-        r.sample_rate_hz,
-        q_av,
-    );
+    let mut core = CoreConfig::new(d.nominal.clone(), d.drive.clone(), r.sample_rate_hz, q_av);
     core.options = d.model.options;
     core.chain = chain;
     core.calibrator = calib;

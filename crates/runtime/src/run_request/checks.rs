@@ -141,7 +141,9 @@ fn refuse_sim_ranges(r: &RunRequest) -> Result<(), RunRequestError> {
 /// The zero reading's length.
 pub(super) fn refuse_zero_s(r: &RunRequest) -> Result<(), RunRequestError> {
     if !(r.zero_s >= 0.0 && r.zero_s <= 60.0) {
-        return Err(RunRequestError::out_of_range("--zero-s", r.zero_s, "[0, 60]"));
+        return Err(RunRequestError::out_of_range(
+            "--zero-s", r.zero_s, "[0, 60]",
+        ));
     }
     Ok(())
 }

@@ -172,18 +172,15 @@ impl PumpRequest {
 }
 
 /// Reads and parses a pump config file.
-fn read_config(
-    path: &Path,
-    reading: &str,
-    parsing: &str,
-) -> Result<ConfigFile, RunRequestError> {
+fn read_config(path: &Path, reading: &str, parsing: &str) -> Result<ConfigFile, RunRequestError> {
     let text = std::fs::read_to_string(path).map_err(|source| RunRequestError::Read {
         field: "--config",
         context: format!("{reading} {}", path.display()),
         source,
     })?;
-    ConfigFile::parse(&text)
-        .map_err(|e| RunRequestError::within("--config", format!("{parsing} {}", path.display()), e))
+    ConfigFile::parse(&text).map_err(|e| {
+        RunRequestError::within("--config", format!("{parsing} {}", path.display()), e)
+    })
 }
 
 /// The simulated pump's truth: the nominal pump with the overrides (`model.pump`), then
@@ -198,8 +195,9 @@ pub(crate) fn truth(r: &RunRequest, model: &ModelConfig) -> Result<Pump, RunRequ
         context: format!("reading {}", path.display()),
         source,
     })?;
-    let file = ConfigFile::parse(&text)
-        .map_err(|e| RunRequestError::within("--truth", format!("parsing {}", path.display()), e))?;
+    let file = ConfigFile::parse(&text).map_err(|e| {
+        RunRequestError::within("--truth", format!("parsing {}", path.display()), e)
+    })?;
     refuse_non_pump_keys(&file, path)?;
     let (mut seq, mut opt) = (Sequence::default(), model.options);
     file.apply(&mut truth, &mut seq, &mut opt)
