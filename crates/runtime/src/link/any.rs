@@ -20,6 +20,18 @@ pub enum LinkSpec {
     Can(CanSpec),
 }
 
+impl LinkSpec {
+    /// The flag that names this link on `pumpbench run`'s command line (the run's
+    /// refusals name it).
+    pub fn flag(&self) -> &'static str {
+        match self {
+            LinkSpec::Memory => "--sim",
+            LinkSpec::Serial(_) => "--serial",
+            LinkSpec::Can(_) => "--can",
+        }
+    }
+}
+
 impl std::fmt::Display for LinkSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {

@@ -7,15 +7,6 @@ use pumpbench_host_core::table::unit_table;
 use pumpbench_model::{constants::M3_PER_UL, pump::Drive};
 use std::time::Duration;
 
-/// The link's flag on `pumpbench run`'s command line.
-pub(super) fn link_flag(link: &LinkSpec) -> &'static str {
-    match link {
-        LinkSpec::Memory => "--sim",
-        LinkSpec::Serial(_) => "--serial",
-        LinkSpec::Can(_) => "--can",
-    }
-}
-
 /// Settings that do not apply to the link, or contradict each other: refused, naming
 /// both; then the ranges of the link's, the balance's and the simulated unit's settings.
 pub(super) fn refuse_conflicts(r: &RunRequest) -> Result<(), RunRequestError> {
@@ -75,7 +66,7 @@ pub(super) fn refuse_conflicts(r: &RunRequest) -> Result<(), RunRequestError> {
 /// With a real unit: the simulated unit's settings refused, and Q_av's source and the
 /// calibration's k required.
 fn refuse_sim_only(r: &RunRequest) -> Result<(), RunRequestError> {
-    let link = link_flag(&r.link);
+    let link = r.link.flag();
     let mut sim_only: Vec<(&'static str, bool)> = vec![
         ("--truth", r.truth.is_some()),
         ("--sim-unplug-after-s", r.sim_unplug_after_s.is_some()),
