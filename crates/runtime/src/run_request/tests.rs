@@ -1,5 +1,9 @@
 //! The planning of a run from its request: the defaults, every range refusal naming its
 //! setting, the conflicts with a real link, the files, the metadata written.
+#![allow(
+    clippy::field_reassign_with_default,
+    reason = "requests are built as a caller outside the crate must: the type is non_exhaustive"
+)]
 
 use super::*;
 use crate::{link::serial::SerialSpec, plan::BalancePlan};
