@@ -1,9 +1,9 @@
 //! A run as a validated plan, and its execution.
 //!
-//! The CLI turns flags and config files into a [`RunPlan`] (nothing is opened or written
-//! then); [`RunPlan::validate`] checks what spans several settings; [`execute`] opens the
-//! recording and the link, runs the session on the real or the virtual clock, and
-//! finishes the file. One link type ([`LinkSpec`]) covers the simulated unit, serial,
+//! [`crate::run_request::plan_run`] turns a request (the CLI's flags, the config files)
+//! into a [`RunPlan`] (nothing is opened or written then); [`RunPlan::validate`] checks
+//! what spans several settings; [`execute`] opens the recording and the link, runs the
+//! session on the real or the virtual clock, and finishes the file. One link type ([`LinkSpec`]) covers the simulated unit, serial,
 //! SocketCAN and slcan, so the session is called once.
 
 use crate::{
@@ -42,7 +42,7 @@ pub enum ClockKind {
 }
 
 /// A run's policy: the batching, timeouts and periods a run uses whatever the drive,
-/// with their defaults. The CLI maps its flags onto these; nothing else writes them out.
+/// with their defaults, carried in [`crate::run_request::RunRequest::options`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[non_exhaustive]
 pub struct RunOptions {
