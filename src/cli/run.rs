@@ -326,7 +326,7 @@ fn request(a: &RunArgs) -> Result<RunRequest> {
         .balance
         .as_deref()
         .map(|port| {
-            SerialSpec::parse_with_default(port, BALANCE_DEFAULT_BAUD)
+            SerialSpec::parse_with_default(port, pumpbench_runtime::balance_port::DEFAULT_BAUD_RATE)
                 .map_err(|e| anyhow::anyhow!("--balance {port}: {e}"))
         })
         .transpose()?;
@@ -352,9 +352,6 @@ fn request(a: &RunArgs) -> Result<RunRequest> {
     r.disk_margin_bytes = a.long.disk_margin_bytes();
     Ok(r)
 }
-
-/// The OHAUS balance's baud rate when `--balance PORT` gives none.
-const BALANCE_DEFAULT_BAUD: u32 = 9600;
 
 /// Turns the flags into a validated plan (nothing is opened or written here); says the
 /// setpoint's feed-forward f unless `--quiet`.
