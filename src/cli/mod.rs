@@ -24,8 +24,6 @@ macro_rules! out {
 
 pub mod completions;
 pub mod conformance;
-#[cfg(test)]
-mod disk_space_tests;
 pub mod export;
 pub mod fit;
 pub mod import;

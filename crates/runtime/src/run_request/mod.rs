@@ -17,6 +17,8 @@
 mod build;
 mod checks;
 pub mod pump;
+#[cfg(test)]
+mod run_tests;
 mod segments;
 #[cfg(test)]
 mod tests;

@@ -1,25 +1,21 @@
-//! The disk-space check of a run (issue 13), with the free space given by hand
+//! The disk-space check of a planned run (issue 13), with the free space given by hand
 //! ([`FreeSpaceSource`]): a run that cannot fit its duration is refused with the figures
 //! before anything is written; a run whose free space falls below the margin gets a
-//! warning on `/log` while it runs. (A unit test of the binary while the run plan is built
-//! from the flags here.)
+//! warning on `/log` while it runs.
+#![allow(
+    clippy::field_reassign_with_default,
+    reason = "requests are built as a caller outside the crate must: the type is non_exhaustive"
+)]
 
-use crate::cli::run::{plan, RunArgs};
-use clap::Parser;
+use super::{plan_run, RunRequest};
+use crate::{
+    disk::{DiskError, FreeSpaceSource},
+    plan::{execute, ClockKind, PlanError, RunPlan},
+};
 use pumpbench_host_core::events::{Collected, Collector, RunEvent};
 use pumpbench_record::Recording;
-use pumpbench_runtime::{
-    disk::{DiskError, FreeSpaceSource},
-    plan::{execute, PlanError},
-};
-use std::path::PathBuf;
+use std::{path::PathBuf, time::Duration};
 use tokio_util::sync::CancellationToken;
-
-#[derive(Parser)]
-struct Cli {
-    #[command(flatten)]
-    run: RunArgs,
-}
 
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("pumpbench-disk-{}", std::process::id()));
@@ -27,27 +23,20 @@ fn temp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-fn args(out: &std::path::Path, duration: &str) -> RunArgs {
-    let out = out.display().to_string();
-    Cli::parse_from([
-        "run",
-        "--sim",
-        "--sim-clock",
-        "virtual",
-        "--duration",
-        duration,
-        "--quiet",
-        "--overwrite",
-        "--output",
-        &out,
-    ])
-    .run
+/// A simulated run on the virtual clock into `out` (replaced if it exists), as changed.
+fn planned(out: &std::path::Path, change: impl FnOnce(&mut RunRequest)) -> RunPlan {
+    let mut r = RunRequest::default();
+    r.clock = ClockKind::Virtual;
+    r.overwrite = true;
+    r.output = Some(out.to_path_buf());
+    change(&mut r);
+    plan_run(&r).unwrap().plan
 }
 
 #[test]
 fn a_run_that_cannot_fit_is_refused_with_the_figures() {
     let out = temp("refused.mcap");
-    let mut p = plan(&args(&out, "3600")).unwrap();
+    let mut p = planned(&out, |r| r.duration = Some(Duration::from_secs(3600)));
     p.disk.as_mut().unwrap().source = FreeSpaceSource::Fixed(50_000_000);
     let err = execute(p, Vec::new(), CancellationToken::new()).unwrap_err();
     let PlanError::Disk(DiskError::TooLittleSpace {
@@ -69,7 +58,7 @@ fn a_run_that_cannot_fit_is_refused_with_the_figures() {
 #[test]
 fn low_free_space_during_the_run_is_a_warning_on_log() {
     let out = temp("warned.mcap");
-    let mut p = plan(&args(&out, "40")).unwrap();
+    let mut p = planned(&out, |r| r.duration = Some(Duration::from_secs(40)));
     {
         let d = p.disk.as_mut().unwrap();
         // Enough before the run (1 kB/s estimated for 40 s, 1.5 MB free, 1 MB margin): no
@@ -110,31 +99,14 @@ fn low_free_space_during_the_run_is_a_warning_on_log() {
     let _ = std::fs::remove_file(&out);
 }
 
-fn args_with(out: &std::path::Path, extra: &[&str]) -> RunArgs {
-    let out = out.display().to_string();
-    let mut argv = vec![
-        "run",
-        "--sim",
-        "--sim-clock",
-        "virtual",
-        "--quiet",
-        "--overwrite",
-        "--output",
-        &out,
-    ];
-    argv.extend_from_slice(extra);
-    Cli::parse_from(argv).run
-}
-
 /// A day in one file is read back as a stream: `run` no longer warns about its span.
 #[test]
 fn a_day_in_one_file_is_not_warned_about() {
     let out = temp("warned-split.mcap");
-    let mut p = plan(&args_with(
-        &out,
-        &["--sample-rate-hz", "10000", "--duration", "24h"],
-    ))
-    .unwrap();
+    let mut p = planned(&out, |r| {
+        r.sample_rate_hz = 10_000;
+        r.duration = Some(Duration::from_secs(86_400));
+    });
     // Whatever this machine's free space: 1 TB (the disk check is another test's).
     p.disk.as_mut().unwrap().source = FreeSpaceSource::Fixed(1_000_000_000_000);
     let cancel = CancellationToken::new();
