@@ -295,6 +295,146 @@ impl RunPicture {
     }
 }
 
+/// A per-cycle Q_av value beyond the Q_av panel's range: drawn as an arrow at the edge
+/// it lies beyond, with its value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BeyondMark {
+    /// Run time of the point, s.
+    pub t_s: f64,
+    /// Its value, µL/s.
+    pub value_ul_s: f64,
+    /// Above the panel (else below).
+    pub above: bool,
+    /// The colour of its series.
+    pub color: RGBColor,
+}
+
+/// Marks at most this many runs of points beyond the panel per series and side (the most
+/// extreme ones).
+const BEYOND_MARKS: usize = 3;
+
+/// The Q_av panel's y range: robust against a start-up transient (the balance's first
+/// estimates), holding the min–max band too (else a long run's band fills the panel).
+pub fn qav_range(p: &RunPicture) -> Range<f64> {
+    let cv: Vec<f64> = p
+        .cycles
+        .iter()
+        .flat_map(|c| {
+            [
+                c.measured_ul_s,
+                c.model_ul_s,
+                c.balance_ul_s,
+                c.measured_lo_ul_s,
+                c.measured_hi_ul_s,
+            ]
+        })
+        .collect();
+    crate::figures::robust_range(&cv, false)
+}
+
+/// What of the Q_av panel's series lies beyond `range`: per series and side, one mark for
+/// each run of consecutive points beyond it, at its most extreme point.
+pub fn qav_beyond(p: &RunPicture, range: &Range<f64>) -> Vec<BeyondMark> {
+    let series: [(fn(&CycleRow) -> f64, RGBColor, Option<bool>); 5] = [
+        (|c| c.model_ul_s, MODEL, None),
+        (|c| c.balance_ul_s, BALANCE, None),
+        (|c| c.measured_ul_s, MEASURED, None),
+        // The band's edges, each on its own side.
+        (|c| c.measured_hi_ul_s, MEASURED, Some(true)),
+        (|c| c.measured_lo_ul_s, MEASURED, Some(false)),
+    ];
+    let mut out = Vec::new();
+    for (get, color, side) in series {
+        for above in [true, false] {
+            if side.is_some_and(|s| s != above) {
+                continue;
+            }
+            let outside = |v: f64| {
+                v.is_finite()
+                    && if above {
+                        v > range.end
+                    } else {
+                        v < range.start
+                    }
+            };
+            let mut marks: Vec<BeyondMark> = Vec::new();
+            let mut open = false;
+            for c in &p.cycles {
+                let v = get(c);
+                if !outside(v) {
+                    open = false;
+                    continue;
+                }
+                let further = |m: &BeyondMark| {
+                    if above {
+                        v > m.value_ul_s
+                    } else {
+                        v < m.value_ul_s
+                    }
+                };
+                match marks.last_mut() {
+                    Some(m) if open => {
+                        if further(m) {
+                            m.t_s = c.t_s;
+                            m.value_ul_s = v;
+                        }
+                    }
+                    _ => marks.push(BeyondMark {
+                        t_s: c.t_s,
+                        value_ul_s: v,
+                        above,
+                        color,
+                    }),
+                }
+                open = true;
+            }
+            marks.sort_by(|a, b| {
+                let (a, b) = (a.value_ul_s, b.value_ul_s);
+                if above {
+                    b.total_cmp(&a)
+                } else {
+                    a.total_cmp(&b)
+                }
+            });
+            marks.truncate(BEYOND_MARKS);
+            // The same point of the mean and the band's edge (one cycle a point): once.
+            marks.retain(|m| {
+                !out.iter().any(|o: &BeyondMark| {
+                    o.above == m.above && o.t_s == m.t_s && o.value_ul_s == m.value_ul_s
+                })
+            });
+            out.extend(marks);
+        }
+    }
+    // Marks that would overlap (within 3 % of the run of each other, on the same side):
+    // one arrow, at the most extreme of them.
+    let near = 0.03 * p.cycles.iter().map(|c| c.t_s).fold(0.0, f64::max);
+    out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    let mut merged: Vec<BeyondMark> = Vec::new();
+    for m in out {
+        let further = |o: &BeyondMark| {
+            if m.above {
+                m.value_ul_s > o.value_ul_s
+            } else {
+                m.value_ul_s < o.value_ul_s
+            }
+        };
+        match merged
+            .iter_mut()
+            .rev()
+            .find(|o| o.above == m.above && (m.t_s - o.t_s).abs() <= near)
+        {
+            Some(o) => {
+                if further(o) {
+                    *o = m;
+                }
+            }
+            None => merged.push(m),
+        }
+    }
+    merged
+}
+
 /// The mean of per-cycle points, weighted by their cycles (NaN values left out).
 fn average_cycles(p: &[CycleRow]) -> CycleRow {
     let n: u32 = p.iter().map(|c| c.n).sum();
@@ -567,33 +707,32 @@ fn draw_run_on<DB: DrawingBackend>(
     let fw = axis_labels(&xw);
     let xdesc = format!("run time ({unit})");
 
-    // The whole run: Q_av per cycle.
-    // The range holds the min–max band too (else a long run's band fills the panel).
-    let cv: Vec<f64> = p
-        .cycles
-        .iter()
-        .flat_map(|c| {
-            [
-                c.measured_ul_s,
-                c.model_ul_s,
-                c.balance_ul_s,
-                c.measured_lo_ul_s,
-                c.measured_hi_ul_s,
-            ]
-        })
-        .collect();
-    let yc = crate::figures::robust_range(&cv, false);
+    // The whole run: Q_av per cycle; what lies beyond the range is marked at its edge.
+    let yc = qav_range(p);
+    let beyond = qav_beyond(p, &yc);
     let n_per = p.cycles.first().map_or(1, |c| c.n);
     let mut ch = ChartBuilder::on(&b_right)
         .margin(8)
         .x_label_area_size(44)
         .y_label_area_size(80)
         .caption(
-            if n_per > 1 {
-                format!("whole run: Q_av per {n_per} cycles")
-            } else {
-                "whole run: Q_av per cycle".to_string()
-            },
+            format!(
+                "whole run: Q_av per {}{}",
+                if n_per > 1 {
+                    format!("{n_per} cycles")
+                } else {
+                    "cycle".to_string()
+                },
+                match (
+                    beyond.iter().any(|m| m.above),
+                    beyond.iter().any(|m| !m.above)
+                ) {
+                    (true, true) => "; \u{25b2}\u{25bc} beyond the panel",
+                    (true, false) => "; \u{25b2} beyond the panel",
+                    (false, true) => "; \u{25bc} beyond the panel",
+                    (false, false) => "",
+                }
+            ),
             ("sans-serif", 17),
         )
         .build_cartesian_2d(xw.clone(), yc.clone())
@@ -641,6 +780,23 @@ fn draw_run_on<DB: DrawingBackend>(
                     .map_err(e)?;
             }
         }
+    }
+    // An arrow at the edge, at the most extreme value of each run of points beyond it,
+    // with that value.
+    for m in &beyond {
+        let (y, tip, base, text_dy) = if m.above {
+            (yc.end, 0, 11, 1)
+        } else {
+            (yc.start, 0, -11, -16)
+        };
+        let mark = EmptyElement::at((m.t_s / per, y))
+            + Polygon::new(vec![(0, tip), (-6, base), (6, base)], m.color.filled())
+            + Text::new(
+                format!("{:.3}", m.value_ul_s),
+                (9, text_dy),
+                ("sans-serif", 14).into_font().color(&m.color),
+            );
+        ch.plotting_area().draw(&mark).map_err(e)?;
     }
 
     let entries: Vec<Entry> = run_legend(p)
@@ -807,6 +963,102 @@ mod tests {
         assert!(env.first().unwrap().0 < 4.2 && env.last().unwrap().0 > 59.0);
         assert_eq!(p.envelope_measured.bin_s(), 1.2, "a bin per cycle");
         assert_eq!(p.cycles.len(), 50);
+    }
+
+    /// A run's per-cycle Q_av whose balance starts far off (its first estimates from a few
+    /// readings), as the simulated balance's does.
+    fn picture_with_balance_start(cycles: u32) -> RunPicture {
+        use pumpbench_host_core::topics::CycleQav;
+        let mut p = RunPicture::new(1.2);
+        for i in 0..cycles {
+            let t = 1.2 * f64::from(i + 2);
+            let wobble = 0.01 * (f64::from(i) * 1.7).sin();
+            let balance = match i {
+                0 => 0.930,
+                1 => 0.659,
+                _ => 0.604 + 0.5 * wobble,
+            };
+            p.on_event(&RunEvent::CycleQav(CycleQav {
+                t_s: t,
+                cycle_index: i + 1,
+                t_start_s: t - 1.2,
+                t_end_s: t,
+                samples: 1200,
+                q_av_measured_ul_s: (i >= 2).then_some(0.6 + wobble),
+                q_av_balance_ul_s: Some(balance),
+                q_av_model_ul_s: 0.602,
+                residual_ul_s: None,
+            }));
+        }
+        p
+    }
+
+    #[test]
+    fn the_q_av_panel_marks_what_lies_beyond_it() {
+        for cycles in [23, 500, 6000] {
+            let p = picture_with_balance_start(cycles);
+            let y = qav_range(&p);
+            // The rest is not flattened by the first estimate: the panel is less than half
+            // as high as the span from the rest to it, and the first estimate lies above it.
+            assert!(
+                y.end - y.start < 0.5 * (0.930 - 0.59),
+                "{cycles} cycles: {y:?}"
+            );
+            assert!(y.end < 0.930, "{cycles} cycles: {y:?}");
+            let marks = qav_beyond(&p, &y);
+            // Each value beyond the panel is at or inside a mark's value, on its side.
+            for c in &p.cycles {
+                for v in [c.measured_ul_s, c.model_ul_s, c.balance_ul_s] {
+                    if v.is_finite() && !y.contains(&v) {
+                        let above = v >= y.end;
+                        assert!(
+                            marks.iter().any(|m| m.above == above
+                                && if above {
+                                    m.value_ul_s >= v
+                                } else {
+                                    m.value_ul_s <= v
+                                }),
+                            "{cycles} cycles: {v} beyond {y:?} is not marked: {marks:?}"
+                        );
+                    }
+                }
+            }
+            // No two arrows on one side overlap.
+            let t_end = p.cycles.last().unwrap().t_s;
+            for a in &marks {
+                for b in &marks {
+                    assert!(
+                        std::ptr::eq(a, b)
+                            || a.above != b.above
+                            || (a.t_s - b.t_s).abs() > 0.03 * t_end,
+                        "{cycles} cycles: overlapping marks {a:?} {b:?}"
+                    );
+                }
+            }
+            if cycles < 300 {
+                // One cycle a point: the first estimate itself is marked, in the balance's
+                // colour, and nothing of the measured or the model is.
+                assert_eq!(marks.len(), 1, "{marks:?}");
+                assert!(marks[0].above && marks[0].value_ul_s == 0.930);
+                assert_eq!(marks[0].color, BALANCE);
+            }
+        }
+        // A picture whose values all fit marks nothing.
+        let fits = picture(false);
+        assert!(qav_beyond(&fits, &qav_range(&fits)).is_empty());
+        // Drawn: the arrow's value and the caption's note.
+        let path = std::env::temp_dir().join(format!(
+            "pumpbench-run-figure-beyond-{}.svg",
+            std::process::id()
+        ));
+        draw_run(&path, "run.mcap", &picture_with_balance_start(23), true).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        assert!(text.contains("beyond the panel"), "no note in the caption");
+        assert!(
+            text.contains("fill=\"#2CA02C\">\n0.930\n</text>"),
+            "the value at the arrow, in the balance's colour"
+        );
     }
 
     #[test]
