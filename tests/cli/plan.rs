@@ -7,7 +7,7 @@
 use pumpbench_record::{PlanResult, PlanSegment, Recording};
 use std::path::{Path, PathBuf};
 
-use crate::harness::bin;
+use crate::harness::{bin, SimRun};
 
 fn temp(name: &str) -> PathBuf {
     crate::harness::temp_in("cli-plan", name)
@@ -21,6 +21,16 @@ f_hz = [1, 2, 3, 5, 8]
 cycles = 8            # per segment, after its settle cycles
 settle_cycles = 2     # left out of the segment's averages
 "#;
+
+/// A plan's run on the simulated unit, into `rec`, with the summary as JSON.
+fn plan_run(plan: &Path, rec: &Path) -> SimRun {
+    SimRun::new()
+        .plan(plan)
+        .output(rec)
+        .overwrite()
+        .quiet()
+        .json()
+}
 
 fn topic<T: serde::de::DeserializeOwned>(path: &Path, name: &str) -> Vec<T> {
     Recording::open(path)
@@ -53,15 +63,7 @@ fn the_issue_s_grid_runs_into_one_recording_and_replay_recomputes_every_segment(
     let plan = temp("grid.toml");
     std::fs::write(&plan, GRID).unwrap();
     let rec = temp("grid.mcap");
-    let run = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--seed", "3"])
-        .arg("--plan")
-        .arg(&plan)
-        .arg("--output")
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let run = plan_run(&plan, &rec).seed(3).run();
     let summary = json_of(&run);
     assert_eq!(summary["segments_planned"], 15);
     let results = rows(&summary);
@@ -167,14 +169,7 @@ fn shuffled_segments_with_lists_run_in_the_seed_s_order() {
     )
     .unwrap();
     let rec = temp("shuffled.mcap");
-    let o = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
-        .arg(&plan)
-        .arg("--output")
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let o = plan_run(&plan, &rec).run();
     let results = rows(&json_of(&o));
     assert_eq!(results.len(), 4);
     let mut seen: Vec<(u64, u64)> = results
@@ -235,21 +230,12 @@ fn a_plan_that_cannot_run_is_refused_before_anything_is_opened() {
         std::fs::write(&plan, text).unwrap();
         let rec = temp(&format!("bad-{i}.mcap"));
         let _ = std::fs::remove_file(&rec);
-        let o = bin()
-            .args([
-                "run",
-                "--sim",
-                "--sim-clock",
-                "virtual",
-                "--quiet",
-                "--plan",
-            ])
-            .arg(&plan)
-            .arg("--output")
-            .arg(&rec)
+        let o = SimRun::new()
+            .quiet()
+            .plan(&plan)
+            .output(&rec)
             .args(*extra)
-            .output()
-            .unwrap();
+            .run();
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "case {i}: {err}");
         for w in *wanted {
@@ -269,30 +255,18 @@ fn a_plan_that_cannot_run_is_refused_before_anything_is_opened() {
 #[test]
 fn the_setpoint_holds_two_percent_with_a_stiffer_pump_than_the_model() {
     let rec = temp("setpoint.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--pump",
-            "III",
-            "--p0-kpa",
-            "30",
-            "--target-q-ul-s",
-            "0.5",
-            "--duration",
-            "150",
-            "--e-kpa",
-            "912",
-            "--seed",
-            "9",
-        ])
-        .arg("--output")
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .pump("III")
+        .p0_kpa(30)
+        .target_q_ul_s(0.5)
+        .duration(150)
+        .e_kpa(912)
+        .seed(9)
+        .output(&rec)
+        .overwrite()
+        .quiet()
+        .json()
+        .run();
     let summary = json_of(&o);
     let states: Vec<pumpbench_record::SetpointState> = topic(&rec, "/setpoint");
     assert!(states.len() >= 4, "{states:#?}");
@@ -326,26 +300,14 @@ fn the_setpoint_holds_two_percent_with_a_stiffer_pump_than_the_model() {
         .iter()
         .all(|s| s.p0_kpa <= 80.0 && s.target_q_ul_s == Some(0.5)));
     // A setpoint the pump cannot give is refused, saying what it can.
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--pump",
-            "III",
-            "--p0-kpa",
-            "30",
-            "--target-q-ul-s",
-            "5",
-            "--duration",
-            "60",
-            "--quiet",
-        ])
-        .arg("--output")
-        .arg(temp("unreachable.mcap"))
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .pump("III")
+        .p0_kpa(30)
+        .target_q_ul_s(5)
+        .duration(60)
+        .quiet()
+        .output(temp("unreachable.mcap"))
+        .run();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
@@ -423,12 +385,12 @@ fn a_plan_interrupted_by_sigint_says_which_segments_completed() {
     )
     .unwrap();
     let rec = temp("sigint.mcap");
-    let mut child = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
-        .arg(&plan)
-        .arg("--output")
-        .arg(&rec)
-        .args(["--overwrite", "--json"])
+    let mut child = SimRun::new()
+        .plan(&plan)
+        .output(&rec)
+        .overwrite()
+        .json()
+        .command()
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -488,14 +450,9 @@ fn a_plan_whose_link_dies_says_which_segments_completed() {
     )
     .unwrap();
     let rec = temp("unplug.mcap");
-    let o = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
-        .arg(&plan)
-        .args(["--sim-unplug-after-s", "25", "--output"])
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let o = plan_run(&plan, &rec)
+        .args(["--sim-unplug-after-s", "25"])
+        .run();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(
@@ -514,28 +471,17 @@ fn a_plan_whose_link_dies_says_which_segments_completed() {
 #[test]
 fn fit_and_plot_see_every_trim_segment_of_a_setpoint_run() {
     let rec = temp("setpoint-fit.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--pump",
-            "III",
-            "--p0-kpa",
-            "30",
-            "--target-q-ul-s",
-            "0.5",
-            "--duration",
-            "100",
-            "--e-kpa",
-            "912",
-        ])
-        .arg("--output")
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .pump("III")
+        .p0_kpa(30)
+        .target_q_ul_s(0.5)
+        .duration(100)
+        .e_kpa(912)
+        .output(&rec)
+        .overwrite()
+        .quiet()
+        .json()
+        .run();
     let summary = json_of(&o);
     let segs: Vec<PlanSegment> = topic(&rec, "/plan/segment");
     assert!(segs.len() >= 3, "{segs:#?}");
@@ -591,14 +537,7 @@ fn rezero_takes_a_zero_reading_before_each_later_segment_and_replays_it() {
     )
     .unwrap();
     let rec = temp("rezero.mcap");
-    let o = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
-        .arg(&plan)
-        .args(["--zero-s", "0.4", "--output"])
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let o = plan_run(&plan, &rec).args(["--zero-s", "0.4"]).run();
     let results = rows(&json_of(&o));
     assert_eq!(statuses(&results), ["completed"; 3], "{results:#?}");
     let zero_lines = |path: &Path| -> Vec<String> {
@@ -647,13 +586,12 @@ fn rezero_takes_a_zero_reading_before_each_later_segment_and_replays_it() {
     let report = json_of(&fit);
     assert_eq!(report["recordings"].as_array().map(Vec::len), Some(3));
     // Without --zero-s there is no zero reading to take: refused before anything runs.
-    let o = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
-        .arg(&plan)
-        .args(["--zero-s", "0", "--quiet", "--output"])
-        .arg(temp("rezero-refused.mcap"))
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .plan(&plan)
+        .args(["--zero-s", "0"])
+        .quiet()
+        .output(temp("rezero-refused.mcap"))
+        .run();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("rezero") && err.contains("--zero-s"), "{err}");
@@ -672,14 +610,7 @@ fn a_setpoint_segment_in_a_plan_is_trimmed_within_its_length() {
     )
     .unwrap();
     let rec = temp("plan-setpoint.mcap");
-    let o = bin()
-        .args(["run", "--sim", "--sim-clock", "virtual", "--plan"])
-        .arg(&plan)
-        .args(["--e-kpa", "912", "--output"])
-        .arg(&rec)
-        .args(["--overwrite", "--quiet", "--json"])
-        .output()
-        .unwrap();
+    let o = plan_run(&plan, &rec).e_kpa(912).run();
     let summary = json_of(&o);
     let results = rows(&summary);
     let segs: Vec<PlanSegment> = topic(&rec, "/plan/segment");

@@ -4,7 +4,7 @@
 use pumpbench_record::Recording;
 use std::path::PathBuf;
 
-use crate::harness::bin;
+use crate::harness::{bin, SimRun};
 use std::process::Command;
 
 fn temp(name: &str) -> PathBuf {
@@ -14,27 +14,15 @@ fn temp(name: &str) -> PathBuf {
 #[test]
 fn sim_run_records_every_topic_and_replay_agrees() {
     let out = temp("run.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--pump",
-            "I",
-            "--p0-kpa",
-            "30",
-            "--freq-hz",
-            "5",
-            "--duration",
-            "6",
-            "--quiet",
-            "--json",
-            "--output",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .pump("I")
+        .p0_kpa(30)
+        .freq_hz(5)
+        .duration(6)
+        .quiet()
+        .json()
+        .output(&out)
+        .run();
     assert_eq!(
         o.status.code(),
         Some(0),
@@ -120,23 +108,13 @@ fn sim_run_records_every_topic_and_replay_agrees() {
 #[test]
 fn injected_faults_are_counted_and_exit_code_is_3() {
     let out = temp("faults.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--duration",
-            "6",
-            "--quiet",
-            "--json",
-            "--sim-drop-every",
-            "20",
-            "--sim-clock",
-            "virtual",
-            "--output",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .duration(6)
+        .quiet()
+        .json()
+        .args(["--sim-drop-every", "20"])
+        .output(&out)
+        .run();
     assert_eq!(
         o.status.code(),
         Some(3),
@@ -150,27 +128,16 @@ fn injected_faults_are_counted_and_exit_code_is_3() {
 #[test]
 fn bad_output_is_refused_before_the_run() {
     // A parent that is a file cannot be created (even as root): a clear error, no run.
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--duration",
-            "6",
-            "--output",
-            "/dev/null/x/y.mcap",
-        ])
-        .output()
-        .unwrap();
+    let o = SimRun::real_clock()
+        .duration(6)
+        .output("/dev/null/x/y.mcap")
+        .run();
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("y.mcap"), "{err}");
     let existing = temp("exists.mcap");
     std::fs::write(&existing, b"x").unwrap();
-    let o = bin()
-        .args(["run", "--sim", "--duration", "6", "--output"])
-        .arg(&existing)
-        .output()
-        .unwrap();
+    let o = SimRun::real_clock().duration(6).output(&existing).run();
     assert_eq!(
         o.status.code(),
         Some(2),
@@ -182,10 +149,7 @@ fn bad_output_is_refused_before_the_run() {
         Some(2),
         "one of --sim/--serial/--can is required"
     );
-    let o = bin()
-        .args(["run", "--sim", "--duration", "0"])
-        .output()
-        .unwrap();
+    let o = SimRun::real_clock().duration(0).run();
     assert_eq!(o.status.code(), Some(2));
 }
 
@@ -388,17 +352,12 @@ fn signals_stop_the_run_and_finish_the_file() {
     for (signal, code) in [("TERM", 143), ("INT", 130), ("HUP", 143)] {
         let out = temp(&format!("signal-{signal}.mcap"));
         let _ = std::fs::remove_file(&out);
-        let child = bin()
-            .args([
-                "run",
-                "--sim",
-                "--duration",
-                "60",
-                "--quiet",
-                "--json",
-                "--output",
-            ])
-            .arg(&out)
+        let child = SimRun::real_clock()
+            .duration(60)
+            .quiet()
+            .json()
+            .output(&out)
+            .command()
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -463,14 +422,13 @@ fn outputs_that_would_destroy_data_are_refused() {
         before,
         "the recording is intact"
     );
-    let o = bin()
-        .args(["run", "--sim", "--duration", "6", "--output"])
-        .arg(&copy)
-        .arg("--overwrite")
+    let o = SimRun::real_clock()
+        .duration(6)
+        .output(&copy)
+        .overwrite()
         .arg("--plot")
         .arg(&copy)
-        .output()
-        .unwrap();
+        .run();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--plot"));
     assert_eq!(std::fs::read(&copy).unwrap(), before, "not truncated");
@@ -481,20 +439,7 @@ fn outputs_that_would_destroy_data_are_refused() {
 #[test]
 fn the_zero_reading_is_said_when_it_is_applied() {
     let out = temp("zero-order.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--duration",
-            "8",
-            "--overwrite",
-            "--output",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = SimRun::new().duration(8).overwrite().output(&out).run();
     assert_eq!(o.status.code(), Some(0));
     let err = String::from_utf8_lossy(&o.stderr);
     let at = |what: &str| {

@@ -9,36 +9,24 @@ use std::{
     path::{Path, PathBuf},
 };
 
-use crate::harness::bin;
+use crate::harness::{bin, SimRun};
 
 fn temp(name: &str) -> PathBuf {
     crate::harness::temp_in("cli-split", name)
 }
 
 fn run(out: &Path, extra: &[&str]) -> serde_json::Value {
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--seed",
-            "3",
-            "--freq-hz",
-            "5",
-            "--duration",
-            "45",
-            "--start-time",
-            "2026-12-15T09:30:00Z",
-            "--quiet",
-            "--json",
-            "--overwrite",
-            "--output",
-        ])
-        .arg(out)
+    let o = SimRun::new()
+        .seed(3)
+        .freq_hz(5)
+        .duration(45)
+        .start_time("2026-12-15T09:30:00Z")
+        .quiet()
+        .json()
+        .overwrite()
+        .output(out)
         .args(extra)
-        .output()
-        .unwrap();
+        .run();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
 }
@@ -285,10 +273,7 @@ fn split_flags_out_of_range_are_refused() {
         ("--split-every", "5", "[10 s, 7 days]"),
         ("--split-size", "0", "[1, 1000000] MB"),
     ] {
-        let o = bin()
-            .args(["run", "--sim", "--duration", "5", flag, value])
-            .output()
-            .unwrap();
+        let o = SimRun::real_clock().duration(5).args([flag, value]).run();
         assert_eq!(o.status.code(), Some(2));
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(flag) && err.contains(want), "{err}");
@@ -310,29 +295,16 @@ fn a_set_that_is_not_one_whole_run_is_refused_by_name_everywhere() {
     let other_dir = temp("other");
     std::fs::create_dir_all(&other_dir).unwrap();
     let other = other_dir.join("refuse.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--seed",
-            "4",
-            "--freq-hz",
-            "5",
-            "--duration",
-            "25",
-            "--start-time",
-            "2026-12-15T10:30:00Z",
-            "--quiet",
-            "--overwrite",
-            "--split-every",
-            "10",
-            "--output",
-        ])
-        .arg(&other)
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .seed(4)
+        .freq_hz(5)
+        .duration(25)
+        .start_time("2026-12-15T10:30:00Z")
+        .quiet()
+        .overwrite()
+        .args(["--split-every", "10"])
+        .output(&other)
+        .run();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let foreign = parts(&other)[2].clone();
     let name = |i: usize| format!("refuse-{i:04}.mcap");

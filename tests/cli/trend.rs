@@ -10,7 +10,7 @@ use pumpbench_model::pump::{Preset, Pump};
 use pumpbench_record::{CycleQav, Recording};
 use std::path::{Path, PathBuf};
 
-use crate::harness::bin;
+use crate::harness::{bin, SimRun};
 
 fn temp(name: &str) -> PathBuf {
     crate::harness::temp_in("cli-trend", name)
@@ -39,30 +39,17 @@ fn cycles_of(path: &Path) -> Vec<CycleQav> {
 #[test]
 fn the_per_cycle_topic_agrees_with_the_summary_and_is_plotted() {
     let rec = temp("run.mcap");
-    let o = bin()
-        .args([
-            "run",
-            "--sim",
-            "--sim-clock",
-            "virtual",
-            "--pump",
-            "III",
-            "--p0-kpa",
-            "40",
-            "--freq-hz",
-            "5",
-            "--seed",
-            "5",
-            "--duration",
-            "0.02h",
-            "--quiet",
-            "--json",
-            "--overwrite",
-            "--output",
-        ])
-        .arg(&rec)
-        .output()
-        .unwrap();
+    let o = SimRun::new()
+        .pump("III")
+        .p0_kpa(40)
+        .freq_hz(5)
+        .seed(5)
+        .duration("0.02h")
+        .quiet()
+        .json()
+        .overwrite()
+        .output(&rec)
+        .run();
     ok(&o);
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     // 0.02 h = 72 s of run time after the warm-up edge (so the time axis is in s).
