@@ -43,10 +43,14 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# The run: real clock (the page wants real time), stopped from the page at the end.
-"$bin" run --sim --pump III --p0-kpa 50 --freq-hz 5 --duration 120 \
-  --output "$work/live.mcap" --overwrite --quiet \
-  --live 127.0.0.1:0 --live-control 2>"$work/run.err" &
+# The run: real clock (the page wants real time), stopped from the page at the end. It
+# runs in the scratch folder with a relative output, so the page's header (and the
+# screenshot) names the recording as a user's run would, not the scratch folder's path.
+case "$bin" in */*) bin="$(cd "$(dirname "$bin")" && pwd)/$(basename "$bin")" ;; esac
+recording=recordings-out/live.mcap
+(cd "$work" && exec "$bin" run --sim --pump III --p0-kpa 50 --freq-hz 5 --duration 120 \
+  --output "$recording" --overwrite --quiet \
+  --live 127.0.0.1:0 --live-control) 2>"$work/run.err" &
 run_pid=$!
 url=""
 token=""
@@ -75,7 +79,7 @@ done
 mkdir -p "$(dirname "$shot")"
 status=0
 node --experimental-websocket --no-warnings tools/live_cdp.mjs --cdp-port "$port" --url "$url" \
-  --token "$token" --screenshot "$shot" ${LIVE_REPORT:+--report "$LIVE_REPORT"} || status=$?
+  --token "$token" --screenshot "$shot" --title "$recording" ${LIVE_REPORT:+--report "$LIVE_REPORT"} || status=$?
 
 # Stopped from the page: the run finishes its file and exits by itself.
 for _ in $(seq 1 100); do

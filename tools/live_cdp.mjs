@@ -6,7 +6,8 @@
 // checks that a page on another origin can neither read nor steer the replay.
 //
 // node --experimental-websocket tools/live_cdp.mjs --cdp-port P --url URL --token T \
-//      --screenshot docs/live.png [--report report.json] [--settle-s 12] [--mode run|replay]
+//      --screenshot docs/live.png [--report report.json] [--settle-s 12] [--mode run|replay] \
+//      [--title NAME]   (the header's recording name the screenshot must show)
 // Needs Node 20.10+ (the WebSocket global) and nothing from npm.
 import { writeFileSync } from "node:fs";
 import { createServer } from "node:http";
@@ -224,6 +225,10 @@ async function main() {
   console.log(`measured: ${JSON.stringify(report)}`);
   check("latency measured", report.latency_ms.samples > 0, `p50 ${report.latency_ms.p50} ms, p99 ${report.latency_ms.p99} ms`);
 
+  if (args.title !== undefined) {
+    const title = await evaluate(`document.getElementById("title").textContent`);
+    check("the header names the recording as given", title === args.title, JSON.stringify(title));
+  }
   const shot = await send("Page.captureScreenshot", { format: "png" });
   writeFileSync(args.screenshot, Buffer.from(shot.data, "base64"));
   check("screenshot saved", true, args.screenshot);
