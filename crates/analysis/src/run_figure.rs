@@ -309,6 +309,10 @@ pub struct BeyondMark {
     pub color: RGBColor,
 }
 
+/// One series of the Q_av panel: its value per point, its colour, and the one side it may
+/// lie beyond (`None`: either).
+type Series = (fn(&CycleRow) -> f64, RGBColor, Option<bool>);
+
 /// Marks at most this many runs of points beyond the panel per series and side (the most
 /// extreme ones).
 const BEYOND_MARKS: usize = 3;
@@ -335,7 +339,7 @@ pub fn qav_range(p: &RunPicture) -> Range<f64> {
 /// What of the Q_av panel's series lies beyond `range`: per series and side, one mark for
 /// each run of consecutive points beyond it, at its most extreme point.
 pub fn qav_beyond(p: &RunPicture, range: &Range<f64>) -> Vec<BeyondMark> {
-    let series: [(fn(&CycleRow) -> f64, RGBColor, Option<bool>); 5] = [
+    let series: [Series; 5] = [
         (|c| c.model_ul_s, MODEL, None),
         (|c| c.balance_ul_s, BALANCE, None),
         (|c| c.measured_ul_s, MEASURED, None),
