@@ -1,6 +1,7 @@
 //! Recordings: one MCAP file per run (README §"The recording", its topics and metadata in
-//! §"Reference tables"), written by the recorder's writer thread, read back whole, streamed, or salvaged when damaged, split into parts, and
-//! decoded into the host core's inputs for replay and fit.
+//! §"Reference tables"), written by the recorder's writer thread, read back whole,
+//! streamed, or salvaged when damaged, split into parts, and decoded into the host core's
+//! inputs for replay and fit.
 //!
 //! Above the host core (it records the core's topics); it may not depend on tokio, the
 //! links, analysis or the CLI.
