@@ -555,10 +555,115 @@ const MODEL: RGBColor = RGBColor(255, 127, 14);
 const BALANCE: RGBColor = RGBColor(44, 160, 44);
 const STEP: RGBColor = RGBColor(120, 120, 120);
 
-#[allow(
-    clippy::too_many_lines,
-    reason = "one figure's panels in order; each is a few lines"
-)]
+/// The whole run's Q_av per cycle (or per group of cycles, with the measured band): the
+/// model, the balance and the measured; what lies beyond the panel's range is marked at its
+/// edge with its value. `xw`: the run-time axis in units of `per` seconds.
+fn draw_qav_panel<DB: DrawingBackend>(
+    b_right: &DrawingArea<DB, Shift>,
+    p: &RunPicture,
+    xw: &std::ops::Range<f64>,
+    per: f64,
+    xdesc: &str,
+) -> Result<(), String> {
+    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
+    let small = ("sans-serif", 15);
+    let axis = ("sans-serif", 17);
+    let fw = axis_labels(xw);
+    // The whole run: Q_av per cycle; what lies beyond the range is marked at its edge.
+    let yc = qav_range(p);
+    let beyond = qav_beyond(p, &yc);
+    let n_per = p.cycles.first().map_or(1, |c| c.n);
+    let mut ch = ChartBuilder::on(b_right)
+        .margin(8)
+        .x_label_area_size(44)
+        .y_label_area_size(80)
+        .caption(
+            format!(
+                "whole run: Q_av per {}{}",
+                if n_per > 1 {
+                    format!("{n_per} cycles")
+                } else {
+                    "cycle".to_string()
+                },
+                match (
+                    beyond.iter().any(|m| m.above),
+                    beyond.iter().any(|m| !m.above)
+                ) {
+                    (true, true) => "; \u{25b2}\u{25bc} beyond the panel",
+                    (true, false) => "; \u{25b2} beyond the panel",
+                    (false, true) => "; \u{25bc} beyond the panel",
+                    (false, false) => "",
+                }
+            ),
+            ("sans-serif", 17),
+        )
+        .build_cartesian_2d(xw.clone(), yc.clone())
+        .map_err(e)?;
+    let fc = axis_labels(&yc);
+    ch.configure_mesh()
+        .disable_x_mesh()
+        .y_desc("Q_av (µL/s)")
+        .x_desc(xdesc)
+        .x_label_formatter(&fw)
+        .y_label_formatter(&fc)
+        .label_style(small)
+        .axis_desc_style(axis)
+        .draw()
+        .map_err(e)?;
+    let ct: Vec<f64> = p.cycles.iter().map(|c| c.t_s / per).collect();
+    if p.cycles.iter().any(|c| c.n > 1) {
+        let lo: Vec<f64> = p.cycles.iter().map(|c| c.measured_lo_ul_s).collect();
+        let hi: Vec<f64> = p.cycles.iter().map(|c| c.measured_hi_ul_s).collect();
+        for (l, h) in runs(&ct, &lo).into_iter().zip(runs(&ct, &hi)) {
+            let poly: Vec<(f64, f64)> = h.iter().copied().chain(l.iter().rev().copied()).collect();
+            ch.draw_series(std::iter::once(Polygon::new(
+                poly,
+                MEASURED.mix(0.25).filled(),
+            )))
+            .map_err(e)?;
+        }
+    }
+    for (g, color, width) in [
+        (
+            (|c: &CycleRow| c.model_ul_s) as fn(&CycleRow) -> f64,
+            MODEL,
+            4,
+        ),
+        (|c: &CycleRow| c.balance_ul_s, BALANCE, 2),
+        (|c: &CycleRow| c.measured_ul_s, MEASURED, 2),
+    ] {
+        let v: Vec<f64> = p.cycles.iter().map(g).collect();
+        for run in runs(&ct, &v) {
+            if run.len() == 1 {
+                ch.draw_series(std::iter::once(Circle::new(run[0], 3, color.filled())))
+                    .map_err(e)?;
+            } else {
+                ch.draw_series(LineSeries::new(run, color.stroke_width(width)))
+                    .map_err(e)?;
+            }
+        }
+    }
+    // An arrow at the edge, at the most extreme value of each run of points beyond it,
+    // with that value.
+    for m in &beyond {
+        let (y, tip, base, text_dy) = if m.above {
+            (yc.end, 0, 11, 1)
+        } else {
+            (yc.start, 0, -11, -16)
+        };
+        let mark = EmptyElement::at((m.t_s / per, y))
+            + Polygon::new(vec![(0, tip), (-6, base), (6, base)], m.color.filled())
+            + Text::new(
+                format!("{:.3}", m.value_ul_s),
+                (9, text_dy),
+                ("sans-serif", 14).into_font().color(&m.color),
+            );
+        ch.plotting_area().draw(&mark).map_err(e)?;
+    }
+
+    Ok(())
+}
+
 fn draw_run_on<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,
@@ -708,100 +813,9 @@ fn draw_run_on<DB: DrawingBackend>(
         .fold(0.0, f64::max);
     let (unit, per) = crate::trend::time_unit(t_end);
     let xw = 0.0..(t_end / per).max(1e-6);
-    let fw = axis_labels(&xw);
     let xdesc = format!("run time ({unit})");
 
-    // The whole run: Q_av per cycle; what lies beyond the range is marked at its edge.
-    let yc = qav_range(p);
-    let beyond = qav_beyond(p, &yc);
-    let n_per = p.cycles.first().map_or(1, |c| c.n);
-    let mut ch = ChartBuilder::on(&b_right)
-        .margin(8)
-        .x_label_area_size(44)
-        .y_label_area_size(80)
-        .caption(
-            format!(
-                "whole run: Q_av per {}{}",
-                if n_per > 1 {
-                    format!("{n_per} cycles")
-                } else {
-                    "cycle".to_string()
-                },
-                match (
-                    beyond.iter().any(|m| m.above),
-                    beyond.iter().any(|m| !m.above)
-                ) {
-                    (true, true) => "; \u{25b2}\u{25bc} beyond the panel",
-                    (true, false) => "; \u{25b2} beyond the panel",
-                    (false, true) => "; \u{25bc} beyond the panel",
-                    (false, false) => "",
-                }
-            ),
-            ("sans-serif", 17),
-        )
-        .build_cartesian_2d(xw.clone(), yc.clone())
-        .map_err(e)?;
-    let fc = axis_labels(&yc);
-    ch.configure_mesh()
-        .disable_x_mesh()
-        .y_desc("Q_av (µL/s)")
-        .x_desc(xdesc.as_str())
-        .x_label_formatter(&fw)
-        .y_label_formatter(&fc)
-        .label_style(small)
-        .axis_desc_style(axis)
-        .draw()
-        .map_err(e)?;
-    let ct: Vec<f64> = p.cycles.iter().map(|c| c.t_s / per).collect();
-    if p.cycles.iter().any(|c| c.n > 1) {
-        let lo: Vec<f64> = p.cycles.iter().map(|c| c.measured_lo_ul_s).collect();
-        let hi: Vec<f64> = p.cycles.iter().map(|c| c.measured_hi_ul_s).collect();
-        for (l, h) in runs(&ct, &lo).into_iter().zip(runs(&ct, &hi)) {
-            let poly: Vec<(f64, f64)> = h.iter().copied().chain(l.iter().rev().copied()).collect();
-            ch.draw_series(std::iter::once(Polygon::new(
-                poly,
-                MEASURED.mix(0.25).filled(),
-            )))
-            .map_err(e)?;
-        }
-    }
-    for (g, color, width) in [
-        (
-            (|c: &CycleRow| c.model_ul_s) as fn(&CycleRow) -> f64,
-            MODEL,
-            4,
-        ),
-        (|c: &CycleRow| c.balance_ul_s, BALANCE, 2),
-        (|c: &CycleRow| c.measured_ul_s, MEASURED, 2),
-    ] {
-        let v: Vec<f64> = p.cycles.iter().map(g).collect();
-        for run in runs(&ct, &v) {
-            if run.len() == 1 {
-                ch.draw_series(std::iter::once(Circle::new(run[0], 3, color.filled())))
-                    .map_err(e)?;
-            } else {
-                ch.draw_series(LineSeries::new(run, color.stroke_width(width)))
-                    .map_err(e)?;
-            }
-        }
-    }
-    // An arrow at the edge, at the most extreme value of each run of points beyond it,
-    // with that value.
-    for m in &beyond {
-        let (y, tip, base, text_dy) = if m.above {
-            (yc.end, 0, 11, 1)
-        } else {
-            (yc.start, 0, -11, -16)
-        };
-        let mark = EmptyElement::at((m.t_s / per, y))
-            + Polygon::new(vec![(0, tip), (-6, base), (6, base)], m.color.filled())
-            + Text::new(
-                format!("{:.3}", m.value_ul_s),
-                (9, text_dy),
-                ("sans-serif", 14).into_font().color(&m.color),
-            );
-        ch.plotting_area().draw(&mark).map_err(e)?;
-    }
+    draw_qav_panel(&b_right, p, &xw, per, &xdesc)?;
 
     let entries: Vec<Entry> = run_legend(p)
         .into_iter()
