@@ -35,11 +35,28 @@ work="$(mktemp -d)"
 profile="$(mktemp -d)"
 run_pid=""
 chrome_pid=""
+# Chromium runs in a session of its own, so that its helper processes (zygote, renderers,
+# which keep writing to the profile after the main process has gone) end with it; the
+# profile is removed once they have, and a scratch folder that will not go never fails the run.
 cleanup() {
-  [ -n "$chrome_pid" ] && kill "$chrome_pid" 2>/dev/null || true
+  if [ -n "$chrome_pid" ]; then
+    kill -- "-$chrome_pid" 2>/dev/null || kill "$chrome_pid" 2>/dev/null || true
+  fi
   [ -n "$run_pid" ] && kill "$run_pid" 2>/dev/null || true
   wait 2>/dev/null || true
-  rm -rf "$profile"
+  if [ -n "$chrome_pid" ]; then
+    for _ in $(seq 1 50); do
+      kill -0 -- "-$chrome_pid" 2>/dev/null || break
+      sleep 0.1
+    done
+    kill -KILL -- "-$chrome_pid" 2>/dev/null || true
+  fi
+  for _ in $(seq 1 20); do
+    rm -rf "$profile" "$work" 2>/dev/null && break
+    sleep 0.2
+  done
+  [ ! -e "$profile" ] || echo "ci_live: could not remove the scratch profile $profile" >&2
+  return 0
 }
 trap cleanup EXIT
 
@@ -64,7 +81,7 @@ done
 [ -n "$url" ] || { cat "$work/run.err" >&2; echo "ci_live: no URL printed" >&2; exit 1; }
 echo "ci_live: run at $url"
 
-chromium --headless --no-sandbox --disable-gpu --disable-quic --no-first-run \
+setsid chromium --headless --no-sandbox --disable-gpu --disable-quic --no-first-run \
   --disable-background-networking --disable-component-update --disable-sync \
   --user-data-dir="$profile" --remote-debugging-port=0 --window-size=1400,1000 \
   about:blank 2>"$work/chromium.err" &
