@@ -248,17 +248,41 @@ pub enum SeqEvent {
 #[derive(Debug, Clone, PartialEq)]
 enum State {
     Connecting,
-    Hello { deadline: Duration },
+    Hello {
+        deadline: Duration,
+    },
     Listening,
-    ZeroConfigure { deadline: Duration },
-    Zeroing { until: Duration },
-    ZeroStop { deadline: Duration },
-    SegmentStop { deadline: Duration },
-    Configure { deadline: Duration },
-    WarmUpEdge { deadline: Duration },
+    ZeroConfigure {
+        deadline: Duration,
+    },
+    Zeroing {
+        until: Duration,
+    },
+    ZeroStop {
+        deadline: Duration,
+    },
+    SegmentStop {
+        deadline: Duration,
+    },
+    /// A restart found the unit still running the sequence from before the gap (the host
+    /// gave up on a link the unit kept): Stop, then the configuration.
+    RestartStop {
+        deadline: Duration,
+    },
+    Configure {
+        deadline: Duration,
+    },
+    WarmUpEdge {
+        deadline: Duration,
+    },
     Running,
-    Backoff { until: Duration },
-    Stopping { until: Duration, end: SessionEnd },
+    Backoff {
+        until: Duration,
+    },
+    Stopping {
+        until: Duration,
+        end: SessionEnd,
+    },
     Done(SessionEnd),
 }
 
@@ -296,6 +320,8 @@ pub struct Sequencer {
     segments_done: usize,
     /// Length of the zero reading under way.
     zero_len: Duration,
+    /// This restart already stopped a unit that answered Busy (a second Busy is refused).
+    restart_stopped: bool,
 }
 
 impl Sequencer {
@@ -321,6 +347,7 @@ impl Sequencer {
             origin_us: None,
             segments_done: 0,
             zero_len,
+            restart_stopped: false,
         }
     }
 
@@ -505,6 +532,33 @@ impl Sequencer {
                 },
             ) => self.configure(now),
             (
+                State::RestartStop { .. },
+                UnitMsg::Ack {
+                    command: CommandKind::Stop,
+                },
+            ) => self.configure(now),
+            (
+                State::Configure { .. },
+                UnitMsg::Nack {
+                    reason: NackReason::Busy,
+                    ..
+                },
+            ) if self.down_since.is_some() && !self.restart_stopped => {
+                // The host gave up on the link (its own watchdog) while the unit kept
+                // running: the unit refuses a new configuration until it is stopped.
+                self.restart_stopped = true;
+                self.log(
+                    LogLevel::Warning,
+                    "the unit still runs the sequence from before the gap (Nack Busy to \
+                     Configure): stopping it, then restarting"
+                        .into(),
+                );
+                self.send(HostMsg::Stop);
+                self.state = State::RestartStop {
+                    deadline: now + self.cfg.reply_timeout,
+                };
+            }
+            (
                 State::SegmentStop { .. },
                 UnitMsg::Ack {
                     command: CommandKind::Stop,
@@ -580,6 +634,7 @@ impl Sequencer {
                 if self.down_since.take().is_some() {
                     self.log(LogLevel::Info, "sequence restarted after the gap".into());
                 }
+                self.restart_stopped = false;
                 self.backoff = None;
                 if self.run_deadline.is_none() {
                     self.run_deadline = self.cfg.duration.map(|d| now + d);
@@ -638,6 +693,9 @@ impl Sequencer {
             }
             State::SegmentStop { deadline } if now >= deadline => {
                 self.no_answer(now, "Stop (between plan segments)");
+            }
+            State::RestartStop { deadline } if now >= deadline => {
+                self.no_answer(now, "Stop (a unit still running at the restart)");
             }
             State::Configure { deadline } if now >= deadline => {
                 self.no_answer(now, "Configure");
@@ -703,6 +761,7 @@ impl Sequencer {
             | State::ZeroConfigure { deadline }
             | State::ZeroStop { deadline }
             | State::SegmentStop { deadline }
+            | State::RestartStop { deadline }
             | State::Configure { deadline }
             | State::WarmUpEdge { deadline } => Some(*deadline),
             State::Zeroing { until } | State::Backoff { until } | State::Stopping { until, .. } => {
@@ -1230,6 +1289,78 @@ mod tests {
         ));
         // The run's end is unchanged by the gap.
         assert_eq!(s.run_deadline(), Some(ms(11_000)));
+    }
+
+    /// The host's watchdog gave up on a link the unit kept (a starved host): at the
+    /// restart the unit still runs and answers Busy. It is stopped and configured again,
+    /// once; a second Busy is a refusal.
+    #[test]
+    fn a_unit_still_running_at_the_restart_is_stopped_then_configured() {
+        let nack_busy = UnitMsg::Nack {
+            command: CommandKind::Configure,
+            reason: NackReason::Busy,
+        };
+        let reopened = |s: &mut Sequencer| {
+            sent(s);
+            s.handle_timeout(ms(2000));
+            assert_eq!(sent(s).last(), Some(&Command::Disconnect));
+            let now = s.poll_timeout().unwrap();
+            s.handle_timeout(now);
+            assert_eq!(sent(s), vec![Command::Connect]);
+            s.handle_connected(now);
+            s.handle_unit_msg(now, &hello_reply());
+            assert!(matches!(
+                sent(s)[..],
+                [
+                    Command::Send(HostMsg::Hello { .. }),
+                    Command::Send(HostMsg::Configure(_))
+                ]
+            ));
+            now
+        };
+        let mut s = running();
+        let now = reopened(&mut s);
+        s.handle_unit_msg(now, &nack_busy);
+        assert_eq!(sent(&mut s), vec![Command::Send(HostMsg::Stop)]);
+        let ev: Vec<_> = std::iter::from_fn(|| s.poll_event()).collect();
+        assert!(
+            ev.iter().any(
+                |e| matches!(e, SeqEvent::Log(LogLevel::Warning, t) if t.contains("still runs"))
+            ),
+            "{ev:?}"
+        );
+        s.handle_unit_msg(now, &ack(CommandKind::Stop));
+        assert!(matches!(
+            sent(&mut s)[..],
+            [Command::Send(HostMsg::Configure(_))]
+        ));
+        s.handle_unit_msg(now, &ack(CommandKind::Configure));
+        assert!(matches!(
+            sent(&mut s)[..],
+            [Command::Send(HostMsg::SetLinesNow { .. })]
+        ));
+        s.handle_unit_msg(now, &edge(9_000_000, 6));
+        assert!(matches!(
+            sent(&mut s)[..],
+            [Command::Send(HostMsg::Start { .. })]
+        ));
+        assert!(s.outcome().is_none());
+
+        // A unit that stays Busy after the Stop is refused (Stop and Vent, then the end).
+        let mut s = running();
+        let now = reopened(&mut s);
+        s.handle_unit_msg(now, &nack_busy);
+        s.handle_unit_msg(now, &ack(CommandKind::Stop));
+        sent(&mut s);
+        s.handle_unit_msg(now, &nack_busy);
+        let c = sent(&mut s);
+        assert!(c.contains(&Command::Send(HostMsg::Vent)), "{c:?}");
+        s.handle_timeout(now + ms(5_000));
+        assert!(
+            matches!(s.outcome(), Some(SessionEnd::UnitRefused(_))),
+            "{:?}",
+            s.outcome()
+        );
     }
 
     #[test]
