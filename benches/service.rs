@@ -65,6 +65,7 @@ use pumpbench_runtime::{
         serial::{open_serial, SerialSpec},
         split_stream, LinkError, LinkStats, MsgRx, MsgTx,
     },
+    plan::RunOptions,
     session::{run_session, OnceLink, SessionConfig},
     unit_task::{faulty_unit_tx, run_unit_with_clock},
 };
@@ -866,25 +867,16 @@ where
     T: MsgTx<HostMsg>,
     R: MsgRx<UnitMsg> + 'static,
 {
-    let heartbeat = Duration::from_millis(100);
-    let cfg = SessionConfig {
-        seq: SequencerConfig {
-            watchdog: SequencerConfig::watchdog_for(&plan.unit_config, heartbeat),
-            unit_config: plan.unit_config.clone(),
-            warm_up: plan.warm_up,
-            steps: plan.steps,
-            duration: Some(plan.duration),
-            heartbeat,
-            drive: true,
-            zero: Duration::ZERO,
-            reconnect: ReconnectPolicy::NEVER,
-            reconnects: false,
-            reply_timeout: Duration::from_secs(3),
-            drain: Duration::from_millis(300),
-            next_segments: Vec::new(),
-        },
-        stats_period: Duration::from_secs(1),
-    };
+    let cfg = SessionConfig::new(SequencerConfig {
+        reconnect: ReconnectPolicy::NEVER,
+        reconnects: false,
+        ..RunOptions::default().sequencer_config(
+            plan.unit_config.clone(),
+            plan.warm_up,
+            plan.steps,
+            Some(plan.duration),
+        )
+    });
     let mut bus = EventBus::new(Nanos::now_unix().0, None);
     bus.subscribe(Box::new(RecorderSubscriber::new(
         recorder.clone(),

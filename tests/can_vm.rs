@@ -376,7 +376,7 @@ async fn a_session_resumes_after_the_interface_was_down() {
     use pumpbench_host_core::{
         core::{CoreConfig, HostCore, QavMode},
         events::EventBus,
-        sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
+        sequencer::SessionEnd,
         signal::calib::CalibratorSettings,
     };
 
@@ -389,6 +389,7 @@ async fn a_session_resumes_after_the_interface_was_down() {
     };
     use pumpbench_record::{recording::RecorderSubscriber, Recorder, RecorderOptions, RunMetadata};
     use pumpbench_runtime::{
+        plan::RunOptions,
         session::{run_session, Reopen, SessionConfig},
         unit_task::run_unit,
     };
@@ -453,25 +454,12 @@ async fn a_session_resumes_after_the_interface_was_down() {
         step_period_us: 200_000,
         heartbeat_timeout_ms: 500,
     };
-    let heartbeat = Duration::from_millis(100);
-    let cfg = SessionConfig {
-        seq: SequencerConfig {
-            watchdog: SequencerConfig::watchdog_for(&unit_config, heartbeat),
-            unit_config,
-            warm_up: line_states(drive.sequence.warm_up_states()),
-            steps: 6,
-            duration: Some(Duration::from_secs(14)),
-            heartbeat,
-            drive: true,
-            zero: Duration::ZERO,
-            reconnect: ReconnectPolicy::default(),
-            reconnects: true,
-            reply_timeout: Duration::from_secs(3),
-            drain: Duration::from_millis(300),
-            next_segments: Vec::new(),
-        },
-        stats_period: Duration::from_secs(1),
-    };
+    let cfg = SessionConfig::new(RunOptions::default().sequencer_config(
+        unit_config,
+        line_states(drive.sequence.warm_up_states()),
+        6,
+        Some(Duration::from_secs(14)),
+    ));
     let path =
         std::env::temp_dir().join(format!("pumpbench-can-resume-{}.mcap", std::process::id()));
     let recorder = Recorder::create_with(

@@ -14,10 +14,11 @@ use crate::{
     subscribers::ChannelSubscriber,
     unit_task::{faulty_unit_tx, run_unit},
 };
+use firmware_protocol::{LineStates, UnitConfig};
 use pumpbench_host_core::{
     core::{CoreConfig, HostCore, Summary},
     events::{EventBus, LogLevel, RunEvent, Subscriber},
-    sequencer::{SequencerConfig, SessionEnd},
+    sequencer::{ReconnectPolicy, SequencerConfig, SessionEnd},
     Nanos,
 };
 use pumpbench_record::{
@@ -94,6 +95,34 @@ impl RunOptions {
     /// `heartbeat_timeout` in the unit's milliseconds.
     pub fn heartbeat_timeout_ms(&self) -> u32 {
         u32::try_from(self.heartbeat_timeout.as_millis()).unwrap_or(u32::MAX)
+    }
+
+    /// The sequencer's settings for one drive under these options: `unit_config` sent in
+    /// Configure, the warm-up states, `steps` per cycle, run for `duration` (None: until
+    /// cancelled). No zero reading, one segment, a lost link reopened with
+    /// [`ReconnectPolicy::default`]; change the fields for anything else.
+    pub fn sequencer_config(
+        &self,
+        unit_config: UnitConfig,
+        warm_up: LineStates,
+        steps: usize,
+        duration: Option<Duration>,
+    ) -> SequencerConfig {
+        SequencerConfig {
+            watchdog: SequencerConfig::watchdog_for(&unit_config, self.heartbeat),
+            unit_config,
+            warm_up,
+            steps,
+            duration,
+            heartbeat: self.heartbeat,
+            drive: true,
+            zero: Duration::ZERO,
+            reconnect: ReconnectPolicy::default(),
+            reconnects: true,
+            reply_timeout: self.reply_timeout,
+            drain: self.drain,
+            next_segments: Vec::new(),
+        }
     }
 }
 
@@ -423,8 +452,9 @@ pub fn execute(
     }
     let rt = runtime(plan.clock)?;
     let session_cfg = SessionConfig {
-        seq: plan.seq.clone(),
         stats_period: plan.stats_period,
+        planned_s: plan.duration_s,
+        ..SessionConfig::new(plan.seq.clone())
     };
     // Boxed: the session's state lives on the heap, not on the caller's stack (a test
     // thread has 2 MiB).

@@ -75,6 +75,30 @@ pub struct SessionConfig {
     pub seq: SequencerConfig,
     /// How often `/link/stats` and the progress event are emitted.
     pub stats_period: Duration,
+    /// The whole run's planned length for the progress events, s (every plan segment, a
+    /// setpoint's trim segments and the zero readings between segments; None: until
+    /// stopped).
+    pub planned_s: Option<f64>,
+}
+
+impl SessionConfig {
+    /// The session for `seq`: progress as often as [`crate::plan::RunOptions::default`] says, the
+    /// planned length from `seq`'s duration and its later segments.
+    pub fn new(seq: SequencerConfig) -> Self {
+        let planned_s = seq.duration.map(|d| {
+            d.as_secs_f64()
+                + seq
+                    .next_segments
+                    .iter()
+                    .map(|s| (s.duration + s.zero).as_secs_f64())
+                    .sum::<f64>()
+        });
+        SessionConfig {
+            seq,
+            stats_period: crate::plan::RunOptions::default().stats_period,
+            planned_s,
+        }
+    }
 }
 
 /// Opens the link to the unit, and again after a loss.
@@ -241,7 +265,7 @@ pub async fn run_session<C: Connector>(
     seq_cfg.reconnects = seq_cfg.reconnects && link.reconnects();
     let mut view = View {
         phase: Phase::Connecting,
-        duration_s: seq_cfg.duration.map(|d| d.as_secs_f64()),
+        duration_s: cfg.planned_s,
     };
     let wanted = seq_cfg.unit_config.clone();
     let mut seq = Sequencer::new(seq_cfg);
@@ -531,4 +555,49 @@ fn emit_progress(bus: &mut EventBus, core: &HostCore, view: View, link_open: boo
             summary,
         })),
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plan::RunOptions;
+    use firmware_protocol::{ChannelMask, LineState, UnitConfig};
+    use pumpbench_host_core::sequencer::{all_lines, SegmentSettings};
+
+    fn unit_config() -> UnitConfig {
+        UnitConfig {
+            p0_pa: [30_000; 3],
+            pressure_limit_pa: 80_000,
+            sample_rate_hz: 1000,
+            channel_mask: ChannelMask::ALL,
+            samples_per_batch: 40,
+            sequence: heapless::Vec::new(),
+            step_period_us: 333_333,
+            heartbeat_timeout_ms: 500,
+        }
+    }
+
+    /// The progress events' planned length is the whole plan's (the status line's
+    /// "running t / planned s"), not the first segment's.
+    #[test]
+    fn the_planned_length_counts_every_segment_and_its_zero_reading() {
+        let opts = RunOptions::default();
+        let lines = all_lines(LineState::Vented);
+        let mut seq = opts.sequencer_config(unit_config(), lines, 6, Some(Duration::from_secs(20)));
+        assert_eq!(SessionConfig::new(seq.clone()).planned_s, Some(20.0));
+        for (len_s, zero_ms) in [(30, 0), (40, 2_500)] {
+            seq.next_segments.push(SegmentSettings {
+                unit_config: unit_config(),
+                warm_up: lines,
+                steps: 6,
+                duration: Duration::from_secs(len_s),
+                zero: Duration::from_millis(zero_ms),
+            });
+        }
+        let cfg = SessionConfig::new(seq.clone());
+        assert_eq!(cfg.planned_s, Some(92.5));
+        assert_eq!(cfg.stats_period, opts.stats_period);
+        seq.duration = None;
+        assert_eq!(SessionConfig::new(seq).planned_s, None);
+    }
 }

@@ -239,13 +239,6 @@ fn sequencer_config(
         })
         .collect::<Result<Vec<_>, RunRequestError>>()?;
     Ok(SequencerConfig {
-        watchdog: SequencerConfig::watchdog_for(&unit_config, opts.heartbeat),
-        unit_config,
-        warm_up: line_states(d.drive.sequence.warm_up_states()),
-        steps: d.drive.sequence.len(),
-        duration: d.duration,
-        heartbeat: opts.heartbeat,
-        drive: true,
         zero: Duration::from_secs_f64(r.zero_s),
         reconnect: if r.reconnect_timeout_s > 0.0 {
             ReconnectPolicy {
@@ -256,9 +249,13 @@ fn sequencer_config(
             ReconnectPolicy::NEVER
         },
         reconnects: r.link != LinkSpec::Memory,
-        reply_timeout: opts.reply_timeout,
-        drain: opts.drain,
         next_segments,
+        ..opts.sequencer_config(
+            unit_config,
+            line_states(d.drive.sequence.warm_up_states()),
+            d.drive.sequence.len(),
+            d.duration,
+        )
     })
 }
 
