@@ -134,9 +134,12 @@ impl Damage {
             && self.truncated.is_none()
     }
 
-    /// True when data was skipped before the file's end (not merely an unfinished tail).
+    /// True when data was skipped before the file's end (not merely an unfinished tail):
+    /// a lost range that something was read after, any lost range of a finished file, or
+    /// skipped messages. The half-written last record of an unfinished file is its tail.
     pub fn has_losses(&self) -> bool {
-        !self.lost.is_empty() || self.messages_skipped > 0
+        let unfinished_tail = |l: &LostRange| l.to.is_none() && self.truncated.is_some();
+        self.lost.iter().any(|l| !unfinished_tail(l)) || self.messages_skipped > 0
     }
 
     fn problem(&mut self, p: String) {
@@ -1273,6 +1276,7 @@ mod tests {
         // the last message read to the end, no whole chunk skipped.
         let d = &s.damage;
         assert!(!d.finished && !d.used_index && !d.is_intact(), "{d:?}");
+        assert!(!d.has_losses(), "only the unfinished tail is lost: {d:?}");
         let why = d.truncated.as_deref().expect("says where the file stops");
         assert!(
             why.starts_with(&format!("after {} bytes", c.chunk_start_offset)),
@@ -1335,6 +1339,13 @@ mod tests {
         assert!(!d.problems.is_empty());
         // Everything else is there, the recorder's counters included.
         assert!(s.metadata.contains_key(crate::METADATA_RECORDER));
+        // Cut after the damaged chunk, the file is unfinished and still has lost data.
+        let cut = (chunks[k + 2].chunk_start_offset + chunks[k + 2].chunk_length / 2) as usize;
+        let d = salvage_bytes(&bytes[..cut], &ReadLimits::default())
+            .unwrap()
+            .damage;
+        assert!(d.truncated.is_some() && d.lost.len() == 2, "{d:?}");
+        assert!(d.has_losses(), "{d:?}");
     }
 
     #[test]
