@@ -18,7 +18,10 @@
 //! chunks in time order). At most [`ReadLimits::max_reorder_bytes`] of payload are held;
 //! a file whose chunks overlap more than that goes out in file order from there, with a
 //! problem noted in its damage. The parts' streams are merged by log time (ties: the
-//! earlier part, then file order). [`RunStream::open_in_file_order`] gives the messages
+//! earlier part, then file order). A part's file is open only while the merge takes its
+//! messages: each is read up to its first message at the open and closed, opened again
+//! when that message is due and closed at its end, so a set's memory and open files do not
+//! grow with its number of parts ([`RunStream::open_parts`]). [`RunStream::open_in_file_order`] gives the messages
 //! as the run recorded them instead (each file in file order, the parts in turn): the
 //! order a replay feeds its core for a recording of format 2 or older, whose log times do
 //! not give it (from format 3 the core's inputs are logged in that order,
@@ -234,12 +237,130 @@ impl FileStream {
     }
 }
 
-/// A part of a set: its stream and the message it holds next.
+/// A part of a set: the message it holds next, and its stream while the merge needs it.
+///
+/// A part is read once at the open (its metadata and first message, for the set's checks
+/// and the merge) and closed again; it is opened anew when its first message is due (the
+/// first message read again and skipped), and closed at its end. So only the parts whose
+/// time ranges overlap are open at once, whatever the number of parts.
 struct Part {
-    stream: FileStream,
+    path: PathBuf,
+    /// The open stream (None: closed until its first message is due, or ended).
+    stream: Option<FileStream>,
     head: Option<RecordedMessage>,
+    /// Closed after its first message (`head`) was read: reopened when that is taken.
+    dormant: bool,
     /// Index in the set (`split.index`), `None` for a plain file.
     index: Option<u32>,
+    /// What the stream knew when it was closed.
+    closed: Closed,
+}
+
+/// What a closed part's stream knew: its metadata, channels, damage and count.
+#[derive(Default)]
+struct Closed {
+    metadata: Metadata,
+    summary_names: Vec<String>,
+    channels: Vec<ChannelInfo>,
+    damage: Damage,
+    yielded: u64,
+}
+
+impl Part {
+    fn open(path: &Path, limits: &ReadLimits, by_time: bool) -> Result<FileStream, ReadError> {
+        let s = FileStream::open(path, limits)?;
+        Ok(if by_time { s } else { s.in_file_order() })
+    }
+
+    /// Opens `path`, reads its first message, and closes it again.
+    fn peek(path: &Path, limits: &ReadLimits, by_time: bool) -> Result<Part, ReadError> {
+        let mut stream = Part::open(path, limits, by_time)?;
+        let head = stream.next_message()?;
+        let mut p = Part {
+            path: path.to_path_buf(),
+            index: part_index(stream.metadata()),
+            dormant: head.is_some(),
+            head,
+            stream: Some(stream),
+            closed: Closed::default(),
+        };
+        p.close();
+        Ok(p)
+    }
+
+    fn close(&mut self) {
+        if let Some(s) = self.stream.take() {
+            self.closed = Closed {
+                metadata: s.metadata,
+                summary_names: s.walker.summary_metadata_names().to_vec(),
+                channels: s.walker.channels(),
+                damage: match s.damage {
+                    Some(d) => d,
+                    None => s.walker.damage().clone(),
+                },
+                yielded: s.yielded,
+            };
+        }
+    }
+
+    /// Takes the head and reads the one after it (reopening a dormant part; closing the
+    /// part at its end).
+    fn advance(
+        &mut self,
+        limits: &ReadLimits,
+        by_time: bool,
+    ) -> Result<Option<RecordedMessage>, ReadError> {
+        let out = self.head.take();
+        if self.dormant {
+            let mut s = Part::open(&self.path, limits, by_time)?;
+            // The first message again: the head just taken.
+            s.next_message()?;
+            self.stream = Some(s);
+            self.dormant = false;
+        }
+        self.head = match self.stream.as_mut() {
+            Some(s) => s.next_message()?,
+            None => None,
+        };
+        if self.head.is_none() {
+            self.close();
+        }
+        Ok(out)
+    }
+
+    fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn metadata(&self) -> &Metadata {
+        self.stream
+            .as_ref()
+            .map_or(&self.closed.metadata, |s| s.metadata())
+    }
+
+    fn summary_metadata_names(&self) -> &[String] {
+        self.stream
+            .as_ref()
+            .map_or(&self.closed.summary_names, |s| s.summary_metadata_names())
+    }
+
+    fn channels(&self) -> Vec<ChannelInfo> {
+        self.stream
+            .as_ref()
+            .map_or_else(|| self.closed.channels.clone(), |s| s.channels())
+    }
+
+    fn damage(&self) -> Damage {
+        self.stream
+            .as_ref()
+            .map_or_else(|| self.closed.damage.clone(), |s| s.damage())
+    }
+
+    fn yielded(&self) -> u64 {
+        self.stream
+            .as_ref()
+            .map_or(self.closed.yielded, |s| s.yielded())
+    }
 }
 
 /// One run's messages in log-time order: one file, or every part of a split set
@@ -248,6 +369,7 @@ pub struct RunStream {
     parts: Vec<Part>,
     heap: BinaryHeap<Reverse<(u64, usize)>>,
     metadata: Metadata,
+    limits: ReadLimits,
     by_time: bool,
 }
 
@@ -318,48 +440,35 @@ impl RunStream {
         limits: &ReadLimits,
         by_time: bool,
     ) -> Result<RunStream, ReadError> {
-        let Some(first) = paths.first() else {
+        if paths.is_empty() {
             return Err(set_error(Path::new(""), "no recording given".into()));
-        };
+        }
         let mut parts = Vec::with_capacity(paths.len());
         for p in paths {
-            let mut stream = FileStream::open(p, limits)?;
-            if !by_time {
-                stream = stream.in_file_order();
-            }
-            let head = stream.next_message()?;
-            let index = part_index(stream.metadata());
-            parts.push(Part {
-                stream,
-                head,
-                index,
-            });
+            parts.push(Part::peek(p, limits, by_time)?);
         }
         if parts.len() > 1 || parts[0].index.is_some() {
             check_set(&mut parts)?;
         }
-        let metadata = parts[0].stream.metadata().clone();
+        let metadata = parts[0].metadata().clone();
         let mut heap = BinaryHeap::new();
         for (k, p) in parts.iter().enumerate() {
             if let Some(m) = &p.head {
                 heap.push(Reverse((if by_time { m.log_time.0 } else { k as u64 }, k)));
             }
         }
-        let _ = first;
         Ok(RunStream {
             parts,
             heap,
             metadata,
+            limits: *limits,
             by_time,
         })
     }
 
     /// The files, in part order.
     pub fn paths(&self) -> Vec<PathBuf> {
-        self.parts
-            .iter()
-            .map(|p| p.stream.path().to_path_buf())
-            .collect()
+        self.parts.iter().map(|p| p.path().to_path_buf()).collect()
     }
 
     /// Part 0's metadata records before its first message (`run_config`, `split`, …).
@@ -371,7 +480,7 @@ impl RunStream {
     pub fn channels(&self) -> Vec<ChannelInfo> {
         let mut out: BTreeMap<String, ChannelInfo> = BTreeMap::new();
         for p in &self.parts {
-            for c in p.stream.channels() {
+            for c in p.channels() {
                 out.entry(c.topic.clone()).or_insert(c);
             }
         }
@@ -384,8 +493,7 @@ impl RunStream {
             return Ok(None);
         };
         let part = &mut self.parts[k];
-        let out = part.head.take();
-        part.head = part.stream.next_message()?;
+        let out = part.advance(&self.limits, self.by_time)?;
         match &part.head {
             Some(m) => {
                 let key = if self.by_time { m.log_time.0 } else { k as u64 };
@@ -402,9 +510,9 @@ impl RunStream {
         if k + 1 != self.parts.len() || self.parts[k].index.is_none() {
             return Ok(());
         }
-        let s = &self.parts[k].stream;
+        let s = &self.parts[k];
         match s.metadata().get(METADATA_SPLIT_NEXT) {
-            Some(next) => Err(missing_last(s.path(), self.parts[k].index, next)),
+            Some(next) => Err(missing_last(s.path(), s.index, next)),
             None => Ok(()),
         }
     }
@@ -414,13 +522,7 @@ impl RunStream {
     pub fn damaged_parts(&self) -> Vec<(PathBuf, Damage, u64)> {
         self.parts
             .iter()
-            .map(|p| {
-                (
-                    p.stream.path().to_path_buf(),
-                    p.stream.damage(),
-                    p.stream.yielded(),
-                )
-            })
+            .map(|p| (p.path().to_path_buf(), p.damage(), p.yielded()))
             .filter(|(_, d, _)| !d.is_intact())
             .collect()
     }
@@ -435,9 +537,8 @@ impl RunStream {
             ..Damage::default()
         };
         for p in &self.parts {
-            let d = p.stream.damage();
+            let d = p.damage();
             let name = p
-                .stream
                 .path()
                 .file_name()
                 .map_or(String::new(), |n| n.to_string_lossy().into_owned());
@@ -466,7 +567,13 @@ impl RunStream {
 
     /// Metadata of every part, in part order (complete at the end of the stream).
     pub fn part_metadata(&self) -> Vec<&Metadata> {
-        self.parts.iter().map(|p| p.stream.metadata()).collect()
+        self.parts.iter().map(|p| p.metadata()).collect()
+    }
+
+    /// How many parts' files are open now (those whose messages the merge is taking; at
+    /// most the parts whose time ranges overlap), for the memory it bounds.
+    pub fn open_parts(&self) -> usize {
+        self.parts.iter().filter(|p| p.stream.is_some()).count()
     }
 }
 
@@ -491,7 +598,7 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
     for p in parts.iter() {
         if p.index.is_none() {
             return Err(set_error(
-                p.stream.path(),
+                p.path(),
                 format!(
                     "not a part of a split recording (no `{METADATA_SPLIT}` metadata); give one plain recording, or every part of one split run"
                 ),
@@ -499,21 +606,16 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
         }
     }
     parts.sort_by_key(|p| p.index);
-    let key = |p: &Part| {
-        (
-            first_file_of(p.stream.metadata()),
-            start_of(p.stream.metadata()),
-        )
-    };
+    let key = |p: &Part| (first_file_of(p.metadata()), start_of(p.metadata()));
     let k0 = key(&parts[0]);
     for p in parts.iter() {
         let k = key(p);
         if k != k0 {
             return Err(set_error(
-                p.stream.path(),
+                p.path(),
                 format!(
                     "belongs to another run than {}: its first part is {} and it started at {} ns (run_config.start_time_unix_ns), against {} and {}",
-                    parts[0].stream.path().display(),
+                    parts[0].path().display(),
                     k.0.as_deref().unwrap_or("?"),
                     k.1.as_deref().unwrap_or("?"),
                     k0.0.as_deref().unwrap_or("?"),
@@ -525,11 +627,11 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
     for w in parts.windows(2) {
         if w[0].index == w[1].index {
             return Err(set_error(
-                w[1].stream.path(),
+                w[1].path(),
                 format!(
                     "is part {} of its split recording, and so is {}: a part is given twice",
                     w[1].index.unwrap_or(0),
-                    w[0].stream.path().display()
+                    w[0].path().display()
                 ),
             ));
         }
@@ -565,7 +667,7 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
             .find(|p| p.index > Some(m))
             .unwrap_or(&parts[0]);
         return Err(set_error(
-            at.stream.path(),
+            at.path(),
             format!(
                 "is part {} of a split recording; {what} (the parts given: {}); give every part of the run",
                 at.index.unwrap_or(0),
@@ -578,7 +680,7 @@ fn check_set(parts: &mut [Part]) -> Result<(), ReadError> {
         ));
     }
     let lastp = &parts[parts.len() - 1];
-    let s = &lastp.stream;
+    let s = lastp;
     if s.summary_metadata_names()
         .iter()
         .any(|n| n == METADATA_SPLIT_NEXT)
@@ -817,6 +919,49 @@ mod tests {
         std::fs::write(&parts[1], &b[..b.len() - 40]).unwrap();
         let e = read_all(&parts[..2]).expect_err("refused").to_string();
         assert!(e.contains("part 2 is missing (run-0002.mcap)"), "{e}");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    /// A set of 12 parts whose neighbours overlap in time: the merge holds at most the
+    /// overlapping parts open (two here), none after the open and none at the end, and
+    /// gives every message once in time order with each part's count.
+    #[test]
+    fn only_the_parts_the_merge_is_taking_are_open() {
+        let d = dir().join("lazy");
+        std::fs::create_dir_all(&d).unwrap();
+        // The three topics in step (one period each), so that only neighbours overlap.
+        let mut msgs = interleave(&[0, 1, 2].repeat(400), &[5]);
+        // Each part's last messages carry later log times than the next part's first ones
+        // (a message logged late at a split).
+        let per = msgs.len() / 12;
+        for k in 1..12 {
+            let t_next = msgs[k * per].1;
+            for m in &mut msgs[k * per - 3..k * per] {
+                m.1 = t_next + 40;
+            }
+        }
+        let mut parts = write_set(&d, &msgs, 12, 1024, 17);
+        parts.reverse();
+        let mut s = RunStream::open(&parts, &ReadLimits::default()).unwrap();
+        assert_eq!(s.open_parts(), 0);
+        let (mut most, mut got) = (0, Vec::new());
+        while let Some(m) = s.next_message().unwrap() {
+            most = most.max(s.open_parts());
+            got.push(m);
+        }
+        assert_eq!(most, 2, "at most the two parts of an overlap are open");
+        assert_eq!(s.open_parts(), 0);
+        assert!(got.windows(2).all(|w| w[0].log_time <= w[1].log_time));
+        let mut keys: Vec<_> = got.iter().map(key).collect();
+        keys.sort();
+        assert_eq!(keys, sorted_in(&msgs));
+        assert!(s.damage().is_intact(), "{:?}", s.damage());
+        // Each part's metadata, read again at its reopening, is there at the end.
+        assert!(s
+            .part_metadata()
+            .iter()
+            .enumerate()
+            .all(|(k, m)| part_index(m) == Some(k as u32)));
         std::fs::remove_dir_all(&d).unwrap();
     }
 
