@@ -514,18 +514,7 @@ mod tests {
     }
 
     fn setpoint(total_s: f64) -> SetpointConfig {
-        SetpointConfig {
-            target_q_m3_s: 0.5e-9,
-            f_ff_hz: F_HZ,
-            slope_m3_s_per_hz: 0.1e-9,
-            f_min_hz: 0.5,
-            f_max_hz: 20.0,
-            kp: 0.05,
-            ki: 1.0,
-            max_step_fraction: 0.25,
-            tolerance_fraction: 0.02,
-            total_s,
-        }
+        crate::setpoint::tests::test_config(F_HZ, total_s)
     }
 
     fn zero() -> ZeroReading {

@@ -253,22 +253,21 @@ impl Controller {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn cfg() -> SetpointConfig {
-        SetpointConfig {
-            target_q_m3_s: 0.5e-9,
-            f_ff_hz: 5.0,
+    /// The documented defaults for 0.5 µL/s from 5 Hz (0.1 µL/s per Hz), f in [0.5, 20] Hz.
+    pub(crate) fn test_config(f_ff_hz: f64, total_s: f64) -> SetpointConfig {
+        let choice = Choice {
+            freq_hz: f_ff_hz,
+            q_model_m3_s: 0.5e-9,
             slope_m3_s_per_hz: 0.1e-9,
-            f_min_hz: 0.5,
-            f_max_hz: 20.0,
-            kp: 0.05,
-            ki: 1.0,
-            max_step_fraction: 0.25,
-            tolerance_fraction: 0.02,
-            total_s: 100.0,
-        }
+        };
+        SetpointConfig::new(0.5e-9, &choice, 0.5, 20.0, total_s)
+    }
+
+    fn cfg() -> SetpointConfig {
+        test_config(5.0, 100.0)
     }
 
     #[test]
