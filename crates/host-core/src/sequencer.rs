@@ -322,6 +322,9 @@ pub struct Sequencer {
     zero_len: Duration,
     /// This restart already stopped a unit that answered Busy (a second Busy is refused).
     restart_stopped: bool,
+    /// Unit time of the warm-up edge the sequence (re)started from, µs: a Status or Fault
+    /// stamped before it is from before the (re)start, not news of a vent.
+    running_from_us: Option<u64>,
 }
 
 impl Sequencer {
@@ -348,6 +351,7 @@ impl Sequencer {
             segments_done: 0,
             zero_len,
             restart_stopped: false,
+            running_from_us: None,
         }
     }
 
@@ -471,19 +475,28 @@ impl Sequencer {
             let vented = match msg {
                 UnitMsg::Fault {
                     code: firmware_protocol::FaultCode::WatchdogVent,
+                    t_unit_us,
                     ..
-                } => Some("its watchdog fired (Fault WatchdogVent)"),
+                } => Some(("its watchdog fired (Fault WatchdogVent)", t_unit_us)),
                 UnitMsg::Fault {
                     code: firmware_protocol::FaultCode::OverPressure,
+                    t_unit_us,
                     ..
-                } => Some("a line pressure exceeded its limit (Fault OverPressure)"),
+                } => Some((
+                    "a line pressure exceeded its limit (Fault OverPressure)",
+                    t_unit_us,
+                )),
                 UnitMsg::Status {
                     state: firmware_protocol::RunState::Vented,
+                    t_unit_us,
                     ..
-                } => Some("its status says Vented"),
+                } => Some(("its status says Vented", t_unit_us)),
                 _ => None,
             };
-            if let Some(why) = vented {
+            // Stamped before the warm-up edge the sequence started from (a Status or a
+            // Fault that a busy host reads late, after a restart): old news.
+            let stale = |t: &UnitMicros| self.running_from_us.is_some_and(|from| t.0 < from);
+            if let Some((why, _)) = vented.filter(|(_, t)| !stale(t)) {
                 self.vented_by_unit(now, format!("the unit vented its lines by itself: {why}"));
                 return;
             }
@@ -625,6 +638,7 @@ impl Sequencer {
             ) if usize::from(*step_index) >= self.cfg.steps => {
                 let origin = t_edge_us.0;
                 self.origin_us.get_or_insert(origin);
+                self.running_from_us = Some(origin);
                 let period_us =
                     u64::from(self.cfg.unit_config.step_period_us) * self.cfg.steps as u64;
                 self.send(HostMsg::Start {
@@ -1114,9 +1128,30 @@ mod tests {
             code: firmware_protocol::FaultCode::WatchdogVent,
             detail: 0,
         };
+        // Each vent stamped after the warm-up edge the sequence restarted from.
+        let vent_at = |round: u32| UnitMsg::Fault {
+            t_unit_us: UnitMicros(6_000_000 + 10_000_000 * u64::from(round - 1)),
+            code: firmware_protocol::FaultCode::WatchdogVent,
+            detail: 0,
+        };
         let mut t = 1100;
         for round in 1..=MAX_SELF_VENTS {
-            s.handle_unit_msg(ms(t), &vent);
+            if round > 1 {
+                // The previous round's vent, read again late: stamped before the restart.
+                s.handle_unit_msg(ms(t), &vent);
+                let old_status = UnitMsg::Status {
+                    t_unit_us: UnitMicros(6_500_000),
+                    state: firmware_protocol::RunState::Vented,
+                    heartbeat_counter: 1,
+                    queued_commands: 0,
+                };
+                s.handle_unit_msg(ms(t), &old_status);
+                assert!(
+                    sent(&mut s).is_empty(),
+                    "round {round}: stale vents ignored"
+                );
+            }
+            s.handle_unit_msg(ms(t), &vent_at(round));
             let c = sent(&mut s);
             assert!(
                 matches!(c[..], [Command::Send(HostMsg::Hello { .. })]),
@@ -1139,7 +1174,10 @@ mod tests {
                 sent(&mut s)[..],
                 [Command::Send(HostMsg::SetLinesNow { .. })]
             ));
-            s.handle_unit_msg(ms(t + 30), &edge(7_000_000 + u64::from(round), 6));
+            s.handle_unit_msg(
+                ms(t + 30),
+                &edge(7_000_000 + 10_000_000 * u64::from(round - 1), 6),
+            );
             let c = sent(&mut s);
             assert!(
                 matches!(c[..], [Command::Send(HostMsg::Start { .. })]),
@@ -1147,7 +1185,7 @@ mod tests {
             );
             t += 200;
         }
-        s.handle_unit_msg(ms(t), &vent);
+        s.handle_unit_msg(ms(t), &vent_at(MAX_SELF_VENTS + 1));
         let c = sent(&mut s);
         assert!(c.contains(&Command::Send(HostMsg::Stop)), "given up: {c:?}");
         s.handle_timeout(ms(t + 5_000));
