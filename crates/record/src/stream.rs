@@ -5,7 +5,7 @@
 //! ```text
 //!  part 0 ─ Walker (salvage) ─ held chunk(s) ─┐
 //!  part 1 ─ Walker (salvage) ─ held chunk(s) ─┼─ k-way merge by (log time, part) ─▶ messages
-//!  part n ─ Walker (salvage) ─ held chunk(s) ─┘
+//!  part n ─ closed: its first message only ───┘  (opened when that message is due)
 //! ```
 //!
 //! Each file is walked by the salvaging [`Walker`] (damaged and unfinished files, their
@@ -21,10 +21,11 @@
 //! earlier part, then file order). A part's file is open only while the merge takes its
 //! messages: each is read up to its first message at the open and closed, opened again
 //! when that message is due and closed at its end, so a set's memory and open files do not
-//! grow with its number of parts ([`RunStream::open_parts`]). [`RunStream::open_in_file_order`] gives the messages
-//! as the run recorded them instead (each file in file order, the parts in turn): the
-//! order a replay feeds its core for a recording of format 2 or older, whose log times do
-//! not give it (from format 3 the core's inputs are logged in that order,
+//! grow with its number of parts ([`RunStream::open_parts`]).
+//! [`RunStream::open_in_file_order`] gives the messages as the run recorded them instead
+//! (each file in file order, the parts in turn): the order a replay feeds its core for a
+//! recording of format 2 or older, whose log times do not give it (from format 3 the
+//! core's inputs are logged in that order,
 //! [`crate::writer::log_time_after`]).
 //!
 //! A set is checked before anything is read from it: every part's `split` record, the same
