@@ -17,7 +17,8 @@ work="$(mktemp -d "${TMPDIR:-/tmp}/pumpbench-conformance-XXXXXX")"
 unit_pid=""
 cleanup() {
   if [ -n "$unit_pid" ]; then kill "$unit_pid" 2>/dev/null || true; wait "$unit_pid" 2>/dev/null || true; fi
-  rm -rf "$work"
+  # A scratch folder that will not go never fails the run.
+  rm -rf "$work" 2>/dev/null || true
 }
 trap cleanup EXIT
 

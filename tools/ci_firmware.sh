@@ -56,7 +56,7 @@ stop_unit() {
   if [ -n "$unit_pid" ]; then kill "$unit_pid" 2>/dev/null || true; wait "$unit_pid" 2>/dev/null || true; fi
   unit_pid=""
 }
-trap 'stop_unit; rm -rf "$work"' EXIT
+trap 'stop_unit; rm -rf "$work" 2>/dev/null || true' EXIT
 start_unit() {
   rm -f "$work/unit"
   $rt tools/qemu-unit.sh --link "$work/unit" --no-build --elf "$elf" > "$work/qemu.out" 2>&1 &

@@ -12,6 +12,6 @@ duration="${2:-1800}"
 shift $(( $# < 2 ? $# : 2 ))
 [ "${1:-}" = "--" ] && shift
 dir="$(mktemp -d "${TMPDIR:-/tmp}/pumpbench-soak-XXXXXX")"
-trap 'rm -rf "$dir"' EXIT
+trap 'rm -rf "$dir" 2>/dev/null || true' EXIT
 python3 tools/memory_bench.py --binary "$bin" --duration "$duration" --dir "$dir" \
   --start-s "$((duration / 2))" --max-growth-mb-per-h 1 -- "$@"
