@@ -248,11 +248,15 @@ impl Observer for Shown {
         }
     }
 
-    fn reading(&self, label: &str, inputs: u64) {
+    fn reading(&self, label: &str, inputs: u64, parts: (usize, usize)) {
         if self.each.is_none() {
             self.with(|p| {
                 p.set_position(inputs);
-                p.set_message(format!("replaying {label}"));
+                let part = crate::cli::progress::part_of(parts);
+                p.set_message(match part {
+                    Some(part) => format!("replaying {label}, {part}"),
+                    None => format!("replaying {label}"),
+                });
             });
         }
     }

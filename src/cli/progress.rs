@@ -199,6 +199,12 @@ impl Progress {
     }
 }
 
+/// Where a read of a split set is, for a progress line: "part k of n" while part k is
+/// being read (None for one file).
+pub fn part_of((done, parts): (usize, usize)) -> Option<String> {
+    (parts > 1).then(|| format!("part {} of {parts}", (done + 1).min(parts)))
+}
+
 impl Drop for Progress {
     fn drop(&mut self) {
         // An error path: the line is ended all the same.
@@ -225,5 +231,18 @@ mod tests {
         assert!(p.shared.line().starts_with("fit: 13/300"));
         let s = Progress::start(Mode::Hidden, "replay", None, "");
         assert!(s.shared.line().starts_with("replay: working | "));
+        // A split set's reads say which part they are in; one file says nothing.
+        assert_eq!(part_of((0, 1)), None);
+        assert_eq!(part_of((0, 24)).as_deref(), Some("part 1 of 24"));
+        assert_eq!(part_of((23, 24)).as_deref(), Some("part 24 of 24"));
+        assert_eq!(part_of((24, 24)).as_deref(), Some("part 24 of 24"));
+        s.set_message(part_of((6, 24)).unwrap());
+        assert!(
+            s.shared
+                .line()
+                .starts_with("replay: working | part 7 of 24 | "),
+            "{}",
+            s.shared.line()
+        );
     }
 }

@@ -2,10 +2,10 @@
 //! raw samples, step events and balance readings, reports the same summary as `run`, and
 //! checks the recomputed channels against the recorded ones.
 
-use crate::cli::progress::{Mode, Progress};
+use crate::cli::progress::{part_of, Mode, Progress};
 use anyhow::{bail, Result};
 use clap::Args;
-use pumpbench_analysis::replay::replay_stream;
+use pumpbench_analysis::replay::replay_stream_observed;
 use std::path::{Path, PathBuf};
 
 /// Arguments of `pumpbench replay`.
@@ -48,14 +48,27 @@ pub fn run(a: ReplayArgs) -> Result<u8> {
         "",
     );
     let replayed = (|| -> Result<_> {
+        let mut parts_read = |parts| {
+            if let Some(p) = part_of(parts) {
+                progress.set_message(p);
+            }
+        };
         Ok(match &a.csv {
             Some(path) => {
                 let mut w = pumpbench_record::output::AtomicFile::create(path, a.overwrite)?;
-                let r = replay_stream(&files, a.output.as_deref(), Some(&mut w), None)?;
+                let r = replay_stream_observed(
+                    &files,
+                    a.output.as_deref(),
+                    Some(&mut w),
+                    None,
+                    &mut parts_read,
+                )?;
                 w.commit()?;
                 r
             }
-            None => replay_stream(&files, a.output.as_deref(), None, None)?,
+            None => {
+                replay_stream_observed(&files, a.output.as_deref(), None, None, &mut parts_read)?
+            }
         })
     })();
     progress.finish();

@@ -190,10 +190,24 @@ pub const CSV_HEADER: &str =
 pub fn replay_stream(
     paths: &[PathBuf],
     output: Option<&Path>,
+    csv: Option<&mut dyn Write>,
+    keep: Option<&mut Kept>,
+) -> Result<ReplayReport, ReplayError> {
+    replay_stream_observed(paths, output, csv, keep, &mut |_| {})
+}
+
+/// As [`replay_stream`], telling `parts_read` how far the read has got whenever a part
+/// of a split set has been read to its end: (parts read, parts).
+pub fn replay_stream_observed(
+    paths: &[PathBuf],
+    output: Option<&Path>,
     mut csv: Option<&mut dyn Write>,
     mut keep: Option<&mut Kept>,
+    parts_read: &mut dyn FnMut((usize, usize)),
 ) -> Result<ReplayReport, ReplayError> {
     let mut data = InputStream::open(paths)?;
+    let mut read = data.parts_read();
+    parts_read(read);
     let mut warnings: Vec<String> = Vec::new();
     let mut core = HostCore::new(data.cfg.clone()).map_err(ReplayError::Chain)?;
     // The new recording is written under a temporary name beside it and renamed into
@@ -290,6 +304,10 @@ pub fn replay_stream(
             StreamItem::Q(q) => pq.push(false, q.q_ul_s.unwrap_or(f64::NAN)),
             StreamItem::Model(m) => pm.push(false, m.q_out_ul_s),
             StreamItem::DeltaP(d) => pd.push(false, d.delta_p_pa),
+        }
+        if data.parts_read() != read {
+            read = data.parts_read();
+            parts_read(read);
         }
     }
     let (warning, damage) = data.finish();

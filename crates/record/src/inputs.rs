@@ -594,6 +594,11 @@ impl InputStream {
         })
     }
 
+    /// How far the read has got: (parts read to their end, parts of the run).
+    pub fn parts_read(&self) -> (usize, usize) {
+        self.stream.parts_read()
+    }
+
     /// The first file, as text.
     pub fn name(&self) -> String {
         self.decoder.path.display().to_string()

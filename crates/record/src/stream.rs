@@ -571,6 +571,16 @@ impl RunStream {
         self.parts.iter().map(|p| p.metadata()).collect()
     }
 
+    /// How far the read has got: (parts read to their end, parts), for progress.
+    pub fn parts_read(&self) -> (usize, usize) {
+        let done = self
+            .parts
+            .iter()
+            .filter(|p| !p.dormant && p.stream.is_none())
+            .count();
+        (done, self.parts.len())
+    }
+
     /// How many parts' files are open now (those whose messages the merge is taking; at
     /// most the parts whose time ranges overlap), for the memory it bounds.
     pub fn open_parts(&self) -> usize {
@@ -945,13 +955,21 @@ mod tests {
         parts.reverse();
         let mut s = RunStream::open(&parts, &ReadLimits::default()).unwrap();
         assert_eq!(s.open_parts(), 0);
-        let (mut most, mut got) = (0, Vec::new());
+        assert_eq!(s.parts_read(), (0, 12));
+        let (mut most, mut got, mut done) = (0, Vec::new(), 0);
         while let Some(m) = s.next_message().unwrap() {
             most = most.max(s.open_parts());
+            let (d, n) = s.parts_read();
+            assert!(
+                d >= done && d <= n,
+                "parts read only grow: {done} → {d} of {n}"
+            );
+            done = d;
             got.push(m);
         }
         assert_eq!(most, 2, "at most the two parts of an overlap are open");
         assert_eq!(s.open_parts(), 0);
+        assert_eq!(s.parts_read(), (12, 12));
         assert!(got.windows(2).all(|w| w[0].log_time <= w[1].log_time));
         let mut keys: Vec<_> = got.iter().map(key).collect();
         keys.sort();

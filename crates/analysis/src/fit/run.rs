@@ -105,8 +105,9 @@ pub trait Observer: Sync {
     fn warning(&self, _text: &str) {}
     /// A run was read and replayed: its label and how much of it the trace keeps.
     fn prepared(&self, _label: &str, _thinning: &Thinning) {}
-    /// Inputs fed so far in the replay of the run `label`.
-    fn reading(&self, _label: &str, _inputs: u64) {}
+    /// Inputs fed so far in the replay of the run `label`, and its parts read to their end
+    /// of its parts (a split set's; (0, 1) for one file).
+    fn reading(&self, _label: &str, _inputs: u64, _parts: (usize, usize)) {}
     /// A joint fit's evaluation count and best objective so far, (µL/s)².
     fn evaluation(&self, _count: usize, _best: f64) {}
     /// With `each`: one more run fitted (or failed).
@@ -352,8 +353,8 @@ fn prepare(o: &Opened, opts: &FitOptions, observer: &dyn Observer) -> Result<Pre
         None
     };
     let mut stream = InputStream::open(&o.paths)?;
-    let p = series::prepare_stream(&mut stream, &o.cfg, limit, opts.bounds, |n| {
-        observer.reading(&o.label, n);
+    let p = series::prepare_stream(&mut stream, &o.cfg, limit, opts.bounds, |n, parts| {
+        observer.reading(&o.label, n, parts);
     })?;
     if let (Some(w), _) = stream.finish() {
         observer.warning(&w);

@@ -17,7 +17,9 @@ use pumpbench_host_core::{
     trace::{ModelTrace, TraceBounds},
 };
 use pumpbench_model::pump::Pump;
-use pumpbench_record::inputs::{describe, feed, feed_one, CoreInput, InputStream, LoadError};
+use pumpbench_record::inputs::{
+    describe, feed, feed_one, CoreInput, InputStream, LoadError, StreamItem,
+};
 
 /// The fit's sink: drops every event, or keeps the measured and model Q samples.
 #[derive(Default)]
@@ -160,27 +162,29 @@ pub fn prepare_stream(
     cfg: &CoreConfig,
     limit: Option<u64>,
     bounds: TraceBounds,
-    mut progress: impl FnMut(u64),
+    mut progress: impl FnMut(u64, (usize, usize)),
 ) -> Result<Prepared, LoadError> {
     let mut p = Preparing::new(cfg, bounds)?;
     let mut sink = Collector::default();
     let mut i = 0u64;
     let limit = limit.unwrap_or(u64::MAX);
-    for input in stream.inputs() {
-        if i >= limit {
+    while i < limit {
+        let Some(item) = stream.next_item()? else {
             break;
-        }
-        let input = input?;
+        };
+        let StreamItem::Input(input) = item else {
+            continue;
+        };
         feed_one(&mut p.core, &input, &mut sink).map_err(|e| CoreError::At {
             input: describe(i as usize, &input),
             source: Box::new(e),
         })?;
         i += 1;
         if i % 4096 == 0 {
-            progress(i);
+            progress(i, stream.parts_read());
         }
     }
-    progress(i);
+    progress(i, stream.parts_read());
     Ok(p.finish())
 }
 
