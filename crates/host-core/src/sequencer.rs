@@ -320,7 +320,8 @@ pub struct Sequencer {
     segments_done: usize,
     /// Length of the zero reading under way.
     zero_len: Duration,
-    /// This restart already stopped a unit that answered Busy (a second Busy is refused).
+    /// This connection already stopped a unit that answered Busy to a restart's Configure
+    /// (a second Busy is refused).
     restart_stopped: bool,
     /// Unit time of the warm-up edge the sequence (re)started from, µs: a Status or Fault
     /// stamped before it is from before the (re)start, not news of a vent.
@@ -419,6 +420,7 @@ impl Sequencer {
             return;
         }
         self.connected = true;
+        self.restart_stopped = false;
         self.last_rx = now;
         self.next_heartbeat = Some(now + self.cfg.heartbeat);
         self.send(HostMsg::Hello {
@@ -648,7 +650,6 @@ impl Sequencer {
                 if self.down_since.take().is_some() {
                     self.log(LogLevel::Info, "sequence restarted after the gap".into());
                 }
-                self.restart_stopped = false;
                 self.backoff = None;
                 if self.run_deadline.is_none() {
                     self.run_deadline = self.cfg.duration.map(|d| now + d);
